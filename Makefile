@@ -1,0 +1,28 @@
+# make test: create .venv if missing, install the project with its test extras, run pytest under an outer timeout.
+# make demo: the main job on the shipped data.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+TEST_TIMEOUT ?= 4500
+PYTEST_ARGS ?=
+
+.PHONY: test demo bench clean
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+test: $(VENV)/.installed
+	@rc=0; timeout --kill-after=30 $(TEST_TIMEOUT) $(PY) -m pytest $(PYTEST_ARGS) || rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; rc=0; fi; exit $$rc
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/ippc demo
+
+bench: $(VENV)/.installed
+	$(PY) bench/compile.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,143 @@
+"""The Agent interface, declared options and the diagnostics every decision reports.
+
+A planner subclasses ``Agent``, declares its ``options`` and implements ``_decide``. ``Agent.act`` validates the
+state, truncates nothing itself (planners call ``self.lookahead_for(steps_left)``), times the decision and keeps
+the ``Diagnostics`` of the last decision in ``self.last``.
+
+Deadlines are absolute ``time.monotonic()`` values; an anytime planner returns its best action so far when the
+deadline passes.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from planner.mdp import FactoredMDP
+
+
+class AgentError(ValueError):
+    """Bad agent name, option or input; the message names the problem."""
+
+
+@dataclass(frozen=True)
+class Option:
+    """A declared agent option: ``type`` is one of int, float, bool, str."""
+
+    name: str
+    type: type
+    default: Any
+    help: str
+    minimum: float | None = None
+    maximum: float | None = None
+    choices: tuple[Any, ...] | None = None
+
+    def parse(self, value: Any) -> Any:
+        """Convert ``value`` (typed, or a string from the command line) or raise ``AgentError`` naming the option."""
+        try:
+            if self.type is bool:
+                if isinstance(value, str):
+                    lowered = value.strip().lower()
+                    if lowered not in ("true", "false", "1", "0", "yes", "no"):
+                        raise ValueError(value)
+                    parsed: Any = lowered in ("true", "1", "yes")
+                elif isinstance(value, (bool, np.bool_)):
+                    parsed = bool(value)
+                else:
+                    raise ValueError(value)
+            elif self.type is int:
+                if isinstance(value, (bool, np.bool_)) or isinstance(value, float) and not float(value).is_integer():
+                    raise ValueError(value)
+                parsed = int(value)
+            elif self.type is float:
+                if isinstance(value, (bool, np.bool_)):
+                    raise ValueError(value)
+                parsed = float(value)
+                if not np.isfinite(parsed):
+                    raise ValueError(value)
+            else:
+                parsed = str(value)
+        except (TypeError, ValueError):
+            raise AgentError(f"option {self.name}: {value!r} is not a valid {self.type.__name__}") from None
+        if self.minimum is not None and parsed < self.minimum:
+            raise AgentError(f"option {self.name}: {parsed!r} is below the minimum {self.minimum}")
+        if self.maximum is not None and parsed > self.maximum:
+            raise AgentError(f"option {self.name}: {parsed!r} is above the maximum {self.maximum}")
+        if self.choices is not None and parsed not in self.choices:
+            raise AgentError(f"option {self.name}: {parsed!r} is not one of {', '.join(map(str, self.choices))}")
+        return parsed
+
+
+SEED_OPTION = Option("seed", int, 0, "seed of the agent's own random generator (tie breaking, noise)", minimum=0)
+LOOKAHEAD_OPTION = Option("lookahead", int, 9, "planning horizon in decisions, truncated to the steps left",
+                          minimum=1)
+
+
+@dataclass
+class Diagnostics:
+    """What one decision reports: value estimate, iterations, convergence, seconds and planner-specific extras."""
+
+    action: int = 0
+    value: float | None = None
+    iterations: int = 0
+    converged: bool | None = None
+    seconds: float = 0.0
+    extra: dict[str, float | int | str | bool] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"action": self.action, "value": self.value, "iterations": self.iterations,
+                "converged": self.converged, "seconds": self.seconds, **self.extra}
+
+
+class Agent(ABC):
+    """Base class of every planner. Subclasses set ``name``, ``options`` and implement ``_decide``."""
+
+    name: ClassVar[str]
+    options: ClassVar[tuple[Option, ...]] = (SEED_OPTION,)
+
+    def __init__(self, mdp: FactoredMDP, **options: Any) -> None:
+        self.mdp = mdp
+        declared = {opt.name: opt for opt in self.options}
+        unknown = sorted(set(options) - set(declared))
+        if unknown:
+            raise AgentError(f"agent {self.name}: unknown option(s) {', '.join(unknown)}; "
+                             f"options are {', '.join(sorted(declared)) or 'none'}")
+        self.config: dict[str, Any] = {name: opt.parse(options[name]) if name in options else opt.default
+                                       for name, opt in declared.items()}
+        self.rng = np.random.default_rng(self.config.get("seed", 0))
+        self.last = Diagnostics()
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode; ``seed`` (e.g. the episode's simulator seed) re-seeds the agent's generator."""
+        if seed is not None:
+            self.rng = np.random.default_rng([int(self.config.get("seed", 0)), int(seed)])
+
+    def lookahead_for(self, steps_left: int) -> int:
+        """The configured lookahead truncated to the steps left in the episode."""
+        return max(1, min(int(self.config.get("lookahead", steps_left)), int(steps_left)))
+
+    def act(self, state: np.ndarray | list[int], steps_left: int, deadline: float | None = None) -> int:
+        """Choose a flat action index for ``state`` with ``steps_left`` decisions remaining (>= 1)."""
+        state_arr = self.mdp.check_state(state)
+        if isinstance(steps_left, bool) or not isinstance(steps_left, (int, np.integer)) or steps_left < 1:
+            raise AgentError(f"steps_left must be a positive integer, got {steps_left!r}")
+        start = time.perf_counter()
+        diag = self._decide(state_arr, int(steps_left), deadline)
+        diag.seconds = time.perf_counter() - start
+        diag.action = self.mdp.check_action(diag.action)
+        self.last = diag
+        return diag.action
+
+    @abstractmethod
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        """Plan for ``state`` (int array ``(n,)``, validated) and return the decision's diagnostics."""
+
+    def break_tie(self, scores: np.ndarray, tol: float = 1e-9) -> int:
+        """Index of the maximum of ``scores`` (N_a,), ties within ``tol`` broken by the agent's generator."""
+        scores = np.asarray(scores, dtype=np.float64)
+        best = np.flatnonzero(scores >= scores.max() - tol * max(1.0, abs(float(scores.max()))))
+        return int(best[0]) if best.size == 1 else int(self.rng.choice(best))

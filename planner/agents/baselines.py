@@ -1,0 +1,25 @@
+"""The two reference baselines of IPPC: noop and uniform random over the legal flat actions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.agents.base import Agent, Diagnostics
+
+
+class NoopAgent(Agent):
+    """Always plays flat action 0 (every action fluent at its default)."""
+
+    name = "noop"
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        return Diagnostics(action=0)
+
+
+class RandomAgent(Agent):
+    """Plays a legal flat action drawn uniformly by the agent's own generator."""
+
+    name = "random"
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        return Diagnostics(action=int(self.rng.integers(self.mdp.n_actions)))

@@ -1,0 +1,333 @@
+"""The factored MDP: the one data type every part of the project consumes.
+
+Conventions (see the design guide):
+
+* ``n`` state variables; variable ``i`` takes values ``0 .. cardinality[i]-1``. For a boolean RDDL fluent,
+  0 is false and 1 is true.
+* ``N_a`` legal flat joint actions, ``actions[k]`` is the boolean assignment of every action fluent; row 0 is noop.
+* A ``Transition`` for variable ``i`` holds ``P(x'_i = v | x_parents, action class)`` as an array of shape
+  ``tuple(cardinality[p] for p in parents) + (n_classes, cardinality[i])``. ``action_class[k]`` maps flat action
+  ``k`` to the class index of the table (flat actions that the table cannot tell apart share a class).
+* A ``RewardTerm`` holds a table of shape ``tuple(cardinality[p] for p in parents) + (n_classes,)``, also indexed
+  by ``action_class``. ``R(s, a) = sum of every term``; an action-independent term has one class.
+* ``init_state``: integer array ``(n,)``.
+* ``Invariant``: a group of boolean variables of which exactly one (``kind == "exactly_one"``) or at most one
+  (``kind == "at_most_one"``) is true in every reachable state.
+
+Instances are frozen: every array is read-only. ``save()`` writes a byte-deterministic ``.npz`` file.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+FORMAT_VERSION = 1
+INVARIANT_KINDS = ("exactly_one", "at_most_one")
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+_PROB_TOL = 1e-9
+
+
+class MDPError(ValueError):
+    """A FactoredMDP is malformed (raised by ``validate``) or a file cannot be loaded."""
+
+
+def _frozen(array: np.ndarray, dtype: type | np.dtype) -> np.ndarray:
+    out = np.array(array, dtype=dtype, copy=True)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True)
+class Transition:
+    """CPT of one next-state variable.
+
+    ``table``: ``(card[p] for p in parents) + (n_classes, card_self)``; ``action_class``: ``(N_a,)`` int.
+    """
+
+    parents: tuple[int, ...]
+    action_class: np.ndarray
+    table: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "parents", tuple(int(p) for p in self.parents))
+        object.__setattr__(self, "action_class", _frozen(self.action_class, np.int32))
+        object.__setattr__(self, "table", _frozen(self.table, np.float64))
+
+    @property
+    def n_classes(self) -> int:
+        return int(self.table.shape[-2])
+
+
+@dataclass(frozen=True)
+class RewardTerm:
+    """One additive reward term. ``table``: ``(card[p] for p in parents) + (n_classes,)``."""
+
+    parents: tuple[int, ...]
+    action_class: np.ndarray
+    table: np.ndarray
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "parents", tuple(int(p) for p in self.parents))
+        object.__setattr__(self, "action_class", _frozen(self.action_class, np.int32))
+        object.__setattr__(self, "table", _frozen(self.table, np.float64))
+
+    @property
+    def n_classes(self) -> int:
+        return int(self.table.shape[-1])
+
+    @property
+    def action_dependent(self) -> bool:
+        return self.n_classes > 1
+
+
+@dataclass(frozen=True)
+class Invariant:
+    """Exactly-one or at-most-one of the boolean variables ``members`` is true in every reachable state."""
+
+    kind: Literal["exactly_one", "at_most_one"]
+    members: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "members", tuple(int(m) for m in self.members))
+
+
+@dataclass(frozen=True)
+class FactoredMDP:
+    """A finite-horizon factored MDP (see the module docstring for the array conventions)."""
+
+    name: str
+    domain: str
+    state_names: tuple[str, ...]
+    cardinality: np.ndarray
+    action_fluents: tuple[str, ...]
+    actions: np.ndarray
+    transitions: tuple[Transition, ...]
+    rewards: tuple[RewardTerm, ...]
+    init_state: np.ndarray
+    horizon: int
+    discount: float = 1.0
+    invariants: tuple[Invariant, ...] = ()
+    max_nondef_actions: int = 1
+    metadata: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "state_names", tuple(self.state_names))
+        object.__setattr__(self, "action_fluents", tuple(self.action_fluents))
+        object.__setattr__(self, "cardinality", _frozen(self.cardinality, np.int64))
+        actions = np.asarray(self.actions, dtype=bool).reshape(-1, len(self.action_fluents))
+        object.__setattr__(self, "actions", _frozen(actions, bool))
+        object.__setattr__(self, "init_state", _frozen(self.init_state, np.int64))
+        object.__setattr__(self, "transitions", tuple(self.transitions))
+        object.__setattr__(self, "rewards", tuple(self.rewards))
+        object.__setattr__(self, "invariants", tuple(self.invariants))
+        object.__setattr__(self, "horizon", int(self.horizon))
+        object.__setattr__(self, "discount", float(self.discount))
+        object.__setattr__(self, "max_nondef_actions", int(self.max_nondef_actions))
+        object.__setattr__(self, "metadata", dict(sorted(self.metadata.items())))
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n_states(self) -> int:
+        """Number of state variables."""
+        return len(self.state_names)
+
+    @property
+    def n_actions(self) -> int:
+        """Number of legal flat joint actions (N_a)."""
+        return int(self.actions.shape[0])
+
+    @property
+    def max_parents(self) -> int:
+        return max((len(t.parents) for t in self.transitions), default=0)
+
+    @property
+    def cpt_entries(self) -> int:
+        return int(sum(t.table.size for t in self.transitions))
+
+    def action_name(self, index: int) -> str:
+        """Readable name of flat action ``index``: the true action fluents joined by '+', or 'noop'."""
+        true = [f for f, on in zip(self.action_fluents, self.actions[index]) if on]
+        return "+".join(true) if true else "noop"
+
+    # ------------------------------------------------------------ evaluation
+    def check_state(self, state: np.ndarray | list[int]) -> np.ndarray:
+        """Return ``state`` as an int array ``(n,)``, or raise ``ValueError`` naming what is wrong."""
+        arr = np.asarray(state)
+        if arr.shape != (self.n_states,):
+            raise ValueError(f"state has shape {arr.shape}, expected ({self.n_states},) for {self.name}")
+        if arr.dtype == bool:
+            arr = arr.astype(np.int64)
+        if not np.issubdtype(arr.dtype, np.integer):
+            if not np.all(np.equal(np.mod(arr, 1), 0)):
+                raise ValueError(f"state of {self.name} has non-integer values")
+            arr = arr.astype(np.int64)
+        bad = np.flatnonzero((arr < 0) | (arr >= self.cardinality))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(
+                f"state value {int(arr[i])} of {self.state_names[i]} is outside 0..{int(self.cardinality[i]) - 1}"
+            )
+        return arr.astype(np.int64)
+
+    def check_action(self, action: int) -> int:
+        """Return ``action`` as an int, or raise ``ValueError`` if it is not a legal flat-action index."""
+        if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)):
+            raise ValueError(f"action must be an integer index, got {action!r}")
+        if not 0 <= int(action) < self.n_actions:
+            raise ValueError(f"illegal action index {int(action)}: {self.name} has {self.n_actions} legal actions")
+        return int(action)
+
+    def reward(self, state: np.ndarray, action: int) -> float:
+        """R(s, a): the sum of the reward terms on the current state and flat action."""
+        total = 0.0
+        for term in self.rewards:
+            idx = tuple(int(state[p]) for p in term.parents) + (int(term.action_class[action]),)
+            total += float(term.table[idx])
+        return total
+
+    def next_distributions(self, state: np.ndarray, action: int) -> list[np.ndarray]:
+        """For every variable i, the vector ``P(x'_i = . | state, action)`` of length ``cardinality[i]``."""
+        out = []
+        for tr in self.transitions:
+            idx = tuple(int(state[p]) for p in tr.parents) + (int(tr.action_class[action]),)
+            out.append(tr.table[idx])
+        return out
+
+    # ------------------------------------------------------------- validation
+    def validate(self) -> FactoredMDP:
+        """Check shapes, probabilities, action classes and the noop row; raise ``MDPError``. Returns self."""
+        n, n_a = self.n_states, self.n_actions
+        problems: list[str] = []
+        if len(set(self.state_names)) != n:
+            problems.append("state names are not unique")
+        if self.cardinality.shape != (n,) or np.any(self.cardinality < 2):
+            problems.append("cardinality must have one entry >= 2 per state variable")
+        if n_a == 0:
+            problems.append("there are no legal actions")
+        elif self.actions[0].any():
+            problems.append("row 0 of actions must be noop (all false)")
+        if len({tuple(row) for row in self.actions.tolist()}) != n_a:
+            problems.append("flat actions are not unique")
+        if int(self.actions.sum(axis=1).max(initial=0)) > self.max_nondef_actions:
+            problems.append("a flat action sets more fluents than max_nondef_actions")
+        if len(self.transitions) != n:
+            problems.append(f"{len(self.transitions)} transitions for {n} state variables")
+        if self.init_state.shape != (n,):
+            problems.append("init_state has the wrong shape")
+        elif np.any((self.init_state < 0) | (self.init_state >= self.cardinality)):
+            problems.append("init_state has out-of-range values")
+        if self.horizon < 1:
+            problems.append("horizon must be >= 1")
+        for i, tr in enumerate(self.transitions):
+            problems += self._check_table(f"transition of {self.state_names[i]}", tr.parents, tr.action_class,
+                                          tr.table.shape[:-1], n_a)
+            if tr.table.shape[-1:] != (int(self.cardinality[i]),):
+                problems.append(f"transition of {self.state_names[i]}: last axis must be its cardinality")
+            if np.any(tr.table < -_PROB_TOL) or np.any(tr.table > 1 + _PROB_TOL) or not np.all(np.isfinite(tr.table)):
+                problems.append(f"transition of {self.state_names[i]}: probabilities outside [0, 1]")
+            elif not np.allclose(tr.table.sum(axis=-1), 1.0, atol=1e-9):
+                problems.append(f"transition of {self.state_names[i]}: probabilities do not sum to 1")
+        for r, term in enumerate(self.rewards):
+            problems += self._check_table(f"reward term {r}", term.parents, term.action_class, term.table.shape, n_a)
+            if not np.all(np.isfinite(term.table)):
+                problems.append(f"reward term {r}: non-finite values")
+        for inv in self.invariants:
+            if inv.kind not in INVARIANT_KINDS:
+                problems.append(f"invariant kind {inv.kind!r} is not one of {INVARIANT_KINDS}")
+            if not inv.members or any(not 0 <= m < n or self.cardinality[m] != 2 for m in inv.members):
+                problems.append(f"invariant {inv.kind} has members that are not boolean state variables")
+        if problems:
+            raise MDPError(f"invalid FactoredMDP {self.name!r}: " + "; ".join(problems))
+        return self
+
+    def _check_table(self, what: str, parents: tuple[int, ...], action_class: np.ndarray,
+                     shape: tuple[int, ...], n_a: int) -> list[str]:
+        problems = []
+        if any(not 0 <= p < self.n_states for p in parents) or len(set(parents)) != len(parents):
+            return [f"{what}: parents must be distinct state indices"]
+        expected = tuple(int(self.cardinality[p]) for p in parents)
+        if tuple(shape[:-1]) != expected:
+            problems.append(f"{what}: parent axes {tuple(shape[:-1])} do not match cardinalities {expected}")
+        if action_class.shape != (n_a,):
+            problems.append(f"{what}: action_class must have one entry per flat action")
+        elif action_class.min(initial=0) < 0 or action_class.max(initial=0) >= shape[-1]:
+            problems.append(f"{what}: action_class indexes a missing class")
+        elif len(np.unique(action_class)) != shape[-1]:
+            problems.append(f"{what}: some action classes are unused")
+        return problems
+
+    # ---------------------------------------------------------------- storage
+    def save(self, path: str | Path) -> None:
+        """Write a byte-deterministic ``.npz`` file (fixed zip timestamps, sorted keys)."""
+        arrays: dict[str, np.ndarray] = {
+            "cardinality": np.asarray(self.cardinality),
+            "actions": np.asarray(self.actions),
+            "init_state": np.asarray(self.init_state),
+        }
+        for i, tr in enumerate(self.transitions):
+            arrays[f"t{i}_parents"] = np.asarray(tr.parents, dtype=np.int64)
+            arrays[f"t{i}_class"] = np.asarray(tr.action_class)
+            arrays[f"t{i}_table"] = np.asarray(tr.table)
+        for r, term in enumerate(self.rewards):
+            arrays[f"r{r}_parents"] = np.asarray(term.parents, dtype=np.int64)
+            arrays[f"r{r}_class"] = np.asarray(term.action_class)
+            arrays[f"r{r}_table"] = np.asarray(term.table)
+        header = {
+            "format_version": FORMAT_VERSION,
+            "name": self.name,
+            "domain": self.domain,
+            "state_names": list(self.state_names),
+            "action_fluents": list(self.action_fluents),
+            "horizon": self.horizon,
+            "discount": self.discount,
+            "max_nondef_actions": self.max_nondef_actions,
+            "n_rewards": len(self.rewards),
+            "reward_labels": [t.label for t in self.rewards],
+            "invariants": [[inv.kind, list(inv.members)] for inv in self.invariants],
+            "metadata": self.metadata,
+        }
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr(zipfile.ZipInfo("header.json", _ZIP_DATE),
+                        json.dumps(header, sort_keys=True).encode(), compress_type=zipfile.ZIP_DEFLATED)
+            for key in sorted(arrays):
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+                zf.writestr(zipfile.ZipInfo(f"{key}.npy", _ZIP_DATE), buf.getvalue(),
+                            compress_type=zipfile.ZIP_DEFLATED)
+
+    @classmethod
+    def load(cls, path: str | Path) -> FactoredMDP:
+        """Read a file written by ``save``; raise ``MDPError`` on a wrong format version or a damaged file."""
+        try:
+            with zipfile.ZipFile(path) as zf:
+                header = json.loads(zf.read("header.json"))
+                if header.get("format_version") != FORMAT_VERSION:
+                    raise MDPError(f"{path}: format version {header.get('format_version')} is not "
+                                   f"{FORMAT_VERSION}; recompile the instance")
+                arrays = {name[:-4]: np.lib.format.read_array(io.BytesIO(zf.read(name)), allow_pickle=False)
+                          for name in zf.namelist() if name.endswith(".npy")}
+        except (OSError, zipfile.BadZipFile, KeyError, json.JSONDecodeError, ValueError) as exc:
+            if isinstance(exc, MDPError):
+                raise
+            raise MDPError(f"{path}: not a FactoredMDP file ({exc})") from exc
+        n = len(header["state_names"])
+        transitions = tuple(Transition(tuple(arrays[f"t{i}_parents"]), arrays[f"t{i}_class"], arrays[f"t{i}_table"])
+                            for i in range(n))
+        rewards = tuple(RewardTerm(tuple(arrays[f"r{r}_parents"]), arrays[f"r{r}_class"], arrays[f"r{r}_table"],
+                                   header["reward_labels"][r]) for r in range(header["n_rewards"]))
+        return cls(
+            name=header["name"], domain=header["domain"], state_names=tuple(header["state_names"]),
+            cardinality=arrays["cardinality"], action_fluents=tuple(header["action_fluents"]),
+            actions=arrays["actions"], transitions=transitions, rewards=rewards, init_state=arrays["init_state"],
+            horizon=header["horizon"], discount=header["discount"],
+            invariants=tuple(Invariant(kind, tuple(members)) for kind, members in header["invariants"]),
+            max_nondef_actions=header["max_nondef_actions"], metadata=header["metadata"],
+        ).validate()

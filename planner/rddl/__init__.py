@@ -1,0 +1,1 @@
+"""RDDL front end: parse, ground, compile and the catalog of shipped instances."""

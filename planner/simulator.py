@@ -1,0 +1,101 @@
+"""A seeded simulator with rddlsim semantics and common random numbers.
+
+An episode has ``mdp.horizon`` decisions. At step ``t`` (0-based) the reward is ``R(s_t, a_t)``, evaluated on the
+pre-transition state and the action; the return is the sum of the rewards (discount 1, as in IPPC 2011). Next-state
+variables are sampled independently given ``(s_t, a_t)`` by inverse CDF from one uniform ``u[t, i]`` per variable;
+the uniforms depend only on ``(seed, t, i)``, never on the actions, so every agent faces the same randomness.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from planner.mdp import FactoredMDP
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+
+class ActingAgent(Protocol):
+    """What ``run_episode`` needs of an agent (``planner.agents.base.Agent`` satisfies it)."""
+
+    def reset(self) -> None: ...
+
+    def act(self, state: np.ndarray, steps_left: int, deadline: float | None = None) -> int: ...
+
+
+class Simulator:
+    """Simulates one MDP with common random numbers keyed by ``(seed, t, variable)``."""
+
+    def __init__(self, mdp: FactoredMDP, seed: int) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        self.mdp = mdp
+        self.seed = int(seed)
+
+    def reset(self) -> np.ndarray:
+        """The initial state, an int array ``(n,)``."""
+        return np.array(self.mdp.init_state, dtype=np.int64)
+
+    def uniforms(self, t: int) -> np.ndarray:
+        """The common random numbers of step ``t``: shape ``(n,)``, in [0, 1)."""
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(t)]))
+        return rng.random(self.mdp.n_states)
+
+    def step(self, state: np.ndarray, action_index: int, t: int) -> tuple[np.ndarray, float]:
+        """Apply flat action ``action_index`` at step ``t``: returns ``(next_state (n,), R(state, action))``.
+
+        Raises ``ValueError`` for an illegal action index, a malformed state or a step outside the horizon.
+        """
+        mdp = self.mdp
+        state = mdp.check_state(state)
+        action = mdp.check_action(action_index)
+        if not 0 <= int(t) < mdp.horizon:
+            raise ValueError(f"step {t} is outside the horizon 0..{mdp.horizon - 1} of {mdp.name}")
+        reward = mdp.reward(state, action)
+        u = self.uniforms(t)
+        nxt = np.empty(mdp.n_states, dtype=np.int64)
+        for i, probs in enumerate(mdp.next_distributions(state, action)):
+            cdf = np.cumsum(probs)
+            nxt[i] = min(int(np.searchsorted(cdf, u[i], side="right")), len(probs) - 1)
+        return nxt, reward
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One simulated episode: ``states`` (H+1, n), ``actions`` (H,), ``rewards`` (H,), ``decision_seconds`` (H,)."""
+
+    seed: int
+    states: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    decision_seconds: np.ndarray
+
+    @property
+    def total(self) -> float:
+        return float(self.rewards.sum())
+
+
+def run_episode(mdp: FactoredMDP, agent: ActingAgent, seed: int,
+                clock: Callable[[], float] | None = None) -> Episode:
+    """Play one full episode of ``mdp.horizon`` decisions with ``agent`` on simulator seed ``seed``."""
+    import time
+
+    now = clock or time.perf_counter
+    sim = Simulator(mdp, seed)
+    state = sim.reset()
+    agent.reset()
+    states, actions, rewards, seconds = [state], [], [], []
+    for t in range(mdp.horizon):
+        start = now()
+        action = agent.act(state, mdp.horizon - t)
+        seconds.append(now() - start)
+        state, reward = sim.step(state, action, t)
+        states.append(state)
+        actions.append(action)
+        rewards.append(reward)
+    return Episode(seed=int(seed), states=np.array(states), actions=np.array(actions, dtype=np.int64),
+                   rewards=np.array(rewards, dtype=np.float64), decision_seconds=np.array(seconds))
