@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 class ActingAgent(Protocol):
     """What ``run_episode`` needs of an agent (``planner.agents.base.Agent`` satisfies it)."""
 
-    def reset(self) -> None: ...
+    def reset(self, seed: int | None = None) -> None: ...
 
     def act(self, state: np.ndarray, steps_left: int, deadline: float | None = None) -> int: ...
 
@@ -81,13 +81,16 @@ class Episode:
 
 def run_episode(mdp: FactoredMDP, agent: ActingAgent, seed: int,
                 clock: Callable[[], float] | None = None) -> Episode:
-    """Play one full episode of ``mdp.horizon`` decisions with ``agent`` on simulator seed ``seed``."""
+    """Play one full episode of ``mdp.horizon`` decisions with ``agent`` on simulator seed ``seed``.
+
+    The agent is reset with the same seed, so an episode is a pure function of (mdp, agent options, seed).
+    """
     import time
 
     now = clock or time.perf_counter
     sim = Simulator(mdp, seed)
     state = sim.reset()
-    agent.reset()
+    agent.reset(seed)
     states, actions, rewards, seconds = [state], [], [], []
     for t in range(mdp.horizon):
         start = now()
