@@ -14,6 +14,8 @@ from collections.abc import Sequence
 
 COMMAND_MODULES = (
     "client.cmd_rddl",
+    "client.cmd_agents",
+    "client.cmd_demo",
 )
 
 

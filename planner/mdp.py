@@ -122,7 +122,9 @@ class FactoredMDP:
         object.__setattr__(self, "state_names", tuple(self.state_names))
         object.__setattr__(self, "action_fluents", tuple(self.action_fluents))
         object.__setattr__(self, "cardinality", _frozen(self.cardinality, np.int64))
-        actions = np.asarray(self.actions, dtype=bool).reshape(-1, len(self.action_fluents))
+        actions = np.asarray(self.actions, dtype=bool)
+        if actions.ndim != 2 or actions.shape[1] != len(self.action_fluents):
+            raise MDPError(f"actions must have shape (N_a, {len(self.action_fluents)}), got {actions.shape}")
         object.__setattr__(self, "actions", _frozen(actions, bool))
         object.__setattr__(self, "init_state", _frozen(self.init_state, np.int64))
         object.__setattr__(self, "transitions", tuple(self.transitions))

@@ -79,7 +79,7 @@ def find(name: str) -> InstanceFiles:
 
 def load(name: str) -> FactoredMDP:
     """Compile shipped instance ``name`` into a FactoredMDP."""
+    files = find(name)
     from planner.rddl import compile_files
 
-    files = find(name)
     return compile_files(files.domain_path, files.instance_path)

@@ -1,0 +1,155 @@
+"""``ippc list``, ``ippc compile`` and ``ippc simulate``: the RDDL front end and the simulator from the shell."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from planner.mdp import FactoredMDP
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("list", help="list the shipped instances with their sizes")
+    p.add_argument("--domain", help="only this domain")
+    p.add_argument("--sizes", action="store_true", help="compile each instance and show its sizes")
+    p.set_defaults(func=run_list)
+
+    p = sub.add_parser("compile", help="compile an instance and print its structure")
+    p.add_argument("source", nargs="+", metavar="NAME | DOMAIN.rddl INSTANCE.rddl",
+                   help="a shipped instance name, or a domain file and an instance file")
+    p.add_argument("-o", "--output", type=Path, help="write the FactoredMDP to this .npz file")
+    p.set_defaults(func=run_compile)
+
+    p = sub.add_parser("simulate", help="simulate episodes of an agent in-process and print mean ± SE")
+    p.add_argument("instance", help="a shipped instance name or a compiled .npz file")
+    add_agent_arguments(p, default_agent="noop")
+    p.add_argument("--episodes", type=int, default=30, help="number of episodes (default 30)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; episode e uses seed + e (default 0)")
+    p.add_argument("--verbose", action="store_true", help="print every episode's return")
+    p.set_defaults(func=run_simulate)
+
+
+def add_agent_arguments(p: argparse.ArgumentParser, default_agent: str) -> None:
+    """The agent selection arguments shared by every command that builds an agent."""
+    p.add_argument("--agent", default=default_agent, help=f"agent name (default {default_agent}; see 'ippc agents')")
+    p.add_argument("--lookahead", type=int, help="lookahead in decisions (planners only)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="agent option (repeatable)")
+
+
+def agent_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``--option key=value`` pairs (and ``--lookahead``) as a dict of strings, parsed later by the agent."""
+    options: dict[str, Any] = {}
+    for item in args.option:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--option {item!r}: expected KEY=VALUE")
+        options[key.strip()] = value.strip()
+    if getattr(args, "lookahead", None) is not None:
+        options["lookahead"] = args.lookahead
+    return options
+
+
+def load_instance(source: str) -> FactoredMDP:
+    """A shipped instance by name, or a FactoredMDP saved with ``ippc compile -o``."""
+    from planner.mdp import FactoredMDP
+    from planner.rddl import catalog
+
+    if source.endswith(".npz"):
+        return FactoredMDP.load(source)
+    return catalog.load(source)
+
+
+def run_list(args: argparse.Namespace) -> int:
+    from planner.rddl import catalog
+
+    names = [n for n in catalog.names() if args.domain is None or catalog.find(n).domain == args.domain]
+    if args.domain is not None and not names:
+        raise ValueError(f"unknown domain {args.domain!r}; domains are {', '.join(catalog.domains())}")
+    if not args.sizes:
+        for name in names:
+            print(name)
+        print(f"{len(names)} instances")
+        return 0
+    print(f"{'instance':34} {'states':>6} {'actions':>7} {'parents':>7} {'rewards':>7}")
+    for name in names:
+        mdp = catalog.load(name)
+        print(f"{name:34} {mdp.n_states:6d} {mdp.n_actions:7d} {mdp.max_parents:7d} {len(mdp.rewards):7d}")
+    print(f"{len(names)} instances")
+    return 0
+
+
+def run_compile(args: argparse.Namespace) -> int:
+    from planner.rddl import catalog, compile_files
+
+    start = time.perf_counter()
+    if len(args.source) == 1:
+        mdp = catalog.load(args.source[0])
+    elif len(args.source) == 2:
+        mdp = compile_files(Path(args.source[0]), Path(args.source[1]))
+    else:
+        raise ValueError("compile takes an instance name, or a domain file and an instance file")
+    seconds = time.perf_counter() - start
+    print(describe(mdp, seconds))
+    if args.output:
+        mdp.save(args.output)
+        print(f"wrote {args.output}")
+    return 0
+
+
+def describe(mdp: FactoredMDP, seconds: float) -> str:
+    """A readable summary of a compiled instance."""
+    folded = mdp.metadata.get("max_parents_folded")
+    parents = f"{mdp.max_parents}" + (f" (before pruning: {folded})" if folded not in (None, str(mdp.max_parents))
+                                      else "")
+    classes = max((t.n_classes for t in mdp.transitions), default=0)
+    action_costs = sum(1 for t in mdp.rewards if t.action_dependent)
+    lines = [
+        f"instance          {mdp.name} (domain {mdp.domain}, horizon {mdp.horizon}, discount {mdp.discount:g})",
+        f"state fluents     {mdp.n_states}",
+        f"action fluents    {len(mdp.action_fluents)} (max-nondef-actions {mdp.max_nondef_actions})",
+        f"legal flat actions {mdp.n_actions}",
+        f"max parents       {parents}",
+        f"CPT entries       {mdp.cpt_entries} (max action classes per CPT {classes})",
+        f"reward terms      {len(mdp.rewards)} ({action_costs} with an action cost)",
+        f"invariants        {len(mdp.invariants)}"
+        + "".join(f"\n  {inv.kind}: {', '.join(mdp.state_names[m] for m in inv.members)}" for inv in mdp.invariants),
+        f"compile seconds   {seconds:.3f}",
+    ]
+    return "\n".join(lines)
+
+
+def mean_and_se(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (sample standard deviation / sqrt(n); 0 for one value)."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, 0.0
+    var = sum((v - mean) ** 2 for v in values) / (n - 1)
+    return mean, math.sqrt(var / n)
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from planner.agents import build_agent
+    from planner.simulator import run_episode
+
+    if args.episodes < 1:
+        raise ValueError("--episodes must be at least 1")
+    mdp = load_instance(args.instance)
+    agent = build_agent(args.agent, mdp, **agent_options(args))
+    returns, seconds = [], []
+    for e in range(args.episodes):
+        episode = run_episode(mdp, agent, args.seed + e)
+        returns.append(episode.total)
+        seconds.extend(episode.decision_seconds.tolist())
+        if args.verbose:
+            print(f"episode {e:3d} seed {args.seed + e}: return {episode.total:.3f}")
+    mean, se = mean_and_se(returns)
+    seconds.sort()
+    median = seconds[len(seconds) // 2]
+    print(f"{mdp.name} {args.agent}: {mean:.3f} ± {se:.3f} over {args.episodes} episodes "
+          f"(median decision {median * 1000:.2f} ms)")
+    return 0
