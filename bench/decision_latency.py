@@ -1,0 +1,115 @@
+"""Seconds per decision of every agent, from realistic mid-episode states.
+
+For each instance, one random-agent trajectory (seed 0) gives the states; each agent then decides on
+``--decisions`` consecutive states starting at step ``--start`` (so warm starts across decisions count, as in an
+episode), with ``steps_left = horizon - t``. Prints median and p90 per (agent, lookahead, instance).
+
+Resumable: every measurement is appended to ``--out`` (JSON lines) and skipped when rerun.
+
+    python bench/decision_latency.py                       # all agents, lookahead 4 and 9, instances 1, 5, 10
+    python bench/decision_latency.py --agents vbp --instances sysadmin:1,game_of_life:1 --lookaheads 9
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from planner.agents import REGISTRY, AgentError, build_agent
+from planner.mdp import FactoredMDP
+from planner.rddl import catalog
+from planner.simulator import Simulator
+
+NO_LOOKAHEAD = {"noop", "random", "exact"}
+DEFAULT_AGENTS = "vbp,vilp,sogbofa,arollout,random,noop"
+
+
+def instance_names(spec: str) -> list[str]:
+    """``sysadmin:1,5`` or ``all:1,5,10`` -> competition names."""
+    names = []
+    for part in spec.split(";"):
+        domain, _, indices = part.partition(":")
+        domains = catalog.domains() if domain == "all" else [domain]
+        for d in domains:
+            for k in indices.split(","):
+                names.append(f"{d}_inst_mdp__{int(k)}")
+    return names
+
+
+def trajectory(mdp: FactoredMDP, length: int) -> list[np.ndarray]:
+    """States s_0 .. s_{length-1} of a uniformly random episode (seed 0)."""
+    rng = np.random.default_rng(0)
+    sim = Simulator(mdp, 0)
+    state = sim.reset()
+    states = [state]
+    for t in range(length - 1):
+        state, _ = sim.step(state, int(rng.integers(mdp.n_actions)), t)
+        states.append(state)
+    return states
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--agents", default=DEFAULT_AGENTS)
+    parser.add_argument("--instances", default="all:1,5,10", help="DOMAIN:i,j;DOMAIN:k or all:1,5,10")
+    parser.add_argument("--lookaheads", default="4,9")
+    parser.add_argument("--decisions", type=int, default=5, help="consecutive decisions timed per configuration")
+    parser.add_argument("--start", type=int, default=10, help="first timed step of the episode")
+    parser.add_argument("--out", type=Path, default=Path("bench/results/decision_latency.jsonl"))
+    args = parser.parse_args()
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    done = set()
+    if args.out.exists():
+        for line in args.out.read_text().splitlines():
+            rec = json.loads(line)
+            done.add((rec["agent"], rec["lookahead"], rec["instance"]))
+    agents = [a for a in args.agents.split(",") if a]
+    missing = [a for a in agents if a not in REGISTRY]
+    if missing:
+        print(f"skipping unregistered agents: {', '.join(missing)}", file=sys.stderr)
+    agents = [a for a in agents if a in REGISTRY]
+    lookaheads = [int(k) for k in args.lookaheads.split(",")]
+    names = instance_names(args.instances)
+    print(f"{'agent':9} {'K':>2} {'instance':32} {'median s':>9} {'p90 s':>9} {'first s':>9}")
+    for name in names:
+        mdp = catalog.load(name)
+        states = trajectory(mdp, args.start + args.decisions)
+        for agent_name in agents:
+            for k in ([None] if agent_name in NO_LOOKAHEAD else lookaheads):
+                key = (agent_name, k, name)
+                if key in done:
+                    continue
+                options = {} if k is None else {"lookahead": k}
+                try:
+                    agent = build_agent(agent_name, mdp, **options)
+                except AgentError as exc:
+                    print(f"{agent_name:9} {k or '-':>2} {name:32} skipped: {exc}")
+                    continue
+                agent.reset(0)
+                seconds = []
+                for t in range(args.start, args.start + args.decisions):
+                    start = time.perf_counter()
+                    agent.act(states[t], mdp.horizon - t)
+                    seconds.append(time.perf_counter() - start)
+                rec = {"agent": agent_name, "lookahead": k, "instance": name, "seconds": seconds,
+                       "median": statistics.median(seconds), "p90": percentile(seconds, 90)}
+                with args.out.open("a") as fh:
+                    fh.write(json.dumps(rec) + "\n")
+                print(f"{agent_name:9} {k or '-':>2} {name:32} {rec['median']:9.4f} {rec['p90']:9.4f} "
+                      f"{seconds[0]:9.4f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
