@@ -15,6 +15,7 @@ from planner.mdp import FactoredMDP
 REGISTRY: dict[str, str] = {
     "noop": "planner.agents.baselines:NoopAgent",
     "random": "planner.agents.baselines:RandomAgent",
+    "arollout": "planner.agents.arollout:ARolloutAgent",
 }
 
 

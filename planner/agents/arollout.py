@@ -1,0 +1,39 @@
+"""ARollout (Cui et al. 2015): score every first action by one product-approximation forward pass.
+
+For each first action a, the K-step objective sum_{t<K} E[R(s_t, a_t)] is computed with independent per-variable
+marginals (``planner.agents.marginals``), playing a at step 0 and the uniform random policy over the legal flat
+actions afterwards (each factor's action-class distribution is the fraction of flat actions in each class). All
+first actions are one batch, so a decision is a few numpy calls per lookahead step and factor group.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics
+from planner.agents.marginals import ForwardModel
+from planner.mdp import FactoredMDP
+
+
+class ARolloutAgent(Agent):
+    """Argmax over first actions of the product-approximation value of "a, then uniformly random"."""
+
+    name = "arollout"
+    options = (SEED_OPTION, LOOKAHEAD_OPTION)
+
+    def __init__(self, mdp: FactoredMDP, **options: object) -> None:
+        super().__init__(mdp, **options)
+        self.model = ForwardModel(mdp)
+        self._first = np.eye(mdp.n_actions)
+
+    def scores(self, state: np.ndarray, steps: int) -> np.ndarray:
+        """The value estimate (N_a,) of every first action over ``steps`` decisions from ``state`` (n,)."""
+        uniform = self.model.uniform_policy()
+        return self.model.rollout(self.model.point_marginals(state), [self._first] + [uniform] * (steps - 1))
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        steps = self.lookahead_for(steps_left)
+        scores = self.scores(state, steps)
+        action = self.break_tie(scores)
+        return Diagnostics(action=action, value=float(scores[action]), iterations=1, converged=True,
+                           extra={"lookahead": steps})
