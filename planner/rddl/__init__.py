@@ -1,1 +1,46 @@
-"""RDDL front end: parse, ground, compile and the catalog of shipped instances."""
+"""RDDL front end: parse -> ground -> compile_mdp, and the catalog of shipped instances.
+
+Public API: ``compile_files``, ``compile_text``, ``RDDLError``, ``UnsupportedFeatureError`` and ``ground_name``
+(the naming rule of ground fluents). The parser library is imported only when something is compiled, so that
+importing this package (e.g. for the catalog) stays cheap.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from planner.rddl.errors import RDDLError, UnsupportedFeatureError
+from planner.rddl.naming import ground_name
+
+if TYPE_CHECKING:
+    from planner.mdp import FactoredMDP
+
+__all__ = ["RDDLError", "UnsupportedFeatureError", "compile_files", "compile_text", "ground_name"]
+
+
+def compile_text(domain_text: str, instance_text: str, source: str = "<text>") -> FactoredMDP:
+    """Compile RDDL given as text; errors name ``source`` (``<source>:domain`` / ``<source>:instance``)."""
+    return _pipeline(domain_text, instance_text, f"{source}:domain", f"{source}:instance")
+
+
+def compile_files(domain_path: str | Path, instance_path: str | Path) -> FactoredMDP:
+    """Compile a domain file and an instance file (holding the non-fluents and instance blocks)."""
+    texts = []
+    for path in (domain_path, instance_path):
+        try:
+            texts.append(Path(path).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError) as exc:
+            raise RDDLError(f"cannot read RDDL file: {exc}", str(path)) from None
+    return _pipeline(texts[0], texts[1], str(domain_path), str(instance_path))
+
+
+def _pipeline(domain_text: str, instance_text: str, domain_name: str, instance_name: str) -> FactoredMDP:
+    """parse -> ground -> compile_mdp."""
+    from planner.rddl.compile import compile_mdp
+    from planner.rddl.ground import ground
+    from planner.rddl.parse import parse
+
+    parsed = parse(domain_text, instance_text, domain_name, instance_name)
+    task = ground(parsed)
+    return compile_mdp(task)

@@ -1,0 +1,61 @@
+"""The legal flat joint actions of a ground task.
+
+Every joint action with at most ``max_nondef_actions`` true fluents that satisfies the state-action constraints.
+Row 0 is noop; then actions are ordered by their number of true fluents, then lexicographically by fluent index.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+
+from planner.rddl import expr as E
+from planner.rddl.errors import RDDLError, UnsupportedFeatureError
+from planner.rddl.ground import GroundTask
+
+MAX_CANDIDATES = 2_000_000
+
+
+def candidate_actions(n_fluents: int, max_true: int) -> np.ndarray:
+    """All joint actions with at most ``max_true`` of ``n_fluents`` true, in the documented order: (N, n) bool."""
+    max_true = min(max_true, n_fluents)
+    count = sum(math.comb(n_fluents, k) for k in range(max_true + 1))
+    if count > MAX_CANDIDATES:
+        raise RDDLError(f"{count} joint actions with at most {max_true} of {n_fluents} action fluents true; "
+                        f"the limit is {MAX_CANDIDATES} (lower max-nondef-actions)")
+    out = np.zeros((count, n_fluents), dtype=bool)
+    row = 1
+    for k in range(1, max_true + 1):
+        combos = np.array(list(itertools.combinations(range(n_fluents), k)), dtype=np.int64).reshape(-1, k)
+        rows = np.arange(row, row + combos.shape[0])
+        out[rows[:, None], combos] = True
+        row += combos.shape[0]
+    return out
+
+
+def legal_actions(task: GroundTask) -> np.ndarray:
+    """The legal flat actions of ``task``: (N_a, n_action_fluents) bool, row 0 noop.
+
+    A constraint that folded to false (it reads only non-fluents) is an ``RDDLError`` naming it; one that reads
+    state fluents is an ``UnsupportedFeatureError``.
+    """
+    candidates = candidate_actions(len(task.action_names), task.max_nondef_actions)
+    legal = np.ones(candidates.shape[0], dtype=bool)
+    for constraint in task.constraints:
+        expr = constraint.expr
+        if isinstance(expr, E.Const):
+            if not bool(expr.value):
+                raise RDDLError(f"state-action constraint violated by the instance's non-fluents: {constraint.label}")
+            continue
+        if E.fluents(expr, "state"):
+            raise UnsupportedFeatureError("state-dependent state-action-constraints", task.domain)
+        if E.is_random(expr):
+            raise UnsupportedFeatureError("random draws in state-action-constraints", task.domain)
+        value = E.evaluate(expr, lambda f: candidates[:, f.index])
+        legal &= np.broadcast_to(np.asarray(value) != 0, legal.shape)
+    if not legal[0]:
+        raise RDDLError(f"the state-action constraints of {task.domain} forbid noop, which this compiler "
+                        "requires to be legal")
+    return candidates[legal]

@@ -1,0 +1,80 @@
+"""Stage 3, ``compile_mdp``: a ground task -> ``planner.mdp.FactoredMDP``.
+
+Per next-state fluent: the parents are the state fluents its folded CPF reads; the CPT is tabulated over parents x
+action classes (``planner.rddl.tables``), and parents the table ignores are pruned. Legal flat actions come from
+``planner.rddl.actions``; the reward is split into additive terms (``planner.rddl.rewards``), each tabulated the
+same way. Both parent counts are kept in the metadata: ``max_parents_folded`` (after folding non-fluents) and
+``max_parents`` (after pruning).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.mdp import FactoredMDP, RewardTerm, Transition
+from planner.rddl import expr as E
+from planner.rddl.actions import legal_actions
+from planner.rddl.errors import RDDLError, UnsupportedFeatureError
+from planner.rddl.ground import GroundTask
+from planner.rddl.rewards import split_reward
+from planner.rddl.tables import tabulate
+
+
+def _distribution_ok(expr: E.Expr) -> bool:
+    """Random draws only where a CPF may hold them: at the top or in if-then-else branches."""
+    if isinstance(expr, (E.Bernoulli, E.KronDelta)):
+        return not E.is_random(expr.prob if isinstance(expr, E.Bernoulli) else expr.value)
+    if isinstance(expr, E.IfThenElse):
+        return not E.is_random(expr.cond) and _distribution_ok(expr.then) and _distribution_ok(expr.other)
+    return not E.is_random(expr)
+
+
+def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray) -> tuple[Transition, int]:
+    """The CPT of one fluent, and its number of parents before pruning."""
+    if not _distribution_ok(cpf):
+        raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name)
+    tab = tabulate(cpf, actions, E.probability_true)
+    p_true = tab.table
+    if not np.all(np.isfinite(p_true)) or np.any(p_true < 0.0) or np.any(p_true > 1.0):
+        raise RDDLError(f"the CPF of {name} gives a Bernoulli probability outside [0, 1] "
+                        f"(range {np.nanmin(p_true):g} .. {np.nanmax(p_true):g})")
+    table = np.stack([1.0 - p_true, p_true], axis=-1)
+    return Transition(tab.parents, tab.action_class, table), len(tab.folded_parents)
+
+
+def compile_rewards(task: GroundTask, actions: np.ndarray) -> tuple[RewardTerm, ...]:
+    """The additive reward terms of ``task``, each over its state parents x action classes."""
+    if E.is_random(task.reward):
+        raise UnsupportedFeatureError("random draws in the reward", "reward")
+    terms = []
+    for piece in split_reward(task.reward):
+        tab = tabulate(piece.expr, actions)
+        if not np.all(np.isfinite(tab.table)):
+            raise RDDLError(f"the reward of {task.instance} is not finite in some state")
+        terms.append(RewardTerm(tab.parents, tab.action_class, tab.table,
+                                label=E.to_text(piece.expr, task.state_names, task.action_names)))
+    return tuple(terms)
+
+
+def compile_mdp(task: GroundTask) -> FactoredMDP:
+    """Compile ``task`` (not modified) into a validated FactoredMDP without invariants."""
+    actions = legal_actions(task)
+    transitions, folded = [], []
+    for name, cpf in zip(task.state_names, task.cpfs):
+        transition, n_folded = compile_transition(cpf, name, actions)
+        transitions.append(transition)
+        folded.append(n_folded)
+    metadata = {
+        "domain_file": task.domain_file,
+        "instance_file": task.instance_file,
+        "max_parents_folded": str(max(folded, default=0)),
+        "max_parents": str(max((len(t.parents) for t in transitions), default=0)),
+        "declared_invariants": " ; ".join(task.declared_invariants),
+    }
+    return FactoredMDP(
+        name=task.instance, domain=task.domain, state_names=task.state_names,
+        cardinality=np.full(len(task.state_names), 2, dtype=np.int64), action_fluents=task.action_names,
+        actions=actions, transitions=tuple(transitions), rewards=compile_rewards(task, actions),
+        init_state=np.asarray(task.init_state, dtype=np.int64), horizon=task.horizon, discount=task.discount,
+        max_nondef_actions=task.max_nondef_actions, metadata=metadata,
+    ).validate()

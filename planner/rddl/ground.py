@@ -1,0 +1,486 @@
+"""Stage 2, ``ground``: the lifted AST -> a ground task with non-fluents folded.
+
+Quantifiers (forall/exists) and aggregations (sum/prod/avg/min/max) are expanded over the instance's objects,
+non-fluents are replaced by their values (instance value, else the declared default) and the result is simplified
+as it is built (``planner.rddl.expr``). Two things keep this fast on the large instances: conjunctions and
+disjunctions are expanded with the parts that read only non-fluents first, so that a false guard such as
+``FLOWS-INTO-CELL(?c, ?c2)`` stops the expansion of the rest; and every aggregation is memoized on the objects bound
+to its free variables, so a sub-expression shared by many CPFs is expanded once.
+
+Naming rule for ground fluents (used by the wire protocol and the rddlsim bridge): ``fluent(obj1,obj2)``, or
+``fluent`` for a fluent without parameters (``ground_name``). Ground state and action fluents are sorted by
+(fluent name, object indices in the instance's declaration order).
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+from dataclasses import dataclass
+from typing import Any
+
+from pyRDDLGym.core.parser.expr import Expression
+
+from planner.rddl import expr as E
+from planner.rddl.errors import RDDLError, UnsupportedFeatureError
+from planner.rddl.naming import ground_name
+from planner.rddl.parse import ParsedRDDL, Source
+
+_JUNCTIONS = {"^": "and", "&": "and", "|": "or"}
+_AGGREGATIONS = {"sum": "+", "prod": "*", "avg": "avg", "maximum": "max", "minimum": "min", "forall": "and",
+                 "exists": "or"}
+_RANGES = ("bool", "int", "real")
+
+
+@dataclass(frozen=True)
+class GroundConstraint:
+    """One ground state-action constraint; ``label`` is its RDDL source text (``file:line: text``)."""
+
+    label: str
+    expr: E.Expr
+
+
+@dataclass(frozen=True)
+class GroundTask:
+    """A ground planning task. ``cpfs[i]`` is the CPF expression of state fluent ``state_names[i]``.
+
+    ``init_state``: one 0/1 value per state fluent; ``declared_invariants``: the domain's state-invariants as
+    ground expression text.
+    """
+
+    domain: str
+    instance: str
+    state_names: tuple[str, ...]
+    action_names: tuple[str, ...]
+    cpfs: tuple[E.Expr, ...]
+    reward: E.Expr
+    constraints: tuple[GroundConstraint, ...]
+    declared_invariants: tuple[str, ...]
+    init_state: tuple[int, ...]
+    horizon: int
+    discount: float
+    max_nondef_actions: int
+    domain_file: str
+    instance_file: str
+
+
+def ground(parsed: ParsedRDDL) -> GroundTask:
+    """Ground ``parsed`` (not modified). Raises ``RDDLError`` / ``UnsupportedFeatureError``."""
+    return _Grounder(parsed).task()
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+def _block_statements(source: Source, keyword: str) -> list[str]:
+    """The statements of block ``keyword { s1; s2; };`` as ``file:line: text`` labels (comments removed)."""
+    text = re.sub(r"//[^\n]*", lambda m: " " * len(m.group(0)), source.text)
+    match = re.search(rf"(?<![\w\-]){re.escape(keyword)}\s*\{{", text)
+    if not match:
+        return []
+    labels, depth, start = [], 0, match.end()
+    for pos in range(match.end(), len(text)):
+        ch = text[pos]
+        if ch in "([{":
+            depth += 1
+        elif ch in ")]}":
+            if depth == 0:
+                break
+            depth -= 1
+        elif ch == ";" and depth == 0:
+            line, _ = source.line_of(start + len(text[start:pos]) - len(text[start:pos].lstrip()))
+            labels.append(f"{source.name}:{line}: {' '.join(text[start:pos].split())}")
+            start = pos + 1
+    return labels
+
+
+class _Grounder:
+    def __init__(self, parsed: ParsedRDDL) -> None:
+        self.parsed = parsed
+        self.domain = parsed.domain
+        self.dsrc, self.isrc = parsed.domain_source, parsed.instance_source
+        self.context = "the domain"
+        self.pvars = {}
+        for pvar in self.domain.pvariables:
+            if pvar.name in self.pvars:
+                raise self.dsrc.error(f"fluent {pvar.name} is declared twice", pvar.name)
+            self.pvars[pvar.name] = pvar
+        self.objects = self._objects()
+        self.object_type = {obj: t for t, objs in self.objects.items() for obj in objs}
+        self.object_index = {obj: i for objs in self.objects.values() for i, obj in enumerate(objs)}
+        self._check_fluent_kinds()
+        self.nf_values = self._non_fluent_values()
+        self.state_keys = self._ground_fluents("state-fluent")
+        self.action_keys = self._ground_fluents("action-fluent")
+        self.state_index = {key: i for i, key in enumerate(self.state_keys)}
+        self.action_index = {key: i for i, key in enumerate(self.action_keys)}
+        self.state_names = tuple(ground_name(n, objs) for n, objs in self.state_keys)
+        self.action_names = tuple(ground_name(n, objs) for n, objs in self.action_keys)
+        self._decoded: dict[int, tuple[Any, ...]] = {}
+        self._free: dict[int, frozenset[str]] = {}
+        self._static: dict[int, bool] = {}
+        self._memo: dict[tuple[int, tuple[str, ...]], E.Expr] = {}
+        self._keep: list[Expression] = []  # keeps decoded nodes alive, so their ids stay unique
+
+    # ------------------------------------------------------------------------------- declarations
+    def _objects(self) -> dict[str, tuple[str, ...]]:
+        declared: dict[str, Any] = {}
+        for name, value in self.domain.types:
+            declared[name] = value
+        given: dict[str, tuple[str, ...]] = {}
+        nf = self.parsed.non_fluents
+        src = self.isrc
+        for tname, objs in (getattr(nf, "objects", None) or []):
+            if tname not in declared:
+                raise src.error(f"objects of type {tname!r}, which domain {self.domain.name} does not declare "
+                                f"(its types: {', '.join(declared) or 'none'})", tname)
+            if declared[tname] != "object":
+                raise src.error(f"type {tname!r} is an enumeration in the domain; it cannot list objects", tname)
+            if len(set(objs)) != len(objs):
+                raise src.error(f"type {tname!r} lists an object twice", tname)
+            given[tname] = tuple(objs)
+        out: dict[str, tuple[str, ...]] = {}
+        seen: dict[str, str] = {}
+        for tname, value in declared.items():
+            if value == "object":
+                if tname not in given:
+                    raise src.error(f"the instance lists no objects of type {tname!r}", self.parsed.instance.name)
+                out[tname] = given[tname]
+            else:
+                out[tname] = tuple(value)
+            for obj in out[tname]:
+                if obj in seen:
+                    raise src.error(f"object {obj!r} belongs to both {seen[obj]!r} and {tname!r}", obj)
+                seen[obj] = tname
+        return out
+
+    def _check_fluent_kinds(self) -> None:
+        for pvar in self.domain.pvariables:
+            where = pvar.name
+            if pvar.fluent_type in ("interm-fluent", "derived-fluent", "observ-fluent"):
+                raise self._unsupported(f"{pvar.fluent_type}s", where)
+            if pvar.fluent_type in ("state-fluent", "action-fluent") and pvar.range != "bool":
+                feature = ("enum/object-valued fluents" if pvar.range not in _RANGES
+                           else f"non-boolean {pvar.fluent_type}s ({pvar.range})")
+                raise self._unsupported(feature, where)
+            if pvar.fluent_type == "non-fluent" and pvar.range not in _RANGES:
+                raise self._unsupported("enum/object-valued fluents", where)
+            for ptype in pvar.param_types or []:
+                if ptype not in self.objects:
+                    raise self.dsrc.error(f"fluent {pvar.name} has a parameter of undeclared type {ptype!r}",
+                                          pvar.name)
+
+    def _unsupported(self, feature: str, where: str) -> UnsupportedFeatureError:
+        located = self.dsrc.error("", where.rstrip("'"))
+        return UnsupportedFeatureError(feature, where, located.file, located.line, located.fragment)
+
+    def _ground_fluents(self, kind: str) -> list[tuple[str, tuple[str, ...]]]:
+        keys = []
+        for name in sorted(p.name for p in self.domain.pvariables if p.fluent_type == kind):
+            types = self.pvars[name].param_types or []
+            keys.extend((name, objs) for objs in itertools.product(*(self.objects[t] for t in types)))
+        return keys
+
+    def _check_args(self, src: Source, name: str, args: list[str] | None, kinds: tuple[str, ...],
+                    section: str) -> tuple[str, ...]:
+        pvar = self.pvars.get(name)
+        if pvar is None:
+            raise src.error(f"{section} sets {name!r}, which domain {self.domain.name} does not declare", name)
+        if pvar.fluent_type not in kinds:
+            raise src.error(f"{section} sets {name!r}, which is a {pvar.fluent_type}", name)
+        args = tuple(args or ())
+        types = pvar.param_types or []
+        if len(args) != len(types):
+            raise src.error(f"{section}: {name} takes {len(types)} argument(s), got {len(args)}", name)
+        for obj, ptype in zip(args, types):
+            if self.object_type.get(obj) != ptype:
+                what = "unknown object" if obj not in self.object_type else f"an object of type {self.object_type[obj]!r}"
+                raise src.error(f"{section}: argument {obj!r} of {name} is {what}, expected type {ptype!r}", obj)
+        return args
+
+    def _non_fluent_values(self) -> dict[str, dict[tuple[str, ...], Any]]:
+        values: dict[str, dict[tuple[str, ...], Any]] = {p.name: {} for p in self.domain.pvariables
+                                                         if p.fluent_type == "non-fluent"}
+        for (name, args), value in (getattr(self.parsed.non_fluents, "init_non_fluent", None) or []):
+            objs = self._check_args(self.isrc, name, args, ("non-fluent",), "non-fluents")
+            values[name][objs] = self._value(self.isrc, name, self.pvars[name].range, value, "non-fluents")
+        return values
+
+    @staticmethod
+    def _value(src: Source, name: str, range_type: str, value: Any, section: str) -> bool | float:
+        if isinstance(value, str):
+            raise src.error(f"{section}: value {value!r} of {name} is not a {range_type}", name)
+        if range_type == "bool" and not isinstance(value, bool):
+            raise src.error(f"{section}: value {value!r} of {name} is not a bool", name)
+        if range_type != "bool" and isinstance(value, bool):
+            raise src.error(f"{section}: value {value!r} of {name} is not a {range_type}", name)
+        if range_type == "int" and not float(value).is_integer():
+            raise src.error(f"{section}: value {value!r} of {name} is not an int", name)
+        return value if isinstance(value, bool) else float(value)
+
+    def _init_state(self) -> tuple[int, ...]:
+        init = [1 if self.pvars[name].default else 0 for name, _ in self.state_keys]
+        for name, _ in self.state_keys:
+            default = self.pvars[name].default
+            if not isinstance(default, bool):
+                raise self.dsrc.error(f"state fluent {name} needs a bool default", name)
+        for (name, args), value in (getattr(self.parsed.instance, "init_state", None) or []):
+            objs = self._check_args(self.isrc, name, args, ("state-fluent",), "init-state")
+            init[self.state_index[(name, objs)]] = int(self._value(self.isrc, name, "bool", value, "init-state"))
+        return tuple(init)
+
+    # ------------------------------------------------------------------------------- the task
+    def task(self) -> GroundTask:
+        inst = self.parsed.instance
+        horizon = getattr(inst, "horizon", None)
+        if horizon is None:
+            raise self.isrc.error(f"instance {inst.name} has no horizon", inst.name)
+        if not isinstance(horizon, int):
+            raise UnsupportedFeatureError("a horizon other than a positive integer (terminate-when)", inst.name,
+                                          self.isrc.name)
+        discount = float(getattr(inst, "discount", None) or 1.0)
+        if not 0.0 < discount <= 1.0:
+            raise self.isrc.error(f"discount {discount} is outside (0, 1]", "discount")
+        max_nondef = getattr(inst, "max_nondef_actions", None)
+        max_nondef = len(self.action_keys) if max_nondef in (None, "pos-inf") else int(max_nondef)
+        if max_nondef < 1:
+            raise self.isrc.error("max-nondef-actions must be at least 1", "max-nondef-actions")
+        cpf_of = self._cpf_table()
+        cpfs = []
+        for name, objs in self.state_keys:
+            params, body = cpf_of[name]
+            self.context = ground_name(name + "'", objs)
+            cpfs.append(self._ground(body, dict(zip(params, objs))))
+        self.context = "reward"
+        reward = self._ground(self.domain.reward, {})
+        constraints = []
+        labels = _block_statements(self.dsrc, "state-action-constraints")
+        for k, lifted in enumerate(self.domain.constraints or []):
+            label = labels[k] if k < len(labels) else f"state-action constraint {k + 1}"
+            self.context = label
+            constraints.append(GroundConstraint(label, self._ground(lifted, {})))
+        if self.domain.preconds or self.domain.terminals:
+            raise UnsupportedFeatureError("action-preconditions / termination blocks", self.domain.name,
+                                          self.dsrc.name)
+        invariants = []
+        for lifted in self.domain.invariants or []:
+            self.context = "state-invariants"
+            invariants.append(E.to_text(self._ground(lifted, {}), self.state_names, self.action_names))
+        return GroundTask(
+            domain=self.domain.name, instance=inst.name, state_names=self.state_names,
+            action_names=self.action_names, cpfs=tuple(cpfs), reward=reward, constraints=tuple(constraints),
+            declared_invariants=tuple(invariants), init_state=self._init_state(), horizon=horizon,
+            discount=discount, max_nondef_actions=max_nondef, domain_file=self.dsrc.name,
+            instance_file=self.isrc.name)
+
+    def _cpf_table(self) -> dict[str, tuple[list[str], Expression]]:
+        table: dict[str, tuple[list[str], Expression]] = {}
+        _, cpfs = self.domain.cpfs
+        for cpf in cpfs:
+            primed, params = cpf.pvar[1]
+            name = primed.rstrip("'")
+            pvar = self.pvars.get(name)
+            if pvar is None or pvar.fluent_type != "state-fluent" or not primed.endswith("'"):
+                raise self.dsrc.error(f"CPF {primed} does not define a next-state fluent", primed)
+            params = list(params or [])
+            if len(params) != pvar.arity or len(set(params)) != len(params):
+                raise self.dsrc.error(f"CPF {primed} must have {pvar.arity} distinct parameters", primed)
+            if name in table:
+                raise self.dsrc.error(f"fluent {name} has two CPFs", primed)
+            table[name] = (params, cpf.expr)
+        for name in sorted({n for n, _ in self.state_keys} - set(table)):
+            raise self.dsrc.error(f"state fluent {name} has no CPF", name)
+        return table
+
+    # ------------------------------------------------------------------------------- expressions
+    def _error(self, message: str) -> RDDLError:
+        return self.dsrc.error(f"{message} (in {self.context})", self.context.split("(")[0])
+
+    def _decode(self, node: Expression) -> tuple[Any, ...]:
+        """``(kind, ...)`` of a lifted node, cached: pyRDDLGym's ``etype`` is too slow to recompute."""
+        key = id(node)
+        found = self._decoded.get(key)
+        if found is not None:
+            return found
+        self._keep.append(node)
+        etype, args = node.etype, node.args
+        group, op = etype
+        if group == "constant":
+            out: tuple[Any, ...] = ("const", E.Const(args if isinstance(args, bool) else float(args)))
+        elif group == "pvar":
+            name, params = args
+            out = ("pvar", name, tuple(self._param(p) for p in (params or [])))
+        elif group in ("arithmetic", "relational"):
+            out = ("apply", op, tuple(args))
+        elif group == "boolean":
+            if op in _JUNCTIONS:
+                parts = self._junction_parts(node, op)
+                statics = [p for p in parts if self._is_static(p)]
+                out = ("junction", _JUNCTIONS[op], tuple(statics + [p for p in parts if not self._is_static(p)]))
+            else:
+                out = ("apply", {"~": "not"}.get(op, op), tuple(args))
+        elif group == "aggregation" and op in _AGGREGATIONS:
+            typed = [a[1] for a in args[:-1]]
+            for var, tname in typed:
+                if tname not in self.objects:
+                    raise self._error(f"quantifier over undeclared type {tname!r}")
+            out = ("aggregate", _AGGREGATIONS[op], tuple(typed), args[-1])
+        elif group == "control" and op == "if":
+            out = ("if", *args)
+        elif group == "randomvar" and op in ("Bernoulli", "KronDelta"):
+            out = (op, args[0])
+        elif group == "randomvar":
+            raise UnsupportedFeatureError(f"non-Bernoulli distributions ({op})", self.context, self.dsrc.name)
+        else:
+            raise UnsupportedFeatureError(f"{group} {op}".replace("_", " "), self.context, self.dsrc.name)
+        self._decoded[key] = out
+        return out
+
+    def _param(self, item: Any) -> str:
+        if isinstance(item, str):
+            if item.startswith("@"):
+                raise UnsupportedFeatureError("enum values as arguments", self.context, self.dsrc.name)
+            return item
+        if isinstance(item, Expression) and item.etype[0] == "pvar" and not item.args[1]:
+            obj = item.args[0]
+            if obj in self.object_type:
+                return obj
+        raise UnsupportedFeatureError("nested fluents as arguments", self.context, self.dsrc.name)
+
+    def _junction_parts(self, node: Expression, op: str) -> list[Expression]:
+        if node.etype[0] == "boolean" and _JUNCTIONS.get(node.etype[1]) == _JUNCTIONS[op]:
+            return [part for arg in node.args for part in self._junction_parts(arg, op)]
+        return [node]
+
+    def _is_static(self, node: Expression) -> bool:
+        """True if ``node`` reads no state or action fluent and draws nothing (so it grounds to a constant)."""
+        key = id(node)
+        if key not in self._static:
+            self._keep.append(node)
+            if not isinstance(node, Expression):
+                value = True
+            elif node.etype[0] == "pvar":
+                pvar = self.pvars.get(node.args[0])
+                value = pvar is not None and pvar.fluent_type == "non-fluent"
+            elif node.etype[0] == "randomvar":
+                value = False
+            elif node.etype[0] == "constant":
+                value = True
+            else:
+                items = node.args if node.etype[0] != "aggregation" else node.args[-1:]
+                value = all(self._is_static(a) for a in items if isinstance(a, Expression))
+            self._static[key] = value
+        return self._static[key]
+
+    def _free_vars(self, node: Any) -> frozenset[str]:
+        key = id(node)
+        found = self._free.get(key)
+        if found is not None:
+            return found
+        decoded = self._decode(node)
+        kind = decoded[0]
+        if kind == "const":
+            out: frozenset[str] = frozenset()
+        elif kind == "pvar":
+            out = frozenset(p for p in decoded[2] if p.startswith("?"))
+            if decoded[1].startswith("?"):
+                out |= {decoded[1]}
+        elif kind == "aggregate":
+            out = self._free_vars(decoded[3]) - {v for v, _ in decoded[2]}
+        else:
+            items = decoded[2] if kind in ("apply", "junction") else decoded[1:]
+            out = frozenset().union(*(self._free_vars(a) for a in items))
+        self._free[key] = out
+        return out
+
+    def _ground(self, node: Expression, binding: dict[str, str]) -> E.Expr:
+        decoded = self._decode(node)
+        kind = decoded[0]
+        if kind == "const":
+            return decoded[1]
+        if kind == "pvar":
+            return self._ground_pvar(decoded[1], decoded[2], binding)
+        if kind == "junction":
+            op = decoded[1]
+            absorbing = op == "or"
+            out = []
+            for part in decoded[2]:
+                g = self._ground(part, binding)
+                if isinstance(g, E.Const) and bool(g.value) == absorbing:
+                    return E.Const(absorbing)
+                out.append(g)
+            return E.apply(op, out)
+        if kind == "apply":
+            return E.apply(decoded[1], [self._ground(a, binding) for a in decoded[2]])
+        if kind == "aggregate":
+            return self._ground_aggregate(node, decoded, binding)
+        if kind == "if":
+            cond = self._ground(decoded[1], binding)
+            if isinstance(cond, E.Const):
+                return self._ground(decoded[2] if bool(cond.value) else decoded[3], binding)
+            return E.if_then_else(cond, self._ground(decoded[2], binding), self._ground(decoded[3], binding))
+        if kind == "Bernoulli":
+            return E.bernoulli(self._ground(decoded[1], binding))
+        return E.kron_delta(self._ground(decoded[1], binding))
+
+    def _ground_pvar(self, name: str, params: tuple[str, ...], binding: dict[str, str]) -> E.Expr:
+        if name.startswith(("?", "@")):
+            raise UnsupportedFeatureError("object-valued expressions", self.context, self.dsrc.name)
+        pvar = self.pvars.get(name)
+        if pvar is None:
+            if name.endswith("'") and name[:-1] in self.pvars:
+                raise UnsupportedFeatureError("next-state fluents inside expressions", self.context, self.dsrc.name)
+            if name in self.object_type:
+                raise UnsupportedFeatureError("object-valued expressions", self.context, self.dsrc.name)
+            raise self._error(f"unknown fluent {name!r}")
+        if len(params) != pvar.arity:
+            raise self._error(f"{name} takes {pvar.arity} argument(s), got {len(params)}")
+        try:
+            objs = tuple(binding[p] if p.startswith("?") else p for p in params)
+        except KeyError as exc:
+            raise self._error(f"variable {exc.args[0]} is not bound") from None
+        kind = pvar.fluent_type
+        if kind == "non-fluent":
+            value = self.nf_values[name].get(objs, pvar.default)
+            if value is None:
+                raise self.isrc.error(f"non-fluent {ground_name(name, objs)} has no value and no default", name)
+            return E.Const(value if isinstance(value, bool) else float(value))
+        index = (self.state_index if kind == "state-fluent" else self.action_index).get((name, objs))
+        if index is None:
+            raise self._error(f"{ground_name(name, objs)} has arguments of the wrong type")
+        return E.Fluent("state" if kind == "state-fluent" else "action", index)
+
+    def _ground_aggregate(self, node: Expression, decoded: tuple[Any, ...], binding: dict[str, str]) -> E.Expr:
+        _, op, typed, body = decoded
+        free = sorted(self._free_vars(node))
+        try:
+            key = (id(node), tuple(binding[v] for v in free))
+        except KeyError as exc:
+            raise self._error(f"variable {exc.args[0]} is not bound") from None
+        found = self._memo.get(key)
+        if found is not None:
+            return found
+        names = [v for v, _ in typed]
+        inner = dict(binding)
+        parts: list[E.Expr] = []
+        result: E.Expr | None = None
+        absorbing = op == "or"
+        for objs in itertools.product(*(self.objects[t] for _, t in typed)):
+            inner.update(zip(names, objs))
+            g = self._ground(body, inner)
+            if op in ("and", "or") and isinstance(g, E.Const):
+                if bool(g.value) == absorbing:
+                    result = E.Const(absorbing)
+                    break
+                continue
+            parts.append(g)
+        if result is None:
+            if op == "avg":
+                count = max(1, len(list(itertools.product(*(self.objects[t] for _, t in typed)))))
+                result = E.apply("*", [E.Const(1.0 / count), E.apply("+", parts)])
+            elif op in ("min", "max"):
+                if not parts:
+                    raise self._error(f"{op} over an empty set of objects")
+                result = E.apply(op, parts)
+            else:
+                result = E.apply(op, parts)
+        self._memo[key] = result
+        return result

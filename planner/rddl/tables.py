@@ -1,0 +1,71 @@
+"""Tabulating a ground expression over its state parents and the legal flat actions.
+
+The expression is evaluated once, vectorized, on a grid: one axis of length 2 per state parent and one axis over
+the distinct restrictions of the legal flat actions to the action fluents the expression reads. Parents along
+whose axis the table is constant are pruned, and flat actions with identical columns share one action class,
+numbered by first occurrence in flat-action order (so class 0 contains noop, row 0).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.rddl import expr as E
+
+
+@dataclass(frozen=True)
+class Tabulated:
+    """``table``: ``(2,) * len(parents) + (n_classes,)``; ``action_class``: ``(N_a,)``; ``folded_parents``: the
+    state fluents the expression mentions, before pruning."""
+
+    parents: tuple[int, ...]
+    action_class: np.ndarray
+    table: np.ndarray
+    folded_parents: tuple[int, ...]
+
+
+def first_occurrence_classes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Renumber integer ``keys`` (N,) by first occurrence: returns ``(classes (N,), first index of each class)``."""
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return rank[inverse.reshape(-1)], first[order]
+
+
+def tabulate(expr: E.Expr, actions: np.ndarray,
+             value: Callable[[E.Expr, E.Env], np.ndarray] = E.evaluate) -> Tabulated:
+    """Tabulate ``value(expr, env)`` over the state parents of ``expr`` and the flat ``actions`` (N_a, n_af)."""
+    parents = E.fluents(expr, "state")
+    action_vars = E.fluents(expr, "action")
+    n_p = len(parents)
+    restricted = actions[:, list(action_vars)]
+    if action_vars:
+        rows, inverse = np.unique(restricted, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+    else:
+        rows, inverse = np.zeros((1, 0), dtype=bool), np.zeros(actions.shape[0], dtype=np.int64)
+    state_pos = {p: q for q, p in enumerate(parents)}
+    action_pos = {a: r for r, a in enumerate(action_vars)}
+    grid_values = np.arange(2)
+
+    def env(fluent: E.Fluent) -> np.ndarray:
+        if fluent.kind == "state":
+            shape = [1] * (n_p + 1)
+            shape[state_pos[fluent.index]] = 2
+            return grid_values.reshape(shape)
+        return rows[:, action_pos[fluent.index]].astype(np.int64).reshape((1,) * n_p + (-1,))
+
+    full_shape = (2,) * n_p + (rows.shape[0],)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        values = np.broadcast_to(np.asarray(value(expr, env), dtype=np.float64), full_shape)
+    keep = tuple(q for q in range(n_p) if not np.array_equal(values.take(0, axis=q), values.take(1, axis=q)))
+    values = values[tuple(slice(None) if q in keep else 0 for q in range(n_p))]
+    columns = values.reshape(-1, rows.shape[0]).T
+    _, column_id = np.unique(columns, axis=0, return_inverse=True)
+    action_class, first = first_occurrence_classes(column_id.reshape(-1)[inverse])
+    table = np.ascontiguousarray(values[..., inverse[first]])
+    return Tabulated(tuple(parents[q] for q in keep), action_class, table, parents)
