@@ -16,6 +16,7 @@ REGISTRY: dict[str, str] = {
     "noop": "planner.agents.baselines:NoopAgent",
     "random": "planner.agents.baselines:RandomAgent",
     "arollout": "planner.agents.arollout:ARolloutAgent",
+    "exact": "planner.agents.exact:ExactAgent",
 }
 
 
