@@ -1,0 +1,419 @@
+"""The SQLite results store: runs, instances, episodes and their steps (standard library ``sqlite3``, WAL mode).
+
+Tables (schema version ``SCHEMA_VERSION``, kept in ``PRAGMA user_version``):
+
+* ``runs``: one row per (agent, canonical options JSON, lookahead); ``lookahead = 0`` means the agent takes no
+  lookahead. Reruns of the same configuration attach to the same row (a UNIQUE constraint, not a check). Also the
+  fully resolved agent config, code version, machine (hostname, CPU, cores), transport, created/finished times.
+* ``instances`` (since v2): per instance name, where it came from (``catalog`` or a ``.npz`` path), its domain,
+  horizon, state names and a fingerprint (sha256 of the deterministic ``FactoredMDP.save`` bytes), so replay can tell
+  "the instance compiles differently now" apart from "the episode does not replay".
+* ``episodes``: UNIQUE (run, instance, index); simulator seed, status ``ok`` or ``failed`` (with the error), the
+  return, wall time, the final state and the code version that produced it.
+* ``steps``: PRIMARY KEY (episode, t); the pre-decision state s_t (``encode_state``), the flat action index, the
+  reward R(s_t, a_t), the decision seconds and the agent's diagnostics JSON.
+
+An episode and all its steps are written in one transaction, so a killed evaluation loses only the episodes in flight.
+Migrations: ``MIGRATIONS[v]`` brings a store from version ``v`` to ``v + 1``; opening a store applies the missing
+ones in order, each in its own transaction.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class StoreError(ValueError):
+    """The results file is not a usable store, or a write contradicts what it holds; the message says why."""
+
+
+# ------------------------------------------------------------------------------------------------ state text
+def encode_state(state: Sequence[int] | np.ndarray) -> str:
+    """A compact text form of an integer state ``(n,)``: a digit string when every value is < 10, else JSON."""
+    values = [int(v) for v in np.asarray(state).ravel()]
+    if all(0 <= v < 10 for v in values):
+        return "".join(map(str, values))
+    return json.dumps(values, separators=(",", ":"))
+
+
+def decode_state(text: str) -> np.ndarray:
+    """Inverse of ``encode_state``: an int64 array ``(n,)``."""
+    if text.startswith("["):
+        return np.asarray(json.loads(text), dtype=np.int64)
+    return np.frombuffer(text.encode("ascii"), dtype=np.uint8).astype(np.int64) - ord("0")
+
+
+def now_iso() -> str:
+    """The current UTC time, ISO 8601 with seconds."""
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+# ------------------------------------------------------------------------------------------------ migrations
+def _script(conn: sqlite3.Connection, script: str) -> None:
+    """Run ``;``-separated DDL statements inside the caller's transaction (``executescript`` would commit it)."""
+    for statement in script.split(";"):
+        if statement.strip():
+            conn.execute(statement)
+
+
+def _migrate_to_v1(conn: sqlite3.Connection) -> None:
+    _script(conn, """
+        CREATE TABLE runs (
+            id INTEGER PRIMARY KEY,
+            agent TEXT NOT NULL,
+            options TEXT NOT NULL,
+            lookahead INTEGER NOT NULL,
+            config TEXT NOT NULL,
+            code_version TEXT NOT NULL,
+            hostname TEXT NOT NULL,
+            cpu TEXT NOT NULL,
+            cores INTEGER NOT NULL,
+            transport TEXT NOT NULL,
+            created TEXT NOT NULL,
+            finished TEXT,
+            UNIQUE (agent, options, lookahead)
+        );
+        CREATE TABLE episodes (
+            id INTEGER PRIMARY KEY,
+            run_id INTEGER NOT NULL REFERENCES runs(id),
+            instance TEXT NOT NULL,
+            idx INTEGER NOT NULL,
+            seed INTEGER NOT NULL,
+            status TEXT NOT NULL CHECK (status IN ('ok', 'failed')),
+            total REAL,
+            wall_seconds REAL NOT NULL,
+            error TEXT,
+            final_state TEXT,
+            code_version TEXT NOT NULL,
+            finished TEXT NOT NULL,
+            UNIQUE (run_id, instance, idx)
+        );
+        CREATE TABLE steps (
+            episode_id INTEGER NOT NULL REFERENCES episodes(id) ON DELETE CASCADE,
+            t INTEGER NOT NULL,
+            state TEXT NOT NULL,
+            action INTEGER NOT NULL,
+            reward REAL NOT NULL,
+            decision_seconds REAL NOT NULL,
+            diagnostics TEXT NOT NULL,
+            PRIMARY KEY (episode_id, t)
+        ) WITHOUT ROWID;
+    """)
+
+
+def _migrate_to_v2(conn: sqlite3.Connection) -> None:
+    _script(conn, """
+        CREATE TABLE instances (
+            name TEXT PRIMARY KEY,
+            source TEXT NOT NULL,
+            domain TEXT NOT NULL,
+            horizon INTEGER NOT NULL,
+            state_names TEXT NOT NULL,
+            fingerprint TEXT NOT NULL
+        );
+        CREATE INDEX episodes_by_instance ON episodes (instance, run_id);
+    """)
+
+
+MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (_migrate_to_v1, _migrate_to_v2)
+SCHEMA_VERSION = len(MIGRATIONS)
+_TABLES = {"runs", "episodes", "steps", "instances"}
+
+
+def migrate(conn: sqlite3.Connection, migrations: Sequence[Callable[[sqlite3.Connection], None]] = MIGRATIONS,
+            path: str = "store") -> int:
+    """Apply the missing migrations in order, each in one transaction; returns the resulting version."""
+    version = int(conn.execute("PRAGMA user_version").fetchone()[0])
+    if version > len(migrations):
+        raise StoreError(f"{path} has schema version {version}, newer than this code's {len(migrations)}; "
+                         "upgrade ippc-planner to read it")
+    if version == 0:
+        foreign = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")} - _TABLES
+        if foreign:
+            raise StoreError(f"{path} is an SQLite file but not an ippc results store "
+                             f"(it has tables {', '.join(sorted(foreign))})")
+    for target in range(version + 1, len(migrations) + 1):
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            migrations[target - 1](conn)
+            conn.execute(f"PRAGMA user_version = {target}")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+    return max(version, len(migrations))
+
+
+# ------------------------------------------------------------------------------------------------ records
+@dataclass(frozen=True)
+class RunKey:
+    """What identifies a run: agent name, canonical options JSON (non-default options only) and lookahead (0: none)."""
+
+    agent: str
+    options: str
+    lookahead: int
+
+    @property
+    def label(self) -> str:
+        """A short readable name: ``vbp``, ``vbp[damping=0.5]`` (lookahead not included)."""
+        opts = json.loads(self.options)
+        return self.agent + (f"[{','.join(f'{k}={v}' for k, v in opts.items())}]" if opts else "")
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """Everything stored about a run besides its key."""
+
+    config: dict[str, Any]
+    code_version: str
+    hostname: str
+    cpu: str
+    cores: int
+    transport: str
+
+
+@dataclass(frozen=True)
+class Run:
+    """A stored run row."""
+
+    id: int
+    key: RunKey
+    config: dict[str, Any]
+    code_version: str
+    hostname: str
+    cpu: str
+    cores: int
+    transport: str
+    created: str
+    finished: str | None
+
+
+@dataclass(frozen=True)
+class InstanceRecord:
+    """A stored instance: ``source`` is ``catalog`` or the path of a ``.npz`` file."""
+
+    name: str
+    source: str
+    domain: str
+    horizon: int
+    state_names: tuple[str, ...]
+    fingerprint: str
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One decision: ``state`` is s_t ``(n,)``, ``action`` the flat index, ``reward`` R(s_t, a_t)."""
+
+    t: int
+    state: np.ndarray
+    action: int
+    reward: float
+    decision_seconds: float
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """A finished (``ok``) or failed episode with its steps (a failed one keeps the steps it completed)."""
+
+    run_id: int
+    instance: str
+    index: int
+    seed: int
+    status: str
+    total: float | None
+    wall_seconds: float
+    steps: tuple[StepRecord, ...]
+    final_state: np.ndarray | None
+    error: str | None = None
+    code_version: str = ""
+
+
+@dataclass(frozen=True)
+class StoredEpisode:
+    """An episode row read back (steps are read separately with ``Store.steps``)."""
+
+    id: int
+    run_id: int
+    instance: str
+    index: int
+    seed: int
+    status: str
+    total: float | None
+    wall_seconds: float
+    error: str | None
+    final_state: np.ndarray | None
+    code_version: str
+    finished: str
+
+
+def _json(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=_json_default)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+# ------------------------------------------------------------------------------------------------ the store
+class Store:
+    """An open results store; use as a context manager or call ``close()``. One writer at a time (SQLite locks)."""
+
+    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+        self.path = Path(path)
+        if not create and not self.path.exists():
+            raise FileNotFoundError(f"results store {self.path} does not exist")
+        try:
+            self.conn = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
+            self.conn.execute("PRAGMA journal_mode = WAL")
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path} is not an SQLite results store ({exc})") from None
+        self.conn.execute("PRAGMA synchronous = NORMAL")
+        self.conn.execute("PRAGMA foreign_keys = ON")
+        self.version = migrate(self.conn, path=str(self.path))
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.conn.close()
+
+    # ------------------------------------------------------------------------------------------- runs
+    def ensure_run(self, key: RunKey, info: RunInfo) -> int:
+        """The id of the run ``key``, created with ``info`` if it does not exist yet (INSERT OR IGNORE + SELECT)."""
+        self.conn.execute(
+            "INSERT OR IGNORE INTO runs (agent, options, lookahead, config, code_version, hostname, cpu, cores, "
+            "transport, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (key.agent, key.options, key.lookahead, _json(info.config), info.code_version, info.hostname, info.cpu,
+             info.cores, info.transport, now_iso()))
+        row = self.conn.execute("SELECT id FROM runs WHERE agent = ? AND options = ? AND lookahead = ?",
+                                (key.agent, key.options, key.lookahead)).fetchone()
+        return int(row[0])
+
+    def mark_run_finished(self, run_id: int) -> None:
+        self.conn.execute("UPDATE runs SET finished = ? WHERE id = ?", (now_iso(), run_id))
+
+    def runs(self) -> list[Run]:
+        rows = self.conn.execute("SELECT id, agent, options, lookahead, config, code_version, hostname, cpu, cores, "
+                                 "transport, created, finished FROM runs ORDER BY id").fetchall()
+        return [Run(r[0], RunKey(r[1], r[2], r[3]), json.loads(r[4]), *r[5:]) for r in rows]
+
+    def run(self, run_id: int) -> Run:
+        for run in self.runs():
+            if run.id == run_id:
+                return run
+        ids = ", ".join(str(r.id) for r in self.runs()) or "none"
+        raise StoreError(f"{self.path} has no run {run_id}; runs are {ids}")
+
+    # -------------------------------------------------------------------------------------- instances
+    def ensure_instance(self, record: InstanceRecord) -> None:
+        """Record an instance, or check that it compiles to the same MDP as the one already stored."""
+        self.conn.execute(
+            "INSERT OR IGNORE INTO instances (name, source, domain, horizon, state_names, fingerprint) "
+            "VALUES (?, ?, ?, ?, ?, ?)",
+            (record.name, record.source, record.domain, record.horizon, _json(list(record.state_names)),
+             record.fingerprint))
+        stored = self.instance(record.name)
+        if stored is not None and stored.fingerprint != record.fingerprint:
+            raise StoreError(f"instance {record.name} now compiles to a different MDP than the one whose episodes "
+                             f"{self.path} holds (fingerprint {record.fingerprint[:12]} vs "
+                             f"{stored.fingerprint[:12]}); evaluate into a new --db")
+
+    def instance(self, name: str) -> InstanceRecord | None:
+        row = self.conn.execute("SELECT name, source, domain, horizon, state_names, fingerprint FROM instances "
+                                "WHERE name = ?", (name,)).fetchone()
+        if row is None:
+            return None
+        return InstanceRecord(row[0], row[1], row[2], int(row[3]), tuple(json.loads(row[4])), row[5])
+
+    # --------------------------------------------------------------------------------------- episodes
+    def existing_episodes(self, run_id: int, instance: str) -> dict[int, tuple[int, str]]:
+        """``{index: (seed, status)}`` of the stored episodes of one run on one instance."""
+        rows = self.conn.execute("SELECT idx, seed, status FROM episodes WHERE run_id = ? AND instance = ?",
+                                 (run_id, instance)).fetchall()
+        return {int(i): (int(s), st) for i, s, st in rows}
+
+    def write_episode(self, record: EpisodeRecord, *, replace_failed: bool = False) -> int:
+        """Insert an episode and its steps in one transaction; returns its id.
+
+        With ``replace_failed`` a stored *failed* episode with the same (run, instance, index) is replaced; a stored
+        ``ok`` episode is never replaced (the UNIQUE constraint raises ``StoreError``).
+        """
+        if record.status not in ("ok", "failed"):
+            raise StoreError(f"episode status must be 'ok' or 'failed', got {record.status!r}")
+        conn = self.conn
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            if replace_failed:
+                conn.execute("DELETE FROM episodes WHERE run_id = ? AND instance = ? AND idx = ? AND status = 'failed'",
+                             (record.run_id, record.instance, record.index))
+            cur = conn.execute(
+                "INSERT INTO episodes (run_id, instance, idx, seed, status, total, wall_seconds, error, final_state, "
+                "code_version, finished) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (record.run_id, record.instance, record.index, record.seed, record.status, record.total,
+                 record.wall_seconds, record.error,
+                 None if record.final_state is None else encode_state(record.final_state),
+                 record.code_version, now_iso()))
+            episode_id = int(cur.lastrowid)
+            conn.executemany(
+                "INSERT INTO steps (episode_id, t, state, action, reward, decision_seconds, diagnostics) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                [(episode_id, s.t, encode_state(s.state), int(s.action), float(s.reward), float(s.decision_seconds),
+                  _json(s.diagnostics)) for s in record.steps])
+            conn.execute("COMMIT")
+        except sqlite3.IntegrityError as exc:
+            conn.execute("ROLLBACK")
+            raise StoreError(f"episode {record.index} of run {record.run_id} on {record.instance} is already "
+                             f"stored ({exc})") from None
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        return episode_id
+
+    def episodes(self, run_id: int | None = None, instance: str | None = None, status: str | None = None,
+                 episode_id: int | None = None) -> list[StoredEpisode]:
+        """Stored episodes, filtered, ordered by run, instance and index."""
+        where: list[str] = []
+        args: list[Any] = []
+        for column, value in (("run_id", run_id), ("instance", instance), ("status", status), ("id", episode_id)):
+            if value is not None:
+                where.append(f"{column} = ?")
+                args.append(value)
+        sql = ("SELECT id, run_id, instance, idx, seed, status, total, wall_seconds, error, final_state, code_version, "
+               "finished FROM episodes" + (" WHERE " + " AND ".join(where) if where else "")
+               + " ORDER BY run_id, instance, idx")
+        return [StoredEpisode(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8],
+                              None if r[9] is None else decode_state(r[9]), r[10], r[11])
+                for r in self.conn.execute(sql, args)]
+
+    def episode(self, episode_id: int) -> StoredEpisode:
+        found = self.episodes(episode_id=episode_id)
+        if not found:
+            raise StoreError(f"{self.path} has no episode {episode_id}")
+        return found[0]
+
+    def steps(self, episode_id: int) -> list[StepRecord]:
+        rows = self.conn.execute("SELECT t, state, action, reward, decision_seconds, diagnostics FROM steps "
+                                 "WHERE episode_id = ? ORDER BY t", (episode_id,)).fetchall()
+        return [StepRecord(int(t), decode_state(s), int(a), float(r), float(d), json.loads(g))
+                for t, s, a, r, d, g in rows]
+
+    def iter_returns(self) -> Iterator[tuple[int, str, int, float]]:
+        """``(run_id, instance, index, return)`` of every ``ok`` episode."""
+        yield from self.conn.execute("SELECT run_id, instance, idx, total FROM episodes WHERE status = 'ok' "
+                                     "ORDER BY run_id, instance, idx")
