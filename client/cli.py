@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "client.cmd_rddl",
     "client.cmd_agents",
     "client.cmd_demo",
+    "client.cmd_serve",
 )
 
 

@@ -1,0 +1,249 @@
+"""``PlannerSession``: one planning session on a planner daemon, over Zenoh.
+
+    with PlannerSession(endpoint="tcp/127.0.0.1:7447", instance="sysadmin_inst_mdp__1", agent="vbp") as s:
+        s.start_episode(seed=0)
+        reply = s.act(0, state, steps_left=s.horizon)        # reply.action: {fluent: bool}
+
+The client opens its own Zenoh session in client mode (connected to ``endpoint``: a daemon or a router), finds
+the daemon (``planner_id``, or the least loaded one that ``discover_planners`` reports), opens a planning session
+and then sends one request per call. ``PlannerUnavailable`` is raised when nothing answers within ``timeout``
+(no daemon, a daemon that died, a timeout); ``PlannerError`` when the daemon answers with an error.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from server import protocol as P
+from server.config import DEFAULT_ENDPOINT, KEY_PREFIX, key_of
+
+
+class PlannerUnavailable(RuntimeError):
+    """No daemon answered: none is running at the endpoint, it died, or it did not answer in time."""
+
+
+class PlannerError(RuntimeError):
+    """The daemon answered with an error; ``field`` names the offending request field, if any."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class ActReply:
+    """One decision: ``action`` maps every action fluent to a bool; ``action_index`` indexes the flat actions."""
+
+    action: dict[str, bool]
+    action_index: int
+    decision_seconds: float
+    diagnostics: dict[str, Any]
+
+
+def client_config(endpoint: str, timeout: float, zenoh_config: str | None = None) -> Any:
+    """A client-mode ``zenoh.Config`` connected to ``endpoint`` (from ``zenoh_config`` if given).
+
+    ``open()`` waits up to ``timeout`` seconds for the connection; reconnection retries every 0.1-0.5 s.
+    """
+    import zenoh
+
+    from server.config import apply_defaults
+
+    cfg = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
+    if not zenoh_config or json.loads(cfg.get_json("mode") or "null") is None:
+        cfg.insert_json5("mode", '"client"')
+    connecting = json.loads(cfg.get_json("connect/endpoints") or "null")
+    apply_defaults(cfg, connect=None if isinstance(connecting, list) and connecting else [endpoint])
+    cfg.insert_json5("connect/timeout_ms", str(max(1, int(timeout * 1000))))
+    cfg.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
+    return cfg
+
+
+def _open_zenoh(endpoint: str, timeout: float, zenoh_config: str | None) -> Any:
+    import zenoh
+
+    try:
+        return zenoh.open(client_config(endpoint, timeout, zenoh_config))
+    except zenoh.ZError as exc:
+        raise PlannerUnavailable(f"cannot connect to a planner daemon or router at {endpoint} within "
+                                 f"{timeout:g} s ({exc}); is 'ippc serve' running there?") from None
+
+
+def _planner_ids(zs: Any, timeout: float) -> list[str]:
+    ids = set()
+    for reply in zs.liveliness().get(f"{KEY_PREFIX}/*/alive", timeout=timeout):
+        if reply.ok is not None:
+            parts = str(reply.ok.key_expr).split("/")
+            if len(parts) == 4:
+                ids.add(parts[2])
+    return sorted(ids)
+
+
+def discover_planners(endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.0,
+                      zenoh_config: str | None = None) -> list[str]:
+    """The ids of the planner daemons alive behind ``endpoint`` (their liveliness tokens), sorted."""
+    zs = _open_zenoh(endpoint, timeout, zenoh_config)
+    try:
+        return _planner_ids(zs, timeout)
+    finally:
+        _close_quietly(zs)
+
+
+def _close_quietly(zs: Any) -> None:
+    try:
+        zs.close()
+    except Exception:  # noqa: BLE001 -- closing a session whose peer froze may raise; nothing to do
+        pass
+
+
+def _request(zs: Any, planner_id: str, message: P.Request, timeout: float) -> P.Reply:
+    """Send one request and decode the one reply; ``PlannerUnavailable`` if none, ``PlannerError`` if an error."""
+    try:
+        replies = list(zs.get(key_of(planner_id, "rpc"), payload=P.encode(message), timeout=timeout))
+    except Exception as exc:  # noqa: BLE001 -- a closed or broken zenoh session
+        raise PlannerUnavailable(f"cannot send to planner {planner_id}: {exc}") from None
+    for reply in replies:
+        if reply.ok is not None:
+            try:
+                decoded = P.decode_reply(reply.ok.payload.to_bytes())
+            except P.ProtocolError as exc:
+                raise PlannerError(f"planner {planner_id} sent an unreadable reply: {exc}") from None
+            if isinstance(decoded, P.ErrorReply):
+                raise PlannerError(f"planner {planner_id}: {decoded.message}", decoded.field)
+            return decoded
+        text = reply.err.payload.to_string() if reply.err is not None else "?"
+        if text == "Timeout":
+            raise PlannerUnavailable(f"planner {planner_id} did not answer {message.TYPE} within {timeout:g} s")
+        raise PlannerError(f"planner {planner_id}: {text}")
+    raise PlannerUnavailable(f"no answer from planner {planner_id} to {message.TYPE}: the daemon is not running, "
+                             "died or is unreachable")
+
+
+def _choose_planner(zs: Any, ids: list[str], timeout: float) -> str:
+    """The daemon with the fewest open sessions (ties: the smallest id)."""
+    loads = []
+    for planner_id in ids:
+        try:
+            status = _request(zs, planner_id, P.StatusRequest(), timeout)
+        except (PlannerUnavailable, PlannerError):
+            continue
+        assert isinstance(status, P.StatusReply)
+        loads.append((status.sessions, planner_id))
+    if not loads:
+        raise PlannerUnavailable(f"none of the planners {', '.join(ids)} answered within {timeout:g} s")
+    return min(loads)[1]
+
+
+class PlannerSession:
+    """A planning session on one daemon; a context manager (``close`` on exit).
+
+    ``state_names``/``action_fluents``/``horizon``/``cardinality`` describe the compiled instance; ``agent`` and
+    ``options`` are what the daemon resolved. ``step_seconds`` asks for an explicit per-step planning budget.
+    """
+
+    def __init__(self, *, endpoint: str = DEFAULT_ENDPOINT, instance: str | None = None,
+                 domain_text: str | None = None, instance_text: str | None = None, agent: str | None = "vbp",
+                 options: dict[str, object] | None = None, planner_id: str | None = None,
+                 timeout: float = 30.0, zenoh_config: str | None = None, step_seconds: float | None = None,
+                 seed: int | None = None, client_name: str | None = None) -> None:
+        if not timeout > 0:
+            raise ValueError(f"timeout must be positive, got {timeout!r}")
+        self.endpoint = endpoint
+        self.timeout = float(timeout)
+        self._zs = _open_zenoh(endpoint, self.timeout, zenoh_config)
+        self._closed = False
+        try:
+            if planner_id is None:
+                ids = self._wait_for_planners()
+                planner_id = ids[0] if len(ids) == 1 else _choose_planner(self._zs, ids, self.timeout)
+            self.planner_id: str = planner_id
+            request = P.OpenRequest(instance=instance, domain_text=domain_text, instance_text=instance_text,
+                                    agent=agent, options=dict(options or {}), seed=seed,
+                                    step_seconds=step_seconds, client=client_name)
+            opened = self._send(request)
+        except BaseException:
+            _close_quietly(self._zs)
+            self._closed = True
+            raise
+        assert isinstance(opened, P.OpenedReply)
+        self.session_id: str = opened.session
+        self.instance: str = opened.instance
+        self.state_names: tuple[str, ...] = tuple(opened.state_names)
+        self.cardinality: tuple[int, ...] = tuple(opened.cardinality)
+        self.action_fluents: tuple[str, ...] = tuple(opened.action_fluents)
+        self.horizon: int = int(opened.horizon)
+        self.agent: str = opened.agent
+        self.options: dict[str, Any] = dict(opened.options)
+
+    def _wait_for_planners(self) -> list[str]:
+        import time
+
+        end = time.monotonic() + self.timeout
+        while True:
+            ids = _planner_ids(self._zs, min(2.0, self.timeout))
+            if ids:
+                return ids
+            if time.monotonic() >= end:
+                raise PlannerUnavailable(f"no planner daemon is alive behind {self.endpoint} "
+                                         f"(waited {self.timeout:g} s for a liveliness token)")
+            time.sleep(0.1)
+
+    def _send(self, message: P.Request) -> P.Reply:
+        if self._closed:
+            raise PlannerUnavailable("this PlannerSession is closed")
+        return _request(self._zs, self.planner_id, message, self.timeout)
+
+    # ------------------------------------------------------------------------------------------------ calls
+    def start_episode(self, seed: int | None = None, *, step: int = 0) -> None:
+        """Reset the agent with ``seed``; the next ``act`` must be at ``step`` (0, or the step to resume at)."""
+        self._send(P.ResetRequest(self.session_id, seed, step))
+
+    def act(self, step: int, state: Mapping[str, bool] | Sequence[int] | np.ndarray, steps_left: int,
+            time_left: float | None = None) -> ActReply:
+        """The daemon's action at ``step`` for ``state`` (fluent -> bool, or one int per state variable)."""
+        if isinstance(state, Mapping):
+            wire: dict[str, Any] | list[Any] = {k: _plain(v) for k, v in state.items()}
+        else:
+            wire = [_plain(v) for v in (state.tolist() if isinstance(state, np.ndarray) else state)]
+        reply = self._send(P.ActRequest(self.session_id, int(step), wire, int(steps_left),
+                                        None if time_left is None else float(time_left)))
+        assert isinstance(reply, P.ActionReply)
+        return ActReply(reply.action, reply.action_index, reply.decision_seconds, reply.diagnostics)
+
+    def status(self) -> dict[str, Any]:
+        """The daemon's status (id, default agent, workers, sessions, compiles)."""
+        reply = self._send(P.StatusRequest())
+        assert isinstance(reply, P.StatusReply)
+        return {"planner": reply.planner, "agent": reply.agent, "workers": reply.workers,
+                "sessions": reply.sessions, "compiles": reply.compiles}
+
+    def close(self) -> None:
+        """Close the planning session (best effort) and the Zenoh session; idempotent."""
+        if self._closed:
+            return
+        try:
+            _request(self._zs, self.planner_id, P.CloseRequest(self.session_id), min(self.timeout, 2.0))
+        except (PlannerUnavailable, PlannerError):
+            pass
+        finally:
+            self._closed = True
+            _close_quietly(self._zs)
+
+    def __enter__(self) -> PlannerSession:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    return value

@@ -1,0 +1,186 @@
+"""Daemon settings and the Zenoh configuration they go with.
+
+One JSON5 file configures both. The Zenoh part is zenoh's own configuration (read with ``zenoh.Config.from_file``,
+so every zenoh key works: TLS, user/password, access control, ...). The daemon's own settings live in the same
+file under ``plugins/ippc``, a section zenoh keeps but ignores (plugin loading is off in a library session)::
+
+    {
+      mode: "peer",
+      listen: { endpoints: ["tcp/127.0.0.1:7447"] },
+      plugins: { ippc: { agent: "vbp", options: { lookahead: 9 }, workers: 2, session_ttl: 900 } },
+    }
+
+Precedence: built-in defaults < file < command line. Whatever the file says, multicast and gossip scouting are
+turned off unless the file enables them explicitly, and a session that neither listens nor connects listens on
+``tcp/127.0.0.1:7447``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import socket
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+KEY_PREFIX = "ippc/planner"
+_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+class ConfigError(ValueError):
+    """A setting or the configuration file is invalid; the message names the key and value."""
+
+
+def key_of(planner_id: str, leaf: str) -> str:
+    """The Zenoh key ``ippc/planner/<planner_id>/<leaf>`` (``rpc`` for requests, ``alive`` for liveliness)."""
+    return f"{KEY_PREFIX}/{planner_id}/{leaf}"
+
+
+def check_planner_id(planner_id: str) -> str:
+    """Return ``planner_id`` or raise ``ConfigError``: 1-64 letters, digits, '_', '.', '-' (one key chunk)."""
+    if not isinstance(planner_id, str) or not _ID.match(planner_id):
+        raise ConfigError(f"planner id {planner_id!r} must be 1-64 characters of letters, digits, '_', '.', '-'")
+    return planner_id
+
+
+def default_planner_id() -> str:
+    """``<host>-<pid>-<random>``, restricted to key-safe characters."""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:32] or "host"
+    return f"{host}-{os.getpid()}-{secrets.token_hex(2)}"
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    """Everything the daemon needs besides Zenoh. Times are seconds.
+
+    * ``agent``/``options``: the default agent of sessions whose open message names none (or names the same
+      agent); message options override these.
+    * ``step_seconds``: explicit per-step budget (``None``: only ``time_left`` sets deadlines).
+    * ``margin``: fraction of ``time_left / steps_left`` kept back for transport and bookkeeping.
+    * ``overrun_grace``: how long after a deadline the daemon waits before answering noop.
+    * ``max_step_seconds``: the longest the daemon waits for an undeadlined decision before answering noop.
+    * ``session_ttl``: idle sessions are dropped after this long.
+    * ``shutdown_grace``: in-flight steps get this long to finish on SIGINT/SIGTERM.
+    * ``mdp_files``: ``FactoredMDP.save()`` files served under their MDP's name (precompiled or synthetic MDPs).
+    * ``agents``: extra agents, name -> ``"module:Class"``, added to the registry in every worker.
+    """
+
+    planner_id: str = ""
+    agent: str = "vbp"
+    options: dict[str, Any] = field(default_factory=dict)
+    workers: int = 1
+    step_seconds: float | None = None
+    margin: float = 0.1
+    overrun_grace: float = 0.5
+    max_step_seconds: float = 600.0
+    session_ttl: float = 900.0
+    max_sessions: int = 256
+    max_payload_bytes: int = 4 * 1024 * 1024
+    shutdown_grace: float = 5.0
+    log_file: str | None = None
+    mdp_files: tuple[str, ...] = ()
+    agents: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "planner_id", check_planner_id(self.planner_id or default_planner_id()))
+        for name in ("workers", "max_sessions", "max_payload_bytes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"setting {name} must be a positive integer, got {value!r}")
+        for name in ("overrun_grace", "max_step_seconds", "session_ttl", "shutdown_grace", "step_seconds"):
+            value = getattr(self, name)
+            if value is None and name == "step_seconds":
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ConfigError(f"setting {name} must be a positive number of seconds, got {value!r}")
+        if isinstance(self.margin, bool) or not isinstance(self.margin, (int, float)) or not 0 <= self.margin < 1:
+            raise ConfigError(f"setting margin must be a fraction in [0, 1), got {self.margin!r}")
+        if not isinstance(self.options, dict):
+            raise ConfigError(f"setting options must be an object, got {self.options!r}")
+        if isinstance(self.mdp_files, str) or not all(isinstance(v, str) for v in self.mdp_files):
+            raise ConfigError(f"setting mdp_files must be a list of .npz paths, got {self.mdp_files!r}")
+        object.__setattr__(self, "mdp_files", tuple(self.mdp_files))
+        for path in self.mdp_files:
+            if not Path(path).is_file():
+                raise ConfigError(f"setting mdp_files: {path} does not exist")
+        if not isinstance(self.agents, dict) or not all(isinstance(v, str) and v.count(":") == 1
+                                                        for v in self.agents.values()):
+            raise ConfigError(f"setting agents must map names to 'module:Class', got {self.agents!r}")
+
+    def with_overrides(self, **overrides: Any) -> DaemonSettings:
+        """A copy with the non-``None`` ``overrides`` applied (``options`` are merged, not replaced)."""
+        given = {k: v for k, v in overrides.items() if v is not None}
+        for merged in ("options", "agents"):
+            if merged in given:
+                given[merged] = {**getattr(self, merged), **given[merged]}
+        if "mdp_files" in given:
+            given["mdp_files"] = (*self.mdp_files, *given["mdp_files"])
+        return replace(self, **given)
+
+
+def settings_from_json(section: dict[str, Any], source: str) -> DaemonSettings:
+    """``DaemonSettings`` from the ``plugins/ippc`` object of a config file; unknown keys are errors."""
+    if not isinstance(section, dict):
+        raise ConfigError(f"{source}: plugins/ippc must be an object")
+    known = {f.name for f in fields(DaemonSettings)}
+    unknown = sorted(set(section) - known)
+    if unknown:
+        raise ConfigError(f"{source}: unknown setting(s) {', '.join(unknown)} under plugins/ippc; "
+                          f"settings are {', '.join(sorted(known))}")
+    return DaemonSettings(**section)
+
+
+def load_config(path: str | Path | None, *, listen: list[str] | None = None, connect: list[str] | None = None,
+                mode: str | None = None) -> tuple[Any, DaemonSettings]:
+    """The ``zenoh.Config`` and ``DaemonSettings`` of config file ``path`` (or defaults), with CLI overrides.
+
+    ``listen``/``connect`` replace the file's endpoints; ``mode`` is ``peer``, ``client`` or ``router``.
+    """
+    import zenoh
+
+    if path is not None:
+        if not Path(path).is_file():
+            raise ConfigError(f"config file {path} does not exist")
+        try:
+            cfg = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise ConfigError(f"config file {path}: {exc}") from None
+        section = json.loads(cfg.get_json("plugins/ippc") or "null")
+        settings = settings_from_json(section, str(path)) if section is not None else DaemonSettings()
+    else:
+        cfg = zenoh.Config()
+        settings = DaemonSettings()
+    apply_defaults(cfg, listen=listen, connect=connect, mode=mode)
+    return cfg, settings
+
+
+def apply_defaults(cfg: Any, *, listen: list[str] | None = None, connect: list[str] | None = None,
+                   mode: str | None = None) -> None:
+    """Turn scouting off unless ``cfg`` enables it, set mode/endpoints, default to listening on loopback."""
+    if mode is not None:
+        if mode not in ("peer", "client", "router"):
+            raise ConfigError(f"mode {mode!r} is not one of peer, client, router")
+        cfg.insert_json5("mode", json.dumps(mode))
+    for key in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+        if json.loads(cfg.get_json(key) or "null") is not True:
+            cfg.insert_json5(key, "false")
+    if listen is not None:
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect is not None:
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    current_mode = json.loads(cfg.get_json("mode") or '"peer"')
+    listening = json.loads(cfg.get_json("listen/endpoints") or "null")
+    connecting = json.loads(cfg.get_json("connect/endpoints") or "null")
+    if not _explicit(listening) and not _explicit(connecting) and current_mode != "client":
+        cfg.insert_json5("listen/endpoints", json.dumps([DEFAULT_ENDPOINT]))
+    elif not _explicit(listening):
+        cfg.insert_json5("listen/endpoints", "[]")
+
+
+def _explicit(endpoints: Any) -> bool:
+    """True when an endpoints value is a non-empty list (zenoh's default is a per-mode object)."""
+    return isinstance(endpoints, list) and len(endpoints) > 0

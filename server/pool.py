@@ -1,0 +1,127 @@
+"""A pool of spawn-started planning processes with session affinity.
+
+Each ``Worker`` is one process (``server.worker.worker_main``) behind a duplex pipe. Commands are sent with
+``submit`` and answered through a ``concurrent.futures.Future``; a reader thread per worker resolves futures by
+request id, so a caller that stops waiting (a planner that overran its deadline) simply abandons its future and the
+late answer is dropped. A worker that dies fails its pending futures with ``WorkerDied``; ``Worker.restart`` spawns
+a fresh process (its agents are gone: the daemon re-opens them).
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing
+import threading
+from concurrent.futures import Future
+from typing import Any
+
+from server.worker import worker_main
+
+_SPAWN = multiprocessing.get_context("spawn")
+
+
+class WorkerDied(RuntimeError):
+    """The worker process exited while a command was pending."""
+
+
+class Worker:
+    """One planning process. ``loaded`` holds the MDP hashes the process already has."""
+
+    def __init__(self, index: int, extra_agents: dict[str, str] | None = None) -> None:
+        self.index = index
+        self.extra_agents = dict(extra_agents or {})
+        self.generation = 0
+        self.loaded: set[str] = set()
+        self._ids = itertools.count()
+        self._lock = threading.Lock()
+        self._start()
+
+    def _start(self) -> None:
+        parent, child = _SPAWN.Pipe(duplex=True)
+        self._conn = parent
+        self.process = _SPAWN.Process(target=worker_main, args=(child, self.extra_agents),
+                                      name=f"ippc-worker-{self.index}",
+                                      daemon=True)
+        self.process.start()
+        child.close()
+        self.loaded = set()
+        self._pending: dict[int, Future] = {}
+        self._reader = threading.Thread(target=self._read, args=(parent, self._pending),
+                                        name=f"ippc-reader-{self.index}", daemon=True)
+        self._reader.start()
+
+    @property
+    def alive(self) -> bool:
+        return self.process.is_alive()
+
+    def submit(self, command: str, *args: Any) -> Future:
+        """Send ``command(*args)`` to the process; the future gives its result or raises ``RuntimeError``."""
+        future: Future = Future()
+        with self._lock:
+            request_id = next(self._ids)
+            self._pending[request_id] = future
+            try:
+                self._conn.send((request_id, command, args))
+            except (BrokenPipeError, OSError) as exc:
+                self._pending.pop(request_id, None)
+                future.set_exception(WorkerDied(f"worker {self.index} is gone ({exc})"))
+        return future
+
+    def _read(self, conn: Any, pending: dict[int, Future]) -> None:
+        """Resolve the futures of one process generation (``pending`` is that generation's table)."""
+        while True:
+            try:
+                request_id, ok, result = conn.recv()
+            except (EOFError, OSError):
+                break
+            with self._lock:
+                future = pending.pop(request_id, None)
+            if future is None:
+                continue
+            if ok:
+                future.set_result(result)
+            else:
+                future.set_exception(RuntimeError(result))
+        with self._lock:
+            left = list(pending.values())
+            pending.clear()
+        for future in left:
+            future.set_exception(WorkerDied(f"worker process {self.index} exited "
+                                            f"(exit code {self.process.exitcode})"))
+
+    def restart(self) -> None:
+        """Replace a dead process by a fresh one (agents and loaded MDPs are lost)."""
+        self.stop(timeout=1.0)
+        self.generation += 1
+        self._start()
+
+    def stop(self, timeout: float) -> None:
+        """Ask the process to exit, terminate it after ``timeout`` seconds, kill it if it still lingers."""
+        if self.process.is_alive():
+            try:
+                with self._lock:
+                    self._conn.send((-1, "stop", ()))
+            except (BrokenPipeError, OSError):
+                pass
+            self.process.join(timeout)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(2.0)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(2.0)
+        self._conn.close()
+
+
+class WorkerPool:
+    """``n`` workers; ``least_loaded`` picks the worker for a new session given the session count per worker."""
+
+    def __init__(self, n: int, extra_agents: dict[str, str] | None = None) -> None:
+        self.workers = [Worker(i, extra_agents) for i in range(n)]
+
+    def least_loaded(self, load: dict[int, int]) -> Worker:
+        return min(self.workers, key=lambda w: (load.get(w.index, 0), w.index))
+
+    def stop(self, timeout: float) -> None:
+        for worker in self.workers:
+            worker.stop(timeout)
