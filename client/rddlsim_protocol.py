@@ -1,0 +1,443 @@
+"""The IPPC competition-server wire protocol (rddlsim and pyRDDLGym's ``RDDLSimServer``): framing and XML messages.
+
+What goes over the wire (observed against the real servers; see ``docs/rddlsim-protocol.md`` of the shared notes):
+
+* Framing. rddlsim ends every message with one NUL byte (``nul``); pyRDDLGym ends every message with three newlines
+  (``newlines``). ``auto`` detects the framing from the first server reply; since the client speaks first, in ``auto``
+  mode the session request is sent with the newline terminator (accepted by pyRDDLGym, and by rddlsim as trailing
+  XML whitespace) and a NUL is appended only if no reply comes within ``probe_seconds``.
+* Every receive re-arms ``TCP_QUICKACK`` on Linux: rddlsim writes with Nagle on, so a message over 8 KiB (or
+  round-init followed by turn 1) otherwise waits ~40 ms for our delayed ACK.
+* XML is parsed with ``xml.etree``; a document type declaration is rejected (no entity expansion); ``<no-header/>``
+  is never sent (it makes rddlsim drop the framing for every later session of its JVM).
+* ``time-left``, ``immediate-reward`` and ``task`` are optional: the IPPC 2011 server sent none of them.
+
+State fluents arrive as ``<observed-fluent>`` elements holding the bare fluent name, one ``<fluent-arg>`` per parameter
+and the value; they are named here by the project's rule ``name(arg1,arg2)`` (``name`` alone without arguments).
+Both servers send every ground state fluent, default values included; pyRDDLGym sends one empty ``<fluent-arg/>`` for
+a fluent without parameters, which is dropped.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import re
+import socket
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Literal
+from xml.sax.saxutils import escape
+
+Framing = Literal["nul", "newlines"]
+FRAMINGS: tuple[str, ...] = ("nul", "newlines", "auto")
+TERMINATORS: dict[str, bytes] = {"nul": b"\0", "newlines": b"\n\n\n"}
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+XML_DECLARATION = '<?xml version="1.0" encoding="UTF-8"?>'
+_RECV_CHUNK = 1 << 16
+_IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
+_OBJECT = re.compile(r"[A-Za-z0-9_@\-]+")
+_GROUND = re.compile(r"(?P<name>[A-Za-z_][A-Za-z0-9_\-]*)(?:\((?P<args>[^()]*)\))?")
+
+
+# ---------------------------------------------------------------------------------------------------- errors
+class RDDLSimError(Exception):
+    """Anything that ends a competition session early; ``where`` says at which point of the session it happened.
+
+    The session loop attaches the rounds played so far as ``partial`` (a ``SessionResult``) before re-raising.
+    """
+
+    def __init__(self, message: str, where: str = "") -> None:
+        super().__init__(f"{message} ({where})" if where else message)
+        self.where = where
+        self.partial: object | None = None
+
+
+class ConnectError(RDDLSimError):
+    """The server cannot be reached."""
+
+
+class ServerClosed(RDDLSimError):
+    """The server closed the connection (or the connection broke) where a message was expected."""
+
+
+class ReplyTimeout(RDDLSimError):
+    """No complete message arrived within the reply timeout."""
+
+
+class ProtocolError(RDDLSimError):
+    """A malformed message (bad framing, not XML, missing field) or a message out of sequence."""
+
+
+class ServerErrorMessage(RDDLSimError):
+    """The server sent an error message (a root element named ``error`` or ``*-error``)."""
+
+
+class EarlyRoundEnd(RDDLSimError):
+    """A round ended before all its turns were played (time budget exhausted, or an action was rejected)."""
+
+
+class ActionError(RDDLSimError):
+    """The decider returned an action the client refuses to send (unknown fluent, bad value, too many actions)."""
+
+
+# ---------------------------------------------------------------------------------------------------- naming
+def ground_name(name: str, args: Iterable[str]) -> str:
+    """The project's name of a ground fluent: ``alive(x1,y2)``, or ``name`` when it has no arguments."""
+    args = tuple(args)
+    return f"{name}({','.join(args)})" if args else name
+
+
+def split_ground_name(fluent: str) -> tuple[str, tuple[str, ...]]:
+    """Inverse of ``ground_name``: ``"alive(x1,y2)" -> ("alive", ("x1", "y2"))``; ``ActionError`` if malformed."""
+    match = _GROUND.fullmatch(fluent) if isinstance(fluent, str) else None
+    if match is None:
+        raise ActionError(f"{fluent!r} is not a ground fluent name like reboot(c1) or move-north")
+    raw = match.group("args")
+    args = tuple(a.strip() for a in raw.split(",")) if raw is not None and raw.strip() else ()
+    for arg in args:
+        if not _OBJECT.fullmatch(arg):
+            raise ActionError(f"{fluent!r}: argument {arg!r} is not an object name")
+    return match.group("name"), args
+
+
+# ---------------------------------------------------------------------------------------------------- task
+@dataclass(frozen=True)
+class TaskText:
+    """The RDDL text of a task: the domain block, and the rest (non-fluents and instance blocks)."""
+
+    domain_text: str
+    instance_text: str
+
+
+_TOKENS = re.compile(r"//[^\n]*|/\*.*?\*/|[{}]|\bdomain\b", re.DOTALL)
+
+
+def split_task(text: str) -> TaskText:
+    """Split the concatenated task text of ``session-init`` into the domain block and the instance part.
+
+    rddlsim puts a blank line between domain and instance; pyRDDLGym puts nothing, so the split is found by brace
+    matching from the ``domain`` keyword (comments skipped). ``ProtocolError`` if there is no complete domain block.
+    """
+    depth = 0
+    seen_domain = False
+    for token in _TOKENS.finditer(text):
+        tok = token.group()
+        if tok.startswith("/"):
+            continue
+        if tok == "domain":
+            seen_domain = seen_domain or depth == 0
+        elif tok == "{":
+            depth += 1
+        elif depth > 0:
+            depth -= 1
+            if depth == 0 and seen_domain:
+                end = token.end()
+                instance = text[end:]
+                if not instance.strip():
+                    raise ProtocolError("the task of session-init has a domain block but no instance", "session-init")
+                return TaskText(text[:end], instance.lstrip("\n"))
+    raise ProtocolError("the task of session-init holds no complete RDDL domain block", "session-init")
+
+
+def decode_task(encoded: str) -> TaskText:
+    """Decode the base64 ``task`` of ``session-init`` and split it (``ProtocolError`` if it is not base64 text)."""
+    try:
+        text = base64.b64decode("".join(encoded.split()), validate=True).decode("utf-8")
+    except (binascii.Error, ValueError) as exc:
+        raise ProtocolError(f"the task of session-init is not base64-encoded UTF-8 text: {exc}", "session-init") \
+            from None
+    return split_task(text)
+
+
+# ---------------------------------------------------------------------------------------------------- framing
+class Channel:
+    """One framed, timed message stream over a connected TCP socket.
+
+    ``framing`` is ``nul``, ``newlines`` or ``auto``; after the first reply ``self.framing`` holds the detected one.
+    Every ``receive`` is bounded by its timeout; nothing here blocks without one.
+    """
+
+    def __init__(self, sock: socket.socket, framing: str = "nul", *, probe_seconds: float = 1.0,
+                 max_message_bytes: int = MAX_MESSAGE_BYTES) -> None:
+        if framing not in FRAMINGS:
+            raise ValueError(f"framing must be one of {', '.join(FRAMINGS)}, got {framing!r}")
+        self.sock = sock
+        self.framing: str | None = None if framing == "auto" else framing
+        self.probe_seconds = float(probe_seconds)
+        self.max_message_bytes = int(max_message_bytes)
+        self._buffer = bytearray()
+        self._nul_probe_pending = False
+        self._quickack = getattr(socket, "TCP_QUICKACK", None)
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError:
+            pass
+        self._rearm_quickack()
+
+    def _rearm_quickack(self) -> None:
+        if self._quickack is not None:
+            try:
+                self.sock.setsockopt(socket.IPPROTO_TCP, self._quickack, 1)
+            except OSError:
+                pass
+
+    def send(self, text: str, where: str) -> None:
+        """Send one message (``text`` without terminator); ``ServerClosed`` if the connection is gone."""
+        payload = text.encode("utf-8")
+        if self.framing is None:
+            payload += TERMINATORS["newlines"]
+            self._nul_probe_pending = True
+        else:
+            payload += TERMINATORS[self.framing]
+        self._sendall(payload, where)
+
+    def _sendall(self, payload: bytes, where: str) -> None:
+        try:
+            self.sock.sendall(payload)
+        except TimeoutError:
+            raise ReplyTimeout("the server stopped reading our messages", where) from None
+        except OSError as exc:
+            raise ServerClosed(f"the connection broke while sending: {exc}", where) from None
+
+    def _split(self) -> bytes | None:
+        """Take one complete message off the buffer, detecting the framing if needed; None if incomplete."""
+        if self.framing is None:
+            found = [(pos, name) for name, term in TERMINATORS.items() if (pos := self._buffer.find(term)) >= 0]
+            if not found:
+                return None
+            self.framing = min(found)[1]
+            self._nul_probe_pending = False
+        term = TERMINATORS[self.framing]
+        pos = self._buffer.find(term)
+        if pos < 0:
+            return None
+        message = bytes(self._buffer[:pos])
+        del self._buffer[:pos + len(term)]
+        return message
+
+    def receive(self, timeout: float, where: str) -> bytes:
+        """The next complete message (terminator removed), waiting at most ``timeout`` seconds for it."""
+        deadline = time.monotonic() + timeout
+        probe_at = time.monotonic() + self.probe_seconds if self._nul_probe_pending else None
+        while (message := self._split()) is None:
+            if len(self._buffer) > self.max_message_bytes:
+                raise ProtocolError(f"a server message exceeds {self.max_message_bytes} bytes without a terminator"
+                                    f" ({self.framing or 'framing not yet detected'})", where)
+            now = time.monotonic()
+            if probe_at is not None and (self._buffer or now >= probe_at):
+                if not self._buffer:  # silence: the server waits for a NUL (rddlsim)
+                    self._sendall(TERMINATORS["nul"], where)
+                probe_at = None
+            wait_until = deadline if probe_at is None else min(deadline, probe_at)
+            if now >= deadline:
+                raise ReplyTimeout(f"no complete server message within {timeout:g} s"
+                                   + (f"; {len(self._buffer)} bytes of an unterminated message received"
+                                      if self._buffer else "")
+                                   + self._framing_hint(), where)
+            self.sock.settimeout(max(1e-3, wait_until - now))
+            try:
+                chunk = self.sock.recv(_RECV_CHUNK)
+            except TimeoutError:
+                continue
+            except OSError as exc:
+                raise ServerClosed(f"the connection broke: {exc}", where) from None
+            if not chunk:
+                tail = f"; {len(self._buffer)} bytes of an unterminated message before it" if self._buffer else ""
+                raise ServerClosed(f"the server closed the connection{tail}", where)
+            self._rearm_quickack()
+            self._buffer += chunk
+        return message
+
+    def _framing_hint(self) -> str:
+        if self.framing == "nul":
+            return "; if the server is pyRDDLGym's RDDLSimServer, use framing 'newlines' (or 'auto')"
+        if self.framing == "newlines":
+            return "; if the server is rddlsim, use framing 'nul' (or 'auto')"
+        return ""
+
+
+# ---------------------------------------------------------------------------------------------------- XML in
+def parse_xml(data: bytes, where: str) -> ET.Element:
+    """Parse one message; ``ProtocolError`` for a document type declaration or anything that is not XML."""
+    if b"<!doctype" in data.lower():
+        raise ProtocolError("the server message declares a document type or entities, which are refused", where)
+    try:
+        return ET.fromstring(data.strip())
+    except ET.ParseError as exc:
+        raise ProtocolError(f"malformed server message ({exc}): {_preview(data)}", where) from None
+
+
+def _preview(data: bytes, limit: int = 80) -> str:
+    text = repr(data[:limit])
+    return text + ("..." if len(data) > limit else "")
+
+
+def _field(root: ET.Element, tag: str, where: str, *, required: bool = True) -> str | None:
+    el = root.find(tag)
+    if el is None:
+        if required:
+            raise ProtocolError(f"<{root.tag}> has no <{tag}>", where)
+        return None
+    return (el.text or "").strip()
+
+
+def _number(root: ET.Element, tag: str, where: str, kind: type, *, required: bool = True) -> float | int | None:
+    text = _field(root, tag, where, required=required)
+    if text is None:
+        return None
+    try:
+        value = float(text)
+        if kind is int:
+            if not value.is_integer():
+                raise ValueError(text)
+            return int(value)
+        return value
+    except ValueError:
+        raise ProtocolError(f"<{root.tag}><{tag}> is {text!r}, not a {kind.__name__}", where) from None
+
+
+@dataclass(frozen=True)
+class SessionInit:
+    task: TaskText | None
+    session_id: int | None
+    num_rounds: int
+    time_allowed_ms: float | None
+
+
+@dataclass(frozen=True)
+class RoundInit:
+    """``dialect`` is ``pyrddlgym`` when the message has ``rounds-left``/``sessionID`` (a round then has
+    horizon - 1 turns and a constant ``time-left``), else ``rddlsim``."""
+
+    round_num: int
+    rounds_left: int | None
+    time_left_ms: float | None
+    dialect: Literal["rddlsim", "pyrddlgym"]
+
+
+@dataclass(frozen=True)
+class Turn:
+    """``fluents``: ground fluent name -> raw value text, as sent (``observed`` is False for no-observed-fluents)."""
+
+    turn_num: int
+    time_left_ms: float | None
+    immediate_reward: float | None
+    fluents: dict[str, str]
+    observed: bool
+
+
+@dataclass(frozen=True)
+class RoundEnd:
+    round_num: int | None
+    round_reward: float
+    turns_used: int | None
+    time_left_ms: float | None
+    immediate_reward: float | None
+
+
+@dataclass(frozen=True)
+class SessionEnd:
+    total_reward: float
+    rounds_used: int | None
+    time_left_ms: float | None
+
+
+ServerMessage = SessionInit | RoundInit | Turn | RoundEnd | SessionEnd
+
+
+def _session_init(root: ET.Element, where: str) -> SessionInit:
+    encoded = _field(root, "task", where, required=False)
+    return SessionInit(task=decode_task(encoded) if encoded else None,
+                       session_id=_number(root, "session-id", where, int, required=False),  # type: ignore[arg-type]
+                       num_rounds=_number(root, "num-rounds", where, int),  # type: ignore[arg-type]
+                       time_allowed_ms=_number(root, "time-allowed", where, float, required=False))
+
+
+def _round_init(root: ET.Element, where: str) -> RoundInit:
+    pyrddlgym = root.find("rounds-left") is not None or root.find("sessionID") is not None
+    return RoundInit(round_num=_number(root, "round-num", where, int),  # type: ignore[arg-type]
+                     rounds_left=_number(root, "rounds-left" if pyrddlgym else "round-left", where, int,
+                                         required=False),  # type: ignore[arg-type]
+                     time_left_ms=_number(root, "time-left", where, float, required=False),
+                     dialect="pyrddlgym" if pyrddlgym else "rddlsim")
+
+
+def _turn(root: ET.Element, where: str) -> Turn:
+    fluents: dict[str, str] = {}
+    for el in root.findall("observed-fluent"):
+        name = _field(el, "fluent-name", where)
+        value = _field(el, "fluent-value", where)
+        args = [(a.text or "").strip() for a in el.findall("fluent-arg")]
+        if not name or not _IDENT.fullmatch(name):
+            raise ProtocolError(f"<observed-fluent> has the fluent name {name!r}", where)
+        key = ground_name(name, [a.lstrip("$") for a in args if a])
+        if key in fluents:
+            raise ProtocolError(f"<turn> sends the fluent {key} twice", where)
+        fluents[key] = value or ""
+    return Turn(turn_num=_number(root, "turn-num", where, int),  # type: ignore[arg-type]
+                time_left_ms=_number(root, "time-left", where, float, required=False),
+                immediate_reward=_number(root, "immediate-reward", where, float, required=False),
+                fluents=fluents, observed=root.find("no-observed-fluents") is None)
+
+
+def _round_end(root: ET.Element, where: str) -> RoundEnd:
+    return RoundEnd(round_num=_number(root, "round-num", where, int, required=False),  # type: ignore[arg-type]
+                    round_reward=_number(root, "round-reward", where, float),  # type: ignore[arg-type]
+                    turns_used=_number(root, "turns-used", where, int, required=False),  # type: ignore[arg-type]
+                    time_left_ms=_number(root, "time-left", where, float, required=False),
+                    immediate_reward=_number(root, "immediate-reward", where, float, required=False))
+
+
+def _session_end(root: ET.Element, where: str) -> SessionEnd:
+    return SessionEnd(total_reward=_number(root, "total-reward", where, float),  # type: ignore[arg-type]
+                      rounds_used=_number(root, "rounds-used", where, int, required=False),  # type: ignore[arg-type]
+                      time_left_ms=_number(root, "time-left", where, float, required=False))
+
+
+_PARSERS = {"session-init": _session_init, "round-init": _round_init, "turn": _turn, "round-end": _round_end,
+            "session-end": _session_end}
+
+
+def parse_server_message(data: bytes, where: str) -> ServerMessage:
+    """Parse one framed server message into its dataclass.
+
+    ``ServerErrorMessage`` for an error element, ``ProtocolError`` for anything malformed or unknown.
+    """
+    root = parse_xml(data, where)
+    tag = root.tag
+    if tag == "error" or tag.endswith("-error"):
+        text = " ".join(t.strip() for t in root.itertext() if t.strip()) or "(no text)"
+        raise ServerErrorMessage(f"the server sent <{tag}>: {text}", where)
+    parser = _PARSERS.get(tag)
+    if parser is None:
+        raise ProtocolError(f"unknown server message <{tag}>: {_preview(data)}", where)
+    return parser(root, where)
+
+
+# ---------------------------------------------------------------------------------------------------- XML out
+def session_request(problem_name: str, client_name: str) -> str:
+    """The session request; ``input-language`` is included (pyRDDLGym requires it), ``no-header`` never is."""
+    if not problem_name or not client_name:
+        raise ValueError("a session request needs a problem name and a client name")
+    return (f"{XML_DECLARATION}<session-request><problem-name>{escape(problem_name)}</problem-name>"
+            f"<client-name>{escape(client_name)}</client-name><input-language>rddl</input-language>"
+            "</session-request>")
+
+
+def round_request() -> str:
+    """A round request that executes the policy (pyRDDLGym requires ``execute-policy``)."""
+    return f"{XML_DECLARATION}<round-request><execute-policy>yes</execute-policy></round-request>"
+
+
+def actions_message(true_fluents: Iterable[str]) -> str:
+    """The ``actions`` message setting each ground action fluent in ``true_fluents`` to true (empty: noop)."""
+    parts = []
+    for fluent in true_fluents:
+        name, args = split_ground_name(fluent)
+        arg_xml = "".join(f"<action-arg>{escape(a)}</action-arg>" for a in args)
+        parts.append(f"<action><action-name>{escape(name)}</action-name>{arg_xml}"
+                     "<action-value>true</action-value></action>")
+    return f"{XML_DECLARATION}<actions>{''.join(parts)}</actions>"
