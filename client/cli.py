@@ -17,6 +17,8 @@ COMMAND_MODULES = (
     "client.cmd_agents",
     "client.cmd_demo",
     "client.cmd_serve",
+    "client.cmd_play",
+    "client.cmd_evaluate",
 )
 
 
@@ -32,6 +34,8 @@ def user_error_types() -> tuple[type[BaseException], ...]:
         types.append(RDDLError)
     except ImportError:
         pass
+    from client.session import PlannerError, PlannerUnavailable
+    types += [PlannerError, PlannerUnavailable]
     return tuple(types)
 
 
