@@ -69,8 +69,9 @@ def compile_mdp(task: GroundTask) -> FactoredMDP:
         "instance_file": task.instance_file,
         "max_parents_folded": str(max(folded, default=0)),
         "max_parents": str(max((len(t.parents) for t in transitions), default=0)),
-        "declared_invariants": " ; ".join(task.declared_invariants),
     }
+    if task.declared_invariants:
+        metadata["declared_invariants"] = " ; ".join(task.declared_invariants)
     return FactoredMDP(
         name=task.instance, domain=task.domain, state_names=task.state_names,
         cardinality=np.full(len(task.state_names), 2, dtype=np.int64), action_fluents=task.action_names,

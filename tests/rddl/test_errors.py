@@ -1,0 +1,145 @@
+"""Bad RDDL gives RDDLError naming file, line and fragment; valid but unsupported RDDL gives "unsupported: ..."."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from planner.rddl import RDDLError, UnsupportedFeatureError, catalog, compile_files, compile_text
+
+DOMAIN = """domain toy_mdp {
+  types { box : object; };
+  pvariables {
+    P(box) : { non-fluent, real, default = 0.3 };
+    on(box) : { state-fluent, bool, default = false };
+    flip(box) : { action-fluent, bool, default = false };
+  };
+  cpfs {
+    on'(?b) = if (flip(?b)) then KronDelta(~on(?b)) else Bernoulli(P(?b));
+  };
+  reward = sum_{?b : box} on(?b);
+}
+"""
+
+INSTANCE = """non-fluents nf_toy {
+  domain = toy_mdp;
+  objects { box : {b1, b2}; };
+  non-fluents { P(b2) = 0.9; };
+}
+instance toy_1 {
+  domain = toy_mdp;
+  non-fluents = nf_toy;
+  init-state { on(b1); };
+  max-nondef-actions = 1;
+  horizon = 10;
+  discount = 1.0;
+}
+"""
+
+
+def test_toy_compiles() -> None:
+    mdp = compile_text(DOMAIN, INSTANCE)
+    assert mdp.state_names == ("on(b1)", "on(b2)") and mdp.n_actions == 3 and mdp.horizon == 10
+    assert mdp.init_state.tolist() == [1, 0]
+    assert mdp.next_distributions(mdp.init_state, 0)[1][1] == pytest.approx(0.9)
+
+
+def _line_of(text: str, needle: str) -> int:
+    return text[:text.index(needle)].count("\n") + 1
+
+
+def test_syntax_error_names_file_and_line(tmp_path: Path) -> None:
+    broken = DOMAIN.replace("KronDelta(~on(?b))", "KronDelta(~on(?b)))")
+    domain, instance = tmp_path / "domain.rddl", tmp_path / "instance.rddl"
+    domain.write_text(broken)
+    instance.write_text(INSTANCE)
+    with pytest.raises(RDDLError, match=rf"domain\.rddl:{_line_of(broken, 'cpfs') + 1}: syntax error") as info:
+        compile_files(domain, instance)
+    assert "KronDelta" in str(info.value)
+
+
+def test_syntax_error_in_instance_counts_instance_lines() -> None:
+    broken = INSTANCE.replace("horizon = 10;", "horizon = ;")
+    with pytest.raises(RDDLError, match=rf"<text>:instance:{_line_of(broken, 'horizon')}: syntax error"):
+        compile_text(DOMAIN, broken)
+
+
+def test_illegal_character_is_an_error_not_skipped() -> None:
+    broken = DOMAIN.replace("sum_{?b : box} on(?b)", "sum_{?b : box} on(?b) # 2")
+    with pytest.raises(RDDLError, match=rf":{_line_of(broken, 'reward')}: illegal character '#'"):
+        compile_text(broken, INSTANCE)
+
+
+def test_unexpected_end_of_input() -> None:
+    with pytest.raises(RDDLError, match="unexpected end of input"):
+        compile_text(DOMAIN.rstrip().rstrip("}"), INSTANCE)
+
+
+def test_missing_file() -> None:
+    with pytest.raises(RDDLError, match="cannot read RDDL file"):
+        compile_files("/nonexistent/domain.rddl", "/nonexistent/instance.rddl")
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("instance toy_1 {\n  domain = toy_mdp;", "instance toy_1 {\n  domain = other_mdp;",
+     r"instance toy_1 is for domain 'other_mdp', but the domain is 'toy_mdp'"),
+    ("non-fluents = nf_toy;", "non-fluents = nf_other;", r"names non-fluents 'nf_other', but the block given is"),
+    ("box : {b1, b2};", "box : {b1, b2}; crate : {c1};", r"objects of type 'crate', which domain toy_mdp does not"),
+    ("init-state { on(b1); };", "init-state { in(b1); };", r"init-state sets 'in', which domain toy_mdp does not"),
+    ("init-state { on(b1); };", "init-state { on(b7); };", r"argument 'b7' of on is unknown object"),
+    ("init-state { on(b1); };", "init-state { P(b1) = 0.5; };", r"init-state sets 'P', which is a non-fluent"),
+    ("P(b2) = 0.9;", "P(b2) = true;", r"value True of P is not a real"),
+    ("  horizon = 10;\n", "", r"instance toy_1 has no horizon"),
+])
+def test_domain_instance_mismatch(old: str, new: str, message: str) -> None:
+    assert old in INSTANCE
+    with pytest.raises(RDDLError, match=message) as info:
+        compile_text(DOMAIN, INSTANCE.replace(old, new))
+    assert info.value.file == "<text>:instance" and info.value.line is not None
+
+
+def test_missing_non_fluents_block() -> None:
+    instance_only = INSTANCE[INSTANCE.index("instance toy_1"):]
+    with pytest.raises(RDDLError, match=r"names non-fluents 'nf_toy', which is missing"):
+        compile_text(DOMAIN, instance_only)
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("on(box) : { state-fluent, bool, default = false };", "on(box) : { state-fluent, int, default = 0 };",
+     r"unsupported: non-boolean state-fluents \(int\) in on"),
+    ("flip(box) : { action-fluent, bool, default = false };",
+     "flip(box) : { action-fluent, bool, default = false };\n    tmp(box) : { interm-fluent, bool };",
+     r"unsupported: interm-fluents in tmp"),
+    ("Bernoulli(P(?b))", "Normal(P(?b), 1.0)", r"unsupported: non-Bernoulli distributions \(Normal\) in on'\(b1\)"),
+    ("KronDelta(~on(?b))", "KronDelta(1 + Bernoulli(0.5))",
+     r"unsupported: a random draw nested inside arithmetic or a condition in on\(b1\)"),
+    ("  reward =", "  state-action-constraints { forall_{?b : box} [flip(?b) => on(?b)]; };\n  reward =",
+     r"unsupported: state-dependent state-action-constraints in toy_mdp"),
+])
+def test_unsupported_features(old: str, new: str, message: str) -> None:
+    assert old in DOMAIN
+    with pytest.raises(UnsupportedFeatureError, match=message):
+        compile_text(DOMAIN.replace(old, new), INSTANCE)
+
+
+def test_constraint_violated_by_non_fluents_names_it() -> None:
+    files = catalog.find("game_of_life_inst_mdp__1")
+    instance = files.instance_path.read_text().replace("NOISE-PROB(x1,y1) = 0.020850267;", "NOISE-PROB(x1,y1) = 1.5;")
+    with pytest.raises(RDDLError, match=r"constraint violated by the instance's non-fluents: <text>:domain:47: "
+                                        r"forall_\{\?x : x_pos, \?y : y_pos\}"):
+        compile_text(files.domain_path.read_text().replace("\r", ""), instance)
+
+
+def test_bernoulli_probability_out_of_range() -> None:
+    with pytest.raises(RDDLError, match=r"CPF of on\(b2\) gives a Bernoulli probability outside \[0, 1\]"):
+        compile_text(DOMAIN, INSTANCE.replace("P(b2) = 0.9;", "P(b2) = 1.9;"))
+
+
+def test_action_constraint_filters_and_noop_must_stay_legal() -> None:
+    constrained = DOMAIN.replace("  reward =", "  state-action-constraints { ~flip(b2); };\n  reward =")
+    assert compile_text(constrained, INSTANCE).action_fluents == ("flip(b1)", "flip(b2)")
+    assert compile_text(constrained, INSTANCE).n_actions == 2
+    forced = DOMAIN.replace("  reward =", "  state-action-constraints { flip(b1) | flip(b2); };\n  reward =")
+    with pytest.raises(RDDLError, match="forbid noop"):
+        compile_text(forced, INSTANCE)
