@@ -116,6 +116,8 @@ def apply(op: str, args: tuple[Expr, ...] | list[Expr]) -> Expr:
             return arg.args[0]
         if isinstance(arg, Apply) and arg.op == "+":
             return _sum(tuple(apply("neg", (a,)) for a in arg.args))
+        if isinstance(arg, Apply) and arg.op == "*" and isinstance(arg.args[0], Const):
+            return _product((Const(-number(arg.args[0].value)), *arg.args[1:]))
         return Apply("neg", (arg,))
     if op == "*":
         return _product(args)

@@ -236,6 +236,8 @@ class _Grounder:
         if not isinstance(horizon, int):
             raise UnsupportedFeatureError("a horizon other than a positive integer (terminate-when)", inst.name,
                                           self.isrc.name)
+        if horizon < 1:
+            raise self.isrc.error(f"horizon {horizon} must be at least 1", "horizon")
         discount = float(getattr(inst, "discount", None) or 1.0)
         if not 0.0 < discount <= 1.0:
             raise self.isrc.error(f"discount {discount} is outside (0, 1]", "discount")

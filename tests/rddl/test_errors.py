@@ -7,35 +7,7 @@ from pathlib import Path
 import pytest
 
 from planner.rddl import RDDLError, UnsupportedFeatureError, catalog, compile_files, compile_text
-
-DOMAIN = """domain toy_mdp {
-  types { box : object; };
-  pvariables {
-    P(box) : { non-fluent, real, default = 0.3 };
-    on(box) : { state-fluent, bool, default = false };
-    flip(box) : { action-fluent, bool, default = false };
-  };
-  cpfs {
-    on'(?b) = if (flip(?b)) then KronDelta(~on(?b)) else Bernoulli(P(?b));
-  };
-  reward = sum_{?b : box} on(?b);
-}
-"""
-
-INSTANCE = """non-fluents nf_toy {
-  domain = toy_mdp;
-  objects { box : {b1, b2}; };
-  non-fluents { P(b2) = 0.9; };
-}
-instance toy_1 {
-  domain = toy_mdp;
-  non-fluents = nf_toy;
-  init-state { on(b1); };
-  max-nondef-actions = 1;
-  horizon = 10;
-  discount = 1.0;
-}
-"""
+from tests.rddl.toy import DOMAIN, INSTANCE
 
 
 def test_toy_compiles() -> None:
@@ -143,3 +115,8 @@ def test_action_constraint_filters_and_noop_must_stay_legal() -> None:
     forced = DOMAIN.replace("  reward =", "  state-action-constraints { flip(b1) | flip(b2); };\n  reward =")
     with pytest.raises(RDDLError, match="forbid noop"):
         compile_text(forced, INSTANCE)
+
+
+def test_zero_horizon() -> None:
+    with pytest.raises(RDDLError, match=r"<text>:instance:\d+: horizon 0 must be at least 1"):
+        compile_text(DOMAIN, INSTANCE.replace("horizon = 10;", "horizon = 0;"))
