@@ -3,8 +3,9 @@
 Candidates come from the structure of the state names only (``fluent(obj1,...,objk)``), never from domain names:
 
 * all groundings of one boolean state fluent (``robot-at(?,?)``), and
-* for a fluent of arity k >= 2, the groundings that share all arguments but the one at position p
-  (``elevator-at-floor(e0,?)``: one group per elevator).
+* for a fluent of arity k >= 2, the groundings that agree on the arguments outside a set of free positions:
+  all arguments but one (``elevator-at-floor(e0,?)``: one group per elevator), or fewer
+  (``agentAt(a1,?,?)``: one group per agent). Groups with the same members are tried once.
 
 A candidate group G is proved *inductive* by enumeration over the compiled CPTs. Next-state variables are
 independent given (s, a), so, writing ``p_i(s, a) = P(x'_i = true | s, a)``:
@@ -15,12 +16,16 @@ independent given (s, a), so, writing ``p_i(s, a) = P(x'_i = true | s, a)``:
   member true extends to a full state satisfying the invariant by setting the other members false, and every
   such state restricts to one. The pair test is therefore sound *and* complete for one-step preservation.)
 * **exactly one** is preserved iff at most one is, and additionally some member is true with probability 1:
-  ``prod_i (1 - p_i(s, a)) = 0``, i.e. ``max_i p_i(s, a) = 1``, on every assignment of the union of the parents of
-  all members that has exactly one member true (or none, if some member lies outside that union and could be the
-  true one), under every legal flat action. Again sound and complete for one-step preservation.
+  ``prod_i (1 - p_i(s, a)) = 0``, i.e. ``max_i p_i(s, a) = 1``, from every state with exactly one member true,
+  under every legal flat action. For each possible true member m (the others false) the members whose
+  ``p_i`` is 0 on every assignment of their parents cannot help and are left out (the robot cannot jump across
+  the grid); the union of the parents of the remaining members is enumerated jointly. Again sound and complete for
+  one-step preservation, and small when the dynamics are local.
 
 A group whose preservation holds is an invariant when it also holds in ``init_state``: exactly one member true
-initially and the covering test passes gives ``exactly_one``; at most one true gives ``at_most_one``. The method
+initially and the covering test passes gives ``exactly_one``; at most one true gives ``at_most_one``. A group
+of which at most one member can ever be true (true initially or with positive probability in some CPT entry) is
+trivially at-most-one and is dropped as useless. The method
 proves inductive invariants of one group at a time: a group that is invariant only because of another one is
 missed (reported as rejected, never wrongly accepted). An ``at_most_one`` group contained in another proved group
 is implied by it and dropped. Probabilities below ``_ZERO`` (above ``1 - _ZERO``) count as 0 (1).
@@ -32,6 +37,7 @@ state fluent it names was proved, and ``find_invariants`` logs a warning for tho
 
 from __future__ import annotations
 
+import itertools
 import logging
 import re
 from dataclasses import dataclass
@@ -106,34 +112,29 @@ def candidate_groups(mdp: FactoredMDP) -> tuple[Candidate, ...]:
         if len(arities) != 1:
             continue
         arity = arities.pop()
-        add(f"{fluent}({','.join('?' * arity)})" if arity else fluent, fluent, [i for i, _ in grounded])
-        if arity < 2:
+        if arity == 0:
             continue
-        for pos in range(arity):
-            groups: dict[tuple[str, ...], list[int]] = {}
-            for i, args in grounded:
-                groups.setdefault(args[:pos] + args[pos + 1:], []).append(i)
-            for rest, members in sorted(groups.items()):
-                shown = list(rest[:pos]) + ["?"] + list(rest[pos:])
-                add(f"{fluent}({','.join(shown)})", fluent, members)
+        for n_free in range(arity, 0, -1):
+            for free in itertools.combinations(range(arity), n_free):
+                groups: dict[tuple[str, ...], list[int]] = {}
+                for i, args in grounded:
+                    groups.setdefault(tuple("?" if k in free else a for k, a in enumerate(args)), []).append(i)
+                for shown, members in sorted(groups.items()):
+                    add(f"{fluent}({','.join(shown)})", fluent, members)
     return tuple(found[key] for key in sorted(found, key=lambda k: (found[k].label, k)))
 
 
 # ------------------------------------------------------------------------------------------- enumeration
-def _assignments(mdp: FactoredMDP, variables: list[int], group: set[int], at_least_one: bool,
-                 budget: int) -> np.ndarray:
-    """Assignments ``(M, len(variables))`` of ``variables`` with at most one group member true.
+def _assignments(mdp: FactoredMDP, variables: list[int], group: set[int], budget: int) -> np.ndarray:
+    """Assignments ``(M, len(variables))`` of ``variables`` with at most one ``group`` member true.
 
-    With ``at_least_one`` the rows with no member true are kept only when some group member is outside
-    ``variables`` (that member may be the true one). Raises ``_TooLarge`` beyond ``budget`` rows.
+    Raises ``_TooLarge`` beyond ``budget`` rows.
     """
     members = [k for k, v in enumerate(variables) if v in group]
     others = [k for k, v in enumerate(variables) if v not in group]
     cards = [int(mdp.cardinality[variables[k]]) for k in others]
     n_other = int(np.prod(cards, dtype=np.int64)) if cards else 1
-    member_rows = np.eye(len(members), dtype=np.int64)
-    if not at_least_one or len(members) < len(group):
-        member_rows = np.vstack([np.zeros((1, len(members)), dtype=np.int64), member_rows])
+    member_rows = np.vstack([np.zeros((1, len(members)), dtype=np.int64), np.eye(len(members), dtype=np.int64)])
     total = n_other * member_rows.shape[0]
     if total > budget:
         raise _TooLarge(f"{total} parent assignments exceed the budget of {budget}")
@@ -149,6 +150,8 @@ def _assignments(mdp: FactoredMDP, variables: list[int], group: set[int], at_lea
 def _p_true(mdp: FactoredMDP, var: int, columns: dict[int, int], rows: np.ndarray) -> np.ndarray:
     """``P(x'_var = true | assignment, class)`` for every row of ``rows``: shape ``(M, n_classes)``."""
     tr = mdp.transitions[var]
+    if not tr.parents:
+        return np.broadcast_to(tr.table[..., 1], (rows.shape[0], tr.n_classes))
     index = tuple(rows[:, columns[p]] for p in tr.parents)
     return tr.table[index][..., 1]
 
@@ -163,23 +166,53 @@ def _pair_exclusive(mdp: FactoredMDP, i: int, j: int, group: set[int], budget: i
     """True iff ``p_i * p_j = 0`` on every assignment of their parents with at most one group member true."""
     variables = sorted(set(mdp.transitions[i].parents) | set(mdp.transitions[j].parents))
     classes = _joint_classes(mdp, [i, j])
-    rows = _assignments(mdp, variables, group, at_least_one=False, budget=max(1, budget // len(classes)))
+    rows = _assignments(mdp, variables, group, max(1, budget // len(classes)))
     columns = {v: k for k, v in enumerate(variables)}
     both = _p_true(mdp, i, columns, rows)[:, classes[:, 0]] * _p_true(mdp, j, columns, rows)[:, classes[:, 1]]
     return bool(np.all(both <= _ZERO))
 
 
-def _covering(mdp: FactoredMDP, members: tuple[int, ...], budget: int) -> bool:
-    """True iff some member is true with probability 1 from every state with exactly one member true."""
-    group = set(members)
-    variables = sorted(set().union(*(mdp.transitions[m].parents for m in members)))
-    classes = _joint_classes(mdp, list(members))
-    rows = _assignments(mdp, variables, group, at_least_one=True, budget=max(1, budget // len(classes)))
-    columns = {v: k for k, v in enumerate(variables)}
+def _fixed_assignments(mdp: FactoredMDP, variables: list[int], fixed: dict[int, int], budget: int) -> np.ndarray:
+    """Assignments ``(M, len(variables))``: variables in ``fixed`` take their value, the others every value."""
+    free = [k for k, v in enumerate(variables) if v not in fixed]
+    cards = [int(mdp.cardinality[variables[k]]) for k in free]
+    total = int(np.prod(cards, dtype=np.int64)) if cards else 1
+    if total > budget:
+        raise _TooLarge(f"{total} parent assignments exceed the budget of {budget}")
+    out = np.empty((total, len(variables)), dtype=np.int64)
+    for k, v in enumerate(variables):
+        if v in fixed:
+            out[:, k] = fixed[v]
+    if free:
+        out[:, free] = np.stack(np.unravel_index(np.arange(total), cards), axis=1)
+    return out
+
+
+def _max_p_true(mdp: FactoredMDP, variables: list[int], fixed: dict[int, int], budget: int) -> np.ndarray:
+    """``max_i P(x'_i = true)`` over ``variables`` for every assignment of their parents that agrees with
+    ``fixed`` and every flat action: shape ``(M, Q)`` (Q distinct joint action classes)."""
+    union = sorted(set().union(*(mdp.transitions[v].parents for v in variables)))
+    classes = _joint_classes(mdp, variables)
+    rows = _fixed_assignments(mdp, union, fixed, max(1, budget // len(classes)))
+    columns = {v: k for k, v in enumerate(union)}
     best = np.zeros((rows.shape[0], classes.shape[0]))
-    for col, m in enumerate(members):
-        np.maximum(best, _p_true(mdp, m, columns, rows)[:, classes[:, col]], out=best)
-    return bool(np.all(best >= 1.0 - _ZERO))
+    for col, v in enumerate(variables):
+        np.maximum(best, _p_true(mdp, v, columns, rows)[:, classes[:, col]], out=best)
+    return best
+
+
+def _covering(mdp: FactoredMDP, members: tuple[int, ...], budget: int) -> bool:
+    """True iff some member is true with probability 1 from every state with exactly one member true.
+
+    For each possible true member m (the others false), members whose probability of becoming true is always 0
+    cannot cover and are left out; the union of the parents of the remaining ones is enumerated jointly.
+    """
+    for m in members:
+        fixed = {v: int(v == m) for v in members}
+        relevant = [i for i in members if float(_max_p_true(mdp, [i], fixed, budget).max()) > _ZERO]
+        if not relevant or not np.all(_max_p_true(mdp, relevant, fixed, budget) >= 1.0 - _ZERO):
+            return False
+    return True
 
 
 def _verdict(mdp: FactoredMDP, cand: Candidate, budget: int) -> tuple[str | None, str]:
@@ -189,6 +222,8 @@ def _verdict(mdp: FactoredMDP, cand: Candidate, budget: int) -> tuple[str | None
     if n_init > 1:
         return None, f"{n_init} members are true in the initial state"
     can_be_true = [m for m in members if float(mdp.transitions[m].table[..., 1].max()) > _ZERO]
+    if len(set(can_be_true) | {m for m in members if mdp.init_state[m]}) < 2:
+        return None, "trivial: at most one member can ever be true"
     group = set(members)
     try:
         for a, i in enumerate(can_be_true):
@@ -196,10 +231,13 @@ def _verdict(mdp: FactoredMDP, cand: Candidate, budget: int) -> tuple[str | None
                 if not _pair_exclusive(mdp, i, j, group, budget):
                     return None, (f"{mdp.state_names[i]} and {mdp.state_names[j]} can become true together "
                                   f"from a state with at most one member true")
+    except _TooLarge as exc:
+        return None, f"not proved: {exc}"
+    try:
         if n_init == 1 and _covering(mdp, members, budget):
             return "exactly_one", "proved"
     except _TooLarge as exc:
-        return None, f"not proved: {exc}"
+        return "at_most_one", f"proved at most one; exactly one not proved: {exc}"
     return "at_most_one", "proved"
 
 

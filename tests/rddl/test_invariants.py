@@ -132,6 +132,24 @@ def test_true_initially_but_not_preserved_is_rejected() -> None:
     assert "can become true together" in report.rejected[0][1]
 
 
+def test_candidates_with_several_free_arguments() -> None:
+    names = [f"agentAt(a{a},x{x},y{y})" for a in range(2) for x in range(2) for y in range(2)]
+    # action a+1 moves agent a one cell along the cycle x0y0 -> x0y1 -> x1y0 -> x1y1 -> x0y0
+
+    def p_true(i: int, pa: dict[int, int], a: int) -> float:
+        agent, cell = divmod(i, 4)
+        if a != agent + 1:
+            return float(pa[i])
+        return float(pa[4 * agent + (cell - 1) % 4])
+
+    mdp = make_mdp(names, [tuple(range(4 * (i // 4), 4 * (i // 4) + 4)) for i in range(8)], p_true, 3,
+                   [1, 0, 0, 0, 0, 0, 0, 1])
+    labels = {c.label for c in candidate_groups(mdp)}
+    assert {"agentAt(?,?,?)", "agentAt(a0,?,?)", "agentAt(a1,?,?)", "agentAt(a0,x1,?)", "agentAt(?,x0,y1)"} <= labels
+    assert len(labels) == 1 + 2 * 3 + 4 * 3
+    assert kinds(mdp, find_invariants(mdp)) == {("exactly_one", tuple(names[:4])), ("exactly_one", tuple(names[4:]))}
+
+
 def test_one_group_per_elevator() -> None:
     mdp = two_elevators([1, 0, 0, 0, 0, 1])
     report = analyse_invariants(mdp)
@@ -191,6 +209,10 @@ def _brute_verdict(mdp: FactoredMDP, members: tuple[int, ...]) -> str | None:
         return True
 
     n_init = int(mdp.init_state[list(members)].sum())
+    ever_true = {m for m in members if mdp.init_state[m] or any(
+        mdp.next_distributions(s, a)[m][1] > 0 for s in states for a in range(mdp.n_actions))}
+    if len(ever_true) < 2:
+        return None  # trivial groups are dropped by design
     if n_init > 1 or not preserved(count <= 1, lambda c: c <= 1):
         return None
     if n_init == 1 and preserved(count == 1, lambda c: c == 1):
@@ -201,7 +223,7 @@ def _brute_verdict(mdp: FactoredMDP, members: tuple[int, ...]) -> str | None:
 def _random_mdp(rng: np.random.Generator) -> FactoredMDP:
     names = ["f(a0,b0)", "f(a0,b1)", "f(a1,b0)", "f(a1,b1)", "g"]
     n = len(names)
-    parents = [tuple(sorted(rng.choice(n, size=int(rng.integers(1, 4)), replace=False))) for _ in range(n)]
+    parents = [tuple(sorted(rng.choice(n, size=int(rng.integers(0, 4)), replace=False))) for _ in range(n)]
     values = np.array([0.0, 1.0, 0.5])
     tables = {(i, k): values[rng.choice(3, p=[0.55, 0.35, 0.1])]
               for i in range(n) for k in range(2 ** len(parents[i]) * 3)}
@@ -278,3 +300,100 @@ def test_proved_invariants_hold_on_reachable_states() -> None:
             for s in seen:
                 total = sum(s[m] for m in inv.members)
                 assert total == 1 if inv.kind == "exactly_one" else total <= 1
+
+
+def test_long_line_with_local_blockers_is_exactly_one() -> None:
+    # 30 cells, each with a constant 'blocked' flag that stops the robot entering it: the union of all parents has
+    # 30 non-member flags (2^30 assignments), but only neighbours of the robot's cell can become true.
+    n = 30
+    names = [f"at(c{k:02d})" for k in range(n)] + [f"blocked(c{k:02d})" for k in range(n)]
+    parents = [tuple(sorted({j for j in (k - 1, k, k + 1) if 0 <= j < n} | {n + k, n + min(k + 1, n - 1)}))
+               for k in range(n)] + [(n + k,) for k in range(n)]
+
+    def p_true(i: int, pa: dict[int, int], a: int) -> float:
+        if i >= n:
+            return float(pa[i])
+        if a == 0:
+            return float(pa[i])
+        target_blocked = pa[n + min(i + 1, n - 1)] == 1
+        if pa[i]:  # moving right out of i unless blocked or at the end
+            return 1.0 if (i == n - 1 or target_blocked) else 0.0
+        return float(pa.get(i - 1, 0) == 1 and pa[n + i] == 0)
+
+    init = [0] * (2 * n)
+    init[0] = 1
+    init[n + 5] = 1
+    mdp = make_mdp(names, parents, p_true, 2, init)
+    report = analyse_invariants(mdp, max_assignments=1 << 16)
+    # the blocked flags are constant with exactly one set: also an exactly-one group
+    assert kinds(mdp, report.proved) == {("exactly_one", tuple(names[:n])), ("exactly_one", tuple(names[n:]))}
+
+
+def test_group_that_can_never_be_true_is_dropped_as_trivial() -> None:
+    mdp = make_mdp(["gone(c0)", "gone(c1)", "gone(c2)"], [(0,), (1,), (2,)], lambda i, pa, a: 0.0, 2, [0, 1, 0])
+    report = analyse_invariants(mdp)
+    assert report.proved == ()
+    assert report.rejected == (("gone(?)", "trivial: at most one member can ever be true"),)
+
+
+# --------------------------------------------------------------------------------------- shipped instances
+# What the IPPC 2011 domain texts imply (max-nondef-actions = 1 where flags are per action):
+# crossing_traffic / navigation: the robot is in at most one cell (it vanishes when hit / may be absent);
+# elevators: each elevator is at exactly one floor; recon: each agent at exactly one cell, and pictureTaken is set
+# only for the object the single action used the camera on; skill_teaching: updateTurn, answeredRight, hintedRight
+# and hintDelayVar are set only for the skill acted upon; game_of_life, sysadmin, traffic: no such group.
+EXPECTED_SHIPPED: dict[str, set[tuple[str, str, bool]]] = {  # (kind, fluent, one group per first argument?)
+    "crossing_traffic": {("at_most_one", "robot-at", False)},
+    "navigation": {("at_most_one", "robot-at", False)},
+    "elevators": {("exactly_one", "elevator-at-floor", True)},
+    "recon": {("exactly_one", "agentAt", True), ("at_most_one", "pictureTaken", False)},
+    "skill_teaching": {("at_most_one", f, False)
+                       for f in ("updateTurn", "answeredRight", "hintedRight", "hintDelayVar")},
+    "game_of_life": set(),
+    "sysadmin": set(),
+    "traffic": set(),
+}
+
+
+def _expected_groups(mdp: FactoredMDP, domain: str) -> set[tuple[str, tuple[int, ...]]]:
+    groups: set[tuple[str, tuple[int, ...]]] = set()
+    for kind, fluent, per_first_argument in EXPECTED_SHIPPED[domain]:
+        by_key: dict[tuple[str, ...], list[int]] = {}
+        for i, name in enumerate(mdp.state_names):
+            parsed = parse_state_name(name)
+            if parsed is not None and parsed[0] == fluent:
+                by_key.setdefault(parsed[1][:1] if per_first_argument else (), []).append(i)
+        groups |= {(kind, tuple(sorted(m))) for m in by_key.values()}
+    return groups
+
+
+def _check_shipped(name: str) -> None:
+    from tests.rddl.oracle_instances import compiled
+
+    mdp = compiled(name)
+    domain = name.split("_inst_mdp__")[0]
+    proved = {(inv.kind, inv.members) for inv in find_invariants(mdp)}
+    assert proved == _expected_groups(mdp, domain)
+    # and the proved groups hold along random rollouts of the compiled model
+    from planner.simulator import Simulator
+
+    rng = np.random.default_rng(5)
+    for seed in range(3):
+        sim = Simulator(mdp, seed)
+        state = sim.reset()
+        for t in range(mdp.horizon):
+            for kind, members in proved:
+                total = int(state[list(members)].sum())
+                assert total == 1 if kind == "exactly_one" else total <= 1
+            state, _ = sim.step(state, int(rng.integers(mdp.n_actions)), t)
+
+
+@pytest.mark.parametrize("name", [f"{d}_inst_mdp__{k}" for d in EXPECTED_SHIPPED for k in (1, 10)])
+def test_shipped_instances(name: str) -> None:
+    _check_shipped(name)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [f"{d}_inst_mdp__{k}" for d in EXPECTED_SHIPPED for k in range(2, 10)])
+def test_shipped_instances_all(name: str) -> None:
+    _check_shipped(name)
