@@ -1,0 +1,236 @@
+"""The per-MDP layout of the VBP factor graph: factors grouped by shape, flat edge arrays and index arrays.
+
+One time slice ``t`` of a lookahead of ``K`` decisions holds the state variables ``x_t`` (n of them), the flat action
+``a_t`` and factors that read parents ``pa`` among the variables of slice t:
+
+* ``transition``: ``P(x_{t+1,i} | pa, class(a_t))`` on slices ``0 .. K-2`` (the state after the last decision is never
+  rewarded, so the last transition has no effect on the objective). A reward term with an action axis whose parents
+  are contained in a transition's parents is *absorbed* into that transition on these slices: the transition then
+  carries ``R(pa, class(a_t))`` too, with the joint action classes of both tables. Absorbing keeps the region
+  ``(pa, a_t)`` of the policy whole: the one-variable MDP stays a tree and VBP is exact on it;
+* ``action_reward``: a reward term with an action axis, ``R(pa, class(a_t))``; on every slice, or only on the last
+  slice when it is absorbed elsewhere. A term without parents is a unary factor on the action;
+* ``state_reward``: a reward term without an action axis, ``R(pa)``, on every slice.
+
+A factor with a single action class does not connect to the action (``coupled`` is false). A reward term with neither
+parents nor classes is a constant (it only enters ``reward_shift``). Rewards are stored shifted by each term's maximum,
+``R_r - max R_r`` (so every log potential is <= 0); ``reward_shift`` is the sum of the maxima.
+
+Factors of one kind, span and shape (parent cardinalities, number of classes, child cardinality) form a
+``FactorGroup``, processed with one numpy operation per step. Edges are the (factor, parent slot) pairs, numbered group
+by group, factor-major then slot: group ``g`` owns edges ``edge_start .. edge_start + G * d``. Messages on edges are
+stored padded to ``cmax`` values, the largest cardinality. A parent configuration is flattened to ``p = 0 .. P-1`` in
+C order of the parent axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import scipy.sparse
+
+from planner.mdp import FactoredMDP, RewardTerm, Transition
+
+Kind = Literal["transition", "action_reward", "state_reward"]
+Span = Literal["transition", "all", "last"]
+
+
+@dataclass(frozen=True)
+class FactorGroup:
+    """Factors of one kind, span and shape.
+
+    ``members`` (G,): variable index (transitions) or reward-term index. ``parents`` (G, d). ``table``: transitions
+    ``(G, P, C, card)`` probabilities; reward groups ``(G, P, C)`` shifted rewards (``C = 1`` for state rewards).
+    ``reward`` (G, P, C): shifted rewards absorbed into transitions (zeros for reward groups, unused).
+    ``action_onehot`` (G, N_a, C): flat action -> class of each factor. ``digits`` (1, d, 1, P): value of parent slot
+    k in configuration p (shaped for ``take_along_axis`` on ``(G, d, T, cmax)`` arrays). ``slot_onehot`` (d, P, cmax):
+    1 where parent slot k takes value v in configuration p.
+    """
+
+    kind: Kind
+    span: Span
+    members: np.ndarray
+    parents: np.ndarray
+    parent_cards: tuple[int, ...]
+    card: int
+    n_classes: int
+    edge_start: int
+    table: np.ndarray
+    reward: np.ndarray
+    action_onehot: np.ndarray
+    digits: np.ndarray
+    slot_onehot: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.members.shape[0])
+
+    @property
+    def degree(self) -> int:
+        return len(self.parent_cards)
+
+    @property
+    def n_configs(self) -> int:
+        return int(np.prod(self.parent_cards, dtype=np.int64))
+
+    @property
+    def coupled(self) -> bool:
+        """Whether the factor reads the action (more than one action class)."""
+        return self.n_classes > 1
+
+    @property
+    def edges(self) -> slice:
+        return slice(self.edge_start, self.edge_start + self.size * self.degree)
+
+    def slices(self, lookahead: int) -> tuple[int, int]:
+        """``(t0, T)``: the group lives on slices ``t0 .. t0 + T - 1`` of a lookahead of K decisions."""
+        if self.span == "transition":
+            return 0, lookahead - 1
+        if self.span == "last":
+            return lookahead - 1, 1
+        return 0, lookahead
+
+
+@dataclass(frozen=True)
+class _Factor:
+    kind: Kind
+    span: Span
+    member: int
+    parents: tuple[int, ...]
+    action_class: np.ndarray
+    table: np.ndarray       # (P, C, card) or (P, C)
+    reward: np.ndarray      # (P, C)
+
+
+def _config_digits(cards: tuple[int, ...]) -> np.ndarray:
+    """(d, P) value of each parent slot in each flattened configuration (C order)."""
+    if not cards:
+        return np.zeros((0, 1), dtype=np.int64)
+    return np.indices(cards).reshape(len(cards), -1).astype(np.int64)
+
+
+def _shifted(term: RewardTerm) -> np.ndarray:
+    """(P, C) the term's table minus its maximum."""
+    return (term.table - term.table.max()).reshape(-1, term.n_classes)
+
+
+def _absorb(index: int, tr: Transition, terms: list[RewardTerm], cards: list[int]) -> _Factor:
+    """Transition ``index`` with the reward ``terms`` (parents within the transition's) absorbed, on joint classes."""
+    pcards = tuple(cards[p] for p in tr.parents)
+    n_configs = int(np.prod(pcards, dtype=np.int64))
+    card = cards[index]
+    table = tr.table.reshape(n_configs, tr.n_classes, card)
+    if not terms:
+        return _Factor("transition", "transition", index, tr.parents, tr.action_class, table,
+                       np.zeros((n_configs, tr.n_classes)))
+    joint = np.stack([tr.action_class] + [t.action_class for t in terms], axis=1)
+    combos, action_class = np.unique(joint, axis=0, return_inverse=True)
+    grid = _config_digits(pcards)
+    reward = np.zeros((n_configs, len(combos)))
+    for m, term in enumerate(terms):
+        idx = tuple(grid[tr.parents.index(p)] for p in term.parents)
+        values = (term.table - term.table.max())[idx]            # (P, C_term)
+        reward += values[:, combos[:, m + 1]]
+    return _Factor("transition", "transition", index, tr.parents, action_class.reshape(-1),
+                   table[:, combos[:, 0], :], reward)
+
+
+def _host(term: RewardTerm, transitions: tuple[Transition, ...], cards: list[int]) -> int | None:
+    """The transition (fewest parent configurations) whose parents contain the term's, or None."""
+    best, best_size = None, None
+    for i, tr in enumerate(transitions):
+        if set(term.parents) <= set(tr.parents):
+            size = int(np.prod([cards[p] for p in tr.parents], dtype=np.int64)) * tr.n_classes
+            if best_size is None or size < best_size:
+                best, best_size = i, size
+    return best
+
+
+class VBPGraph:
+    """Shape groups, edges and incidence of one MDP (built once per MDP, shared by every decision).
+
+    Attributes: ``n`` variables, ``cmax`` largest cardinality, ``n_actions``; ``groups``; ``edge_var`` (E,) parent
+    variable of every edge; ``incidence`` sparse (n, E) summing edge messages into variables; ``valid`` (n, cmax) bool,
+    the values each variable can take; ``reward_shift`` the sum over reward terms of each term's maximum;
+    ``reward_scale`` the largest peak-to-peak range of a reward term (1 when every term is constant).
+    """
+
+    def __init__(self, mdp: FactoredMDP) -> None:
+        self.n = mdp.n_states
+        self.n_actions = mdp.n_actions
+        self.cardinality = np.asarray(mdp.cardinality, dtype=np.int64)
+        self.cmax = int(self.cardinality.max(initial=2))
+        self.valid = np.arange(self.cmax)[None, :] < self.cardinality[:, None]
+        cards = [int(c) for c in self.cardinality]
+        ranges = [float(np.ptp(term.table)) for term in mdp.rewards]
+        self.reward_scale = max([r for r in ranges if r > 0], default=1.0)
+        self.reward_shift = float(sum(float(term.table.max()) for term in mdp.rewards))
+
+        absorbed: dict[int, list[RewardTerm]] = {}
+        factors: list[_Factor] = []
+        for r, term in enumerate(mdp.rewards):
+            if not term.parents and term.n_classes == 1:
+                continue
+            empty = np.zeros((1, 1))
+            if term.n_classes == 1:
+                factors.append(_Factor("state_reward", "all", r, term.parents, term.action_class, _shifted(term),
+                                       empty))
+                continue
+            host = _host(term, mdp.transitions, cards) if term.parents else None
+            if host is not None:
+                absorbed.setdefault(host, []).append(term)
+            factors.append(_Factor("action_reward", "all" if host is None else "last", r, term.parents,
+                                   term.action_class, _shifted(term), empty))
+        factors += [_absorb(i, tr, absorbed.get(i, []), cards) for i, tr in enumerate(mdp.transitions)]
+
+        buckets: dict[tuple, list[_Factor]] = {}
+        for f in factors:
+            key = (f.kind, f.span, tuple(cards[p] for p in f.parents), f.table.shape[1],
+                   cards[f.member] if f.kind == "transition" else 0)
+            buckets.setdefault(key, []).append(f)
+        order = {"transition": 0, "action_reward": 1, "state_reward": 2}
+        groups: list[FactorGroup] = []
+        start = 0
+        for key in sorted(buckets, key=lambda k: (order[k[0]], k[1:])):
+            kind, span, parent_cards, n_classes, card = key
+            members = buckets[key]
+            size, n_configs = len(members), int(np.prod(parent_cards, dtype=np.int64))
+            parents = np.array([f.parents for f in members], dtype=np.int64).reshape(size, len(parent_cards))
+            onehot = np.zeros((size, self.n_actions, n_classes))
+            for g, f in enumerate(members):
+                onehot[g, np.arange(self.n_actions), f.action_class] = 1.0
+            digits = _config_digits(parent_cards)
+            slot_onehot = np.zeros((len(parent_cards), n_configs, self.cmax))
+            for k in range(len(parent_cards)):
+                slot_onehot[k, np.arange(n_configs), digits[k]] = 1.0
+            groups.append(FactorGroup(
+                kind, span, np.array([f.member for f in members], dtype=np.int64), parents, parent_cards, card,
+                n_classes, start, np.stack([f.table for f in members]), np.stack([f.reward for f in members]),
+                onehot, digits[None, :, None, :], slot_onehot))
+            start += parents.size
+        self.groups: tuple[FactorGroup, ...] = tuple(groups)
+        self.n_edges = start
+        self.edge_var = (np.concatenate([g.parents.reshape(-1) for g in groups]) if groups
+                         else np.zeros(0, dtype=np.int64))
+        self.incidence = scipy.sparse.csr_matrix(
+            (np.ones(self.n_edges), (self.edge_var, np.arange(self.n_edges))), shape=(self.n, self.n_edges))
+
+    def children(self, lookahead: int) -> np.ndarray:
+        """(n, K) number of factors of slice t that read variable j."""
+        out = np.zeros((self.n, lookahead))
+        for g in self.groups:
+            t0, T = g.slices(lookahead)
+            if T > 0 and g.degree:
+                out[:, t0:t0 + T] += np.bincount(g.parents.reshape(-1), minlength=self.n)[:, None]
+        return out
+
+    def coupled_count(self, lookahead: int) -> np.ndarray:
+        """(K,) number of factors of slice t connected to the action."""
+        out = np.zeros(lookahead)
+        for g in self.groups:
+            t0, T = g.slices(lookahead)
+            if g.coupled:
+                out[t0:t0 + T] += g.size
+        return out

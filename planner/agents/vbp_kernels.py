@@ -1,0 +1,319 @@
+"""VBP message updates (paper, Appendix "Value BP message updates") and the Bethe value, vectorized per factor group.
+
+Notation (log domain, ``tau`` the action temperature: eps for VBP, alpha for MaxEnt). For a factor f of slice t with
+parents ``pa`` (configuration p), action classes c and, for transitions, child ``x' = x_{t+1,f}``:
+
+* ``B(x')``: backward message into x' = sum of the messages of the factors of slice t+1 that read x';
+* ``logQ(p, c) = log sum_x' P(x'|p,c) exp B(x') + w R(p,c)`` (VBP) or ``E_P[B] + w R`` (MaxEnt, lambda -> 0);
+  reward factors have ``logQ = w R``; w is the reward weight (lambda / range for VBP, 1 / range for MaxEnt);
+* action cavity ``n(c) = tau LSE_{a in c}(Tot(a) / tau) - mu_f(c)``, with ``Tot(a) = sum_f mu_f(class_f(a))``
+  (a running total: each factor subtracts only its own message, no O(N_e^2) cross terms);
+* ``log m_b(p) = tau LSE_c((logQ + n) / tau)``, the policy ``log q(c|p) = (logQ + n - log m_b) / tau``;
+* ``M(p) = sum_k lambda_k(p_k)``, the messages from the parents; VBP: ``lambda_k = F_k + (sum of the messages of
+  the other factors reading k)`` (cavity); MaxEnt: the forward marginal ``log softmax F_k`` (the posterior dynamics
+  equal the prior dynamics as lambda -> 0, so the states are not reweighted by values);
+* ``A(p) = M(p) + log m_b(p)`` (VBP) or ``M(p)`` (MaxEnt): the log pseudo-marginal of the parents, up to a constant;
+* to parent k: ``nu_k(v) = LSE_{p: p_k = v}(A(p) - lambda_k(v))`` (VBP) or ``E[log m_b | p_k = v]`` (MaxEnt);
+* to the action: ``mu(c) = tau LSE_p(A(p) + (logQ(p,c) - log m_b(p)) / tau)``;
+* to the child: ``F(x') = log sum_{p,c} exp(A + log q(c|p)) P(x'|p,c) / Q(p,c)`` (VBP, a cavity) or without the
+  ``/ Q`` (MaxEnt, a rollout of the soft policy).
+
+All messages are updated in parallel (flooding, Jacobi in time and across factors) and damped in log space; the
+fixed points are those of the sequential schedule. The value is the smoothed Bethe objective (1/w)(-E + H) evaluated
+at the current pseudo-marginals (``free_energy``), exact on trees such as a one-variable MDP.
+
+Arrays: ``nu`` (E, K, cmax) factor-to-parent messages; ``mu[g]`` (G, T, C) factor-to-action messages of coupled
+groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (slice 0 is the observed state).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner.agents.vbp_graph import FactorGroup, VBPGraph
+
+FLOOR = -1e3   # log of "impossible": exp(FLOOR) is 0 in float64
+TINY = 1e-300  # added before a log of a sum of exponentials that may underflow
+
+
+@dataclass
+class Messages:
+    """The state of one VBP run over a lookahead of K decisions (see the module docstring for shapes)."""
+
+    nu: np.ndarray
+    mu: list[np.ndarray | None]
+    F: np.ndarray
+    iterations: int = 0
+    delta: float = np.inf
+    extra: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def lookahead(self) -> int:
+        return int(self.F.shape[1])
+
+
+@dataclass
+class _Local:
+    """Per-group quantities of one update: shapes (G, T, P[, C]) and (G, d, T, P)."""
+
+    lam: np.ndarray
+    logQ: np.ndarray
+    logmb: np.ndarray
+    logqc: np.ndarray
+    A: np.ndarray
+    B: np.ndarray | None
+    Bmax: np.ndarray | None
+
+
+def _lse(x: np.ndarray, axis: int | tuple[int, ...]) -> np.ndarray:
+    m = np.max(x, axis=axis, keepdims=True)
+    return np.squeeze(np.log(np.exp(x - m).sum(axis=axis, keepdims=True)) + m, axis=axis)
+
+
+class VBPKernel:
+    """Message updates and values for one MDP graph in one mode (``maxent`` False: VBP; True: MaxEnt, lambda -> 0).
+
+    ``weight`` multiplies the shifted rewards into log potentials (VBP: lambda / range; MaxEnt: 1 / range).
+    """
+
+    def __init__(self, graph: VBPGraph, weight: float, maxent: bool) -> None:
+        self.graph = graph
+        self.weight = float(weight)
+        self.maxent = bool(maxent)
+        self._potential = [weight * (g.reward if g.kind == "transition" else g.table) for g in graph.groups]
+        self._edge_valid = graph.valid[graph.edge_var][:, None, :]
+
+    # ---------------------------------------------------------------------------------------------- set-up
+    def initial(self, state: np.ndarray, lookahead: int) -> Messages:
+        """Zero (uniform) messages for a lookahead of K decisions with slice 0 clamped to ``state`` (n,)."""
+        g = self.graph
+        F = np.where(g.valid[:, None, :], 0.0, FLOOR).repeat(lookahead, axis=1)
+        nu = np.zeros((g.n_edges, lookahead, g.cmax))
+        mu = [np.zeros((grp.size, grp.slices(lookahead)[1], grp.n_classes)) if grp.coupled else None
+              for grp in g.groups]
+        msg = Messages(nu, mu, F)
+        self.clamp(msg, state)
+        return msg
+
+    def clamp(self, msg: Messages, state: np.ndarray) -> None:
+        """Set the slice-0 forward messages to the observed ``state`` (n,)."""
+        msg.F[:, 0, :] = FLOOR
+        msg.F[np.arange(self.graph.n), 0, state] = 0.0
+
+    def shifted(self, previous: Messages, state: np.ndarray, lookahead: int) -> Messages:
+        """Warm start: the previous decision's messages moved one slice earlier (slice t <- t + 1), re-clamped."""
+        fresh = self.initial(state, lookahead)
+        keep = min(lookahead, previous.lookahead - 1)
+        if keep <= 0:
+            return fresh
+        fresh.F[:, 1:keep] = previous.F[:, 2:keep + 1]
+        fresh.nu[:, :keep] = previous.nu[:, 1:keep + 1]
+        for gi, grp in enumerate(self.graph.groups):
+            t0, T = grp.slices(lookahead)
+            old_T = grp.slices(previous.lookahead)[1]
+            outside = np.ones(lookahead, dtype=bool)
+            outside[t0:t0 + T] = False
+            fresh.nu[grp.edges, outside] = 0.0          # no factor there: its messages stay uniform
+            if grp.coupled and T > 0 and grp.span != "last":
+                n = min(T, old_T - 1)
+                if n > 0:
+                    fresh.mu[gi][:, :n] = previous.mu[gi][:, 1:n + 1]
+        return fresh
+
+    # ---------------------------------------------------------------------------------------------- pieces
+    def _totals(self, nu: np.ndarray) -> np.ndarray:
+        """(n, K, cmax) sum over the factors of each slice of their messages to each variable."""
+        E, K, C = nu.shape
+        return np.asarray(self.graph.incidence @ nu.reshape(E, K * C)).reshape(self.graph.n, K, C)
+
+    def _parent_messages(self, msg: Messages, tot: np.ndarray) -> np.ndarray:
+        """(E, K, cmax) lambda: messages from the variables to the factors reading them."""
+        g = self.graph
+        if self.maxent:
+            F = msg.F - _lse(msg.F, -1)[..., None]
+            return np.maximum(F[g.edge_var], FLOOR)
+        lam = (msg.F + tot)[g.edge_var] - msg.nu
+        lam -= lam.max(axis=-1, keepdims=True)
+        return np.maximum(lam, FLOOR, out=lam)
+
+    def _action_totals(self, mu: list[np.ndarray | None], lookahead: int) -> np.ndarray:
+        """(K, N_a) Tot(a): the sum of every coupled factor's message to the action of its slice."""
+        tot = np.zeros((lookahead, self.graph.n_actions))
+        for grp, m in zip(self.graph.groups, mu):
+            if m is not None and m.shape[1] > 0:
+                t0, T = grp.slices(lookahead)
+                tot[t0:t0 + T] += np.einsum("gtc,gac->ta", m, grp.action_onehot)
+        return tot
+
+    def _class_lse(self, grp: FactorGroup, action_tot: np.ndarray, tau: float) -> np.ndarray:
+        """(G, T, C) tau LSE over the flat actions of each class of ``action_tot`` (T, N_a)."""
+        top = action_tot.max(axis=-1, keepdims=True)
+        weights = np.exp((action_tot - top) / tau)
+        return tau * np.log(np.einsum("ta,gac->gtc", weights, grp.action_onehot) + TINY) + top[None]
+
+    def _local(self, gi: int, grp: FactorGroup, msg: Messages, lam: np.ndarray, tot: np.ndarray,
+               action_tot: np.ndarray, tau: float) -> _Local:
+        K = msg.lookahead
+        t0, T = grp.slices(K)
+        G, d, P = grp.size, grp.degree, grp.n_configs
+        lam_g = lam[grp.edges].reshape(G, d, K, -1)[:, :, t0:t0 + T]
+        lam_p = np.take_along_axis(lam_g, np.broadcast_to(grp.digits, (G, d, T, P)), axis=-1)
+        M = lam_p.sum(axis=1)
+        B = Bmax = None
+        if grp.kind == "transition":
+            B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                     # (G, T, card)
+            if self.maxent:
+                logQ = np.einsum("gpcv,gtv->gtpc", grp.table, B)
+            else:
+                Bmax = B.max(axis=-1, keepdims=True)
+                Q = np.einsum("gpcv,gtv->gtpc", grp.table, np.exp(B - Bmax))
+                logQ = np.log(Q + TINY) + Bmax[..., None]
+            logQ = logQ + self._potential[gi][:, None]
+        else:
+            logQ = np.broadcast_to(self._potential[gi][:, None], (G, T, P, grp.n_classes))
+        if grp.coupled:
+            cavity = self._class_lse(grp, action_tot[t0:t0 + T], tau) - msg.mu[gi]
+            Z = (logQ + cavity[:, :, None, :]) / tau
+            lse = _lse(Z, -1)
+            logmb = tau * lse
+            logqc = Z - lse[..., None]
+        else:
+            logmb = logQ[..., 0]
+            logqc = np.zeros((G, T, P, 1))
+        A = M if self.maxent else M + logmb
+        return _Local(lam_p, logQ, logmb, logqc, A, B, Bmax)
+
+    def _to_parents(self, grp: FactorGroup, loc: _Local) -> np.ndarray:
+        """(G, d, T, cmax) proposals of the messages to the parents, max-normalized."""
+        G, d, T, P = loc.lam.shape
+        if self.maxent:
+            weights = np.exp(loc.A[:, None] - loc.lam) * loc.logmb[:, None]
+            shift = np.zeros((G, d, T, 1))
+        else:
+            X = loc.A[:, None] - loc.lam
+            shift = X.max(axis=-1, keepdims=True)
+            weights = np.exp(X - shift)
+        stacked = weights.transpose(1, 0, 2, 3).reshape(d, G * T, P) @ grp.slot_onehot
+        out = stacked.reshape(d, G, T, -1).transpose(1, 0, 2, 3)
+        if not self.maxent:
+            out = np.log(out + TINY) + shift
+        return out - out.max(axis=-1, keepdims=True)
+
+    def _to_action(self, loc: _Local, tau: float) -> np.ndarray:
+        """(G, T, C) proposals of the messages to the action, max-normalized."""
+        mu = tau * _lse(loc.A[..., None] + (loc.logQ - loc.logmb[..., None]) / tau, 2)
+        return mu - mu.max(axis=-1, keepdims=True)
+
+    def _to_child(self, gi: int, grp: FactorGroup, loc: _Local, normalized: bool) -> np.ndarray:
+        """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1."""
+        L = loc.A[..., None] + loc.logqc
+        if not self.maxent:
+            L = L - (loc.logQ - self._potential[gi][:, None])   # divide by the transition part of Q only
+        top = _lse(loc.A, -1)[..., None, None] if normalized else L.max(axis=(-2, -1), keepdims=True)
+        out = np.log(np.einsum("gtpc,gpcv->gtv", np.exp(L - top), grp.table) + TINY)
+        if normalized:
+            return out
+        out -= out.max(axis=-1, keepdims=True)
+        return np.maximum(out, FLOOR, out=out)
+
+    # ---------------------------------------------------------------------------------------------- update
+    def iterate(self, msg: Messages, tau: float, damping: float) -> float:
+        """One damped parallel update of every message; returns the largest change (log units)."""
+        K = msg.lookahead
+        tot = self._totals(msg.nu)
+        lam = self._parent_messages(msg, tot)
+        action_tot = self._action_totals(msg.mu, K)
+        nu_new = np.zeros_like(msg.nu)
+        F_new = msg.F.copy()
+        mu_new: list[np.ndarray | None] = list(msg.mu)
+        for gi, grp in enumerate(self.graph.groups):
+            t0, T = grp.slices(K)
+            if T <= 0:
+                continue
+            loc = self._local(gi, grp, msg, lam, tot, action_tot, tau)
+            if grp.degree:
+                nu_new[grp.edges, t0:t0 + T] = self._to_parents(grp, loc).reshape(grp.size * grp.degree, T, -1)
+            if grp.coupled:
+                mu_new[gi] = self._to_action(loc, tau)
+            if grp.kind == "transition":
+                F_new[grp.members, t0 + 1:t0 + T + 1, :grp.card] = self._to_child(gi, grp, loc, normalized=False)
+        delta = 0.0
+        keep = damping
+        change = np.abs(nu_new - msg.nu) * self._edge_valid
+        delta = max(delta, float(change.max(initial=0.0)))
+        msg.nu = keep * msg.nu + (1 - keep) * nu_new
+        delta = max(delta, float(np.abs(F_new - msg.F).max(initial=0.0)))
+        msg.F = keep * msg.F + (1 - keep) * F_new
+        for gi, new in enumerate(mu_new):
+            old = msg.mu[gi]
+            if new is not None and old is not None and old.size:
+                delta = max(delta, float(np.abs(new - old).max()))
+                msg.mu[gi] = keep * old + (1 - keep) * new
+        msg.iterations += 1
+        msg.delta = delta
+        return delta
+
+    # ---------------------------------------------------------------------------------------------- read-out
+    def action_scores(self, msg: Messages) -> np.ndarray:
+        """(N_a,) Tot(a) of slice 0: tau log q(a_0) up to a constant."""
+        return self._action_totals(msg.mu, msg.lookahead)[0]
+
+    def free_energy(self, msg: Messages, tau: float) -> float:
+        """The smoothed Bethe objective (log units, i.e. w * reward units) at the current pseudo-marginals.
+
+        VBP: sum over regions of energy + weighted entropies (H(x'|p,a) and H(p) of every factor, tau H(a|p) of
+        coupled ones, -(number of readers) H(x) of every variable, tau (1 - coupled factors) H(a) of every action).
+        MaxEnt: expected reward under the forward marginals plus alpha times the same policy entropies.
+        """
+        K = msg.lookahead
+        tot = self._totals(msg.nu)
+        lam = self._parent_messages(msg, tot)
+        action_tot = self._action_totals(msg.mu, K)
+        total = 0.0
+        for gi, grp in enumerate(self.graph.groups):
+            t0, T = grp.slices(K)
+            if T <= 0:
+                continue
+            loc = self._local(gi, grp, msg, lam, tot, action_tot, tau)
+            logq_p = loc.A - _lse(loc.A, -1)[..., None]                           # (G, T, P)
+            q_p = np.exp(logq_p)
+            q_pc = q_p[..., None] * np.exp(loc.logqc)                           # (G, T, P, C)
+            if not self.maxent:
+                total -= float((q_p * logq_p).sum())                            # H(p)
+            if grp.kind == "transition":
+                if not self.maxent:
+                    q_child = np.exp(self._to_child(gi, grp, loc, normalized=True) + loc.B)
+                    total += float((q_pc * loc.logQ).sum() - (q_child * loc.B).sum())
+                else:
+                    total += float((q_pc * self._potential[gi][:, None]).sum())
+            else:
+                total += float((q_pc * loc.logQ).sum())
+            if grp.coupled:
+                total += tau * self._policy_entropy(grp, q_pc, loc.logqc, action_tot[t0:t0 + T], tau)
+        if not self.maxent:
+            b = msg.F + tot
+            b = b - _lse(b, -1)[..., None]
+            entropy = -(np.exp(b) * b).sum(axis=-1)                             # (n, K)
+            total -= float((self.graph.children(K) * entropy).sum())
+        total += tau * float(((1 - self.graph.coupled_count(K)) * self._action_entropy(action_tot, tau)).sum())
+        return total
+
+    def _policy_entropy(self, grp: FactorGroup, q_pc: np.ndarray, logqc: np.ndarray, action_tot: np.ndarray,
+                        tau: float) -> float:
+        """sum over factors and slices of H(a | p) over flat actions: H(c | p) + sum_c q(c) H(a | c)."""
+        s = (action_tot - action_tot.max(axis=-1, keepdims=True)) / tau
+        e = np.exp(s)
+        s1 = np.einsum("ta,gac->gtc", e, grp.action_onehot)
+        s2 = np.einsum("ta,gac->gtc", e * s, grp.action_onehot)
+        within = np.where(s1 > 0, np.log(np.maximum(s1, TINY)) - s2 / np.maximum(s1, TINY), 0.0)
+        q_c = q_pc.sum(axis=2)
+        return float(-(q_pc * logqc).sum() + (q_c * within).sum())
+
+    @staticmethod
+    def _action_entropy(action_tot: np.ndarray, tau: float) -> np.ndarray:
+        """(K,) entropy of q(a_t) proportional to exp(Tot / tau)."""
+        s = action_tot / tau
+        logq = s - _lse(s, -1)[..., None]
+        return -(np.exp(logq) * logq).sum(axis=-1)
