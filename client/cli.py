@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "client.cmd_serve",
     "client.cmd_play",
     "client.cmd_evaluate",
+    "client.cmd_compete",
 )
 
 

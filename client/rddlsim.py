@@ -24,6 +24,7 @@ from client.rddlsim_protocol import (
     ActionError,
     Channel,
     ConnectError,
+    DeciderError,
     EarlyRoundEnd,
     ProtocolError,
     RDDLSimError,
@@ -241,7 +242,12 @@ class _Session:
             time_left = None if init.dialect == "pyrddlgym" or message.time_left_ms is None \
                 else message.time_left_ms / 1000.0
             start = time.perf_counter()
-            answer = player.decide(state, steps_left, time_left)
+            try:
+                answer = player.decide(state, steps_left, time_left)
+            except RDDLSimError:
+                raise
+            except Exception as exc:
+                raise DeciderError(f"the decider failed: {type(exc).__name__}: {exc}", where) from exc
             seconds += time.perf_counter() - start
             true = _true_actions(answer, player, where)
             if on_turn is not None:
@@ -307,7 +313,13 @@ def play_session(address: tuple[str, int], instance: str, make_player: Callable[
             assert isinstance(init, SessionInit)
             result.framing = channel.framing
             result.info = SessionInfo(instance, init.session_id, init.num_rounds, init.time_allowed_ms, init.task)
-            player = make_player(result.info)
+            try:
+                player = make_player(result.info)
+            except RDDLSimError:
+                raise
+            except Exception as exc:
+                raise DeciderError(f"could not set up the player: {type(exc).__name__}: {exc}",
+                                   "after session-init") from exc
             for round_num in range(1, init.num_rounds + 1):
                 session.play_round(round_num, player, on_turn)
                 if on_round is not None:

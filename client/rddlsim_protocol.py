@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from typing import Literal
 from xml.sax.saxutils import escape
 
+from planner.rddl.naming import ground_name  # the project's one naming rule, re-exported for the bridge
+
 Framing = Literal["nul", "newlines"]
 FRAMINGS: tuple[str, ...] = ("nul", "newlines", "auto")
 TERMINATORS: dict[str, bytes] = {"nul": b"\0", "newlines": b"\n\n\n"}
@@ -79,17 +81,15 @@ class EarlyRoundEnd(RDDLSimError):
     """A round ended before all its turns were played (time budget exhausted, or an action was rejected)."""
 
 
+class DeciderError(RDDLSimError):
+    """The decider raised an exception (e.g. the planner daemon became unavailable)."""
+
+
 class ActionError(RDDLSimError):
     """The decider returned an action the client refuses to send (unknown fluent, bad value, too many actions)."""
 
 
 # ---------------------------------------------------------------------------------------------------- naming
-def ground_name(name: str, args: Iterable[str]) -> str:
-    """The project's name of a ground fluent: ``alive(x1,y2)``, or ``name`` when it has no arguments."""
-    args = tuple(args)
-    return f"{name}({','.join(args)})" if args else name
-
-
 def split_ground_name(fluent: str) -> tuple[str, tuple[str, ...]]:
     """Inverse of ``ground_name``: ``"alive(x1,y2)" -> ("alive", ("x1", "y2"))``; ``ActionError`` if malformed."""
     match = _GROUND.fullmatch(fluent) if isinstance(fluent, str) else None
