@@ -78,20 +78,18 @@ def text_key(domain_text: str, instance_text: str) -> str:
     return hashlib.sha256(domain_text.encode() + b"\0" + instance_text.encode()).hexdigest()
 
 
-def compile_texts(domain_text: str, instance_text: str) -> FactoredMDP:
-    """Compile an RDDL domain + instance pair with the project's compiler."""
-    try:
-        from planner.rddl import compile_text  # type: ignore[attr-defined]
-    except ImportError:
-        raise RequestError("this installation has no RDDL compiler (planner.rddl.compile_text)") from None
-    return compile_text(domain_text, instance_text)
+def compile_texts(domain_text: str, instance_text: str, source: str) -> FactoredMDP:
+    """Compile an RDDL domain + instance pair with the project's compiler (errors name ``source``)."""
+    from planner.rddl import compile_text
+
+    return compile_text(domain_text, instance_text, source)
 
 
 class PlannerCore:
     """Sessions and request dispatch for one daemon (``planner_id``), on top of a ``WorkerPool``."""
 
     def __init__(self, settings: DaemonSettings, pool: WorkerPool, log: JsonLog | None = None,
-                 compile_fn: Callable[[str, str], FactoredMDP] = compile_texts) -> None:
+                 compile_fn: Callable[[str, str, str], FactoredMDP] = compile_texts) -> None:
         self.settings = settings
         self._compile = compile_fn
         self.pool = pool
@@ -191,9 +189,7 @@ class PlannerCore:
         with lock:
             if key not in self._instances:
                 try:
-                    mdp = self._compile(domain_text, instance_text)
-                except RequestError:
-                    raise
+                    mdp = self._compile(domain_text, instance_text, request.instance or "<open request>")
                 except Exception as exc:  # noqa: BLE001 -- RDDLError and friends go back to the client
                     raise RequestError(f"cannot compile the instance: {type(exc).__name__}: {exc}",
                                        "instance" if request.instance else "instance_text") from None

@@ -1,0 +1,131 @@
+"""Processes for the daemon tests: a planner daemon or a Zenoh router as a subprocess on a free loopback port.
+
+Every process is started with ``subprocess`` (never fork after zenoh.open), waited for with a timeout, and
+terminated (then killed) in ``stop``; the context managers stop them also when a test fails.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from planner.mdp import FactoredMDP
+from tests.agents.mdps import random_factored_mdp
+
+ROOT = Path(__file__).resolve().parents[2]
+READY = "IPPC-PLANNER-READY"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def boolean_mdp(seed: int = 0, n: int = 6, n_actions: int = 4, horizon: int = 12) -> FactoredMDP:
+    """A random factored MDP over ``n`` boolean variables (named x0..x{n-1}) with stochastic dynamics."""
+    return random_factored_mdp(np.random.default_rng(seed), cardinality=(2,) * n, n_actions=n_actions,
+                               horizon=horizon)
+
+
+class Proc:
+    """A subprocess whose stdout is scanned for a ready line; stderr goes to ``log_path``."""
+
+    def __init__(self, args: list[str], log_path: Path, ready: str, timeout: float = 30.0) -> None:
+        self.log_path = log_path
+        self._log = open(log_path, "w")  # noqa: SIM115 -- closed in stop()
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=self._log, text=True, env=env)
+        self.ready_line = self._wait_for(ready, timeout)
+
+    def _wait_for(self, marker: str, timeout: float) -> str:
+        assert self.proc.stdout is not None
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            ready, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            if ready:
+                line = self.proc.stdout.readline()
+                if marker in line:
+                    return line.strip()
+                if not line and self.proc.poll() is not None:
+                    break
+            elif self.proc.poll() is not None:
+                break
+        self.stop()
+        raise RuntimeError(f"process {self.proc.args} did not get ready: {self.log_path.read_text()[-3000:]}")
+
+    def signal(self, sig: int) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout)
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self.proc.stdout:
+            self.proc.stdout.close()
+        self._log.close()
+        return self.proc.returncode
+
+    def log_events(self) -> list[dict[str, Any]]:
+        """The JSON log lines written so far."""
+        events = []
+        for line in self.log_path.read_text().splitlines():
+            if line.startswith("{"):
+                events.append(json.loads(line))
+        return events
+
+    def __enter__(self) -> Proc:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def start_daemon(tmp: Path, *args: str, name: str = "daemon", timeout: float = 40.0) -> Proc:
+    """``ippc serve ARGS`` as a subprocess; returns once it printed its ready line."""
+    return Proc([sys.executable, "-m", "client.cli", "serve", *args], tmp / f"{name}.log", READY, timeout)
+
+
+ROUTER_SCRIPT = """
+import signal, sys, threading, zenoh
+cfg = zenoh.Config.from_file(sys.argv[1]) if sys.argv[1] != "-" else zenoh.Config()
+cfg.insert_json5("mode", '"router"')
+cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("scouting/gossip/enabled", "false")
+cfg.insert_json5("listen/endpoints", '["' + sys.argv[2] + '"]')
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: stop.set())
+with zenoh.open(cfg):
+    print("ROUTER-READY", flush=True)
+    while not stop.wait(0.2):
+        pass
+"""
+
+
+def start_router(tmp: Path, endpoint: str, config: str = "-") -> Proc:
+    """A Python Zenoh session in router mode listening on ``endpoint`` (optionally from a config file)."""
+    return Proc([sys.executable, "-c", ROUTER_SCRIPT, config, endpoint], tmp / "router.log", "ROUTER-READY", 20.0)
+
+
+def write_config(path: Path, body: dict[str, Any]) -> Path:
+    """Write a JSON config file (JSON is valid JSON5)."""
+    path.write_text(json.dumps(body, indent=2))
+    return path

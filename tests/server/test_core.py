@@ -1,0 +1,265 @@
+"""Request handling without Zenoh: PlannerCore over a real spawn worker pool."""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from planner.agents import build_agent
+from planner.mdp import FactoredMDP
+from planner.simulator import Simulator, run_episode
+from server import protocol as P
+from server.config import DaemonSettings
+from server.core import JsonLog, PlannerCore
+from server.pool import WorkerPool
+from tests.server.fake_agents import AGENTS
+from tests.server.helpers import boolean_mdp
+
+
+@pytest.fixture(scope="module")
+def mdp_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("core") / "small.npz"
+    boolean_mdp(seed=1, n=5, n_actions=4, horizon=10).save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def pool() -> Iterator[WorkerPool]:
+    workers = WorkerPool(2, AGENTS)
+    yield workers
+    workers.stop(timeout=5.0)
+
+
+class Harness:
+    """A PlannerCore whose log goes to a string buffer; ``call`` sends a dict and returns the decoded reply."""
+
+    def __init__(self, pool: WorkerPool, mdp_file: Path, compile_fn: Any = None, **settings: Any) -> None:
+        self.stream = io.StringIO()
+        cfg = DaemonSettings(planner_id="core", agent="random", mdp_files=(str(mdp_file),), agents=AGENTS,
+                             **settings)
+        kwargs = {"compile_fn": compile_fn} if compile_fn else {}
+        self.core = PlannerCore(cfg, pool, JsonLog(self.stream), **kwargs)
+        self.mdp = FactoredMDP.load(mdp_file)
+
+    def call(self, **body: Any) -> P.Reply:
+        return P.decode_reply(self.core.handle(json.dumps({"schema": 1, **body}).encode()))
+
+    def open(self, **body: Any) -> P.OpenedReply:
+        reply = self.call(type="open", instance=self.mdp.name, **body)
+        assert isinstance(reply, P.OpenedReply), reply
+        return reply
+
+    def events(self, kind: str) -> list[dict[str, Any]]:
+        return [e for e in map(json.loads, self.stream.getvalue().splitlines()) if e["event"] == kind]
+
+    def close_all(self) -> None:
+        for sid in list(self.core._sessions):
+            self.call(type="close", session=sid)
+
+
+@pytest.fixture()
+def harness(pool: WorkerPool, mdp_file: Path) -> Iterator[Harness]:
+    h = Harness(pool, mdp_file)
+    yield h
+    h.close_all()
+
+
+def play_through_core(h: Harness, sid: str, seed: int) -> tuple[list[int], float]:
+    sim = Simulator(h.mdp, seed)
+    state = sim.reset()
+    assert isinstance(h.call(type="reset", session=sid, seed=seed), P.OkReply)
+    actions, total = [], 0.0
+    for t in range(h.mdp.horizon):
+        named = {name: bool(v) for name, v in zip(h.mdp.state_names, state)}
+        reply = h.call(type="act", session=sid, step=t, state=named, steps_left=h.mdp.horizon - t)
+        assert isinstance(reply, P.ActionReply), reply
+        assert reply.action == P.action_mapping(h.mdp.action_fluents, h.mdp.actions[reply.action_index])
+        actions.append(reply.action_index)
+        state, reward = sim.step(state, reply.action_index, t)
+        total += reward
+    return actions, total
+
+
+def test_episode_equals_in_process_run(harness: Harness) -> None:
+    opened = harness.open(options={"seed": 5})
+    assert opened.state_names == list(harness.mdp.state_names) and opened.horizon == harness.mdp.horizon
+    assert opened.agent == "random" and opened.options == {"seed": 5}
+    for seed in (0, 11):
+        actions, total = play_through_core(harness, opened.session, seed)
+        reference = run_episode(harness.mdp, build_agent("random", harness.mdp, seed=5), seed)
+        assert actions == reference.actions.tolist()
+        assert total == pytest.approx(reference.total)
+    assert len(set(actions)) > 1       # the random agent really chose (the test would not see a seeding bug)
+    decisions = harness.events("decision")
+    assert len(decisions) == 2 * harness.mdp.horizon
+    assert {"session", "step", "action", "seconds", "value", "iterations", "fallback"} <= set(decisions[0])
+
+
+def test_errors_name_session_step_and_fluents(harness: Harness) -> None:
+    sid = harness.open().session
+    state = [0] * harness.mdp.n_states
+    cases = [
+        ({"type": "act", "session": "nope", "step": 0, "state": state, "steps_left": 3}, "unknown session 'nope'",
+         "session"),
+        ({"type": "act", "session": sid, "step": 4, "state": state, "steps_left": 3},
+         "step 4 is out of order: session .* expects step 0", "step"),
+        ({"type": "act", "session": sid, "step": 0, "state": {"x0": True}, "steps_left": 3},
+         "missing state fluent", "state"),
+        ({"type": "act", "session": sid, "step": 0, "state": {**dict.fromkeys(harness.mdp.state_names, False),
+                                                              "x0": "yes"}, "steps_left": 3},
+         "x0 must be a boolean, got 'yes'", "state.x0"),
+        ({"type": "open", "instance": "no_such_inst_mdp__1"}, "unknown instance 'no_such_inst_mdp__1'", "instance"),
+        ({"type": "open", "instance": harness.mdp.name, "agent": "nobody"}, "unknown agent 'nobody'", "agent"),
+        ({"type": "open", "instance": harness.mdp.name, "options": {"lookahed": 3}}, "unknown option.*lookahed",
+         "options"),
+        ({"type": "open", "instance": harness.mdp.name, "agent": "sleepy", "options": {"sleep": -1}},
+         "below the minimum", "options"),
+    ]
+    for body, match, field in cases:
+        reply = harness.call(**body)
+        assert isinstance(reply, P.ErrorReply), body
+        assert reply.field == field, reply
+        assert __import__("re").search(match, reply.message), reply.message
+    # after all that, the session still plays
+    reply = harness.call(type="act", session=sid, step=0, state=state, steps_left=3)
+    assert isinstance(reply, P.ActionReply) and reply.step == 0
+
+
+def test_compile_cache_compiles_each_text_once(pool: WorkerPool, mdp_file: Path) -> None:
+    compiled: list[tuple[str, str, str]] = []
+    small = FactoredMDP.load(mdp_file)
+
+    def fake_compile(domain_text: str, instance_text: str, source: str) -> FactoredMDP:
+        compiled.append((domain_text, instance_text, source))
+        if "broken" in instance_text:
+            raise ValueError("line 3: unexpected token")
+        return small
+
+    h = Harness(pool, mdp_file, compile_fn=fake_compile)
+    try:
+        sessions = [h.call(type="open", domain_text="domain d", instance_text="instance i").session
+                    for _ in range(6)]
+        assert len(set(sessions)) == 6 and len(compiled) == 1
+        h.call(type="open", domain_text="domain d", instance_text="instance j")
+        assert len(compiled) == 2
+        status = h.call(type="status")
+        assert isinstance(status, P.StatusReply) and status.compiles == 2 and status.sessions == 7
+        bad = h.call(type="open", domain_text="domain d", instance_text="broken")
+        assert isinstance(bad, P.ErrorReply) and bad.field == "instance_text"
+        assert "cannot compile the instance: ValueError: line 3: unexpected token" in bad.message
+    finally:
+        h.close_all()
+
+
+def test_sessions_spread_over_workers_and_keep_their_agent(harness: Harness) -> None:
+    opened = [harness.open(options={"seed": k}) for k in range(4)]
+    workers = [harness.core._sessions[o.session].worker.index for o in opened]
+    assert sorted(workers) == [0, 0, 1, 1]
+    # interleaved episodes each equal their own in-process run: agents keep their own generator state
+    sims = {o.session: (Simulator(harness.mdp, 3), harness.mdp.init_state.copy(), []) for o in opened}
+    for o in opened:
+        harness.call(type="reset", session=o.session, seed=3)
+    for t in range(harness.mdp.horizon):
+        for o in opened:
+            sim, state, actions = sims[o.session]
+            reply = harness.call(type="act", session=o.session, step=t, state=state.tolist(),
+                                 steps_left=harness.mdp.horizon - t)
+            actions.append(reply.action_index)
+            nxt, _ = sim.step(state, reply.action_index, t)
+            sims[o.session] = (sim, nxt, actions)
+    for k, o in enumerate(opened):
+        reference = run_episode(harness.mdp, build_agent("random", harness.mdp, seed=k), 3)
+        assert sims[o.session][2] == reference.actions.tolist()
+
+
+def test_failing_and_overrunning_planners_yield_noop_with_the_reason(harness: Harness) -> None:
+    state = [0] * harness.mdp.n_states
+    failing = harness.open(agent="failing").session
+    first = harness.call(type="act", session=failing, step=0, state=state, steps_left=3)   # 3 % 2 != 0: plans
+    second = harness.call(type="act", session=failing, step=1, state=state, steps_left=2)  # raises
+    assert isinstance(first, P.ActionReply) and first.action_index == 1 and "fallback" not in first.diagnostics
+    assert isinstance(second, P.ActionReply) and second.action_index == 0
+    assert "ZeroDivisionError: planned badly on purpose" in second.diagnostics["fallback"]
+    assert not any(second.action.values())
+
+    sleepy = harness.open(agent="sleepy", options={"sleep": 1.5}, step_seconds=0.2).session
+    worker = harness.core._sessions[sleepy].worker
+    late = harness.call(type="act", session=sleepy, step=0, state=state, steps_left=5)
+    # the sleepy planner would have played action 1: noop means the daemon answered before it finished
+    assert isinstance(late, P.ActionReply) and late.action_index == 0
+    assert late.diagnostics["fallback"].startswith("overrun: no decision within 0.700 s")
+    logged = [e for e in harness.events("decision") if e["session"] == sleepy]
+    assert logged and logged[0]["fallback"].startswith("overrun")
+    harness.call(type="close", session=sleepy)
+    worker.submit("drop", "-").result(timeout=10)     # let the late decision finish before the next test
+
+
+def test_deadline_comes_from_time_left_or_step_budget(harness: Harness) -> None:
+    state = [0] * harness.mdp.n_states
+    sid = harness.open(agent="deadline").session
+    none = harness.call(type="act", session=sid, step=0, state=state, steps_left=4)
+    timed = harness.call(type="act", session=sid, step=1, state=state, steps_left=4, time_left=8.0)
+    assert none.diagnostics["value"] == -1.0
+    # 8 s for 4 steps with a 10% margin: 1.8 s from arrival, minus the time it took to reach the worker
+    assert 0 < timed.diagnostics["value"] <= 1.8
+    budget = harness.open(agent="deadline", step_seconds=0.5).session
+    both = harness.call(type="act", session=budget, step=0, state=state, steps_left=4, time_left=8.0)
+    assert 0 < both.diagnostics["value"] <= 0.5
+
+
+def test_worker_death_is_a_noop_fallback_and_the_session_survives(harness: Harness) -> None:
+    state = [0] * harness.mdp.n_states
+    sid = harness.open(agent="crash").session
+    reply = harness.call(type="act", session=sid, step=0, state=state, steps_left=3)
+    assert isinstance(reply, P.ActionReply) and reply.action_index == 0
+    assert "exited" in reply.diagnostics["fallback"]
+    other = harness.open().session               # the pool still serves new sessions
+    assert isinstance(harness.call(type="act", session=other, step=0, state=state, steps_left=3), P.ActionReply)
+    again = harness.call(type="act", session=sid, step=1, state=state, steps_left=2)
+    assert isinstance(again, P.ActionReply) and "fallback" in again.diagnostics
+    assert harness.events("reopen")
+
+
+def test_idle_sessions_expire_and_max_sessions_is_enforced(pool: WorkerPool, mdp_file: Path) -> None:
+    h = Harness(pool, mdp_file, session_ttl=60.0, max_sessions=2)
+    try:
+        a, b = h.open().session, h.open().session
+        full = h.call(type="open", instance=h.mdp.name)
+        assert isinstance(full, P.ErrorReply) and "already has 2 sessions (max_sessions 2)" in full.message
+        assert h.core.expire_idle(time.monotonic()) == []
+        assert sorted(h.core.expire_idle(time.monotonic() + 61.0)) == sorted([a, b])
+        gone = h.call(type="act", session=a, step=0, state=[0] * h.mdp.n_states, steps_left=1)
+        assert isinstance(gone, P.ErrorReply) and "unknown session" in gone.message
+        assert len(h.events("expire")) == 2
+    finally:
+        h.close_all()
+
+
+def test_shutting_down_refuses_new_work(harness: Harness) -> None:
+    harness.core.accepting = False
+    reply = harness.call(type="status")
+    assert isinstance(reply, P.ErrorReply) and "shutting down" in reply.message
+    harness.core.accepting = True
+
+
+def test_multi_valued_state_in_list_form(pool: WorkerPool, tmp_path: Path) -> None:
+    from tests.agents.mdps import random_factored_mdp
+
+    mdp = random_factored_mdp(np.random.default_rng(4), cardinality=(3, 2, 4), n_actions=3, horizon=5)
+    mdp.save(tmp_path / "multi.npz")
+    h = Harness(pool, tmp_path / "multi.npz")
+    try:
+        sid = h.open().session
+        ok = h.call(type="act", session=sid, step=0, state=[2, 1, 3], steps_left=5)
+        assert isinstance(ok, P.ActionReply)
+        bad = h.call(type="act", session=sid, step=1, state=[2, 1, 4], steps_left=4)
+        assert isinstance(bad, P.ErrorReply) and "state value 4 of x2 (position 2) is outside 0..3" in bad.message
+    finally:
+        h.close_all()
