@@ -157,11 +157,12 @@ class Channel:
     """One framed, timed message stream over a connected TCP socket.
 
     ``framing`` is ``nul``, ``newlines`` or ``auto``; after the first reply ``self.framing`` holds the detected one.
+    ``quickack=False`` leaves delayed ACKs on (only for measuring what ``TCP_QUICKACK`` saves).
     Every ``receive`` is bounded by its timeout; nothing here blocks without one.
     """
 
     def __init__(self, sock: socket.socket, framing: str = "nul", *, probe_seconds: float = 1.0,
-                 max_message_bytes: int = MAX_MESSAGE_BYTES) -> None:
+                 max_message_bytes: int = MAX_MESSAGE_BYTES, quickack: bool = True) -> None:
         if framing not in FRAMINGS:
             raise ValueError(f"framing must be one of {', '.join(FRAMINGS)}, got {framing!r}")
         self.sock = sock
@@ -170,7 +171,7 @@ class Channel:
         self.max_message_bytes = int(max_message_bytes)
         self._buffer = bytearray()
         self._nul_probe_pending = False
-        self._quickack = getattr(socket, "TCP_QUICKACK", None)
+        self._quickack = getattr(socket, "TCP_QUICKACK", None) if quickack else None
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         except OSError:

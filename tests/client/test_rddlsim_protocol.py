@@ -97,6 +97,9 @@ def test_quickack_is_rearmed_after_every_receive() -> None:
         channel.receive(1.0, "test")
     arms = [opt for opt in sock.options if opt == (socket.IPPROTO_TCP, quickack, 1)]
     assert len(arms) == 1 + 3  # once at start, once per recv
+    quiet = ChunkSocket([stream])
+    Channel(quiet, "nul", quickack=False).receive(1.0, "test")  # type: ignore[arg-type]
+    assert all(opt[1] != quickack for opt in quiet.options)
 
 
 def test_sent_messages_carry_the_terminator_of_the_framing() -> None:
