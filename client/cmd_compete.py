@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from client.cmd_rddl import add_agent_arguments, agent_options
+
+if TYPE_CHECKING:
+    from client.rddlsim import Player, SessionInfo
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,10 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_compete)
 
 
-def make_player_factory(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Player]:
     """The ``make_player`` callback for ``play_session`` chosen by the command line."""
     from client import rddlsim_players as players
-    from client.rddlsim import Player, SessionInfo
 
     options = agent_options(args)
     agent = args.agent or ("vbp" if args.local else None)

@@ -158,17 +158,18 @@ class Channel:
 
     ``framing`` is ``nul``, ``newlines`` or ``auto``; after the first reply ``self.framing`` holds the detected one.
     ``quickack=False`` leaves delayed ACKs on (only for measuring what ``TCP_QUICKACK`` saves).
-    Every ``receive`` is bounded by its timeout; nothing here blocks without one.
+    Every ``receive`` is bounded by its timeout and every send by ``send_timeout``; nothing here blocks without one.
     """
 
     def __init__(self, sock: socket.socket, framing: str = "nul", *, probe_seconds: float = 1.0,
-                 max_message_bytes: int = MAX_MESSAGE_BYTES, quickack: bool = True) -> None:
+                 max_message_bytes: int = MAX_MESSAGE_BYTES, quickack: bool = True, send_timeout: float = 30.0) -> None:
         if framing not in FRAMINGS:
             raise ValueError(f"framing must be one of {', '.join(FRAMINGS)}, got {framing!r}")
         self.sock = sock
         self.framing: str | None = None if framing == "auto" else framing
         self.probe_seconds = float(probe_seconds)
         self.max_message_bytes = int(max_message_bytes)
+        self.send_timeout = float(send_timeout)
         self._buffer = bytearray()
         self._nul_probe_pending = False
         self._quickack = getattr(socket, "TCP_QUICKACK", None) if quickack else None
@@ -197,6 +198,7 @@ class Channel:
 
     def _sendall(self, payload: bytes, where: str) -> None:
         try:
+            self.sock.settimeout(self.send_timeout)
             self.sock.sendall(payload)
         except TimeoutError:
             raise ReplyTimeout("the server stopped reading our messages", where) from None

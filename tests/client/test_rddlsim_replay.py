@@ -51,8 +51,9 @@ def scripted_player(answers: list[dict[str, bool]], seen: list[tuple[dict[str, b
                   action_fluents=SYSADMIN1_ACTIONS, max_nondef_actions=1)
 
 
-@pytest.mark.parametrize("recording", RECORDINGS)
-def test_replayed_session_gets_the_recorded_messages_in_order(recording: str) -> None:
+@pytest.mark.parametrize(("recording", "framing"), [(RECORDINGS[0], "nul"), (RECORDINGS[1], "nul"),
+                                                    (RECORDINGS[0], "auto")])
+def test_replayed_session_gets_the_recorded_messages_in_order(recording: str, framing: str) -> None:
     entries = load_recording(recording)
     server = ReplayServer(entries)
     seen: list[tuple[dict[str, bool], int]] = []
@@ -63,7 +64,7 @@ def test_replayed_session_gets_the_recorded_messages_in_order(recording: str) ->
         return scripted_player(recorded_actions(entries), seen)
 
     result = play_session(server.address, "sysadmin_inst_mdp__1", make_player, client_name="pytest",
-                          reply_timeout=10)
+                          framing=framing, probe_seconds=0.2, reply_timeout=10)
     server.join()
     client_messages = [e for e in entries if e.direction == "C>S" and e.text is not None]
     assert len(server.received) == len(client_messages)
