@@ -12,7 +12,6 @@ and then sends one request per call. ``PlannerUnavailable`` is raised when nothi
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -46,19 +45,24 @@ class ActReply:
 
 
 def client_config(endpoint: str, timeout: float, zenoh_config: str | None = None) -> Any:
-    """A client-mode ``zenoh.Config`` connected to ``endpoint`` (from ``zenoh_config`` if given).
+    """A ``zenoh.Config`` connected to ``endpoint``: client mode, or the mode of the ``zenoh_config`` file.
 
+    The file supplies everything else (TLS, credentials); ``endpoint`` always replaces its connect endpoints.
     ``open()`` waits up to ``timeout`` seconds for the connection; reconnection retries every 0.1-0.5 s.
     """
     import zenoh
 
     from server.config import apply_defaults
 
-    cfg = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
-    if not zenoh_config or json.loads(cfg.get_json("mode") or "null") is None:
+    if zenoh_config:
+        try:
+            cfg = zenoh.Config.from_file(zenoh_config)
+        except zenoh.ZError as exc:
+            raise ValueError(f"zenoh config {zenoh_config}: {exc}") from None
+    else:
+        cfg = zenoh.Config()
         cfg.insert_json5("mode", '"client"')
-    connecting = json.loads(cfg.get_json("connect/endpoints") or "null")
-    apply_defaults(cfg, connect=None if isinstance(connecting, list) and connecting else [endpoint])
+    apply_defaults(cfg, connect=[endpoint])
     cfg.insert_json5("connect/timeout_ms", str(max(1, int(timeout * 1000))))
     cfg.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
     return cfg

@@ -112,11 +112,21 @@ class DaemonSettings:
             raise ConfigError(f"setting agents must map names to 'module:Class', got {self.agents!r}")
 
     def with_overrides(self, **overrides: Any) -> DaemonSettings:
-        """A copy with the non-``None`` ``overrides`` applied (``options`` are merged, not replaced)."""
+        """A copy with the non-``None`` ``overrides`` applied.
+
+        ``options`` are merged into the current ones, unless ``agent`` names another agent: then the current
+        options (which belong to the old agent) are dropped. ``agents`` are merged, ``mdp_files`` appended.
+        """
         given = {k: v for k, v in overrides.items() if v is not None}
-        for merged in ("options", "agents"):
-            if merged in given:
-                given[merged] = {**getattr(self, merged), **given[merged]}
+        if given.get("agent", self.agent) != self.agent:
+            given.setdefault("options", {})
+            base_options: dict[str, Any] = {}
+        else:
+            base_options = self.options
+        if "options" in given:
+            given["options"] = {**base_options, **given["options"]}
+        if "agents" in given:
+            given["agents"] = {**self.agents, **given["agents"]}
         if "mdp_files" in given:
             given["mdp_files"] = (*self.mdp_files, *given["mdp_files"])
         return replace(self, **given)

@@ -41,11 +41,12 @@ def boolean_mdp(seed: int = 0, n: int = 6, n_actions: int = 4, horizon: int = 12
 class Proc:
     """A subprocess whose stdout is scanned for a ready line; stderr goes to ``log_path``."""
 
-    def __init__(self, args: list[str], log_path: Path, ready: str, timeout: float = 30.0) -> None:
+    def __init__(self, args: list[str], log_path: Path, ready: str, timeout: float = 30.0,
+                 cwd: Path = ROOT) -> None:
         self.log_path = log_path
         self._log = open(log_path, "w")  # noqa: SIM115 -- closed in stop()
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=self._log, text=True, env=env)
+        self.proc = subprocess.Popen(args, cwd=cwd, stdout=subprocess.PIPE, stderr=self._log, text=True, env=env)
         self.ready_line = self._wait_for(ready, timeout)
 
     def _wait_for(self, marker: str, timeout: float) -> str:
@@ -99,9 +100,9 @@ class Proc:
         self.stop()
 
 
-def start_daemon(tmp: Path, *args: str, name: str = "daemon", timeout: float = 40.0) -> Proc:
-    """``ippc serve ARGS`` as a subprocess; returns once it printed its ready line."""
-    return Proc([sys.executable, "-m", "client.cli", "serve", *args], tmp / f"{name}.log", READY, timeout)
+def start_daemon(tmp: Path, *args: str, name: str = "daemon", timeout: float = 40.0, cwd: Path = ROOT) -> Proc:
+    """``ippc serve ARGS`` as a subprocess (in ``cwd``); returns once it printed its ready line."""
+    return Proc([sys.executable, "-m", "client.cli", "serve", *args], tmp / f"{name}.log", READY, timeout, cwd)
 
 
 ROUTER_SCRIPT = """
