@@ -19,6 +19,7 @@ import socket
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 from client.rddlsim_protocol import (
     ActionError,
@@ -188,6 +189,16 @@ def _true_actions(answer: object, player: Player, where: str) -> list[str]:
     return sorted(true)
 
 
+def _guarded(what: str, where: str, call: Callable[..., Any], *args: Any) -> Any:
+    """``call(*args)``, with any exception other than an ``RDDLSimError`` reported as a ``DeciderError``."""
+    try:
+        return call(*args)
+    except RDDLSimError:
+        raise
+    except Exception as exc:
+        raise DeciderError(f"{what} failed: {type(exc).__name__}: {exc}", where) from exc
+
+
 class _Session:
     """The state of one session in flight (one instance per ``play_session`` call)."""
 
@@ -207,7 +218,7 @@ class _Session:
     def play_round(self, round_num: int, player: Player, on_turn: Callable[[int, int, dict[str, bool],
                                                                                  list[str]], None] | None) -> None:
         rounds_left = self.result.info.num_rounds - round_num if self.result.info else 0
-        player.start_round(round_num, rounds_left)
+        _guarded("starting the round", f"round {round_num}", player.start_round, round_num, rounds_left)
         self.channel.send(round_request(), f"round {round_num}, round-request")
         where = f"round {round_num}, waiting for round-init"
         init = self.receive(where)
@@ -242,12 +253,7 @@ class _Session:
             time_left = None if init.dialect == "pyrddlgym" or message.time_left_ms is None \
                 else message.time_left_ms / 1000.0
             start = time.perf_counter()
-            try:
-                answer = player.decide(state, steps_left, time_left)
-            except RDDLSimError:
-                raise
-            except Exception as exc:
-                raise DeciderError(f"the decider failed: {type(exc).__name__}: {exc}", where) from exc
+            answer = _guarded("the decider", where, player.decide, state, steps_left, time_left)
             seconds += time.perf_counter() - start
             true = _true_actions(answer, player, where)
             if on_turn is not None:
@@ -313,13 +319,7 @@ def play_session(address: tuple[str, int], instance: str, make_player: Callable[
             assert isinstance(init, SessionInit)
             result.framing = channel.framing
             result.info = SessionInfo(instance, init.session_id, init.num_rounds, init.time_allowed_ms, init.task)
-            try:
-                player = make_player(result.info)
-            except RDDLSimError:
-                raise
-            except Exception as exc:
-                raise DeciderError(f"could not set up the player: {type(exc).__name__}: {exc}",
-                                   "after session-init") from exc
+            player = _guarded("setting up the player", "after session-init", make_player, result.info)
             for round_num in range(1, init.num_rounds + 1):
                 session.play_round(round_num, player, on_turn)
                 if on_round is not None:

@@ -33,7 +33,6 @@ from xml.sax.saxutils import escape
 
 from planner.rddl.naming import ground_name  # the project's one naming rule, re-exported for the bridge
 
-Framing = Literal["nul", "newlines"]
 FRAMINGS: tuple[str, ...] = ("nul", "newlines", "auto")
 TERMINATORS: dict[str, bytes] = {"nul": b"\0", "newlines": b"\n\n\n"}
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024

@@ -180,9 +180,32 @@ def test_a_failing_decider_is_reported_with_its_turn() -> None:
     def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
         raise RuntimeError("planner daemon went away")
 
-    with pytest.raises(DeciderError, match=r"RuntimeError: planner daemon went away \(round 1, turn 1\)"):
+    with pytest.raises(DeciderError, match=r"the decider failed: RuntimeError: planner daemon went away "
+                                           r"\(round 1, turn 1\)"):
         run(lambda conn: (opening(conn, 0), conn.send(TURNS[0]), conn.receive()) and None,
             lambda info: Player(decide=decide))
+
+    def start_round(round_num: int, rounds_left: int) -> None:
+        raise KeyError("no such session")
+
+    with pytest.raises(DeciderError, match=r"starting the round failed: KeyError: 'no such session' \(round 1\)"):
+        run(lambda conn: (conn.receive(), conn.send(SESSION_INIT), conn.receive()) and None,
+            lambda info: Player(decide=decide, start_round=start_round))
+    with pytest.raises(DeciderError, match=r"(?s)setting up the player failed: RDDLError: "
+                                           r"session-init of sysadmin_inst_mdp__1:domain:41.*\(after session-init\)"):
+        run(lambda conn: (conn.receive(), conn.send(SESSION_INIT), conn.receive()) and None,
+            lambda info: local_player_from_text(info))
+
+
+def local_player_from_text(info: SessionInfo) -> Player:
+    """A player whose task text is broken: compiling it fails."""
+    from client.rddlsim_players import compile_task
+
+    assert info.task is not None
+    broken = SessionInfo(info.instance, info.session_id, info.num_rounds, info.time_allowed_ms,
+                         type(info.task)(info.task.domain_text.replace("reward =", "reward := "), info.task.instance_text))
+    compile_task(broken)
+    raise AssertionError("the broken task compiled")
 
 
 def test_state_fluents_are_checked_and_defaults_fill_omissions() -> None:
