@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client.rddlsim import Player, SessionInfo, play_session
+from client.rddlsim import Player, SessionInfo, SessionResult, play_session
 from client.rddlsim_players import local_player, noop_player
 
 DOMAINS = Path(__file__).resolve().parents[2] / "rddl_domains" / "ippc2011"
@@ -19,13 +19,13 @@ ROUNDS = 3
 class PyRDDLGymServer:
     """pyRDDLGym's server for one session of ``ROUNDS`` rounds, run in a daemon thread on a free loopback port."""
 
-    def __init__(self, domain: str, index: int, seed: int = 7) -> None:
+    def __init__(self, domain: str, index: int, seed: int = 7, rounds: int = ROUNDS) -> None:
         from pyRDDLGym.core.server import RDDLSimServer
 
         with socket.create_server(("127.0.0.1", 0)) as probe:
             self.port = probe.getsockname()[1]
         self.server = RDDLSimServer(str(DOMAINS / domain / "domain.rddl"), str(DOMAINS / domain / f"instance{index}.rddl"),
-                                    ROUNDS, 1000, port=self.port, seed=seed)
+                                    rounds, 1000, port=self.port, seed=seed)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
 
@@ -41,9 +41,9 @@ class PyRDDLGymServer:
         return [[step["actions"] for step in log if step["actions"] is not False] for log in self.server.logs]
 
 
-def check_totals(result, server: PyRDDLGymServer) -> None:  # type: ignore[no-untyped-def]
-    assert len(result.rounds) == ROUNDS and result.framing == "newlines"
-    assert [r.turns for r in result.rounds] == [39] * ROUNDS  # pyRDDLGym plays horizon - 1 turns
+def check_totals(result: SessionResult, server: PyRDDLGymServer, rounds: int = ROUNDS, horizon: int = 40) -> None:
+    assert len(result.rounds) == rounds and result.framing == "newlines"
+    assert [r.turns for r in result.rounds] == [horizon - 1] * rounds  # pyRDDLGym plays horizon - 1 turns
     assert result.total_reward == pytest.approx(server.server.total_reward)
     assert [r.reward for r in result.rounds] == pytest.approx(server.round_rewards())
     assert [r.reward_sum for r in result.rounds] == pytest.approx(server.round_rewards())
@@ -91,10 +91,12 @@ def test_scripted_reboots_reach_the_server_with_auto_framing() -> None:
     assert steps == [39 - t for _ in range(ROUNDS) for t in range(39)]
 
 
-def test_local_agent_session_and_the_compiled_rewards_match_the_server() -> None:
+@pytest.mark.parametrize("domain", sorted(p.name for p in DOMAINS.iterdir() if p.is_dir()))
+def test_local_agent_sessions_and_the_compiled_rewards_match_the_server(domain: str) -> None:
+    """Every domain: our names for state and action fluents are the server's, and so is R(s, a) at every step."""
     from planner.rddl import compile_text
 
-    server = PyRDDLGymServer("elevators", 1)
+    server = PyRDDLGymServer(domain, 1, rounds=2)
     mdps = []
 
     def make_player(info: SessionInfo) -> Player:
@@ -102,19 +104,22 @@ def test_local_agent_session_and_the_compiled_rewards_match_the_server() -> None
         mdps.append(compile_text(info.task.domain_text, info.task.instance_text))
         return local_player(mdps[0], "random", {"seed": 3})
 
-    result = play_session(("127.0.0.1", server.port), "elevators_inst_mdp__1", make_player, framing="newlines",
+    result = play_session(("127.0.0.1", server.port), f"{domain}_inst_mdp__1", make_player, framing="newlines",
                           connect_timeout=60, reply_timeout=60)
     server.join()
-    check_totals(result, server)
     mdp = mdps[0]
-    # every logged step: our compiled R(s, a) on the server's state and our action equals the server's reward
+    check_totals(result, server, rounds=2, horizon=mdp.horizon)
+    chosen_any = set()
     for log in server.server.logs:
         for step in log[:-1]:
             state = np.array([int(step["state"][_pyrddlgym_key(n)]) for n in mdp.state_names])
+            assert len(step["state"]) == mdp.n_states
             chosen = {_project_name(k) for k in step["actions"]}
             row = np.array([f in chosen for f in mdp.action_fluents])
             index = int(np.flatnonzero((mdp.actions == row).all(axis=1))[0])
+            chosen_any.add(index)
             assert mdp.reward(state, index) == pytest.approx(step["reward"])
+    assert len(chosen_any) > 1
 
 
 def _pyrddlgym_key(name: str) -> str:
