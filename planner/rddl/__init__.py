@@ -36,11 +36,15 @@ def compile_files(domain_path: str | Path, instance_path: str | Path) -> Factore
 
 
 def _pipeline(domain_text: str, instance_text: str, domain_name: str, instance_name: str) -> FactoredMDP:
-    """parse -> ground -> compile_mdp."""
+    """parse -> ground -> compile_mdp -> find_invariants."""
+    import dataclasses
+
     from planner.rddl.compile import compile_mdp
     from planner.rddl.ground import ground
+    from planner.rddl.invariants import find_invariants
     from planner.rddl.parse import parse
 
     parsed = parse(domain_text, instance_text, domain_name, instance_name)
     task = ground(parsed)
-    return compile_mdp(task)
+    mdp = compile_mdp(task)
+    return dataclasses.replace(mdp, invariants=find_invariants(mdp, task.declared_invariants)).validate()

@@ -315,8 +315,8 @@ class _Grounder:
         elif group == "boolean":
             if op in _JUNCTIONS:
                 parts = self._junction_parts(node, op)
-                statics = [p for p in parts if self._is_static(p)]
-                out = ("junction", _JUNCTIONS[op], tuple(statics + [p for p in parts if not self._is_static(p)]))
+                statics = tuple((p, tuple(sorted(self._free_vars(p)))) for p in parts if self._is_static(p))
+                out = ("junction", _JUNCTIONS[op], statics, tuple(p for p in parts if not self._is_static(p)))
             else:
                 out = ("apply", {"~": "not"}.get(op, op), tuple(args))
         elif group == "aggregation" and op in _AGGREGATIONS:
@@ -388,7 +388,8 @@ class _Grounder:
         elif kind == "aggregate":
             out = self._free_vars(decoded[3]) - {v for v, _ in decoded[2]}
         else:
-            items = decoded[2] if kind in ("apply", "junction") else decoded[1:]
+            items = (decoded[2] if kind == "apply" else tuple(p for p, _ in decoded[2]) + decoded[3]
+                     if kind == "junction" else decoded[1:])
             out = frozenset().union(*(self._free_vars(a) for a in items))
         self._free[key] = out
         return out
@@ -401,15 +402,17 @@ class _Grounder:
         if kind == "pvar":
             return self._ground_pvar(decoded[1], decoded[2], binding)
         if kind == "junction":
-            op = decoded[1]
+            _, op, statics, dynamics = decoded
             absorbing = op == "or"
-            out = []
-            for part in decoded[2]:
-                g = self._ground(part, binding)
-                if isinstance(g, E.Const) and bool(g.value) == absorbing:
-                    return E.Const(absorbing)
-                out.append(g)
-            return E.apply(op, out)
+            for part, free in statics:  # non-fluent guards: constants, memoized on the objects they read
+                key = (id(part), tuple(binding[v] for v in free))
+                guard = self._memo.get(key)
+                if guard is None:
+                    guard = self._ground(part, binding)
+                    self._memo[key] = guard
+                if bool(guard.value) == absorbing:  # type: ignore[union-attr]
+                    return guard
+            return self._ground_junction(op, dynamics, binding)
         if kind == "apply":
             return E.apply(decoded[1], [self._ground(a, binding) for a in decoded[2]])
         if kind == "aggregate":
@@ -422,6 +425,16 @@ class _Grounder:
         if kind == "Bernoulli":
             return E.bernoulli(self._ground(decoded[1], binding))
         return E.kron_delta(self._ground(decoded[1], binding))
+
+    def _ground_junction(self, op: str, parts: tuple[Expression, ...], binding: dict[str, str]) -> E.Expr:
+        absorbing = op == "or"
+        out = []
+        for part in parts:
+            g = self._ground(part, binding)
+            if isinstance(g, E.Const) and bool(g.value) == absorbing:
+                return g
+            out.append(g)
+        return E.apply(op, out)
 
     def _ground_pvar(self, name: str, params: tuple[str, ...], binding: dict[str, str]) -> E.Expr:
         if name.startswith(("?", "@")):

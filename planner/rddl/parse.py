@@ -102,7 +102,10 @@ class _StrictParser(RDDLParser):
         raise _SyntaxError(p.lexpos, p.value)
 
     def build(self, **kwargs: Any) -> None:
-        self._parser = yacc.yacc(module=self, write_tables=False, debug=False, errorlog=yacc.NullLogger(), **kwargs)
+        # The grammar is pyRDDLGym's own, so its shipped LALR tables match (ply checks the grammar signature and
+        # regenerates them in memory if they do not); nothing is written to disk.
+        self._parser = yacc.yacc(module=self, tabmodule="pyRDDLGym.core.parser.parsetab", write_tables=False,
+                                 debug=False, errorlog=yacc.NullLogger(), **kwargs)
 
 
 _LOCK = threading.Lock()

@@ -36,6 +36,14 @@ def first_occurrence_classes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rank[inverse.reshape(-1)], first[order]
 
 
+def _column_ids(columns: np.ndarray) -> np.ndarray:
+    """Ids of the distinct columns of ``columns`` (M, U): equal columns get equal ids. One dictionary lookup per
+    column (U is a number of action restrictions, small), instead of np.unique over rows of M fields."""
+    ids: dict[bytes, int] = {}
+    normalized = np.ascontiguousarray((columns + 0.0).T)  # -0.0 -> 0.0
+    return np.array([ids.setdefault(col.tobytes(), len(ids)) for col in normalized], dtype=np.int64)
+
+
 def tabulate(expr: E.Expr, actions: np.ndarray,
              value: Callable[[E.Expr, E.Env], np.ndarray] = E.evaluate) -> Tabulated:
     """Tabulate ``value(expr, env)`` over the state parents of ``expr`` and the flat ``actions`` (N_a, n_af)."""
@@ -64,8 +72,6 @@ def tabulate(expr: E.Expr, actions: np.ndarray,
         values = np.broadcast_to(np.asarray(value(expr, env), dtype=np.float64), full_shape)
     keep = tuple(q for q in range(n_p) if not np.array_equal(values.take(0, axis=q), values.take(1, axis=q)))
     values = values[tuple(slice(None) if q in keep else 0 for q in range(n_p))]
-    columns = values.reshape(-1, rows.shape[0]).T
-    _, column_id = np.unique(columns, axis=0, return_inverse=True)
-    action_class, first = first_occurrence_classes(column_id.reshape(-1)[inverse])
+    action_class, first = first_occurrence_classes(_column_ids(values.reshape(-1, rows.shape[0]))[inverse])
     table = np.ascontiguousarray(values[..., inverse[first]])
     return Tabulated(tuple(parents[q] for q in keep), action_class, table, parents)
