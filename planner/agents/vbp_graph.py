@@ -44,9 +44,8 @@ class FactorGroup:
     ``members`` (G,): variable index (transitions) or reward-term index. ``parents`` (G, d). ``table``: transitions
     ``(G, P, C, card)`` probabilities; reward groups ``(G, P, C)`` shifted rewards (``C = 1`` for state rewards).
     ``reward`` (G, P, C): shifted rewards absorbed into transitions (zeros for reward groups, unused).
-    ``action_onehot`` (G, N_a, C): flat action -> class of each factor. ``digits`` (1, d, 1, P): value of parent slot
-    k in configuration p (shaped for ``take_along_axis`` on ``(G, d, T, cmax)`` arrays). ``slot_onehot`` (d, P, cmax):
-    1 where parent slot k takes value v in configuration p.
+    ``action_onehot`` (G, N_a, C): flat action -> class of each factor. ``slot_onehot`` (P, d * cmax): 1 where parent
+    slot k takes value v in configuration p (column ``k * cmax + v``).
     """
 
     kind: Kind
@@ -60,7 +59,6 @@ class FactorGroup:
     table: np.ndarray
     reward: np.ndarray
     action_onehot: np.ndarray
-    digits: np.ndarray
     slot_onehot: np.ndarray
 
     @property
@@ -202,13 +200,13 @@ class VBPGraph:
             for g, f in enumerate(members):
                 onehot[g, np.arange(self.n_actions), f.action_class] = 1.0
             digits = _config_digits(parent_cards)
-            slot_onehot = np.zeros((len(parent_cards), n_configs, self.cmax))
+            slot_onehot = np.zeros((n_configs, len(parent_cards) * self.cmax))
             for k in range(len(parent_cards)):
-                slot_onehot[k, np.arange(n_configs), digits[k]] = 1.0
+                slot_onehot[np.arange(n_configs), k * self.cmax + digits[k]] = 1.0
             groups.append(FactorGroup(
                 kind, span, np.array([f.member for f in members], dtype=np.int64), parents, parent_cards, card,
                 n_classes, start, np.stack([f.table for f in members]), np.stack([f.reward for f in members]),
-                onehot, digits[None, :, None, :], slot_onehot))
+                onehot, slot_onehot))
             start += parents.size
         self.groups: tuple[FactorGroup, ...] = tuple(groups)
         self.n_edges = start

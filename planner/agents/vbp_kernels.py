@@ -36,6 +36,7 @@ from planner.agents.vbp_graph import FactorGroup, VBPGraph
 
 FLOOR = -1e3   # log of "impossible": exp(FLOOR) is 0 in float64
 TINY = 1e-300  # added before a log of a sum of exponentials that may underflow
+PARENT_FLOOR = -50.0  # messages from parents below this (relative weight e^-50) are raised to it
 
 
 @dataclass
@@ -56,20 +57,47 @@ class Messages:
 
 @dataclass
 class _Local:
-    """Per-group quantities of one update: shapes (G, T, P[, C]) and (G, d, T, P)."""
+    """Per-group quantities of one update, in the layout (G, T, C, P) (classes before configurations)."""
 
-    lam: np.ndarray
-    logQ: np.ndarray
-    logmb: np.ndarray
-    logqc: np.ndarray
-    A: np.ndarray
-    B: np.ndarray | None
-    Bmax: np.ndarray | None
+    lam: np.ndarray          # (G, T, d * cmax) messages from the parents (floored at PARENT_FLOOR)
+    logQ: np.ndarray         # (G, T, C, P)
+    logmb: np.ndarray        # (G, T, P)
+    logqc: np.ndarray        # (G, T, C, P) log q(c | p)
+    A: np.ndarray            # (G, T, P)
+    B: np.ndarray | None     # (G, T, card) backward messages into the children (transitions)
 
 
-def _lse(x: np.ndarray, axis: int | tuple[int, ...]) -> np.ndarray:
+def _lse(x: np.ndarray, axis: int) -> np.ndarray:
     m = np.max(x, axis=axis, keepdims=True)
     return np.squeeze(np.log(np.exp(x - m).sum(axis=axis, keepdims=True)) + m, axis=axis)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
+    ``potential`` (G, C, P) weighted shifted rewards, ``class_map`` (N_a, G*C) flat action -> (factor, class),
+    ``config_map`` (P, d*cmax) configuration -> (slot, value) and its transpose ``config_map_t``."""
+
+    table_in: np.ndarray | None
+    table_out: np.ndarray | None
+    potential: np.ndarray
+    class_map: np.ndarray
+    config_map: np.ndarray
+    config_map_t: np.ndarray
+
+
+def _layout(grp: FactorGroup, weight: float) -> _Layout:
+    G, P, C = grp.size, grp.n_configs, grp.n_classes
+    table_in = table_out = None
+    if grp.kind == "transition":
+        table_in = np.ascontiguousarray(grp.table.transpose(0, 3, 2, 1).reshape(G, grp.card, C * P))
+        table_out = np.ascontiguousarray(grp.table.transpose(0, 2, 1, 3).reshape(G, C * P, grp.card))
+        potential = weight * grp.reward.transpose(0, 2, 1)
+    else:
+        potential = weight * grp.table.transpose(0, 2, 1)
+    class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
+    return _Layout(table_in, table_out, np.ascontiguousarray(potential), class_map, grp.slot_onehot,
+                   np.ascontiguousarray(grp.slot_onehot.T))
 
 
 class VBPKernel:
@@ -82,7 +110,7 @@ class VBPKernel:
         self.graph = graph
         self.weight = float(weight)
         self.maxent = bool(maxent)
-        self._potential = [weight * (g.reward if g.kind == "transition" else g.table) for g in graph.groups]
+        self._layouts = [_layout(g, self.weight) for g in graph.groups]
         self._edge_valid = graph.valid[graph.edge_var][:, None, :]
 
     # ---------------------------------------------------------------------------------------------- set-up
@@ -129,90 +157,97 @@ class VBPKernel:
         return np.asarray(self.graph.incidence @ nu.reshape(E, K * C)).reshape(self.graph.n, K, C)
 
     def _parent_messages(self, msg: Messages, tot: np.ndarray) -> np.ndarray:
-        """(E, K, cmax) lambda: messages from the variables to the factors reading them."""
+        """(E, K, cmax) lambda: messages from the variables to the factors reading them, floored at PARENT_FLOOR."""
         g = self.graph
         if self.maxent:
             F = msg.F - _lse(msg.F, -1)[..., None]
-            return np.maximum(F[g.edge_var], FLOOR)
+            return np.maximum(F[g.edge_var], PARENT_FLOOR)
         lam = (msg.F + tot)[g.edge_var] - msg.nu
         lam -= lam.max(axis=-1, keepdims=True)
-        return np.maximum(lam, FLOOR, out=lam)
+        return np.maximum(lam, PARENT_FLOOR, out=lam)
 
     def _action_totals(self, mu: list[np.ndarray | None], lookahead: int) -> np.ndarray:
         """(K, N_a) Tot(a): the sum of every coupled factor's message to the action of its slice."""
         tot = np.zeros((lookahead, self.graph.n_actions))
-        for grp, m in zip(self.graph.groups, mu):
+        for grp, lay, m in zip(self.graph.groups, self._layouts, mu):
             if m is not None and m.shape[1] > 0:
                 t0, T = grp.slices(lookahead)
-                tot[t0:t0 + T] += np.einsum("gtc,gac->ta", m, grp.action_onehot)
+                tot[t0:t0 + T] += m.transpose(1, 0, 2).reshape(T, -1) @ lay.class_map.T
         return tot
 
-    def _class_lse(self, grp: FactorGroup, action_tot: np.ndarray, tau: float) -> np.ndarray:
+    def _class_lse(self, gi: int, action_tot: np.ndarray, tau: float) -> np.ndarray:
         """(G, T, C) tau LSE over the flat actions of each class of ``action_tot`` (T, N_a)."""
+        grp = self.graph.groups[gi]
         top = action_tot.max(axis=-1, keepdims=True)
-        weights = np.exp((action_tot - top) / tau)
-        return tau * np.log(np.einsum("ta,gac->gtc", weights, grp.action_onehot) + TINY) + top[None]
+        sums = np.exp((action_tot - top) / tau) @ self._layouts[gi].class_map          # (T, G*C)
+        out = tau * np.log(sums + TINY) + top
+        return out.reshape(-1, grp.size, grp.n_classes).transpose(1, 0, 2)
 
-    def _local(self, gi: int, grp: FactorGroup, msg: Messages, lam: np.ndarray, tot: np.ndarray,
-               action_tot: np.ndarray, tau: float) -> _Local:
+    def _local(self, gi: int, msg: Messages, lam: np.ndarray, tot: np.ndarray, action_tot: np.ndarray,
+               tau: float) -> _Local:
+        grp, lay = self.graph.groups[gi], self._layouts[gi]
         K = msg.lookahead
         t0, T = grp.slices(K)
-        G, d, P = grp.size, grp.degree, grp.n_configs
-        lam_g = lam[grp.edges].reshape(G, d, K, -1)[:, :, t0:t0 + T]
-        lam_p = np.take_along_axis(lam_g, np.broadcast_to(grp.digits, (G, d, T, P)), axis=-1)
-        M = lam_p.sum(axis=1)
-        B = Bmax = None
+        G, d, P, C = grp.size, grp.degree, grp.n_configs, grp.n_classes
+        lam_g = lam[grp.edges].reshape(G, d, K, -1)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, -1)
+        M = lam_g @ lay.config_map_t if d else np.zeros((G, T, P))                          # (G, T, P)
+        B = None
         if grp.kind == "transition":
-            B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                     # (G, T, card)
+            B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                                  # (G, T, card)
             if self.maxent:
-                logQ = np.einsum("gpcv,gtv->gtpc", grp.table, B)
+                logQ = (B @ lay.table_in).reshape(G, T, C, P)
             else:
-                Bmax = B.max(axis=-1, keepdims=True)
-                Q = np.einsum("gpcv,gtv->gtpc", grp.table, np.exp(B - Bmax))
-                logQ = np.log(Q + TINY) + Bmax[..., None]
-            logQ = logQ + self._potential[gi][:, None]
+                top = B.max(axis=-1, keepdims=True)
+                Q = (np.exp(B - top) @ lay.table_in).reshape(G, T, C, P)
+                logQ = np.log(Q + TINY) + top[..., None]
+            logQ = logQ + lay.potential[:, None]
         else:
-            logQ = np.broadcast_to(self._potential[gi][:, None], (G, T, P, grp.n_classes))
+            logQ = np.broadcast_to(lay.potential[:, None], (G, T, C, P))
         if grp.coupled:
-            cavity = self._class_lse(grp, action_tot[t0:t0 + T], tau) - msg.mu[gi]
-            Z = (logQ + cavity[:, :, None, :]) / tau
-            lse = _lse(Z, -1)
+            cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - msg.mu[gi]
+            Z = (logQ + cavity[..., None]) / tau
+            lse = _lse(Z, 2)
             logmb = tau * lse
-            logqc = Z - lse[..., None]
+            logqc = Z - lse[:, :, None, :]
         else:
-            logmb = logQ[..., 0]
-            logqc = np.zeros((G, T, P, 1))
+            logmb = logQ[:, :, 0, :]
+            logqc = np.zeros((G, T, 1, P))
         A = M if self.maxent else M + logmb
-        return _Local(lam_p, logQ, logmb, logqc, A, B, Bmax)
+        return _Local(lam_g, logQ, logmb, logqc, A, B)
 
-    def _to_parents(self, grp: FactorGroup, loc: _Local) -> np.ndarray:
-        """(G, d, T, cmax) proposals of the messages to the parents, max-normalized."""
-        G, d, T, P = loc.lam.shape
+    def _to_parents(self, gi: int, loc: _Local) -> np.ndarray:
+        """(G, d, T, cmax) proposals of the messages to the parents, max-normalized.
+
+        VBP: the LSE over the configurations with p_k = v of A, minus lambda_k(v) (the own message, exactly as it
+        entered A). MaxEnt: E[log m_b | p_k = v] under the product of the forward marginals.
+        """
+        grp, lay = self.graph.groups[gi], self._layouts[gi]
+        G, T, P = loc.A.shape
+        d = grp.degree
         if self.maxent:
-            weights = np.exp(loc.A[:, None] - loc.lam) * loc.logmb[:, None]
-            shift = np.zeros((G, d, T, 1))
+            sums = (np.exp(loc.A) * loc.logmb) @ lay.config_map                                 # (G, T, d*cmax)
+            out = sums * np.exp(-loc.lam)
         else:
-            X = loc.A[:, None] - loc.lam
-            shift = X.max(axis=-1, keepdims=True)
-            weights = np.exp(X - shift)
-        stacked = weights.transpose(1, 0, 2, 3).reshape(d, G * T, P) @ grp.slot_onehot
-        out = stacked.reshape(d, G, T, -1).transpose(1, 0, 2, 3)
-        if not self.maxent:
-            out = np.log(out + TINY) + shift
+            top = loc.A.max(axis=-1, keepdims=True)
+            sums = np.exp(loc.A - top) @ lay.config_map
+            out = np.log(sums + TINY) + top - loc.lam
+        out = out.reshape(G, T, d, -1).transpose(0, 2, 1, 3)
         return out - out.max(axis=-1, keepdims=True)
 
     def _to_action(self, loc: _Local, tau: float) -> np.ndarray:
         """(G, T, C) proposals of the messages to the action, max-normalized."""
-        mu = tau * _lse(loc.A[..., None] + (loc.logQ - loc.logmb[..., None]) / tau, 2)
+        mu = tau * _lse(loc.A[:, :, None, :] + (loc.logQ - loc.logmb[:, :, None, :]) / tau, -1)
         return mu - mu.max(axis=-1, keepdims=True)
 
-    def _to_child(self, gi: int, grp: FactorGroup, loc: _Local, normalized: bool) -> np.ndarray:
+    def _to_child(self, gi: int, loc: _Local, normalized: bool) -> np.ndarray:
         """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1."""
-        L = loc.A[..., None] + loc.logqc
+        lay = self._layouts[gi]
+        L = loc.A[:, :, None, :] + loc.logqc
         if not self.maxent:
-            L = L - (loc.logQ - self._potential[gi][:, None])   # divide by the transition part of Q only
-        top = _lse(loc.A, -1)[..., None, None] if normalized else L.max(axis=(-2, -1), keepdims=True)
-        out = np.log(np.einsum("gtpc,gpcv->gtv", np.exp(L - top), grp.table) + TINY)
+            L = L - (loc.logQ - lay.potential[:, None])     # divide by the transition part of Q only
+        G, T = L.shape[:2]
+        top = _lse(loc.A, -1)[..., None] if normalized else L.reshape(G, T, -1).max(axis=-1, keepdims=True)
+        out = np.log(np.exp(L.reshape(G, T, -1) - top) @ lay.table_out + TINY)
         if normalized:
             return out
         out -= out.max(axis=-1, keepdims=True)
@@ -232,13 +267,13 @@ class VBPKernel:
             t0, T = grp.slices(K)
             if T <= 0:
                 continue
-            loc = self._local(gi, grp, msg, lam, tot, action_tot, tau)
+            loc = self._local(gi, msg, lam, tot, action_tot, tau)
             if grp.degree:
-                nu_new[grp.edges, t0:t0 + T] = self._to_parents(grp, loc).reshape(grp.size * grp.degree, T, -1)
+                nu_new[grp.edges, t0:t0 + T] = self._to_parents(gi, loc).reshape(grp.size * grp.degree, T, -1)
             if grp.coupled:
                 mu_new[gi] = self._to_action(loc, tau)
             if grp.kind == "transition":
-                F_new[grp.members, t0 + 1:t0 + T + 1, :grp.card] = self._to_child(gi, grp, loc, normalized=False)
+                F_new[grp.members, t0 + 1:t0 + T + 1, :grp.card] = self._to_child(gi, loc, normalized=False)
         delta = 0.0
         keep = damping
         change = np.abs(nu_new - msg.nu) * self._edge_valid
@@ -276,18 +311,18 @@ class VBPKernel:
             t0, T = grp.slices(K)
             if T <= 0:
                 continue
-            loc = self._local(gi, grp, msg, lam, tot, action_tot, tau)
+            loc = self._local(gi, msg, lam, tot, action_tot, tau)
             logq_p = loc.A - _lse(loc.A, -1)[..., None]                           # (G, T, P)
             q_p = np.exp(logq_p)
-            q_pc = q_p[..., None] * np.exp(loc.logqc)                           # (G, T, P, C)
+            q_pc = q_p[:, :, None, :] * np.exp(loc.logqc)                       # (G, T, C, P)
             if not self.maxent:
                 total -= float((q_p * logq_p).sum())                            # H(p)
             if grp.kind == "transition":
                 if not self.maxent:
-                    q_child = np.exp(self._to_child(gi, grp, loc, normalized=True) + loc.B)
+                    q_child = np.exp(self._to_child(gi, loc, normalized=True) + loc.B)
                     total += float((q_pc * loc.logQ).sum() - (q_child * loc.B).sum())
                 else:
-                    total += float((q_pc * self._potential[gi][:, None]).sum())
+                    total += float((q_pc * self._layouts[gi].potential[:, None]).sum())
             else:
                 total += float((q_pc * loc.logQ).sum())
             if grp.coupled:
@@ -308,7 +343,7 @@ class VBPKernel:
         s1 = np.einsum("ta,gac->gtc", e, grp.action_onehot)
         s2 = np.einsum("ta,gac->gtc", e * s, grp.action_onehot)
         within = np.where(s1 > 0, np.log(np.maximum(s1, TINY)) - s2 / np.maximum(s1, TINY), 0.0)
-        q_c = q_pc.sum(axis=2)
+        q_c = q_pc.sum(axis=-1)
         return float(-(q_pc * logqc).sum() + (q_c * within).sum())
 
     @staticmethod
