@@ -40,11 +40,17 @@ def recorded_round_rewards(entries: list[Entry]) -> list[float]:
             for m in re.findall(r"<round-reward>([^<]+)</round-reward>", e.text)]
 
 
-def scripted_player(answers: list[dict[str, bool]], seen: list[tuple[dict[str, bool], int]]) -> Player:
+def recorded_turn_times(entries: list[Entry]) -> list[float]:
+    """The time-left of each recorded turn, in seconds."""
+    return [float(m) / 1000 for e in entries if e.direction == "S>C" and e.text and "<turn>" in e.text
+            for m in re.findall(r"<turn><turn-num>\d+</turn-num><time-left>([^<]+)</time-left>", e.text)]
+
+
+def scripted_player(answers: list[dict[str, bool]], seen: list[tuple[dict[str, bool], int, float | None]]) -> Player:
     queue = list(answers)
 
     def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
-        seen.append((state, steps_left))
+        seen.append((state, steps_left, time_left))
         return queue.pop(0)
 
     return Player(decide=decide, horizon=40, state_fluents=frozenset(f"running(c{i})" for i in range(1, 11)),
@@ -56,7 +62,7 @@ def scripted_player(answers: list[dict[str, bool]], seen: list[tuple[dict[str, b
 def test_replayed_session_gets_the_recorded_messages_in_order(recording: str, framing: str) -> None:
     entries = load_recording(recording)
     server = ReplayServer(entries)
-    seen: list[tuple[dict[str, bool], int]] = []
+    seen: list[tuple[dict[str, bool], int, float | None]] = []
     infos: list[SessionInfo] = []
 
     def make_player(info: SessionInfo) -> Player:
@@ -69,8 +75,9 @@ def test_replayed_session_gets_the_recorded_messages_in_order(recording: str, fr
     client_messages = [e for e in entries if e.direction == "C>S" and e.text is not None]
     assert len(server.received) == len(client_messages)
     # the bridge saw the recorded states and counted steps down from the horizon
-    assert [s for s, _ in seen] == recorded_states(entries)
-    assert [k for _, k in seen] == [40 - t for _ in range(3) for t in range(40)]
+    assert [s for s, _, _ in seen] == recorded_states(entries)
+    assert [k for _, k, _ in seen] == [40 - t for _ in range(3) for t in range(40)]
+    assert [t for _, _, t in seen] == recorded_turn_times(entries) and len(seen) == 120
     # rewards: the server's round rewards, which the immediate rewards add up to
     assert [r.reward for r in result.rounds] == recorded_round_rewards(entries)
     assert result.consistent and all(r.reward_sum is not None for r in result.rounds)

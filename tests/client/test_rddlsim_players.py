@@ -1,0 +1,90 @@
+"""The bridge's players: state and action conversion of the in-process player, budgets, task resolution."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from client.rddlsim import SessionInfo
+from client.rddlsim_players import _Budget, compile_task, local_player, noop_player, resolve_task
+from client.rddlsim_protocol import TaskText
+from planner.agents import REGISTRY, Agent, Diagnostics, build_agent
+from planner.rddl import catalog
+
+
+@pytest.fixture(scope="module")
+def sysadmin():  # type: ignore[no-untyped-def]
+    return catalog.load("sysadmin_inst_mdp__1")
+
+
+def test_local_player_decides_like_the_agent_on_the_same_vector(sysadmin) -> None:  # type: ignore[no-untyped-def]
+    """States go in by name, actions come out by name: the player equals the agent on the converted state."""
+    mdp = sysadmin
+    player = local_player(mdp, "arollout", {"lookahead": 3, "seed": 2}, seed=5)
+    reference = build_agent("arollout", mdp, lookahead=3, seed=2)
+    rng = np.random.default_rng(0)
+    player.start_round(1, 0)
+    reference.reset(5 + 1)
+    chosen = set()
+    for steps_left in range(40, 30, -1):
+        vector = rng.integers(0, 2, mdp.n_states)
+        state = {name: bool(v) for name, v in reversed(list(zip(mdp.state_names, vector)))}  # order must not matter
+        answer = player.decide(state, steps_left, None)
+        index = reference.act(vector, steps_left)
+        assert answer == {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[index])}
+        chosen.add(index)
+    assert len(chosen) > 1
+    assert player.state_fluents == frozenset(mdp.state_names) and player.action_fluents == frozenset(mdp.action_fluents)
+    assert player.horizon == mdp.horizon and player.max_nondef_actions == mdp.max_nondef_actions
+
+
+def test_budget_shares_the_session_time_over_the_decisions_left() -> None:
+    budget = _Budget(horizon=40, step_seconds=None)
+    budget.rounds_after = 2
+    assert budget.seconds(10, 90.0) == pytest.approx(90.0 / (10 + 2 * 40))
+    assert budget.seconds(10, None) is None and budget.seconds(10, -5.0) == 0.0
+    assert _Budget(horizon=40, step_seconds=0.25).seconds(10, 90.0) == 0.25
+
+
+class ProbeAgent(Agent):
+    """Plays noop and records the deadline of every decision."""
+
+    name = "probe"
+    deadlines: list[float | None] = []
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        self.deadlines.append(deadline)
+        return Diagnostics(action=0)
+
+
+def test_local_player_passes_a_deadline_from_the_time_left(sysadmin, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setitem(REGISTRY, "probe", f"{__name__}:ProbeAgent")
+    monkeypatch.setattr(ProbeAgent, "deadlines", [])
+    player = local_player(sysadmin, "probe")
+    player.start_round(1, 1)  # one more round after this one
+    state = {name: True for name in sysadmin.state_names}
+    before = time.monotonic()
+    player.decide(state, 40, 8.0)  # 8 s for 40 + 40 decisions
+    after = time.monotonic()
+    player.decide(state, 40, None)
+    fixed = local_player(sysadmin, "probe", step_seconds=0.5)
+    fixed.decide(state, 40, None)
+    first, unknown, explicit = ProbeAgent.deadlines
+    assert before + 0.1 <= first <= after + 0.1 and unknown is None
+    assert explicit is not None and explicit - time.monotonic() <= 0.5
+
+
+def test_noop_player_and_task_resolution(sysadmin) -> None:  # type: ignore[no-untyped-def]
+    assert noop_player().decide({}, 3, None) == {}
+    info = SessionInfo("sysadmin_inst_mdp__1", 1, 3, None, None)
+    task = resolve_task(info)  # the 2011 server sent no task: the shipped files
+    files = catalog.find("sysadmin_inst_mdp__1")
+    assert task == TaskText(files.domain_path.read_text(), files.instance_path.read_text())
+    assert compile_task(info).state_names == sysadmin.state_names
+    sent = SessionInfo("sysadmin_inst_mdp__1", 1, 3, None, task)
+    assert resolve_task(sent) is task
+    assert compile_task(sent).state_names == sysadmin.state_names
+    with pytest.raises(LookupError, match="unknown instance 'nope_inst_mdp__1'"):
+        resolve_task(SessionInfo("nope_inst_mdp__1", 1, 3, None, None))
