@@ -65,7 +65,12 @@ def test_every_instance_compiles(name: str) -> None:
 @pytest.mark.parametrize("name", DEFAULT_FULL)
 def test_full_pipeline(name: str) -> None:
     files = catalog.find(name)
-    _check(compile_files(files.domain_path, files.instance_path), name)
+    mdp = compile_files(files.domain_path, files.instance_path)
+    _check(mdp, name)
+    if files.domain == "elevators":  # the invariant finder is wired in: one floor per elevator
+        floors = {frozenset(mdp.state_names[m] for m in inv.members) for inv in mdp.invariants
+                  if inv.kind == "exactly_one"}
+        assert frozenset(n for n in mdp.state_names if n.startswith("elevator-at-floor(e0,")) in floors
 
 
 @pytest.mark.slow

@@ -120,3 +120,18 @@ def test_action_constraint_filters_and_noop_must_stay_legal() -> None:
 def test_zero_horizon() -> None:
     with pytest.raises(RDDLError, match=r"<text>:instance:\d+: horizon 0 must be at least 1"):
         compile_text(DOMAIN, INSTANCE.replace("horizon = 10;", "horizon = 0;"))
+
+
+def test_domain_without_reward_section() -> None:
+    start = DOMAIN.index("  reward =")
+    broken = DOMAIN[:start] + DOMAIN[DOMAIN.index(";", start) + 2:]
+    with pytest.raises(RDDLError, match=r"<text>:domain:1: the domain has no reward section"):
+        compile_text(broken, INSTANCE)
+
+
+def test_whole_problem_in_one_text_and_duplicate_blocks() -> None:
+    assert compile_text(DOMAIN + INSTANCE, "").n_states == 2
+    with pytest.raises(RDDLError, match=r"<text>:instance:\d+: a second domain block \(the first is in <text>:domain\)"):
+        compile_text(DOMAIN, DOMAIN + INSTANCE)
+    with pytest.raises(RDDLError, match=r"no instance block found"):
+        compile_text(DOMAIN, "")
