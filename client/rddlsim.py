@@ -150,6 +150,9 @@ def parse_address(text: str) -> tuple[str, int]:
 
 def _state_dict(turn: Turn, player: Player, where: str) -> dict[str, bool]:
     """Boolean state from a turn, with omitted fluents at their defaults (``ProtocolError`` for anything else)."""
+    if not turn.observed:
+        raise ProtocolError("the turn carries no observations (a POMDP task); the bridge plays fully observed MDPs",
+                            where)
     state: dict[str, bool] = {}
     for name, raw in turn.fluents.items():
         value = _BOOLEANS.get(raw.lower())

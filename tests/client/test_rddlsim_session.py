@@ -239,6 +239,14 @@ def test_state_fluents_are_checked_and_defaults_fill_omissions() -> None:
     with pytest.raises(ProtocolError, match=r"state fluent running\(c\d+\) has the value '3'; only boolean"):
         run(numeric_script)
 
+    def pomdp_script(conn: Connection) -> None:
+        opening(conn, 0)
+        conn.send("<turn><turn-num>1</turn-num><time-left>5.0</time-left><immediate-reward>0.0</immediate-reward>"
+                  "<no-observed-fluents/></turn>")
+
+    with pytest.raises(ProtocolError, match=r"no observations \(a POMDP task\).*\(round 1, turn 1\)"):
+        run(pomdp_script)
+
 
 def test_server_addresses() -> None:
     assert parse_address("127.0.0.1:2323") == ("127.0.0.1", 2323) and parse_address("[::1]:80") == ("::1", 80)
