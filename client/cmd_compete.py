@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from client.cmd_rddl import add_agent_arguments, agent_options
+from client.cmd_rddl import agent_options
 
 if TYPE_CHECKING:
     from client.rddlsim import Player, SessionInfo
@@ -27,8 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--endpoint", default=None, metavar="ZENOH",
                    help="planner daemon endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--local", action="store_true", help="plan in this process instead of on the planner daemon")
-    add_agent_arguments(p, default_agent="vbp")
-    p.set_defaults(agent=None)
+    p.add_argument("--agent", default=None,
+                   help="agent name (default: the daemon's default agent; vbp with --local; see 'ippc agents')")
+    p.add_argument("--lookahead", type=int, help="lookahead in decisions (planners only)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="agent option (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="agent seed; round r is played with seed SEED+r (default 0)")
     p.add_argument("--step-seconds", type=float, default=None,
                    help="planning seconds per decision (default: the server's time left over the decisions left)")

@@ -43,7 +43,12 @@ from client.rddlsim_protocol import (
     split_ground_name,
 )
 
-Decider = Callable[[dict[str, bool], int, "float | None"], dict[str, bool]]
+# (state fluent -> value, decisions left in the round, seconds left (rddlsim: for the whole session) or None)
+# -> action fluent -> value; the fluents mapped to True are sent, the others keep their default (false for every
+# IPPC 2011 action fluent).
+Decider = Callable[[dict[str, bool], int, float | None], dict[str, bool]]
+# (round number from 1, turn number from 1, state, true action fluents sent)
+TurnHook = Callable[[int, int, dict[str, bool], list[str]], None]
 IPPC_HORIZON = 40  # decisions per round when the player does not know the task's horizon
 _BOOLEANS = {"true": True, "false": False}
 
@@ -218,8 +223,7 @@ class _Session:
             expected = " or ".join(_TAGS[k] for k in kinds)
             raise ProtocolError(f"the server sent <{_TAGS[type(message)]}> where {expected} was expected", where)
 
-    def play_round(self, round_num: int, player: Player, on_turn: Callable[[int, int, dict[str, bool],
-                                                                                 list[str]], None] | None) -> None:
+    def play_round(self, round_num: int, player: Player, on_turn: TurnHook | None) -> None:
         rounds_left = self.result.info.num_rounds - round_num if self.result.info else 0
         _guarded("starting the round", f"round {round_num}", player.start_round, round_num, rounds_left)
         self.channel.send(round_request(), f"round {round_num}, round-request")
@@ -296,7 +300,7 @@ _TAGS: dict[type, str] = {SessionInit: "session-init", RoundInit: "round-init", 
 def play_session(address: tuple[str, int], instance: str, make_player: Callable[[SessionInfo], Player], *,
                  client_name: str = "ippc", framing: str = "nul", connect_timeout: float = 10.0,
                  reply_timeout: float = 60.0, probe_seconds: float = 1.0,
-                 on_turn: Callable[[int, int, dict[str, bool], list[str]], None] | None = None,
+                 on_turn: TurnHook | None = None,
                  on_round: Callable[[RoundResult], None] | None = None) -> SessionResult:
     """Play one whole competition session on ``instance`` and return its result.
 
