@@ -118,4 +118,28 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def run_leaderboard(args: argparse.Namespace) -> int:
-    raise ValueError("leaderboard is not available yet")
+    from client.leaderboard import build, render_text, write_outputs
+    from client.store import Store
+
+    with Store(args.db, create=False) as store:
+        if args.runs:
+            print(runs_table(store))
+            print()
+        board = build(store, args.protocol, args.ceiling)
+    print(render_text(board))
+    if args.out:
+        for path in write_outputs(board, args.out):
+            print(f"wrote {path}")
+    return 0
+
+
+def runs_table(store) -> str:  # noqa: ANN001 - a client.store.Store
+    """The stored runs: id, agent, options, lookahead, episodes ok/failed, code version, transport, times."""
+    lines = [f"{'run':>4}  {'agent':24} {'lookahead':>9} {'ok':>6} {'failed':>6}  {'code':18} {'transport':10} "
+             "created -> finished"]
+    for run in store.runs():
+        eps = store.episodes(run_id=run.id)
+        ok = sum(1 for e in eps if e.status == "ok")
+        lines.append(f"{run.id:>4}  {run.key.label:24} {run.key.lookahead or '-':>9} {ok:>6} {len(eps) - ok:>6}  "
+                     f"{run.code_version:18} {run.transport:10} {run.created} -> {run.finished or 'unfinished'}")
+    return "\n".join(lines)

@@ -139,7 +139,11 @@ def fingerprint(mdp: FactoredMDP) -> str:
 
 
 def instance_record(ref: InstanceRef, mdp: FactoredMDP) -> InstanceRecord:
-    return InstanceRecord(instance_name(ref, mdp), ref.source if ref.is_file else "catalog", mdp.domain,
+    """What the store keeps about an instance; a shipped one is filed under its catalog domain (``sysadmin``)."""
+    from planner.rddl import catalog
+
+    domain = mdp.domain if ref.is_file else catalog.find(ref.source).domain
+    return InstanceRecord(instance_name(ref, mdp), ref.source if ref.is_file else "catalog", domain,
                           mdp.horizon, mdp.state_names, fingerprint(mdp))
 
 
