@@ -136,8 +136,10 @@ class PyRDDLGymOracle:
 
     def __init__(self, domain_path: str | Path, instance_path: str | Path) -> None:
         self.domain_path, self.instance_path = Path(domain_path), Path(instance_path)
+        # Two parses: pyRDDLGym's tracer writes ids into the expression objects, so the lifted reference simulator
+        # must not share them with the grounded model (tracing one would corrupt the other's cache).
+        self.lifted = RDDLLiftedModel(_parse(self.domain_path, self.instance_path))
         ast = _parse(self.domain_path, self.instance_path)
-        self.lifted = RDDLLiftedModel(ast)
         for var in list(self.lifted.state_fluents) + list(self.lifted.action_fluents):
             if self.lifted.variable_ranges[var] != "bool":
                 raise OracleError(f"fluent {var} has range {self.lifted.variable_ranges[var]}; only bool is supported")
