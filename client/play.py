@@ -85,18 +85,20 @@ def play_episode(planner: _Planner, mdp: FactoredMDP, seed: int, max_reconnects:
     state = sim.reset()
     states, actions, rewards, seconds = [state], [], [], []
     planners, reconnects, fallbacks = [planner.session.planner_id], 0, 0
-    planner.session.start_episode(seed)
-    t = 0
+    t, needs_reset = 0, True
     while t < mdp.horizon:
         try:
+            if needs_reset:
+                planner.session.start_episode(seed, step=t)
+                needs_reset = False
             reply = planner.session.act(t, state, mdp.horizon - t)
         except PlannerUnavailable as exc:
             if reconnects >= max_reconnects:
                 raise
             planner.reopen(exc)
-            planner.session.start_episode(seed, step=t)
             planners.append(planner.session.planner_id)
             reconnects += 1
+            needs_reset = True
             continue
         row = mdp.actions[reply.action_index]
         if reply.action != dict(zip(mdp.action_fluents, map(bool, row))):

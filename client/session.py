@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from server import protocol as P
-from server.config import DEFAULT_ENDPOINT, KEY_PREFIX, key_of
+from server.config import DEFAULT_ENDPOINT, KEY_PREFIX, key_of, zenoh_message
 
 
 class PlannerUnavailable(RuntimeError):
@@ -58,7 +58,7 @@ def client_config(endpoint: str, timeout: float, zenoh_config: str | None = None
         try:
             cfg = zenoh.Config.from_file(zenoh_config)
         except zenoh.ZError as exc:
-            raise ValueError(f"zenoh config {zenoh_config}: {exc}") from None
+            raise ValueError(f"zenoh config {zenoh_config}: {zenoh_message(exc)}") from None
     else:
         cfg = zenoh.Config()
         cfg.insert_json5("mode", '"client"')
@@ -75,7 +75,7 @@ def _open_zenoh(endpoint: str, timeout: float, zenoh_config: str | None) -> Any:
         return zenoh.open(client_config(endpoint, timeout, zenoh_config))
     except zenoh.ZError as exc:
         raise PlannerUnavailable(f"cannot connect to a planner daemon or router at {endpoint} within "
-                                 f"{timeout:g} s ({exc}); is 'ippc serve' running there?") from None
+                                 f"{timeout:g} s ({zenoh_message(exc)}); is 'ippc serve' running there?") from None
 
 
 def _planner_ids(zs: Any, timeout: float) -> list[str]:

@@ -35,6 +35,11 @@ class ConfigError(ValueError):
     """A setting or the configuration file is invalid; the message names the key and value."""
 
 
+def zenoh_message(exc: BaseException) -> str:
+    """A zenoh error's message without the Rust source location zenoh appends (`` at /...rs:123.``)."""
+    return re.sub(r"\s+at\s+\S+\.rs:\d+\.?\s*$", "", str(exc))
+
+
 def key_of(planner_id: str, leaf: str) -> str:
     """The Zenoh key ``ippc/planner/<planner_id>/<leaf>`` (``rpc`` for requests, ``alive`` for liveliness)."""
     return f"{KEY_PREFIX}/{planner_id}/{leaf}"
@@ -158,7 +163,7 @@ def load_config(path: str | Path | None, *, listen: list[str] | None = None, con
         try:
             cfg = zenoh.Config.from_file(str(path))
         except zenoh.ZError as exc:
-            raise ConfigError(f"config file {path}: {exc}") from None
+            raise ConfigError(f"config file {path}: {zenoh_message(exc)}") from None
         section = json.loads(cfg.get_json("plugins/ippc") or "null")
         settings = settings_from_json(section, str(path)) if section is not None else DaemonSettings()
     else:

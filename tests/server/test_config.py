@@ -1,0 +1,89 @@
+"""Daemon settings: the JSON5 file (zenoh's part and plugins/ippc), command-line overrides, bad values."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from server.config import ConfigError, DaemonSettings, check_planner_id, key_of, load_config
+from tests.server.helpers import ROOT
+
+
+def write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_file_settings_and_zenoh_part(tmp_path: Path) -> None:
+    cfg_file = write(tmp_path / "d.json5", """{
+      // a comment: this is JSON5
+      mode: "peer",
+      listen: { endpoints: ["tcp/127.0.0.1:7999"] },
+      plugins: { ippc: { agent: "random", options: { seed: 3 }, workers: 3, session_ttl: 60, planner_id: "p-1" } },
+    }""")
+    cfg, settings = load_config(cfg_file)
+    assert settings.agent == "random" and settings.options == {"seed": 3} and settings.workers == 3
+    assert settings.session_ttl == 60 and settings.planner_id == "p-1"
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert cfg.get_json("scouting/multicast/enabled") == "false"
+    assert cfg.get_json("scouting/gossip/enabled") == "false"
+
+
+def test_defaults_listen_on_loopback_without_scouting() -> None:
+    cfg, settings = load_config(None)
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert cfg.get_json("scouting/multicast/enabled") == "false"
+    assert settings.agent == "vbp" and settings.workers == 1
+    check_planner_id(settings.planner_id)
+    client, _ = load_config(None, connect=["tcp/10.0.0.1:7447"], mode="client")
+    assert json.loads(client.get_json("listen/endpoints")) == []
+    assert json.loads(client.get_json("connect/endpoints")) == ["tcp/10.0.0.1:7447"]
+    assert key_of("p1", "rpc") == "ippc/planner/p1/rpc"
+
+
+def test_command_line_overrides(tmp_path: Path) -> None:
+    base = DaemonSettings(planner_id="a", agent="vbp", options={"lookahead": 9, "damping": 0.5})
+    same = base.with_overrides(agent="vbp", options={"lookahead": 4}, workers=None)
+    assert same.options == {"lookahead": 4, "damping": 0.5} and same.workers == 1
+    other = base.with_overrides(agent="random")
+    assert other.agent == "random" and other.options == {}        # vbp's options do not follow another agent
+    assert base.with_overrides(planner_id="b").planner_id == "b"
+
+
+@pytest.mark.parametrize(("body", "match"), [
+    ('{plugins: {ippc: {agnt: "vbp"}}}', "unknown setting.*agnt under plugins/ippc"),
+    ('{plugins: {ippc: {workers: 0}}}', "setting workers must be a positive integer, got 0"),
+    ('{plugins: {ippc: {workers: "2"}}}', "setting workers must be a positive integer, got '2'"),
+    ('{plugins: {ippc: {margin: 1.5}}}', r"setting margin must be a fraction in \[0, 1\), got 1.5"),
+    ('{plugins: {ippc: {session_ttl: -1}}}', "setting session_ttl must be a positive number of seconds"),
+    ('{plugins: {ippc: {planner_id: "a/b"}}}', "planner id 'a/b' must be 1-64 characters"),
+    ('{plugins: {ippc: {mdp_files: ["/no/such.npz"]}}}', "mdp_files: /no/such.npz does not exist"),
+    ('{plugins: {ippc: {agents: {x: "nocolon"}}}}', "setting agents must map names to 'module:Class'"),
+    ('{plugins: {ippc: [1]}}', r"bad.json5: plugins.ippc must be object$"),
+    ('{mode: "peer", lisen: {}}', "unknown field `lisen`"),
+])
+def test_bad_files_name_the_key(tmp_path: Path, body: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        load_config(write(tmp_path / "bad.json5", body))
+
+
+def test_missing_file_and_bad_mode(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="config file .*nope.json5 does not exist"):
+        load_config(tmp_path / "nope.json5")
+    with pytest.raises(ConfigError, match="mode 'bridge' is not one of peer, client, router"):
+        load_config(None, mode="bridge")
+
+
+def test_serve_reports_bad_settings_as_one_line(tmp_path: Path) -> None:
+    bad = write(tmp_path / "bad.json5", '{plugins: {ippc: {workers: 0}}}')
+    out = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--config", str(bad)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert out.stderr.strip() == "ippc: error: setting workers must be a positive integer, got 0"
+    unknown = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--agent", "nobody"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+    assert unknown.returncode == 2 and "unknown agent 'nobody'" in unknown.stderr
