@@ -29,15 +29,16 @@ def _distribution_ok(expr: E.Expr) -> bool:
     return not E.is_random(expr)
 
 
-def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray) -> tuple[Transition, int]:
-    """The CPT of one fluent, and its number of parents before pruning."""
+def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray,
+                       source: str | None = None) -> tuple[Transition, int]:
+    """The CPT of one fluent, and its number of parents before pruning; errors name ``source``."""
     if not _distribution_ok(cpf):
-        raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name)
+        raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name, source)
     tab = tabulate(cpf, actions, E.probability_true)
     p_true = tab.table
     if not np.all(np.isfinite(p_true)) or np.any(p_true < 0.0) or np.any(p_true > 1.0):
         raise RDDLError(f"the CPF of {name} gives a Bernoulli probability outside [0, 1] "
-                        f"(range {np.nanmin(p_true):g} .. {np.nanmax(p_true):g})")
+                        f"(range {np.nanmin(p_true):g} .. {np.nanmax(p_true):g})", source)
     table = np.stack([1.0 - p_true, p_true], axis=-1)
     return Transition(tab.parents, tab.action_class, table), len(tab.folded_parents)
 
@@ -45,7 +46,7 @@ def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray) -> tuple[Tra
 def compile_rewards(task: GroundTask, actions: np.ndarray) -> tuple[RewardTerm, ...]:
     """The additive reward terms of ``task``, each over its state parents x action classes."""
     if E.is_random(task.reward):
-        raise UnsupportedFeatureError("random draws in the reward", "reward")
+        raise UnsupportedFeatureError("random draws in the reward", "reward", task.domain_file)
     terms = []
     for piece in split_reward(task.reward):
         tab = tabulate(piece.expr, actions)
@@ -61,7 +62,7 @@ def compile_mdp(task: GroundTask) -> FactoredMDP:
     actions = legal_actions(task)
     transitions, folded = [], []
     for name, cpf in zip(task.state_names, task.cpfs):
-        transition, n_folded = compile_transition(cpf, name, actions)
+        transition, n_folded = compile_transition(cpf, name, actions, task.domain_file)
         transitions.append(transition)
         folded.append(n_folded)
     metadata = {

@@ -169,7 +169,7 @@ class _Grounder:
                                           pvar.name)
 
     def _unsupported(self, feature: str, where: str) -> UnsupportedFeatureError:
-        located = self.dsrc.error("", where.rstrip("'"))
+        located = self.dsrc.error("", where.split("(")[0])
         return UnsupportedFeatureError(feature, where, located.file, located.line, located.fragment)
 
     def _ground_fluents(self, kind: str) -> list[tuple[str, tuple[str, ...]]]:
@@ -192,7 +192,8 @@ class _Grounder:
             raise src.error(f"{section}: {name} takes {len(types)} argument(s), got {len(args)}", name)
         for obj, ptype in zip(args, types):
             if self.object_type.get(obj) != ptype:
-                what = "unknown object" if obj not in self.object_type else f"an object of type {self.object_type[obj]!r}"
+                what = ("unknown object" if obj not in self.object_type
+                        else f"an object of type {self.object_type[obj]!r}")
                 raise src.error(f"{section}: argument {obj!r} of {name} is {what}, expected type {ptype!r}", obj)
         return args
 
@@ -330,22 +331,22 @@ class _Grounder:
         elif group == "randomvar" and op in ("Bernoulli", "KronDelta"):
             out = (op, args[0])
         elif group == "randomvar":
-            raise UnsupportedFeatureError(f"non-Bernoulli distributions ({op})", self.context, self.dsrc.name)
+            raise self._unsupported(f"non-Bernoulli distributions ({op})", self.context)
         else:
-            raise UnsupportedFeatureError(f"{group} {op}".replace("_", " "), self.context, self.dsrc.name)
+            raise self._unsupported(f"{group} {op}".replace("_", " "), self.context)
         self._decoded[key] = out
         return out
 
     def _param(self, item: Any) -> str:
         if isinstance(item, str):
             if item.startswith("@"):
-                raise UnsupportedFeatureError("enum values as arguments", self.context, self.dsrc.name)
+                raise self._unsupported("enum values as arguments", self.context)
             return item
         if isinstance(item, Expression) and item.etype[0] == "pvar" and not item.args[1]:
             obj = item.args[0]
             if obj in self.object_type:
                 return obj
-        raise UnsupportedFeatureError("nested fluents as arguments", self.context, self.dsrc.name)
+        raise self._unsupported("nested fluents as arguments", self.context)
 
     def _junction_parts(self, node: Expression, op: str) -> list[Expression]:
         if node.etype[0] == "boolean" and _JUNCTIONS.get(node.etype[1]) == _JUNCTIONS[op]:
@@ -438,13 +439,13 @@ class _Grounder:
 
     def _ground_pvar(self, name: str, params: tuple[str, ...], binding: dict[str, str]) -> E.Expr:
         if name.startswith(("?", "@")):
-            raise UnsupportedFeatureError("object-valued expressions", self.context, self.dsrc.name)
+            raise self._unsupported("object-valued expressions", self.context)
         pvar = self.pvars.get(name)
         if pvar is None:
             if name.endswith("'") and name[:-1] in self.pvars:
-                raise UnsupportedFeatureError("next-state fluents inside expressions", self.context, self.dsrc.name)
+                raise self._unsupported("next-state fluents inside expressions", self.context)
             if name in self.object_type:
-                raise UnsupportedFeatureError("object-valued expressions", self.context, self.dsrc.name)
+                raise self._unsupported("object-valued expressions", self.context)
             raise self._error(f"unknown fluent {name!r}")
         if len(params) != pvar.arity:
             raise self._error(f"{name} takes {pvar.arity} argument(s), got {len(params)}")

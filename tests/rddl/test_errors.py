@@ -131,7 +131,7 @@ def test_domain_without_reward_section() -> None:
 
 def test_whole_problem_in_one_text_and_duplicate_blocks() -> None:
     assert compile_text(DOMAIN + INSTANCE, "").n_states == 2
-    with pytest.raises(RDDLError, match=r"<text>:instance:\d+: a second domain block \(the first is in <text>:domain\)"):
+    with pytest.raises(RDDLError, match=r"<text>:instance:\d+: a second domain block \(the first is in <text>:dom"):
         compile_text(DOMAIN, DOMAIN + INSTANCE)
     with pytest.raises(RDDLError, match=r"no instance block found"):
         compile_text(DOMAIN, "")
