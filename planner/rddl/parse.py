@@ -142,6 +142,11 @@ def _parse_blocks(source: Source) -> dict[str, Any]:
     return blocks or {}
 
 
+def _normalize_newlines(text: str) -> str:
+    """Windows (CRLF) and old Mac (CR) line ends as LF: the lexer counts lines on LF only."""
+    return text.replace("\r\n", "\n").replace("\r", "\n")
+
+
 def parse(domain_text: str, instance_text: str, domain_name: str = "<domain>",
           instance_name: str = "<instance>") -> ParsedRDDL:
     """Parse a domain text and an instance text (which holds the non-fluents and instance blocks).
@@ -149,7 +154,8 @@ def parse(domain_text: str, instance_text: str, domain_name: str = "<domain>",
     Either text may hold several blocks (a whole problem in one text is accepted), but each block kind must
     appear exactly once overall. Raises ``RDDLError`` naming file and line.
     """
-    domain_source, instance_source = Source(domain_name, domain_text), Source(instance_name, instance_text)
+    domain_source = Source(domain_name, _normalize_newlines(domain_text))
+    instance_source = Source(instance_name, _normalize_newlines(instance_text))
     found: dict[str, tuple[Any, Source]] = {}
     for source in (domain_source, instance_source):
         for kind, block in _parse_blocks(source).items():

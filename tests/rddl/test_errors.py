@@ -100,7 +100,7 @@ def test_constraint_violated_by_non_fluents_names_it() -> None:
     instance = files.instance_path.read_text().replace("NOISE-PROB(x1,y1) = 0.020850267;", "NOISE-PROB(x1,y1) = 1.5;")
     with pytest.raises(RDDLError, match=r"constraint violated by the instance's non-fluents: <text>:domain:47: "
                                         r"forall_\{\?x : x_pos, \?y : y_pos\}"):
-        compile_text(files.domain_path.read_text().replace("\r", ""), instance)
+        compile_text(files.domain_path.read_text(), instance)
 
 
 def test_bernoulli_probability_out_of_range() -> None:
@@ -135,3 +135,10 @@ def test_whole_problem_in_one_text_and_duplicate_blocks() -> None:
         compile_text(DOMAIN, DOMAIN + INSTANCE)
     with pytest.raises(RDDLError, match=r"no instance block found"):
         compile_text(DOMAIN, "")
+
+
+def test_windows_line_ends_are_accepted_and_lines_still_count() -> None:
+    assert compile_text(DOMAIN.replace("\n", "\r\n"), INSTANCE.replace("\n", "\r\n")).n_states == 2
+    broken = INSTANCE.replace("horizon = 10;", "horizon = ;").replace("\n", "\r\n")
+    with pytest.raises(RDDLError, match=rf"<text>:instance:{_line_of(INSTANCE, 'horizon')}: syntax error"):
+        compile_text(DOMAIN, broken)
