@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="planning seconds per decision (default: the server's time left over the decisions left)")
     p.add_argument("--reply-timeout", type=float, default=60.0,
                    help="seconds to wait for each server message (default 60)")
+    p.add_argument("--transcript", metavar="FILE",
+                   help="write every message to FILE, one line each (C>S / S>C, seconds, Python string literal)")
     p.add_argument("--connect-timeout", type=float, default=10.0,
                    help="seconds to keep retrying a refused connection (default 10)")
     p.set_defaults(func=run_compete)
@@ -95,10 +97,11 @@ def run_compete(args: argparse.Namespace) -> int:
             print(f"warning: the server's total {result.total_reward:g} differs from the sum of its round rewards "
                   f"{result.round_total:g}", file=sys.stderr)
 
+    transcript = open(args.transcript, "w", encoding="utf-8") if args.transcript else None  # noqa: SIM115
     try:
         result = play_session(address, args.instance, make_player_factory(args), client_name=args.client_name,
                               framing=args.framing, connect_timeout=args.connect_timeout,
-                              reply_timeout=args.reply_timeout, on_round=show_round)
+                              reply_timeout=args.reply_timeout, on_round=show_round, transcript=transcript)
     except RDDLSimError as exc:
         partial = exc.partial
         if isinstance(partial, SessionResult) and partial.rounds:
@@ -107,5 +110,8 @@ def run_compete(args: argparse.Namespace) -> int:
             show_total(partial)
         print(f"ippc: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if transcript is not None:
+            transcript.close()
     show_total(result)
     return 0

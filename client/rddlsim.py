@@ -19,7 +19,7 @@ import socket
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TextIO
 
 from client.rddlsim_protocol import (
     ActionError,
@@ -35,6 +35,7 @@ from client.rddlsim_protocol import (
     SessionEnd,
     SessionInit,
     TaskText,
+    Transcript,
     Turn,
     actions_message,
     parse_server_message,
@@ -300,12 +301,13 @@ _TAGS: dict[type, str] = {SessionInit: "session-init", RoundInit: "round-init", 
 def play_session(address: tuple[str, int], instance: str, make_player: Callable[[SessionInfo], Player], *,
                  client_name: str = "ippc", framing: str = "nul", connect_timeout: float = 10.0,
                  reply_timeout: float = 60.0, probe_seconds: float = 1.0,
-                 on_turn: TurnHook | None = None,
-                 on_round: Callable[[RoundResult], None] | None = None) -> SessionResult:
+                 on_turn: TurnHook | None = None, on_round: Callable[[RoundResult], None] | None = None,
+                 transcript: TextIO | None = None) -> SessionResult:
     """Play one whole competition session on ``instance`` and return its result.
 
     ``make_player(info)`` is called once after ``session-init`` (it may compile the task). ``on_turn(round, turn,
-    state, true_actions)`` and ``on_round(result)`` observe the session. Raises an ``RDDLSimError`` subclass (with
+    state, true_actions)`` and ``on_round(result)`` observe the session; every message is written to ``transcript``
+    (a text stream) in the format of the recorded sessions, if given. Raises an ``RDDLSimError`` subclass (with
     ``partial`` set to the result so far) if the session cannot be completed.
     """
     result = SessionResult(instance=instance, client_name=client_name)
@@ -313,7 +315,8 @@ def play_session(address: tuple[str, int], instance: str, make_player: Callable[
     player: Player | None = None
     try:
         with connect(host, port, connect_timeout) as sock:
-            channel = Channel(sock, framing, probe_seconds=probe_seconds)
+            channel = Channel(sock, framing, probe_seconds=probe_seconds,
+                              transcript=None if transcript is None else Transcript(transcript))
             session = _Session(channel, result, reply_timeout)
             channel.send(session_request(instance, client_name), "session-request")
             where = "waiting for session-init"

@@ -28,7 +28,7 @@ import time
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TextIO
 from xml.sax.saxutils import escape
 
 from planner.rddl.naming import ground_name  # the project's one naming rule, re-exported for the bridge
@@ -152,16 +152,34 @@ def decode_task(encoded: str) -> TaskText:
 
 
 # ---------------------------------------------------------------------------------------------------- framing
+class Transcript:
+    """Writes every message as one line in the format of the recorded sessions: ``C>S t=0.0123 '<literal>'``.
+
+    ``t`` is seconds since the transcript started; a server that closes the connection is written ``'<EOF>'``.
+    """
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+        self.start = time.monotonic()
+
+    def write(self, direction: str, message: bytes | None) -> None:
+        text = "<EOF>" if message is None else message.decode("utf-8", errors="replace")
+        self.stream.write(f"{direction} t={time.monotonic() - self.start:.4f} {text!r}\n")
+        self.stream.flush()
+
+
 class Channel:
     """One framed, timed message stream over a connected TCP socket.
 
     ``framing`` is ``nul``, ``newlines`` or ``auto``; after the first reply ``self.framing`` holds the detected one.
-    ``quickack=False`` leaves delayed ACKs on (only for measuring what ``TCP_QUICKACK`` saves).
+    ``quickack=False`` leaves delayed ACKs on (only for measuring what ``TCP_QUICKACK`` saves). Every message sent
+    and received is written to ``transcript`` if one is given.
     Every ``receive`` is bounded by its timeout and every send by ``send_timeout``; nothing here blocks without one.
     """
 
     def __init__(self, sock: socket.socket, framing: str = "nul", *, probe_seconds: float = 1.0,
-                 max_message_bytes: int = MAX_MESSAGE_BYTES, quickack: bool = True, send_timeout: float = 30.0) -> None:
+                 max_message_bytes: int = MAX_MESSAGE_BYTES, quickack: bool = True, send_timeout: float = 30.0,
+                 transcript: Transcript | None = None) -> None:
         if framing not in FRAMINGS:
             raise ValueError(f"framing must be one of {', '.join(FRAMINGS)}, got {framing!r}")
         self.sock = sock
@@ -169,6 +187,7 @@ class Channel:
         self.probe_seconds = float(probe_seconds)
         self.max_message_bytes = int(max_message_bytes)
         self.send_timeout = float(send_timeout)
+        self.transcript = transcript
         self._buffer = bytearray()
         self._nul_probe_pending = False
         self._quickack = getattr(socket, "TCP_QUICKACK", None) if quickack else None
@@ -188,6 +207,8 @@ class Channel:
     def send(self, text: str, where: str) -> None:
         """Send one message (``text`` without terminator); ``ServerClosed`` if the connection is gone."""
         payload = text.encode("utf-8")
+        if self.transcript is not None:
+            self.transcript.write("C>S", payload)
         if self.framing is None:
             payload += TERMINATORS["newlines"]
             self._nul_probe_pending = True
@@ -247,10 +268,14 @@ class Channel:
             except OSError as exc:
                 raise ServerClosed(f"the connection broke: {exc}", where) from None
             if not chunk:
+                if self.transcript is not None:
+                    self.transcript.write("S>C", None)
                 tail = f"; {len(self._buffer)} bytes of an unterminated message before it" if self._buffer else ""
                 raise ServerClosed(f"the server closed the connection{tail}", where)
             self._rearm_quickack()
             self._buffer += chunk
+        if self.transcript is not None:
+            self.transcript.write("S>C", message)
         return message
 
     def _framing_hint(self) -> str:

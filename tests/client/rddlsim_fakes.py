@@ -26,16 +26,17 @@ class Entry:
     text: str | None
 
 
-def load_recording(name: str) -> list[Entry]:
-    """Parse a recording: ``DIR t=SECONDS 'literal'``, with ``'<EOF>'`` or a bare ``<EOF>`` for a closed stream."""
+def load_recording(name: str | Path) -> list[Entry]:
+    """Parse a recording (a fixture name or a path): ``DIR t=SECONDS 'literal'``, with ``'<EOF>'`` or a bare
+    ``<EOF>`` for a closed stream."""
     entries = []
     for line in (FIXTURES / name).read_text().splitlines():
         if not line.strip():
             continue
         direction, rest = line[:3], line[4:]
         assert direction in ("C>S", "S>C"), line[:40]
-        quote = rest.find("'")
-        text = None if quote < 0 else ast.literal_eval(rest[quote:])
+        quotes = [i for i in (rest.find("'"), rest.find('"')) if i >= 0]
+        text = ast.literal_eval(rest[min(quotes):]) if quotes else None
         entries.append(Entry(direction, None if text in (None, "<EOF>") else text))
     return entries
 

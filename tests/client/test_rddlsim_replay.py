@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import pytest
 
@@ -113,3 +114,25 @@ def test_replay_in_the_2011_dialect_without_task_or_rewards() -> None:
     assert infos[0].task is None and set(times) == {None}
     assert [r.reward for r in result.rounds] == recorded_round_rewards(entries)
     assert all(r.reward_sum is None for r in result.rounds) and result.consistent
+
+
+def test_transcript_records_the_session_in_the_recordings_format(tmp_path: Path) -> None:
+    entries = load_recording("random_client.log")
+    path = tmp_path / "session.log"
+    with path.open("w") as stream:
+        server = ReplayServer(entries)
+        first = play_session(server.address, "sysadmin_inst_mdp__1", lambda info: scripted_player(
+            recorded_actions(entries), []), transcript=stream, reply_timeout=10)
+        server.join()
+    written = load_recording(path)
+    assert [e.text for e in written if e.direction == "S>C"] == \
+        [e.text for e in entries if e.direction == "S>C" and e.text is not None]
+    assert [canonical(e.text) for e in written if e.direction == "C>S"] == \
+        [canonical(e.text) for e in entries if e.direction == "C>S" and e.text is not None]
+    assert written[-1].text is not None and "<session-end>" in written[-1].text  # the client closes after it
+    # the transcript is itself a recording that replays to the same session
+    again = ReplayServer(written)
+    second = play_session(again.address, "sysadmin_inst_mdp__1", lambda info: scripted_player(
+        recorded_actions(written), []), reply_timeout=10)
+    again.join()
+    assert [r.reward for r in second.rounds] == [r.reward for r in first.rounds]

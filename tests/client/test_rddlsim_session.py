@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 
@@ -263,12 +264,14 @@ def test_every_error_is_an_rddlsim_error_with_its_location() -> None:
 
 
 # ------------------------------------------------------------------------------------------------------- CLI
-def test_compete_command_prints_rounds_and_total(capsys: pytest.CaptureFixture[str]) -> None:
-    server = ReplayServer(load_recording("noop_sysadmin1_3rounds.log"))
+def test_compete_command_prints_rounds_and_total(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    recording = load_recording("noop_sysadmin1_3rounds.log")
+    server = ReplayServer(recording)
     host, port = server.address
     code = main(["compete", "--server", f"{host}:{port}", "--instance", "sysadmin_inst_mdp__1", "--agent", "noop",
-                 "--local", "--client-name", "pytest"])
+                 "--local", "--client-name", "pytest", "--transcript", str(tmp_path / "t.log")])
     server.join()
+    assert len(load_recording(tmp_path / "t.log")) == len([e for e in recording if e.text is not None])
     out = capsys.readouterr().out.splitlines()
     assert code == 0
     assert out[0] == "session 3: 3 rounds of sysadmin_inst_mdp__1, task from session-init"
