@@ -34,7 +34,7 @@ def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray,
     """The CPT of one fluent, and its number of parents before pruning; errors name ``source``."""
     if not _distribution_ok(cpf):
         raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name, source)
-    tab = tabulate(cpf, actions, E.probability_true)
+    tab = tabulate(cpf, actions, f"the CPF of {name}", E.probability_true)
     p_true = tab.table
     if not np.all(np.isfinite(p_true)) or np.any(p_true < 0.0) or np.any(p_true > 1.0):
         raise RDDLError(f"the CPF of {name} gives a Bernoulli probability outside [0, 1] "
@@ -49,11 +49,11 @@ def compile_rewards(task: GroundTask, actions: np.ndarray) -> tuple[RewardTerm, 
         raise UnsupportedFeatureError("random draws in the reward", "reward", task.domain_file)
     terms = []
     for piece in split_reward(task.reward):
-        tab = tabulate(piece.expr, actions)
+        label = E.to_text(piece.expr, task.state_names, task.action_names)
+        tab = tabulate(piece.expr, actions, f"reward term {label[:80]}")
         if not np.all(np.isfinite(tab.table)):
             raise RDDLError(f"the reward of {task.instance} is not finite in some state")
-        terms.append(RewardTerm(tab.parents, tab.action_class, tab.table,
-                                label=E.to_text(piece.expr, task.state_names, task.action_names)))
+        terms.append(RewardTerm(tab.parents, tab.action_class, tab.table, label=label))
     return tuple(terms)
 
 

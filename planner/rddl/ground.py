@@ -161,6 +161,8 @@ class _Grounder:
                 feature = ("enum/object-valued fluents" if pvar.range not in _RANGES
                            else f"non-boolean {pvar.fluent_type}s ({pvar.range})")
                 raise self._unsupported(feature, where)
+            if pvar.fluent_type == "action-fluent" and pvar.default is not False:
+                raise self._unsupported("action fluents whose default is not false", where)
             if pvar.fluent_type == "non-fluent" and pvar.range not in _RANGES:
                 raise self._unsupported("enum/object-valued fluents", where)
             for ptype in pvar.param_types or []:

@@ -14,6 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.rddl import expr as E
+from planner.rddl.errors import RDDLError
+
+MAX_TABLE_ENTRIES = 1 << 24
 
 
 @dataclass(frozen=True)
@@ -44,9 +47,13 @@ def _column_ids(columns: np.ndarray) -> np.ndarray:
     return np.array([ids.setdefault(col.tobytes(), len(ids)) for col in normalized], dtype=np.int64)
 
 
-def tabulate(expr: E.Expr, actions: np.ndarray,
-             value: Callable[[E.Expr, E.Env], np.ndarray] = E.evaluate) -> Tabulated:
-    """Tabulate ``value(expr, env)`` over the state parents of ``expr`` and the flat ``actions`` (N_a, n_af)."""
+def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
+             value: Callable[[E.Expr, E.Env], np.ndarray] = E.evaluate,
+             max_entries: int = MAX_TABLE_ENTRIES) -> Tabulated:
+    """Tabulate ``value(expr, env)`` over the state parents of ``expr`` and the flat ``actions`` (N_a, n_af).
+
+    Raises ``RDDLError`` naming ``what`` when the grid would exceed ``max_entries`` values.
+    """
     parents = E.fluents(expr, "state")
     action_vars = E.fluents(expr, "action")
     n_p = len(parents)
@@ -56,6 +63,10 @@ def tabulate(expr: E.Expr, actions: np.ndarray,
         inverse = inverse.reshape(-1)
     else:
         rows, inverse = np.zeros((1, 0), dtype=bool), np.zeros(actions.shape[0], dtype=np.int64)
+    entries = 2 ** n_p * rows.shape[0]
+    if entries > max_entries:
+        raise RDDLError(f"{what} reads {n_p} state fluents after folding non-fluents; its table would have "
+                        f"{entries} entries (limit {max_entries})")
     state_pos = {p: q for q, p in enumerate(parents)}
     action_pos = {a: r for r, a in enumerate(action_vars)}
     grid_values = np.arange(2)

@@ -142,3 +142,18 @@ def test_windows_line_ends_are_accepted_and_lines_still_count() -> None:
     broken = INSTANCE.replace("horizon = 10;", "horizon = ;").replace("\n", "\r\n")
     with pytest.raises(RDDLError, match=rf"<text>:instance:{_line_of(INSTANCE, 'horizon')}: syntax error"):
         compile_text(DOMAIN, broken)
+
+
+def test_table_too_large_is_a_clear_error() -> None:
+    domain = DOMAIN.replace("Bernoulli(P(?b))", "KronDelta(exists_{?c : box} on(?c))")
+    boxes = ", ".join(f"b{k}" for k in range(1, 26))
+    with pytest.raises(RDDLError, match=r"the CPF of on\(b1\) reads 25 state fluents after folding non-fluents; "
+                                        r"its table would have 67108864 entries \(limit 16777216\)"):
+        compile_text(domain, INSTANCE.replace("box : {b1, b2};", f"box : {{{boxes}}};"))
+
+
+def test_action_fluent_default_true_is_unsupported() -> None:
+    domain = DOMAIN.replace("flip(box) : { action-fluent, bool, default = false };",
+                            "flip(box) : { action-fluent, bool, default = true };")
+    with pytest.raises(UnsupportedFeatureError, match=r"unsupported: action fluents whose default is not false in flip"):
+        compile_text(domain, INSTANCE)
