@@ -271,6 +271,10 @@ class _Session:
         end = message
         assert isinstance(end, RoundEnd)
         where = f"round {round_num}, round-end"
+        numbered = round_num - 1 if init.dialect == "rddlsim" else round_num  # rddlsim counts round-end from 0
+        if end.round_num is not None and end.round_num != numbered:
+            raise ProtocolError(f"round-end is numbered {end.round_num}, expected {numbered} ({init.dialect} "
+                                f"numbers round-end from {numbered - round_num + 1})", where)
         if actions_sent > 0 and end.immediate_reward is not None:
             rewards.append(end.immediate_reward)
         elif actions_sent > 0:

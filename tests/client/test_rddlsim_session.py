@@ -135,6 +135,16 @@ def test_turns_out_of_order_and_messages_out_of_sequence() -> None:
         run(ends)
 
 
+def test_round_end_numbered_from_one_by_an_rddlsim_server() -> None:
+    def script(conn: Connection) -> None:
+        opening(conn, 40)
+        conn.send(ROUND_END.replace("<round-num>0</round-num>", "<round-num>1</round-num>"))
+
+    with pytest.raises(ProtocolError, match=r"round-end is numbered 1, expected 0 \(rddlsim numbers round-end from "
+                                            r"0\) \(round 1, round-end\)"):
+        run(script)
+
+
 def test_a_silent_server_times_out() -> None:
     def script(conn: Connection) -> None:
         assert conn.receive() is not None
