@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 DEFAULT_AGENTS = "vbp,vilp,arollout,sogbofa,noop,random"
@@ -26,7 +28,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel episodes (default 1)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--local", action="store_true", help="run agents in-process instead of in planner daemons")
-    where.add_argument("--endpoint", help="use the planner daemons running behind this Zenoh endpoint")
+    where.add_argument("--endpoint", help="use the planner daemons running behind this Zenoh endpoint (default: start "
+                                          "one daemon on a free loopback port for this evaluation)")
+    p.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh client config for --endpoint (TLS, auth)")
+    p.add_argument("--timeout", type=float, default=120.0,
+                   help="seconds to wait for a daemon's answer before giving up (default 120)")
     p.add_argument("--option", action="append", default=[], metavar="AGENT.KEY=VALUE",
                    help="agent option, e.g. vbp.damping=0.5 (repeatable)")
     p.add_argument("--step-seconds", type=float, help="time budget per decision (default: none, plan to completion)")
@@ -56,8 +62,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from client.evaluate import (code_version, evaluate, parse_agent_options, parse_instance_spec, parse_int_list,
-                                 plan_jobs, run_specs)
+    from client.evaluate import (RunnerUnavailable, code_version, evaluate, parse_agent_options, parse_instance_spec,
+                                 parse_int_list, plan_jobs, run_specs)
     from client.store import Store
 
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
@@ -70,23 +76,38 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.step_seconds is not None and not args.step_seconds > 0:
         raise ValueError(f"--step-seconds must be positive, got {args.step_seconds}")
     version = code_version()
-    runner = _make_runner(args, version)
-    with Store(args.db) as store:
-        jobs, summary = plan_jobs(store, specs, refs, args.episodes, args.seed, runner.transport,
-                                  args.retry_failed, args.step_seconds)
-        print(f"{len(specs)} runs x {len(refs)} instances x {args.episodes} episodes: {summary.planned} planned, "
-              f"{summary.skipped} already stored, {len(jobs)} to play", file=sys.stderr)
-        evaluate(store, runner, jobs, summary, args.retry_failed, progress=not args.no_progress)
+    try:
+        with Store(args.db) as store, _runner(args, version, [r.source for r in refs if r.is_file]) as runner:
+            jobs, summary = plan_jobs(store, specs, refs, args.episodes, args.seed, runner.transport,
+                                      args.retry_failed, args.step_seconds)
+            print(f"{len(specs)} runs x {len(refs)} instances x {args.episodes} episodes: {summary.planned} planned, "
+                  f"{summary.skipped} already stored, {len(jobs)} to play ({runner.transport})", file=sys.stderr)
+            evaluate(store, runner, jobs, summary, args.retry_failed, progress=not args.no_progress)
+    except RunnerUnavailable as exc:
+        print(f"ippc: error: {exc}\nippc: the episodes stored so far are kept; rerun the command to resume",
+              file=sys.stderr)
+        return 2
     print(f"played {summary.played} episodes ({summary.failed} failed) into {args.db}")
     return 1 if summary.failed else 0
 
 
-def _make_runner(args: argparse.Namespace, version: str):  # noqa: ANN202 - an EpisodeRunner
-    from client.runners import InProcessRunner, ProcessPoolRunner
+@contextlib.contextmanager
+def _runner(args: argparse.Namespace, version: str, mdp_files: list[str]) -> Iterator[object]:
+    """The episode runner: in-process (--local), daemons behind --endpoint, or a daemon started for this run."""
+    from client.runners import DaemonRunner, InProcessRunner, LocalDaemon, ProcessPoolRunner
 
     if args.local:
-        return InProcessRunner(version) if args.workers == 1 else ProcessPoolRunner(version, args.workers)
-    raise ValueError("the planner-daemon runner is not available yet; use --local")
+        yield InProcessRunner(version) if args.workers == 1 else ProcessPoolRunner(version, args.workers)
+    elif args.endpoint:
+        runner = DaemonRunner(version, args.endpoint, args.workers, args.timeout, args.zenoh_config)
+        ids = runner.check()
+        print(f"planner daemons behind {args.endpoint}: {', '.join(ids)}", file=sys.stderr)
+        yield runner
+    else:
+        with LocalDaemon(args.workers, mdp_files) as daemon:
+            runner = DaemonRunner(version, daemon.endpoint, args.workers, args.timeout)
+            runner.transport = "zenoh (daemon started for the evaluation)"
+            yield runner
 
 
 def run_replay(args: argparse.Namespace) -> int:

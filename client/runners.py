@@ -10,11 +10,19 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
+import signal
+import subprocess
+import sys
 import threading
+import time
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from client.evaluate import AgentDecider, EpisodeJob, InstanceRef, load_mdp, play_episode
+import numpy as np
+
+from client.evaluate import (AgentDecider, Decision, EpisodeJob, InstanceRef, RunnerUnavailable, load_mdp,
+                             play_episode)
 from client.store import EpisodeRecord
 
 if TYPE_CHECKING:
@@ -99,3 +107,175 @@ class ProcessPoolRunner:
                     yield future.result()
         finally:
             executor.shutdown(wait=True, cancel_futures=True)
+
+
+# ------------------------------------------------------------------------------------------------ daemons
+class SessionDecider:
+    """A planning session on a daemon. A planner that raised there (the daemon then plays noop and says so in
+    ``diagnostics["fallback"]``) fails the episode, as it would in-process; an overrun noop is kept and recorded."""
+
+    def __init__(self, session: Any) -> None:
+        self.session = session
+
+    def start_episode(self, seed: int) -> None:
+        self.session.start_episode(seed)
+
+    def decide(self, t: int, state: np.ndarray, steps_left: int, step_seconds: float | None) -> Decision:
+        reply = self.session.act(t, state, steps_left)
+        fallback = str(reply.diagnostics.get("fallback", ""))
+        if fallback.startswith("planner failed"):
+            raise RuntimeError(f"on planner {self.session.planner_id}: {fallback}")
+        return Decision(int(reply.action_index), float(reply.decision_seconds), dict(reply.diagnostics))
+
+
+def play_daemon_job(job: EpisodeJob, version: str, endpoint: str, timeout: float,
+                    zenoh_config: str | None = None) -> EpisodeRecord:
+    """Play one job through a fresh planning session (the least loaded daemon behind ``endpoint``)."""
+    from client.session import PlannerError, PlannerSession, PlannerUnavailable
+
+    mdp = cached_mdp(job.source)
+    try:
+        session = PlannerSession(endpoint=endpoint, instance=job.instance, agent=job.agent, options=job.options,
+                                 timeout=timeout, zenoh_config=zenoh_config, step_seconds=job.step_seconds,
+                                 client_name="ippc-evaluate")
+    except PlannerUnavailable as exc:
+        raise RunnerUnavailable(str(exc)) from None
+    except PlannerError as exc:
+        raise ValueError(f"the planner daemon refused {job.agent} on {job.instance}: {exc}") from None
+    try:
+        if session.state_names != mdp.state_names or session.horizon != mdp.horizon:
+            raise ValueError(f"planner {session.planner_id} compiled {job.instance} differently from this client "
+                             "(other state fluents or horizon); run both from the same code version")
+        try:
+            return play_episode(mdp, SessionDecider(session), job, version)
+        except PlannerUnavailable as exc:
+            raise RunnerUnavailable(str(exc)) from None
+    finally:
+        session.close()
+
+
+class DaemonRunner:
+    """Plays episodes through planner daemons over Zenoh, ``workers`` episodes at a time (client threads; the
+    simulator runs here, the planning on the daemons)."""
+
+    def __init__(self, version: str, endpoint: str, workers: int, timeout: float = 120.0,
+                 zenoh_config: str | None = None) -> None:
+        if workers < 1:
+            raise ValueError(f"--workers must be at least 1, got {workers}")
+        self.version, self.endpoint, self.workers = version, endpoint, workers
+        self.timeout, self.zenoh_config = timeout, zenoh_config
+        self.transport = f"zenoh {endpoint}"
+
+    def check(self) -> list[str]:
+        """The planner ids alive behind the endpoint; ``RunnerUnavailable`` when there are none."""
+        from client.session import PlannerUnavailable, discover_planners
+
+        try:
+            ids = discover_planners(self.endpoint, timeout=min(self.timeout, 5.0), zenoh_config=self.zenoh_config)
+        except PlannerUnavailable as exc:
+            raise RunnerUnavailable(str(exc)) from None
+        if not ids:
+            raise RunnerUnavailable(f"no planner daemon is alive behind {self.endpoint}; start one with "
+                                    "'ippc serve' or evaluate with --local")
+        return ids
+
+    def run(self, jobs: list[EpisodeJob]) -> Iterator[EpisodeRecord]:
+        pending = iter(jobs)
+        with cf.ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="ippc-eval") as executor:
+            in_flight: set[cf.Future[EpisodeRecord]] = set()
+            try:
+                while True:
+                    while len(in_flight) < self.workers:
+                        job = next(pending, None)
+                        if job is None:
+                            break
+                        in_flight.add(executor.submit(play_daemon_job, job, self.version, self.endpoint,
+                                                      self.timeout, self.zenoh_config))
+                    if not in_flight:
+                        return
+                    done, in_flight = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
+                    for future in done:
+                        yield future.result()
+            finally:
+                for future in in_flight:
+                    future.cancel()
+
+
+class LocalDaemon:
+    """``ippc serve`` started as a subprocess on a free loopback port for one evaluation (a context manager).
+
+    It serves the ``.npz`` instances of the evaluation too (``--mdp``), logs to a temporary file, and on Linux gets
+    SIGTERM if this process dies, so a killed evaluation leaves no daemon behind.
+    """
+
+    READY = "IPPC-PLANNER-READY"
+
+    def __init__(self, workers: int, mdp_files: list[str], startup_timeout: float = 90.0) -> None:
+        import socket
+        import tempfile
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.workers = workers
+        self.mdp_files = mdp_files
+        self.startup_timeout = startup_timeout
+        self._dir = tempfile.TemporaryDirectory(prefix="ippc-evaluate-")
+        self.log_path = Path(self._dir.name) / "daemon.log"
+        self.proc: subprocess.Popen[str] | None = None
+
+    def __enter__(self) -> LocalDaemon:
+        command = [sys.executable, "-m", "client.cli", "serve", "--listen", self.endpoint, "--workers",
+                   str(self.workers), "--planner-id", f"evaluate-{os.getpid()}", "--log-file",
+                   str(self.log_path.with_suffix(".jsonl"))]
+        for path in self.mdp_files:
+            command += ["--mdp", path]
+        self._stderr = open(self.log_path, "w")  # noqa: SIM115 - closed in __exit__
+        self.proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
+                                     preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+        try:
+            self._wait_ready()
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def _wait_ready(self) -> None:
+        import select
+
+        assert self.proc is not None and self.proc.stdout is not None
+        end = time.monotonic() + self.startup_timeout
+        while time.monotonic() < end:
+            readable, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            if readable:
+                line = self.proc.stdout.readline()
+                if self.READY in line:
+                    return
+                if not line:
+                    break
+            elif self.proc.poll() is not None:
+                break
+        raise RunnerUnavailable(f"the local planner daemon did not start: "
+                                f"{self.log_path.read_text()[-2000:] or 'no output'}")
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self.proc is not None and self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self._stderr.close()
+        self._dir.cleanup()
+
+
+def _die_with_parent() -> None:
+    """``preexec_fn`` (Linux): ask the kernel to send SIGTERM to the child when its parent dies."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG

@@ -266,3 +266,69 @@ def test_cli_evaluate_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     path = str(save_costly(tmp_path))
     assert main(["evaluate", "--agents", "noop", "--instances", path, "--db", db, "--local", "--episodes", "0"]) == 2
     assert "--episodes must be at least 1" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------- planner daemons
+def episodes_of(db: Path) -> list[tuple]:
+    conn = sqlite3.connect(db)
+    rows = conn.execute("SELECT r.agent, e.instance, e.idx, e.seed, e.status, e.total FROM episodes e "
+                        "JOIN runs r ON r.id = e.run_id ORDER BY 1, 2, 3").fetchall()
+    actions = conn.execute("SELECT r.agent, e.idx, s.t, s.action FROM steps s JOIN episodes e ON e.id = s.episode_id "
+                           "JOIN runs r ON r.id = e.run_id ORDER BY 1, 2, 3").fetchall()
+    conn.close()
+    return rows + actions
+
+
+def test_episodes_through_a_daemon_equal_the_in_process_ones(tmp_path: Path) -> None:
+    """The default path starts a daemon, sends every decision over Zenoh, and stores exactly the --local episodes."""
+    path = str(save_costly(tmp_path))
+    common = ["evaluate", "--agents", "noop,random", "--instances", path, "--episodes", "4", "--no-progress"]
+    assert main([*common, "--db", str(tmp_path / "daemon.sqlite"), "--workers", "2"]) == 0
+    assert main([*common, "--db", str(tmp_path / "local.sqlite"), "--local"]) == 0
+    through_daemon = episodes_of(tmp_path / "daemon.sqlite")
+    assert len(through_daemon) == 8 + 8 * 40 and through_daemon == episodes_of(tmp_path / "local.sqlite")
+    with Store(tmp_path / "daemon.sqlite") as store:
+        assert {r.transport for r in store.runs()} == {"zenoh (daemon started for the evaluation)"}
+
+
+def test_no_daemon_behind_the_endpoint_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.server.helpers import free_port
+
+    path = str(save_costly(tmp_path))
+    start = time.monotonic()
+    assert main(["evaluate", "--agents", "noop", "--instances", path, "--db", str(tmp_path / "r.sqlite"),
+                 "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--timeout", "2", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot connect to a planner daemon or router" in err and time.monotonic() - start < 60
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="the daemon's parent-death signal is Linux only")
+def test_sigkill_of_a_daemon_evaluation_leaves_no_daemon_and_resumes(tmp_path: Path) -> None:
+    path = save_costly(tmp_path)
+    db = tmp_path / "killed.sqlite"
+    command = [sys.executable, "-m", "client.cli", "evaluate", "--agents", "random", "--instances", str(path),
+               "--episodes", "150", "--db", str(db), "--no-progress"]
+    proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while count(db)[0] < 5 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert proc.poll() is None, "the evaluation ended before it could be killed"
+        daemons = child_pids(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    deadline = time.monotonic() + 30
+    while any(alive(pid) for pid in daemons) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    leftover = [pid for pid in daemons if alive(pid)]
+    for pid in leftover:
+        os.kill(pid, signal.SIGKILL)
+    assert daemons and not leftover, "the evaluation's daemon outlived it"
+    stored = count(db)[0]
+    assert stored < 150
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert count(db) == (150, 150, 0)
