@@ -43,12 +43,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_compete)
 
 
+def check_agent(agent: str, options: dict[str, object]) -> None:
+    """``AgentError`` for an unknown agent, an undeclared option or a bad option value."""
+    from planner.agents import AgentError, agent_class
+
+    declared = {opt.name: opt for opt in agent_class(agent).options}
+    for key, value in options.items():
+        if key not in declared:
+            raise AgentError(f"agent {agent}: unknown option {key}; options are {', '.join(sorted(declared))}")
+        declared[key].parse(value)
+
+
 def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Player]:
     """The ``make_player`` callback for ``play_session`` chosen by the command line."""
     from client import rddlsim_players as players
 
     options = agent_options(args)
     agent = args.agent or ("vbp" if args.local else None)
+    if args.local:  # bad agent names and options fail before the server starts counting time
+        check_agent(agent, options)
 
     def make_player(info: SessionInfo) -> Player:
         source = "session-init" if info.task is not None else "the shipped catalog (the server sent no task)"

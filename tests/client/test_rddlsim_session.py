@@ -313,3 +313,12 @@ def test_compete_command_rejects_bad_arguments(capsys: pytest.CaptureFixture[str
     assert "server address 'nowhere' is not HOST:PORT" in capsys.readouterr().err
     assert main(["compete", "--server", "h:1", "--instance", "x", "--reply-timeout", "0"]) == 2
     assert "--reply-timeout must be positive" in capsys.readouterr().err
+    # agent errors come before any connection (port 1 is never contacted)
+    assert main(["compete", "--server", "127.0.0.1:1", "--instance", "x", "--local", "--agent", "nope"]) == 2
+    assert "unknown agent 'nope'" in capsys.readouterr().err
+    assert main(["compete", "--server", "127.0.0.1:1", "--instance", "x", "--local", "--agent", "random",
+                 "--option", "depth=3"]) == 2
+    assert "agent random: unknown option depth; options are seed" in capsys.readouterr().err
+    assert main(["compete", "--server", "127.0.0.1:1", "--instance", "x", "--local", "--agent", "arollout",
+                 "--lookahead", "0"]) == 2
+    assert "option lookahead: 0 is below the minimum 1" in capsys.readouterr().err
