@@ -4,8 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from client.rddlsim import SessionInfo, play_session
 from client.rddlsim_players import compile_task, daemon_player, local_player
+from client.rddlsim_protocol import DeciderError
+from tests.client.rddlsim_fakes import Connection, ThreadedServer
+from tests.client.test_rddlsim_session import SESSION_INIT
 from tests.client.test_rddlsim_pyrddlgym import PyRDDLGymServer, check_totals
 from tests.server.helpers import free_port, start_daemon
 
@@ -34,3 +39,19 @@ def test_daemon_player_equals_the_local_player(tmp_path: Path) -> None:
     assert daemon_actions == local_actions and len({a for _, _, a in local_actions}) > 3
     assert [r.reward for r in by_daemon.rounds] == [r.reward for r in by_local.rounds]
     assert by_daemon.total_reward == by_local.total_reward
+
+
+def test_no_daemon_is_a_clear_error_after_session_init() -> None:
+    def script(conn: Connection) -> None:
+        assert conn.receive() is not None
+        conn.send(SESSION_INIT)
+        assert conn.receive() is None  # the client gives up and closes
+
+    server = ThreadedServer(script)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(DeciderError, match=r"(?s)setting up the player failed: PlannerUnavailable: .*is 'ippc serve' "
+                                           r"running there\?.*\(after session-init\)"):
+        play_session(server.address, "sysadmin_inst_mdp__1",
+                     lambda info: daemon_player(info, endpoint=endpoint, agent="random", timeout=1.0),
+                     reply_timeout=10)
+    server.join()
