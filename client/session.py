@@ -209,13 +209,21 @@ class PlannerSession:
 
     def act(self, step: int, state: Mapping[str, bool] | Sequence[int] | np.ndarray, steps_left: int,
             time_left: float | None = None) -> ActReply:
-        """The daemon's action at ``step`` for ``state`` (fluent -> bool, or one int per state variable)."""
+        """The daemon's action at ``step`` for ``state`` (fluent -> bool, or one int per state variable).
+
+        ``time_left``: seconds for the ``steps_left`` remaining decisions; the daemon plans for at most
+        ``time_left / steps_left`` (less its margin), and this call waits that long plus ``timeout``.
+        """
         if isinstance(state, Mapping):
             wire: dict[str, Any] | list[Any] = {k: _plain(v) for k, v in state.items()}
         else:
             wire = [_plain(v) for v in (state.tolist() if isinstance(state, np.ndarray) else state)]
-        reply = self._send(P.ActRequest(self.session_id, int(step), wire, int(steps_left),
-                                        None if time_left is None else float(time_left)))
+        budget = 0.0 if time_left is None else float(time_left) / max(1, int(steps_left))
+        request = P.ActRequest(self.session_id, int(step), wire, int(steps_left),
+                               None if time_left is None else float(time_left))
+        if self._closed:
+            raise PlannerUnavailable("this PlannerSession is closed")
+        reply = _request(self._zs, self.planner_id, request, self.timeout + budget)
         assert isinstance(reply, P.ActionReply)
         return ActReply(reply.action, reply.action_index, reply.decision_seconds, reply.diagnostics)
 

@@ -282,7 +282,8 @@ class PlannerCore:
         action = 0
         try:
             self._ensure_agent(session)
-            future = session.worker.submit("act", session.sid, state.tolist(), request.steps_left, deadline)
+            future = session.worker.submit("act", session.sid, state.tolist(), request.steps_left, deadline,
+                                           start + wait)
             action, diagnostics = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
         except FutureTimeout:
             fallback = f"overrun: no decision within {wait:.3f} s (budget {budget}); played noop"

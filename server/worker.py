@@ -7,7 +7,9 @@ command's result is ``"ExceptionType: message"``. Commands:
 * ``open (session, mdp_hash, npz_bytes | None, agent, options)`` -> resolved agent options; ``npz_bytes`` is sent
   the first time a worker sees an MDP (``FactoredMDP.save`` format), later sessions reuse the worker's copy.
 * ``reset (session, seed)`` -> None
-* ``act (session, state list, steps_left, deadline)`` -> ``(action_index, diagnostics dict)``
+* ``act (session, state list, steps_left, deadline, abandon_at)`` -> ``(action_index, diagnostics dict)``; a request
+  still queued at ``abandon_at`` (the daemon already answered noop for it) is skipped, so a planner that overruns
+  does not leave a growing backlog behind it.
 * ``drop (session,)`` -> None
 * ``stop ()`` -> the worker exits.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import io
 import signal
+import time
 import traceback
 from multiprocessing.connection import Connection
 from typing import Any
@@ -43,7 +46,10 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
         agents[session] = built
         return dict(built.config)
 
-    def act(session: str, state: list[int], steps_left: int, deadline: float | None) -> Any:
+    def act(session: str, state: list[int], steps_left: int, deadline: float | None,
+            abandon_at: float | None) -> Any:
+        if abandon_at is not None and time.monotonic() > abandon_at:
+            raise TimeoutError("request was abandoned by the daemon before this worker got to it")
         agent = agents[session]
         index = agent.act(np.asarray(state, dtype=np.int64), steps_left, deadline)
         return index, agent.last.as_dict()

@@ -263,3 +263,15 @@ def test_multi_valued_state_in_list_form(pool: WorkerPool, tmp_path: Path) -> No
         assert isinstance(bad, P.ErrorReply) and "state value 4 of x2 (position 2) is outside 0..3" in bad.message
     finally:
         h.close_all()
+
+
+def test_a_worker_skips_requests_the_daemon_already_abandoned(harness: Harness) -> None:
+    sid = harness.open().session
+    worker = harness.core._sessions[sid].worker
+    state = [0] * harness.mdp.n_states
+    stale = worker.submit("act", sid, state, 3, None, time.monotonic() - 1.0)
+    with pytest.raises(RuntimeError, match="TimeoutError: request was abandoned by the daemon"):
+        stale.result(timeout=10)
+    fresh = worker.submit("act", sid, state, 3, None, time.monotonic() + 60.0)
+    action, diagnostics = fresh.result(timeout=10)
+    assert 0 <= action < harness.mdp.n_actions and diagnostics["action"] == action

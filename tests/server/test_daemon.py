@@ -205,27 +205,33 @@ def test_kill_gives_a_clear_error_and_a_restarted_daemon_continues(tmp_path: Pat
             second.stop()
 
 
-def test_sigterm_finishes_in_flight_steps_and_exits_zero(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_finishes_in_flight_steps_and_exits_zero(tmp_path: Path, sig: signal.Signals) -> None:
     mdp = boolean_mdp(seed=4, n=4, n_actions=3, horizon=5)
     mdp.save(tmp_path / "mdp.npz")
     config = write_config(tmp_path / "d.json5", {"plugins": {"ippc": {"agents": AGENTS, "shutdown_grace": 5}}})
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    log_file = tmp_path / "decisions.jsonl"
     daemon = start_daemon(tmp_path, "--config", str(config), "--agent", "sleepy", "--option", "sleep=1.0",
-                          "--listen", endpoint, "--planner-id", "term", "--mdp", str(tmp_path / "mdp.npz"))
+                          "--listen", endpoint, "--planner-id", "term", "--mdp", str(tmp_path / "mdp.npz"),
+                          "--log-file", str(log_file))
     try:
         with PlannerSession(endpoint=endpoint, instance=mdp.name, agent=None, timeout=10) as s:
             answer: dict[str, object] = {}
             thread = threading.Thread(target=lambda: answer.setdefault("reply", s.act(0, mdp.init_state, 5)))
             thread.start()
             time.sleep(0.3)
-            daemon.signal(signal.SIGTERM)
+            daemon.signal(sig)
             thread.join(15)
             reply = answer["reply"]
             assert reply.action_index == 1 and "fallback" not in reply.diagnostics   # finished, not abandoned
             assert daemon.wait(15) == 0
-        events = [e["event"] for e in daemon.log_events()]
+        logged = [json.loads(line) for line in log_file.read_text().splitlines()]
+        events = [e["event"] for e in logged]
         assert events.index("shutdown") < events.index("stopped")
-        stopped = next(e for e in daemon.log_events() if e["event"] == "stopped")
-        assert stopped["in_flight_finished"] is True
+        decision = next(e for e in logged if e["event"] == "decision")
+        assert decision["action"] == 1 and decision["value"] == 1.5 and decision["iterations"] == 7
+        assert next(e for e in logged if e["event"] == "stopped")["in_flight_finished"] is True
+        assert not daemon.log_events()          # with --log-file, nothing JSON on stderr
     finally:
         daemon.stop()

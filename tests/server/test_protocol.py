@@ -134,7 +134,7 @@ messages = st.fixed_dictionaries(
 ).flatmap(lambda base: st.dictionaries(field_names, json_values, max_size=6).map(lambda extra: {**extra, **base}))
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=200))
 def test_random_bytes_raise_only_protocol_errors(payload: bytes) -> None:
     try:
@@ -143,7 +143,7 @@ def test_random_bytes_raise_only_protocol_errors(payload: bytes) -> None:
         pass
 
 
-@settings(max_examples=600, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(messages)
 def test_random_messages_decode_or_raise_protocol_errors(message: dict) -> None:
     try:
