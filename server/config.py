@@ -37,7 +37,7 @@ class ConfigError(ValueError):
 
 def zenoh_message(exc: BaseException) -> str:
     """A zenoh error's message without the Rust source location zenoh appends (`` at /...rs:123.``)."""
-    return re.sub(r"\s+at\s+\S+\.rs:\d+\.?\s*$", "", str(exc))
+    return re.sub(r"\s+at\s+/\S+?\.rs:\d+\.?", "", str(exc)).strip()
 
 
 def key_of(planner_id: str, leaf: str) -> str:

@@ -228,8 +228,7 @@ class PlannerCore:
 
     def _open_agent(self, session: PlanningSession) -> dict[str, Any]:
         worker, instance = session.worker, session.instance
-        if not worker.alive:
-            worker.restart()
+        worker.ensure_alive()
         npz = None if instance.key in worker.loaded else instance.npz
         try:
             resolved = self._call(worker, "open", session.sid, instance.key, npz, session.agent, session.options)

@@ -18,7 +18,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TextIO
 
-from server.config import DaemonSettings, key_of
+from server.config import ConfigError, DaemonSettings, key_of, zenoh_message
 from server.core import JsonLog, PlannerCore
 from server.pool import WorkerPool
 
@@ -47,7 +47,11 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     core = PlannerCore(settings, pool, log)
     executor = ThreadPoolExecutor(max_workers=max(8, 4 * settings.workers + 16), thread_name_prefix="ippc-req")
     try:
-        with zenoh.open(zenoh_config) as session:
+        try:
+            session = zenoh.open(zenoh_config)
+        except zenoh.ZError as exc:
+            raise ConfigError(f"cannot start the daemon's zenoh session: {zenoh_message(exc)}") from None
+        with session:
             queryable = session.declare_queryable(key_of(settings.planner_id, "rpc"),
                                                   zenoh.handlers.FifoChannel(_QUEUE))
             token = session.liveliness().declare_token(key_of(settings.planner_id, "alive"))

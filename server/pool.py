@@ -3,7 +3,7 @@
 Each ``Worker`` is one process (``server.worker.worker_main``) behind a duplex pipe. Commands are sent with
 ``submit`` and answered through a ``concurrent.futures.Future``; a reader thread per worker resolves futures by
 request id, so a caller that stops waiting (a planner that overran its deadline) simply abandons its future and the
-late answer is dropped. A worker that dies fails its pending futures with ``WorkerDied``; ``Worker.restart`` spawns
+late answer is dropped. A worker that dies fails its pending futures with ``WorkerDied``; ``Worker.ensure_alive`` spawns
 a fresh process (its agents are gone: the daemon re-opens them).
 """
 
@@ -34,6 +34,7 @@ class Worker:
         self.loaded: set[str] = set()
         self._ids = itertools.count()
         self._lock = threading.Lock()
+        self._restart_lock = threading.Lock()
         self._start()
 
     def _start(self) -> None:
@@ -89,11 +90,14 @@ class Worker:
             future.set_exception(WorkerDied(f"worker process {self.index} exited "
                                             f"(exit code {self.process.exitcode})"))
 
-    def restart(self) -> None:
-        """Replace a dead process by a fresh one (agents and loaded MDPs are lost)."""
-        self.stop(timeout=1.0)
-        self.generation += 1
-        self._start()
+    def ensure_alive(self) -> None:
+        """Replace a dead process by a fresh one (its agents and loaded MDPs are lost); once per death."""
+        with self._restart_lock:
+            if self.process.is_alive():
+                return
+            self.stop(timeout=1.0)
+            self.generation += 1
+            self._start()
 
     def stop(self, timeout: float) -> None:
         """Ask the process to exit, terminate it after ``timeout`` seconds, kill it if it still lingers."""

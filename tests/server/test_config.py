@@ -87,3 +87,17 @@ def test_serve_reports_bad_settings_as_one_line(tmp_path: Path) -> None:
     unknown = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--agent", "nobody"], cwd=ROOT,
                              capture_output=True, text=True, timeout=60)
     assert unknown.returncode == 2 and "unknown agent 'nobody'" in unknown.stderr
+
+
+def test_serve_on_a_busy_port_is_one_clear_error(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        out = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--agent", "noop", "--listen",
+                              f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert out.stderr.startswith("ippc: error: cannot start the daemon's zenoh session: Can not create a new TCP")
+    assert ".rs:" not in out.stderr
