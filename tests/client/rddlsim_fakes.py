@@ -1,6 +1,7 @@
-"""Test servers for the rddlsim bridge: a replay of a recorded session, and a scripted server for error cases.
+"""Test servers for the rddlsim bridge: a replay of a recorded session, a scripted server for error cases, and
+pyRDDLGym's ``RDDLSimServer``.
 
-Both listen on 127.0.0.1 (an ephemeral port), serve one connection in a daemon thread, and bound every wait.
+All listen on 127.0.0.1 (an ephemeral port), serve one connection in a daemon thread, and bound every wait.
 """
 
 from __future__ import annotations
@@ -13,7 +14,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
+
+from client.rddlsim import SessionResult
+
 FIXTURES = Path(__file__).parent / "fixtures"
+DOMAINS = Path(__file__).resolve().parents[2] / "rddl_domains" / "ippc2011"
+ROUNDS = 3
 TERMINATORS = {"nul": b"\0", "newlines": b"\n\n\n"}
 WAIT = 10.0
 
@@ -154,3 +161,42 @@ class ReplayServer(ThreadedServer):
             if tag in ("session-init", "turn") or (tag == "round-end" and "<round-init>" in following):
                 self._check_next(conn, f"server message {index} <{tag}>")
         assert len(self.received) == len(self.client_stream), "the client sent fewer messages than recorded"
+
+
+def server_messages(name: str) -> list[str]:
+    """The server side of a recording, in order (without the end of stream)."""
+    return [e.text for e in load_recording(name) if e.direction == "S>C" and e.text is not None]
+
+
+class PyRDDLGymServer:
+    """pyRDDLGym's server for one session of ``ROUNDS`` rounds, run in a daemon thread on a free loopback port."""
+
+    def __init__(self, domain: str, index: int, seed: int = 7, rounds: int = ROUNDS) -> None:
+        from pyRDDLGym.core.server import RDDLSimServer
+
+        with socket.create_server(("127.0.0.1", 0)) as probe:
+            self.port = probe.getsockname()[1]
+        self.server = RDDLSimServer(str(DOMAINS / domain / "domain.rddl"), str(DOMAINS / domain / f"instance{index}.rddl"),
+                                    rounds, 1000, port=self.port, seed=seed)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+
+    def join(self) -> None:
+        self.thread.join(30)
+        assert not self.thread.is_alive(), "pyRDDLGym server still running"
+
+    def round_rewards(self) -> list[float]:
+        """Per round, the sum of the step rewards the server logged (the round's final log entry has no reward)."""
+        return [sum(step["reward"] for step in log if "reward" in step) for log in self.server.logs]
+
+    def actions(self) -> list[list[dict[str, bool]]]:
+        return [[step["actions"] for step in log if step["actions"] is not False] for log in self.server.logs]
+
+
+def check_totals(result: SessionResult, server: PyRDDLGymServer, rounds: int = ROUNDS, horizon: int = 40) -> None:
+    assert len(result.rounds) == rounds and result.framing == "newlines"
+    assert [r.turns for r in result.rounds] == [horizon - 1] * rounds  # pyRDDLGym plays horizon - 1 turns
+    assert result.total_reward == pytest.approx(server.server.total_reward)
+    assert [r.reward for r in result.rounds] == pytest.approx(server.round_rewards())
+    assert [r.reward_sum for r in result.rounds] == pytest.approx(server.round_rewards())
+    assert result.consistent

@@ -9,9 +9,13 @@ import pytest
 from client.rddlsim import SessionInfo, play_session
 from client.rddlsim_players import compile_task, daemon_player, local_player
 from client.rddlsim_protocol import DeciderError
-from tests.client.rddlsim_fakes import Connection, ThreadedServer
-from tests.client.test_rddlsim_session import SESSION_INIT
-from tests.client.test_rddlsim_pyrddlgym import PyRDDLGymServer, check_totals
+from tests.client.rddlsim_fakes import (
+    Connection,
+    PyRDDLGymServer,
+    ThreadedServer,
+    check_totals,
+    server_messages,
+)
 from tests.server.helpers import free_port, start_daemon
 
 
@@ -44,7 +48,7 @@ def test_daemon_player_equals_the_local_player(tmp_path: Path) -> None:
 def test_no_daemon_is_a_clear_error_after_session_init() -> None:
     def script(conn: Connection) -> None:
         assert conn.receive() is not None
-        conn.send(SESSION_INIT)
+        conn.send(server_messages("noop_sysadmin1_3rounds.log")[0])
         assert conn.receive() is None  # the client gives up and closes
 
     server = ThreadedServer(script)

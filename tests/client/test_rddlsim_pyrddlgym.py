@@ -2,52 +2,12 @@
 
 from __future__ import annotations
 
-import socket
-import threading
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-from client.rddlsim import Player, SessionInfo, SessionResult, play_session
+from client.rddlsim import Player, SessionInfo, play_session
 from client.rddlsim_players import local_player, noop_player
-
-DOMAINS = Path(__file__).resolve().parents[2] / "rddl_domains" / "ippc2011"
-ROUNDS = 3
-
-
-class PyRDDLGymServer:
-    """pyRDDLGym's server for one session of ``ROUNDS`` rounds, run in a daemon thread on a free loopback port."""
-
-    def __init__(self, domain: str, index: int, seed: int = 7, rounds: int = ROUNDS) -> None:
-        from pyRDDLGym.core.server import RDDLSimServer
-
-        with socket.create_server(("127.0.0.1", 0)) as probe:
-            self.port = probe.getsockname()[1]
-        self.server = RDDLSimServer(str(DOMAINS / domain / "domain.rddl"), str(DOMAINS / domain / f"instance{index}.rddl"),
-                                    rounds, 1000, port=self.port, seed=seed)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-
-    def join(self) -> None:
-        self.thread.join(30)
-        assert not self.thread.is_alive(), "pyRDDLGym server still running"
-
-    def round_rewards(self) -> list[float]:
-        """Per round, the sum of the step rewards the server logged (the round's final log entry has no reward)."""
-        return [sum(step["reward"] for step in log if "reward" in step) for log in self.server.logs]
-
-    def actions(self) -> list[list[dict[str, bool]]]:
-        return [[step["actions"] for step in log if step["actions"] is not False] for log in self.server.logs]
-
-
-def check_totals(result: SessionResult, server: PyRDDLGymServer, rounds: int = ROUNDS, horizon: int = 40) -> None:
-    assert len(result.rounds) == rounds and result.framing == "newlines"
-    assert [r.turns for r in result.rounds] == [horizon - 1] * rounds  # pyRDDLGym plays horizon - 1 turns
-    assert result.total_reward == pytest.approx(server.server.total_reward)
-    assert [r.reward for r in result.rounds] == pytest.approx(server.round_rewards())
-    assert [r.reward_sum for r in result.rounds] == pytest.approx(server.round_rewards())
-    assert result.consistent
+from tests.client.rddlsim_fakes import DOMAINS, ROUNDS, PyRDDLGymServer, check_totals
 
 
 def test_noop_session_totals_equal_the_servers() -> None:

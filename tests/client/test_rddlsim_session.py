@@ -22,9 +22,9 @@ from client.rddlsim_protocol import (
     ServerClosed,
     ServerErrorMessage,
 )
-from tests.client.rddlsim_fakes import Connection, ReplayServer, ThreadedServer, load_recording
+from tests.client.rddlsim_fakes import Connection, ReplayServer, ThreadedServer, load_recording, server_messages
 
-SERVER = [e.text for e in load_recording("noop_sysadmin1_3rounds.log") if e.direction == "S>C" and e.text]
+SERVER = server_messages("noop_sysadmin1_3rounds.log")
 SESSION_INIT, ROUND_INIT, TURNS = SERVER[0], SERVER[1], SERVER[2:42]
 ROUND_END = SERVER[42]
 SESSION_END = SERVER[-1]
