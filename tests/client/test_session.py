@@ -87,10 +87,12 @@ def test_rddl_texts_and_names_share_one_compilation(daemon: tuple[str, FactoredM
     files = catalog.find("sysadmin_inst_mdp__1")
     texts = {"domain_text": files.domain_path.read_text(), "instance_text": files.instance_path.read_text()}
     local = catalog.load("sysadmin_inst_mdp__1")
-    sessions = [PlannerSession(endpoint=endpoint, instance="sysadmin_inst_mdp__1", agent="noop", timeout=60)
-                for _ in range(29)]
-    sessions.append(PlannerSession(endpoint=endpoint, agent="noop", timeout=60, **texts))
+    sessions: list[PlannerSession] = []
     try:
+        for _ in range(29):
+            sessions.append(PlannerSession(endpoint=endpoint, instance="sysadmin_inst_mdp__1", agent="noop",
+                                           timeout=60))
+        sessions.append(PlannerSession(endpoint=endpoint, agent="noop", timeout=60, **texts))
         assert all(s.state_names == local.state_names and s.horizon == local.horizon for s in sessions)
         assert sessions[0].status()["compiles"] == 1       # 30 sessions, one compilation
         sim = Simulator(local, 0)

@@ -115,9 +115,11 @@ def test_the_compose_topology_on_loopback(tmp_path: Path) -> None:
         with start_daemon(tmp_path, *serve, "--planner-id", "replica-1", name="replica-1"), \
                 start_daemon(tmp_path, *serve, "--planner-id", "replica-2", name="replica-2"):
             assert discover_planners(router_endpoint, timeout=5.0) == ["replica-1", "replica-2"]
-            sessions = [PlannerSession(endpoint=router_endpoint, instance=mdp.name, agent=None, timeout=60,
-                                       seed=k) for k in range(4)]
+            sessions: list[PlannerSession] = []
             try:
+                for k in range(4):
+                    sessions.append(PlannerSession(endpoint=router_endpoint, instance=mdp.name, agent=None,
+                                                   timeout=60, seed=k))
                 assert sorted(s.planner_id for s in sessions) == ["replica-1", "replica-1", "replica-2", "replica-2"]
                 assert all(s.agent == "random" and s.options == {"seed": 0} for s in sessions)
                 actions: dict[int, list[int]] = {}
