@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/roundtrip.py [--instance crossing_traffic_inst_mdp__10] [--steps 2000] [--synthetic]
 
-Starts ``ippc serve --agent noop`` as a subprocess on a free loopback port, replays the states of noop episodes
+Starts ``ippc serve --agent noop`` as a subprocess on a free loopback port (``client.local_daemon``), replays the states of noop episodes
 through a ``PlannerSession`` (state as fluent -> bool, the wire form the rddlsim bridge uses, and as a list), and
 times the same ``agent.act`` calls in-process. Prints medians and 90th percentiles in milliseconds; the overhead is
 the difference of the medians (target: <= 2 ms). ``--synthetic`` uses a random 98-variable boolean MDP instead of
@@ -12,11 +12,6 @@ compiling the instance.
 from __future__ import annotations
 
 import argparse
-import os
-import select
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -27,6 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from client.local_daemon import LocalDaemon  # noqa: E402
 from client.session import PlannerSession  # noqa: E402
 from planner.agents import build_agent  # noqa: E402
 from planner.mdp import FactoredMDP, RewardTerm, Transition  # noqa: E402
@@ -48,28 +44,6 @@ def synthetic_mdp(n: int = 98, n_actions: int = 5, seed: int = 0) -> FactoredMDP
                        cardinality=np.full(n, 2), action_fluents=fluents, actions=actions,
                        transitions=tuple(transitions), rewards=(reward,), init_state=np.zeros(n, dtype=int),
                        horizon=40).validate()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start_daemon(args: list[str], log: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "client.cli", "serve", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=open(log, "w"), text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
-    end = time.monotonic() + 120
-    assert proc.stdout is not None
-    while time.monotonic() < end:
-        if select.select([proc.stdout], [], [], 0.5)[0]:
-            line = proc.stdout.readline()
-            if "IPPC-PLANNER-READY" in line:
-                return proc
-            if not line:
-                break
-    proc.kill()
-    raise SystemExit(f"the daemon did not start; see {log}")
 
 
 def states_of(mdp: FactoredMDP, steps: int) -> list[np.ndarray]:
@@ -108,10 +82,8 @@ def main() -> int:
 
             mdp = catalog.load(args.instance)
             served = []
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        proc = start_daemon(["--agent", "noop", "--workers", "1", "--listen", endpoint, "--planner-id", "bench",
-                             "--log-file", str(Path(tmp) / "decisions.jsonl"), *served], Path(tmp) / "daemon.log")
-        try:
+        with LocalDaemon(["--agent", "noop", "--workers", "1", "--planner-id", "bench", "--log-file",
+                          str(Path(tmp) / "decisions.jsonl"), *served], log_path=Path(tmp) / "daemon.log") as daemon:
             states = states_of(mdp, args.steps)
             agent = build_agent("noop", mdp)
             local = []
@@ -120,7 +92,7 @@ def main() -> int:
                 agent.act(state, mdp.horizon - k % mdp.horizon)
                 local.append(time.perf_counter() - start)
             results = {}
-            with PlannerSession(endpoint=endpoint, instance=mdp.name, agent="noop", timeout=60) as session:
+            with PlannerSession(endpoint=daemon.endpoint, instance=mdp.name, agent="noop", timeout=60) as session:
                 for form in ("dict", "list"):
                     remote, server = [], []
                     for k, state in enumerate(states):
@@ -133,9 +105,6 @@ def main() -> int:
                         remote.append(time.perf_counter() - start)
                         server.append(reply.decision_seconds)
                     results[form] = (remote, server)
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(30)
     print(f"{mdp.name}: {mdp.n_states} state fluents, {mdp.n_actions} actions, {args.steps} steps, noop agent")
     print(f"  in-process agent.act             {ms(local)}")
     for form, (remote, server) in results.items():

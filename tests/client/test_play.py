@@ -82,3 +82,22 @@ def test_play_without_reconnect_reports_a_dead_daemon(tmp_path: Path) -> None:
             play(mdp, episodes=3, seed=0, endpoint=endpoint, timeout=5, on_episode=kill_after_first)
     finally:
         daemon.stop()
+
+
+def test_local_daemon_runs_play_and_stops_cleanly(tmp_path: Path) -> None:
+    from client.local_daemon import LocalDaemon
+
+    mdp = boolean_mdp(seed=3, n=4, horizon=5)
+    mdp.save(tmp_path / "mdp.npz")
+    daemon = LocalDaemon(["--agent", "random", "--mdp", str(tmp_path / "mdp.npz"), "--planner-id", "local"],
+                         log_path=tmp_path / "local.log")
+    try:
+        assert daemon.planner_id == "local" and daemon.endpoint.startswith("tcp/127.0.0.1:")
+        report = play(mdp, episodes=2, seed=1, endpoint=daemon.endpoint, timeout=10)
+        assert [p.episode.total for p in report.episodes] == pytest.approx(
+            [run_episode(mdp, build_agent("random", mdp), 1 + e).total for e in range(2)])
+    finally:
+        assert daemon.stop() == 0
+    assert '"event": "decision"' in (tmp_path / "local.log").read_text()
+    with pytest.raises(RuntimeError, match="(?s)the planner daemon exited with status 2:.*unknown agent 'nobody'"):
+        LocalDaemon(["--agent", "nobody"], log_path=tmp_path / "bad.log")
