@@ -1,0 +1,201 @@
+"""VI LP: exact on one-variable MDPs, an upper bound on factored ones, invariants, failure handling, options."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from planner.agents import AgentError, build_agent
+from planner.agents.exact import solver_for
+from planner.agents.vilp import VILPAgent
+from planner.agents.vilp_model import build_model
+from planner.mdp import FactoredMDP, RewardTerm
+from planner.rddl import catalog
+from tests.agents import mdps
+
+TOL = 1e-6
+
+
+def brute_q(mdp: FactoredMDP, state: np.ndarray, steps: int) -> np.ndarray:
+    model = mdps.flat_model(mdp)
+    return mdps.expected_q(model, steps)[model.index(state)]
+
+
+def shifted(mdp: FactoredMDP, constant: float) -> FactoredMDP:
+    """The same MDP with ``constant`` added to every reward R(s, a) (through its first term)."""
+    first = mdp.rewards[0]
+    terms = (RewardTerm(first.parents, first.action_class, first.table + constant, first.label),) + mdp.rewards[1:]
+    return dataclasses.replace(mdp, rewards=terms).validate()
+
+
+# ------------------------------------------------------------------------------------- exactness and bounds
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_one_variable_lp_equals_backward_induction(seed: int, deterministic: bool) -> None:
+    rng = np.random.default_rng(seed)
+    mdp = mdps.one_variable_mdp(rng, n_values=int(rng.integers(2, 6)), n_actions=int(rng.integers(2, 5)),
+                                horizon=6, deterministic=deterministic)
+    agent = VILPAgent(mdp)
+    for steps in range(1, 7):
+        for x in range(int(mdp.cardinality[0])):
+            state = np.array([x])
+            values, log = agent.lp_values(state, steps)
+            assert log["failed_solves"] == 0
+            np.testing.assert_allclose(values, brute_q(mdp, state, steps), atol=TOL)
+
+
+def test_one_variable_without_hosting_is_looser_but_still_a_bound() -> None:
+    """The Lemma's separate reward factor lets it pick its own conditional policy: >= the hosted (exact) LP."""
+    rng = np.random.default_rng(0)
+    mdp = mdps.one_variable_mdp(rng, n_values=4, n_actions=3, horizon=5)
+    exact = brute_q(mdp, mdp.init_state, 5)
+    loose, _ = VILPAgent(mdp, host_rewards=False).lp_values(mdp.init_state, 5)
+    assert np.all(loose >= exact - TOL)
+    assert np.any(loose > exact + 1e-4)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_factored_lp_upper_bounds_q_star(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    mdp = mdps.random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2 + seed % 2, horizon=5,
+                                   deterministic=seed == 5)
+    hosted, plain = VILPAgent(mdp), VILPAgent(mdp, host_rewards=False)
+    for steps in (2, 3, 5):
+        q = brute_q(mdp, mdp.init_state, steps)
+        tight, _ = hosted.lp_values(mdp.init_state, steps)
+        loose, _ = plain.lp_values(mdp.init_state, steps)
+        assert np.all(tight >= q - TOL)
+        assert np.all(loose >= tight - TOL)
+
+
+def test_reactivity_mdp_upper_bound() -> None:
+    mdp = mdps.reactivity_mdp()
+    values, _ = VILPAgent(mdp).lp_values(mdp.init_state, mdp.horizon)
+    assert np.all(values >= brute_q(mdp, mdp.init_state, mdp.horizon) - TOL)
+
+
+def test_constant_reward_shift_changes_no_choice() -> None:
+    rng = np.random.default_rng(3)
+    mdp = mdps.random_factored_mdp(rng, cardinality=(3, 2, 2), n_actions=4, horizon=6)
+    moved = shifted(mdp, 7.5)
+    base, other = VILPAgent(mdp, seed=1), VILPAgent(moved, seed=1)
+    state = mdp.init_state
+    for steps in (1, 3, 6):
+        a, b = base.lp_values(state, steps)[0], other.lp_values(state, steps)[0]
+        np.testing.assert_allclose(b - a, 7.5 * steps, atol=TOL)
+        assert base.act(state, steps) == other.act(state, steps)
+
+
+def test_agent_acts_on_the_argmax_and_reports_it() -> None:
+    rng = np.random.default_rng(5)
+    mdp = mdps.random_factored_mdp(rng, n_actions=4, horizon=4)
+    agent = build_agent("vilp", mdp, lookahead=3)
+    action = agent.act(mdp.init_state, 10)
+    q = brute_q(mdp, mdp.init_state, 3)
+    assert agent.last.extra["lookahead"] == 3
+    assert agent.last.value == pytest.approx(float(np.max(agent.last_values)))
+    assert agent.last_values[action] == pytest.approx(float(np.max(agent.last_values)))
+    assert agent.last.value >= q.max() - TOL
+    assert agent.last.converged is True
+
+
+# ------------------------------------------------------------------------------------------ real instances
+@pytest.fixture(scope="module")
+def instances() -> dict[str, FactoredMDP]:
+    names = ["sysadmin_inst_mdp__1", "game_of_life_inst_mdp__1", "skill_teaching_inst_mdp__1",
+             "elevators_inst_mdp__1", "crossing_traffic_inst_mdp__1"]
+    return {name: catalog.load(name) for name in names}
+
+
+def check_against_exact(mdp: FactoredMDP, steps: int) -> None:
+    q = solver_for(mdp).q_values(mdp.init_state, steps)
+    values, log = VILPAgent(mdp).lp_values(mdp.init_state, steps)
+    assert log["failed_solves"] == 0 and not log["invariants_dropped"]
+    assert np.all(values >= q - TOL), f"{mdp.name}: LP below Q* by {float(np.max(q - values))}"
+    if mdp.invariants:
+        without, _ = VILPAgent(mdp, invariants=False).lp_values(mdp.init_state, steps)
+        assert np.all(values <= without + TOL)
+
+
+@pytest.mark.parametrize("name, steps", [("sysadmin_inst_mdp__1", 9), ("game_of_life_inst_mdp__1", 9),
+                                         ("skill_teaching_inst_mdp__1", 9), ("elevators_inst_mdp__1", 5),
+                                         ("crossing_traffic_inst_mdp__1", 4)])
+def test_instance_lp_bounds_exact_at_short_lookahead(instances: dict[str, FactoredMDP], name: str,
+                                                     steps: int) -> None:
+    check_against_exact(instances[name], steps)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["sysadmin_inst_mdp__1", "game_of_life_inst_mdp__1", "skill_teaching_inst_mdp__1",
+                                  "elevators_inst_mdp__1", "crossing_traffic_inst_mdp__1"])
+def test_instance_lp_bounds_exact_at_full_horizon(instances: dict[str, FactoredMDP], name: str) -> None:
+    check_against_exact(instances[name], instances[name].horizon)
+
+
+def test_invariants_prune_parent_assignments(instances: dict[str, FactoredMDP]) -> None:
+    mdp = instances["crossing_traffic_inst_mdp__1"]
+    with_inv, without = build_model(mdp, 3, invariants=True), build_model(mdp, 3, invariants=False)
+    assert with_inv.n_cols < without.n_cols
+    assert with_inv.n_rows == without.n_rows + len(mdp.invariants)  # one invariant row each, at slice 2
+
+
+def test_state_violating_an_invariant_drops_invariants(instances: dict[str, FactoredMDP]) -> None:
+    mdp = instances["elevators_inst_mdp__1"]
+    group = mdp.invariants[0].members
+    state = mdp.init_state.copy()
+    state[list(group)] = 1
+    agent = VILPAgent(mdp, lookahead=4)
+    agent.act(state, 40)
+    assert agent.last.extra["invariants_dropped"] is True
+    assert agent.last.converged is True
+    assert np.all(np.isfinite(agent.last_values))
+
+
+# ------------------------------------------------------------------------------------------ failure paths
+def test_solver_failure_falls_back_to_immediate_reward(monkeypatch: pytest.MonkeyPatch) -> None:
+    from ortools.linear_solver import pywraplp
+
+    from planner.agents import vilp
+
+    rng = np.random.default_rng(2)
+    mdp = mdps.random_factored_mdp(rng, n_actions=4, horizon=4)
+    monkeypatch.setattr(vilp.GlopModel, "solve",
+                        lambda self, mu1, deadline: (pywraplp.Solver.ABNORMAL, float("nan"), 0))
+    agent = VILPAgent(mdp, lookahead=3)
+    action = agent.act(mdp.init_state, 3)
+    immediate = brute_q(mdp, mdp.init_state, 1)
+    assert immediate[action] == pytest.approx(immediate.max())
+    assert agent.last.converged is False
+    assert "immediate reward" in agent.last.extra["fallback"]
+    assert agent.last.extra["failed_solves"] == agent.last.extra["solves"] > 0
+
+
+def test_past_deadline_still_returns_a_solved_action() -> None:
+    rng = np.random.default_rng(4)
+    mdp = mdps.random_factored_mdp(rng, n_actions=4, horizon=4)
+    agent = VILPAgent(mdp, lookahead=4)
+    action = agent.act(mdp.init_state, 4, deadline=0.0)
+    assert agent.last.extra["solves"] == 1
+    assert agent.last.extra["deadline_hit"] is True
+    assert np.isfinite(agent.last_values[action])
+
+
+# ------------------------------------------------------------------------------------------ options and errors
+@pytest.mark.parametrize("options, message", [
+    ({"lookahead": 0}, "lookahead: 0 is below the minimum"),
+    ({"invariants": "maybe"}, "option invariants: 'maybe' is not a valid bool"),
+    ({"host_rewards": 2}, "option host_rewards: 2 is not a valid bool"),
+    ({"lambda": 0.3}, "unknown option"),
+])
+def test_bad_options_are_rejected(options: dict, message: str) -> None:
+    mdp = mdps.one_variable_mdp(np.random.default_rng(0))
+    with pytest.raises(AgentError, match=message):
+        build_agent("vilp", mdp, **options)
+
+
+def test_build_model_needs_two_decisions() -> None:
+    mdp = mdps.one_variable_mdp(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="lookahead of at least 2"):
+        build_model(mdp, 1)
