@@ -105,7 +105,6 @@ class _Grounder:
             self.pvars[pvar.name] = pvar
         self.objects = self._objects()
         self.object_type = {obj: t for t, objs in self.objects.items() for obj in objs}
-        self.object_index = {obj: i for objs in self.objects.values() for i, obj in enumerate(objs)}
         self._check_fluent_kinds()
         self.nf_values = self._non_fluent_values()
         self.state_keys = self._ground_fluents("state-fluent")
@@ -118,7 +117,7 @@ class _Grounder:
         self._free: dict[int, frozenset[str]] = {}
         self._static: dict[int, bool] = {}
         self._memo: dict[tuple[int, tuple[str, ...]], E.Expr] = {}
-        self._keep: list[Expression] = []  # keeps decoded nodes alive, so their ids stay unique
+        # caches keyed by id(node) are safe: ``parsed`` keeps every lifted node alive while grounding runs
 
     # ------------------------------------------------------------------------------- declarations
     def _objects(self) -> dict[str, tuple[str, ...]]:
@@ -305,7 +304,6 @@ class _Grounder:
         found = self._decoded.get(key)
         if found is not None:
             return found
-        self._keep.append(node)
         etype, args = node.etype, node.args
         group, op = etype
         if group == "constant":
@@ -359,7 +357,6 @@ class _Grounder:
         """True if ``node`` reads no state or action fluent and draws nothing (so it grounds to a constant)."""
         key = id(node)
         if key not in self._static:
-            self._keep.append(node)
             if not isinstance(node, Expression):
                 value = True
             elif node.etype[0] == "pvar":
