@@ -252,9 +252,18 @@ class PlannerCore:
             return worker.submit(command, *args).result(timeout=self.settings.max_step_seconds)
         except FutureTimeout:
             raise RequestError(f"worker {worker.index} did not answer {command} within "
-                               f"{self.settings.max_step_seconds} s") from None
+                               f"{self.settings.max_step_seconds} s{self._kill_if_stuck(worker)}") from None
         except (RuntimeError, WorkerDied) as exc:
             raise RequestError(str(exc)) from None
+
+    def _kill_if_stuck(self, worker: Worker) -> str:
+        """Kill ``worker`` if one command has kept it busy for over ``max_step_seconds``; returns a remark."""
+        busy = worker.busy_seconds()
+        if busy < self.settings.max_step_seconds:
+            return ""
+        worker.kill()
+        self.log("worker_killed", worker=worker.index, busy_seconds=round(busy, 3))
+        return f"; worker {worker.index} was stuck for {busy:.1f} s and is restarted"
 
     # ------------------------------------------------------------------------------------------------ act
     def _budget(self, session: PlanningSession, request: P.ActRequest) -> float | None:
@@ -286,6 +295,7 @@ class PlannerCore:
             action, diagnostics = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
         except FutureTimeout:
             fallback = f"overrun: no decision within {wait:.3f} s (budget {budget}); played noop"
+            fallback += self._kill_if_stuck(session.worker)
         except (RuntimeError, WorkerDied, RequestError) as exc:
             fallback = f"planner failed: {exc}; played noop"
         if fallback is not None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import multiprocessing
 import threading
+import time
 from concurrent.futures import Future
 from typing import Any
 
@@ -46,7 +47,7 @@ class Worker:
         self.process.start()
         child.close()
         self.loaded = set()
-        self._pending: dict[int, Future] = {}
+        self._pending: dict[int, tuple[Future, float]] = {}
         self._reader = threading.Thread(target=self._read, args=(parent, self._pending),
                                         name=f"ippc-reader-{self.index}", daemon=True)
         self._reader.start()
@@ -60,7 +61,7 @@ class Worker:
         future: Future = Future()
         with self._lock:
             request_id = next(self._ids)
-            self._pending[request_id] = future
+            self._pending[request_id] = (future, time.monotonic())
             try:
                 self._conn.send((request_id, command, args))
             except (BrokenPipeError, OSError) as exc:
@@ -68,7 +69,7 @@ class Worker:
                 future.set_exception(WorkerDied(f"worker {self.index} is gone ({exc})"))
         return future
 
-    def _read(self, conn: Any, pending: dict[int, Future]) -> None:
+    def _read(self, conn: Any, pending: dict[int, tuple[Future, float]]) -> None:
         """Resolve the futures of one process generation (``pending`` is that generation's table)."""
         while True:
             try:
@@ -76,19 +77,32 @@ class Worker:
             except (EOFError, OSError):
                 break
             with self._lock:
-                future = pending.pop(request_id, None)
-            if future is None:
+                entry = pending.pop(request_id, None)
+            if entry is None:
                 continue
+            future = entry[0]
             if ok:
                 future.set_result(result)
             else:
                 future.set_exception(RuntimeError(result))
         with self._lock:
-            left = list(pending.values())
+            left = [future for future, _ in pending.values()]
             pending.clear()
         for future in left:
             future.set_exception(WorkerDied(f"worker process {self.index} exited "
                                             f"(exit code {self.process.exitcode})"))
+
+    def busy_seconds(self) -> float:
+        """How long the oldest unanswered command has been waiting (0 when idle)."""
+        with self._lock:
+            oldest = min((sent for _, sent in self._pending.values()), default=None)
+        return 0.0 if oldest is None else time.monotonic() - oldest
+
+    def kill(self) -> None:
+        """Kill a stuck process; its pending commands fail and ``ensure_alive`` starts a fresh one."""
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(5.0)
 
     def ensure_alive(self) -> None:
         """Replace a dead process by a fresh one (its agents and loaded MDPs are lost); once per death."""

@@ -275,3 +275,24 @@ def test_a_worker_skips_requests_the_daemon_already_abandoned(harness: Harness) 
     fresh = worker.submit("act", sid, state, 3, None, time.monotonic() + 60.0)
     action, diagnostics = fresh.result(timeout=10)
     assert 0 <= action < harness.mdp.n_actions and diagnostics["action"] == action
+
+
+def test_a_stuck_worker_is_killed_and_restarted(mdp_file: Path) -> None:
+    own = WorkerPool(1, AGENTS)
+    h = Harness(own, mdp_file, max_step_seconds=1.0)
+    try:
+        state = [0] * h.mdp.n_states
+        stuck = h.open(agent="sleepy", options={"sleep": 60.0}).session
+        first_generation = own.workers[0].generation
+        reply = h.call(type="act", session=stuck, step=0, state=state, steps_left=3)
+        assert isinstance(reply, P.ActionReply) and reply.action_index == 0
+        assert "worker 0 was stuck for" in reply.diagnostics["fallback"]
+        assert h.events("worker_killed")
+        h.call(type="close", session=stuck)
+        fine = h.open().session                      # a fresh process serves the next session
+        assert own.workers[0].generation == first_generation + 1
+        ok = h.call(type="act", session=fine, step=0, state=state, steps_left=3)
+        assert isinstance(ok, P.ActionReply) and "fallback" not in ok.diagnostics
+    finally:
+        h.close_all()
+        own.stop(timeout=5.0)
