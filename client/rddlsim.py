@@ -5,8 +5,8 @@ The bridge knows nothing about planning. ``play_session`` connects, sends the se
 each ``turn`` becomes a call ``decide(state, steps_left, time_left)`` whose answer (the true action fluents) is
 validated and sent back. It checks the sequence (turn numbers, round numbers), adds up the immediate rewards to check
 the server's round rewards, and stops with an ``RDDLSimError`` subclass naming what happened and where: a malformed
-message, a server error message, an early round-end, a disconnect or a timeout. The rounds finished before the error
-are attached to the exception as ``partial``.
+message, a server error message, an early round-end, the server ending the session early (its time limit), a
+disconnect or a timeout. The rounds finished before the error are attached to the exception as ``partial``.
 
 Steps left: rddlsim plays ``horizon`` turns per round; pyRDDLGym's server plays ``horizon - 1`` (recognised by its
 ``round-init``), and also reports a constant ``time-left`` of 1000 ms, which is then passed on as unknown (None).
@@ -29,10 +29,12 @@ from client.rddlsim_protocol import (
     EarlyRoundEnd,
     ProtocolError,
     RDDLSimError,
+    ReplyTimeout,
     RoundEnd,
     RoundInit,
     ServerClosed,
     SessionEnd,
+    SessionEndedEarly,
     SessionInit,
     TaskText,
     Transcript,
@@ -96,6 +98,12 @@ class RoundResult:
     turns_used: int | None
     reward_sum: float | None
     decision_seconds: float
+    time_left_ms: float | None = None
+
+    @property
+    def out_of_time(self) -> bool:
+        """The round ended with no session time left (``time-left <= 0`` in round-end)."""
+        return self.time_left_ms is not None and self.time_left_ms <= 0
 
     @property
     def consistent(self) -> bool:
@@ -280,22 +288,44 @@ class _Session:
         elif actions_sent > 0:
             rewards_complete = False
         reward_sum = float(sum(rewards)) if rewards_complete and actions_sent > 0 and rewards else None
-        outcome = RoundResult(round_num, end.round_reward, actions_sent, end.turns_used, reward_sum, seconds)
+        outcome = RoundResult(round_num, end.round_reward, actions_sent, end.turns_used, reward_sum, seconds,
+                              end.time_left_ms)
         self.result.rounds.append(outcome)
         self._check_round_end(end, outcome, decisions if player.horizon else None, where)
 
     def _check_round_end(self, end: RoundEnd, outcome: RoundResult, decisions: int | None, where: str) -> None:
+        """``EarlyRoundEnd`` if the round was cut short (a rejected action, or the session time budget ran out).
+
+        A full round that ends with ``time-left <= 0`` is not an error here: an rddlsim enforcing the limit then
+        ends the session, which ``play_session`` detects before asking for another round.
+        """
         used = end.turns_used
         if used is not None and used < outcome.turns:
             raise EarlyRoundEnd(f"round {outcome.round_num} ended early: the server applied {used} of the "
                                 f"{outcome.turns} actions sent (round-reward {end.round_reward:g}); it rejected the "
                                 "last action (an illegal action ends the round)", where)
-        if end.time_left_ms is not None and end.time_left_ms <= 0:
+        out_of_time = outcome.out_of_time
+        if out_of_time and (decisions is None or outcome.turns < decisions):
             raise EarlyRoundEnd(f"round {outcome.round_num} ended after {outcome.turns} turns with time-left "
                                 f"{end.time_left_ms:g} ms: the session time budget is exhausted", where)
         if decisions is not None and outcome.turns < decisions:
             raise EarlyRoundEnd(f"round {outcome.round_num} ended early after {outcome.turns} of {decisions} turns "
                                 f"(round-reward {end.round_reward:g}, turns-used {used})", where)
+
+    def check_session_goes_on(self, after: RoundResult, probe_seconds: float) -> None:
+        """After a full round with no time left, ``SessionEndedEarly`` if the server has ended the session."""
+        where = f"after round {after.round_num}"
+        try:
+            message = parse_server_message(self.channel.receive(probe_seconds, where), where)
+        except ReplyTimeout:
+            return  # the server does not enforce its time limit and waits for the next round-request
+        self.expect(message, (SessionEnd,), where)
+        assert isinstance(message, SessionEnd)
+        self.result.total_reward = message.total_reward
+        raise SessionEndedEarly(f"the server ended the session after {len(self.result.rounds)} of "
+                                f"{self.result.info.num_rounds if self.result.info else '?'} rounds: the session time "
+                                f"budget is exhausted (time-left {after.time_left_ms:g} ms; session-end total-reward "
+                                f"{message.total_reward:g})", where)
 
 
 _TAGS: dict[type, str] = {SessionInit: "session-init", RoundInit: "round-init", Turn: "turn", RoundEnd: "round-end",
@@ -338,6 +368,8 @@ def play_session(address: tuple[str, int], instance: str, make_player: Callable[
                 session.play_round(round_num, player, on_turn)
                 if on_round is not None:
                     on_round(result.rounds[-1])
+                if result.rounds[-1].out_of_time and round_num < init.num_rounds:
+                    session.check_session_goes_on(result.rounds[-1], min(reply_timeout, 2.0))
             where = "waiting for session-end"
             end = session.receive(where)
             session.expect(end, (SessionEnd,), where)

@@ -84,6 +84,10 @@ class DeciderError(RDDLSimError):
     """The decider raised an exception (e.g. the planner daemon became unavailable)."""
 
 
+class SessionEndedEarly(RDDLSimError):
+    """The server ended the session before all its rounds were played (its time limit)."""
+
+
 class ActionError(RDDLSimError):
     """The decider returned an action the client refuses to send (unknown fluent, bad value, too many actions)."""
 

@@ -21,6 +21,7 @@ from client.rddlsim_protocol import (
     ReplyTimeout,
     ServerClosed,
     ServerErrorMessage,
+    SessionEndedEarly,
 )
 from tests.client.rddlsim_fakes import Connection, ReplayServer, ThreadedServer, load_recording, server_messages
 
@@ -76,6 +77,47 @@ def test_early_round_end_when_the_time_budget_runs_out() -> None:
         run(script)
     partial = caught.value.partial
     assert [(r.round_num, r.reward, r.turns, r.turns_used) for r in partial.rounds] == [(1, 152.0, 16, 16)]
+
+
+def full_round_end(round_index: int, time_left: str) -> str:
+    return (f"<round-end><round-num>{round_index}</round-num><round-reward>254.0</round-reward><turns-used>40"
+            f"</turns-used><time-left>{time_left}</time-left><immediate-reward>3.0</immediate-reward></round-end>")
+
+
+def test_the_server_ending_the_session_after_a_full_round_out_of_time() -> None:
+    def script(conn: Connection) -> None:
+        opening(conn, 40)
+        conn.send(full_round_end(0, "-3"))
+        conn.send("<session-end><total-reward>254.0</total-reward><rounds-used>1</rounds-used>"
+                  "<time-left>-4</time-left></session-end>")
+
+    player = Player(decide=lambda state, steps_left, time_left: {}, horizon=40)
+    with pytest.raises(SessionEndedEarly, match=r"ended the session after 1 of 3 rounds: the session time budget is "
+                                                r"exhausted \(time-left -3 ms; session-end total-reward 254\) "
+                                                r"\(after round 1\)") as caught:
+        run(script, lambda info: player)
+    assert caught.value.partial.total_reward == 254.0 and len(caught.value.partial.rounds) == 1
+
+
+def test_a_server_that_does_not_enforce_its_time_limit_plays_on() -> None:
+    def script(conn: Connection) -> None:
+        assert conn.receive() is not None
+        conn.send(SESSION_INIT.replace("<num-rounds>3</num-rounds>", "<num-rounds>2</num-rounds>"))
+        for index in range(2):
+            assert conn.receive() is not None
+            conn.send(ROUND_INIT.replace("<round-num>1</round-num>", f"<round-num>{index + 1}</round-num>"))
+            for turn in TURNS:
+                conn.send(turn)
+                assert conn.receive() is not None
+            conn.send(full_round_end(index, "-3"))
+        conn.send("<session-end><total-reward>508.0</total-reward></session-end>")
+
+    results = []
+    player = Player(decide=lambda state, steps_left, time_left: {}, horizon=40)
+    server = ThreadedServer(script)
+    results.append(play_session(server.address, "sysadmin_inst_mdp__1", lambda info: player, reply_timeout=0.5))
+    server.join()
+    assert [r.out_of_time for r in results[0].rounds] == [True, True] and results[0].total_reward == 508.0
 
 
 def test_early_round_end_when_the_server_rejects_an_action() -> None:
@@ -268,7 +310,7 @@ def test_server_addresses() -> None:
 
 def test_every_error_is_an_rddlsim_error_with_its_location() -> None:
     for cls in (ConnectError, ServerClosed, ReplyTimeout, ProtocolError, ServerErrorMessage, EarlyRoundEnd,
-                ActionError, DeciderError):
+                SessionEndedEarly, ActionError, DeciderError):
         assert issubclass(cls, RDDLSimError)
         assert str(cls("boom", "round 2, turn 7")) == "boom (round 2, turn 7)"
 
