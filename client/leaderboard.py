@@ -182,7 +182,12 @@ def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
         if best is None or cell.mean > best.mean or (cell.mean == best.mean and cell.lookahead < best.lookahead):
             cells[cell.entry, instance] = cell
 
-    warnings: list[str] = []
+    warnings = [f"{instance}: {n} failed episode(s) of {entry_name(runs[run_id], 'per-lookahead')} are not counted"
+                for run_id, instance, n in store.failed_counts()]
+    for instance, _, _ in instances:
+        counts = sorted({c.episodes for c in cells.values() if c.instance == instance})
+        if len(counts) > 1:
+            warnings.append(f"{instance}: the entries have unequal episode counts ({counts[0]}-{counts[-1]})")
     for instance, domain, number in instances:
         here = [c for c in cells.values() if c.instance == instance]
         floor = floors.get((domain, number)) if number is not None else None
@@ -253,20 +258,22 @@ def summary_rows(board: Leaderboard) -> tuple[list[str], list[list[str]]]:
 
 
 def instance_rows(board: Leaderboard, domain: str) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of one domain's per-instance table: instance, n, then one column per entry."""
-    header = ["instance", *board.entries]
+    """Header and rows of one domain's per-instance table: instance, episodes per entry (``n``; a range when the
+    entries differ), then one column per entry (``@k``: the lookahead the best-lookahead protocol chose)."""
+    header = ["instance", "n", *board.entries]
     rows = []
     for instance, d, number in board.instances:
         if d != domain:
             continue
-        label = f"{number}" if number is not None else instance
-        row = [label]
-        for entry in board.entries:
-            cell = board.cells.get((entry, instance))
+        cells = [board.cells.get((entry, instance)) for entry in board.entries]
+        counts = sorted({c.episodes for c in cells if c is not None})
+        row = [f"{number}" if number is not None else instance,
+               f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"]
+        for cell in cells:
             text = cell_text(cell)
             if cell is not None and board.protocol == "best-lookahead" and cell.lookahead:
                 text += f" @{cell.lookahead}"
-            row.append(text + (f" n={cell.episodes}" if cell is not None else ""))
+            row.append(text)
         rows.append(row)
     return header, rows
 
@@ -289,7 +296,7 @@ def _describe(board: Leaderboard) -> str:
     ceiling = "the best compared mean per instance" if board.ceiling == "best" else f"the file {board.ceiling}"
     return (f"Protocol {board.protocol}; IPPC 2011 score (max(mean, floor) - floor) / (ceiling - floor), floors from "
             f"ippc2011_min_rewards.csv, ceiling {ceiling}. Cells: mean ± standard error (score), "
-            "@k the lookahead chosen, n the episodes.")
+            "@k the lookahead chosen; n: episodes per entry.")
 
 
 def render_text(board: Leaderboard) -> str:

@@ -413,6 +413,12 @@ class Store:
         return [StepRecord(int(t), decode_state(s), int(a), float(r), float(d), json.loads(g))
                 for t, s, a, r, d, g in rows]
 
+    def failed_counts(self) -> list[tuple[int, str, int]]:
+        """``(run_id, instance, number of failed episodes)`` wherever there are some."""
+        return [(int(r), i, int(n)) for r, i, n in self.conn.execute(
+            "SELECT run_id, instance, COUNT(*) FROM episodes WHERE status = 'failed' GROUP BY run_id, instance "
+            "ORDER BY run_id, instance")]
+
     def iter_returns(self) -> Iterator[tuple[int, str, int, float]]:
         """``(run_id, instance, index, return)`` of every ``ok`` episode."""
         yield from self.conn.execute("SELECT run_id, instance, idx, total FROM episodes WHERE status = 'ok' "

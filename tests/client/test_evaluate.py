@@ -289,6 +289,9 @@ def test_episodes_through_a_daemon_equal_the_in_process_ones(tmp_path: Path) -> 
     assert len(through_daemon) == 8 + 8 * 40 and through_daemon == episodes_of(tmp_path / "local.sqlite")
     with Store(tmp_path / "daemon.sqlite") as store:
         assert {r.transport for r in store.runs()} == {"zenoh (daemon started for the evaluation)"}
+        run_ids = [r.id for r in store.runs()]
+    for run_id in run_ids:  # the episodes played through the daemon replay exactly
+        assert main(["replay", "--db", str(tmp_path / "daemon.sqlite"), "--run", str(run_id), "--verify"]) == 0
 
 
 def test_no_daemon_behind_the_endpoint_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

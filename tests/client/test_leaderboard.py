@@ -86,6 +86,13 @@ def test_best_lookahead_cells_scores_and_averages(store: Store) -> None:
     assert board.entries == ["noop", "plan", "other"]  # best overall first
 
 
+def test_failed_episodes_and_unequal_counts_are_warned_about(store: Store) -> None:
+    warnings = build(store, "best-lookahead", "best", FLOORS).warnings
+    assert f"{E1}: 1 failed episode(s) of noop are not counted" in warnings
+    assert f"{S1}: the entries have unequal episode counts (1-4)" in warnings
+    assert not any(S2 in w for w in warnings)
+
+
 def test_per_lookahead_entries(store: Store) -> None:
     board = build(store, "per-lookahead", "best", FLOORS)
     assert set(board.entries) == {"plan@4", "plan@9", "other@4", "other@9", "noop"}
@@ -161,10 +168,10 @@ def test_markdown_output(store: Store) -> None:
     assert lines[summary + 2] == "| entry | elevators | sysadmin | overall |"
     assert lines[summary + 4] == "| noop | 1.00 | 0.25 | 0.62 |"
     sysadmin = lines.index("## sysadmin")
-    assert lines[sysadmin + 2] == "| instance | noop | plan | other |"
+    assert lines[sysadmin + 2] == "| instance | n | noop | plan | other |"
     # SE of [50, 60] is 10 / sqrt(2) / sqrt(2) = 5; of [12, 14, 16, 18] sqrt(20 / 3) / 2 = 1.29; score 5/45 = 0.11
-    assert lines[sysadmin + 4] == ("| 1 | 5.00 ± n/a (0.00) n=1 | 55.00 ± 5.00 (1.00) @9 n=2 | "
-                                   "15.00 ± 1.29 (0.11) @4 n=4 |")
+    assert lines[sysadmin + 4] == "| 1 | 1-4 | 5.00 ± n/a (0.00) | 55.00 ± 5.00 (1.00) @9 | 15.00 ± 1.29 (0.11) @4 |"
+    assert lines[sysadmin + 5] == "| 2 | 2 | 5.00 ± 1.00 (0.50) | 10.00 ± 2.00 (1.00) @4 | -5.00 ± 1.00 (0.00) @9 |"
 
 
 def test_plot_and_files_are_written(store: Store, tmp_path: Path) -> None:
