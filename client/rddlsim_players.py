@@ -3,7 +3,7 @@
 Each factory returns a ``client.rddlsim.Player`` whose ``decide(state, steps_left, time_left)`` maps the state
 fluents to the true action fluents. The per-decision budget from the server's ``time-left`` (the whole session's
 time, in rddlsim) is the time left shared evenly over the decisions still to play in the session, unless an
-explicit ``step_seconds`` is given.
+explicit ``step_seconds`` is given (see ``_Budget``).
 """
 
 from __future__ import annotations
@@ -45,19 +45,27 @@ def compile_task(info: SessionInfo) -> FactoredMDP:
 
 
 class _Budget:
-    """Per-decision planning seconds: fixed ``step_seconds``, else the session time left over the decisions left."""
+    """Planning time from the server's ``time-left``, which in rddlsim covers every decision left in the session.
+
+    ``round_share`` is the part of it for the ``steps_left`` decisions left in this round (the session time shared
+    evenly over the decisions left in the session); ``seconds`` is one decision's part, or ``step_seconds`` if fixed.
+    """
 
     def __init__(self, horizon: int, step_seconds: float | None) -> None:
         self.horizon = horizon
         self.step_seconds = step_seconds
         self.rounds_after = 0
 
+    def round_share(self, steps_left: int, time_left: float | None) -> float | None:
+        if time_left is None:
+            return None
+        return max(0.0, time_left) * steps_left / (steps_left + self.rounds_after * self.horizon)
+
     def seconds(self, steps_left: int, time_left: float | None) -> float | None:
         if self.step_seconds is not None:
             return self.step_seconds
-        if time_left is None:
-            return None
-        return max(0.0, time_left) / (steps_left + self.rounds_after * self.horizon)
+        share = self.round_share(steps_left, time_left)
+        return None if share is None else share / steps_left
 
 
 def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = None, *, seed: int = 0,
@@ -95,6 +103,8 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
     """An agent on the planner daemon behind ``endpoint`` (``client.session.PlannerSession``).
 
     The daemon compiles the session's task text; before round ``r`` the episode is started with seed ``seed + r``.
+    The daemon reads ``time_left`` as the seconds for the decisions left in the episode, so it is sent this round's
+    share of the session time.
     """
     from client.session import PlannerSession
 
@@ -103,13 +113,16 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
                              agent=agent, options=dict(options or {}), step_seconds=step_seconds,
                              client_name=client_name, timeout=timeout)
     step = [0]
+    budget = _Budget(session.horizon, None)
 
     def start_round(round_num: int, rounds_left: int) -> None:
         session.start_episode(seed + round_num)
         step[0] = 0
+        budget.rounds_after = rounds_left
 
     def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
-        reply = session.act(step[0], state, min(steps_left, session.horizon), time_left)
+        share = budget.round_share(steps_left, time_left)
+        reply = session.act(step[0], state, min(steps_left, session.horizon), share)
         step[0] += 1
         return {name: bool(value) for name, value in reply.action.items()}
 

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from client.rddlsim import SessionInfo
-from client.rddlsim_players import _Budget, compile_task, local_player, noop_player, resolve_task
+from client.rddlsim_players import (
+    _Budget,
+    compile_task,
+    daemon_player,
+    local_player,
+    noop_player,
+    resolve_task,
+)
 from client.rddlsim_protocol import TaskText
 from planner.agents import REGISTRY, Agent, Diagnostics, build_agent
 from planner.rddl import catalog
@@ -44,8 +51,53 @@ def test_budget_shares_the_session_time_over_the_decisions_left() -> None:
     budget = _Budget(horizon=40, step_seconds=None)
     budget.rounds_after = 2
     assert budget.seconds(10, 90.0) == pytest.approx(90.0 / (10 + 2 * 40))
+    assert budget.round_share(10, 90.0) == pytest.approx(10 * 90.0 / (10 + 2 * 40))
     assert budget.seconds(10, None) is None and budget.seconds(10, -5.0) == 0.0
     assert _Budget(horizon=40, step_seconds=0.25).seconds(10, 90.0) == 0.25
+
+
+class FakePlannerSession:
+    """Stands in for ``client.session.PlannerSession``: records the calls, answers reboot(c1)."""
+
+    calls: list[tuple] = []
+
+    def __init__(self, **kwargs: object) -> None:
+        self.calls.append(("open", kwargs))
+        self.horizon = 40
+        self.state_names = ("running(c1)", "running(c2)")
+        self.action_fluents = ("reboot(c1)", "reboot(c2)")
+
+    def start_episode(self, seed: int) -> None:
+        self.calls.append(("start", seed))
+
+    def act(self, step: int, state: dict[str, bool], steps_left: int, time_left: float | None) -> object:
+        self.calls.append(("act", step, steps_left, time_left))
+        return type("Reply", (), {"action": {"reboot(c1)": True, "reboot(c2)": False}})()
+
+    def close(self) -> None:
+        self.calls.append(("close",))
+
+
+def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import client.session
+
+    monkeypatch.setattr(client.session, "PlannerSession", FakePlannerSession)
+    monkeypatch.setattr(FakePlannerSession, "calls", [])
+    task = TaskText("domain d {}", "instance i {}")
+    player = daemon_player(SessionInfo("sysadmin_inst_mdp__1", 1, 3, 9e5, task), endpoint="tcp/x:1", agent="vbp",
+                           options={"lookahead": 4}, seed=7, client_name="me", timeout=3.0)
+    player.start_round(2, 1)
+    state = {"running(c1)": False, "running(c2)": True}
+    assert player.decide(state, 40, 80.0) == {"reboot(c1)": True, "reboot(c2)": False}
+    assert player.decide(state, 39, None) == {"reboot(c1)": True, "reboot(c2)": False}
+    player.close()
+    opened, start, first, second, closed = FakePlannerSession.calls
+    assert opened == ("open", {"endpoint": "tcp/x:1", "domain_text": "domain d {}", "instance_text": "instance i {}",
+                               "agent": "vbp", "options": {"lookahead": 4}, "step_seconds": None,
+                               "client_name": "me", "timeout": 3.0})
+    assert start == ("start", 9) and closed == ("close",)
+    assert first == ("act", 0, 40, pytest.approx(80.0 * 40 / (40 + 40))) and second == ("act", 1, 39, None)
+    assert player.state_fluents == frozenset(("running(c1)", "running(c2)")) and player.horizon == 40
 
 
 class ProbeAgent(Agent):
