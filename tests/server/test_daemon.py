@@ -235,3 +235,20 @@ def test_a_signal_finishes_in_flight_steps_and_exits_zero(tmp_path: Path, sig: s
         assert not daemon.log_events()          # with --log-file, nothing JSON on stderr
     finally:
         daemon.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agent", ["vbp", "vilp", "arollout", "sogbofa"])
+def test_planner_episode_on_a_shipped_instance_equals_in_process(tmp_path: Path, agent: str) -> None:
+    """The real thing: a planner on sysadmin_inst_mdp__1, compiled by the daemon from its name."""
+    from planner.rddl import catalog
+
+    mdp = catalog.load("sysadmin_inst_mdp__1")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_daemon(tmp_path, "--agent", agent, "--lookahead", "4", "--listen", endpoint):
+        report = play(mdp, episodes=2, seed=11, endpoint=endpoint, agent=None, timeout=120)
+    for k, played in enumerate(report.episodes):
+        reference = run_episode(mdp, build_agent(agent, mdp, lookahead=4), 11 + k)
+        assert played.episode.actions.tolist() == reference.actions.tolist()
+        assert played.episode.total == pytest.approx(reference.total)
+        assert played.fallbacks == 0
