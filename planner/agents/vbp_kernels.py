@@ -67,6 +67,15 @@ class _Local:
     B: np.ndarray | None     # (G, T, card) backward messages into the children (transitions)
 
 
+def _prob_change(new: np.ndarray, old: np.ndarray, tau: float) -> float:
+    """Largest absolute change between ``softmax(new / tau)`` and ``softmax(old / tau)`` along the last axis."""
+    if not new.size:
+        return 0.0
+    p = np.exp((new - new.max(axis=-1, keepdims=True)) / tau)
+    q = np.exp((old - old.max(axis=-1, keepdims=True)) / tau)
+    return float(np.abs(p / p.sum(axis=-1, keepdims=True) - q / q.sum(axis=-1, keepdims=True)).max())
+
+
 def _lse(x: np.ndarray, axis: int) -> np.ndarray:
     m = np.max(x, axis=axis, keepdims=True)
     return np.squeeze(np.log(np.exp(x - m).sum(axis=axis, keepdims=True)) + m, axis=axis)
@@ -189,7 +198,8 @@ class VBPKernel:
         K = msg.lookahead
         t0, T = grp.slices(K)
         G, d, P, C = grp.size, grp.degree, grp.n_configs, grp.n_classes
-        lam_g = lam[grp.edges].reshape(G, d, K, -1)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, -1)
+        cmax = self.graph.cmax
+        lam_g = lam[grp.edges].reshape(G, d, K, cmax)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, d * cmax)
         M = lam_g @ lay.config_map_t if d else np.zeros((G, T, P))                          # (G, T, P)
         B = None
         if grp.kind == "transition":
@@ -231,7 +241,7 @@ class VBPKernel:
             top = loc.A.max(axis=-1, keepdims=True)
             sums = np.exp(loc.A - top) @ lay.config_map
             out = np.log(sums + TINY) + top - loc.lam
-        out = out.reshape(G, T, d, -1).transpose(0, 2, 1, 3)
+        out = out.reshape(G, T, d, self.graph.cmax).transpose(0, 2, 1, 3)
         return out - out.max(axis=-1, keepdims=True)
 
     def _to_action(self, loc: _Local, tau: float) -> np.ndarray:
@@ -255,7 +265,8 @@ class VBPKernel:
 
     # ---------------------------------------------------------------------------------------------- update
     def iterate(self, msg: Messages, tau: float, damping: float) -> float:
-        """One damped parallel update of every message; returns the largest change (log units)."""
+        """One damped parallel update of every message; returns the largest change of a message read as a
+        distribution (``softmax(m / tau)`` for action messages, ``softmax(m)`` otherwise), before damping."""
         K = msg.lookahead
         tot = self._totals(msg.nu)
         lam = self._parent_messages(msg, tot)
@@ -274,17 +285,14 @@ class VBPKernel:
                 mu_new[gi] = self._to_action(loc, tau)
             if grp.kind == "transition":
                 F_new[grp.members, t0 + 1:t0 + T + 1, :grp.card] = self._to_child(gi, loc, normalized=False)
-        delta = 0.0
         keep = damping
-        change = np.abs(nu_new - msg.nu) * self._edge_valid
-        delta = max(delta, float(change.max(initial=0.0)))
+        delta = max(_prob_change(nu_new, msg.nu, 1.0), _prob_change(F_new, msg.F, 1.0))
         msg.nu = keep * msg.nu + (1 - keep) * nu_new
-        delta = max(delta, float(np.abs(F_new - msg.F).max(initial=0.0)))
         msg.F = keep * msg.F + (1 - keep) * F_new
         for gi, new in enumerate(mu_new):
             old = msg.mu[gi]
             if new is not None and old is not None and old.size:
-                delta = max(delta, float(np.abs(new - old).max()))
+                delta = max(delta, _prob_change(new, old, tau))
                 msg.mu[gi] = keep * old + (1 - keep) * new
         msg.iterations += 1
         msg.delta = delta
