@@ -17,6 +17,7 @@ REGISTRY: dict[str, str] = {
     "random": "planner.agents.baselines:RandomAgent",
     "arollout": "planner.agents.arollout:ARolloutAgent",
     "exact": "planner.agents.exact:ExactAgent",
+    "vbp": "planner.agents.vbp:VBPAgent",
     "vilp": "planner.agents.vilp:VILPAgent",
 }
 
