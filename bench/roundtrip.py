@@ -2,9 +2,9 @@
 
     .venv/bin/python bench/roundtrip.py [--instance crossing_traffic_inst_mdp__10] [--steps 2000] [--synthetic]
 
-Starts ``ippc serve --agent noop`` as a subprocess on a free loopback port (``client.local_daemon``), replays the states of noop episodes
-through a ``PlannerSession`` (state as fluent -> bool, the wire form the rddlsim bridge uses, and as a list), and
-times the same ``agent.act`` calls in-process. Prints medians and 90th percentiles in milliseconds; the overhead is
+Starts ``ippc serve --agent noop`` as a subprocess on a free loopback port (``client.local_daemon``), replays the
+states of noop episodes through a ``PlannerSession`` (state as fluent -> bool, the wire form the rddlsim bridge
+uses, and as a list), and times the same ``agent.act`` calls in-process. Prints medians and 90th percentiles in milliseconds; the overhead is
 the difference of the medians (target: <= 2 ms). ``--synthetic`` uses a random 98-variable boolean MDP instead of
 compiling the instance.
 """

@@ -147,3 +147,34 @@ def test_the_compose_topology_on_loopback(tmp_path: Path) -> None:
     for k in range(4):
         reference = run_episode(mdp, build_agent("random", mdp), k)
         assert actions[k] == reference.actions.tolist()
+
+
+def test_a_client_fails_over_to_the_other_replica(tmp_path: Path) -> None:
+    """Two replicas behind a router; the one serving the client dies; the client goes on with the other."""
+    from client.play import play
+
+    mdp = boolean_mdp(seed=7, n=5, n_actions=3, horizon=8)
+    mdp.save(tmp_path / "mdp.npz")
+    router_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    serve = ["--config", str(DOCKER / "planner.json5"), "--connect", router_endpoint,
+             "--mdp", str(tmp_path / "mdp.npz"), "--agent", "random"]
+    with start_router(tmp_path, router_endpoint, str(DOCKER / "router.json5")):
+        replicas = {name: start_daemon(tmp_path, *serve, "--planner-id", name, name=name)
+                    for name in ("replica-1", "replica-2")}
+        try:
+            def kill_my_replica(e: int, played: object) -> None:
+                if e == 0:
+                    victim = replicas[played.planners[-1]]  # type: ignore[attr-defined]
+                    victim.proc.kill()
+                    victim.wait(10)
+
+            report = play(mdp, episodes=3, seed=2, endpoint=router_endpoint, timeout=20, reconnect_seconds=20,
+                          on_episode=kill_my_replica)
+        finally:
+            for proc in replicas.values():
+                proc.stop()
+    first, second = report.episodes[0].planners[0], report.episodes[1].planners[-1]
+    assert {first, second} == {"replica-1", "replica-2"}
+    assert report.episodes[1].reconnects == 1 and report.episodes[2].planners == (second,)
+    for k, played in enumerate(report.episodes):
+        assert played.episode.actions.tolist() == run_episode(mdp, build_agent("random", mdp), 2 + k).actions.tolist()
