@@ -315,19 +315,39 @@ def _field(root: ET.Element, tag: str, where: str, *, required: bool = True) -> 
     return (el.text or "").strip()
 
 
-def _number(root: ET.Element, tag: str, where: str, kind: type, *, required: bool = True) -> float | int | None:
-    text = _field(root, tag, where, required=required)
+def _float(root: ET.Element, tag: str, where: str) -> float | None:
+    """The number in ``<tag>`` (None if absent); ``ProtocolError`` if it is not a number."""
+    text = _field(root, tag, where, required=False)
     if text is None:
         return None
     try:
-        value = float(text)
-        if kind is int:
-            if not value.is_integer():
-                raise ValueError(text)
-            return int(value)
-        return value
+        return float(text)
     except ValueError:
-        raise ProtocolError(f"<{root.tag}><{tag}> is {text!r}, not a {kind.__name__}", where) from None
+        raise ProtocolError(f"<{root.tag}><{tag}> is {text!r}, not a number", where) from None
+
+
+def _int(root: ET.Element, tag: str, where: str) -> int | None:
+    """The integer in ``<tag>`` (None if absent); Java may write it as ``3`` or ``3.0``."""
+    value = _float(root, tag, where)
+    if value is None:
+        return None
+    if not value.is_integer():
+        raise ProtocolError(f"<{root.tag}><{tag}> is {value!r}, not an integer", where)
+    return int(value)
+
+
+def _required(value: float | None, root: ET.Element, tag: str, where: str) -> float:
+    if value is None:
+        raise ProtocolError(f"<{root.tag}> has no <{tag}>", where)
+    return value
+
+
+def _req_int(root: ET.Element, tag: str, where: str) -> int:
+    return int(_required(_int(root, tag, where), root, tag, where))
+
+
+def _req_float(root: ET.Element, tag: str, where: str) -> float:
+    return _required(_float(root, tag, where), root, tag, where)
 
 
 @dataclass(frozen=True)
@@ -382,17 +402,16 @@ ServerMessage = SessionInit | RoundInit | Turn | RoundEnd | SessionEnd
 def _session_init(root: ET.Element, where: str) -> SessionInit:
     encoded = _field(root, "task", where, required=False)
     return SessionInit(task=decode_task(encoded) if encoded else None,
-                       session_id=_number(root, "session-id", where, int, required=False),  # type: ignore[arg-type]
-                       num_rounds=_number(root, "num-rounds", where, int),  # type: ignore[arg-type]
-                       time_allowed_ms=_number(root, "time-allowed", where, float, required=False))
+                       session_id=_int(root, "session-id", where),
+                       num_rounds=_req_int(root, "num-rounds", where),
+                       time_allowed_ms=_float(root, "time-allowed", where))
 
 
 def _round_init(root: ET.Element, where: str) -> RoundInit:
     pyrddlgym = root.find("rounds-left") is not None or root.find("sessionID") is not None
-    return RoundInit(round_num=_number(root, "round-num", where, int),  # type: ignore[arg-type]
-                     rounds_left=_number(root, "rounds-left" if pyrddlgym else "round-left", where, int,
-                                         required=False),  # type: ignore[arg-type]
-                     time_left_ms=_number(root, "time-left", where, float, required=False),
+    return RoundInit(round_num=_req_int(root, "round-num", where),
+                     rounds_left=_int(root, "rounds-left" if pyrddlgym else "round-left", where),
+                     time_left_ms=_float(root, "time-left", where),
                      dialect="pyrddlgym" if pyrddlgym else "rddlsim")
 
 
@@ -408,24 +427,24 @@ def _turn(root: ET.Element, where: str) -> Turn:
         if key in fluents:
             raise ProtocolError(f"<turn> sends the fluent {key} twice", where)
         fluents[key] = value or ""
-    return Turn(turn_num=_number(root, "turn-num", where, int),  # type: ignore[arg-type]
-                time_left_ms=_number(root, "time-left", where, float, required=False),
-                immediate_reward=_number(root, "immediate-reward", where, float, required=False),
+    return Turn(turn_num=_req_int(root, "turn-num", where),
+                time_left_ms=_float(root, "time-left", where),
+                immediate_reward=_float(root, "immediate-reward", where),
                 fluents=fluents, observed=root.find("no-observed-fluents") is None)
 
 
 def _round_end(root: ET.Element, where: str) -> RoundEnd:
-    return RoundEnd(round_num=_number(root, "round-num", where, int, required=False),  # type: ignore[arg-type]
-                    round_reward=_number(root, "round-reward", where, float),  # type: ignore[arg-type]
-                    turns_used=_number(root, "turns-used", where, int, required=False),  # type: ignore[arg-type]
-                    time_left_ms=_number(root, "time-left", where, float, required=False),
-                    immediate_reward=_number(root, "immediate-reward", where, float, required=False))
+    return RoundEnd(round_num=_int(root, "round-num", where),
+                    round_reward=_req_float(root, "round-reward", where),
+                    turns_used=_int(root, "turns-used", where),
+                    time_left_ms=_float(root, "time-left", where),
+                    immediate_reward=_float(root, "immediate-reward", where))
 
 
 def _session_end(root: ET.Element, where: str) -> SessionEnd:
-    return SessionEnd(total_reward=_number(root, "total-reward", where, float),  # type: ignore[arg-type]
-                      rounds_used=_number(root, "rounds-used", where, int, required=False),  # type: ignore[arg-type]
-                      time_left_ms=_number(root, "time-left", where, float, required=False))
+    return SessionEnd(total_reward=_req_float(root, "total-reward", where),
+                      rounds_used=_int(root, "rounds-used", where),
+                      time_left_ms=_float(root, "time-left", where))
 
 
 _PARSERS = {"session-init": _session_init, "round-init": _round_init, "turn": _turn, "round-end": _round_end,

@@ -223,8 +223,10 @@ def test_pomdp_first_turn_has_no_observations() -> None:
     (b"<fatal-server-error>NO ACTIONS NODE</fatal-server-error>", ServerErrorMessage, "NO ACTIONS NODE"),
     (b"<hello/>", ProtocolError, r"unknown server message <hello>"),
     (b"<turn><time-left>1</time-left></turn>", ProtocolError, r"<turn> has no <turn-num>"),
-    (b"<turn><turn-num>one</turn-num></turn>", ProtocolError, r"<turn><turn-num> is 'one', not a int"),
-    (b"<round-end><round-reward>x</round-reward></round-end>", ProtocolError, "not a float"),
+    (b"<turn><turn-num>one</turn-num></turn>", ProtocolError, r"<turn><turn-num> is 'one', not a number"),
+    (b"<turn><turn-num>1.5</turn-num></turn>", ProtocolError, r"<turn><turn-num> is 1.5, not an integer"),
+    (b"<round-end><round-reward>x</round-reward></round-end>", ProtocolError, "not a number"),
+    (b"<round-end><turns-used>4</turns-used></round-end>", ProtocolError, "<round-end> has no <round-reward>"),
     (b"<session-init><task>!!!</task><num-rounds>3</num-rounds></session-init>", ProtocolError, "base64"),
     (b"<turn><turn-num>1</turn-num><observed-fluent><fluent-name>a</fluent-name><fluent-value>true</fluent-value>"
      b"</observed-fluent><observed-fluent><fluent-name>a</fluent-name><fluent-value>true</fluent-value>"
