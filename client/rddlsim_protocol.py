@@ -4,8 +4,9 @@ What goes over the wire (observed against the real servers; see ``docs/rddlsim-p
 
 * Framing. rddlsim ends every message with one NUL byte (``nul``); pyRDDLGym ends every message with three newlines
   (``newlines``). ``auto`` detects the framing from the first server reply; since the client speaks first, in ``auto``
-  mode the session request is sent with the newline terminator (accepted by pyRDDLGym, and by rddlsim as trailing
-  XML whitespace) and a NUL is appended only if no reply comes within ``probe_seconds``.
+  mode the session request is sent with the newline terminator and a NUL is appended only if no reply comes within
+  ``probe_seconds``. pyRDDLGym answers the newline-terminated request; to rddlsim the three newlines are whitespace
+  after the root element, which XML allows (checked against a NUL-framed test server, not against a real rddlsim).
 * Every receive re-arms ``TCP_QUICKACK`` on Linux: rddlsim writes with Nagle on, so a message over 8 KiB (or
   round-init followed by turn 1) otherwise waits ~40 ms for our delayed ACK.
 * XML is parsed with ``xml.etree``; a document type declaration is rejected (no entity expansion); ``<no-header/>``
