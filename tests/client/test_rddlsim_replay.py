@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 
 from client.rddlsim import Player, SessionInfo, play_session
+from client.rddlsim_players import compile_task, local_player
 from client.rddlsim_protocol import ground_name
+from planner.rddl import catalog
 from tests.client.rddlsim_fakes import Entry, ReplayServer, canonical, load_recording
 
 RECORDINGS = ("noop_sysadmin1_3rounds.log", "random_client.log")
@@ -100,6 +102,7 @@ def strip_2011(text: str) -> str:
 
 
 def test_replay_in_the_2011_dialect_without_task_or_rewards() -> None:
+    """No task in session-init: the local player compiles the shipped instance, whose names match rddlsim's."""
     entries = load_recording("noop_sysadmin1_3rounds.log")
     server = ReplayServer(entries, transform=strip_2011)
     infos: list[SessionInfo] = []
@@ -107,11 +110,14 @@ def test_replay_in_the_2011_dialect_without_task_or_rewards() -> None:
 
     def make_player(info: SessionInfo) -> Player:
         infos.append(info)
-        return Player(decide=lambda state, steps, time_left: times.append(time_left) or {})
+        player = local_player(compile_task(info), "noop")
+        decide = player.decide
+        player.decide = lambda state, steps, time_left: times.append(time_left) or decide(state, steps, time_left)
+        return player
 
     result = play_session(server.address, "sysadmin_inst_mdp__1", make_player, reply_timeout=10)
     server.join()
-    assert infos[0].task is None and set(times) == {None}
+    assert infos[0].task is None and times == [None] * 120
     assert [r.reward for r in result.rounds] == recorded_round_rewards(entries)
     assert all(r.reward_sum is None for r in result.rounds) and result.consistent
 
@@ -136,3 +142,25 @@ def test_transcript_records_the_session_in_the_recordings_format(tmp_path: Path)
         recorded_actions(written), []), reply_timeout=10)
     again.join()
     assert [r.reward for r in second.rounds] == [r.reward for r in first.rounds]
+
+
+def test_compiled_rewards_equal_rddlsims_immediate_rewards() -> None:
+    """Through the bridge's state and action names, our R(s, a) equals every reward the real rddlsim reported."""
+    entries = load_recording("random_client.log")
+    mdp = catalog.load("sysadmin_inst_mdp__1")
+    steps: list[tuple[dict[str, bool], list[str]]] = []
+    server = ReplayServer(entries)
+    play_session(server.address, "sysadmin_inst_mdp__1", lambda info: scripted_player(recorded_actions(entries), []),
+                 on_turn=lambda r, t, state, true: steps.append((state, true)), reply_timeout=10)
+    server.join()
+    reported = [float(m) for e in entries if e.direction == "S>C" and e.text
+                for m in re.findall(r"<(?:turn|round-end)>.*<immediate-reward>([^<]+)</immediate-reward>", e.text)]
+    # turn k carries R(s_{k-1}, a_{k-1}); turn 1 carries 0.0; the round-end carries the last step's reward
+    rewards = [x for k, x in enumerate(reported) if k % 41 != 0]
+    assert len(rewards) == len(steps) == 120
+    for (state, true), reward in zip(steps, rewards):
+        vector = [int(state[name]) for name in mdp.state_names]
+        row = [name in true for name in mdp.action_fluents]
+        index = next(k for k, a in enumerate(mdp.actions.tolist()) if a == row)
+        assert mdp.reward(vector, index) == pytest.approx(reward)
+    assert any(true for _, true in steps) and len({r for r in rewards}) > 5
