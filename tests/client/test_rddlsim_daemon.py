@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
+from collections.abc import Callable, Iterator
 
 import pytest
 
-from client.rddlsim import SessionInfo, play_session
+from client.cli import main
+from client.rddlsim import Player, SessionInfo, SessionResult, play_session
 from client.rddlsim_players import compile_task, daemon_player, local_player
 from client.rddlsim_protocol import DeciderError
 from tests.client.rddlsim_fakes import (
@@ -19,9 +20,13 @@ from tests.client.rddlsim_fakes import (
 from tests.server.helpers import free_port, start_daemon
 
 
-def play(make_player, seed: int):  # type: ignore[no-untyped-def]
+Step = tuple[int, int, tuple[str, ...]]
+
+
+def play(make_player: Callable[[SessionInfo], Player], seed: int) -> tuple[SessionResult, list[Step]]:
+    """A 3-round session on sysadmin 1 against pyRDDLGym's server; returns the result and every action sent."""
     server = PyRDDLGymServer("sysadmin", 1, seed=seed)
-    actions: list[tuple[int, int, tuple[str, ...]]] = []
+    actions: list[Step] = []
     result = play_session(("127.0.0.1", server.port), "sysadmin_inst_mdp__1", make_player, framing="newlines",
                           connect_timeout=60, reply_timeout=60,
                           on_turn=lambda r, t, state, true: actions.append((r, t, tuple(true))))
@@ -30,19 +35,37 @@ def play(make_player, seed: int):  # type: ignore[no-untyped-def]
     return result, actions
 
 
-def test_daemon_player_equals_the_local_player(tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with start_daemon(tmp_path, "--agent", "noop", "--listen", endpoint, "--workers", "1"):
-        def remote(info: SessionInfo):  # type: ignore[no-untyped-def]
-            return daemon_player(info, endpoint=endpoint, agent="random", options={"seed": 4}, seed=10,
-                                 client_name="pytest", timeout=20)
+@pytest.fixture(scope="module")
+def endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A planner daemon (default agent random) listening on a free loopback port."""
+    where = f"tcp/127.0.0.1:{free_port()}"
+    with start_daemon(tmp_path_factory.mktemp("daemon"), "--agent", "random", "--listen", where, "--workers", "1"):
+        yield where
 
-        by_daemon, daemon_actions = play(remote, seed=21)
+
+def test_daemon_player_equals_the_local_player(endpoint: str) -> None:
+    def remote(info: SessionInfo) -> Player:
+        return daemon_player(info, endpoint=endpoint, agent="random", options={"seed": 4}, seed=10,
+                             client_name="pytest", timeout=20)
+
+    by_daemon, daemon_actions = play(remote, seed=21)
     by_local, local_actions = play(lambda info: local_player(compile_task(info), "random", {"seed": 4}, seed=10),
                                    seed=21)
     assert daemon_actions == local_actions and len({a for _, _, a in local_actions}) > 3
     assert [r.reward for r in by_daemon.rounds] == [r.reward for r in by_local.rounds]
     assert by_daemon.total_reward == by_local.total_reward
+
+
+def test_compete_command_plays_through_the_daemon_by_default(endpoint: str,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    server = PyRDDLGymServer("sysadmin", 1, seed=3)
+    code = main(["compete", "--server", f"127.0.0.1:{server.port}", "--instance", "sysadmin_inst_mdp__1",
+                 "--framing", "newlines", "--endpoint", endpoint, "--connect-timeout", "60"])
+    server.join()
+    out = capsys.readouterr().out
+    assert code == 0 and len(server.actions()) == 3
+    assert any(step for log in server.actions() for step in log)  # the daemon's random agent, not noop
+    assert f"session total: {server.server.total_reward:g} over 3 rounds (server total" in out
 
 
 def test_no_daemon_is_a_clear_error_after_session_init() -> None:
