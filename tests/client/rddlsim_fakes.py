@@ -176,8 +176,9 @@ class PyRDDLGymServer:
 
         with socket.create_server(("127.0.0.1", 0)) as probe:
             self.port = probe.getsockname()[1]
-        self.server = RDDLSimServer(str(DOMAINS / domain / "domain.rddl"), str(DOMAINS / domain / f"instance{index}.rddl"),
-                                    rounds, 1000, port=self.port, seed=seed)
+        folder = DOMAINS / domain
+        self.server = RDDLSimServer(str(folder / "domain.rddl"), str(folder / f"instance{index}.rddl"), rounds, 1000,
+                                    port=self.port, seed=seed)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
 

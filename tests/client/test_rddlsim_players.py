@@ -18,15 +18,16 @@ from client.rddlsim_players import (
 )
 from client.rddlsim_protocol import TaskText
 from planner.agents import REGISTRY, Agent, Diagnostics, build_agent
+from planner.mdp import FactoredMDP
 from planner.rddl import catalog
 
 
 @pytest.fixture(scope="module")
-def sysadmin():  # type: ignore[no-untyped-def]
+def sysadmin() -> FactoredMDP:
     return catalog.load("sysadmin_inst_mdp__1")
 
 
-def test_local_player_decides_like_the_agent_on_the_same_vector(sysadmin) -> None:  # type: ignore[no-untyped-def]
+def test_local_player_decides_like_the_agent_on_the_same_vector(sysadmin: FactoredMDP) -> None:
     """States go in by name, actions come out by name: the player equals the agent on the converted state."""
     mdp = sysadmin
     player = local_player(mdp, "arollout", {"lookahead": 3, "seed": 2}, seed=5)
@@ -78,7 +79,7 @@ class FakePlannerSession:
         self.calls.append(("close",))
 
 
-def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch: pytest.MonkeyPatch) -> None:
     import client.session
 
     monkeypatch.setattr(client.session, "PlannerSession", FakePlannerSession)
@@ -111,7 +112,8 @@ class ProbeAgent(Agent):
         return Diagnostics(action=0)
 
 
-def test_local_player_passes_a_deadline_from_the_time_left(sysadmin, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+def test_local_player_passes_a_deadline_from_the_time_left(sysadmin: FactoredMDP,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(REGISTRY, "probe", f"{__name__}:ProbeAgent")
     monkeypatch.setattr(ProbeAgent, "deadlines", [])
     player = local_player(sysadmin, "probe")
@@ -128,7 +130,7 @@ def test_local_player_passes_a_deadline_from_the_time_left(sysadmin, monkeypatch
     assert explicit is not None and explicit - time.monotonic() <= 0.5
 
 
-def test_noop_player_and_task_resolution(sysadmin) -> None:  # type: ignore[no-untyped-def]
+def test_noop_player_and_task_resolution(sysadmin: FactoredMDP) -> None:
     assert noop_player().decide({}, 3, None) == {}
     info = SessionInfo("sysadmin_inst_mdp__1", 1, 3, None, None)
     task = resolve_task(info)  # the 2011 server sent no task: the shipped files

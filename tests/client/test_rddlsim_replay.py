@@ -33,8 +33,8 @@ def recorded_states(entries: list[Entry]) -> list[dict[str, bool]]:
     for entry in entries:
         if entry.direction == "S>C" and entry.text is not None and "<turn>" in entry.text:
             root = ET.fromstring(entry.text.encode())
-            states.append({f"{f.findtext('fluent-name')}({f.findtext('fluent-arg')})": f.findtext("fluent-value") == "true"
-                           for f in root.iter("observed-fluent")})
+            states.append({f"{f.findtext('fluent-name')}({f.findtext('fluent-arg')})":
+                           f.findtext("fluent-value") == "true" for f in root.iter("observed-fluent")})
     return states
 
 

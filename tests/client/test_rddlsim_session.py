@@ -22,6 +22,7 @@ from client.rddlsim_protocol import (
     ServerClosed,
     ServerErrorMessage,
     SessionEndedEarly,
+    TaskText,
 )
 from tests.client.rddlsim_fakes import Connection, ReplayServer, ThreadedServer, load_recording, server_messages
 
@@ -141,7 +142,8 @@ def test_early_round_end_before_the_horizon() -> None:
 
 
 def test_disconnect_mid_round() -> None:
-    with pytest.raises(ServerClosed, match=r"server closed the connection \(round 1, waiting for turn 6 or round-end\)"):
+    with pytest.raises(ServerClosed, match=r"server closed the connection "
+                                           r"\(round 1, waiting for turn 6 or round-end\)"):
         run(lambda conn: opening(conn, 5))
 
 
@@ -155,7 +157,8 @@ def test_garbage_bytes_where_a_turn_is_expected() -> None:
 
 
 def test_unknown_instance_closes_without_reply() -> None:
-    with pytest.raises(ServerClosed, match=r"without a reply when it does not know the instance 'sysadmin_inst_mdp__1'"):
+    with pytest.raises(ServerClosed, match=r"without a reply when it does not know the instance "
+                                           r"'sysadmin_inst_mdp__1'"):
         run(lambda conn: conn.receive() and None)
 
 
@@ -204,8 +207,11 @@ def test_refused_connection() -> None:
 
 
 def scripted(answer: object) -> Callable[[SessionInfo], Player]:
-    return lambda info: Player(decide=lambda state, steps_left, time_left: answer, action_fluents=REBOOTS,  # type: ignore[arg-type,return-value]
-                               max_nondef_actions=1)
+    """A player whose decider always gives ``answer`` (which may be malformed)."""
+    def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
+        return answer  # type: ignore[return-value]
+
+    return lambda info: Player(decide=decide, action_fluents=REBOOTS, max_nondef_actions=1)
 
 
 @pytest.mark.parametrize(("answer", "match"), [
@@ -255,8 +261,8 @@ def local_player_from_text(info: SessionInfo) -> Player:
     from client.rddlsim_players import compile_task
 
     assert info.task is not None
-    broken = SessionInfo(info.instance, info.session_id, info.num_rounds, info.time_allowed_ms,
-                         type(info.task)(info.task.domain_text.replace("reward =", "reward := "), info.task.instance_text))
+    task = TaskText(info.task.domain_text.replace("reward =", "reward := "), info.task.instance_text)
+    broken = SessionInfo(info.instance, info.session_id, info.num_rounds, info.time_allowed_ms, task)
     compile_task(broken)
     raise AssertionError("the broken task compiled")
 
@@ -272,9 +278,12 @@ def test_state_fluents_are_checked_and_defaults_fill_omissions() -> None:
         conn.send(omitted)
         conn.receive()
 
+    def record(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
+        states.append(state)
+        return {}
+
     def player(defaults: dict[str, bool]) -> Callable[[SessionInfo], Player]:
-        return lambda info: Player(decide=lambda s, k, t: states.append(s) or {}, state_fluents=RUNNING,  # type: ignore[func-returns-value]
-                                   state_defaults=defaults)
+        return lambda info: Player(decide=record, state_fluents=RUNNING, state_defaults=defaults)
 
     with pytest.raises(ProtocolError, match=r"omitted state fluent running\(c3\) and its default is unknown"):
         run(script, player({}))
