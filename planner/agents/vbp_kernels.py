@@ -36,6 +36,7 @@ from planner.agents.vbp_graph import FactorGroup, VBPGraph
 
 FLOOR = -1e3   # log of "impossible": exp(FLOOR) is 0 in float64
 TINY = 1e-300  # added before a log of a sum of exponentials that may underflow
+FAST_EXP_SIZE = 1 << 16  # arrays at least this large get their summed weights exponentiated in float32
 PARENT_FLOOR = -50.0  # messages from parents below this (relative weight e^-50) are raised to it
 
 
@@ -59,12 +60,15 @@ class Messages:
 class _Local:
     """Per-group quantities of one update, in the layout (G, T, C, P) (classes before configurations)."""
 
-    lam: np.ndarray          # (G, T, d * cmax) messages from the parents (floored at PARENT_FLOOR)
-    logQ: np.ndarray         # (G, T, C, P)
-    logmb: np.ndarray        # (G, T, P)
-    logqc: np.ndarray        # (G, T, C, P) log q(c | p)
-    A: np.ndarray            # (G, T, P)
-    B: np.ndarray | None     # (G, T, card) backward messages into the children (transitions)
+    lam: np.ndarray                 # (G, T, d * cmax) messages from the parents (floored at PARENT_FLOOR)
+    logQ: np.ndarray                # (G, T, C, P)
+    logQ_trans: np.ndarray | None   # (G, T, C, P) the transition part of logQ (without absorbed rewards)
+    logmb: np.ndarray               # (G, T, P)
+    logqc: np.ndarray               # (G, T, C, P) log q(c | p)
+    AQ: np.ndarray                  # (G, T, C, P) A + log q(c | p): log pseudo-marginal q(p, c), up to a constant
+    cavity: np.ndarray              # (G, T, C) the action's message to the factor, per class
+    A: np.ndarray                   # (G, T, P)
+    B: np.ndarray | None            # (G, T, card) backward messages into the children (transitions)
 
 
 def _prob_change(new: np.ndarray, old: np.ndarray, tau: float) -> float:
@@ -76,6 +80,14 @@ def _prob_change(new: np.ndarray, old: np.ndarray, tau: float) -> float:
     return float(np.abs(p / p.sum(axis=-1, keepdims=True) - q / q.sum(axis=-1, keepdims=True)).max())
 
 
+def _weights(shifted: np.ndarray) -> np.ndarray:
+    """``exp(shifted)`` of max-shifted (<= 0) log weights that are only summed: float32 for large arrays (numpy's
+    float64 exp is ~10x slower; float32 keeps 7 digits and weights down to e^-87 of the maximum), float64 otherwise."""
+    if shifted.size >= FAST_EXP_SIZE:
+        return np.exp(shifted.astype(np.float32))
+    return np.exp(shifted)
+
+
 def _lse(x: np.ndarray, axis: int) -> np.ndarray:
     m = np.max(x, axis=axis, keepdims=True)
     return np.squeeze(np.log(np.exp(x - m).sum(axis=axis, keepdims=True)) + m, axis=axis)
@@ -84,12 +96,14 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 @dataclass(frozen=True)
 class _Layout:
     """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
-    ``potential`` (G, C, P) weighted shifted rewards, ``class_map`` (N_a, G*C) flat action -> (factor, class),
+    ``table_out32`` its float32 copy, ``potential`` (G, C, P) weighted shifted rewards (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class),
     ``config_map`` (P, d*cmax) configuration -> (slot, value) and its transpose ``config_map_t``."""
 
     table_in: np.ndarray | None
     table_out: np.ndarray | None
+    table_out32: np.ndarray | None
     potential: np.ndarray
+    has_potential: bool
     class_map: np.ndarray
     config_map: np.ndarray
     config_map_t: np.ndarray
@@ -105,7 +119,8 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
     else:
         potential = weight * grp.table.transpose(0, 2, 1)
     class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
-    return _Layout(table_in, table_out, np.ascontiguousarray(potential), class_map, grp.slot_onehot,
+    return _Layout(table_in, table_out, None if table_out is None else table_out.astype(np.float32),
+                   np.ascontiguousarray(potential), bool(np.any(potential != 0)), class_map, grp.slot_onehot,
                    np.ascontiguousarray(grp.slot_onehot.T))
 
 
@@ -205,25 +220,32 @@ class VBPKernel:
         if grp.kind == "transition":
             B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                                  # (G, T, card)
             if self.maxent:
-                logQ = (B @ lay.table_in).reshape(G, T, C, P)
+                logQ_trans = (B @ lay.table_in).reshape(G, T, C, P)
             else:
                 top = B.max(axis=-1, keepdims=True)
-                Q = (np.exp(B - top) @ lay.table_in).reshape(G, T, C, P)
-                logQ = np.log(Q + TINY) + top[..., None]
-            logQ = logQ + lay.potential[:, None]
+                logQ_trans = (np.exp(B - top) @ lay.table_in).reshape(G, T, C, P)
+                logQ_trans += TINY
+                np.log(logQ_trans, out=logQ_trans)
+                logQ_trans += top[..., None]
+            logQ = logQ_trans + lay.potential[:, None] if lay.has_potential else logQ_trans
         else:
+            logQ_trans = None
             logQ = np.broadcast_to(lay.potential[:, None], (G, T, C, P))
         if grp.coupled:
             cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - msg.mu[gi]
-            Z = (logQ + cavity[..., None]) / tau
-            lse = _lse(Z, 2)
-            logmb = tau * lse
-            logqc = Z - lse[:, :, None, :]
+            logqc = logQ + cavity[..., None]
+            logqc /= tau                                                                     # Z = (logQ + n) / tau
+            top = logqc.max(axis=2, keepdims=True)
+            logqc -= top
+            lse = np.log(_weights(logqc).sum(axis=2, keepdims=True, dtype=np.float64))
+            logqc -= lse                                                                     # log q(c | p)
+            logmb = tau * (lse + top)[:, :, 0, :]
         else:
+            cavity = np.zeros((G, T, 1))
             logmb = logQ[:, :, 0, :]
             logqc = np.zeros((G, T, 1, P))
         A = M if self.maxent else M + logmb
-        return _Local(lam_g, logQ, logmb, logqc, A, B)
+        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, A[:, :, None, :] + logqc, cavity, A, B)
 
     def _to_parents(self, gi: int, loc: _Local) -> np.ndarray:
         """(G, d, T, cmax) proposals of the messages to the parents, max-normalized.
@@ -245,19 +267,25 @@ class VBPKernel:
         return out - out.max(axis=-1, keepdims=True)
 
     def _to_action(self, loc: _Local, tau: float) -> np.ndarray:
-        """(G, T, C) proposals of the messages to the action, max-normalized."""
-        mu = tau * _lse(loc.A[:, :, None, :] + (loc.logQ - loc.logmb[:, :, None, :]) / tau, -1)
+        """(G, T, C) proposals of the messages to the action, max-normalized.
+
+        ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``.
+        """
+        top = loc.AQ.max(axis=-1, keepdims=True)
+        sums = _weights(loc.AQ - top).sum(axis=-1, dtype=np.float64)
+        mu = tau * (np.log(sums) + top[..., 0]) - loc.cavity
         return mu - mu.max(axis=-1, keepdims=True)
 
     def _to_child(self, gi: int, loc: _Local, normalized: bool) -> np.ndarray:
         """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1."""
         lay = self._layouts[gi]
-        L = loc.A[:, :, None, :] + loc.logqc
-        if not self.maxent:
-            L = L - (loc.logQ - lay.potential[:, None])     # divide by the transition part of Q only
+        L = loc.AQ - loc.logQ_trans if not self.maxent else loc.AQ     # VBP divides by the transition part of Q
         G, T = L.shape[:2]
-        top = _lse(loc.A, -1)[..., None] if normalized else L.reshape(G, T, -1).max(axis=-1, keepdims=True)
-        out = np.log(np.exp(L.reshape(G, T, -1) - top) @ lay.table_out + TINY)
+        L = L.reshape(G, T, -1)
+        top = _lse(loc.A, -1)[..., None] if normalized else L.max(axis=-1, keepdims=True)
+        w = _weights(L - top) if not normalized else np.exp(L - top)
+        table = lay.table_out32 if w.dtype == np.float32 else lay.table_out
+        out = np.log((w @ table).astype(np.float64) + TINY)
         if normalized:
             return out
         out -= out.max(axis=-1, keepdims=True)
