@@ -48,13 +48,15 @@ class Worker:
         child.close()
         self.loaded = set()
         self._pending: dict[int, tuple[Future, float]] = {}
-        self._reader = threading.Thread(target=self._read, args=(parent, self._pending),
+        self._gone = threading.Event()      # set by this generation's reader when the pipe closes
+        self._reader = threading.Thread(target=self._read, args=(parent, self.process, self._pending, self._gone),
                                         name=f"ippc-reader-{self.index}", daemon=True)
         self._reader.start()
 
     @property
     def alive(self) -> bool:
-        return self.process.is_alive()
+        """The process runs and its pipe is open (a process that just exited may not be reaped yet)."""
+        return not self._gone.is_set() and self.process.is_alive()
 
     def submit(self, command: str, *args: Any) -> Future:
         """Send ``command(*args)`` to the process; the future gives its result or raises ``RuntimeError``."""
@@ -69,7 +71,8 @@ class Worker:
                 future.set_exception(WorkerDied(f"worker {self.index} is gone ({exc})"))
         return future
 
-    def _read(self, conn: Any, pending: dict[int, tuple[Future, float]]) -> None:
+    def _read(self, conn: Any, process: Any, pending: dict[int, tuple[Future, float]],
+              gone: threading.Event) -> None:
         """Resolve the futures of one process generation (``pending`` is that generation's table)."""
         while True:
             try:
@@ -85,12 +88,14 @@ class Worker:
                 future.set_result(result)
             else:
                 future.set_exception(RuntimeError(result))
+        gone.set()
+        process.join(1.0)                   # reap it, so that the message can give its exit code
         with self._lock:
             left = [future for future, _ in pending.values()]
             pending.clear()
         for future in left:
             future.set_exception(WorkerDied(f"worker process {self.index} exited "
-                                            f"(exit code {self.process.exitcode})"))
+                                            f"(exit code {process.exitcode})"))
 
     def busy_seconds(self) -> float:
         """How long the oldest unanswered command has been waiting (0 when idle)."""
@@ -107,7 +112,7 @@ class Worker:
     def ensure_alive(self) -> None:
         """Replace a dead process by a fresh one (its agents and loaded MDPs are lost); once per death."""
         with self._restart_lock:
-            if self.process.is_alive():
+            if self.alive:
                 return
             self.stop(timeout=1.0)
             self.generation += 1
