@@ -23,12 +23,13 @@ independent given (s, a), so, writing ``p_i(s, a) = P(x'_i = true | s, a)``:
   one-step preservation, and small when the dynamics are local.
 
 A group whose preservation holds is an invariant when it also holds in ``init_state``: exactly one member true
-initially and the covering test passes gives ``exactly_one``; at most one true gives ``at_most_one``. A group
-of which at most one member can ever be true (true initially or with positive probability in some CPT entry) is
-trivially at-most-one and is dropped as useless. The method
-proves inductive invariants of one group at a time: a group that is invariant only because of another one is
-missed (reported as rejected, never wrongly accepted). An ``at_most_one`` group contained in another proved group
-is implied by it and dropped. Probabilities below ``_ZERO`` (above ``1 - _ZERO``) count as 0 (1).
+initially and the covering test passes gives ``exactly_one``; at most one true gives ``at_most_one``. A group of
+which at most one member can ever be true (true initially or with positive probability in some CPT entry) is
+trivially at-most-one and is dropped as useless. An ``at_most_one`` group contained in another proved group is
+implied by it and dropped. The method proves inductive invariants one group at a time: a group that is invariant
+only because another one is (or because some states are unreachable for other reasons) is missed, i.e. rejected,
+never wrongly accepted. Probabilities below ``_ZERO`` (above ``1 - _ZERO``) count as 0 (1). An enumeration
+beyond ``max_assignments`` rows rejects the group (or downgrades exactly-one to at-most-one) with the reason.
 
 ``declared`` is the text of the domain's ``state-invariants`` blocks. Parsing it is the compiler's job; this module
 never trusts it. Each declared text is returned in ``InvariantReport.declared_unproved`` unless a group of every

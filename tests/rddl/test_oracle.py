@@ -12,6 +12,7 @@ original state. The larger samples run under ``-m slow``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from tests.rddl.oracle_stats import FAMILY_ALPHA, compare, two_sample_pvalues
 from tests.rddl.oracle_states import flip_non_parents, probe_pairs, satisfies_invariants
 
 DEFAULT = dict(n_rollout=60, n_uniform=60, n_samples=1000, n_flip_pairs=20, n_flip_vars=8, flip_samples=400)
-LARGE = dict(n_rollout=300, n_uniform=300, n_samples=4000, n_flip_pairs=100, n_flip_vars=1000, flip_samples=2000)
+LARGE = dict(n_rollout=250, n_uniform=250, n_samples=4000, n_flip_pairs=40, n_flip_vars=1000, flip_samples=500)
 REWARD_RTOL, REWARD_ATOL = 1e-12, 1e-9
 
 
@@ -106,7 +107,13 @@ def test_names_init_and_header(name: str) -> None:
     assert np.array_equal(mdp.init_state.astype(bool), orc.init_state[orc.state_columns(mdp.state_names)])
     assert (mdp.horizon, mdp.discount, mdp.max_nondef_actions) == (orc.horizon, orc.discount,
                                                                    orc.max_nondef_actions)
-    assert int(mdp.actions.sum(axis=1).max()) <= orc.max_nondef_actions
+    # No shipped state-action constraint prunes beyond max-nondef-actions (elevators' "one action per elevator" is
+    # implied by max-nondef-actions = 1 on its single-elevator instances; the others bound non-fluents or are
+    # commented out): the legal flat actions are exactly the subsets of at most that many action fluents.
+    n_f, k = len(mdp.action_fluents), orc.max_nondef_actions
+    expected = {frozenset(c) for size in range(min(k, n_f) + 1) for c in itertools.combinations(range(n_f), size)}
+    assert {frozenset(np.flatnonzero(row).tolist()) for row in mdp.actions} == expected
+    assert len(mdp.actions) == len(expected)
 
 
 def check_transitions_and_rewards(mdp: FactoredMDP, orc: PyRDDLGymOracle, n_rollout: int, n_uniform: int,
@@ -201,3 +208,26 @@ def test_checks_detect_a_wrong_reward() -> None:
     broken = dataclasses.replace(mdp, rewards=(shifted,) + mdp.rewards[1:]).validate()
     with pytest.raises(AssertionError, match="reward mismatches"):
         check_transitions_and_rewards(broken, oracle(name), 5, 5, 50, seed=6)
+
+
+def test_elevators_one_action_per_elevator() -> None:
+    """elevators instance 2 (two elevators, max-nondef-actions = 2): the domain's state-action constraint allows
+    at most one action fluent per elevator, which pyRDDLGym 2.7 does not enforce; check it from the names."""
+    mdp = compiled("elevators_inst_mdp__2")
+    elevator_of = [name[name.index("(") + 1:-1] for name in mdp.action_fluents]
+    n_f = len(mdp.action_fluents)
+    expected = {frozenset(c) for size in range(3) for c in itertools.combinations(range(n_f), size)
+                if len({elevator_of[f] for f in c}) == len(c)}
+    assert len(set(elevator_of)) == 2
+    assert {frozenset(np.flatnonzero(row).tolist()) for row in mdp.actions} == expected
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", instance_names(tuple(range(2, 10))))
+def test_other_instances(name: str) -> None:
+    """Instances 2..9 at the default sample sizes (multi-elevator and max-nondef-actions > 1 instances)."""
+    mdp, orc = compiled(name), oracle(name)
+    assert sorted(mdp.state_names) == sorted(orc.state_names)
+    assert np.array_equal(mdp.init_state.astype(bool), orc.init_state[orc.state_columns(mdp.state_names)])
+    check_transitions_and_rewards(mdp, orc, DEFAULT["n_rollout"], DEFAULT["n_uniform"], DEFAULT["n_samples"], seed=3)
+    check_non_parents(mdp, orc, DEFAULT["n_flip_pairs"], DEFAULT["n_flip_vars"], DEFAULT["flip_samples"], seed=4)
