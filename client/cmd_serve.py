@@ -1,4 +1,5 @@
-"""``ippc serve``: run the planner daemon (see server/daemon.py and server/config.py)."""
+"""``ippc serve`` (the planner daemon), ``ippc router`` (a Zenoh router in Python) and ``ippc planners`` (the live
+daemons behind an endpoint). See server/daemon.py, server/config.py and docker/README.md."""
 
 from __future__ import annotations
 
@@ -29,6 +30,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also serve this compiled FactoredMDP under its name (repeatable)")
     p.set_defaults(func=run_serve)
 
+    p = sub.add_parser("router", help="run a Zenoh router (for machines without zenohd)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447, e.g. tcp/0.0.0.0:7447)")
+    p.add_argument("--config", metavar="FILE.json5", help="Zenoh config file (TLS, credentials, access control)")
+    p.set_defaults(func=run_router)
+
+    p = sub.add_parser("planners", help="list the planner daemons alive behind an endpoint")
+    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447", help="daemon or router endpoint")
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers (default 3)")
+    p.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh config of the client (TLS, credentials)")
+    p.set_defaults(func=run_planners)
+
 
 def run_serve(args: argparse.Namespace) -> int:
     from server.config import load_config
@@ -41,3 +54,28 @@ def run_serve(args: argparse.Namespace) -> int:
         step_seconds=args.step_seconds, session_ttl=args.session_ttl, shutdown_grace=args.shutdown_grace,
         log_file=args.log_file, mdp_files=args.mdp)
     return serve(settings, cfg)
+
+
+def run_router(args: argparse.Namespace) -> int:
+    from server.config import load_config
+    from server.router import run_router as route
+
+    cfg, _ = load_config(args.config, listen=args.listen)
+    return route(cfg)
+
+
+def run_planners(args: argparse.Namespace) -> int:
+    from client.session import planner_status
+
+    rows = planner_status(args.endpoint, args.timeout, args.zenoh_config)
+    if not rows:
+        print(f"no planner daemon is alive behind {args.endpoint}")
+        return 1
+    print(f"{'planner':40} {'agent':10} {'workers':>7} {'sessions':>8} {'compiles':>8}")
+    for row in rows:
+        if "error" in row:
+            print(f"{row['planner']:40} {row['error']}")
+        else:
+            print(f"{row['planner']:40} {row['agent']:10} {row['workers']:7d} {row['sessions']:8d} "
+                  f"{row['compiles']:8d}")
+    return 0

@@ -98,6 +98,29 @@ def discover_planners(endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.0,
         _close_quietly(zs)
 
 
+def planner_status(endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.0,
+                   zenoh_config: str | None = None) -> list[dict[str, Any]]:
+    """The status of every live daemon behind ``endpoint`` (planner, agent, workers, sessions, compiles), by id.
+
+    A daemon that is alive but does not answer its status request is listed with ``"error"``.
+    """
+    zs = _open_zenoh(endpoint, timeout, zenoh_config)
+    try:
+        out: list[dict[str, Any]] = []
+        for planner_id in _planner_ids(zs, timeout):
+            try:
+                reply = _request(zs, planner_id, P.StatusRequest(), timeout)
+            except (PlannerUnavailable, PlannerError) as exc:
+                out.append({"planner": planner_id, "error": str(exc)})
+                continue
+            assert isinstance(reply, P.StatusReply)
+            out.append({"planner": reply.planner, "agent": reply.agent, "workers": reply.workers,
+                        "sessions": reply.sessions, "compiles": reply.compiles})
+        return out
+    finally:
+        _close_quietly(zs)
+
+
 def _close_quietly(zs: Any) -> None:
     try:
         zs.close()

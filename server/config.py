@@ -164,7 +164,10 @@ def load_config(path: str | Path | None, *, listen: list[str] | None = None, con
             cfg = zenoh.Config.from_file(str(path))
         except zenoh.ZError as exc:
             raise ConfigError(f"config file {path}: {zenoh_message(exc)}") from None
-        section = json.loads(cfg.get_json("plugins/ippc") or "null")
+        try:
+            section = json.loads(cfg.get_json("plugins/ippc") or "null")
+        except zenoh.ZError:            # the file has no plugins/ippc section
+            section = None
         settings = settings_from_json(section, str(path)) if section is not None else DaemonSettings()
     else:
         cfg = zenoh.Config()

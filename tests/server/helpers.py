@@ -105,25 +105,10 @@ def start_daemon(tmp: Path, *args: str, name: str = "daemon", timeout: float = 4
     return Proc([sys.executable, "-m", "client.cli", "serve", *args], tmp / f"{name}.log", READY, timeout, cwd)
 
 
-ROUTER_SCRIPT = """
-import signal, sys, threading, zenoh
-cfg = zenoh.Config.from_file(sys.argv[1]) if sys.argv[1] != "-" else zenoh.Config()
-cfg.insert_json5("mode", '"router"')
-cfg.insert_json5("scouting/multicast/enabled", "false")
-cfg.insert_json5("scouting/gossip/enabled", "false")
-cfg.insert_json5("listen/endpoints", '["' + sys.argv[2] + '"]')
-stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *_: stop.set())
-with zenoh.open(cfg):
-    print("ROUTER-READY", flush=True)
-    while not stop.wait(0.2):
-        pass
-"""
-
-
-def start_router(tmp: Path, endpoint: str, config: str = "-") -> Proc:
-    """A Python Zenoh session in router mode listening on ``endpoint`` (optionally from a config file)."""
-    return Proc([sys.executable, "-c", ROUTER_SCRIPT, config, endpoint], tmp / "router.log", "ROUTER-READY", 20.0)
+def start_router(tmp: Path, endpoint: str, config: str | None = None) -> Proc:
+    """``ippc router --listen ENDPOINT [--config FILE]`` as a subprocess (a Python Zenoh session in router mode)."""
+    args = [sys.executable, "-m", "client.cli", "router", "--listen", endpoint, *(["--config", config] if config else [])]
+    return Proc(args, tmp / "router.log", "IPPC-ROUTER-READY", 30.0)
 
 
 def write_config(path: Path, body: dict[str, Any]) -> Path:

@@ -33,6 +33,12 @@ def test_file_settings_and_zenoh_part(tmp_path: Path) -> None:
     assert cfg.get_json("scouting/gossip/enabled") == "false"
 
 
+def test_a_file_without_daemon_settings_gets_the_defaults(tmp_path: Path) -> None:
+    cfg, settings = load_config(write(tmp_path / "z.json5", '{mode: "client", connect: {endpoints: ["tcp/h:1"]}}'))
+    assert settings.agent == "vbp" and settings.workers == 1
+    assert json.loads(cfg.get_json("listen/endpoints")) == []
+
+
 def test_defaults_listen_on_loopback_without_scouting() -> None:
     cfg, settings = load_config(None)
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]

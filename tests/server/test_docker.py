@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import re
 import shlex
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -93,8 +95,8 @@ def test_the_configs_parse_with_zenoh() -> None:
 def test_the_readme_section_names_existing_commands() -> None:
     text = (DOCKER / "README.md").read_text()
     parser = build_parser()
-    commands = re.findall(r"^\s*ippc (serve|play) (.*)$", text, flags=re.M)
-    assert commands
+    commands = re.findall(r"^\s*ippc (serve|play|router|planners) (.*)$", text, flags=re.M)
+    assert {sub for sub, _ in commands} == {"serve", "play", "router", "planners"}
     for sub, rest in commands:
         parser.parse_args([sub, *shlex.split(rest.split("#")[0])])
 
@@ -115,6 +117,11 @@ def test_the_compose_topology_on_loopback(tmp_path: Path) -> None:
         with start_daemon(tmp_path, *serve, "--planner-id", "replica-1", name="replica-1"), \
                 start_daemon(tmp_path, *serve, "--planner-id", "replica-2", name="replica-2"):
             assert discover_planners(router_endpoint, timeout=5.0) == ["replica-1", "replica-2"]
+            listing = subprocess.run([sys.executable, "-m", "client.cli", "planners", "--endpoint", router_endpoint],
+                                     cwd=ROOT, capture_output=True, text=True, timeout=60)
+            assert listing.returncode == 0, listing.stderr
+            rows = [line.split() for line in listing.stdout.splitlines()[1:]]
+            assert rows == [["replica-1", "random", "2", "0", "0"], ["replica-2", "random", "2", "0", "0"]]
             sessions: list[PlannerSession] = []
             try:
                 for k in range(4):
