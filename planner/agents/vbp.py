@@ -58,13 +58,14 @@ class VBPAgent(Agent):
         Option("iterations", int, 150, "maximum number of message updates per decision", minimum=1),
         Option("tol", float, 1e-3, "stop once eps is final and no message changes by more than this", minimum=0.0),
         Option("warm_start", bool, True, "start from the previous decision's messages shifted by one step"),
+        Option("invariants", bool, True, "drop the parent configurations that the MDP's invariants exclude"),
     )
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         cfg = self.config
         self.maxent = cfg["mode"] == "maxent"
-        self.graph = VBPGraph(mdp)
+        self.graph = VBPGraph(mdp, use_invariants=cfg["invariants"])
         scale = self.graph.reward_scale if cfg["normalize"] else 1.0
         weight = 1.0 / scale if self.maxent else cfg["lam"] / scale
         if cfg["iterations"] < cfg["inner_iterations"]:

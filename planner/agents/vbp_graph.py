@@ -31,7 +31,7 @@ from typing import Literal
 import numpy as np
 import scipy.sparse
 
-from planner.mdp import FactoredMDP, RewardTerm, Transition
+from planner.mdp import FactoredMDP, Invariant, RewardTerm, Transition
 
 Kind = Literal["transition", "action_reward", "state_reward"]
 Span = Literal["transition", "all", "last"]
@@ -44,8 +44,9 @@ class FactorGroup:
     ``members`` (G,): variable index (transitions) or reward-term index. ``parents`` (G, d). ``table``: transitions
     ``(G, P, C, card)`` probabilities; reward groups ``(G, P, C)`` shifted rewards (``C = 1`` for state rewards).
     ``reward`` (G, P, C): shifted rewards absorbed into transitions (zeros for reward groups, unused).
-    ``action_onehot`` (G, N_a, C): flat action -> class of each factor. ``slot_onehot`` (P, d * cmax): 1 where parent
-    slot k takes value v in configuration p (column ``k * cmax + v``).
+    ``action_onehot`` (G, N_a, C): flat action -> class of each factor. ``configs`` (G, P): the parent configurations
+    each factor keeps (indices into the C-order grid; every configuration, or those the MDP's invariants allow).
+    ``slot_onehot`` (G, P, d * cmax): 1 where parent slot k takes value v in kept configuration p (column k*cmax + v).
     """
 
     kind: Kind
@@ -59,6 +60,7 @@ class FactorGroup:
     table: np.ndarray
     reward: np.ndarray
     action_onehot: np.ndarray
+    configs: np.ndarray
     slot_onehot: np.ndarray
 
     @property
@@ -71,7 +73,8 @@ class FactorGroup:
 
     @property
     def n_configs(self) -> int:
-        return int(np.prod(self.parent_cards, dtype=np.int64))
+        """Number of kept parent configurations P."""
+        return int(self.configs.shape[1])
 
     @property
     def coupled(self) -> bool:
@@ -107,6 +110,22 @@ def _config_digits(cards: tuple[int, ...]) -> np.ndarray:
     if not cards:
         return np.zeros((0, 1), dtype=np.int64)
     return np.indices(cards).reshape(len(cards), -1).astype(np.int64)
+
+
+def _allowed_configs(parents: tuple[int, ...], pcards: tuple[int, ...], invariants: tuple[Invariant, ...]) -> np.ndarray:
+    """Indices of the parent configurations that no invariant excludes: at most one true member of a group among
+    the parents; exactly one when the group lies within the parents and is an exactly-one group."""
+    digits = _config_digits(pcards)
+    ok = np.ones(digits.shape[1], dtype=bool)
+    for inv in invariants:
+        slots = [k for k, p in enumerate(parents) if p in inv.members]
+        if not slots:
+            continue
+        count = digits[slots].sum(axis=0)
+        ok &= count <= 1
+        if inv.kind == "exactly_one" and len(slots) == len(inv.members):
+            ok &= count == 1
+    return np.flatnonzero(ok)
 
 
 def _shifted(term: RewardTerm) -> np.ndarray:
@@ -155,7 +174,9 @@ class VBPGraph:
     ``reward_scale`` the largest peak-to-peak range of a reward term (1 when every term is constant).
     """
 
-    def __init__(self, mdp: FactoredMDP) -> None:
+    def __init__(self, mdp: FactoredMDP, use_invariants: bool = True) -> None:
+        """``use_invariants``: drop the parent configurations that the MDP's invariants exclude (no reachable state
+        has them), i.e. constrain every factor's parent pseudo-marginal to the invariants' support."""
         self.n = mdp.n_states
         self.n_actions = mdp.n_actions
         self.cardinality = np.asarray(mdp.cardinality, dtype=np.int64)
@@ -183,30 +204,36 @@ class VBPGraph:
                                    term.action_class, _shifted(term), empty))
         factors += [_absorb(i, tr, absorbed.get(i, []), cards) for i, tr in enumerate(mdp.transitions)]
 
-        buckets: dict[tuple, list[_Factor]] = {}
+        invariants = mdp.invariants if use_invariants else ()
+        buckets: dict[tuple, list[tuple[_Factor, np.ndarray]]] = {}
         for f in factors:
-            key = (f.kind, f.span, tuple(cards[p] for p in f.parents), f.table.shape[1],
-                   cards[f.member] if f.kind == "transition" else 0)
-            buckets.setdefault(key, []).append(f)
+            pcards = tuple(cards[p] for p in f.parents)
+            kept = _allowed_configs(f.parents, pcards, invariants)
+            key = (f.kind, f.span, pcards, f.table.shape[1], cards[f.member] if f.kind == "transition" else 0,
+                   len(kept))
+            buckets.setdefault(key, []).append((f, kept))
         order = {"transition": 0, "action_reward": 1, "state_reward": 2}
         groups: list[FactorGroup] = []
         start = 0
         for key in sorted(buckets, key=lambda k: (order[k[0]], k[1:])):
-            kind, span, parent_cards, n_classes, card = key
-            members = buckets[key]
-            size, n_configs = len(members), int(np.prod(parent_cards, dtype=np.int64))
-            parents = np.array([f.parents for f in members], dtype=np.int64).reshape(size, len(parent_cards))
+            kind, span, parent_cards, n_classes, card, n_kept = key
+            members = [f for f, _ in buckets[key]]
+            configs = np.stack([kept for _, kept in buckets[key]])                      # (G, P)
+            size, d = len(members), len(parent_cards)
+            parents = np.array([f.parents for f in members], dtype=np.int64).reshape(size, d)
             onehot = np.zeros((size, self.n_actions, n_classes))
             for g, f in enumerate(members):
                 onehot[g, np.arange(self.n_actions), f.action_class] = 1.0
             digits = _config_digits(parent_cards)
-            slot_onehot = np.zeros((n_configs, len(parent_cards) * self.cmax))
-            for k in range(len(parent_cards)):
-                slot_onehot[np.arange(n_configs), k * self.cmax + digits[k]] = 1.0
+            slot_onehot = np.zeros((size, n_kept, d * self.cmax))
+            for g in range(size):
+                for k in range(d):
+                    slot_onehot[g, np.arange(n_kept), k * self.cmax + digits[k, configs[g]]] = 1.0
+            table = np.stack([f.table[kept] for f, kept in buckets[key]])
+            reward = np.stack([f.reward[kept] if kind == "transition" else f.reward for f, kept in buckets[key]])
             groups.append(FactorGroup(
                 kind, span, np.array([f.member for f in members], dtype=np.int64), parents, parent_cards, card,
-                n_classes, start, np.stack([f.table for f in members]), np.stack([f.reward for f in members]),
-                onehot, slot_onehot))
+                n_classes, start, table, reward, onehot, configs, slot_onehot))
             start += parents.size
         self.groups: tuple[FactorGroup, ...] = tuple(groups)
         self.n_edges = start

@@ -97,7 +97,7 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 class _Layout:
     """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
     ``table_out32`` its float32 copy, ``potential`` (G, C, P) weighted shifted rewards (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class),
-    ``config_map`` (P, d*cmax) configuration -> (slot, value) and its transpose ``config_map_t``."""
+    ``config_map`` (G, P, d*cmax) configuration -> (slot, value) and its transpose ``config_map_t`` (G, d*cmax, P)."""
 
     table_in: np.ndarray | None
     table_out: np.ndarray | None
@@ -121,7 +121,7 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
     class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
     return _Layout(table_in, table_out, None if table_out is None else table_out.astype(np.float32),
                    np.ascontiguousarray(potential), bool(np.any(potential != 0)), class_map, grp.slot_onehot,
-                   np.ascontiguousarray(grp.slot_onehot.T))
+                   np.ascontiguousarray(grp.slot_onehot.transpose(0, 2, 1)))
 
 
 class VBPKernel:
