@@ -6,8 +6,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from client.evaluate import EpisodeRunner
+    from client.store import Store
 
 DEFAULT_AGENTS = "vbp,vilp,arollout,sogbofa,noop,random"
 
@@ -77,9 +83,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
         raise ValueError(f"--step-seconds must be positive, got {args.step_seconds}")
     version = code_version()
     try:
-        with Store(args.db) as store, _runner(args, version, [r.source for r in refs if r.is_file]) as runner:
+        with (Store(args.db) as store, tempfile.TemporaryDirectory(prefix="ippc-mdps-") as mdp_dir,
+              _runner(args, version, [r.source for r in refs if r.is_file]) as runner):
             jobs, summary = plan_jobs(store, specs, refs, args.episodes, args.seed, runner.transport,
-                                      args.retry_failed, args.step_seconds)
+                                      args.retry_failed, args.step_seconds, Path(mdp_dir), not args.no_progress)
             print(f"{len(specs)} runs x {len(refs)} instances x {args.episodes} episodes: {summary.planned} planned, "
                   f"{summary.skipped} already stored, {len(jobs)} to play ({runner.transport})", file=sys.stderr)
             evaluate(store, runner, jobs, summary, args.retry_failed, progress=not args.no_progress)
@@ -92,7 +99,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 
 @contextlib.contextmanager
-def _runner(args: argparse.Namespace, version: str, mdp_files: list[str]) -> Iterator[object]:
+def _runner(args: argparse.Namespace, version: str, mdp_files: list[str]) -> Iterator[EpisodeRunner]:
     """The episode runner: in-process (--local), daemons behind --endpoint, or a daemon started for this run."""
     from client.runners import DaemonRunner, InProcessRunner, LocalDaemon, ProcessPoolRunner
 
@@ -154,7 +161,7 @@ def run_leaderboard(args: argparse.Namespace) -> int:
     return 0
 
 
-def runs_table(store) -> str:  # noqa: ANN001 - a client.store.Store
+def runs_table(store: Store) -> str:
     """The stored runs: id, agent, options, lookahead, episodes ok/failed, code version, transport, times."""
     lines = [f"{'run':>4}  {'agent':24} {'lookahead':>9} {'ok':>6} {'failed':>6}  {'code':18} {'transport':10} "
              "created -> finished"]

@@ -21,7 +21,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -272,7 +272,8 @@ def run_info(spec: RunSpec, transport: str, version: str) -> RunInfo:
 # ------------------------------------------------------------------------------------------------ episodes
 @dataclass(frozen=True)
 class EpisodeJob:
-    """One episode to play (picklable: it crosses to spawn-started workers)."""
+    """One episode to play (picklable: it crosses to spawn-started workers); ``source`` is where its MDP loads from
+    (a shipped name or a ``.npz`` file), ``instance`` the name it is stored under (and asked of a daemon)."""
 
     run_id: int
     agent: str
@@ -371,22 +372,30 @@ class EvaluationSummary:
 
 def plan_jobs(store: Store, specs: list[RunSpec], refs: list[InstanceRef], episodes: int, base_seed: int,
               transport: str, retry_failed: bool = False, step_seconds: float | None = None,
-              mdp_loader: Callable[[InstanceRef], FactoredMDP] = load_mdp) -> tuple[list[EpisodeJob], EvaluationSummary]:
+              mdp_dir: Path | None = None, progress: bool = False) -> tuple[list[EpisodeJob], EvaluationSummary]:
     """Register runs and instances in the store and list the episodes it does not hold yet.
 
-    Jobs are ordered instance by instance, so workers compile each instance once. A stored episode whose seed differs
-    from this plan's seed (another ``--seed``) is an error rather than a silent mix.
+    Jobs are ordered instance by instance. Every instance is compiled here once (for its fingerprint); with
+    ``mdp_dir`` the compiled MDP is saved there and the jobs load that file, so workers never compile again.
+    A stored episode whose seed differs from this plan's seed (another ``--seed``) is an error, not a silent mix.
     """
+    from tqdm import tqdm
+
     if episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     version = code_version()
     run_ids = [store.ensure_run(spec.key, run_info(spec, transport, version)) for spec in specs]
     summary = EvaluationSummary(run_ids=run_ids)
     jobs: list[EpisodeJob] = []
-    for ref in refs:
-        mdp = mdp_loader(ref)
+    for ref in tqdm(refs, desc="compiling", unit="instance", file=sys.stderr, disable=not progress or len(refs) < 2,
+                    dynamic_ncols=True, leave=False):
+        mdp = load_mdp(ref)
         record = instance_record(ref, mdp)
         store.ensure_instance(record)
+        source = ref.source
+        if mdp_dir is not None and not ref.is_file:
+            source = str(Path(mdp_dir) / f"{record.name}.npz")
+            mdp.save(source)
         for spec, run_id in zip(specs, run_ids):
             existing = store.existing_episodes(run_id, record.name)
             for e in range(episodes):
@@ -401,7 +410,7 @@ def plan_jobs(store: Store, specs: list[RunSpec], refs: list[InstanceRef], episo
                     if status == "ok" or not retry_failed:
                         summary.skipped += 1
                         continue
-                jobs.append(EpisodeJob(run_id, spec.key.agent, spec.options, ref.source, record.name, e, seed,
+                jobs.append(EpisodeJob(run_id, spec.key.agent, spec.options, source, record.name, e, seed,
                                        step_seconds))
     return jobs, summary
 
