@@ -77,10 +77,10 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
     """
     from planner.agents import build_agent
 
-    built = build_agent(agent, mdp, **(options or {}))
-    budget = _Budget(mdp.horizon, step_seconds)
     if np.any(mdp.cardinality != 2):
         raise ValueError(f"{mdp.name} has multi-valued state variables; the competition bridge plays boolean tasks")
+    built = build_agent(agent, mdp, **(options or {}))
+    budget = _Budget(mdp.horizon, step_seconds)
 
     def start_round(round_num: int, rounds_left: int) -> None:
         built.reset(seed + round_num)

@@ -20,6 +20,7 @@ from client.rddlsim_protocol import TaskText
 from planner.agents import REGISTRY, Agent, Diagnostics, build_agent
 from planner.mdp import FactoredMDP
 from planner.rddl import catalog
+from tests.agents.mdps import random_factored_mdp
 
 
 @pytest.fixture(scope="module")
@@ -142,3 +143,9 @@ def test_noop_player_and_task_resolution(sysadmin: FactoredMDP) -> None:
     assert compile_task(sent).state_names == sysadmin.state_names
     with pytest.raises(LookupError, match="unknown instance 'nope_inst_mdp__1'"):
         resolve_task(SessionInfo("nope_inst_mdp__1", 1, 3, None, None))
+
+
+def test_local_player_refuses_multi_valued_tasks() -> None:
+    mdp = random_factored_mdp(np.random.default_rng(1), cardinality=(3, 2), n_actions=2, horizon=5)
+    with pytest.raises(ValueError, match="has multi-valued state variables; the competition bridge plays boolean"):
+        local_player(mdp, "noop")
