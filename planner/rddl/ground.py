@@ -346,6 +346,8 @@ class _Grounder:
             obj = item.args[0]
             if obj in self.object_type:
                 return obj
+            if obj not in self.pvars:
+                raise self._error(f"unknown object {obj!r} as an argument")
         raise self._unsupported("nested fluents as arguments", self.context)
 
     def _junction_parts(self, node: Expression, op: str) -> list[Expression]:

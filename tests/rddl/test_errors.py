@@ -157,3 +157,14 @@ def test_action_fluent_default_true_is_unsupported() -> None:
                             "flip(box) : { action-fluent, bool, default = true };")
     with pytest.raises(UnsupportedFeatureError, match=r"unsupported: action fluents whose default is not false in flip"):
         compile_text(domain, INSTANCE)
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("Bernoulli(P(?b))", "Bernoulli(P(b9))", r"<text>:domain:9: unknown object 'b9' as an argument \(in on'\(b1\)\)"),
+    ("Bernoulli(P(?b))", "Bernoulli(P(?z))", r"variable \?z is not bound \(in on'\(b1\)\)"),
+    ("Bernoulli(P(?b))", "Bernoulli(Q(?b))", r"unknown fluent 'Q' \(in on'\(b1\)\)"),
+    ("Bernoulli(P(?b))", "Bernoulli(P(?b, ?b))", r"P takes 1 argument\(s\), got 2 \(in on'\(b1\)\)"),
+])
+def test_bad_expressions_name_the_cpf(old: str, new: str, message: str) -> None:
+    with pytest.raises(RDDLError, match=message):
+        compile_text(DOMAIN.replace(old, new), INSTANCE)
