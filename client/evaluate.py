@@ -323,6 +323,13 @@ def episode_return(rewards: Iterable[float]) -> float:
     return float(np.sum(np.asarray(list(rewards), dtype=np.float64)))
 
 
+def failed_record(job: EpisodeJob, error: str, version: str, wall_seconds: float = 0.0,
+                  steps: tuple[StepRecord, ...] = ()) -> EpisodeRecord:
+    """The record of an episode that failed with ``error`` after ``steps``."""
+    return EpisodeRecord(job.run_id, job.instance, job.index, job.seed, "failed", None, wall_seconds, steps, None,
+                         error, version)
+
+
 def play_episode(mdp: FactoredMDP, decider: Decider, job: EpisodeJob, version: str) -> EpisodeRecord:
     """Play one episode with the local simulator; an exception of the agent gives a ``failed`` record.
 
@@ -344,9 +351,8 @@ def play_episode(mdp: FactoredMDP, decider: Decider, job: EpisodeJob, version: s
     except RunnerUnavailable:
         raise
     except Exception as exc:  # noqa: BLE001 - any agent failure is recorded, and the evaluation goes on
-        return EpisodeRecord(job.run_id, job.instance, job.index, job.seed, "failed", None,
-                             time.perf_counter() - start, tuple(steps), None,
-                             f"step {len(steps)}: {type(exc).__name__}: {exc}", version)
+        return failed_record(job, f"step {len(steps)}: {type(exc).__name__}: {exc}", version,
+                             time.perf_counter() - start, tuple(steps))
     return EpisodeRecord(job.run_id, job.instance, job.index, job.seed, "ok",
                          episode_return(s.reward for s in steps), time.perf_counter() - start, tuple(steps), state,
                          None, version)

@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from client.evaluate import (AgentDecider, Decision, EpisodeJob, InstanceRef, RunnerUnavailable, load_mdp,
-                             play_episode)
+from client.evaluate import (AgentDecider, Decision, EpisodeJob, InstanceRef, RunnerUnavailable, failed_record,
+                             load_mdp, play_episode)
 from client.store import EpisodeRecord
 
 if TYPE_CHECKING:
@@ -46,7 +46,11 @@ def play_local_job(job: EpisodeJob, version: str) -> EpisodeRecord:
     from planner.agents import build_agent
 
     mdp = cached_mdp(job.source)
-    return play_episode(mdp, AgentDecider(build_agent(job.agent, mdp, **job.options)), job, version)
+    try:
+        agent = build_agent(job.agent, mdp, **job.options)
+    except Exception as exc:  # noqa: BLE001 - e.g. an agent that refuses the instance: recorded, evaluation goes on
+        return failed_record(job, f"building the agent: {type(exc).__name__}: {exc}", version)
+    return play_episode(mdp, AgentDecider(agent), job, version)
 
 
 def _exit_with_parent() -> None:
@@ -125,7 +129,8 @@ class SessionDecider:
         fallback = str(reply.diagnostics.get("fallback", ""))
         if fallback.startswith("planner failed"):
             raise RuntimeError(f"on planner {self.session.planner_id}: {fallback}")
-        return Decision(int(reply.action_index), float(reply.decision_seconds), dict(reply.diagnostics))
+        diagnostics = {k: v for k, v in reply.diagnostics.items() if k not in ("action", "seconds")}
+        return Decision(int(reply.action_index), float(reply.decision_seconds), diagnostics)
 
 
 def play_daemon_job(job: EpisodeJob, version: str, endpoint: str, timeout: float,
@@ -140,8 +145,8 @@ def play_daemon_job(job: EpisodeJob, version: str, endpoint: str, timeout: float
                                  client_name="ippc-evaluate")
     except PlannerUnavailable as exc:
         raise RunnerUnavailable(str(exc)) from None
-    except PlannerError as exc:
-        raise ValueError(f"the planner daemon refused {job.agent} on {job.instance}: {exc}") from None
+    except PlannerError as exc:  # e.g. an agent that refuses the instance: recorded, the evaluation goes on
+        return failed_record(job, f"opening the session: {exc}", version)
     try:
         if session.state_names != mdp.state_names or session.horizon != mdp.horizon:
             raise ValueError(f"planner {session.planner_id} compiled {job.instance} differently from this client "

@@ -69,7 +69,20 @@ class FailingAgent(Agent):
         return Diagnostics(action=0)
 
 
+class RefusingAgent(Agent):
+    """Refuses every MDP at construction, as a planner does with an instance too large for it."""
+
+    name = "test_refusing"
+
+    def __init__(self, mdp: FactoredMDP, **options: object) -> None:
+        raise ValueError(f"{mdp.name} is too large for me")
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        raise AssertionError("never built")
+
+
 TEST_AGENTS = {
+    "test_refusing": "tests.client.eval_fixtures:RefusingAgent",
     "test_lookahead": "tests.client.eval_fixtures:GreedyLookaheadAgent",
     "test_failing": "tests.client.eval_fixtures:FailingAgent",
 }

@@ -161,6 +161,16 @@ def test_a_raising_agent_is_stored_as_failed_and_the_evaluation_goes_on(tmp_path
         assert len(store.episodes()) == 8
 
 
+def test_an_agent_refusing_the_instance_fails_its_episodes_only(tmp_path: Path, test_agents: None) -> None:
+    ref = InstanceRef(str(save_costly(tmp_path)))
+    with Store(tmp_path / "r.sqlite") as store:
+        run_eval(store, ["test_refusing", "noop"], [ref], 3)
+        by_agent = {r.key.agent: store.episodes(run_id=r.id) for r in store.runs()}
+        assert [e.status for e in by_agent["noop"]] == ["ok"] * 3
+        assert {(e.status, e.error) for e in by_agent["test_refusing"]} == {
+            ("failed", "building the agent: ValueError: costly is too large for me")}
+
+
 def test_rerun_resumes_and_a_different_base_seed_is_refused(tmp_path: Path) -> None:
     ref = InstanceRef(str(save_costly(tmp_path)))
     with Store(tmp_path / "r.sqlite") as store:
