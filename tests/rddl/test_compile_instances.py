@@ -8,6 +8,9 @@ instances by default and on all 80 under ``-m slow``; the stages without the inv
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -98,3 +101,16 @@ def test_state_order_follows_object_declaration_order() -> None:
     names = list(elevators.state_names)
     assert names == sorted(names, key=lambda s: s.split("(")[0])  # grouped and sorted by fluent name
     assert names.index("elevator-at-floor(e0,f0)") + 1 == names.index("elevator-at-floor(e0,f1)")
+
+
+def test_compile_is_deterministic_across_processes(tmp_path: Path) -> None:
+    """String hashing is randomized per process; the saved bytes must not depend on it."""
+    script = ("import sys; from planner.rddl import catalog; "
+              "catalog.load('recon_inst_mdp__3').save(sys.argv[1])")
+    outputs = []
+    for seed in ("1", "2"):
+        out = tmp_path / f"recon_{seed}.npz"
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env, cwd=Path(__file__).parents[2])
+        outputs.append(out.read_bytes())
+    assert outputs[0] == outputs[1]
