@@ -16,12 +16,12 @@ from planner.rddl import catalog
 from planner.rddl.compile import compile_mdp
 from planner.rddl.ground import ground
 from planner.rddl.invariants import find_invariants
-from planner.rddl.parse import _parser, parse
+from planner.rddl.parse import parse, warm_up
 
 
 def main(patterns: list[str]) -> None:
     start = time.perf_counter()
-    _parser()
+    warm_up()
     print(f"parser tables built in {time.perf_counter() - start:.2f} s")
     header = (f"{'instance':32s} {'states':>6s} {'afl':>4s} {'acts':>5s} {'par f/p':>8s} {'cpt':>8s} "
               f"{'rew':>4s} {'inv':>4s} {'front s':>8s} {'inv s':>6s}")

@@ -118,6 +118,12 @@ def _parser() -> _StrictParser:
     return parser
 
 
+def warm_up() -> None:
+    """Build the parser now (a long-running process can pay this once at start instead of on its first parse)."""
+    with _LOCK:
+        _parser()
+
+
 def _parse_blocks(source: Source) -> dict[str, Any]:
     """Parse one text into its blocks ``{'domain': ..., 'non_fluents': ..., 'instance': ...}`` (those present)."""
     with _LOCK:
