@@ -345,3 +345,27 @@ def test_sigkill_of_a_daemon_evaluation_leaves_no_daemon_and_resumes(tmp_path: P
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert count(db) == (150, 150, 0)
+
+
+def test_running_daemons_are_discovered_and_a_planner_failure_is_a_failed_episode(
+        tmp_path: Path, test_agents: None, capsys: pytest.CaptureFixture[str]) -> None:
+    """--endpoint: a daemon started elsewhere; its planner raising (the daemon then plays noop) fails the episode."""
+    from tests.server.helpers import free_port, start_daemon, write_config
+
+    path = str(save_costly(tmp_path))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = write_config(tmp_path / "daemon.json5", {"plugins": {"ippc": {"agents": TEST_AGENTS}}})
+    db = str(tmp_path / "r.sqlite")
+    with start_daemon(tmp_path, "--listen", endpoint, "--config", str(config), "--mdp", path,
+                      "--planner-id", "far-away"):
+        code = main(["evaluate", "--agents", "test_failing,random", "--instances", path, "--episodes", "4",
+                     "--option", "test_failing.fail_at=2", "--db", db, "--endpoint", endpoint, "--no-progress"])
+    assert code == 1  # some episodes failed
+    assert "planner daemons behind" in capsys.readouterr().err
+    with Store(db) as store:
+        by_agent = {r.key.agent: store.episodes(run_id=r.id) for r in store.runs()}
+        assert {r.transport for r in store.runs()} == {f"zenoh {endpoint}"}
+    failed = [e for e in by_agent["test_failing"] if e.status == "failed"]
+    assert failed and all(e.seed % 2 == 1 for e in failed)
+    assert all("planner failed" in e.error and "exploded on purpose" in e.error for e in failed)
+    assert [e.status for e in by_agent["random"]] == ["ok"] * 4
