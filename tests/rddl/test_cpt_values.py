@@ -111,3 +111,26 @@ def test_elevators_two_elevators_have_25_legal_actions() -> None:
         assert mdp.actions[:, cols].sum(axis=1).max() == 1
     sizes = mdp.actions.sum(axis=1)
     assert sizes.tolist() == sorted(sizes.tolist())
+
+
+@pytest.fixture(scope="module")
+def traffic() -> FactoredMDP:
+    return catalog.load("traffic_inst_mdp__1")
+
+
+# traffic: both lights equal -> the phase advances on its own (s1' = s2, s2' = ~s1); otherwise only advance(i)
+# moves it. So (0,0) -> (0,1) -> [advance] (1,1) -> (1,0) -> [advance] (0,0).
+@pytest.mark.parametrize("phase, advance, after", [
+    ((0, 0), False, (0, 1)), ((0, 0), True, (0, 1)),
+    ((0, 1), False, (0, 1)), ((0, 1), True, (1, 1)),
+    ((1, 1), False, (1, 0)), ((1, 1), True, (1, 0)),
+    ((1, 0), False, (1, 0)), ((1, 0), True, (0, 0)),
+])
+def test_traffic_light_cycle(traffic: FactoredMDP, phase: tuple[int, int], advance: bool,
+                             after: tuple[int, int]) -> None:
+    mdp = traffic
+    lights = ["light-signal1(ia3a6)", "light-signal2(ia3a6)"]
+    state = _state(mdp, [name for name, on in zip(lights, phase) if on])
+    action = "advance(ia3a6)" if advance else "noop"
+    assert tuple(int(_p_true(mdp, state, action, name)) for name in lights) == after
+    assert all(_p_true(mdp, state, action, name) in (0.0, 1.0) for name in lights)
