@@ -27,6 +27,7 @@ from ortools.linear_solver import pywraplp
 from ortools.linear_solver.python import model_builder_helper as mbh
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.agents.vilp_factors import Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
 from planner.mdp import FactoredMDP
 
@@ -78,6 +79,7 @@ class VILPAgent(Agent):
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self._models: dict[tuple[int, bool], GlopModel] = {}
+        self._layouts: dict[bool, Layout] = {}
         self.last_values = np.full(mdp.n_actions, np.nan)
 
     # ------------------------------------------------------------------ per-state quantities
@@ -107,8 +109,10 @@ class VILPAgent(Agent):
         """The cached GLOP model for ``lookahead`` >= 2 decisions."""
         key = (lookahead, invariants)
         if key not in self._models:
-            self._models[key] = GlopModel(build_model(self.mdp, lookahead, invariants=invariants,
-                                                      host_rewards=self.config["host_rewards"]))
+            if invariants not in self._layouts:
+                self._layouts[invariants] = build_layout(self.mdp, invariants=invariants,
+                                                         host_rewards=self.config["host_rewards"])
+            self._models[key] = GlopModel(build_model(self.mdp, self._layouts[invariants], lookahead))
         return self._models[key]
 
     # ------------------------------------------------------------------ decision

@@ -9,7 +9,8 @@ import pytest
 
 from planner.agents import AgentError, build_agent
 from planner.agents.exact import solver_for
-from planner.agents.vilp import VILPAgent
+from planner.agents.vilp import GlopModel, VILPAgent
+from planner.agents.vilp_factors import build_layout, decompose
 from planner.agents.vilp_model import build_model
 from planner.mdp import FactoredMDP, RewardTerm
 from planner.rddl import catalog
@@ -136,7 +137,8 @@ def test_instance_lp_bounds_exact_at_full_horizon(instances: dict[str, FactoredM
 
 def test_invariants_prune_parent_assignments(instances: dict[str, FactoredMDP]) -> None:
     mdp = instances["crossing_traffic_inst_mdp__1"]
-    with_inv, without = build_model(mdp, 3, invariants=True), build_model(mdp, 3, invariants=False)
+    with_inv = build_model(mdp, build_layout(mdp, invariants=True, compress=False), 3)
+    without = build_model(mdp, build_layout(mdp, invariants=False, compress=False), 3)
     assert with_inv.n_cols < without.n_cols
     assert with_inv.n_rows == without.n_rows + len(mdp.invariants)  # one invariant row each, at slice 2
 
@@ -151,6 +153,41 @@ def test_state_violating_an_invariant_drops_invariants(instances: dict[str, Fact
     assert agent.last.extra["invariants_dropped"] is True
     assert agent.last.converged is True
     assert np.all(np.isfinite(agent.last_values))
+
+
+def lp_values_of(mdp: FactoredMDP, compress: bool, steps: int) -> tuple[np.ndarray, int]:
+    model = build_model(mdp, build_layout(mdp, compress=compress), steps)
+    glop = GlopModel(model)
+    marginals = VILPAgent(mdp).next_marginals(mdp.init_state)
+    return np.array([glop.solve(marginals[a], None)[1] for a in range(mdp.n_actions)]), model.n_cols
+
+
+@pytest.mark.parametrize("name", ["crossing_traffic_inst_mdp__1", "elevators_inst_mdp__1"])
+def test_context_decomposition_keeps_the_lp_value(instances: dict[str, FactoredMDP], name: str) -> None:
+    mdp = instances[name]
+    compressed, small = lp_values_of(mdp, True, 4)
+    plain, large = lp_values_of(mdp, False, 4)
+    np.testing.assert_allclose(compressed, plain, atol=TOL)
+    if name.startswith("crossing"):
+        assert small < large / 2
+
+
+def test_decompose_returns_constant_product_groups() -> None:
+    cards = (2, 3, 2, 2)
+    grid = np.indices(cards).reshape(4, -1).T
+    # label depends on parent 1 only when parent 0 is 1, and on parents 2, 3 otherwise
+    labels = np.where(grid[:, 0] == 1, 10 + grid[:, 1], 2 * grid[:, 2] + grid[:, 3])
+    fixed_only = np.array([False, False, False, True])
+    context, reps = decompose(grid, labels, fixed_only, cards)
+    covered = np.zeros(len(grid), dtype=int)
+    for ctx, rep in zip(context, reps):
+        members = np.all((ctx < 0) | (grid == ctx), axis=1)
+        covered += members
+        assert np.all(labels[members] == labels[rep])
+        assert members.sum() == np.prod([c for c, x in zip(cards, ctx) if x < 0])
+        assert ctx[3] >= 0
+    assert np.all(covered == 1)
+    assert len(context) < len(grid)
 
 
 # ------------------------------------------------------------------------------------------ failure paths
@@ -198,4 +235,4 @@ def test_bad_options_are_rejected(options: dict, message: str) -> None:
 def test_build_model_needs_two_decisions() -> None:
     mdp = mdps.one_variable_mdp(np.random.default_rng(0))
     with pytest.raises(ValueError, match="lookahead of at least 2"):
-        build_model(mdp, 1)
+        build_model(mdp, build_layout(mdp), 1)

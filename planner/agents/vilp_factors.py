@@ -1,0 +1,254 @@
+"""The factors of one VI LP slice: which pseudomarginal blocks exist, what they read and how they are compressed.
+
+A slice has one factor per transition (interior slices only) and reward-only factors. Reward terms are read from a
+factor whose scope contains their parents (``host_rewards``): a term sits in a transition factor of an interior slice
+whose parents include its own (the host's action classes become the common refinement of both class maps), and
+terms without such a host (every term at the last slice) are merged into reward-only factors, a term joining an
+existing one whose scope contains its parents. Terms without state parents stay on their own (a factor over the action
+classes alone is already exact). Without ``host_rewards`` every reward term is its own factor, as in the Lemma.
+
+Invariants remove the parent assignments that violate them (two true members of a group, or no true member when the
+whole exactly-one group lies in the scope).
+
+Context decomposition (exact): the allowed assignments of a factor are partitioned into *groups*, each the full
+product of its *free* parents under fixed values of the others (its context), on which the factor's payload (the
+transition rows and rewards of every class) is constant. A group needs only its mass per class ``m_g(c)`` and, for each
+free parent j, the marginal ``w_{g,j}(x)`` (x < card_j - 1; the last value is the slack of
+``sum_x w_{g,j}(x) <= sum_c m_g(c)``): any such numbers are the marginals of a joint on the group (a product), and
+every objective and prediction term only reads ``m_g``. So the LP's value is unchanged while, e.g., a crossing_traffic
+robot factor shrinks from every obstacle combination to a handful of groups. Members of invariants in the scope are
+never free (their allowed combinations are not a product). A factor keeps its plain layout (one group per assignment)
+when the decomposition does not at least halve its size (``COMPRESS_GAIN``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.mdp import FactoredMDP
+
+# A factor is decomposed only when its columns plus the added (w) rows fall below this fraction of its plain columns
+# (the extra rows cost more than they save otherwise; e.g. game_of_life's neighbour-count rules barely compress).
+COMPRESS_GAIN = 0.5
+
+
+@dataclass(frozen=True)
+class Factor:
+    """One pseudomarginal block of a slice.
+
+    ``scope`` (d,) state variables; ``context`` (G, d) the fixed parent values of each group, -1 where the parent is
+    free; ``action_class`` (N_a,) -> class in 0..n_classes-1; ``reward`` (G, n_classes) objective coefficients (sum of
+    the hosted terms); ``variable``: the state variable whose transition the factor carries (None for reward-only
+    factors), with ``probs`` (G, n_classes, card) = T(x' | group, c).
+    """
+
+    scope: tuple[int, ...]
+    cards: tuple[int, ...]
+    context: np.ndarray
+    action_class: np.ndarray
+    n_classes: int
+    reward: np.ndarray
+    variable: int | None = None
+    probs: np.ndarray | None = None
+
+    @property
+    def n_groups(self) -> int:
+        return int(self.context.shape[0])
+
+    @property
+    def free_pairs(self) -> np.ndarray:
+        """(P, 2) the (group, parent position) pairs with a free parent, group-major."""
+        return np.argwhere(self.context < 0)
+
+    @property
+    def n_marginal_columns(self) -> int:
+        """Columns of the free-parent marginals ``w``: sum over free pairs of card - 1."""
+        pairs = self.free_pairs
+        return int(np.sum(np.asarray(self.cards, dtype=np.int64)[pairs[:, 1]] - 1)) if pairs.size else 0
+
+    @property
+    def size(self) -> int:
+        """LP columns of the factor: ``m`` (G * n_classes) then ``w``."""
+        return self.n_groups * self.n_classes + self.n_marginal_columns
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The factors of an interior slice (t <= K-2) and of the last slice (t = K-1), shared by every lookahead."""
+
+    interior: tuple[Factor, ...]
+    final: tuple[Factor, ...]
+    invariants: bool
+
+
+def _assignments(mdp: FactoredMDP, scope: tuple[int, ...], invariants: bool) -> np.ndarray:
+    """Joint values (n_pa, d) of ``scope`` in C order, without those that violate an invariant when asked."""
+    cards = [int(mdp.cardinality[v]) for v in scope]
+    grid = np.indices(cards, dtype=np.int64).reshape(len(scope), -1).T if scope else np.zeros((1, 0), np.int64)
+    if not invariants:
+        return grid
+    keep = np.ones(grid.shape[0], dtype=bool)
+    position = {v: j for j, v in enumerate(scope)}
+    for inv in mdp.invariants:
+        cols = [position[m] for m in inv.members if m in position]
+        if not cols:
+            continue
+        true_count = (grid[:, cols] == 1).sum(axis=1)
+        keep &= true_count <= 1
+        if inv.kind == "exactly_one" and len(cols) == len(inv.members):
+            keep &= true_count == 1
+    return grid[keep]
+
+
+def _refine(first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Common refinement of two class maps (N_a,): ``(classes (N_a,), representative flat action per class)``.
+
+    Classes are numbered by first occurrence, so class 0 contains flat action 0.
+    """
+    pairs = first.astype(np.int64) * (int(second.max()) + 1) + second
+    _, first_index, inverse = np.unique(pairs, return_index=True, return_inverse=True)
+    order = np.argsort(first_index, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return rank[inverse].astype(np.int32), first_index[order]
+
+
+def _term_values(term_table: np.ndarray, term_parents: tuple[int, ...], term_class: np.ndarray,
+                 scope: tuple[int, ...], assignments: np.ndarray, representatives: np.ndarray) -> np.ndarray:
+    """A reward term's table read on a factor's assignments (n_pa, d) and classes: (n_pa, n_classes)."""
+    idx = tuple(assignments[:, scope.index(p)] for p in term_parents)
+    per_class = term_table[idx] if term_parents else np.broadcast_to(term_table, (assignments.shape[0],) +
+                                                                   term_table.shape)
+    return per_class[:, term_class[representatives]]
+
+
+def _depends(assignments: np.ndarray, labels: np.ndarray, j: int, cards: tuple[int, ...]) -> bool:
+    """Whether ``labels`` (n,) changes with parent ``j`` when every other parent is held fixed."""
+    key = np.zeros(assignments.shape[0], dtype=np.int64)
+    for k, card in enumerate(cards):
+        if k != j:
+            key = key * card + assignments[:, k]
+    order = np.lexsort((labels, key))
+    ks, ls = key[order], labels[order]
+    return bool(np.any((ks[1:] == ks[:-1]) & (ls[1:] != ls[:-1])))
+
+
+def decompose(assignments: np.ndarray, labels: np.ndarray, fixed_only: np.ndarray,
+              cards: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Split the rows of ``assignments`` (n, d) into product groups on which ``labels`` (n,) is constant.
+
+    ``fixed_only`` (d,) marks parents that may never be free. Parents are split greedily: those of ``fixed_only``
+    first, then the parent whose values leave the most rows in constant children. Returns ``(context (G, d) with -1
+    for free parents, representative row (G,))``.
+    """
+    n, d = assignments.shape
+    contexts, reps = [], []
+    stack = [(np.arange(n), np.zeros(d, dtype=bool))]
+    while stack:
+        rows, fixed = stack.pop()
+        sub, lab = assignments[rows], labels[rows]
+        pending = [j for j in range(d) if not fixed[j] and fixed_only[j]]
+        if pending:
+            best = pending[0]
+        else:
+            need = [j for j in range(d) if not fixed[j] and _depends(sub, lab, j, cards)]
+            if not need:
+                contexts.append(np.where(fixed, sub[0], -1))
+                reps.append(rows[0])
+                continue
+            scores = []
+            for j in need:
+                score = 0
+                for x in np.unique(sub[:, j]):
+                    child = lab[sub[:, j] == x]
+                    score += child.size if np.all(child == child[0]) else 0
+                scores.append(score)
+            best = need[int(np.argmax(scores))]
+        split = fixed.copy()
+        split[best] = True
+        for x in np.unique(sub[:, best])[::-1]:
+            stack.append((rows[sub[:, best] == x], split))
+    return np.array(contexts, dtype=np.int64).reshape(-1, d), np.array(reps, dtype=np.int64)
+
+
+@dataclass
+class _Draft:
+    """A factor under construction (class map and hosted terms still growing)."""
+
+    scope: tuple[int, ...]
+    action_class: np.ndarray
+    representatives: np.ndarray
+    terms: list[int]
+    variable: int | None = None
+
+    def refined_size(self, term_class: np.ndarray, n_pa: int) -> int:
+        classes, _ = _refine(self.action_class, term_class)
+        return n_pa * (int(classes.max()) + 1)
+
+    def host(self, index: int, term_class: np.ndarray) -> None:
+        self.action_class, self.representatives = _refine(self.action_class, term_class)
+        self.terms.append(index)
+
+
+def _drafts(mdp: FactoredMDP, interior: bool, host_rewards: bool, invariants: bool) -> list[_Draft]:
+    drafts: list[_Draft] = []
+    if interior:
+        for v, tr in enumerate(mdp.transitions):
+            classes, reps = _refine(tr.action_class, tr.action_class)
+            drafts.append(_Draft(tr.parents, classes, reps, [], v))
+    n_pa: dict[tuple[int, ...], int] = {}
+    for r in sorted(range(len(mdp.rewards)), key=lambda r: (-len(mdp.rewards[r].parents), r)):
+        term = mdp.rewards[r]
+        if host_rewards and term.parents:
+            candidates = [d for d in drafts if set(term.parents) <= set(d.scope)]
+            for d in candidates:
+                n_pa.setdefault(d.scope, _assignments(mdp, d.scope, invariants).shape[0])
+            if candidates:
+                best = min(candidates, key=lambda d: d.refined_size(term.action_class, n_pa[d.scope]))
+                best.host(r, term.action_class)
+                continue
+        classes, reps = _refine(term.action_class, term.action_class)
+        drafts.append(_Draft(term.parents, classes, reps, [r]))
+    return drafts
+
+
+def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool) -> Factor:
+    scope = draft.scope
+    cards = tuple(int(mdp.cardinality[v]) for v in scope)
+    assignments = _assignments(mdp, scope, invariants)
+    n_cls = int(draft.action_class.max()) + 1
+    reward = np.zeros((assignments.shape[0], n_cls))
+    for r in draft.terms:
+        term = mdp.rewards[r]
+        reward += _term_values(term.table, term.parents, term.action_class, scope, assignments,
+                               draft.representatives)
+    probs = None
+    payload = reward
+    if draft.variable is not None:
+        tr = mdp.transitions[draft.variable]
+        rows = tr.table[tuple(assignments.T)] if scope else np.broadcast_to(tr.table, (1,) + tr.table.shape)
+        probs = rows[:, tr.action_class[draft.representatives], :]
+        payload = np.concatenate([probs.reshape(probs.shape[0], -1), reward], axis=1)
+    if compress and scope:
+        _, labels = np.unique(payload, axis=0, return_inverse=True)
+        members = {m for inv in mdp.invariants for m in inv.members} if invariants else set()
+        fixed_only = np.array([v in members for v in scope], dtype=bool)
+        context, reps = decompose(assignments, labels.ravel(), fixed_only, cards)
+        free = context < 0
+        extra = int(np.sum(free * (np.asarray(cards) - 1))) + int(free.sum())  # w columns and (w) rows
+        if context.shape[0] * n_cls + extra > COMPRESS_GAIN * assignments.shape[0] * n_cls:
+            context, reps = assignments, np.arange(assignments.shape[0])
+    else:
+        context, reps = assignments, np.arange(assignments.shape[0])
+    return Factor(scope, cards, context, draft.action_class, n_cls, reward[reps], draft.variable,
+                  None if probs is None else probs[reps])
+
+
+def build_layout(mdp: FactoredMDP, invariants: bool = True, host_rewards: bool = True,
+                 compress: bool = True) -> Layout:
+    """The interior and last-slice factors of ``mdp`` (``compress``: context decomposition, exact)."""
+    interior = tuple(_factor(mdp, d, invariants, compress) for d in _drafts(mdp, True, host_rewards, invariants))
+    final = tuple(_factor(mdp, d, invariants, compress) for d in _drafts(mdp, False, host_rewards, invariants))
+    return Layout(interior, final, invariants)
