@@ -296,3 +296,40 @@ def test_a_stuck_worker_is_killed_and_restarted(mdp_file: Path) -> None:
     finally:
         h.close_all()
         own.stop(timeout=5.0)
+
+
+def test_random_requests_never_cause_an_internal_error(pool: WorkerPool, mdp_file: Path) -> None:
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    h = Harness(pool, mdp_file)
+    sid = h.open().session
+    names = list(h.mdp.state_names)
+    scalars = st.none() | st.booleans() | st.integers(-3, 5) | st.floats(-1, 100) | st.text(max_size=4)
+    states = st.one_of(st.dictionaries(st.sampled_from(names + ["zz"]), scalars, max_size=7),
+                       st.lists(st.integers(-1, 3), max_size=7), scalars)
+    bodies = st.fixed_dictionaries({
+        "type": st.sampled_from(["open", "act", "reset", "close", "status", "x"]),
+    }, optional={
+        "session": st.sampled_from([sid, "nope", 3]), "step": st.integers(-1, 3) | scalars, "state": states,
+        "steps_left": st.integers(-1, 5) | scalars, "time_left": st.floats(-1, 5) | scalars,
+        "instance": st.sampled_from([h.mdp.name, "sysadmin_inst_mdp__77"]) | scalars,
+        "agent": st.sampled_from(["random", "noop", "nobody"]) | scalars,
+        "options": st.dictionaries(st.sampled_from(["seed", "lookahead", "x"]), scalars, max_size=2) | scalars,
+        "seed": st.integers(-1, 5) | scalars,
+    })
+
+    @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(bodies)
+    def check(body: dict) -> None:
+        if body.get("session") == sid and body["type"] == "close":
+            body["type"] = "status"                 # keep the session for the next examples
+        reply = h.call(**body)
+        if isinstance(reply, P.ErrorReply):
+            assert not reply.message.startswith("internal error"), reply.message
+
+    try:
+        check()
+        assert not h.events("internal_error")
+    finally:
+        h.close_all()
