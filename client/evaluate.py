@@ -167,8 +167,18 @@ class RunSpec:
     config: dict[str, Any]
 
 
+def takes_protocol_lookahead(agent: str) -> bool:
+    """Whether ``agent`` is a lookahead planner (declares the shared ``LOOKAHEAD_OPTION``) and so runs once per
+    ``--lookahead``. noop and random declare none; exact declares its own (default: the whole horizon) and runs once."""
+    from planner.agents import agent_class
+    from planner.agents.base import LOOKAHEAD_OPTION
+
+    return any(opt == LOOKAHEAD_OPTION for opt in agent_class(agent).options)
+
+
 def parse_agent_options(items: Iterable[str], agents: Iterable[str]) -> dict[str, dict[str, str]]:
-    """``["vbp.damping=0.5", ...]`` -> ``{"vbp": {"damping": "0.5"}}``; every agent must be evaluated."""
+    """``["vbp.damping=0.5", ...]`` -> ``{"vbp": {"damping": "0.5"}}``; every agent must be evaluated, and the
+    lookahead of a lookahead planner comes from ``--lookahead``."""
     agents = list(agents)
     out: dict[str, dict[str, str]] = {a: {} for a in agents}
     for item in items:
@@ -178,15 +188,15 @@ def parse_agent_options(items: Iterable[str], agents: Iterable[str]) -> dict[str
             raise ValueError(f"--option {item!r}: expected AGENT.KEY=VALUE, e.g. vbp.damping=0.5")
         if agent not in out:
             raise ValueError(f"--option {item!r}: agent {agent!r} is not evaluated (agents: {', '.join(agents)})")
-        if name == "lookahead":
-            raise ValueError(f"--option {item!r}: give lookaheads with --lookahead")
+        if name == "lookahead" and takes_protocol_lookahead(agent):
+            raise ValueError(f"--option {item!r}: give the lookaheads of {agent} with --lookahead")
         out[agent][name] = value.strip()
     return out
 
 
 def run_specs(agents: Iterable[str], lookaheads: Iterable[int],
               options: dict[str, dict[str, str]] | None = None) -> list[RunSpec]:
-    """The runs of an evaluation: one per lookahead for agents that declare one, a single one for the others.
+    """The runs of an evaluation: one per lookahead for lookahead planners, a single one for the others.
 
     Options are parsed by the agents' declarations (unknown ones are an ``AgentError``); the run key keeps only the
     options that differ from their defaults, as sorted JSON, so ``vbp.seed=0`` and no option name the same run.
@@ -207,7 +217,7 @@ def run_specs(agents: Iterable[str], lookaheads: Iterable[int],
         canonical = json.dumps({k: v for k, v in sorted(parsed.items()) if v != declared[k].default},
                                sort_keys=True, separators=(",", ":"))
         base_config = {name: parsed.get(name, opt.default) for name, opt in sorted(declared.items())}
-        if "lookahead" in declared:
+        if takes_protocol_lookahead(agent):
             if not lookaheads:
                 raise ValueError(f"agent {agent} plans with a lookahead: give at least one with --lookahead")
             for la in dict.fromkeys(lookaheads):

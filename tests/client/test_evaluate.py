@@ -96,11 +96,20 @@ def test_run_keys_keep_only_non_default_options(test_agents: None) -> None:
 @pytest.mark.parametrize("item, message", [
     ("damping=1", "expected AGENT.KEY=VALUE"),
     ("vbp.damping=1", "agent 'vbp' is not evaluated"),
-    ("noop.lookahead=3", "give lookaheads with --lookahead"),
+    ("arollout.lookahead=3", "give the lookaheads of arollout with --lookahead"),
 ])
 def test_bad_option_items(item: str, message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        parse_agent_options([item], ["noop"])
+        parse_agent_options([item], ["noop", "arollout"])
+
+
+def test_exact_runs_once_with_its_own_lookahead_option() -> None:
+    """exact declares its own lookahead (0: the whole horizon), not the planners' one: one run, settable by option."""
+    [default] = run_specs(["exact"], [4, 9])
+    assert default.key.lookahead == 0 and default.key.options == "{}"
+    [truncated] = run_specs(["exact"], [4, 9], parse_agent_options(["exact.lookahead=5"], ["exact"]))
+    assert truncated.key.lookahead == 0 and truncated.key.options == '{"lookahead":5}'
+    assert [s.key.lookahead for s in run_specs(["arollout"], [4, 9])] == [4, 9]
 
 
 def test_int_lists() -> None:
