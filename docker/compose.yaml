@@ -5,7 +5,8 @@ name: ippc
 
 services:
   router:
-    image: eclipse/zenoh:1.10.2
+    image: eclipse/zenoh:1.10.2          # the zenoh version of the eclipse-zenoh wheel in pyproject.toml
+    init: true
     command: ["--config", "/etc/zenoh/router.json5"]
     volumes:
       - ./router.json5:/etc/zenoh/router.json5:ro
@@ -27,6 +28,9 @@ services:
     restart: unless-stopped
 
   evaluator:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
     image: ippc-planner:latest
     command: ["evaluate", "--endpoint", "tcp/router:7447", "--agents", "vbp,noop", "--lookahead", "4,9",
               "--instances", "sysadmin:1-3", "--episodes", "30", "--workers", "4",

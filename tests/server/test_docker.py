@@ -41,6 +41,12 @@ def test_compose_has_a_router_two_planners_and_an_evaluator(compose: dict) -> No
     assert services["planner"]["build"]["dockerfile"] == "docker/Dockerfile"
     assert (DOCKER / services["planner"]["build"]["context"] / "docker" / "Dockerfile").is_file()
     assert services["evaluator"]["image"] == services["planner"]["image"]
+    assert services["evaluator"]["build"] == services["planner"]["build"]
+    import tomllib
+
+    wheel = next(d for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+                 if d.startswith("eclipse-zenoh"))
+    assert services["router"]["image"] == "eclipse/zenoh:" + wheel.split("==")[1]   # router and wheel agree
     assert "router" in services["planner"]["depends_on"] and "planner" in services["evaluator"]["depends_on"]
     for volume in compose["volumes"]:
         assert any(v.startswith(f"{volume}:") for s in services.values() for v in s.get("volumes", []))
