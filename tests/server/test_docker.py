@@ -8,6 +8,7 @@ import shlex
 import subprocess
 import sys
 import threading
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -42,8 +43,6 @@ def test_compose_has_a_router_two_planners_and_an_evaluator(compose: dict) -> No
     assert (DOCKER / services["planner"]["build"]["context"] / "docker" / "Dockerfile").is_file()
     assert services["evaluator"]["image"] == services["planner"]["image"]
     assert services["evaluator"]["build"] == services["planner"]["build"]
-    import tomllib
-
     wheel = next(d for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
                  if d.startswith("eclipse-zenoh"))
     assert services["router"]["image"] == "eclipse/zenoh:" + wheel.split("==")[1]   # router and wheel agree
