@@ -109,11 +109,10 @@ def planner_status(endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.0,
         out: list[dict[str, Any]] = []
         for planner_id in _planner_ids(zs, timeout):
             try:
-                reply = _request(zs, planner_id, P.StatusRequest(), timeout)
+                reply = _expect(_request(zs, planner_id, P.StatusRequest(), timeout), P.StatusReply, planner_id)
             except (PlannerUnavailable, PlannerError) as exc:
                 out.append({"planner": planner_id, "error": str(exc)})
                 continue
-            assert isinstance(reply, P.StatusReply)
             out.append({"planner": reply.planner, "agent": reply.agent, "workers": reply.workers,
                         "sessions": reply.sessions, "compiles": reply.compiles})
         return out
@@ -151,15 +150,21 @@ def _request(zs: Any, planner_id: str, message: P.Request, timeout: float) -> P.
                              "died or is unreachable")
 
 
+def _expect(reply: P.Reply, kind: type, planner_id: str) -> Any:
+    """``reply`` if it is a ``kind``; a ``PlannerError`` otherwise (a daemon speaking another dialect)."""
+    if not isinstance(reply, kind):
+        raise PlannerError(f"planner {planner_id} answered with a {reply.TYPE} reply where {kind.TYPE} was expected")
+    return reply
+
+
 def _choose_planner(zs: Any, ids: list[str], timeout: float) -> str:
     """The daemon with the fewest open sessions (ties: the smallest id)."""
     loads = []
     for planner_id in ids:
         try:
-            status = _request(zs, planner_id, P.StatusRequest(), timeout)
+            status = _expect(_request(zs, planner_id, P.StatusRequest(), timeout), P.StatusReply, planner_id)
         except (PlannerUnavailable, PlannerError):
             continue
-        assert isinstance(status, P.StatusReply)
         loads.append((status.sessions, planner_id))
     if not loads:
         raise PlannerUnavailable(f"none of the planners {', '.join(ids)} answered within {timeout:g} s")
@@ -192,12 +197,11 @@ class PlannerSession:
             request = P.OpenRequest(instance=instance, domain_text=domain_text, instance_text=instance_text,
                                     agent=agent, options=dict(options or {}), seed=seed,
                                     step_seconds=step_seconds, client=client_name)
-            opened = self._send(request)
+            opened = _expect(self._send(request), P.OpenedReply, planner_id)
         except BaseException:
             _close_quietly(self._zs)
             self._closed = True
             raise
-        assert isinstance(opened, P.OpenedReply)
         self.session_id: str = opened.session
         self.instance: str = opened.instance
         self.state_names: tuple[str, ...] = tuple(opened.state_names)
@@ -228,7 +232,7 @@ class PlannerSession:
     # ------------------------------------------------------------------------------------------------ calls
     def start_episode(self, seed: int | None = None, *, step: int = 0) -> None:
         """Reset the agent with ``seed``; the next ``act`` must be at ``step`` (0, or the step to resume at)."""
-        self._send(P.ResetRequest(self.session_id, seed, step))
+        _expect(self._send(P.ResetRequest(self.session_id, seed, step)), P.OkReply, self.planner_id)
 
     def act(self, step: int, state: Mapping[str, bool] | Sequence[int] | np.ndarray, steps_left: int,
             time_left: float | None = None) -> ActReply:
@@ -246,14 +250,13 @@ class PlannerSession:
                                None if time_left is None else float(time_left))
         if self._closed:
             raise PlannerUnavailable("this PlannerSession is closed")
-        reply = _request(self._zs, self.planner_id, request, self.timeout + budget)
-        assert isinstance(reply, P.ActionReply)
+        reply = _expect(_request(self._zs, self.planner_id, request, self.timeout + budget), P.ActionReply,
+                        self.planner_id)
         return ActReply(reply.action, reply.action_index, reply.decision_seconds, reply.diagnostics)
 
     def status(self) -> dict[str, Any]:
         """The daemon's status (id, default agent, workers, sessions, compiles)."""
-        reply = self._send(P.StatusRequest())
-        assert isinstance(reply, P.StatusReply)
+        reply = _expect(self._send(P.StatusRequest()), P.StatusReply, self.planner_id)
         return {"planner": reply.planner, "agent": reply.agent, "workers": reply.workers,
                 "sessions": reply.sessions, "compiles": reply.compiles}
 
