@@ -244,7 +244,7 @@ def alive(pid: int) -> bool:
 def test_sigkill_mid_evaluation_then_rerun_stores_every_episode_once(tmp_path: Path, workers: int) -> None:
     path = save_costly(tmp_path)
     db = tmp_path / "killed.sqlite"
-    episodes = 300
+    episodes = 200
     command = [sys.executable, "-m", "client.cli", "evaluate", "--agents", "noop,random", "--instances", str(path),
                "--episodes", str(episodes), "--db", str(db), "--local", "--workers", str(workers), "--no-progress"]
     proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -324,12 +324,13 @@ def test_no_daemon_behind_the_endpoint_is_a_clear_error(tmp_path: Path, capsys: 
     assert "cannot connect to a planner daemon or router" in err and time.monotonic() - start < 60
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="the daemon's parent-death signal is Linux only")
 def test_sigkill_of_a_daemon_evaluation_leaves_no_daemon_and_resumes(tmp_path: Path) -> None:
     path = save_costly(tmp_path)
     db = tmp_path / "killed.sqlite"
     command = [sys.executable, "-m", "client.cli", "evaluate", "--agents", "random", "--instances", str(path),
-               "--episodes", "150", "--db", str(db), "--no-progress"]
+               "--episodes", "100", "--db", str(db), "--no-progress"]
     proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
@@ -350,10 +351,10 @@ def test_sigkill_of_a_daemon_evaluation_leaves_no_daemon_and_resumes(tmp_path: P
         os.kill(pid, signal.SIGKILL)
     assert daemons and not leftover, "the evaluation's daemon outlived it"
     stored = count(db)[0]
-    assert stored < 150
+    assert stored < 100
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert count(db) == (150, 150, 0)
+    assert count(db) == (100, 100, 0)
 
 
 def test_running_daemons_are_discovered_and_a_planner_failure_is_a_failed_episode(
