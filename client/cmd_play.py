@@ -17,6 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--endpoint", default="tcp/127.0.0.1:7447", help="daemon or router endpoint")
     p.add_argument("--planner-id", help="use this daemon (default: the least loaded one alive)")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for any daemon answer (default 30)")
+    p.add_argument("--step-seconds", type=float, help="planning budget per decision (default: the daemon's)")
     p.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh config of the client (TLS, credentials)")
     p.add_argument("--reconnect", type=float, default=0.0, metavar="SECONDS",
                    help="if the daemon dies, wait this long for one to come back and resume the episode")
@@ -41,7 +42,8 @@ def run_play(args: argparse.Namespace) -> int:
     print(f"{mdp.name}: {args.episodes} episodes, {agent_label}, via {args.endpoint}")
     report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=args.agent,
                   options=agent_options(args), planner_id=args.planner_id, timeout=args.timeout,
-                  zenoh_config=args.zenoh_config, reconnect_seconds=args.reconnect, on_episode=show)
+                  zenoh_config=args.zenoh_config, reconnect_seconds=args.reconnect,
+                  step_seconds=args.step_seconds, on_episode=show)
     mean, se = report.mean_se()
     all_seconds = [s for e in report.episodes for s in e.episode.decision_seconds]
     print(f"{report.instance} {report.agent}: mean return {mean:.4f} ± {se:.4f} (SE, {len(report.episodes)} "

@@ -119,7 +119,8 @@ def play_episode(planner: _Planner, mdp: FactoredMDP, seed: int, max_reconnects:
 def play(mdp: FactoredMDP, *, episodes: int, seed: int, endpoint: str, agent: str | None = None,
          options: dict[str, Any] | None = None, instance: str | None = None, planner_id: str | None = None,
          timeout: float = 30.0, zenoh_config: str | None = None, reconnect_seconds: float = 0.0,
-         max_reconnects: int = 3, on_episode: Callable[[int, PlayedEpisode], None] | None = None) -> PlayReport:
+         max_reconnects: int = 3, step_seconds: float | None = None,
+         on_episode: Callable[[int, PlayedEpisode], None] | None = None) -> PlayReport:
     """Play ``episodes`` episodes of ``mdp`` (served by the daemon as ``instance``, default ``mdp.name``)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -129,7 +130,8 @@ def play(mdp: FactoredMDP, *, episodes: int, seed: int, endpoint: str, agent: st
 
     def factory() -> PlannerSession:
         return PlannerSession(endpoint=endpoint, instance=name, agent=agent, options=options, planner_id=planner_id,
-                              timeout=timeout, zenoh_config=zenoh_config, client_name="ippc play")
+                              timeout=timeout, zenoh_config=zenoh_config, step_seconds=step_seconds,
+                              client_name="ippc play")
 
     planner = _Planner(factory, reconnect_seconds)
     try:

@@ -30,7 +30,7 @@ def test_ippc_play_prints_returns_and_mean_se_equal_to_in_process(tmp_path: Path
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with start_daemon(tmp_path, "--agent", "noop", "--listen", endpoint, "--mdp", str(tmp_path / "mdp.npz")):
         out = ippc("play", str(tmp_path / "mdp.npz"), "--episodes", "4", "--seed", "3", "--endpoint", endpoint,
-                   "--agent", "random", "--option", "seed=6", "--timeout", "20")
+                   "--agent", "random", "--option", "seed=6", "--timeout", "20", "--step-seconds", "5")
     assert out.returncode == 0, out.stderr
     lines = [line for line in out.stdout.splitlines() if line.startswith("episode")]
     returns = [run_episode(mdp, build_agent("random", mdp, seed=6), 3 + e).total for e in range(4)]
