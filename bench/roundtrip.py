@@ -4,9 +4,9 @@
 
 Starts ``ippc serve --agent noop`` as a subprocess on a free loopback port (``client.local_daemon``), replays the
 states of noop episodes through a ``PlannerSession`` (state as fluent -> bool, the wire form the rddlsim bridge
-uses, and as a list), and times the same ``agent.act`` calls in-process. Prints medians and 90th percentiles in milliseconds; the overhead is
-the difference of the medians (target: <= 2 ms). ``--synthetic`` uses a random 98-variable boolean MDP instead of
-compiling the instance.
+uses, and as a list), and times the same ``agent.act`` calls in-process. Prints medians and 90th percentiles in
+milliseconds; the overhead is the difference of the medians (target: <= 2 ms). ``--synthetic`` uses a random
+98-variable boolean MDP instead of compiling the instance.
 """
 
 from __future__ import annotations

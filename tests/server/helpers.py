@@ -107,7 +107,8 @@ def start_daemon(tmp: Path, *args: str, name: str = "daemon", timeout: float = 4
 
 def start_router(tmp: Path, endpoint: str, config: str | None = None) -> Proc:
     """``ippc router --listen ENDPOINT [--config FILE]`` as a subprocess (a Python Zenoh session in router mode)."""
-    args = [sys.executable, "-m", "client.cli", "router", "--listen", endpoint, *(["--config", config] if config else [])]
+    args = [sys.executable, "-m", "client.cli", "router", "--listen", endpoint]
+    args += ["--config", config] if config else []
     return Proc(args, tmp / "router.log", "IPPC-ROUTER-READY", 30.0)
 
 
