@@ -21,7 +21,10 @@ DEFAULT_AGENTS = "vbp,vilp,arollout,sogbofa,noop,random"
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="play episodes of agents on instances and store them in SQLite",
                        description="Play --episodes episodes of every agent (and every lookahead of the planners) on "
-                                   "every instance; rerunning the same command resumes where it stopped.")
+                                   "every instance; episode e of an instance has the same simulator seed for every "
+                                   "agent. Each finished episode is stored at once, so rerunning the same command "
+                                   "resumes where it stopped. An agent that raises fails only its episode (stored "
+                                   "with the error); the exit status is then 1.")
     p.add_argument("--agents", default=DEFAULT_AGENTS, help=f"comma-separated agents (default {DEFAULT_AGENTS})")
     p.add_argument("--instances", required=True, metavar="SPEC",
                    help="ippc2011, a domain (sysadmin), DOMAIN:1-10, DOMAIN:1,3, full names, .npz files; "
@@ -31,7 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="lookaheads of the planners, comma separated (default 4,9: the paper's protocol)")
     p.add_argument("--db", type=Path, required=True, help="the SQLite results store (created if missing)")
     p.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds (default 0)")
-    p.add_argument("--workers", type=int, default=1, help="parallel episodes (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel episodes: spawned processes with --local, else concurrent daemon sessions "
+                        "(and the workers of the daemon started for the evaluation); default 1")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--local", action="store_true", help="run agents in-process instead of in planner daemons")
     where.add_argument("--endpoint", help="use the planner daemons running behind this Zenoh endpoint (default: start "
