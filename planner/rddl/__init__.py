@@ -29,9 +29,13 @@ def compile_files(domain_path: str | Path, instance_path: str | Path) -> Factore
     texts = []
     for path in (domain_path, instance_path):
         try:
-            texts.append(Path(path).read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError) as exc:
+            raw = Path(path).read_bytes()
+        except OSError as exc:
             raise RDDLError(f"cannot read RDDL file: {exc}", str(path)) from None
+        try:
+            texts.append(raw.decode("utf-8"))
+        except UnicodeDecodeError:  # some IPPC 2014 files have Latin-1 bytes in comments
+            texts.append(raw.decode("latin-1"))
     return _pipeline(texts[0], texts[1], str(domain_path), str(instance_path))
 
 

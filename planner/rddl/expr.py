@@ -67,8 +67,18 @@ TRUE, FALSE, ZERO = Const(True), Const(False), Const(0.0)
 _RELATIONAL = {"==": np.equal, "~=": np.not_equal, "<": np.less, "<=": np.less_equal, ">": np.greater,
                ">=": np.greater_equal}
 _ARITHMETIC = {"+": np.add, "*": np.multiply, "-": np.subtract, "/": np.divide}
+
+# RDDL's numeric functions ``name[args]`` (rddlsim / pyRDDLGym semantics); name -> (arity, numpy implementation)
+FUNCTIONS: dict[str, tuple[int, Callable[..., np.ndarray]]] = {
+    "abs": (1, np.abs), "sgn": (1, np.sign), "round": (1, np.round), "floor": (1, np.floor), "ceil": (1, np.ceil),
+    "cos": (1, np.cos), "sin": (1, np.sin), "tan": (1, np.tan), "acos": (1, np.arccos), "asin": (1, np.arcsin),
+    "atan": (1, np.arctan), "cosh": (1, np.cosh), "sinh": (1, np.sinh), "tanh": (1, np.tanh), "exp": (1, np.exp),
+    "ln": (1, np.log), "sqrt": (1, np.sqrt),
+    "div": (2, np.floor_divide), "mod": (2, np.mod), "fmod": (2, np.fmod), "pow": (2, np.power),
+    "log": (2, lambda x, y: np.log(x) / np.log(y)), "hypot": (2, np.hypot),
+}
 BOOLEAN_OPS = ("and", "or", "not", "<=>")
-OPERATORS = ("+", "*", "neg", "/", "min", "max", *BOOLEAN_OPS, *_RELATIONAL)
+OPERATORS = ("+", "*", "neg", "/", "min", "max", *BOOLEAN_OPS, *_RELATIONAL, *FUNCTIONS)
 
 
 class RandomNestingError(ValueError):
@@ -144,6 +154,11 @@ def apply(op: str, args: tuple[Expr, ...] | list[Expr]) -> Expr:
         if isinstance(a, Const) and isinstance(b, Const):
             return Const(bool(_RELATIONAL[op](number(a.value), number(b.value))))
         return Apply(op, (a, b))
+    if op in FUNCTIONS:
+        if all(isinstance(a, Const) for a in args):
+            with np.errstate(all="ignore"):
+                return Const(float(FUNCTIONS[op][1](*(np.float64(number(a.value)) for a in args))))  # type: ignore
+        return Apply(op, args)
     raise ValueError(f"unknown operator {op!r}")
 
 
@@ -287,6 +302,9 @@ def evaluate(expr: Expr, env: Env) -> np.ndarray:
         return functools.reduce(np.minimum, nums)
     if op == "max":
         return functools.reduce(np.maximum, nums)
+    if op in FUNCTIONS:
+        with np.errstate(all="ignore"):
+            return FUNCTIONS[op][1](*nums)
     return _RELATIONAL[op](nums[0], nums[1])
 
 
@@ -338,7 +356,7 @@ def to_text(expr: Expr, state_names: Mapping[int, str] | tuple[str, ...],
             return f"~{show(node.args[0])}"
         if node.op == "neg":
             return f"-{show(node.args[0])}"
-        if node.op in ("min", "max"):
+        if node.op in ("min", "max") or node.op in FUNCTIONS:
             return f"{node.op}[{', '.join(show(a) for a in node.args)}]"
         return "(" + _INFIX[node.op].join(show(a) for a in node.args) + ")"
 

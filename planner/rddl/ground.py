@@ -311,6 +311,8 @@ class _Grounder:
         elif group == "pvar":
             name, params = args
             out = ("pvar", name, tuple(self._param(p) for p in (params or [])))
+        elif group == "relational" and op in ("==", "~=") and all(self._object_term(a) for a in args):
+            out = ("objcmp", op == "==", self._object_term(args[0]), self._object_term(args[1]))
         elif group in ("arithmetic", "relational"):
             out = ("apply", op, tuple(args))
         elif group == "boolean":
@@ -326,6 +328,11 @@ class _Grounder:
                 if tname not in self.objects:
                     raise self._error(f"quantifier over undeclared type {tname!r}")
             out = ("aggregate", _AGGREGATIONS[op], tuple(typed), args[-1])
+        elif group == "func" and (op in E.FUNCTIONS or op in ("min", "max")):
+            arity = E.FUNCTIONS[op][0] if op in E.FUNCTIONS else 2
+            if len(args) != arity:
+                raise self._error(f"function {op} takes {arity} argument(s), got {len(args)}")
+            out = ("apply", op, tuple(args))
         elif group == "control" and op == "if":
             out = ("if", *args)
         elif group == "randomvar" and op in ("Bernoulli", "KronDelta"):
@@ -336,6 +343,14 @@ class _Grounder:
             raise self._unsupported(f"{group} {op}".replace("_", " "), self.context)
         self._decoded[key] = out
         return out
+
+    def _object_term(self, node: Any) -> str | None:
+        """The variable (``?s``) or object constant that ``node`` denotes, or None if it is something else."""
+        if isinstance(node, Expression) and node.etype[0] == "pvar" and not node.args[1]:
+            name = node.args[0]
+            if name.startswith("?") or name in self.object_type:
+                return name
+        return None
 
     def _param(self, item: Any) -> str:
         if isinstance(item, str):
@@ -363,7 +378,7 @@ class _Grounder:
                 value = True
             elif node.etype[0] == "pvar":
                 pvar = self.pvars.get(node.args[0])
-                value = pvar is not None and pvar.fluent_type == "non-fluent"
+                value = (pvar is not None and pvar.fluent_type == "non-fluent") or self._object_term(node) is not None
             elif node.etype[0] == "randomvar":
                 value = False
             elif node.etype[0] == "constant":
@@ -389,6 +404,8 @@ class _Grounder:
                 out |= {decoded[1]}
         elif kind == "aggregate":
             out = self._free_vars(decoded[3]) - {v for v, _ in decoded[2]}
+        elif kind == "objcmp":
+            out = frozenset(t for t in decoded[2:] if t.startswith("?"))
         else:
             items = (decoded[2] if kind == "apply" else tuple(p for p, _ in decoded[2]) + decoded[3]
                      if kind == "junction" else decoded[1:])
@@ -417,6 +434,12 @@ class _Grounder:
             return self._ground_junction(op, dynamics, binding)
         if kind == "apply":
             return E.apply(decoded[1], [self._ground(a, binding) for a in decoded[2]])
+        if kind == "objcmp":
+            try:
+                left, right = (binding[t] if t.startswith("?") else t for t in decoded[2:])
+            except KeyError as exc:
+                raise self._error(f"variable {exc.args[0]} is not bound") from None
+            return E.Const((left == right) == decoded[1])
         if kind == "aggregate":
             return self._ground_aggregate(node, decoded, binding)
         if kind == "if":

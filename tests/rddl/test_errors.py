@@ -168,3 +168,10 @@ def test_action_fluent_default_true_is_unsupported() -> None:
 def test_bad_expressions_name_the_cpf(old: str, new: str, message: str) -> None:
     with pytest.raises(RDDLError, match=message):
         compile_text(DOMAIN.replace(old, new), INSTANCE)
+
+
+def test_latin1_bytes_in_comments_are_accepted(tmp_path: Path) -> None:
+    domain, instance = tmp_path / "domain.rddl", tmp_path / "instance.rddl"
+    domain.write_bytes(("// caf\xe9 r\xe9seau\n" + DOMAIN).encode("latin-1"))
+    instance.write_text(INSTANCE)
+    assert compile_files(domain, instance).n_states == 2

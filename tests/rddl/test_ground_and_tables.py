@@ -68,3 +68,27 @@ def test_state_invariants_are_grounded_to_text() -> None:
     domain = DOMAIN.replace("  reward =", "  state-invariants { [sum_{?b : box} on(?b)] <= 2; };\n  reward =")
     task = _task(domain)
     assert task.declared_invariants == ("((on(b1) + on(b2)) <= 2.0)",)
+
+
+def test_functions_and_object_equality() -> None:
+    # IPPC 2014 wildfire-style logistic spread from the *other* boxes (?c ~= ?b), capped below by max[.]
+    domain = DOMAIN.replace(
+        "Bernoulli(P(?b))",
+        "Bernoulli(max[1.0 / (1.0 + exp[4.5 - sum_{?c : box} [(?c ~= ?b) ^ on(?c)]]), P(?b) / 100])")
+    mdp = compile_text(domain, INSTANCE)
+    tr = mdp.transitions[0]  # on(b1): parents on(b1) (through flip) and on(b2)
+    assert tr.parents == (0, 1)
+    noop = tr.action_class[0]
+    for on_b2 in (0, 1):
+        expected = max(1.0 / (1.0 + np.exp(4.5 - on_b2)), 0.003)
+        np.testing.assert_allclose(tr.table[0, on_b2, noop, 1], expected, rtol=1e-12)
+    capped = compile_text(domain.replace("P(?b) / 100", "P(?b) / 10"), INSTANCE)
+    assert capped.transitions[0].parents == (0,)  # max[., 0.03] is 0.03 for both values of on(b2): pruned
+    b2 = mdp.transitions[1]
+    np.testing.assert_allclose(b2.table[0, 0, b2.action_class[0], 1], max(1 / (1 + np.exp(4.5)), 0.009))
+
+
+def test_object_equality_with_constants_folds() -> None:
+    domain = DOMAIN.replace("Bernoulli(P(?b))", "KronDelta(?b == b2)")
+    task = _task(domain)
+    assert task.cpfs[0].other == E.KronDelta(E.FALSE) and task.cpfs[1].other == E.KronDelta(E.TRUE)
