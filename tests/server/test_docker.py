@@ -190,3 +190,26 @@ def test_a_client_fails_over_to_the_other_replica(tmp_path: Path) -> None:
     assert report.episodes[1].reconnects == 1 and report.episodes[2].planners == (second,)
     for k, played in enumerate(report.episodes):
         assert played.episode.actions.tolist() == run_episode(mdp, build_agent("random", mdp), 2 + k).actions.tolist()
+
+
+def test_daemons_come_back_after_a_router_restart(tmp_path: Path) -> None:
+    import time
+
+    mdp = boolean_mdp(seed=8, n=4, n_actions=3, horizon=4)
+    mdp.save(tmp_path / "mdp.npz")
+    router_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_router(tmp_path, router_endpoint, str(DOCKER / "router.json5"))
+    try:
+        with start_daemon(tmp_path, "--config", str(DOCKER / "planner.json5"), "--connect", router_endpoint,
+                          "--mdp", str(tmp_path / "mdp.npz"), "--agent", "noop", "--planner-id", "survivor"):
+            assert discover_planners(router_endpoint, timeout=5.0) == ["survivor"]
+            router.stop()
+            router = start_router(tmp_path, router_endpoint, str(DOCKER / "router.json5"))
+            deadline = time.monotonic() + 30
+            while not discover_planners(router_endpoint, timeout=2.0):
+                assert time.monotonic() < deadline, "the daemon did not reconnect to the restarted router"
+                time.sleep(0.2)
+            with PlannerSession(endpoint=router_endpoint, instance=mdp.name, agent=None, timeout=10) as s:
+                assert s.planner_id == "survivor" and s.act(0, mdp.init_state, 4).action_index == 0
+    finally:
+        router.stop()
