@@ -1,6 +1,7 @@
 """The legal flat joint actions of a ground task.
 
-Every joint action with at most ``max_nondef_actions`` true fluents that satisfies the state-action constraints.
+Every joint action with at most ``max_nondef_actions`` true fluents that satisfies the state-action constraints
+and the action preconditions.
 Row 0 is noop; then actions are ordered by their number of true fluents, then lexicographically by fluent index.
 """
 
@@ -47,15 +48,16 @@ def legal_actions(task: GroundTask) -> np.ndarray:
         expr = constraint.expr
         if isinstance(expr, E.Const):
             if not bool(expr.value):
-                raise RDDLError(f"state-action constraint violated by the instance's non-fluents: {constraint.label}")
+                raise RDDLError(f"{constraint.block} statement violated by the instance's non-fluents: "
+                                f"{constraint.label}")
             continue
         if E.fluents(expr, "state"):
-            raise UnsupportedFeatureError("state-dependent state-action-constraints", task.domain)
+            raise UnsupportedFeatureError(f"state-dependent {constraint.block}", task.domain, task.domain_file)
         if E.is_random(expr):
-            raise UnsupportedFeatureError("random draws in state-action-constraints", task.domain)
+            raise UnsupportedFeatureError(f"random draws in {constraint.block}", task.domain, task.domain_file)
         value = E.evaluate(expr, lambda f: candidates[:, f.index])
         legal &= np.broadcast_to(np.asarray(value) != 0, legal.shape)
     if not legal[0]:
-        raise RDDLError(f"the state-action constraints of {task.domain} forbid noop, which this compiler "
-                        "requires to be legal")
+        raise RDDLError(f"the state-action constraints / action preconditions of {task.domain} forbid noop, "
+                        "which this compiler requires to be legal")
     return candidates[legal]

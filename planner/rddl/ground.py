@@ -34,10 +34,12 @@ _RANGES = ("bool", "int", "real")
 
 @dataclass(frozen=True)
 class GroundConstraint:
-    """One ground state-action constraint; ``label`` is its RDDL source text (``file:line: text``)."""
+    """One ground state-action constraint or action precondition (``block`` names which); ``label`` is its RDDL
+    source text (``file:line: text``). rddlsim treats both blocks alike: a legal action satisfies every one."""
 
     label: str
     expr: E.Expr
+    block: str = "state-action-constraints"
 
 
 @dataclass(frozen=True)
@@ -255,15 +257,16 @@ class _Grounder:
             cpfs.append(self._ground(body, dict(zip(params, objs))))
         self.context = "reward"
         reward = self._ground(self.domain.reward, {})
+        if self.domain.terminals:
+            raise self._unsupported("termination blocks", self.domain.name)
         constraints = []
-        labels = _block_statements(self.dsrc, "state-action-constraints")
-        for k, lifted in enumerate(self.domain.constraints or []):
-            label = labels[k] if k < len(labels) else f"state-action constraint {k + 1}"
-            self.context = label
-            constraints.append(GroundConstraint(label, self._ground(lifted, {})))
-        if self.domain.preconds or self.domain.terminals:
-            raise UnsupportedFeatureError("action-preconditions / termination blocks", self.domain.name,
-                                          self.dsrc.name)
+        for block, lifted_list in (("state-action-constraints", self.domain.constraints),
+                                   ("action-preconditions", self.domain.preconds)):
+            labels = _block_statements(self.dsrc, block)
+            for k, lifted in enumerate(lifted_list or []):
+                label = labels[k] if k < len(labels) else f"{block} statement {k + 1}"
+                self.context = label
+                constraints.append(GroundConstraint(label, self._ground(lifted, {}), block))
         invariants = []
         for lifted in self.domain.invariants or []:
             self.context = "state-invariants"

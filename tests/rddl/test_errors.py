@@ -98,7 +98,8 @@ def test_unsupported_features(old: str, new: str, message: str) -> None:
 def test_constraint_violated_by_non_fluents_names_it() -> None:
     files = catalog.find("game_of_life_inst_mdp__1")
     instance = files.instance_path.read_text().replace("NOISE-PROB(x1,y1) = 0.020850267;", "NOISE-PROB(x1,y1) = 1.5;")
-    with pytest.raises(RDDLError, match=r"constraint violated by the instance's non-fluents: <text>:domain:47: "
+    with pytest.raises(RDDLError, match=r"state-action-constraints statement violated by the instance's non-fluents: "
+                                        r"<text>:domain:47: "
                                         r"forall_\{\?x : x_pos, \?y : y_pos\}"):
         compile_text(files.domain_path.read_text(), instance)
 
@@ -175,3 +176,13 @@ def test_latin1_bytes_in_comments_are_accepted(tmp_path: Path) -> None:
     domain.write_bytes(("// caf\xe9 r\xe9seau\n" + DOMAIN).encode("latin-1"))
     instance.write_text(INSTANCE)
     assert compile_files(domain, instance).n_states == 2
+
+
+def test_action_preconditions_act_as_constraints() -> None:
+    pre = DOMAIN.replace("  reward =", "  action-preconditions { ~flip(b1); };\n  reward =")
+    assert compile_text(pre, INSTANCE).action_fluents == ("flip(b1)", "flip(b2)")
+    assert [compile_text(pre, INSTANCE).action_name(k) for k in range(2)] == ["noop", "flip(b2)"]
+    state_dependent = DOMAIN.replace("  reward =", "  action-preconditions { forall_{?b : box} [flip(?b) => on(?b)]; };"
+                                                  "\n  reward =")
+    with pytest.raises(UnsupportedFeatureError, match=r"unsupported: state-dependent action-preconditions in toy_mdp"):
+        compile_text(state_dependent, INSTANCE)
