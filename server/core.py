@@ -104,9 +104,9 @@ class PlannerCore:
         self._inflight = 0
         self._idle = threading.Condition(self._lock)
         for path in settings.mdp_files:
+            mdp = FactoredMDP.load(path)            # errors name the file
             with open(path, "rb") as fh:
                 data = fh.read()
-            mdp = FactoredMDP.load(io.BytesIO(data))
             self._named[mdp.name] = CompiledInstance(hashlib.sha256(data).hexdigest(), mdp, data)
 
     # ------------------------------------------------------------------------------------------ entry point

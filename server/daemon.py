@@ -41,12 +41,15 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     _check_default_agent(settings)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    log_file = open(settings.log_file, "a") if settings.log_file else None  # noqa: SIM115 -- closed below
+    try:
+        log_file = open(settings.log_file, "a") if settings.log_file else None  # noqa: SIM115 -- closed below
+    except OSError as exc:
+        raise ConfigError(f"cannot open the log file {settings.log_file}: {exc.strerror}") from None
     log = JsonLog(log_file or log_stream or sys.stderr)
     pool = WorkerPool(settings.workers, settings.agents)        # spawn before zenoh.open, as the notes advise
-    core = PlannerCore(settings, pool, log)
     executor = ThreadPoolExecutor(max_workers=max(8, 4 * settings.workers + 16), thread_name_prefix="ippc-req")
     try:
+        core = PlannerCore(settings, pool, log)
         try:
             session = zenoh.open(zenoh_config)
         except zenoh.ZError as exc:

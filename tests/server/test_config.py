@@ -107,3 +107,14 @@ def test_serve_on_a_busy_port_is_one_clear_error(tmp_path: Path) -> None:
     assert out.returncode == 2
     assert out.stderr.startswith("ippc: error: cannot start the daemon's zenoh session: Can not create a new TCP")
     assert ".rs:" not in out.stderr
+
+
+def test_serve_names_a_bad_log_file_or_mdp_file(tmp_path: Path) -> None:
+    (tmp_path / "bad.npz").write_text("not a zip")
+    for args, message in [
+        (["--log-file", str(tmp_path / "missing" / "x.log")], "ippc: error: cannot open the log file "),
+        (["--mdp", str(tmp_path / "bad.npz")], f"ippc: error: {tmp_path / 'bad.npz'}: not a FactoredMDP file"),
+    ]:
+        out = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--agent", "noop", *args], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and out.stderr.startswith(message), out.stderr
