@@ -242,7 +242,8 @@ class _Grounder:
                                           self.isrc.name)
         if horizon < 1:
             raise self.isrc.error(f"horizon {horizon} must be at least 1", "horizon")
-        discount = float(getattr(inst, "discount", None) or 1.0)
+        discount = getattr(inst, "discount", None)
+        discount = 1.0 if discount is None else float(discount)
         if not 0.0 < discount <= 1.0:
             raise self.isrc.error(f"discount {discount} is outside (0, 1]", "discount")
         max_nondef = getattr(inst, "max_nondef_actions", None)
@@ -293,8 +294,9 @@ class _Grounder:
             if name in table:
                 raise self.dsrc.error(f"fluent {name} has two CPFs", primed)
             table[name] = (params, cpf.expr)
-        for name in sorted({n for n, _ in self.state_keys} - set(table)):
-            raise self.dsrc.error(f"state fluent {name} has no CPF", name)
+        missing = sorted({n for n, _ in self.state_keys} - set(table))
+        if missing:
+            raise self.dsrc.error(f"state fluent {missing[0]} has no CPF", missing[0])
         return table
 
     # ------------------------------------------------------------------------------- expressions

@@ -186,3 +186,14 @@ def test_action_preconditions_act_as_constraints() -> None:
                                                   "\n  reward =")
     with pytest.raises(UnsupportedFeatureError, match=r"unsupported: state-dependent action-preconditions in toy_mdp"):
         compile_text(state_dependent, INSTANCE)
+
+
+def test_zero_discount_is_refused_not_replaced() -> None:
+    with pytest.raises(RDDLError, match=r"discount 0.0 is outside \(0, 1\]"):
+        compile_text(DOMAIN, INSTANCE.replace("discount = 1.0;", "discount = 0.0;"))
+
+
+def test_state_fluent_without_cpf() -> None:
+    domain = DOMAIN.replace("flip(box) : {", "lit(box) : { state-fluent, bool, default = false };\n    flip(box) : {")
+    with pytest.raises(RDDLError, match=r"<text>:domain:\d+: state fluent lit has no CPF"):
+        compile_text(domain, INSTANCE)
