@@ -52,7 +52,8 @@ def compile_rewards(task: GroundTask, actions: np.ndarray) -> tuple[RewardTerm, 
         label = E.to_text(piece.expr, task.state_names, task.action_names)
         tab = tabulate(piece.expr, actions, f"reward term {label[:80]}")
         if not np.all(np.isfinite(tab.table)):
-            raise RDDLError(f"the reward of {task.instance} is not finite in some state")
+            raise RDDLError(f"reward term {label[:80]} of {task.instance} is not finite in some state",
+                            task.domain_file)
         terms.append(RewardTerm(tab.parents, tab.action_class, tab.table, label=label))
     return tuple(terms)
 
