@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 from pathlib import Path
 
 import pytest
@@ -197,3 +198,27 @@ def test_state_fluent_without_cpf() -> None:
     domain = DOMAIN.replace("flip(box) : {", "lit(box) : { state-fluent, bool, default = false };\n    flip(box) : {")
     with pytest.raises(RDDLError, match=r"<text>:domain:\d+: state fluent lit has no CPF"):
         compile_text(domain, INSTANCE)
+
+
+def test_mutated_rddl_gives_rddl_errors_only() -> None:
+    """Random one-character edits and short deletions: each compiles or raises RDDLError, nothing else."""
+    rng = random.Random(0)
+    outcomes = {"compiled": 0, "rejected": 0}
+    for _ in range(400):
+        texts = [DOMAIN, INSTANCE]
+        which = rng.randrange(2)
+        text, k = texts[which], rng.randrange(len(texts[which]))
+        kind = rng.randrange(3)
+        if kind == 0:
+            text = text[:k] + text[k + 1:]
+        elif kind == 1:
+            text = text[:k] + rng.choice("(){}[];,=^|~?:-+*/<>'0 a_") + text[k:]
+        else:
+            text = text[:k] + text[k + rng.randrange(1, 12):]
+        texts[which] = text
+        try:
+            compile_text(*texts)
+            outcomes["compiled"] += 1
+        except RDDLError:
+            outcomes["rejected"] += 1
+    assert outcomes["rejected"] > 100 and outcomes["compiled"] > 10
