@@ -138,3 +138,23 @@ def test_replay_errors(stored: Path, tmp_path: Path, capsys: pytest.CaptureFixtu
     costly_mdp(horizon=30).save(tmp_path / "costly.npz")  # the instance file changed since the evaluation
     assert main(["replay", "--db", str(stored), "--run", "1"]) == 2
     assert "now compiles to a different MDP" in capsys.readouterr().err
+
+
+def test_a_shipped_instance_replays_after_recompiling(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Catalog instances are stored by name and fingerprint; replay recompiles them and checks both."""
+    db = str(tmp_path / "shipped.sqlite")
+    assert main(["evaluate", "--agents", "random", "--instances", "sysadmin:1", "--episodes", "2", "--db", db,
+                 "--local", "--no-progress"]) == 0
+    with Store(db) as store:
+        record = store.instance("sysadmin_inst_mdp__1")
+        assert (record.source, record.domain, record.horizon) == ("catalog", "sysadmin", 40)
+        [run] = store.runs()
+    assert main(["replay", "--db", db, "--run", str(run.id), "--verify"]) == 0
+    assert "2 episodes replay identically" in capsys.readouterr().out
+    assert main(["replay", "--db", db, "--run", str(run.id), "--episode", "0", "--show"]) == 0
+    shown = [line for line in capsys.readouterr().out.splitlines() if line.startswith("  t=")]
+    with Store(db) as store:
+        mdp = mdp_for(store, "sysadmin_inst_mdp__1")
+        steps = store.steps(store.episodes(run_id=run.id)[0].id)
+    assert len(shown) == 40
+    assert all(line.split()[1] == mdp.action_name(step.action) for line, step in zip(shown, steps))
