@@ -13,6 +13,10 @@ objective and the fraction of optimal choices.
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy: BLAS threads only contend on a shared machine
+
 import argparse
 import itertools
 import statistics

@@ -11,7 +11,21 @@ the MaxEnt objective E[R] + alpha H(policy) with additive rewards (the appendix'
 The action is the argmax of the slice-0 action belief (the product of every coupled factor's message to a_0); the
 reported ``value`` is the smoothed Bethe objective of the chosen action in reward units: ``(1/w) log E[exp(w R)]``
 for VBP (the best exponential utility in the one-variable case), ``E[R] + alpha * range * H`` for MaxEnt.
-Messages of the previous decision, shifted one slice, warm-start the next one (``warm_start``).
+Messages of the previous decision, shifted one slice, can warm-start the next one (``warm_start``, entering the
+schedule at ``min_eps``).
+
+Defaults come from bench/vbp.py on instance 1 of the IPPC 2011 domains (regret of the chosen action against exact
+backward induction, and episode returns): 40 updates with damping 0.8 and eps annealed over 30 steps choose as well as
+80 or 150 updates (more updates at eps = 0.01 drift, they do not converge to a tighter tolerance); min_eps 0.1 is
+clearly worse than 0.01; the warm start did not save iterations (the flooding schedule rarely meets ``tol`` either
+way) and chose worse in 3 of 4 instances, so it is off. ``invariants`` restricts every factor's parent configurations
+to the MDP's exactly-one / at-most-one groups: 5-40x faster on crossing_traffic, elevators and skill_teaching, but
+the hard constraint between variables that the (relaxed, per-factor) policy drives sends consistency penalties
+backwards as if they were values, and returns collapse (skill_teaching_1: -94 instead of 70; elevators_1: -67 instead
+of -48), so it is off.
+
+Run with ``OPENBLAS_NUM_THREADS=1`` on a shared machine: the small matrix products here lose 10x to BLAS threads
+fighting over busy cores.
 """
 
 from __future__ import annotations
@@ -48,17 +62,18 @@ class VBPAgent(Agent):
         Option("alpha", float, 0.1, "policy-entropy weight on rewards normalized to unit range (maxent)",
                minimum=1e-4, maximum=100.0),
         Option("normalize", bool, True, "divide rewards by the largest peak-to-peak range of a reward term"),
-        Option("damping", float, 0.5, "weight of the old message in each damped update (0 = no damping)",
+        Option("damping", float, 0.8, "weight of the old message in each damped update (0 = no damping)",
                minimum=0.0, maximum=0.99),
         Option("min_eps", float, 0.01, "final smoothing eps of the planning entropy (vbp)", minimum=1e-6,
                maximum=1.0),
         Option("anneal", int, 30, "number of eps steps from 1 down to min_eps (vbp; 0 = start at min_eps)",
                minimum=0),
         Option("inner_iterations", int, 1, "message updates per eps step", minimum=1),
-        Option("iterations", int, 150, "maximum number of message updates per decision", minimum=1),
+        Option("iterations", int, 40, "maximum number of message updates per decision", minimum=1),
         Option("tol", float, 1e-3, "stop once eps is final and no message changes by more than this", minimum=0.0),
-        Option("warm_start", bool, True, "start from the previous decision's messages shifted by one step"),
-        Option("invariants", bool, True, "drop the parent configurations that the MDP's invariants exclude"),
+        Option("warm_start", bool, False, "start from the previous decision's messages shifted by one step"),
+        Option("invariants", bool, False, "drop the parent configurations that the MDP's invariants exclude (faster on "
+                                              "large factors, but measured harmful: see the module docstring)"),
     )
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
@@ -117,6 +132,10 @@ class VBPAgent(Agent):
         action = self.break_tie(scores / tau)
         phi = self.kernel.free_energy(msg, tau)
         log_q = (scores - tau * _logsumexp(scores / tau)) / tau          # log q(a_0)
+        # the smoothing credits tau log N_a to every slice whose action reaches no factor (the last slice of a
+        # state-reward MDP): an artefact of eps > 0 that no action can change, so it is not part of the value
+        free = int(np.sum(self.graph.coupled_count(steps) == 0))
+        phi -= tau * free * np.log(self.mdp.n_actions)
         value = (phi + tau * log_q[action]) / self.kernel.weight + steps * self.graph.reward_shift
         self._previous = msg
         return Diagnostics(action=action, value=float(value), iterations=msg.iterations, converged=converged,

@@ -88,6 +88,14 @@ def _weights(shifted: np.ndarray) -> np.ndarray:
     return np.exp(shifted)
 
 
+def _apply(x: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``x`` (G, T, m) times a shared (m, k) matrix (one 2-D product) or a per-factor (G, m, k) one -> (G, T, k)."""
+    if matrix.ndim == 2:
+        G, T, m = x.shape
+        return (x.reshape(G * T, m) @ matrix).reshape(G, T, -1)
+    return x @ matrix
+
+
 def _lse(x: np.ndarray, axis: int) -> np.ndarray:
     m = np.max(x, axis=axis, keepdims=True)
     return np.squeeze(np.log(np.exp(x - m).sum(axis=axis, keepdims=True)) + m, axis=axis)
@@ -97,7 +105,8 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 class _Layout:
     """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
     ``table_out32`` its float32 copy, ``potential`` (G, C, P) weighted shifted rewards (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class),
-    ``config_map`` (G, P, d*cmax) configuration -> (slot, value) and its transpose ``config_map_t`` (G, d*cmax, P)."""
+    ``config_map`` (G, P, d*cmax), or (P, d*cmax) when every factor keeps the same configurations, configuration ->
+    (slot, value), and its transpose ``config_map_t``."""
 
     table_in: np.ndarray | None
     table_out: np.ndarray | None
@@ -119,9 +128,12 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
     else:
         potential = weight * grp.table.transpose(0, 2, 1)
     class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
+    config_map = grp.slot_onehot
+    if np.all(grp.configs == grp.configs[:1]):
+        config_map = config_map[0]                       # shared by the group: one 2-D product instead of G
     return _Layout(table_in, table_out, None if table_out is None else table_out.astype(np.float32),
-                   np.ascontiguousarray(potential), bool(np.any(potential != 0)), class_map, grp.slot_onehot,
-                   np.ascontiguousarray(grp.slot_onehot.transpose(0, 2, 1)))
+                   np.ascontiguousarray(potential), bool(np.any(potential != 0)), class_map,
+                   np.ascontiguousarray(config_map), np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
 
 
 class VBPKernel:
@@ -215,7 +227,7 @@ class VBPKernel:
         G, d, P, C = grp.size, grp.degree, grp.n_configs, grp.n_classes
         cmax = self.graph.cmax
         lam_g = lam[grp.edges].reshape(G, d, K, cmax)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, d * cmax)
-        M = lam_g @ lay.config_map_t if d else np.zeros((G, T, P))                          # (G, T, P)
+        M = _apply(lam_g, lay.config_map_t) if d else np.zeros((G, T, P))                   # (G, T, P)
         B = None
         if grp.kind == "transition":
             B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                                  # (G, T, card)
@@ -257,11 +269,11 @@ class VBPKernel:
         G, T, P = loc.A.shape
         d = grp.degree
         if self.maxent:
-            sums = (np.exp(loc.A) * loc.logmb) @ lay.config_map                                 # (G, T, d*cmax)
+            sums = _apply(np.exp(loc.A) * loc.logmb, lay.config_map)                            # (G, T, d*cmax)
             out = sums * np.exp(-loc.lam)
         else:
             top = loc.A.max(axis=-1, keepdims=True)
-            sums = np.exp(loc.A - top) @ lay.config_map
+            sums = _apply(np.exp(loc.A - top), lay.config_map)
             out = np.log(sums + TINY) + top - loc.lam
         out = out.reshape(G, T, d, self.graph.cmax).transpose(0, 2, 1, 3)
         return out - out.max(axis=-1, keepdims=True)

@@ -16,7 +16,8 @@ import pytest
 
 from planner.agents import AgentError, build_agent
 from planner.agents.vbp import VBPAgent, eps_schedule
-from planner.mdp import FactoredMDP, RewardTerm
+from planner.agents.vbp_graph import VBPGraph
+from planner.mdp import FactoredMDP, Invariant, RewardTerm
 from planner.simulator import run_episode
 from tests.agents.mdps import (
     build_mdp,
@@ -29,7 +30,7 @@ from tests.agents.mdps import (
     reactivity_mdp,
 )
 
-EXACT = {"normalize": False, "tol": 1e-10, "iterations": 400, "warm_start": False}
+EXACT = {"normalize": False, "tol": 1e-10, "iterations": 400, "warm_start": False, "damping": 0.5}
 
 
 def fixed_eps(eps: float, **extra: object) -> dict[str, object]:
@@ -72,6 +73,20 @@ def test_one_variable_fixed_eps_matches_smoothed_recursion(seed: int, eps: float
         assert action == int(np.argmax(q))
         assert agent.last.value == pytest.approx(q[action] / lam, abs=1e-7)
         assert agent.last.converged
+
+
+def test_value_drops_the_smoothing_bonus_of_an_action_that_reaches_nothing() -> None:
+    """With a state-only reward the last action affects nothing; the smoothed recursion still credits it
+    eps log N_a, which the reported value leaves out."""
+    rng = np.random.default_rng(12)
+    table = rng.dirichlet(np.ones(3), size=(3, 4))
+    reward = np.repeat(rng.normal(size=(3, 1)), 4, axis=1)
+    mdp = build_mdp("state_reward", [3], [(0,)], [table], [((0,), reward)], 4, [1], 5)
+    flat, lam, eps = flat_model(mdp), 0.5, 0.2
+    agent = VBPAgent(mdp, lookahead=4, lam=lam, **fixed_eps(eps))
+    action = agent.act(mdp.init_state, 5)
+    q = exponential_q(flat, 4, lam, eps)[flat.index(mdp.init_state)]
+    assert agent.last.value == pytest.approx((q[action] - eps * np.log(4)) / lam, abs=1e-7)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -263,6 +278,22 @@ def test_eps_schedule_is_hyperbolic_and_floored() -> None:
     assert eps_schedule(3, 0, 0.05) == 0.05
     values = [eps_schedule(k, 10, 0.01) for k in range(12)]
     assert all(a >= b for a, b in zip(values, values[1:]))
+
+
+@pytest.mark.parametrize(("kind", "kept"), [("exactly_one", [(0, 1, 0), (0, 1, 1), (1, 0, 0), (1, 0, 1)]),
+                                             ("at_most_one", [(0, 0, 0), (0, 0, 1), (0, 1, 0), (0, 1, 1),
+                                                              (1, 0, 0), (1, 0, 1)])])
+def test_invariants_restrict_parent_configurations(kind: str, kept: list[tuple[int, ...]]) -> None:
+    rng = np.random.default_rng(11)
+    tables = [rng.dirichlet(np.ones(2), size=(2, 2, 2, 3)) for _ in range(3)]
+    mdp = build_mdp("inv", [2, 2, 2], [(0, 1, 2)] * 3, tables, [((0,), np.zeros((2, 3)))], 3, [1, 0, 0], 4,
+                    invariants=(Invariant(kind, (0, 1)),))
+    (group,) = [g for g in VBPGraph(mdp).groups if g.kind == "transition"]
+    grid = np.array(np.unravel_index(group.configs[0], (2, 2, 2))).T
+    assert [tuple(row) for row in grid] == kept
+    np.testing.assert_array_equal(group.table[0], mdp.transitions[0].table.reshape(8, -1, 2)[group.configs[0]])
+    (full,) = [g for g in VBPGraph(mdp, use_invariants=False).groups if g.kind == "transition"]
+    assert full.n_configs == 8
 
 
 # ------------------------------------------------------------------------------------------------ errors
