@@ -1,7 +1,7 @@
 """Compile every shipped RDDL instance and print sizes and stage timings.
 
 Usage: ``python bench/compile.py [name-substring ...]``. Columns: state fluents, action fluents, legal flat actions,
-max parents after folding non-fluents / after pruning, CPT entries, reward terms, invariants, and seconds for
+max parents before folding / after folding non-fluents / after pruning, CPT entries, reward terms, invariants, and seconds for
 parse+ground+compile (``front``) and for the invariant finder (``inv``). The one-off parser table build is timed
 separately. Targets on the project machine: every instance front <= 1 s, all 80 <= 20 s.
 """
@@ -23,7 +23,7 @@ def main(patterns: list[str]) -> None:
     start = time.perf_counter()
     warm_up()
     print(f"parser tables built in {time.perf_counter() - start:.2f} s")
-    header = (f"{'instance':32s} {'states':>6s} {'afl':>4s} {'acts':>5s} {'par f/p':>8s} {'cpt':>8s} "
+    header = (f"{'instance':32s} {'states':>6s} {'afl':>4s} {'acts':>5s} {'par s/f/p':>10s} {'cpt':>8s} "
               f"{'rew':>4s} {'inv':>4s} {'front s':>8s} {'inv s':>6s}")
     print(header)
     print("-" * len(header))
@@ -41,8 +41,9 @@ def main(patterns: list[str]) -> None:
         t2 = time.perf_counter()
         fronts.append(t1 - t0)
         invs.append(t2 - t1)
-        parents = f"{mdp.metadata['max_parents_folded']}/{mdp.max_parents}"
-        print(f"{name:32s} {mdp.n_states:6d} {len(mdp.action_fluents):4d} {mdp.n_actions:5d} {parents:>8s} "
+        meta = mdp.metadata
+        parents = f"{meta['max_parents_syntactic']}/{meta['max_parents_folded']}/{mdp.max_parents}"
+        print(f"{name:32s} {mdp.n_states:6d} {len(mdp.action_fluents):4d} {mdp.n_actions:5d} {parents:>10s} "
               f"{mdp.cpt_entries:8d} {len(mdp.rewards):4d} {len(invariants):4d} {t1 - t0:8.3f} {t2 - t1:6.3f}")
     if fronts:
         print("-" * len(header))

@@ -3,8 +3,8 @@
 Per next-state fluent: the parents are the state fluents its folded CPF reads; the CPT is tabulated over parents x
 action classes (``planner.rddl.tables``), and parents the table ignores are pruned. Legal flat actions come from
 ``planner.rddl.actions``; the reward is split into additive terms (``planner.rddl.rewards``), each tabulated the
-same way. Both parent counts are kept in the metadata: ``max_parents_folded`` (after folding non-fluents) and
-``max_parents`` (after pruning).
+same way. The parent counts are kept in the metadata: ``max_parents_syntactic`` (what the CPFs mention before
+folding), ``max_parents_folded`` (after folding non-fluents) and ``max_parents`` (after pruning).
 """
 
 from __future__ import annotations
@@ -69,6 +69,7 @@ def compile_mdp(task: GroundTask) -> FactoredMDP:
     metadata = {
         "domain_file": task.domain_file,
         "instance_file": task.instance_file,
+        "max_parents_syntactic": str(max(task.syntactic_parents, default=0)),
         "max_parents_folded": str(max(folded, default=0)),
         "max_parents": str(max((len(t.parents) for t in transitions), default=0)),
     }

@@ -47,7 +47,8 @@ class GroundTask:
     """A ground planning task. ``cpfs[i]`` is the CPF expression of state fluent ``state_names[i]``.
 
     ``init_state``: one 0/1 value per state fluent; ``declared_invariants``: the domain's state-invariants as
-    ground expression text.
+    ground expression text; ``syntactic_parents[i]``: how many state fluents CPF i mentions before non-fluents
+    are folded (quantifiers expanded over all objects), for comparison with the folded parent count.
     """
 
     domain: str
@@ -64,6 +65,7 @@ class GroundTask:
     max_nondef_actions: int
     domain_file: str
     instance_file: str
+    syntactic_parents: tuple[int, ...] = ()
 
 
 def ground(parsed: ParsedRDDL) -> GroundTask:
@@ -251,11 +253,12 @@ class _Grounder:
         if max_nondef < 1:
             raise self.isrc.error("max-nondef-actions must be at least 1", "max-nondef-actions")
         cpf_of = self._cpf_table()
-        cpfs = []
+        cpfs, syntactic = [], []
         for name, objs in self.state_keys:
             params, body = cpf_of[name]
             self.context = ground_name(name + "'", objs)
             cpfs.append(self._ground(body, dict(zip(params, objs))))
+            syntactic.append(len(self._mentioned_states(body, {p: (o,) for p, o in zip(params, objs)})))
         self.context = "reward"
         reward = self._ground(self.domain.reward, {})
         if self.domain.terminals:
@@ -277,7 +280,7 @@ class _Grounder:
             action_names=self.action_names, cpfs=tuple(cpfs), reward=reward, constraints=tuple(constraints),
             declared_invariants=tuple(invariants), init_state=self._init_state(), horizon=horizon,
             discount=discount, max_nondef_actions=max_nondef, domain_file=self.dsrc.name,
-            instance_file=self.isrc.name)
+            instance_file=self.isrc.name, syntactic_parents=tuple(syntactic))
 
     def _cpf_table(self) -> dict[str, tuple[list[str], Expression]]:
         table: dict[str, tuple[list[str], Expression]] = {}
@@ -455,6 +458,26 @@ class _Grounder:
         if kind == "Bernoulli":
             return E.bernoulli(self._ground(decoded[1], binding))
         return E.kron_delta(self._ground(decoded[1], binding))
+
+    def _mentioned_states(self, node: Expression, scope: dict[str, tuple[str, ...]]) -> set[int]:
+        """State fluents that ``node`` mentions with every quantified variable ranging over all its objects
+        (no folding): the parent set a grounder without non-fluent folding would produce."""
+        decoded = self._decode(node)
+        kind = decoded[0]
+        if kind == "pvar":
+            pvar = self.pvars.get(decoded[1])
+            if pvar is None or pvar.fluent_type != "state-fluent":
+                return set()
+            choices = [scope[p] if p.startswith("?") else (p,) for p in decoded[2]]
+            return {self.state_index[(decoded[1], objs)] for objs in itertools.product(*choices)}
+        if kind == "aggregate":
+            inner = {**scope, **{v: self.objects[t] for v, t in decoded[2]}}
+            return self._mentioned_states(decoded[3], inner)
+        if kind in ("const", "objcmp"):
+            return set()
+        items = (decoded[2] if kind == "apply" else tuple(p for p, _ in decoded[2]) + decoded[3]
+                 if kind == "junction" else decoded[1:])
+        return set().union(*(self._mentioned_states(a, scope) for a in items))
 
     def _ground_junction(self, op: str, parts: tuple[Expression, ...], binding: dict[str, str]) -> E.Expr:
         absorbing = op == "or"

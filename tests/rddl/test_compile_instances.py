@@ -114,3 +114,12 @@ def test_compile_is_deterministic_across_processes(tmp_path: Path) -> None:
         subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env, cwd=Path(__file__).parents[2])
         outputs.append(out.read_bytes())
     assert outputs[0] == outputs[1]
+
+
+def test_folding_shrinks_syntactic_parent_sets() -> None:
+    # sysadmin's CPF sums over every computer, traffic's quantifies over every cell: before folding they mention
+    # all 50 computers / all 80 cells; after folding CONNECTED / FLOWS-INTO-CELL only the neighbours remain.
+    for name, syntactic, folded in (("sysadmin_inst_mdp__10", 50, 9), ("traffic_inst_mdp__10", 80, 5)):
+        mdp = _stages(name)
+        assert int(mdp.metadata["max_parents_syntactic"]) == syntactic == mdp.n_states
+        assert int(mdp.metadata["max_parents_folded"]) == folded
