@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from client.store import EpisodeRecord, InstanceRecord, RunInfo, RunKey, StepRecord, Store
+from client.store import DuplicateEpisode, EpisodeRecord, InstanceRecord, RunInfo, RunKey, StepRecord, Store
 
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
@@ -383,6 +383,7 @@ class EvaluationSummary:
     skipped: int = 0
     played: int = 0
     failed: int = 0
+    duplicates: int = 0
     run_ids: list[int] = field(default_factory=list)
 
 
@@ -439,7 +440,14 @@ def evaluate(store: Store, runner: EpisodeRunner, jobs: list[EpisodeJob], summar
     with tqdm(total=summary.planned, initial=summary.skipped, unit="ep", file=sys.stderr, disable=not progress,
               dynamic_ncols=True, desc="episodes") as bar:
         for record in runner.run(jobs):
-            store.write_episode(record, replace_failed=retry_failed)
+            try:
+                store.write_episode(record, replace_failed=retry_failed)
+            except DuplicateEpisode:  # another evaluation of the same runs stored it meanwhile: keep that one
+                bar.write(f"episode {record.index} of run {record.run_id} on {record.instance} was stored meanwhile "
+                          "by another evaluation; kept the stored one", file=sys.stderr)
+                summary.duplicates += 1
+                bar.update(1)
+                continue
             summary.played += 1
             if record.status != "ok":
                 summary.failed += 1

@@ -35,6 +35,10 @@ class StoreError(ValueError):
     """The results file is not a usable store, or a write contradicts what it holds; the message says why."""
 
 
+class DuplicateEpisode(StoreError):
+    """The store already holds this (run, instance, index) episode (the UNIQUE constraint refused the write)."""
+
+
 # ------------------------------------------------------------------------------------------------ state text
 def encode_state(state: Sequence[int] | np.ndarray) -> str:
     """A compact text form of an integer state ``(n,)``: a digit string when every value is < 10, else JSON."""
@@ -378,8 +382,8 @@ class Store:
             conn.execute("COMMIT")
         except sqlite3.IntegrityError as exc:
             conn.execute("ROLLBACK")
-            raise StoreError(f"episode {record.index} of run {record.run_id} on {record.instance} is already "
-                             f"stored ({exc})") from None
+            raise DuplicateEpisode(f"episode {record.index} of run {record.run_id} on {record.instance} is already "
+                                   f"stored ({exc})") from None
         except BaseException:
             conn.execute("ROLLBACK")
             raise

@@ -192,6 +192,17 @@ def test_rerun_resumes_and_a_different_base_seed_is_refused(tmp_path: Path) -> N
             run_eval(store, ["noop"], [ref], 3, seed=1)
 
 
+def test_an_episode_stored_meanwhile_by_another_evaluation_is_kept(tmp_path: Path) -> None:
+    ref = InstanceRef(str(save_costly(tmp_path)))
+    with Store(tmp_path / "r.sqlite") as store:
+        jobs, summary = plan_jobs(store, run_specs(["noop"], []), [ref], 3, 0, "local")
+        intruder = play_local_job(jobs[1], "other evaluation")
+        store.write_episode(intruder)  # as a concurrent evaluation of the same run would
+        evaluate(store, InProcessRunner("test"), jobs, summary, progress=False)
+        assert (summary.played, summary.duplicates) == (2, 1)
+        assert [e.code_version for e in store.episodes()] == ["test", "other evaluation", "test"]
+
+
 def test_process_pool_gives_the_in_process_results(tmp_path: Path) -> None:
     ref = InstanceRef(str(save_costly(tmp_path)))
     results = []
