@@ -7,6 +7,8 @@ a vector of length B (one entry per sample) makes one CPF evaluation sample B ne
 evaluator methods short-circuit on Python truth values and draw one shared uniform for a scalar Bernoulli; the
 subclass ``_BatchedSimulator`` overrides exactly those to be elementwise, and refuses expression kinds it has not
 made batch-safe (so a new construct fails loudly instead of silently sharing randomness across the batch).
+The batched Bernoulli draws ``u < p`` with one uniform ``u`` in [0, 1) per sample (pyRDDLGym writes ``u <= p``,
+which differs only when ``u == p`` exactly, e.g. p = 0 and u = 0.0).
 ``lifted_counts`` runs pyRDDLGym's ordinary (lifted, unbatched) ``RDDLSimulator.step`` for cross-checking this
 harness.
 
