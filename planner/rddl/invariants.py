@@ -41,6 +41,7 @@ from __future__ import annotations
 import itertools
 import logging
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +52,7 @@ _LOG = logging.getLogger(__name__)
 _NAME = re.compile(r"^(?P<fluent>[^(),\s]+)(?:\((?P<args>[^()]*)\))?$")
 _ZERO = 1e-12
 DEFAULT_MAX_ASSIGNMENTS = 1 << 22
+_CHUNK = 1 << 14
 
 
 @dataclass(frozen=True)
@@ -126,10 +128,11 @@ def candidate_groups(mdp: FactoredMDP) -> tuple[Candidate, ...]:
 
 
 # ------------------------------------------------------------------------------------------- enumeration
-def _assignments(mdp: FactoredMDP, variables: list[int], group: set[int], budget: int) -> np.ndarray:
-    """Assignments ``(M, len(variables))`` of ``variables`` with at most one ``group`` member true.
+def _assignment_chunks(mdp: FactoredMDP, variables: list[int], group: set[int],
+                       budget: int) -> Iterator[np.ndarray]:
+    """Assignments of ``variables`` with at most one ``group`` member true, in chunks ``(<= _CHUNK, len(variables))``.
 
-    Raises ``_TooLarge`` beyond ``budget`` rows.
+    Chunks let a refutation stop early; raises ``_TooLarge`` (on the first ``next``) beyond ``budget`` rows.
     """
     members = [k for k, v in enumerate(variables) if v in group]
     others = [k for k, v in enumerate(variables) if v not in group]
@@ -139,13 +142,14 @@ def _assignments(mdp: FactoredMDP, variables: list[int], group: set[int], budget
     total = n_other * member_rows.shape[0]
     if total > budget:
         raise _TooLarge(f"{total} parent assignments exceed the budget of {budget}")
-    out = np.empty((total, len(variables)), dtype=np.int64)
-    if others:
-        other_rows = np.stack(np.unravel_index(np.arange(n_other), cards), axis=1)
-        out[:, others] = np.repeat(other_rows, member_rows.shape[0], axis=0)
-    if members:
-        out[:, members] = np.tile(member_rows, (n_other, 1))
-    return out
+    for start in range(0, total, _CHUNK):
+        flat = np.arange(start, min(total, start + _CHUNK))
+        out = np.empty((len(flat), len(variables)), dtype=np.int64)
+        if others:
+            out[:, others] = np.stack(np.unravel_index(flat // member_rows.shape[0], cards), axis=1)
+        if members:
+            out[:, members] = member_rows[flat % member_rows.shape[0]]
+        yield out
 
 
 def _p_true(mdp: FactoredMDP, var: int, columns: dict[int, int], rows: np.ndarray) -> np.ndarray:
@@ -163,14 +167,51 @@ def _joint_classes(mdp: FactoredMDP, variables: list[int]) -> np.ndarray:
     return np.unique(stacked, axis=0)
 
 
+def _sources(mdp: FactoredMDP, var: int, group: set[int], budget: int) -> set[int | None]:
+    """The group members whose truth can make ``x'_var`` possibly true: for every assignment of ``var``'s parents
+    with at most one group member true and ``P(x'_var = true) > 0`` under some action, the member of the group
+    that is true among the parents, or ``None`` when none of them is."""
+    variables = list(mdp.transitions[var].parents)
+    columns = {v: k for k, v in enumerate(variables)}
+    member_cols = [k for k, v in enumerate(variables) if v in group]
+    found: set[int | None] = set()
+    for rows in _assignment_chunks(mdp, variables, group, max(1, budget // mdp.transitions[var].n_classes)):
+        on = rows[(_p_true(mdp, var, columns, rows) > _ZERO).any(axis=1)][:, member_cols]
+        some = on.any(axis=1)
+        if member_cols:
+            found |= {variables[member_cols[k]] for k in np.unique(on[some].argmax(axis=1))}
+        if not some.all():
+            found.add(None)
+    return found
+
+
+def _compatible(src_i: set[int | None], src_j: set[int | None], parents_i: set[int], parents_j: set[int]) -> bool:
+    """Whether one state with at most one group member true can realise a source of i and a source of j."""
+    for a in src_i:
+        for b in src_j:
+            if a is not None and b is not None:
+                ok = a == b
+            elif a is not None:
+                ok = a not in parents_j
+            elif b is not None:
+                ok = b not in parents_i
+            else:
+                ok = True
+            if ok:
+                return True
+    return False
+
+
 def _pair_exclusive(mdp: FactoredMDP, i: int, j: int, group: set[int], budget: int) -> bool:
     """True iff ``p_i * p_j = 0`` on every assignment of their parents with at most one group member true."""
     variables = sorted(set(mdp.transitions[i].parents) | set(mdp.transitions[j].parents))
     classes = _joint_classes(mdp, [i, j])
-    rows = _assignments(mdp, variables, group, max(1, budget // len(classes)))
     columns = {v: k for k, v in enumerate(variables)}
-    both = _p_true(mdp, i, columns, rows)[:, classes[:, 0]] * _p_true(mdp, j, columns, rows)[:, classes[:, 1]]
-    return bool(np.all(both <= _ZERO))
+    for rows in _assignment_chunks(mdp, variables, group, max(1, budget // len(classes))):
+        both = _p_true(mdp, i, columns, rows)[:, classes[:, 0]] * _p_true(mdp, j, columns, rows)[:, classes[:, 1]]
+        if np.any(both > _ZERO):
+            return False
+    return True
 
 
 def _fixed_assignments(mdp: FactoredMDP, variables: list[int], fixed: dict[int, int], budget: int) -> np.ndarray:
@@ -227,8 +268,12 @@ def _verdict(mdp: FactoredMDP, cand: Candidate, budget: int) -> tuple[str | None
         return None, "trivial: at most one member can ever be true"
     group = set(members)
     try:
+        sources = {i: _sources(mdp, i, group, budget) for i in can_be_true}
+        parents = {i: set(mdp.transitions[i].parents) for i in can_be_true}
         for a, i in enumerate(can_be_true):
             for j in can_be_true[a + 1:]:
+                if not _compatible(sources[i], sources[j], parents[i], parents[j]):
+                    continue  # no state satisfying the group makes both possible: exclusive without enumeration
                 if not _pair_exclusive(mdp, i, j, group, budget):
                     return None, (f"{mdp.state_names[i]} and {mdp.state_names[j]} can become true together "
                                   f"from a state with at most one member true")
