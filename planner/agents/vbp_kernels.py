@@ -36,6 +36,7 @@ from planner.agents.vbp_graph import FactorGroup, VBPGraph
 
 FLOOR = -1e3   # log of "impossible": exp(FLOOR) is 0 in float64
 TINY = 1e-300  # added before a log of a sum of exponentials that may underflow
+TINY32 = 1e-37  # the same floor for float32 arrays
 FAST_EXP_SIZE = 1 << 16  # arrays at least this large get their summed weights exponentiated in float32
 PARENT_FLOOR = -50.0  # messages from parents below this (relative weight e^-50) are raised to it
 
@@ -84,7 +85,7 @@ def _weights(shifted: np.ndarray) -> np.ndarray:
     """``exp(shifted)`` of max-shifted (<= 0) log weights that are only summed: float32 for large arrays (numpy's
     float64 exp is ~10x slower; float32 keeps 7 digits and weights down to e^-87 of the maximum), float64 otherwise."""
     if shifted.size >= FAST_EXP_SIZE:
-        return np.exp(shifted.astype(np.float32))
+        return np.exp(shifted.astype(np.float32, copy=False))
     return np.exp(shifted)
 
 
@@ -104,11 +105,12 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 @dataclass(frozen=True)
 class _Layout:
     """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
-    ``table_out32`` its float32 copy, ``potential`` (G, C, P) weighted shifted rewards (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class),
+    ``table_in32`` / ``table_out32`` their float32 copies, ``potential`` (G, C, P) weighted shifted rewards (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class),
     ``config_map`` (G, P, d*cmax), or (P, d*cmax) when every factor keeps the same configurations, configuration ->
     (slot, value), and its transpose ``config_map_t``."""
 
     table_in: np.ndarray | None
+    table_in32: np.ndarray | None
     table_out: np.ndarray | None
     table_out32: np.ndarray | None
     potential: np.ndarray
@@ -131,7 +133,8 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
     config_map = grp.slot_onehot
     if np.all(grp.configs == grp.configs[:1]):
         config_map = config_map[0]                       # shared by the group: one 2-D product instead of G
-    return _Layout(table_in, table_out, None if table_out is None else table_out.astype(np.float32),
+    return _Layout(table_in, None if table_in is None else table_in.astype(np.float32), table_out,
+                   None if table_out is None else table_out.astype(np.float32),
                    np.ascontiguousarray(potential), bool(np.any(potential != 0)), class_map,
                    np.ascontiguousarray(config_map), np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
 
@@ -229,35 +232,39 @@ class VBPKernel:
         lam_g = lam[grp.edges].reshape(G, d, K, cmax)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, d * cmax)
         M = _apply(lam_g, lay.config_map_t) if d else np.zeros((G, T, P))                   # (G, T, P)
         B = None
+        # large (G, T, C, P) arrays are processed in float32 (log potentials relative to their class maximum keep
+        # ~1e-3 absolute precision after the 1/tau scaling); small ones, as in the exactness tests, in float64
+        dtype = np.float32 if G * T * C * P >= FAST_EXP_SIZE else np.float64
         if grp.kind == "transition":
             B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                                  # (G, T, card)
+            table_in = lay.table_in32 if dtype == np.float32 else lay.table_in
             if self.maxent:
-                logQ_trans = (B @ lay.table_in).reshape(G, T, C, P)
+                logQ_trans = (B.astype(dtype) @ table_in).reshape(G, T, C, P)
             else:
                 top = B.max(axis=-1, keepdims=True)
-                logQ_trans = (np.exp(B - top) @ lay.table_in).reshape(G, T, C, P)
-                logQ_trans += TINY
+                logQ_trans = (np.exp(B - top).astype(dtype) @ table_in).reshape(G, T, C, P)
+                np.maximum(logQ_trans, TINY32 if dtype == np.float32 else TINY, out=logQ_trans)
                 np.log(logQ_trans, out=logQ_trans)
-                logQ_trans += top[..., None]
-            logQ = logQ_trans + lay.potential[:, None] if lay.has_potential else logQ_trans
+                logQ_trans += top[..., None].astype(dtype)
+            logQ = logQ_trans + lay.potential[:, None].astype(dtype) if lay.has_potential else logQ_trans
         else:
             logQ_trans = None
-            logQ = np.broadcast_to(lay.potential[:, None], (G, T, C, P))
+            logQ = np.broadcast_to(lay.potential[:, None].astype(dtype), (G, T, C, P))
         if grp.coupled:
             cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - msg.mu[gi]
-            logqc = logQ + cavity[..., None]
+            logqc = logQ + cavity[..., None].astype(dtype)
             logqc /= tau                                                                     # Z = (logQ + n) / tau
             top = logqc.max(axis=2, keepdims=True)
             logqc -= top
             lse = np.log(_weights(logqc).sum(axis=2, keepdims=True, dtype=np.float64))
-            logqc -= lse                                                                     # log q(c | p)
-            logmb = tau * (lse + top)[:, :, 0, :]
+            logqc -= lse.astype(dtype)                                                       # log q(c | p)
+            logmb = tau * (lse + top)[:, :, 0, :].astype(np.float64)
         else:
             cavity = np.zeros((G, T, 1))
-            logmb = logQ[:, :, 0, :]
-            logqc = np.zeros((G, T, 1, P))
+            logmb = logQ[:, :, 0, :].astype(np.float64)
+            logqc = np.zeros((G, T, 1, P), dtype=dtype)
         A = M if self.maxent else M + logmb
-        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, A[:, :, None, :] + logqc, cavity, A, B)
+        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, A[:, :, None, :].astype(dtype) + logqc, cavity, A, B)
 
     def _to_parents(self, gi: int, loc: _Local) -> np.ndarray:
         """(G, d, T, cmax) proposals of the messages to the parents, max-normalized.
@@ -284,18 +291,24 @@ class VBPKernel:
         ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``.
         """
         top = loc.AQ.max(axis=-1, keepdims=True)
-        sums = _weights(loc.AQ - top).sum(axis=-1, dtype=np.float64)
-        mu = tau * (np.log(sums) + top[..., 0]) - loc.cavity
+        shifted = loc.AQ - top
+        sums = (np.exp(shifted, out=shifted) if shifted.dtype == np.float32 else _weights(shifted)).sum(
+            axis=-1, dtype=np.float64)
+        mu = tau * (np.log(sums) + top[..., 0].astype(np.float64)) - loc.cavity
         return mu - mu.max(axis=-1, keepdims=True)
 
     def _to_child(self, gi: int, loc: _Local, normalized: bool) -> np.ndarray:
         """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1."""
         lay = self._layouts[gi]
-        L = loc.AQ - loc.logQ_trans if not self.maxent else loc.AQ     # VBP divides by the transition part of Q
+        L = loc.AQ - loc.logQ_trans if not self.maxent else loc.AQ.copy()   # VBP divides by the transition part of Q
         G, T = L.shape[:2]
         L = L.reshape(G, T, -1)
         top = _lse(loc.A, -1)[..., None] if normalized else L.max(axis=-1, keepdims=True)
-        w = _weights(L - top) if not normalized else np.exp(L - top)
+        if normalized:
+            w = np.exp((L - top).astype(np.float64))
+        else:
+            L -= top.astype(L.dtype)
+            w = np.exp(L, out=L) if L.dtype == np.float32 else _weights(L)
         table = lay.table_out32 if w.dtype == np.float32 else lay.table_out
         out = np.log((w @ table).astype(np.float64) + TINY)
         if normalized:
