@@ -84,17 +84,19 @@ def test_batched_oracle_matches_lifted_simulator(name: str) -> None:
 
 
 def test_batched_oracle_detects_a_wrong_probability() -> None:
-    """The statistical check has power: a probability shifted by 0.1 on one fluent is caught."""
+    """The statistical check has power: at the default sample size, probabilities in [0.2, 0.8] shifted by 0.1
+    are flagged in most comparisons (while the unshifted ones pass)."""
     name = "sysadmin_inst_mdp__1"
     mdp, orc = compiled(name), oracle(name)
     rng = np.random.default_rng(3)
-    states, actions = probe_pairs(mdp, 20, 20, rng)
+    states, actions = probe_pairs(mdp, 40, 40, rng)
     est = run_oracle(orc, mdp, states, actions, DEFAULT["n_samples"], rng)
     p = our_p_true(mdp, states, actions)
     assert compare(est.counts, est.n_samples, p).ok
     shifted = p.copy()
     stochastic = (p > 0.2) & (p < 0.8)
     shifted[stochastic] += 0.1
+    assert stochastic.sum() >= 100
     assert compare(est.counts, est.n_samples, shifted).failed[stochastic].mean() > 0.5
 
 
