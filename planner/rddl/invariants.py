@@ -31,9 +31,11 @@ only because another one is (or because some states are unreachable for other re
 never wrongly accepted. Probabilities below ``_ZERO`` (above ``1 - _ZERO``) count as 0 (1). An enumeration
 beyond ``max_assignments`` rows rejects the group (or downgrades exactly-one to at-most-one) with the reason.
 
-``declared`` is the text of the domain's ``state-invariants`` blocks. Parsing it is the compiler's job; this module
-never trusts it. Each declared text is returned in ``InvariantReport.declared_unproved`` unless a group of every
-state fluent it names was proved, and ``find_invariants`` logs a warning for those.
+``declared`` holds the domain's ``state-invariants``, grounded to text by the compiler (``((at(e0,f0) +
+at(e0,f1)) == 1.0) ^ (...)``). They are never trusted: a declared text is *backed* only when it is a conjunction
+of ``(sum of state fluents) <= 1`` (implied by a proved group containing those fluents) or ``== 1`` (implied by a
+proved exactly-one group with exactly those members). Every other declared text (other bounds, other shapes, or
+not implied) is returned in ``InvariantReport.declared_unproved`` and logged as a warning by ``find_invariants``.
 """
 
 from __future__ import annotations
@@ -287,13 +289,60 @@ def _verdict(mdp: FactoredMDP, cand: Candidate, budget: int) -> tuple[str | None
     return "at_most_one", "proved"
 
 
-def _declared_unproved(declared: tuple[str, ...], proved_fluents: set[str], all_fluents: set[str]) -> list[str]:
-    unproved = []
-    for text in declared:
-        named = {f for f in all_fluents if re.search(rf"(?<![\w-]){re.escape(f)}(?![\w-])", text)}
-        if not named or not named <= proved_fluents:
-            unproved.append(text)
-    return unproved
+def _strip_outer(text: str) -> str:
+    """``text`` without parentheses that enclose all of it."""
+    text = text.strip()
+    while text.startswith("(") and text.endswith(")"):
+        depth = 0
+        for k, ch in enumerate(text):
+            depth += {"(": 1, ")": -1}.get(ch, 0)
+            if depth == 0 and k < len(text) - 1:
+                return text
+        text = text[1:-1].strip()
+    return text
+
+
+def _split_top(text: str, sep: str) -> list[str]:
+    """``text`` split at the occurrences of ``sep`` outside parentheses."""
+    parts, depth, start, k = [], 0, 0, 0
+    while k < len(text):
+        ch = text[k]
+        depth += {"(": 1, ")": -1}.get(ch, 0)
+        if depth == 0 and text.startswith(sep, k):
+            parts.append(text[start:k])
+            start = k = k + len(sep)
+            continue
+        k += 1
+    return parts + [text[start:]]
+
+
+def _declared_backed(text: str, index: dict[str, int], proved: tuple[Invariant, ...]) -> bool:
+    """Whether a proved group implies the ground declared invariant ``text``.
+
+    Understood forms (as the compiler renders them): conjunctions (``^``) of ``(x1 + ... + xk) <= 1`` (implied by
+    a proved group containing them all) and ``(x1 + ... + xk) == 1`` (implied by a proved exactly-one group with
+    exactly these members). Anything else is not backed.
+    """
+    conjuncts = _split_top(_strip_outer(text), " ^ ")
+    if len(conjuncts) > 1:
+        return all(_declared_backed(c, index, proved) for c in conjuncts)
+    for op in (" <= ", " == "):
+        sides = _split_top(_strip_outer(text), op)
+        if len(sides) != 2:
+            continue
+        try:
+            if float(sides[1]) != 1.0:
+                return False
+        except ValueError:
+            return False
+        terms = [_strip_outer(t) for t in _split_top(_strip_outer(sides[0]), " + ")]
+        if any(t not in index for t in terms):
+            return False
+        members = {index[t] for t in terms}
+        if op == " <= ":
+            return any(members <= set(inv.members) for inv in proved)
+        return any(inv.kind == "exactly_one" and members == set(inv.members) for inv in proved)
+    return False
 
 
 def analyse_invariants(mdp: FactoredMDP, declared: tuple[str, ...] = (),
@@ -321,13 +370,13 @@ def analyse_invariants(mdp: FactoredMDP, declared: tuple[str, ...] = (),
             rejected.append((cand.label, "implied by a larger proved group"))
         else:
             kept.append((cand, kind))
-    all_fluents = {c.fluent for c in candidates}
-    unproved = _declared_unproved(tuple(declared), {c.fluent for c, _ in kept}, all_fluents)
+    proved = tuple(Invariant(kind, cand.members) for cand, kind in kept)  # type: ignore[arg-type]
+    index = {name: i for i, name in enumerate(mdp.state_names)}
     return InvariantReport(
-        proved=tuple(Invariant(kind, cand.members) for cand, kind in kept),  # type: ignore[arg-type]
+        proved=proved,
         labels=tuple(cand.label for cand, _ in kept),
         rejected=tuple(rejected),
-        declared_unproved=tuple(unproved),
+        declared_unproved=tuple(text for text in declared if not _declared_backed(text, index, proved)),
     )
 
 

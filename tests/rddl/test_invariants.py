@@ -182,14 +182,21 @@ def test_declared_invariants_are_reported_not_trusted(caplog: pytest.LogCaptureF
     mdp = make_mdp(["on(l0)", "on(l1)", "at(c0)", "at(c1)"], [(0,), (1,), (2, 3), (2, 3)],
                    lambda i, pa, a: (1.0 if a == i + 1 else float(pa[i])) if i < 2 else float(pa[i]),
                    3, [0, 0, 1, 0])
-    backed = "[sum_{?c: cell} at(?c)] == 1"
-    unbacked = "[sum_{?l: light} on(?l)] <= 1"
-    report = analyse_invariants(mdp, declared=(backed, unbacked))
+    # ground texts as the compiler renders state-invariants
+    backed = ("((at(c0) + at(c1)) == 1.0)", "(((at(c0) + at(c1)) <= 1.0) ^ ((at(c1) + at(c0)) == 1))",
+              "((at(c1)) <= 1.0)")
+    unbacked = ("((on(l0) + on(l1)) <= 1.0)",  # false: both lights can be on
+                "((at(c0) + at(c1)) <= 2.0)",  # true, but not a form that is checked
+                "(on(l0) | at(c0))",  # another shape
+                "((at(c0) + at(c1) + on(l0)) == 1.0)",  # no such proved group
+                "(((at(c0) + at(c1)) == 1.0) ^ ((on(l0) + on(l1)) <= 1.0))")  # one conjunct not implied
+    report = analyse_invariants(mdp, declared=backed + unbacked)
     assert kinds(mdp, report.proved) == {("exactly_one", ("at(c0)", "at(c1)"))}
-    assert report.declared_unproved == (unbacked,)
+    assert report.declared_unproved == unbacked
     with caplog.at_level(logging.WARNING, logger="planner.rddl.invariants"):
-        find_invariants(mdp, declared=(backed, unbacked))
-    assert "on(?l)" in caplog.text and "at(?c)" not in caplog.text
+        find_invariants(mdp, declared=backed + unbacked)
+    assert caplog.text.count("declared state invariant not proved") == len(unbacked)
+    assert "((on(l0) + on(l1)) <= 1.0)" in caplog.text
 
 
 # ------------------------------------------------------------------------------------- against brute force
@@ -397,3 +404,19 @@ def test_shipped_instances(name: str) -> None:
 @pytest.mark.parametrize("name", [f"{d}_inst_mdp__{k}" for d in EXPECTED_SHIPPED for k in range(2, 10)])
 def test_shipped_instances_all(name: str) -> None:
     _check_shipped(name)
+
+
+def test_declared_invariants_through_the_compiler(caplog: pytest.LogCaptureFixture) -> None:
+    """elevators instance 2 with its commented-out invariant restored, plus a declared one that is not proved."""
+    from planner.rddl import catalog, compile_text
+
+    files = catalog.find("elevators_inst_mdp__2")
+    one_floor = "forall_{?e : elevator} ([sum_{?f: floor} elevator-at-floor(?e, ?f)] == 1);"
+    closed = "exists_{?e : elevator} [elevator-closed(?e)];"
+    domain = files.domain_path.read_text().replace(
+        "state-action-constraints {", f"state-invariants {{ {one_floor} {closed} }};\n\tstate-action-constraints {{")
+    with caplog.at_level(logging.WARNING, logger="planner.rddl.invariants"):
+        mdp = compile_text(domain, files.instance_path.read_text())
+    assert len(mdp.invariants) == 2
+    warned = [r.getMessage() for r in caplog.records if r.name == "planner.rddl.invariants"]
+    assert len(warned) == 1 and "elevator-closed(e0) | elevator-closed(e1)" in warned[0]
