@@ -20,7 +20,7 @@ import pytest
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 from tests.rddl.oracle_instances import compiled, instance_names, oracle
 from tests.rddl.oracle_pyrddlgym import Estimate, PyRDDLGymOracle
-from tests.rddl.oracle_stats import FAMILY_ALPHA, compare, two_sample_pvalues
+from tests.rddl.oracle_stats import FAMILY_ALPHA, binomial_pvalues, compare, two_sample_pvalues
 from tests.rddl.oracle_states import flip_non_parents, probe_pairs, satisfies_invariants
 
 DEFAULT = dict(n_rollout=60, n_uniform=60, n_samples=1000, n_flip_pairs=20, n_flip_vars=8, flip_samples=400)
@@ -98,6 +98,22 @@ def test_batched_oracle_detects_a_wrong_probability() -> None:
     shifted[stochastic] += 0.1
     assert stochastic.sum() >= 100
     assert compare(est.counts, est.n_samples, shifted).failed[stochastic].mean() > 0.5
+
+
+def test_binomial_pvalues_are_valid_and_family_rate_is_bounded() -> None:
+    """Under the null, P(p-value <= u) <= u (checked by simulation); the Bonferroni family fails at most alpha."""
+    rng = np.random.default_rng(17)
+    n = 300
+    p = rng.choice([0.02, 0.3, 0.5, 0.9, 0.999], size=(400, 50))
+    counts = rng.binomial(n, p)
+    pvalues = binomial_pvalues(counts, n, p).ravel()
+    for u in (0.01, 0.05, 0.2, 0.5):
+        assert np.mean(pvalues <= u) <= u + 3 * np.sqrt(u / pvalues.size) + 1e-3
+    alpha = 0.2
+    families_failed = np.mean([not compare(c[None], n, q[None], alpha=alpha).ok for c, q in zip(counts, p)])
+    assert families_failed <= alpha + 3 * np.sqrt(alpha / len(counts))
+    assert not compare(np.array([[1, 300]]), n, np.array([[0.0, 1.0]])).ok  # deterministic entries are exact
+    assert compare(np.array([[0, 300]]), n, np.array([[0.0, 1.0]])).ok
 
 
 # ------------------------------------------------------------------------------------------------ the compiler
