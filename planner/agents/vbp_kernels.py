@@ -256,7 +256,7 @@ class VBPKernel:
             logqc /= tau                                                                     # Z = (logQ + n) / tau
             top = logqc.max(axis=2, keepdims=True)
             logqc -= top
-            lse = np.log(_weights(logqc).sum(axis=2, keepdims=True, dtype=np.float64))
+            lse = np.log(_weights(logqc).sum(axis=2, keepdims=True).astype(np.float64))
             logqc -= lse.astype(dtype)                                                       # log q(c | p)
             logmb = tau * (lse + top)[:, :, 0, :].astype(np.float64)
         else:
