@@ -16,8 +16,11 @@ from __future__ import annotations
 
 import itertools
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from pyRDDLGym.core.parser.expr import Expression
 
@@ -109,6 +112,7 @@ class _Grounder:
             self.pvars[pvar.name] = pvar
         self.objects = self._objects()
         self.object_type = {obj: t for t, objs in self.objects.items() for obj in objs}
+        self.object_position = {obj: i for objs in self.objects.values() for i, obj in enumerate(objs)}
         self._check_fluent_kinds()
         self.nf_values = self._non_fluent_values()
         self.state_keys = self._ground_fluents("state-fluent")
@@ -121,6 +125,7 @@ class _Grounder:
         self._free: dict[int, frozenset[str]] = {}
         self._static: dict[int, bool] = {}
         self._memo: dict[tuple[int, tuple[str, ...]], E.Expr] = {}
+        self._nf_arrays: dict[str, np.ndarray | None] = {}
         # caches keyed by id(node) are safe: ``parsed`` keeps every lifted node alive while grounding runs
 
     # ------------------------------------------------------------------------------- declarations
@@ -516,6 +521,82 @@ class _Grounder:
             raise self._error(f"{ground_name(name, objs)} has arguments of the wrong type")
         return E.Fluent("state" if kind == "state-fluent" else "action", index)
 
+    def _bindings(self, op: str, typed: tuple[tuple[str, str], ...], body: Expression,
+                  binding: dict[str, str]) -> Iterator[tuple[str, ...]]:
+        """The objects to bind to the variables of ``typed``, in ``itertools.product`` order. For exists and sum,
+        bindings under which a plain non-fluent conjunct of the body is false contribute nothing, so they are
+        skipped by one vectorized lookup in the non-fluent tables instead of being grounded one by one."""
+        domains = [self.objects[t] for _, t in typed]
+        mask = self._guard_mask(typed, body, binding) if op in ("or", "+") else None
+        if mask is None:
+            return itertools.product(*domains)
+        return (tuple(domains[q][i] for q, i in enumerate(row)) for row in np.argwhere(mask).tolist())
+
+    def _guard_mask(self, typed: tuple[tuple[str, str], ...], body: Expression,
+                    binding: dict[str, str]) -> np.ndarray | None:
+        """Boolean array over the bindings of ``typed``: false where a conjunct of ``body`` that is a (negated)
+        non-fluent is false. None when the body has no such conjunct (or one this fast path does not handle)."""
+        decoded = self._decode(body)
+        if decoded[0] == "junction" and decoded[1] == "and":
+            candidates = [part for part, _ in decoded[2]]
+        elif decoded[0] in ("pvar", "apply"):
+            candidates = [body]
+        else:
+            return None
+        shape = tuple(len(self.objects[t]) for _, t in typed)
+        mask = None
+        for part in candidates:
+            found = self._guard_array(part, typed, shape, binding)
+            if found is not None:
+                mask = found if mask is None else mask & found
+        return None if mask is None else np.broadcast_to(mask, shape)
+
+    def _guard_array(self, part: Expression, typed: tuple[tuple[str, str], ...], shape: tuple[int, ...],
+                     binding: dict[str, str]) -> np.ndarray | None:
+        decoded = self._decode(part)
+        negate = decoded[0] == "apply" and decoded[1] == "not"
+        if negate:
+            decoded = self._decode(decoded[2][0])
+        if decoded[0] != "pvar":
+            return None
+        pvar = self.pvars.get(decoded[1])
+        if pvar is None or pvar.fluent_type != "non-fluent" or len(decoded[2]) != pvar.arity:
+            return None
+        table = self._non_fluent_array(decoded[1])
+        if table is None:
+            return None
+        axes = {v: (q, t) for q, (v, t) in enumerate(typed)}
+        index = []
+        for param, ptype in zip(decoded[2], pvar.param_types or []):
+            if param in axes:
+                q, vtype = axes[param]
+                if vtype != ptype:
+                    return None
+                index.append(np.arange(shape[q]).reshape([-1 if k == q else 1 for k in range(len(shape))]))
+            else:
+                obj = binding.get(param) if param.startswith("?") else param
+                if obj is None or self.object_type.get(obj) != ptype:
+                    return None
+                index.append(np.full((1,) * len(shape), self.object_position[obj]))
+        values = table[tuple(index)] if index else table.reshape((1,) * len(shape))
+        return ~values if negate else values
+
+    def _non_fluent_array(self, name: str) -> np.ndarray | None:
+        """Truth values of non-fluent ``name`` over its parameter objects (None if some value is missing)."""
+        if name not in self._nf_arrays:
+            pvar = self.pvars[name]
+            types = pvar.param_types or []
+            shape = tuple(len(self.objects[t]) for t in types)
+            values = self.nf_values[name]
+            if pvar.default is None and len(values) < int(np.prod(shape, dtype=np.int64)):
+                self._nf_arrays[name] = None
+            else:
+                table = np.full(shape, bool(pvar.default), dtype=bool)
+                for objs, value in values.items():
+                    table[tuple(self.object_position[o] for o in objs)] = bool(value)
+                self._nf_arrays[name] = table
+        return self._nf_arrays[name]
+
     def _ground_aggregate(self, node: Expression, decoded: tuple[Any, ...], binding: dict[str, str]) -> E.Expr:
         _, op, typed, body = decoded
         free = sorted(self._free_vars(node))
@@ -531,7 +612,7 @@ class _Grounder:
         parts: list[E.Expr] = []
         result: E.Expr | None = None
         absorbing = op == "or"
-        for objs in itertools.product(*(self.objects[t] for _, t in typed)):
+        for objs in self._bindings(op, typed, body, binding):
             inner.update(zip(names, objs))
             g = self._ground(body, inner)
             if op in ("and", "or") and isinstance(g, E.Const):

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from planner.rddl import compile_text
+from planner.rddl import catalog, compile_text
 from planner.rddl import expr as E
 from planner.rddl.compile import compile_mdp
-from planner.rddl.ground import ground
+from planner.rddl.ground import _Grounder, ground
 from planner.rddl.parse import parse
 from tests.rddl.toy import DOMAIN, INSTANCE
 
@@ -92,3 +93,15 @@ def test_object_equality_with_constants_folds() -> None:
     domain = DOMAIN.replace("Bernoulli(P(?b))", "KronDelta(?b == b2)")
     task = _task(domain)
     assert task.cpfs[0].other == E.KronDelta(E.FALSE) and task.cpfs[1].other == E.KronDelta(E.TRUE)
+
+
+@pytest.mark.parametrize("name", ["traffic_inst_mdp__2", "game_of_life_inst_mdp__4", "sysadmin_inst_mdp__3",
+                                  "skill_teaching_inst_mdp__3", "recon_inst_mdp__4", "elevators_inst_mdp__2",
+                                  "crossing_traffic_inst_mdp__3", "navigation_inst_mdp__2"])
+def test_vectorized_guards_ground_exactly_like_the_plain_expansion(name: str,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    files = catalog.find(name)
+    parsed = parse(files.domain_path.read_text(), files.instance_path.read_text())
+    fast = ground(parsed)
+    monkeypatch.setattr(_Grounder, "_guard_mask", lambda self, typed, body, binding: None)
+    assert ground(parsed) == fast
