@@ -18,6 +18,7 @@ REGISTRY: dict[str, str] = {
     "arollout": "planner.agents.arollout:ARolloutAgent",
     "exact": "planner.agents.exact:ExactAgent",
     "vbp": "planner.agents.vbp:VBPAgent",
+    "sogbofa": "planner.agents.sogbofa:SogbofaAgent",
     "vilp": "planner.agents.vilp:VILPAgent",
 }
 

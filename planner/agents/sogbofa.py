@@ -1,0 +1,163 @@
+"""SOGBOFA-style conformant planner (Cui and Khardon): gradient ascent on open-loop action marginals.
+
+The plan is one distribution ``pi_t`` over the legal flat actions per lookahead step (an open-loop, "conformant"
+policy); its value is the product-approximation objective sum_{t<K} E[R(s_t, a_t)] of ``planner.agents.marginals``,
+and its exact gradient comes from the hand-written reverse pass there. This approximates marginal-MAP inference
+(the paper's F~^MMAP_{lambda=0}).
+
+Why the flat-action simplex and not per-fluent Bernoulli marginals (the original SOGBOFA's parametrization with a
+projection onto the legal set): the legal flat actions of our instances are enumerated (at most a few dozen), so a
+distribution over them represents exactly the legal open-loop randomizations — concurrency limits and
+state-action constraints included — with no projection heuristics, and the reverse pass pays per action class.
+
+Optimization, per decision and batched over restarts (axis B): projected gradient ascent. The gradient is made
+tangent to the simplex (its mean over actions removed, so adding a constant to every reward changes nothing), scaled
+so that its largest entry moves a probability by the restart's step size, and projected back onto the simplex; a
+step that does not improve the objective is undone and the step size halved (it grows by 1.25 after an accepted
+step). A restart stops when its step size falls below ``_MIN_STEP``, its gradient vanishes, or its objective gained
+less than ``_STALL_TOL`` (relative) over the last ``_WINDOW`` updates; the decision stops when
+every restart stopped, after ``updates`` updates, or at the deadline. Restart 0 is the previous decision's plan
+shifted by one step (warm start), restart 1 the uniform plan, the others random Dirichlet plans from the agent's
+generator. At the end every restart's plan is rounded (the most probable action of every step) and the rounded plans
+are scored in one pass; the best restart's first-step most probable action is played, and ``value`` is the score of
+its rounded plan. Restarts are compared after rounding because the relaxed objective of a mixed plan is biased
+upward by the product approximation (two variables driven by the same random action are treated as independent),
+which on the paper's reactivity-avoidance MDP makes a mixed plan look better than every deterministic one; for a
+deterministic plan of a deterministic MDP the product approximation is exact.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.agents.marginals import ForwardModel, project_simplex
+from planner.mdp import FactoredMDP
+
+_MIN_STEP = 1e-3
+_GROW, _SHRINK, _MAX_STEP = 1.25, 0.5, 1.0
+_FLAT_GRAD = 1e-10
+_SCORE_TOL = 1e-9
+_MAX_SWEEPS = 5
+_WINDOW, _STALL_TOL = 10, 1e-4
+
+
+class SogbofaAgent(Agent):
+    """Conformant gradient planner over per-step flat-action distributions."""
+
+    name = "sogbofa"
+    options = (
+        SEED_OPTION,
+        LOOKAHEAD_OPTION,
+        Option("updates", int, 500, "maximum gradient updates per decision", minimum=1),
+        Option("step_size", float, 0.5, "initial step: the largest probability change of one update", minimum=1e-6,
+               maximum=1.0),
+        Option("restarts", int, 3, "plans optimized in parallel (warm start, uniform, then random)", minimum=1),
+        Option("warm_start", bool, True, "start one restart from the previous decision's plan, shifted"),
+    )
+
+    def __init__(self, mdp: FactoredMDP, **options: object) -> None:
+        super().__init__(mdp, **options)
+        self.model = ForwardModel(mdp)
+        self._previous: np.ndarray | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._previous = None
+
+    def _initial_plans(self, steps: int) -> np.ndarray:
+        """(K, R, N_a): the previous decision's plan shifted by one step (warm start, if any), the uniform plan, then
+        Dirichlet(1) plans from the agent's generator."""
+        n_a, restarts = self.mdp.n_actions, int(self.config["restarts"])
+        uniform = np.full((steps, n_a), 1.0 / n_a)
+        plans = [uniform]
+        if self.config["warm_start"] and self._previous is not None:
+            plans.insert(0, np.vstack([self._previous[1:], uniform])[:steps])
+        while len(plans) < restarts:
+            plans.append(self.rng.dirichlet(np.ones(n_a), size=steps))
+        return np.stack(plans[:restarts], axis=1)
+
+    def optimize(self, state: np.ndarray, steps: int, deadline: float | None
+                 ) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        """Optimized plans (K, R, N_a), their relaxed values (R,), the number of updates, and whether every restart
+        stopped before the update limit and the deadline."""
+        mu0 = self.model.point_marginals(state)
+        plans = self._initial_plans(steps)
+        values, grads = self.model.value_and_grad(mu0, plans)
+        step = np.full(plans.shape[1], float(self.config["step_size"]))
+        active = np.ones(plans.shape[1], dtype=bool)
+        history = [values.copy()]
+        updates = 0
+        while updates < int(self.config["updates"]) and active.any():
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            tangent = grads - grads.mean(axis=2, keepdims=True)
+            scale = np.abs(tangent).max(axis=(0, 2))
+            active &= scale > _FLAT_GRAD * np.maximum(1.0, np.abs(grads).max(axis=(0, 2)))
+            if not active.any():
+                break
+            move = np.where(active, step / np.where(scale > 0, scale, 1.0), 0.0)
+            candidate = project_simplex(plans + move[None, :, None] * tangent)
+            new_values, new_grads = self.model.value_and_grad(mu0, candidate)
+            updates += 1
+            better = active & (new_values > values + _SCORE_TOL * np.maximum(1.0, np.abs(values)))
+            plans[:, better] = candidate[:, better]
+            values[better], grads[:, better] = new_values[better], new_grads[:, better]
+            step = np.where(better, np.minimum(step * _GROW, _MAX_STEP), np.where(active, step * _SHRINK, step))
+            active &= step >= _MIN_STEP
+            history.append(values.copy())
+            if len(history) > _WINDOW:
+                gained = values - history[-1 - _WINDOW]
+                active &= gained > _STALL_TOL * np.maximum(1.0, np.abs(values))
+        return plans, values, updates, not active.any()
+
+    def polish(self, state: np.ndarray, plan_actions: np.ndarray, scores: np.ndarray, deadline: float | None
+               ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Coordinate ascent on deterministic plans ``plan_actions`` (K, B) with values ``scores`` (B,): sweep the
+        steps 0..K-1, at each trying every flat action for every plan in one batched pass, keep improvements, until a
+        sweep improves nothing. Returns the improved plans, their values and the number of sweeps."""
+        k_steps, b = plan_actions.shape
+        n_a = self.mdp.n_actions
+        mu0 = self.model.point_marginals(state)
+        eye = np.eye(n_a)
+        sweeps = 0
+        improved = True
+        while improved and sweeps < _MAX_SWEEPS:
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            improved, sweeps = False, sweeps + 1
+            for t in range(k_steps):
+                trial = np.repeat(plan_actions, n_a, axis=1)                            # (K, B*N_a)
+                trial[t] = np.tile(np.arange(n_a), b)
+                values = self.model.rollout(mu0, list(eye[trial])).reshape(b, n_a)
+                pick = values.argmax(axis=1)
+                gain = values[np.arange(b), pick] > scores + _SCORE_TOL * np.maximum(1.0, np.abs(scores))
+                if gain.any():
+                    improved = True
+                    plan_actions[t, gain] = pick[gain]
+                    scores = np.where(gain, values[np.arange(b), pick], scores)
+        return plan_actions, scores, sweeps
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        steps = self.lookahead_for(steps_left)
+        plans, values, updates, converged = self.optimize(state, steps, deadline)
+        n_a = self.mdp.n_actions
+        mu0 = self.model.point_marginals(state)
+        # Seeds of the discrete polish: the rounded restarts and the N_a constant plans ("always a").
+        seeds = np.concatenate([plans.argmax(axis=2), np.tile(np.arange(n_a), (steps, 1))], axis=1)   # (K, R+N_a)
+        scores = self.model.rollout(mu0, list(np.eye(n_a)[seeds]))
+        top = np.argsort(-scores, kind="stable")[:plans.shape[1]]
+        polished, polished_scores, sweeps = self.polish(state, seeds[:, top].copy(), scores[top], deadline)
+        best = int(np.flatnonzero(polished_scores >= polished_scores.max()
+                                  - _SCORE_TOL * max(1.0, abs(float(polished_scores.max()))))[0])
+        plan = np.eye(n_a)[polished[:, best]]
+        self._previous = plan
+        # Ties among first actions whose polished continuation is equally good are broken by the agent's generator.
+        firsts = np.full(n_a, -np.inf)
+        np.maximum.at(firsts, polished[0], polished_scores)
+        action = self.break_tie(firsts)
+        return Diagnostics(action=action, value=float(firsts[action]), iterations=updates, converged=converged,
+                           extra={"lookahead": steps, "relaxed_value": float(values.max()),
+                                  "seed_value": float(scores.max()), "polish_sweeps": sweeps})

@@ -1,0 +1,173 @@
+"""The SOGBOFA-style conformant planner: optimal open-loop plans where they are the optimum, the paper's
+reactivity-avoidance behaviour, invariance to reward shifts, anytime behaviour and option errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+import tests.agents.mdps as mdps
+from planner.agents import AgentError, build_agent
+from planner.agents.arollout import ARolloutAgent
+from planner.agents.sogbofa import SogbofaAgent
+from planner.mdp import FactoredMDP, RewardTerm
+from planner.simulator import run_episode
+from tests.agents.mdps import build_mdp, expected_q, flat_model, one_variable_mdp, random_factored_mdp
+
+
+def conformant_optimum(mdp: FactoredMDP, state: np.ndarray, steps: int) -> float:
+    """Brute force over every open-loop sequence of flat actions, propagating the exact joint belief."""
+    flat = flat_model(mdp)
+    start = np.zeros(len(flat.states))
+    start[flat.index(state)] = 1.0
+    best = -np.inf
+    for plan in itertools.product(range(mdp.n_actions), repeat=steps):
+        belief, total = start, 0.0
+        for a in plan:
+            total += belief @ flat.R[:, a]
+            belief = belief @ flat.P[a]
+        best = max(best, total)
+    return float(best)
+
+
+def shifted(mdp: FactoredMDP, constant: float) -> FactoredMDP:
+    first = mdp.rewards[0]
+    terms = (RewardTerm(first.parents, first.action_class, first.table + constant),) + mdp.rewards[1:]
+    return dataclasses.replace(mdp, rewards=terms)
+
+
+def corridor_mdp(length: int = 6, horizon: int = 8, trap: float = 0.3) -> FactoredMDP:
+    """One variable: a corridor of ``length`` cells, actions stay / right / left (deterministic); staying in cell 0
+    pays ``trap`` per step, the last cell pays 1 per step. The optimal plan walks right past the trap."""
+    table = np.zeros((length, 3, length))
+    for x in range(length):
+        table[x, 0, x] = 1.0
+        table[x, 1, min(x + 1, length - 1)] = 1.0
+        table[x, 2, max(x - 1, 0)] = 1.0
+    reward = np.zeros((length, 3))
+    reward[0, :] = trap
+    reward[-1, :] = 1.0
+    return build_mdp("corridor", [length], [(0,)], [table], [((0,), reward)], 3, [0], horizon)
+
+
+@pytest.mark.parametrize(("length", "horizon"), [(6, 8), (5, 9), (4, 4)])
+def test_deterministic_corridor_gets_the_optimal_plan(length: int, horizon: int) -> None:
+    mdp = corridor_mdp(length, horizon)
+    flat = flat_model(mdp)
+    agent = SogbofaAgent(mdp, lookahead=horizon)
+    q = expected_q(flat, horizon)[0]
+    action = agent.act([0], horizon)
+    assert agent.last.value == pytest.approx(q.max(), abs=1e-9)
+    assert q[action] == pytest.approx(q.max(), abs=1e-9)
+    episode = run_episode(mdp, agent, 0)
+    assert episode.total == pytest.approx(q.max(), abs=1e-9)
+
+
+def test_deterministic_factored_mdps_mostly_optimal() -> None:
+    """Deterministic plans of a deterministic MDP are scored exactly, so the value never exceeds the optimum; the
+    local search (gradient ascent, restarts, polishing) reaches the optimum on most states (it is a local method)."""
+    hits = total = 0
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=4,
+                                  deterministic=True)
+        flat = flat_model(mdp)
+        agent = SogbofaAgent(mdp, lookahead=4, restarts=6)
+        q = expected_q(flat, 4)
+        for s in range(len(flat.states)):
+            action = agent.act(flat.states[s], 4)
+            assert agent.last.value <= q[s].max() + 1e-9
+            assert agent.last.value == pytest.approx(q[s, action], abs=1e-9) or agent.last.value < q[s, action]
+            hits += agent.last.value >= q[s].max() - 1e-9
+            total += 1
+    assert hits >= 0.9 * total
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_one_variable_value_is_a_conformant_plan_value(seed: int) -> None:
+    """For one variable the product approximation is exact, so the reported value is the true value of an open-loop
+    plan: at most the brute-force conformant optimum, at least the uniform plan's value (the ascent is monotone)."""
+    rng = np.random.default_rng(40 + seed)
+    mdp = one_variable_mdp(rng, n_values=4, n_actions=3, horizon=5)
+    flat = flat_model(mdp)
+    agent = SogbofaAgent(mdp, lookahead=5, restarts=4)
+    arollout = ARolloutAgent(mdp, lookahead=5)
+    for state in range(4):
+        best = conformant_optimum(mdp, np.array([state]), 5)
+        agent.act([state], 5)
+        assert agent.last.value <= best + 1e-9
+        assert agent.last.value >= arollout.scores(np.array([state]), 5).mean() - 1e-9
+        assert agent.last.value <= expected_q(flat, 5)[state].max() + 1e-9
+
+
+def test_reactivity_avoidance_collects_one_third(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The paper's MDP with its T = 7 time steps (x_1..x_7, six transitions): replanning every step, the conformant
+    planner turns the knob down and collects 0.33, while the optimal reactive policy collects 1.0."""
+    monkeypatch.setattr(mdps, "REACTIVITY_T", 6)
+    mdp = mdps.reactivity_mdp()
+    agent = build_agent("sogbofa", mdp)
+    exact = build_agent("exact", mdp)
+    for seed in range(4):
+        episode = run_episode(mdp, agent, seed)
+        assert episode.total == pytest.approx(0.33)
+        assert list(episode.actions[:5]) == [6] * 5
+        assert run_episode(mdp, exact, seed).total == pytest.approx(1.0)
+
+
+def test_constant_reward_shift_changes_no_choice() -> None:
+    rng = np.random.default_rng(8)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=4, max_parents=2, horizon=6)
+    other = shifted(mdp, -7.25)
+    base, moved = SogbofaAgent(mdp, lookahead=4), SogbofaAgent(other, lookahead=4)
+    for seed in range(3):
+        a, b = run_episode(mdp, base, seed), run_episode(other, moved, seed)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        assert a.total - b.total == pytest.approx(7.25 * mdp.horizon)
+
+
+def test_gradient_on_the_reactivity_mdp_matches_finite_differences() -> None:
+    mdp = mdps.reactivity_mdp()
+    agent = SogbofaAgent(mdp)
+    rng = np.random.default_rng(0)
+    plans = rng.dirichlet(np.ones(mdp.n_actions), size=(5, 1))
+    mu0 = agent.model.point_marginals(np.array([2, 3, 1]))
+    _, grad = agent.model.value_and_grad(mu0, plans)
+    h = 1e-6
+    for t, a in itertools.product(range(5), range(mdp.n_actions)):
+        plus, minus = plans.copy(), plans.copy()
+        plus[t, 0, a] += h
+        minus[t, 0, a] -= h
+        numeric = (agent.model.rollout(mu0, list(plus)) - agent.model.rollout(mu0, list(minus)))[0] / (2 * h)
+        assert grad[t, 0, a] == pytest.approx(numeric, abs=1e-7)
+
+
+def test_anytime_deadline_and_replay() -> None:
+    rng = np.random.default_rng(9)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    agent = SogbofaAgent(mdp)
+    action = agent.act(mdp.init_state, 6, deadline=time.monotonic() - 1.0)
+    assert 0 <= action < mdp.n_actions and agent.last.iterations == 0
+    agent.act(mdp.init_state, 6)
+    assert agent.last.iterations > 0 and agent.last.converged
+    first = run_episode(mdp, agent, 3)
+    second = run_episode(mdp, SogbofaAgent(mdp), 3)
+    np.testing.assert_array_equal(first.actions, second.actions)
+
+
+def test_option_errors() -> None:
+    mdp = one_variable_mdp(np.random.default_rng(1), n_values=3, n_actions=2)
+    with pytest.raises(AgentError, match="step_size.*above the maximum"):
+        build_agent("sogbofa", mdp, step_size=2.0)
+    with pytest.raises(AgentError, match="updates.*below the minimum"):
+        build_agent("sogbofa", mdp, updates=0)
+    with pytest.raises(AgentError, match="restarts: 'many' is not a valid int"):
+        build_agent("sogbofa", mdp, restarts="many")
+    with pytest.raises(AgentError, match="warm_start: 'maybe' is not a valid bool"):
+        build_agent("sogbofa", mdp, warm_start="maybe")
+    agent = build_agent("sogbofa", mdp, updates="20", restarts=2)
+    with pytest.raises(ValueError, match="outside 0..2"):
+        agent.act([5], 2)
