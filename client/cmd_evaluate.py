@@ -128,7 +128,8 @@ def run_replay(args: argparse.Namespace) -> int:
 
     with Store(args.db, create=False) as store:
         episodes = select_episodes(store, args.run, args.episode, args.instance)
-        mdps = {name: mdp_for(store, name) for name in dict.fromkeys(e.instance for e in episodes)}
+        mdps = {name: mdp_for(store, name, lambda text: print(f"warning: {text}", file=sys.stderr))
+                for name in dict.fromkeys(e.instance for e in episodes)}
         bad = 0
         for episode in episodes:
             mdp, steps = mdps[episode.instance], store.steps(episode.id)

@@ -12,7 +12,6 @@ an episode is a pure function of (instance, agent options, seed) and replays exa
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import platform
@@ -132,10 +131,24 @@ def instance_name(ref: InstanceRef, mdp: FactoredMDP) -> str:
 
 
 def fingerprint(mdp: FactoredMDP) -> str:
-    """sha256 of the deterministic ``FactoredMDP.save`` bytes."""
-    buf = io.BytesIO()
-    mdp.save(buf)  # type: ignore[arg-type]  # zipfile accepts a binary file object
-    return hashlib.sha256(buf.getvalue()).hexdigest()
+    """sha256 of what the simulation depends on: state fluents and cardinalities, flat actions, initial state,
+    horizon, discount, and every transition and reward table (parents, action classes, values).
+
+    Names, metadata (file paths, compile statistics) and invariants are left out, so a compiler change that only
+    touches those, or another install location, does not change it.
+    """
+    digest = hashlib.sha256()
+    header = {"states": list(mdp.state_names), "actions": list(mdp.action_fluents), "horizon": mdp.horizon,
+              "discount": mdp.discount}
+    digest.update(json.dumps(header, sort_keys=True).encode())
+    arrays = [mdp.cardinality.astype(np.int64), mdp.actions.astype(np.uint8), mdp.init_state.astype(np.int64)]
+    for part in (*mdp.transitions, *mdp.rewards):
+        arrays += [np.asarray(part.parents, dtype=np.int64), part.action_class.astype(np.int64),
+                   part.table.astype(np.float64)]
+    for array in arrays:
+        digest.update(repr(array.shape).encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
 
 
 def instance_record(ref: InstanceRef, mdp: FactoredMDP) -> InstanceRecord:
@@ -147,14 +160,17 @@ def instance_record(ref: InstanceRef, mdp: FactoredMDP) -> InstanceRecord:
                           mdp.horizon, mdp.state_names, fingerprint(mdp))
 
 
-def load_stored_instance(record: InstanceRecord) -> FactoredMDP:
-    """The MDP of a stored instance, checked against its stored fingerprint."""
+def load_stored_instance(record: InstanceRecord) -> tuple[FactoredMDP, str | None]:
+    """The MDP of a stored instance as it compiles now, and a warning when its fingerprint changed since."""
     mdp = load_mdp(InstanceRef(record.name if record.source == "catalog" else record.source))
-    if fingerprint(mdp) != record.fingerprint:
-        raise ValueError(f"instance {record.name} now compiles to a different MDP than the one the store's episodes "
-                         f"were played on (fingerprint {fingerprint(mdp)[:12]} vs {record.fingerprint[:12]}); "
-                         "replay with the code version that produced them")
-    return mdp
+    if tuple(mdp.state_names) != record.state_names or mdp.horizon != record.horizon:
+        raise ValueError(f"instance {record.name} now compiles to other state fluents or another horizon than the "
+                         "store's episodes were played on; replay them with the code version that produced them")
+    now = fingerprint(mdp)
+    if now != record.fingerprint:
+        return mdp, (f"instance {record.name} now compiles to a different MDP than the one the store's episodes were "
+                     f"played on (fingerprint {now[:12]} vs {record.fingerprint[:12]}); replaying with the current one")
+    return mdp, None
 
 
 # ------------------------------------------------------------------------------------------------ runs

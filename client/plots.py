@@ -1,6 +1,6 @@
 """Leaderboard plots (matplotlib, Agg canvas, no display): mean return vs instance with standard-error bars, one
-panel per domain, one line per entry, as in Figure 3 of the paper (with a small horizontal jitter between entries), and the IPPC 2011
-floor as a dashed grey line."""
+panel per domain, one line per entry, as in Figure 3 of the paper (with a small horizontal jitter between
+entries), and the IPPC 2011 floor as a dashed grey line."""
 
 from __future__ import annotations
 

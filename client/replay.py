@@ -7,7 +7,7 @@ fluent, a reward, the return) is reported by step and fluent name.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -116,13 +116,17 @@ def describe_trajectory(mdp: FactoredMDP, episode: StoredEpisode, replay: Replay
     yield f"  return on replay {episode_return(replay.rewards):.6f}"
 
 
-def mdp_for(store: Store, instance: str) -> FactoredMDP:
-    """The MDP a stored instance's episodes were played on (checked by fingerprint when the store has one)."""
+def mdp_for(store: Store, instance: str, warn: Callable[[str], None] | None = None) -> FactoredMDP:
+    """The MDP of a stored instance as it compiles now; ``warn`` hears when its fingerprint differs from the
+    stored one (a store from before schema v2 has none: the instance is then compiled from its name)."""
     record = store.instance(instance)
     if record is None:
         from client.evaluate import InstanceRef, load_mdp
         return load_mdp(InstanceRef(instance))
-    return load_stored_instance(record)
+    mdp, warning = load_stored_instance(record)
+    if warning and warn:
+        warn(warning)
+    return mdp
 
 
 def select_episodes(store: Store, run_id: int, index: int | None = None,

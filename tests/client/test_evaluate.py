@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import sqlite3
@@ -14,12 +15,13 @@ import numpy as np
 import pytest
 
 from client.cli import main
-from client.evaluate import (InstanceRef, episode_seed, evaluate, parse_agent_options, parse_instance_spec,
-                             parse_int_list, plan_jobs, run_specs)
+from client.evaluate import (InstanceRef, episode_seed, evaluate, fingerprint, parse_agent_options,
+                             parse_instance_spec, parse_int_list, plan_jobs, run_specs)
 from client.runners import InProcessRunner, ProcessPoolRunner, play_local_job
 from client.store import Store
 from planner import agents
 from planner.agents import AgentError, build_agent
+from planner.mdp import Transition
 from planner.rddl import catalog
 from planner.simulator import run_episode
 from tests.client.eval_fixtures import TEST_AGENTS, costly_mdp, save_costly
@@ -119,6 +121,20 @@ def test_int_lists() -> None:
 
 
 # --------------------------------------------------------------------------------------------- episodes
+def test_fingerprint_covers_the_dynamics_not_the_metadata() -> None:
+    mdp = costly_mdp()
+    assert fingerprint(mdp) == fingerprint(costly_mdp())
+    assert fingerprint(dataclasses.replace(mdp, metadata={"domain_file": "/x"}, name="renamed")) == fingerprint(mdp)
+    moved = dataclasses.replace(mdp, init_state=np.array([1, 1, 0]))
+    shorter = dataclasses.replace(mdp, horizon=39)
+    table = mdp.transitions[0].table.copy()
+    table[0, 0] = table[0, 0][::-1]
+    flipped = dataclasses.replace(mdp, transitions=(Transition(mdp.transitions[0].parents,
+                                                               mdp.transitions[0].action_class, table),
+                                                    *mdp.transitions[1:]))
+    assert len({fingerprint(m) for m in (mdp, moved, shorter, flipped)}) == 4
+
+
 def test_a_stored_episode_is_the_simulator_episode(tmp_path: Path) -> None:
     """The runner's loop plays exactly planner.simulator.run_episode (same seed for simulator and agent)."""
     path = save_costly(tmp_path)
@@ -228,7 +244,8 @@ def count(db: Path) -> tuple[int, int, int]:
     conn = sqlite3.connect(db)
     try:
         total = conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
-        distinct = conn.execute("SELECT COUNT(*) FROM (SELECT DISTINCT run_id, instance, idx FROM episodes)").fetchone()[0]
+        distinct = conn.execute("SELECT COUNT(*) FROM (SELECT DISTINCT run_id, instance, idx "
+                                "FROM episodes)").fetchone()[0]
         partial = conn.execute("SELECT COUNT(*) FROM episodes e WHERE status = 'ok' AND "
                                "(SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) != 40").fetchone()[0]
         return total, distinct, partial

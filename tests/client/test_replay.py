@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sqlite3
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from client.evaluate import InstanceRef, evaluate, plan_jobs, run_specs
 from client.replay import first_difference, mdp_for, resimulate, select_episodes
 from client.runners import InProcessRunner
 from client.store import Store
+from planner.mdp import RewardTerm
 from tests.client.eval_fixtures import costly_mdp, save_costly
 
 
@@ -137,7 +139,21 @@ def test_replay_errors(stored: Path, tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "does not exist" in capsys.readouterr().err
     costly_mdp(horizon=30).save(tmp_path / "costly.npz")  # the instance file changed since the evaluation
     assert main(["replay", "--db", str(stored), "--run", "1"]) == 2
-    assert "now compiles to a different MDP" in capsys.readouterr().err
+    assert "now compiles to other state fluents or another horizon" in capsys.readouterr().err
+
+
+def test_an_instance_that_changed_is_replayed_with_a_warning(stored: Path, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    _, run = random_episode(stored)
+    same = costly_mdp()
+    dataclasses.replace(same, metadata={"domain_file": "/elsewhere/domain.rddl"}).save(tmp_path / "costly.npz")
+    assert main(["replay", "--db", str(stored), "--run", str(run)]) == 0  # metadata is not part of the fingerprint
+    assert "warning" not in capsys.readouterr().err
+    cheaper = RewardTerm((), same.rewards[-1].action_class, same.rewards[-1].table * 0.5)
+    dataclasses.replace(same, rewards=(*same.rewards[:-1], cheaper)).save(tmp_path / "costly.npz")
+    assert main(["replay", "--db", str(stored), "--run", str(run)]) == 1
+    err = capsys.readouterr().err
+    assert "warning: instance costly now compiles to a different MDP" in err and ": reward " in err
 
 
 def test_a_shipped_instance_replays_after_recompiling(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
