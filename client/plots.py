@@ -35,7 +35,7 @@ def plot_returns(board: Leaderboard, path: Path, columns: int = 4) -> Path:
         if floors:
             xs = sorted(floors, key=positions.__getitem__)
             floor_line = ax.plot([positions[i] for i in xs], [floors[i] for i in xs], color="0.55", linestyle="--",
-                                 linewidth=1.0, label="IPPC floor")[0]
+                                 linewidth=1.0, marker="_", markersize=14, label="IPPC floor")[0]
             handles.setdefault("IPPC floor", floor_line)
         for e, entry in enumerate(board.entries):
             cells = [board.cells[entry, inst] for inst, _ in instances if (entry, inst) in board.cells]
@@ -49,7 +49,9 @@ def plot_returns(board: Leaderboard, path: Path, columns: int = 4) -> Path:
                                linewidth=1.2, label=entry, color=f"C{e % 10}")
             handles.setdefault(entry, line)
         ax.set_title(domain, fontsize=10)
-        ax.set_xticks(sorted(set(positions.values())))
+        ticks = sorted(set(positions.values()))
+        ax.set_xticks(ticks)
+        ax.set_xlim(ticks[0] - 0.6, ticks[-1] + 0.6)  # also keeps a single instance's jitter narrow
         ax.tick_params(labelsize=8)
         ax.grid(alpha=0.3)
         if k % cols == 0:
