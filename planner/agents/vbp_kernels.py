@@ -305,7 +305,7 @@ class VBPKernel:
         L = L.reshape(G, T, -1)
         top = _lse(loc.A, -1)[..., None] if normalized else L.max(axis=-1, keepdims=True)
         if normalized:
-            w = np.exp((L - top).astype(np.float64))
+            w = np.exp(L - top.astype(L.dtype))
         else:
             L -= top.astype(L.dtype)
             w = np.exp(L, out=L) if L.dtype == np.float32 else _weights(L)
@@ -375,17 +375,17 @@ class VBPKernel:
             loc = self._local(gi, msg, lam, tot, action_tot, tau)
             logq_p = loc.A - _lse(loc.A, -1)[..., None]                           # (G, T, P)
             q_p = np.exp(logq_p)
-            q_pc = q_p[:, :, None, :] * np.exp(loc.logqc)                       # (G, T, C, P)
+            q_pc = q_p[:, :, None, :].astype(loc.logqc.dtype) * np.exp(loc.logqc)  # (G, T, C, P)
             if not self.maxent:
                 total -= float((q_p * logq_p).sum())                            # H(p)
             if grp.kind == "transition":
                 if not self.maxent:
                     q_child = np.exp(self._to_child(gi, loc, normalized=True) + loc.B)
-                    total += float((q_pc * loc.logQ).sum() - (q_child * loc.B).sum())
+                    total += float((q_pc * loc.logQ).sum(dtype=np.float64) - (q_child * loc.B).sum())
                 else:
-                    total += float((q_pc * self._layouts[gi].potential[:, None]).sum())
+                    total += float((q_pc * self._layouts[gi].potential[:, None]).sum(dtype=np.float64))
             else:
-                total += float((q_pc * loc.logQ).sum())
+                total += float((q_pc * loc.logQ).sum(dtype=np.float64))
             if grp.coupled:
                 total += tau * self._policy_entropy(grp, q_pc, loc.logqc, action_tot[t0:t0 + T], tau)
         if not self.maxent:
@@ -404,8 +404,8 @@ class VBPKernel:
         s1 = np.einsum("ta,gac->gtc", e, grp.action_onehot)
         s2 = np.einsum("ta,gac->gtc", e * s, grp.action_onehot)
         within = np.where(s1 > 0, np.log(np.maximum(s1, TINY)) - s2 / np.maximum(s1, TINY), 0.0)
-        q_c = q_pc.sum(axis=-1)
-        return float(-(q_pc * logqc).sum() + (q_c * within).sum())
+        q_c = q_pc.sum(axis=-1, dtype=np.float64)
+        return float(-(q_pc * logqc).sum(dtype=np.float64) + (q_c * within).sum(dtype=np.float64))
 
     @staticmethod
     def _action_entropy(action_tot: np.ndarray, tau: float) -> np.ndarray:
