@@ -23,10 +23,14 @@ import io
 import json
 import zipfile
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from planner.dynamics import StackedTables
 
 FORMAT_VERSION = 1
 INVARIANT_KINDS = ("exactly_one", "at_most_one")
@@ -187,21 +191,27 @@ class FactoredMDP:
             raise ValueError(f"illegal action index {int(action)}: {self.name} has {self.n_actions} legal actions")
         return int(action)
 
-    def reward(self, state: np.ndarray, action: int) -> float:
-        """R(s, a): the sum of the reward terms on the current state and flat action."""
-        total = 0.0
-        for term in self.rewards:
-            idx = tuple(int(state[p]) for p in term.parents) + (int(term.action_class[action]),)
-            total += float(term.table[idx])
-        return total
+    @cached_property
+    def stacked_transitions(self) -> StackedTables:
+        """Every transition table stacked for one-gather lookups (built on first use)."""
+        from planner.dynamics import StackedTables
 
-    def next_distributions(self, state: np.ndarray, action: int) -> list[np.ndarray]:
-        """For every variable i, the vector ``P(x'_i = . | state, action)`` of length ``cardinality[i]``."""
-        out = []
-        for tr in self.transitions:
-            idx = tuple(int(state[p]) for p in tr.parents) + (int(tr.action_class[action]),)
-            out.append(tr.table[idx])
-        return out
+        return StackedTables.build(self.transitions, self.n_states, self.n_actions, self.cardinality, True)
+
+    @cached_property
+    def stacked_rewards(self) -> StackedTables:
+        """Every reward table stacked for one-gather lookups (built on first use)."""
+        from planner.dynamics import StackedTables
+
+        return StackedTables.build(self.rewards, self.n_states, self.n_actions, self.cardinality, False)
+
+    def reward(self, state: np.ndarray, action: int) -> float:
+        """R(s, a): the sum of the reward terms on the current state (n,) and flat action."""
+        return float(self.stacked_rewards.lookup(np.asarray(state), int(action)).sum())
+
+    def next_distributions(self, state: np.ndarray, action: int) -> np.ndarray:
+        """``P(x'_i = v | state, action)`` for every variable: shape (n, max cardinality), zero-padded."""
+        return self.stacked_transitions.lookup(np.asarray(state), int(action))
 
     # ------------------------------------------------------------- validation
     def validate(self) -> FactoredMDP:

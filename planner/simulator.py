@@ -57,11 +57,9 @@ class Simulator:
             raise ValueError(f"step {t} is outside the horizon 0..{mdp.horizon - 1} of {mdp.name}")
         reward = mdp.reward(state, action)
         u = self.uniforms(t)
-        nxt = np.empty(mdp.n_states, dtype=np.int64)
-        for i, probs in enumerate(mdp.next_distributions(state, action)):
-            cdf = np.cumsum(probs)
-            nxt[i] = min(int(np.searchsorted(cdf, u[i], side="right")), len(probs) - 1)
-        return nxt, reward
+        cdf = np.cumsum(mdp.next_distributions(state, action), axis=1)
+        nxt = np.minimum((u[:, None] >= cdf).sum(axis=1), mdp.cardinality - 1)
+        return nxt.astype(np.int64), reward
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -48,9 +49,11 @@ def test_provenance_matches_every_shipped_file_and_licence_is_kept() -> None:
 
 
 def test_instances_are_found_after_a_plain_non_editable_install(tmp_path: Path) -> None:
-    target = tmp_path / "site"
+    target, source = tmp_path / "site", tmp_path / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(
+        ".venv", ".git", "build", "*.egg-info", "__pycache__", ".pytest_cache", ".hypothesis", "tests", "bench"))
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
-                    "--target", str(target), str(ROOT)], check=True, timeout=300,
+                    "--target", str(target), str(source)], check=True, timeout=300,
                    env={**os.environ, "PIP_DISABLE_PIP_VERSION_CHECK": "1"})
     code = ("from planner.rddl import catalog; import planner; "
             "print(len(catalog.names()), catalog.find('traffic_inst_mdp__10').instance_path.is_file(), planner.__file__)")
