@@ -94,7 +94,8 @@ def main() -> None:
                     regret.append(float(exact_q[k].max() - exact_q[k][action]))
             seconds.sort()
             p90 = seconds[min(len(seconds) - 1, int(0.9 * len(seconds)))]
-            line = (f"{name:32s} {' '.join(f'{k}={v}' for k, v in opts.items()):40s} median {statistics.median(seconds):.3f}s"
+            label = " ".join(f"{k}={v}" for k, v in opts.items())
+            line = (f"{name:32s} {label:40s} median {statistics.median(seconds):.3f}s"
                     f" p90 {p90:.3f}s its {statistics.median(iterations):5.0f} conv {np.mean(converged):.2f}")
             if regret:
                 line += f" regret {np.mean(regret):.3f} optimal {np.mean(np.array(regret) < 1e-9):.2f}"

@@ -112,7 +112,8 @@ def _config_digits(cards: tuple[int, ...]) -> np.ndarray:
     return np.indices(cards).reshape(len(cards), -1).astype(np.int64)
 
 
-def _allowed_configs(parents: tuple[int, ...], pcards: tuple[int, ...], invariants: tuple[Invariant, ...]) -> np.ndarray:
+def _allowed_configs(parents: tuple[int, ...], pcards: tuple[int, ...],
+                     invariants: tuple[Invariant, ...]) -> np.ndarray:
     """Indices of the parent configurations that no invariant excludes: at most one true member of a group among
     the parents; exactly one when the group lies within the parents and is an exactly-one group."""
     digits = _config_digits(pcards)

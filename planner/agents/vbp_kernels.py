@@ -105,9 +105,10 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 @dataclass(frozen=True)
 class _Layout:
     """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
-    ``table_in32`` / ``table_out32`` their float32 copies, ``potential`` (G, C, P) weighted shifted rewards (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class),
-    ``config_map`` (G, P, d*cmax), or (P, d*cmax) when every factor keeps the same configurations, configuration ->
-    (slot, value), and its transpose ``config_map_t``."""
+    ``table_in32`` / ``table_out32`` their float32 copies, ``potential`` (G, C, P) weighted shifted rewards
+    (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class), ``config_map``
+    (G, P, d*cmax), or (P, d*cmax) when every factor keeps the same configurations, configuration -> (slot, value),
+    and its transpose ``config_map_t``."""
 
     table_in: np.ndarray | None
     table_in32: np.ndarray | None
