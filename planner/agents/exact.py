@@ -34,6 +34,7 @@ DEFAULT_MAX_STATES = 2**16
 _MERGED_BLOCK_LIMIT = 20
 _LEAK_TOL = 1e-9
 _CHUNK_ENTRIES = 2**22
+_MERGED_SIZE = 64
 
 
 @dataclass(frozen=True)
@@ -142,7 +143,8 @@ class ExactSolver:
         uniq, self.signature = np.unique(signatures, axis=0, return_inverse=True)
         self.signature = self.signature.reshape(-1)
         self.representative = np.array([int(np.flatnonzero(self.signature == u)[0]) for u in range(len(uniq))])
-        self.block_dists = self._block_distributions(mdp)
+        self.block_dists = self._merge(self._block_distributions(mdp))
+        self.shape = tuple(d.shape[2] for d in self.block_dists)
         self.values: list[np.ndarray] = [np.zeros(self.space.size)]
 
     def _block_distributions(self, mdp: FactoredMDP) -> list[np.ndarray]:
@@ -165,6 +167,19 @@ class ExactSolver:
                              f"allowed by its invariants")
         return dists
 
+    def _merge(self, dists: list[np.ndarray]) -> list[np.ndarray]:
+        """Merge consecutive blocks (C order is kept) into blocks of up to ``_MERGED_SIZE`` joint values (16 for the
+        largest state sets, to bound memory), so that the first contraction is a real matrix product."""
+        pairs = self.space.size * len(self.representative)
+        target = _MERGED_SIZE if pairs <= 2**18 else _MERGED_SIZE // 4
+        merged: list[np.ndarray] = []
+        for dist in dists:
+            if merged and merged[-1].shape[2] * dist.shape[2] <= target:
+                last = merged.pop()
+                dist = (last[:, :, :, None] * dist[:, :, None, :]).reshape(last.shape[0], last.shape[1], -1)
+            merged.append(dist)
+        return merged
+
     def expected_next(self, value: np.ndarray, states: np.ndarray) -> np.ndarray:
         """E[value(s') | s, u] (len(states), U) for the state indices ``states`` and every transition signature."""
         n_sig = len(self.representative)
@@ -173,7 +188,7 @@ class ExactSolver:
         out = np.empty(len(pairs_s))
         if not self.space.blocks:
             return np.full((len(states), n_sig), float(value[0]))
-        shape = self.space.shape
+        shape = self.shape
         rest = self.space.size // shape[-1]
         chunk = max(1, _CHUNK_ENTRIES // max(rest, 1))
         for start in range(0, len(pairs_s), chunk):
@@ -181,7 +196,7 @@ class ExactSolver:
             x = value.reshape(rest, shape[-1]) @ self.block_dists[-1][s, u].T          # (rest, c)
             for b in range(len(shape) - 2, -1, -1):
                 x = x.reshape(-1, shape[b], len(s))
-                x = np.einsum("rvc,cv->rc", x, self.block_dists[b][s, u])
+                x = (x * self.block_dists[b][s, u].T[None]).sum(axis=1)
             out[start:start + chunk] = x.reshape(-1)
         return out.reshape(len(states), n_sig)
 

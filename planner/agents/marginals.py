@@ -34,9 +34,7 @@ class _Group:
     """Factors of one shape. ``outputs`` (G,) are the variables (transitions) or term indices (rewards) of the group.
 
     ``parents`` (G, d); ``table`` (G, P, K*C) for transitions (class-major) or (G, P, K) for rewards, with
-    ``P = prod(parent_cards)``; ``classes`` (N_a, G*K) one-hot map from flat actions to (factor, class);
-    ``digits`` (d, P) the value of every parent in every joint configuration (C order), ``onehot`` (d, P, C) the same
-    as indicator vectors over the padded value axis, and ``onehot_t`` (d, C, P) its transpose.
+    ``P = prod(parent_cards)``; ``classes`` (N_a, G*K) one-hot map from flat actions to (factor, class).
     """
 
     outputs: np.ndarray
@@ -46,9 +44,6 @@ class _Group:
     n_classes: int
     table: np.ndarray
     classes: np.ndarray
-    digits: np.ndarray
-    onehot: np.ndarray
-    onehot_t: np.ndarray
 
     @property
     def size(self) -> int:
@@ -84,40 +79,41 @@ def _build_groups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndar
             table = table[..., 0]
         else:
             table = table.reshape(len(members), size, n_classes * card)
-        digits = np.indices(parent_cards, dtype=np.int64).reshape(len(parent_cards), size)
-        n_values = int(mdp.cardinality.max())
         groups.append(_Group(
             outputs=np.array(members, dtype=np.int64),
             parents=np.array([factors[f][0] for f in members], dtype=np.int64).reshape(len(members), -1),
             parent_cards=parent_cards, card=card, n_classes=n_classes, table=table,
-            classes=classes.reshape(n_a, len(members) * n_classes),
-            digits=digits, onehot=np.eye(n_values)[digits],
-            onehot_t=np.ascontiguousarray(np.swapaxes(np.eye(n_values)[digits], 1, 2))))
+            classes=classes.reshape(n_a, len(members) * n_classes)))
     return groups
 
 
-def _joint_parents(group: _Group, mu: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
-    """Parent factors ``F`` (d, G, B, P), ``F[j, g, b, p] = mu[b, parents[g, j], digit_j(p)]`` (None without
-    parents), and the joint ``J = prod_j F`` (G, B, P)."""
-    if not group.parent_cards:
-        return None, np.ones((group.size, mu.shape[0], 1))
-    d, g, b = len(group.parent_cards), group.size, mu.shape[0]
-    gathered = np.swapaxes(mu, 0, 1)[group.parents.T].reshape(d, g * b, -1)              # (d, G*B, C)
-    factors = (gathered @ group.onehot_t).reshape(d, g, b, -1)                          # picks digit_j(p)
-    return factors, factors.prod(axis=0)
+def _joint_parents(group: _Group, mu: np.ndarray) -> list[np.ndarray]:
+    """Prefix outer products of the parent marginals: element j is (G, B, prod(cards[:j])); the last is the joint
+    ``J`` (G, B, P). Memory stays about 2P per factor and batch element, whatever the number of parents."""
+    mu_t = np.swapaxes(mu, 0, 1)                                                          # (n, B, C)
+    prefixes = [np.ones((group.size, mu.shape[0], 1))]
+    for j, c in enumerate(group.parent_cards):
+        p = mu_t[group.parents[:, j], :, :c]                                               # (G, B, c)
+        prefixes.append((prefixes[-1][..., :, None] * p[..., None, :]).reshape(group.size, mu.shape[0], -1))
+    return prefixes
 
 
-def _parent_grads(group: _Group, factors: np.ndarray, d_joint: np.ndarray, d_mu: np.ndarray) -> None:
-    """Accumulate into ``d_mu`` (B, n, C) the gradient w.r.t. the parent marginals given ``d_joint`` (G, B, P):
-    dJ/dF_j is the product of the other factors (exclusive prefix times exclusive suffix products)."""
-    d, g, b, _ = factors.shape
-    others = np.ones_like(factors)
-    others[1:] = np.cumprod(factors[:-1], axis=0)
-    if d > 1:
-        others[:-1] *= np.cumprod(factors[:0:-1], axis=0)[::-1]
-    grad = (others * d_joint[None]).reshape(d, g * b, -1) @ group.onehot                   # (d, G*B, C)
-    grad = np.swapaxes(grad.reshape(d, g, b, -1), 0, 1).reshape(g * d, b, -1)
-    np.add.at(np.swapaxes(d_mu, 0, 1), group.parents.ravel(), grad)
+def _parent_grads(group: _Group, mu: np.ndarray, prefixes: list[np.ndarray], d_joint: np.ndarray,
+                  d_mu: np.ndarray) -> None:
+    """Accumulate into ``d_mu`` (B, n, C) the gradient w.r.t. the parent marginals given ``d_joint`` (G, B, P).
+
+    For parent j, dJ/dmu_j contracts ``d_joint`` reshaped (G, B, prefix_j, c_j, suffix_j) with the outer product of
+    the parents before j (``prefixes[j]``) and of the parents after j (built right to left)."""
+    g, b = d_joint.shape[:2]
+    mu_t, d_mu_t = np.swapaxes(mu, 0, 1), np.swapaxes(d_mu, 0, 1)
+    suffix = np.ones((g, b, 1))
+    for j in range(len(group.parent_cards) - 1, -1, -1):
+        c, pre = group.parent_cards[j], prefixes[j].shape[-1]
+        left = (prefixes[j][:, :, None, :] @ d_joint.reshape(g, b, pre, -1))[:, :, 0, :]  # (G, B, c*suffix)
+        grad = (left.reshape(g, b, c, -1) @ suffix[..., None])[..., 0]                      # (G, B, c)
+        np.add.at(d_mu_t[:, :, :c], group.parents[:, j], grad)
+        p = mu_t[group.parents[:, j], :, :c]
+        suffix = (p[..., :, None] * suffix[..., None, :]).reshape(g, b, -1)
 
 
 @dataclass
@@ -126,9 +122,9 @@ class Tape:
 
     mus: list[np.ndarray]
     pis: list[np.ndarray]
-    trans_factors: list[list[np.ndarray | None]]
+    trans_prefixes: list[list[list[np.ndarray]]]
     trans_mixed: list[list[np.ndarray]]
-    reward_factors: list[list[np.ndarray | None]]
+    reward_prefixes: list[list[list[np.ndarray]]]
     reward_mixed: list[list[np.ndarray]]
 
 
@@ -160,7 +156,7 @@ class ForwardModel:
         """E[R(s_t, a_t)] under the product of ``mu`` (B|1, n, C) and ``pi`` (B|1, N_a): shape (B,)."""
         total = np.zeros(max(mu.shape[0], pi.shape[0]))
         for group in self.reward_groups:
-            joint = _joint_parents(group, mu)[1]
+            joint = _joint_parents(group, mu)[-1]
             mixed = np.swapaxes(joint @ group.table, 0, 1)                                # (B, G, K)
             total = total + (mixed * group.class_weights(pi)).sum(axis=(1, 2))
         return total
@@ -170,7 +166,7 @@ class ForwardModel:
         b = max(mu.shape[0], pi.shape[0])
         nxt = np.zeros((b, self.mdp.n_states, self.n_values))
         for group in self.transition_groups:
-            joint = _joint_parents(group, mu)[1]
+            joint = _joint_parents(group, mu)[-1]
             w = group.class_weights(pi)
             if pi.shape[0] == 1:
                 table = np.einsum("gpkc,gk->gpc", group.table.reshape(group.size, -1, group.n_classes, group.card),
@@ -205,20 +201,20 @@ class ForwardModel:
         tape = Tape([np.broadcast_to(mu0, (b,) + mu0.shape[1:])], list(pis), [], [], [], [])
         for t in range(k_steps):
             mu, pi = tape.mus[t], pis[t]
-            joints = [_joint_parents(g, mu) for g in self.reward_groups]
-            tape.reward_factors.append([f for f, _ in joints])
-            tape.reward_mixed.append([j @ g.table for g, (_, j) in zip(self.reward_groups, joints)])
+            prefixes = [_joint_parents(g, mu) for g in self.reward_groups]
+            tape.reward_prefixes.append(prefixes)
+            tape.reward_mixed.append([p[-1] @ g.table for g, p in zip(self.reward_groups, prefixes)])
             if t + 1 == k_steps:
                 break
             nxt = np.zeros_like(tape.mus[0])
-            t_factors, t_mixed = [], []
+            t_prefixes, t_mixed = [], []
             for group in self.transition_groups:
-                factors, joint = _joint_parents(group, mu)
-                mixed = (joint @ group.table).reshape(group.size, b, group.n_classes, group.card)
+                pre = _joint_parents(group, mu)
+                mixed = (pre[-1] @ group.table).reshape(group.size, b, group.n_classes, group.card)
                 nxt[:, group.outputs, :group.card] = np.einsum("gbkc,bgk->bgc", mixed, group.class_weights(pi))
-                t_factors.append(factors)
+                t_prefixes.append(pre)
                 t_mixed.append(mixed)
-            tape.trans_factors.append(t_factors)
+            tape.trans_prefixes.append(t_prefixes)
             tape.trans_mixed.append(t_mixed)
             tape.mus.append(nxt)
         return tape
@@ -237,14 +233,14 @@ class ForwardModel:
             mu, pi = tape.mus[t], tape.pis[t]
             b = pi.shape[0]
             d_mu = np.zeros_like(mu) if t > 0 else None
-            for group, factors, mixed in zip(self.reward_groups, tape.reward_factors[t], tape.reward_mixed[t]):
+            for group, prefixes, mixed in zip(self.reward_groups, tape.reward_prefixes[t], tape.reward_mixed[t]):
                 grads[t] += np.swapaxes(mixed, 0, 1).reshape(b, -1) @ group.classes.T
                 if d_mu is not None and group.parent_cards:
                     w = group.class_weights(pi)
                     d_joint = np.swapaxes(w, 0, 1) @ np.swapaxes(group.table, 1, 2)          # (G, B, P)
-                    _parent_grads(group, factors, d_joint, d_mu)
+                    _parent_grads(group, mu, prefixes, d_joint, d_mu)
             if d_next is not None:
-                for group, factors, mixed in zip(self.transition_groups, tape.trans_factors[t],
+                for group, prefixes, mixed in zip(self.transition_groups, tape.trans_prefixes[t],
                                                   tape.trans_mixed[t]):
                     d_out = d_next[:, group.outputs, :group.card]                          # (B, G, C)
                     d_w = np.einsum("gbkc,bgc->bgk", mixed, d_out)
@@ -253,7 +249,7 @@ class ForwardModel:
                         w = group.class_weights(pi)
                         d_mixed = (w[..., :, None] * d_out[..., None, :]).reshape(b, group.size, -1)
                         d_joint = np.swapaxes(d_mixed, 0, 1) @ np.swapaxes(group.table, 1, 2)  # (G, B, P)
-                        _parent_grads(group, factors, d_joint, d_mu)
+                        _parent_grads(group, mu, prefixes, d_joint, d_mu)
             d_next = d_mu
         return grads
 

@@ -41,7 +41,8 @@ _GROW, _SHRINK, _MAX_STEP = 1.25, 0.5, 1.0
 _FLAT_GRAD = 1e-10
 _SCORE_TOL = 1e-9
 _MAX_SWEEPS = 5
-_WINDOW, _STALL_TOL = 10, 1e-4
+_WINDOW, _STALL_TOL = 10, 1e-3
+_POLISH_BUDGET = 1e8
 
 
 class SogbofaAgent(Agent):
@@ -61,6 +62,7 @@ class SogbofaAgent(Agent):
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.model = ForwardModel(mdp)
+        self._entries = mdp.cpt_entries + sum(int(term.table.size) for term in mdp.rewards)
         self._previous: np.ndarray | None = None
 
     def reset(self, seed: int | None = None) -> None:
@@ -113,22 +115,23 @@ class SogbofaAgent(Agent):
                 active &= gained > _STALL_TOL * np.maximum(1.0, np.abs(values))
         return plans, values, updates, not active.any()
 
-    def polish(self, state: np.ndarray, plan_actions: np.ndarray, scores: np.ndarray, deadline: float | None
-               ) -> tuple[np.ndarray, np.ndarray, int]:
+    def polish(self, state: np.ndarray, plan_actions: np.ndarray, scores: np.ndarray, deadline: float | None,
+               max_sweeps: int = _MAX_SWEEPS, positions: int | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         """Coordinate ascent on deterministic plans ``plan_actions`` (K, B) with values ``scores`` (B,): sweep the
-        steps 0..K-1, at each trying every flat action for every plan in one batched pass, keep improvements, until a
-        sweep improves nothing. Returns the improved plans, their values and the number of sweeps."""
+        steps 0..positions-1 (default all K), at each trying every flat action for every plan in one batched pass,
+        keep improvements, until a sweep improves nothing or ``max_sweeps`` sweeps. Returns the improved plans, their
+        values and the number of sweeps."""
         k_steps, b = plan_actions.shape
         n_a = self.mdp.n_actions
         mu0 = self.model.point_marginals(state)
         eye = np.eye(n_a)
         sweeps = 0
         improved = True
-        while improved and sweeps < _MAX_SWEEPS:
+        while improved and sweeps < max_sweeps:
             if deadline is not None and time.monotonic() >= deadline:
                 break
             improved, sweeps = False, sweeps + 1
-            for t in range(k_steps):
+            for t in range(k_steps if positions is None else positions):
                 trial = np.repeat(plan_actions, n_a, axis=1)                            # (K, B*N_a)
                 trial[t] = np.tile(np.arange(n_a), b)
                 values = self.model.rollout(mu0, list(eye[trial])).reshape(b, n_a)
@@ -148,8 +151,14 @@ class SogbofaAgent(Agent):
         # Seeds of the discrete polish: the rounded restarts and the N_a constant plans ("always a").
         seeds = np.concatenate([plans.argmax(axis=2), np.tile(np.arange(n_a), (steps, 1))], axis=1)   # (K, R+N_a)
         scores = self.model.rollout(mu0, list(np.eye(n_a)[seeds]))
-        top = np.argsort(-scores, kind="stable")[:plans.shape[1]]
-        polished, polished_scores, sweeps = self.polish(state, seeds[:, top].copy(), scores[top], deadline)
+        # Polish budget, in table entries touched (deterministic, so decisions replay): full sweeps of every restart's
+        # best seed when cheap, of the single best seed otherwise, and only the first step on the largest instances.
+        work = n_a * steps * steps * self._entries
+        keep = plans.shape[1] if plans.shape[1] * work <= _POLISH_BUDGET else 1
+        top = np.argsort(-scores, kind="stable")[:keep]
+        full = keep * work <= _POLISH_BUDGET
+        polished, polished_scores, sweeps = self.polish(state, seeds[:, top].copy(), scores[top], deadline,
+                                                        _MAX_SWEEPS if full else 1, None if full else 1)
         best = int(np.flatnonzero(polished_scores >= polished_scores.max()
                                   - _SCORE_TOL * max(1.0, abs(float(polished_scores.max()))))[0])
         plan = np.eye(n_a)[polished[:, best]]

@@ -82,3 +82,25 @@ def test_registry_and_bad_input() -> None:
         build_agent("arollout", mdp, lookahead=0)
     with pytest.raises(AgentError, match="unknown option"):
         build_agent("arollout", mdp, updates=3)
+
+
+@pytest.mark.parametrize("name", ["sysadmin_inst_mdp__1", "game_of_life_inst_mdp__1", "elevators_inst_mdp__1"])
+def test_two_step_scores_match_the_exact_solver_on_real_instances(name: str) -> None:
+    """With two decisions the product approximation is exact (next-state variables are independent given (s, a)),
+    so ARollout must equal R(s, a) + E[mean_a' R(s', a')] computed by the exact solver's dense machinery."""
+    from planner.agents.exact import solver_for
+    from planner.rddl import catalog
+    from planner.simulator import Simulator
+
+    mdp = catalog.load(name)
+    solver = solver_for(mdp)
+    agent = ARolloutAgent(mdp, lookahead=2)
+    sim, state = Simulator(mdp, 1), mdp.init_state
+    for t in range(4):
+        index = np.array([solver.space.index(state)])
+        expected = solver.rewards[index[0]] + solver.expected_next(solver.rewards.mean(axis=1), index)[0,
+                                                                                                    solver.signature]
+        np.testing.assert_allclose(agent.scores(state, 2), expected, atol=1e-9)
+        np.testing.assert_allclose(agent.scores(state, 1), [mdp.reward(state, a) for a in range(mdp.n_actions)],
+                                   atol=1e-12)
+        state, _ = sim.step(state, agent.act(state, 2), t)

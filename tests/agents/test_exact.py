@@ -142,3 +142,14 @@ def test_errors() -> None:
         build_agent("exact", mdp, max_states=0)
     with pytest.raises(ValueError, match="steps must be a non-negative integer"):
         optimal_value(mdp, mdp.init_state, -1)
+
+
+def test_navigation_1_simulated_return_agrees_with_value() -> None:
+    from planner.rddl import catalog
+
+    mdp = catalog.load("navigation_inst_mdp__1")
+    agent = build_agent("exact", mdp)
+    assert agent.solver.space.size == 13
+    returns = np.array([run_episode(mdp, agent, seed).total for seed in range(150)])
+    se = returns.std(ddof=1) / np.sqrt(len(returns))
+    assert abs(returns.mean() - optimal_value(mdp, mdp.init_state, mdp.horizon)) < 3.5 * max(se, 1e-9)

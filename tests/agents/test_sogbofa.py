@@ -171,3 +171,21 @@ def test_option_errors() -> None:
     agent = build_agent("sogbofa", mdp, updates="20", restarts=2)
     with pytest.raises(ValueError, match="outside 0..2"):
         agent.act([5], 2)
+
+
+@pytest.mark.parametrize("name", ["sysadmin_inst_mdp__1", "elevators_inst_mdp__1"])
+def test_short_lookahead_on_real_instances(name: str) -> None:
+    """K = 1: the best immediate reward. K = 2: a deterministic two-step plan is scored exactly, so the value lies
+    between ARollout's best score (first action, then uniform) and the optimum V*_2."""
+    from planner.agents.exact import optimal_value
+    from planner.rddl import catalog
+
+    mdp = catalog.load(name)
+    one, two = SogbofaAgent(mdp, lookahead=1), SogbofaAgent(mdp, lookahead=2)
+    arollout = ARolloutAgent(mdp, lookahead=2)
+    state = mdp.init_state
+    one.act(state, 10)
+    assert one.last.value == pytest.approx(max(mdp.reward(state, a) for a in range(mdp.n_actions)), abs=1e-12)
+    two.act(state, 10)
+    assert two.last.value <= optimal_value(mdp, state, 2) + 1e-9
+    assert two.last.value >= arollout.scores(state, 2).max() - 1e-9
