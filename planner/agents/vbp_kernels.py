@@ -65,7 +65,7 @@ class _Local:
     logQ: np.ndarray                # (G, T, C, P)
     logQ_trans: np.ndarray | None   # (G, T, C, P) the transition part of logQ (without absorbed rewards)
     logmb: np.ndarray               # (G, T, P)
-    logqc: np.ndarray               # (G, T, C, P) log q(c | p)
+    logqc: np.ndarray | None        # (G, T, C, P) log q(c | p)
     AQ: np.ndarray                  # (G, T, C, P) A + log q(c | p): log pseudo-marginal q(p, c), up to a constant
     cavity: np.ndarray              # (G, T, C) the action's message to the factor, per class
     A: np.ndarray                   # (G, T, P)
@@ -224,7 +224,8 @@ class VBPKernel:
         return out.reshape(-1, grp.size, grp.n_classes).transpose(1, 0, 2)
 
     def _local(self, gi: int, msg: Messages, lam: np.ndarray, tot: np.ndarray, action_tot: np.ndarray,
-               tau: float) -> _Local:
+               tau: float, keep: bool = True) -> _Local:
+        """The group's quantities; ``keep`` False lets AQ overwrite log q(c|p) (``logqc`` is then None)."""
         grp, lay = self.graph.groups[gi], self._layouts[gi]
         K = msg.lookahead
         t0, T = grp.slices(K)
@@ -265,7 +266,12 @@ class VBPKernel:
             logmb = logQ[:, :, 0, :].astype(np.float64)
             logqc = np.zeros((G, T, 1, P), dtype=dtype)
         A = M if self.maxent else M + logmb
-        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, A[:, :, None, :].astype(dtype) + logqc, cavity, A, B)
+        A_c = A[:, :, None, :].astype(dtype)
+        if keep or not grp.coupled:
+            AQ = A_c + logqc
+        else:
+            AQ, logqc = np.add(logqc, A_c, out=logqc), None
+        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, AQ, cavity, A, B)
 
     def _to_parents(self, gi: int, loc: _Local) -> np.ndarray:
         """(G, d, T, cmax) proposals of the messages to the parents, max-normalized.
@@ -332,7 +338,7 @@ class VBPKernel:
             t0, T = grp.slices(K)
             if T <= 0:
                 continue
-            loc = self._local(gi, msg, lam, tot, action_tot, tau)
+            loc = self._local(gi, msg, lam, tot, action_tot, tau, keep=False)
             if grp.degree:
                 nu_new[grp.edges, t0:t0 + T] = self._to_parents(gi, loc).reshape(grp.size * grp.degree, T, -1)
             if grp.coupled:
