@@ -35,7 +35,8 @@ INVARIANTS_OPTION = Option("invariants", bool, True,
                            "add the MDP's exactly-one / at-most-one invariants as LP constraints")
 # Without presolve GLOP keeps its basis when only bounds change, and the dual simplex re-optimizes from it in a few
 # dozen iterations (measured on sysadmin_inst_mdp__1, lookahead 9: ~20 iterations per re-solve instead of ~450 cold).
-GLOP_PARAMETERS = "use_preprocessing: false, use_dual_simplex: true"
+# Maros' initial basis cuts the cold solve (navigation_inst_mdp__10, lookahead 9: 11.6 s CPU instead of 31.8 s).
+GLOP_PARAMETERS = "use_preprocessing: false, use_dual_simplex: true, initial_basis: MAROS"
 NO_TIME_LIMIT_MS = 10**9
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "

@@ -12,13 +12,16 @@ whole exactly-one group lies in the scope).
 
 Context decomposition (exact): the allowed assignments of a factor are partitioned into *groups*, each the full
 product of its *free* parents under fixed values of the others (its context), on which the factor's payload (the
-transition rows and rewards of every class) is constant. A group needs only its mass per class ``m_g(c)`` and, for each
-free parent j, the marginal ``w_{g,j}(x)`` (x < card_j - 1; the last value is the slack of
-``sum_x w_{g,j}(x) <= sum_c m_g(c)``): any such numbers are the marginals of a joint on the group (a product), and
-every objective and prediction term only reads ``m_g``. So the LP's value is unchanged while, e.g., a crossing_traffic
-robot factor shrinks from every obstacle combination to a handful of groups. Members of invariants in the scope are
-never free (their allowed combinations are not a product). A factor keeps its plain layout (one group per assignment)
-when the decomposition does not at least halve its size (``COMPRESS_GAIN``).
+transition rows and rewards of every class) is constant. A group needs only its mass per class ``m_g(c)``: every
+objective and prediction term only reads ``m_g``, and its free parents may take any marginals ``w_{g,j}`` of total
+mass ``sum_c m_g(c)`` (a product distribution on the group realizes them). Those marginals only enter the singleton
+consistency rows of parent j, summed over the groups, so they aggregate exactly into one marginal per free parent:
+``W_j(x)`` for x < card_j - 1 with ``sum_x W_j(x) <= sum_{g: j free} sum_c m_g(c)`` (the last value is the slack;
+any such ``W_j`` splits back into per-group marginals in proportion to the group masses). So the LP's value is
+unchanged while, e.g., a crossing_traffic robot factor shrinks from every obstacle combination to a handful of
+groups. Members of invariants in the scope are never free (their allowed combinations are not a product). A factor
+keeps its plain layout (one group per assignment) when the decomposition does not shrink it by at least 10%
+(``COMPRESS_GAIN``).
 """
 
 from __future__ import annotations
@@ -29,9 +32,10 @@ import numpy as np
 
 from planner.mdp import FactoredMDP
 
-# A factor is decomposed only when its columns plus the added (w) rows fall below this fraction of its plain columns
-# (the extra rows cost more than they save otherwise; e.g. game_of_life's neighbour-count rules barely compress).
-COMPRESS_GAIN = 0.5
+# A factor is decomposed only when its columns plus the added (w) rows fall below this fraction of its plain columns.
+# Measured (CPU seconds per decision, lookahead 9): 0.9 beats 0.5 on game_of_life_5 (1.26 vs 1.90), sysadmin_10
+# (4.39 vs 8.37) and skill_teaching_10 (1.79 vs 2.60).
+COMPRESS_GAIN = 0.9
 
 
 @dataclass(frozen=True)
@@ -58,19 +62,18 @@ class Factor:
         return int(self.context.shape[0])
 
     @property
-    def free_pairs(self) -> np.ndarray:
-        """(P, 2) the (group, parent position) pairs with a free parent, group-major."""
-        return np.argwhere(self.context < 0)
+    def free_positions(self) -> np.ndarray:
+        """Parent positions that are free in at least one group (each has one aggregated marginal ``W_j``)."""
+        return np.flatnonzero(np.any(self.context < 0, axis=0)) if self.context.size else np.zeros(0, np.int64)
 
     @property
     def n_marginal_columns(self) -> int:
-        """Columns of the free-parent marginals ``w``: sum over free pairs of card - 1."""
-        pairs = self.free_pairs
-        return int(np.sum(np.asarray(self.cards, dtype=np.int64)[pairs[:, 1]] - 1)) if pairs.size else 0
+        """Columns of the aggregated free-parent marginals ``W``: sum over free positions of card - 1."""
+        return int(np.sum(np.asarray(self.cards, dtype=np.int64)[self.free_positions] - 1))
 
     @property
     def size(self) -> int:
-        """LP columns of the factor: ``m`` (G * n_classes) then ``w``."""
+        """LP columns of the factor: ``m`` (G * n_classes) then ``W``."""
         return self.n_groups * self.n_classes + self.n_marginal_columns
 
 
@@ -236,8 +239,8 @@ def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool) -
         members = {m for inv in mdp.invariants for m in inv.members} if invariants else set()
         fixed_only = np.array([v in members for v in scope], dtype=bool)
         context, reps = decompose(assignments, labels.ravel(), fixed_only, cards)
-        free = context < 0
-        extra = int(np.sum(free * (np.asarray(cards) - 1))) + int(free.sum())  # w columns and (w) rows
+        free = np.any(context < 0, axis=0)
+        extra = int(np.sum(free * (np.asarray(cards) - 1))) + int(free.sum())  # W columns and (w) rows
         if context.shape[0] * n_cls + extra > COMPRESS_GAIN * assignments.shape[0] * n_cls:
             context, reps = assignments, np.arange(assignments.shape[0])
     else:

@@ -10,23 +10,22 @@ covers slices ``t = 1 .. K-1`` and the state and first action enter only through
 The factors of a slice (``planner.agents.vilp_factors``): one per transition at interior slices (t <= K-2), with
 the reward terms hosted in them, and reward-only factors; at the last slice only reward factors. Each factor is a set
 of groups g (a context of fixed parent values, the other parents free) with per-class masses ``m_g(c)`` and, for
-every free parent j, marginals ``w_{g,j}(x)``; without compression every group is one parent assignment, and then
-``m_g(c)`` is the Lemma's pseudomarginal ``q_t^i(x_pa(i), c)``.
+every parent j free in some group an aggregated marginal ``W_j(x)``; without compression every group is one parent
+assignment, and then ``m_g(c)`` is the Lemma's pseudomarginal ``q_t^i(x_pa(i), c)``.
 
 Variables per slice t (all >= 0), laid out slice after slice, each slice as ``[mu | q | factor blocks]``:
 
 * ``mu_t^v(x)`` for every variable v and value x < card(v): singleton marginals;
 * ``q_t(a)`` for every flat action a: the action marginal shared by every factor of the slice;
-* per factor: ``m_g(c)`` (G x n_classes, group-major), then ``w_{g,j}(x)`` for every free (g, j), x < card_j - 1.
+* per factor: ``m_g(c)`` (G x n_classes, group-major), then ``W_j(x)`` for every free position j, x < card_j - 1.
 
 Rows, for every slice t = 1 .. K-1:
 
 * (a) ``sum_a q_t(a) = 1``;
 * (b) singleton consistency, for every factor, parent position j (variable v) and value x < card(v) - 1:
-  ``sum_{g: context_j = x, c} m_g(c) + sum_{g: j free} w_{g,j}(x) = mu_t^v(x)`` (the last value follows from
-  normalization);
+  ``sum_{g: context_j = x, c} m_g(c) + W_j(x) = mu_t^v(x)`` (the last value follows from normalization);
 * (c) action consistency, for every factor and class c: ``sum_g m_g(c) = sum_{a in c} q_t(a)``;
-* (w) free marginals, for every free (g, j): ``sum_{x < card_j - 1} w_{g,j}(x) <= sum_c m_g(c)``;
+* (w) free marginals, for every free position j: ``sum_{x < card_j - 1} W_j(x) <= sum_{g: j free, c} m_g(c)``;
 * (d) prediction, for t >= 2, every variable v and value x: ``mu_t^v(x) = sum_{g, c} T_v(x | g, c) m_g(c)`` over the
   transition factor of v at slice t-1;
 * (e) invariants, for t >= 2: ``sum_{v in G} mu_t^v(1) = 1`` (exactly one) or ``<= 1`` (at most one).
@@ -108,12 +107,8 @@ def _factor_rows(f: Factor, col: int, base: int, q0: int, offsets: np.ndarray, t
     n_g, n_cls = f.n_groups, f.n_classes
     m = col + np.arange(n_g * n_cls).reshape(n_g, n_cls)
     cards = np.asarray(f.cards, dtype=np.int64)
-    pairs = f.free_pairs                                    # (P, 2): group, parent position
-    per_pair = cards[pairs[:, 1]] - 1                       # w columns of each free pair
-    pair_of_w = np.repeat(np.arange(len(pairs)), per_pair)
-    w_start = np.concatenate([[0], np.cumsum(per_pair)])[:-1]
-    w_cols = col + n_g * n_cls + np.arange(int(per_pair.sum()))
-    w_value = np.arange(w_cols.size) - np.repeat(w_start, per_pair)
+    free = f.free_positions
+    w_first = col + n_g * n_cls + np.concatenate([[0], np.cumsum(cards[free] - 1)])[:-1]
     # (b) singleton consistency, values 0 .. card-2 of every parent position
     first_b = tri.new_rows(int(np.sum(cards - 1)), 0.0, 0.0)
     row_of_position = first_b + np.concatenate([[0], np.cumsum(cards - 1)])[:-1]
@@ -122,17 +117,18 @@ def _factor_rows(f: Factor, col: int, base: int, q0: int, offsets: np.ndarray, t
         hit = (values >= 0) & (values < cards[j] - 1)
         tri.add(np.repeat(row_of_position[j] + values[hit], n_cls), m[hit], 1.0)
         tri.add(row_of_position[j] + np.arange(cards[j] - 1), base + offsets[v] + np.arange(cards[j] - 1), -1.0)
-    if w_cols.size:
-        tri.add(row_of_position[pairs[pair_of_w, 1]] + w_value, w_cols, 1.0)
     # (c) action consistency
     first_c = tri.new_rows(n_cls, 0.0, 0.0)
     tri.add(np.broadcast_to(first_c + np.arange(n_cls), (n_g, n_cls)), m, 1.0)
     tri.add(first_c + f.action_class, q0 + np.arange(f.action_class.size), -1.0)
-    # (w) free marginals bounded by the group mass
-    if len(pairs):
-        first_w = tri.new_rows(len(pairs), -np.inf, 0.0)
-        tri.add(first_w + pair_of_w, w_cols, 1.0)
-        tri.add(np.repeat(first_w + np.arange(len(pairs)), n_cls), m[pairs[:, 0]], -1.0)
+    # W_j enters row (b) of parent j and (w): sum_x W_j(x) <= mass of the groups where j is free
+    if free.size:
+        first_w = tri.new_rows(free.size, -np.inf, 0.0)
+        for k, j in enumerate(free):
+            w_cols = w_first[k] + np.arange(cards[j] - 1)
+            tri.add(row_of_position[j] + np.arange(cards[j] - 1), w_cols, 1.0)
+            tri.add(first_w + k, w_cols, 1.0)
+            tri.add(first_w + k, m[f.context[:, j] < 0], -1.0)
     objective.append((m.ravel(), f.reward.ravel()))
 
 

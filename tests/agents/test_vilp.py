@@ -158,8 +158,10 @@ def test_state_violating_an_invariant_drops_invariants(instances: dict[str, Fact
 def lp_values_of(mdp: FactoredMDP, compress: bool, steps: int) -> tuple[np.ndarray, int]:
     model = build_model(mdp, build_layout(mdp, compress=compress), steps)
     glop = GlopModel(model)
-    marginals = VILPAgent(mdp).next_marginals(mdp.init_state)
-    return np.array([glop.solve(marginals[a], None)[1] for a in range(mdp.n_actions)]), model.n_cols
+    agent = VILPAgent(mdp)
+    marginals, rewards = agent.next_marginals(mdp.init_state), agent.immediate_rewards(mdp.init_state)
+    values = np.array([glop.solve(marginals[a], None)[1] for a in range(mdp.n_actions)])
+    return values + rewards, model.n_cols
 
 
 @pytest.mark.parametrize("name", ["crossing_traffic_inst_mdp__1", "elevators_inst_mdp__1"])
@@ -170,6 +172,31 @@ def test_context_decomposition_keeps_the_lp_value(instances: dict[str, FactoredM
     np.testing.assert_allclose(compressed, plain, atol=TOL)
     if name.startswith("crossing"):
         assert small < large / 2
+
+
+def context_specific_mdp(rng: np.random.Generator) -> FactoredMDP:
+    """x0 (3 values) reads x1 (3 values) and x2 only when x0 == 0; x1, x2 read themselves; rewards on x0 and x1."""
+    n_actions = 3
+    base = rng.dirichlet(np.ones(3), size=(3, n_actions))                    # (x0, a, x0')
+    gated = rng.dirichlet(np.ones(3), size=(3, 2, n_actions))                # (x1, x2, a, x0')
+    t0 = np.broadcast_to(base[:, None, None], (3, 3, 2, n_actions, 3)).copy()
+    t0[0] = gated
+    t1 = rng.dirichlet(np.ones(3), size=(3, n_actions))
+    t2 = rng.dirichlet(np.ones(2), size=(2, n_actions))
+    rewards = [((0,), rng.normal(size=(3, n_actions))), ((1,), np.repeat(rng.normal(size=(3, 1)), 3, axis=1))]
+    return mdps.build_mdp("context_specific", [3, 3, 2], [(0, 1, 2), (1,), (2,)], [t0, t1, t2], rewards, n_actions,
+                          [1, 2, 0], 5)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_context_decomposition_on_multivalued_parents(seed: int) -> None:
+    mdp = context_specific_mdp(np.random.default_rng(seed))
+    layout = build_layout(mdp)
+    assert any(np.any(f.context < 0) for f in layout.interior)
+    compressed, _ = lp_values_of(mdp, True, 5)
+    plain, _ = lp_values_of(mdp, False, 5)
+    np.testing.assert_allclose(compressed, plain, atol=TOL)
+    assert np.all(compressed >= brute_q(mdp, mdp.init_state, 5) - TOL)
 
 
 def test_decompose_returns_constant_product_groups() -> None:
