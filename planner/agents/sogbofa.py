@@ -15,15 +15,20 @@ tangent to the simplex (its mean over actions removed, so adding a constant to e
 so that its largest entry moves a probability by the restart's step size, and projected back onto the simplex; a
 step that does not improve the objective is undone and the step size halved (it grows by 1.25 after an accepted
 step). A restart stops when its step size falls below ``_MIN_STEP``, its gradient vanishes, or its objective gained
-less than ``_STALL_TOL`` (relative) over the last ``_WINDOW`` updates; the decision stops when
-every restart stopped, after ``updates`` updates, or at the deadline. Restart 0 is the previous decision's plan
-shifted by one step (warm start), restart 1 the uniform plan, the others random Dirichlet plans from the agent's
-generator. At the end every restart's plan is rounded (the most probable action of every step) and the rounded plans
-are scored in one pass; the best restart's first-step most probable action is played, and ``value`` is the score of
-its rounded plan. Restarts are compared after rounding because the relaxed objective of a mixed plan is biased
-upward by the product approximation (two variables driven by the same random action are treated as independent),
-which on the paper's reactivity-avoidance MDP makes a mixed plan look better than every deterministic one; for a
-deterministic plan of a deterministic MDP the product approximation is exact.
+less than ``_STALL_TOL`` (relative) over the last ``_WINDOW`` updates; the decision stops when every restart stopped,
+after ``updates`` updates, or at the deadline. Restart 0 is the previous decision's plan shifted by one step (warm
+start), then the uniform plan, then random Dirichlet plans from the agent's generator.
+
+Read-out. Every restart's plan is rounded (the most probable action of every step); these plans and the N_a constant
+plans ("always a") seed a discrete polish: coordinate ascent that tries every flat action at one step of every seed
+in one batched pass (full sweeps when the work ``B * N_a * K^2 * table entries`` fits ``_POLISH_BUDGET``, otherwise
+only the best seed and only its first step). The played action is the first action of the best polished plan
+(ties between first actions broken by the agent's generator) and ``value`` is that plan's score. Plans are compared
+after rounding because the relaxed objective of a mixed plan is biased upward by the product approximation (two
+variables driven by the same random action are treated as independent): on the paper's reactivity-avoidance MDP a
+mixed plan scores above every deterministic one. A deterministic plan of a deterministic MDP is scored exactly.
+The gradient ascent is a local method: on small random deterministic MDPs it misses the optimal open-loop plan on a
+few percent of states, which the constant seeds and the polish reduce but do not remove (see the tests).
 """
 
 from __future__ import annotations
