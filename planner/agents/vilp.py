@@ -31,13 +31,14 @@ from planner.agents.vilp_factors import Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
 from planner.mdp import FactoredMDP
 
-INVARIANTS_OPTION = Option("invariants", bool, True,
-                           "add the MDP's exactly-one / at-most-one invariants as LP constraints")
 # Without presolve GLOP keeps its basis when only bounds change, and the dual simplex re-optimizes from it in a few
 # dozen iterations (measured on sysadmin_inst_mdp__1, lookahead 9: ~20 iterations per re-solve instead of ~450 cold).
 # Maros' initial basis cuts the cold solve (navigation_inst_mdp__10, lookahead 9: 11.6 s CPU instead of 31.8 s).
 GLOP_PARAMETERS = "use_preprocessing: false, use_dual_simplex: true, initial_basis: MAROS"
 NO_TIME_LIMIT_MS = 10**9
+
+INVARIANTS_OPTION = Option("invariants", bool, True,
+                           "add the MDP's exactly-one / at-most-one invariants as LP constraints")
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
@@ -100,6 +101,7 @@ class VILPAgent(Agent):
         return total
 
     def satisfies_invariants(self, state: np.ndarray) -> bool:
+        """Whether ``state`` (n,) respects every exactly-one / at-most-one group of the MDP."""
         for inv in self.mdp.invariants:
             count = int(np.sum(state[list(inv.members)] == 1))
             if count > 1 or (inv.kind == "exactly_one" and count != 1):
@@ -117,8 +119,12 @@ class VILPAgent(Agent):
         return self._models[key]
 
     # ------------------------------------------------------------------ decision
-    def lp_values(self, state: np.ndarray, steps: int, deadline: float | None = None) -> tuple[np.ndarray, dict]:
-        """LP value (N_a,) of every first action (NaN where no LP solve finished) and the solve log."""
+    def lp_values(self, state: np.ndarray, steps: int,
+                  deadline: float | None = None) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
+        """LP value (N_a,) of every first action (NaN where no LP solve finished) and the solve log.
+
+        First actions with identical next-state distributions and immediate reward share one solve.
+        """
         rewards = self.immediate_rewards(state)
         log: dict[str, float | int | str | bool] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0,
                                                     "failed_solves": 0, "invariants_dropped": False,
@@ -130,7 +136,7 @@ class VILPAgent(Agent):
             use_inv = False
             log["invariants_dropped"] = True
         marginals = self.next_marginals(state)
-        signatures, first, inverse = np.unique(np.column_stack([marginals, rewards]), axis=0, return_index=True,
+        _, first, inverse = np.unique(np.column_stack([marginals, rewards]), axis=0, return_index=True,
                                                return_inverse=True)
         primary = self.glop_model(steps, use_inv)
         log["lp_columns"], log["lp_rows"] = primary.model.n_cols, primary.model.n_rows
