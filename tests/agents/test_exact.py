@@ -153,3 +153,15 @@ def test_navigation_1_simulated_return_agrees_with_value() -> None:
     returns = np.array([run_episode(mdp, agent, seed).total for seed in range(150)])
     se = returns.std(ddof=1) / np.sqrt(len(returns))
     assert abs(returns.mean() - optimal_value(mdp, mdp.init_state, mdp.horizon)) < 3.5 * max(se, 1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["sysadmin_inst_mdp__1", "elevators_inst_mdp__1"])
+def test_real_instance_simulated_return_agrees_with_value(name: str) -> None:
+    from planner.rddl import catalog
+
+    mdp = catalog.load(name)
+    agent = build_agent("exact", mdp)
+    returns = np.array([run_episode(mdp, agent, seed).total for seed in range(100)])
+    se = returns.std(ddof=1) / np.sqrt(len(returns))
+    assert abs(returns.mean() - optimal_value(mdp, mdp.init_state, mdp.horizon)) < 3.5 * max(se, 1e-9)
