@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "with the error); the exit status is then 1.")
     p.add_argument("--agents", default=DEFAULT_AGENTS, help=f"comma-separated agents (default {DEFAULT_AGENTS})")
     p.add_argument("--instances", required=True, metavar="SPEC",
-                   help="ippc2011, a domain (sysadmin), DOMAIN:1-10, DOMAIN:1,3, full names, .npz files; "
+                   help="ippc2011, a domain (sysadmin), DOMAIN:1-10, DOMAIN:1,3, ippc2011:1 (instance 1 of every "
+                        "domain), full names, .npz files; "
                         "comma separated, e.g. sysadmin:1-10,game_of_life:1")
     p.add_argument("--episodes", type=int, default=30, help="episodes per run and instance (default 30)")
     p.add_argument("--lookahead", default="4,9",

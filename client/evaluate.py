@@ -55,7 +55,8 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
     """Resolve ``SPEC`` to instances, in order, without duplicates.
 
     Items are comma separated: ``ippc2011`` (all shipped), ``sysadmin`` (its ten instances), ``sysadmin:1-3``,
-    ``sysadmin:2`` and bare numbers/ranges continuing the previous domain (``sysadmin:1,3,5-6``), full names
+    ``sysadmin:2`` and bare numbers/ranges continuing the previous domain (``sysadmin:1,3,5-6``), the same
+    numbers in every domain (``ippc2011:1,5,10``), full names
     (``sysadmin_inst_mdp__3``) and ``.npz`` files written by ``ippc compile -o``.
     """
     from planner.rddl import catalog
@@ -68,7 +69,7 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
 
     def bad(item: str, why: str) -> ValueError:
         return ValueError(f"instance spec {spec!r}: {why} in {item!r}; use {COLLECTION}, a domain "
-                          f"({', '.join(domains)}), DOMAIN:1-10, DOMAIN:1,3,5, a full instance name such as "
+                          f"({', '.join(domains)}), DOMAIN:1-10, DOMAIN:1,3,5, {COLLECTION}:1,5, a full instance name such as "
                           f"sysadmin_inst_mdp__3, or a .npz file")
 
     def indices(item: str, domain: str, text: str) -> list[str]:
@@ -98,14 +99,14 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
             current = item
         elif ":" in item:
             domain, _, rest = item.partition(":")
-            if domain not in domains:
+            if domain != COLLECTION and domain not in domains:
                 raise bad(item, f"unknown domain {domain!r}")
-            out += indices(item, domain, rest)
             current = domain
+            out += [name for d in (domains if domain == COLLECTION else [domain]) for name in indices(item, d, rest)]
         elif re.fullmatch(r"\d+(-\d+)?", item):
             if current is None:
                 raise bad(item, "an instance number without a domain before it")
-            out += indices(item, current, item)
+            out += [name for d in (domains if current == COLLECTION else [current]) for name in indices(item, d, item)]
         elif item.endswith(".npz"):
             if not Path(item).is_file():
                 raise bad(item, f"no such file {item!r}")

@@ -58,6 +58,9 @@ def test_instance_specs_select_domains_ranges_and_names() -> None:
     assert names("sysadmin:2,5-6,traffic:10") == ["sysadmin_inst_mdp__2", "sysadmin_inst_mdp__5",
                                                    "sysadmin_inst_mdp__6", "traffic_inst_mdp__10"]
     assert names("recon_inst_mdp__4, sysadmin:4,recon:4") == ["recon_inst_mdp__4", "sysadmin_inst_mdp__4"]
+    every_domain = lambda k: [f"{d}_inst_mdp__{k}" for d in catalog.domains()]  # noqa: E731
+    assert names("ippc2011:1") == every_domain(1)
+    assert names("ippc2011:1,10") == every_domain(1) + every_domain(10)
 
 
 @pytest.mark.parametrize("spec, message", [
