@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the ippc command line does; before numpy is imported
+
+import numpy as np  # noqa: E402
 
 from planner.agents import REGISTRY, AgentError, build_agent
 from planner.mdp import FactoredMDP

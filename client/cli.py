@@ -9,8 +9,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
+
+# The planners multiply many small matrices: BLAS threads only add contention on top of the process-level
+# parallelism (worker pools, --workers). Set before numpy is imported; spawned workers inherit it.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 COMMAND_MODULES = (
     "client.cmd_rddl",
