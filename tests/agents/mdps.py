@@ -116,13 +116,16 @@ def random_factored_mdp(rng: np.random.Generator, cardinality: tuple[int, ...] =
 
 
 # ------------------------------------------------------------------------------------ the reactivity MDP
-REACTIVITY_T = 7
+# The paper's "T = 7 time steps" are the states x_1..x_7: six transitions. (With seven, an open-loop plan can do
+# better than 0.33 — brute force over all 8^7 sequences gives 0.384 — and the example loses its point.)
+REACTIVITY_T = 6
 
 
 def reactivity_mdp() -> FactoredMDP:
     """The reactivity-avoidance MDP of the paper's appendix.
 
-    Variables: x0 = location (6 values, goal 0), x1 = knob (6 values), x2 = clock (T+1 values, deterministic +1).
+    Variables: x0 = location (6 values, goal 0), x1 = knob (6 values), x2 = clock (T+1 values, deterministic +1);
+    T = REACTIVITY_T transitions.
     Actions 0..5 move the location by +a mod 6 (with probability knob/5; else to the goal), action 6 / 7 turn the knob
     down / up; at the goal or after a knob action the location jumps uniformly to 1..5. The reward is read when the
     clock shows T (the state after T transitions): 1.0 at the goal with the knob at 5, 0.33 at the goal with the knob

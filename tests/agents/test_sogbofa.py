@@ -104,10 +104,10 @@ def test_one_variable_value_is_a_conformant_plan_value(seed: int) -> None:
         assert agent.last.value <= expected_q(flat, 5)[state].max() + 1e-9
 
 
-def test_reactivity_avoidance_collects_one_third(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_reactivity_avoidance_collects_one_third() -> None:
     """The paper's MDP with its T = 7 time steps (x_1..x_7, six transitions): replanning every step, the conformant
     planner turns the knob down and collects 0.33, while the optimal reactive policy collects 1.0."""
-    monkeypatch.setattr(mdps, "REACTIVITY_T", 6)
+    assert mdps.REACTIVITY_T == 6
     mdp = mdps.reactivity_mdp()
     agent = build_agent("sogbofa", mdp)
     exact = build_agent("exact", mdp)
