@@ -7,7 +7,9 @@ K-step reward ``Q*_K(s, a0)``; the agent plays the argmax (ties broken by ``brea
 One GLOP model per (lookahead, invariants) is built once from sparse arrays (``fill_model_from_sparse_data`` ->
 ``MPModelProto`` -> ``pywraplp.Solver.LoadModelFromProto``) and kept: a decision only changes the bounds of the
 slice-1 singleton marginals (the exact next-state distributions under (s, a0)), so GLOP re-solves warm from its last
-basis. First actions with the same next-state distributions and immediate reward share one solve.
+basis. First actions with the same next-state distributions and immediate reward share one solve; when all of them
+are the same (e.g. crossing_traffic once the robot is gone) the choice is a pure tie and no LP is solved
+(``Diagnostics.value`` is None, ``extra["skipped"]`` says why) unless ``solve_ties`` is set.
 
 Failures never crash a decision: when the invariant model is infeasible for an action (a state outside the reachable
 set can break an invariant) that action is re-solved without invariants; an action whose LP still does not reach
@@ -39,6 +41,9 @@ NO_TIME_LIMIT_MS = 10**9
 
 INVARIANTS_OPTION = Option("invariants", bool, True,
                            "add the MDP's exactly-one / at-most-one invariants as LP constraints")
+SOLVE_TIES_OPTION = Option("solve_ties", bool, False,
+                           "solve the LP even when every first action has the same next-state distributions and "
+                           "immediate reward (a pure tie; by default the action is drawn and the value not computed)")
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
@@ -76,7 +81,7 @@ class VILPAgent(Agent):
     """Argmax over first actions of the VI LP upper bound on the K-step expected reward."""
 
     name = "vilp"
-    options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION)
+    options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
@@ -119,11 +124,12 @@ class VILPAgent(Agent):
         return self._models[key]
 
     # ------------------------------------------------------------------ decision
-    def lp_values(self, state: np.ndarray, steps: int,
-                  deadline: float | None = None) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
+    def lp_values(self, state: np.ndarray, steps: int, deadline: float | None = None,
+                  skip_ties: bool = False) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
         """LP value (N_a,) of every first action (NaN where no LP solve finished) and the solve log.
 
-        First actions with identical next-state distributions and immediate reward share one solve.
+        First actions with identical next-state distributions and immediate reward share one solve; with
+        ``skip_ties``, nothing is solved when they are all identical (``log["skipped"]`` is set, values are NaN).
         """
         rewards = self.immediate_rewards(state)
         log: dict[str, float | int | str | bool] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0,
@@ -140,6 +146,9 @@ class VILPAgent(Agent):
                                                return_inverse=True)
         primary = self.glop_model(steps, use_inv)
         log["lp_columns"], log["lp_rows"] = primary.model.n_cols, primary.model.n_rows
+        if len(first) == 1 and skip_ties:
+            log["skipped"] = "every first action has the same LP"
+            return np.full(self.mdp.n_actions, np.nan), log
         unique_values = np.full(len(first), np.nan)
         for k in np.argsort(first):
             if deadline is not None and time.monotonic() >= deadline and np.isfinite(unique_values).any():
@@ -165,9 +174,12 @@ class VILPAgent(Agent):
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         steps = self.lookahead_for(steps_left)
-        values, log = self.lp_values(state, steps, deadline)
+        values, log = self.lp_values(state, steps, deadline, skip_ties=not self.config["solve_ties"])
         self.last_values = values
         solved = np.isfinite(values)
+        if "skipped" in log:
+            return Diagnostics(action=self.break_tie(np.zeros(self.mdp.n_actions)), value=None, iterations=0,
+                               converged=True, extra=log)
         if solved.any():
             scores = np.where(solved, values, -np.inf)
             action = self.break_tie(scores)

@@ -246,6 +246,21 @@ def test_past_deadline_still_returns_a_solved_action() -> None:
     assert np.isfinite(agent.last_values[action])
 
 
+def test_all_equivalent_first_actions_skip_the_lp(instances: dict[str, FactoredMDP]) -> None:
+    """crossing_traffic without a robot: every action leads to the same distributions, a pure tie."""
+    mdp = instances["crossing_traffic_inst_mdp__1"]
+    robot = [i for i, name in enumerate(mdp.state_names) if name.startswith("robot-at")]
+    state = mdp.init_state.copy()
+    state[robot] = 0
+    skipping, solving = VILPAgent(mdp, lookahead=3), VILPAgent(mdp, lookahead=3, solve_ties=True)
+    skipping.act(state, 40)
+    assert skipping.last.value is None and skipping.last.extra["solves"] == 0 and "skipped" in skipping.last.extra
+    solving.act(state, 40)
+    values, _ = skipping.lp_values(state, 3)
+    assert solving.last.extra["solves"] == 1
+    np.testing.assert_allclose(values, solving.last.value, atol=TOL)
+
+
 # ------------------------------------------------------------------------------------------ options and errors
 @pytest.mark.parametrize("options, message", [
     ({"lookahead": 0}, "lookahead: 0 is below the minimum"),
