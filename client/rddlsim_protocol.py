@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Literal, TextIO
 from xml.sax.saxutils import escape
 
+from planner.rddl import naming
 from planner.rddl.naming import ground_name  # the project's one naming rule, re-exported for the bridge
 
 FRAMINGS: tuple[str, ...] = ("nul", "newlines", "auto")
@@ -40,8 +41,6 @@ MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 XML_DECLARATION = '<?xml version="1.0" encoding="UTF-8"?>'
 _RECV_CHUNK = 1 << 16
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
-_OBJECT = re.compile(r"[A-Za-z0-9_@\-]+")
-_GROUND = re.compile(r"(?P<name>[A-Za-z_][A-Za-z0-9_\-]*)(?:\((?P<args>[^()]*)\))?")
 
 
 # ---------------------------------------------------------------------------------------------------- errors
@@ -95,16 +94,11 @@ class ActionError(RDDLSimError):
 
 # ---------------------------------------------------------------------------------------------------- naming
 def split_ground_name(fluent: str) -> tuple[str, tuple[str, ...]]:
-    """Inverse of ``ground_name``: ``"alive(x1,y2)" -> ("alive", ("x1", "y2"))``; ``ActionError`` if malformed."""
-    match = _GROUND.fullmatch(fluent) if isinstance(fluent, str) else None
-    if match is None:
-        raise ActionError(f"{fluent!r} is not a ground fluent name like reboot(c1) or move-north")
-    raw = match.group("args")
-    args = tuple(a.strip() for a in raw.split(",")) if raw is not None and raw.strip() else ()
-    for arg in args:
-        if not _OBJECT.fullmatch(arg):
-            raise ActionError(f"{fluent!r}: argument {arg!r} is not an object name")
-    return match.group("name"), args
+    """``planner.rddl.naming.split_ground_name``, with ``ActionError`` for a malformed name."""
+    try:
+        return naming.split_ground_name(fluent)
+    except ValueError as exc:
+        raise ActionError(str(exc)) from None
 
 
 # ---------------------------------------------------------------------------------------------------- task
