@@ -42,16 +42,15 @@ from __future__ import annotations
 
 import itertools
 import logging
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from planner.mdp import FactoredMDP, Invariant
+from planner.rddl.naming import split_ground_name
 
 _LOG = logging.getLogger(__name__)
-_NAME = re.compile(r"^(?P<fluent>[^(),\s]+)(?:\((?P<args>[^()]*)\))?$")
 _ZERO = 1e-12
 DEFAULT_MAX_ASSIGNMENTS = 1 << 22
 _CHUNK = 1 << 14
@@ -86,16 +85,10 @@ class _TooLarge(Exception):
 
 def parse_state_name(name: str) -> tuple[str, tuple[str, ...]] | None:
     """``'at(e0,f1)' -> ('at', ('e0', 'f1'))``, ``'on' -> ('on', ())``; ``None`` if the name has another shape."""
-    match = _NAME.match(name)
-    if match is None:
+    try:
+        return split_ground_name(name)
+    except ValueError:
         return None
-    args = match.group("args")
-    if args is None:
-        return match.group("fluent"), ()
-    parts = tuple(a.strip() for a in args.split(","))
-    if any(not a for a in parts):
-        return None
-    return match.group("fluent"), parts
 
 
 def candidate_groups(mdp: FactoredMDP) -> tuple[Candidate, ...]:
