@@ -23,36 +23,16 @@ import numpy as np
 
 from planner.agents import AgentError, build_agent
 from planner.agents.exact import solver_for
-from planner.mdp import FactoredMDP
 from planner.rddl import catalog
-from planner.simulator import Simulator
 
-
-def instance_names(spec: str) -> list[str]:
-    """``sysadmin:1,5;elevators:1`` or ``all:1,5,10`` -> competition names."""
-    names = []
-    for part in spec.split(";"):
-        domain, _, indices = part.partition(":")
-        for d in (catalog.domains() if domain == "all" else [domain]):
-            names += [f"{d}_inst_mdp__{int(k)}" for k in indices.split(",")]
-    return names
-
-
-def random_states(mdp: FactoredMDP, length: int) -> list[np.ndarray]:
-    """States s_0 .. s_{length-1} of a uniformly random episode (simulator and policy seed 0)."""
-    rng = np.random.default_rng(0)
-    sim = Simulator(mdp, 0)
-    states = [sim.reset()]
-    for t in range(length - 1):
-        states.append(sim.step(states[-1], int(rng.integers(mdp.n_actions)), t)[0])
-    return states
+from common import instance_names, random_trajectory
 
 
 def latency(args: argparse.Namespace) -> None:
     print(f"{'agent':9} {'K':>2} {'instance':30} {'median s':>9} {'p90 s':>9} {'updates':>8} {'conv':>5}")
     for name in instance_names(args.instances):
         mdp = catalog.load(name)
-        states = random_states(mdp, args.start + args.decisions)
+        states = random_trajectory(mdp, args.start + args.decisions)
         for agent_name in args.agents.split(","):
             for k in (int(x) for x in args.lookaheads.split(",")):
                 agent = build_agent(agent_name, mdp, lookahead=k)

@@ -24,37 +24,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the ippc command line d
 
 import numpy as np  # noqa: E402
 
-from planner.agents import REGISTRY, AgentError, build_agent
-from planner.mdp import FactoredMDP
-from planner.rddl import catalog
-from planner.simulator import Simulator
+from common import instance_names, random_trajectory  # noqa: E402
+from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
+from planner.rddl import catalog  # noqa: E402
 
 NO_LOOKAHEAD = {"noop", "random", "exact"}
 DEFAULT_AGENTS = "vbp,vilp,sogbofa,arollout,random,noop"
-
-
-def instance_names(spec: str) -> list[str]:
-    """``sysadmin:1,5`` or ``all:1,5,10`` -> competition names."""
-    names = []
-    for part in spec.split(";"):
-        domain, _, indices = part.partition(":")
-        domains = catalog.domains() if domain == "all" else [domain]
-        for d in domains:
-            for k in indices.split(","):
-                names.append(f"{d}_inst_mdp__{int(k)}")
-    return names
-
-
-def trajectory(mdp: FactoredMDP, length: int) -> list[np.ndarray]:
-    """States s_0 .. s_{length-1} of a uniformly random episode (seed 0)."""
-    rng = np.random.default_rng(0)
-    sim = Simulator(mdp, 0)
-    state = sim.reset()
-    states = [state]
-    for t in range(length - 1):
-        state, _ = sim.step(state, int(rng.integers(mdp.n_actions)), t)
-        states.append(state)
-    return states
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -87,7 +62,7 @@ def main() -> int:
     print(f"{'agent':9} {'K':>2} {'instance':32} {'median s':>9} {'p90 s':>9} {'first s':>9}")
     for name in names:
         mdp = catalog.load(name)
-        states = trajectory(mdp, args.start + args.decisions)
+        states = random_trajectory(mdp, args.start + args.decisions)
         for agent_name in agents:
             for k in ([None] if agent_name in NO_LOOKAHEAD else lookaheads):
                 key = (agent_name, k, name)

@@ -25,32 +25,9 @@ import time
 import numpy as np
 
 from planner.agents.vbp import VBPAgent
-from planner.mdp import FactoredMDP
 from planner.rddl import catalog
-from planner.simulator import Simulator
 
-
-def instance_names(specs: list[str]) -> list[str]:
-    """``sysadmin:1,5`` or ``all:1`` -> competition names."""
-    names = []
-    for spec in specs:
-        domain, _, indices = spec.partition(":")
-        for d in (catalog.domains() if domain == "all" else [domain]):
-            names += [f"{d}_inst_mdp__{k}" for k in indices.split(",")]
-    return names
-
-
-def states_of(mdp: FactoredMDP, start: int, count: int) -> list[tuple[int, np.ndarray]]:
-    """(step, state) pairs of a random-agent trajectory (seed 0), steps start .. start + count - 1."""
-    rng = np.random.default_rng(0)
-    sim = Simulator(mdp, 0)
-    state = sim.reset()
-    out = []
-    for t in range(min(mdp.horizon, start + count)):
-        if t >= start:
-            out.append((t, state))
-        state, _ = sim.step(state, int(rng.integers(mdp.n_actions)), t)
-    return out
+from common import instance_names, random_trajectory
 
 
 def settings(pairs: list[str]) -> list[dict[str, str]]:
@@ -72,9 +49,10 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], help="option=value1,value2 (repeatable)")
     parser.add_argument("--regret", action="store_true", help="compare with the exact solver (small instances)")
     args = parser.parse_args()
-    for name in instance_names(args.instances):
+    for name in instance_names(";".join(args.instances)):
         mdp = catalog.load(name)
-        states = states_of(mdp, args.start, args.decisions)
+        trajectory = random_trajectory(mdp, args.start + args.decisions)
+        states = list(enumerate(trajectory))[args.start:]
         exact_q = None
         if args.regret:
             from planner.agents.exact import solver_for
