@@ -120,18 +120,19 @@ def check_against_exact(mdp: FactoredMDP, steps: int) -> None:
         assert np.all(values <= without + TOL)
 
 
-@pytest.mark.parametrize("name, steps", [("sysadmin_inst_mdp__1", 9), ("game_of_life_inst_mdp__1", 9),
-                                         ("skill_teaching_inst_mdp__1", 9), ("elevators_inst_mdp__1", 5),
-                                         ("crossing_traffic_inst_mdp__1", 4)])
-def test_instance_lp_bounds_exact_at_short_lookahead(instances: dict[str, FactoredMDP], name: str,
-                                                     steps: int) -> None:
-    check_against_exact(instances[name], steps)
+@pytest.mark.parametrize("name", ["sysadmin_inst_mdp__1", "skill_teaching_inst_mdp__1", "elevators_inst_mdp__1"])
+def test_instance_lp_bounds_exact_at_full_horizon(instances: dict[str, FactoredMDP], name: str) -> None:
+    check_against_exact(instances[name], instances[name].horizon)
+
+
+@pytest.mark.parametrize("name", ["game_of_life_inst_mdp__1", "crossing_traffic_inst_mdp__1"])
+def test_instance_lp_bounds_exact_at_lookahead_9(instances: dict[str, FactoredMDP], name: str) -> None:
+    check_against_exact(instances[name], 9)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["sysadmin_inst_mdp__1", "game_of_life_inst_mdp__1", "skill_teaching_inst_mdp__1",
-                                  "elevators_inst_mdp__1", "crossing_traffic_inst_mdp__1"])
-def test_instance_lp_bounds_exact_at_full_horizon(instances: dict[str, FactoredMDP], name: str) -> None:
+@pytest.mark.parametrize("name", ["game_of_life_inst_mdp__1", "crossing_traffic_inst_mdp__1"])
+def test_large_instance_lp_bounds_exact_at_full_horizon(instances: dict[str, FactoredMDP], name: str) -> None:
     check_against_exact(instances[name], instances[name].horizon)
 
 
