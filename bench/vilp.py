@@ -17,31 +17,10 @@ import statistics
 import time
 
 import numpy as np
+from common import instance_names, random_trajectory
 
 from planner.agents.vilp import VILPAgent
-from planner.mdp import FactoredMDP
 from planner.rddl import catalog
-from planner.simulator import Simulator
-
-
-def instance_names(spec: str) -> list[str]:
-    """``sysadmin:1,5;elevators:1`` or ``all:1,5,10`` -> competition names."""
-    names = []
-    for part in spec.split(";"):
-        domain, _, indices = part.partition(":")
-        for d in catalog.domains() if domain == "all" else [domain]:
-            names += [f"{d}_inst_mdp__{int(k)}" for k in indices.split(",")]
-    return names
-
-
-def trajectory(mdp: FactoredMDP, length: int) -> list[np.ndarray]:
-    """States s_0 .. s_{length-1} of a uniformly random episode (seed 0)."""
-    rng = np.random.default_rng(0)
-    sim = Simulator(mdp, 0)
-    states = [sim.reset()]
-    for t in range(length - 1):
-        states.append(sim.step(states[-1], int(rng.integers(mdp.n_actions)), t)[0])
-    return states
 
 
 def main() -> int:
@@ -55,7 +34,7 @@ def main() -> int:
           f"{'cpu':>7s} {'solves':>6s} {'iters':>7s}")
     for name in instance_names(args.instances):
         mdp = catalog.load(name)
-        states = trajectory(mdp, args.start + args.decisions)
+        states = random_trajectory(mdp, args.start + args.decisions)
         for lookahead in (int(k) for k in args.lookaheads.split(",")):
             agent = VILPAgent(mdp, lookahead=lookahead)
             start = time.perf_counter()
