@@ -15,7 +15,7 @@ from planner.mdp import FactoredMDP
 from planner.rddl import catalog
 from planner.simulator import Simulator
 from tests.server.fake_agents import AGENTS
-from tests.server.helpers import boolean_mdp, free_port, start_daemon, write_config
+from tests.server.helpers import boolean_mdp, free_port, start_daemon, wait_for_planners, write_config
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Fact
 
 def test_session_api(daemon: tuple[str, FactoredMDP]) -> None:
     endpoint, mdp = daemon
-    assert discover_planners(endpoint) == ["sess"]
+    assert wait_for_planners(endpoint, ["sess"]) == ["sess"]
     with PlannerSession(endpoint=endpoint, instance=mdp.name, agent="random", options={"seed": 2}) as s:
         assert isinstance(s.session_id, str) and s.planner_id == "sess"
         assert s.state_names == mdp.state_names and s.action_fluents == mdp.action_fluents

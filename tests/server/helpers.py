@@ -116,3 +116,16 @@ def write_config(path: Path, body: dict[str, Any]) -> Path:
     """Write a JSON config file (JSON is valid JSON5)."""
     path.write_text(json.dumps(body, indent=2))
     return path
+
+
+def wait_for_planners(endpoint: str, expected: list[str], seconds: float = 30.0, **kwargs: Any) -> list[str]:
+    """Poll ``discover_planners`` until it lists exactly ``expected`` (a READY daemon's liveliness token still has to
+    travel through a router, which takes a while on a loaded machine); returns the last listing."""
+    from client.session import discover_planners
+
+    deadline = time.monotonic() + seconds
+    found = discover_planners(endpoint, **kwargs)
+    while found != expected and time.monotonic() < deadline:
+        time.sleep(0.2)
+        found = discover_planners(endpoint, **kwargs)
+    return found

@@ -13,13 +13,13 @@ from pathlib import Path
 import pytest
 
 from client.play import play
-from client.session import PlannerError, PlannerSession, PlannerUnavailable, discover_planners
+from client.session import PlannerError, PlannerSession, PlannerUnavailable
 from planner.agents import build_agent
 from planner.mdp import FactoredMDP
 from planner.simulator import run_episode
 from server import protocol as P
 from tests.server.fake_agents import AGENTS, SleepyAgent
-from tests.server.helpers import Proc, boolean_mdp, free_port, start_daemon, write_config
+from tests.server.helpers import Proc, boolean_mdp, free_port, start_daemon, wait_for_planners, write_config
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Proc, str
 def test_discovery_and_status(served: tuple[Proc, str, FactoredMDP, Path]) -> None:
     daemon, endpoint, mdp, _ = served
     assert "main" in daemon.ready_line
-    assert discover_planners(endpoint, timeout=5.0) == ["main"]
+    assert wait_for_planners(endpoint, ["main"], timeout=5.0) == ["main"]
     with PlannerSession(endpoint=endpoint, instance=mdp.name, agent=None, timeout=10) as s:
         assert s.planner_id == "main" and s.agent == "random" and s.horizon == mdp.horizon
         assert s.state_names == mdp.state_names and s.action_fluents == mdp.action_fluents

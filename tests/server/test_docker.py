@@ -19,7 +19,7 @@ from client.session import PlannerSession, discover_planners
 from planner.agents import build_agent
 from planner.simulator import Simulator, run_episode
 from server.config import load_config
-from tests.server.helpers import ROOT, boolean_mdp, free_port, start_daemon, start_router
+from tests.server.helpers import ROOT, boolean_mdp, free_port, start_daemon, start_router, wait_for_planners
 
 DOCKER = ROOT / "docker"
 
@@ -121,7 +121,7 @@ def test_the_compose_topology_on_loopback(tmp_path: Path) -> None:
     with start_router(tmp_path, router_endpoint, str(DOCKER / "router.json5")):
         with start_daemon(tmp_path, *serve, "--planner-id", "replica-1", name="replica-1"), \
                 start_daemon(tmp_path, *serve, "--planner-id", "replica-2", name="replica-2"):
-            assert discover_planners(router_endpoint, timeout=5.0) == ["replica-1", "replica-2"]
+            assert wait_for_planners(router_endpoint, ["replica-1", "replica-2"], timeout=5.0) == ["replica-1", "replica-2"]
             listing = subprocess.run([sys.executable, "-m", "client.cli", "planners", "--endpoint", router_endpoint],
                                      cwd=ROOT, capture_output=True, text=True, timeout=60)
             assert listing.returncode == 0, listing.stderr
@@ -202,7 +202,7 @@ def test_daemons_come_back_after_a_router_restart(tmp_path: Path) -> None:
     try:
         with start_daemon(tmp_path, "--config", str(DOCKER / "planner.json5"), "--connect", router_endpoint,
                           "--mdp", str(tmp_path / "mdp.npz"), "--agent", "noop", "--planner-id", "survivor"):
-            assert discover_planners(router_endpoint, timeout=5.0) == ["survivor"]
+            assert wait_for_planners(router_endpoint, ["survivor"], timeout=5.0) == ["survivor"]
             router.stop()
             router = start_router(tmp_path, router_endpoint, str(DOCKER / "router.json5"))
             deadline = time.monotonic() + 30

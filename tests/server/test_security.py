@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from client.session import PlannerSession, PlannerUnavailable, discover_planners
-from tests.server.helpers import ROOT, Proc, boolean_mdp, free_port, start_daemon
+from tests.server.helpers import ROOT, Proc, boolean_mdp, free_port, start_daemon, wait_for_planners
 
 EXAMPLES = ROOT / "server" / "examples"
 
@@ -96,4 +96,4 @@ def test_user_password_and_access_control_refuse_unauthorized_clients(workdir: P
             with PlannerSession(endpoint=endpoint, instance="random_factored", planner_id="secure", timeout=2.0,
                                 zenoh_config="mallory.json5"):
                 pass
-        assert discover_planners(endpoint, timeout=2.0, zenoh_config="usrpwd-client.json5") == ["secure"]
+        assert wait_for_planners(endpoint, ["secure"], timeout=2.0, zenoh_config="usrpwd-client.json5") == ["secure"]
