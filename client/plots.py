@@ -17,6 +17,7 @@ _JITTER = 0.07  # horizontal offset between entries, in instance units (the pape
 
 def plot_returns(board: Leaderboard, path: Path, columns: int = 4) -> Path:
     """Write a PNG grid of panels (one per domain, ``columns`` per row); returns ``path``."""
+    from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -27,6 +28,8 @@ def plot_returns(board: Leaderboard, path: Path, columns: int = 4) -> Path:
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, cols, squeeze=False)
     handles: dict[str, object] = {}
+    # up to 10 entries: the default cycle; more: tab20, so that no two entries share a colour
+    palette = [f"C{i}" for i in range(10)] if len(board.entries) <= 10 else list(colormaps["tab20"].colors)
     for k, domain in enumerate(domains):
         ax = axes[k // cols][k % cols]
         instances = [(inst, num) for inst, d, num in board.instances if d == domain]
@@ -46,7 +49,7 @@ def plot_returns(board: Leaderboard, path: Path, columns: int = 4) -> Path:
             y = [c.mean for c in cells]
             err = [0.0 if math.isnan(c.se) else c.se for c in cells]
             line = ax.errorbar(x, y, yerr=err, marker=_MARKERS[e % len(_MARKERS)], markersize=4, capsize=2.5,
-                               linewidth=1.2, label=entry, color=f"C{e % 10}")
+                               linewidth=1.2, label=entry, color=palette[e % len(palette)])
             handles.setdefault(entry, line)
         ax.set_title(domain, fontsize=10)
         ticks = sorted(set(positions.values()))
