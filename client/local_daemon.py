@@ -30,6 +30,20 @@ def free_loopback_port() -> int:
         return int(s.getsockname()[1])
 
 
+def terminate(proc: subprocess.Popen, timeout: float) -> int | None:
+    """SIGTERM ``proc``, wait up to ``timeout`` seconds, then SIGKILL; close its stdout; return the exit status."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    if proc.stdout is not None:
+        proc.stdout.close()
+    return proc.returncode
+
+
 class LocalDaemon:
     """``ippc serve ARGS --listen tcp/127.0.0.1:<free port>``; ``endpoint`` and ``planner_id`` once ready.
 
@@ -64,17 +78,9 @@ class LocalDaemon:
 
     def stop(self, timeout: float = 15.0) -> int | None:
         """SIGTERM, wait up to ``timeout`` seconds, then SIGKILL; returns the exit status."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
+        status = terminate(self.proc, timeout)
         self._log.close()
-        return self.proc.returncode
+        return status
 
     def __enter__(self) -> LocalDaemon:
         return self

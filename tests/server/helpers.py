@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import select
-import signal
 import socket
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from client.local_daemon import terminate
 from planner.mdp import FactoredMDP
 from tests.agents.mdps import random_factored_mdp
 
@@ -73,17 +73,9 @@ class Proc:
         return self.proc.wait(timeout)
 
     def stop(self, timeout: float = 10.0) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if self.proc.stdout:
-            self.proc.stdout.close()
+        status = terminate(self.proc, timeout)
         self._log.close()
-        return self.proc.returncode
+        return status
 
     def log_events(self) -> list[dict[str, Any]]:
         """The JSON log lines written so far."""
