@@ -122,17 +122,8 @@ def describe(mdp: FactoredMDP, seconds: float) -> str:
     return "\n".join(lines)
 
 
-def mean_and_se(values: list[float]) -> tuple[float, float]:
-    """Mean and standard error of the mean (sample standard deviation / sqrt(n); 0 for one value)."""
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, 0.0
-    var = sum((v - mean) ** 2 for v in values) / (n - 1)
-    return mean, math.sqrt(var / n)
-
-
 def run_simulate(args: argparse.Namespace) -> int:
+    from client.stats import mean_se
     from planner.agents import build_agent
     from planner.simulator import run_episode
 
@@ -147,7 +138,8 @@ def run_simulate(args: argparse.Namespace) -> int:
         seconds.extend(episode.decision_seconds.tolist())
         if args.verbose:
             print(f"episode {e:3d} seed {args.seed + e}: return {episode.total:.3f}")
-    mean, se = mean_and_se(returns)
+    mean, se = mean_se(returns)
+    se = 0.0 if math.isnan(se) else se  # one episode: no spread to report
     seconds.sort()
     median = seconds[len(seconds) // 2]
     print(f"{mdp.name} {args.agent}: {mean:.3f} ± {se:.3f} over {args.episodes} episodes "

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+from client.stats import mean_se
 from client.store import Run, Store
 
 PROTOCOLS = ("best-lookahead", "per-lookahead")
@@ -32,16 +33,6 @@ _INDEX = re.compile(r"_inst_mdp__(\d+)$")
 
 
 # ------------------------------------------------------------------------------------------------ statistics
-def mean_se(values: list[float]) -> tuple[float, float]:
-    """Mean and standard error of the mean (sample standard deviation / sqrt(n)); the SE is NaN for one value."""
-    n = len(values)
-    mean = math.fsum(values) / n
-    if n < 2:
-        return mean, math.nan
-    var = math.fsum((v - mean) ** 2 for v in values) / (n - 1)
-    return mean, math.sqrt(var / n)
-
-
 def ippc_score(mean: float, floor: float, ceiling: float) -> float | None:
     """``(max(mean, floor) - floor) / (ceiling - floor)``; 0 at or below the floor; None if ceiling <= floor < mean."""
     if mean <= floor:

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from client.session import PlannerSession, PlannerUnavailable
+from client.stats import mean_se
 from planner.mdp import FactoredMDP
 from planner.simulator import Episode, Simulator
 
@@ -48,9 +49,8 @@ class PlayReport:
 
     def mean_se(self) -> tuple[float, float]:
         """Mean return and its standard error (0 with one episode)."""
-        r = self.returns
-        se = float(r.std(ddof=1) / math.sqrt(len(r))) if len(r) > 1 else 0.0
-        return float(r.mean()), se
+        mean, se = mean_se(self.returns.tolist())
+        return mean, 0.0 if math.isnan(se) else se
 
 
 class _Planner:

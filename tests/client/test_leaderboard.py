@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 
 from client.cli import main
-from client.leaderboard import (build, ippc2011_floors, ippc_score, mean_se, read_ceilings, render_domains_csv,
+from client.leaderboard import (build, ippc2011_floors, ippc_score, read_ceilings, render_domains_csv,
                                 render_instances_csv, render_markdown, write_outputs)
+from client.stats import mean_se
 from client.store import EpisodeRecord, RunInfo, RunKey, Store
 
 FLOORS = {("sysadmin", 1): 10.0, ("sysadmin", 2): 0.0, ("elevators", 1): -50.0}
