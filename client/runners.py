@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -77,6 +77,31 @@ class InProcessRunner:
             yield play_local_job(job, self.version)
 
 
+def completed_in_turn(submit: Callable[[EpisodeJob], cf.Future[EpisodeRecord]], jobs: Iterable[EpisodeJob],
+                      limit: int) -> Iterator[EpisodeRecord]:
+    """Submit ``jobs`` with at most ``limit`` in flight and yield each record as it completes.
+
+    Closing the generator (an interrupted evaluation) cancels the submitted jobs that have not started.
+    """
+    pending = iter(jobs)
+    in_flight: set[cf.Future[EpisodeRecord]] = set()
+    try:
+        while True:
+            while len(in_flight) < limit:
+                job = next(pending, None)
+                if job is None:
+                    break
+                in_flight.add(submit(job))
+            if not in_flight:
+                return
+            done, in_flight = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
+            for future in done:
+                yield future.result()
+    finally:
+        for future in in_flight:
+            future.cancel()
+
+
 class ProcessPoolRunner:
     """Plays episodes in ``workers`` spawn-started processes, at most ``2 * workers`` episodes in flight.
 
@@ -93,22 +118,11 @@ class ProcessPoolRunner:
 
     def run(self, jobs: list[EpisodeJob]) -> Iterator[EpisodeRecord]:
         context = multiprocessing.get_context("spawn")
-        pending = iter(jobs)
         executor = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=context,
                                           initializer=_exit_with_parent)
         try:
-            in_flight: set[cf.Future[EpisodeRecord]] = set()
-            while True:
-                while len(in_flight) < 2 * self.workers:
-                    job = next(pending, None)
-                    if job is None:
-                        break
-                    in_flight.add(executor.submit(play_local_job, job, self.version))
-                if not in_flight:
-                    return
-                done, in_flight = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
-                for future in done:
-                    yield future.result()
+            yield from completed_in_turn(lambda job: executor.submit(play_local_job, job, self.version), jobs,
+                                         2 * self.workers)
         finally:
             executor.shutdown(wait=True, cancel_futures=True)
 
@@ -185,25 +199,10 @@ class DaemonRunner:
         return ids
 
     def run(self, jobs: list[EpisodeJob]) -> Iterator[EpisodeRecord]:
-        pending = iter(jobs)
         with cf.ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="ippc-eval") as executor:
-            in_flight: set[cf.Future[EpisodeRecord]] = set()
-            try:
-                while True:
-                    while len(in_flight) < self.workers:
-                        job = next(pending, None)
-                        if job is None:
-                            break
-                        in_flight.add(executor.submit(play_daemon_job, job, self.version, self.endpoint,
-                                                      self.timeout, self.zenoh_config))
-                    if not in_flight:
-                        return
-                    done, in_flight = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
-                    for future in done:
-                        yield future.result()
-            finally:
-                for future in in_flight:
-                    future.cancel()
+            yield from completed_in_turn(
+                lambda job: executor.submit(play_daemon_job, job, self.version, self.endpoint, self.timeout,
+                                            self.zenoh_config), jobs, self.workers)
 
 
 class LocalDaemon:
