@@ -7,19 +7,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from client.evaluate import COLLECTION, parse_instance_spec
 from planner.mdp import FactoredMDP
-from planner.rddl import catalog
 from planner.simulator import Simulator
 
 
 def instance_names(spec: str) -> list[str]:
-    """``sysadmin:1,5;elevators:1`` or ``all:1,5,10`` -> competition names (``all`` = every shipped domain)."""
-    names = []
-    for part in spec.split(";"):
-        domain, _, indices = part.partition(":")
-        for d in catalog.domains() if domain == "all" else [domain]:
-            names += [f"{d}_inst_mdp__{int(k)}" for k in indices.split(",")]
-    return names
+    """``sysadmin:1,5;elevators:1`` or ``all:1,5,10`` -> competition names: ``ippc evaluate``'s instance specs, with
+    ``all`` for every shipped domain and ``;`` between domains."""
+    return [ref.source for ref in parse_instance_spec(spec.replace(";", ",").replace("all:", f"{COLLECTION}:"))]
 
 
 def random_trajectory(mdp: FactoredMDP, length: int) -> list[np.ndarray]:
