@@ -81,20 +81,14 @@ def _prob_change(new: np.ndarray, old: np.ndarray, tau: float) -> float:
     return float(np.abs(p / p.sum(axis=-1, keepdims=True) - q / q.sum(axis=-1, keepdims=True)).max())
 
 
-def _weights(shifted: np.ndarray) -> np.ndarray:
-    """``exp(shifted)`` of max-shifted (<= 0) log weights that are only summed: float32 for large arrays (numpy's
-    float64 exp is ~10x slower; float32 keeps 7 digits and weights down to e^-87 of the maximum), float64 otherwise."""
-    if shifted.size >= FAST_EXP_SIZE:
-        return np.exp(shifted.astype(np.float32, copy=False))
-    return np.exp(shifted)
-
-
-def _apply(x: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-    """``x`` (G, T, m) times a shared (m, k) matrix (one 2-D product) or a per-factor (G, m, k) one -> (G, T, k)."""
+def _apply(x: np.ndarray, matrix: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``x`` (G, T, m) times a shared (m, k) matrix (one 2-D product) or a per-factor (G, m, k) one -> (G, T, k),
+    into ``out`` (G, T, k) when given."""
     if matrix.ndim == 2:
         G, T, m = x.shape
-        return (x.reshape(G * T, m) @ matrix).reshape(G, T, -1)
-    return x @ matrix
+        flat = None if out is None else out.reshape(G * T, -1)
+        return np.matmul(x.reshape(G * T, m), matrix, out=flat).reshape(G, T, -1)
+    return np.matmul(x, matrix, out=out)
 
 
 def _lse(x: np.ndarray, axis: int) -> np.ndarray:
@@ -151,7 +145,16 @@ class VBPKernel:
         self.weight = float(weight)
         self.maxent = bool(maxent)
         self._layouts = [_layout(g, self.weight) for g in graph.groups]
-        self._edge_valid = graph.valid[graph.edge_var][:, None, :]
+        self._scratch: dict[tuple[int, str, type], np.ndarray] = {}
+
+    def _work(self, gi: int, name: str, shape: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
+        """A reusable work array ``name`` of group ``gi``: the large temporaries of an update would otherwise be
+        fresh pages (page faults) on every iteration. Valid until the next request of the same name and group."""
+        size = int(np.prod(shape))
+        flat = self._scratch.get((gi, name, dtype))
+        if flat is None or flat.size < size:
+            flat = self._scratch[gi, name, dtype] = np.empty(size, dtype=dtype)
+        return flat[:size].reshape(shape)
 
     # ---------------------------------------------------------------------------------------------- set-up
     def initial(self, state: np.ndarray, lookahead: int) -> Messages:
@@ -225,52 +228,71 @@ class VBPKernel:
 
     def _local(self, gi: int, msg: Messages, lam: np.ndarray, tot: np.ndarray, action_tot: np.ndarray,
                tau: float, keep: bool = True) -> _Local:
-        """The group's quantities; ``keep`` False lets AQ overwrite log q(c|p) (``logqc`` is then None)."""
+        """The group's quantities; ``keep`` False lets AQ overwrite log q(c|p) (``logqc`` is then None). The large
+        arrays are the group's work arrays (``_work``): valid until the next update of the group."""
         grp, lay = self.graph.groups[gi], self._layouts[gi]
         K = msg.lookahead
         t0, T = grp.slices(K)
         G, d, P, C = grp.size, grp.degree, grp.n_configs, grp.n_classes
         cmax = self.graph.cmax
         lam_g = lam[grp.edges].reshape(G, d, K, cmax)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, d * cmax)
-        M = _apply(lam_g, lay.config_map_t) if d else np.zeros((G, T, P))                   # (G, T, P)
+        M = _apply(lam_g, lay.config_map_t, self._work(gi, "M", (G, T, P))) if d else np.zeros((G, T, P))
         B = None
         # large (G, T, C, P) arrays are processed in float32 (log potentials relative to their class maximum keep
-        # ~1e-3 absolute precision after the 1/tau scaling); small ones, as in the exactness tests, in float64
+        # ~1e-3 absolute precision after the 1/tau scaling; numpy's float64 exp is ~10x slower; float32 weights reach
+        # down to e^-87 of their maximum); small ones, as in the exactness tests, in float64
         dtype = np.float32 if G * T * C * P >= FAST_EXP_SIZE else np.float64
         if grp.kind == "transition":
             B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                                  # (G, T, card)
             table_in = lay.table_in32 if dtype == np.float32 else lay.table_in
+            logQ_trans = self._work(gi, "Q", (G, T, C, P), dtype)
             if self.maxent:
-                logQ_trans = (B.astype(dtype) @ table_in).reshape(G, T, C, P)
+                np.matmul(B.astype(dtype), table_in, out=logQ_trans.reshape(G, T, C * P))
             else:
                 top = B.max(axis=-1, keepdims=True)
-                logQ_trans = (np.exp(B - top).astype(dtype) @ table_in).reshape(G, T, C, P)
+                np.matmul(np.exp(B - top).astype(dtype), table_in, out=logQ_trans.reshape(G, T, C * P))
                 np.maximum(logQ_trans, TINY32 if dtype == np.float32 else TINY, out=logQ_trans)
                 np.log(logQ_trans, out=logQ_trans)
                 logQ_trans += top[..., None].astype(dtype)
-            logQ = logQ_trans + lay.potential[:, None].astype(dtype) if lay.has_potential else logQ_trans
+            logQ = logQ_trans
+            if lay.has_potential:
+                logQ = np.add(logQ_trans, lay.potential[:, None].astype(dtype),
+                              out=self._work(gi, "logQ", (G, T, C, P), dtype))
         else:
             logQ_trans = None
             logQ = np.broadcast_to(lay.potential[:, None].astype(dtype), (G, T, C, P))
+        logmb = self._work(gi, "logmb", (G, T, P))
         if grp.coupled:
             cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - msg.mu[gi]
-            logqc = logQ + cavity[..., None].astype(dtype)
+            logqc = np.add(logQ, cavity[..., None].astype(dtype), out=self._work(gi, "Z", (G, T, C, P), dtype))
             logqc /= tau                                                                     # Z = (logQ + n) / tau
-            top = logqc.max(axis=2, keepdims=True)
+            top = np.max(logqc, axis=2, keepdims=True, out=self._work(gi, "top", (G, T, 1, P), dtype))
             logqc -= top
-            lse = np.log(_weights(logqc).sum(axis=2, keepdims=True).astype(np.float64))
-            logqc -= lse.astype(dtype)                                                       # log q(c | p)
-            logmb = tau * (lse + top)[:, :, 0, :].astype(np.float64)
+            sums = np.exp(logqc, out=self._work(gi, "W", (G, T, C, P), dtype)).sum(
+                axis=2, keepdims=True, out=self._work(gi, "sums", (G, T, 1, P), dtype))
+            lse = self._work(gi, "lse", (G, T, 1, P))
+            np.copyto(lse, sums)
+            np.log(lse, out=lse)
+            if dtype == np.float64:
+                logqc -= lse                                                                 # log q(c | p)
+            else:
+                np.copyto(sums, lse)
+                logqc -= sums
+            np.add(lse[:, :, 0, :], top[:, :, 0, :], out=logmb)
+            logmb *= tau
         else:
             cavity = np.zeros((G, T, 1))
-            logmb = logQ[:, :, 0, :].astype(np.float64)
-            logqc = np.zeros((G, T, 1, P), dtype=dtype)
-        A = M if self.maxent else M + logmb
-        A_c = A[:, :, None, :].astype(dtype)
-        if keep or not grp.coupled:
+            np.copyto(logmb, logQ[:, :, 0, :])
+            logqc = np.zeros((G, T, 1, P), dtype=dtype) if keep else None
+        A = M if self.maxent else np.add(M, logmb, out=self._work(gi, "A", (G, T, P)))
+        A_c = self._work(gi, "A_c", (G, T, 1, P), dtype)
+        np.copyto(A_c, A[:, :, None, :])
+        if keep:
             AQ = A_c + logqc
-        else:
+        elif grp.coupled:
             AQ, logqc = np.add(logqc, A_c, out=logqc), None
+        else:
+            AQ = A_c                                                                         # log q(c | p) = 0
         return _Local(lam_g, logQ, logQ_trans, logmb, logqc, AQ, cavity, A, B)
 
     def _to_parents(self, gi: int, loc: _Local) -> np.ndarray:
@@ -282,40 +304,43 @@ class VBPKernel:
         grp, lay = self.graph.groups[gi], self._layouts[gi]
         G, T, P = loc.A.shape
         d = grp.degree
+        weights = self._work(gi, "E", (G, T, P))
         if self.maxent:
-            sums = _apply(np.exp(loc.A) * loc.logmb, lay.config_map)                            # (G, T, d*cmax)
+            np.exp(loc.A, out=weights)
+            sums = _apply(np.multiply(weights, loc.logmb, out=weights), lay.config_map)         # (G, T, d*cmax)
             out = sums * np.exp(-loc.lam)
         else:
             top = loc.A.max(axis=-1, keepdims=True)
-            sums = _apply(np.exp(loc.A - top), lay.config_map)
+            np.exp(np.subtract(loc.A, top, out=weights), out=weights)
+            sums = _apply(weights, lay.config_map)
             out = np.log(sums + TINY) + top - loc.lam
         out = out.reshape(G, T, d, self.graph.cmax).transpose(0, 2, 1, 3)
         return out - out.max(axis=-1, keepdims=True)
 
-    def _to_action(self, loc: _Local, tau: float) -> np.ndarray:
+    def _to_action(self, gi: int, loc: _Local, tau: float) -> np.ndarray:
         """(G, T, C) proposals of the messages to the action, max-normalized.
 
         ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``.
         """
         top = loc.AQ.max(axis=-1, keepdims=True)
-        shifted = loc.AQ - top
-        sums = (np.exp(shifted, out=shifted) if shifted.dtype == np.float32 else _weights(shifted)).sum(
-            axis=-1, dtype=np.float64)
+        shifted = np.subtract(loc.AQ, top, out=self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type))
+        sums = np.exp(shifted, out=shifted).sum(axis=-1, dtype=np.float64)
         mu = tau * (np.log(sums) + top[..., 0].astype(np.float64)) - loc.cavity
         return mu - mu.max(axis=-1, keepdims=True)
 
     def _to_child(self, gi: int, loc: _Local, normalized: bool) -> np.ndarray:
         """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1."""
         lay = self._layouts[gi]
-        L = loc.AQ - loc.logQ_trans if not self.maxent else loc.AQ.copy()   # VBP divides by the transition part of Q
+        L = self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type)
+        if self.maxent:
+            np.copyto(L, loc.AQ)
+        else:
+            np.subtract(loc.AQ, loc.logQ_trans, out=L)                  # VBP divides by the transition part of Q
         G, T = L.shape[:2]
         L = L.reshape(G, T, -1)
         top = _lse(loc.A, -1)[..., None] if normalized else L.max(axis=-1, keepdims=True)
-        if normalized:
-            w = np.exp(L - top.astype(L.dtype))
-        else:
-            L -= top.astype(L.dtype)
-            w = np.exp(L, out=L) if L.dtype == np.float32 else _weights(L)
+        L -= top.astype(L.dtype)
+        w = np.exp(L, out=L)
         table = lay.table_out32 if w.dtype == np.float32 else lay.table_out
         out = np.log((w @ table).astype(np.float64) + TINY)
         if normalized:
@@ -342,7 +367,7 @@ class VBPKernel:
             if grp.degree:
                 nu_new[grp.edges, t0:t0 + T] = self._to_parents(gi, loc).reshape(grp.size * grp.degree, T, -1)
             if grp.coupled:
-                mu_new[gi] = self._to_action(loc, tau)
+                mu_new[gi] = self._to_action(gi, loc, tau)
             if grp.kind == "transition":
                 F_new[grp.members, t0 + 1:t0 + T + 1, :grp.card] = self._to_child(gi, loc, normalized=False)
         keep = damping
