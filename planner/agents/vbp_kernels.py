@@ -99,7 +99,8 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 @dataclass(frozen=True)
 class _Layout:
     """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
-    ``table_in32`` / ``table_out32`` their float32 copies, ``potential`` (G, C, P) weighted shifted rewards
+    ``table_in32`` / ``table_out32`` their float32 copies, ``row_floor`` the smallest over (factor, p, c) of
+    ``max_x' P(x' | p, c)`` in float32 (0 for reward groups), ``potential`` (G, C, P) weighted shifted rewards
     (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class), ``config_map``
     (G, P, d*cmax), or (P, d*cmax) when every factor keeps the same configurations, configuration -> (slot, value),
     and its transpose ``config_map_t``."""
@@ -108,6 +109,7 @@ class _Layout:
     table_in32: np.ndarray | None
     table_out: np.ndarray | None
     table_out32: np.ndarray | None
+    row_floor: float
     potential: np.ndarray
     has_potential: bool
     class_map: np.ndarray
@@ -118,7 +120,9 @@ class _Layout:
 def _layout(grp: FactorGroup, weight: float) -> _Layout:
     G, P, C = grp.size, grp.n_configs, grp.n_classes
     table_in = table_out = None
+    row_floor = 0.0
     if grp.kind == "transition":
+        row_floor = float(grp.table.astype(np.float32).max(axis=-1).min(initial=1.0))
         table_in = np.ascontiguousarray(grp.table.transpose(0, 3, 2, 1).reshape(G, grp.card, C * P))
         table_out = np.ascontiguousarray(grp.table.transpose(0, 2, 1, 3).reshape(G, C * P, grp.card))
         potential = weight * grp.reward.transpose(0, 2, 1)
@@ -129,7 +133,7 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
     if np.all(grp.configs == grp.configs[:1]):
         config_map = config_map[0]                       # shared by the group: one 2-D product instead of G
     return _Layout(table_in, None if table_in is None else table_in.astype(np.float32), table_out,
-                   None if table_out is None else table_out.astype(np.float32),
+                   None if table_out is None else table_out.astype(np.float32), row_floor,
                    np.ascontiguousarray(potential), bool(np.any(potential != 0)), class_map,
                    np.ascontiguousarray(config_map), np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
 
@@ -250,8 +254,12 @@ class VBPKernel:
                 np.matmul(B.astype(dtype), table_in, out=logQ_trans.reshape(G, T, C * P))
             else:
                 top = B.max(axis=-1, keepdims=True)
-                np.matmul(np.exp(B - top).astype(dtype), table_in, out=logQ_trans.reshape(G, T, C * P))
-                np.maximum(logQ_trans, TINY32 if dtype == np.float32 else TINY, out=logQ_trans)
+                weights = np.exp(B - top).astype(dtype)                                          # max 1 per (g, t)
+                np.matmul(weights, table_in, out=logQ_trans.reshape(G, T, C * P))
+                # Q(p, c) >= max_x' P(x'|p, c) * min weight: the floor only binds when some weight is tiny
+                tiny = TINY32 if dtype == np.float32 else TINY
+                if 0.5 * lay.row_floor * float(weights.min(initial=1.0)) < tiny:
+                    np.maximum(logQ_trans, tiny, out=logQ_trans)
                 np.log(logQ_trans, out=logQ_trans)
                 logQ_trans += top[..., None].astype(dtype)
             logQ = logQ_trans
@@ -317,21 +325,23 @@ class VBPKernel:
         out = out.reshape(G, T, d, self.graph.cmax).transpose(0, 2, 1, 3)
         return out - out.max(axis=-1, keepdims=True)
 
-    def _to_action(self, gi: int, loc: _Local, tau: float) -> np.ndarray:
-        """(G, T, C) proposals of the messages to the action, max-normalized.
+    @staticmethod
+    def _to_action(loc: _Local, tau: float) -> np.ndarray:
+        """(G, T, C) proposals of the messages to the action, max-normalized; overwrites ``loc.AQ``.
 
         ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``.
         """
         top = loc.AQ.max(axis=-1, keepdims=True)
-        shifted = np.subtract(loc.AQ, top, out=self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type))
+        shifted = np.subtract(loc.AQ, top, out=loc.AQ)
         sums = np.exp(shifted, out=shifted).sum(axis=-1, dtype=np.float64)
         mu = tau * (np.log(sums) + top[..., 0].astype(np.float64)) - loc.cavity
         return mu - mu.max(axis=-1, keepdims=True)
 
     def _to_child(self, gi: int, loc: _Local, normalized: bool) -> np.ndarray:
-        """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1."""
+        """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1 (the
+        value's read-out; otherwise, in an update, ``loc.logQ_trans`` is overwritten)."""
         lay = self._layouts[gi]
-        L = self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type)
+        L = self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type) if normalized else loc.logQ_trans
         if self.maxent:
             np.copyto(L, loc.AQ)
         else:
@@ -366,10 +376,10 @@ class VBPKernel:
             loc = self._local(gi, msg, lam, tot, action_tot, tau, keep=False)
             if grp.degree:
                 nu_new[grp.edges, t0:t0 + T] = self._to_parents(gi, loc).reshape(grp.size * grp.degree, T, -1)
-            if grp.coupled:
-                mu_new[gi] = self._to_action(gi, loc, tau)
             if grp.kind == "transition":
                 F_new[grp.members, t0 + 1:t0 + T + 1, :grp.card] = self._to_child(gi, loc, normalized=False)
+            if grp.coupled:
+                mu_new[gi] = self._to_action(loc, tau)
         keep = damping
         delta = max(_prob_change(nu_new, msg.nu, 1.0), _prob_change(F_new, msg.F, 1.0))
         msg.nu = keep * msg.nu + (1 - keep) * nu_new
