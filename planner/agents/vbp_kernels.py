@@ -28,6 +28,7 @@ groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (sl
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -150,15 +151,20 @@ class VBPKernel:
         self.maxent = bool(maxent)
         self._layouts = [_layout(g, self.weight) for g in graph.groups]
         self._scratch: dict[tuple[int, str, type], np.ndarray] = {}
+        self._views: dict[tuple[int, str, type, tuple[int, ...]], np.ndarray] = {}
 
     def _work(self, gi: int, name: str, shape: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
         """A reusable work array ``name`` of group ``gi``: the large temporaries of an update would otherwise be
         fresh pages (page faults) on every iteration. Valid until the next request of the same name and group."""
-        size = int(np.prod(shape))
-        flat = self._scratch.get((gi, name, dtype))
-        if flat is None or flat.size < size:
-            flat = self._scratch[gi, name, dtype] = np.empty(size, dtype=dtype)
-        return flat[:size].reshape(shape)
+        view = self._views.get((gi, name, dtype, shape))
+        if view is None:
+            size = math.prod(shape)
+            flat = self._scratch.get((gi, name, dtype))
+            if flat is None or flat.size < size:
+                flat = self._scratch[gi, name, dtype] = np.empty(size, dtype=dtype)
+                self._views = {key: v for key, v in self._views.items() if key[:3] != (gi, name, dtype)}
+            view = self._views[gi, name, dtype, shape] = flat[:size].reshape(shape)
+        return view
 
     # ---------------------------------------------------------------------------------------------- set-up
     def initial(self, state: np.ndarray, lookahead: int) -> Messages:
@@ -274,7 +280,7 @@ class VBPKernel:
             cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - msg.mu[gi]
             logqc = np.add(logQ, cavity[..., None].astype(dtype), out=self._work(gi, "Z", (G, T, C, P), dtype))
             logqc /= tau                                                                     # Z = (logQ + n) / tau
-            top = np.max(logqc, axis=2, keepdims=True, out=self._work(gi, "top", (G, T, 1, P), dtype))
+            top = logqc.max(axis=2, keepdims=True, out=self._work(gi, "top", (G, T, 1, P), dtype))
             logqc -= top
             sums = np.exp(logqc, out=self._work(gi, "W", (G, T, C, P), dtype)).sum(
                 axis=2, keepdims=True, out=self._work(gi, "sums", (G, T, 1, P), dtype))
