@@ -23,7 +23,9 @@ fixed points are those of the sequential schedule. The value is the smoothed Bet
 at the current pseudo-marginals (``free_energy``), exact on trees such as a one-variable MDP.
 
 Arrays: ``nu`` (E, K, cmax) factor-to-parent messages; ``mu[g]`` (G, T, C) factor-to-action messages of coupled
-groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (slice 0 is the observed state).
+groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (slice 0 is the observed state). The
+per-group temporaries, up to (G, T, C, P), live in work arrays that the kernel keeps across updates and decisions
+(``VBPKernel._work``): allocating them afresh cost as much as the arithmetic (page faults on every update).
 """
 
 from __future__ import annotations
@@ -282,16 +284,13 @@ class VBPKernel:
             logqc /= tau                                                                     # Z = (logQ + n) / tau
             top = logqc.max(axis=2, keepdims=True, out=self._work(gi, "top", (G, T, 1, P), dtype))
             logqc -= top
-            sums = np.exp(logqc, out=self._work(gi, "W", (G, T, C, P), dtype)).sum(
-                axis=2, keepdims=True, out=self._work(gi, "sums", (G, T, 1, P), dtype))
+            lse_c = np.exp(logqc, out=self._work(gi, "W", (G, T, C, P), dtype)).sum(
+                axis=2, keepdims=True, out=self._work(gi, "lse_c", (G, T, 1, P), dtype))     # the class sums
             lse = self._work(gi, "lse", (G, T, 1, P))
-            np.copyto(lse, sums)
-            np.log(lse, out=lse)
-            if dtype == np.float64:
-                logqc -= lse                                                                 # log q(c | p)
-            else:
-                np.copyto(sums, lse)
-                logqc -= sums
+            np.copyto(lse, lse_c)
+            np.log(lse, out=lse)                                                             # their log in float64
+            np.copyto(lse_c, lse)                                                            # ... and in dtype
+            logqc -= lse_c                                                                   # log q(c | p)
             np.add(lse[:, :, 0, :], top[:, :, 0, :], out=logmb)
             logmb *= tau
         else:

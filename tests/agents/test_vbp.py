@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from planner.agents import AgentError, build_agent
+from planner.agents import AgentError, build_agent, vbp_kernels
 from planner.agents.vbp import VBPAgent, eps_schedule
 from planner.agents.vbp_graph import VBPGraph
 from planner.mdp import FactoredMDP, Invariant, RewardTerm
@@ -250,6 +250,22 @@ def test_warm_start_reaches_the_same_exact_decisions() -> None:
         assert action == int(np.argmax(q))
         assert agent.last.value == pytest.approx(q[action] / lam, abs=1e-6)
     assert agent.last.extra["warm"]
+
+
+@pytest.mark.parametrize("mode", ["vbp", "maxent"])
+@pytest.mark.parametrize("fast_size", [1, 1 << 16])
+def test_reused_work_arrays_change_no_decision(mode: str, fast_size: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One agent deciding with lookaheads that shrink and grow again (its kernel reuses its work arrays) decides
+    exactly as a fresh agent per decision; ``fast_size`` 1 sends every group through the float32 path."""
+    monkeypatch.setattr(vbp_kernels, "FAST_EXP_SIZE", fast_size)
+    rng = np.random.default_rng(10)
+    mdp = random_factored_mdp(rng, cardinality=(3, 2, 2, 2), n_actions=4, max_parents=3, horizon=12)
+    reused = VBPAgent(mdp, mode=mode, lookahead=5)
+    for steps_left in (12, 2, 5, 3, 12, 1, 7):
+        state = [int(rng.integers(c)) for c in mdp.cardinality]
+        fresh = VBPAgent(mdp, mode=mode, lookahead=5)
+        assert reused.act(state, steps_left) == fresh.act(state, steps_left)
+        assert reused.last.value == fresh.last.value
 
 
 def test_lookahead_one_picks_best_immediate_reward() -> None:
