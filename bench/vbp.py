@@ -2,13 +2,15 @@
 
 For each instance, one random-agent trajectory (seed 0) gives ``--decisions`` consecutive mid-episode states from step
 ``--start``; VBP decides on each in order (so the warm start carries over, as in an episode). Per setting it prints the
-median / p90 seconds per decision, the median iterations, the fraction of decisions that converged and, when the exact
-solver handles the instance (``--regret``), the mean regret Q*(s, a*) - Q*(s, a_vbp) of the K-step expected-reward
-objective and the fraction of optimal choices.
+median / p90 seconds per decision, the median process CPU seconds per decision (steadier than wall time on a shared
+machine), the median iterations, the fraction of decisions that converged and, when the exact solver handles the
+instance (``--regret``), the mean regret Q*(s, a*) - Q*(s, a_vbp) of the K-step expected-reward objective and the
+fraction of optimal choices.
 
     python bench/vbp.py --instances sysadmin:1 game_of_life:1 --lookahead 9
     python bench/vbp.py --instances elevators:1 --regret --set damping=0.5,0.8 --set iterations=50,150
     python bench/vbp.py --instances all:1 --set warm_start=true,false
+    python bench/vbp.py --instances crossing_traffic:10 --start 1 --decisions 5   # the robot is still on the grid
 """
 
 from __future__ import annotations
@@ -61,11 +63,12 @@ def main() -> None:
         for opts in settings(args.set):
             agent = VBPAgent(mdp, lookahead=args.lookahead, **opts)
             agent.reset(0)
-            seconds, iterations, converged, regret = [], [], [], []
+            seconds, cpu, iterations, converged, regret = [], [], [], [], []
             for k, (t, state) in enumerate(states):
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 action = agent.act(state, mdp.horizon - t)
                 seconds.append(time.perf_counter() - start)
+                cpu.append(time.process_time() - start_cpu)
                 iterations.append(agent.last.iterations)
                 converged.append(bool(agent.last.converged))
                 if exact_q is not None:
@@ -74,7 +77,8 @@ def main() -> None:
             p90 = seconds[min(len(seconds) - 1, int(0.9 * len(seconds)))]
             label = " ".join(f"{k}={v}" for k, v in opts.items())
             line = (f"{name:32s} {label:40s} median {statistics.median(seconds):.3f}s"
-                    f" p90 {p90:.3f}s its {statistics.median(iterations):5.0f} conv {np.mean(converged):.2f}")
+                    f" p90 {p90:.3f}s cpu {statistics.median(cpu):.3f}s its {statistics.median(iterations):5.0f}"
+                    f" conv {np.mean(converged):.2f}")
             if regret:
                 line += f" regret {np.mean(regret):.3f} optimal {np.mean(np.array(regret) < 1e-9):.2f}"
             print(line, flush=True)
