@@ -268,6 +268,31 @@ def test_reused_work_arrays_change_no_decision(mode: str, fast_size: int, monkey
         assert reused.last.value == fresh.last.value
 
 
+@pytest.mark.parametrize("fast_size", [1, 1 << 16])
+def test_skipping_the_q_floor_is_exact(fast_size: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """log Q = log E[exp B] is floored only when some weight exp(B - max B) could reach the floor; a kernel that
+    always floors computes the same log Q, with message gaps too small and large enough to underflow."""
+    monkeypatch.setattr(vbp_kernels, "FAST_EXP_SIZE", fast_size)
+    rng = np.random.default_rng(11)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, deterministic=True)
+    graph = VBPGraph(mdp, use_invariants=False)
+    skipping = vbp_kernels.VBPKernel(graph, 0.3, maxent=False)
+    flooring = vbp_kernels.VBPKernel(graph, 0.3, maxent=False)
+    flooring._layouts = [dataclasses.replace(lay, row_floor=0.0) for lay in flooring._layouts]
+    for gap in (1.0, 1e3):
+        msg = skipping.initial(mdp.init_state, 4)
+        msg.nu = -gap * rng.random(msg.nu.shape)
+        logq = []
+        for kernel in (skipping, flooring):
+            tot = kernel._totals(msg.nu)
+            lam, action_tot = kernel._parent_messages(msg, tot), kernel._action_totals(msg.mu, 4)
+            logq.append([kernel._local(gi, msg, lam, tot, action_tot, 0.5).logQ_trans.copy()
+                         for gi, grp in enumerate(graph.groups) if grp.kind == "transition"])
+        for a, b in zip(*logq):
+            np.testing.assert_array_equal(a, b)
+        assert (min(a.min() for a in logq[0]) < -80) == (gap > 1)         # the floor bound for the large gap
+
+
 def test_lookahead_one_picks_best_immediate_reward() -> None:
     rng = np.random.default_rng(8)
     mdp = random_factored_mdp(rng, cardinality=(2, 2, 3), n_actions=4, horizon=5)
