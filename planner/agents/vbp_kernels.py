@@ -251,8 +251,9 @@ class VBPKernel:
         M = _apply(lam_g, lay.config_map_t, self._work(gi, "M", (G, T, P))) if d else np.zeros((G, T, P))
         B = None
         # large (G, T, C, P) arrays are processed in float32 (log potentials relative to their class maximum keep
-        # ~1e-3 absolute precision after the 1/tau scaling; numpy's float64 exp is ~10x slower; float32 weights reach
-        # down to e^-87 of their maximum); small ones, as in the exactness tests, in float64
+        # ~1e-3 absolute precision after the 1/tau scaling; float32 exp, log and sums take 2-3x less time than
+        # float64; float32 weights reach down to e^-87 of their maximum); small ones, as in the exactness tests, in
+        # float64
         dtype = np.float32 if G * T * C * P >= FAST_EXP_SIZE else np.float64
         if grp.kind == "transition":
             B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                                  # (G, T, card)
