@@ -11,12 +11,21 @@ basis. First actions with the same next-state distributions and immediate reward
 are the same (e.g. crossing_traffic once the robot is gone) the choice is a pure tie and no LP is solved
 (``Diagnostics.value`` is None, ``extra["skipped"]`` says why) unless ``solve_ties`` is set.
 
+Pruning by LP duality (``prune``, exact): only the bounds of the fixed ``mu_1`` columns differ between first actions,
+so an optimal dual solution of one first action's LP stays dual feasible for every other, and weak duality gives
+``LP(a) <= LP(b) + R(s, a) - R(s, b) + d_b . (mu_1(a) - mu_1(b))`` with ``d_b`` the reduced costs of the ``mu_1``
+columns at b's optimum. First actions are solved best bound first (noop first), each solve tightening every bound,
+until no unsolved action's bound reaches the best LP value found (minus ``PRUNE_TOL``): the argmax is the same as with
+every action solved, but the pruned actions have no LP value (NaN in ``last_values``; ``last_bounds`` holds the
+bounds, ``Diagnostics.extra["pruned"]`` their number). Measured on sysadmin_inst_mdp__10 at lookahead 9: after the
+noop's solve alone 32-47 of the 50 other first actions are pruned.
+
 Failures never crash a decision: when the invariant model is infeasible for an action (a state outside the reachable
 set can break an invariant) that action is re-solved without invariants; an action whose LP still does not reach
 OPTIMAL (or that the deadline cut off) gets no LP value, and if no action has one the agent falls back to the
 immediate reward R(s, a). ``Diagnostics.extra`` records every such event.
 
-Deadline: first actions are solved in index order (noop first); the first solve of a decision always runs to the
+Deadline: first actions are solved in index order (noop first; best bound first when pruning); the first solve of a decision always runs to the
 end, later ones get the remaining time as GLOP's time limit, and no new solve starts once the deadline has passed.
 """
 
@@ -33,26 +42,53 @@ from planner.agents.vilp_factors import Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
 from planner.mdp import FactoredMDP
 
-# Without presolve GLOP keeps its basis when only bounds change, and the dual simplex re-optimizes from it in a few
-# dozen iterations (measured on sysadmin_inst_mdp__1, lookahead 9: ~20 iterations per re-solve instead of ~450 cold).
-# Maros' initial basis cuts the cold solve (navigation_inst_mdp__10, lookahead 9: 11.6 s CPU instead of 31.8 s).
-GLOP_PARAMETERS = "use_preprocessing: false, use_dual_simplex: true, initial_basis: MAROS"
+# Without presolve GLOP keeps its basis when only bounds change, and a re-solve starts from it (measured on
+# sysadmin_inst_mdp__1, lookahead 9: ~20 dual simplex iterations per re-solve instead of ~450 cold). Maros' initial
+# basis cuts the cold solve (navigation_inst_mdp__10, lookahead 9: 11.6 s CPU instead of 31.8 s).
+SIMPLEX_PARAMETERS = {
+    "dual": "use_preprocessing: false, use_dual_simplex: true, initial_basis: MAROS",
+    "primal": "use_preprocessing: false, use_dual_simplex: false, initial_basis: MAROS",
+}
+# simplex=auto: re-solves use the dual simplex, which suits bound changes, until the median of its first PROBE_SOLVES
+# re-solves after the model's first decision (whose re-solves start from the cold basis) exceeds EXPLORE_FRACTION x
+# rows iterations; then the next PROBE_SOLVES re-solves use the primal simplex and the model keeps the one with the
+# smaller median CPU seconds per re-solve (iterations do not compare: a primal iteration costs 1.5-2.5x a dual one
+# here). The choice changes no decision: both reach the same LP optimum (values agree to 1e-10, far inside the
+# tie tolerance), and pruning only drops actions whose bounds are below the best value by PRUNE_TOL. Measured at
+# lookahead 9 from random-trajectory states (CPU seconds per decision, dual / primal): crossing_traffic_10 23.0 / 7.4
+# (dual re-solves take 5-12K iterations on 8.4K rows, primal 0.3-2.5K), navigation_10 20.3 / 3.6, game_of_life_10
+# 11.9 / 37.8, sysadmin_10 2.0 / 14.3.
+PROBE_SOLVES = 3
+EXPLORE_FRACTION = 0.5
 NO_TIME_LIMIT_MS = 10**9
+# An action is pruned only when its dual bound is below the best LP value by more than this (relative to max(1, |best|)):
+# far above GLOP's optimality tolerances, so a bound is never mistaken for a tie-breaking difference.
+PRUNE_TOL = 1e-6
 
 INVARIANTS_OPTION = Option("invariants", bool, True,
                            "add the MDP's exactly-one / at-most-one invariants as LP constraints")
+SIMPLEX_OPTION = Option("simplex", str, "auto",
+                        "simplex algorithm of the re-solves: auto starts dual and switches to primal per model when that is "
+                        "measured faster (see SIMPLEX_PARAMETERS in the module)",
+                        choices=("auto", "dual", "primal"))
 SOLVE_TIES_OPTION = Option("solve_ties", bool, False,
                            "solve the LP even when every first action has the same next-state distributions and "
                            "immediate reward (a pure tie; by default the action is drawn and the value not computed)")
+PRUNE_OPTION = Option("prune", bool, True,
+                       "skip first actions whose LP-duality bound is below the best LP value (exact: same argmax, fewer "
+                       "solves); false solves every distinct first action")
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
 
 
 class GlopModel:
-    """A loaded GLOP model of one ``LPModel``; ``solve(mu1)`` re-solves with new slice-1 marginals."""
+    """A loaded GLOP model of one ``LPModel``; ``solve(mu1)`` re-solves with new slice-1 marginals.
 
-    def __init__(self, model: LPModel) -> None:
+    ``simplex``: "dual", "primal" or "auto" (the choice rule above); ``algorithm`` is the one the next re-solve uses.
+    """
+
+    def __init__(self, model: LPModel, simplex: str = "auto") -> None:
         helper = mbh.ModelBuilderHelper()
         helper.fill_model_from_sparse_data(model.col_lb, model.col_ub, model.objective, model.row_lb, model.row_ub,
                                            model.matrix)
@@ -61,10 +97,31 @@ class GlopModel:
         error = self.solver.LoadModelFromProto(mbh.to_mpmodel_proto(helper))
         if error:
             raise RuntimeError(f"GLOP rejected the VI LP model: {error}")
-        if not self.solver.SetSolverSpecificParametersAsString(GLOP_PARAMETERS):
-            raise RuntimeError(f"GLOP rejected the parameters {GLOP_PARAMETERS!r}")
         self.model = model
         self.mu_vars = [self.solver.variable(int(c)) for c in model.mu1]
+        self.auto = simplex == "auto"
+        self.algorithm = "dual" if self.auto else simplex
+        self.resolve_iterations: dict[str, list[int]] = {"dual": [], "primal": []}
+        self.resolve_seconds: dict[str, list[float]] = {"dual": [], "primal": []}
+        self.decisions = 0          # decisions finished on this model (the agent counts them)
+        self._set_algorithm(self.algorithm)
+
+    def _set_algorithm(self, algorithm: str) -> None:
+        if not self.solver.SetSolverSpecificParametersAsString(SIMPLEX_PARAMETERS[algorithm]):
+            raise RuntimeError(f"GLOP rejected the parameters {SIMPLEX_PARAMETERS[algorithm]!r}")
+        self.algorithm = algorithm
+
+    def _choose_algorithm(self) -> None:
+        """The ``auto`` rule, once per model: probe the primal simplex when the dual re-solves are nearly cold, then
+        keep the one with the smaller median CPU seconds per re-solve."""
+        dual, primal = self.resolve_iterations["dual"], self.resolve_iterations["primal"]
+        if self.algorithm == "dual" and not primal and len(dual) == PROBE_SOLVES:
+            if np.median(dual) > EXPLORE_FRACTION * self.model.n_rows:
+                self._set_algorithm("primal")
+        elif self.algorithm == "primal" and len(primal) == PROBE_SOLVES and len(dual) >= PROBE_SOLVES:
+            seconds = self.resolve_seconds
+            if np.median(seconds["primal"]) >= np.median(seconds["dual"][:PROBE_SOLVES]):
+                self._set_algorithm("dual")
 
     def solve(self, mu1: np.ndarray, deadline: float | None) -> tuple[int, float, int]:
         """Fix ``mu_1`` (sum of cardinalities,) and solve: ``(status, objective, simplex iterations)``."""
@@ -72,22 +129,37 @@ class GlopModel:
             var.SetBounds(p, p)
         limit = NO_TIME_LIMIT_MS if deadline is None else max(1, int(1000 * (deadline - time.monotonic())))
         self.solver.SetTimeLimit(limit)
+        start = time.process_time()
         status = self.solver.Solve()
+        seconds = time.process_time() - start
         value = self.solver.Objective().Value() if status == pywraplp.Solver.OPTIMAL else float("nan")
-        return status, value, int(self.solver.iterations())
+        iterations = int(self.solver.iterations())
+        if self.decisions > 0 and status == pywraplp.Solver.OPTIMAL:
+            self.resolve_iterations[self.algorithm].append(iterations)
+            self.resolve_seconds[self.algorithm].append(seconds)
+            if self.auto:
+                self._choose_algorithm()
+        return status, value, iterations
+
+    def reduced_costs(self) -> np.ndarray:
+        """Reduced costs (sum of cardinalities,) of the ``mu_1`` columns at the last optimal solve: the sensitivity of
+        the LP value to their fixed values, valid as a dual bound for any other ``mu_1``."""
+        return np.array([var.reduced_cost() for var in self.mu_vars])
 
 
 class VILPAgent(Agent):
     """Argmax over first actions of the VI LP upper bound on the K-step expected reward."""
 
     name = "vilp"
-    options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION)
+    options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
+               SIMPLEX_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self._models: dict[tuple[int, bool], GlopModel] = {}
         self._layouts: dict[bool, Layout] = {}
         self.last_values = np.full(mdp.n_actions, np.nan)
+        self.last_bounds = np.full(mdp.n_actions, np.inf)
 
     # ------------------------------------------------------------------ per-state quantities
     def next_marginals(self, state: np.ndarray) -> np.ndarray:
@@ -120,22 +192,28 @@ class VILPAgent(Agent):
             if invariants not in self._layouts:
                 self._layouts[invariants] = build_layout(self.mdp, invariants=invariants,
                                                          host_rewards=self.config["host_rewards"])
-            self._models[key] = GlopModel(build_model(self.mdp, self._layouts[invariants], lookahead))
+            self._models[key] = GlopModel(build_model(self.mdp, self._layouts[invariants], lookahead),
+                                          self.config["simplex"])
         return self._models[key]
 
     # ------------------------------------------------------------------ decision
-    def lp_values(self, state: np.ndarray, steps: int, deadline: float | None = None,
-                  skip_ties: bool = False) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
-        """LP value (N_a,) of every first action (NaN where no LP solve finished) and the solve log.
+    def lp_values(self, state: np.ndarray, steps: int, deadline: float | None = None, skip_ties: bool = False,
+                  prune: bool = False) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
+        """LP value (N_a,) of every first action (NaN where no LP solve finished or the action was pruned) and the
+        solve log; ``self.last_bounds`` (N_a,) gets the dual bounds (the value where solved, inf where unknown).
 
         First actions with identical next-state distributions and immediate reward share one solve; with
-        ``skip_ties``, nothing is solved when they are all identical (``log["skipped"]`` is set, values are NaN).
+        ``skip_ties``, nothing is solved when they are all identical (``log["skipped"]`` is set, values are NaN); with
+        ``prune``, actions whose dual bound falls below the best value are not solved (``log["pruned"]``).
         """
         rewards = self.immediate_rewards(state)
+        n_actions = self.mdp.n_actions
+        self.last_bounds = np.full(n_actions, np.inf)
         log: dict[str, float | int | str | bool] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0,
                                                     "failed_solves": 0, "invariants_dropped": False,
-                                                    "deadline_hit": False}
+                                                    "deadline_hit": False, "pruned": 0}
         if steps == 1:
+            self.last_bounds = rewards.copy()
             return rewards, log
         use_inv = bool(self.config["invariants"] and self.mdp.invariants)
         if use_inv and not self.satisfies_invariants(state):
@@ -143,26 +221,41 @@ class VILPAgent(Agent):
             log["invariants_dropped"] = True
         marginals = self.next_marginals(state)
         _, first, inverse = np.unique(np.column_stack([marginals, rewards]), axis=0, return_index=True,
-                                               return_inverse=True)
+                                      return_inverse=True)
+        inverse = inverse.ravel()
         primary = self.glop_model(steps, use_inv)
         log["lp_columns"], log["lp_rows"] = primary.model.n_cols, primary.model.n_rows
         if len(first) == 1 and skip_ties:
             log["skipped"] = "every first action has the same LP"
-            return np.full(self.mdp.n_actions, np.nan), log
+            return np.full(n_actions, np.nan), log
         unique_values = np.full(len(first), np.nan)
-        for k in np.argsort(first):
-            if deadline is not None and time.monotonic() >= deadline and np.isfinite(unique_values).any():
+        bounds = np.full(len(first), np.inf)
+        pending = list(np.argsort(first))      # unique actions in index order: noop first
+        while pending:
+            solved = np.isfinite(unique_values)
+            if deadline is not None and time.monotonic() >= deadline and solved.any():
                 log["deadline_hit"] = True
                 break
+            if prune and solved.any():
+                best = float(np.nanmax(unique_values))
+                kept = [k for k in pending if bounds[k] >= best - PRUNE_TOL * max(1.0, abs(best))]
+                log["pruned"] += int(np.isin(inverse, np.setdiff1d(pending, kept)).sum())
+                pending = kept
+                if not pending:
+                    break
+                pending.sort(key=lambda k: (-bounds[k], first[k]))
+            k = pending.pop(0)
             a = int(first[k])
             # The first solve of a decision is never cut off, so there is always an LP-based action.
-            limit = deadline if np.isfinite(unique_values).any() else None
-            status, value, iters = primary.solve(marginals[a], limit)
+            limit = deadline if solved.any() else None
+            model = primary
+            status, value, iters = model.solve(marginals[a], limit)
             log["solves"] += 1
             log["simplex_iterations"] += iters
             if status == pywraplp.Solver.INFEASIBLE and use_inv:
                 log["invariants_dropped"] = True
-                status, value, iters = self.glop_model(steps, False).solve(marginals[a], limit)
+                model = self.glop_model(steps, False)
+                status, value, iters = model.solve(marginals[a], limit)
                 log["solves"] += 1
                 log["simplex_iterations"] += iters
             if status != pywraplp.Solver.OPTIMAL:
@@ -170,11 +263,19 @@ class VILPAgent(Agent):
                 log["last_failure_status"] = int(status)
                 continue
             unique_values[k] = value + rewards[a]
-        return unique_values[inverse.ravel()], log
+            if prune:
+                dual = unique_values[k] + (rewards[first] - rewards[a]) + (marginals[first] - marginals[a]) @ \
+                    model.reduced_costs()
+                bounds = np.minimum(bounds, dual)
+            bounds[k] = unique_values[k]
+        primary.decisions += 1
+        self.last_bounds = bounds[inverse]
+        return unique_values[inverse], log
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         steps = self.lookahead_for(steps_left)
-        values, log = self.lp_values(state, steps, deadline, skip_ties=not self.config["solve_ties"])
+        values, log = self.lp_values(state, steps, deadline, skip_ties=not self.config["solve_ties"],
+                                     prune=self.config["prune"])
         self.last_values = values
         solved = np.isfinite(values)
         if "skipped" in log:
@@ -189,6 +290,8 @@ class VILPAgent(Agent):
             scores = self.immediate_rewards(state)
             action = self.break_tie(scores)
             value = float(scores[action])
-        converged = bool(solved.all() and log["failed_solves"] == 0)
+        # every first action solved or pruned by its bound, none failed
+        settled = solved | (self.last_bounds < np.max(np.where(solved, values, -np.inf)))
+        converged = bool(settled.all() and log["failed_solves"] == 0)
         return Diagnostics(action=action, value=value, iterations=int(log["simplex_iterations"]),
                            converged=converged, extra=log)

@@ -96,10 +96,49 @@ def test_agent_acts_on_the_argmax_and_reports_it() -> None:
     action = agent.act(mdp.init_state, 10)
     q = brute_q(mdp, mdp.init_state, 3)
     assert agent.last.extra["lookahead"] == 3
-    assert agent.last.value == pytest.approx(float(np.max(agent.last_values)))
-    assert agent.last_values[action] == pytest.approx(float(np.max(agent.last_values)))
+    assert agent.last.value == pytest.approx(float(np.nanmax(agent.last_values)))
+    assert agent.last_values[action] == pytest.approx(float(np.nanmax(agent.last_values)))
     assert agent.last.value >= q.max() - TOL
     assert agent.last.converged is True
+
+
+# ------------------------------------------------------------------------------------------ dual-bound pruning
+@pytest.mark.parametrize("seed", range(6))
+def test_dual_bounds_bound_every_first_action(seed: int) -> None:
+    """The bound of every pruned action lies above its true LP value, and the argmax is the unpruned one."""
+    rng = np.random.default_rng(seed)
+    mdp = mdps.random_factored_mdp(rng, n_actions=5, horizon=5)
+    pruning, full = VILPAgent(mdp, lookahead=4), VILPAgent(mdp, lookahead=4, prune=False)
+    for state in [mdp.init_state] + [rng.integers(0, mdp.cardinality) for _ in range(4)]:
+        state = np.asarray(state)
+        values, _ = full.lp_values(state, 4)
+        pruned, log = pruning.lp_values(state, 4, prune=True)
+        bounds = pruning.last_bounds
+        assert np.all(bounds >= values - TOL)
+        solved = np.isfinite(pruned)
+        np.testing.assert_allclose(pruned[solved], values[solved], atol=TOL)
+        assert np.nanmax(pruned) == pytest.approx(values.max(), abs=TOL)
+        assert log["pruned"] == int(np.sum(~solved))
+        assert np.all(bounds[~solved] < values.max())
+
+
+def test_pruning_keeps_every_choice_on_instances(instances: dict[str, FactoredMDP]) -> None:
+    """Same actions with and without pruning along a random trajectory, with fewer solves (sysadmin prunes most)."""
+    for name in ("sysadmin_inst_mdp__1", "game_of_life_inst_mdp__1", "elevators_inst_mdp__1"):
+        mdp = instances[name]
+        rng = np.random.default_rng(0)
+        pruning, full = VILPAgent(mdp, lookahead=5), VILPAgent(mdp, lookahead=5, prune=False)
+        state, solves = mdp.init_state, [0, 0]
+        for t in range(6):
+            pruning.reset(t), full.reset(t)
+            assert pruning.act(state, 40 - t) == full.act(state, 40 - t), f"{name} step {t}"
+            assert pruning.last.converged is True
+            solves[0] += pruning.last.extra["solves"]
+            solves[1] += full.last.extra["solves"]
+            state = rng.integers(0, mdp.cardinality)
+        assert solves[0] <= solves[1]
+        if name == "sysadmin_inst_mdp__1":
+            assert solves[0] < solves[1] / 2
 
 
 # ------------------------------------------------------------------------------------------ real instances
@@ -153,7 +192,7 @@ def test_state_violating_an_invariant_drops_invariants(instances: dict[str, Fact
     agent.act(state, 40)
     assert agent.last.extra["invariants_dropped"] is True
     assert agent.last.converged is True
-    assert np.all(np.isfinite(agent.last_values))
+    assert np.isfinite(agent.last_values[agent.last.action])
 
 
 def lp_values_of(mdp: FactoredMDP, compress: bool, steps: int) -> tuple[np.ndarray, int]:
@@ -279,3 +318,38 @@ def test_build_model_needs_two_decisions() -> None:
     mdp = mdps.one_variable_mdp(np.random.default_rng(0))
     with pytest.raises(ValueError, match="lookahead of at least 2"):
         build_model(mdp, build_layout(mdp), 1)
+
+
+def test_auto_simplex_probes_primal_only_when_dual_resolves_are_nearly_cold(
+        instances: dict[str, FactoredMDP]) -> None:
+    mdp = instances["sysadmin_inst_mdp__1"]
+    rows = build_model(mdp, build_layout(mdp), 3).n_rows
+
+    def after(dual: list[int], primal: list[tuple[int, float]] | None = None) -> str:
+        """The algorithm after dual re-solves of ``dual`` iterations (1 s each), then (iterations, seconds)."""
+        glop = GlopModel(build_model(mdp, build_layout(mdp), 3))
+        for it in dual:
+            glop.resolve_iterations["dual"].append(it)
+            glop.resolve_seconds["dual"].append(1.0)
+            glop._choose_algorithm()
+        for it, sec in primal or []:
+            glop.resolve_iterations[glop.algorithm].append(it)
+            glop.resolve_seconds[glop.algorithm].append(sec)
+            glop._choose_algorithm()
+        return glop.algorithm
+
+    assert after([5, 5, 5]) == "dual"
+    assert after([rows, rows, rows]) == "primal"
+    assert after([rows, rows, rows], [(2 * rows, 0.5)] * 3) == "primal"    # more iterations, but faster
+    assert after([rows, rows, rows], [(1, 2.0)] * 3) == "dual"
+
+
+@pytest.mark.parametrize("simplex", ["dual", "primal"])
+def test_either_simplex_gives_the_same_values(instances: dict[str, FactoredMDP], simplex: str) -> None:
+    mdp = instances["crossing_traffic_inst_mdp__1"]
+    rng = np.random.default_rng(3)
+    reference, agent = VILPAgent(mdp, prune=False), VILPAgent(mdp, prune=False, simplex=simplex)
+    for _ in range(3):
+        state = mdp.init_state.copy()
+        state[rng.integers(mdp.n_states)] ^= 1
+        np.testing.assert_allclose(agent.lp_values(state, 6)[0], reference.lp_values(state, 6)[0], atol=TOL)
