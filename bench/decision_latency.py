@@ -1,8 +1,11 @@
 """Seconds per decision of every agent, from realistic mid-episode states.
 
-For each instance, one random-agent trajectory (seed 0) gives the states; each agent then decides on
-``--decisions`` consecutive states starting at step ``--start`` (so warm starts across decisions count, as in an
-episode), with ``steps_left = horizon - t``. Prints median and p90 per (agent, lookahead, instance).
+States (``--states``): ``own`` (default) lets each agent play its own episode (simulator seed 0) and times its
+decisions at steps ``--start`` .. ``--start + --decisions - 1``, the states it reaches itself; ``random`` times every
+agent on the same uniformly random trajectory (seed 0), which in crossing_traffic and navigation has usually lost the
+robot by step 10 and so measures the trivial case. Consecutive decisions keep warm starts, as in an episode, with
+``steps_left = horizon - t``. Prints median and p90 wall seconds and the median process CPU seconds (less sensitive to
+other load) per (agent, lookahead, instance).
 
 Resumable: every measurement is appended to ``--out`` (JSON lines) and skipped when rerun.
 
@@ -26,7 +29,10 @@ import numpy as np  # noqa: E402
 
 from common import instance_names, random_trajectory  # noqa: E402
 from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
+from planner.agents.base import Agent  # noqa: E402
+from planner.mdp import FactoredMDP  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
+from planner.simulator import Simulator  # noqa: E402
 
 NO_LOOKAHEAD = {"noop", "random", "exact"}
 DEFAULT_AGENTS = "vbp,vilp,sogbofa,arollout,random,noop"
@@ -36,6 +42,29 @@ def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
 
 
+def time_decisions(mdp: FactoredMDP, agent: Agent, start: int, decisions: int,
+                   states: list[np.ndarray] | None) -> tuple[list[float], list[float]]:
+    """Wall and CPU seconds of the decisions at steps ``start`` .. ``start + decisions - 1``.
+
+    ``states``: the trajectory to decide on (from step ``start``), or None for the agent's own episode (simulator
+    seed 0; the decisions before ``start`` are played untimed).
+    """
+    sim = Simulator(mdp, 0)
+    state = sim.reset()
+    wall, cpu = [], []
+    for t in range(start if states is not None else 0, min(start + decisions, mdp.horizon)):
+        if states is not None:
+            state = states[t]
+        begin, begin_cpu = time.perf_counter(), time.process_time()
+        action = agent.act(state, mdp.horizon - t)
+        if t >= start:
+            wall.append(time.perf_counter() - begin)
+            cpu.append(time.process_time() - begin_cpu)
+        if states is None:
+            state, _ = sim.step(state, action, t)
+    return wall, cpu
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--agents", default=DEFAULT_AGENTS)
@@ -43,6 +72,8 @@ def main() -> int:
     parser.add_argument("--lookaheads", default="4,9")
     parser.add_argument("--decisions", type=int, default=5, help="consecutive decisions timed per configuration")
     parser.add_argument("--start", type=int, default=10, help="first timed step of the episode")
+    parser.add_argument("--states", choices=("own", "random"), default="own",
+                        help="own: each agent's own episode; random: one random trajectory for every agent")
     parser.add_argument("--out", type=Path, default=Path("bench/results/decision_latency.jsonl"))
     args = parser.parse_args()
 
@@ -51,7 +82,7 @@ def main() -> int:
     if args.out.exists():
         for line in args.out.read_text().splitlines():
             rec = json.loads(line)
-            done.add((rec["agent"], rec["lookahead"], rec["instance"]))
+            done.add((rec["agent"], rec["lookahead"], rec["instance"], rec.get("states", "random")))
     agents = [a for a in args.agents.split(",") if a]
     missing = [a for a in agents if a not in REGISTRY]
     if missing:
@@ -59,13 +90,13 @@ def main() -> int:
     agents = [a for a in agents if a in REGISTRY]
     lookaheads = [int(k) for k in args.lookaheads.split(",")]
     names = instance_names(args.instances)
-    print(f"{'agent':9} {'K':>2} {'instance':32} {'median s':>9} {'p90 s':>9} {'first s':>9}")
+    print(f"{'agent':9} {'K':>2} {'instance':32} {'median s':>9} {'p90 s':>9} {'cpu s':>9}")
     for name in names:
         mdp = catalog.load(name)
-        states = random_trajectory(mdp, args.start + args.decisions)
+        states = random_trajectory(mdp, args.start + args.decisions) if args.states == "random" else None
         for agent_name in agents:
             for k in ([None] if agent_name in NO_LOOKAHEAD else lookaheads):
-                key = (agent_name, k, name)
+                key = (agent_name, k, name, args.states)
                 if key in done:
                     continue
                 options = {} if k is None else {"lookahead": k}
@@ -75,17 +106,14 @@ def main() -> int:
                     print(f"{agent_name:9} {k or '-':>2} {name:32} skipped: {exc}")
                     continue
                 agent.reset(0)
-                seconds = []
-                for t in range(args.start, args.start + args.decisions):
-                    start = time.perf_counter()
-                    agent.act(states[t], mdp.horizon - t)
-                    seconds.append(time.perf_counter() - start)
-                rec = {"agent": agent_name, "lookahead": k, "instance": name, "seconds": seconds,
-                       "median": statistics.median(seconds), "p90": percentile(seconds, 90)}
+                seconds, cpu = time_decisions(mdp, agent, args.start, args.decisions, states)
+                rec = {"agent": agent_name, "lookahead": k, "instance": name, "states": args.states,
+                       "seconds": seconds, "median": statistics.median(seconds), "p90": percentile(seconds, 90),
+                       "cpu_median": statistics.median(cpu)}
                 with args.out.open("a") as fh:
                     fh.write(json.dumps(rec) + "\n")
                 print(f"{agent_name:9} {k or '-':>2} {name:32} {rec['median']:9.4f} {rec['p90']:9.4f} "
-                      f"{seconds[0]:9.4f}", flush=True)
+                      f"{rec['cpu_median']:9.4f}", flush=True)
     return 0
 
 
