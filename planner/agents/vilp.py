@@ -68,8 +68,8 @@ PRUNE_TOL = 1e-6
 INVARIANTS_OPTION = Option("invariants", bool, True,
                            "add the MDP's exactly-one / at-most-one invariants as LP constraints")
 SIMPLEX_OPTION = Option("simplex", str, "auto",
-                        "simplex algorithm of the re-solves: auto starts dual and switches to primal per model when that is "
-                        "measured faster (see SIMPLEX_PARAMETERS in the module)",
+                        "simplex algorithm of the re-solves: auto starts dual and switches to primal per model "
+                        "when that is measured faster (see SIMPLEX_PARAMETERS in the module)",
                         choices=("auto", "dual", "primal"))
 SOLVE_TIES_OPTION = Option("solve_ties", bool, False,
                            "solve the LP even when every first action has the same next-state distributions and "
