@@ -14,7 +14,11 @@ or for variables that only read themselves with single-variable reward terms, th
 Arrays: marginals ``mu`` are ``(B, n, C)`` with ``C`` the largest cardinality (entries beyond a variable's
 cardinality are 0); action distributions ``pi`` are ``(B, N_a)``; ``B`` is a batch axis (first actions, restarts),
 and a batch of size 1 broadcasts. Factors are grouped by shape (parent cardinalities, own cardinality) so that a step
-is a handful of numpy calls per group; action classes are padded to the group's largest class count.
+is a handful of numpy calls per group; action classes are padded to the group's largest class count. The sum over
+parent configurations is never done on the full joint of a factor's parents: the table is contracted with the joint
+of its first parents by one matrix product, then with the joint of the others, so the work arrays stay near the
+square root of the table's size. An action distribution shared by the whole batch (ARollout's uniform policy) is
+mixed into the tables first, once per model.
 
 ``ForwardModel.value_and_grad`` adds the exact gradient of the objective with respect to every ``pi_t`` through a
 hand-written reverse pass (used by the SOGBOFA-style planner).
@@ -33,8 +37,11 @@ from planner.mdp import FactoredMDP
 class _Group:
     """Factors of one shape. ``outputs`` (G,) are the variables (transitions) or term indices (rewards) of the group.
 
-    ``parents`` (G, d); ``table`` (G, P, K*C) for transitions (class-major) or (G, P, K) for rewards, with
-    ``P = prod(parent_cards)``; ``classes`` (N_a, G*K) one-hot map from flat actions to (factor, class).
+    ``parents`` (G, d). The parent configurations are split into the first ``split`` parents (``L`` =
+    ``left_size`` = prod(parent_cards[:split]) configurations) and the others (``R`` = ``right_size``); ``table`` is
+    (G, L, R*W) with ``W`` = ``width`` = K*C for transitions (class-major, then value) and K for rewards. ``classes``
+    (N_a, G*K) is the one-hot map from flat actions to (factor, class); ``scatter`` (n, G*d) the one-hot map from
+    (factor, parent position) to the parent variable.
     """
 
     outputs: np.ndarray
@@ -42,16 +49,45 @@ class _Group:
     parent_cards: tuple[int, ...]
     card: int
     n_classes: int
+    split: int
     table: np.ndarray
     classes: np.ndarray
+    scatter: np.ndarray
 
     @property
     def size(self) -> int:
         return int(self.outputs.shape[0])
 
+    @property
+    def width(self) -> int:
+        return self.n_classes * max(self.card, 1)
+
+    @property
+    def left_size(self) -> int:
+        return int(np.prod(self.parent_cards[:self.split], dtype=np.int64))
+
+    @property
+    def right_size(self) -> int:
+        return int(np.prod(self.parent_cards[self.split:], dtype=np.int64))
+
     def class_weights(self, pi: np.ndarray) -> np.ndarray:
         """``w`` (B, G, K) from ``pi`` (B, N_a)."""
         return (pi @ self.classes).reshape(pi.shape[0], self.size, self.n_classes)
+
+    def premixed(self, pi: np.ndarray) -> np.ndarray:
+        """The table averaged over the action classes under one action distribution ``pi`` (1, N_a):
+        (G, L, R*max(C, 1))."""
+        out = max(self.card, 1)
+        table = self.table.reshape(self.size, self.left_size, self.right_size, self.n_classes, out)
+        return np.einsum("glrkc,gk->glrc", table, self.class_weights(pi)[0]).reshape(self.size, self.left_size, -1)
+
+
+def _split_point(parent_cards: tuple[int, ...], width: int) -> int:
+    """How many leading parents the matrix product with the table contracts: the split with the smallest work arrays
+    (left joint L, right joint R and the partial contraction R*W, which is also written and read back)."""
+    costs = [int(np.prod(parent_cards[:m], dtype=np.int64)) + int(np.prod(parent_cards[m:], dtype=np.int64))
+             * (2 * width + 1) for m in range(len(parent_cards) + 1)]
+    return int(np.argmin(costs))
 
 
 def _build_groups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndarray, np.ndarray]],
@@ -75,57 +111,97 @@ def _build_groups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndar
             k = tab.shape[len(parent_cards)]
             table[g, :, :k, :] = tab.reshape(size, k, out_card)
             classes[np.arange(n_a), g, action_class] = 1.0
-        if card == 0:
-            table = table[..., 0]
-        else:
-            table = table.reshape(len(members), size, n_classes * card)
+        parents = np.array([factors[f][0] for f in members], dtype=np.int64).reshape(len(members), -1)
+        scatter = np.zeros((mdp.n_states, parents.size))
+        scatter[parents.ravel(), np.arange(parents.size)] = 1.0
+        split = _split_point(parent_cards, n_classes * out_card)
+        left = int(np.prod(parent_cards[:split], dtype=np.int64))
         groups.append(_Group(
-            outputs=np.array(members, dtype=np.int64),
-            parents=np.array([factors[f][0] for f in members], dtype=np.int64).reshape(len(members), -1),
-            parent_cards=parent_cards, card=card, n_classes=n_classes, table=table,
-            classes=classes.reshape(n_a, len(members) * n_classes)))
+            outputs=np.array(members, dtype=np.int64), parents=parents, parent_cards=parent_cards, card=card,
+            n_classes=n_classes, split=split, table=table.reshape(len(members), left, -1),
+            classes=classes.reshape(n_a, len(members) * n_classes), scatter=scatter))
     return groups
 
 
-def _joint_parents(group: _Group, mu: np.ndarray) -> list[np.ndarray]:
-    """Prefix outer products of the parent marginals: element j is (G, B, prod(cards[:j])); the last is the joint
-    ``J`` (G, B, P). Memory stays about 2P per factor and batch element, whatever the number of parents."""
-    mu_t = np.swapaxes(mu, 0, 1)                                                          # (n, B, C)
-    prefixes = [np.ones((group.size, mu.shape[0], 1))]
-    for j, c in enumerate(group.parent_cards):
-        p = mu_t[group.parents[:, j], :, :c]                                               # (G, B, c)
-        prefixes.append((prefixes[-1][..., :, None] * p[..., None, :]).reshape(group.size, mu.shape[0], -1))
+@dataclass
+class _Contraction:
+    """One group's tables contracted with the parent marginals of a batch of B marginals.
+
+    ``parts`` (each (G, B, c_j)) are the parent marginals; ``left`` and ``right`` the prefix outer products of the
+    parents before and after the split (element j is (G, B, product of the side's first j cards), the last is the
+    side's joint, (G, B, L) and (G, B, R)); ``partial`` (G, B, R, W') the left joint contracted with the table (W' its
+    last axis over R); ``mixed`` (G, B, W') = sum over all parent configurations of joint * table.
+    """
+
+    parts: list[np.ndarray]
+    left: list[np.ndarray]
+    right: list[np.ndarray]
+    partial: np.ndarray
+    mixed: np.ndarray
+
+
+def _prefixes(parts: list[np.ndarray], g: int, b: int) -> list[np.ndarray]:
+    """Prefix outer products of ``parts`` (each (G, B, c_j)): element j is (G, B, prod(c[:j])), the last the joint."""
+    prefixes = [np.ones((g, b, 1))]
+    for p in parts:
+        prefixes.append((prefixes[-1][..., :, None] * p[..., None, :]).reshape(g, b, -1))
     return prefixes
 
 
-def _parent_grads(group: _Group, mu: np.ndarray, prefixes: list[np.ndarray], d_joint: np.ndarray,
-                  d_mu: np.ndarray) -> None:
-    """Accumulate into ``d_mu`` (B, n, C) the gradient w.r.t. the parent marginals given ``d_joint`` (G, B, P).
+def _contract(group: _Group, mu: np.ndarray, table: np.ndarray) -> _Contraction:
+    """Contract ``table`` (G, L, R*W'), the group's table or a premixed one, with the parent marginals of ``mu``
+    (B, n, C): one matrix product with the joint of the first ``split`` parents, then the joint of the others. The
+    work arrays are about L + R*W' per factor and batch element instead of the full joint's L*R."""
+    g, b = group.size, mu.shape[0]
+    gathered = np.swapaxes(mu, 0, 1)[group.parents]                                       # (G, d, B, C)
+    parts = [gathered[:, j, :, :c] for j, c in enumerate(group.parent_cards)]
+    left = _prefixes(parts[:group.split], g, b)
+    right = _prefixes(parts[group.split:], g, b)
+    partial = (left[-1] @ table).reshape(g, b, group.right_size, -1)                      # (G, B, R, W')
+    mixed = (right[-1][:, :, None, :] @ partial)[:, :, 0, :]                               # (G, B, W')
+    return _Contraction(parts, left, right, partial, mixed)
 
-    For parent j, dJ/dmu_j contracts ``d_joint`` reshaped (G, B, prefix_j, c_j, suffix_j) with the outer product of
-    the parents before j (``prefixes[j]``) and of the parents after j (built right to left)."""
+
+def _side_grads(parts: list[np.ndarray], prefixes: list[np.ndarray], d_joint: np.ndarray) -> list[np.ndarray]:
+    """Gradients (each (G, B, c_j)) of sum(d_joint * joint) w.r.t. ``parts``, ``joint`` (G, B, prod c) being their
+    outer product (``prefixes[-1]``): for part j, ``d_joint`` reshaped (G, B, prefix_j, c_j, suffix_j) contracted
+    with the outer product of the parts before j (``prefixes[j]``) and of the parts after j (built right to left)."""
     g, b = d_joint.shape[:2]
-    mu_t, d_mu_t = np.swapaxes(mu, 0, 1), np.swapaxes(d_mu, 0, 1)
+    grads: list[np.ndarray] = []
     suffix = np.ones((g, b, 1))
-    for j in range(len(group.parent_cards) - 1, -1, -1):
-        c, pre = group.parent_cards[j], prefixes[j].shape[-1]
+    for j in range(len(parts) - 1, -1, -1):
+        c, pre = parts[j].shape[-1], prefixes[j].shape[-1]
         left = (prefixes[j][:, :, None, :] @ d_joint.reshape(g, b, pre, -1))[:, :, 0, :]  # (G, B, c*suffix)
-        grad = (left.reshape(g, b, c, -1) @ suffix[..., None])[..., 0]                      # (G, B, c)
-        np.add.at(d_mu_t[:, :, :c], group.parents[:, j], grad)
-        p = mu_t[group.parents[:, j], :, :c]
-        suffix = (p[..., :, None] * suffix[..., None, :]).reshape(g, b, -1)
+        grads.insert(0, (left.reshape(g, b, c, -1) @ suffix[..., None])[..., 0])
+        suffix = (parts[j][..., :, None] * suffix[..., None, :]).reshape(g, b, -1)
+    return grads
+
+
+def _contraction_grads(group: _Group, con: _Contraction, d_mixed: np.ndarray, d_mu: np.ndarray) -> None:
+    """Accumulate into ``d_mu`` (B, n, C) the gradient of sum(d_mixed * con.mixed) w.r.t. the parent marginals, for a
+    contraction ``con`` of the group's own table; ``d_mixed`` is (G, B, W)."""
+    g, b = d_mixed.shape[:2]
+    d_right = (con.partial @ d_mixed[..., None])[..., 0]                                  # (G, B, R)
+    outer = (con.right[-1][..., :, None] * d_mixed[..., None, :]).reshape(g, b, -1)       # (G, B, R*W)
+    d_left = outer @ np.swapaxes(group.table, 1, 2)                                       # (G, B, L)
+    grads = (_side_grads(con.parts[:group.split], con.left, d_left)
+             + _side_grads(con.parts[group.split:], con.right, d_right))
+    stacked = np.zeros((g, len(grads), b, d_mu.shape[2]))
+    for j, grad in enumerate(grads):
+        stacked[:, j, :, :grad.shape[-1]] = grad
+    d_mu += np.swapaxes((group.scatter @ stacked.reshape(len(group.scatter[0]), -1)).reshape(-1, b, d_mu.shape[2]),
+                        0, 1)
 
 
 @dataclass
 class Tape:
-    """What the forward pass keeps for the reverse pass: per step, marginals, action distributions, joints."""
+    """What the forward pass keeps for the reverse pass: per step, marginals, action distributions, and every
+    reward and transition group's contraction."""
 
     mus: list[np.ndarray]
     pis: list[np.ndarray]
-    trans_prefixes: list[list[list[np.ndarray]]]
-    trans_mixed: list[list[np.ndarray]]
-    reward_prefixes: list[list[list[np.ndarray]]]
-    reward_mixed: list[list[np.ndarray]]
+    rewards: list[list[_Contraction]]
+    transitions: list[list[_Contraction]]
 
 
 class ForwardModel:
@@ -139,6 +215,8 @@ class ForwardModel:
             [int(c) for c in mdp.cardinality])
         self.reward_groups = _build_groups(
             mdp, [(term.parents, term.action_class, term.table) for term in mdp.rewards], [0] * len(mdp.rewards))
+        self._premixed_for: bytes | None = None
+        self._premixed: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])
 
     # ------------------------------------------------------------------ helpers
     def point_marginals(self, state: np.ndarray) -> np.ndarray:
@@ -151,13 +229,27 @@ class ForwardModel:
         """The uniform distribution over the legal flat actions: (1, N_a)."""
         return np.full((1, self.mdp.n_actions), 1.0 / self.mdp.n_actions)
 
+    def premixed_tables(self, pi: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Every transition group's (G, L, R*C) and reward group's (G, L, R) table averaged over the action classes
+        under one distribution ``pi`` (1, N_a); the last such ``pi``'s tables are kept (ARollout's uniform policy is
+        mixed once per model)."""
+        key = pi.tobytes()
+        if key != self._premixed_for:
+            self._premixed = ([g.premixed(pi) for g in self.transition_groups],
+                              [g.premixed(pi) for g in self.reward_groups])
+            self._premixed_for = key
+        return self._premixed
+
     # ------------------------------------------------------------------ one step
     def expected_reward(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
         """E[R(s_t, a_t)] under the product of ``mu`` (B|1, n, C) and ``pi`` (B|1, N_a): shape (B,)."""
         total = np.zeros(max(mu.shape[0], pi.shape[0]))
+        if pi.shape[0] == 1:
+            for group, table in zip(self.reward_groups, self.premixed_tables(pi)[1]):
+                total = total + _contract(group, mu, table).mixed.sum(axis=(0, 2))
+            return total
         for group in self.reward_groups:
-            joint = _joint_parents(group, mu)[-1]
-            mixed = np.swapaxes(joint @ group.table, 0, 1)                                # (B, G, K)
+            mixed = np.swapaxes(_contract(group, mu, group.table).mixed, 0, 1)              # (B|1, G, K)
             total = total + (mixed * group.class_weights(pi)).sum(axis=(1, 2))
         return total
 
@@ -165,17 +257,12 @@ class ForwardModel:
         """The next marginals (B, n, C) from ``mu`` (B|1, n, C) and ``pi`` (B|1, N_a)."""
         b = max(mu.shape[0], pi.shape[0])
         nxt = np.zeros((b, self.mdp.n_states, self.n_values))
+        if pi.shape[0] == 1:
+            for group, table in zip(self.transition_groups, self.premixed_tables(pi)[0]):
+                nxt[:, group.outputs, :group.card] = np.swapaxes(_contract(group, mu, table).mixed, 0, 1)
+            return nxt
         for group in self.transition_groups:
-            joint = _joint_parents(group, mu)[-1]
-            w = group.class_weights(pi)
-            if pi.shape[0] == 1:
-                table = np.einsum("gpkc,gk->gpc", group.table.reshape(group.size, -1, group.n_classes, group.card),
-                                  w[0])
-                out = np.swapaxes(joint @ table, 0, 1)                                    # (B, G, C)
-            else:
-                mixed = (joint @ group.table).reshape(group.size, -1, group.n_classes, group.card)
-                out = np.einsum("gbkc,bgk->bgc", np.broadcast_to(mixed, (group.size, b) + mixed.shape[2:]), w)
-            nxt[:, group.outputs, :group.card] = out
+            nxt[:, group.outputs, :group.card] = _mix_classes(group, _contract(group, mu, group.table), pi)
         return nxt
 
     # ------------------------------------------------------------------ whole lookahead
@@ -198,32 +285,28 @@ class ForwardModel:
 
     def _forward(self, mu0: np.ndarray, pis: np.ndarray) -> Tape:
         k_steps, b = pis.shape[:2]
-        tape = Tape([np.broadcast_to(mu0, (b,) + mu0.shape[1:])], list(pis), [], [], [], [])
+        tape = Tape([mu0], list(pis), [], [])
         for t in range(k_steps):
             mu, pi = tape.mus[t], pis[t]
-            prefixes = [_joint_parents(g, mu) for g in self.reward_groups]
-            tape.reward_prefixes.append(prefixes)
-            tape.reward_mixed.append([p[-1] @ g.table for g, p in zip(self.reward_groups, prefixes)])
+            tape.rewards.append([_contract(g, mu, g.table) for g in self.reward_groups])
             if t + 1 == k_steps:
                 break
-            nxt = np.zeros_like(tape.mus[0])
-            t_prefixes, t_mixed = [], []
+            nxt = np.zeros((b,) + mu0.shape[1:])
+            contractions = []
             for group in self.transition_groups:
-                pre = _joint_parents(group, mu)
-                mixed = (pre[-1] @ group.table).reshape(group.size, b, group.n_classes, group.card)
-                nxt[:, group.outputs, :group.card] = np.einsum("gbkc,bgk->bgc", mixed, group.class_weights(pi))
-                t_prefixes.append(pre)
-                t_mixed.append(mixed)
-            tape.trans_prefixes.append(t_prefixes)
-            tape.trans_mixed.append(t_mixed)
+                con = _contract(group, mu, group.table)
+                nxt[:, group.outputs, :group.card] = _mix_classes(group, con, pi)
+                contractions.append(con)
+            tape.transitions.append(contractions)
             tape.mus.append(nxt)
         return tape
 
     def _reward_value(self, tape: Tape, t: int) -> np.ndarray:
         pi = tape.pis[t]
-        return np.sum([np.einsum("gbk,bgk->b", mixed, g.class_weights(pi))
-                       for g, mixed in zip(self.reward_groups, tape.reward_mixed[t])] or [np.zeros(pi.shape[0])],
-                      axis=0)
+        total = np.zeros(pi.shape[0])
+        for group, con in zip(self.reward_groups, tape.rewards[t]):
+            total = total + (np.swapaxes(con.mixed, 0, 1) * group.class_weights(pi)).sum(axis=(1, 2))
+        return total
 
     def _backward(self, tape: Tape) -> np.ndarray:
         k_steps = len(tape.pis)
@@ -233,25 +316,32 @@ class ForwardModel:
             mu, pi = tape.mus[t], tape.pis[t]
             b = pi.shape[0]
             d_mu = np.zeros_like(mu) if t > 0 else None
-            for group, prefixes, mixed in zip(self.reward_groups, tape.reward_prefixes[t], tape.reward_mixed[t]):
-                grads[t] += np.swapaxes(mixed, 0, 1).reshape(b, -1) @ group.classes.T
+            for group, con in zip(self.reward_groups, tape.rewards[t]):
+                grads[t] += np.swapaxes(con.mixed, 0, 1).reshape(con.mixed.shape[1], -1) @ group.classes.T
                 if d_mu is not None and group.parent_cards:
-                    w = group.class_weights(pi)
-                    d_joint = np.swapaxes(w, 0, 1) @ np.swapaxes(group.table, 1, 2)          # (G, B, P)
-                    _parent_grads(group, mu, prefixes, d_joint, d_mu)
+                    _contraction_grads(group, con, np.swapaxes(group.class_weights(pi), 0, 1), d_mu)
             if d_next is not None:
-                for group, prefixes, mixed in zip(self.transition_groups, tape.trans_prefixes[t],
-                                                  tape.trans_mixed[t]):
+                for group, con in zip(self.transition_groups, tape.transitions[t]):
                     d_out = d_next[:, group.outputs, :group.card]                          # (B, G, C)
+                    mixed = np.broadcast_to(con.mixed.reshape(group.size, -1, group.n_classes, group.card),
+                                            (group.size, b, group.n_classes, group.card))
                     d_w = np.einsum("gbkc,bgc->bgk", mixed, d_out)
                     grads[t] += d_w.reshape(b, -1) @ group.classes.T
                     if d_mu is not None and group.parent_cards:
                         w = group.class_weights(pi)
                         d_mixed = (w[..., :, None] * d_out[..., None, :]).reshape(b, group.size, -1)
-                        d_joint = np.swapaxes(d_mixed, 0, 1) @ np.swapaxes(group.table, 1, 2)  # (G, B, P)
-                        _parent_grads(group, mu, prefixes, d_joint, d_mu)
+                        _contraction_grads(group, con, np.swapaxes(d_mixed, 0, 1), d_mu)
             d_next = d_mu
         return grads
+
+
+def _mix_classes(group: _Group, con: _Contraction, pi: np.ndarray) -> np.ndarray:
+    """A transition group's next-value marginals (B, G, C) from its contraction (mixed (G, B|1, K*C)) and ``pi``
+    (B, N_a)."""
+    b = pi.shape[0]
+    mixed = np.broadcast_to(con.mixed.reshape(group.size, -1, group.n_classes, group.card),
+                            (group.size, b, group.n_classes, group.card))
+    return np.einsum("gbkc,bgk->bgc", mixed, group.class_weights(pi))
 
 
 def project_simplex(x: np.ndarray) -> np.ndarray:
