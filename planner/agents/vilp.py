@@ -14,7 +14,8 @@ are the same (e.g. crossing_traffic once the robot is gone) the choice is a pure
 Pruning by LP duality (``prune``, exact): only the bounds of the fixed ``mu_1`` columns differ between first actions,
 so an optimal dual solution of one first action's LP stays dual feasible for every other, and weak duality gives
 ``LP(a) <= LP(b) + R(s, a) - R(s, b) + d_b . (mu_1(a) - mu_1(b))`` with ``d_b`` the reduced costs of the ``mu_1``
-columns at b's optimum. First actions are solved best bound first (noop first), each solve tightening every bound,
+columns at b's optimum. First actions are solved best bound first (the previous decision's action first, else the
+noop), each solve tightening every bound,
 until no unsolved action's bound reaches the best LP value found (minus ``PRUNE_TOL``): the argmax is the same as with
 every action solved, but the pruned actions have no LP value (NaN in ``last_values``; ``last_bounds`` holds the
 bounds, ``Diagnostics.extra["pruned"]`` their number). Measured on sysadmin_inst_mdp__10 at lookahead 9: after the
@@ -25,8 +26,9 @@ set can break an invariant) that action is re-solved without invariants; an acti
 OPTIMAL (or that the deadline cut off) gets no LP value, and if no action has one the agent falls back to the
 immediate reward R(s, a). ``Diagnostics.extra`` records every such event.
 
-Deadline: first actions are solved in index order (noop first; best bound first when pruning); the first solve of a decision always runs to the
-end, later ones get the remaining time as GLOP's time limit, and no new solve starts once the deadline has passed.
+Deadline: first actions are solved in index order (noop first; best bound first when pruning); the first solve of a
+decision always runs to the end, later ones get the remaining time as GLOP's time limit, and no new solve starts once
+the deadline has passed.
 """
 
 from __future__ import annotations
@@ -160,6 +162,11 @@ class VILPAgent(Agent):
         self._layouts: dict[bool, Layout] = {}
         self.last_values = np.full(mdp.n_actions, np.nan)
         self.last_bounds = np.full(mdp.n_actions, np.inf)
+        self._previous_action: int | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._previous_action = None
 
     # ------------------------------------------------------------------ per-state quantities
     def next_marginals(self, state: np.ndarray) -> np.ndarray:
@@ -231,6 +238,11 @@ class VILPAgent(Agent):
         unique_values = np.full(len(first), np.nan)
         bounds = np.full(len(first), np.inf)
         pending = list(np.argsort(first))      # unique actions in index order: noop first
+        if prune and self._previous_action is not None:
+            # the previous decision's action usually stays good, and a good first value prunes the most
+            lead = int(inverse[self._previous_action])
+            pending.remove(lead)
+            pending.insert(0, lead)
         while pending:
             solved = np.isfinite(unique_values)
             if deadline is not None and time.monotonic() >= deadline and solved.any():
@@ -290,6 +302,7 @@ class VILPAgent(Agent):
             scores = self.immediate_rewards(state)
             action = self.break_tie(scores)
             value = float(scores[action])
+        self._previous_action = action
         # every first action solved or pruned by its bound, none failed
         settled = solved | (self.last_bounds < np.max(np.where(solved, values, -np.inf)))
         converged = bool(settled.all() and log["failed_solves"] == 0)

@@ -129,8 +129,8 @@ def test_pruning_keeps_every_choice_on_instances(instances: dict[str, FactoredMD
         rng = np.random.default_rng(0)
         pruning, full = VILPAgent(mdp, lookahead=5), VILPAgent(mdp, lookahead=5, prune=False)
         state, solves = mdp.init_state, [0, 0]
+        pruning.reset(1), full.reset(1)
         for t in range(6):
-            pruning.reset(t), full.reset(t)
             assert pruning.act(state, 40 - t) == full.act(state, 40 - t), f"{name} step {t}"
             assert pruning.last.converged is True
             solves[0] += pruning.last.extra["solves"]
