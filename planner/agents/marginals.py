@@ -37,57 +37,61 @@ from planner.mdp import FactoredMDP
 class _Group:
     """Factors of one shape. ``outputs`` (G,) are the variables (transitions) or term indices (rewards) of the group.
 
-    ``parents`` (G, d). The parent configurations are split into the first ``split`` parents (``L`` =
-    ``left_size`` = prod(parent_cards[:split]) configurations) and the others (``R`` = ``right_size``); ``table`` is
-    (G, L, R*W) with ``W`` = ``width`` = K*C for transitions (class-major, then value) and K for rewards. ``classes``
-    (N_a, G*K) is the one-hot map from flat actions to (factor, class); ``scatter`` (n, G*d) the one-hot map from
-    (factor, parent position) to the parent variable.
+    The d parent configurations are split into those of the first ``split`` parents (``L`` = ``left_size`` =
+    prod(parent_cards[:split])) and those of the others (``R`` = ``right_size``); ``table`` is (G, L, R*W) with
+    ``W`` = K*C for transitions (class-major, then value) and K for rewards.
+    ``gather`` holds, for the left and the right parents, (m, G, Q) indices into the flattened marginals (n*C): the
+    entry ``parent * C + value`` of the side's parent j (of m) in each of the side's Q configurations. ``classes``
+    (N_a, G*K) is the one-hot map from flat actions to (factor, class).
     """
 
     outputs: np.ndarray
-    parents: np.ndarray
     parent_cards: tuple[int, ...]
     card: int
     n_classes: int
     split: int
     table: np.ndarray
+    gather: tuple[np.ndarray, np.ndarray]
     classes: np.ndarray
-    scatter: np.ndarray
 
     @property
     def size(self) -> int:
         return int(self.outputs.shape[0])
 
     @property
-    def width(self) -> int:
-        return self.n_classes * max(self.card, 1)
-
-    @property
     def left_size(self) -> int:
-        return int(np.prod(self.parent_cards[:self.split], dtype=np.int64))
+        return int(self.gather[0].shape[2])
 
     @property
     def right_size(self) -> int:
-        return int(np.prod(self.parent_cards[self.split:], dtype=np.int64))
+        return int(self.gather[1].shape[2])
 
     def class_weights(self, pi: np.ndarray) -> np.ndarray:
-        """``w`` (B, G, K) from ``pi`` (B, N_a)."""
-        return (pi @ self.classes).reshape(pi.shape[0], self.size, self.n_classes)
+        """``w`` (G, K, B) from ``pi`` (B, N_a)."""
+        return (self.classes.T @ pi.T).reshape(self.size, self.n_classes, pi.shape[0])
 
     def premixed(self, pi: np.ndarray) -> np.ndarray:
         """The table averaged over the action classes under one action distribution ``pi`` (1, N_a):
         (G, L, R*max(C, 1))."""
         out = max(self.card, 1)
         table = self.table.reshape(self.size, self.left_size, self.right_size, self.n_classes, out)
-        return np.einsum("glrkc,gk->glrc", table, self.class_weights(pi)[0]).reshape(self.size, self.left_size, -1)
+        return np.einsum("glrkc,gk->glrc", table, self.class_weights(pi)[..., 0]).reshape(self.size, self.left_size, -1)
 
 
 def _split_point(parent_cards: tuple[int, ...], width: int) -> int:
     """How many leading parents the matrix product with the table contracts: the split with the smallest work arrays
-    (left joint L, right joint R and the partial contraction R*W, which is also written and read back)."""
-    costs = [int(np.prod(parent_cards[:m], dtype=np.int64)) + int(np.prod(parent_cards[m:], dtype=np.int64))
-             * (2 * width + 1) for m in range(len(parent_cards) + 1)]
+    (the gathered parent marginals of both sides, and the partial contraction R*W, written and read back)."""
+    costs = [m * int(np.prod(parent_cards[:m], dtype=np.int64))
+             + int(np.prod(parent_cards[m:], dtype=np.int64)) * (len(parent_cards) - m + 2 * width)
+             for m in range(len(parent_cards) + 1)]
     return int(np.argmin(costs))
+
+
+def _gather_indices(parents: np.ndarray, cards: tuple[int, ...], n_values: int) -> np.ndarray:
+    """(m, G, Q): for factors with ``parents`` (G, m) of cardinalities ``cards``, the flat index ``parent * n_values +
+    value`` of parent j in each of the Q = prod(cards) configurations (C order, the first parent slowest)."""
+    values = np.indices(cards).reshape(len(cards), int(np.prod(cards, dtype=np.int64)))  # (m, Q)
+    return parents.T[:, :, None] * n_values + values[:, None, :]
 
 
 def _build_groups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndarray, np.ndarray]],
@@ -99,7 +103,7 @@ def _build_groups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndar
         key = (tuple(int(mdp.cardinality[p]) for p in parents), cards[f])
         keys.setdefault(key, []).append(f)
     groups = []
-    n_a = mdp.n_actions
+    n_a, n_values = mdp.n_actions, int(mdp.cardinality.max())
     for (parent_cards, card), members in sorted(keys.items()):
         n_classes = max(int(factors[f][2].shape[len(parent_cards)]) for f in members)
         size = int(np.prod(parent_cards, dtype=np.int64))
@@ -112,85 +116,77 @@ def _build_groups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndar
             table[g, :, :k, :] = tab.reshape(size, k, out_card)
             classes[np.arange(n_a), g, action_class] = 1.0
         parents = np.array([factors[f][0] for f in members], dtype=np.int64).reshape(len(members), -1)
-        scatter = np.zeros((mdp.n_states, parents.size))
-        scatter[parents.ravel(), np.arange(parents.size)] = 1.0
         split = _split_point(parent_cards, n_classes * out_card)
-        left = int(np.prod(parent_cards[:split], dtype=np.int64))
+        gather = (_gather_indices(parents[:, :split], parent_cards[:split], n_values),
+                  _gather_indices(parents[:, split:], parent_cards[split:], n_values))
         groups.append(_Group(
-            outputs=np.array(members, dtype=np.int64), parents=parents, parent_cards=parent_cards, card=card,
-            n_classes=n_classes, split=split, table=table.reshape(len(members), left, -1),
-            classes=classes.reshape(n_a, len(members) * n_classes), scatter=scatter))
+            outputs=np.array(members, dtype=np.int64), parent_cards=parent_cards, card=card,
+            n_classes=n_classes, split=split, table=table.reshape(len(members), gather[0].shape[2], -1),
+            gather=gather, classes=classes.reshape(n_a, len(members) * n_classes)))
     return groups
 
 
 @dataclass
 class _Contraction:
-    """One group's tables contracted with the parent marginals of a batch of B marginals.
+    """One group's table contracted with the parent marginals of a batch of B marginals (batch axis last).
 
-    ``parts`` (each (G, B, c_j)) are the parent marginals; ``left`` and ``right`` the prefix outer products of the
-    parents before and after the split (element j is (G, B, product of the side's first j cards), the last is the
-    side's joint, (G, B, L) and (G, B, R)); ``partial`` (G, B, R, W') the left joint contracted with the table (W' its
-    last axis over R); ``mixed`` (G, B, W') = sum over all parent configurations of joint * table.
+    ``values`` are the gathered parent marginals of the left and the right parents, (m, G, Q, B) each (see
+    ``_Group.gather``); ``joints`` their products over m, (G, L, B) and (G, R, B); ``partial`` (G, R, W', B) the table
+    contracted with the left joint (W' the table's last axis over R); ``mixed`` (G, W', B) = sum over all parent
+    configurations of joint * table.
     """
 
-    parts: list[np.ndarray]
-    left: list[np.ndarray]
-    right: list[np.ndarray]
+    values: tuple[np.ndarray, np.ndarray]
+    joints: tuple[np.ndarray, np.ndarray]
     partial: np.ndarray
     mixed: np.ndarray
 
 
-def _prefixes(parts: list[np.ndarray], g: int, b: int) -> list[np.ndarray]:
-    """Prefix outer products of ``parts`` (each (G, B, c_j)): element j is (G, B, prod(c[:j])), the last the joint."""
-    prefixes = [np.ones((g, b, 1))]
-    for p in parts:
-        prefixes.append((prefixes[-1][..., :, None] * p[..., None, :]).reshape(g, b, -1))
-    return prefixes
+def _flat_marginals(mu: np.ndarray) -> np.ndarray:
+    """``mu`` (B, n, C) as (n*C, B), the layout the groups gather from (a view)."""
+    return mu.reshape(mu.shape[0], -1).T
 
 
-def _contract(group: _Group, mu: np.ndarray, table: np.ndarray) -> _Contraction:
-    """Contract ``table`` (G, L, R*W'), the group's table or a premixed one, with the parent marginals of ``mu``
-    (B, n, C): one matrix product with the joint of the first ``split`` parents, then the joint of the others. The
-    work arrays are about L + R*W' per factor and batch element instead of the full joint's L*R."""
-    g, b = group.size, mu.shape[0]
-    gathered = np.swapaxes(mu, 0, 1)[group.parents]                                       # (G, d, B, C)
-    parts = [gathered[:, j, :, :c] for j, c in enumerate(group.parent_cards)]
-    left = _prefixes(parts[:group.split], g, b)
-    right = _prefixes(parts[group.split:], g, b)
-    partial = (left[-1] @ table).reshape(g, b, group.right_size, -1)                      # (G, B, R, W')
-    mixed = (right[-1][:, :, None, :] @ partial)[:, :, 0, :]                               # (G, B, W')
-    return _Contraction(parts, left, right, partial, mixed)
+def _contract(group: _Group, flat: np.ndarray, table: np.ndarray) -> _Contraction:
+    """Contract ``table`` (G, L, R*W'), the group's table or a premixed one, with the parent marginals ``flat``
+    (n*C, B): one matrix product with the joint of the first ``split`` parents, then the joint of the others. The
+    work arrays are about split*L + (d-split)*R + R*W' per factor and batch element instead of the full joint's L*R.
+    """
+    values = (flat[group.gather[0]], flat[group.gather[1]])                              # (m, G, Q, B)
+    joints = (values[0].prod(axis=0), values[1].prod(axis=0))                            # (G, L, B), (G, R, B)
+    g, b = group.size, flat.shape[1]
+    partial = (np.swapaxes(table, 1, 2) @ joints[0]).reshape(g, group.right_size, -1, b)  # (G, R, W', B)
+    mixed = (partial * joints[1][:, :, None, :]).sum(axis=1)                             # (G, W', B)
+    return _Contraction(values, joints, partial, mixed)
 
 
-def _side_grads(parts: list[np.ndarray], prefixes: list[np.ndarray], d_joint: np.ndarray) -> list[np.ndarray]:
-    """Gradients (each (G, B, c_j)) of sum(d_joint * joint) w.r.t. ``parts``, ``joint`` (G, B, prod c) being their
-    outer product (``prefixes[-1]``): for part j, ``d_joint`` reshaped (G, B, prefix_j, c_j, suffix_j) contracted
-    with the outer product of the parts before j (``prefixes[j]``) and of the parts after j (built right to left)."""
-    g, b = d_joint.shape[:2]
-    grads: list[np.ndarray] = []
-    suffix = np.ones((g, b, 1))
-    for j in range(len(parts) - 1, -1, -1):
-        c, pre = parts[j].shape[-1], prefixes[j].shape[-1]
-        left = (prefixes[j][:, :, None, :] @ d_joint.reshape(g, b, pre, -1))[:, :, 0, :]  # (G, B, c*suffix)
-        grads.insert(0, (left.reshape(g, b, c, -1) @ suffix[..., None])[..., 0])
-        suffix = (parts[j][..., :, None] * suffix[..., None, :]).reshape(g, b, -1)
-    return grads
+def _leave_one_out(values: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(m, G, Q, B): for every j, ``scale`` (G, Q, B) times the product of ``values`` (m, G, Q, B) over the parents
+    other than j (products before j left to right, then the ones after j right to left; no division)."""
+    out = np.empty_like(values)
+    out[0] = 1.0
+    for j in range(1, values.shape[0]):
+        np.multiply(out[j - 1], values[j - 1], out=out[j])
+    after = scale
+    for j in range(values.shape[0] - 1, -1, -1):
+        out[j] *= after
+        if j:
+            after = after * values[j]
+    return out
 
 
-def _contraction_grads(group: _Group, con: _Contraction, d_mixed: np.ndarray, d_mu: np.ndarray) -> None:
-    """Accumulate into ``d_mu`` (B, n, C) the gradient of sum(d_mixed * con.mixed) w.r.t. the parent marginals, for a
-    contraction ``con`` of the group's own table; ``d_mixed`` is (G, B, W)."""
-    g, b = d_mixed.shape[:2]
-    d_right = (con.partial @ d_mixed[..., None])[..., 0]                                  # (G, B, R)
-    outer = (con.right[-1][..., :, None] * d_mixed[..., None, :]).reshape(g, b, -1)       # (G, B, R*W)
-    d_left = outer @ np.swapaxes(group.table, 1, 2)                                       # (G, B, L)
-    grads = (_side_grads(con.parts[:group.split], con.left, d_left)
-             + _side_grads(con.parts[group.split:], con.right, d_right))
-    stacked = np.zeros((g, len(grads), b, d_mu.shape[2]))
-    for j, grad in enumerate(grads):
-        stacked[:, j, :, :grad.shape[-1]] = grad
-    d_mu += np.swapaxes((group.scatter @ stacked.reshape(len(group.scatter[0]), -1)).reshape(-1, b, d_mu.shape[2]),
-                        0, 1)
+def _contraction_grads(group: _Group, con: _Contraction, d_mixed: np.ndarray, d_flat: np.ndarray) -> None:
+    """Accumulate into ``d_flat`` (n*C*B,), the gradient w.r.t. the flattened marginals (n*C, B), the gradient of
+    sum(d_mixed * con.mixed) for a contraction ``con`` of the group's own table; ``d_mixed`` is (G, W, B)."""
+    g, b = group.size, d_mixed.shape[2]
+    d_right = (con.partial * d_mixed[:, None, :, :]).sum(axis=2)                         # (G, R, B)
+    outer = (con.joints[1][:, :, None, :] * d_mixed[:, None, :, :]).reshape(g, -1, b)            # (G, R*W, B)
+    d_left = group.table @ outer                                                         # (G, L, B)
+    for gather, values, d_joint in zip(group.gather, con.values, (d_left, d_right)):
+        if gather.shape[0]:
+            weights = _leave_one_out(values, d_joint)                                    # (m, G, Q, B)
+            index = (gather[..., None] * b + np.arange(b)).ravel()
+            d_flat += np.bincount(index, weights.ravel(), minlength=d_flat.shape[0])
 
 
 @dataclass
@@ -243,26 +239,26 @@ class ForwardModel:
     # ------------------------------------------------------------------ one step
     def expected_reward(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
         """E[R(s_t, a_t)] under the product of ``mu`` (B|1, n, C) and ``pi`` (B|1, N_a): shape (B,)."""
+        flat = _flat_marginals(mu)
         total = np.zeros(max(mu.shape[0], pi.shape[0]))
         if pi.shape[0] == 1:
             for group, table in zip(self.reward_groups, self.premixed_tables(pi)[1]):
-                total = total + _contract(group, mu, table).mixed.sum(axis=(0, 2))
+                total = total + _contract(group, flat, table).mixed.sum(axis=(0, 1))
             return total
         for group in self.reward_groups:
-            mixed = np.swapaxes(_contract(group, mu, group.table).mixed, 0, 1)              # (B|1, G, K)
-            total = total + (mixed * group.class_weights(pi)).sum(axis=(1, 2))
+            total = total + _reward_of(group, _contract(group, flat, group.table), pi)
         return total
 
     def step(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
         """The next marginals (B, n, C) from ``mu`` (B|1, n, C) and ``pi`` (B|1, N_a)."""
-        b = max(mu.shape[0], pi.shape[0])
-        nxt = np.zeros((b, self.mdp.n_states, self.n_values))
+        flat = _flat_marginals(mu)
+        nxt = np.zeros((max(mu.shape[0], pi.shape[0]), self.mdp.n_states, self.n_values))
         if pi.shape[0] == 1:
             for group, table in zip(self.transition_groups, self.premixed_tables(pi)[0]):
-                nxt[:, group.outputs, :group.card] = np.swapaxes(_contract(group, mu, table).mixed, 0, 1)
+                nxt[:, group.outputs, :group.card] = _contract(group, flat, table).mixed.transpose(2, 0, 1)
             return nxt
         for group in self.transition_groups:
-            nxt[:, group.outputs, :group.card] = _mix_classes(group, _contract(group, mu, group.table), pi)
+            nxt[:, group.outputs, :group.card] = _next_of(group, _contract(group, flat, group.table), pi)
         return nxt
 
     # ------------------------------------------------------------------ whole lookahead
@@ -280,68 +276,64 @@ class ForwardModel:
     def value_and_grad(self, mu0: np.ndarray, pis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Objective (B,) and its gradient (K, B, N_a) w.r.t. ``pis`` (K, B, N_a), from ``mu0`` (1, n, C)."""
         tape = self._forward(mu0, pis)
-        values = np.sum([self._reward_value(tape, t) for t in range(len(pis))], axis=0)
+        values = np.sum([sum((_reward_of(g, con, tape.pis[t]) for g, con in zip(self.reward_groups, cons)),
+                             np.zeros(pis.shape[1])) for t, cons in enumerate(tape.rewards)], axis=0)
         return values, self._backward(tape)
 
     def _forward(self, mu0: np.ndarray, pis: np.ndarray) -> Tape:
         k_steps, b = pis.shape[:2]
         tape = Tape([mu0], list(pis), [], [])
         for t in range(k_steps):
-            mu, pi = tape.mus[t], pis[t]
-            tape.rewards.append([_contract(g, mu, g.table) for g in self.reward_groups])
+            flat, pi = _flat_marginals(tape.mus[t]), pis[t]
+            tape.rewards.append([_contract(g, flat, g.table) for g in self.reward_groups])
             if t + 1 == k_steps:
                 break
             nxt = np.zeros((b,) + mu0.shape[1:])
             contractions = []
             for group in self.transition_groups:
-                con = _contract(group, mu, group.table)
-                nxt[:, group.outputs, :group.card] = _mix_classes(group, con, pi)
+                con = _contract(group, flat, group.table)
+                nxt[:, group.outputs, :group.card] = _next_of(group, con, pi)
                 contractions.append(con)
             tape.transitions.append(contractions)
             tape.mus.append(nxt)
         return tape
-
-    def _reward_value(self, tape: Tape, t: int) -> np.ndarray:
-        pi = tape.pis[t]
-        total = np.zeros(pi.shape[0])
-        for group, con in zip(self.reward_groups, tape.rewards[t]):
-            total = total + (np.swapaxes(con.mixed, 0, 1) * group.class_weights(pi)).sum(axis=(1, 2))
-        return total
 
     def _backward(self, tape: Tape) -> np.ndarray:
         k_steps = len(tape.pis)
         grads = np.zeros((k_steps,) + tape.pis[0].shape)
         d_next: np.ndarray | None = None
         for t in range(k_steps - 1, -1, -1):
-            mu, pi = tape.mus[t], tape.pis[t]
+            pi = tape.pis[t]
             b = pi.shape[0]
-            d_mu = np.zeros_like(mu) if t > 0 else None
+            d_flat = np.zeros(tape.mus[t].size) if t > 0 else None                        # (n*C*B,)
             for group, con in zip(self.reward_groups, tape.rewards[t]):
-                grads[t] += np.swapaxes(con.mixed, 0, 1).reshape(con.mixed.shape[1], -1) @ group.classes.T
-                if d_mu is not None and group.parent_cards:
-                    _contraction_grads(group, con, np.swapaxes(group.class_weights(pi), 0, 1), d_mu)
+                grads[t] += con.mixed.reshape(-1, con.mixed.shape[2]).T @ group.classes.T
+                if d_flat is not None and group.parent_cards:
+                    _contraction_grads(group, con, group.class_weights(pi), d_flat)
             if d_next is not None:
                 for group, con in zip(self.transition_groups, tape.transitions[t]):
-                    d_out = d_next[:, group.outputs, :group.card]                          # (B, G, C)
-                    mixed = np.broadcast_to(con.mixed.reshape(group.size, -1, group.n_classes, group.card),
-                                            (group.size, b, group.n_classes, group.card))
-                    d_w = np.einsum("gbkc,bgc->bgk", mixed, d_out)
-                    grads[t] += d_w.reshape(b, -1) @ group.classes.T
-                    if d_mu is not None and group.parent_cards:
-                        w = group.class_weights(pi)
-                        d_mixed = (w[..., :, None] * d_out[..., None, :]).reshape(b, group.size, -1)
-                        _contraction_grads(group, con, np.swapaxes(d_mixed, 0, 1), d_mu)
-            d_next = d_mu
+                    d_out = d_next[:, group.outputs, :group.card].transpose(1, 2, 0)       # (G, C, B)
+                    mixed = con.mixed.reshape(group.size, group.n_classes, group.card, -1)
+                    d_w = (mixed * d_out[:, None, :, :]).sum(axis=2)                       # (G, K, B)
+                    grads[t] += d_w.reshape(-1, b).T @ group.classes.T
+                    if d_flat is not None and group.parent_cards:
+                        w = group.class_weights(pi)                                        # (G, K, B)
+                        d_mixed = (w[:, :, None, :] * d_out[:, None, :, :]).reshape(group.size, -1, b)
+                        _contraction_grads(group, con, d_mixed, d_flat)
+            d_next = None if d_flat is None else d_flat.reshape(-1, b).T.reshape(b, -1, self.n_values)
         return grads
 
 
-def _mix_classes(group: _Group, con: _Contraction, pi: np.ndarray) -> np.ndarray:
-    """A transition group's next-value marginals (B, G, C) from its contraction (mixed (G, B|1, K*C)) and ``pi``
+def _reward_of(group: _Group, con: _Contraction, pi: np.ndarray) -> np.ndarray:
+    """A reward group's expected reward (B,) from its contraction (mixed (G, K, B|1)) and ``pi`` (B, N_a)."""
+    return (con.mixed * group.class_weights(pi)).sum(axis=(0, 1))
+
+
+def _next_of(group: _Group, con: _Contraction, pi: np.ndarray) -> np.ndarray:
+    """A transition group's next-value marginals (B, G, C) from its contraction (mixed (G, K*C, B|1)) and ``pi``
     (B, N_a)."""
-    b = pi.shape[0]
-    mixed = np.broadcast_to(con.mixed.reshape(group.size, -1, group.n_classes, group.card),
-                            (group.size, b, group.n_classes, group.card))
-    return np.einsum("gbkc,bgk->bgc", mixed, group.class_weights(pi))
+    mixed = con.mixed.reshape(group.size, group.n_classes, group.card, -1)
+    return (mixed * group.class_weights(pi)[:, :, None, :]).sum(axis=1).transpose(2, 0, 1)
 
 
 def project_simplex(x: np.ndarray) -> np.ndarray:

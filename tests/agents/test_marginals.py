@@ -114,6 +114,44 @@ def test_gradient_matches_finite_differences(seed: int) -> None:
     assert np.abs(grad).max() > 1e-3
 
 
+def test_split_contractions_match_brute_force_and_finite_differences() -> None:
+    """Factors with up to six parents of mixed cardinalities: the table is contracted with the joint of the first
+    parents and then with the joint of the others (both sides with several parents), forward and reverse."""
+    rng = np.random.default_rng(50)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2, 3, 2), n_actions=3, max_parents=6, horizon=3)
+    model = ForwardModel(mdp)
+    assert any(0 < g.split < len(g.parent_cards) - 1 and g.split > 1 for g in model.transition_groups)
+    mu0 = model.point_marginals(mdp.init_state)
+    pis = rng.dirichlet(np.ones(mdp.n_actions), size=(3, 2))
+    values, grad = model.value_and_grad(mu0, pis)
+    for b in range(2):
+        assert values[b] == pytest.approx(brute_rollout(mdp, mdp.init_state, list(pis[:, b])), abs=1e-10)
+    h = 1e-6
+    numeric = np.zeros_like(pis)
+    for idx in np.ndindex(*pis.shape):
+        plus, minus = pis.copy(), pis.copy()
+        plus[idx] += h
+        minus[idx] -= h
+        numeric[idx] = (model.rollout(mu0, list(plus))[idx[1]] - model.rollout(mu0, list(minus))[idx[1]]) / (2 * h)
+    np.testing.assert_allclose(grad, numeric, atol=1e-6)
+
+
+def test_shared_action_distribution_is_premixed_per_distribution() -> None:
+    """A batch-1 action distribution is mixed into the tables (kept for the last one): the same next marginals and
+    rewards as the per-batch path, also when the distribution changes between calls."""
+    rng = np.random.default_rng(60)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 4), n_actions=4, max_parents=3)
+    model = ForwardModel(mdp)
+    mu = np.zeros((3, mdp.n_states, model.n_values))
+    for i, c in enumerate(mdp.cardinality):
+        mu[:, i, :c] = rng.dirichlet(np.ones(int(c)), size=3)
+    first, second = rng.dirichlet(np.ones(mdp.n_actions), size=(2, 1))
+    for pi in (first, second, first):
+        batched = np.repeat(pi, 3, axis=0)
+        np.testing.assert_allclose(model.step(mu, pi), model.step(mu, batched), atol=1e-14)
+        np.testing.assert_allclose(model.expected_reward(mu, pi), model.expected_reward(mu, batched), atol=1e-14)
+
+
 def test_project_simplex() -> None:
     rng = np.random.default_rng(5)
     x = rng.normal(size=(50, 6)) * 2
