@@ -21,8 +21,10 @@ start), then the uniform plan, then random Dirichlet plans from the agent's gene
 
 Read-out. Every restart's plan is rounded (the most probable action of every step); these plans and the N_a constant
 plans ("always a") seed a discrete polish: coordinate ascent that tries every flat action at one step of every seed
-in one batched pass (full sweeps when the work ``B * N_a * K^2 * table entries`` fits ``_POLISH_BUDGET``, otherwise
-only the best seed and only its first step). The played action is the first action of the best polished plan
+in one batched pass and keeps the best (full sweeps when the work ``B * N_a * K^2 * table entries`` fits
+``_POLISH_BUDGET``, otherwise only the best seed and only its first step); both the rounding and the polish take the
+lowest index among entries within ``_SCORE_TOL`` of the maximum, so float rounding never decides between actions that
+tie in exact arithmetic (symmetric actions). The played action is the first action of the best polished plan
 (ties between first actions broken by the agent's generator) and ``value`` is that plan's score. Plans are compared
 after rounding because the relaxed objective of a mixed plan is biased upward by the product approximation (two
 variables driven by the same random action are treated as independent): on the paper's reactivity-avoidance MDP a
@@ -48,6 +50,13 @@ _SCORE_TOL = 1e-9
 _MAX_SWEEPS = 5
 _WINDOW, _STALL_TOL = 10, 1e-3
 _POLISH_BUDGET = 1e8
+
+
+def _first_best(x: np.ndarray, axis: int) -> np.ndarray:
+    """The first index along ``axis`` whose entry is within ``_SCORE_TOL`` (relative) of the maximum: an argmax that
+    rounding cannot flip between entries that are equal in exact arithmetic (symmetric actions)."""
+    top = x.max(axis=axis, keepdims=True)
+    return np.argmax(x >= top - _SCORE_TOL * np.maximum(1.0, np.abs(top)), axis=axis)
 
 
 class SogbofaAgent(Agent):
@@ -140,7 +149,7 @@ class SogbofaAgent(Agent):
                 trial = np.repeat(plan_actions, n_a, axis=1)                            # (K, B*N_a)
                 trial[t] = np.tile(np.arange(n_a), b)
                 values = self.model.rollout(mu0, list(eye[trial])).reshape(b, n_a)
-                pick = values.argmax(axis=1)
+                pick = _first_best(values, axis=1)
                 gain = values[np.arange(b), pick] > scores + _SCORE_TOL * np.maximum(1.0, np.abs(scores))
                 if gain.any():
                     improved = True
@@ -154,7 +163,7 @@ class SogbofaAgent(Agent):
         n_a = self.mdp.n_actions
         mu0 = self.model.point_marginals(state)
         # Seeds of the discrete polish: the rounded restarts and the N_a constant plans ("always a").
-        seeds = np.concatenate([plans.argmax(axis=2), np.tile(np.arange(n_a), (steps, 1))], axis=1)   # (K, R+N_a)
+        seeds = np.concatenate([_first_best(plans, axis=2), np.tile(np.arange(n_a), (steps, 1))], axis=1)  # (K, R+N_a)
         scores = self.model.rollout(mu0, list(np.eye(n_a)[seeds]))
         # Polish budget, in table entries touched (deterministic, so decisions replay): full sweeps of every restart's
         # best seed when cheap, of the single best seed otherwise, and only the first step on the largest instances.

@@ -13,7 +13,7 @@ import pytest
 import tests.agents.mdps as mdps
 from planner.agents import AgentError, build_agent
 from planner.agents.arollout import ARolloutAgent
-from planner.agents.sogbofa import SogbofaAgent
+from planner.agents.sogbofa import SogbofaAgent, _first_best
 from planner.mdp import FactoredMDP, RewardTerm
 from planner.simulator import run_episode
 from tests.agents.mdps import build_mdp, expected_q, flat_model, one_variable_mdp, random_factored_mdp
@@ -189,3 +189,12 @@ def test_short_lookahead_on_real_instances(name: str) -> None:
     two.act(state, 10)
     assert two.last.value <= optimal_value(mdp, state, 2) + 1e-9
     assert two.last.value >= arollout.scores(state, 2).max() - 1e-9
+
+
+def test_rounding_level_ties_go_to_the_lowest_index() -> None:
+    """Rounded plans and polish picks ignore differences below the score tolerance (symmetric actions whose values
+    differ only by float rounding), and keep real differences."""
+    x = np.array([[0.25, 0.5, 0.5 + 1e-15, 0.25], [0.1, 0.2, 0.3, 0.3 - 1e-6]])
+    np.testing.assert_array_equal(_first_best(x, axis=1), [1, 2])
+    np.testing.assert_array_equal(_first_best(np.array([[-100.0 * (1 + 1e-12), -100.0], [1.0, 2.0]]), axis=1),
+                                  [0, 1])
