@@ -2,7 +2,8 @@
 
 Latency mode (default): for each instance, a uniformly random episode (seed 0) gives mid-episode states; each agent
 decides on ``--decisions`` consecutive states from step ``--start`` (warm starts count, as in an episode). Prints
-median and p90 seconds, and for SOGBOFA the median number of gradient updates and the share of converged decisions.
+median and p90 wall seconds, the median process CPU seconds (steadier on a shared machine), and for SOGBOFA the median
+number of gradient updates and the share of converged decisions.
 
     python bench/arollout_sogbofa.py                                   # instances 1, 5, 10 of every domain
     python bench/arollout_sogbofa.py --instances sysadmin:1,10 --agents sogbofa --lookaheads 9
@@ -29,7 +30,8 @@ from common import instance_names, random_trajectory
 
 
 def latency(args: argparse.Namespace) -> None:
-    print(f"{'agent':9} {'K':>2} {'instance':30} {'median s':>9} {'p90 s':>9} {'updates':>8} {'conv':>5}")
+    print(f"{'agent':9} {'K':>2} {'instance':30} {'median s':>9} {'p90 s':>9} {'cpu s':>9} {'updates':>8} "
+          f"{'conv':>5}")
     for name in instance_names(args.instances):
         mdp = catalog.load(name)
         states = random_trajectory(mdp, args.start + args.decisions)
@@ -37,16 +39,17 @@ def latency(args: argparse.Namespace) -> None:
             for k in (int(x) for x in args.lookaheads.split(",")):
                 agent = build_agent(agent_name, mdp, lookahead=k)
                 agent.reset(0)
-                seconds, updates, converged = [], [], []
+                seconds, cpu, updates, converged = [], [], [], []
                 for t in range(args.start, args.start + args.decisions):
-                    start = time.perf_counter()
+                    start, start_cpu = time.perf_counter(), time.process_time()
                     agent.act(states[t], mdp.horizon - t)
                     seconds.append(time.perf_counter() - start)
+                    cpu.append(time.process_time() - start_cpu)
                     updates.append(agent.last.iterations)
                     converged.append(bool(agent.last.converged))
                 print(f"{agent_name:9} {k:>2} {name:30} {statistics.median(seconds):9.4f} "
-                      f"{float(np.percentile(seconds, 90)):9.4f} {statistics.median(updates):8.0f} "
-                      f"{np.mean(converged):5.2f}", flush=True)
+                      f"{float(np.percentile(seconds, 90)):9.4f} {statistics.median(cpu):9.4f} "
+                      f"{statistics.median(updates):8.0f} {np.mean(converged):5.2f}", flush=True)
 
 
 def exact(args: argparse.Namespace) -> None:
