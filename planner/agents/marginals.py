@@ -143,7 +143,7 @@ class _Contraction:
 
 
 def _flat_marginals(mu: np.ndarray) -> np.ndarray:
-    """``mu`` (B, n, C) as (n*C, B), the layout the groups gather from (a view)."""
+    """``mu`` (B, n, C) as (n*C, B), the layout the groups gather from (a view of a contiguous ``mu``)."""
     return mu.reshape(mu.shape[0], -1).T
 
 
