@@ -15,10 +15,9 @@ Pruning by LP duality (``prune``, exact): only the bounds of the fixed ``mu_1`` 
 so an optimal dual solution of one first action's LP stays dual feasible for every other, and weak duality gives
 ``LP(a) <= LP(b) + R(s, a) - R(s, b) + d_b . (mu_1(a) - mu_1(b))`` with ``d_b`` the reduced costs of the ``mu_1``
 columns at b's optimum. First actions are solved best bound first (the previous decision's action first, else the
-noop), each solve tightening every bound,
-until no unsolved action's bound reaches the best LP value found (minus ``PRUNE_TOL``): the argmax is the same as with
-every action solved, but the pruned actions have no LP value (NaN in ``last_values``; ``last_bounds`` holds the
-bounds, ``Diagnostics.extra["pruned"]`` their number). Measured on sysadmin_inst_mdp__10 at lookahead 9: after the
+noop), each solve tightening every bound, until no unsolved action's bound reaches the best LP value found (minus
+``PRUNE_TOL``): the argmax is the same as with every action solved, but the pruned actions have no LP value (NaN in
+``last_values``; ``last_bounds`` holds the bounds, ``Diagnostics.extra["pruned"]`` their number). Measured on sysadmin_inst_mdp__10 at lookahead 9: after the
 noop's solve alone 32-47 of the 50 other first actions are pruned.
 
 Failures never crash a decision: when the invariant model is infeasible for an action (a state outside the reachable
@@ -26,8 +25,8 @@ set can break an invariant) that action is re-solved without invariants; an acti
 OPTIMAL (or that the deadline cut off) gets no LP value, and if no action has one the agent falls back to the
 immediate reward R(s, a). ``Diagnostics.extra`` records every such event.
 
-Deadline: first actions are solved in index order (noop first; best bound first when pruning); the first solve of a
-decision always runs to the end, later ones get the remaining time as GLOP's time limit, and no new solve starts once
+Deadline: first actions are solved in index order (noop first; when pruning, the previous action first and then best
+bound first); the first solve of a decision always runs to the end, later ones get the remaining time as GLOP's time limit, and no new solve starts once
 the deadline has passed.
 """
 
@@ -101,11 +100,11 @@ class GlopModel:
             raise RuntimeError(f"GLOP rejected the VI LP model: {error}")
         self.model = model
         self.mu_vars = [self.solver.variable(int(c)) for c in model.mu1]
-        self.auto = simplex == "auto"
-        self.algorithm = "dual" if self.auto else simplex
+        self.choosing = simplex == "auto"     # the auto rule has not settled yet: re-solves are being recorded
+        self.algorithm = "dual" if self.choosing else simplex
         self.resolve_iterations: dict[str, list[int]] = {"dual": [], "primal": []}
         self.resolve_seconds: dict[str, list[float]] = {"dual": [], "primal": []}
-        self.decisions = 0          # decisions finished on this model (the agent counts them)
+        self.decisions = 0          # decisions that used this model (the agent counts them)
         self._set_algorithm(self.algorithm)
 
     def _set_algorithm(self, algorithm: str) -> None:
@@ -117,13 +116,16 @@ class GlopModel:
         """The ``auto`` rule, once per model: probe the primal simplex when the dual re-solves are nearly cold, then
         keep the one with the smaller median CPU seconds per re-solve."""
         dual, primal = self.resolve_iterations["dual"], self.resolve_iterations["primal"]
-        if self.algorithm == "dual" and not primal and len(dual) == PROBE_SOLVES:
+        if self.algorithm == "dual" and len(dual) == PROBE_SOLVES:
             if np.median(dual) > EXPLORE_FRACTION * self.model.n_rows:
                 self._set_algorithm("primal")
-        elif self.algorithm == "primal" and len(primal) == PROBE_SOLVES and len(dual) >= PROBE_SOLVES:
+            else:
+                self.choosing = False
+        elif self.algorithm == "primal" and len(primal) == PROBE_SOLVES:
             seconds = self.resolve_seconds
-            if np.median(seconds["primal"]) >= np.median(seconds["dual"][:PROBE_SOLVES]):
+            if np.median(seconds["primal"]) >= np.median(seconds["dual"]):
                 self._set_algorithm("dual")
+            self.choosing = False
 
     def solve(self, mu1: np.ndarray, deadline: float | None) -> tuple[int, float, int]:
         """Fix ``mu_1`` (sum of cardinalities,) and solve: ``(status, objective, simplex iterations)``."""
@@ -136,11 +138,10 @@ class GlopModel:
         seconds = time.process_time() - start
         value = self.solver.Objective().Value() if status == pywraplp.Solver.OPTIMAL else float("nan")
         iterations = int(self.solver.iterations())
-        if self.decisions > 0 and status == pywraplp.Solver.OPTIMAL:
+        if self.choosing and self.decisions > 0 and status == pywraplp.Solver.OPTIMAL:
             self.resolve_iterations[self.algorithm].append(iterations)
             self.resolve_seconds[self.algorithm].append(seconds)
-            if self.auto:
-                self._choose_algorithm()
+            self._choose_algorithm()
         return status, value, iterations
 
     def reduced_costs(self) -> np.ndarray:
@@ -231,6 +232,7 @@ class VILPAgent(Agent):
                                       return_inverse=True)
         inverse = inverse.ravel()
         primary = self.glop_model(steps, use_inv)
+        used = {id(primary): primary}                 # the models this decision solved on
         log["lp_columns"], log["lp_rows"] = primary.model.n_cols, primary.model.n_rows
         if len(first) == 1 and skip_ties:
             log["skipped"] = "every first action has the same LP"
@@ -267,6 +269,7 @@ class VILPAgent(Agent):
             if status == pywraplp.Solver.INFEASIBLE and use_inv:
                 log["invariants_dropped"] = True
                 model = self.glop_model(steps, False)
+                used[id(model)] = model
                 status, value, iters = model.solve(marginals[a], limit)
                 log["solves"] += 1
                 log["simplex_iterations"] += iters
@@ -276,11 +279,12 @@ class VILPAgent(Agent):
                 continue
             unique_values[k] = value + rewards[a]
             if prune:
-                dual = unique_values[k] + (rewards[first] - rewards[a]) + (marginals[first] - marginals[a]) @ \
-                    model.reduced_costs()
+                dual = (unique_values[k] + (rewards[first] - rewards[a])
+                        + (marginals[first] - marginals[a]) @ model.reduced_costs())
                 bounds = np.minimum(bounds, dual)
             bounds[k] = unique_values[k]
-        primary.decisions += 1
+        for model in used.values():
+            model.decisions += 1
         self.last_bounds = bounds[inverse]
         return unique_values[inverse], log
 

@@ -344,6 +344,21 @@ def test_auto_simplex_probes_primal_only_when_dual_resolves_are_nearly_cold(
     assert after([rows, rows, rows], [(1, 2.0)] * 3) == "dual"
 
 
+def test_auto_simplex_stops_recording_once_settled(instances: dict[str, FactoredMDP]) -> None:
+    """A long-running agent keeps no growing history: after the rule settles, re-solves are not recorded."""
+    mdp = instances["sysadmin_inst_mdp__1"]
+    agent = VILPAgent(mdp, lookahead=4, prune=False)
+    rng = np.random.default_rng(1)
+    for t in range(6):
+        agent.act(rng.integers(0, mdp.cardinality), 40 - t)
+    glop = agent.glop_model(4, False)
+    assert glop.choosing is False and glop.algorithm == "dual"
+    recorded = len(glop.resolve_iterations["dual"])
+    assert recorded == 3
+    agent.act(mdp.init_state, 30)
+    assert len(glop.resolve_iterations["dual"]) == recorded
+
+
 @pytest.mark.parametrize("simplex", ["dual", "primal"])
 def test_either_simplex_gives_the_same_values(instances: dict[str, FactoredMDP], simplex: str) -> None:
     mdp = instances["crossing_traffic_inst_mdp__1"]
