@@ -53,11 +53,11 @@ def main() -> int:
             except AgentError as exc:
                 print(f"{name:30} skipped: {exc}", flush=True)
                 continue
-            exact = build_agent("exact", mdp, lookahead=mdp.horizon)
+            exact = build_agent("exact", mdp)                                   # the whole remaining horizon
             visits = [(state, mdp.horizon - t) for seed in range(args.episodes)
                       for t, state in enumerate(run_episode(mdp, exact, seed).states[:-1])]
+            full = [solver.q_values(s, h) for s, h in visits]
             for k in (int(x) for x in args.lookaheads.split(",")):
-                full = [solver.q_values(s, h) for s, h in visits]
                 short = [solver.q_values(s, min(k, h)) for s, h in visits]
                 cut = [int(np.argmax(q)) for q in short]
                 truncation = np.mean([q.max() - q[a] for q, a in zip(full, cut)])

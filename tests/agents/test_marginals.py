@@ -95,6 +95,17 @@ def test_one_variable_rollout_is_exact(seed: int) -> None:
         np.testing.assert_allclose(model.rollout(model.point_marginals(mdp.init_state), pis), q, atol=1e-10)
 
 
+def numeric_gradient(model: ForwardModel, mu0: np.ndarray, pis: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """Central finite differences (K, B, N_a) of each batch element's rollout value w.r.t. its plan ``pis``."""
+    numeric = np.zeros_like(pis)
+    for idx in np.ndindex(*pis.shape):
+        plus, minus = pis.copy(), pis.copy()
+        plus[idx] += h
+        minus[idx] -= h
+        numeric[idx] = (model.rollout(mu0, list(plus))[idx[1]] - model.rollout(mu0, list(minus))[idx[1]]) / (2 * h)
+    return numeric
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_gradient_matches_finite_differences(seed: int) -> None:
     rng = np.random.default_rng(30 + seed)
@@ -103,14 +114,7 @@ def test_gradient_matches_finite_differences(seed: int) -> None:
     mu0 = model.point_marginals(mdp.init_state)
     pis = rng.dirichlet(np.ones(mdp.n_actions), size=(4, 2))
     _, grad = model.value_and_grad(mu0, pis)
-    h = 1e-6
-    numeric = np.zeros_like(pis)
-    for idx in np.ndindex(*pis.shape):
-        plus, minus = pis.copy(), pis.copy()
-        plus[idx] += h
-        minus[idx] -= h
-        numeric[idx] = (model.rollout(mu0, list(plus))[idx[1]] - model.rollout(mu0, list(minus))[idx[1]]) / (2 * h)
-    np.testing.assert_allclose(grad, numeric, atol=1e-6)
+    np.testing.assert_allclose(grad, numeric_gradient(model, mu0, pis), atol=1e-6)
     assert np.abs(grad).max() > 1e-3
 
 
@@ -126,14 +130,7 @@ def test_split_contractions_match_brute_force_and_finite_differences() -> None:
     values, grad = model.value_and_grad(mu0, pis)
     for b in range(2):
         assert values[b] == pytest.approx(brute_rollout(mdp, mdp.init_state, list(pis[:, b])), abs=1e-10)
-    h = 1e-6
-    numeric = np.zeros_like(pis)
-    for idx in np.ndindex(*pis.shape):
-        plus, minus = pis.copy(), pis.copy()
-        plus[idx] += h
-        minus[idx] -= h
-        numeric[idx] = (model.rollout(mu0, list(plus))[idx[1]] - model.rollout(mu0, list(minus))[idx[1]]) / (2 * h)
-    np.testing.assert_allclose(grad, numeric, atol=1e-6)
+    np.testing.assert_allclose(grad, numeric_gradient(model, mu0, pis), atol=1e-6)
 
 
 def test_shared_action_distribution_is_premixed_per_distribution() -> None:
