@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -93,21 +94,20 @@ class Diagnostics:
                 "converged": self.converged, "seconds": self.seconds, **self.extra}
 
 
+PRESET = "preset"  # the option naming one of an agent's presets
+
+
 class Agent(ABC):
-    """Base class of every planner. Subclasses set ``name``, ``options`` and implement ``_decide``."""
+    """Base class of every planner. Subclasses set ``name``, ``options`` and implement ``_decide``; ``presets``
+    names option sets (``preset=NAME`` applies one, explicit options override it)."""
 
     name: ClassVar[str]
     options: ClassVar[tuple[Option, ...]] = (SEED_OPTION,)
+    presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {}
 
     def __init__(self, mdp: FactoredMDP, **options: Any) -> None:
         self.mdp = mdp
-        declared = {opt.name: opt for opt in self.options}
-        unknown = sorted(set(options) - set(declared))
-        if unknown:
-            raise AgentError(f"agent {self.name}: unknown option(s) {', '.join(unknown)}; "
-                             f"options are {', '.join(sorted(declared)) or 'none'}")
-        self.config: dict[str, Any] = {name: opt.parse(options[name]) if name in options else opt.default
-                                       for name, opt in declared.items()}
+        self.config: dict[str, Any] = resolve_options(type(self), options)
         self.rng = np.random.default_rng(self.config.get("seed", 0))
         self.last = Diagnostics()
 
@@ -141,3 +141,42 @@ class Agent(ABC):
         scores = np.asarray(scores, dtype=np.float64)
         best = np.flatnonzero(scores >= scores.max() - tol * max(1.0, abs(float(scores.max()))))
         return int(best[0]) if best.size == 1 else int(self.rng.choice(best))
+
+
+def _preset_values(cls: type[Agent], options: Mapping[str, Any]) -> dict[str, Any]:
+    """The values of the preset that ``options`` names (empty when none); ``AgentError`` for an unknown one."""
+    if PRESET not in options:
+        return {}
+    name = options[PRESET]
+    if name not in cls.presets:
+        known = ", ".join(sorted(cls.presets)) or "none"
+        raise AgentError(f"agent {cls.name}: unknown preset {name!r}; presets are {known}")
+    return dict(cls.presets[name])
+
+
+def resolve_options(cls: type[Agent], options: Mapping[str, Any]) -> dict[str, Any]:
+    """The full configuration of agent ``cls`` for ``options``: every declared option at its default, overridden by
+    the named preset's values, overridden by the explicit options (parsed and checked); ``preset`` is kept when
+    given. ``AgentError`` names an unknown option or preset, or a bad value."""
+    declared = {opt.name: opt for opt in cls.options}
+    unknown = sorted(set(options) - set(declared) - {PRESET})
+    if unknown:
+        raise AgentError(f"agent {cls.name}: unknown option(s) {', '.join(unknown)}; "
+                         f"options are {', '.join(sorted(declared)) or 'none'}")
+    given = {**_preset_values(cls, options), **{k: v for k, v in options.items() if k != PRESET}}
+    config: dict[str, Any] = {name: opt.parse(given[name]) if name in given else opt.default
+                              for name, opt in declared.items()}
+    if PRESET in options:
+        config[PRESET] = str(options[PRESET])
+    return config
+
+
+def canonical_options(cls: type[Agent], options: Mapping[str, Any]) -> dict[str, Any]:
+    """The fewest options naming the same configuration as ``options``: the preset (if any) and the parsed options
+    whose values differ from what the defaults and the preset give."""
+    config = resolve_options(cls, options)
+    base = resolve_options(cls, {PRESET: options[PRESET]} if PRESET in options else {})
+    out = {k: v for k, v in config.items() if k != PRESET and v != base[k]}
+    if PRESET in options:
+        out[PRESET] = config[PRESET]
+    return dict(sorted(out.items()))

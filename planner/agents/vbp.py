@@ -3,8 +3,8 @@
 The lookahead of K decisions is unrolled into a factor graph (``planner.agents.vbp_graph``) whose log potentials
 are the transition probabilities and ``w * R`` with R(s_t, a_t) the reward terms (action costs included) on every
 slice. VBP maximizes ``(1/w)(-E + (1 - eps) H_planning + eps H_marginal)`` by message passing
-(``planner.agents.vbp_kernels``): all messages updated in parallel, damped in log space, eps annealed from 1 down to
-``min_eps`` (hyperbolically, as the paper's max(0.01, 1/iter)); the weight ``w = lam / range`` with range the largest
+(``planner.agents.vbp_kernels``), damped in log space, eps annealed from 1 down to ``min_eps`` (hyperbolically, as
+the paper's max(0.01, 1/iter)), on one of two schedules (below); the weight ``w = lam / range`` with range the largest
 peak-to-peak range of a reward term (the paper's unit-range normalization, ``normalize``). ``mode=maxent`` solves
 the MaxEnt objective E[R] + alpha H(policy) with additive rewards (the appendix's lambda -> 0 updates), w = 1 / range.
 
@@ -13,6 +13,32 @@ reported ``value`` is the smoothed Bethe objective of the chosen action in rewar
 for VBP (the best exponential utility in the one-variable case), ``E[R] + alpha * range * H`` for MaxEnt.
 Messages of the previous decision, shifted one slice, can warm-start the next one (``warm_start``, entering the
 schedule at ``min_eps``).
+
+Two schedules. ``flood`` (the default) updates every message of every slice in parallel, damped; eps steps every
+``inner_iterations`` updates. ``sweep`` is the paper's ("alternating backward and forward schedules in an outer loop,
+and solving each time slice to convergence in an inner loop"): an outer iteration solves the slices K-1 down to 0,
+then 0 up to K-2, each with its slice messages held fixed (the forward messages into x_t, the backward ones into
+x_{t+1}), then damps the slice message it produced; eps steps once per outer iteration. Both have the same fixed
+points. ``preset=paper`` is the reference implementation's configuration (its ``agent_vbp.py`` defaults): sweep, at
+most 500 outer iterations of at most 300 inner updates, inner and outer tolerance 0.01 (summed absolute change, log
+units), slice messages damped with step 0.1 (``damping=0.9``: the weight of the old message), eps = 1/(1 + c it)
+floored at 0.01 from outer iteration 248 on, lambda 0.3 on unit-range rewards, and the action of the best-valued of
+the last 10 outer iterations. Where it differs from the reference code (google-deepmind/what_type_of_inference_is_
+planning; ``shared/docs/reference-implementation-notes.md``):
+
+* the objective is rddlsim's: K decisions with R(s_t, a_t), action costs included (the reference drops the action
+  costs of sysadmin and game_of_life and adds the initial state's reward);
+* reward terms are ordinary factors that receive cavity messages (the reference feeds them beliefs, counting their
+  own message twice); a reward with an action axis whose parents a transition covers shares its region;
+* the action is read from the product of every coupled factor's message to a_0 (the reference: entity 0's region);
+* messages start uniform (the reference: Gumbel noise drawn per decision), so a decision is deterministic;
+* a slice solve starts from the slice's messages of the previous outer iteration (the reference restarts them at
+  zero) and measures its change over the messages to the parents and to the action (the reference: over all its
+  inner messages, which include the variable-to-factor ones);
+* eps = 1/(1 + c it) with c = (1/0.01 - 1)/248 = 0.399 (the reference: c = 0.4, floored at 247.5);
+* the last slice is solved and damped like the others (the reference sets it directly);
+* the best of the last 10 is judged by the smoothed Bethe value of the best action (the reference: its S_0);
+* large arrays are processed in float32 (the reference: float64 throughout).
 
 Defaults come from bench/vbp.py on instance 1 of the IPPC 2011 domains (regret of the chosen action against exact
 backward induction, and episode returns): 40 updates with damping 0.8 and eps annealed over 30 steps choose as well as
@@ -31,6 +57,7 @@ fighting over busy cores.
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 
@@ -38,6 +65,9 @@ from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError
 from planner.agents.vbp_graph import VBPGraph
 from planner.agents.vbp_kernels import Messages, VBPKernel
 from planner.mdp import FactoredMDP
+
+
+READOUT_WINDOW = 10  # readout=best_recent: the number of last outer iterations (sweep schedule) compared
 
 
 def eps_schedule(step: int, anneal: int, min_eps: float) -> float:
@@ -68,13 +98,31 @@ class VBPAgent(Agent):
                maximum=1.0),
         Option("anneal", int, 30, "number of eps steps from 1 down to min_eps (vbp; 0 = start at min_eps)",
                minimum=0),
-        Option("inner_iterations", int, 1, "message updates per eps step", minimum=1),
-        Option("iterations", int, 40, "maximum number of message updates per decision", minimum=1),
-        Option("tol", float, 1e-3, "stop once eps is final and no message changes by more than this", minimum=0.0),
+        Option("schedule", str, "flood", "flood: every message updated in parallel; sweep: the paper's backward and "
+               "forward sweeps over the slices, each slice solved in an inner loop", choices=("flood", "sweep")),
+        Option("inner_iterations", int, 1, "flood: message updates per eps step; sweep: at most this many updates "
+               "per slice solve", minimum=1),
+        Option("inner_tol", float, 0.01, "sweep: a slice solve stops once its messages change by at most this "
+               "(summed, log units)", minimum=0.0),
+        Option("iterations", int, 40, "flood: maximum number of message updates per decision; sweep: maximum "
+               "number of outer iterations (one backward and one forward sweep, one eps step each)", minimum=1),
+        Option("tol", float, 1e-3, "stop once eps is final and no message changes by more than this (flood: "
+               "largest change of a message read as a distribution; sweep: summed change of the slice messages, "
+               "log units)", minimum=0.0),
+        Option("readout", str, "last", "sweep: the action of the last outer iteration, or of the best-valued of "
+               f"the last {READOUT_WINDOW} at the final eps (best_recent, as the reference code)",
+               choices=("last", "best_recent")),
         Option("warm_start", bool, False, "start from the previous decision's messages shifted by one step"),
         Option("invariants", bool, False, "drop the parent configurations that the MDP's invariants exclude (faster on "
                                               "large factors, but measured harmful: see the module docstring)"),
     )
+
+    presets = {
+        # the reference implementation's schedule (its agent_vbp.py defaults; see the module docstring)
+        "paper": {"schedule": "sweep", "iterations": 500, "inner_iterations": 300, "inner_tol": 0.01,
+                  "damping": 0.9, "anneal": 248, "min_eps": 0.01, "lam": 0.3, "normalize": True, "tol": 0.01,
+                  "readout": "best_recent", "warm_start": False},
+    }
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
@@ -83,7 +131,7 @@ class VBPAgent(Agent):
         self.graph = VBPGraph(mdp, use_invariants=cfg["invariants"])
         scale = self.graph.reward_scale if cfg["normalize"] else 1.0
         weight = 1.0 / scale if self.maxent else cfg["lam"] / scale
-        if cfg["iterations"] < cfg["inner_iterations"]:
+        if cfg["schedule"] == "flood" and cfg["iterations"] < cfg["inner_iterations"]:
             raise AgentError(f"agent vbp: iterations ({cfg['iterations']}) must be at least inner_iterations "
                              f"({cfg['inner_iterations']})")
         self.kernel = VBPKernel(self.graph, weight, self.maxent)
@@ -101,6 +149,8 @@ class VBPAgent(Agent):
 
     def plan(self, state: np.ndarray, steps: int, deadline: float | None = None) -> tuple[Messages, float, bool]:
         """Run VBP for ``steps`` decisions from ``state`` (n,); returns (messages, final temperature, converged)."""
+        if self.config["schedule"] == "sweep":
+            return self._plan_sweep(state, steps, deadline)
         cfg = self.config
         warm = cfg["warm_start"] and self._previous is not None
         if warm:
@@ -125,22 +175,81 @@ class VBPAgent(Agent):
         msg.extra["warm"] = float(warm)
         return msg, tau, converged
 
-    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
-        steps = self.lookahead_for(steps_left)
-        msg, tau, converged = self.plan(state, steps, deadline)
+    def _plan_sweep(self, state: np.ndarray, steps: int, deadline: float | None) -> tuple[Messages, float, bool]:
+        """The paper's schedule: outer iterations of a backward then a forward sweep over the slices, each slice
+        solved to ``inner_tol`` (at most ``inner_iterations`` updates) with its slice messages fixed, the slice
+        messages damped after each solve; eps steps once per outer iteration; stop once eps is final and the
+        summed change of the slice messages is at most ``tol``. ``readout=best_recent`` keeps, of the last
+        ``READOUT_WINDOW`` outer iterations at the final eps, the one whose value is highest."""
+        cfg, kernel = self.config, self.kernel
+        warm = cfg["warm_start"] and self._previous is not None
+        msg = kernel.shifted(self._previous, state, steps) if warm else kernel.initial(state, steps, sweep=True)
+        assert msg.B is not None
+        first_step = cfg["anneal"] if warm else 0
+        final_step = 0 if self.maxent else cfg["anneal"]
+        damping, inner, inner_tol = cfg["damping"], cfg["inner_iterations"], cfg["inner_tol"]
+        recent: deque[tuple[float, Messages]] = deque(maxlen=READOUT_WINDOW)
+        converged = False
+        tau = self.temperature(first_step)
+        updates = 0
+        for it in range(cfg["iterations"]):
+            step = first_step + it
+            tau = self.temperature(step)
+            change = 0.0
+            for t in range(steps - 1, -1, -1):
+                _, n, _ = kernel.solve_slice(msg, t, tau, inner, inner_tol, child=False)
+                updates += n
+                msg.B[:, t], c = kernel.damp(msg.B[:, t], kernel.backward_message(msg, t), damping)
+                change += c
+            for t in range(steps - 1):
+                proposal, n, _ = kernel.solve_slice(msg, t, tau, inner, inner_tol, child=True)
+                updates += n
+                assert proposal is not None
+                msg.F[:, t + 1], c = kernel.damp(msg.F[:, t + 1], proposal, damping)
+                change += c
+            msg.iterations = it + 1
+            msg.delta = change
+            msg.changes.append(change)
+            final = step >= final_step
+            if final and cfg["readout"] == "best_recent":
+                recent.append((float(self._action_values(msg, tau, steps)[1].max()), msg.copy()))
+            if final and change <= cfg["tol"]:
+                converged = True
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+        msg.extra["warm"] = float(warm)
+        msg.extra["slice_updates"] = float(updates)
+        if recent:
+            best = max(recent, key=lambda item: item[0])[1]
+            best.extra, best.iterations, best.delta, best.changes = msg.extra, msg.iterations, msg.delta, msg.changes
+            msg = best
+        return msg, tau, converged
+
+    def _action_values(self, msg: Messages, tau: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """(N_a,) action scores Tot(a_0) and (N_a,) the value of choosing each action: the smoothed Bethe objective
+        plus tau log q(a_0), in reward units."""
         scores = self.kernel.action_scores(msg)
-        action = self.break_tie(scores / tau)
         phi = self.kernel.free_energy(msg, tau)
         log_q = (scores - tau * _logsumexp(scores / tau)) / tau          # log q(a_0)
         # the smoothing credits tau log N_a to every slice whose action reaches no factor (the last slice of a
         # state-reward MDP): an artefact of eps > 0 that no action can change, so it is not part of the value
         free = int(np.sum(self.graph.coupled_count(steps) == 0))
         phi -= tau * free * np.log(self.mdp.n_actions)
-        value = (phi + tau * log_q[action]) / self.kernel.weight + steps * self.graph.reward_shift
+        return scores, (phi + tau * log_q) / self.kernel.weight + steps * self.graph.reward_shift
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        steps = self.lookahead_for(steps_left)
+        msg, tau, converged = self.plan(state, steps, deadline)
+        scores, values = self._action_values(msg, tau, steps)
+        action = self.break_tie(scores / tau)
         self._previous = msg
-        return Diagnostics(action=action, value=float(value), iterations=msg.iterations, converged=converged,
-                           extra={"lookahead": steps, "eps": tau, "delta": msg.delta,
-                                  "warm": bool(msg.extra["warm"])})
+        extra: dict[str, float | int | str | bool] = {"lookahead": steps, "eps": tau, "delta": msg.delta,
+                                                      "warm": bool(msg.extra["warm"])}
+        if "slice_updates" in msg.extra:
+            extra["slice_updates"] = int(msg.extra["slice_updates"])
+        return Diagnostics(action=action, value=float(values[action]), iterations=msg.iterations,
+                           converged=converged, extra=extra)
 
 
 def _logsumexp(x: np.ndarray) -> float:

@@ -51,13 +51,20 @@ class Messages:
     nu: np.ndarray
     mu: list[np.ndarray | None]
     F: np.ndarray
+    B: np.ndarray | None = None
     iterations: int = 0
     delta: float = np.inf
     extra: dict[str, float] = field(default_factory=dict)
+    changes: list[float] = field(default_factory=list)   # the change of every iteration so far, in order
 
     @property
     def lookahead(self) -> int:
         return int(self.F.shape[1])
+
+    def copy(self) -> Messages:
+        return Messages(self.nu.copy(), [None if m is None else m.copy() for m in self.mu], self.F.copy(),
+                        None if self.B is None else self.B.copy(), self.iterations, self.delta, dict(self.extra),
+                        list(self.changes))
 
 
 @dataclass
@@ -73,6 +80,35 @@ class _Local:
     cavity: np.ndarray              # (G, T, C) the action's message to the factor, per class
     A: np.ndarray                   # (G, T, P)
     B: np.ndarray | None            # (G, T, card) backward messages into the children (transitions)
+
+
+@dataclass(frozen=True)
+class _Span:
+    """The slices ``t0 .. t0 + T - 1`` of one group that an update covers; ``offset`` is t0 minus the group's first
+    slice (the index of t0 in the group's action messages)."""
+
+    t0: int
+    T: int
+    offset: int
+
+
+def _span(grp: FactorGroup, lookahead: int, window: tuple[int, int] | None) -> _Span | None:
+    """The group's slices within ``window`` = (lo, hi) (all of them when None); None when there are none."""
+    t0, T = grp.slices(lookahead)
+    lo, hi = (t0, t0 + T) if window is None else (max(t0, window[0]), min(t0 + T, window[1]))
+    return _Span(lo, hi - lo, lo - t0) if hi > lo else None
+
+
+@dataclass
+class _Proposal:
+    """The updated messages of one group on ``span``: to the parents (G*d, T, cmax), to the children (G, T, card),
+    to the action (G, T, C); None where the group has none (or they were not asked for)."""
+
+    group: int
+    span: _Span
+    nu: np.ndarray | None
+    F: np.ndarray | None
+    mu: np.ndarray | None
 
 
 def _prob_change(new: np.ndarray, old: np.ndarray, tau: float) -> float:
@@ -169,14 +205,15 @@ class VBPKernel:
         return view
 
     # ---------------------------------------------------------------------------------------------- set-up
-    def initial(self, state: np.ndarray, lookahead: int) -> Messages:
-        """Zero (uniform) messages for a lookahead of K decisions with slice 0 clamped to ``state`` (n,)."""
+    def initial(self, state: np.ndarray, lookahead: int, sweep: bool = False) -> Messages:
+        """Zero (uniform) messages for a lookahead of K decisions with slice 0 clamped to ``state`` (n,); ``sweep``
+        adds the sweep schedule's backward slice messages ``B`` (uniform)."""
         g = self.graph
         F = np.where(g.valid[:, None, :], 0.0, FLOOR).repeat(lookahead, axis=1)
         nu = np.zeros((g.n_edges, lookahead, g.cmax))
         mu = [np.zeros((grp.size, grp.slices(lookahead)[1], grp.n_classes)) if grp.coupled else None
               for grp in g.groups]
-        msg = Messages(nu, mu, F)
+        msg = Messages(nu, mu, F, F.copy() if sweep else None)
         self.clamp(msg, state)
         return msg
 
@@ -187,11 +224,13 @@ class VBPKernel:
 
     def shifted(self, previous: Messages, state: np.ndarray, lookahead: int) -> Messages:
         """Warm start: the previous decision's messages moved one slice earlier (slice t <- t + 1), re-clamped."""
-        fresh = self.initial(state, lookahead)
+        fresh = self.initial(state, lookahead, sweep=previous.B is not None)
         keep = min(lookahead, previous.lookahead - 1)
         if keep <= 0:
             return fresh
         fresh.F[:, 1:keep] = previous.F[:, 2:keep + 1]
+        if fresh.B is not None and previous.B is not None:
+            fresh.B[:, :keep] = previous.B[:, 1:keep + 1]
         fresh.nu[:, :keep] = previous.nu[:, 1:keep + 1]
         for gi, grp in enumerate(self.graph.groups):
             t0, T = grp.slices(lookahead)
@@ -239,12 +278,14 @@ class VBPKernel:
         return out.reshape(-1, grp.size, grp.n_classes).transpose(1, 0, 2)
 
     def _local(self, gi: int, msg: Messages, lam: np.ndarray, tot: np.ndarray, action_tot: np.ndarray,
-               tau: float, keep: bool = True) -> _Local:
-        """The group's quantities; ``keep`` False lets AQ overwrite log q(c|p) (``logqc`` is then None). The large
-        arrays are the group's work arrays (``_work``): valid until the next update of the group."""
+               tau: float, span: _Span, keep: bool = True) -> _Local:
+        """The group's quantities on the slices of ``span``; ``keep`` False lets AQ overwrite log q(c|p) (``logqc``
+        is then None). The large arrays are the group's work arrays (``_work``): valid until the next update of the
+        group. Transitions read their children's backward messages from ``msg.B`` when it is set (the sweep
+        schedule's damped slice messages), else from ``tot``."""
         grp, lay = self.graph.groups[gi], self._layouts[gi]
         K = msg.lookahead
-        t0, T = grp.slices(K)
+        t0, T = span.t0, span.T
         G, d, P, C = grp.size, grp.degree, grp.n_configs, grp.n_classes
         cmax = self.graph.cmax
         lam_g = lam[grp.edges].reshape(G, d, K, cmax)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, d * cmax)
@@ -256,7 +297,8 @@ class VBPKernel:
         # float64
         dtype = np.float32 if G * T * C * P >= FAST_EXP_SIZE else np.float64
         if grp.kind == "transition":
-            B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                                  # (G, T, card)
+            source = tot if msg.B is None else msg.B
+            B = source[grp.members, t0 + 1:t0 + T + 1, :grp.card]                               # (G, T, card)
             table_in = lay.table_in32 if dtype == np.float32 else lay.table_in
             logQ_trans = self._work(gi, "Q", (G, T, C, P), dtype)
             if self.maxent:
@@ -280,7 +322,7 @@ class VBPKernel:
             logQ = np.broadcast_to(lay.potential[:, None].astype(dtype), (G, T, C, P))
         logmb = self._work(gi, "logmb", (G, T, P))
         if grp.coupled:
-            cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - msg.mu[gi]
+            cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - msg.mu[gi][:, span.offset:span.offset + T]
             logqc = np.add(logQ, cavity[..., None].astype(dtype), out=self._work(gi, "Z", (G, T, C, P), dtype))
             logqc /= tau                                                                     # Z = (logQ + n) / tau
             top = logqc.max(axis=2, keepdims=True, out=self._work(gi, "top", (G, T, 1, P), dtype))
@@ -365,27 +407,41 @@ class VBPKernel:
         return np.maximum(out, FLOOR, out=out)
 
     # ---------------------------------------------------------------------------------------------- update
-    def iterate(self, msg: Messages, tau: float, damping: float) -> float:
-        """One damped parallel update of every message; returns the largest change of a message read as a
-        distribution (``softmax(m / tau)`` for action messages, ``softmax(m)`` otherwise), before damping."""
+    def _proposals(self, msg: Messages, tau: float, window: tuple[int, int] | None = None,
+                   child: bool = True) -> list[_Proposal]:
+        """The updated messages of every factor on the slices ``window`` = (lo, hi) (all slices when None), computed
+        from the current ones; ``child`` False skips the messages to the children."""
         K = msg.lookahead
         tot = self._totals(msg.nu)
         lam = self._parent_messages(msg, tot)
         action_tot = self._action_totals(msg.mu, K)
+        out = []
+        for gi, grp in enumerate(self.graph.groups):
+            span = _span(grp, K, window)
+            if span is None:
+                continue
+            loc = self._local(gi, msg, lam, tot, action_tot, tau, span, keep=False)
+            nu = self._to_parents(gi, loc).reshape(grp.size * grp.degree, span.T, -1) if grp.degree else None
+            F = (self._to_child(gi, loc, normalized=False) if grp.kind == "transition" and child else None)
+            mu = self._to_action(loc, tau) if grp.coupled else None
+            out.append(_Proposal(gi, span, nu, F, mu))
+        return out
+
+    def iterate(self, msg: Messages, tau: float, damping: float) -> float:
+        """One damped parallel update of every message (the flooding schedule); returns the largest change of a
+        message read as a distribution (``softmax(m / tau)`` for action messages, ``softmax(m)`` otherwise), before
+        damping."""
         nu_new = np.zeros_like(msg.nu)
         F_new = msg.F.copy()
         mu_new: list[np.ndarray | None] = list(msg.mu)
-        for gi, grp in enumerate(self.graph.groups):
-            t0, T = grp.slices(K)
-            if T <= 0:
-                continue
-            loc = self._local(gi, msg, lam, tot, action_tot, tau, keep=False)
-            if grp.degree:
-                nu_new[grp.edges, t0:t0 + T] = self._to_parents(gi, loc).reshape(grp.size * grp.degree, T, -1)
-            if grp.kind == "transition":
-                F_new[grp.members, t0 + 1:t0 + T + 1, :grp.card] = self._to_child(gi, loc, normalized=False)
-            if grp.coupled:
-                mu_new[gi] = self._to_action(loc, tau)
+        for prop in self._proposals(msg, tau):
+            grp, span = self.graph.groups[prop.group], prop.span
+            if prop.nu is not None:
+                nu_new[grp.edges, span.t0:span.t0 + span.T] = prop.nu
+            if prop.F is not None:
+                F_new[grp.members, span.t0 + 1:span.t0 + span.T + 1, :grp.card] = prop.F
+            if prop.mu is not None:
+                mu_new[prop.group] = prop.mu
         keep = damping
         delta = max(_prob_change(nu_new, msg.nu, 1.0), _prob_change(F_new, msg.F, 1.0))
         msg.nu = keep * msg.nu + (1 - keep) * nu_new
@@ -397,7 +453,55 @@ class VBPKernel:
                 msg.mu[gi] = keep * old + (1 - keep) * new
         msg.iterations += 1
         msg.delta = delta
+        msg.changes.append(delta)
         return delta
+
+    def solve_slice(self, msg: Messages, t: int, tau: float, max_updates: int, tol: float,
+                    child: bool) -> tuple[np.ndarray | None, int, float]:
+        """Solve slice ``t`` with its slice messages held fixed (the forward messages ``msg.F[:, t]`` into x_t, the
+        backward ones ``msg.B[:, t + 1]`` into x_{t+1}): undamped updates of the messages of the slice's factors to
+        their parents and to a_t, until their summed absolute change (log units) is at most ``tol`` or after
+        ``max_updates`` updates.
+
+        Returns the proposed forward messages into x_{t+1} (n, cmax) (None unless ``child`` and t < K - 1), the
+        number of updates and the last summed change."""
+        valid = self.graph.valid
+        F_next = msg.F[:, t + 1].copy() if child and t + 1 < msg.lookahead else None
+        change = np.inf
+        updates = 0
+        while updates < max_updates:
+            change = 0.0
+            last = updates + 1 == max_updates
+            for prop in self._proposals(msg, tau, (t, t + 1), child=child and F_next is not None):
+                grp, off = self.graph.groups[prop.group], prop.span.offset
+                if prop.nu is not None:
+                    new = prop.nu[:, 0]
+                    change += float(np.abs(new - msg.nu[grp.edges, t])[valid[grp.parents.reshape(-1)]].sum())
+                    msg.nu[grp.edges, t] = new
+                if prop.mu is not None:
+                    new_mu = prop.mu[:, 0]
+                    change += float(np.abs(new_mu - msg.mu[prop.group][:, off]).sum())
+                    msg.mu[prop.group][:, off] = new_mu
+                if prop.F is not None and F_next is not None:
+                    F_next[grp.members, :grp.card] = prop.F[:, 0]
+            updates += 1
+            if change <= tol or last:
+                break
+        return F_next, updates, change
+
+    def backward_message(self, msg: Messages, t: int) -> np.ndarray:
+        """(n, cmax) the backward message into x_t: the sum of the messages of slice t's factors, max-normalized."""
+        E, K, C = msg.nu.shape
+        out = np.asarray(self.graph.incidence @ msg.nu[:, t]).reshape(self.graph.n, C)
+        out = np.where(self.graph.valid, out, FLOOR)
+        return out - out.max(axis=-1, keepdims=True)
+
+    def damp(self, old: np.ndarray, new: np.ndarray, damping: float) -> tuple[np.ndarray, float]:
+        """``damping * old + (1 - damping) * new`` of slice messages (n, cmax) and the summed absolute change of
+        ``new`` against ``old`` over the values the variables can take (log units, before damping)."""
+        valid = self.graph.valid
+        change = float(np.abs(new - old)[valid].sum())
+        return np.where(valid, damping * old + (1 - damping) * new, FLOOR), change
 
     # ---------------------------------------------------------------------------------------------- read-out
     def action_scores(self, msg: Messages) -> np.ndarray:
@@ -417,10 +521,11 @@ class VBPKernel:
         action_tot = self._action_totals(msg.mu, K)
         total = 0.0
         for gi, grp in enumerate(self.graph.groups):
-            t0, T = grp.slices(K)
-            if T <= 0:
+            span = _span(grp, K, None)
+            if span is None:
                 continue
-            loc = self._local(gi, msg, lam, tot, action_tot, tau)
+            t0, T = span.t0, span.T
+            loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
             logq_p = loc.A - _lse(loc.A, -1)[..., None]                           # (G, T, P)
             q_p = np.exp(logq_p)
             q_pc = q_p[:, :, None, :].astype(loc.logqc.dtype) * np.exp(loc.logqc)  # (G, T, C, P)

@@ -286,7 +286,8 @@ def test_skipping_the_q_floor_is_exact(fast_size: int, monkeypatch: pytest.Monke
         for kernel in (skipping, flooring):
             tot = kernel._totals(msg.nu)
             lam, action_tot = kernel._parent_messages(msg, tot), kernel._action_totals(msg.mu, 4)
-            logq.append([kernel._local(gi, msg, lam, tot, action_tot, 0.5).logQ_trans.copy()
+            logq.append([kernel._local(gi, msg, lam, tot, action_tot, 0.5,
+                                      vbp_kernels._span(grp, 4, None)).logQ_trans.copy()
                          for gi, grp in enumerate(graph.groups) if grp.kind == "transition"])
         for a, b in zip(*logq):
             np.testing.assert_array_equal(a, b)

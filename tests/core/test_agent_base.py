@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from planner.agents import AgentError, build_agent
-from planner.agents.base import Option
+from planner.agents.base import Option, canonical_options, resolve_options
+from planner.agents.baselines import RandomAgent
 from planner.simulator import run_episode
 from tests.agents.mdps import random_factored_mdp
 
@@ -58,3 +59,28 @@ def test_act_rejects_bad_states_and_steps() -> None:
         agent.act([5, 0, 0], 3)
     with pytest.raises(AgentError, match="steps_left"):
         agent.act(mdp.init_state, 0)
+
+
+# ------------------------------------------------------------------------------------------------ presets
+class _PresetAgent(RandomAgent):
+    name = "preset_test"
+    options = (*RandomAgent.options, Option("depth", int, 3, "", minimum=1), Option("width", int, 2, ""))
+    presets = {"deep": {"depth": 9, "width": 5}}
+
+
+def test_a_preset_sets_its_options_and_explicit_ones_override_it() -> None:
+    mdp = random_factored_mdp(np.random.default_rng(0))
+    agent = _PresetAgent(mdp, preset="deep", width="7")
+    assert agent.config == {"seed": 0, "depth": 9, "width": 7, "preset": "deep"}
+    assert _PresetAgent(mdp).config == {"seed": 0, "depth": 3, "width": 2}
+    with pytest.raises(AgentError, match="unknown preset 'shallow'; presets are deep"):
+        _PresetAgent(mdp, preset="shallow")
+    with pytest.raises(AgentError, match="option depth: 0 is below the minimum"):
+        _PresetAgent(mdp, preset="deep", depth=0)
+
+
+def test_canonical_options_keep_the_preset_and_what_differs_from_it() -> None:
+    assert canonical_options(_PresetAgent, {"preset": "deep", "depth": "9", "width": 4}) == {
+        "preset": "deep", "width": 4}
+    assert canonical_options(_PresetAgent, {"depth": 3, "seed": "1"}) == {"seed": 1}
+    assert resolve_options(_PresetAgent, {"preset": "deep"})["depth"] == 9
