@@ -115,6 +115,7 @@ def main() -> None:
                         "(default: the first)")
     parser.add_argument("--cache", type=Path, default=Path("results/vbp_schedule.jsonl"))
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--report", action="store_true", help="only report what the cache holds, play nothing")
     args = parser.parse_args()
     configs = [parse_config(c) for c in args.config] or [parse_config("defaults:")]
     baseline = args.baseline or configs[0].name
@@ -133,7 +134,7 @@ def main() -> None:
             for e in range(args.episodes):
                 if (cfg.key, args.lookahead, inst, e) not in cache:
                     todo.append((cfg, inst, e, episode_seed(args.seed, inst, e)))
-    if todo:
+    if todo and not args.report:
         print(f"{len(todo)} episodes to play ({len(cache)} cached)", flush=True)
         args.cache.parent.mkdir(parents=True, exist_ok=True)
         jobs = [(cfg.agent, cfg.options, args.lookahead, inst, e, seed) for cfg, inst, e, seed in todo]

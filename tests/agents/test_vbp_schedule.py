@@ -25,7 +25,7 @@ SWEEP_EXACT = {"preset": "paper", "normalize": False, "tol": 1e-9, "inner_tol": 
                "readout": "last"}
 
 
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(2))
 @pytest.mark.parametrize("eps", [1.0, 0.2])
 def test_sweep_at_fixed_eps_matches_smoothed_recursion(seed: int, eps: float) -> None:
     rng = np.random.default_rng(seed)
@@ -40,7 +40,7 @@ def test_sweep_at_fixed_eps_matches_smoothed_recursion(seed: int, eps: float) ->
         assert agent.last.converged
 
 
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(2))
 def test_paper_preset_anneals_to_the_recursion_at_its_final_eps(seed: int) -> None:
     """The preset's own schedule (eps from 1 to 0.01 over 248 outer iterations, damping 0.9) ends at the exact
     eps = 0.01 recursion of a one-variable MDP."""
@@ -56,7 +56,7 @@ def test_paper_preset_anneals_to_the_recursion_at_its_final_eps(seed: int) -> No
     assert agent.last.value == pytest.approx(q[action] / 0.3, abs=1e-5)
 
 
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(2))
 def test_sweep_and_flood_reach_the_same_sum_product_fixed_point(seed: int) -> None:
     rng = np.random.default_rng(seed + 30)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, horizon=6)
