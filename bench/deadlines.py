@@ -19,8 +19,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from client.local_daemon import LocalDaemon  # noqa: E402
-from client.session import PlannerSession  # noqa: E402
+from client.daemon.local import LocalDaemon  # noqa: E402
+from client.daemon.session import PlannerSession  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
 from planner.simulator import Simulator  # noqa: E402
 

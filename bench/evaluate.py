@@ -18,10 +18,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from client.evaluate import InstanceRef, code_version, evaluate, load_mdp, plan_jobs, run_specs  # noqa: E402
-from client.replay import first_difference  # noqa: E402
-from client.runners import DaemonRunner, InProcessRunner, LocalDaemon, ProcessPoolRunner  # noqa: E402
-from client.store import Store  # noqa: E402
+from client.results.evaluate import InstanceRef, code_version, evaluate, load_mdp, plan_jobs, run_specs  # noqa: E402
+from client.results.replay import first_difference  # noqa: E402
+from client.results.runners import DaemonRunner, InProcessRunner, LocalDaemon, ProcessPoolRunner  # noqa: E402
+from client.results.store import Store  # noqa: E402
 
 
 def timed_evaluation(runner: object, ref: InstanceRef, episodes: int, db: Path) -> float:

@@ -15,7 +15,7 @@ import statistics
 import threading
 import time
 
-from client.rddlsim_protocol import Channel
+from client.rddlsim.protocol import Channel
 
 BUFFER = 8192
 

@@ -12,8 +12,8 @@ import argparse
 import statistics
 import time
 
-from client.rddlsim import Player, _state_dict, _true_actions
-from client.rddlsim_protocol import actions_message, parse_server_message, split_ground_name
+from client.rddlsim.bridge import Player, _state_dict, _true_actions
+from client.rddlsim.protocol import actions_message, parse_server_message, split_ground_name
 from planner.rddl import catalog
 
 

@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/roundtrip.py [--instance crossing_traffic_inst_mdp__10] [--steps 2000] [--synthetic]
 
-Starts ``ippc serve --agent noop`` as a subprocess on a free loopback port (``client.local_daemon``), replays the
+Starts ``ippc serve --agent noop`` as a subprocess on a free loopback port (``client.daemon.local``), replays the
 states of noop episodes through a ``PlannerSession`` (state as fluent -> bool, the wire form the rddlsim bridge
 uses, and as a list), and times the same ``agent.act`` calls in-process. Prints medians and 90th percentiles in
 milliseconds; the overhead is the difference of the medians (target: <= 2 ms). ``--synthetic`` uses a random
@@ -22,8 +22,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from client.local_daemon import LocalDaemon  # noqa: E402
-from client.session import PlannerSession  # noqa: E402
+from client.daemon.local import LocalDaemon  # noqa: E402
+from client.daemon.session import PlannerSession  # noqa: E402
 from planner.agents import build_agent  # noqa: E402
 from planner.mdp import FactoredMDP, RewardTerm, Transition  # noqa: E402
 from planner.simulator import Simulator  # noqa: E402

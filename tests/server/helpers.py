@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from client.local_daemon import terminate
+from client.daemon.local import terminate
 from planner.mdp import FactoredMDP
 from tests.agents.mdps import random_factored_mdp
 
@@ -94,12 +94,12 @@ class Proc:
 
 def start_daemon(tmp: Path, *args: str, name: str = "daemon", timeout: float = 40.0, cwd: Path = ROOT) -> Proc:
     """``ippc serve ARGS`` as a subprocess (in ``cwd``); returns once it printed its ready line."""
-    return Proc([sys.executable, "-m", "client.cli", "serve", *args], tmp / f"{name}.log", READY, timeout, cwd)
+    return Proc([sys.executable, "-m", "client", "serve", *args], tmp / f"{name}.log", READY, timeout, cwd)
 
 
 def start_router(tmp: Path, endpoint: str, config: str | None = None) -> Proc:
     """``ippc router --listen ENDPOINT [--config FILE]`` as a subprocess (a Python Zenoh session in router mode)."""
-    args = [sys.executable, "-m", "client.cli", "router", "--listen", endpoint]
+    args = [sys.executable, "-m", "client", "router", "--listen", endpoint]
     args += ["--config", config] if config else []
     return Proc(args, tmp / "router.log", "IPPC-ROUTER-READY", 30.0)
 
@@ -113,7 +113,7 @@ def write_config(path: Path, body: dict[str, Any]) -> Path:
 def wait_for_planners(endpoint: str, expected: list[str], seconds: float = 30.0, **kwargs: Any) -> list[str]:
     """Poll ``discover_planners`` until it lists exactly ``expected`` (a READY daemon's liveliness token still has to
     travel through a router, which takes a while on a loaded machine); returns the last listing."""
-    from client.session import discover_planners
+    from client.daemon.session import discover_planners
 
     deadline = time.monotonic() + seconds
     found = discover_planners(endpoint, **kwargs)

@@ -86,11 +86,11 @@ def test_missing_file_and_bad_mode(tmp_path: Path) -> None:
 
 def test_serve_reports_bad_settings_as_one_line(tmp_path: Path) -> None:
     bad = write(tmp_path / "bad.json5", '{plugins: {ippc: {workers: 0}}}')
-    out = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--config", str(bad)], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "client", "serve", "--config", str(bad)], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert out.stderr.strip() == "ippc: error: setting workers must be a positive integer, got 0"
-    unknown = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--agent", "nobody"], cwd=ROOT,
+    unknown = subprocess.run([sys.executable, "-m", "client", "serve", "--agent", "nobody"], cwd=ROOT,
                              capture_output=True, text=True, timeout=60)
     assert unknown.returncode == 2 and "unknown agent 'nobody'" in unknown.stderr
 
@@ -102,7 +102,7 @@ def test_serve_on_a_busy_port_is_one_clear_error(tmp_path: Path) -> None:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        out = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--agent", "noop", "--listen",
+        out = subprocess.run([sys.executable, "-m", "client", "serve", "--agent", "noop", "--listen",
                               f"tcp/127.0.0.1:{port}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert out.stderr.startswith("ippc: error: cannot start the daemon's zenoh session: Can not create a new TCP")
@@ -115,6 +115,6 @@ def test_serve_names_a_bad_log_file_or_mdp_file(tmp_path: Path) -> None:
         (["--log-file", str(tmp_path / "missing" / "x.log")], "ippc: error: cannot open the log file "),
         (["--mdp", str(tmp_path / "bad.npz")], f"ippc: error: {tmp_path / 'bad.npz'}: not a FactoredMDP file"),
     ]:
-        out = subprocess.run([sys.executable, "-m", "client.cli", "serve", "--agent", "noop", *args], cwd=ROOT,
+        out = subprocess.run([sys.executable, "-m", "client", "serve", "--agent", "noop", *args], cwd=ROOT,
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 2 and out.stderr.startswith(message), out.stderr

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from client.play import play
-from client.session import PlannerError, PlannerSession, PlannerUnavailable
+from client.daemon.play import play
+from client.daemon.session import PlannerError, PlannerSession, PlannerUnavailable
 from planner.agents import build_agent
 from planner.mdp import FactoredMDP
 from planner.simulator import run_episode
@@ -75,7 +75,7 @@ def test_malformed_messages_get_errors_while_another_episode_goes_on(
         served: tuple[Proc, str, FactoredMDP, Path]) -> None:
     import zenoh
 
-    from client.session import client_config
+    from client.daemon.session import client_config
 
     _, endpoint, mdp, _ = served
     results: dict[str, object] = {}

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from client.cli import build_parser
-from client.session import PlannerSession, discover_planners
+from client.commands.cli import build_parser
+from client.daemon.session import PlannerSession, discover_planners
 from planner.agents import build_agent
 from planner.simulator import Simulator, run_episode
 from server.config import load_config
@@ -122,7 +122,7 @@ def test_the_compose_topology_on_loopback(tmp_path: Path) -> None:
         with start_daemon(tmp_path, *serve, "--planner-id", "replica-1", name="replica-1"), \
                 start_daemon(tmp_path, *serve, "--planner-id", "replica-2", name="replica-2"):
             assert wait_for_planners(router_endpoint, ["replica-1", "replica-2"], timeout=5.0) == ["replica-1", "replica-2"]
-            listing = subprocess.run([sys.executable, "-m", "client.cli", "planners", "--endpoint", router_endpoint],
+            listing = subprocess.run([sys.executable, "-m", "client", "planners", "--endpoint", router_endpoint],
                                      cwd=ROOT, capture_output=True, text=True, timeout=60)
             assert listing.returncode == 0, listing.stderr
             rows = [line.split() for line in listing.stdout.splitlines()[1:]]
@@ -163,7 +163,7 @@ def test_the_compose_topology_on_loopback(tmp_path: Path) -> None:
 
 def test_a_client_fails_over_to_the_other_replica(tmp_path: Path) -> None:
     """Two replicas behind a router; the one serving the client dies; the client goes on with the other."""
-    from client.play import play
+    from client.daemon.play import play
 
     mdp = boolean_mdp(seed=7, n=5, n_actions=3, horizon=8)
     mdp.save(tmp_path / "mdp.npz")

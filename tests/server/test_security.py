@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from client.session import PlannerSession, PlannerUnavailable, discover_planners
+from client.daemon.session import PlannerSession, PlannerUnavailable, discover_planners
 from tests.server.helpers import ROOT, Proc, boolean_mdp, free_port, start_daemon, wait_for_planners
 
 EXAMPLES = ROOT / "server" / "examples"

@@ -1,0 +1,180 @@
+"""``ippc evaluate`` (episodes into an SQLite store), ``ippc replay`` (re-simulate stored episodes) and
+``ippc leaderboard`` (mean ± SE, IPPC 2011 scores, tables and plots)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from client.results.evaluate import EpisodeRunner
+    from client.results.store import Store
+
+DEFAULT_AGENTS = "vbp,vilp,arollout,sogbofa,noop,random"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="play episodes of agents on instances and store them in SQLite",
+                       description="Play --episodes episodes of every agent (and every lookahead of the planners) on "
+                                   "every instance; episode e of an instance has the same simulator seed for every "
+                                   "agent. Each finished episode is stored at once, so rerunning the same command "
+                                   "resumes where it stopped. An agent that raises fails only its episode (stored "
+                                   "with the error); the exit status is then 1.")
+    p.add_argument("--agents", default=DEFAULT_AGENTS, help=f"comma-separated agents (default {DEFAULT_AGENTS})")
+    p.add_argument("--instances", required=True, metavar="SPEC",
+                   help="ippc2011, a domain (sysadmin), DOMAIN:1-10, DOMAIN:1,3, ippc2011:1 (instance 1 of every "
+                        "domain), full names, .npz files; "
+                        "comma separated, e.g. sysadmin:1-10,game_of_life:1")
+    p.add_argument("--episodes", type=int, default=30, help="episodes per run and instance (default 30)")
+    p.add_argument("--lookahead", default="4,9",
+                   help="lookaheads of the planners, comma separated (default 4,9: the paper's protocol)")
+    p.add_argument("--db", type=Path, required=True, help="the SQLite results store (created if missing)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds (default 0)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel episodes: spawned processes with --local, else concurrent daemon sessions "
+                        "(and the workers of the daemon started for the evaluation); default 1")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--local", action="store_true", help="run agents in-process instead of in planner daemons")
+    where.add_argument("--endpoint", help="use the planner daemons running behind this Zenoh endpoint (default: start "
+                                          "one daemon on a free loopback port for this evaluation)")
+    p.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh client config for --endpoint (TLS, auth)")
+    p.add_argument("--timeout", type=float, default=120.0,
+                   help="seconds to wait for a daemon's answer before giving up (default 120)")
+    p.add_argument("--option", action="append", default=[], metavar="AGENT.KEY=VALUE",
+                   help="agent option, e.g. vbp.damping=0.5 (repeatable)")
+    p.add_argument("--step-seconds", type=float, help="time budget per decision (default: none, plan to completion)")
+    p.add_argument("--retry-failed", action="store_true", help="play again the episodes stored as failed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_evaluate)
+
+    p = sub.add_parser("replay", help="re-simulate stored episodes from their seeds and actions")
+    p.add_argument("--db", type=Path, required=True, help="the SQLite results store")
+    p.add_argument("--run", type=int, required=True, help="run id (see 'ippc leaderboard --runs')")
+    p.add_argument("--episode", type=int, help="episode index (default: every episode of the run)")
+    p.add_argument("--instance", help="only this instance")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--verify", action="store_true", help="check trajectories and returns are identical (default)")
+    mode.add_argument("--show", action="store_true", help="print readable trajectories")
+    p.set_defaults(func=run_replay)
+
+    p = sub.add_parser("leaderboard", help="per-instance mean ± SE, IPPC 2011 scores, Markdown/CSV and plots")
+    p.add_argument("--db", type=Path, required=True, help="the SQLite results store")
+    p.add_argument("--out", type=Path, help="write leaderboard.md, instances.csv, domains.csv and returns.png here")
+    p.add_argument("--ceiling", default="best", metavar="best|FILE",
+                   help="best: the best compared mean per instance (IPPC 2011); or a CSV domain,instance,ceiling")
+    p.add_argument("--protocol", choices=("best-lookahead", "per-lookahead"), default="best-lookahead",
+                   help="best-lookahead: per instance and agent the better of its lookaheads (the paper's protocol)")
+    p.add_argument("--runs", action="store_true", help="also list the stored runs with their ids")
+    p.set_defaults(func=run_leaderboard)
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from client.results.evaluate import (RunnerUnavailable, code_version, evaluate, parse_agent_options, parse_instance_spec,
+                                 parse_int_list, plan_jobs, run_specs)
+    from client.results.store import Store
+
+    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
+    if not agents:
+        raise ValueError("--agents: give at least one agent")
+    specs = run_specs(agents, parse_int_list(args.lookahead, "--lookahead"), parse_agent_options(args.option, agents))
+    refs = parse_instance_spec(args.instances)
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    if args.step_seconds is not None and not args.step_seconds > 0:
+        raise ValueError(f"--step-seconds must be positive, got {args.step_seconds}")
+    version = code_version()
+    try:
+        with (Store(args.db) as store, tempfile.TemporaryDirectory(prefix="ippc-mdps-") as mdp_dir,
+              _runner(args, version, [r.source for r in refs if r.is_file]) as runner):
+            jobs, summary = plan_jobs(store, specs, refs, args.episodes, args.seed, runner.transport,
+                                      args.retry_failed, args.step_seconds, Path(mdp_dir), not args.no_progress)
+            print(f"{len(specs)} runs x {len(refs)} instances x {args.episodes} episodes: {summary.planned} planned, "
+                  f"{summary.skipped} already stored, {len(jobs)} to play ({runner.transport})", file=sys.stderr)
+            evaluate(store, runner, jobs, summary, args.retry_failed, progress=not args.no_progress)
+    except RunnerUnavailable as exc:
+        print(f"ippc: error: {exc}\nippc: the episodes stored so far are kept; rerun the command to resume",
+              file=sys.stderr)
+        return 2
+    print(f"played {summary.played} episodes ({summary.failed} failed) into {args.db}")
+    return 1 if summary.failed else 0
+
+
+@contextlib.contextmanager
+def _runner(args: argparse.Namespace, version: str, mdp_files: list[str]) -> Iterator[EpisodeRunner]:
+    """The episode runner: in-process (--local), daemons behind --endpoint, or a daemon started for this run."""
+    from client.results.runners import DaemonRunner, InProcessRunner, LocalDaemon, ProcessPoolRunner
+
+    if args.local:
+        yield InProcessRunner(version) if args.workers == 1 else ProcessPoolRunner(version, args.workers)
+    elif args.endpoint:
+        runner = DaemonRunner(version, args.endpoint, args.workers, args.timeout, args.zenoh_config)
+        ids = runner.check()
+        print(f"planner daemons behind {args.endpoint}: {', '.join(ids)}", file=sys.stderr)
+        yield runner
+    else:
+        with LocalDaemon(args.workers, mdp_files) as daemon:
+            runner = DaemonRunner(version, daemon.endpoint, args.workers, args.timeout)
+            runner.transport = "zenoh (daemon started for the evaluation)"
+            yield runner
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    from client.results.replay import describe_trajectory, first_difference, mdp_for, resimulate, select_episodes
+    from client.results.store import Store
+
+    with Store(args.db, create=False) as store:
+        episodes = select_episodes(store, args.run, args.episode, args.instance)
+        mdps = {name: mdp_for(store, name, lambda text: print(f"warning: {text}", file=sys.stderr))
+                for name in dict.fromkeys(e.instance for e in episodes)}
+        bad = 0
+        for episode in episodes:
+            mdp, steps = mdps[episode.instance], store.steps(episode.id)
+            if args.show:
+                replay = resimulate(mdp, episode.seed, [s.action for s in steps])
+                for line in describe_trajectory(mdp, episode, replay, [s.action for s in steps]):
+                    print(line)
+            problem = first_difference(mdp, episode, steps)
+            where = f"episode {episode.index} of run {episode.run_id} on {episode.instance} (seed {episode.seed})"
+            if problem:
+                bad += 1
+                print(f"MISMATCH {where}: {problem}", file=sys.stderr)
+            elif not args.show:
+                print(f"ok {where}: {len(steps)} steps, return {episode.total}")
+    if bad:
+        print(f"{bad} of {len(episodes)} episodes do not replay identically", file=sys.stderr)
+        return 1
+    print(f"{len(episodes)} episodes replay identically")
+    return 0
+
+
+def run_leaderboard(args: argparse.Namespace) -> int:
+    from client.results.leaderboard import build, render_text, write_outputs
+    from client.results.store import Store
+
+    with Store(args.db, create=False) as store:
+        if args.runs:
+            print(runs_table(store))
+            print()
+        board = build(store, args.protocol, args.ceiling)
+    print(render_text(board))
+    if args.out:
+        for path in write_outputs(board, args.out):
+            print(f"wrote {path}")
+    return 0
+
+
+def runs_table(store: Store) -> str:
+    """The stored runs: id, agent, options, lookahead, episodes ok/failed, code version, transport, times."""
+    lines = [f"{'run':>4}  {'agent':24} {'lookahead':>9} {'ok':>6} {'failed':>6}  {'code':18} {'transport':10} "
+             "created -> finished"]
+    for run in store.runs():
+        eps = store.episodes(run_id=run.id)
+        ok = sum(1 for e in eps if e.status == "ok")
+        lines.append(f"{run.id:>4}  {run.key.label:24} {run.key.lookahead or '-':>9} {ok:>6} {len(eps) - ok:>6}  "
+                     f"{run.code_version:18} {run.transport:10} {run.created} -> {run.finished or 'unfinished'}")
+    return "\n".join(lines)

@@ -1,0 +1,51 @@
+"""``ippc play``: simulate episodes locally with a planner daemon choosing the actions."""
+
+from __future__ import annotations
+
+import argparse
+
+from client.commands.rddl import add_agent_arguments, agent_options, load_instance
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("play", help="play episodes against a planner daemon (the simulator runs here)")
+    p.add_argument("instance", help="a shipped instance name, or a compiled .npz served by the daemon (--mdp)")
+    add_agent_arguments(p, default_agent="vbp")
+    p.set_defaults(agent=None)
+    p.add_argument("--episodes", type=int, default=30, help="number of episodes (default 30)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; episode e uses seed + e (default 0)")
+    p.add_argument("--endpoint", default="tcp/127.0.0.1:7447", help="daemon or router endpoint")
+    p.add_argument("--planner-id", help="use this daemon (default: the least loaded one alive)")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for any daemon answer (default 30)")
+    p.add_argument("--step-seconds", type=float, help="planning budget per decision (default: the daemon's)")
+    p.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh config of the client (TLS, credentials)")
+    p.add_argument("--reconnect", type=float, default=0.0, metavar="SECONDS",
+                   help="if the daemon dies, wait this long for one to come back and resume the episode")
+    p.set_defaults(func=run_play)
+
+
+def run_play(args: argparse.Namespace) -> int:
+    from client.daemon.play import play
+
+    mdp = load_instance(args.instance)
+    agent_label = args.agent or "the daemon's default agent"
+
+    def show(e: int, played) -> None:
+        ep = played.episode
+        seconds = ep.decision_seconds
+        extra = f"  reconnects {played.reconnects}" if played.reconnects else ""
+        extra += f"  noop fallbacks {played.fallbacks}" if played.fallbacks else ""
+        print(f"episode {e:3d}  seed {ep.seed:6d}  return {ep.total:12.4f}  decision mean "
+              f"{1000 * seconds.mean():8.2f} ms  max {1000 * seconds.max():8.2f} ms  planner "
+              f"{','.join(dict.fromkeys(played.planners))}{extra}", flush=True)
+
+    print(f"{mdp.name}: {args.episodes} episodes, {agent_label}, via {args.endpoint}")
+    report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=args.agent,
+                  options=agent_options(args), planner_id=args.planner_id, timeout=args.timeout,
+                  zenoh_config=args.zenoh_config, reconnect_seconds=args.reconnect,
+                  step_seconds=args.step_seconds, on_episode=show)
+    mean, se = report.mean_se()
+    all_seconds = [s for e in report.episodes for s in e.episode.decision_seconds]
+    print(f"{report.instance} {report.agent}: mean return {mean:.4f} ± {se:.4f} (SE, {len(report.episodes)} "
+          f"episodes); median decision {1000 * sorted(all_seconds)[len(all_seconds) // 2]:.2f} ms")
+    return 0

@@ -1,0 +1,151 @@
+"""The bridge's players: state and action conversion of the in-process player, budgets, task resolution."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from client.rddlsim.bridge import SessionInfo
+from client.rddlsim.players import (
+    _Budget,
+    compile_task,
+    daemon_player,
+    local_player,
+    noop_player,
+    resolve_task,
+)
+from client.rddlsim.protocol import TaskText
+from planner.agents import REGISTRY, Agent, Diagnostics, build_agent
+from planner.mdp import FactoredMDP
+from planner.rddl import catalog
+from tests.agents.mdps import random_factored_mdp
+
+
+@pytest.fixture(scope="module")
+def sysadmin() -> FactoredMDP:
+    return catalog.load("sysadmin_inst_mdp__1")
+
+
+def test_local_player_decides_like_the_agent_on_the_same_vector(sysadmin: FactoredMDP) -> None:
+    """States go in by name, actions come out by name: the player equals the agent on the converted state."""
+    mdp = sysadmin
+    player = local_player(mdp, "arollout", {"lookahead": 3, "seed": 2}, seed=5)
+    reference = build_agent("arollout", mdp, lookahead=3, seed=2)
+    rng = np.random.default_rng(0)
+    player.start_round(1, 0)
+    reference.reset(5 + 1)
+    chosen = set()
+    for steps_left in range(40, 30, -1):
+        vector = rng.integers(0, 2, mdp.n_states)
+        state = {name: bool(v) for name, v in reversed(list(zip(mdp.state_names, vector)))}  # order must not matter
+        answer = player.decide(state, steps_left, None)
+        index = reference.act(vector, steps_left)
+        assert answer == {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[index])}
+        chosen.add(index)
+    assert len(chosen) > 1
+    assert player.state_fluents == frozenset(mdp.state_names) and player.action_fluents == frozenset(mdp.action_fluents)
+    assert player.horizon == mdp.horizon and player.max_nondef_actions == mdp.max_nondef_actions
+
+
+def test_budget_shares_the_session_time_over_the_decisions_left() -> None:
+    budget = _Budget(horizon=40, step_seconds=None)
+    budget.rounds_after = 2
+    assert budget.seconds(10, 90.0) == pytest.approx(90.0 / (10 + 2 * 40))
+    assert budget.round_share(10, 90.0) == pytest.approx(10 * 90.0 / (10 + 2 * 40))
+    assert budget.seconds(10, None) is None and budget.seconds(10, -5.0) == 0.0
+    assert _Budget(horizon=40, step_seconds=0.25).seconds(10, 90.0) == 0.25
+
+
+class FakePlannerSession:
+    """Stands in for ``client.daemon.session.PlannerSession``: records the calls, answers reboot(c1)."""
+
+    calls: list[tuple] = []
+
+    def __init__(self, **kwargs: object) -> None:
+        self.calls.append(("open", kwargs))
+        self.horizon = 40
+        self.state_names = ("running(c1)", "running(c2)")
+        self.action_fluents = ("reboot(c1)", "reboot(c2)")
+
+    def start_episode(self, seed: int) -> None:
+        self.calls.append(("start", seed))
+
+    def act(self, step: int, state: dict[str, bool], steps_left: int, time_left: float | None) -> object:
+        self.calls.append(("act", step, steps_left, time_left))
+        return type("Reply", (), {"action": {"reboot(c1)": True, "reboot(c2)": False}})()
+
+    def close(self) -> None:
+        self.calls.append(("close",))
+
+
+def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    import client.daemon.session
+
+    monkeypatch.setattr(client.daemon.session, "PlannerSession", FakePlannerSession)
+    monkeypatch.setattr(FakePlannerSession, "calls", [])
+    task = TaskText("domain d {}", "instance i {}")
+    player = daemon_player(SessionInfo("sysadmin_inst_mdp__1", 1, 3, 9e5, task), endpoint="tcp/x:1", agent="vbp",
+                           options={"lookahead": 4}, seed=7, client_name="me", timeout=3.0)
+    player.start_round(2, 1)
+    state = {"running(c1)": False, "running(c2)": True}
+    assert player.decide(state, 40, 80.0) == {"reboot(c1)": True, "reboot(c2)": False}
+    assert player.decide(state, 39, None) == {"reboot(c1)": True, "reboot(c2)": False}
+    player.close()
+    opened, start, first, second, closed = FakePlannerSession.calls
+    assert opened == ("open", {"endpoint": "tcp/x:1", "domain_text": "domain d {}", "instance_text": "instance i {}",
+                               "agent": "vbp", "options": {"lookahead": 4}, "step_seconds": None,
+                               "client_name": "me", "timeout": 3.0})
+    assert start == ("start", 9) and closed == ("close",)
+    assert first == ("act", 0, 40, pytest.approx(80.0 * 40 / (40 + 40))) and second == ("act", 1, 39, None)
+    assert player.state_fluents == frozenset(("running(c1)", "running(c2)")) and player.horizon == 40
+
+
+class ProbeAgent(Agent):
+    """Plays noop and records the deadline of every decision."""
+
+    name = "probe"
+    deadlines: list[float | None] = []
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        self.deadlines.append(deadline)
+        return Diagnostics(action=0)
+
+
+def test_local_player_passes_a_deadline_from_the_time_left(sysadmin: FactoredMDP,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(REGISTRY, "probe", f"{__name__}:ProbeAgent")
+    monkeypatch.setattr(ProbeAgent, "deadlines", [])
+    player = local_player(sysadmin, "probe")
+    player.start_round(1, 1)  # one more round after this one
+    state = {name: True for name in sysadmin.state_names}
+    before = time.monotonic()
+    player.decide(state, 40, 8.0)  # 8 s for 40 + 40 decisions
+    after = time.monotonic()
+    player.decide(state, 40, None)
+    fixed = local_player(sysadmin, "probe", step_seconds=0.5)
+    fixed.decide(state, 40, None)
+    first, unknown, explicit = ProbeAgent.deadlines
+    assert before + 0.1 <= first <= after + 0.1 and unknown is None
+    assert explicit is not None and explicit - time.monotonic() <= 0.5
+
+
+def test_noop_player_and_task_resolution(sysadmin: FactoredMDP) -> None:
+    assert noop_player().decide({}, 3, None) == {}
+    info = SessionInfo("sysadmin_inst_mdp__1", 1, 3, None, None)
+    task = resolve_task(info)  # the 2011 server sent no task: the shipped files
+    files = catalog.find("sysadmin_inst_mdp__1")
+    assert task == TaskText(files.domain_path.read_text(), files.instance_path.read_text())
+    assert compile_task(info).state_names == sysadmin.state_names
+    sent = SessionInfo("sysadmin_inst_mdp__1", 1, 3, None, task)
+    assert resolve_task(sent) is task
+    assert compile_task(sent).state_names == sysadmin.state_names
+    with pytest.raises(LookupError, match="unknown instance 'nope_inst_mdp__1'"):
+        resolve_task(SessionInfo("nope_inst_mdp__1", 1, 3, None, None))
+
+
+def test_local_player_refuses_multi_valued_tasks() -> None:
+    mdp = random_factored_mdp(np.random.default_rng(1), cardinality=(3, 2), n_actions=2, horizon=5)
+    with pytest.raises(ValueError, match="has multi-valued state variables; the competition bridge plays boolean"):
+        local_player(mdp, "noop")

@@ -1,0 +1,142 @@
+"""The SQLite store: state text, schema migrations, unique runs and episodes, transactional episode writes."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from client.results.store import (MIGRATIONS, SCHEMA_VERSION, EpisodeRecord, InstanceRecord, RunInfo, RunKey, StepRecord,
+                          Store, StoreError, decode_state, encode_state, migrate)
+
+INFO = RunInfo({"seed": 0}, "test", "host", "cpu", 2, "local")
+
+
+def episode(run_id: int, index: int, status: str = "ok", n_steps: int = 3, seed: int = 11) -> EpisodeRecord:
+    steps = tuple(StepRecord(t, np.array([t % 2, 1, 0]), t % 2, float(t), 0.001, {"value": t}) for t in range(n_steps))
+    total = float(sum(s.reward for s in steps)) if status == "ok" else None
+    return EpisodeRecord(run_id, "inst", index, seed, status, total, 0.01, steps,
+                         np.array([1, 1, 0]) if status == "ok" else None, None if status == "ok" else "boom", "v")
+
+
+@given(st.lists(st.integers(0, 40), max_size=30))
+def test_state_text_round_trips(values: list[int]) -> None:
+    text = encode_state(values)
+    assert decode_state(text).tolist() == values
+    if all(v < 10 for v in values):
+        assert text == "".join(map(str, values))
+
+
+def test_new_store_has_current_schema(tmp_path: Path) -> None:
+    with Store(tmp_path / "s.sqlite") as store:
+        assert store.version == SCHEMA_VERSION == len(MIGRATIONS)
+        tables = {r[0] for r in store.conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        assert {"runs", "episodes", "steps", "instances"} <= tables
+        assert store.conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_v1_store_is_migrated_with_its_data(tmp_path: Path) -> None:
+    path = tmp_path / "v1.sqlite"
+    conn = sqlite3.connect(path, isolation_level=None)
+    assert migrate(conn, MIGRATIONS[:1]) == 1
+    conn.execute("INSERT INTO runs (agent, options, lookahead, config, code_version, hostname, cpu, cores, transport, "
+                 "created) VALUES ('noop', '{}', 0, '{}', 'old', 'h', 'c', 1, 'local', 'then')")
+    conn.execute("INSERT INTO episodes (run_id, instance, idx, seed, status, total, wall_seconds, final_state, "
+                 "code_version, finished) VALUES (1, 'inst', 0, 5, 'ok', 2.5, 0.1, '01', 'old', 'then')")
+    conn.execute("INSERT INTO steps VALUES (1, 0, '00', 0, 2.5, 0.01, '{}')")
+    conn.close()
+    with Store(path) as store:
+        assert store.version == SCHEMA_VERSION
+        assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+        [old] = store.episodes()
+        assert (old.instance, old.seed, old.total, old.final_state.tolist()) == ("inst", 5, 2.5, [0, 1])
+        assert [s.reward for s in store.steps(old.id)] == [2.5]
+        assert store.instance("inst") is None
+        store.ensure_instance(InstanceRecord("inst", "catalog", "d", 3, ("a", "b"), "f" * 64))
+        assert store.instance("inst").state_names == ("a", "b")
+
+
+def test_failed_migration_leaves_the_previous_version(tmp_path: Path) -> None:
+    def broken(conn: sqlite3.Connection) -> None:
+        conn.execute("CREATE TABLE half_done (x)")
+        raise RuntimeError("migration bug")
+
+    conn = sqlite3.connect(tmp_path / "m.sqlite", isolation_level=None)
+    with pytest.raises(RuntimeError, match="migration bug"):
+        migrate(conn, (*MIGRATIONS[:1], broken))
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert conn.execute("SELECT name FROM sqlite_master WHERE name = 'half_done'").fetchone() is None
+
+
+def test_newer_or_foreign_or_garbage_files_are_refused(tmp_path: Path) -> None:
+    newer = tmp_path / "newer.sqlite"
+    sqlite3.connect(newer).execute(f"PRAGMA user_version = {SCHEMA_VERSION + 1}")
+    with pytest.raises(StoreError, match="newer than this code"):
+        Store(newer)
+    foreign = tmp_path / "foreign.sqlite"
+    sqlite3.connect(foreign).execute("CREATE TABLE customers (name TEXT)")
+    with pytest.raises(StoreError, match="not an ippc results store.*customers"):
+        Store(foreign)
+    garbage = tmp_path / "garbage.sqlite"
+    garbage.write_bytes(b"this is not a database at all" * 100)
+    with pytest.raises(StoreError, match="not an SQLite results store"):
+        Store(garbage)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        Store(tmp_path / "missing.sqlite", create=False)
+
+
+def test_runs_are_identified_by_agent_options_and_lookahead(tmp_path: Path) -> None:
+    with Store(tmp_path / "s.sqlite") as store:
+        a = store.ensure_run(RunKey("vbp", "{}", 4), INFO)
+        assert store.ensure_run(RunKey("vbp", "{}", 4), RunInfo({}, "other", "h2", "c2", 8, "x")) == a
+        others = {store.ensure_run(RunKey("vbp", "{}", 9), INFO), store.ensure_run(RunKey("vbp", '{"a":1}', 4), INFO),
+                  store.ensure_run(RunKey("noop", "{}", 0), INFO)}
+        assert len(others | {a}) == 4
+        assert store.run(a).code_version == "test"  # the first creation's info is kept
+        with pytest.raises(StoreError, match="no run 99; runs are 1, 2, 3, 4"):
+            store.run(99)
+
+
+def test_episodes_are_unique_and_written_atomically(tmp_path: Path) -> None:
+    with Store(tmp_path / "s.sqlite") as store:
+        run = store.ensure_run(RunKey("noop", "{}", 0), INFO)
+        first = store.write_episode(episode(run, 0))
+        with pytest.raises(StoreError, match="already stored"):
+            store.write_episode(episode(run, 0))
+        with pytest.raises(StoreError, match="already stored"):
+            store.write_episode(episode(run, 0), replace_failed=True)  # an ok episode is never replaced
+        broken = episode(run, 1)
+        broken = EpisodeRecord(**{**broken.__dict__, "steps": broken.steps + (broken.steps[0],)})  # duplicate t=0
+        with pytest.raises(StoreError):
+            store.write_episode(broken)
+        assert [e.index for e in store.episodes()] == [0]
+        assert store.conn.execute("SELECT COUNT(*) FROM steps").fetchone()[0] == 3
+        stored = store.steps(first)
+        assert [s.state.tolist() for s in stored] == [[0, 1, 0], [1, 1, 0], [0, 1, 0]]
+        assert stored[2].diagnostics == {"value": 2}
+
+
+def test_failed_episode_is_replaced_only_on_request(tmp_path: Path) -> None:
+    with Store(tmp_path / "s.sqlite") as store:
+        run = store.ensure_run(RunKey("noop", "{}", 0), INFO)
+        store.write_episode(episode(run, 0, "failed", n_steps=2))
+        assert store.existing_episodes(run, "inst") == {0: (11, "failed")}
+        with pytest.raises(StoreError, match="already stored"):
+            store.write_episode(episode(run, 0))
+        store.write_episode(episode(run, 0), replace_failed=True)
+        [e] = store.episodes()
+        assert (e.status, e.error, len(store.steps(e.id))) == ("ok", None, 3)
+        assert store.conn.execute("SELECT COUNT(*) FROM steps").fetchone()[0] == 3  # the failed steps went too
+
+
+def test_instance_fingerprint_must_not_change(tmp_path: Path) -> None:
+    with Store(tmp_path / "s.sqlite") as store:
+        record = InstanceRecord("inst", "catalog", "d", 40, ("a",), "a" * 64)
+        store.ensure_instance(record)
+        store.ensure_instance(record)
+        with pytest.raises(StoreError, match="compiles to a different MDP"):
+            store.ensure_instance(InstanceRecord("inst", "catalog", "d", 40, ("a",), "b" * 64))
