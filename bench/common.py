@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from client.results.evaluate import COLLECTION, parse_instance_spec
+from client.results.instances import COLLECTION, parse_instance_spec
 from planner.mdp import FactoredMDP
 from planner.simulator import Simulator
 

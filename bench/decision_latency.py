@@ -27,12 +27,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the ippc command line d
 
 import numpy as np  # noqa: E402
 
-from common import instance_names, random_trajectory  # noqa: E402
 from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
 from planner.agents.base import Agent  # noqa: E402
 from planner.mdp import FactoredMDP  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
 from planner.simulator import Simulator  # noqa: E402
+
+from common import instance_names, random_trajectory  # noqa: E402
 
 NO_LOOKAHEAD = {"noop", "random", "exact"}
 DEFAULT_AGENTS = "vbp,vilp,sogbofa,arollout,random,noop"

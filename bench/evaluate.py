@@ -18,9 +18,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from client.results.evaluate import InstanceRef, code_version, evaluate, load_mdp, plan_jobs, run_specs  # noqa: E402
+from client.daemon.local import LocalDaemon  # noqa: E402
+from client.results.evaluate import evaluate, plan_jobs  # noqa: E402
+from client.results.instances import InstanceRef, load_mdp  # noqa: E402
 from client.results.replay import first_difference  # noqa: E402
-from client.results.runners import DaemonRunner, InProcessRunner, LocalDaemon, ProcessPoolRunner  # noqa: E402
+from client.results.runners import DaemonRunner, InProcessRunner, ProcessPoolRunner  # noqa: E402
+from client.results.runs import code_version, run_specs  # noqa: E402
 from client.results.store import Store  # noqa: E402
 
 
@@ -54,7 +57,7 @@ def main() -> None:
         measure("in-process", InProcessRunner(version))
         measure("process pool x2", ProcessPoolRunner(version, 2))
         start = time.perf_counter()
-        with LocalDaemon(2, []) as daemon:
+        with LocalDaemon(["--workers", "2"], timeout=90.0) as daemon:
             startup = time.perf_counter() - start
             measure("daemon x2", DaemonRunner(version, daemon.endpoint, 2))
         with Store(Path(tmp) / "in-process-0.sqlite") as store:

@@ -27,11 +27,12 @@ import argparse
 
 import numpy as np
 
-from common import instance_names
 from planner.agents import AgentError, build_agent
 from planner.agents.exact import solver_for
 from planner.rddl import catalog
 from planner.simulator import run_episode
+
+from common import instance_names
 
 REGRET_TOL = 1e-6
 

@@ -17,10 +17,11 @@ import statistics
 import time
 
 import numpy as np
-from common import instance_names, random_trajectory
 
 from planner.agents.vilp import VILPAgent
 from planner.rddl import catalog
+
+from common import instance_names, random_trajectory
 
 
 def main() -> int:

@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from planner.errors import IPPCError
+
 if TYPE_CHECKING:
     from planner.dynamics import StackedTables
 
@@ -38,7 +40,7 @@ _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _PROB_TOL = 1e-9
 
 
-class MDPError(ValueError):
+class MDPError(IPPCError, ValueError):
     """A FactoredMDP is malformed (raised by ``validate``) or a file cannot be loaded."""
 
 
@@ -165,30 +167,30 @@ class FactoredMDP:
 
     # ------------------------------------------------------------ evaluation
     def check_state(self, state: np.ndarray | list[int]) -> np.ndarray:
-        """Return ``state`` as an int array ``(n,)``, or raise ``ValueError`` naming what is wrong."""
+        """Return ``state`` as an int array ``(n,)``, or raise ``MDPError`` naming what is wrong."""
         arr = np.asarray(state)
         if arr.shape != (self.n_states,):
-            raise ValueError(f"state has shape {arr.shape}, expected ({self.n_states},) for {self.name}")
+            raise MDPError(f"state has shape {arr.shape}, expected ({self.n_states},) for {self.name}")
         if arr.dtype == bool:
             arr = arr.astype(np.int64)
         if not np.issubdtype(arr.dtype, np.integer):
             if not np.all(np.equal(np.mod(arr, 1), 0)):
-                raise ValueError(f"state of {self.name} has non-integer values")
+                raise MDPError(f"state of {self.name} has non-integer values")
             arr = arr.astype(np.int64)
         bad = np.flatnonzero((arr < 0) | (arr >= self.cardinality))
         if bad.size:
             i = int(bad[0])
-            raise ValueError(
+            raise MDPError(
                 f"state value {int(arr[i])} of {self.state_names[i]} is outside 0..{int(self.cardinality[i]) - 1}"
             )
         return arr.astype(np.int64)
 
     def check_action(self, action: int) -> int:
-        """Return ``action`` as an int, or raise ``ValueError`` if it is not a legal flat-action index."""
+        """Return ``action`` as an int, or raise ``MDPError`` if it is not a legal flat-action index."""
         if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)):
-            raise ValueError(f"action must be an integer index, got {action!r}")
+            raise MDPError(f"action must be an integer index, got {action!r}")
         if not 0 <= int(action) < self.n_actions:
-            raise ValueError(f"illegal action index {int(action)}: {self.name} has {self.n_actions} legal actions")
+            raise MDPError(f"illegal action index {int(action)}: {self.name} has {self.n_actions} legal actions")
         return int(action)
 
     @cached_property

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from planner.errors import UsageError
 from planner.mdp import FactoredMDP
 
 if TYPE_CHECKING:
@@ -32,7 +33,7 @@ class Simulator:
 
     def __init__(self, mdp: FactoredMDP, seed: int) -> None:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+            raise UsageError(f"seed must be a non-negative integer, got {seed!r}")
         self.mdp = mdp
         self.seed = int(seed)
 
@@ -48,13 +49,14 @@ class Simulator:
     def step(self, state: np.ndarray, action_index: int, t: int) -> tuple[np.ndarray, float]:
         """Apply flat action ``action_index`` at step ``t``: returns ``(next_state (n,), R(state, action))``.
 
-        Raises ``ValueError`` for an illegal action index, a malformed state or a step outside the horizon.
+        Raises ``MDPError`` for an illegal action index or a malformed state, ``UsageError`` for a step outside
+        the horizon (both are ``ValueError``s).
         """
         mdp = self.mdp
         state = mdp.check_state(state)
         action = mdp.check_action(action_index)
         if not 0 <= int(t) < mdp.horizon:
-            raise ValueError(f"step {t} is outside the horizon 0..{mdp.horizon - 1} of {mdp.name}")
+            raise UsageError(f"step {t} is outside the horizon 0..{mdp.horizon - 1} of {mdp.name}")
         reward = mdp.reward(state, action)
         u = self.uniforms(t)
         cdf = np.cumsum(mdp.next_distributions(state, action), axis=1)

@@ -26,12 +26,14 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from planner.errors import IPPCError
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 KEY_PREFIX = "ippc/planner"
 _ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
-class ConfigError(ValueError):
+class ConfigError(IPPCError, ValueError):
     """A setting or the configuration file is invalid; the message names the key and value."""
 
 

@@ -19,13 +19,14 @@ from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from typing import IO, Any, Callable
 
+from planner.errors import IPPCError
 from planner.mdp import FactoredMDP
 from server import protocol as P
 from server.config import DaemonSettings
 from server.pool import Worker, WorkerDied, WorkerPool
 
 
-class RequestError(Exception):
+class RequestError(IPPCError):
     """A request cannot be served; becomes an ``error`` reply naming ``field``."""
 
     def __init__(self, message: str, field: str | None = None) -> None:

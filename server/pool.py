@@ -16,12 +16,13 @@ import time
 from concurrent.futures import Future
 from typing import Any
 
+from planner.errors import IPPCError
 from server.worker import worker_main
 
 _SPAWN = multiprocessing.get_context("spawn")
 
 
-class WorkerDied(RuntimeError):
+class WorkerDied(IPPCError, RuntimeError):
     """The worker process exited while a command was pending."""
 
 

@@ -29,12 +29,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from planner.errors import IPPCError
+
 SCHEMA = 1
 DEFAULT_MAX_PAYLOAD = 4 * 1024 * 1024
 _MAX_SHOWN = 80
 
 
-class ProtocolError(ValueError):
+class ProtocolError(IPPCError, ValueError):
     """A message is malformed; ``field`` names the offending field (``None`` for the message as a whole)."""
 
     def __init__(self, message: str, field: str | None = None) -> None:

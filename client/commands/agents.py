@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.rddl import add_agent_arguments, agent_options, load_instance
+from client.commands.arguments import add_agent_arguments, agent_options, load_instance
 
 
 def register(sub: argparse._SubParsersAction) -> None:

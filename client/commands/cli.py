@@ -1,8 +1,11 @@
 """The ``ippc`` console script. Each group of subcommands lives in its own ``client/commands/*.py``
 module with ``register(subparsers)``; heavy imports happen inside the command functions, so ``ippc list`` stays fast.
 
-Known user errors (bad RDDL, unknown instance, bad option, ...) print one ``ippc: error: ...`` line and exit 2;
-a traceback is shown only with ``--debug``.
+Exit status: 0 success; 1 a run that completed but failed (an evaluation with failed episodes, a replay mismatch, a
+competition session cut short, no live planner daemon for ``ippc planners``); 2 a user error: every ``IPPCError``
+(bad RDDL, unknown instance or agent, bad option or argument, unusable store, no daemon answering, ...) and every
+``OSError`` (a file that cannot be read or written) print one ``ippc: error: ...`` line; argparse's usage errors
+also exit 2; 130 interrupted. A traceback is shown only with ``--debug`` (and for bugs).
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+
+from planner.errors import IPPCError
 
 # The planners multiply many small matrices: BLAS threads only add contention on top of the process-level
 # parallelism (worker pools, --workers). Set before numpy is imported; spawned workers inherit it.
@@ -28,21 +33,12 @@ COMMAND_MODULES = (
 )
 
 
-def user_error_types() -> tuple[type[BaseException], ...]:
-    """Exception types whose message is meant for the user (no traceback)."""
-    from planner.agents.base import AgentError
-    from planner.mdp import MDPError
-    from planner.rddl.catalog import UnknownInstanceError
-
-    types: list[type[BaseException]] = [AgentError, MDPError, UnknownInstanceError, FileNotFoundError, ValueError]
-    try:
-        from planner.rddl import RDDLError
-        types.append(RDDLError)
-    except ImportError:
-        pass
-    from client.daemon.session import PlannerError, PlannerUnavailable
-    types += [PlannerError, PlannerUnavailable]
-    return tuple(types)
+def os_error_message(exc: OSError) -> str:
+    """One line for a failed file operation: the path and the reason (``results/x.sqlite: Permission denied``)."""
+    if exc.filename is None:
+        return str(exc)
+    where = f"{exc.filename} -> {exc.filename2}" if exc.filename2 is not None else str(exc.filename)
+    return f"{where}: {exc.strerror or exc}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,10 +61,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("ippc: interrupted", file=sys.stderr)
         return 130
-    except user_error_types() as exc:
+    except IPPCError as exc:
         if args.debug:
             raise
         print(f"ippc: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if args.debug:
+            raise
+        print(f"ippc: error: {os_error_message(exc)}", file=sys.stderr)
         return 2
 
 

@@ -7,7 +7,8 @@ import sys
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from client.commands.rddl import agent_options
+from client.commands.arguments import agent_options
+from planner.errors import UsageError
 
 if TYPE_CHECKING:
     from client.rddlsim.bridge import Player, SessionInfo
@@ -88,9 +89,9 @@ def run_compete(args: argparse.Namespace) -> int:
     address = parse_address(args.server)
     for name in ("reply_timeout", "connect_timeout"):
         if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive")
+            raise UsageError(f"--{name.replace('_', '-')} must be positive")
     if args.step_seconds is not None and not args.step_seconds > 0:
-        raise ValueError("--step-seconds must be positive")
+        raise UsageError("--step-seconds must be positive")
 
     shown: list[RoundResult] = []
 

@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from planner.errors import UsageError
+
 if TYPE_CHECKING:
-    from client.results.evaluate import EpisodeRunner
+    from client.results.episodes import EpisodeRunner
     from client.results.store import Store
 
 DEFAULT_AGENTS = "vbp,vilp,arollout,sogbofa,noop,random"
@@ -74,19 +77,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from client.results.evaluate import (RunnerUnavailable, code_version, evaluate, parse_agent_options, parse_instance_spec,
-                                 parse_int_list, plan_jobs, run_specs)
+    from client.results.episodes import RunnerUnavailable
+    from client.results.evaluate import evaluate, plan_jobs
+    from client.results.instances import parse_instance_spec
+    from client.results.runs import code_version, parse_agent_options, parse_int_list, run_specs
     from client.results.store import Store
 
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
     if not agents:
-        raise ValueError("--agents: give at least one agent")
+        raise UsageError("--agents: give at least one agent")
     specs = run_specs(agents, parse_int_list(args.lookahead, "--lookahead"), parse_agent_options(args.option, agents))
     refs = parse_instance_spec(args.instances)
     if args.workers < 1:
-        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+        raise UsageError(f"--workers must be at least 1, got {args.workers}")
     if args.step_seconds is not None and not args.step_seconds > 0:
-        raise ValueError(f"--step-seconds must be positive, got {args.step_seconds}")
+        raise UsageError(f"--step-seconds must be positive, got {args.step_seconds}")
     version = code_version()
     try:
         with (Store(args.db) as store, tempfile.TemporaryDirectory(prefix="ippc-mdps-") as mdp_dir,
@@ -107,7 +112,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
 @contextlib.contextmanager
 def _runner(args: argparse.Namespace, version: str, mdp_files: list[str]) -> Iterator[EpisodeRunner]:
     """The episode runner: in-process (--local), daemons behind --endpoint, or a daemon started for this run."""
-    from client.results.runners import DaemonRunner, InProcessRunner, LocalDaemon, ProcessPoolRunner
+    from client.daemon.local import LocalDaemon
+    from client.daemon.session import PlannerUnavailable
+    from client.results.episodes import RunnerUnavailable
+    from client.results.runners import DaemonRunner, InProcessRunner, ProcessPoolRunner
 
     if args.local:
         yield InProcessRunner(version) if args.workers == 1 else ProcessPoolRunner(version, args.workers)
@@ -117,7 +125,14 @@ def _runner(args: argparse.Namespace, version: str, mdp_files: list[str]) -> Ite
         print(f"planner daemons behind {args.endpoint}: {', '.join(ids)}", file=sys.stderr)
         yield runner
     else:
-        with LocalDaemon(args.workers, mdp_files) as daemon:
+        serve_args = ["--workers", str(args.workers), "--planner-id", f"evaluate-{os.getpid()}"]
+        for path in mdp_files:
+            serve_args += ["--mdp", path]
+        try:
+            daemon = LocalDaemon(serve_args, timeout=90.0)
+        except PlannerUnavailable as exc:
+            raise RunnerUnavailable(f"the local planner daemon did not start: {exc}") from None
+        with daemon:
             runner = DaemonRunner(version, daemon.endpoint, args.workers, args.timeout)
             runner.transport = "zenoh (daemon started for the evaluation)"
             yield runner

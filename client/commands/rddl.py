@@ -6,7 +6,10 @@ import argparse
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from client.commands.arguments import add_agent_arguments, agent_options, load_instance
+from planner.errors import UsageError
 
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
@@ -33,42 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_simulate)
 
 
-def add_agent_arguments(p: argparse.ArgumentParser, default_agent: str) -> None:
-    """The agent selection arguments shared by every command that builds an agent."""
-    p.add_argument("--agent", default=default_agent, help=f"agent name (default {default_agent}; see 'ippc agents')")
-    p.add_argument("--lookahead", type=int, help="lookahead in decisions (planners only)")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="agent option (repeatable)")
-
-
-def agent_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``--option key=value`` pairs (and ``--lookahead``) as a dict of strings, parsed later by the agent."""
-    options: dict[str, Any] = {}
-    for item in args.option:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--option {item!r}: expected KEY=VALUE")
-        options[key.strip()] = value.strip()
-    if getattr(args, "lookahead", None) is not None:
-        options["lookahead"] = args.lookahead
-    return options
-
-
-def load_instance(source: str) -> FactoredMDP:
-    """A shipped instance by name, or a FactoredMDP saved with ``ippc compile -o``."""
-    from planner.mdp import FactoredMDP
-    from planner.rddl import catalog
-
-    if source.endswith(".npz"):
-        return FactoredMDP.load(source)
-    return catalog.load(source)
-
-
 def run_list(args: argparse.Namespace) -> int:
     from planner.rddl import catalog
 
     names = [n for n in catalog.names() if args.domain is None or catalog.find(n).domain == args.domain]
     if args.domain is not None and not names:
-        raise ValueError(f"unknown domain {args.domain!r}; domains are {', '.join(catalog.domains())}")
+        raise UsageError(f"unknown domain {args.domain!r}; domains are {', '.join(catalog.domains())}")
     if not args.sizes:
         for name in names:
             print(name)
@@ -91,7 +64,7 @@ def run_compile(args: argparse.Namespace) -> int:
     elif len(args.source) == 2:
         mdp = compile_files(Path(args.source[0]), Path(args.source[1]))
     else:
-        raise ValueError("compile takes an instance name, or a domain file and an instance file")
+        raise UsageError("compile takes an instance name, or a domain file and an instance file")
     seconds = time.perf_counter() - start
     print(describe(mdp, seconds))
     if args.output:
@@ -128,7 +101,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     from planner.simulator import run_episode
 
     if args.episodes < 1:
-        raise ValueError("--episodes must be at least 1")
+        raise UsageError("--episodes must be at least 1")
     mdp = load_instance(args.instance)
     agent = build_agent(args.agent, mdp, **agent_options(args))
     returns, seconds = [], []

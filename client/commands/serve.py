@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.rddl import add_agent_arguments, agent_options
+from client.commands.arguments import add_agent_arguments, agent_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -19,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from client.daemon.session import PlannerSession, PlannerUnavailable
+from client.daemon.session import PlannerError, PlannerSession, PlannerUnavailable
 from client.stats import mean_se
+from planner.errors import UsageError
 from planner.mdp import FactoredMDP
 from planner.simulator import Episode, Simulator
 
@@ -123,9 +124,9 @@ def play(mdp: FactoredMDP, *, episodes: int, seed: int, endpoint: str, agent: st
          on_episode: Callable[[int, PlayedEpisode], None] | None = None) -> PlayReport:
     """Play ``episodes`` episodes of ``mdp`` (served by the daemon as ``instance``, default ``mdp.name``)."""
     if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+        raise UsageError(f"episodes must be >= 1, got {episodes}")
     if seed < 0:
-        raise ValueError(f"seed must be >= 0, got {seed}")
+        raise UsageError(f"seed must be >= 0, got {seed}")
     name = instance or mdp.name
 
     def factory() -> PlannerSession:
@@ -136,7 +137,7 @@ def play(mdp: FactoredMDP, *, episodes: int, seed: int, endpoint: str, agent: st
     planner = _Planner(factory, reconnect_seconds)
     try:
         if planner.session.state_names != mdp.state_names or planner.session.action_fluents != mdp.action_fluents:
-            raise ValueError(f"the daemon's {name} has other fluents than the local one "
+            raise PlannerError(f"the daemon's {name} has other fluents than the local one "
                              f"({len(planner.session.state_names)} vs {mdp.n_states} state fluents)")
         report = PlayReport(name, planner.session.agent)
         for e in range(episodes):

@@ -18,15 +18,16 @@ from typing import Any
 
 import numpy as np
 
+from planner.errors import IPPCError, UsageError
 from server import protocol as P
-from server.config import DEFAULT_ENDPOINT, KEY_PREFIX, key_of, zenoh_message
+from server.config import DEFAULT_ENDPOINT, KEY_PREFIX, ConfigError, key_of, zenoh_message
 
 
-class PlannerUnavailable(RuntimeError):
+class PlannerUnavailable(IPPCError, RuntimeError):
     """No daemon answered: none is running at the endpoint, it died, or it did not answer in time."""
 
 
-class PlannerError(RuntimeError):
+class PlannerError(IPPCError, RuntimeError):
     """The daemon answered with an error; ``field`` names the offending request field, if any."""
 
     def __init__(self, message: str, field: str | None = None) -> None:
@@ -58,7 +59,7 @@ def client_config(endpoint: str, timeout: float, zenoh_config: str | None = None
         try:
             cfg = zenoh.Config.from_file(zenoh_config)
         except zenoh.ZError as exc:
-            raise ValueError(f"zenoh config {zenoh_config}: {zenoh_message(exc)}") from None
+            raise ConfigError(f"zenoh config {zenoh_config}: {zenoh_message(exc)}") from None
     else:
         cfg = zenoh.Config()
         cfg.insert_json5("mode", '"client"')
@@ -184,7 +185,7 @@ class PlannerSession:
                  timeout: float = 30.0, zenoh_config: str | None = None, step_seconds: float | None = None,
                  seed: int | None = None, client_name: str | None = None) -> None:
         if not timeout > 0:
-            raise ValueError(f"timeout must be positive, got {timeout!r}")
+            raise UsageError(f"timeout must be positive, got {timeout!r}")
         self.endpoint = endpoint
         self.timeout = float(timeout)
         self._zs = _open_zenoh(endpoint, self.timeout, zenoh_config)

@@ -45,6 +45,7 @@ from client.rddlsim.protocol import (
     session_request,
     split_ground_name,
 )
+from planner.errors import UsageError
 
 # (state fluent -> value, decisions left in the round, seconds left (rddlsim: for the whole session) or None)
 # -> action fluent -> value; the fluents mapped to True are sent, the others keep their default (false for every
@@ -155,10 +156,10 @@ def connect(host: str, port: int, timeout: float) -> socket.socket:
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` -> (host, port); ``ValueError`` naming the problem otherwise."""
+    """``HOST:PORT`` -> (host, port); ``UsageError`` naming the problem otherwise."""
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"server address {text!r} is not HOST:PORT (e.g. 127.0.0.1:2323)")
+        raise UsageError(f"server address {text!r} is not HOST:PORT (e.g. 127.0.0.1:2323)")
     return host.strip("[]"), int(port)
 
 

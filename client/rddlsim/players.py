@@ -15,6 +15,7 @@ import numpy as np
 
 from client.rddlsim.bridge import Player, SessionInfo
 from client.rddlsim.protocol import TaskText
+from planner.errors import UsageError
 
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
@@ -78,7 +79,7 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
     from planner.agents import build_agent
 
     if np.any(mdp.cardinality != 2):
-        raise ValueError(f"{mdp.name} has multi-valued state variables; the competition bridge plays boolean tasks")
+        raise UsageError(f"{mdp.name} has multi-valued state variables; the competition bridge plays boolean tasks")
     built = build_agent(agent, mdp, **(options or {}))
     budget = _Budget(mdp.horizon, step_seconds)
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Literal, TextIO
 from xml.sax.saxutils import escape
 
+from planner.errors import IPPCError, UsageError
 from planner.rddl import naming
 from planner.rddl.naming import ground_name  # the project's one naming rule, re-exported for the bridge
 
@@ -44,7 +45,7 @@ _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
 
 
 # ---------------------------------------------------------------------------------------------------- errors
-class RDDLSimError(Exception):
+class RDDLSimError(IPPCError):
     """Anything that ends a competition session early; ``where`` says at which point of the session it happened.
 
     The session loop attaches the rounds played so far as ``partial`` (a ``SessionResult``) before re-raising.
@@ -180,7 +181,7 @@ class Channel:
                  max_message_bytes: int = MAX_MESSAGE_BYTES, quickack: bool = True, send_timeout: float = 30.0,
                  transcript: Transcript | None = None) -> None:
         if framing not in FRAMINGS:
-            raise ValueError(f"framing must be one of {', '.join(FRAMINGS)}, got {framing!r}")
+            raise UsageError(f"framing must be one of {', '.join(FRAMINGS)}, got {framing!r}")
         self.sock = sock
         self.framing: str | None = None if framing == "auto" else framing
         self.probe_seconds = float(probe_seconds)
@@ -466,7 +467,7 @@ def parse_server_message(data: bytes, where: str) -> ServerMessage:
 def session_request(problem_name: str, client_name: str) -> str:
     """The session request; ``input-language`` is included (pyRDDLGym requires it), ``no-header`` never is."""
     if not problem_name or not client_name:
-        raise ValueError("a session request needs a problem name and a client name")
+        raise UsageError("a session request needs a problem name and a client name")
     return (f"{XML_DECLARATION}<session-request><problem-name>{escape(problem_name)}</problem-name>"
             f"<client-name>{escape(client_name)}</client-name><input-language>rddl</input-language>"
             "</session-request>")

@@ -1,8 +1,8 @@
 """The leaderboard: per-instance mean ± standard error, IPPC 2011 normalized scores, domain and overall averages.
 
 Score of an entry on an instance (IPPC 2011): ``(max(mean, floor) - floor) / (ceiling - floor)``. The floor is the
-shipped ``client/results/data/ippc2011_min_rewards.csv`` (the better of noop and random in the competition); the ceiling is
-the best mean of the compared entries on that instance (``best``, as in the competition) or a user CSV
+shipped ``client/results/data/ippc2011_min_rewards.csv`` (the better of noop and random in the competition); the
+ceiling is the best mean of the compared entries on that instance (``best``, as in the competition) or a user CSV
 ``domain,instance,ceiling`` (e.g. exact optima; a mean above such a ceiling scores above 1). When the ceiling is not
 above the floor, an entry at or below the floor scores 0 and any other gets no score (a warning says so).
 
@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+from client.results.store import Run, Store, StoreError
 from client.stats import mean_se
-from client.results.store import Run, Store
+from planner.errors import UsageError
 
 PROTOCOLS = ("best-lookahead", "per-lookahead")
 _INDEX = re.compile(r"_inst_mdp__(\d+)$")
@@ -51,19 +52,19 @@ def _read_table(text: str, value_column: str, source: str) -> dict[InstanceKey, 
     reader = csv.DictReader(io.StringIO(text))
     expected = ["domain", "instance", value_column]
     if reader.fieldnames is None or [f.strip() for f in reader.fieldnames] != expected:
-        raise ValueError(f"{source}: the header must be {','.join(expected)}, got {','.join(reader.fieldnames or [])}")
+        raise UsageError(f"{source}: the header must be {','.join(expected)}, got {','.join(reader.fieldnames or [])}")
     table: dict[InstanceKey, float] = {}
     for line, row in enumerate(reader, start=2):
         try:
             key = (row["domain"].strip(), int(row["instance"]))
             value = float(row[value_column])
         except (TypeError, ValueError, AttributeError):
-            raise ValueError(f"{source} line {line}: expected domain,integer instance,number, got "
+            raise UsageError(f"{source} line {line}: expected domain,integer instance,number, got "
                              f"{','.join(str(v) for v in row.values())}") from None
         if not math.isfinite(value):
-            raise ValueError(f"{source} line {line}: {value_column} must be finite")
+            raise UsageError(f"{source} line {line}: {value_column} must be finite")
         if key in table:
-            raise ValueError(f"{source} line {line}: {key[0]} instance {key[1]} appears twice")
+            raise UsageError(f"{source} line {line}: {key[0]} instance {key[1]} appears twice")
         table[key] = value
     return table
 
@@ -150,7 +151,7 @@ def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
           floors: dict[InstanceKey, float] | None = None) -> Leaderboard:
     """Compute the leaderboard of every ``ok`` episode in ``store``."""
     if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; protocols are {', '.join(PROTOCOLS)}")
+        raise UsageError(f"unknown protocol {protocol!r}; protocols are {', '.join(PROTOCOLS)}")
     floors = ippc2011_floors() if floors is None else floors
     user_ceilings = None if ceiling == "best" else read_ceilings(ceiling)
     runs = {run.id: run for run in store.runs()}
@@ -158,7 +159,7 @@ def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
     for run_id, instance, _, total in store.iter_returns():
         returns[run_id, instance].append(float(total))
     if not returns:
-        raise ValueError(f"{store.path} holds no finished episodes yet; run 'ippc evaluate' first")
+        raise StoreError(f"{store.path} holds no finished episodes yet; run 'ippc evaluate' first")
 
     meta = {inst: instance_domain_number(store, inst) for inst in dict.fromkeys(i for _, i in returns)}
     instances = sorted(((i, d, k) for i, (d, k) in meta.items()), key=lambda x: (x[1], x[2] is None, x[2] or 0, x[0]))

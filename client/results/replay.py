@@ -13,8 +13,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from client.results.evaluate import episode_return, load_stored_instance
+from client.results.episodes import episode_return
+from client.results.instances import load_stored_instance
 from client.results.store import StepRecord, Store, StoredEpisode
+from planner.errors import UsageError
 
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
@@ -121,7 +123,7 @@ def mdp_for(store: Store, instance: str, warn: Callable[[str], None] | None = No
     stored one (a store from before schema v2 has none: the instance is then compiled from its name)."""
     record = store.instance(instance)
     if record is None:
-        from client.results.evaluate import InstanceRef, load_mdp
+        from client.results.instances import InstanceRef, load_mdp
         return load_mdp(InstanceRef(instance))
     mdp, warning = load_stored_instance(record)
     if warning and warn:
@@ -137,5 +139,5 @@ def select_episodes(store: Store, run_id: int, index: int | None = None,
     if not episodes:
         what = f"episode {index}" if index is not None else "episodes"
         where = f" on {instance}" if instance else ""
-        raise ValueError(f"run {run_id} has no {what}{where} in {store.path}")
+        raise UsageError(f"run {run_id} has no {what}{where} in {store.path}")
     return episodes

@@ -1,7 +1,7 @@
 """Episode runners for ``ippc evaluate``: in-process, a spawn-started process pool, and planner daemons over Zenoh.
 
 Every runner takes ``EpisodeJob``s and yields ``EpisodeRecord``s as episodes finish; the simulator always runs on
-the client side (``client.results.evaluate.play_episode``), only the decisions differ. Each episode gets a freshly built
+the client side (``client.results.episodes.play_episode``), only the decisions differ. Each episode gets a freshly built
 agent, so its result cannot depend on which episodes a worker played before.
 """
 
@@ -10,20 +10,16 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
-import signal
-import subprocess
-import sys
 import threading
-import time
 from collections.abc import Callable, Iterable, Iterator
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from client.results.evaluate import (AgentDecider, Decision, EpisodeJob, InstanceRef, RunnerUnavailable, failed_record,
-                             load_mdp, play_episode)
+from client.results.episodes import AgentDecider, Decision, EpisodeJob, RunnerUnavailable, failed_record, play_episode
+from client.results.instances import InstanceRef, load_mdp
 from client.results.store import EpisodeRecord
+from planner.errors import UsageError
 
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
@@ -112,7 +108,7 @@ class ProcessPoolRunner:
 
     def __init__(self, version: str, workers: int) -> None:
         if workers < 1:
-            raise ValueError(f"--workers must be at least 1, got {workers}")
+            raise UsageError(f"--workers must be at least 1, got {workers}")
         self.version = version
         self.workers = workers
 
@@ -163,7 +159,7 @@ def play_daemon_job(job: EpisodeJob, version: str, endpoint: str, timeout: float
         return failed_record(job, f"opening the session: {exc}", version)
     try:
         if session.state_names != mdp.state_names or session.horizon != mdp.horizon:
-            raise ValueError(f"planner {session.planner_id} compiled {job.instance} differently from this client "
+            raise PlannerError(f"planner {session.planner_id} compiled {job.instance} differently from this client "
                              "(other state fluents or horizon); run both from the same code version")
         try:
             return play_episode(mdp, SessionDecider(session), job, version)
@@ -180,7 +176,7 @@ class DaemonRunner:
     def __init__(self, version: str, endpoint: str, workers: int, timeout: float = 120.0,
                  zenoh_config: str | None = None) -> None:
         if workers < 1:
-            raise ValueError(f"--workers must be at least 1, got {workers}")
+            raise UsageError(f"--workers must be at least 1, got {workers}")
         self.version, self.endpoint, self.workers = version, endpoint, workers
         self.timeout, self.zenoh_config = timeout, zenoh_config
         self.transport = f"zenoh {endpoint}"
@@ -203,83 +199,3 @@ class DaemonRunner:
             yield from completed_in_turn(
                 lambda job: executor.submit(play_daemon_job, job, self.version, self.endpoint, self.timeout,
                                             self.zenoh_config), jobs, self.workers)
-
-
-class LocalDaemon:
-    """``ippc serve`` started as a subprocess on a free loopback port for one evaluation (a context manager).
-
-    It serves the ``.npz`` instances of the evaluation too (``--mdp``), logs to a temporary file, and on Linux gets
-    SIGTERM if this process dies, so a killed evaluation leaves no daemon behind.
-    """
-
-    READY = "IPPC-PLANNER-READY"
-
-    def __init__(self, workers: int, mdp_files: list[str], startup_timeout: float = 90.0) -> None:
-        import socket
-        import tempfile
-
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.workers = workers
-        self.mdp_files = mdp_files
-        self.startup_timeout = startup_timeout
-        self._dir = tempfile.TemporaryDirectory(prefix="ippc-evaluate-")
-        self.log_path = Path(self._dir.name) / "daemon.log"
-        self.proc: subprocess.Popen[str] | None = None
-
-    def __enter__(self) -> LocalDaemon:
-        command = [sys.executable, "-m", "client", "serve", "--listen", self.endpoint, "--workers",
-                   str(self.workers), "--planner-id", f"evaluate-{os.getpid()}", "--log-file",
-                   str(self.log_path.with_suffix(".jsonl"))]
-        for path in self.mdp_files:
-            command += ["--mdp", path]
-        self._stderr = open(self.log_path, "w")  # noqa: SIM115 - closed in __exit__
-        self.proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
-                                     preexec_fn=_die_with_parent if sys.platform == "linux" else None)
-        try:
-            self._wait_ready()
-        except BaseException:
-            self.__exit__()
-            raise
-        return self
-
-    def _wait_ready(self) -> None:
-        import select
-
-        assert self.proc is not None and self.proc.stdout is not None
-        end = time.monotonic() + self.startup_timeout
-        while time.monotonic() < end:
-            readable, _, _ = select.select([self.proc.stdout], [], [], 0.2)
-            if readable:
-                line = self.proc.stdout.readline()
-                if self.READY in line:
-                    return
-                if not line:
-                    break
-            elif self.proc.poll() is not None:
-                break
-        raise RunnerUnavailable(f"the local planner daemon did not start: "
-                                f"{self.log_path.read_text()[-2000:] or 'no output'}")
-
-    def __exit__(self, *exc: object) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if self.proc is not None and self.proc.stdout is not None:
-            self.proc.stdout.close()
-        self._stderr.close()
-        self._dir.cleanup()
-
-
-def _die_with_parent() -> None:
-    """``preexec_fn`` (Linux): ask the kernel to send SIGTERM to the child when its parent dies."""
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG

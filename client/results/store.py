@@ -30,8 +30,10 @@ from typing import Any
 
 import numpy as np
 
+from planner.errors import IPPCError
 
-class StoreError(ValueError):
+
+class StoreError(IPPCError, ValueError):
     """The results file is not a usable store, or a write contradicts what it holds; the message says why."""
 
 

@@ -17,10 +17,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from planner.errors import IPPCError
 from planner.mdp import FactoredMDP
 
 
-class AgentError(ValueError):
+class AgentError(IPPCError, ValueError):
     """Bad agent name, option or input; the message names the problem."""
 
 

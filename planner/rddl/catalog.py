@@ -14,6 +14,8 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from planner.errors import IPPCError
+
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
 
@@ -21,7 +23,7 @@ COLLECTIONS = ("ippc2011",)
 _NAME = re.compile(r"^(?P<domain>[a-z_]+)_inst_mdp__(?P<index>\d+)$")
 
 
-class UnknownInstanceError(LookupError):
+class UnknownInstanceError(IPPCError, LookupError):
     """No shipped instance has that name; the message lists close matches."""
 
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from planner.errors import IPPCError
 
-class RDDLError(ValueError):
+
+class RDDLError(IPPCError, ValueError):
     """RDDL text that cannot be compiled. ``file``, ``line`` (1-based) and ``fragment`` locate it when known."""
 
     def __init__(self, message: str, file: str | None = None, line: int | None = None,

@@ -18,6 +18,8 @@ from typing import Literal, Union
 
 import numpy as np
 
+from planner.rddl.errors import RDDLError
+
 FluentKind = Literal["state", "action"]
 
 
@@ -81,7 +83,7 @@ BOOLEAN_OPS = ("and", "or", "not", "<=>")
 OPERATORS = ("+", "*", "neg", "/", "min", "max", *BOOLEAN_OPS, *_RELATIONAL, *FUNCTIONS)
 
 
-class RandomNestingError(ValueError):
+class RandomNestingError(RDDLError):
     """A Bernoulli / KronDelta occurs inside arithmetic, a comparison or a condition."""
 
 

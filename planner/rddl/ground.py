@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
 from pyRDDLGym.core.parser.expr import Expression
 
 from planner.rddl import expr as E

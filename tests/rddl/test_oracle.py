@@ -20,8 +20,8 @@ import pytest
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 from tests.rddl.oracle_instances import compiled, instance_names, oracle
 from tests.rddl.oracle_pyrddlgym import Estimate, PyRDDLGymOracle
-from tests.rddl.oracle_stats import FAMILY_ALPHA, binomial_pvalues, compare, two_sample_pvalues
 from tests.rddl.oracle_states import flip_non_parents, probe_pairs, satisfies_invariants
+from tests.rddl.oracle_stats import FAMILY_ALPHA, binomial_pvalues, compare, two_sample_pvalues
 
 DEFAULT = dict(n_rollout=60, n_uniform=60, n_samples=1000, n_flip_pairs=20, n_flip_vars=8, flip_samples=400)
 LARGE = dict(n_rollout=250, n_uniform=250, n_samples=4000, n_flip_pairs=40, n_flip_vars=1000, flip_samples=500)

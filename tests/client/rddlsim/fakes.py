@@ -19,7 +19,7 @@ import pytest
 from client.rddlsim.bridge import SessionResult
 
 FIXTURES = Path(__file__).parent / "fixtures"
-DOMAINS = Path(__file__).resolve().parents[2] / "rddl_domains" / "ippc2011"
+DOMAINS = Path(__file__).resolve().parents[3] / "rddl_domains" / "ippc2011"
 ROUNDS = 3
 TERMINATORS = {"nul": b"\0", "newlines": b"\n\n\n"}
 WAIT = 10.0

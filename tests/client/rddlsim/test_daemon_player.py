@@ -19,7 +19,6 @@ from tests.client.rddlsim.fakes import (
 )
 from tests.server.helpers import free_port, start_daemon
 
-
 Step = tuple[int, int, tuple[str, ...]]
 
 

@@ -33,7 +33,7 @@ from client.rddlsim.protocol import (
 )
 from tests.client.rddlsim.fakes import canonical, load_recording
 
-DOMAINS = Path(__file__).resolve().parents[2] / "rddl_domains" / "ippc2011"
+DOMAINS = Path(__file__).resolve().parents[3] / "rddl_domains" / "ippc2011"
 
 
 class ChunkSocket:

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.mdp import FactoredMDP
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.mdp import FactoredMDP
 from tests.agents.mdps import build_mdp
 
 ACTION_COSTS = (0.0, -0.1, -0.25, -0.4)

@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 
 from client.commands.cli import main
-from client.results.evaluate import (InstanceRef, episode_seed, evaluate, fingerprint, parse_agent_options,
-                             parse_instance_spec, parse_int_list, plan_jobs, run_specs)
+from client.results.evaluate import evaluate, plan_jobs
+from client.results.instances import InstanceRef, fingerprint, parse_instance_spec
 from client.results.runners import InProcessRunner, ProcessPoolRunner, play_local_job
+from client.results.runs import episode_seed, parse_agent_options, parse_int_list, run_specs
 from client.results.store import Store
 from planner import agents
 from planner.agents import AgentError, build_agent
@@ -26,7 +27,7 @@ from planner.rddl import catalog
 from planner.simulator import run_episode
 from tests.client.results.eval_fixtures import TEST_AGENTS, costly_mdp, save_costly
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @pytest.fixture

@@ -12,10 +12,18 @@ from pathlib import Path
 import pytest
 
 from client.commands.cli import main
-from client.results.leaderboard import (build, ippc2011_floors, ippc_score, read_ceilings, render_domains_csv,
-                                render_instances_csv, render_markdown, write_outputs)
-from client.stats import mean_se
+from client.results.leaderboard import (
+    build,
+    ippc2011_floors,
+    ippc_score,
+    read_ceilings,
+    render_domains_csv,
+    render_instances_csv,
+    render_markdown,
+    write_outputs,
+)
 from client.results.store import EpisodeRecord, RunInfo, RunKey, Store
+from client.stats import mean_se
 
 FLOORS = {("sysadmin", 1): 10.0, ("sysadmin", 2): 0.0, ("elevators", 1): -50.0}
 S1, S2, E1 = "sysadmin_inst_mdp__1", "sysadmin_inst_mdp__2", "elevators_inst_mdp__1"

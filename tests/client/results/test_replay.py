@@ -9,9 +9,11 @@ from pathlib import Path
 import pytest
 
 from client.commands.cli import main
-from client.results.evaluate import InstanceRef, evaluate, plan_jobs, run_specs
+from client.results.evaluate import evaluate, plan_jobs
+from client.results.instances import InstanceRef
 from client.results.replay import first_difference, mdp_for, resimulate, select_episodes
 from client.results.runners import InProcessRunner
+from client.results.runs import run_specs
 from client.results.store import Store
 from planner.mdp import RewardTerm
 from tests.client.results.eval_fixtures import costly_mdp, save_costly

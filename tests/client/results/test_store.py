@@ -10,8 +10,20 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from client.results.store import (MIGRATIONS, SCHEMA_VERSION, EpisodeRecord, InstanceRecord, RunInfo, RunKey, StepRecord,
-                          Store, StoreError, decode_state, encode_state, migrate)
+from client.results.store import (
+    MIGRATIONS,
+    SCHEMA_VERSION,
+    EpisodeRecord,
+    InstanceRecord,
+    RunInfo,
+    RunKey,
+    StepRecord,
+    Store,
+    StoreError,
+    decode_state,
+    encode_state,
+    migrate,
+)
 
 INFO = RunInfo({"seed": 0}, "test", "host", "cpu", 2, "local")
 
