@@ -1,9 +1,9 @@
 """Compile every shipped RDDL instance and print sizes and stage timings.
 
 Usage: ``python bench/compile.py [name-substring ...]``. Columns: state fluents, action fluents, legal flat actions,
-max parents before folding / after folding non-fluents / after pruning, CPT entries, reward terms, invariants, and seconds for
-parse+ground+compile (``front``) and for the invariant finder (``inv``). The one-off parser table build is timed
-separately. Targets on the project machine: every instance front <= 1 s, all 80 <= 20 s.
+max parents before folding / after folding non-fluents / after pruning, CPT entries, reward terms, invariants, and
+seconds for parse+ground+compile (``front``) and for the invariant finder (``inv``). The one-off parser table build is
+timed separately. Targets on the project machine: every instance front <= 1 s, all 80 <= 20 s.
 """
 
 from __future__ import annotations

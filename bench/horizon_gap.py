@@ -61,16 +61,16 @@ def main() -> int:
             for k in (int(x) for x in args.lookaheads.split(",")):
                 short = [solver.q_values(s, min(k, h)) for s, h in visits]
                 cut = [int(np.argmax(q)) for q in short]
-                truncation = np.mean([q.max() - q[a] for q, a in zip(full, cut)])
+                truncation = np.mean([q.max() - q[a] for q, a in zip(full, cut, strict=True)])
+                agree = np.mean([q.max() - q[a] <= REGRET_TOL for q, a in zip(full, cut, strict=True)])
                 print(f"{name:30} {k:2d} {'exact@K':9} {len(visits):9d} {truncation:10.3f} {0.0:8.3f} "
-                      f"{truncation:8.3f} {np.mean([q.max() - q[a] <= REGRET_TOL for q, a in zip(full, cut)]):7.2f}",
-                      flush=True)
+                      f"{truncation:8.3f} {agree:7.2f}", flush=True)
                 for agent_name in args.agents.split(","):
                     agent = build_agent(agent_name, mdp, lookahead=k)
                     agent.reset(0)
                     chosen = [agent.act(s, h) for s, h in visits]
-                    approx = np.mean([q.max() - q[a] for q, a in zip(short, chosen)])
-                    total = [q.max() - q[a] for q, a in zip(full, chosen)]
+                    approx = np.mean([q.max() - q[a] for q, a in zip(short, chosen, strict=True)])
+                    total = [q.max() - q[a] for q, a in zip(full, chosen, strict=True)]
                     print(f"{name:30} {k:2d} {agent_name:9} {len(visits):9d} {truncation:10.3f} {approx:8.3f} "
                           f"{np.mean(total):8.3f} {np.mean(np.asarray(total) <= REGRET_TOL):7.2f}", flush=True)
     return 0

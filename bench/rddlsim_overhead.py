@@ -40,7 +40,8 @@ def main() -> None:
         data = turn_xml(mdp.state_names)
         player = Player(decide=lambda s, k, t: {}, state_fluents=frozenset(mdp.state_names),
                         action_fluents=frozenset(mdp.action_fluents), max_nondef_actions=mdp.max_nondef_actions)
-        answer = {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[min(1, mdp.n_actions - 1)])}
+        row = mdp.actions[min(1, mdp.n_actions - 1)]
+        answer = {name: bool(v) for name, v in zip(mdp.action_fluents, row, strict=True)}
         times = []
         for _ in range(args.repeat):
             start = time.perf_counter()

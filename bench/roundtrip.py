@@ -99,7 +99,7 @@ def main() -> int:
                         t = k % mdp.horizon
                         if t == 0:
                             session.start_episode(k // mdp.horizon)
-                        wire = dict(zip(mdp.state_names, map(bool, state))) if form == "dict" else state
+                        wire = dict(zip(mdp.state_names, map(bool, state), strict=True)) if form == "dict" else state
                         start = time.perf_counter()
                         reply = session.act(t, wire, mdp.horizon - t)
                         remote.append(time.perf_counter() - start)

@@ -39,7 +39,7 @@ def settings(pairs: list[str]) -> list[dict[str, str]]:
         key, _, vals = pair.partition("=")
         keys.append(key)
         values.append(vals.split(","))
-    return [dict(zip(keys, combo)) for combo in itertools.product(*values)] or [{}]
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*values)] or [{}]
 
 
 def main() -> None:

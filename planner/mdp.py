@@ -162,7 +162,7 @@ class FactoredMDP:
 
     def action_name(self, index: int) -> str:
         """Readable name of flat action ``index``: the true action fluents joined by '+', or 'noop'."""
-        true = [f for f, on in zip(self.action_fluents, self.actions[index]) if on]
+        true = [f for f, on in zip(self.action_fluents, self.actions[index], strict=True) if on]
         return "+".join(true) if true else "noop"
 
     # ------------------------------------------------------------ evaluation

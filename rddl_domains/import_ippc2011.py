@@ -35,7 +35,8 @@ def main() -> None:
             (target / domain / name).write_bytes(shipped)
             records.append({
                 "file": f"{domain}/{name}",
-                "origin": f"rddlrepository {version} (PyPI, MIT): archive/competitions/IPPC2011/{source_dir}/MDP/{name}",
+                "origin": f"rddlrepository {version} (PyPI, MIT): "
+                          f"archive/competitions/IPPC2011/{source_dir}/MDP/{name}",
                 "sha256_original": hashlib.sha256(raw).hexdigest(),
                 "sha256_shipped": hashlib.sha256(shipped).hexdigest(),
                 "crlf_normalized": raw != shipped,

@@ -397,4 +397,4 @@ def state_vector(state: Mapping[str, Any] | Sequence[Any], state_names: Sequence
 
 def action_mapping(action_fluents: Sequence[str], row: np.ndarray) -> dict[str, bool]:
     """The action fluent -> bool mapping of one row ``(n_action_fluents,)`` of ``FactoredMDP.actions``."""
-    return {name: bool(on) for name, on in zip(action_fluents, row)}
+    return {name: bool(on) for name, on in zip(action_fluents, row, strict=True)}

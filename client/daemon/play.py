@@ -102,7 +102,7 @@ def play_episode(planner: _Planner, mdp: FactoredMDP, seed: int, max_reconnects:
             needs_reset = True
             continue
         row = mdp.actions[reply.action_index]
-        if reply.action != dict(zip(mdp.action_fluents, map(bool, row))):
+        if reply.action != dict(zip(mdp.action_fluents, map(bool, row), strict=True)):
             raise PlannerUnavailable(f"planner {planner.session.planner_id} sent an action mapping that does not "
                                      f"match its action index {reply.action_index}; wrong instance?")
         fallbacks += "fallback" in reply.diagnostics

@@ -146,7 +146,7 @@ def connect(host: str, port: int, timeout: float) -> socket.socket:
         remaining = deadline - time.monotonic()
         try:
             return socket.create_connection((host, port), timeout=max(0.05, remaining))
-        except (ConnectionRefusedError, TimeoutError, socket.timeout) as exc:
+        except (ConnectionRefusedError, TimeoutError) as exc:
             if time.monotonic() + delay >= deadline:
                 raise ConnectError(f"cannot connect to {host}:{port} within {timeout:g} s: {exc}") from None
             time.sleep(delay)

@@ -91,7 +91,7 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
         vector = np.fromiter((state[name] for name in mdp.state_names), dtype=np.int64, count=mdp.n_states)
         seconds = budget.seconds(steps_left, time_left)
         index = built.act(vector, min(steps_left, mdp.horizon), None if seconds is None else time.monotonic() + seconds)
-        return {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[index])}
+        return {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[index], strict=True)}
 
     return Player(decide=decide, horizon=mdp.horizon, state_fluents=frozenset(mdp.state_names),
                   action_fluents=frozenset(mdp.action_fluents), max_nondef_actions=mdp.max_nondef_actions,

@@ -57,7 +57,7 @@ def plan_jobs(store: Store, specs: list[RunSpec], refs: list[InstanceRef], episo
         if mdp_dir is not None and not ref.is_file:
             source = str(Path(mdp_dir) / f"{record.name}.npz")
             mdp.save(source)
-        for spec, run_id in zip(specs, run_ids):
+        for spec, run_id in zip(specs, run_ids, strict=True):
             existing = store.existing_episodes(run_id, record.name)
             for e in range(episodes):
                 seed = episode_seed(base_seed, record.name, e)

@@ -50,8 +50,8 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
 
     def bad(item: str, why: str) -> UsageError:
         return UsageError(f"instance spec {spec!r}: {why} in {item!r}; use {COLLECTION}, a domain "
-                          f"({', '.join(domains)}), DOMAIN:1-10, DOMAIN:1,3,5, {COLLECTION}:1,5, a full instance name such as "
-                          f"sysadmin_inst_mdp__3, or a .npz file")
+                          f"({', '.join(domains)}), DOMAIN:1-10, DOMAIN:1,3,5, {COLLECTION}:1,5, a full instance name "
+                          f"such as sysadmin_inst_mdp__3, or a .npz file")
 
     def indices(item: str, domain: str, text: str) -> list[str]:
         match = re.fullmatch(r"(\d+)(?:-(\d+))?", text.strip())

@@ -99,8 +99,8 @@ def describe_trajectory(mdp: FactoredMDP, episode: StoredEpisode, replay: Replay
 
     def fluents(state: np.ndarray) -> str:
         if boolean:
-            return ", ".join(n for n, v in zip(mdp.state_names, state) if v) or "(none true)"
-        return ", ".join(f"{n}={int(v)}" for n, v in zip(mdp.state_names, state))
+            return ", ".join(n for n, v in zip(mdp.state_names, state, strict=True) if v) or "(none true)"
+        return ", ".join(f"{n}={int(v)}" for n, v in zip(mdp.state_names, state, strict=True))
 
     yield (f"episode {episode.index} of run {episode.run_id} on {episode.instance}: seed {episode.seed}, "
            f"status {episode.status}, return {episode.total}")

@@ -110,7 +110,7 @@ class StateSpace:
     def index(self, state: np.ndarray) -> int:
         """The flat index of ``state`` (n,); ``AgentError`` if it violates an invariant."""
         flat = 0
-        for block, lookup, size in zip(self.blocks, self._lookup, self.shape):
+        for block, lookup, size in zip(self.blocks, self._lookup, self.shape, strict=True):
             value = lookup.get(tuple(int(state[m]) for m in block.members))
             if value is None:
                 names = ", ".join(self.state_names[m] for m in block.members)

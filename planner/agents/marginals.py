@@ -182,7 +182,7 @@ def _contraction_grads(group: _Group, con: _Contraction, d_mixed: np.ndarray, d_
     d_right = (con.partial * d_mixed[:, None, :, :]).sum(axis=2)                         # (G, R, B)
     outer = (con.joints[1][:, :, None, :] * d_mixed[:, None, :, :]).reshape(g, -1, b)            # (G, R*W, B)
     d_left = group.table @ outer                                                         # (G, L, B)
-    for gather, values, d_joint in zip(group.gather, con.values, (d_left, d_right)):
+    for gather, values, d_joint in zip(group.gather, con.values, (d_left, d_right), strict=True):
         if gather.shape[0]:
             weights = _leave_one_out(values, d_joint)                                    # (m, G, Q, B)
             index = (gather[..., None] * b + np.arange(b)).ravel()
@@ -242,7 +242,7 @@ class ForwardModel:
         flat = _flat_marginals(mu)
         total = np.zeros(max(mu.shape[0], pi.shape[0]))
         if pi.shape[0] == 1:
-            for group, table in zip(self.reward_groups, self.premixed_tables(pi)[1]):
+            for group, table in zip(self.reward_groups, self.premixed_tables(pi)[1], strict=True):
                 total = total + _contract(group, flat, table).mixed.sum(axis=(0, 1))
             return total
         for group in self.reward_groups:
@@ -254,7 +254,7 @@ class ForwardModel:
         flat = _flat_marginals(mu)
         nxt = np.zeros((max(mu.shape[0], pi.shape[0]), self.mdp.n_states, self.n_values))
         if pi.shape[0] == 1:
-            for group, table in zip(self.transition_groups, self.premixed_tables(pi)[0]):
+            for group, table in zip(self.transition_groups, self.premixed_tables(pi)[0], strict=True):
                 nxt[:, group.outputs, :group.card] = _contract(group, flat, table).mixed.transpose(2, 0, 1)
             return nxt
         for group in self.transition_groups:
@@ -276,7 +276,7 @@ class ForwardModel:
     def value_and_grad(self, mu0: np.ndarray, pis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Objective (B,) and its gradient (K, B, N_a) w.r.t. ``pis`` (K, B, N_a), from ``mu0`` (1, n, C)."""
         tape = self._forward(mu0, pis)
-        values = np.sum([sum((_reward_of(g, con, tape.pis[t]) for g, con in zip(self.reward_groups, cons)),
+        values = np.sum([sum((_reward_of(g, con, tape.pis[t]) for g, con in zip(self.reward_groups, cons, strict=True)),
                              np.zeros(pis.shape[1])) for t, cons in enumerate(tape.rewards)], axis=0)
         return values, self._backward(tape)
 
@@ -306,12 +306,12 @@ class ForwardModel:
             pi = tape.pis[t]
             b = pi.shape[0]
             d_flat = np.zeros(tape.mus[t].size) if t > 0 else None                        # (n*C*B,)
-            for group, con in zip(self.reward_groups, tape.rewards[t]):
+            for group, con in zip(self.reward_groups, tape.rewards[t], strict=True):
                 grads[t] += con.mixed.reshape(-1, con.mixed.shape[2]).T @ group.classes.T
                 if d_flat is not None and group.parent_cards:
                     _contraction_grads(group, con, group.class_weights(pi), d_flat)
             if d_next is not None:
-                for group, con in zip(self.transition_groups, tape.transitions[t]):
+                for group, con in zip(self.transition_groups, tape.transitions[t], strict=True):
                     d_out = d_next[:, group.outputs, :group.card].transpose(1, 2, 0)       # (G, C, B)
                     mixed = con.mixed.reshape(group.size, group.n_classes, group.card, -1)
                     d_w = (mixed * d_out[:, None, :, :]).sum(axis=2)                       # (G, K, B)

@@ -224,7 +224,7 @@ class VBPKernel:
     def _action_totals(self, mu: list[np.ndarray | None], lookahead: int) -> np.ndarray:
         """(K, N_a) Tot(a): the sum of every coupled factor's message to the action of its slice."""
         tot = np.zeros((lookahead, self.graph.n_actions))
-        for grp, lay, m in zip(self.graph.groups, self._layouts, mu):
+        for grp, lay, m in zip(self.graph.groups, self._layouts, mu, strict=True):
             if m is not None and m.shape[1] > 0:
                 t0, T = grp.slices(lookahead)
                 tot[t0:t0 + T] += m.transpose(1, 0, 2).reshape(T, -1) @ lay.class_map.T

@@ -17,8 +17,8 @@ so an optimal dual solution of one first action's LP stays dual feasible for eve
 columns at b's optimum. First actions are solved best bound first (the previous decision's action first, else the
 noop), each solve tightening every bound, until no unsolved action's bound reaches the best LP value found (minus
 ``PRUNE_TOL``): the argmax is the same as with every action solved, but the pruned actions have no LP value (NaN in
-``last_values``; ``last_bounds`` holds the bounds, ``Diagnostics.extra["pruned"]`` their number). Measured on sysadmin_inst_mdp__10 at lookahead 9: after the
-noop's solve alone 32-47 of the 50 other first actions are pruned.
+``last_values``; ``last_bounds`` holds the bounds, ``Diagnostics.extra["pruned"]`` their number). Measured on
+sysadmin_inst_mdp__10 at lookahead 9: after the noop's solve alone 32-47 of the 50 other first actions are pruned.
 
 Failures never crash a decision: when the invariant model is infeasible for an action (a state outside the reachable
 set can break an invariant) that action is re-solved without invariants; an action whose LP still does not reach
@@ -26,8 +26,8 @@ OPTIMAL (or that the deadline cut off) gets no LP value, and if no action has on
 immediate reward R(s, a). ``Diagnostics.extra`` records every such event.
 
 Deadline: first actions are solved in index order (noop first; when pruning, the previous action first and then best
-bound first); the first solve of a decision always runs to the end, later ones get the remaining time as GLOP's time limit, and no new solve starts once
-the deadline has passed.
+bound first); the first solve of a decision always runs to the end, later ones get the remaining time as GLOP's time
+limit, and no new solve starts once the deadline has passed.
 """
 
 from __future__ import annotations
@@ -62,8 +62,8 @@ SIMPLEX_PARAMETERS = {
 PROBE_SOLVES = 3
 EXPLORE_FRACTION = 0.5
 NO_TIME_LIMIT_MS = 10**9
-# An action is pruned only when its dual bound is below the best LP value by more than this (relative to max(1, |best|)):
-# far above GLOP's optimality tolerances, so a bound is never mistaken for a tie-breaking difference.
+# An action is pruned only when its dual bound is below the best LP value by more than this (relative to
+# max(1, |best|)): far above GLOP's optimality tolerances, so a bound is never mistaken for a tie-breaking difference.
 PRUNE_TOL = 1e-6
 
 INVARIANTS_OPTION = Option("invariants", bool, True,
@@ -76,8 +76,8 @@ SOLVE_TIES_OPTION = Option("solve_ties", bool, False,
                            "solve the LP even when every first action has the same next-state distributions and "
                            "immediate reward (a pure tie; by default the action is drawn and the value not computed)")
 PRUNE_OPTION = Option("prune", bool, True,
-                       "skip first actions whose LP-duality bound is below the best LP value (exact: same argmax, fewer "
-                       "solves); false solves every distinct first action")
+                       "skip first actions whose LP-duality bound is below the best LP value (exact: same argmax, "
+                       "fewer solves); false solves every distinct first action")
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
@@ -129,7 +129,7 @@ class GlopModel:
 
     def solve(self, mu1: np.ndarray, deadline: float | None) -> tuple[int, float, int]:
         """Fix ``mu_1`` (sum of cardinalities,) and solve: ``(status, objective, simplex iterations)``."""
-        for var, p in zip(self.mu_vars, mu1.tolist()):
+        for var, p in zip(self.mu_vars, mu1.tolist(), strict=True):
             var.SetBounds(p, p)
         limit = NO_TIME_LIMIT_MS if deadline is None else max(1, int(1000 * (deadline - time.monotonic())))
         self.solver.SetTimeLimit(limit)

@@ -62,7 +62,7 @@ def compile_mdp(task: GroundTask) -> FactoredMDP:
     """Compile ``task`` (not modified) into a validated FactoredMDP without invariants."""
     actions = legal_actions(task)
     transitions, folded = [], []
-    for name, cpf in zip(task.state_names, task.cpfs):
+    for name, cpf in zip(task.state_names, task.cpfs, strict=True):
         transition, n_folded = compile_transition(cpf, name, actions, task.domain_file)
         transitions.append(transition)
         folded.append(n_folded)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Literal, Union
+from typing import Literal
 
 import numpy as np
 
@@ -63,7 +63,7 @@ class KronDelta:
     value: Expr
 
 
-Expr = Union[Const, Fluent, Apply, IfThenElse, Bernoulli, KronDelta]
+Expr = Const | Fluent | Apply | IfThenElse | Bernoulli | KronDelta
 
 TRUE, FALSE, ZERO = Const(True), Const(False), Const(0.0)
 _RELATIONAL = {"==": np.equal, "~=": np.not_equal, "<": np.less, "<=": np.less_equal, ">": np.greater,

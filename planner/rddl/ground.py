@@ -199,7 +199,7 @@ class _Grounder:
         types = pvar.param_types or []
         if len(args) != len(types):
             raise src.error(f"{section}: {name} takes {len(types)} argument(s), got {len(args)}", name)
-        for obj, ptype in zip(args, types):
+        for obj, ptype in zip(args, types, strict=True):
             if self.object_type.get(obj) != ptype:
                 what = ("unknown object" if obj not in self.object_type
                         else f"an object of type {self.object_type[obj]!r}")
@@ -261,8 +261,8 @@ class _Grounder:
         for name, objs in self.state_keys:
             params, body = cpf_of[name]
             self.context = ground_name(name + "'", objs)
-            cpfs.append(self._ground(body, dict(zip(params, objs))))
-            syntactic.append(len(self._mentioned_states(body, {p: (o,) for p, o in zip(params, objs)})))
+            cpfs.append(self._ground(body, dict(zip(params, objs, strict=True))))
+            syntactic.append(len(self._mentioned_states(body, {p: (o,) for p, o in zip(params, objs, strict=True)})))
         self.context = "reward"
         reward = self._ground(self.domain.reward, {})
         if self.domain.terminals:
@@ -336,7 +336,7 @@ class _Grounder:
                 out = ("apply", {"~": "not"}.get(op, op), tuple(args))
         elif group == "aggregation" and op in _AGGREGATIONS:
             typed = [a[1] for a in args[:-1]]
-            for var, tname in typed:
+            for _var, tname in typed:
                 if tname not in self.objects:
                     raise self._error(f"quantifier over undeclared type {tname!r}")
             out = ("aggregate", _AGGREGATIONS[op], tuple(typed), args[-1])
@@ -566,7 +566,7 @@ class _Grounder:
             return None
         axes = {v: (q, t) for q, (v, t) in enumerate(typed)}
         index = []
-        for param, ptype in zip(decoded[2], pvar.param_types or []):
+        for param, ptype in zip(decoded[2], pvar.param_types or [], strict=True):
             if param in axes:
                 q, vtype = axes[param]
                 if vtype != ptype:
@@ -612,7 +612,7 @@ class _Grounder:
         result: E.Expr | None = None
         absorbing = op == "or"
         for objs in self._bindings(op, typed, body, binding):
-            inner.update(zip(names, objs))
+            inner.update(zip(names, objs, strict=True))
             g = self._ground(body, inner)
             if op in ("and", "or") and isinstance(g, E.Const):
                 if bool(g.value) == absorbing:

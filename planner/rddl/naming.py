@@ -16,7 +16,8 @@ _OBJECT = re.compile(r"[A-Za-z0-9_@\-]+")
 
 
 def split_ground_name(name: str) -> tuple[str, tuple[str, ...]]:
-    """Inverse of ``ground_name``: ``"alive(x1,y2)" -> ("alive", ("x1", "y2"))``, ``"move-north" -> ("move-north", ())``.
+    """Inverse of ``ground_name``: ``"alive(x1,y2)" -> ("alive", ("x1", "y2"))``,
+    ``"move-north" -> ("move-north", ())``.
 
     Raises ``ValueError`` naming the problem when ``name`` does not have that shape.
     """

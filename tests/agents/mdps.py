@@ -62,7 +62,7 @@ def build_mdp(name: str, cardinality: list[int], parents: list[tuple[int, ...]],
     ``(parents, table (card[p]...) + (n_actions,))``.
     """
     transitions = []
-    for par, table in zip(parents, full_tables):
+    for par, table in zip(parents, full_tables, strict=True):
         cls, compact = compress_actions(table, len(par))
         transitions.append(Transition(par, cls, compact))
     terms = []

@@ -15,10 +15,10 @@ from tests.agents.mdps import flat_model, one_variable_mdp, random_factored_mdp,
 def brute_step(mdp: FactoredMDP, mu: list[np.ndarray], pi: np.ndarray) -> list[np.ndarray]:
     """One product-approximation step by explicit enumeration of every parent configuration and flat action."""
     out = []
-    for tr, card in zip(mdp.transitions, mdp.cardinality):
+    for tr, card in zip(mdp.transitions, mdp.cardinality, strict=True):
         nxt = np.zeros(int(card))
         for config in itertools.product(*[range(int(mdp.cardinality[p])) for p in tr.parents]):
-            weight = np.prod([mu[p][x] for p, x in zip(tr.parents, config)])
+            weight = np.prod([mu[p][x] for p, x in zip(tr.parents, config, strict=True)])
             for a in range(mdp.n_actions):
                 nxt += weight * pi[a] * tr.table[config + (tr.action_class[a],)]
         out.append(nxt)
@@ -29,14 +29,14 @@ def brute_reward(mdp: FactoredMDP, mu: list[np.ndarray], pi: np.ndarray) -> floa
     total = 0.0
     for term in mdp.rewards:
         for config in itertools.product(*[range(int(mdp.cardinality[p])) for p in term.parents]):
-            weight = np.prod([mu[p][x] for p, x in zip(term.parents, config)])
+            weight = np.prod([mu[p][x] for p, x in zip(term.parents, config, strict=True)])
             for a in range(mdp.n_actions):
                 total += weight * pi[a] * term.table[config + (term.action_class[a],)]
     return total
 
 
 def brute_rollout(mdp: FactoredMDP, state: np.ndarray, pis: list[np.ndarray]) -> float:
-    mu = [np.eye(int(c))[int(x)] for c, x in zip(mdp.cardinality, state)]
+    mu = [np.eye(int(c))[int(x)] for c, x in zip(mdp.cardinality, state, strict=True)]
     value = 0.0
     for pi in pis:
         value += brute_reward(mdp, mu, pi)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -232,7 +233,7 @@ def test_seeded_runs_replay_identically(mode: str) -> None:
     first = [run_episode(mdp, VBPAgent(mdp, mode=mode, lookahead=3), seed) for seed in (1, 2)]
     agent = VBPAgent(mdp, mode=mode, lookahead=3)
     second = [run_episode(mdp, agent, seed) for seed in (1, 2)]
-    for a, b in zip(first, second):
+    for a, b in zip(first, second, strict=True):
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.rewards, b.rewards)
 
@@ -244,7 +245,7 @@ def test_warm_start_reaches_the_same_exact_decisions() -> None:
     opts = {**fixed_eps(0.2), "warm_start": True}
     agent = VBPAgent(mdp, lookahead=4, lam=lam, **opts)
     agent.reset(0)
-    for steps_left, state in zip((8, 7, 6, 5, 4, 3, 2, 1), (0, 1, 2, 3, 0, 1, 2, 3)):
+    for steps_left, state in zip((8, 7, 6, 5, 4, 3, 2, 1), (0, 1, 2, 3, 0, 1, 2, 3), strict=True):
         action = agent.act([state], steps_left)
         q = exponential_q(flat, min(4, steps_left), lam, 0.2)[flat.index([state])]
         assert action == int(np.argmax(q))
@@ -288,7 +289,7 @@ def test_skipping_the_q_floor_is_exact(fast_size: int, monkeypatch: pytest.Monke
             lam, action_tot = kernel._parent_messages(msg, tot), kernel._action_totals(msg.mu, 4)
             logq.append([kernel._local(gi, msg, lam, tot, action_tot, 0.5).logQ_trans.copy()
                          for gi, grp in enumerate(graph.groups) if grp.kind == "transition"])
-        for a, b in zip(*logq):
+        for a, b in zip(*logq, strict=True):
             np.testing.assert_array_equal(a, b)
         assert (min(a.min() for a in logq[0]) < -80) == (gap > 1)         # the floor bound for the large gap
 
@@ -318,7 +319,7 @@ def test_eps_schedule_is_hyperbolic_and_floored() -> None:
     assert eps_schedule(50, 10, 0.01) == pytest.approx(0.01)
     assert eps_schedule(3, 0, 0.05) == 0.05
     values = [eps_schedule(k, 10, 0.01) for k in range(12)]
-    assert all(a >= b for a, b in zip(values, values[1:]))
+    assert all(a >= b for a, b in pairwise(values))
 
 
 @pytest.mark.parametrize(("kind", "kept"), [("exactly_one", [(0, 1, 0), (0, 1, 1), (1, 0, 0), (1, 0, 1)]),

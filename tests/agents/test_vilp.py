@@ -247,11 +247,11 @@ def test_decompose_returns_constant_product_groups() -> None:
     fixed_only = np.array([False, False, False, True])
     context, reps = decompose(grid, labels, fixed_only, cards)
     covered = np.zeros(len(grid), dtype=int)
-    for ctx, rep in zip(context, reps):
+    for ctx, rep in zip(context, reps, strict=True):
         members = np.all((ctx < 0) | (grid == ctx), axis=1)
         covered += members
         assert np.all(labels[members] == labels[rep])
-        assert members.sum() == np.prod([c for c, x in zip(cards, ctx) if x < 0])
+        assert members.sum() == np.prod([c for c, x in zip(cards, ctx, strict=True) if x < 0])
         assert ctx[3] >= 0
     assert np.all(covered == 1)
     assert len(context) < len(grid)

@@ -56,7 +56,8 @@ def test_instances_are_found_after_a_plain_non_editable_install(tmp_path: Path) 
                     "--target", str(target), str(source)], check=True, timeout=300,
                    env={**os.environ, "PIP_DISABLE_PIP_VERSION_CHECK": "1"})
     code = ("from planner.rddl import catalog; import planner; "
-            "print(len(catalog.names()), catalog.find('traffic_inst_mdp__10').instance_path.is_file(), planner.__file__)")
+            "print(len(catalog.names()), catalog.find('traffic_inst_mdp__10').instance_path.is_file(), "
+            "planner.__file__)")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(target)},
                          capture_output=True, text=True, check=True, timeout=60).stdout.split()
     assert out[0] == "80" and out[1] == "True"

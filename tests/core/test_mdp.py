@@ -22,10 +22,10 @@ def test_save_load_roundtrip_preserves_everything(tmp_path: Path) -> None:
     back = FactoredMDP.load(path)
     assert back.state_names == mdp.state_names and back.action_fluents == mdp.action_fluents
     assert np.array_equal(back.actions, mdp.actions) and np.array_equal(back.cardinality, mdp.cardinality)
-    for a, b in zip(back.transitions, mdp.transitions):
+    for a, b in zip(back.transitions, mdp.transitions, strict=True):
         assert a.parents == b.parents
         assert np.array_equal(a.table, b.table) and np.array_equal(a.action_class, b.action_class)
-    for a, b in zip(back.rewards, mdp.rewards):
+    for a, b in zip(back.rewards, mdp.rewards, strict=True):
         assert a.parents == b.parents and np.array_equal(a.table, b.table)
     assert back.horizon == mdp.horizon and back.metadata == {"source": "test"}
 

@@ -232,13 +232,13 @@ class PyRDDLGymOracle:
         """
         sim = RDDLSimulator(self.lifted, rng=rng)
         sim.reset()
-        grounded_action = {key: True for key, on in zip(self._action_keys, action) if on}
+        grounded_action = {key: True for key, on in zip(self._action_keys, action, strict=True) if on}
         prepared = sim.prepare_actions_for_sim(grounded_action)
         counts = np.zeros(len(self._state_keys), dtype=np.int64)
         rewards = set()
         for _ in range(n_samples):
             sim.subs = dict(sim.init_values)
-            for key, value in zip(self._state_keys, state):
+            for key, value in zip(self._state_keys, state, strict=True):
                 var, objects = RDDLPlanningModel.parse_grounded(key)
                 tensor = np.array(sim.subs[var], copy=True)
                 tensor[self.lifted.object_indices(objects)] = bool(value)

@@ -130,7 +130,7 @@ def test_traffic_light_cycle(traffic: FactoredMDP, phase: tuple[int, int], advan
                              after: tuple[int, int]) -> None:
     mdp = traffic
     lights = ["light-signal1(ia3a6)", "light-signal2(ia3a6)"]
-    state = _state(mdp, [name for name, on in zip(lights, phase) if on])
+    state = _state(mdp, [name for name, on in zip(lights, phase, strict=True) if on])
     action = "advance(ia3a6)" if advance else "noop"
     assert tuple(int(_p_true(mdp, state, action, name)) for name in lights) == after
     assert all(_p_true(mdp, state, action, name) in (0.0, 1.0) for name in lights)

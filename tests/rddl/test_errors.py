@@ -157,7 +157,8 @@ def test_table_too_large_is_a_clear_error() -> None:
 def test_action_fluent_default_true_is_unsupported() -> None:
     domain = DOMAIN.replace("flip(box) : { action-fluent, bool, default = false };",
                             "flip(box) : { action-fluent, bool, default = true };")
-    with pytest.raises(UnsupportedFeatureError, match=r"unsupported: action fluents whose default is not false in flip"):
+    with pytest.raises(UnsupportedFeatureError,
+                       match=r"unsupported: action fluents whose default is not false in flip"):
         compile_text(domain, INSTANCE)
 
 

@@ -26,7 +26,7 @@ def make_mdp(names: list[str], parents: list[tuple[int, ...]], p_true: PTrue, n_
         table = np.zeros((2,) * len(par) + (n_actions, 2))
         for values in itertools.product((0, 1), repeat=len(par)):
             for a in range(n_actions):
-                p = p_true(i, dict(zip(par, values)), a)
+                p = p_true(i, dict(zip(par, values, strict=True)), a)
                 table[values + (a,)] = (1.0 - p, p)
         transitions.append(Transition(par, np.arange(n_actions), table))
     actions = np.zeros((n_actions, n_actions - 1), dtype=bool)

@@ -38,7 +38,7 @@ def our_p_true(mdp: FactoredMDP, states: np.ndarray, actions: np.ndarray) -> np.
 
 
 def our_rewards(mdp: FactoredMDP, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    return np.array([mdp.reward(s, int(a)) for s, a in zip(states, actions)])
+    return np.array([mdp.reward(s, int(a)) for s, a in zip(states, actions, strict=True)])
 
 
 def run_oracle(orc: PyRDDLGymOracle, mdp: FactoredMDP, states: np.ndarray, actions: np.ndarray,
@@ -76,7 +76,7 @@ def test_batched_oracle_matches_lifted_simulator(name: str) -> None:
     actions = np.zeros((n_pairs, len(orc.action_names)), dtype=bool)
     actions[np.arange(1, n_pairs), rng.integers(len(orc.action_names), size=n_pairs - 1)] = True
     batched = orc.sample(states, actions, n_batched, rng)
-    lifted = [orc.lifted_counts(s, a, n_lifted, rng) for s, a in zip(states, actions)]
+    lifted = [orc.lifted_counts(s, a, n_lifted, rng) for s, a in zip(states, actions, strict=True)]
     lifted_counts = np.array([c for c, _ in lifted])
     pvalues = two_sample_pvalues(batched.counts, n_batched, lifted_counts, n_lifted)
     assert np.all(pvalues >= FAMILY_ALPHA / pvalues.size), (name, np.argwhere(pvalues < FAMILY_ALPHA / pvalues.size))
@@ -110,7 +110,8 @@ def test_binomial_pvalues_are_valid_and_family_rate_is_bounded() -> None:
     for u in (0.01, 0.05, 0.2, 0.5):
         assert np.mean(pvalues <= u) <= u + 3 * np.sqrt(u / pvalues.size) + 1e-3
     alpha = 0.2
-    families_failed = np.mean([not compare(c[None], n, q[None], alpha=alpha).ok for c, q in zip(counts, p)])
+    families_failed = np.mean([not compare(c[None], n, q[None], alpha=alpha).ok
+                               for c, q in zip(counts, p, strict=True)])
     assert families_failed <= alpha + 3 * np.sqrt(alpha / len(counts))
     assert not compare(np.array([[1, 300]]), n, np.array([[0.0, 1.0]])).ok  # deterministic entries are exact
     assert compare(np.array([[0, 300]]), n, np.array([[0.0, 1.0]])).ok
@@ -177,24 +178,32 @@ def check_non_parents(mdp: FactoredMDP, orc: PyRDDLGymOracle, n_pairs: int, n_va
 
 @pytest.mark.parametrize("name", instance_names((1, 10)))
 def test_transitions_and_rewards(name: str) -> None:
-    check_transitions_and_rewards(compiled(name), oracle(name), DEFAULT["n_rollout"], DEFAULT["n_uniform"], DEFAULT["n_samples"], seed=1)
+    settings = DEFAULT
+    check_transitions_and_rewards(compiled(name), oracle(name), settings["n_rollout"], settings["n_uniform"],
+                                  settings["n_samples"], seed=1)
 
 
 @pytest.mark.parametrize("name", instance_names((1, 10)))
 def test_transitions_ignore_non_parents(name: str) -> None:
-    check_non_parents(compiled(name), oracle(name), DEFAULT["n_flip_pairs"], DEFAULT["n_flip_vars"], DEFAULT["flip_samples"], seed=2)
+    settings = DEFAULT
+    check_non_parents(compiled(name), oracle(name), settings["n_flip_pairs"], settings["n_flip_vars"],
+                      settings["flip_samples"], seed=2)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", instance_names((1, 10)))
 def test_transitions_and_rewards_large(name: str) -> None:
-    check_transitions_and_rewards(compiled(name), oracle(name), LARGE["n_rollout"], LARGE["n_uniform"], LARGE["n_samples"], seed=101)
+    settings = LARGE
+    check_transitions_and_rewards(compiled(name), oracle(name), settings["n_rollout"], settings["n_uniform"],
+                                  settings["n_samples"], seed=101)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", instance_names((1, 10)))
 def test_transitions_ignore_non_parents_large(name: str) -> None:
-    check_non_parents(compiled(name), oracle(name), LARGE["n_flip_pairs"], LARGE["n_flip_vars"], LARGE["flip_samples"], seed=102)
+    settings = LARGE
+    check_non_parents(compiled(name), oracle(name), settings["n_flip_pairs"], settings["n_flip_vars"],
+                      settings["flip_samples"], seed=102)
 
 
 def _drop_own_parent(mdp: FactoredMDP) -> FactoredMDP:

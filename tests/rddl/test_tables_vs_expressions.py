@@ -49,7 +49,7 @@ def test_flipping_a_non_parent_never_changes_a_transition(name: str) -> None:
     task = _task(name)
     mdp = compile_mdp(task)
     rng = np.random.default_rng(11)
-    for i, (cpf, tr) in enumerate(zip(task.cpfs, mdp.transitions)):
+    for i, (cpf, tr) in enumerate(zip(task.cpfs, mdp.transitions, strict=True)):
         outside = np.setdiff1d(np.arange(mdp.n_states), tr.parents)
         if outside.size == 0:
             continue

@@ -77,7 +77,7 @@ def play_through_core(h: Harness, sid: str, seed: int) -> tuple[list[int], float
     assert isinstance(h.call(type="reset", session=sid, seed=seed), P.OkReply)
     actions, total = [], 0.0
     for t in range(h.mdp.horizon):
-        named = {name: bool(v) for name, v in zip(h.mdp.state_names, state)}
+        named = {name: bool(v) for name, v in zip(h.mdp.state_names, state, strict=True)}
         reply = h.call(type="act", session=sid, step=t, state=named, steps_left=h.mdp.horizon - t)
         assert isinstance(reply, P.ActionReply), reply
         assert reply.action == P.action_mapping(h.mdp.action_fluents, h.mdp.actions[reply.action_index])

@@ -67,7 +67,7 @@ def test_thirty_concurrent_episodes_complete(served: tuple[Proc, str, FactoredMD
 
     with ThreadPoolExecutor(30) as pool:
         results = list(pool.map(one, range(100, 130), timeout=120))
-    for seed, actions in zip(range(100, 130), results):
+    for seed, actions in zip(range(100, 130), results, strict=True):
         assert actions == run_episode(mdp, build_agent("random", mdp, seed=seed), seed).actions.tolist()
 
 

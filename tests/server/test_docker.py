@@ -121,7 +121,8 @@ def test_the_compose_topology_on_loopback(tmp_path: Path) -> None:
     with start_router(tmp_path, router_endpoint, str(DOCKER / "router.json5")):
         with start_daemon(tmp_path, *serve, "--planner-id", "replica-1", name="replica-1"), \
                 start_daemon(tmp_path, *serve, "--planner-id", "replica-2", name="replica-2"):
-            assert wait_for_planners(router_endpoint, ["replica-1", "replica-2"], timeout=5.0) == ["replica-1", "replica-2"]
+            replicas = ["replica-1", "replica-2"]
+            assert wait_for_planners(router_endpoint, replicas, timeout=5.0) == replicas
             listing = subprocess.run([sys.executable, "-m", "client", "planners", "--endpoint", router_endpoint],
                                      cwd=ROOT, capture_output=True, text=True, timeout=60)
             assert listing.returncode == 0, listing.stderr

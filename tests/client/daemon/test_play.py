@@ -35,7 +35,7 @@ def test_ippc_play_prints_returns_and_mean_se_equal_to_in_process(tmp_path: Path
     lines = [line for line in out.stdout.splitlines() if line.startswith("episode")]
     returns = [run_episode(mdp, build_agent("random", mdp, seed=6), 3 + e).total for e in range(4)]
     assert len(lines) == 4
-    for line, expected in zip(lines, returns):
+    for line, expected in zip(lines, returns, strict=True):
         assert float(re.search(r"return\s+(\S+)", line).group(1)) == pytest.approx(expected, abs=1e-4)
         assert "decision mean" in line
     summary = re.search(r"mean return (\S+) ± (\S+) \(SE, 4 episodes\)", out.stdout)

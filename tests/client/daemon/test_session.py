@@ -42,12 +42,13 @@ def test_session_api(daemon: tuple[str, FactoredMDP]) -> None:
         reference = build_agent("random", mdp, seed=2)
         reference.reset(4)
         state = mdp.init_state
-        forms = [dict(zip(mdp.state_names, map(bool, state))), list(map(int, state)), np.asarray(state)]
+        forms = [dict(zip(mdp.state_names, map(bool, state), strict=True)), list(map(int, state)), np.asarray(state)]
         for t, form in enumerate(forms):
             reply = s.act(t, form, mdp.horizon - t, time_left=100.0)
             assert isinstance(reply, ActReply)
             assert reply.action_index == reference.act(state, mdp.horizon - t)
-            assert reply.action == dict(zip(mdp.action_fluents, map(bool, mdp.actions[reply.action_index])))
+            row = mdp.actions[reply.action_index]
+            assert reply.action == dict(zip(mdp.action_fluents, map(bool, row), strict=True))
             assert reply.decision_seconds >= 0 and "iterations" in reply.diagnostics
         s.start_episode(seed=4, step=7)             # resuming an episode: the next step is 7
         with pytest.raises(PlannerError, match="step 0 is out of order: .* expects step 7"):

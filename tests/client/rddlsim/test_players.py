@@ -39,10 +39,11 @@ def test_local_player_decides_like_the_agent_on_the_same_vector(sysadmin: Factor
     chosen = set()
     for steps_left in range(40, 30, -1):
         vector = rng.integers(0, 2, mdp.n_states)
-        state = {name: bool(v) for name, v in reversed(list(zip(mdp.state_names, vector)))}  # order must not matter
+        pairs = list(zip(mdp.state_names, vector, strict=True))
+        state = {name: bool(v) for name, v in reversed(pairs)}  # order must not matter
         answer = player.decide(state, steps_left, None)
         index = reference.act(vector, steps_left)
-        assert answer == {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[index])}
+        assert answer == {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[index], strict=True)}
         chosen.add(index)
     assert len(chosen) > 1
     assert player.state_fluents == frozenset(mdp.state_names) and player.action_fluents == frozenset(mdp.action_fluents)

@@ -158,7 +158,7 @@ def test_compiled_rewards_equal_rddlsims_immediate_rewards() -> None:
     # turn k carries R(s_{k-1}, a_{k-1}); turn 1 carries 0.0; the round-end carries the last step's reward
     rewards = [x for k, x in enumerate(reported) if k % 41 != 0]
     assert len(rewards) == len(steps) == 120
-    for (state, true), reward in zip(steps, rewards):
+    for (state, true), reward in zip(steps, rewards, strict=True):
         vector = [int(state[name]) for name in mdp.state_names]
         row = [name in true for name in mdp.action_fluents]
         index = next(k for k, a in enumerate(mdp.actions.tolist()) if a == row)

@@ -175,4 +175,4 @@ def test_a_shipped_instance_replays_after_recompiling(tmp_path: Path, capsys: py
         mdp = mdp_for(store, "sysadmin_inst_mdp__1")
         steps = store.steps(store.episodes(run_id=run.id)[0].id)
     assert len(shown) == 40
-    assert all(line.split()[1] == mdp.action_name(step.action) for line, step in zip(shown, steps))
+    assert all(line.split()[1] == mdp.action_name(step.action) for line, step in zip(shown, steps, strict=True))
