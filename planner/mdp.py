@@ -25,7 +25,7 @@ import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import IO, TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -279,7 +279,7 @@ class FactoredMDP:
         return problems
 
     # ---------------------------------------------------------------- storage
-    def save(self, path: str | Path) -> None:
+    def save(self, path: str | Path | IO[bytes]) -> None:
         """Write a byte-deterministic ``.npz`` file (fixed zip timestamps, sorted keys)."""
         arrays: dict[str, np.ndarray] = {
             "cardinality": np.asarray(self.cardinality),
@@ -318,7 +318,7 @@ class FactoredMDP:
                             compress_type=zipfile.ZIP_DEFLATED)
 
     @classmethod
-    def load(cls, path: str | Path) -> FactoredMDP:
+    def load(cls, path: str | Path | IO[bytes]) -> FactoredMDP:
         """Read a file written by ``save``; raise ``MDPError`` on a wrong format version or a damaged file."""
         try:
             with zipfile.ZipFile(path) as zf:

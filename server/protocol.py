@@ -25,7 +25,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal, TypeGuard, overload
 
 import numpy as np
 
@@ -50,10 +50,15 @@ def _show(value: Any) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- field readers
-def _is_int(value: Any) -> bool:
+def _is_int(value: Any) -> TypeGuard[int]:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+@overload
+def _req_str(obj: Mapping[str, Any], name: str, *, optional: Literal[False] = False,
+             max_len: int | None = None) -> str: ...
+@overload
+def _req_str(obj: Mapping[str, Any], name: str, *, optional: bool, max_len: int | None = None) -> str | None: ...
 def _req_str(obj: Mapping[str, Any], name: str, *, optional: bool = False, max_len: int | None = None) -> str | None:
     value = obj.get(name)
     if value is None and optional:
@@ -65,6 +70,10 @@ def _req_str(obj: Mapping[str, Any], name: str, *, optional: bool = False, max_l
     return value
 
 
+@overload
+def _req_int(obj: Mapping[str, Any], name: str, *, minimum: int, optional: Literal[False] = False) -> int: ...
+@overload
+def _req_int(obj: Mapping[str, Any], name: str, *, minimum: int, optional: bool) -> int | None: ...
 def _req_int(obj: Mapping[str, Any], name: str, *, minimum: int, optional: bool = False) -> int | None:
     value = obj.get(name)
     if value is None and optional:

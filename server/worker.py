@@ -20,6 +20,7 @@ import io
 import signal
 import time
 import traceback
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -57,8 +58,8 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
     def drop(session: str) -> None:
         agents.pop(session, None)
 
-    commands = {"open": open_session, "reset": lambda session, seed: agents[session].reset(seed),
-                "act": act, "drop": drop}
+    commands: dict[str, Callable[..., Any]] = {
+        "open": open_session, "reset": lambda session, seed: agents[session].reset(seed), "act": act, "drop": drop}
     while True:
         try:
             request_id, command, args = conn.recv()

@@ -60,9 +60,10 @@ def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Pla
     from client.rddlsim import players
 
     options = agent_options(args)
-    agent = args.agent or ("vbp" if args.local else None)
+    local_agent: str = args.agent or "vbp"
+    agent: str | None = local_agent if args.local else args.agent
     if args.local:  # bad agent names and options fail before the server starts counting time
-        check_agent(agent, options)
+        check_agent(local_agent, options)
 
     def make_player(info: SessionInfo) -> Player:
         source = "session-init" if info.task is not None else "the shipped catalog (the server sent no task)"
@@ -71,7 +72,7 @@ def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Pla
         if agent == "noop" and not options:
             return players.noop_player(info)
         if args.local:
-            return players.local_player(players.compile_task(info), agent, options, seed=args.seed,
+            return players.local_player(players.compile_task(info), local_agent, options, seed=args.seed,
                                         step_seconds=args.step_seconds)
         from server.config import DEFAULT_ENDPOINT
 

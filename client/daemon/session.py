@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -151,7 +151,10 @@ def _request(zs: Any, planner_id: str, message: P.Request, timeout: float) -> P.
                              "died or is unreachable")
 
 
-def _expect(reply: P.Reply, kind: type, planner_id: str) -> Any:
+_R = TypeVar("_R", P.OpenedReply, P.ActionReply, P.OkReply, P.StatusReply, P.ErrorReply)
+
+
+def _expect(reply: P.Reply, kind: type[_R], planner_id: str) -> _R:
     """``reply`` if it is a ``kind``; a ``PlannerError`` otherwise (a daemon speaking another dialect)."""
     if not isinstance(reply, kind):
         raise PlannerError(f"planner {planner_id} answered with a {reply.TYPE} reply where {kind.TYPE} was expected")
@@ -181,7 +184,7 @@ class PlannerSession:
 
     def __init__(self, *, endpoint: str = DEFAULT_ENDPOINT, instance: str | None = None,
                  domain_text: str | None = None, instance_text: str | None = None, agent: str | None = "vbp",
-                 options: dict[str, object] | None = None, planner_id: str | None = None,
+                 options: Mapping[str, bool | int | float | str] | None = None, planner_id: str | None = None,
                  timeout: float = 30.0, zenoh_config: str | None = None, step_seconds: float | None = None,
                  seed: int | None = None, client_name: str | None = None) -> None:
         if not timeout > 0:

@@ -27,7 +27,7 @@ import re
 import socket
 import time
 import xml.etree.ElementTree as ET
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Literal, TextIO
 from xml.sax.saxutils import escape
@@ -443,8 +443,9 @@ def _session_end(root: ET.Element, where: str) -> SessionEnd:
                       time_left_ms=_float(root, "time-left", where))
 
 
-_PARSERS = {"session-init": _session_init, "round-init": _round_init, "turn": _turn, "round-end": _round_end,
-            "session-end": _session_end}
+_PARSERS: dict[str, Callable[[ET.Element, str], ServerMessage]] = {
+    "session-init": _session_init, "round-init": _round_init, "turn": _turn, "round-end": _round_end,
+    "session-end": _session_end}
 
 
 def parse_server_message(data: bytes, where: str) -> ServerMessage:

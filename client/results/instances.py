@@ -16,7 +16,7 @@ from client.results.store import InstanceRecord, StoreError
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
-    from planner.mdp import FactoredMDP
+    from planner.mdp import FactoredMDP, RewardTerm, Transition
 
 COLLECTION = "ippc2011"
 
@@ -123,8 +123,10 @@ def fingerprint(mdp: FactoredMDP) -> str:
     header = {"states": list(mdp.state_names), "actions": list(mdp.action_fluents), "horizon": mdp.horizon,
               "discount": mdp.discount}
     digest.update(json.dumps(header, sort_keys=True).encode())
-    arrays = [mdp.cardinality.astype(np.int64), mdp.actions.astype(np.uint8), mdp.init_state.astype(np.int64)]
-    for part in (*mdp.transitions, *mdp.rewards):
+    arrays: list[np.ndarray] = [mdp.cardinality.astype(np.int64), mdp.actions.astype(np.uint8),
+                                mdp.init_state.astype(np.int64)]
+    parts: list[Transition | RewardTerm] = [*mdp.transitions, *mdp.rewards]
+    for part in parts:
         arrays += [np.asarray(part.parents, dtype=np.int64), part.action_class.astype(np.int64),
                    part.table.astype(np.float64)]
     for array in arrays:

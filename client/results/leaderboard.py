@@ -183,7 +183,7 @@ def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
     for instance, domain, number in instances:
         here = [c for c in cells.values() if c.instance == instance]
         floor = floors.get((domain, number)) if number is not None else None
-        if floor is None:
+        if floor is None or number is None:
             warnings.append(f"{instance}: no IPPC 2011 floor, so no score")
             continue
         if user_ceilings is None:
@@ -208,9 +208,9 @@ def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
         if not scored:
             continue
         for entry in entries:
-            values = [cells[entry, i].score if (entry, i) in cells else 0.0 for i in scored]
+            scores = [cells[entry, i].score if (entry, i) in cells else 0.0 for i in scored]
             missing = sum(1 for i in scored if (entry, i) not in cells)
-            domains[entry, domain] = DomainScore(entry, domain, math.fsum(v or 0.0 for v in values) / len(scored),
+            domains[entry, domain] = DomainScore(entry, domain, math.fsum(v or 0.0 for v in scores) / len(scored),
                                                  len(scored), missing)
     overall = {}
     for entry in entries:

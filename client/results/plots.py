@@ -29,7 +29,8 @@ def plot_returns(board: Leaderboard, path: Path, columns: int = 4) -> Path:
     axes = fig.subplots(rows, cols, squeeze=False)
     handles: dict[str, object] = {}
     # up to 10 entries: the default cycle; more: tab20, so that no two entries share a colour
-    palette = [f"C{i}" for i in range(10)] if len(board.entries) <= 10 else list(colormaps["tab20"].colors)
+    tab20 = colormaps["tab20"]
+    palette = [f"C{i}" for i in range(10)] if len(board.entries) <= 10 else [tab20(i) for i in range(tab20.N)]
     for k, domain in enumerate(domains):
         ax = axes[k // cols][k % cols]
         instances = [(inst, num) for inst, d, num in board.instances if d == domain]
@@ -63,8 +64,9 @@ def plot_returns(board: Leaderboard, path: Path, columns: int = 4) -> Path:
             ax.set_xlabel("instance", fontsize=9)
     for k in range(len(domains), rows * cols):
         axes[k // cols][k % cols].set_visible(False)
-    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncols=min(len(handles), 6),
-               fontsize=9, frameon=False)
+    # matplotlib's hints want Artists; legend also takes the errorbar containers ``ax.errorbar`` returns
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center",  # type: ignore[call-overload]
+               ncols=min(len(handles), 6), fontsize=9, frameon=False)
     fig.suptitle(f"Mean return ± standard error ({board.protocol})", fontsize=11)
     fig.savefig(path, dpi=110)
     return path

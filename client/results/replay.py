@@ -37,7 +37,8 @@ def resimulate(mdp: FactoredMDP, seed: int, actions: Sequence[int]) -> Replayed:
 
     sim = Simulator(mdp, seed)
     state = sim.reset()
-    states, rewards = [state], []
+    states: list[np.ndarray] = [state]
+    rewards: list[float] = []
     for t, action in enumerate(actions):
         try:
             state, reward = sim.step(state, int(action), t)

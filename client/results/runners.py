@@ -56,8 +56,14 @@ def _exit_with_parent() -> None:
     forever as an orphan; ``parent_process().join()`` waits on the parent's sentinel instead.
     """
     parent = multiprocessing.parent_process()
-    if parent is not None:
-        threading.Thread(target=lambda: (parent.join(), os._exit(1)), daemon=True, name="parent-watch").start()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
 class InProcessRunner:

@@ -375,7 +375,8 @@ class Store:
                  record.wall_seconds, record.error,
                  None if record.final_state is None else encode_state(record.final_state),
                  record.code_version, now_iso()))
-            episode_id = int(cur.lastrowid)
+            episode_id = cur.lastrowid
+            assert episode_id is not None  # sqlite3 sets it after every successful INSERT
             conn.executemany(
                 "INSERT INTO steps (episode_id, t, state, action, reward, decision_seconds, diagnostics) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?)",

@@ -142,8 +142,9 @@ def apply(op: str, args: tuple[Expr, ...] | list[Expr]) -> Expr:
             return num
         return Apply("/", (num, den))
     if op in ("min", "max"):
-        if all(isinstance(a, Const) for a in args):
-            values = [number(a.value) for a in args]  # type: ignore[union-attr]
+        consts = [a for a in args if isinstance(a, Const)]
+        if len(consts) == len(args):
+            values = [number(a.value) for a in consts]
             return Const(min(values) if op == "min" else max(values))
         return Apply(op, args)
     if op == "<=>":
