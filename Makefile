@@ -1,4 +1,6 @@
-# make test: create .venv if missing, install the project with its test extras, run pytest under an outer timeout.
+# make test: create .venv if missing, install the project with its test extras, lint, then run pytest under an outer
+#            timeout.
+# make lint: ruff (style, imports, bugbear, pyupgrade) over the repository and mypy over planner/, server/, client/.
 # make demo: the main job on the shipped data.
 PYTHON ?= python3
 VENV ?= .venv
@@ -6,7 +8,7 @@ PY := $(VENV)/bin/python
 TEST_TIMEOUT ?= 4500
 PYTEST_ARGS ?=
 
-.PHONY: test demo bench clean
+.PHONY: test lint demo bench clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -14,7 +16,11 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $@
 
-test: $(VENV)/.installed
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
+
+test: lint
 	@rc=0; timeout --kill-after=30 $(TEST_TIMEOUT) $(PY) -m pytest $(PYTEST_ARGS) || rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; rc=0; fi; exit $$rc
 
@@ -25,4 +31,4 @@ bench: $(VENV)/.installed
 	$(PY) bench/compile.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info .mypy_cache .ruff_cache

@@ -229,7 +229,9 @@ def solver_for(mdp: FactoredMDP, max_states: int = DEFAULT_MAX_STATES) -> ExactS
             raise AgentError(f"exact: {mdp.name} has {cached[2].space.size} states, above max_states={max_states}")
         return cached[2]
     solver = ExactSolver(mdp, max_states)
-    _SOLVERS[key] = (weakref.ref(mdp, lambda _ref, key=key, pop=_SOLVERS.pop: pop(key, None)), max_states, solver)
+    # mypy cannot infer a lambda with default arguments; they bind key and the dict's pop at definition time
+    _SOLVERS[key] = (weakref.ref(mdp, lambda _ref, key=key, pop=_SOLVERS.pop: pop(key, None)),  # type: ignore[misc]
+                     max_states, solver)
     return solver
 
 

@@ -99,8 +99,8 @@ def _build_groups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndar
     """Group ``factors`` = [(parents, action_class, table)] by (parent cardinalities, output card); ``cards[f]`` is
     the output cardinality of factor f (0 for reward terms, whose table has no output axis)."""
     keys: dict[tuple[tuple[int, ...], int], list[int]] = {}
-    for f, (parents, _, _) in enumerate(factors):
-        key = (tuple(int(mdp.cardinality[p]) for p in parents), cards[f])
+    for f, (factor_parents, _, _) in enumerate(factors):
+        key = (tuple(int(mdp.cardinality[p]) for p in factor_parents), cards[f])
         keys.setdefault(key, []).append(f)
     groups = []
     n_a, n_values = mdp.n_actions, int(mdp.cardinality.max())

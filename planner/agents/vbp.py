@@ -102,9 +102,10 @@ class VBPAgent(Agent):
     def plan(self, state: np.ndarray, steps: int, deadline: float | None = None) -> tuple[Messages, float, bool]:
         """Run VBP for ``steps`` decisions from ``state`` (n,); returns (messages, final temperature, converged)."""
         cfg = self.config
-        warm = cfg["warm_start"] and self._previous is not None
-        if warm:
-            msg = self.kernel.shifted(self._previous, state, steps)
+        previous = self._previous if cfg["warm_start"] else None
+        warm = previous is not None
+        if previous is not None:
+            msg = self.kernel.shifted(previous, state, steps)
             first_step = cfg["anneal"]
         else:
             msg = self.kernel.initial(state, steps)

@@ -202,7 +202,9 @@ class VBPKernel:
             if grp.coupled and T > 0 and grp.span != "last":
                 n = min(T, old_T - 1)
                 if n > 0:
-                    fresh.mu[gi][:, :n] = previous.mu[gi][:, 1:n + 1]
+                    new_mu, old_mu = fresh.mu[gi], previous.mu[gi]
+                    assert new_mu is not None and old_mu is not None  # coupled groups carry action messages
+                    new_mu[:, :n] = old_mu[:, 1:n + 1]
         return fresh
 
     # ---------------------------------------------------------------------------------------------- pieces
@@ -258,6 +260,7 @@ class VBPKernel:
         if grp.kind == "transition":
             B = tot[grp.members, t0 + 1:t0 + T + 1, :grp.card]                                  # (G, T, card)
             table_in = lay.table_in32 if dtype == np.float32 else lay.table_in
+            assert table_in is not None  # transition groups have their tables
             logQ_trans = self._work(gi, "Q", (G, T, C, P), dtype)
             if self.maxent:
                 np.matmul(B.astype(dtype), table_in, out=logQ_trans.reshape(G, T, C * P))
@@ -347,6 +350,7 @@ class VBPKernel:
         """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1 (the
         value's read-out; otherwise, in an update, ``loc.logQ_trans`` is overwritten)."""
         lay = self._layouts[gi]
+        assert loc.logQ_trans is not None  # a transition group's update keeps its transition part
         L = self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type) if normalized else loc.logQ_trans
         if self.maxent:
             np.copyto(L, loc.AQ)
@@ -421,6 +425,7 @@ class VBPKernel:
             if T <= 0:
                 continue
             loc = self._local(gi, msg, lam, tot, action_tot, tau)
+            assert loc.logqc is not None  # _local keeps log q(c | p) by default
             logq_p = loc.A - _lse(loc.A, -1)[..., None]                           # (G, T, P)
             q_p = np.exp(logq_p)
             q_pc = q_p[:, :, None, :].astype(loc.logqc.dtype) * np.exp(loc.logqc)  # (G, T, C, P)

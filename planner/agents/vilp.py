@@ -33,6 +33,7 @@ limit, and no new solve starts once the deadline has passed.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 from ortools.linear_solver import pywraplp
@@ -217,9 +218,9 @@ class VILPAgent(Agent):
         rewards = self.immediate_rewards(state)
         n_actions = self.mdp.n_actions
         self.last_bounds = np.full(n_actions, np.inf)
-        log: dict[str, float | int | str | bool] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0,
-                                                    "failed_solves": 0, "invariants_dropped": False,
-                                                    "deadline_hit": False, "pruned": 0}
+        # counters (int) and flags (bool) of this decision: Any, so that the counters can be incremented in place
+        log: dict[str, Any] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0, "failed_solves": 0,
+                               "invariants_dropped": False, "deadline_hit": False, "pruned": 0}
         if steps == 1:
             self.last_bounds = rewards.copy()
             return rewards, log

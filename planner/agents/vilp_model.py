@@ -155,6 +155,7 @@ def _prediction_rows(previous: dict[int, tuple[int, Factor]], base: int, offsets
     first = tri.new_rows(n_mu, 0.0, 0.0)
     tri.add(first + np.arange(n_mu), base + np.arange(n_mu), 1.0)
     for v, (col, f) in previous.items():
+        assert f.probs is not None  # transition factors carry T(x' | group, c)
         probs = f.probs.reshape(f.n_groups * f.n_classes, -1)
         pos, x = np.nonzero(probs)
         tri.add(first + offsets[v] + x, col + pos, -probs[pos, x])

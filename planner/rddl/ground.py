@@ -104,7 +104,7 @@ class _Grounder:
         self.domain = parsed.domain
         self.dsrc, self.isrc = parsed.domain_source, parsed.instance_source
         self.context = "the domain"
-        self.pvars = {}
+        self.pvars: dict[str, Any] = {}  # name -> pyRDDLGym's pvariable declaration
         for pvar in self.domain.pvariables:
             if pvar.name in self.pvars:
                 raise self.dsrc.error(f"fluent {pvar.name} is declared twice", pvar.name)
@@ -182,7 +182,7 @@ class _Grounder:
         return UnsupportedFeatureError(feature, where, located.file, located.line, located.fragment)
 
     def _ground_fluents(self, kind: str) -> list[tuple[str, tuple[str, ...]]]:
-        keys = []
+        keys: list[tuple[str, tuple[str, ...]]] = []
         for name in sorted(p.name for p in self.domain.pvariables if p.fluent_type == kind):
             types = self.pvars[name].param_types or []
             keys.extend((name, objs) for objs in itertools.product(*(self.objects[t] for t in types)))
@@ -195,16 +195,16 @@ class _Grounder:
             raise src.error(f"{section} sets {name!r}, which domain {self.domain.name} does not declare", name)
         if pvar.fluent_type not in kinds:
             raise src.error(f"{section} sets {name!r}, which is a {pvar.fluent_type}", name)
-        args = tuple(args or ())
+        given = tuple(args or ())
         types = pvar.param_types or []
-        if len(args) != len(types):
-            raise src.error(f"{section}: {name} takes {len(types)} argument(s), got {len(args)}", name)
-        for obj, ptype in zip(args, types, strict=True):
+        if len(given) != len(types):
+            raise src.error(f"{section}: {name} takes {len(types)} argument(s), got {len(given)}", name)
+        for obj, ptype in zip(given, types, strict=True):
             if self.object_type.get(obj) != ptype:
                 what = ("unknown object" if obj not in self.object_type
                         else f"an object of type {self.object_type[obj]!r}")
                 raise src.error(f"{section}: argument {obj!r} of {name} is {what}, expected type {ptype!r}", obj)
-        return args
+        return given
 
     def _non_fluent_values(self) -> dict[str, dict[tuple[str, ...], Any]]:
         values: dict[str, dict[tuple[str, ...], Any]] = {p.name: {} for p in self.domain.pvariables
