@@ -1,8 +1,7 @@
-"""Evaluations: instance specs, runs, common random numbers, failed episodes, resuming, and a SIGKILL mid-run."""
+"""Evaluations: common random numbers, failed episodes, resuming, runners, and a SIGKILL mid-run."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import signal
 import sqlite3
@@ -16,24 +15,15 @@ import pytest
 
 from client.commands.cli import main
 from client.results.evaluate import evaluate, plan_jobs
-from client.results.instances import InstanceRef, fingerprint, parse_instance_spec
+from client.results.instances import InstanceRef
 from client.results.runners import InProcessRunner, ProcessPoolRunner, play_local_job
-from client.results.runs import episode_seed, parse_agent_options, parse_int_list, run_specs
+from client.results.runs import episode_seed, parse_agent_options, run_specs
 from client.results.store import Store
-from planner import agents
-from planner.agents import AgentError, build_agent
-from planner.mdp import Transition
-from planner.rddl import catalog
+from planner.agents import build_agent
 from planner.simulator import run_episode
 from tests.client.results.eval_fixtures import TEST_AGENTS, costly_mdp, save_costly
 
 ROOT = Path(__file__).resolve().parents[3]
-
-
-@pytest.fixture
-def test_agents(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name, target in TEST_AGENTS.items():
-        monkeypatch.setitem(agents.REGISTRY, name, target)
 
 
 def run_eval(store: Store, agent_names: list[str], refs: list[InstanceRef], episodes: int, *, seed: int = 0,
@@ -46,99 +36,7 @@ def run_eval(store: Store, agent_names: list[str], refs: list[InstanceRef], epis
     return summary.planned, summary.skipped, summary.played
 
 
-# --------------------------------------------------------------------------------------------- instance specs
-def test_instance_specs_select_domains_ranges_and_names() -> None:
-    def names(spec: str) -> list[str]:
-        return [r.source for r in parse_instance_spec(spec)]
-
-    sysadmin = [n for n in catalog.names() if catalog.find(n).domain == "sysadmin"]
-    assert names("sysadmin") == sysadmin and len(sysadmin) == 10
-    assert names("ippc2011") == catalog.names()
-    assert names("sysadmin:1-3,game_of_life:1") == [f"sysadmin_inst_mdp__{k}" for k in (1, 2, 3)] + [
-        "game_of_life_inst_mdp__1"]
-    assert names("sysadmin:2,5-6,traffic:10") == ["sysadmin_inst_mdp__2", "sysadmin_inst_mdp__5",
-                                                   "sysadmin_inst_mdp__6", "traffic_inst_mdp__10"]
-    assert names("recon_inst_mdp__4, sysadmin:4,recon:4") == ["recon_inst_mdp__4", "sysadmin_inst_mdp__4"]
-    every_domain = lambda k: [f"{d}_inst_mdp__{k}" for d in catalog.domains()]  # noqa: E731
-    assert names("ippc2011:1") == every_domain(1)
-    assert names("ippc2011:1,10") == every_domain(1) + every_domain(10)
-
-
-@pytest.mark.parametrize("spec, message", [
-    ("sysadmn", "unknown domain or instance in 'sysadmn'.*crossing_traffic, elevators"),
-    ("sysadmn:1", "unknown domain 'sysadmn'"),
-    ("sysadmin:11", "sysadmin has no instance 11 \\(it has 1-10\\)"),
-    ("sysadmin:4-2", "the range 4-2 is empty"),
-    ("sysadmin:x", "'x' is not an instance number"),
-    ("3", "an instance number without a domain"),
-    ("sysadmin,,recon", "an empty item"),
-    ("missing.npz", "no such file"),
-])
-def test_bad_instance_specs_are_clear_errors(spec: str, message: str) -> None:
-    with pytest.raises(ValueError, match=message):
-        parse_instance_spec(spec)
-
-
-# --------------------------------------------------------------------------------------------- runs
-def test_runs_per_lookahead_only_for_planners(test_agents: None) -> None:
-    specs = run_specs(["noop", "test_lookahead", "random"], [4, 9])
-    assert [(s.key.agent, s.key.lookahead) for s in specs] == [("noop", 0), ("test_lookahead", 4),
-                                                              ("test_lookahead", 9), ("random", 0)]
-    assert specs[1].options == {"lookahead": 4} and specs[1].config == {"bias": 0.0, "lookahead": 4, "seed": 0}
-
-
-def test_run_keys_keep_only_non_default_options(test_agents: None) -> None:
-    def key(*options: str) -> str:
-        return run_specs(["test_lookahead"], [9], parse_agent_options(options, ["test_lookahead"]))[0].key.options
-
-    assert key() == key("test_lookahead.seed=0") == key("test_lookahead.bias=0") == "{}"
-    assert key("test_lookahead.bias=0.5", "test_lookahead.seed=3") == '{"bias":0.5,"seed":3}'
-    with pytest.raises(AgentError, match="unknown option\\(s\\) damping; options are bias, lookahead, seed"):
-        key("test_lookahead.damping=1")
-    with pytest.raises(AgentError, match="option bias: 'x' is not a valid float"):
-        key("test_lookahead.bias=x")
-
-
-@pytest.mark.parametrize("item, message", [
-    ("damping=1", "expected AGENT.KEY=VALUE"),
-    ("vbp.damping=1", "agent 'vbp' is not evaluated"),
-    ("arollout.lookahead=3", "give the lookaheads of arollout with --lookahead"),
-])
-def test_bad_option_items(item: str, message: str) -> None:
-    with pytest.raises(ValueError, match=message):
-        parse_agent_options([item], ["noop", "arollout"])
-
-
-def test_exact_runs_once_with_its_own_lookahead_option() -> None:
-    """exact declares its own lookahead (0: the whole horizon), not the planners' one: one run, settable by option."""
-    [default] = run_specs(["exact"], [4, 9])
-    assert default.key.lookahead == 0 and default.key.options == "{}"
-    [truncated] = run_specs(["exact"], [4, 9], parse_agent_options(["exact.lookahead=5"], ["exact"]))
-    assert truncated.key.lookahead == 0 and truncated.key.options == '{"lookahead":5}'
-    assert [s.key.lookahead for s in run_specs(["arollout"], [4, 9])] == [4, 9]
-
-
-def test_int_lists() -> None:
-    assert parse_int_list("4, 9", "--lookahead") == [4, 9]
-    with pytest.raises(ValueError, match="--lookahead 'four': expected comma-separated integers"):
-        parse_int_list("four", "--lookahead")
-
-
 # --------------------------------------------------------------------------------------------- episodes
-def test_fingerprint_covers_the_dynamics_not_the_metadata() -> None:
-    mdp = costly_mdp()
-    assert fingerprint(mdp) == fingerprint(costly_mdp())
-    assert fingerprint(dataclasses.replace(mdp, metadata={"domain_file": "/x"}, name="renamed")) == fingerprint(mdp)
-    moved = dataclasses.replace(mdp, init_state=np.array([1, 1, 0]))
-    shorter = dataclasses.replace(mdp, horizon=39)
-    table = mdp.transitions[0].table.copy()
-    table[0, 0] = table[0, 0][::-1]
-    flipped = dataclasses.replace(mdp, transitions=(Transition(mdp.transitions[0].parents,
-                                                               mdp.transitions[0].action_class, table),
-                                                    *mdp.transitions[1:]))
-    assert len({fingerprint(m) for m in (mdp, moved, shorter, flipped)}) == 4
-
-
 def test_a_stored_episode_is_the_simulator_episode(tmp_path: Path) -> None:
     """The runner's loop plays exactly planner.simulator.run_episode (same seed for simulator and agent)."""
     path = save_costly(tmp_path)

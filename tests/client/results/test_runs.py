@@ -1,0 +1,53 @@
+"""The runs of an evaluation: one per lookahead for planners, keys of non-default options, option and list
+parsing."""
+
+from __future__ import annotations
+
+import pytest
+
+from client.results.runs import parse_agent_options, parse_int_list, run_specs
+from planner.agents import AgentError
+
+
+def test_runs_per_lookahead_only_for_planners(test_agents: None) -> None:
+    specs = run_specs(["noop", "test_lookahead", "random"], [4, 9])
+    assert [(s.key.agent, s.key.lookahead) for s in specs] == [("noop", 0), ("test_lookahead", 4),
+                                                              ("test_lookahead", 9), ("random", 0)]
+    assert specs[1].options == {"lookahead": 4} and specs[1].config == {"bias": 0.0, "lookahead": 4, "seed": 0}
+
+
+def test_run_keys_keep_only_non_default_options(test_agents: None) -> None:
+    def key(*options: str) -> str:
+        return run_specs(["test_lookahead"], [9], parse_agent_options(options, ["test_lookahead"]))[0].key.options
+
+    assert key() == key("test_lookahead.seed=0") == key("test_lookahead.bias=0") == "{}"
+    assert key("test_lookahead.bias=0.5", "test_lookahead.seed=3") == '{"bias":0.5,"seed":3}'
+    with pytest.raises(AgentError, match="unknown option\\(s\\) damping; options are bias, lookahead, seed"):
+        key("test_lookahead.damping=1")
+    with pytest.raises(AgentError, match="option bias: 'x' is not a valid float"):
+        key("test_lookahead.bias=x")
+
+
+@pytest.mark.parametrize("item, message", [
+    ("damping=1", "expected AGENT.KEY=VALUE"),
+    ("vbp.damping=1", "agent 'vbp' is not evaluated"),
+    ("arollout.lookahead=3", "give the lookaheads of arollout with --lookahead"),
+])
+def test_bad_option_items(item: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        parse_agent_options([item], ["noop", "arollout"])
+
+
+def test_exact_runs_once_with_its_own_lookahead_option() -> None:
+    """exact declares its own lookahead (0: the whole horizon), not the planners' one: one run, settable by option."""
+    [default] = run_specs(["exact"], [4, 9])
+    assert default.key.lookahead == 0 and default.key.options == "{}"
+    [truncated] = run_specs(["exact"], [4, 9], parse_agent_options(["exact.lookahead=5"], ["exact"]))
+    assert truncated.key.lookahead == 0 and truncated.key.options == '{"lookahead":5}'
+    assert [s.key.lookahead for s in run_specs(["arollout"], [4, 9])] == [4, 9]
+
+
+def test_int_lists() -> None:
+    assert parse_int_list("4, 9", "--lookahead") == [4, 9]
+    with pytest.raises(ValueError, match="--lookahead 'four': expected comma-separated integers"):
+        parse_int_list("four", "--lookahead")
