@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from client.daemon.session import PlannerError, PlannerSession, PlannerUnavailable
+from client.daemon.session import PlannerSession, PlannerUnavailable
 from client.stats import mean_se
 from planner.errors import UsageError
 from planner.mdp import FactoredMDP
@@ -137,7 +137,7 @@ def play(mdp: FactoredMDP, *, episodes: int, seed: int, endpoint: str, agent: st
     planner = _Planner(factory, reconnect_seconds)
     try:
         if planner.session.state_names != mdp.state_names or planner.session.action_fluents != mdp.action_fluents:
-            raise PlannerError(f"the daemon's {name} has other fluents than the local one "
+            raise UsageError(f"the daemon's {name} has other fluents than the local one "
                              f"({len(planner.session.state_names)} vs {mdp.n_states} state fluents)")
         report = PlayReport(name, planner.session.agent)
         for e in range(episodes):

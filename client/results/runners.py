@@ -165,7 +165,7 @@ def play_daemon_job(job: EpisodeJob, version: str, endpoint: str, timeout: float
         return failed_record(job, f"opening the session: {exc}", version)
     try:
         if session.state_names != mdp.state_names or session.horizon != mdp.horizon:
-            raise PlannerError(f"planner {session.planner_id} compiled {job.instance} differently from this client "
+            raise UsageError(f"planner {session.planner_id} compiled {job.instance} differently from this client "
                              "(other state fluents or horizon); run both from the same code version")
         try:
             return play_episode(mdp, SessionDecider(session), job, version)
