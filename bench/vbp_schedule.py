@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from client.evaluate import episode_seed
-from client.leaderboard import ippc2011_floors
+from client.results.leaderboard import ippc2011_floors
+from client.results.runs import episode_seed
 from planner.agents import agent_class, build_agent
 from planner.agents.base import resolve_options
 from planner.rddl import catalog
@@ -140,7 +140,7 @@ def main() -> None:
         jobs = [(cfg.agent, cfg.options, args.lookahead, inst, e, seed) for cfg, inst, e, seed in todo]
         with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool, \
                 args.cache.open("a") as out:
-            for (cfg, inst, e, seed), rec in zip(todo, pool.map(play, jobs)):
+            for (cfg, inst, e, seed), rec in zip(todo, pool.map(play, jobs), strict=True):
                 rec = {"config": cfg.key, "lookahead": args.lookahead, "instance": inst, "episode": e,
                        "seed": seed, **rec}
                 cache[cfg.key, args.lookahead, inst, e] = rec
@@ -170,7 +170,7 @@ def report(configs: list[Config], baseline: str, instances: list[str], episodes:
                 continue
             m, se = mean_se([r["return"] for r in rows])
             means[cfg.name] = m
-            pairs = [r["return"] - b["return"] for r, b in zip(recs[cfg.name], recs[base.name])
+            pairs = [r["return"] - b["return"] for r, b in zip(recs[cfg.name], recs[base.name], strict=True)
                      if r is not None and b is not None]
             dm, dse = mean_se(pairs)
             cpu = [c for r in rows for c in r["cpu"]]

@@ -66,7 +66,6 @@ from planner.agents.vbp_graph import VBPGraph
 from planner.agents.vbp_kernels import Messages, VBPKernel
 from planner.mdp import FactoredMDP
 
-
 READOUT_WINDOW = 10  # readout=best_recent: the number of last outer iterations (sweep schedule) compared
 
 
@@ -152,9 +151,10 @@ class VBPAgent(Agent):
         if self.config["schedule"] == "sweep":
             return self._plan_sweep(state, steps, deadline)
         cfg = self.config
-        warm = cfg["warm_start"] and self._previous is not None
-        if warm:
-            msg = self.kernel.shifted(self._previous, state, steps)
+        previous = self._previous if cfg["warm_start"] else None
+        warm = previous is not None
+        if previous is not None:
+            msg = self.kernel.shifted(previous, state, steps)
             first_step = cfg["anneal"]
         else:
             msg = self.kernel.initial(state, steps)
@@ -182,8 +182,10 @@ class VBPAgent(Agent):
         summed change of the slice messages is at most ``tol``. ``readout=best_recent`` keeps, of the last
         ``READOUT_WINDOW`` outer iterations at the final eps, the one whose value is highest."""
         cfg, kernel = self.config, self.kernel
-        warm = cfg["warm_start"] and self._previous is not None
-        msg = kernel.shifted(self._previous, state, steps) if warm else kernel.initial(state, steps, sweep=True)
+        previous = self._previous if cfg["warm_start"] else None
+        warm = previous is not None
+        msg = (kernel.shifted(previous, state, steps) if previous is not None
+               else kernel.initial(state, steps, sweep=True))
         assert msg.B is not None
         first_step = cfg["anneal"] if warm else 0
         final_step = 0 if self.maxent else cfg["anneal"]

@@ -21,8 +21,8 @@ from tests.agents.mdps import exponential_q, flat_model, one_variable_mdp, rando
 
 REFERENCE = Path(__file__).resolve().parent.parent / "data" / "reference_vbp" / "decisions_lookahead4.csv"
 
-SWEEP_EXACT = {"preset": "paper", "normalize": False, "tol": 1e-9, "inner_tol": 1e-12, "iterations": 300, "damping": 0.5,
-               "readout": "last"}
+SWEEP_EXACT = {"preset": "paper", "normalize": False, "tol": 1e-9, "inner_tol": 1e-12, "iterations": 300,
+               "damping": 0.5, "readout": "last"}
 
 
 @pytest.mark.parametrize("seed", range(2))
