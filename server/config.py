@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from planner.agents.exact import DEFAULT_MAX_STATES
 from planner.errors import IPPCError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -60,6 +61,14 @@ def default_planner_id() -> str:
     return f"{host}-{os.getpid()}-{secrets.token_hex(2)}"
 
 
+# Option ceilings of every session, by option name (whatever the agent): the largest value a client may ask for.
+# ``lookahead`` is also capped by the instance's horizon. The planners' defaults are far below these.
+DEFAULT_OPTION_CEILINGS: dict[str, float] = {
+    "iterations": 10_000, "inner_iterations": 1_000, "anneal": 10_000, "updates": 100_000, "restarts": 32,
+    "max_states": DEFAULT_MAX_STATES,
+}
+
+
 @dataclass(frozen=True)
 class DaemonSettings:
     """Everything the daemon needs besides Zenoh. Times are seconds.
@@ -69,11 +78,23 @@ class DaemonSettings:
     * ``step_seconds``: explicit per-step budget (``None``: only ``time_left`` sets deadlines).
     * ``margin``: fraction of ``time_left / steps_left`` kept back for transport and bookkeeping.
     * ``overrun_grace``: how long after a deadline the daemon waits before answering noop.
-    * ``max_step_seconds``: the longest the daemon waits for an undeadlined decision before answering noop.
-    * ``session_ttl``: idle sessions are dropped after this long.
-    * ``shutdown_grace``: in-flight steps get this long to finish on SIGINT/SIGTERM.
+    * ``max_step_seconds``: the longest a decision may take: the deadline of a decision whose request sets none; a
+      worker still busy with one command after that long is killed.
+    * ``session_ttl``: sessions unused for this long are dropped (counted from when the session became usable).
+    * ``shutdown_grace``: in-flight steps get this long to finish on SIGINT/SIGTERM; the daemon exits right after.
     * ``mdp_files``: ``FactoredMDP.save()`` files served under their MDP's name (precompiled or synthetic MDPs).
     * ``agents``: extra agents, name -> ``"module:Class"``, added to the registry in every worker.
+
+    Client RDDL is compiled in separate processes (``server.compiler``), at most ``max_compiles`` at a time, each
+    refused or stopped beyond ``compile_max_objects`` objects, ``compile_max_fluents`` ground state + action
+    fluents, ``compile_max_table_entries`` table entries, ``compile_seconds`` or ``compile_memory_mb`` (address
+    space). At most ``compile_cache_entries`` compiled instances and ``compile_cache_mb`` MiB are cached (least
+    recently used first out).
+
+    Per client (the ``client`` field of its open requests): at most ``client_sessions`` open sessions,
+    ``client_inflight`` requests in progress, and sessions on at most ``client_workers`` workers (0: all workers but
+    one when there are several, so that no single client can occupy every worker). ``option_ceilings`` caps option
+    values by name (``lookahead`` is always capped by the instance's horizon).
     """
 
     planner_id: str = ""
@@ -91,14 +112,28 @@ class DaemonSettings:
     log_file: str | None = None
     mdp_files: tuple[str, ...] = ()
     agents: dict[str, str] = field(default_factory=dict)
+    max_compiles: int = 1
+    compile_seconds: float = 120.0
+    compile_memory_mb: int = 2048
+    compile_max_objects: int = 300
+    compile_max_fluents: int = 2_000
+    compile_max_table_entries: int = 1 << 24
+    compile_cache_entries: int = 32
+    compile_cache_mb: int = 512
+    client_sessions: int = 64
+    client_inflight: int = 16
+    client_workers: int = 0
+    option_ceilings: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_OPTION_CEILINGS))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "planner_id", check_planner_id(self.planner_id or default_planner_id()))
-        for name in ("workers", "max_sessions", "max_payload_bytes"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"setting {name} must be a positive integer, got {value!r}")
-        for name in ("overrun_grace", "max_step_seconds", "session_ttl", "shutdown_grace", "step_seconds"):
+        for name in ("workers", "max_sessions", "max_payload_bytes", "max_compiles", "compile_memory_mb",
+                     "compile_max_objects", "compile_max_fluents", "compile_max_table_entries",
+                     "compile_cache_entries", "compile_cache_mb", "client_sessions", "client_inflight"):
+            _check_count(name, getattr(self, name), minimum=1)
+        _check_count("client_workers", self.client_workers, minimum=0)
+        for name in ("overrun_grace", "max_step_seconds", "session_ttl", "shutdown_grace", "step_seconds",
+                     "compile_seconds"):
             value = getattr(self, name)
             if value is None and name == "step_seconds":
                 continue
@@ -108,6 +143,9 @@ class DaemonSettings:
             raise ConfigError(f"setting margin must be a fraction in [0, 1), got {self.margin!r}")
         if not isinstance(self.options, dict):
             raise ConfigError(f"setting options must be an object, got {self.options!r}")
+        if not isinstance(self.option_ceilings, dict) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.option_ceilings.values()):
+            raise ConfigError(f"setting option_ceilings must map option names to numbers, got {self.option_ceilings!r}")
         if isinstance(self.mdp_files, str) or not all(isinstance(v, str) for v in self.mdp_files):
             raise ConfigError(f"setting mdp_files must be a list of .npz paths, got {self.mdp_files!r}")
         object.__setattr__(self, "mdp_files", tuple(self.mdp_files))
@@ -118,11 +156,19 @@ class DaemonSettings:
                                                         for v in self.agents.values()):
             raise ConfigError(f"setting agents must map names to 'module:Class', got {self.agents!r}")
 
+    @property
+    def workers_per_client(self) -> int:
+        """The number of workers one client's sessions may spread over (``client_workers`` resolved)."""
+        if self.client_workers:
+            return min(self.client_workers, self.workers)
+        return max(1, self.workers - 1)
+
     def with_overrides(self, **overrides: Any) -> DaemonSettings:
         """A copy with the non-``None`` ``overrides`` applied.
 
         ``options`` are merged into the current ones, unless ``agent`` names another agent: then the current
-        options (which belong to the old agent) are dropped. ``agents`` are merged, ``mdp_files`` appended.
+        options (which belong to the old agent) are dropped. ``agents`` and ``option_ceilings`` are merged,
+        ``mdp_files`` appended.
         """
         given = {k: v for k, v in overrides.items() if v is not None}
         if given.get("agent", self.agent) != self.agent:
@@ -132,11 +178,18 @@ class DaemonSettings:
             base_options = self.options
         if "options" in given:
             given["options"] = {**base_options, **given["options"]}
-        if "agents" in given:
-            given["agents"] = {**self.agents, **given["agents"]}
+        for merged in ("agents", "option_ceilings"):
+            if merged in given:
+                given[merged] = {**getattr(self, merged), **given[merged]}
         if "mdp_files" in given:
             given["mdp_files"] = (*self.mdp_files, *given["mdp_files"])
         return replace(self, **given)
+
+
+def _check_count(name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        kind = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ConfigError(f"setting {name} must be {kind}, got {value!r}")
 
 
 def settings_from_json(section: dict[str, Any], source: str) -> DaemonSettings:
@@ -148,6 +201,8 @@ def settings_from_json(section: dict[str, Any], source: str) -> DaemonSettings:
     if unknown:
         raise ConfigError(f"{source}: unknown setting(s) {', '.join(unknown)} under plugins/ippc; "
                           f"settings are {', '.join(sorted(known))}")
+    if isinstance(section.get("option_ceilings"), dict):       # the file's ceilings refine the defaults
+        section = {**section, "option_ceilings": {**DEFAULT_OPTION_CEILINGS, **section["option_ceilings"]}}
     return DaemonSettings(**section)
 
 

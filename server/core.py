@@ -1,54 +1,50 @@
-"""The daemon's request handling, independent of Zenoh: sessions, the compile cache, deadlines and fallbacks.
+"""The daemon's request handling, independent of Zenoh: sessions, their owners and quotas, deadlines and failures.
 
-``PlannerCore.handle(payload) -> bytes`` turns one request into one reply and never raises: malformed input,
-unknown sessions and failing planners all become replies (an ``error`` reply, or a noop ``action`` reply whose
-``diagnostics["fallback"]`` says why the planner's own answer was not used). Planning runs in the worker pool.
+``PlannerCore.handle(payload) -> bytes`` turns one request into one reply and never raises. Malformed input, unknown
+sessions, refused work and failing planners become ``error`` replies whose ``reason`` says which (``request``,
+``limit``, ``planner``, ``internal``); a planner failure is logged with the worker's traceback. The one decision that
+is not the planner's own is a deadline overrun: noop is played (a late decision is useless to the simulator) and
+``diagnostics["fallback"]`` says so. Planning runs in the worker pool, compilation in ``server.compiler``.
+
+Sessions: a session is usable only with the secret ``token`` of its ``opened`` reply. It counts against its client's
+quotas (``DaemonSettings``: ``client_sessions``, ``client_inflight``), is placed by ``server.quotas.place``, and its
+idle time (``session_ttl``) runs from the moment it became usable. A worker holds an MDP as long as one of its sessions
+uses it.
 """
 
 from __future__ import annotations
 
-import hashlib
-import io
+import hmac
 import json
 import secrets
 import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Iterator
 from concurrent.futures import TimeoutError as FutureTimeout
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import IO, Any
 
-from planner.errors import IPPCError
-from planner.mdp import FactoredMDP
 from server import protocol as P
+from server.compiler import CompiledInstance, CompileService
 from server.config import DaemonSettings
-from server.pool import Worker, WorkerDied, WorkerPool
+from server.errors import RequestError
+from server.pool import CommandFailed, Worker, WorkerDied, WorkerPool
+from server.quotas import place, resolved_options
 
-
-class RequestError(IPPCError):
-    """A request cannot be served; becomes an ``error`` reply naming ``field``."""
-
-    def __init__(self, message: str, field: str | None = None) -> None:
-        super().__init__(message)
-        self.field = field
-
-
-@dataclass
-class CompiledInstance:
-    """One cached MDP: ``npz`` is its ``FactoredMDP.save`` bytes, sent once to each worker that needs it."""
-
-    key: str
-    mdp: FactoredMDP
-    npz: bytes
+ANONYMOUS = "anonymous"      # the client of open requests that name none
 
 
 @dataclass
 class PlanningSession:
-    """A client's session: its agent lives in ``worker`` (opened at ``worker_generation``)."""
+    """A client's session: its agent lives in ``worker`` (opened at ``worker_generation``); ``ready`` once usable."""
 
     sid: str
+    token: str
+    client: str
     instance: CompiledInstance
     agent: str
     options: dict[str, Any]
@@ -57,8 +53,13 @@ class PlanningSession:
     worker_generation: int
     seed: int | None = None
     next_step: int = 0
+    ready: bool = False
     last_used: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def worker_index(self) -> int:
+        return self.worker.index
 
 
 class JsonLog:
@@ -75,41 +76,31 @@ class JsonLog:
             self._stream.flush()
 
 
-def text_key(domain_text: str, instance_text: str) -> str:
-    """The content hash of an RDDL pair: sha256 over both texts, separated by a NUL."""
-    return hashlib.sha256(domain_text.encode() + b"\0" + instance_text.encode()).hexdigest()
-
-
-def compile_texts(domain_text: str, instance_text: str, source: str) -> FactoredMDP:
-    """Compile an RDDL domain + instance pair with the project's compiler (errors name ``source``)."""
-    from planner.rddl import compile_text
-
-    return compile_text(domain_text, instance_text, source)
-
-
 class PlannerCore:
-    """Sessions and request dispatch for one daemon (``planner_id``), on top of a ``WorkerPool``."""
+    """Sessions and request dispatch for one daemon (``planner_id``), on top of a ``WorkerPool`` and a
+    ``CompileService`` (made here unless given; ``close`` stops the one made here)."""
 
     def __init__(self, settings: DaemonSettings, pool: WorkerPool, log: JsonLog | None = None,
-                 compile_fn: Callable[[str, str, str], FactoredMDP] = compile_texts) -> None:
+                 compiler: CompileService | None = None) -> None:
+        from planner.agents import REGISTRY
+
+        REGISTRY.update(settings.agents)          # option checks resolve the extra agents here too
         self.settings = settings
-        self._compile = compile_fn
         self.pool = pool
         self.log = log or JsonLog(sys.stderr)
+        self._own_compiler = compiler is None
+        self.compiler = compiler or CompileService(settings, self.log)
         self.accepting = True
-        self.compiles = 0
         self._sessions: dict[str, PlanningSession] = {}
-        self._instances: dict[str, CompiledInstance] = {}
-        self._named: dict[str, CompiledInstance] = {}
+        self._opening: Counter[str] = Counter()      # opens in progress, by client
+        self._busy: Counter[str] = Counter()         # requests in progress, by client
         self._lock = threading.Lock()
-        self._instance_locks: dict[str, threading.Lock] = {}
         self._inflight = 0
         self._idle = threading.Condition(self._lock)
+        self._named: dict[str, CompiledInstance] = {}
         for path in settings.mdp_files:
-            mdp = FactoredMDP.load(path)            # errors name the file
-            with open(path, "rb") as fh:
-                data = fh.read()
-            self._named[mdp.name] = CompiledInstance(hashlib.sha256(data).hexdigest(), mdp, data)
+            instance = CompiledInstance.of_file(path)
+            self._named[instance.info.name] = instance
 
     # ------------------------------------------------------------------------------------------ entry point
     def handle(self, payload: bytes) -> bytes:
@@ -118,20 +109,29 @@ class PlannerCore:
             self._inflight += 1
         try:
             if not self.accepting:
-                raise RequestError(f"planner {self.settings.planner_id} is shutting down")
+                raise RequestError(f"planner {self.settings.planner_id} is shutting down", reason="busy")
             request = P.decode_request(payload, self.settings.max_payload_bytes)
-            reply = self._dispatch(request)
-        except (P.ProtocolError, RequestError) as exc:
+            reply = self._dispatch(request, time.monotonic())
+        except P.ProtocolError as exc:
             reply = P.ErrorReply(str(exc), exc.field)
-            self.log("error", message=str(exc), field=exc.field)
+            self.log("error", message=str(exc), field=exc.field, reason="request")
+        except RequestError as exc:
+            reply = P.ErrorReply(str(exc), exc.field, exc.reason)
+            self.log("error", message=str(exc), field=exc.field, reason=exc.reason)
         except Exception as exc:  # noqa: BLE001 -- the daemon keeps serving whatever happens
             self.log("internal_error", message=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
-            reply = P.ErrorReply(f"internal error in planner {self.settings.planner_id}: {type(exc).__name__}: {exc}")
+            reply = P.ErrorReply(f"internal error in planner {self.settings.planner_id}: {type(exc).__name__}: {exc}",
+                                 reason="internal")
         finally:
             with self._lock:
                 self._inflight -= 1
                 self._idle.notify_all()
         return P.encode(reply)
+
+    def refuse(self, message: str, field: str | None = None, reason: str = "limit") -> bytes:
+        """The encoded error reply of a request refused before ``handle`` (logged like the others)."""
+        self.log("error", message=message, field=field, reason=reason)
+        return P.encode(P.ErrorReply(message, field, reason))
 
     def wait_idle(self, timeout: float) -> bool:
         """Wait until no request is in flight (at most ``timeout`` s); True if idle."""
@@ -144,14 +144,23 @@ class PlannerCore:
                 self._idle.wait(left)
         return True
 
-    def _dispatch(self, request: P.Request) -> P.Reply:
+    def close(self) -> None:
+        """Stop the compilations (their requests fail at once); the daemon calls this on shutdown."""
+        if self._own_compiler:
+            self.compiler.close()
+
+    def _dispatch(self, request: P.Request, received: float) -> P.Reply:
         if isinstance(request, P.StatusRequest):
             return P.StatusReply(self.settings.planner_id, self.settings.agent, len(self.pool.workers),
-                                 len(self._sessions), self.compiles)
+                                 self.n_sessions, self.compiler.compiles)
         if isinstance(request, P.OpenRequest):
-            return self._open(request)
-        session = self._session(request.session)
-        with session.lock:
+            client = request.client or ANONYMOUS
+            with self._work(client):
+                return self._open(request, client, received)
+        session = self._session(request.session, request.token)
+        with self._work(session.client), session.lock:
+            if session.sid not in self._sessions:
+                raise RequestError(f"session {session.sid!r} was closed or expired meanwhile", "session")
             session.last_used = time.monotonic()
             if isinstance(request, P.ActRequest):
                 return self._act(session, request)
@@ -163,16 +172,36 @@ class PlannerCore:
             self._drop(session, "close")
             return P.OkReply(session.sid)
 
-    def _session(self, sid: str) -> PlanningSession:
+    @contextmanager
+    def _work(self, client: str) -> Iterator[None]:
+        """Count one request of ``client`` in progress; refuse it beyond ``client_inflight``."""
+        limit = self.settings.client_inflight
+        with self._lock:
+            if self._busy[client] >= limit:
+                raise RequestError(f"client {client!r} already has {self._busy[client]} requests in progress on "
+                                   f"planner {self.settings.planner_id} (client_inflight {limit})", reason="busy")
+            self._busy[client] += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._busy[client] -= 1
+                if not self._busy[client]:
+                    del self._busy[client]
+
+    def _session(self, sid: str, token: str) -> PlanningSession:
         with self._lock:
             session = self._sessions.get(sid)
-        if session is None:
+        if session is None or not session.ready:
             raise RequestError(f"unknown session {sid!r} on planner {self.settings.planner_id} "
                                "(closed, expired, or opened on another daemon)", "session")
+        if not hmac.compare_digest(session.token, token):
+            self.log("wrong_token", session=sid)
+            raise RequestError(f"session {sid!r} belongs to another client: wrong token", "token")
         return session
 
     # ----------------------------------------------------------------------------------------------- open
-    def _instance(self, request: P.OpenRequest) -> CompiledInstance:
+    def _instance(self, request: P.OpenRequest, until: float | None) -> CompiledInstance:
         if request.instance is not None:
             if request.instance in self._named:
                 return self._named[request.instance]
@@ -182,63 +211,84 @@ class PlannerCore:
                 files = catalog.find(request.instance)
             except catalog.UnknownInstanceError as exc:
                 raise RequestError(str(exc), "instance") from None
-            domain_text, instance_text = files.domain_path.read_text(), files.instance_path.read_text()
-        else:
-            domain_text, instance_text = request.domain_text or "", request.instance_text or ""
-        key = text_key(domain_text, instance_text)
-        with self._lock:
-            lock = self._instance_locks.setdefault(key, threading.Lock())
-        with lock:
-            if key not in self._instances:
-                try:
-                    mdp = self._compile(domain_text, instance_text, request.instance or "<open request>")
-                except Exception as exc:  # noqa: BLE001 -- RDDLError and friends go back to the client
-                    raise RequestError(f"cannot compile the instance: {type(exc).__name__}: {exc}",
-                                       "instance" if request.instance else "instance_text") from None
-                buf = io.BytesIO()
-                mdp.save(buf)
-                self._instances[key] = CompiledInstance(key, mdp, buf.getvalue())
-                self.compiles += 1
-                self.log("compiled", instance=mdp.name, key=key[:16], states=mdp.n_states, actions=mdp.n_actions)
-            return self._instances[key]
+            return self.compiler.instance(files.domain_path.read_text(), files.instance_path.read_text(),
+                                          request.instance, "instance", until)
+        return self.compiler.instance(request.domain_text or "", request.instance_text or "", "<open request>",
+                                      "instance_text", until)
 
-    def _open(self, request: P.OpenRequest) -> P.OpenedReply:
+    def _reserve(self, client: str) -> None:
+        """Count an open of ``client`` against ``max_sessions`` and ``client_sessions``, or refuse it."""
+        settings = self.settings
         with self._lock:
-            if len(self._sessions) >= self.settings.max_sessions:
-                raise RequestError(f"planner {self.settings.planner_id} already has {len(self._sessions)} sessions "
-                                   f"(max_sessions {self.settings.max_sessions})")
-        instance = self._instance(request)
-        agent = request.agent or self.settings.agent
-        options = {**(self.settings.options if agent == self.settings.agent else {}), **request.options}
-        with self._lock:
-            load: dict[int, int] = {}
-            for s in self._sessions.values():
-                load[s.worker.index] = load.get(s.worker.index, 0) + 1
-            worker = self.pool.least_loaded(load)
-        session = PlanningSession(secrets.token_hex(8), instance, agent, options, request.step_seconds
-                                  or self.settings.step_seconds, worker, worker.generation, request.seed)
-        resolved = self._open_agent(session)
-        self._call(worker, "reset", session.sid, request.seed)
-        with self._lock:
-            self._sessions[session.sid] = session
-        mdp = instance.mdp
-        self.log("open", session=session.sid, instance=mdp.name, agent=agent, options=resolved,
-                 worker=worker.index, client=request.client)
-        return P.OpenedReply(session.sid, self.settings.planner_id, mdp.name, list(mdp.state_names),
-                             [int(c) for c in mdp.cardinality], list(mdp.action_fluents), mdp.horizon, agent,
-                             resolved)
+            total = len(self._sessions) + sum(self._opening.values())
+            if total >= settings.max_sessions:
+                raise RequestError(f"planner {settings.planner_id} already has {total} sessions "
+                                   f"(max_sessions {settings.max_sessions})", reason="busy")
+            mine = sum(1 for s in self._sessions.values() if s.client == client) + self._opening[client]
+            if mine >= settings.client_sessions:
+                raise RequestError(f"client {client!r} already has {mine} sessions on planner {settings.planner_id} "
+                                   f"(client_sessions {settings.client_sessions})", reason="busy")
+            self._opening[client] += 1
+
+    def _open(self, request: P.OpenRequest, client: str, received: float) -> P.OpenedReply:
+        settings = self.settings
+        agent = request.agent or settings.agent
+        options = {**(settings.options if agent == settings.agent else {}), **request.options}
+        resolved_options(agent, options, settings)                  # refuse bad or greedy options before any work
+        until = None if request.timeout is None else received + request.timeout
+        self._reserve(client)
+        session: PlanningSession | None = None
+        try:
+            instance = self._instance(request, until)
+            info = instance.info
+            resolved_options(agent, options, settings, info.horizon)
+            with self._lock:
+                worker = self.pool.workers[place(len(self.pool.workers), self._sessions.values(), client,
+                                                 settings.workers_per_client)]
+                session = PlanningSession(secrets.token_hex(8), secrets.token_hex(16), client, instance, agent,
+                                          options, request.step_seconds or settings.step_seconds, worker,
+                                          worker.generation, request.seed)
+                self._sessions[session.sid] = session
+                self._opening[client] -= 1
+            resolved = self._open_agent(session)
+            self._call(worker, "reset", session.sid, request.seed)
+        except BaseException:
+            with self._lock:
+                if session is None:
+                    self._opening[client] -= 1
+                else:
+                    self._sessions.pop(session.sid, None)
+            if session is not None and session.worker.generation == session.worker_generation:
+                session.worker.submit("drop", session.sid)
+            raise
+        finally:
+            with self._lock:
+                if not self._opening[client]:
+                    del self._opening[client]
+        session.last_used = time.monotonic()            # the idle time starts now, with a usable session
+        session.ready = True
+        self.log("open", session=session.sid, instance=info.name, agent=agent, options=resolved,
+                 worker=worker.index, client=client)
+        return P.OpenedReply(session.sid, session.token, settings.planner_id, info.name, list(info.state_names),
+                             list(info.cardinality), list(info.action_fluents), info.horizon, agent, resolved)
 
     def _open_agent(self, session: PlanningSession) -> dict[str, Any]:
         worker, instance = session.worker, session.instance
         worker.ensure_alive()
-        npz = None if instance.key in worker.loaded else instance.npz
+        session.worker_generation = worker.generation
         try:
-            resolved = self._call(worker, "open", session.sid, instance.key, npz, session.agent, session.options)
+            try:
+                npz = None if instance.key in worker.loaded else instance.npz
+                resolved = self._call(worker, "open", session.sid, instance.key, npz, session.agent, session.options)
+            except RequestError as exc:
+                if not str(exc).startswith("MissingMDP"):
+                    raise
+                resolved = self._call(worker, "open", session.sid, instance.key, instance.npz, session.agent,
+                                      session.options)
         except RequestError as exc:
             unknown_agent = str(exc).startswith("AgentError: unknown agent")
-            raise RequestError(str(exc), "agent" if unknown_agent else "options") from None
+            raise RequestError(str(exc), "agent" if unknown_agent else "options", exc.reason) from None
         worker.loaded.add(instance.key)
-        session.worker_generation = worker.generation
         return resolved
 
     def _ensure_agent(self, session: PlanningSession) -> None:
@@ -254,9 +304,12 @@ class PlannerCore:
             return worker.submit(command, *args).result(timeout=self.settings.max_step_seconds)
         except FutureTimeout:
             raise RequestError(f"worker {worker.index} did not answer {command} within "
-                               f"{self.settings.max_step_seconds} s{self._kill_if_stuck(worker)}") from None
-        except (RuntimeError, WorkerDied) as exc:
-            raise RequestError(str(exc)) from None
+                               f"{self.settings.max_step_seconds} s{self._kill_if_stuck(worker)}",
+                               reason="planner") from None
+        except CommandFailed as exc:
+            raise RequestError(str(exc), reason="planner") from None
+        except WorkerDied as exc:
+            raise RequestError(str(exc), reason="planner") from None
 
     def _kill_if_stuck(self, worker: Worker) -> str:
         """Kill ``worker`` if one command has kept it busy for over ``max_step_seconds``; returns a remark."""
@@ -268,62 +321,67 @@ class PlannerCore:
         return f"; worker {worker.index} was stuck for {busy:.1f} s and is restarted"
 
     # ------------------------------------------------------------------------------------------------ act
-    def _budget(self, session: PlanningSession, request: P.ActRequest) -> float | None:
-        """Seconds the planner may think: min(step budget, time_left / steps_left * (1 - margin))."""
-        budgets = []
+    def _budget(self, session: PlanningSession, request: P.ActRequest) -> float:
+        """Seconds the planner may think: min(step budget, time_left / steps_left * (1 - margin), max_step_seconds)."""
+        budgets = [self.settings.max_step_seconds]
         if session.step_seconds is not None:
             budgets.append(session.step_seconds)
         if request.time_left is not None:
             budgets.append(request.time_left / request.steps_left * (1.0 - self.settings.margin))
-        return min(budgets) if budgets else None
+        return min(budgets)
 
     def _act(self, session: PlanningSession, request: P.ActRequest) -> P.ActionReply:
         start = time.monotonic()
-        mdp = session.instance.mdp
+        info = session.instance.info
         if request.step != session.next_step:
             raise RequestError(f"step {request.step} is out of order: session {session.sid} expects step "
                                f"{session.next_step}", "step")
-        state = P.state_vector(request.state, mdp.state_names, mdp.cardinality)
+        state = P.state_vector(request.state, info.state_names, info.cardinality)
         budget = self._budget(session, request)
-        deadline = None if budget is None else start + budget
-        wait = self.settings.max_step_seconds if budget is None else budget + self.settings.overrun_grace
+        wait = budget + self.settings.overrun_grace
         fallback = None
-        diagnostics: dict[str, Any] = {}
-        action = 0
         try:
             self._ensure_agent(session)
-            future = session.worker.submit("act", session.sid, state.tolist(), request.steps_left, deadline,
+            future = session.worker.submit("act", session.sid, state.tolist(), request.steps_left, start + budget,
                                            start + wait)
             action, diagnostics = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
         except FutureTimeout:
-            fallback = f"overrun: no decision within {wait:.3f} s (budget {budget}); played noop"
+            fallback = f"overrun: no decision within {wait:.3f} s (budget {budget:.3f} s); played noop"
             fallback += self._kill_if_stuck(session.worker)
-        except (RuntimeError, WorkerDied, RequestError) as exc:
-            fallback = f"planner failed: {exc}; played noop"
-        if fallback is not None:
             action, diagnostics = 0, {"fallback": fallback}
+        except (CommandFailed, WorkerDied, RequestError) as exc:
+            trace = getattr(exc, "traceback", "")
+            self.log("decision_failed", session=session.sid, step=request.step, agent=session.agent,
+                     message=str(exc), traceback=trace)
+            raise RequestError(f"planner {session.agent} failed at step {request.step} of session {session.sid}: "
+                               f"{exc}", reason="planner") from None
         seconds = time.monotonic() - start
         session.next_step = request.step + 1
         self.log("decision", session=session.sid, step=request.step, action=int(action),
-                 action_name=mdp.action_name(int(action)), seconds=round(seconds, 6),
+                 action_name=info.action_name(int(action)), seconds=round(seconds, 6),
                  budget=budget, value=diagnostics.get("value"), iterations=diagnostics.get("iterations"),
                  fallback=fallback)
-        return P.ActionReply(session.sid, request.step, P.action_mapping(mdp.action_fluents, mdp.actions[action]),
+        return P.ActionReply(session.sid, request.step, P.action_mapping(info.action_fluents, info.actions[action]),
                              int(action), seconds, P.json_safe(diagnostics))
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def _drop(self, session: PlanningSession, why: str) -> None:
+        key = session.instance.key
         with self._lock:
             self._sessions.pop(session.sid, None)
-        if session.worker.alive and session.worker.generation == session.worker_generation:
+            current = session.worker.generation == session.worker_generation
+            if current and not any(s.worker is session.worker and s.instance.key == key
+                                   for s in self._sessions.values()):
+                session.worker.loaded.discard(key)          # the worker releases it with its last session
+        if session.worker.alive and current:
             session.worker.submit("drop", session.sid)
-        self.log(why, session=session.sid, steps=session.next_step)
+        self.log(why, session=session.sid, steps=session.next_step, client=session.client)
 
     def expire_idle(self, now: float | None = None) -> list[str]:
-        """Drop sessions idle for longer than ``session_ttl``; returns their ids."""
+        """Drop usable sessions idle for longer than ``session_ttl``; returns their ids."""
         now = time.monotonic() if now is None else now
         with self._lock:
-            stale = [s for s in self._sessions.values() if now - s.last_used > self.settings.session_ttl]
+            stale = [s for s in self._sessions.values() if s.ready and now - s.last_used > self.settings.session_ttl]
         expired = []
         for session in stale:
             if session.lock.acquire(blocking=False):
@@ -337,4 +395,3 @@ class PlannerCore:
     @property
     def n_sessions(self) -> int:
         return len(self._sessions)
-

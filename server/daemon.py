@@ -2,20 +2,30 @@
 
 Keys (``<id>`` is the planner id): requests go to ``ippc/planner/<id>/rpc`` (a ``get`` whose payload is one
 ``server.protocol`` request; the reply is one encoded reply), and ``ippc/planner/<id>/alive`` is the daemon's
-liveliness token. Queries arrive on a FIFO channel, a loop thread hands each to a thread pool, and the threads
-block on the worker processes (planning never runs on Zenoh's threads nor in this process).
+liveliness token. Queries arrive on a FIFO channel, a loop thread hands each to a pool of request threads, and the
+threads block on the worker and compiler processes (planning and compiling never run on Zenoh's threads nor in this
+process). Request threads are daemon threads: the interpreter never waits for one at exit.
+
+Payload sizes: zenoh hands a query over only once its payload is complete, so the earliest check is on the
+delivered ``ZBytes``, before it is copied or decoded (``max_payload_bytes``). Zenoh's own receive limit
+(``transport/link/rx/max_message_size``) is set to ``RX_LIMIT_FACTOR`` times that, as a backstop against absurd
+payloads; it does not give the client an error (the query just times out) and, measured with eclipse-zenoh 1.10.2
+on loopback, it drops only the first oversized message of a link, so it is no substitute for the check here.
 
 Shutdown on SIGINT/SIGTERM: the token is withdrawn and new requests get an error reply; in-flight steps get
-``shutdown_grace`` seconds to finish; then the workers stop (abandoned steps fail), Zenoh closes, exit status 0.
+``shutdown_grace`` seconds to finish; then compilations are killed, the workers get one second to exit and are
+killed, the queryable and Zenoh close, exit status 0: the daemon is gone a few seconds after the grace period,
+whatever its requests were doing, and no child process outlives it.
 """
 
 from __future__ import annotations
 
+import json
+import queue
 import signal
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TextIO
 
 from server.config import ConfigError, DaemonSettings, key_of, zenoh_message
@@ -24,6 +34,8 @@ from server.pool import WorkerPool
 
 READY = "IPPC-PLANNER-READY"
 _QUEUE = 4096
+RX_LIMIT_FACTOR = 4
+_MiB = 2**20
 
 
 def _check_default_agent(settings: DaemonSettings) -> None:
@@ -46,8 +58,10 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     except OSError as exc:
         raise ConfigError(f"cannot open the log file {settings.log_file}: {exc.strerror}") from None
     log = JsonLog(log_file or log_stream or sys.stderr)
+    limit_receive_size(zenoh_config, settings.max_payload_bytes)
     pool = WorkerPool(settings.workers, settings.agents)        # spawn before zenoh.open, as the notes advise
-    executor = ThreadPoolExecutor(max_workers=max(8, 4 * settings.workers + 16), thread_name_prefix="ippc-req")
+    requests = RequestThreads(max(8, 4 * settings.workers + 16))
+    core: PlannerCore | None = None
     try:
         core = PlannerCore(settings, pool, log)
         try:
@@ -58,7 +72,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
             queryable = session.declare_queryable(key_of(settings.planner_id, "rpc"),
                                                   zenoh.handlers.FifoChannel(_QUEUE))
             token = session.liveliness().declare_token(key_of(settings.planner_id, "alive"))
-            loop = threading.Thread(target=_query_loop, args=(queryable, executor, core), daemon=True,
+            loop = threading.Thread(target=_query_loop, args=(queryable, requests, core), daemon=True,
                                     name="ippc-queries")
             loop.start()
             reaper = threading.Thread(target=_reap, args=(core, stop), daemon=True, name="ippc-reaper")
@@ -73,14 +87,18 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
             core.accepting = False
             token.undeclare()
             finished = core.wait_idle(settings.shutdown_grace)
+            core.close()                        # compilations are killed: their requests fail now
             pool.stop(timeout=1.0)              # abandoned steps fail now, so their threads reply and end
-            executor.shutdown(wait=True, cancel_futures=True)
+            replied = core.wait_idle(1.0)
+            requests.stop()
             queryable.undeclare()
             loop.join(2.0)
-            log("stopped", planner=settings.planner_id, in_flight_finished=finished)
+            log("stopped", planner=settings.planner_id, in_flight_finished=finished, all_replied=replied)
     finally:
+        if core is not None:
+            core.close()
         pool.stop(timeout=1.0)
-        executor.shutdown(wait=False, cancel_futures=True)
+        requests.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if log_file:
@@ -88,19 +106,57 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     return 0
 
 
-def _query_loop(queryable: Any, executor: ThreadPoolExecutor, core: PlannerCore) -> None:
-    """Hand every query to the thread pool; ends when the queryable is undeclared or the session closes."""
+def limit_receive_size(zenoh_config: Any, max_payload_bytes: int) -> None:
+    """Set zenoh's receive limit to ``RX_LIMIT_FACTOR * max_payload_bytes`` (at least 1 MiB), unless the config
+    file sets one (a backstop only: see the module docstring)."""
+    key = "transport/link/rx/max_message_size"
+    default = json.loads(type(zenoh_config)().get_json(key))
+    if json.loads(zenoh_config.get_json(key)) == default:
+        zenoh_config.insert_json5(key, str(max(_MiB, RX_LIMIT_FACTOR * max_payload_bytes)))
+
+
+class RequestThreads:
+    """``n`` daemon threads answering the queries put on a queue (``put``); ``stop`` ends them without waiting for
+    the ones still busy (they are daemon threads: a request stuck on a dead process never holds up the exit)."""
+
+    def __init__(self, n: int) -> None:
+        self._queue: queue.SimpleQueue[tuple[Any, PlannerCore] | None] = queue.SimpleQueue()
+        self._threads = [threading.Thread(target=self._serve, daemon=True, name=f"ippc-req-{i}") for i in range(n)]
+        self._stopped = False
+        for thread in self._threads:
+            thread.start()
+
+    def put(self, query: Any, core: PlannerCore) -> None:
+        if self._stopped:
+            _answer(query, core)            # finalize the query here: it gets the shutting-down reply
+        else:
+            self._queue.put((query, core))
+
+    def _serve(self) -> None:
+        while (item := self._queue.get()) is not None:
+            _answer(*item)
+
+    def stop(self) -> None:
+        if not self._stopped:
+            self._stopped = True
+            for _ in self._threads:
+                self._queue.put(None)
+
+
+def _query_loop(queryable: Any, requests: RequestThreads, core: PlannerCore) -> None:
+    """Hand every query to the request threads; ends when the queryable is undeclared or the session closes."""
     for query in queryable.handler:
-        try:
-            executor.submit(_answer, query, core)
-        except RuntimeError:            # executor shut down: answer here so the query is finalized
-            _answer(query, core)
+        requests.put(query, core)
 
 
 def _answer(query: Any, core: PlannerCore) -> None:
     with query:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        reply = core.handle(payload)
+        size = 0 if query.payload is None else len(query.payload)
+        if size > core.settings.max_payload_bytes:          # before the payload is copied or decoded
+            reply = core.refuse(f"payload of {size} bytes exceeds the limit of {core.settings.max_payload_bytes} "
+                                "bytes (max_payload_bytes)")
+        else:
+            reply = core.handle(query.payload.to_bytes() if query.payload is not None else b"")
         try:
             query.reply(query.key_expr, reply)
         except Exception as exc:  # noqa: BLE001 -- the client may have gone; keep serving

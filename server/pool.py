@@ -3,7 +3,8 @@
 Each ``Worker`` is one process (``server.worker.worker_main``) behind a duplex pipe. Commands are sent with
 ``submit`` and answered through a ``concurrent.futures.Future``; a reader thread per worker resolves futures by
 request id, so a caller that stops waiting (a planner that overran its deadline) simply abandons its future and the
-late answer is dropped. A worker that dies fails its pending futures with ``WorkerDied``; ``Worker.ensure_alive`` spawns
+late answer is dropped. A command that raised in the worker fails its future with ``CommandFailed`` (message and the
+worker's traceback). A worker that dies fails its pending futures with ``WorkerDied``; ``Worker.ensure_alive`` spawns
 a fresh process (its agents are gone: the daemon re-opens them).
 """
 
@@ -26,8 +27,18 @@ class WorkerDied(IPPCError, RuntimeError):
     """The worker process exited while a command was pending."""
 
 
+class CommandFailed(IPPCError, RuntimeError):
+    """A command raised in the worker: ``str()`` is ``"ExceptionType: message (file:line)"``, ``traceback`` the
+    worker's formatted traceback."""
+
+    def __init__(self, message: str, traceback: str = "") -> None:
+        super().__init__(message)
+        self.traceback = traceback
+
+
 class Worker:
-    """One planning process. ``loaded`` holds the MDP hashes the process already has."""
+    """One planning process. ``loaded`` holds the hashes of the MDPs the daemon believes the process holds (a hint:
+    the daemon resends an MDP the worker reports missing)."""
 
     def __init__(self, index: int, extra_agents: dict[str, str] | None = None) -> None:
         self.index = index
@@ -60,7 +71,8 @@ class Worker:
         return not self._gone.is_set() and self.process.is_alive()
 
     def submit(self, command: str, *args: Any) -> Future:
-        """Send ``command(*args)`` to the process; the future gives its result or raises ``RuntimeError``."""
+        """Send ``command(*args)`` to the process; the future gives its result or raises ``CommandFailed`` /
+        ``WorkerDied``."""
         future: Future = Future()
         with self._lock:
             request_id = next(self._ids)
@@ -88,7 +100,7 @@ class Worker:
             if ok:
                 future.set_result(result)
             else:
-                future.set_exception(RuntimeError(result))
+                future.set_exception(CommandFailed(*result))
         gone.set()
         process.join(1.0)                   # reap it, so that the message can give its exit code
         with self._lock:
@@ -119,18 +131,21 @@ class Worker:
             self.generation += 1
             self._start()
 
-    def stop(self, timeout: float) -> None:
-        """Ask the process to exit, terminate it after ``timeout`` seconds, kill it if it still lingers."""
-        if self.process.is_alive():
+    def request_stop(self) -> None:
+        """Ask the process to exit once its current command is done (no waiting: if another thread is stuck sending
+        to a busy process, the request is skipped and ``stop`` kills it)."""
+        if self.process.is_alive() and self._lock.acquire(timeout=0.5):
             try:
-                with self._lock:
-                    self._conn.send((-1, "stop", ()))
+                self._conn.send((-1, "stop", ()))
             except (BrokenPipeError, OSError):
                 pass
-            self.process.join(timeout)
-        if self.process.is_alive():
-            self.process.terminate()
-            self.process.join(2.0)
+            finally:
+                self._lock.release()
+
+    def stop(self, timeout: float) -> None:
+        """Ask the process to exit, kill it if it has not after ``timeout`` seconds."""
+        self.request_stop()
+        self.process.join(timeout)
         if self.process.is_alive():
             self.process.kill()
             self.process.join(2.0)
@@ -138,14 +153,17 @@ class Worker:
 
 
 class WorkerPool:
-    """``n`` workers; ``least_loaded`` picks the worker for a new session given the session count per worker."""
+    """``n`` workers (the daemon places sessions on them: ``server.core``)."""
 
     def __init__(self, n: int, extra_agents: dict[str, str] | None = None) -> None:
         self.workers = [Worker(i, extra_agents) for i in range(n)]
 
-    def least_loaded(self, load: dict[int, int]) -> Worker:
-        return min(self.workers, key=lambda w: (load.get(w.index, 0), w.index))
-
     def stop(self, timeout: float) -> None:
+        """Ask every worker to exit, wait up to ``timeout`` seconds for all of them together, kill the rest."""
         for worker in self.workers:
-            worker.stop(timeout)
+            worker.request_stop()
+        end = time.monotonic() + timeout
+        for worker in self.workers:
+            worker.process.join(max(0.0, end - time.monotonic()))
+        for worker in self.workers:
+            worker.stop(0.0)

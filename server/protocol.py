@@ -1,20 +1,30 @@
 """The planner daemon's wire protocol: versioned JSON messages, their validation and typed dataclasses.
 
-Every message is one UTF-8 JSON object with ``"schema": 1`` and a ``"type"``. Requests (client -> daemon):
+Every message is one UTF-8 JSON object with ``"schema": 2`` and a ``"type"``. Requests (client -> daemon):
 
 * ``open``   -- ``instance`` (a shipped competition name) or ``domain_text`` + ``instance_text`` (RDDL), optional
-  ``agent``, ``options`` (name -> bool/int/float/str), ``seed`` (episode seed), ``step_seconds`` (per-step budget)
-  and ``client`` (a free-form name for the logs). Reply: ``opened``.
-* ``act``    -- ``session``, ``step`` (0-based, strictly consecutive), ``state``, ``steps_left`` (>= 1) and optional
-  ``time_left`` (seconds available for the ``steps_left`` remaining decisions). ``state`` is either an object
-  ``{fluent: bool}`` naming every state fluent exactly once (an integer value is accepted only for a multi-valued
-  variable), or a list of one integer value per state variable in ``state_names`` order. Reply: ``action``.
-* ``reset``  -- ``session``, optional ``seed`` and ``step`` (the first step of the new episode, 0 unless resuming an
-  episode after a daemon restart). Reply: ``ok``.
-* ``close``  -- ``session``. Reply: ``ok``.
+  ``agent``, ``options`` (name -> bool/int/float/str), ``seed`` (episode seed), ``step_seconds`` (per-step budget),
+  ``client`` (the client's name: per-client quotas and the logs; one program should send one name) and ``timeout``
+  (seconds the client waits for the reply: the daemon abandons the open, and cancels its compilation, after that).
+  Reply: ``opened``, whose ``token`` is the session's secret.
+* ``act``    -- ``session``, ``token``, ``step`` (0-based, strictly consecutive), ``state``, ``steps_left`` (>= 1) and
+  optional ``time_left`` (seconds available for the ``steps_left`` remaining decisions). ``state`` is either an
+  object ``{fluent: bool}`` naming every state fluent exactly once (an integer value is accepted only for a
+  multi-valued variable), or a list of one integer value per state variable in ``state_names`` order. Reply:
+  ``action``.
+* ``reset``  -- ``session``, ``token``, optional ``seed`` and ``step`` (the first step of the new episode, 0 unless
+  resuming an episode after a daemon restart). Reply: ``ok``.
+* ``close``  -- ``session``, ``token``. Reply: ``ok``.
 * ``status`` -- no fields. Reply: ``status``.
 
-Replies (daemon -> client): ``opened``, ``action``, ``ok``, ``status`` and ``error`` (``message``, ``field``).
+The ``token`` of a session is sent only in the ``opened`` reply (which zenoh routes to the requesting client alone)
+and in the payloads of that client's requests, never in a key expression: a session is usable only by who opened it.
+
+Replies (daemon -> client): ``opened``, ``action``, ``ok``, ``status`` and ``error`` (``message``, ``field``,
+``reason``: ``request`` a bad request; ``limit`` beyond a limit of the daemon (an option ceiling, a compile limit:
+asking again is refused again); ``busy`` a quota or capacity of the daemon is used up, or it is shutting down (ask
+again later); ``planner`` the agent failed on this request (raised, or its worker process died); ``internal`` a bug
+in the daemon).
 Anything malformed raises ``ProtocolError`` from the decoders, and the daemon turns it into an ``error`` reply.
 Fluent names follow the FactoredMDP naming rule (``running(c1)``, ``alive(x1,y2)``).
 """
@@ -31,7 +41,9 @@ import numpy as np
 
 from planner.errors import IPPCError
 
-SCHEMA = 1
+SCHEMA = 2
+TOKEN_LENGTH = 64
+REASONS = ("request", "limit", "busy", "planner", "internal")
 DEFAULT_MAX_PAYLOAD = 4 * 1024 * 1024
 _MAX_SHOWN = 80
 
@@ -100,6 +112,10 @@ def _check_keys(obj: Mapping[str, Any], allowed: set[str], kind: str) -> None:
         raise ProtocolError(f"{kind} message has unknown field(s) {', '.join(map(repr, unknown))}", unknown[0])
 
 
+def _token(obj: Mapping[str, Any]) -> str:
+    return _req_str(obj, "token", max_len=TOKEN_LENGTH)
+
+
 def _options(obj: Mapping[str, Any]) -> dict[str, bool | int | float | str]:
     value = obj.get("options")
     if value is None:
@@ -127,6 +143,7 @@ class OpenRequest:
     seed: int | None = None
     step_seconds: float | None = None
     client: str | None = None
+    timeout: float | None = None
 
     @classmethod
     def parse(cls, obj: Mapping[str, Any]) -> OpenRequest:
@@ -143,7 +160,8 @@ class OpenRequest:
                    agent=_req_str(obj, "agent", optional=True, max_len=100), options=_options(obj),
                    seed=_req_int(obj, "seed", minimum=0, optional=True),
                    step_seconds=_req_seconds(obj, "step_seconds", positive=True),
-                   client=_req_str(obj, "client", optional=True, max_len=200))
+                   client=_req_str(obj, "client", optional=True, max_len=200),
+                   timeout=_req_seconds(obj, "timeout", positive=True))
 
 
 @dataclass(frozen=True)
@@ -152,6 +170,7 @@ class ActRequest:
 
     TYPE: ClassVar[str] = "act"
     session: str
+    token: str
     step: int
     state: dict[str, bool | int] | list[int]
     steps_left: int
@@ -168,7 +187,8 @@ class ActRequest:
         else:
             raise ProtocolError(f"field 'state' must be an object fluent -> bool or a list of integers, "
                                 f"got {_show(state)}", "state")
-        return cls(session=_req_str(obj, "session", max_len=100), step=_req_int(obj, "step", minimum=0),
+        return cls(session=_req_str(obj, "session", max_len=100), token=_token(obj),
+                   step=_req_int(obj, "step", minimum=0),
                    state=state, steps_left=_req_int(obj, "steps_left", minimum=1),
                    time_left=_req_seconds(obj, "time_left", positive=False))
 
@@ -179,6 +199,7 @@ class ResetRequest:
 
     TYPE: ClassVar[str] = "reset"
     session: str
+    token: str
     seed: int | None = None
     step: int = 0
 
@@ -186,7 +207,7 @@ class ResetRequest:
     def parse(cls, obj: Mapping[str, Any]) -> ResetRequest:
         _check_keys(obj, {f.name for f in fields(cls)}, cls.TYPE)
         step = _req_int(obj, "step", minimum=0, optional=True)
-        return cls(session=_req_str(obj, "session", max_len=100),
+        return cls(session=_req_str(obj, "session", max_len=100), token=_token(obj),
                    seed=_req_int(obj, "seed", minimum=0, optional=True), step=0 if step is None else step)
 
 
@@ -196,11 +217,12 @@ class CloseRequest:
 
     TYPE: ClassVar[str] = "close"
     session: str
+    token: str
 
     @classmethod
     def parse(cls, obj: Mapping[str, Any]) -> CloseRequest:
-        _check_keys(obj, {"session"}, cls.TYPE)
-        return cls(session=_req_str(obj, "session", max_len=100))
+        _check_keys(obj, {"session", "token"}, cls.TYPE)
+        return cls(session=_req_str(obj, "session", max_len=100), token=_token(obj))
 
 
 @dataclass(frozen=True)
@@ -222,10 +244,12 @@ _REQUESTS: dict[str, Any] = {c.TYPE: c for c in (OpenRequest, ActRequest, ResetR
 # ----------------------------------------------------------------------------------------------------- replies
 @dataclass(frozen=True)
 class OpenedReply:
-    """A session was opened: its id, the daemon's id, the fluent names, horizon, agent and resolved options."""
+    """A session was opened: its id and secret ``token``, the daemon's id, the fluent names, horizon, agent and
+    resolved options."""
 
     TYPE: ClassVar[str] = "opened"
     session: str
+    token: str
     planner: str
     instance: str
     state_names: list[str]
@@ -240,7 +264,8 @@ class OpenedReply:
 class ActionReply:
     """The decision of one step: the action as fluent -> bool, its flat index, seconds and diagnostics.
 
-    ``diagnostics["fallback"]`` is set when the planner failed or overran and noop was played instead.
+    ``diagnostics["fallback"]`` is set when the planner overran its deadline and noop was played instead (by design:
+    a late decision is useless to the simulator); a planner that fails gets an ``error`` reply instead.
     """
 
     TYPE: ClassVar[str] = "action"
@@ -274,11 +299,13 @@ class StatusReply:
 
 @dataclass(frozen=True)
 class ErrorReply:
-    """The request failed; ``message`` names the problem and ``field`` the offending field, if any."""
+    """The request failed; ``message`` names the problem, ``field`` the offending field (if any) and ``reason`` one of
+    ``REASONS``."""
 
     TYPE: ClassVar[str] = "error"
     message: str
     field: str | None = None
+    reason: str = "request"
 
 
 Reply = OpenedReply | ActionReply | OkReply | StatusReply | ErrorReply

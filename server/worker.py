@@ -1,17 +1,21 @@
 """The planning worker process: holds MDPs and agents, runs one command at a time.
 
 Started with the multiprocessing *spawn* context (never fork: the parent has Zenoh open). It reads
-``(request_id, command, args)`` tuples from its pipe and answers ``(request_id, ok, result)``, where a failed
-command's result is ``"ExceptionType: message"``. Commands:
+``(request_id, command, args)`` tuples from its pipe and answers ``(request_id, ok, result)``. Commands:
 
 * ``open (session, mdp_hash, npz_bytes | None, agent, options)`` -> resolved agent options; ``npz_bytes`` is sent
-  the first time a worker sees an MDP (``FactoredMDP.save`` format), later sessions reuse the worker's copy.
+  the first time a worker sees an MDP (``FactoredMDP.save`` format), later sessions reuse the worker's copy; without
+  the bytes, an MDP the worker does not hold (it released it) fails with ``MissingMDP`` and the daemon sends them.
 * ``reset (session, seed)`` -> None
 * ``act (session, state list, steps_left, deadline, abandon_at)`` -> ``(action_index, diagnostics dict)``; a request
   still queued at ``abandon_at`` (the daemon already answered noop for it) is skipped, so a planner that overruns
   does not leave a growing backlog behind it.
-* ``drop (session,)`` -> None
+* ``drop (session,)`` -> None; the session's MDP is released when no other session of this worker uses it.
+* ``held ()`` -> the hashes of the MDPs this worker holds.
 * ``stop ()`` -> the worker exits.
+
+A failed command's result is ``(message, traceback)``: ``"ExceptionType: message (file:line)"`` and the formatted
+traceback, for the daemon's log. The worker exits as soon as the daemon is gone (``server.process``).
 """
 
 from __future__ import annotations
@@ -26,6 +30,12 @@ from typing import Any
 
 import numpy as np
 
+from server.process import exit_with_parent
+
+
+class MissingMDP(KeyError):
+    """``open`` without the MDP's bytes for an MDP this worker does not hold."""
+
 
 def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
     """Serve commands from ``conn`` until ``stop`` or until the parent goes away.
@@ -33,33 +43,47 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
     ``extra_agents`` (name -> ``"module:Class"``) are added to the agent registry first.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the daemon decides when workers stop
+    exit_with_parent()
     from planner.agents import REGISTRY, build_agent
     from planner.mdp import FactoredMDP
 
     REGISTRY.update(extra_agents)
     mdps: dict[str, FactoredMDP] = {}
-    agents: dict[str, Any] = {}
+    agents: dict[str, tuple[Any, str]] = {}        # session -> (agent, hash of its MDP)
+
+    def release_unused(mdp_hash: str) -> None:
+        if all(used != mdp_hash for _, used in agents.values()):
+            mdps.pop(mdp_hash, None)
 
     def open_session(session: str, mdp_hash: str, npz: bytes | None, agent: str, options: dict[str, Any]) -> Any:
-        if npz is not None and mdp_hash not in mdps:
+        if mdp_hash not in mdps:
+            if npz is None:
+                raise MissingMDP(f"this worker does not hold MDP {mdp_hash[:16]}")
             mdps[mdp_hash] = FactoredMDP.load(io.BytesIO(npz))
-        built = build_agent(agent, mdps[mdp_hash], **options)
-        agents[session] = built
+        try:
+            built = build_agent(agent, mdps[mdp_hash], **options)
+        except BaseException:
+            release_unused(mdp_hash)
+            raise
+        agents[session] = (built, mdp_hash)
         return dict(built.config)
 
     def act(session: str, state: list[int], steps_left: int, deadline: float | None,
             abandon_at: float | None) -> Any:
         if abandon_at is not None and time.monotonic() > abandon_at:
             raise TimeoutError("request was abandoned by the daemon before this worker got to it")
-        agent = agents[session]
+        agent = agents[session][0]
         index = agent.act(np.asarray(state, dtype=np.int64), steps_left, deadline)
         return index, agent.last.as_dict()
 
     def drop(session: str) -> None:
-        agents.pop(session, None)
+        entry = agents.pop(session, None)
+        if entry is not None:
+            release_unused(entry[1])
 
     commands: dict[str, Callable[..., Any]] = {
-        "open": open_session, "reset": lambda session, seed: agents[session].reset(seed), "act": act, "drop": drop}
+        "open": open_session, "reset": lambda session, seed: agents[session][0].reset(seed), "act": act,
+        "drop": drop, "held": lambda: sorted(mdps)}
     while True:
         try:
             request_id, command, args = conn.recv()
@@ -74,7 +98,7 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
             last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
             where = "" if isinstance(exc, ValueError) or last is None else \
                 f" ({last.filename.rsplit('/', 1)[-1]}:{last.lineno})"
-            result = (request_id, False, f"{type(exc).__name__}: {exc}{where}")
+            result = (request_id, False, (f"{type(exc).__name__}: {exc}{where}", traceback.format_exc()[-20000:]))
         try:
             conn.send(result)
         except (BrokenPipeError, OSError):

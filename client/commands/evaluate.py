@@ -105,7 +105,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"ippc: error: {exc}\nippc: the episodes stored so far are kept; rerun the command to resume",
               file=sys.stderr)
         return 2
-    print(f"played {summary.played} episodes ({summary.failed} failed) into {args.db}")
+    overruns = f"; {summary.overruns} decisions were noop after a deadline overrun" if summary.overruns else ""
+    print(f"played {summary.played} episodes ({summary.failed} failed{overruns}) into {args.db}")
     return 1 if summary.failed else 0
 
 

@@ -25,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_play(args: argparse.Namespace) -> int:
+    """Play the episodes; exit status 1 if any of them failed (an agent that failed a decision)."""
     from client.daemon.play import play
 
     mdp = load_instance(args.instance)
@@ -33,19 +34,33 @@ def run_play(args: argparse.Namespace) -> int:
     def show(e: int, played) -> None:
         ep = played.episode
         seconds = ep.decision_seconds
+        planners = ",".join(dict.fromkeys(played.planners))
+        if played.failed:
+            print(f"episode {e:3d}  seed {ep.seed:6d}  FAILED after {len(ep.actions)} steps: {played.error}  planner "
+                  f"{planners}", flush=True)
+            return
         extra = f"  reconnects {played.reconnects}" if played.reconnects else ""
-        extra += f"  noop fallbacks {played.fallbacks}" if played.fallbacks else ""
+        extra += f"  noop after deadline overrun {played.fallbacks}" if played.fallbacks else ""
         print(f"episode {e:3d}  seed {ep.seed:6d}  return {ep.total:12.4f}  decision mean "
-              f"{1000 * seconds.mean():8.2f} ms  max {1000 * seconds.max():8.2f} ms  planner "
-              f"{','.join(dict.fromkeys(played.planners))}{extra}", flush=True)
+              f"{1000 * seconds.mean():8.2f} ms  max {1000 * seconds.max():8.2f} ms  planner {planners}{extra}",
+              flush=True)
 
     print(f"{mdp.name}: {args.episodes} episodes, {agent_label}, via {args.endpoint}")
     report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=args.agent,
                   options=agent_options(args), planner_id=args.planner_id, timeout=args.timeout,
                   zenoh_config=args.zenoh_config, reconnect_seconds=args.reconnect,
                   step_seconds=args.step_seconds, on_episode=show)
-    mean, se = report.mean_se()
-    all_seconds = [s for e in report.episodes for s in e.episode.decision_seconds]
-    print(f"{report.instance} {report.agent}: mean return {mean:.4f} ± {se:.4f} (SE, {len(report.episodes)} "
-          f"episodes); median decision {1000 * sorted(all_seconds)[len(all_seconds) // 2]:.2f} ms")
+    played = [e for e in report.episodes if not e.failed]
+    decisions = sum(len(e.episode.actions) for e in report.episodes)
+    overruns = sum(e.fallbacks for e in report.episodes)
+    print(f"noop after deadline overrun: {overruns} of {decisions} decisions")
+    if played:
+        mean, se = report.mean_se()
+        all_seconds = sorted(s for e in played for s in e.episode.decision_seconds)
+        print(f"{report.instance} {report.agent}: mean return {mean:.4f} ± {se:.4f} (SE, {len(played)} episodes); "
+              f"median decision {1000 * all_seconds[len(all_seconds) // 2]:.2f} ms")
+    if report.failed:
+        print(f"{report.instance} {report.agent}: {len(report.failed)} of {len(report.episodes)} episodes FAILED "
+              f"(the agent failed a decision; see above and the daemon's log)")
+        return 1
     return 0

@@ -7,6 +7,10 @@ seed, exactly as ``planner.simulator.run_episode`` does in-process, so a daemon 
 If the daemon dies mid-episode and ``reconnect_seconds > 0``, the client keeps its state, waits up to that long
 for a daemon (the same one restarted, or another), opens a new session, resets its agent with the episode seed
 at the current step, and continues the episode from there.
+
+A decision the agent failed (``DecisionFailed``: it raised, or its worker died) fails its episode: the episode is
+reported as failed with the error and has no return, the other episodes go on. A decision the daemon answered with
+noop because the planner overran its deadline is played and counted (``PlayedEpisode.fallbacks``).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from client.daemon.session import PlannerSession, PlannerUnavailable
+from client.daemon.session import DecisionFailed, PlannerSession, PlannerUnavailable
 from client.stats import mean_se
 from planner.errors import UsageError
 from planner.mdp import FactoredMDP
@@ -28,12 +32,19 @@ from planner.simulator import Episode, Simulator
 
 @dataclass(frozen=True)
 class PlayedEpisode:
-    """One episode played through the daemon; ``reconnects`` counts the sessions reopened mid-episode."""
+    """One episode played through the daemon; ``reconnects`` counts the sessions reopened mid-episode, ``fallbacks``
+    the decisions answered with noop after a deadline overrun. A failed episode has the ``error`` of the decision
+    that failed and ``episode`` holds the steps played before it."""
 
     episode: Episode
     planners: tuple[str, ...]
     reconnects: int
     fallbacks: int
+    error: str | None = None
+
+    @property
+    def failed(self) -> bool:
+        return self.error is not None
 
 
 @dataclass
@@ -46,10 +57,18 @@ class PlayReport:
 
     @property
     def returns(self) -> np.ndarray:
-        return np.array([e.episode.total for e in self.episodes])
+        """The returns of the episodes that did not fail."""
+        return np.array([e.episode.total for e in self.episodes if not e.failed])
+
+    @property
+    def failed(self) -> list[PlayedEpisode]:
+        return [e for e in self.episodes if e.failed]
 
     def mean_se(self) -> tuple[float, float]:
-        """Mean return and its standard error (0 with one episode)."""
+        """Mean return of the episodes that did not fail and its standard error (0 with one episode; NaN without
+        any)."""
+        if not len(self.returns):
+            return math.nan, math.nan
         mean, se = mean_se(self.returns.tolist())
         return mean, 0.0 if math.isnan(se) else se
 
@@ -86,13 +105,16 @@ def play_episode(planner: _Planner, mdp: FactoredMDP, seed: int, max_reconnects:
     state = sim.reset()
     states, actions, rewards, seconds = [state], [], [], []
     planners, reconnects, fallbacks = [planner.session.planner_id], 0, 0
-    t, needs_reset = 0, True
+    t, needs_reset, error = 0, True, None
     while t < mdp.horizon:
         try:
             if needs_reset:
                 planner.session.start_episode(seed, step=t)
                 needs_reset = False
             reply = planner.session.act(t, state, mdp.horizon - t)
+        except DecisionFailed as exc:
+            error = f"step {t}: {exc}"
+            break
         except PlannerUnavailable as exc:
             if reconnects >= max_reconnects:
                 raise
@@ -114,7 +136,7 @@ def play_episode(planner: _Planner, mdp: FactoredMDP, seed: int, max_reconnects:
         t += 1
     episode = Episode(seed=int(seed), states=np.array(states), actions=np.array(actions, dtype=np.int64),
                       rewards=np.array(rewards, dtype=np.float64), decision_seconds=np.array(seconds))
-    return PlayedEpisode(episode, tuple(planners), reconnects, fallbacks)
+    return PlayedEpisode(episode, tuple(planners), reconnects, fallbacks, error)
 
 
 def play(mdp: FactoredMDP, *, episodes: int, seed: int, endpoint: str, agent: str | None = None,

@@ -6,12 +6,17 @@
 
 The client opens its own Zenoh session in client mode (connected to ``endpoint``: a daemon or a router), finds
 the daemon (``planner_id``, or the least loaded one that ``discover_planners`` reports), opens a planning session
-and then sends one request per call. ``PlannerUnavailable`` is raised when nothing answers within ``timeout``
-(no daemon, a daemon that died, a timeout); ``PlannerError`` when the daemon answers with an error.
+and then sends one request per call, with the session's secret token (which only this object knows). The client
+name sent to the daemon is ``<client_name>@<host>:<pid>``: the daemon's per-client quotas count every session of one
+process together. ``PlannerUnavailable`` is raised when nothing answers within ``timeout`` (no daemon, a daemon that
+died, a timeout); ``PlannerError`` when the daemon answers with an error, ``DecisionFailed`` (a ``PlannerError``) when
+that error is the agent failing on the request.
 """
 
 from __future__ import annotations
 
+import os
+import socket
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -28,11 +33,22 @@ class PlannerUnavailable(IPPCError, RuntimeError):
 
 
 class PlannerError(IPPCError, RuntimeError):
-    """The daemon answered with an error; ``field`` names the offending request field, if any."""
+    """The daemon answered with an error; ``field`` names the offending request field, if any, and ``reason`` is one of
+    ``server.protocol.REASONS``."""
 
-    def __init__(self, message: str, field: str | None = None) -> None:
+    def __init__(self, message: str, field: str | None = None, reason: str = "request") -> None:
         super().__init__(message)
         self.field = field
+        self.reason = reason
+
+
+class DecisionFailed(PlannerError):
+    """The agent failed on the request (it raised, or its worker process died): a failed decision, never a noop."""
+
+
+def _client_name(name: str | None) -> str:
+    """The name this process gives the daemon: ``<name>@<host>:<pid>`` (``python`` when ``name`` is None)."""
+    return f"{name or 'python'}@{socket.gethostname()}:{os.getpid()}"
 
 
 @dataclass(frozen=True)
@@ -141,7 +157,8 @@ def _request(zs: Any, planner_id: str, message: P.Request, timeout: float) -> P.
             except P.ProtocolError as exc:
                 raise PlannerError(f"planner {planner_id} sent an unreadable reply: {exc}") from None
             if isinstance(decoded, P.ErrorReply):
-                raise PlannerError(f"planner {planner_id}: {decoded.message}", decoded.field)
+                kind = DecisionFailed if decoded.reason == "planner" else PlannerError
+                raise kind(f"planner {planner_id}: {decoded.message}", decoded.field, decoded.reason)
             return decoded
         text = reply.err.payload.to_string() if reply.err is not None else "?"
         if text == "Timeout":
@@ -180,6 +197,7 @@ class PlannerSession:
 
     ``state_names``/``action_fluents``/``horizon``/``cardinality`` describe the compiled instance; ``agent`` and
     ``options`` are what the daemon resolved. ``step_seconds`` asks for an explicit per-step planning budget.
+    ``client_name`` names the program to the daemon (sent as ``<client_name>@<host>:<pid>``).
     """
 
     def __init__(self, *, endpoint: str = DEFAULT_ENDPOINT, instance: str | None = None,
@@ -200,13 +218,15 @@ class PlannerSession:
             self.planner_id: str = planner_id
             request = P.OpenRequest(instance=instance, domain_text=domain_text, instance_text=instance_text,
                                     agent=agent, options=dict(options or {}), seed=seed,
-                                    step_seconds=step_seconds, client=client_name)
+                                    step_seconds=step_seconds, client=_client_name(client_name),
+                                    timeout=self.timeout)
             opened = _expect(self._send(request), P.OpenedReply, planner_id)
         except BaseException:
             _close_quietly(self._zs)
             self._closed = True
             raise
         self.session_id: str = opened.session
+        self._token: str = opened.token
         self.instance: str = opened.instance
         self.state_names: tuple[str, ...] = tuple(opened.state_names)
         self.cardinality: tuple[int, ...] = tuple(opened.cardinality)
@@ -236,7 +256,7 @@ class PlannerSession:
     # ------------------------------------------------------------------------------------------------ calls
     def start_episode(self, seed: int | None = None, *, step: int = 0) -> None:
         """Reset the agent with ``seed``; the next ``act`` must be at ``step`` (0, or the step to resume at)."""
-        _expect(self._send(P.ResetRequest(self.session_id, seed, step)), P.OkReply, self.planner_id)
+        _expect(self._send(P.ResetRequest(self.session_id, self._token, seed, step)), P.OkReply, self.planner_id)
 
     def act(self, step: int, state: Mapping[str, bool] | Sequence[int] | np.ndarray, steps_left: int,
             time_left: float | None = None) -> ActReply:
@@ -250,7 +270,7 @@ class PlannerSession:
         else:
             wire = [_plain(v) for v in (state.tolist() if isinstance(state, np.ndarray) else state)]
         budget = 0.0 if time_left is None else float(time_left) / max(1, int(steps_left))
-        request = P.ActRequest(self.session_id, int(step), wire, int(steps_left),
+        request = P.ActRequest(self.session_id, self._token, int(step), wire, int(steps_left),
                                None if time_left is None else float(time_left))
         if self._closed:
             raise PlannerUnavailable("this PlannerSession is closed")
@@ -269,7 +289,7 @@ class PlannerSession:
         if self._closed:
             return
         try:
-            _request(self._zs, self.planner_id, P.CloseRequest(self.session_id), min(self.timeout, 2.0))
+            _request(self._zs, self.planner_id, P.CloseRequest(self.session_id, self._token), min(self.timeout, 2.0))
         except (PlannerUnavailable, PlannerError):
             pass
         finally:

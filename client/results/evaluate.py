@@ -27,6 +27,7 @@ class EvaluationSummary:
     skipped: int = 0
     played: int = 0
     failed: int = 0
+    overruns: int = 0           # decisions a daemon answered with noop after a deadline overrun
     duplicates: int = 0
     run_ids: list[int] = field(default_factory=list)
 
@@ -93,6 +94,7 @@ def evaluate(store: Store, runner: EpisodeRunner, jobs: list[EpisodeJob], summar
                 bar.update(1)
                 continue
             summary.played += 1
+            summary.overruns += sum("fallback" in step.diagnostics for step in record.steps)
             if record.status != "ok":
                 summary.failed += 1
                 bar.write(f"episode {record.index} of run {record.run_id} on {record.instance} failed: "

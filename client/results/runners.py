@@ -8,9 +8,8 @@ agent, so its result cannot depend on which episodes a worker played before.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
-import os
-import threading
 from collections.abc import Callable, Iterable, Iterator
 from typing import TYPE_CHECKING, Any
 
@@ -20,6 +19,7 @@ from client.results.episodes import AgentDecider, Decision, EpisodeJob, RunnerUn
 from client.results.instances import InstanceRef, load_mdp
 from client.results.store import EpisodeRecord
 from planner.errors import UsageError
+from server.process import exit_with_parent
 
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
@@ -47,23 +47,6 @@ def play_local_job(job: EpisodeJob, version: str) -> EpisodeRecord:
     except Exception as exc:  # noqa: BLE001 - e.g. an agent that refuses the instance: recorded, evaluation goes on
         return failed_record(job, f"building the agent: {type(exc).__name__}: {exc}", version)
     return play_episode(mdp, AgentDecider(agent), job, version)
-
-
-def _exit_with_parent() -> None:
-    """Pool worker initializer: exit as soon as the parent process dies (even by SIGKILL).
-
-    A spawn worker holds both ends of the executor's call queue, so it never sees EOF and would otherwise block
-    forever as an orphan; ``parent_process().join()`` waits on the parent's sentinel instead.
-    """
-    parent = multiprocessing.parent_process()
-    if parent is None:
-        return
-
-    def watch() -> None:
-        parent.join()
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
 class InProcessRunner:
@@ -121,7 +104,7 @@ class ProcessPoolRunner:
     def run(self, jobs: list[EpisodeJob]) -> Iterator[EpisodeRecord]:
         context = multiprocessing.get_context("spawn")
         executor = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=context,
-                                          initializer=_exit_with_parent)
+                                          initializer=exit_with_parent)
         try:
             yield from completed_in_turn(lambda job: executor.submit(play_local_job, job, self.version), jobs,
                                          2 * self.workers)
@@ -131,22 +114,35 @@ class ProcessPoolRunner:
 
 # ------------------------------------------------------------------------------------------------ daemons
 class SessionDecider:
-    """A planning session on a daemon. A planner that raised there (the daemon then plays noop and says so in
-    ``diagnostics["fallback"]``) fails the episode, as it would in-process; an overrun noop is kept and recorded."""
+    """A planning session on a daemon. A planner that raised there (``DecisionFailed``) fails the episode, as it would
+    in-process; an overrun noop (``diagnostics["fallback"]``) is kept and recorded with the step. A daemon that is
+    busy (a quota used up, shutting down) is not the agent's fault: ``RunnerUnavailable``, the episode is retried."""
 
     def __init__(self, session: Any) -> None:
         self.session = session
 
     def start_episode(self, seed: int) -> None:
-        self.session.start_episode(seed)
+        with _busy_is_unavailable():
+            self.session.start_episode(seed)
 
     def decide(self, t: int, state: np.ndarray, steps_left: int, step_seconds: float | None) -> Decision:
-        reply = self.session.act(t, state, steps_left)
-        fallback = str(reply.diagnostics.get("fallback", ""))
-        if fallback.startswith("planner failed"):
-            raise RuntimeError(f"on planner {self.session.planner_id}: {fallback}")
+        with _busy_is_unavailable():
+            reply = self.session.act(t, state, steps_left)
         diagnostics = {k: v for k, v in reply.diagnostics.items() if k not in ("action", "seconds")}
         return Decision(int(reply.action_index), float(reply.decision_seconds), diagnostics)
+
+
+@contextlib.contextmanager
+def _busy_is_unavailable() -> Iterator[None]:
+    """A daemon answering ``busy`` (``PlannerError.reason``) becomes ``RunnerUnavailable``."""
+    from client.daemon.session import PlannerError
+
+    try:
+        yield
+    except PlannerError as exc:
+        if exc.reason == "busy":
+            raise RunnerUnavailable(str(exc)) from None
+        raise
 
 
 def play_daemon_job(job: EpisodeJob, version: str, endpoint: str, timeout: float,
@@ -162,6 +158,8 @@ def play_daemon_job(job: EpisodeJob, version: str, endpoint: str, timeout: float
     except PlannerUnavailable as exc:
         raise RunnerUnavailable(str(exc)) from None
     except PlannerError as exc:  # e.g. an agent that refuses the instance: recorded, the evaluation goes on
+        if exc.reason == "busy":
+            raise RunnerUnavailable(str(exc)) from None
         return failed_record(job, f"opening the session: {exc}", version)
     try:
         if session.state_names != mdp.state_names or session.horizon != mdp.horizon:

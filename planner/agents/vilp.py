@@ -26,8 +26,9 @@ OPTIMAL (or that the deadline cut off) gets no LP value, and if no action has on
 immediate reward R(s, a). ``Diagnostics.extra`` records every such event.
 
 Deadline: first actions are solved in index order (noop first; when pruning, the previous action first and then best
-bound first); the first solve of a decision always runs to the end, later ones get the remaining time as GLOP's time
-limit, and no new solve starts once the deadline has passed.
+bound first); every solve gets the time left as GLOP's time limit, the first one included, and no new solve starts
+once the deadline has passed. A decision whose deadline passes before any solve finished plays the best immediate
+reward R(s, a) (``extra["lp_fallback"]`` says so, ``extra["deadline_hit"]`` is set).
 """
 
 from __future__ import annotations
@@ -248,7 +249,7 @@ class VILPAgent(Agent):
             pending.insert(0, lead)
         while pending:
             solved = np.isfinite(unique_values)
-            if deadline is not None and time.monotonic() >= deadline and solved.any():
+            if deadline is not None and time.monotonic() >= deadline:
                 log["deadline_hit"] = True
                 break
             if prune and solved.any():
@@ -261,17 +262,15 @@ class VILPAgent(Agent):
                 pending.sort(key=lambda k: (-bounds[k], first[k]))
             k = pending.pop(0)
             a = int(first[k])
-            # The first solve of a decision is never cut off, so there is always an LP-based action.
-            limit = deadline if solved.any() else None
             model = primary
-            status, value, iters = model.solve(marginals[a], limit)
+            status, value, iters = model.solve(marginals[a], deadline)
             log["solves"] += 1
             log["simplex_iterations"] += iters
             if status == pywraplp.Solver.INFEASIBLE and use_inv:
                 log["invariants_dropped"] = True
                 model = self.glop_model(steps, False)
                 used[id(model)] = model
-                status, value, iters = model.solve(marginals[a], limit)
+                status, value, iters = model.solve(marginals[a], deadline)
                 log["solves"] += 1
                 log["simplex_iterations"] += iters
             if status != pywraplp.Solver.OPTIMAL:
@@ -303,7 +302,7 @@ class VILPAgent(Agent):
             action = self.break_tie(scores)
             value = float(values[action])
         else:
-            log["fallback"] = "no LP solve finished: immediate reward R(s, a)"
+            log["lp_fallback"] = "no LP solve finished: immediate reward R(s, a)"
             scores = self.immediate_rewards(state)
             action = self.break_tie(scores)
             value = float(scores[action])

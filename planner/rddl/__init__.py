@@ -15,13 +15,19 @@ from planner.rddl.naming import ground_name
 
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
+    from planner.rddl.limits import CompileLimits
 
 __all__ = ["RDDLError", "UnsupportedFeatureError", "compile_files", "compile_text", "ground_name"]
 
 
-def compile_text(domain_text: str, instance_text: str, source: str = "<text>") -> FactoredMDP:
-    """Compile RDDL given as text; errors name ``source`` (``<source>:domain`` / ``<source>:instance``)."""
-    return _pipeline(domain_text, instance_text, f"{source}:domain", f"{source}:instance")
+def compile_text(domain_text: str, instance_text: str, source: str = "<text>",
+                 limits: CompileLimits | None = None) -> FactoredMDP:
+    """Compile RDDL given as text; errors name ``source`` (``<source>:domain`` / ``<source>:instance``).
+
+    ``limits`` (``planner.rddl.limits``): refuse, before doing the work, instances with more objects, ground fluents
+    or table entries (``CompileLimitError``).
+    """
+    return _pipeline(domain_text, instance_text, f"{source}:domain", f"{source}:instance", limits)
 
 
 def compile_files(domain_path: str | Path, instance_path: str | Path) -> FactoredMDP:
@@ -39,16 +45,20 @@ def compile_files(domain_path: str | Path, instance_path: str | Path) -> Factore
     return _pipeline(texts[0], texts[1], str(domain_path), str(instance_path))
 
 
-def _pipeline(domain_text: str, instance_text: str, domain_name: str, instance_name: str) -> FactoredMDP:
-    """parse -> ground -> compile_mdp -> find_invariants."""
+def _pipeline(domain_text: str, instance_text: str, domain_name: str, instance_name: str,
+              limits: CompileLimits | None = None) -> FactoredMDP:
+    """parse -> (check the limits) -> ground -> compile_mdp -> find_invariants."""
     import dataclasses
 
     from planner.rddl.compile import compile_mdp
     from planner.rddl.ground import ground
     from planner.rddl.invariants import find_invariants
+    from planner.rddl.limits import check_parsed
     from planner.rddl.parse import parse
 
     parsed = parse(domain_text, instance_text, domain_name, instance_name)
+    if limits is not None:
+        check_parsed(parsed, limits)
     task = ground(parsed)
-    mdp = compile_mdp(task)
+    mdp = compile_mdp(task, limits)
     return dataclasses.replace(mdp, invariants=find_invariants(mdp, task.declared_invariants)).validate()

@@ -3,11 +3,14 @@
 Per next-state fluent: the parents are the state fluents its folded CPF reads; the CPT is tabulated over parents x
 action classes (``planner.rddl.tables``), and parents the table ignores are pruned. Legal flat actions come from
 ``planner.rddl.actions``; the reward is split into additive terms (``planner.rddl.rewards``), each tabulated the
-same way. The parent counts are kept in the metadata: ``max_parents_syntactic`` (what the CPFs mention before
+same way; with ``CompileLimits``, the entries of all tables together are checked before each table is built. The
+parent counts are kept in the metadata: ``max_parents_syntactic`` (what the CPFs mention before
 folding), ``max_parents_folded`` (after folding non-fluents) and ``max_parents`` (after pruning).
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
@@ -16,8 +19,9 @@ from planner.rddl import expr as E
 from planner.rddl.actions import legal_actions
 from planner.rddl.errors import RDDLError, UnsupportedFeatureError
 from planner.rddl.ground import GroundTask
+from planner.rddl.limits import CompileLimitError, CompileLimits
 from planner.rddl.rewards import split_reward
-from planner.rddl.tables import tabulate
+from planner.rddl.tables import MAX_TABLE_ENTRIES, Tabulated, tabulate
 
 
 def _distribution_ok(expr: E.Expr) -> bool:
@@ -29,12 +33,34 @@ def _distribution_ok(expr: E.Expr) -> bool:
     return not E.is_random(expr)
 
 
-def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray,
-                       source: str | None = None) -> tuple[Transition, int]:
+class _TableBudget:
+    """The table entries a compilation may still build (``CompileLimits.table_entries`` less what is built)."""
+
+    def __init__(self, limits: CompileLimits | None, instance: str) -> None:
+        self.limits, self.instance, self.used = limits, instance, 0
+
+    def tabulate(self, expr: E.Expr, actions: np.ndarray, what: str, **kwargs: Any) -> Tabulated:
+        """``tables.tabulate`` refusing a table larger than what is left of the budget (or than the per-table cap)."""
+        limit = None if self.limits is None else self.limits.table_entries
+        left = MAX_TABLE_ENTRIES if limit is None else min(MAX_TABLE_ENTRIES, limit - self.used)
+        try:
+            tab = tabulate(expr, actions, what, max_entries=left, **kwargs)
+        except CompileLimitError:
+            if self.limits is None or limit is None or left == MAX_TABLE_ENTRIES:
+                raise
+            raise self.limits.exceeded("table_entries", f"the CPTs and reward tables of {self.instance} need more "
+                                                        f"than {limit} entries (at {what})") from None
+        self.used += tab.table.size
+        return tab
+
+
+def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str | None = None,
+                       budget: _TableBudget | None = None) -> tuple[Transition, int]:
     """The CPT of one fluent, and its number of parents before pruning; errors name ``source``."""
     if not _distribution_ok(cpf):
         raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name, source)
-    tab = tabulate(cpf, actions, f"the CPF of {name}", E.probability_true)
+    budget = budget or _TableBudget(None, name)
+    tab = budget.tabulate(cpf, actions, f"the CPF of {name}", value=E.probability_true)
     p_true = tab.table
     if not np.all(np.isfinite(p_true)) or np.any(p_true < 0.0) or np.any(p_true > 1.0):
         raise RDDLError(f"the CPF of {name} gives a Bernoulli probability outside [0, 1] "
@@ -43,14 +69,16 @@ def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray,
     return Transition(tab.parents, tab.action_class, table), len(tab.folded_parents)
 
 
-def compile_rewards(task: GroundTask, actions: np.ndarray) -> tuple[RewardTerm, ...]:
+def compile_rewards(task: GroundTask, actions: np.ndarray,
+                    budget: _TableBudget | None = None) -> tuple[RewardTerm, ...]:
     """The additive reward terms of ``task``, each over its state parents x action classes."""
+    budget = budget or _TableBudget(None, task.instance)
     if E.is_random(task.reward):
         raise UnsupportedFeatureError("random draws in the reward", "reward", task.domain_file)
     terms = []
     for piece in split_reward(task.reward):
         label = E.to_text(piece.expr, task.state_names, task.action_names)
-        tab = tabulate(piece.expr, actions, f"reward term {label[:80]}")
+        tab = budget.tabulate(piece.expr, actions, f"reward term {label[:80]}")
         if not np.all(np.isfinite(tab.table)):
             raise RDDLError(f"reward term {label[:80]} of {task.instance} is not finite in some state",
                             task.domain_file)
@@ -58,12 +86,14 @@ def compile_rewards(task: GroundTask, actions: np.ndarray) -> tuple[RewardTerm, 
     return tuple(terms)
 
 
-def compile_mdp(task: GroundTask) -> FactoredMDP:
-    """Compile ``task`` (not modified) into a validated FactoredMDP without invariants."""
+def compile_mdp(task: GroundTask, limits: CompileLimits | None = None) -> FactoredMDP:
+    """Compile ``task`` (not modified) into a validated FactoredMDP without invariants; ``CompileLimitError`` when
+    its tables would exceed ``limits.table_entries``."""
     actions = legal_actions(task)
+    budget = _TableBudget(limits, task.instance)
     transitions, folded = [], []
     for name, cpf in zip(task.state_names, task.cpfs, strict=True):
-        transition, n_folded = compile_transition(cpf, name, actions, task.domain_file)
+        transition, n_folded = compile_transition(cpf, name, actions, task.domain_file, budget)
         transitions.append(transition)
         folded.append(n_folded)
     metadata = {
@@ -78,7 +108,7 @@ def compile_mdp(task: GroundTask) -> FactoredMDP:
     return FactoredMDP(
         name=task.instance, domain=task.domain, state_names=task.state_names,
         cardinality=np.full(len(task.state_names), 2, dtype=np.int64), action_fluents=task.action_names,
-        actions=actions, transitions=tuple(transitions), rewards=compile_rewards(task, actions),
+        actions=actions, transitions=tuple(transitions), rewards=compile_rewards(task, actions, budget),
         init_state=np.asarray(task.init_state, dtype=np.int64), horizon=task.horizon, discount=task.discount,
         max_nondef_actions=task.max_nondef_actions, metadata=metadata,
     ).validate()

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.rddl import expr as E
-from planner.rddl.errors import RDDLError
+from planner.rddl.limits import CompileLimitError
 
 MAX_TABLE_ENTRIES = 1 << 24
 
@@ -52,7 +52,8 @@ def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
              max_entries: int = MAX_TABLE_ENTRIES) -> Tabulated:
     """Tabulate ``value(expr, env)`` over the state parents of ``expr`` and the flat ``actions`` (N_a, n_af).
 
-    Raises ``RDDLError`` naming ``what`` when the grid would exceed ``max_entries`` values.
+    Raises ``CompileLimitError`` (an ``RDDLError``) naming ``what`` when the grid would exceed ``max_entries`` values,
+    before building it.
     """
     parents = E.fluents(expr, "state")
     action_vars = E.fluents(expr, "action")
@@ -65,7 +66,7 @@ def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
         rows, inverse = np.zeros((1, 0), dtype=bool), np.zeros(actions.shape[0], dtype=np.int64)
     entries = 2 ** n_p * rows.shape[0]
     if entries > max_entries:
-        raise RDDLError(f"{what} reads {n_p} state fluents after folding non-fluents; its table would have "
+        raise CompileLimitError(f"{what} reads {n_p} state fluents after folding non-fluents; its table would have "
                         f"{entries} entries (limit {max_entries})")
     state_pos = {p: q for q, p in enumerate(parents)}
     action_pos = {a: r for r, a in enumerate(action_vars)}

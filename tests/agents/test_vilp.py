@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -272,18 +273,39 @@ def test_solver_failure_falls_back_to_immediate_reward(monkeypatch: pytest.Monke
     immediate = brute_q(mdp, mdp.init_state, 1)
     assert immediate[action] == pytest.approx(immediate.max())
     assert agent.last.converged is False
-    assert "immediate reward" in agent.last.extra["fallback"]
+    assert "immediate reward" in agent.last.extra["lp_fallback"]
     assert agent.last.extra["failed_solves"] == agent.last.extra["solves"] > 0
 
 
-def test_past_deadline_still_returns_a_solved_action() -> None:
+def test_past_deadline_plays_the_best_immediate_reward_without_solving() -> None:
     rng = np.random.default_rng(4)
     mdp = mdps.random_factored_mdp(rng, n_actions=4, horizon=4)
     agent = VILPAgent(mdp, lookahead=4)
     action = agent.act(mdp.init_state, 4, deadline=0.0)
-    assert agent.last.extra["solves"] == 1
+    assert agent.last.extra["solves"] == 0
     assert agent.last.extra["deadline_hit"] is True
-    assert np.isfinite(agent.last_values[action])
+    assert "immediate reward" in agent.last.extra["lp_fallback"]
+    immediate = brute_q(mdp, mdp.init_state, 1)
+    assert immediate[action] == pytest.approx(immediate.max())
+
+
+def test_the_first_solve_of_a_decision_gets_the_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    """GLOP's time limit of every solve, the first one included, is the decision's deadline."""
+    from planner.agents import vilp
+
+    rng = np.random.default_rng(5)
+    mdp = mdps.random_factored_mdp(rng, n_actions=4, horizon=4)
+    limits: list[float | None] = []
+    solve = vilp.GlopModel.solve
+
+    def recording(self: vilp.GlopModel, mu1: np.ndarray, deadline: float | None) -> tuple[int, float, int]:
+        limits.append(deadline)
+        return solve(self, mu1, deadline)
+
+    monkeypatch.setattr(vilp.GlopModel, "solve", recording)
+    deadline = time.monotonic() + 600.0
+    VILPAgent(mdp, lookahead=3, prune=False).act(mdp.init_state, 3, deadline=deadline)
+    assert limits and all(limit == deadline for limit in limits)
 
 
 def test_all_equivalent_first_actions_skip_the_lp(instances: dict[str, FactoredMDP]) -> None:

@@ -16,6 +16,7 @@ from planner.agents import build_agent
 from planner.mdp import FactoredMDP
 from planner.simulator import Simulator, run_episode
 from server import protocol as P
+from server.compiler import CompileService
 from server.config import DaemonSettings
 from server.core import JsonLog, PlannerCore
 from server.pool import WorkerPool
@@ -38,18 +39,25 @@ def pool() -> Iterator[WorkerPool]:
 
 
 class Harness:
-    """A PlannerCore whose log goes to a string buffer; ``call`` sends a dict and returns the decoded reply."""
+    """A PlannerCore whose log goes to a string buffer; ``call`` sends a dict and returns the decoded reply, with the
+    token of the session it names (unless the body gives one)."""
 
-    def __init__(self, pool: WorkerPool, mdp_file: Path, compile_fn: Any = None, **settings: Any) -> None:
+    def __init__(self, pool: WorkerPool, mdp_file: Path, compiler: CompileService | None = None,
+                 **settings: Any) -> None:
         self.stream = io.StringIO()
         cfg = DaemonSettings(planner_id="core", agent="random", mdp_files=(str(mdp_file),), agents=AGENTS,
-                             **settings)
-        kwargs = {"compile_fn": compile_fn} if compile_fn else {}
-        self.core = PlannerCore(cfg, pool, JsonLog(self.stream), **kwargs)
+                             workers=len(pool.workers), **settings)
+        self.core = PlannerCore(cfg, pool, JsonLog(self.stream), compiler)
         self.mdp = FactoredMDP.load(mdp_file)
+        self.tokens: dict[str, str] = {}
 
     def call(self, **body: Any) -> P.Reply:
-        return P.decode_reply(self.core.handle(json.dumps({"schema": 1, **body}).encode()))
+        if isinstance(body.get("session"), str) and body["session"] in self.tokens:
+            body.setdefault("token", self.tokens[body["session"]])
+        reply = P.decode_reply(self.core.handle(json.dumps({"schema": P.SCHEMA, **body}).encode()))
+        if isinstance(reply, P.OpenedReply):
+            self.tokens[reply.session] = reply.token
+        return reply
 
     def open(self, **body: Any) -> P.OpenedReply:
         reply = self.call(type="open", instance=self.mdp.name, **body)
@@ -62,6 +70,7 @@ class Harness:
     def close_all(self) -> None:
         for sid in list(self.core._sessions):
             self.call(type="close", session=sid)
+        self.core.close()
 
 
 @pytest.fixture()
@@ -106,7 +115,8 @@ def test_errors_name_session_step_and_fluents(harness: Harness) -> None:
     sid = harness.open().session
     state = [0] * harness.mdp.n_states
     cases = [
-        ({"type": "act", "session": "nope", "step": 0, "state": state, "steps_left": 3}, "unknown session 'nope'",
+        ({"type": "act", "session": "nope", "token": "t", "step": 0, "state": state, "steps_left": 3},
+         "unknown session 'nope'",
          "session"),
         ({"type": "act", "session": sid, "step": 4, "state": state, "steps_left": 3},
          "step 4 is out of order: session .* expects step 0", "step"),
@@ -132,36 +142,11 @@ def test_errors_name_session_step_and_fluents(harness: Harness) -> None:
     assert isinstance(reply, P.ActionReply) and reply.step == 0
 
 
-def test_compile_cache_compiles_each_text_once(pool: WorkerPool, mdp_file: Path) -> None:
-    compiled: list[tuple[str, str, str]] = []
-    small = FactoredMDP.load(mdp_file)
-
-    def fake_compile(domain_text: str, instance_text: str, source: str) -> FactoredMDP:
-        compiled.append((domain_text, instance_text, source))
-        if "broken" in instance_text:
-            raise ValueError("line 3: unexpected token")
-        return small
-
-    h = Harness(pool, mdp_file, compile_fn=fake_compile)
-    try:
-        sessions = [h.call(type="open", domain_text="domain d", instance_text="instance i").session
-                    for _ in range(6)]
-        assert len(set(sessions)) == 6 and len(compiled) == 1
-        h.call(type="open", domain_text="domain d", instance_text="instance j")
-        assert len(compiled) == 2
-        status = h.call(type="status")
-        assert isinstance(status, P.StatusReply) and status.compiles == 2 and status.sessions == 7
-        bad = h.call(type="open", domain_text="domain d", instance_text="broken")
-        assert isinstance(bad, P.ErrorReply) and bad.field == "instance_text"
-        assert "cannot compile the instance: ValueError: line 3: unexpected token" in bad.message
-    finally:
-        h.close_all()
-
-
-def test_sessions_spread_over_workers_and_keep_their_agent(harness: Harness) -> None:
+def test_sessions_spread_over_workers_and_keep_their_agent(pool: WorkerPool, mdp_file: Path) -> None:
+    harness = Harness(pool, mdp_file, client_workers=2)            # one client may use both workers
     opened = [harness.open(options={"seed": k}) for k in range(4)]
     workers = [harness.core._sessions[o.session].worker.index for o in opened]
-    assert sorted(workers) == [0, 0, 1, 1]
+    assert workers == [0, 1, 0, 1]
     # interleaved episodes each equal their own in-process run: agents keep their own generator state
     sims = {o.session: (Simulator(harness.mdp, 3), harness.mdp.init_state.copy(), []) for o in opened}
     for o in opened:
@@ -177,17 +162,29 @@ def test_sessions_spread_over_workers_and_keep_their_agent(harness: Harness) -> 
     for k, o in enumerate(opened):
         reference = run_episode(harness.mdp, build_agent("random", harness.mdp, seed=k), 3)
         assert sims[o.session][2] == reference.actions.tolist()
+    harness.close_all()
 
 
-def test_failing_and_overrunning_planners_yield_noop_with_the_reason(harness: Harness) -> None:
+def test_a_failing_planner_is_a_failed_decision_logged_with_its_traceback(harness: Harness) -> None:
     state = [0] * harness.mdp.n_states
     failing = harness.open(agent="failing").session
     first = harness.call(type="act", session=failing, step=0, state=state, steps_left=3)   # 3 % 2 != 0: plans
     second = harness.call(type="act", session=failing, step=1, state=state, steps_left=2)  # raises
     assert isinstance(first, P.ActionReply) and first.action_index == 1 and "fallback" not in first.diagnostics
-    assert isinstance(second, P.ActionReply) and second.action_index == 0
-    assert "ZeroDivisionError: planned badly on purpose" in second.diagnostics["fallback"]
-    assert not any(second.action.values())
+    # never a noop in the planner's name: an error reply whose reason says the planner failed
+    assert isinstance(second, P.ErrorReply) and second.reason == "planner"
+    assert "planner failing failed at step 1" in second.message
+    assert "ZeroDivisionError: planned badly on purpose" in second.message
+    logged = harness.events("decision_failed")
+    assert len(logged) == 1 and logged[0]["step"] == 1
+    assert 'raise ZeroDivisionError("planned badly on purpose")' in logged[0]["traceback"]
+    assert not [e for e in harness.events("decision") if e["step"] == 1]
+    again = harness.call(type="act", session=failing, step=1, state=state, steps_left=3)   # the step is not used up
+    assert isinstance(again, P.ActionReply) and again.action_index == 1
+
+
+def test_an_overrunning_planner_yields_noop_marked_as_an_overrun(harness: Harness) -> None:
+    state = [0] * harness.mdp.n_states
 
     sleepy = harness.open(agent="sleepy", options={"sleep": 1.5}, step_seconds=0.2).session
     worker = harness.core._sessions[sleepy].worker
@@ -206,7 +203,8 @@ def test_deadline_comes_from_time_left_or_step_budget(harness: Harness) -> None:
     sid = harness.open(agent="deadline").session
     none = harness.call(type="act", session=sid, step=0, state=state, steps_left=4)
     timed = harness.call(type="act", session=sid, step=1, state=state, steps_left=4, time_left=8.0)
-    assert none.diagnostics["value"] == -1.0
+    # a request without a budget gets the daemon's longest decision, max_step_seconds, as deadline
+    assert 0 < none.diagnostics["value"] <= harness.core.settings.max_step_seconds
     # 8 s for 4 steps with a 10% margin: 1.8 s from arrival, minus the time it took to reach the worker
     assert 0 < timed.diagnostics["value"] <= 1.8
     budget = harness.open(agent="deadline", step_seconds=0.5).session
@@ -214,16 +212,15 @@ def test_deadline_comes_from_time_left_or_step_budget(harness: Harness) -> None:
     assert 0 < both.diagnostics["value"] <= 0.5
 
 
-def test_worker_death_is_a_noop_fallback_and_the_session_survives(harness: Harness) -> None:
+def test_worker_death_is_a_failed_decision_and_the_session_survives(harness: Harness) -> None:
     state = [0] * harness.mdp.n_states
     sid = harness.open(agent="crash").session
     reply = harness.call(type="act", session=sid, step=0, state=state, steps_left=3)
-    assert isinstance(reply, P.ActionReply) and reply.action_index == 0
-    assert "exited" in reply.diagnostics["fallback"]
+    assert isinstance(reply, P.ErrorReply) and reply.reason == "planner" and "exited" in reply.message
     other = harness.open().session               # the pool still serves new sessions
     assert isinstance(harness.call(type="act", session=other, step=0, state=state, steps_left=3), P.ActionReply)
-    again = harness.call(type="act", session=sid, step=1, state=state, steps_left=2)
-    assert isinstance(again, P.ActionReply) and "fallback" in again.diagnostics
+    again = harness.call(type="act", session=sid, step=0, state=state, steps_left=2)
+    assert isinstance(again, P.ErrorReply) and again.reason == "planner"
     assert harness.events("reopen")
 
 
@@ -279,6 +276,7 @@ def test_a_worker_skips_requests_the_daemon_already_abandoned(harness: Harness) 
 
 def test_a_stuck_worker_is_killed_and_restarted(mdp_file: Path) -> None:
     own = WorkerPool(1, AGENTS)
+    own.workers[0].submit("held").result(timeout=60)       # started: the 1 s limit is for the stuck decision
     h = Harness(own, mdp_file, max_step_seconds=1.0)
     try:
         state = [0] * h.mdp.n_states
@@ -289,7 +287,9 @@ def test_a_stuck_worker_is_killed_and_restarted(mdp_file: Path) -> None:
         assert "worker 0 was stuck for" in reply.diagnostics["fallback"]
         assert h.events("worker_killed")
         h.call(type="close", session=stuck)
-        fine = h.open().session                      # a fresh process serves the next session
+        own.workers[0].ensure_alive()
+        own.workers[0].submit("held").result(timeout=60)    # the fresh process has started
+        fine = h.open().session                      # and serves the next session
         assert own.workers[0].generation == first_generation + 1
         ok = h.call(type="act", session=fine, step=0, state=state, steps_left=3)
         assert isinstance(ok, P.ActionReply) and "fallback" not in ok.diagnostics

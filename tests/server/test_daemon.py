@@ -27,7 +27,8 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Proc, str
     tmp = tmp_path_factory.mktemp("daemon")
     mdp = boolean_mdp(seed=2, n=8, n_actions=5, horizon=15)
     mdp.save(tmp / "mdp.npz")
-    config = write_config(tmp / "daemon.json5", {"plugins": {"ippc": {"agents": AGENTS, "session_ttl": 600}}})
+    config = write_config(tmp / "daemon.json5", {"plugins": {"ippc": {"agents": AGENTS, "session_ttl": 600,
+                                                                       "client_inflight": 32}}})
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with start_daemon(tmp, "--config", str(config), "--agent", "random", "--workers", "2", "--listen", endpoint,
                       "--planner-id", "main", "--mdp", str(tmp / "mdp.npz")) as daemon:
@@ -103,21 +104,21 @@ def test_malformed_messages_get_errors_while_another_episode_goes_on(
             (b"\x00\x01garbage", "not UTF-8|not valid JSON", None),
             (b"{", "not valid JSON", None),
             (json.dumps({"schema": 99, "type": "status"}).encode(), "unsupported schema version 99", "schema"),
-            (json.dumps({"schema": 1, "type": "fly"}).encode(), "unknown message type 'fly'", "type"),
-            (json.dumps({"schema": 1, "type": "act", "session": "zz", "step": 0, "state": good_state,
-                         "steps_left": 1}).encode(), "unknown session 'zz'", "session"),
-            (json.dumps({"schema": 1, "type": "act", "session": s.session_id, "step": 0,
+            (json.dumps({"schema": P.SCHEMA, "type": "fly"}).encode(), "unknown message type 'fly'", "type"),
+            (json.dumps({"schema": P.SCHEMA, "type": "act", "session": "zz", "token": "t", "step": 0,
+                         "state": good_state, "steps_left": 1}).encode(), "unknown session 'zz'", "session"),
+            (json.dumps({"schema": P.SCHEMA, "type": "act", "session": s.session_id, "token": s._token, "step": 0,
                          "state": {**good_state, "ghost(x9)": True}, "steps_left": 3}).encode(),
              r"unknown state fluent\(s\) 'ghost\(x9\)'", "state"),
-            (json.dumps({"schema": 1, "type": "act", "session": s.session_id, "step": 0,
+            (json.dumps({"schema": P.SCHEMA, "type": "act", "session": s.session_id, "token": s._token, "step": 0,
                          "state": {k: v for k, v in list(good_state.items())[1:]}, "steps_left": 3}).encode(),
              "missing state fluent", "state"),
-            (json.dumps({"schema": 1, "type": "act", "session": s.session_id, "step": 0,
+            (json.dumps({"schema": P.SCHEMA, "type": "act", "session": s.session_id, "token": s._token, "step": 0,
                          "state": {**good_state, "x3": 0.5}, "steps_left": 3}).encode(),
              "x3 must be a boolean, got 0.5", "state.x3"),
-            (json.dumps({"schema": 1, "type": "act", "session": s.session_id, "step": 5, "state": good_state,
-                         "steps_left": 3}).encode(), "step 5 is out of order", "step"),
-            (json.dumps({"schema": 1, "type": "open", "domain_text": "x" * (5 * 1024 * 1024),
+            (json.dumps({"schema": P.SCHEMA, "type": "act", "session": s.session_id, "token": s._token, "step": 5,
+                         "state": good_state, "steps_left": 3}).encode(), "step 5 is out of order", "step"),
+            (json.dumps({"schema": P.SCHEMA, "type": "open", "domain_text": "x" * (5 * 1024 * 1024),
                          "instance_text": "y"}).encode(), "exceeds the limit of 4194304 bytes", None),
         ]
         with zenoh.open(client_config(endpoint, 10.0)) as raw:

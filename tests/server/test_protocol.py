@@ -13,17 +13,17 @@ from server import protocol as P
 
 
 def raw(**body: object) -> bytes:
-    return json.dumps({"schema": 1, **body}).encode()
+    return json.dumps({"schema": P.SCHEMA, **body}).encode()
 
 
 def test_requests_round_trip() -> None:
     messages = [
         P.OpenRequest(instance="sysadmin_inst_mdp__1", agent="vbp", options={"lookahead": 4, "damping": 0.5},
-                      seed=3, step_seconds=1.5, client="me"),
+                      seed=3, step_seconds=1.5, client="me", timeout=30.0),
         P.OpenRequest(domain_text="domain d {}", instance_text="instance i {}"),
-        P.ActRequest("s1", 3, {"running(c1)": True, "running(c2)": False}, 37, 12.5),
-        P.ActRequest("s1", 0, [0, 1, 2], 40),
-        P.ResetRequest("s1", 7, 5), P.CloseRequest("s1"), P.StatusRequest(),
+        P.ActRequest("s1", "t1", 3, {"running(c1)": True, "running(c2)": False}, 37, 12.5),
+        P.ActRequest("s1", "t1", 0, [0, 1, 2], 40),
+        P.ResetRequest("s1", "t1", 7, 5), P.CloseRequest("s1", "t1"), P.StatusRequest(),
     ]
     for message in messages:
         assert P.decode_request(P.encode(message)) == message
@@ -31,9 +31,10 @@ def test_requests_round_trip() -> None:
 
 def test_replies_round_trip() -> None:
     replies = [
-        P.OpenedReply("s", "p", "i", ["a", "b"], [2, 3], ["f"], 40, "noop", {"seed": 0}),
+        P.OpenedReply("s", "secret", "p", "i", ["a", "b"], [2, 3], ["f"], 40, "noop", {"seed": 0}),
         P.ActionReply("s", 2, {"f": True}, 1, 0.01, {"value": 1.5, "fallback": "x"}),
         P.OkReply("s"), P.StatusReply("p", "vbp", 2, 5, 1), P.ErrorReply("bad", "step"),
+        P.ErrorReply("failed", None, "planner"),
     ]
     for reply in replies:
         assert P.decode_reply(P.encode(reply)) == reply
@@ -44,7 +45,7 @@ def test_encode_makes_numpy_and_non_finite_values_json() -> None:
                           {"value": np.float64(np.nan), "arr": np.arange(2), "n": np.int32(4), "b": np.bool_(True)})
     body = json.loads(P.encode(reply))
     assert body["diagnostics"] == {"value": None, "arr": [0, 1], "n": 4, "b": True}
-    assert body["schema"] == 1 and body["type"] == "action"
+    assert body["schema"] == P.SCHEMA and body["type"] == "action"
 
 
 @pytest.mark.parametrize(("payload", "match", "field"), [
@@ -52,7 +53,7 @@ def test_encode_makes_numpy_and_non_finite_values_json() -> None:
     (b"{not json", "not valid JSON", None),
     (b"[1, 2]", "must be a JSON object, got list", None),
     (b'{"type": "status"}', "unsupported schema version None", "schema"),
-    (b'{"schema": 2, "type": "status"}', "unsupported schema version 2", "schema"),
+    (b'{"schema": 1, "type": "status"}', "unsupported schema version 1", "schema"),
     (b'{"schema": true, "type": "status"}', "unsupported schema version True", "schema"),
     (raw(type="teleport"), "unknown message type 'teleport'", "type"),
     (raw(), "unknown message type None", "type"),
@@ -68,20 +69,26 @@ def test_encode_makes_numpy_and_non_finite_values_json() -> None:
     (raw(type="open", instance="a", step_seconds=0), "'step_seconds' must be a finite number of seconds > 0",
      "step_seconds"),
     (raw(type="act", step=0, state={}, steps_left=1), "'session' must be a non-empty string", "session"),
-    (raw(type="act", session="s", step=-1, state={}, steps_left=1), "'step' must be an integer >= 0", "step"),
-    (raw(type="act", session="s", step=1.5, state={}, steps_left=1), "'step' must be an integer", "step"),
-    (raw(type="act", session="s", step=True, state={}, steps_left=1), "'step' must be an integer", "step"),
-    (raw(type="act", session="s", step=0, state={}, steps_left=0), "'steps_left' must be an integer >= 1",
+    (raw(type="act", session="s", token="t", step=-1, state={}, steps_left=1), "'step' must be an integer >= 0",
+     "step"),
+    (raw(type="act", session="s", token="t", step=1.5, state={}, steps_left=1), "'step' must be an integer", "step"),
+    (raw(type="act", session="s", token="t", step=True, state={}, steps_left=1), "'step' must be an integer", "step"),
+    (raw(type="act", session="s", token="t", step=0, state={}, steps_left=0), "'steps_left' must be an integer >= 1",
      "steps_left"),
-    (raw(type="act", session="s", step=0, state="x", steps_left=1), "'state' must be an object", "state"),
-    (raw(type="act", session="s", step=0, state={}, steps_left=1, time_left=-1.0),
+    (raw(type="act", session="s", token="t", step=0, state="x", steps_left=1), "'state' must be an object", "state"),
+    (raw(type="act", session="s", token="t", step=0, state={}, steps_left=1, time_left=-1.0),
      "'time_left' must be a finite number of seconds >= 0", "time_left"),
-    (b'{"schema": 1, "type": "act", "session": "s", "step": 0, "state": {}, "steps_left": 1, "time_left": NaN}',
+    (b'{"schema": 2, "type": "act", "session": "s", "token": "t", "step": 0, "state": {}, "steps_left": 1, '
+     b'"time_left": NaN}',
      "NaN is not allowed", None),
-    (raw(type="reset", session="s", step="3"), "'step' must be an integer", "step"),
+    (raw(type="reset", session="s", token="t", step="3"), "'step' must be an integer", "step"),
     (raw(type="close"), "'session' must be a non-empty string", "session"),
+    (raw(type="close", session="s"), "'token' must be a non-empty string", "token"),
+    (raw(type="act", session="s", step=0, state={}, steps_left=1), "'token' must be a non-empty string", "token"),
+    (raw(type="reset", session="s", token="t" * 65), "'token' is longer than 64 characters", "token"),
+    (raw(type="open", instance="a", timeout=0), "'timeout' must be a finite number of seconds > 0", "timeout"),
     (b"[" * 100_000 + b"]" * 100_000, "nested too deeply", None),
-    (b'{"schema": 1, "type": "act", "step": 1' + b"0" * 5000 + b"}", "not acceptable JSON", None),
+    (b'{"schema": 2, "type": "act", "step": 1' + b"0" * 5000 + b"}", "not acceptable JSON", None),
 ])
 def test_malformed_requests_name_the_problem(payload: bytes, match: str, field: str | None) -> None:
     with pytest.raises(P.ProtocolError, match=match) as info:

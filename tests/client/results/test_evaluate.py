@@ -289,7 +289,8 @@ def test_sigkill_of_a_daemon_evaluation_leaves_no_daemon_and_resumes(tmp_path: P
 
 def test_running_daemons_are_discovered_and_a_planner_failure_is_a_failed_episode(
         tmp_path: Path, test_agents: None, capsys: pytest.CaptureFixture[str]) -> None:
-    """--endpoint: a daemon started elsewhere; its planner raising (the daemon then plays noop) fails the episode."""
+    """--endpoint: a daemon started elsewhere; its planner raising (the daemon answers a failed decision, never a
+    noop) fails the episode."""
     from tests.server.helpers import free_port, start_daemon, write_config
 
     path = str(save_costly(tmp_path))
@@ -307,5 +308,6 @@ def test_running_daemons_are_discovered_and_a_planner_failure_is_a_failed_episod
         assert {r.transport for r in store.runs()} == {f"zenoh {endpoint}"}
     failed = [e for e in by_agent["test_failing"] if e.status == "failed"]
     assert failed and all(e.seed % 2 == 1 for e in failed)
-    assert all("planner failed" in e.error and "exploded on purpose" in e.error for e in failed)
+    assert all("DecisionFailed" in e.error and "failed at step" in e.error and "exploded on purpose" in e.error
+               for e in failed)
     assert [e.status for e in by_agent["random"]] == ["ok"] * 4

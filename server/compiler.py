@@ -1,0 +1,388 @@
+"""Compilation of RDDL sent by clients, in separate killable processes, and the bounded cache of compiled instances.
+
+A compilation runs in a spawn-started compiler process (``compiler_main``), never in the daemon: the daemon's
+memory and threads stay out of its reach. Each compiler process serves one compilation at a time (at most
+``max_compiles`` processes), under the limits of ``DaemonSettings``:
+
+* objects, ground fluents and table entries: ``planner.rddl.limits``, checked before the work they bound;
+* memory: the address-space limit (``RLIMIT_AS``) of the process during the compilation (``compile_memory_mb``);
+* time: the process is killed after ``compile_seconds``;
+* the client's patience: every request waiting for a compilation has a deadline (its ``timeout``); when the last one
+  has given up, the process is killed. ``close`` (daemon shutdown) kills every compiler process at once.
+
+A compiler process runs niced (+10), so that planning, which answers clients, goes first. It is reused for the next
+compilation unless it was killed, ran out of memory or grew past half the memory limit. Errors are classified: bad
+RDDL and exceeded limits go back to the client (``RequestError`` with reason ``request`` / ``limit``); any other
+exception is a compiler bug, logged with its traceback and reported as an ``internal`` error.
+
+The cache maps the content hash of an RDDL pair to its ``CompiledInstance``; entries holding the same compiled MDP
+(texts that differ only in comments) share one copy. It is bounded by ``compile_cache_entries`` and
+``compile_cache_mb`` and evicts the least recently used entries first; sessions keep their own reference, so an
+evicted instance lives as long as its sessions do. The daemon keeps only what it needs to serve requests
+(``InstanceInfo``) and the ``FactoredMDP.save`` bytes it sends to workers, never the unpacked tables.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import multiprocessing
+import os
+import resource
+import signal
+import threading
+import time
+import traceback
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+import numpy as np
+
+from planner.mdp import FactoredMDP
+from server.config import DaemonSettings
+from server.errors import RequestError
+from server.process import exit_with_parent
+
+_SPAWN = multiprocessing.get_context("spawn")
+STARTUP_SECONDS = 120.0          # a compiler process imports the RDDL front end and builds the parser tables
+COMPILER_NICENESS = 10
+
+
+def text_key(domain_text: str, instance_text: str) -> str:
+    """The content hash of an RDDL pair: sha256 over both texts, separated by a NUL."""
+    return hashlib.sha256(domain_text.encode() + b"\0" + instance_text.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class InstanceInfo:
+    """What the daemon needs of a compiled MDP to check states and name actions: ``actions`` is the
+    ``(N_a, n_action_fluents)`` bool array of ``FactoredMDP.actions``."""
+
+    name: str
+    state_names: tuple[str, ...]
+    cardinality: tuple[int, ...]
+    action_fluents: tuple[str, ...]
+    actions: np.ndarray
+    horizon: int
+
+    @classmethod
+    def of(cls, mdp: FactoredMDP) -> InstanceInfo:
+        return cls(mdp.name, tuple(mdp.state_names), tuple(int(c) for c in mdp.cardinality),
+                   tuple(mdp.action_fluents), np.asarray(mdp.actions, dtype=bool), int(mdp.horizon))
+
+    @property
+    def n_states(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.actions.shape[0])
+
+    def action_name(self, index: int) -> str:
+        """The true action fluents of flat action ``index`` joined by '+', or 'noop'."""
+        true = [f for f, on in zip(self.action_fluents, self.actions[index], strict=True) if on]
+        return "+".join(true) if true else "noop"
+
+
+@dataclass(frozen=True)
+class CompiledInstance:
+    """One compiled MDP: ``key`` is the sha256 of ``npz`` (its ``FactoredMDP.save`` bytes, sent once to each worker
+    that needs it)."""
+
+    key: str
+    info: InstanceInfo
+    npz: bytes
+
+    @property
+    def nbytes(self) -> int:
+        names = self.info.state_names + self.info.action_fluents
+        return len(self.npz) + self.info.actions.nbytes + sum(map(len, names))
+
+    @classmethod
+    def of_file(cls, path: str) -> CompiledInstance:
+        """The instance of a ``FactoredMDP.save`` file (loaded to check it: ``MDPError`` names the file)."""
+        mdp = FactoredMDP.load(path)
+        with open(path, "rb") as fh:
+            npz = fh.read()
+        return cls(hashlib.sha256(npz).hexdigest(), InstanceInfo.of(mdp), npz)
+
+
+# ------------------------------------------------------------------------------------------- compiler process
+def _address_space_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def compiler_main(conn: Connection) -> None:
+    """Compile the jobs ``(domain_text, instance_text, source, limits, memory_mb)`` read from ``conn``; answer
+    ``("ok", npz_bytes, InstanceInfo)``, ``("rddl", message)``, ``("limit", message)`` or ``("bug", message,
+    traceback)``. Sends ``("ready",)`` once the parser is built; exits on EOF, after running out of memory, or when
+    its address space passed half the memory limit."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the daemon decides when compilers stop
+    exit_with_parent()
+    try:
+        os.nice(COMPILER_NICENESS)
+    except OSError:
+        pass
+    from planner.errors import IPPCError
+    from planner.rddl import compile_text
+    from planner.rddl.limits import CompileLimitError
+    from planner.rddl.parse import warm_up
+
+    warm_up()
+    conn.send(("ready",))
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    while True:
+        try:
+            domain_text, instance_text, source, limits, memory_mb = conn.recv()
+        except (EOFError, OSError):
+            return
+        wanted = memory_mb * 2**20
+        resource.setrlimit(resource.RLIMIT_AS, (wanted if hard == resource.RLIM_INFINITY else min(wanted, hard), hard))
+        recycle = False
+        try:
+            mdp = compile_text(domain_text, instance_text, source, limits)
+            buf = io.BytesIO()
+            mdp.save(buf)
+            reply: tuple[Any, ...] = ("ok", buf.getvalue(), InstanceInfo.of(mdp))
+            del mdp
+        except CompileLimitError as exc:
+            reply = ("limit", str(exc))
+        except MemoryError:
+            reply, recycle = ("limit", f"compiling {source} needs more than {memory_mb} MiB of memory"), True
+        except IPPCError as exc:
+            reply = ("rddl", str(exc))
+        except Exception as exc:  # noqa: BLE001 -- a compiler bug (RecursionError, ...): reported with its traceback
+            reply = ("bug", f"{type(exc).__name__}: {exc}"[:2000], traceback.format_exc()[-20000:])
+        finally:
+            resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+        try:
+            conn.send(reply)
+        except (BrokenPipeError, OSError):
+            return
+        if recycle or _address_space_mb() > memory_mb / 2:
+            return
+
+
+class _Compiler:
+    """One compiler process and the daemon's end of its pipe."""
+
+    def __init__(self) -> None:
+        parent, child = _SPAWN.Pipe(duplex=True)
+        self.conn = parent
+        self.process = _SPAWN.Process(target=compiler_main, args=(child,), name="ippc-compiler",
+                                      daemon=True)
+        self.process.start()
+        child.close()
+        self.ready = False
+
+    def wait(self, seconds: float) -> bool:
+        """True once the pipe has a message or the process ended (EOF to read), False after ``seconds``."""
+        return bool(wait([self.conn, self.process.sentinel], max(0.0, seconds)))
+
+    def kill(self) -> None:
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join(5.0)
+        self.conn.close()
+
+
+class _Job:
+    """One compilation, shared by the requests waiting for it; killed when the last of them gives up."""
+
+    def __init__(self, key: str, texts: tuple[str, str], source: str, field: str) -> None:
+        self.key, self.texts, self.source, self.field = key, texts, source, field
+        self.waiters = 0
+        self.cancelled: str | None = None           # why the job was cancelled
+        self.done = threading.Event()
+        self.result: CompiledInstance | None = None
+        self.error: RequestError | None = None
+        self.compiler: _Compiler | None = None
+
+
+class CompileService:
+    """The daemon's compilations and compile cache (module docstring). ``log(event, **fields)`` records events."""
+
+    def __init__(self, settings: DaemonSettings, log: Callable[..., None]) -> None:
+        from planner.rddl.limits import CompileLimits
+
+        self.settings = settings
+        self.log = log
+        self.limits = CompileLimits(
+            settings.compile_max_objects, settings.compile_max_fluents, settings.compile_max_table_entries,
+            names=(("objects", "compile_max_objects"), ("fluents", "compile_max_fluents"),
+                   ("table_entries", "compile_max_table_entries")))
+        self.compiles = 0
+        self._lock = threading.Lock()
+        self._slots = threading.Condition(self._lock)
+        self._busy = 0
+        self._idle: list[_Compiler] = []
+        self._jobs: dict[str, _Job] = {}
+        self._cache: OrderedDict[str, CompiledInstance] = OrderedDict()
+        self._closed = False
+
+    # ----------------------------------------------------------------------------------------------- cache
+    @property
+    def cached(self) -> tuple[int, int]:
+        """(entries, bytes) of the cache; entries sharing one compiled MDP count its bytes once."""
+        with self._lock:
+            return len(self._cache), self._cache_bytes()
+
+    def _cache_bytes(self) -> int:
+        return sum(inst.nbytes for inst in {id(i): i for i in self._cache.values()}.values())
+
+    def _store(self, key: str, instance: CompiledInstance) -> CompiledInstance:
+        """Cache ``instance`` under text ``key`` (sharing an equal cached MDP), evict LRU entries beyond the bounds."""
+        with self._lock:
+            same = next((i for i in self._cache.values() if i.key == instance.key), None)
+            instance = same or instance
+            self._cache[key] = instance
+            limit_bytes = self.settings.compile_cache_mb * 2**20
+            while len(self._cache) > self.settings.compile_cache_entries or \
+                    (len(self._cache) > 1 and self._cache_bytes() > limit_bytes):
+                old_key, old = self._cache.popitem(last=False)
+                self.log("compile_evicted", key=old_key[:16], instance=old.info.name)
+            return instance
+
+    # ------------------------------------------------------------------------------------------- requests
+    def instance(self, domain_text: str, instance_text: str, source: str, field: str,
+                 until: float | None) -> CompiledInstance:
+        """The compiled instance of an RDDL pair, from the cache or compiled now; waits at most until ``until``
+        (``time.monotonic()``; ``None``: as long as the compilation takes). ``RequestError`` names ``field``."""
+        key = text_key(domain_text, instance_text)
+        with self._lock:
+            if self._closed:
+                raise RequestError("the daemon is shutting down", reason="busy")
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+            job = self._jobs.get(key)
+            if job is None:
+                job = self._jobs[key] = _Job(key, (domain_text, instance_text), source, field)
+                threading.Thread(target=self._run, args=(job,), daemon=True, name="ippc-compile").start()
+            job.waiters += 1
+        finished = job.done.wait(None if until is None else max(0.0, until - time.monotonic()))
+        with self._lock:
+            job.waiters -= 1
+            if not finished and job.waiters == 0:
+                self._cancel(job, "every request waiting for it gave up")
+        if not finished:
+            raise RequestError(f"gave up compiling {source}: the client's timeout passed", field, "busy")
+        if job.error is not None:
+            raise job.error
+        assert job.result is not None
+        return job.result
+
+    def _cancel(self, job: _Job, why: str) -> None:
+        """Cancel ``job`` (caller holds the lock): kill its process, or keep it from starting."""
+        if job.cancelled is None and not job.done.is_set():
+            job.cancelled = why
+            if job.compiler is not None:
+                job.compiler.process.kill()
+            self._slots.notify_all()
+
+    def close(self) -> None:
+        """Cancel every compilation and stop every compiler process (daemon shutdown); never blocks for long."""
+        with self._lock:
+            self._closed = True
+            for job in list(self._jobs.values()):
+                self._cancel(job, "the daemon is shutting down")
+            idle, self._idle = self._idle, []
+        for compiler in idle:
+            compiler.kill()
+
+    # ------------------------------------------------------------------------------------------- the work
+    def _run(self, job: _Job) -> None:
+        start = time.monotonic()
+        compiler = self._take_compiler(job)
+        try:
+            if compiler is not None:
+                job.result = self._compile(job, compiler)
+        except RequestError as exc:
+            job.error = exc
+        finally:
+            reusable = compiler is not None and job.error is None and job.cancelled is None
+            with self._lock:
+                if job.cancelled is not None:
+                    job.error = RequestError(f"compilation of {job.source} was cancelled: {job.cancelled}",
+                                             job.field, "busy")
+                    self.log("compile_cancelled", source=job.source, key=job.key[:16], why=job.cancelled,
+                             seconds=round(time.monotonic() - start, 3))
+                if compiler is not None:
+                    self._busy -= 1
+                    if reusable and compiler.process.is_alive() and not self._closed:
+                        self._idle.append(compiler)
+                    self._slots.notify_all()
+                self._jobs.pop(job.key, None)
+            if compiler is not None and not reusable:
+                compiler.kill()
+            job.done.set()
+
+    def _take_compiler(self, job: _Job) -> _Compiler | None:
+        """A compiler process for ``job`` once fewer than ``max_compiles`` are busy; None if cancelled first."""
+        with self._lock:
+            while self._busy >= self.settings.max_compiles and job.cancelled is None:
+                self._slots.wait()
+            if job.cancelled is not None:
+                return None
+            self._busy += 1
+            compiler = self._idle.pop() if self._idle else None
+        if compiler is None:
+            compiler = _Compiler()
+        with self._lock:
+            job.compiler = compiler
+            if job.cancelled is not None:
+                compiler.process.kill()
+        return compiler
+
+    def _compile(self, job: _Job, compiler: _Compiler) -> CompiledInstance | None:
+        settings = self.settings
+        if not compiler.ready:
+            if not compiler.wait(STARTUP_SECONDS) or job.cancelled is not None:
+                raise RequestError(f"the compiler process did not start within {STARTUP_SECONDS:g} s", job.field,
+                                   "internal")
+            message = self._receive(job, compiler)
+            compiler.ready = message == ("ready",)
+        start = time.monotonic()
+        compiler.conn.send((*job.texts, job.source, self.limits, settings.compile_memory_mb))
+        if not compiler.wait(settings.compile_seconds):
+            compiler.process.kill()
+            self.log("compile_killed", source=job.source, key=job.key[:16], seconds=settings.compile_seconds)
+            raise RequestError(f"compiling {job.source} took longer than {settings.compile_seconds:g} s "
+                               "(compile_seconds); the compilation was stopped", job.field, "limit")
+        kind, *rest = self._receive(job, compiler)
+        seconds = round(time.monotonic() - start, 3)
+        if kind == "ok":
+            npz, info = rest
+            compiled = self._store(job.key, CompiledInstance(hashlib.sha256(npz).hexdigest(), info, npz))
+            with self._lock:
+                self.compiles += 1
+            self.log("compiled", instance=info.name, key=job.key[:16], states=info.n_states, actions=info.n_actions,
+                     bytes=len(npz), seconds=seconds)
+            return compiled
+        if kind == "bug":
+            message, trace = rest
+            self.log("compile_failed", source=job.source, key=job.key[:16], message=message, traceback=trace)
+            raise RequestError(f"internal error in planner {settings.planner_id} while compiling {job.source}: "
+                               f"{message} (a bug of the compiler, not necessarily of the RDDL; the daemon's log has "
+                               "the traceback)", job.field, "internal")
+        self.log("compile_refused", source=job.source, key=job.key[:16], kind=kind, message=rest[0], seconds=seconds)
+        raise RequestError(f"cannot compile the instance: {rest[0]}", job.field, "limit" if kind == "limit" else
+                           "request")
+
+    def _receive(self, job: _Job, compiler: _Compiler) -> tuple[Any, ...]:
+        """The next message of ``compiler``; ``RequestError`` if it died (killed on cancellation, or crashed)."""
+        try:
+            message: tuple[Any, ...] = compiler.conn.recv()
+            return message
+        except (EOFError, OSError):
+            compiler.process.join(5.0)
+            if job.cancelled is not None:
+                raise RequestError(f"compilation of {job.source} was cancelled", job.field, "busy") from None
+            code = compiler.process.exitcode
+            self.log("compiler_died", source=job.source, key=job.key[:16], exit_code=code)
+            raise RequestError(f"the compiler process died while compiling {job.source} (exit code {code}; "
+                               "killed for memory by the system?)", job.field, "internal") from None
