@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from planner.mdp import FactoredMDP
+from planner.rddl.limits import CompileLimits
 from server.config import DaemonSettings
 from server.errors import RequestError
 from server.process import exit_with_parent
@@ -49,6 +50,7 @@ from server.process import exit_with_parent
 _SPAWN = multiprocessing.get_context("spawn")
 STARTUP_SECONDS = 120.0          # a compiler process imports the RDDL front end and builds the parser tables
 COMPILER_NICENESS = 10
+COMPILE_FUNCTION = "planner.rddl:compile_text"
 
 
 def text_key(domain_text: str, instance_text: str) -> str:
@@ -116,8 +118,9 @@ def _address_space_mb() -> float:
         return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def compiler_main(conn: Connection) -> None:
-    """Compile the jobs ``(domain_text, instance_text, source, limits, memory_mb)`` read from ``conn``; answer
+def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION) -> None:
+    """Compile the jobs ``(domain_text, instance_text, source, limits, memory_mb)`` read from ``conn`` with ``target``
+    (``"module:function"`` with the signature of ``planner.rddl.compile_text``); answer
     ``("ok", npz_bytes, InstanceInfo)``, ``("rddl", message)``, ``("limit", message)`` or ``("bug", message,
     traceback)``. Sends ``("ready",)`` once the parser is built; exits on EOF, after running out of memory, or when
     its address space passed half the memory limit."""
@@ -127,11 +130,14 @@ def compiler_main(conn: Connection) -> None:
         os.nice(COMPILER_NICENESS)
     except OSError:
         pass
+    import importlib
+
     from planner.errors import IPPCError
-    from planner.rddl import compile_text
     from planner.rddl.limits import CompileLimitError
     from planner.rddl.parse import warm_up
 
+    module, function = target.split(":")
+    compile_text = getattr(importlib.import_module(module), function)
     warm_up()
     conn.send(("ready",))
     soft, hard = resource.getrlimit(resource.RLIMIT_AS)
@@ -167,13 +173,21 @@ def compiler_main(conn: Connection) -> None:
             return
 
 
+def compile_limits(settings: DaemonSettings) -> CompileLimits:
+    """The ``planner.rddl.limits`` of ``settings``, each named by its setting."""
+    return CompileLimits(settings.compile_max_objects, settings.compile_max_fluents,
+                         settings.compile_max_table_entries,
+                         names=(("objects", "compile_max_objects"), ("fluents", "compile_max_fluents"),
+                                ("table_entries", "compile_max_table_entries")))
+
+
 class _Compiler:
     """One compiler process and the daemon's end of its pipe."""
 
-    def __init__(self) -> None:
+    def __init__(self, target: str) -> None:
         parent, child = _SPAWN.Pipe(duplex=True)
         self.conn = parent
-        self.process = _SPAWN.Process(target=compiler_main, args=(child,), name="ippc-compiler",
+        self.process = _SPAWN.Process(target=compiler_main, args=(child, target), name="ippc-compiler",
                                       daemon=True)
         self.process.start()
         child.close()
@@ -204,17 +218,15 @@ class _Job:
 
 
 class CompileService:
-    """The daemon's compilations and compile cache (module docstring). ``log(event, **fields)`` records events."""
+    """The daemon's compilations and compile cache (module docstring). ``log(event, **fields)`` records events;
+    ``compile_function`` is what the compiler processes run (tests substitute misbehaving compilers). The limits and
+    bounds are read from ``settings`` at each compilation."""
 
-    def __init__(self, settings: DaemonSettings, log: Callable[..., None]) -> None:
-        from planner.rddl.limits import CompileLimits
-
+    def __init__(self, settings: DaemonSettings, log: Callable[..., None],
+                 compile_function: str = COMPILE_FUNCTION) -> None:
         self.settings = settings
         self.log = log
-        self.limits = CompileLimits(
-            settings.compile_max_objects, settings.compile_max_fluents, settings.compile_max_table_entries,
-            names=(("objects", "compile_max_objects"), ("fluents", "compile_max_fluents"),
-                   ("table_entries", "compile_max_table_entries")))
+        self.compile_function = compile_function
         self.compiles = 0
         self._lock = threading.Lock()
         self._slots = threading.Condition(self._lock)
@@ -240,6 +252,7 @@ class CompileService:
             same = next((i for i in self._cache.values() if i.key == instance.key), None)
             instance = same or instance
             self._cache[key] = instance
+            self._cache.move_to_end(key)
             limit_bytes = self.settings.compile_cache_mb * 2**20
             while len(self._cache) > self.settings.compile_cache_entries or \
                     (len(self._cache) > 1 and self._cache_bytes() > limit_bytes):
@@ -283,6 +296,13 @@ class CompileService:
             if job.compiler is not None:
                 job.compiler.process.kill()
             self._slots.notify_all()
+
+    def prestart(self) -> None:
+        """Start one compiler process now (the daemon does at start), so that the first compilation does not wait
+        for the RDDL front end to load."""
+        with self._lock:
+            if not self._idle and not self._closed:
+                self._idle.append(_Compiler(self.compile_function))
 
     def close(self) -> None:
         """Cancel every compilation and stop every compiler process (daemon shutdown); never blocks for long."""
@@ -331,7 +351,7 @@ class CompileService:
             self._busy += 1
             compiler = self._idle.pop() if self._idle else None
         if compiler is None:
-            compiler = _Compiler()
+            compiler = _Compiler(self.compile_function)
         with self._lock:
             job.compiler = compiler
             if job.cancelled is not None:
@@ -347,7 +367,8 @@ class CompileService:
             message = self._receive(job, compiler)
             compiler.ready = message == ("ready",)
         start = time.monotonic()
-        compiler.conn.send((*job.texts, job.source, self.limits, settings.compile_memory_mb))
+        compiler.conn.send((*job.texts, job.source, compile_limits(settings), settings.compile_memory_mb))
+        self.log("compile_started", source=job.source, key=job.key[:16], pid=compiler.process.pid)
         if not compiler.wait(settings.compile_seconds):
             compiler.process.kill()
             self.log("compile_killed", source=job.source, key=job.key[:16], seconds=settings.compile_seconds)

@@ -64,6 +64,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     core: PlannerCore | None = None
     try:
         core = PlannerCore(settings, pool, log)
+        core.compiler.prestart()
         try:
             session = zenoh.open(zenoh_config)
         except zenoh.ZError as exc:

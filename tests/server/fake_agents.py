@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
@@ -52,9 +53,70 @@ class CrashAgent(Agent):
         os._exit(3)
 
 
+class SlowBuildAgent(Agent):
+    """Takes ``build`` seconds to build (an agent that precomputes), then plays noop."""
+
+    name = "slowbuild"
+    options = (SEED_OPTION, Option("build", float, 1.0, "seconds to build", minimum=0.0))
+
+    def __init__(self, mdp: Any, **options: Any) -> None:
+        super().__init__(mdp, **options)
+        time.sleep(self.config["build"])
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        return Diagnostics(action=0)
+
+
+class BlockingAgent(Agent):
+    """On each decision connects to the test's socket on 127.0.0.1:``port``, says ``started`` and blocks until the test
+    closes the connection; then plays action 1. The test knows exactly when a decision is in progress."""
+
+    name = "blocking"
+    options = (SEED_OPTION, Option("port", int, 0, "the test's listening port", minimum=1))
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        import socket
+
+        with socket.create_connection(("127.0.0.1", self.config["port"]), timeout=120) as conn:
+            conn.sendall(b"started")
+            while conn.recv(16):
+                pass
+        return Diagnostics(action=1)
+
+
 AGENTS = {
     "sleepy": "tests.server.fake_agents:SleepyAgent",
     "failing": "tests.server.fake_agents:FailingAgent",
     "deadline": "tests.server.fake_agents:DeadlineAgent",
     "crash": "tests.server.fake_agents:CrashAgent",
+    "slowbuild": "tests.server.fake_agents:SlowBuildAgent",
+    "blocking": "tests.server.fake_agents:BlockingAgent",
 }
+
+
+class Gate:
+    """The test's side of ``BlockingAgent``: ``wait_started`` returns once a decision connected (a bounded wait on
+    the socket, no sleeping); ``release`` lets every connected decision finish."""
+
+    def __init__(self) -> None:
+        import socket
+
+        self._server = socket.create_server(("127.0.0.1", 0))
+        self.port = int(self._server.getsockname()[1])
+        self._held: list[Any] = []
+
+    def wait_started(self, timeout: float = 60.0) -> None:
+        self._server.settimeout(timeout)
+        conn, _ = self._server.accept()
+        conn.settimeout(timeout)
+        assert conn.recv(7) == b"started"
+        self._held.append(conn)
+
+    def release(self) -> None:
+        for conn in self._held:
+            conn.close()
+        self._held.clear()
+
+    def close(self) -> None:
+        self.release()
+        self._server.close()

@@ -1,7 +1,9 @@
 """Processes for the daemon tests: a planner daemon or a Zenoh router as a subprocess on a free loopback port.
 
 Every process is started with ``subprocess`` (never fork after zenoh.open), waited for with a timeout, and
-terminated (then killed) in ``stop``; the context managers stop them also when a test fails.
+terminated (then killed) in ``stop``; the context managers stop them also when a test fails. A thread reads each
+process's stderr (the daemon's JSON log) into its log file and its list of events, so that a test waits for a logged
+event on a condition (``wait_for_event``), never by sleeping.
 """
 
 from __future__ import annotations
@@ -12,7 +14,9 @@ import select
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -45,9 +49,37 @@ class Proc:
                  cwd: Path = ROOT) -> None:
         self.log_path = log_path
         self._log = open(log_path, "w")  # noqa: SIM115 -- closed in stop()
+        self._events: list[dict[str, Any]] = []
+        self._logged = threading.Condition()
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        self.proc = subprocess.Popen(args, cwd=cwd, stdout=subprocess.PIPE, stderr=self._log, text=True, env=env)
+        self.proc = subprocess.Popen(args, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=env)
+        self._reader = threading.Thread(target=self._read_stderr, daemon=True)
+        self._reader.start()
         self.ready_line = self._wait_for(ready, timeout)
+
+    def _read_stderr(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            with self._logged:
+                self._log.write(line)
+                self._log.flush()
+                if line.startswith("{"):
+                    self._events.append(json.loads(line))
+                self._logged.notify_all()
+
+    def wait_for_event(self, event: str, timeout: float, where: Callable[[dict[str, Any]], bool] = lambda e: True,
+                       ) -> dict[str, Any]:
+        """The first logged ``event`` satisfying ``where``, waiting up to ``timeout`` s for it (AssertionError)."""
+        def found() -> dict[str, Any] | None:
+            return next((e for e in self._events if e.get("event") == event and where(e)), None)
+
+        with self._logged:
+            if not self._logged.wait_for(lambda: found() is not None, timeout):
+                raise AssertionError(f"no {event} event logged within {timeout} s: {self._events[-5:]}")
+            match = found()
+        assert match is not None
+        return match
 
     def _wait_for(self, marker: str, timeout: float) -> str:
         assert self.proc.stdout is not None
@@ -74,16 +106,15 @@ class Proc:
 
     def stop(self, timeout: float = 10.0) -> int | None:
         status = terminate(self.proc, timeout)
-        self._log.close()
+        self._reader.join(10.0)
+        with self._logged:
+            self._log.close()
         return status
 
     def log_events(self) -> list[dict[str, Any]]:
         """The JSON log lines written so far."""
-        events = []
-        for line in self.log_path.read_text().splitlines():
-            if line.startswith("{"):
-                events.append(json.loads(line))
-        return events
+        with self._logged:
+            return list(self._events)
 
     def __enter__(self) -> Proc:
         return self
@@ -121,3 +152,39 @@ def wait_for_planners(endpoint: str, expected: list[str], seconds: float = 30.0,
         time.sleep(0.2)
         found = discover_planners(endpoint, **kwargs)
     return found
+
+
+def descendants(pid: int) -> list[int]:
+    """The pids of every living descendant of process ``pid`` (children, their children, ...), from /proc."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, frontier = [], [pid]
+    while frontier:
+        children = [child for child, parent in parents.items() if parent in frontier]
+        found += children
+        frontier = children
+    return found
+
+
+def wait_all_gone(pids: Iterable[int], timeout: float) -> list[int]:
+    """Wait (on pidfds: no polling) up to ``timeout`` s for the processes ``pids`` to exit; returns those still
+    running."""
+    end = time.monotonic() + timeout
+    left = []
+    for pid in pids:
+        try:
+            fd = os.pidfd_open(pid)
+        except ProcessLookupError:
+            continue
+        try:
+            if not select.select([fd], [], [], max(0.0, end - time.monotonic()))[0]:
+                left.append(pid)
+        finally:
+            os.close(fd)
+    return left

@@ -1,0 +1,33 @@
+"""Compile functions that misbehave on purpose, run by the daemon's compiler processes in the tests
+(``CompileService(..., compile_function="tests.server.fake_compilers:NAME")``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def _recurse(depth: int) -> int:
+    return _recurse(depth + 1) + 1
+
+
+def recursing(domain_text: str, instance_text: str, source: str, limits: Any = None) -> Any:
+    """A compiler bug: unbounded recursion (a RecursionError, as deep expressions once raised)."""
+    return _recurse(0)
+
+
+def hungry(domain_text: str, instance_text: str, source: str, limits: Any = None) -> Any:
+    """Allocates 64 GiB (and touches it): only a memory limit stops it."""
+    return np.ones(8 * 2**30)
+
+
+def slow(domain_text: str, instance_text: str, source: str, limits: Any = None) -> Any:
+    """Sleeps the seconds on the first line of ``domain_text`` (``sleep 2.5``), then compiles the rest for real."""
+    import time
+
+    from planner.rddl import compile_text
+
+    first, rest = domain_text.split("\n", 1)
+    time.sleep(float(first.split()[1]))
+    return compile_text(rest, instance_text, source, limits)
