@@ -128,11 +128,11 @@ def start_daemon(tmp: Path, *args: str, name: str = "daemon", timeout: float = 4
     return Proc([sys.executable, "-m", "client", "serve", *args], tmp / f"{name}.log", READY, timeout, cwd)
 
 
-def start_router(tmp: Path, endpoint: str, config: str | None = None) -> Proc:
+def start_router(tmp: Path, endpoint: str, config: str | None = None, cwd: Path = ROOT) -> Proc:
     """``ippc router --listen ENDPOINT [--config FILE]`` as a subprocess (a Python Zenoh session in router mode)."""
     args = [sys.executable, "-m", "client", "router", "--listen", endpoint]
     args += ["--config", config] if config else []
-    return Proc(args, tmp / "router.log", "IPPC-ROUTER-READY", 30.0)
+    return Proc(args, tmp / "router.log", "IPPC-ROUTER-READY", 30.0, cwd)
 
 
 def write_config(path: Path, body: dict[str, Any]) -> Path:
