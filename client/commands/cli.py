@@ -1,8 +1,9 @@
 """The ``ippc`` console script. Each group of subcommands lives in its own ``client/commands/*.py``
 module with ``register(subparsers)``; heavy imports happen inside the command functions, so ``ippc list`` stays fast.
 
-Exit status: 0 success; 1 a run that completed but failed (an evaluation with failed episodes, a replay mismatch, a
-competition session cut short, no live planner daemon for ``ippc planners``); 2 a user error: every ``IPPCError``
+Exit status: 0 success; 1 a run that completed but failed (an evaluation with failed episodes, ``ippc play`` episodes
+whose agent failed a decision, a replay mismatch, a competition session cut short, no live planner daemon for
+``ippc planners``); 2 a user error: every ``IPPCError``
 (bad RDDL, unknown instance or agent, bad option or argument, unusable store, no daemon answering, ...) and every
 ``OSError`` (a file that cannot be read or written) print one ``ippc: error: ...`` line; argparse's usage errors
 also exit 2; 130 interrupted. A traceback is shown only with ``--debug`` (and for bugs).

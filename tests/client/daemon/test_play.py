@@ -101,3 +101,26 @@ def test_local_daemon_runs_play_and_stops_cleanly(tmp_path: Path) -> None:
     assert '"event": "decision"' in (tmp_path / "local.log").read_text()
     with pytest.raises(RuntimeError, match="(?s)the planner daemon exited with status 2:.*unknown agent 'nobody'"):
         LocalDaemon(["--agent", "nobody"], log_path=tmp_path / "bad.log")
+
+
+def test_ippc_play_reports_a_failing_planner_as_failed_episodes_and_counts_overruns(tmp_path: Path) -> None:
+    from tests.server.fake_agents import AGENTS
+    from tests.server.helpers import write_config
+
+    mdp = boolean_mdp(seed=4, n=4, n_actions=3, horizon=6)
+    mdp.save(tmp_path / "mdp.npz")
+    config = write_config(tmp_path / "d.json5", {"plugins": {"ippc": {"agents": AGENTS}}})
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_daemon(tmp_path, "--config", str(config), "--agent", "noop", "--listen", endpoint,
+                      "--mdp", str(tmp_path / "mdp.npz")):
+        failing = ippc("play", str(tmp_path / "mdp.npz"), "--episodes", "2", "--endpoint", endpoint,
+                       "--agent", "failing", "--option", "every=5", "--timeout", "20")       # raises at step 1
+        sleepy = ippc("play", str(tmp_path / "mdp.npz"), "--episodes", "1", "--endpoint", endpoint,
+                      "--agent", "sleepy", "--option", "sleep=1.5", "--step-seconds", "0.05", "--timeout", "20")
+    assert failing.returncode == 1, failing.stderr
+    lines = [line for line in failing.stdout.splitlines() if line.startswith("episode")]
+    assert len(lines) == 2 and all("FAILED after 1 steps" in line and "ZeroDivisionError" in line for line in lines)
+    assert "return" not in " ".join(lines) and "mean return" not in failing.stdout      # no noop's return
+    assert "2 of 2 episodes FAILED" in failing.stdout
+    assert sleepy.returncode == 0, sleepy.stderr
+    assert "noop after deadline overrun: 6 of 6 decisions" in sleepy.stdout
