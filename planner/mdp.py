@@ -44,6 +44,12 @@ class MDPError(IPPCError, ValueError):
     """A FactoredMDP is malformed (raised by ``validate``) or a file cannot be loaded."""
 
 
+def action_label(action_fluents: tuple[str, ...], row: np.ndarray) -> str:
+    """The true action fluents of one flat action ``row`` ``(n_action_fluents,)`` joined by '+', or 'noop'."""
+    true = [f for f, on in zip(action_fluents, row, strict=True) if on]
+    return "+".join(true) if true else "noop"
+
+
 def _frozen(array: np.ndarray, dtype: type | np.dtype) -> np.ndarray:
     out = np.array(array, dtype=dtype, copy=True)
     out.setflags(write=False)
@@ -162,8 +168,7 @@ class FactoredMDP:
 
     def action_name(self, index: int) -> str:
         """Readable name of flat action ``index``: the true action fluents joined by '+', or 'noop'."""
-        true = [f for f, on in zip(self.action_fluents, self.actions[index], strict=True) if on]
-        return "+".join(true) if true else "noop"
+        return action_label(self.action_fluents, self.actions[index])
 
     # ------------------------------------------------------------ evaluation
     def check_state(self, state: np.ndarray | list[int]) -> np.ndarray:

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, action_label
 from planner.rddl.limits import CompileLimits
 from server.config import DaemonSettings
 from server.errors import RequestError
@@ -84,9 +84,7 @@ class InstanceInfo:
         return int(self.actions.shape[0])
 
     def action_name(self, index: int) -> str:
-        """The true action fluents of flat action ``index`` joined by '+', or 'noop'."""
-        true = [f for f, on in zip(self.action_fluents, self.actions[index], strict=True) if on]
-        return "+".join(true) if true else "noop"
+        return action_label(self.action_fluents, self.actions[index])
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from typing import Any
 
 from planner.agents.exact import DEFAULT_MAX_STATES
 from planner.errors import IPPCError
+from server.protocol import DEFAULT_MAX_PAYLOAD
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 KEY_PREFIX = "ippc/planner"
@@ -107,7 +108,7 @@ class DaemonSettings:
     max_step_seconds: float = 600.0
     session_ttl: float = 900.0
     max_sessions: int = 256
-    max_payload_bytes: int = 4 * 1024 * 1024
+    max_payload_bytes: int = DEFAULT_MAX_PAYLOAD
     shutdown_grace: float = 5.0
     log_file: str | None = None
     mdp_files: tuple[str, ...] = ()

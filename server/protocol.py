@@ -44,7 +44,7 @@ from planner.errors import IPPCError
 SCHEMA = 2
 TOKEN_LENGTH = 64
 REASONS = ("request", "limit", "busy", "planner", "internal")
-DEFAULT_MAX_PAYLOAD = 4 * 1024 * 1024
+DEFAULT_MAX_PAYLOAD = 1024 * 1024     # 100x the largest shipped RDDL file
 _MAX_SHOWN = 80
 
 

@@ -46,7 +46,7 @@ class DecisionFailed(PlannerError):
     """The agent failed on the request (it raised, or its worker process died): a failed decision, never a noop."""
 
 
-def _client_name(name: str | None) -> str:
+def client_identity(name: str | None) -> str:
     """The name this process gives the daemon: ``<name>@<host>:<pid>`` (``python`` when ``name`` is None)."""
     return f"{name or 'python'}@{socket.gethostname()}:{os.getpid()}"
 
@@ -218,7 +218,7 @@ class PlannerSession:
             self.planner_id: str = planner_id
             request = P.OpenRequest(instance=instance, domain_text=domain_text, instance_text=instance_text,
                                     agent=agent, options=dict(options or {}), seed=seed,
-                                    step_seconds=step_seconds, client=_client_name(client_name),
+                                    step_seconds=step_seconds, client=client_identity(client_name),
                                     timeout=self.timeout)
             opened = _expect(self._send(request), P.OpenedReply, planner_id)
         except BaseException:

@@ -51,6 +51,16 @@ def test_defaults_listen_on_loopback_without_scouting() -> None:
     assert key_of("p1", "rpc") == "ippc/planner/p1/rpc"
 
 
+def test_limits_and_quotas_from_the_file(tmp_path: Path) -> None:
+    _, settings = load_config(write(tmp_path / "l.json5", """{plugins: {ippc: {
+      workers: 4, client_workers: 0, compile_max_objects: 50, option_ceilings: {iterations: 100, rollouts: 9}}}}"""))
+    assert settings.compile_max_objects == 50 and settings.workers_per_client == 3     # all workers but one
+    assert settings.option_ceilings["iterations"] == 100 and settings.option_ceilings["rollouts"] == 9
+    assert settings.option_ceilings["max_states"] == DaemonSettings().option_ceilings["max_states"]  # defaults kept
+    assert DaemonSettings(workers=1).workers_per_client == 1
+    assert DaemonSettings(workers=4, client_workers=9).workers_per_client == 4
+
+
 def test_command_line_overrides(tmp_path: Path) -> None:
     base = DaemonSettings(planner_id="a", agent="vbp", options={"lookahead": 9, "damping": 0.5})
     same = base.with_overrides(agent="vbp", options={"lookahead": 4}, workers=None)
@@ -71,6 +81,10 @@ def test_command_line_overrides(tmp_path: Path) -> None:
     ('{plugins: {ippc: {agents: {x: "nocolon"}}}}', "setting agents must map names to 'module:Class'"),
     ('{plugins: {ippc: [1]}}', r"bad.json5: plugins.ippc must be object$"),
     ('{mode: "peer", lisen: {}}', "unknown field `lisen`"),
+    ('{plugins: {ippc: {client_workers: -1}}}', "setting client_workers must be an integer >= 0, got -1"),
+    ('{plugins: {ippc: {compile_seconds: 0}}}', "setting compile_seconds must be a positive number of seconds"),
+    ('{plugins: {ippc: {client_sessions: 0}}}', "setting client_sessions must be a positive integer"),
+    ('{plugins: {ippc: {option_ceilings: {iterations: "many"}}}}', "setting option_ceilings must map option names"),
 ])
 def test_bad_files_name_the_key(tmp_path: Path, body: str, match: str) -> None:
     with pytest.raises(ConfigError, match=match):

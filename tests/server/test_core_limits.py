@@ -14,23 +14,8 @@ import pytest
 from server import protocol as P
 from server.pool import WorkerPool
 from server.quotas import place
-from tests.server.fake_agents import AGENTS, Gate
-from tests.server.helpers import boolean_mdp
+from tests.server.fake_agents import Gate
 from tests.server.test_core import Harness
-
-
-@pytest.fixture(scope="module")
-def mdp_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("limits") / "small.npz"
-    boolean_mdp(seed=3, n=5, n_actions=4, horizon=10).save(path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def pool() -> Iterator[WorkerPool]:
-    workers = WorkerPool(2, AGENTS)
-    yield workers
-    workers.stop(timeout=5.0)
 
 
 @pytest.fixture()

@@ -118,8 +118,8 @@ def test_malformed_messages_get_errors_while_another_episode_goes_on(
              "x3 must be a boolean, got 0.5", "state.x3"),
             (json.dumps({"schema": P.SCHEMA, "type": "act", "session": s.session_id, "token": s._token, "step": 5,
                          "state": good_state, "steps_left": 3}).encode(), "step 5 is out of order", "step"),
-            (json.dumps({"schema": P.SCHEMA, "type": "open", "domain_text": "x" * (5 * 1024 * 1024),
-                         "instance_text": "y"}).encode(), "exceeds the limit of 4194304 bytes", None),
+            (json.dumps({"schema": P.SCHEMA, "type": "open", "domain_text": "x" * (2 * 1024 * 1024),
+                         "instance_text": "y"}).encode(), "exceeds the limit of 1048576 bytes", None),
         ]
         with zenoh.open(client_config(endpoint, 10.0)) as raw:
             for payload, match, field in cases:

@@ -21,7 +21,7 @@ from tests.server.fake_agents import AGENTS, Gate
 from tests.server.helpers import Proc, boolean_mdp, descendants, free_port, start_daemon, wait_all_gone, write_config
 from tests.server.rddl_texts import SYSADMIN_DOMAIN, sysadmin_instance
 
-SLOW_RDDL = sysadmin_instance(50, 100_000)      # 2 MB of valid RDDL: several CPU seconds to parse
+SLOW_RDDL = sysadmin_instance(50, 45_000)      # 0.9 MB of valid RDDL (below max_payload_bytes): seconds to parse
 
 
 @pytest.fixture(scope="module")

@@ -311,3 +311,25 @@ def test_running_daemons_are_discovered_and_a_planner_failure_is_a_failed_episod
     assert all("DecisionFailed" in e.error and "failed at step" in e.error and "exploded on purpose" in e.error
                for e in failed)
     assert [e.status for e in by_agent["random"]] == ["ok"] * 4
+
+
+def test_overrun_noops_are_counted_in_the_summary(tmp_path: Path) -> None:
+    """Decisions a daemon answered with noop after a deadline overrun (``diagnostics["fallback"]``) are counted."""
+    import dataclasses
+
+    path = save_costly(tmp_path)
+
+    class OverrunRunner(InProcessRunner):
+        def run(self, jobs):  # type: ignore[no-untyped-def]
+            for record in super().run(jobs):
+                steps = [dataclasses.replace(s, diagnostics={"fallback": "overrun: ..."}) if s.t % 2 else s
+                         for s in record.steps]
+                yield dataclasses.replace(record, steps=tuple(steps))
+
+    with Store(tmp_path / "r.sqlite") as store:
+        specs = run_specs(["noop"], (4,), {})
+        runner = OverrunRunner("test")
+        jobs, summary = plan_jobs(store, specs, [InstanceRef(str(path))], 2, 0, runner.transport)
+        evaluate(store, runner, jobs, summary, progress=False)
+        horizon = costly_mdp().horizon
+    assert summary.played == 2 and summary.overruns == 2 * (horizon // 2)
