@@ -34,7 +34,8 @@ def _distribution_ok(expr: E.Expr) -> bool:
 
 
 class _TableBudget:
-    """The table entries a compilation may still build (``CompileLimits.table_entries`` less what is built)."""
+    """The table entries a compilation may still evaluate (``CompileLimits.table_entries`` less the grids already
+    tabulated)."""
 
     def __init__(self, limits: CompileLimits | None, instance: str) -> None:
         self.limits, self.instance, self.used = limits, instance, 0
@@ -50,7 +51,7 @@ class _TableBudget:
                 raise
             raise self.limits.exceeded("table_entries", f"the CPTs and reward tables of {self.instance} need more "
                                                         f"than {limit} entries (at {what})") from None
-        self.used += tab.table.size
+        self.used += tab.grid_entries
         return tab
 
 

@@ -25,7 +25,8 @@ class CompileLimitError(RDDLError):
 @dataclass(frozen=True)
 class CompileLimits:
     """``objects``: objects the instance lists; ``fluents``: ground state + action fluents; ``table_entries``: the
-    entries of all CPTs and reward tables together, and of any one ground non-fluent. ``None``: no limit.
+    entries evaluated to tabulate all CPTs and reward terms together (their grids over the parents the folded
+    expressions read, before pruning), and the entries of any one ground non-fluent. ``None``: no limit.
     ``names`` maps each limit to the setting it comes from (e.g. the daemon's ``compile_max_objects``)."""
 
     objects: int | None = None

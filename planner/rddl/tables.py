@@ -22,12 +22,13 @@ MAX_TABLE_ENTRIES = 1 << 24
 @dataclass(frozen=True)
 class Tabulated:
     """``table``: ``(2,) * len(parents) + (n_classes,)``; ``action_class``: ``(N_a,)``; ``folded_parents``: the
-    state fluents the expression mentions, before pruning."""
+    state fluents the expression mentions, before pruning; ``grid_entries``: the values evaluated (before pruning)."""
 
     parents: tuple[int, ...]
     action_class: np.ndarray
     table: np.ndarray
     folded_parents: tuple[int, ...]
+    grid_entries: int = 0
 
 
 def first_occurrence_classes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -86,4 +87,4 @@ def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
     values = values[tuple(slice(None) if q in keep else 0 for q in range(n_p))]
     action_class, first = first_occurrence_classes(_column_ids(values.reshape(-1, rows.shape[0]))[inverse])
     table = np.ascontiguousarray(values[..., inverse[first]])
-    return Tabulated(tuple(parents[q] for q in keep), action_class, table, parents)
+    return Tabulated(tuple(parents[q] for q in keep), action_class, table, parents, entries)

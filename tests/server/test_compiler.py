@@ -188,3 +188,17 @@ def test_a_compile_beyond_compile_memory_mb_is_refused() -> None:
         assert info.value.reason == "limit"
     finally:
         svc.close()
+
+
+def test_the_largest_shipped_instances_are_within_the_default_limits() -> None:
+    from planner.rddl import catalog, compile_text
+    from planner.rddl.limits import check_parsed
+    from planner.rddl.parse import parse
+    from server.compiler import compile_limits
+
+    limits = compile_limits(DaemonSettings(planner_id="x"))
+    for domain in catalog.domains():
+        files = catalog.find(f"{domain}_inst_mdp__10")
+        check_parsed(parse(files.domain_path.read_text(), files.instance_path.read_text()), limits)
+    files = catalog.find("crossing_traffic_inst_mdp__10")            # the most table entries of all 80
+    compile_text(files.domain_path.read_text(), files.instance_path.read_text(), limits=limits)
