@@ -189,9 +189,9 @@ def apply_defaults(cfg: Any, *, listen: list[str] | None = None, connect: list[s
         if json.loads(cfg.get_json(key) or "null") is not True:
             cfg.insert_json5(key, "false")
     if listen is not None:
-        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+        cfg.insert_json5("listen/endpoints", json.dumps(check_endpoints(listen, "listen")))
     if connect is not None:
-        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+        cfg.insert_json5("connect/endpoints", json.dumps(check_endpoints(connect, "connect")))
     current_mode = json.loads(cfg.get_json("mode") or '"peer"')
     listening = json.loads(cfg.get_json("listen/endpoints") or "null")
     connecting = json.loads(cfg.get_json("connect/endpoints") or "null")
@@ -199,6 +199,30 @@ def apply_defaults(cfg: Any, *, listen: list[str] | None = None, connect: list[s
         cfg.insert_json5("listen/endpoints", json.dumps([DEFAULT_ENDPOINT]))
     elif not _explicit(listening):
         cfg.insert_json5("listen/endpoints", "[]")
+
+
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock", "serial")
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})$")
+
+
+def check_endpoints(endpoints: list[str], what: str) -> list[str]:
+    """Return ``endpoints`` or raise ``ConfigError`` naming the first one that is not a Zenoh endpoint
+    (``PROTOCOL/ADDRESS[?METADATA][#CONFIG]``; ``HOST:PORT`` addresses for the IP protocols), before zenoh parses it."""
+    for text in endpoints:
+        if not isinstance(text, str):
+            raise ConfigError(f"{what} endpoint {text!r} is not a string")
+        protocol, slash, rest = text.partition("/")
+        address = re.split(r"[?#]", rest, maxsplit=1)[0]
+        if not slash or protocol not in _IP_PROTOCOLS + _OTHER_PROTOCOLS or not address or any(c.isspace()
+                                                                                            for c in text):
+            raise ConfigError(f"{what} endpoint {text!r} is not a Zenoh endpoint: expected PROTOCOL/ADDRESS such as "
+                              f"tcp/127.0.0.1:7447 (protocols: {', '.join(_IP_PROTOCOLS + _OTHER_PROTOCOLS)})")
+        match = _HOST_PORT.match(address)
+        if protocol in _IP_PROTOCOLS and (match is None or int(match.group(2)) > 65535):
+            raise ConfigError(f"{what} endpoint {text!r}: the address {address!r} is not HOST:PORT with a port "
+                              "from 0 to 65535 (e.g. tcp/127.0.0.1:7447, tcp/[::1]:7447)")
+    return endpoints
 
 
 def _explicit(endpoints: Any) -> bool:

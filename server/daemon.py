@@ -28,9 +28,10 @@ _QUEUE = 4096
 
 def _check_default_agent(settings: DaemonSettings) -> None:
     from planner.agents import REGISTRY, agent_class
+    from planner.agents.base import resolve_options
 
     REGISTRY.update(settings.agents)
-    agent_class(settings.agent)
+    resolve_options(agent_class(settings.agent), settings.options)  # bad default options fail before READY
 
 
 def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | None = None,

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.arguments import add_agent_arguments, agent_options, load_instance
+from client.commands.arguments import add_agent_arguments, agent_options, check_lookahead, load_instance
+from planner.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,9 +39,14 @@ def run_plan(args: argparse.Namespace) -> int:
     from planner.agents import build_agent
 
     mdp = load_instance(args.instance)
-    agent = build_agent(args.agent, mdp, **agent_options(args))
-    agent.reset(0)
+    options = agent_options(args)
+    check_lookahead(options, mdp)
     steps_left = args.steps_left if args.steps_left is not None else mdp.horizon
+    if not 1 <= steps_left <= mdp.horizon:
+        raise UsageError(f"--steps-left must be between 1 and the horizon of {mdp.name} ({mdp.horizon}), "
+                         f"got {steps_left}")
+    agent = build_agent(args.agent, mdp, **options)
+    agent.reset(0)
     action = agent.act(mdp.init_state, steps_left)
     diag = agent.last
     value = "n/a" if diag.value is None else f"{diag.value:.4f}"

@@ -1,5 +1,5 @@
-"""Arguments shared by the commands that build an agent or load an instance: ``--agent``, ``--lookahead``,
-``--option KEY=VALUE``, and an instance given by name or as a compiled ``.npz``."""
+"""Arguments shared by the commands: ``--agent``, ``--lookahead``, ``--option KEY=VALUE``, an instance given by name
+or as a compiled ``.npz``, and the checks of numeric arguments that run before anything is created or contacted."""
 
 from __future__ import annotations
 
@@ -40,3 +40,24 @@ def load_instance(source: str) -> FactoredMDP:
     if source.endswith(".npz"):
         return FactoredMDP.load(source)
     return catalog.load(source)
+
+
+def require_positive(value: float | None, flag: str) -> None:
+    """``UsageError`` unless ``value`` (seconds, a budget) is None or a positive number."""
+    if value is not None and not value > 0:
+        raise UsageError(f"{flag} must be positive, got {value:g}")
+
+
+def require_at_least(value: int, minimum: int, flag: str) -> None:
+    """``UsageError`` unless the count ``value`` is at least ``minimum``."""
+    if value < minimum:
+        raise UsageError(f"{flag} must be at least {minimum}, got {value}")
+
+
+def check_lookahead(options: dict[str, Any], mdp: FactoredMDP) -> None:
+    """Refuse a ``--lookahead`` longer than the instance's horizon: planners truncate the lookahead to the steps left,
+    so a longer one only looks like a request for more planning than any decision of the episode can use."""
+    lookahead = options.get("lookahead")
+    if isinstance(lookahead, int) and lookahead > mdp.horizon:
+        raise UsageError(f"--lookahead {lookahead} is longer than the horizon of {mdp.name} ({mdp.horizon} "
+                         f"decisions); give at most {mdp.horizon}")

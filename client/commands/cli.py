@@ -1,11 +1,14 @@
 """The ``ippc`` console script. Each group of subcommands lives in its own ``client/commands/*.py``
 module with ``register(subparsers)``; heavy imports happen inside the command functions, so ``ippc list`` stays fast.
 
-Exit status: 0 success; 1 a run that completed but failed (an evaluation with failed episodes, a replay mismatch, a
-competition session cut short, no live planner daemon for ``ippc planners``); 2 a user error: every ``IPPCError``
-(bad RDDL, unknown instance or agent, bad option or argument, unusable store, no daemon answering, ...) and every
-``OSError`` (a file that cannot be read or written) print one ``ippc: error: ...`` line; argparse's usage errors
-also exit 2; 130 interrupted. A traceback is shown only with ``--debug`` (and for bugs).
+Exit status: 0 success (also a competition session that the server's time limit ended with its ``session-end``);
+1 a run that started but failed (an evaluation with failed episodes, a replay mismatch, a competition session cut
+short after it opened, no live planner daemon for ``ippc planners``); 2 a user error: every ``IPPCError`` (bad RDDL,
+unknown instance or agent, bad option or argument, unusable store, no daemon answering, a competition server that
+cannot be reached or refuses the session, ...) and every ``OSError`` (a file that cannot be read or written) print
+one ``ippc: error: ...`` line; argparse's usage errors also exit 2; 130 interrupted. A traceback is shown only with
+``--debug`` (and for bugs). Arguments are checked before anything is created or contacted (a store, a daemon, a
+competition session), and no command replaces a file of another kind than the one it writes.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ COMMAND_MODULES = (
     "client.commands.serve",
     "client.commands.play",
     "client.commands.evaluate",
+    "client.commands.runs",
     "client.commands.compete",
 )
 

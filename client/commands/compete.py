@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, TextIO, cast
 
-from client.commands.arguments import agent_options
-from planner.errors import UsageError
+from client.commands.arguments import agent_options, require_positive
+from client.files import atomic_open, check_target
 
 if TYPE_CHECKING:
     from client.rddlsim.bridge import Player, SessionInfo
@@ -37,50 +39,81 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="planning seconds per decision (default: the server's time left over the decisions left)")
     p.add_argument("--reply-timeout", type=float, default=60.0,
                    help="seconds to wait for each server message (default 60)")
-    p.add_argument("--transcript", metavar="FILE",
-                   help="write every message to FILE, one line each (C>S / S>C, seconds, Python string literal)")
+    p.add_argument("--transcript", metavar="FILE", type=Path,
+                   help="write every message to FILE, one line each (C>S / S>C, seconds, Python string literal); "
+                        "the file appears when the session ends, also when it fails")
+    p.add_argument("--force", action="store_true", help="let --transcript replace a file that is not a transcript")
     p.add_argument("--connect-timeout", type=float, default=10.0,
                    help="seconds to keep retrying a refused connection (default 10)")
     p.set_defaults(func=run_compete)
 
 
 def check_agent(agent: str, options: dict[str, object]) -> None:
-    """``AgentError`` for an unknown agent, an undeclared option or a bad option value."""
-    from planner.agents import AgentError, agent_class
+    """``AgentError`` for an unknown agent, option or preset, or a bad option value."""
+    from planner.agents import agent_class
+    from planner.agents.base import resolve_options
 
-    declared = {opt.name: opt for opt in agent_class(agent).options}
-    for key, value in options.items():
-        if key not in declared:
-            raise AgentError(f"agent {agent}: unknown option {key}; options are {', '.join(sorted(declared))}")
-        declared[key].parse(value)
+    resolve_options(agent_class(agent), options)
 
 
 def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Player]:
-    """The ``make_player`` callback for ``play_session`` chosen by the command line."""
+    """The ``make_player`` callback for ``play_session`` chosen by the command line. Everything that can be checked
+    before the session request is checked here, before the server starts counting time: the agent and its options
+    with --local, a live planner daemon at the endpoint otherwise."""
     from client.rddlsim import players
+    from server.config import DEFAULT_ENDPOINT
 
     options = agent_options(args)
     local_agent: str = args.agent or "vbp"
     agent: str | None = local_agent if args.local else args.agent
-    if args.local:  # bad agent names and options fail before the server starts counting time
+    endpoint = args.endpoint or DEFAULT_ENDPOINT
+    noop = agent == "noop" and not options
+    if args.local:
         check_agent(local_agent, options)
+    elif not noop:
+        check_daemon(endpoint, args.connect_timeout)
 
     def make_player(info: SessionInfo) -> Player:
         source = "session-init" if info.task is not None else "the shipped catalog (the server sent no task)"
         print(f"session {info.session_id}: {info.num_rounds} rounds of {info.instance}, task from {source}",
               flush=True)
-        if agent == "noop" and not options:
+        if noop:
             return players.noop_player(info)
         if args.local:
             return players.local_player(players.compile_task(info), local_agent, options, seed=args.seed,
                                         step_seconds=args.step_seconds)
-        from server.config import DEFAULT_ENDPOINT
-
-        return players.daemon_player(info, endpoint=args.endpoint or DEFAULT_ENDPOINT, agent=agent,
-                                     options=options, seed=args.seed, step_seconds=args.step_seconds,
-                                     client_name=args.client_name)
+        return players.daemon_player(info, endpoint=endpoint, agent=agent, options=options, seed=args.seed,
+                                     step_seconds=args.step_seconds, client_name=args.client_name)
 
     return make_player
+
+
+def check_daemon(endpoint: str, timeout: float) -> None:
+    """``PlannerUnavailable`` unless a planner daemon is alive behind ``endpoint``."""
+    from client.daemon.session import PlannerUnavailable, discover_planners
+
+    if not discover_planners(endpoint, timeout):
+        raise PlannerUnavailable(f"no planner daemon is alive behind {endpoint}; start one with 'ippc serve', or "
+                                 "play with --local")
+
+
+def is_transcript(path: Path) -> bool:
+    """Whether ``path`` is empty or starts like a transcript this command wrote (``C>S t=...``)."""
+    with open(path, "rb") as stream:
+        head = stream.read(8)
+    return head == b"" or head[:6] in (b"C>S t=", b"S>C t=")
+
+
+def describe_rounds(numbers: list[int]) -> str:
+    """``[2, 3, 4, 7]`` -> ``rounds 2-4, 7``."""
+    spans: list[list[int]] = []
+    for n in numbers:
+        if spans and n == spans[-1][1] + 1:
+            spans[-1][1] = n
+        else:
+            spans.append([n, n])
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in spans)
+    return ("round " if len(numbers) == 1 else "rounds ") + text
 
 
 def run_compete(args: argparse.Namespace) -> int:
@@ -88,45 +121,54 @@ def run_compete(args: argparse.Namespace) -> int:
     from client.rddlsim.protocol import RDDLSimError
 
     address = parse_address(args.server)
-    for name in ("reply_timeout", "connect_timeout"):
-        if not getattr(args, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive")
-    if args.step_seconds is not None and not args.step_seconds > 0:
-        raise UsageError("--step-seconds must be positive")
+    require_positive(args.reply_timeout, "--reply-timeout")
+    require_positive(args.connect_timeout, "--connect-timeout")
+    require_positive(args.step_seconds, "--step-seconds")
+    if args.transcript is not None:
+        check_target(args.transcript, is_transcript, "a transcript", force=args.force, flag="--transcript")
+    make_player = make_player_factory(args)
 
     shown: list[RoundResult] = []
 
     def show_round(r: RoundResult) -> None:
         shown.append(r)
-        check = "" if r.consistent else f"  (immediate rewards add up to {r.reward_sum:g}!)"
-        print(f"round {r.round_num}: reward {r.reward:g} in {r.turns} turns, {r.decision_seconds:.2f} s deciding"
-              f"{check}", flush=True)
+        check = "" if r.consistent else f"  (immediate rewards add up to {r.reward_sum!r}!)"
+        cut = f" (cut by the session time limit, time-left {r.time_left_ms:g} ms)" if r.cut else ""
+        print(f"round {r.round_num}: reward {r.reward_text or repr(r.reward)} in {r.turns} turns{cut}, "
+              f"{r.decision_seconds:.2f} s deciding{check}", flush=True)
 
     def show_total(result: SessionResult) -> None:
         n = len(result.rounds)
-        total = result.total_reward if result.total_reward is not None else result.round_total
-        mean = f", mean {total / n:g} per round" if n else ""
-        source = "server total" if result.total_reward is not None else "sum of the rounds played"
-        print(f"session total: {total:g} over {n} round{'' if n == 1 else 's'} ({source}{mean})")
-        if result.total_reward is not None and not result.consistent:
-            print(f"warning: the server's total {result.total_reward:g} differs from the sum of its round rewards "
-                  f"{result.round_total:g}", file=sys.stderr)
+        server = result.total_reward is not None
+        total = (result.total_text or repr(result.total_reward)) if server else repr(result.round_total)
+        value = result.total_reward if result.total_reward is not None else result.round_total
+        mean = f", mean {value / n:g} per round" if n else ""
+        source = "server total" if server else "sum of the rounds played"
+        print(f"session total: {total} over {n} round{'' if n == 1 else 's'} ({source}{mean})")
+        if result.time_limited:
+            parts = [f"{describe_rounds(result.cut_rounds)} cut short"] if result.cut_rounds else []
+            parts += [f"{describe_rounds(result.unplayed_rounds)} not played"] if result.unplayed_rounds else []
+            print(f"the server's time limit ended the session: {'; '.join(parts)}")
+        if server and not result.consistent:
+            print(f"warning: the server's total {total} differs from the sum of its round rewards "
+                  f"{result.round_total!r}", file=sys.stderr)
 
-    transcript = open(args.transcript, "w", encoding="utf-8") if args.transcript else None  # noqa: SIM115
-    try:
-        result = play_session(address, args.instance, make_player_factory(args), client_name=args.client_name,
-                              framing=args.framing, connect_timeout=args.connect_timeout,
-                              reply_timeout=args.reply_timeout, on_round=show_round, transcript=transcript)
-    except RDDLSimError as exc:
-        partial = exc.partial
-        if isinstance(partial, SessionResult) and partial.rounds:
+    with contextlib.ExitStack() as stack:
+        transcript = None if args.transcript is None else cast(TextIO, stack.enter_context(
+            atomic_open(args.transcript, "w", commit_on_error=True, encoding="utf-8")))
+        try:
+            result = play_session(address, args.instance, make_player, client_name=args.client_name,
+                                  framing=args.framing, connect_timeout=args.connect_timeout,
+                                  reply_timeout=args.reply_timeout, on_round=show_round, transcript=transcript)
+        except RDDLSimError as exc:
+            partial = exc.partial
+            if not isinstance(partial, SessionResult) or partial.info is None:
+                raise  # no session was opened (no server, unknown instance): a user error, status 2
             for r in partial.rounds[len(shown):]:
                 show_round(r)
-            show_total(partial)
-        print(f"ippc: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        if transcript is not None:
-            transcript.close()
+            if partial.rounds:
+                show_total(partial)
+            print(f"ippc: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 1
     show_total(result)
     return 0

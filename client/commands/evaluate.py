@@ -12,11 +12,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from client.commands.arguments import require_at_least, require_positive
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
     from client.results.episodes import EpisodeRunner
-    from client.results.store import Store
 
 DEFAULT_AGENTS = "vbp,vilp,arollout,sogbofa,noop,random"
 
@@ -88,10 +88,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
         raise UsageError("--agents: give at least one agent")
     specs = run_specs(agents, parse_int_list(args.lookahead, "--lookahead"), parse_agent_options(args.option, agents))
     refs = parse_instance_spec(args.instances)
-    if args.workers < 1:
-        raise UsageError(f"--workers must be at least 1, got {args.workers}")
-    if args.step_seconds is not None and not args.step_seconds > 0:
-        raise UsageError(f"--step-seconds must be positive, got {args.step_seconds}")
+    require_at_least(args.episodes, 1, "--episodes")  # every argument is checked before the store is created
+    require_at_least(args.workers, 1, "--workers")
+    require_positive(args.step_seconds, "--step-seconds")
+    require_positive(args.timeout, "--timeout")
     version = code_version()
     try:
         with (Store(args.db) as store, tempfile.TemporaryDirectory(prefix="ippc-mdps-") as mdp_dir,
@@ -142,7 +142,7 @@ def run_replay(args: argparse.Namespace) -> int:
     from client.results.replay import describe_trajectory, first_difference, mdp_for, resimulate, select_episodes
     from client.results.store import Store
 
-    with Store(args.db, create=False) as store:
+    with Store(args.db, create=False, readonly=True) as store:
         episodes = select_episodes(store, args.run, args.episode, args.instance)
         mdps = {name: mdp_for(store, name, lambda text: print(f"warning: {text}", file=sys.stderr))
                 for name in dict.fromkeys(e.instance for e in episodes)}
@@ -168,10 +168,11 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def run_leaderboard(args: argparse.Namespace) -> int:
+    from client.commands.runs import runs_table
     from client.results.leaderboard import build, render_text, write_outputs
     from client.results.store import Store
 
-    with Store(args.db, create=False) as store:
+    with Store(args.db, create=False, readonly=True) as store:
         if args.runs:
             print(runs_table(store))
             print()
@@ -181,15 +182,3 @@ def run_leaderboard(args: argparse.Namespace) -> int:
         for path in write_outputs(board, args.out):
             print(f"wrote {path}")
     return 0
-
-
-def runs_table(store: Store) -> str:
-    """The stored runs: id, agent, options, lookahead, episodes ok/failed, code version, transport, times."""
-    lines = [f"{'run':>4}  {'agent':24} {'lookahead':>9} {'ok':>6} {'failed':>6}  {'code':18} {'transport':10} "
-             "created -> finished"]
-    for run in store.runs():
-        eps = store.episodes(run_id=run.id)
-        ok = sum(1 for e in eps if e.status == "ok")
-        lines.append(f"{run.id:>4}  {run.key.label:24} {run.key.lookahead or '-':>9} {ok:>6} {len(eps) - ok:>6}  "
-                     f"{run.code_version:18} {run.transport:10} {run.created} -> {run.finished or 'unfinished'}")
-    return "\n".join(lines)

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.arguments import add_agent_arguments, agent_options, load_instance
+from client.commands.arguments import (
+    add_agent_arguments,
+    agent_options,
+    check_lookahead,
+    load_instance,
+    require_at_least,
+    require_positive,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,7 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_play(args: argparse.Namespace) -> int:
     from client.daemon.play import play
 
+    require_at_least(args.episodes, 1, "--episodes")
+    require_positive(args.timeout, "--timeout")
+    require_positive(args.step_seconds, "--step-seconds")
     mdp = load_instance(args.instance)
+    options = agent_options(args)
+    check_lookahead(options, mdp)
     agent_label = args.agent or "the daemon's default agent"
 
     def show(e: int, played) -> None:
@@ -41,7 +53,7 @@ def run_play(args: argparse.Namespace) -> int:
 
     print(f"{mdp.name}: {args.episodes} episodes, {agent_label}, via {args.endpoint}")
     report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=args.agent,
-                  options=agent_options(args), planner_id=args.planner_id, timeout=args.timeout,
+                  options=options, planner_id=args.planner_id, timeout=args.timeout,
                   zenoh_config=args.zenoh_config, reconnect_seconds=args.reconnect,
                   step_seconds=args.step_seconds, on_episode=show)
     mean, se = report.mean_se()

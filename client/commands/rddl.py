@@ -8,7 +8,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from client.commands.arguments import add_agent_arguments, agent_options, load_instance
+from client.commands.arguments import add_agent_arguments, agent_options, check_lookahead, load_instance
+from client.files import atomic_open, check_target
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -24,7 +25,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("compile", help="compile an instance and print its structure")
     p.add_argument("source", nargs="+", metavar="NAME | DOMAIN.rddl INSTANCE.rddl",
                    help="a shipped instance name, or a domain file and an instance file")
-    p.add_argument("-o", "--output", type=Path, help="write the FactoredMDP to this .npz file")
+    p.add_argument("-o", "--output", type=Path,
+                   help="write the FactoredMDP to this .npz file (an existing file is replaced only if it is a "
+                        "compiled instance too, or with --force)")
+    p.add_argument("--force", action="store_true", help="let -o replace a file that is not a compiled instance")
     p.set_defaults(func=run_compile)
 
     p = sub.add_parser("simulate", help="simulate episodes of an agent in-process and print mean ± SE")
@@ -58,6 +62,11 @@ def run_list(args: argparse.Namespace) -> int:
 def run_compile(args: argparse.Namespace) -> int:
     from planner.rddl import catalog, compile_files
 
+    if args.output is not None:  # before compiling: a refused output costs nothing
+        check_target(args.output, is_mdp_file, "a compiled instance (.npz)", force=args.force)
+        if args.output.suffix != ".npz":
+            raise UsageError(f"-o {args.output}: the file name must end in .npz (commands recognise compiled "
+                             "instances by that suffix)")
     start = time.perf_counter()
     if len(args.source) == 1:
         mdp = catalog.load(args.source[0])
@@ -68,9 +77,21 @@ def run_compile(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - start
     print(describe(mdp, seconds))
     if args.output:
-        mdp.save(args.output)
+        with atomic_open(args.output, "wb") as stream:
+            mdp.save(stream)
         print(f"wrote {args.output}")
     return 0
+
+
+def is_mdp_file(path: Path) -> bool:
+    """Whether ``path`` looks like a file ``FactoredMDP.save`` wrote (a zip holding ``header.json``)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return "header.json" in zf.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def describe(mdp: FactoredMDP, seconds: float) -> str:
@@ -103,7 +124,9 @@ def run_simulate(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
     mdp = load_instance(args.instance)
-    agent = build_agent(args.agent, mdp, **agent_options(args))
+    options = agent_options(args)
+    check_lookahead(options, mdp)
+    agent = build_agent(args.agent, mdp, **options)
     returns, seconds = [], []
     for e in range(args.episodes):
         episode = run_episode(mdp, agent, args.seed + e)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.arguments import add_agent_arguments, agent_options
+from client.commands.arguments import add_agent_arguments, agent_options, require_positive
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -67,6 +67,7 @@ def run_router(args: argparse.Namespace) -> int:
 def run_planners(args: argparse.Namespace) -> int:
     from client.daemon.session import planner_status
 
+    require_positive(args.timeout, "--timeout")
     rows = planner_status(args.endpoint, args.timeout, args.zenoh_config)
     if not rows:
         print(f"no planner daemon is alive behind {args.endpoint}")

@@ -5,8 +5,12 @@ The bridge knows nothing about planning. ``play_session`` connects, sends the se
 each ``turn`` becomes a call ``decide(state, steps_left, time_left)`` whose answer (the true action fluents) is
 validated and sent back. It checks the sequence (turn numbers, round numbers), adds up the immediate rewards to check
 the server's round rewards, and stops with an ``RDDLSimError`` subclass naming what happened and where: a malformed
-message, a server error message, an early round-end, the server ending the session early (its time limit), a
-disconnect or a timeout. The rounds finished before the error are attached to the exception as ``partial``.
+message, a server error message, an early round-end, a disconnect or a timeout. The rounds finished before the error
+are attached to the exception as ``partial``.
+
+The server's time limit is not an error: when a round ends with no session time left, the next message may be
+``session-end`` (rddlsim ends the session there, possibly in the middle of a round). The session then ends normally
+with the server's total, and the result says which rounds the limit cut short and which it left unplayed.
 
 Steps left: rddlsim plays ``horizon`` turns per round; pyRDDLGym's server plays ``horizon - 1`` (recognised by its
 ``round-init``), and also reports a constant ``time-left`` of 1000 ms, which is then passed on as unknown (None).
@@ -18,7 +22,7 @@ import math
 import socket
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
 from client.rddlsim.protocol import (
@@ -34,7 +38,6 @@ from client.rddlsim.protocol import (
     RoundInit,
     ServerClosed,
     SessionEnd,
-    SessionEndedEarly,
     SessionInit,
     TaskText,
     Transcript,
@@ -90,8 +93,9 @@ class Player:
 
 @dataclass(frozen=True)
 class RoundResult:
-    """One played round. ``reward`` is the server's ``round-reward``; ``reward_sum`` adds the immediate rewards
-    the server sent (turns 2.. and the round-end), None if it sent none."""
+    """One played round. ``reward`` is the server's ``round-reward`` (``reward_text`` as it was written);
+    ``reward_sum`` adds the immediate rewards the server sent (turns 2.. and the round-end), None if it sent none;
+    ``cut``: the session time ran out before the round's last turn."""
 
     round_num: int
     reward: float
@@ -100,6 +104,8 @@ class RoundResult:
     reward_sum: float | None
     decision_seconds: float
     time_left_ms: float | None = None
+    reward_text: str = ""
+    cut: bool = False
 
     @property
     def out_of_time(self) -> bool:
@@ -114,7 +120,8 @@ class RoundResult:
 
 @dataclass
 class SessionResult:
-    """A session: ``total_reward`` is the server's ``session-end`` total (None until it arrives)."""
+    """A session: ``total_reward`` is the server's ``session-end`` total (None until it arrives), ``total_text`` as
+    the server wrote it."""
 
     instance: str
     client_name: str
@@ -122,10 +129,26 @@ class SessionResult:
     info: SessionInfo | None = None
     rounds: list[RoundResult] = field(default_factory=list)
     total_reward: float | None = None
+    total_text: str = ""
 
     @property
     def round_total(self) -> float:
         return float(sum(r.reward for r in self.rounds))
+
+    @property
+    def cut_rounds(self) -> list[int]:
+        """The rounds the session time limit ended before their last turn."""
+        return [r.round_num for r in self.rounds if r.cut]
+
+    @property
+    def unplayed_rounds(self) -> list[int]:
+        """The rounds of the session that were never started (the server ended the session first)."""
+        return list(range(len(self.rounds) + 1, self.info.num_rounds + 1)) if self.info else []
+
+    @property
+    def time_limited(self) -> bool:
+        """The server's time limit ended the session before all its rounds were played in full."""
+        return self.total_reward is not None and bool(self.cut_rounds or self.unplayed_rounds)
 
     @property
     def consistent(self) -> bool:
@@ -289,44 +312,42 @@ class _Session:
         elif actions_sent > 0:
             rewards_complete = False
         reward_sum = float(sum(rewards)) if rewards_complete and actions_sent > 0 and rewards else None
+        known = decisions if player.horizon else None
         outcome = RoundResult(round_num, end.round_reward, actions_sent, end.turns_used, reward_sum, seconds,
-                              end.time_left_ms)
+                              end.time_left_ms, end.round_reward_text)
+        outcome = replace(outcome, cut=outcome.out_of_time and (known is None or actions_sent < known))
         self.result.rounds.append(outcome)
-        self._check_round_end(end, outcome, decisions if player.horizon else None, where)
+        self._check_round_end(end, outcome, known, where)
 
     def _check_round_end(self, end: RoundEnd, outcome: RoundResult, decisions: int | None, where: str) -> None:
-        """``EarlyRoundEnd`` if the round was cut short (a rejected action, or the session time budget ran out).
-
-        A full round that ends with ``time-left <= 0`` is not an error here: an rddlsim enforcing the limit then
-        ends the session, which ``play_session`` detects before asking for another round.
-        """
+        """``EarlyRoundEnd`` if the round was cut short by anything but the session time limit (a rejected action,
+        or a round-end before the horizon with time left). A round the time limit cut (``outcome.cut``) is checked
+        by ``play_session``: the server must then end the session."""
         used = end.turns_used
         if used is not None and used < outcome.turns:
             raise EarlyRoundEnd(f"round {outcome.round_num} ended early: the server applied {used} of the "
-                                f"{outcome.turns} actions sent (round-reward {end.round_reward:g}); it rejected the "
-                                "last action (an illegal action ends the round)", where)
-        out_of_time = outcome.out_of_time
-        if out_of_time and (decisions is None or outcome.turns < decisions):
-            raise EarlyRoundEnd(f"round {outcome.round_num} ended after {outcome.turns} turns with time-left "
-                                f"{end.time_left_ms:g} ms: the session time budget is exhausted", where)
-        if decisions is not None and outcome.turns < decisions:
+                                f"{outcome.turns} actions sent (round-reward {end.round_reward_text}); it rejected "
+                                "the last action (an illegal action ends the round)", where)
+        if not outcome.cut and decisions is not None and outcome.turns < decisions:
             raise EarlyRoundEnd(f"round {outcome.round_num} ended early after {outcome.turns} of {decisions} turns "
-                                f"(round-reward {end.round_reward:g}, turns-used {used})", where)
+                                f"(round-reward {end.round_reward_text}, turns-used {used})", where)
 
-    def check_session_goes_on(self, after: RoundResult, probe_seconds: float) -> None:
-        """After a full round with no time left, ``SessionEndedEarly`` if the server has ended the session."""
+    def end_by_time_limit(self, after: RoundResult, probe_seconds: float) -> bool:
+        """After a round that ended with no session time left: True if the server then ended the session (its
+        ``session-end`` is recorded), False if it waits for another round (it does not enforce its limit)."""
         where = f"after round {after.round_num}"
         try:
             message = parse_server_message(self.channel.receive(probe_seconds, where), where)
         except ReplyTimeout:
-            return  # the server does not enforce its time limit and waits for the next round-request
+            if after.cut:
+                raise EarlyRoundEnd(f"round {after.round_num} ended after {after.turns} turns with time-left "
+                                    f"{after.time_left_ms:g} ms: the session time budget is exhausted, but the "
+                                    f"server did not end the session within {probe_seconds:g} s", where) from None
+            return False
         self.expect(message, (SessionEnd,), where)
         assert isinstance(message, SessionEnd)
-        self.result.total_reward = message.total_reward
-        raise SessionEndedEarly(f"the server ended the session after {len(self.result.rounds)} of "
-                                f"{self.result.info.num_rounds if self.result.info else '?'} rounds: the session time "
-                                f"budget is exhausted (time-left {after.time_left_ms:g} ms; session-end total-reward "
-                                f"{message.total_reward:g})", where)
+        self.result.total_reward, self.result.total_text = message.total_reward, message.total_reward_text
+        return True
 
 
 _TAGS: dict[type, str] = {SessionInit: "session-init", RoundInit: "round-init", Turn: "turn", RoundEnd: "round-end",
@@ -367,15 +388,18 @@ def play_session(address: tuple[str, int], instance: str, make_player: Callable[
             player = _guarded("setting up the player", "after session-init", make_player, result.info)
             for round_num in range(1, init.num_rounds + 1):
                 session.play_round(round_num, player, on_turn)
+                last = result.rounds[-1]
                 if on_round is not None:
-                    on_round(result.rounds[-1])
-                if result.rounds[-1].out_of_time and round_num < init.num_rounds:
-                    session.check_session_goes_on(result.rounds[-1], min(reply_timeout, 2.0))
-            where = "waiting for session-end"
-            end = session.receive(where)
-            session.expect(end, (SessionEnd,), where)
-            assert isinstance(end, SessionEnd)
-            result.total_reward = end.total_reward
+                    on_round(last)
+                if last.out_of_time and round_num < init.num_rounds \
+                        and session.end_by_time_limit(last, min(reply_timeout, 2.0)):
+                    break
+            if result.total_reward is None:
+                where = "waiting for session-end"
+                end = session.receive(where)
+                session.expect(end, (SessionEnd,), where)
+                assert isinstance(end, SessionEnd)
+                result.total_reward, result.total_text = end.total_reward, end.total_reward_text
     except RDDLSimError as exc:
         exc.partial = result
         raise

@@ -85,10 +85,6 @@ class DeciderError(RDDLSimError):
     """The decider raised an exception (e.g. the planner daemon became unavailable)."""
 
 
-class SessionEndedEarly(RDDLSimError):
-    """The server ended the session before all its rounds were played (its time limit)."""
-
-
 class ActionError(RDDLSimError):
     """The decider returned an action the client refuses to send (unknown fluent, bad value, too many actions)."""
 
@@ -189,6 +185,7 @@ class Channel:
         self.send_timeout = float(send_timeout)
         self.transcript = transcript
         self._buffer = bytearray()
+        self._received = 0  # complete messages received: once there is one, the framing is known to work
         self._nul_probe_pending = False
         self._quickack = getattr(socket, "TCP_QUICKACK", None) if quickack else None
         try:
@@ -276,9 +273,13 @@ class Channel:
             self._buffer += chunk
         if self.transcript is not None:
             self.transcript.write("S>C", message)
+        self._received += 1
         return message
 
     def _framing_hint(self) -> str:
+        """A hint to try the other framing, while no message has arrived yet (after one, the framing works)."""
+        if self._received:
+            return ""
         if self.framing == "nul":
             return "; if the server is pyRDDLGym's RDDLSimServer, use framing 'newlines' (or 'auto')"
         if self.framing == "newlines":
@@ -378,18 +379,24 @@ class Turn:
 
 @dataclass(frozen=True)
 class RoundEnd:
+    """``round_reward_text``: the round reward as the server wrote it (reports show it unchanged)."""
+
     round_num: int | None
     round_reward: float
     turns_used: int | None
     time_left_ms: float | None
     immediate_reward: float | None
+    round_reward_text: str
 
 
 @dataclass(frozen=True)
 class SessionEnd:
+    """``total_reward_text``: the session total as the server wrote it."""
+
     total_reward: float
     rounds_used: int | None
     time_left_ms: float | None
+    total_reward_text: str
 
 
 ServerMessage = SessionInit | RoundInit | Turn | RoundEnd | SessionEnd
@@ -434,13 +441,15 @@ def _round_end(root: ET.Element, where: str) -> RoundEnd:
                     round_reward=_req_float(root, "round-reward", where),
                     turns_used=_int(root, "turns-used", where),
                     time_left_ms=_float(root, "time-left", where),
-                    immediate_reward=_float(root, "immediate-reward", where))
+                    immediate_reward=_float(root, "immediate-reward", where),
+                    round_reward_text=_field(root, "round-reward", where) or "")
 
 
 def _session_end(root: ET.Element, where: str) -> SessionEnd:
     return SessionEnd(total_reward=_req_float(root, "total-reward", where),
                       rounds_used=_int(root, "rounds-used", where),
-                      time_left_ms=_float(root, "time-left", where))
+                      time_left_ms=_float(root, "time-left", where),
+                      total_reward_text=_field(root, "total-reward", where) or "")
 
 
 _PARSERS: dict[str, Callable[[ET.Element, str], ServerMessage]] = {

@@ -354,14 +354,17 @@ def render_domains_csv(board: Leaderboard) -> str:
 
 
 def write_outputs(board: Leaderboard, out: Path) -> list[Path]:
-    """Write leaderboard.md, instances.csv, domains.csv and returns.png into ``out``; returns the paths."""
+    """Write leaderboard.md, instances.csv, domains.csv and returns.png into ``out``, each atomically (files of
+    those names are earlier outputs and are replaced); returns the paths."""
+    from client.files import atomic_path, write_text
     from client.results.plots import plot_returns
 
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file; give a directory for the leaderboard files")
     out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, text in (("leaderboard.md", render_markdown(board)), ("instances.csv", render_instances_csv(board)),
-                       ("domains.csv", render_domains_csv(board))):
-        (out / name).write_text(text)
-        written.append(out / name)
-    written.append(plot_returns(board, out / "returns.png"))
-    return written
+    written = [write_text(out / name, text) for name, text in (
+        ("leaderboard.md", render_markdown(board)), ("instances.csv", render_instances_csv(board)),
+        ("domains.csv", render_domains_csv(board)))]
+    with atomic_path(out / "returns.png") as temp:
+        plot_returns(board, temp)
+    return [*written, out / "returns.png"]

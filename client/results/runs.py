@@ -9,13 +9,13 @@ import os
 import platform
 import socket
 import subprocess
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from client.results.store import RunInfo, RunKey
-from planner.errors import UsageError
+from client.results.store import Run, RunInfo, RunKey, StoreError
+from planner.errors import IPPCError, UsageError
 
 
 @dataclass(frozen=True)
@@ -54,38 +54,46 @@ def parse_agent_options(items: Iterable[str], agents: Iterable[str]) -> dict[str
     return out
 
 
-def run_specs(agents: Iterable[str], lookaheads: Iterable[int],
-              options: dict[str, dict[str, str]] | None = None) -> list[RunSpec]:
-    """The runs of an evaluation: one per lookahead for lookahead planners, a single one for the others.
+def run_key(agent: str, options: Mapping[str, Any], lookahead: int | None) -> tuple[RunKey, dict[str, Any]]:
+    """The store key and the fully resolved config of ``agent`` with ``options`` (and a protocol ``lookahead``).
 
-    Options are parsed by the agents' declarations (unknown ones are an ``AgentError``); the run key keeps only the
-    options that differ from their defaults, as sorted JSON, so ``vbp.seed=0`` and no option name the same run.
+    The key names the fewest options giving the same configuration (``planner.agents.base.canonical_options``: the
+    preset if any, and the values differing from what the defaults and the preset give), as sorted JSON, so that
+    ``vbp.seed=0`` and no option name the same run; the protocol lookahead is the key's own column.
+    ``AgentError`` for an unknown agent, option or preset, or a bad value.
     """
     from planner.agents import agent_class
+    from planner.agents.base import canonical_options, resolve_options
 
+    cls = agent_class(agent)
+    if lookahead is None:
+        return RunKey(agent, _options_json(canonical_options(cls, options)), 0), resolve_options(cls, options)
+    given = {k: v for k, v in options.items() if k != "lookahead"}
+    config = resolve_options(cls, {**given, "lookahead": lookahead})
+    return RunKey(agent, _options_json(canonical_options(cls, given)), int(config["lookahead"])), config
+
+
+def _options_json(options: Mapping[str, Any]) -> str:
+    return json.dumps(dict(options), sort_keys=True, separators=(",", ":"))
+
+
+def run_specs(agents: Iterable[str], lookaheads: Iterable[int],
+              options: dict[str, dict[str, str]] | None = None) -> list[RunSpec]:
+    """The runs of an evaluation: one per lookahead for lookahead planners, a single one for the others
+    (keys and configs from ``run_key``)."""
     lookaheads = list(lookaheads)
     specs: list[RunSpec] = []
     for agent in dict.fromkeys(agents):
-        declared = {opt.name: opt for opt in agent_class(agent).options}
         given = (options or {}).get(agent, {})
-        unknown = sorted(set(given) - set(declared))
-        if unknown:
-            from planner.agents import AgentError
-            raise AgentError(f"agent {agent}: unknown option(s) {', '.join(unknown)}; options are "
-                             f"{', '.join(sorted(declared)) or 'none'}")
-        parsed = {name: declared[name].parse(value) for name, value in given.items()}
-        canonical = json.dumps({k: v for k, v in sorted(parsed.items()) if v != declared[k].default},
-                               sort_keys=True, separators=(",", ":"))
-        base_config = {name: parsed.get(name, opt.default) for name, opt in sorted(declared.items())}
-        if takes_protocol_lookahead(agent):
-            if not lookaheads:
-                raise UsageError(f"agent {agent} plans with a lookahead: give at least one with --lookahead")
-            for la in dict.fromkeys(lookaheads):
-                value = declared["lookahead"].parse(la)
-                specs.append(RunSpec(RunKey(agent, canonical, value), {**parsed, "lookahead": value},
-                                     {**base_config, "lookahead": value}))
-        else:
-            specs.append(RunSpec(RunKey(agent, canonical, 0), parsed, base_config))
+        if not takes_protocol_lookahead(agent):
+            key, config = run_key(agent, given, None)
+            specs.append(RunSpec(key, {k: config[k] for k in given}, config))
+            continue
+        if not lookaheads:
+            raise UsageError(f"agent {agent} plans with a lookahead: give at least one with --lookahead")
+        for la in dict.fromkeys(lookaheads):
+            key, config = run_key(agent, given, la)
+            specs.append(RunSpec(key, {**{k: config[k] for k in given}, "lookahead": key.lookahead}, config))
     return specs
 
 
@@ -136,3 +144,69 @@ def cpu_name() -> str:
 
 def run_info(spec: RunSpec, transport: str, version: str) -> RunInfo:
     return RunInfo(spec.config, version, socket.gethostname(), cpu_name(), os.cpu_count() or 1, transport)
+
+
+# ------------------------------------------------------------------------------------------------ stored runs
+@dataclass(frozen=True)
+class RunReview:
+    """A stored run read under today's agent declarations.
+
+    ``name_now``: the options JSON its stored config gets from ``run_key`` today (None when it cannot be read:
+    ``problem`` says why); ``differences``: ``(option, stored value, today's default)`` for every option whose stored
+    value is not what today's defaults (and the run's preset) give; ``dropped``: stored options the agent no longer
+    declares (left out of the name).
+    """
+
+    run: Run
+    name_now: str | None
+    differences: tuple[tuple[str, Any, Any], ...] = ()
+    dropped: tuple[str, ...] = ()
+    problem: str | None = None
+
+    @property
+    def renamed(self) -> bool:
+        return self.name_now is not None and self.name_now != self.run.key.options
+
+
+def review_run(run: Run) -> RunReview:
+    """Compare a stored run's config with today's defaults of its agent (options missing from an old config are at
+    today's defaults, which by rule reproduce the old behaviour)."""
+    from planner.agents import agent_class
+    from planner.agents.base import PRESET, resolve_options
+
+    try:
+        cls = agent_class(run.key.agent)
+    except IPPCError as exc:
+        return RunReview(run, None, problem=str(exc))
+    declared = {opt.name for opt in cls.options}
+    kept = {k: v for k, v in run.config.items() if k in declared or k == PRESET}
+    dropped = tuple(sorted(set(run.config) - set(kept)))
+    protocol = takes_protocol_lookahead(run.key.agent)
+    try:
+        key, _ = run_key(run.key.agent, kept, run.key.lookahead if protocol else None)
+        base = resolve_options(cls, {PRESET: kept[PRESET]} if PRESET in kept else {})
+    except IPPCError as exc:
+        return RunReview(run, None, dropped=dropped, problem=str(exc))
+    differences = tuple((name, value, base[name]) for name, value in json.loads(key.options).items()
+                        if name != PRESET)
+    return RunReview(run, key.options, differences, dropped)
+
+
+def relabel_plan(reviews: Iterable[RunReview]) -> dict[int, str]:
+    """``{run id: new options JSON}`` for every run whose name changes under today's defaults.
+
+    ``StoreError`` when two runs would end up with one name (they hold the same configuration): nothing is renamed.
+    """
+    reviews = list(reviews)
+    names: dict[tuple[str, str, int], list[int]] = {}
+    for review in reviews:
+        key = review.run.key
+        names.setdefault((key.agent, review.name_now or key.options, key.lookahead), []).append(review.run.id)
+    clashes = [(name, ids) for name, ids in names.items() if len(ids) > 1]
+    if clashes:
+        described = "; ".join(f"runs {', '.join(map(str, ids))} would all be named "
+                              f"{RunKey(*name).label}" + (f" (lookahead {name[2]})" if name[2] else "")
+                              for name, ids in clashes)
+        raise StoreError(f"relabelling refused, nothing changed: {described}. These runs hold the same "
+                         "configuration under different names; keep them in separate stores")
+    return {r.run.id: r.name_now for r in reviews if r.renamed and r.name_now is not None}

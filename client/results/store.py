@@ -21,7 +21,9 @@ ones in order, each in its own transaction.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
+import urllib.parse
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -136,26 +138,38 @@ _TABLES = {"runs", "episodes", "steps", "instances"}
 
 def migrate(conn: sqlite3.Connection, migrations: Sequence[Callable[[sqlite3.Connection], None]] = MIGRATIONS,
             path: str = "store") -> int:
-    """Apply the missing migrations in order, each in one transaction; returns the resulting version."""
+    """Apply the missing migrations in order, each in one transaction; returns the resulting version.
+
+    The version is read inside each ``BEGIN IMMEDIATE`` transaction, so two processes opening the same new store
+    at once do not both apply a migration: the second waits for the first and then finds nothing left to do.
+    """
+    while True:
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            version = _check_version(conn, len(migrations), path)
+            if version == len(migrations):
+                conn.execute("COMMIT")
+                return version
+            migrations[version](conn)
+            conn.execute(f"PRAGMA user_version = {version + 1}")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+
+def _check_version(conn: sqlite3.Connection, latest: int, path: str) -> int:
+    """The schema version of an open store; ``StoreError`` for a newer one or an SQLite file of something else."""
     version = int(conn.execute("PRAGMA user_version").fetchone()[0])
-    if version > len(migrations):
-        raise StoreError(f"{path} has schema version {version}, newer than this code's {len(migrations)}; "
+    if version > latest:
+        raise StoreError(f"{path} has schema version {version}, newer than this code's {latest}; "
                          "upgrade ippc-planner to read it")
     if version == 0:
         foreign = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")} - _TABLES
         if foreign:
             raise StoreError(f"{path} is an SQLite file but not an ippc results store "
                              f"(it has tables {', '.join(sorted(foreign))})")
-    for target in range(version + 1, len(migrations) + 1):
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            migrations[target - 1](conn)
-            conn.execute(f"PRAGMA user_version = {target}")
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-    return max(version, len(migrations))
+    return version
 
 
 # ------------------------------------------------------------------------------------------------ records
@@ -261,6 +275,11 @@ class StoredEpisode:
     finished: str
 
 
+def config_differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """The options, sorted, that both configs name with different values (JSON-normalized values)."""
+    return sorted(name for name in set(stored) & set(current) if stored[name] != current[name])
+
+
 def _json(value: Any) -> str:
     return json.dumps(value, sort_keys=True, separators=(",", ":"), default=_json_default)
 
@@ -273,22 +292,121 @@ def _json_default(value: Any) -> Any:
     return str(value)
 
 
+# ------------------------------------------------------------------------------------------------ opening
+def _missing(path: Path, create: bool) -> StoreError | None:
+    """Why ``path`` cannot be opened as a store before SQLite is asked (None when it may be)."""
+    if path.is_dir():
+        return StoreError(f"{path} is a directory, not a results store")
+    if path.exists():
+        return None
+    parent = path.parent
+    if not parent.is_dir():
+        state = "does not exist" if not parent.exists() else "is not a directory"
+        return StoreError(f"results store {path}: the directory {parent} {state}")
+    if not create:
+        return StoreError(f"results store {path} does not exist")
+    return None
+
+
+def _sidecar(path: Path, suffix: str) -> Path:
+    """SQLite's ``-wal`` / ``-shm`` file beside ``path``."""
+    return path.with_name(path.name + suffix)
+
+
+def _not_sqlite(path: Path, exc: sqlite3.DatabaseError) -> StoreError:
+    return StoreError(f"{path} is not an SQLite results store ({exc})")
+
+
+def _open_writable(path: Path) -> sqlite3.Connection:
+    """A read-write connection in WAL mode; ``StoreError`` naming why the store cannot be written."""
+    try:
+        conn = sqlite3.connect(str(path), timeout=30.0, isolation_level=None)
+        conn.execute("PRAGMA journal_mode = WAL")
+        return conn
+    except sqlite3.DatabaseError as exc:
+        if not isinstance(exc, sqlite3.OperationalError):
+            raise _not_sqlite(path, exc) from None
+        if not path.exists():
+            raise StoreError(f"cannot create results store {path}: "
+                             + ("its directory is read-only" if not os.access(path.parent, os.W_OK) else str(exc))
+                             + "; use another --db") from None
+        if not os.access(path.parent, os.W_OK):
+            reason = (f"its directory {path.parent} is read-only (SQLite keeps {_sidecar(path, '-wal').name} and "
+                      f"{_sidecar(path, '-shm').name} beside the store)")
+        elif not os.access(path, os.W_OK):
+            reason = "the file is read-only"
+        else:
+            reason = str(exc)
+        raise StoreError(f"cannot write to results store {path}: {reason}; copy it to a writable place or use "
+                         "another --db") from None
+
+
+def _open_readonly(path: Path) -> sqlite3.Connection:
+    """A connection that never writes: ``mode=ro``, or ``immutable=1`` when SQLite cannot open the store's
+    shared-memory file (a read-only directory), unless a write-ahead log holds data that ``immutable`` would skip."""
+    if not os.access(path, os.R_OK):
+        raise StoreError(f"cannot read results store {path}: permission denied")
+    if path.stat().st_size == 0:
+        raise StoreError(f"{path} is an empty file, not an ippc results store")
+    location = "file:" + urllib.parse.quote(str(path.resolve()))
+    try:
+        return _probe(sqlite3.connect(location + "?mode=ro", uri=True, timeout=30.0, isolation_level=None))
+    except sqlite3.OperationalError as exc:
+        if exc.sqlite_errorcode & 0xFF not in (sqlite3.SQLITE_CANTOPEN, sqlite3.SQLITE_READONLY):
+            raise StoreError(f"cannot read results store {path}: {exc}") from None
+    except sqlite3.DatabaseError as exc:
+        raise _not_sqlite(path, exc) from None
+    wal = _sidecar(path, "-wal")
+    if wal.exists() and wal.stat().st_size > 0:
+        raise StoreError(f"cannot read results store {path}: its directory is read-only and {wal.name} holds writes "
+                         "not yet checkpointed into the store; copy both files to a writable place")
+    try:
+        return _probe(sqlite3.connect(location + "?immutable=1", uri=True, isolation_level=None))
+    except sqlite3.DatabaseError as exc:
+        raise _not_sqlite(path, exc) from None
+
+
+def _probe(conn: sqlite3.Connection) -> sqlite3.Connection:
+    """``conn`` after one read (SQLite opens files lazily: errors surface on the first statement)."""
+    try:
+        conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+    except BaseException:
+        conn.close()
+        raise
+    return conn
+
+
 # ------------------------------------------------------------------------------------------------ the store
 class Store:
-    """An open results store; use as a context manager or call ``close()``. One writer at a time (SQLite locks)."""
+    """An open results store; use as a context manager or call ``close()``. One writer at a time (SQLite locks).
 
-    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+    ``create``: a missing file is created (its directory must exist). ``readonly``: the store is never written: it is
+    opened with ``mode=ro``, or with ``immutable=1`` where SQLite cannot create its shared-memory file beside it (a
+    published store on read-only media); a store at an older schema version is upgraded first (the one write a
+    reader makes), which needs write access.
+    """
+
+    def __init__(self, path: str | Path, *, create: bool = True, readonly: bool = False) -> None:
         self.path = Path(path)
-        if not create and not self.path.exists():
-            raise FileNotFoundError(f"results store {self.path} does not exist")
-        try:
-            self.conn = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
-            self.conn.execute("PRAGMA journal_mode = WAL")
-        except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{self.path} is not an SQLite results store ({exc})") from None
+        self.readonly = readonly
+        problem = _missing(self.path, create and not readonly)
+        if problem is not None:
+            raise problem
+        if readonly:
+            self.conn = _open_readonly(self.path)
+            self.version = _check_version(self.conn, SCHEMA_VERSION, str(self.path))
+            if self.version == SCHEMA_VERSION:
+                self.conn.execute("PRAGMA foreign_keys = ON")
+                return
+            self.conn.close()
+        self.conn = _open_writable(self.path)
         self.conn.execute("PRAGMA synchronous = NORMAL")
         self.conn.execute("PRAGMA foreign_keys = ON")
         self.version = migrate(self.conn, path=str(self.path))
+        if readonly:
+            self.conn.close()
+            self.conn = _open_readonly(self.path)
+            self.conn.execute("PRAGMA foreign_keys = ON")
 
     def __enter__(self) -> Store:
         return self
@@ -301,15 +419,58 @@ class Store:
 
     # ------------------------------------------------------------------------------------------- runs
     def ensure_run(self, key: RunKey, info: RunInfo) -> int:
-        """The id of the run ``key``, created with ``info`` if it does not exist yet (INSERT OR IGNORE + SELECT)."""
+        """The id of the run ``key``, created with ``info`` if it does not exist yet (INSERT OR IGNORE + SELECT).
+
+        An existing run is reused only if its stored config agrees with ``info.config`` on every option both name
+        (an option missing from the older config is taken to be at its default, which by rule reproduces the old
+        behaviour); otherwise ``StoreError`` says which options differ and how to name the stored configuration.
+        """
         self.conn.execute(
             "INSERT OR IGNORE INTO runs (agent, options, lookahead, config, code_version, hostname, cpu, cores, "
             "transport, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (key.agent, key.options, key.lookahead, _json(info.config), info.code_version, info.hostname, info.cpu,
              info.cores, info.transport, now_iso()))
-        row = self.conn.execute("SELECT id FROM runs WHERE agent = ? AND options = ? AND lookahead = ?",
+        row = self.conn.execute("SELECT id, config FROM runs WHERE agent = ? AND options = ? AND lookahead = ?",
                                 (key.agent, key.options, key.lookahead)).fetchone()
-        return int(row[0])
+        run_id, stored, current = int(row[0]), json.loads(row[1]), json.loads(_json(info.config))
+        differ = config_differences(stored, current)
+        if differ:
+            raise StoreError(self._config_conflict(run_id, key, stored, current, differ))
+        return run_id
+
+    def _config_conflict(self, run_id: int, key: RunKey, stored: dict[str, Any], current: dict[str, Any],
+                         differ: list[str]) -> str:
+        """The message for a run whose stored config differs from the current one on the options ``differ``."""
+        def values(config: dict[str, Any]) -> str:
+            return ", ".join(f"{name}={_json(config[name])}" for name in differ)
+
+        explicit = " ".join(f"--option {key.agent}.{name}={_json(stored[name])}" for name in differ)
+        where = key.label + (f", lookahead {key.lookahead}" if key.lookahead else "")
+        return (f"run {run_id} of {self.path} ({where}) was played with {values(stored)}, but the same options now "
+                f"mean {values(current)} (a default changed), so new episodes cannot join it. Name the stored "
+                f"configuration explicitly: run 'ippc runs --db {self.path} --relabel' once (it renames the stored "
+                f"runs by today's defaults), then evaluate with {explicit}; or evaluate into another --db")
+
+    def relabel_runs(self, options: dict[int, str]) -> None:
+        """Set the stored options JSON of the runs ``{run id: options}`` in one transaction (all or none).
+
+        ``StoreError`` when a new name is already taken by another run (the UNIQUE key would merge two runs).
+        """
+        conn = self.conn
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            for run_id in options:  # free the old names first, so that two runs may swap theirs
+                conn.execute("UPDATE runs SET options = ? WHERE id = ?", (f"relabel-{run_id}", run_id))
+            for run_id, text in options.items():
+                conn.execute("UPDATE runs SET options = ? WHERE id = ?", (text, run_id))
+            conn.execute("COMMIT")
+        except sqlite3.IntegrityError as exc:
+            conn.execute("ROLLBACK")
+            raise StoreError(f"{self.path}: relabelling would give two runs one name ({exc}); nothing was "
+                             "changed") from None
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
 
     def mark_run_finished(self, run_id: int) -> None:
         self.conn.execute("UPDATE runs SET finished = ? WHERE id = ?", (now_iso(), run_id))
@@ -419,6 +580,11 @@ class Store:
                                  "WHERE episode_id = ? ORDER BY t", (episode_id,)).fetchall()
         return [StepRecord(int(t), decode_state(s), int(a), float(r), float(d), json.loads(g))
                 for t, s, a, r, d, g in rows]
+
+    def episode_counts(self) -> dict[int, tuple[int, int]]:
+        """``{run id: (ok episodes, failed episodes)}`` of the runs that have any."""
+        return {int(r): (int(ok), int(n) - int(ok)) for r, ok, n in self.conn.execute(
+            "SELECT run_id, SUM(status = 'ok'), COUNT(*) FROM episodes GROUP BY run_id")}
 
     def failed_counts(self) -> list[tuple[int, str, int]]:
         """``(run_id, instance, number of failed episodes)`` wherever there are some."""

@@ -32,11 +32,11 @@ class Source:
     text: str
 
     def line_of(self, offset: int) -> tuple[int, str]:
-        """The 1-based line number and the text of the line holding character ``offset``."""
+        """The 1-based line number and the text of the line holding character ``offset`` (``printable``)."""
         offset = max(0, min(offset, len(self.text)))
         start = self.text.rfind("\n", 0, offset) + 1
         end = self.text.find("\n", offset)
-        return self.text.count("\n", 0, offset) + 1, self.text[start:end if end >= 0 else len(self.text)]
+        return self.text.count("\n", 0, offset) + 1, printable(self.text[start:end if end >= 0 else len(self.text)])
 
     def error(self, message: str, needle: str | None = None) -> RDDLError:
         """An ``RDDLError`` in this source, located at the first whole-word occurrence of ``needle`` if any."""
@@ -46,6 +46,21 @@ class Source:
                 line, fragment = self.line_of(match.start())
                 return RDDLError(message, self.name, line, fragment)
         return RDDLError(message, self.name)
+
+
+def printable(text: str, limit: int = 200) -> str:
+    """``text`` safe to show on a terminal: control characters (NUL, escapes; tabs excepted) as ``\\xNN``, cut at
+    ``limit`` characters."""
+    shown = "".join(c if c.isprintable() or c == "\t" else repr(c)[1:-1] for c in text[:limit])
+    return shown + (" ..." if len(text) > limit else "")
+
+
+def _check_text(source: Source) -> None:
+    """``RDDLError`` for a binary file (one with NUL bytes): named, located, never echoed."""
+    offset = source.text.find("\0")
+    if offset >= 0:
+        line, _ = source.line_of(offset)
+        raise RDDLError("binary data (a NUL byte), not RDDL text: is this the right file?", source.name, line)
 
 
 @dataclass(frozen=True)
@@ -164,6 +179,7 @@ def parse(domain_text: str, instance_text: str, domain_name: str = "<domain>",
     instance_source = Source(instance_name, _normalize_newlines(instance_text))
     found: dict[str, tuple[Any, Source]] = {}
     for source in (domain_source, instance_source):
+        _check_text(source)
         for kind, block in _parse_blocks(source).items():
             if kind == "policy":
                 raise source.error("policy blocks are not part of a planning problem", "policy")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -64,7 +65,7 @@ def test_compete_command_plays_through_the_daemon_by_default(endpoint: str,
     out = capsys.readouterr().out
     assert code == 0 and len(server.actions()) == 3
     assert any(step for log in server.actions() for step in log)  # the daemon's random agent, not noop
-    assert f"session total: {server.server.total_reward:g} over 3 rounds (server total" in out
+    assert f"session total: {server.server.total_reward} over 3 rounds (server total" in out  # as the server wrote it
 
 
 def test_no_daemon_is_a_clear_error_after_session_init() -> None:
@@ -81,3 +82,17 @@ def test_no_daemon_is_a_clear_error_after_session_init() -> None:
                      lambda info: daemon_player(info, endpoint=endpoint, agent="random", timeout=1.0),
                      reply_timeout=10)
     server.join()
+
+
+def test_compete_checks_for_a_daemon_before_the_session_request(capsys: pytest.CaptureFixture[str]) -> None:
+    """The competition session is not burnt: with no daemon at the endpoint, the server is never contacted."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with socket.create_server(("127.0.0.1", 0)) as competition:
+        port = competition.getsockname()[1]
+        code = main(["compete", "--server", f"127.0.0.1:{port}", "--instance", "sysadmin_inst_mdp__1", "--endpoint",
+                     endpoint, "--agent", "random", "--connect-timeout", "1"])
+        competition.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            competition.accept()  # nobody connected
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith(f"ippc: error: cannot connect to a planner daemon or router at {endpoint}")

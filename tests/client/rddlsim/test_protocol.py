@@ -171,6 +171,18 @@ def test_a_silent_server_times_out_with_a_framing_hint() -> None:
         assert time.monotonic() - start < 5
 
 
+def test_no_framing_hint_once_messages_have_arrived() -> None:
+    """A server that stalls after good messages is not a framing problem: the timeout then carries no hint."""
+    client, server = pair()
+    with client, server:
+        channel = Channel(client, "nul")
+        server.sendall(MESSAGES[1] + b"\0" + b"<turn>")
+        assert channel.receive(5.0, "round 1") == MESSAGES[1]
+        with pytest.raises(ReplyTimeout) as caught:
+            channel.receive(0.3, "round 1, turn 2")
+        assert "6 bytes of an unterminated message" in str(caught.value) and "framing" not in str(caught.value)
+
+
 # ------------------------------------------------------------------------------------------------------- parsing
 def test_every_recorded_server_message_parses() -> None:
     counts: dict[type, int] = {}
@@ -192,7 +204,7 @@ def test_recorded_messages_carry_their_fields() -> None:
     assert isinstance(turn, Turn) and turn.turn_num == 1 and turn.immediate_reward == 0.0 and turn.observed
     assert turn.fluents == {f"running(c{i})": "true" for i in range(1, 11)}
     end = parse_server_message(server[-1].encode(), "t")
-    assert end == SessionEnd(478.0, 3, 1079693.0)
+    assert end == SessionEnd(478.0, 3, 1079693.0, "478.0")
 
 
 def test_pyrddlgym_messages_parse() -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from client.commands.cli import main
-from client.rddlsim.bridge import Player, SessionInfo, parse_address, play_session
+from client.rddlsim.bridge import Player, SessionInfo, SessionResult, parse_address, play_session
 from client.rddlsim.players import noop_player
 from client.rddlsim.protocol import (
     ActionError,
@@ -21,7 +21,6 @@ from client.rddlsim.protocol import (
     ReplyTimeout,
     ServerClosed,
     ServerErrorMessage,
-    SessionEndedEarly,
     TaskText,
 )
 from tests.client.rddlsim.fakes import Connection, ReplayServer, ThreadedServer, load_recording, server_messages
@@ -65,19 +64,46 @@ def test_server_error_message() -> None:
         run(script)
 
 
-def test_early_round_end_when_the_time_budget_runs_out() -> None:
+CUT_ROUND_END = ("<round-end><instance-name>sysadmin_inst_mdp__1</instance-name><client-name>ippc</client-name>"
+                 "<round-num>0</round-num><round-reward>152.0</round-reward><turns-used>16</turns-used>"
+                 "<time-left>-44</time-left><immediate-reward>9.0</immediate-reward></round-end>")
+
+
+def played(script: Callable[[Connection], None], **kwargs: object) -> SessionResult:
+    """``play_session`` with a noop player that knows the 40-step horizon, against ``script``."""
+    server = ThreadedServer(script)
+    player = Player(decide=lambda state, steps_left, time_left: {}, horizon=40)
+    try:
+        return play_session(server.address, "sysadmin_inst_mdp__1", lambda info: player,  # type: ignore[arg-type]
+                            **{"reply_timeout": 10, **kwargs})
+    finally:
+        server.join()
+
+
+def test_the_time_limit_ending_the_session_mid_round_is_reported_not_failed() -> None:
+    """rddlsim's time limit: round-end after 16 turns with no time left, then session-end with the server's total."""
     def script(conn: Connection) -> None:
         opening(conn, 16)
-        conn.send("<round-end><instance-name>sysadmin_inst_mdp__1</instance-name><client-name>ippc</client-name>"
-                  "<round-num>0</round-num><round-reward>152.0</round-reward><turns-used>16</turns-used>"
-                  "<time-left>-44</time-left><immediate-reward>9.0</immediate-reward></round-end>")
+        conn.send(CUT_ROUND_END)
         conn.send("<session-end><total-reward>152.0</total-reward><rounds-used>1</rounds-used></session-end>")
 
+    result = played(script)
+    assert [(r.round_num, r.reward, r.turns, r.turns_used, r.cut) for r in result.rounds] == [(1, 152.0, 16, 16, True)]
+    assert (result.total_reward, result.total_text) == (152.0, "152.0")
+    assert result.time_limited and result.cut_rounds == [1] and result.unplayed_rounds == [2, 3]
+
+
+def test_a_round_cut_by_the_time_limit_without_session_end_is_an_error() -> None:
+    def script(conn: Connection) -> None:
+        opening(conn, 16)
+        conn.send(CUT_ROUND_END)
+        assert conn.receive() is None  # the server neither ends the session nor hears from the client again
+
     with pytest.raises(EarlyRoundEnd, match=r"round 1 ended after 16 turns with time-left -44 ms: the session time "
-                                            r"budget is exhausted \(round 1, round-end\)") as caught:
-        run(script)
-    partial = caught.value.partial
-    assert [(r.round_num, r.reward, r.turns, r.turns_used) for r in partial.rounds] == [(1, 152.0, 16, 16)]
+                                            r"budget is exhausted, but the server did not end the session within "
+                                            r"0.5 s \(after round 1\)") as caught:
+        played(script, reply_timeout=0.5)
+    assert [(r.round_num, r.turns, r.cut) for r in caught.value.partial.rounds] == [(1, 16, True)]
 
 
 def full_round_end(round_index: int, time_left: str) -> str:
@@ -92,12 +118,9 @@ def test_the_server_ending_the_session_after_a_full_round_out_of_time() -> None:
         conn.send("<session-end><total-reward>254.0</total-reward><rounds-used>1</rounds-used>"
                   "<time-left>-4</time-left></session-end>")
 
-    player = Player(decide=lambda state, steps_left, time_left: {}, horizon=40)
-    with pytest.raises(SessionEndedEarly, match=r"ended the session after 1 of 3 rounds: the session time budget is "
-                                                r"exhausted \(time-left -3 ms; session-end total-reward 254\) "
-                                                r"\(after round 1\)") as caught:
-        run(script, lambda info: player)
-    assert caught.value.partial.total_reward == 254.0 and len(caught.value.partial.rounds) == 1
+    result = played(script)
+    assert result.total_reward == 254.0 and [r.cut for r in result.rounds] == [False]
+    assert result.time_limited and result.cut_rounds == [] and result.unplayed_rounds == [2, 3]
 
 
 def test_a_server_that_does_not_enforce_its_time_limit_plays_on() -> None:
@@ -319,7 +342,7 @@ def test_server_addresses() -> None:
 
 def test_every_error_is_an_rddlsim_error_with_its_location() -> None:
     for cls in (ConnectError, ServerClosed, ReplyTimeout, ProtocolError, ServerErrorMessage, EarlyRoundEnd,
-                SessionEndedEarly, ActionError, DeciderError):
+                ActionError, DeciderError):
         assert issubclass(cls, RDDLSimError)
         assert str(cls("boom", "round 2, turn 7")) == "boom (round 2, turn 7)"
 
@@ -336,9 +359,10 @@ def test_compete_command_prints_rounds_and_total(capsys: pytest.CaptureFixture[s
     out = capsys.readouterr().out.splitlines()
     assert code == 0
     assert out[0] == "session 3: 3 rounds of sysadmin_inst_mdp__1, task from session-init"
-    assert [line.split(" in ")[0] for line in out[1:4]] == ["round 1: reward 254", "round 2: reward 83",
-                                                            "round 3: reward 141"]
-    assert out[4] == "session total: 478 over 3 rounds (server total, mean 159.333 per round)"
+    # rewards and the total exactly as the server wrote them
+    assert [line.split(" in ")[0] for line in out[1:4]] == ["round 1: reward 254.0", "round 2: reward 83.0",
+                                                            "round 3: reward 141.0"]
+    assert out[4] == "session total: 478.0 over 3 rounds (server total, mean 159.333 per round)"
 
 
 def test_compete_command_reports_an_error_after_the_rounds_played(capsys: pytest.CaptureFixture[str]) -> None:
@@ -354,8 +378,8 @@ def test_compete_command_reports_an_error_after_the_rounds_played(capsys: pytest
     server.join()
     captured = capsys.readouterr()
     assert code == 1
-    assert "round 1: reward 254 in 40 turns" in captured.out
-    assert "session total: 254 over 1 round (sum of the rounds played" in captured.out
+    assert "round 1: reward 254.0 in 40 turns" in captured.out
+    assert "session total: 254.0 over 1 round (sum of the rounds played" in captured.out
     assert "ServerClosed: the server closed the connection (round 2, waiting for round-init)" in captured.err
 
 
@@ -369,7 +393,46 @@ def test_compete_command_rejects_bad_arguments(capsys: pytest.CaptureFixture[str
     assert "unknown agent 'nope'" in capsys.readouterr().err
     assert main(["compete", "--server", "127.0.0.1:1", "--instance", "x", "--local", "--agent", "random",
                  "--option", "depth=3"]) == 2
-    assert "agent random: unknown option depth; options are seed" in capsys.readouterr().err
+    assert "agent random: unknown option(s) depth; options are seed" in capsys.readouterr().err
     assert main(["compete", "--server", "127.0.0.1:1", "--instance", "x", "--local", "--agent", "arollout",
                  "--lookahead", "0"]) == 2
     assert "option lookahead: 0 is below the minimum 1" in capsys.readouterr().err
+
+
+def test_compete_prints_the_totals_the_server_sent(capsys: pytest.CaptureFixture[str]) -> None:
+    """Totals and rewards are printed as written, not rounded: 1979.7636376000012 stays, 1072.0 stays."""
+    def script(conn: Connection) -> None:
+        opening(conn, 40)
+        conn.send(ROUND_END.replace("<round-reward>254.0</round-reward>", "<round-reward>1979.7636376000012"
+                                    "</round-reward>").replace("<immediate-reward>", "<ignored>")
+                  .replace("</immediate-reward>", "</ignored>"))
+        conn.send(SESSION_END.replace("<total-reward>478.0</total-reward>", "<total-reward>1072.0</total-reward>"))
+
+    server = ThreadedServer(script)
+    host, port = server.address
+    code = main(["compete", "--server", f"{host}:{port}", "--instance", "sysadmin_inst_mdp__1", "--agent", "noop",
+                 "--local"])
+    server.join()
+    out = capsys.readouterr().out
+    assert code == 0 and "round 1: reward 1979.7636376000012 in 40 turns" in out
+    assert "session total: 1072.0 over 1 round (server total" in out
+
+
+def test_compete_reports_a_session_the_time_limit_ended(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    def script(conn: Connection) -> None:
+        opening(conn, 16)
+        conn.send(CUT_ROUND_END)
+        conn.send("<session-end><total-reward>152.0</total-reward><rounds-used>1</rounds-used></session-end>")
+
+    server = ThreadedServer(script)
+    host, port = server.address
+    transcript = tmp_path / "cut.log"
+    code = main(["compete", "--server", f"{host}:{port}", "--instance", "sysadmin_inst_mdp__1", "--agent", "noop",
+                 "--local", "--transcript", str(transcript)])
+    server.join()
+    captured = capsys.readouterr()
+    assert code == 0 and captured.err == ""
+    assert "round 1: reward 152.0 in 16 turns (cut by the session time limit, time-left -44 ms)" in captured.out
+    assert "session total: 152.0 over 1 round (server total" in captured.out
+    assert "the server's time limit ended the session: round 1 cut short; rounds 2-3 not played" in captured.out
+    assert load_recording(transcript)[-1].text.startswith("<session-end>")

@@ -51,3 +51,33 @@ def test_int_lists() -> None:
     assert parse_int_list("4, 9", "--lookahead") == [4, 9]
     with pytest.raises(ValueError, match="--lookahead 'four': expected comma-separated integers"):
         parse_int_list("four", "--lookahead")
+
+
+def test_presets_name_runs_by_the_preset_and_what_differs_from_it() -> None:
+    """One place parses agent options (``planner.agents.base``): a preset is a run option like any other."""
+    def spec(**given: str) -> tuple[str, dict]:
+        [run] = run_specs(["vbp"], [4], {"vbp": given})
+        return run.key.options, run.config
+
+    paper, config = spec(preset="paper")
+    assert paper == '{"preset":"paper"}' and config["schedule"] == "sweep" and config["lookahead"] == 4
+    assert spec(preset="paper", iterations="500")[0] == paper  # the preset's own value names nothing new
+    assert spec(preset="paper", iterations="7")[0] == '{"iterations":7,"preset":"paper"}'
+    with pytest.raises(AgentError, match="unknown preset 'fast'; presets are paper"):
+        spec(preset="fast")
+
+
+def test_a_stored_run_is_reviewed_under_todays_defaults(test_agents: None) -> None:
+    from client.results.runs import review_run
+    from client.results.store import Run, RunKey
+
+    def stored(config: dict) -> Run:
+        return Run(1, RunKey("test_lookahead", "{}", 4), config, "v", "h", "c", 1, "local", "then", None)
+
+    same = review_run(stored({"bias": 0.0, "lookahead": 4, "seed": 0}))
+    assert (same.name_now, same.renamed, same.differences, same.dropped) == ("{}", False, (), ())
+    old = review_run(stored({"bias": 0.25, "lookahead": 4, "retired": 3}))  # no seed: at today's default
+    assert old.name_now == '{"bias":0.25}' and old.renamed
+    assert old.differences == (("bias", 0.25, 0.0),) and old.dropped == ("retired",)
+    gone = review_run(Run(2, RunKey("no_such_agent", "{}", 0), {}, "v", "h", "c", 1, "local", "then", None))
+    assert gone.name_now is None and "unknown agent 'no_such_agent'" in (gone.problem or "")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sqlite3
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ from client.results.store import (
     encode_state,
     migrate,
 )
+from tests.client.readonly import read_only_directory
 
 INFO = RunInfo({"seed": 0}, "test", "host", "cpu", 2, "local")
 
@@ -95,10 +97,110 @@ def test_newer_or_foreign_or_garbage_files_are_refused(tmp_path: Path) -> None:
         Store(foreign)
     garbage = tmp_path / "garbage.sqlite"
     garbage.write_bytes(b"this is not a database at all" * 100)
-    with pytest.raises(StoreError, match="not an SQLite results store"):
-        Store(garbage)
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    for readonly in (False, True):
+        with pytest.raises(StoreError, match="not an SQLite results store"):
+            Store(garbage, readonly=readonly)
+    assert garbage.read_bytes() == b"this is not a database at all" * 100
+
+
+def test_missing_files_directories_and_empty_files_have_their_own_messages(tmp_path: Path) -> None:
+    with pytest.raises(StoreError, match=r"^results store \S+missing.sqlite does not exist$"):
         Store(tmp_path / "missing.sqlite", create=False)
+    for readonly in (False, True):
+        with pytest.raises(StoreError, match=r"results store \S+/no/such/dir/s.sqlite: the directory \S+/no/such/dir "
+                                             r"does not exist"):
+            Store(tmp_path / "no" / "such" / "dir" / "s.sqlite", readonly=readonly)
+    with pytest.raises(StoreError, match=r"is a directory, not a results store"):
+        Store(tmp_path)
+    (tmp_path / "empty.sqlite").touch()
+    with pytest.raises(StoreError, match=r"empty.sqlite is an empty file, not an ippc results store"):
+        Store(tmp_path / "empty.sqlite", readonly=True)
+    assert not (tmp_path / "missing.sqlite").exists() and (tmp_path / "empty.sqlite").stat().st_size == 0
+
+
+class _BarrierConnection(sqlite3.Connection):
+    """Holds its first ``BEGIN IMMEDIATE`` until every connection of the test has reached its own: the interleaving
+    in which two openings of one new store both find it empty, if the version is read outside the transaction."""
+
+    barrier: threading.Barrier
+
+    def execute(self, sql: str, *args: object) -> sqlite3.Cursor:  # type: ignore[override]
+        if sql == "BEGIN IMMEDIATE" and not getattr(self, "passed", False):
+            self.passed = True
+            self.barrier.wait(timeout=30)
+        return super().execute(sql, *args)
+
+
+def test_concurrent_openings_of_a_new_store_do_not_race(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two evaluations creating one store at once: each migration reads the version inside its transaction, so the
+    second opening finds the schema done (before: ``table runs already exists``)."""
+    openers = 3
+    _BarrierConnection.barrier = threading.Barrier(openers)
+    connect = sqlite3.connect
+    monkeypatch.setattr(sqlite3, "connect", lambda *a, **k: connect(*a, **k, factory=_BarrierConnection))
+    path = tmp_path / "new.sqlite"
+    errors: list[BaseException] = []
+    run_ids: list[int] = []
+
+    def open_and_write(k: int) -> None:
+        try:
+            with Store(path) as store:
+                run_ids.append(store.ensure_run(RunKey("noop", "{}", 0), INFO))
+                store.write_episode(episode(run_ids[-1], k))
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=open_and_write, args=(k,)) for k in range(openers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert errors == [] and len(set(run_ids)) == 1
+    monkeypatch.undo()
+    with Store(path, readonly=True) as store:
+        assert store.version == SCHEMA_VERSION and sorted(e.index for e in store.episodes()) == list(range(openers))
+
+
+def test_read_only_opens_never_write_and_see_only_committed_data(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite"
+    with Store(path) as writer:
+        run = writer.ensure_run(RunKey("noop", "{}", 0), INFO)
+        writer.write_episode(episode(run, 0))
+        writer.conn.execute("BEGIN IMMEDIATE")  # a writer in the middle of a transaction
+        writer.conn.execute("UPDATE runs SET transport = 'changing' WHERE id = ?", (run,))
+        with Store(path, readonly=True) as reader:
+            assert [r.transport for r in reader.runs()] == ["local"] and len(reader.episodes()) == 1
+            with pytest.raises(sqlite3.OperationalError, match="readonly"):
+                reader.conn.execute("DELETE FROM episodes")
+        writer.conn.execute("ROLLBACK")
+
+
+def test_a_store_on_read_only_media_is_read_but_not_written(tmp_path: Path) -> None:
+    source = tmp_path / "published"
+    source.mkdir()
+    with Store(source / "results.sqlite") as store:
+        run = store.ensure_run(RunKey("noop", "{}", 0), INFO)
+        store.write_episode(episode(run, 0))
+    with read_only_directory(source, tmp_path / "media") as media:
+        store_path = media / "results.sqlite"
+        assert not (media / "results.sqlite-shm").exists()  # nothing for mode=ro to read: immutable=1 is used
+        with Store(store_path, readonly=True) as store:
+            assert [e.total for e in store.episodes()] == [3.0] and store.version == SCHEMA_VERSION
+        with pytest.raises(StoreError, match=r"cannot write to results store \S+results.sqlite: its directory \S+ is "
+                                             r"read-only \(SQLite keeps results.sqlite-wal and results.sqlite-shm"):
+            Store(store_path)
+        with pytest.raises(StoreError, match=r"cannot create results store \S+other.sqlite: its directory is "
+                                             r"read-only; use another --db"):
+            Store(media / "other.sqlite")
+
+
+def test_an_old_store_opened_read_only_is_upgraded_first(tmp_path: Path) -> None:
+    path = tmp_path / "v1.sqlite"
+    conn = sqlite3.connect(path, isolation_level=None)
+    migrate(conn, MIGRATIONS[:1])
+    conn.close()
+    with Store(path, readonly=True) as store:
+        assert store.version == SCHEMA_VERSION and store.instance("x") is None
 
 
 def test_runs_are_identified_by_agent_options_and_lookahead(tmp_path: Path) -> None:
@@ -111,6 +213,37 @@ def test_runs_are_identified_by_agent_options_and_lookahead(tmp_path: Path) -> N
         assert store.run(a).code_version == "test"  # the first creation's info is kept
         with pytest.raises(StoreError, match="no run 99; runs are 1, 2, 3, 4"):
             store.run(99)
+
+
+def test_a_run_is_continued_only_under_the_config_it_was_played_with(tmp_path: Path) -> None:
+    """The seam for changes of defaults: the same key with another resolved config refuses to attach episodes."""
+    stored = {"seed": 0, "lookahead": 4, "iterations": 40, "damping": 0.5}
+    with Store(tmp_path / "s.sqlite") as store:
+        run = store.ensure_run(RunKey("vbp", "{}", 4), RunInfo(stored, "old", "h", "c", 1, "local"))
+        # a new option an old config does not name is at its default, which reproduces the old behaviour
+        assert store.ensure_run(RunKey("vbp", "{}", 4), RunInfo({**stored, "schedule": "flood"}, "new", "h", "c", 1,
+                                                                 "local")) == run
+        changed = {**stored, "iterations": 100, "damping": 0.7}
+        with pytest.raises(StoreError) as caught:
+            store.ensure_run(RunKey("vbp", "{}", 4), RunInfo(changed, "new", "h", "c", 1, "local"))
+        message = str(caught.value)
+        assert f"run {run} of {store.path} (vbp, lookahead 4) was played with damping=0.5, iterations=40, but the " \
+               "same options now mean damping=0.7, iterations=100 (a default changed)" in message
+        assert f"run 'ippc runs --db {store.path} --relabel' once" in message
+        assert "--option vbp.damping=0.5 --option vbp.iterations=40; or evaluate into another --db" in message
+        assert len(store.runs()) == 1 and store.run(run).config == stored
+
+
+def test_relabelling_runs_is_atomic(tmp_path: Path) -> None:
+    with Store(tmp_path / "s.sqlite") as store:
+        a = store.ensure_run(RunKey("vbp", "{}", 4), INFO)
+        b = store.ensure_run(RunKey("vbp", '{"damping":0.5}', 4), INFO)
+        c = store.ensure_run(RunKey("vbp", '{"tol":1}', 4), INFO)
+        store.relabel_runs({a: '{"damping":0.5}', b: "{}"})  # two runs may swap their names
+        assert {r.id: r.key.options for r in store.runs()} == {a: '{"damping":0.5}', b: "{}", c: '{"tol":1}'}
+        with pytest.raises(StoreError, match="would give two runs one name.*nothing was changed"):
+            store.relabel_runs({a: '{"x":1}', c: "{}"})
+        assert {r.id: r.key.options for r in store.runs()} == {a: '{"damping":0.5}', b: "{}", c: '{"tol":1}'}
 
 
 def test_episodes_are_unique_and_written_atomically(tmp_path: Path) -> None:
