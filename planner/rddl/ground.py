@@ -7,6 +7,12 @@ disjunctions are expanded with the parts that read only non-fluents first, so th
 ``FLOWS-INTO-CELL(?c, ?c2)`` stops the expansion of the rest; and every aggregation is memoized on the objects bound
 to its free variables, so a sub-expression shared by many CPFs is expanded once.
 
+Depth: chains of one associative operator are flattened when a node is decoded (``a + b - c + ...`` and ``a * b *
+...``, which RDDL parses left-nested, with their terms in written order; conjunctions and disjunctions at any
+nesting), so a sum of thousands of terms is one level. The nesting that remains is measured without recursion before
+anything recursive walks an expression: deeper than ``MAX_DEPTH`` levels is an ``RDDLError`` naming the CPF, the
+reward or the constraint, never a ``RecursionError``.
+
 Naming rule for ground fluents (used by the wire protocol and the rddlsim bridge): ``fluent(obj1,obj2)``, or
 ``fluent`` for a fluent without parameters (``ground_name``). Ground state and action fluents are sorted by
 (fluent name, object indices in the instance's declaration order).
@@ -32,6 +38,12 @@ _JUNCTIONS = {"^": "and", "&": "and", "|": "or"}
 _AGGREGATIONS = {"sum": "+", "prod": "*", "avg": "avg", "maximum": "max", "minimum": "min", "forall": "and",
                  "exists": "or"}
 _RANGES = ("bool", "int", "real")
+# Deepest nesting compiled. The walks here take one Python frame per level; those of planner.rddl.expr over the
+# ground expression (which keeps if-then-else, max, comparisons... nested) take up to three recursion counts per
+# level: from a shallow stack the whole pipeline copes with about 330 levels (measured with nested max[]), so 200
+# leaves some 400 of Python's default 1000 to the callers (a test runner, a daemon's request thread).
+MAX_DEPTH = 200
+_CHAINS = {"+": ("+", "-"), "-": ("+", "-"), "*": ("*",)}  # operator -> the operators its left-nested chain takes
 
 
 @dataclass(frozen=True)
@@ -123,6 +135,7 @@ class _Grounder:
         self._decoded: dict[int, tuple[Any, ...]] = {}
         self._free: dict[int, frozenset[str]] = {}
         self._static: dict[int, bool] = {}
+        self._junction_split: dict[int, tuple[Any, tuple[Expression, ...]]] = {}
         self._memo: dict[tuple[int, tuple[str, ...]], E.Expr] = {}
         self._nf_arrays: dict[str, np.ndarray | None] = {}
         # caches keyed by id(node) are safe: ``parsed`` keeps every lifted node alive while grounding runs
@@ -257,6 +270,11 @@ class _Grounder:
         if max_nondef < 1:
             raise self.isrc.error("max-nondef-actions must be at least 1", "max-nondef-actions")
         cpf_of = self._cpf_table()
+        for name, (_, body) in sorted(cpf_of.items()):
+            self.context = f"{name}'"
+            self._check_depth(body)
+        self.context = "reward"
+        self._check_depth(self.domain.reward)
         cpfs, syntactic = [], []
         for name, objs in self.state_keys:
             params, body = cpf_of[name]
@@ -274,10 +292,12 @@ class _Grounder:
             for k, lifted in enumerate(lifted_list or []):
                 label = labels[k] if k < len(labels) else f"{block} statement {k + 1}"
                 self.context = label
+                self._check_depth(lifted)
                 constraints.append(GroundConstraint(label, self._ground(lifted, {}), block))
         invariants = []
         for lifted in self.domain.invariants or []:
             self.context = "state-invariants"
+            self._check_depth(lifted)
             invariants.append(E.to_text(self._ground(lifted, {}), self.state_names, self.action_names))
         return GroundTask(
             domain=self.domain.name, instance=inst.name, state_names=self.state_names,
@@ -325,13 +345,15 @@ class _Grounder:
             out = ("pvar", name, tuple(self._param(p) for p in (params or [])))
         elif group == "relational" and op in ("==", "~=") and all(self._object_term(a) for a in args):
             out = ("objcmp", op == "==", self._object_term(args[0]), self._object_term(args[1]))
+        elif group == "arithmetic" and op in ("+", "-") and len(args) == 2:
+            out = ("sum", tuple(_chain(node, _CHAINS[op])))
+        elif group == "arithmetic" and op == "*":
+            out = ("apply", op, tuple(part for part, _ in _chain(node, _CHAINS[op])))
         elif group in ("arithmetic", "relational"):
             out = ("apply", op, tuple(args))
         elif group == "boolean":
             if op in _JUNCTIONS:
-                parts = self._junction_parts(node, op)
-                statics = tuple((p, tuple(sorted(self._free_vars(p)))) for p in parts if self._is_static(p))
-                out = ("junction", _JUNCTIONS[op], statics, tuple(p for p in parts if not self._is_static(p)))
+                out = ("junction", _JUNCTIONS[op], tuple(_junction_parts(node, _JUNCTIONS[op])))
             else:
                 out = ("apply", {"~": "not"}.get(op, op), tuple(args))
         elif group == "aggregation" and op in _AGGREGATIONS:
@@ -377,27 +399,50 @@ class _Grounder:
                 raise self._error(f"unknown object {obj!r} as an argument")
         raise self._unsupported("nested fluents as arguments", self.context)
 
-    def _junction_parts(self, node: Expression, op: str) -> list[Expression]:
-        if node.etype[0] == "boolean" and _JUNCTIONS.get(node.etype[1]) == _JUNCTIONS[op]:
-            return [part for arg in node.args for part in self._junction_parts(arg, op)]
-        return [node]
+    def _check_depth(self, root: Expression) -> None:
+        """``RDDLError`` (in ``self.context``) if ``root`` nests deeper than ``MAX_DEPTH`` decoded levels; iterative,
+        so that the recursive walks after it never meet an expression deeper than they can take."""
+        stack = [(root, 1)]
+        while stack:
+            node, depth = stack.pop()
+            if depth > MAX_DEPTH:
+                raise self._error(f"the expression is nested more than {MAX_DEPTH} levels deep (long sums, products, "
+                                  "conjunctions and disjunctions count as one level); split it into smaller parts")
+            try:
+                decoded = self._decode(node)
+            except RDDLError:
+                continue  # reported when grounding reaches it, naming the ground fluent; nothing deeper is walked
+            stack.extend((child, depth + 1) for child in _children(decoded))
+
+    def _split_junction(self, node: Expression, parts: tuple[Expression, ...]) -> tuple[Any, tuple[Expression, ...]]:
+        """The parts of a conjunction/disjunction that read only non-fluents (with their free variables, sorted),
+        and the others; cached."""
+        key = id(node)
+        found = self._junction_split.get(key)
+        if found is None:
+            statics = tuple((p, tuple(sorted(self._free_vars(p)))) for p in parts if self._is_static(p))
+            found = (statics, tuple(p for p in parts if not self._is_static(p)))
+            self._junction_split[key] = found
+        return found
 
     def _is_static(self, node: Expression) -> bool:
         """True if ``node`` reads no state or action fluent and draws nothing (so it grounds to a constant)."""
         key = id(node)
         if key not in self._static:
-            if not isinstance(node, Expression):
-                value = True
-            elif node.etype[0] == "pvar":
-                pvar = self.pvars.get(node.args[0])
-                value = (pvar is not None and pvar.fluent_type == "non-fluent") or self._object_term(node) is not None
-            elif node.etype[0] == "randomvar":
+            decoded = self._decode(node)
+            kind = decoded[0]
+            if kind == "pvar":
+                pvar = self.pvars.get(decoded[1])
+                value = (pvar is not None and pvar.fluent_type == "non-fluent") or (
+                    not decoded[2] and (decoded[1].startswith("?") or decoded[1] in self.object_type))
+            elif kind in ("Bernoulli", "KronDelta"):
                 value = False
-            elif node.etype[0] == "constant":
-                value = True
             else:
-                items = node.args if node.etype[0] != "aggregation" else node.args[-1:]
-                value = all(self._is_static(a) for a in items if isinstance(a, Expression))
+                value = True
+                for child in _children(decoded):
+                    if not self._is_static(child):
+                        value = False
+                        break
             self._static[key] = value
         return self._static[key]
 
@@ -419,9 +464,10 @@ class _Grounder:
         elif kind == "objcmp":
             out = frozenset(t for t in decoded[2:] if t.startswith("?"))
         else:
-            items = (decoded[2] if kind == "apply" else tuple(p for p, _ in decoded[2]) + decoded[3]
-                     if kind == "junction" else decoded[1:])
-            out = frozenset().union(*(self._free_vars(a) for a in items))
+            found_vars: set[str] = set()
+            for child in _children(decoded):
+                found_vars |= self._free_vars(child)
+            out = frozenset(found_vars)
         self._free[key] = out
         return out
 
@@ -433,7 +479,8 @@ class _Grounder:
         if kind == "pvar":
             return self._ground_pvar(decoded[1], decoded[2], binding)
         if kind == "junction":
-            _, op, statics, dynamics = decoded
+            op = decoded[1]
+            statics, dynamics = self._split_junction(node, decoded[2])
             absorbing = op == "or"
             for part, free in statics:  # non-fluent guards: constants, memoized on the objects they read
                 key = (id(part), tuple(binding[v] for v in free))
@@ -445,7 +492,16 @@ class _Grounder:
                     return guard
             return self._ground_junction(op, dynamics, binding)
         if kind == "apply":
-            return E.apply(decoded[1], [self._ground(a, binding) for a in decoded[2]])
+            args = []
+            for arg in decoded[2]:  # loops, not comprehensions: one Python frame per level of nesting
+                args.append(self._ground(arg, binding))
+            return E.apply(decoded[1], args)
+        if kind == "sum":
+            terms = []
+            for part, negated in decoded[1]:
+                term = self._ground(part, binding)
+                terms.append(E.apply("neg", (term,)) if negated else term)
+            return E.apply("+", terms)
         if kind == "objcmp":
             try:
                 left, right = (binding[t] if t.startswith("?") else t for t in decoded[2:])
@@ -477,11 +533,10 @@ class _Grounder:
         if kind == "aggregate":
             inner = {**scope, **{v: self.objects[t] for v, t in decoded[2]}}
             return self._mentioned_states(decoded[3], inner)
-        if kind in ("const", "objcmp"):
-            return set()
-        items = (decoded[2] if kind == "apply" else tuple(p for p, _ in decoded[2]) + decoded[3]
-                 if kind == "junction" else decoded[1:])
-        return set().union(*(self._mentioned_states(a, scope) for a in items))
+        mentioned: set[int] = set()
+        for child in _children(decoded):
+            mentioned |= self._mentioned_states(child, scope)
+        return mentioned
 
     def _ground_junction(self, op: str, parts: tuple[Expression, ...], binding: dict[str, str]) -> E.Expr:
         absorbing = op == "or"
@@ -537,7 +592,7 @@ class _Grounder:
         non-fluent is false. None when the body has no such conjunct (or one this fast path does not handle)."""
         decoded = self._decode(body)
         if decoded[0] == "junction" and decoded[1] == "and":
-            candidates = [part for part, _ in decoded[2]]
+            candidates = [part for part, _ in self._split_junction(body, decoded[2])[0]]
         elif decoded[0] in ("pvar", "apply"):
             candidates = [body]
         else:
@@ -632,3 +687,47 @@ class _Grounder:
                 result = E.apply(op, parts)
         self._memo[key] = result
         return result
+
+
+def _chain(node: Expression, ops: tuple[str, ...]) -> list[tuple[Expression, bool]]:
+    """The terms of the left-nested chain of binary ``ops`` rooted at ``node`` (``a - b + c`` is ``(a - b) + c``),
+    in written order, each with whether it is subtracted; iterative. Right operands that are chains themselves stay
+    one term (grouped as written, so constants are summed in the order they always were)."""
+    terms: list[tuple[Expression, bool]] = []
+    while True:
+        group, op = node.etype
+        args = node.args
+        if group != "arithmetic" or op not in ops or len(args) != 2:
+            terms.append((node, False))
+            return terms[::-1]
+        terms.append((args[1], op == "-"))
+        node = args[0]
+
+
+def _junction_parts(node: Expression, junction: str) -> list[Expression]:
+    """The operands of a nest of conjunctions (``junction`` = ``and``) or disjunctions, flattened in written order;
+    iterative."""
+    parts: list[Expression] = []
+    stack = [node]
+    while stack:
+        current = stack.pop()
+        group, op = current.etype
+        if group == "boolean" and _JUNCTIONS.get(op) == junction:
+            stack.extend(reversed(current.args))
+        else:
+            parts.append(current)
+    return parts
+
+
+def _children(decoded: tuple[Any, ...]) -> tuple[Any, ...]:
+    """The lifted sub-expressions a decoded node is grounded from (none for constants, fluents, object tests)."""
+    kind = decoded[0]
+    if kind in ("const", "pvar", "objcmp"):
+        return ()
+    if kind in ("apply", "junction"):
+        return tuple(decoded[2])
+    if kind == "sum":
+        return tuple(part for part, _ in decoded[1])
+    if kind == "aggregate":
+        return (decoded[3],)
+    return tuple(decoded[1:])  # if (condition, then, else), Bernoulli, KronDelta

@@ -3,7 +3,13 @@
 The domain text and the instance text are parsed separately, so every syntax error is reported with the line of
 its own file. pyRDDLGym's lexer silently skips illegal characters and its error handler crashes at the end of the
 input; both are replaced here so that every problem becomes an ``RDDLError`` with file, line and the offending text.
+A binary file (NUL bytes) is refused by name, and no fragment shown in an error carries control characters.
 After parsing, the blocks are checked against each other (the instance names the domain and its non-fluents block).
+
+Parentheses: ply's LALR parser needs no recursion, however deep the nesting, but pyRDDLGym wraps the expression in
+one more ``Expression`` per pair of parentheses, and its ``etype``/``args`` then recurse through the whole chain (3,000
+pairs around one term exceed Python's recursion limit wherever they are read). ``parse`` collapses every such chain
+to the expression it wraps, without recursion, so later stages see each expression once, whatever its parentheses.
 """
 
 from __future__ import annotations
@@ -16,7 +22,9 @@ from typing import Any
 
 from ply import yacc
 from pyRDDLGym.core.debug.exception import RDDLParseError
+from pyRDDLGym.core.parser.cpf import CPF
 from pyRDDLGym.core.parser.domain import Domain
+from pyRDDLGym.core.parser.expr import Expression
 from pyRDDLGym.core.parser.instance import Instance
 from pyRDDLGym.core.parser.nonfluents import NonFluents
 from pyRDDLGym.core.parser.parser import RDDLlex, RDDLParser
@@ -192,9 +200,29 @@ def parse(domain_text: str, instance_text: str, domain_name: str = "<domain>",
     if "instance" not in found:
         raise RDDLError("no instance block found", instance_source.name)
     domain, _ = found["domain"]
+    _collapse_parentheses(domain)
     instance, inst_source = found["instance"]
     non_fluents = _matching_non_fluents(domain, instance, inst_source, found.get("non_fluents"))
     return ParsedRDDL(domain, non_fluents, instance, domain_source, instance_source)
+
+
+def _collapse_parentheses(domain: Domain) -> None:
+    """Make every ``Expression`` of ``domain`` whose content is another ``Expression`` (one per pair of parentheses)
+    hold the innermost content itself; iterative. Only objects this parse created are changed."""
+    stack: list[Any] = [domain.cpfs, domain.reward, domain.preconds, domain.terminals, domain.invariants,
+                        domain.constraints]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, Expression):
+            inner = item._expr
+            while isinstance(inner, Expression):
+                inner = inner._expr
+            item._expr = inner
+            stack.append(inner)
+        elif isinstance(item, (list, tuple)):
+            stack.extend(item)
+        elif isinstance(item, CPF):
+            stack.append(item.expr)
 
 
 def _matching_non_fluents(domain: Domain, instance: Instance, inst_source: Source,
