@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from client.results.leaderboard import ippc2011_floors
 from client.results.runs import episode_seed
+from client.results.tables import ippc2011_floors
 from planner.agents import agent_class, build_agent
 from planner.agents.base import resolve_options
 from planner.rddl import catalog

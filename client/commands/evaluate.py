@@ -65,13 +65,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     mode.add_argument("--show", action="store_true", help="print readable trajectories")
     p.set_defaults(func=run_replay)
 
-    p = sub.add_parser("leaderboard", help="per-instance mean ± SE, IPPC 2011 scores, Markdown/CSV and plots")
+    p = sub.add_parser("leaderboard", help="per-instance mean ± SE, IPPC 2011 scores with bootstrap SE and resolved "
+                                           "ranks, Markdown/CSV and plots",
+                       description="Competitors are ranked only where the bootstrap resolves them; references "
+                                   "(exact, exact@K, noop, random) are shown apart and never ranked. The output says "
+                                   "where floors and ceilings come from and the rank rule.")
     p.add_argument("--db", type=Path, required=True, help="the SQLite results store")
-    p.add_argument("--out", type=Path, help="write leaderboard.md, instances.csv, domains.csv and returns.png here")
-    p.add_argument("--ceiling", default="best", metavar="best|FILE",
-                   help="best: the best compared mean per instance (IPPC 2011); or a CSV domain,instance,ceiling")
+    p.add_argument("--out", type=Path, help="write leaderboard.md, instances.csv, domains.csv, returns.png and "
+                                            "scores.png here (per-lookahead: the same names with _per_lookahead)")
+    p.add_argument("--ceiling", default="best", metavar="best|exact|FILE",
+                   help="best: the best competitor mean per instance (IPPC 2011); exact: the shipped exact optima "
+                        "where known, else best; or a CSV domain,instance,ceiling (else best)")
     p.add_argument("--protocol", choices=("best-lookahead", "per-lookahead"), default="best-lookahead",
                    help="best-lookahead: per instance and agent the better of its lookaheads (the paper's protocol)")
+    p.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+                   help="bootstrap resamples of the episodes for the standard errors and ranks (default 1000)")
+    p.add_argument("--bootstrap-seed", type=int, default=0, metavar="S", help="seed of the resampling (default 0)")
+    p.add_argument("--convergence", action="store_true",
+                   help="show the fraction of decisions that converged (agents reporting it) in the tables")
+    p.add_argument("--domain-order", metavar="D1,D2,...",
+                   help="panel order of returns.png (default: by name); unlisted domains follow by name")
     p.add_argument("--runs", action="store_true", help="also list the stored runs with their ids")
     p.set_defaults(func=run_leaderboard)
 
@@ -168,17 +181,19 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def run_leaderboard(args: argparse.Namespace) -> int:
-    from client.results.leaderboard import build, render_text, write_outputs
+    from client.results.leaderboard import build
+    from client.results.render import render_text, write_outputs
     from client.results.store import Store
 
+    order = [d.strip() for d in args.domain_order.split(",") if d.strip()] if args.domain_order else None
     with Store(args.db, create=False) as store:
         if args.runs:
             print(runs_table(store))
             print()
-        board = build(store, args.protocol, args.ceiling)
-    print(render_text(board))
+        board = build(store, args.protocol, args.ceiling, resamples=args.bootstrap, seed=args.bootstrap_seed)
+    print(render_text(board, args.convergence))
     if args.out:
-        for path in write_outputs(board, args.out):
+        for path in write_outputs(board, args.out, args.convergence, order):
             print(f"wrote {path}")
     return 0
 

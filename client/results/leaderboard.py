@@ -1,39 +1,48 @@
-"""The leaderboard: per-instance mean ± standard error, IPPC 2011 normalized scores, domain and overall averages.
+"""The leaderboard: per-instance mean ± standard error, IPPC 2011 scores, domain and overall averages with bootstrap
+standard errors, ranks where they are resolved, competitors apart from references.
 
-Score of an entry on an instance (IPPC 2011): ``(max(mean, floor) - floor) / (ceiling - floor)``. The floor is the
-shipped ``client/results/data/ippc2011_min_rewards.csv`` (the better of noop and random in the competition); the
-ceiling is the best mean of the compared entries on that instance (``best``, as in the competition) or a user CSV
-``domain,instance,ceiling`` (e.g. exact optima; a mean above such a ceiling scores above 1). When the ceiling is not
-above the floor, an entry at or below the floor scores 0 and any other gets no score (a warning says so).
+Score of an entry on an instance (IPPC 2011): ``(max(mean, floor) - floor) / (ceiling - floor)``. Floors: the IPPC
+2011 min rewards shipped in ``client/results/data/`` (see ``client/results/tables.py``). Ceilings (``--ceiling``):
 
-Protocols: ``per-lookahead`` makes every stored run an entry; ``best-lookahead`` (the paper's protocol) makes one entry
-per agent and options, taking on each instance the better mean of its lookaheads.
+* ``best``: the best mean of the competitors on the instance (IPPC 2011's rule; references never set it, so adding a
+  reference changes no competitor's score, and a reference can score above 1);
+* ``exact``: the shipped exact optimum V*_40 where known, else the best competitor mean (the table says where);
+* a CSV file ``domain,instance,ceiling``: its value where listed, else the best competitor mean (the table says where).
 
-Averages: a domain's score is the mean over the instances of that domain that have a floor and a ceiling, an entry
-without episodes on one of them counting 0 there (as a missing competitor did in IPPC); the overall score is the mean
-of the domain scores, so each domain weighs the same (with ten instances per domain, the mean over instances).
+Protocols: ``per-lookahead`` makes every stored run an entry; ``best-lookahead`` (the paper's protocol) merges a
+competitor's lookaheads into one entry taking, on each instance, the better mean. Entries and their labels:
+``client/results/entries.py``; the score pipeline: ``client/results/scoring.py``; standard errors of the domain and
+overall scores and the rank rule: ``client/results/bootstrap.py``.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import re
 from collections import defaultdict
-from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 
-from client.results.store import Run, Store, StoreError
+import numpy as np
+
+from client.results import bootstrap, scoring
+from client.results.entries import EntryInfo, entry_info, run_label, run_lookahead
+from client.results.store import Store, StoreError
+from client.results.tables import (
+    FLOORS_FILE,
+    OPTIMA_FILE,
+    InstanceKey,
+    ippc2011_exact_optima,
+    ippc2011_floors,
+    read_ceilings,
+)
 from client.stats import mean_se
 from planner.errors import UsageError
 
 PROTOCOLS = ("best-lookahead", "per-lookahead")
+DEFAULT_RESAMPLES = 1000
 _INDEX = re.compile(r"_inst_mdp__(\d+)$")
 
 
-# ------------------------------------------------------------------------------------------------ statistics
 def ippc_score(mean: float, floor: float, ceiling: float) -> float | None:
     """``(max(mean, floor) - floor) / (ceiling - floor)``; 0 at or below the floor; None if ceiling <= floor < mean."""
     if mean <= floor:
@@ -43,50 +52,25 @@ def ippc_score(mean: float, floor: float, ceiling: float) -> float | None:
     return (mean - floor) / (ceiling - floor)
 
 
-# ------------------------------------------------------------------------------------------------ reference CSVs
-InstanceKey = tuple[str, int]  # (domain, instance number)
+# ------------------------------------------------------------------------------------------------ records
+@dataclass(frozen=True)
+class Yardstick:
+    """An instance's floor and ceiling (None: unknown, so the instance is not scored) and where the ceiling comes
+    from: ``optimum`` (shipped V*_40), ``file`` (the --ceiling file), ``best`` (the best competitor mean, by choice)
+    or ``best*`` (the best competitor mean because no optimum or file value is known)."""
+
+    instance: str
+    domain: str
+    number: int | None
+    floor: float | None
+    ceiling: float | None
+    source: str
 
 
-def _read_table(text: str, value_column: str, source: str) -> dict[InstanceKey, float]:
-    """``domain,instance,<value_column>`` rows -> {(domain, instance): value}; errors name the file and line."""
-    reader = csv.DictReader(io.StringIO(text))
-    expected = ["domain", "instance", value_column]
-    if reader.fieldnames is None or [f.strip() for f in reader.fieldnames] != expected:
-        raise UsageError(f"{source}: the header must be {','.join(expected)}, got {','.join(reader.fieldnames or [])}")
-    table: dict[InstanceKey, float] = {}
-    for line, row in enumerate(reader, start=2):
-        try:
-            key = (row["domain"].strip(), int(row["instance"]))
-            value = float(row[value_column])
-        except (TypeError, ValueError, AttributeError):
-            raise UsageError(f"{source} line {line}: expected domain,integer instance,number, got "
-                             f"{','.join(str(v) for v in row.values())}") from None
-        if not math.isfinite(value):
-            raise UsageError(f"{source} line {line}: {value_column} must be finite")
-        if key in table:
-            raise UsageError(f"{source} line {line}: {key[0]} instance {key[1]} appears twice")
-        table[key] = value
-    return table
-
-
-def ippc2011_floors() -> dict[InstanceKey, float]:
-    """The shipped IPPC 2011 floors (``client/results/data/ippc2011_min_rewards.csv``)."""
-    text = (resources.files("client.results") / "data" / "ippc2011_min_rewards.csv").read_text()
-    return _read_table(text, "min_reward", "ippc2011_min_rewards.csv")
-
-
-def read_ceilings(path: str | Path) -> dict[InstanceKey, float]:
-    """A user ceiling file ``domain,instance,ceiling``."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--ceiling: no such file {path} (give 'best' or a CSV domain,instance,ceiling)")
-    return _read_table(path.read_text(), "ceiling", str(path))
-
-
-# ------------------------------------------------------------------------------------------------ the board
 @dataclass(frozen=True)
 class Cell:
-    """One entry on one instance. ``se`` is NaN with a single episode; ``score`` None when it cannot be computed."""
+    """One entry on one instance: its (chosen) run, mean ± SE (NaN with one episode), score (None: not scored or
+    undefined), and the fraction of its decisions that converged (None when the agent does not report it)."""
 
     entry: str
     instance: str
@@ -100,35 +84,75 @@ class Cell:
     floor: float | None = None
     ceiling: float | None = None
     score: float | None = None
+    decisions: int = 0
+    converged: float | None = None
 
 
 @dataclass(frozen=True)
 class DomainScore:
-    """An entry's average score over a domain's ``scored`` instances (``missing`` of them without episodes)."""
+    """An entry's score over a domain's ``scored`` instances, ``available`` of them with episodes, and its bootstrap SE
+    (None when the entry is a reference with nothing available there)."""
 
     entry: str
     domain: str
-    score: float
+    score: float | None
+    se: float
     scored: int
-    missing: int
+    available: int
+
+    @property
+    def missing(self) -> int:
+        return self.scored - self.available
+
+
+@dataclass(frozen=True)
+class Overall:
+    """An entry's overall score, its bootstrap SE, its rank (None for references and unresolvable entries) and the
+    number of domains it is averaged over out of the scored ones."""
+
+    score: float | None
+    se: float
+    rank: int | None
+    domains: int
+    of_domains: int
 
 
 @dataclass
 class Leaderboard:
-    """Cells per (entry, instance), domain scores, overall scores (entries ordered best first) and warnings."""
+    """Entries ordered competitors first (best overall first), then references; cells per (entry, instance)."""
 
     protocol: str
     ceiling: str
+    resamples: int
+    seed: int
     entries: list[str]
+    info: dict[str, EntryInfo]
     instances: list[tuple[str, str, int | None]]  # (instance, domain, number) ordered by domain and number
+    yardsticks: dict[str, Yardstick]
     cells: dict[tuple[str, str], Cell]
     domains: dict[tuple[str, str], DomainScore]
-    overall: dict[str, float]
+    overall: dict[str, Overall]
+    failed: dict[tuple[str, str], int] = field(default_factory=dict)  # (entry, instance) -> failed episodes
+    optima: dict[str, float] = field(default_factory=dict)  # instance -> the exact optimum V*_40, where known
     warnings: list[str] = field(default_factory=list)
 
     @property
     def domain_names(self) -> list[str]:
         return list(dict.fromkeys(domain for _, domain, _ in self.instances))
+
+    @property
+    def competitors(self) -> list[str]:
+        return [e for e in self.entries if not self.info[e].is_reference]
+
+    @property
+    def references(self) -> list[str]:
+        return [e for e in self.entries if self.info[e].is_reference]
+
+    def converged(self, entry: str) -> float | None:
+        """The fraction of the entry's decisions (over its cells) that converged; None if it never reports it."""
+        cells = [c for c in self.cells.values() if c.entry == entry and c.converged is not None]
+        decisions = sum(c.decisions for c in cells)
+        return sum(c.converged * c.decisions for c in cells if c.converged) / decisions if decisions else None
 
 
 def instance_domain_number(store: Store, instance: str) -> tuple[str, int | None]:
@@ -140,20 +164,30 @@ def instance_domain_number(store: Store, instance: str) -> tuple[str, int | None
     return (record.domain if record else "other"), None
 
 
-def entry_name(run: Run, protocol: str) -> str:
-    """``vbp``, ``vbp[damping=0.5]``; with per-lookahead, ``vbp@4``."""
-    if protocol == "per-lookahead" and run.key.lookahead:
-        return f"{run.key.label}@{run.key.lookahead}"
-    return run.key.label
+# ------------------------------------------------------------------------------------------------ the board
+def _fixed_ceilings(ceiling: str) -> tuple[dict[InstanceKey, float], str]:
+    """The fixed ceilings of ``--ceiling best`` (none) or ``--ceiling FILE`` and the source name of its values."""
+    return ({}, "best") if ceiling == "best" else (read_ceilings(ceiling), "file")
 
 
 def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
-          floors: dict[InstanceKey, float] | None = None) -> Leaderboard:
-    """Compute the leaderboard of every ``ok`` episode in ``store``."""
+          floors: dict[InstanceKey, float] | None = None, resamples: int = DEFAULT_RESAMPLES, seed: int = 0,
+          optima: dict[InstanceKey, float] | None = None) -> Leaderboard:
+    """Compute the leaderboard of every ``ok`` episode in ``store``; ``resamples`` bootstrap resamples from
+    ``seed``. ``floors`` and ``optima`` (the ceilings of ``ceiling="exact"``, and drawn in the plots) default to the
+    shipped tables."""
     if protocol not in PROTOCOLS:
         raise UsageError(f"unknown protocol {protocol!r}; protocols are {', '.join(PROTOCOLS)}")
+    if resamples < 2:
+        raise UsageError(f"--bootstrap needs at least 2 resamples, got {resamples}")
     floors = ippc2011_floors() if floors is None else floors
-    user_ceilings = None if ceiling == "best" else read_ceilings(ceiling)
+    optima = ippc2011_exact_optima() if optima is None else optima
+    fixed, source = (optima, "optimum") if ceiling == "exact" else _fixed_ceilings(ceiling)
+    if ceiling == "exact" and not fixed:
+        warnings = [f"--ceiling exact: no exact optima are shipped (client/results/data/{OPTIMA_FILE}), so every "
+                    "ceiling is the best competitor mean"]
+    else:
+        warnings = []
     runs = {run.id: run for run in store.runs()}
     returns: dict[tuple[int, str], list[float]] = defaultdict(list)
     for run_id, instance, _, total in store.iter_returns():
@@ -163,205 +197,156 @@ def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
 
     meta = {inst: instance_domain_number(store, inst) for inst in dict.fromkeys(i for _, i in returns)}
     instances = sorted(((i, d, k) for i, (d, k) in meta.items()), key=lambda x: (x[1], x[2] is None, x[2] or 0, x[0]))
+    domain_names = list(dict.fromkeys(d for _, d, _ in instances))
+    run_ids = sorted({r for r, _ in returns})
+    merge = protocol == "best-lookahead"
+    info_of_run = {r: entry_info(runs[r].key, merge) for r in run_ids}
+    info = {i.label: i for i in info_of_run.values()}
+    labels = list(info)
+    groups = tuple(np.array([k for k, r in enumerate(run_ids) if info_of_run[r].label == e]) for e in labels)
 
+    yardsticks: dict[str, Yardstick] = {}
+    floor_arr, fixed_arr = np.full(len(instances), np.nan), np.full(len(instances), np.nan)
+    for i, (instance, domain, number) in enumerate(instances):
+        key = (domain, number) if number is not None else None
+        floor = floors.get(key) if key else None
+        value = fixed.get(key) if key else None
+        floor_arr[i] = np.nan if floor is None else floor
+        fixed_arr[i] = np.nan if value is None else value
+        where = source if value is not None else ("best" if source == "best" else "best*")
+        yardsticks[instance] = Yardstick(instance, domain, number, floor, value, where)
+        if floor is None:
+            warnings.append(f"{instance}: no IPPC 2011 floor, so no score")
+    frame = scoring.Frame(groups, np.array([not info[e].is_reference for e in labels]), floor_arr, fixed_arr,
+                          np.array([domain_names.index(d) for _, d, _ in instances]), len(domain_names))
+
+    index = {inst: i for i, (inst, _, _) in enumerate(instances)}
+    arrays = {(run_ids.index(r), index[inst]): np.asarray(v) for (r, inst), v in returns.items()}
+    stats = {key: mean_se(v) for key, v in returns.items()}
+    point_means = np.full((1, len(run_ids), len(instances)), np.nan)
+    for (r, inst), (mean, _) in stats.items():
+        point_means[0, run_ids.index(r), index[inst]] = mean
+    point = scoring.score(frame, point_means)
+    resampled = scoring.score(frame, bootstrap.resample_means(arrays, len(run_ids), [i for i, _, _ in instances],
+                                                             resamples, seed))
+
+    convergence = {(r, inst): (n, reporting, ok) for r, inst, n, reporting, ok in store.convergence_counts()}
     cells: dict[tuple[str, str], Cell] = {}
-    for (run_id, instance), values in returns.items():
-        run, (domain, number) = runs[run_id], meta[instance]
-        mean, se = mean_se(values)
-        cell = Cell(entry_name(run, protocol), instance, domain, number, run_id, run.key.lookahead, len(values),
-                    mean, se)
-        best = cells.get((cell.entry, instance))
-        if best is None or cell.mean > best.mean or (cell.mean == best.mean and cell.lookahead < best.lookahead):
-            cells[cell.entry, instance] = cell
-
-    warnings = [f"{instance}: {n} failed episode(s) of {entry_name(runs[run_id], 'per-lookahead')} are not counted"
-                for run_id, instance, n in store.failed_counts()]
+    for e, label in enumerate(labels):
+        for i, (instance, domain, number) in enumerate(instances):
+            here = [run_ids[k] for k in groups[e] if (run_ids[k], instance) in returns]
+            if not here:
+                continue
+            # the run whose mean the pipeline took (the better mean; on a tie the smaller lookahead)
+            r = min(here, key=lambda r: (-stats[r, instance][0], run_lookahead(runs[r].key) or 0))
+            mean, se = stats[r, instance]
+            ceiling_value = point.ceilings[0, i]
+            decisions, reporting, ok = convergence.get((r, instance), (0, 0, 0))
+            cells[label, instance] = Cell(
+                label, instance, domain, number, r, run_lookahead(runs[r].key) or 0, len(returns[r, instance]), mean,
+                se, yardsticks[instance].floor, None if math.isnan(ceiling_value) else float(ceiling_value),
+                None if math.isnan(point.scores[0, e, i]) or not point.scored[i] else float(point.scores[0, e, i]),
+                reporting, ok / reporting if reporting else None)
     for instance, _, _ in instances:
-        counts = sorted({c.episodes for c in cells.values() if c.instance == instance})
+        if not math.isnan(point.ceilings[0, index[instance]]):
+            yardsticks[instance] = replace(yardsticks[instance], ceiling=float(point.ceilings[0, index[instance]]))
+        here = [c for c in cells.values() if c.instance == instance]
+        counts = sorted({c.episodes for c in here})
         if len(counts) > 1:
             warnings.append(f"{instance}: the entries have unequal episode counts ({counts[0]}-{counts[-1]})")
-    for instance, domain, number in instances:
-        here = [c for c in cells.values() if c.instance == instance]
-        floor = floors.get((domain, number)) if number is not None else None
-        if floor is None or number is None:
-            warnings.append(f"{instance}: no IPPC 2011 floor, so no score")
-            continue
-        if user_ceilings is None:
-            top = max(c.mean for c in here)
-        elif (domain, number) in user_ceilings:
-            top = user_ceilings[domain, number]
-        else:
-            warnings.append(f"{instance}: not in the ceiling file {ceiling}, so no score")
-            continue
         for c in here:
-            score = ippc_score(c.mean, floor, top)
-            if score is None:
-                warnings.append(f"{instance}: the ceiling {top:g} is not above the floor {floor:g}; "
+            if c.floor is not None and c.ceiling is not None and c.score is None:
+                warnings.append(f"{instance}: the ceiling {c.ceiling:g} is not above the floor {c.floor:g}; "
                                 f"{c.entry} ({c.mean:g}) gets no score")
-            cells[c.entry, instance] = Cell(**{**c.__dict__, "floor": floor, "ceiling": top, "score": score})
+        if yardsticks[instance].floor is not None and yardsticks[instance].ceiling is None:
+            warnings.append(f"{instance}: no competitor has episodes and no ceiling is known, so no score")
 
-    entries = list(dict.fromkeys(c.entry for c in cells.values()))
+    failed: dict[tuple[str, str], int] = {}
+    for run_id, instance, n in store.failed_counts():
+        warnings.append(f"{instance}: {n} failed episode(s) of {run_label(runs[run_id].key)} are not counted")
+        label = info_of_run[run_id].label if run_id in info_of_run else entry_info(runs[run_id].key, merge).label
+        failed[label, instance] = failed.get((label, instance), 0) + n
+        info.setdefault(label, entry_info(runs[run_id].key, merge))
+
+    domains, overall = _averages(labels, domain_names, instances, point, resampled, cells)
+    for label in info:
+        if label not in overall:  # only failed episodes
+            overall[label] = Overall(None, math.nan, None, 0, len({d for _, d in domains}))
+    ranks = bootstrap.resolved_ranks(
+        point.overall[0], resampled.overall,
+        np.array([not info[e].is_reference and math.isfinite(overall[e].se) for e in labels]))
+    for e, label in enumerate(labels):
+        overall[label] = replace(overall[label], rank=ranks[e])
+    few = sorted({c.entry for c in cells.values() if c.episodes < 2 and c.score is not None})
+    if few:
+        warnings.append(f"{', '.join(few)}: a scored cell with a single episode, so no standard error and no rank")
+    order = sorted(info, key=lambda e: (info[e].is_reference, -_or_lowest(overall[e].score), e))
+    known = {inst: optima[d, n] for inst, d, n in instances if n is not None and (d, n) in optima}
+    return Leaderboard(protocol, ceiling, resamples, seed, order, info, instances, yardsticks, cells, domains, overall,
+                       failed, known, warnings)
+
+
+def _or_lowest(value: float | None) -> float:
+    return -math.inf if value is None else value
+
+
+def _averages(labels: list[str], domain_names: list[str], instances: list[tuple[str, str, int | None]],
+              point: scoring.Scores, resampled: scoring.Scores, cells: dict[tuple[str, str], Cell],
+              ) -> tuple[dict[tuple[str, str], DomainScore], dict[str, Overall]]:
+    """Domain and overall scores with their bootstrap SE (NaN for an entry with a single-episode scored cell)."""
+    domain_se = bootstrap.standard_errors(resampled.domains)  # (E, D)
+    overall_se = bootstrap.standard_errors(resampled.overall)  # (E,)
     domains: dict[tuple[str, str], DomainScore] = {}
-    for domain in dict.fromkeys(d for _, d, _ in instances):
-        scored = [i for i, d, _ in instances if d == domain
-                  and any(c.ceiling is not None for c in cells.values() if c.instance == i)]
-        if not scored:
-            continue
-        for entry in entries:
-            scores = [cells[entry, i].score if (entry, i) in cells else 0.0 for i in scored]
-            missing = sum(1 for i in scored if (entry, i) not in cells)
-            domains[entry, domain] = DomainScore(entry, domain, math.fsum(v or 0.0 for v in scores) / len(scored),
-                                                 len(scored), missing)
-    overall = {}
-    for entry in entries:
-        per_domain = [s.score for (e, _), s in domains.items() if e == entry]
-        if per_domain:
-            overall[entry] = math.fsum(per_domain) / len(per_domain)
-    entries.sort(key=lambda e: (-overall.get(e, -math.inf), e))
-    return Leaderboard(protocol, ceiling, entries, instances, cells, domains, overall, warnings)
+    overall: dict[str, Overall] = {}
+    scored_domains = [d for d in domain_names
+                      if any(point.scored[i] for i, (_, dom, _) in enumerate(instances) if dom == d)]
+    for e, label in enumerate(labels):
+        single = any(c.episodes < 2 for c in cells.values() if c.entry == label and c.score is not None)
+        for k, domain in enumerate(domain_names):
+            if domain not in scored_domains:
+                continue
+            scored = [inst for i, (inst, dom, _) in enumerate(instances) if dom == domain and point.scored[i]]
+            value = point.domains[0, e, k]
+            domains[label, domain] = DomainScore(
+                label, domain, None if math.isnan(value) else float(value),
+                math.nan if single else float(domain_se[e, k]), len(scored),
+                sum(1 for inst in scored if (label, inst) in cells))
+        value = point.overall[0, e]
+        available = sum(1 for d in scored_domains if domains[label, d].score is not None)
+        overall[label] = Overall(None if math.isnan(value) else float(value),
+                                 math.nan if single else float(overall_se[e]), None, available, len(scored_domains))
+    return domains, overall
 
 
-# ------------------------------------------------------------------------------------------------ rendering
-def _num(value: float | None, digits: int = 2) -> str:
-    return "n/a" if value is None or math.isnan(value) else f"{value:.{digits}f}"
-
-
-def cell_text(cell: Cell | None) -> str:
-    """``-12.30 ± 1.05 (0.73)``: mean ± SE and the score."""
-    if cell is None:
-        return "-"
-    score = f" ({_num(cell.score)})" if cell.ceiling is not None else ""
-    return f"{cell.mean:.2f} ± {_num(cell.se)}{score}"
-
-
-def summary_rows(board: Leaderboard) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of the score summary: entry, one column per domain, overall."""
-    domains = [d for d in board.domain_names if any((e, d) in board.domains for e in board.entries)]
-    header = ["entry", *domains, "overall"]
-    rows = []
-    for entry in board.entries:
-        row = [entry]
-        for d in domains:
-            s = board.domains.get((entry, d))
-            row.append("-" if s is None else _num(s.score) + (f" ({s.missing} missing)" if s.missing else ""))
-        row.append(_num(board.overall.get(entry)))
-        rows.append(row)
-    return header, rows
-
-
-def instance_rows(board: Leaderboard, domain: str) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of one domain's per-instance table: instance, episodes per entry (``n``; a range when the
-    entries differ), then one column per entry (``@k``: the lookahead the best-lookahead protocol chose)."""
-    header = ["instance", "n", *board.entries]
-    rows = []
-    for instance, d, number in board.instances:
-        if d != domain:
-            continue
-        cells = [board.cells.get((entry, instance)) for entry in board.entries]
-        counts = sorted({c.episodes for c in cells if c is not None})
-        row = [f"{number}" if number is not None else instance,
-               f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"]
-        for cell in cells:
-            text = cell_text(cell)
-            if cell is not None and board.protocol == "best-lookahead" and cell.lookahead:
-                text += f" @{cell.lookahead}"
-            row.append(text)
-        rows.append(row)
-    return header, rows
-
-
-def _plain_table(header: list[str], rows: list[list[str]]) -> str:
-    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)),
-             "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
-    return "\n".join(lines)
-
-
-def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
-def _describe(board: Leaderboard) -> str:
-    ceiling = "the best compared mean per instance" if board.ceiling == "best" else f"the file {board.ceiling}"
-    return (f"Protocol {board.protocol}; IPPC 2011 score (max(mean, floor) - floor) / (ceiling - floor), floors from "
-            f"ippc2011_min_rewards.csv, ceiling {ceiling}. Cells: mean ± standard error (score), "
-            "@k the lookahead chosen; n: episodes per entry.")
-
-
-def render_text(board: Leaderboard) -> str:
-    """The terminal form: the score summary, then one per-instance table per domain, then warnings."""
-    parts = [_describe(board), "", _plain_table(*summary_rows(board))]
-    for domain in board.domain_names:
-        parts += ["", f"{domain}", _plain_table(*instance_rows(board, domain))]
-    parts += [f"warning: {w}" for w in board.warnings]
-    return "\n".join(parts)
-
-
-def render_markdown(board: Leaderboard) -> str:
-    parts = ["# Leaderboard", "", _describe(board), "", "## IPPC 2011 scores", "",
-             _markdown_table(*summary_rows(board))]
-    for domain in board.domain_names:
-        parts += ["", f"## {domain}", "", _markdown_table(*instance_rows(board, domain))]
-    if board.warnings:
-        parts += ["", "## Warnings", ""] + [f"- {w}" for w in board.warnings]
-    return "\n".join(parts) + "\n"
-
-
-INSTANCE_COLUMNS = ("domain", "instance", "name", "entry", "run", "lookahead", "episodes", "mean", "se", "floor",
-                    "ceiling", "score")
-DOMAIN_COLUMNS = ("entry", "domain", "score", "instances", "missing")
-
-
-def _csv_value(value: object) -> object:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return ""
-    return repr(value) if isinstance(value, float) else value
-
-
-def render_instances_csv(board: Leaderboard) -> str:
-    """One row per entry and instance (full float precision; empty for a missing SE or score)."""
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(INSTANCE_COLUMNS)
-    for instance, _, _ in board.instances:
-        for entry in board.entries:
-            c = board.cells.get((entry, instance))
-            if c is not None:
-                writer.writerow([_csv_value(v) for v in (c.domain, c.number, c.instance, c.entry, c.run_id,
-                                                          c.lookahead, c.episodes, c.mean, c.se, c.floor, c.ceiling,
-                                                          c.score)])
-    return out.getvalue()
-
-
-def render_domains_csv(board: Leaderboard) -> str:
-    """One row per entry and domain, then one ``overall`` row per entry."""
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(DOMAIN_COLUMNS)
-    for entry in board.entries:
-        for domain in board.domain_names:
-            s = board.domains.get((entry, domain))
-            if s is not None:
-                writer.writerow([entry, domain, repr(s.score), s.scored, s.missing])
-        if entry in board.overall:
-            writer.writerow([entry, "overall", repr(board.overall[entry]),
-                             sum(s.scored for (e, _), s in board.domains.items() if e == entry),
-                             sum(s.missing for (e, _), s in board.domains.items() if e == entry)])
-    return out.getvalue()
-
-
-def write_outputs(board: Leaderboard, out: Path) -> list[Path]:
-    """Write leaderboard.md, instances.csv, domains.csv and returns.png into ``out``; returns the paths."""
-    from client.results.plots import plot_returns
-
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, text in (("leaderboard.md", render_markdown(board)), ("instances.csv", render_instances_csv(board)),
-                       ("domains.csv", render_domains_csv(board))):
-        (out / name).write_text(text)
-        written.append(out / name)
-    written.append(plot_returns(board, out / "returns.png"))
-    return written
+def describe(board: Leaderboard) -> list[str]:
+    """Where the numbers come from: protocol, floors, ceilings, averages, the bootstrap and the rank rule."""
+    protocol = ("per instance, each competitor's better lookahead (the paper's protocol; @k in a cell: the lookahead "
+                "taken)" if board.protocol == "best-lookahead" else "every stored run is its own entry")
+    counts: dict[str, int] = defaultdict(int)
+    for y in board.yardsticks.values():
+        if y.floor is not None:
+            counts[y.source] += 1
+    sources = {"best": "the best competitor mean on the instance (IPPC 2011; references never set it)",
+               "optimum": f"the exact optimum V*_40 shipped in client/results/data/{OPTIMA_FILE}",
+               "file": f"the file {board.ceiling}"}
+    ceiling = {"best": sources["best"], "exact": sources["optimum"]}.get(board.ceiling, sources["file"])
+    if counts.get("best*"):
+        known = counts.get("optimum", 0) + counts.get("file", 0)
+        ceiling += (f" on {known} instance(s); on the {counts['best*']} others, where none is known, the best "
+                    "competitor mean (marked * in the ceiling row)")
+    return [
+        f"- Protocol {board.protocol}: {protocol}.",
+        "- Score per instance (IPPC 2011): (max(mean, floor) - floor) / (ceiling - floor); cells: mean ± standard "
+        "error of the mean (score).",
+        f"- Floors: the IPPC 2011 min rewards (the better of noop and random in the competition), "
+        f"client/results/data/{FLOORS_FILE}, from the PROST planner's testbed (see client/results/data/README.md).",
+        f"- Ceilings: {ceiling}.",
+        "- Domain score: the mean over the domain's scored instances (a competitor without episodes on one scores 0 "
+        "there); overall: the mean over the domains. References average only what they have (n/a: not available, "
+        "e.g. the exact agent refused the instance).",
+        f"- ± on domain and overall scores: bootstrap standard error, {board.resamples} resamples (seed "
+        f"{board.seed}); per instance the episodes are drawn with replacement, the same episode indices for every "
+        "entry (common random numbers), and the whole score is recomputed per resample (lookahead choice and best "
+        "ceiling included).",
+        f"- Rank (competitors only): {bootstrap.RANK_RULE}.",
+    ]

@@ -430,3 +430,11 @@ class Store:
         """``(run_id, instance, index, return)`` of every ``ok`` episode."""
         yield from self.conn.execute("SELECT run_id, instance, idx, total FROM episodes WHERE status = 'ok' "
                                      "ORDER BY run_id, instance, idx")
+
+    def convergence_counts(self) -> Iterator[tuple[int, str, int, int, int]]:
+        """``(run_id, instance, decisions, decisions reporting 'converged', decisions that converged)`` over the
+        steps of the ``ok`` episodes (``converged`` is null in the diagnostics of agents that do not report it)."""
+        yield from self.conn.execute(
+            "SELECT e.run_id, e.instance, COUNT(*), COUNT(json_extract(s.diagnostics, '$.converged')), "
+            "COALESCE(SUM(json_extract(s.diagnostics, '$.converged') = 1), 0) FROM steps s JOIN episodes e "
+            "ON e.id = s.episode_id WHERE e.status = 'ok' GROUP BY e.run_id, e.instance ORDER BY e.run_id, e.instance")
