@@ -182,15 +182,17 @@ def run_replay(args: argparse.Namespace) -> int:
 
 def run_leaderboard(args: argparse.Namespace) -> int:
     from client.results.leaderboard import build
+    from client.results.plots import panel_order
     from client.results.render import render_text, write_outputs
     from client.results.store import Store
 
-    order = [d.strip() for d in args.domain_order.split(",") if d.strip()] if args.domain_order else None
     with Store(args.db, create=False) as store:
         if args.runs:
             print(runs_table(store))
             print()
         board = build(store, args.protocol, args.ceiling, resamples=args.bootstrap, seed=args.bootstrap_seed)
+    order = panel_order(board, [d.strip() for d in args.domain_order.split(",") if d.strip()]
+                        if args.domain_order else None)
     print(render_text(board, args.convergence))
     if args.out:
         for path in write_outputs(board, args.out, args.convergence, order):

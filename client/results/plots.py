@@ -88,7 +88,9 @@ def default_domain_order(board: Leaderboard) -> list[str]:
     return sorted(board.domain_names)
 
 
-def _domain_order(board: Leaderboard, order: Sequence[str] | None) -> list[str]:
+def panel_order(board: Leaderboard, order: Sequence[str] | None) -> list[str]:
+    """The domains of ``board`` in the given order, the unlisted ones after it by name (None: the default order);
+    a listed domain without episodes is a ``UsageError``."""
     if order is None:
         return default_domain_order(board)
     unknown = [d for d in order if d not in board.domain_names]
@@ -147,7 +149,7 @@ def returns_figure(board: Leaderboard, columns: int = 4, domain_order: Sequence[
     from matplotlib.lines import Line2D
     from matplotlib.transforms import blended_transform_factory
 
-    domains = _domain_order(board, domain_order)
+    domains = panel_order(board, domain_order)
     styles = entry_styles(board)
     cols = min(columns, len(domains))
     rows = math.ceil(len(domains) / cols)

@@ -12,6 +12,7 @@ import pytest
 
 from client.commands.cli import main
 from client.results.leaderboard import build, ippc_score
+from client.results.render import render_markdown
 from client.results.store import EpisodeRecord, RunInfo, RunKey, StepRecord, Store
 from client.results.tables import ippc2011_floors, read_ceilings, read_table
 from client.stats import mean_se
@@ -127,6 +128,15 @@ def test_a_refused_instance_is_not_available_for_a_reference_never_zero(store: S
     assert (board.overall["exact"].domains, board.overall["exact"].of_domains) == (1, 2)
 
 
+def test_a_competitor_with_only_failed_episodes_is_listed_unranked(store: Store) -> None:
+    fail(store, "broken", S1, 2)
+    board = build(store, "best-lookahead", "best", FLOORS)
+    assert "broken" in board.competitors and board.failed["broken", S1] == 2
+    assert board.overall["broken"].score is None and board.overall["broken"].rank is None
+    lines = render_markdown(board).splitlines()
+    assert "| - | broken | - | - | n/a |" in lines and "| broken | - (2 failed) | - |" in lines
+
+
 def test_per_lookahead_entries(store: Store) -> None:
     board = build(store, "per-lookahead", "best", FLOORS)
     assert set(board.entries) == {"plan@4", "plan@9", "other@4", "other@9", "noop"}
@@ -223,6 +233,28 @@ def test_convergence_is_the_fraction_of_reporting_decisions(store: Store) -> Non
     assert board.converged("vbp") == pytest.approx(13 / 20)
     assert board.cells["random", S1].converged is None and board.converged("random") is None
     assert board.cells["plan", S1].converged is None  # no steps stored at all
+
+
+def test_markdown_output(store: Store) -> None:
+    board = build(store, "best-lookahead", "best", FLOORS)
+    lines = render_markdown(board).splitlines()
+    se = board.overall["other"].se
+    assert 0 < se < 0.028 / 2 and board.overall["plan"].se == 0.0  # plan is the best on both scored instances
+    assert lines[0] == "# Leaderboard"
+    assert any(line.startswith("- Rank (competitors only): B ranks ahead of A when") for line in lines)
+    top = lines.index("## Competitors")
+    assert lines[top + 2:top + 6] == ["| rank | entry | elevators | sysadmin | overall ± SE |", "|---|---|---|---|---|",
+                                      f"| 1 | other | 1.00 | 0.06 | 0.528 ± {se:.3f} |",
+                                      "| 2 | plan | 0.00 (1 missing) | 1.00 | 0.500 ± 0.000 |"]
+    refs = lines.index("## References (yardsticks, never ranked)")
+    assert lines[refs + 4] == "| noop | IPPC baseline: the noop action at every step | 0.44 | 0.25 | 0.347 ± n/a |"
+    sysadmin = lines.index("## sysadmin")
+    # SE of [50, 60]: 10 / sqrt(2) / sqrt(2) = 5; of [12, 14, 16, 18]: sqrt(20 / 3) / 2 = 1.29; score 5 / 45 = 0.11
+    assert lines[sysadmin + 2:sysadmin + 10] == [
+        "| entry | 1 | 2 |", "|---|---|---|", "| IPPC floor | 10.00 | 0.00 |", "| ceiling | 55.00 best | 10.00 best |",
+        "| other | 15.00 ± 1.29 (0.11) @4 n=4 | -5.00 ± 1.00 (0.00) @9 |",
+        "| plan | 55.00 ± 5.00 (1.00) @9 | 10.00 ± 2.00 (1.00) @4 |", "| (references) |  |  |",
+        "| noop | 5.00 ± n/a (0.00) n=1 | 5.00 ± 1.00 (0.50) |"]
 
 
 def test_cli_leaderboard(store: Store, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
