@@ -101,6 +101,8 @@ class VBPAgent(Agent):
                "forward sweeps over the slices, each slice solved in an inner loop", choices=("flood", "sweep")),
         Option("inner_iterations", int, 1, "flood: message updates per eps step; sweep: at most this many updates "
                "per slice solve", minimum=1),
+        Option("step_tol", float, 0.0, "flood: an eps step also ends once no message changes by more than this "
+               "(0: every step lasts inner_iterations updates)", minimum=0.0),
         Option("inner_tol", float, 0.01, "sweep: a slice solve stops once its messages change by at most this "
                "(summed, log units)", minimum=0.0),
         Option("iterations", int, 40, "flood: maximum number of message updates per decision; sweep: maximum "
@@ -159,19 +161,22 @@ class VBPAgent(Agent):
         else:
             msg = self.kernel.initial(state, steps)
             first_step = 0
-        inner = cfg["inner_iterations"]
+        inner, step_tol = cfg["inner_iterations"], cfg["step_tol"]
         final_step = 0 if self.maxent else cfg["anneal"]
         converged = False
-        tau = self.temperature(first_step)
-        for it in range(cfg["iterations"]):
-            step = first_step + it // inner
+        step, in_step = first_step, 0
+        tau = self.temperature(step)
+        for _ in range(cfg["iterations"]):
             tau = self.temperature(step)
             delta = self.kernel.iterate(msg, tau, cfg["damping"])
+            in_step += 1
             if step >= final_step and delta <= cfg["tol"]:
                 converged = True
                 break
             if deadline is not None and time.monotonic() >= deadline:
                 break
+            if in_step >= inner or (step_tol > 0 and delta <= step_tol):
+                step, in_step = step + 1, 0
         msg.extra["warm"] = float(warm)
         return msg, tau, converged
 

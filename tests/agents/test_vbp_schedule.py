@@ -140,3 +140,20 @@ def test_reference_decisions_on_game_of_life_5(options: dict[str, object]) -> No
 @pytest.mark.parametrize("options", [pytest.param({"preset": "paper"}, marks=pytest.mark.slow)], ids=["paper"])
 def test_reference_decisions_on_sysadmin_1_where_costs_do_not_matter(options: dict[str, object]) -> None:
     assert agreement("sysadmin_inst_mdp__1", options) == (4, 4)
+
+
+def test_step_tol_ends_an_eps_step_once_the_messages_settle() -> None:
+    """step_tol at least every change ends each eps step after one update: the run is the one-update-per-step run;
+    step_tol 0 keeps every step inner_iterations long."""
+    rng = np.random.default_rng(2)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, horizon=6)
+    base = {"anneal": 6, "iterations": 30, "tol": 0.0}
+    runs = {}
+    for name, extra in {"one": {"inner_iterations": 1}, "early": {"inner_iterations": 5, "step_tol": 1.0},
+                        "fixed": {"inner_iterations": 5}}.items():
+        agent = VBPAgent(mdp, lookahead=4, **base, **extra)
+        agent.act(mdp.init_state, 6)
+        runs[name] = agent._previous
+    np.testing.assert_array_equal(runs["early"].nu, runs["one"].nu)
+    assert runs["early"].changes == runs["one"].changes
+    assert runs["fixed"].changes != runs["one"].changes
