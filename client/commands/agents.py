@@ -31,6 +31,9 @@ def run_agents(args: argparse.Namespace) -> int:
                               f", <= {opt.maximum:g}" if opt.maximum is not None else "",
                               f", one of {'/'.join(map(str, opt.choices))}" if opt.choices else ""])
             print(f"    {opt.name} ({opt.type.__name__}, default {opt.default!r}{bounds}): {opt.help}")
+        for preset, values in sorted(cls.presets.items()):
+            settings = ", ".join(f"{k}={v}" for k, v in values.items())
+            print(f"    preset={preset}: {settings}")
     return 0
 
 
