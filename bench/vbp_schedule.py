@@ -46,18 +46,31 @@ from common import instance_names
 
 @dataclass(frozen=True)
 class Config:
-    """A named agent configuration: ``options`` as given (strings); ``key`` names its fully resolved configuration
-    (every option's value, so a change of the agent's defaults never reuses episodes of the old ones)."""
+    """A named agent configuration: ``options`` as given (strings); ``config`` its fully resolved options (every
+    option's value, so a change of the agent's defaults never reuses episodes of the old ones)."""
 
     name: str
     agent: str
     options: dict[str, str]
 
     @property
-    def key(self) -> str:
+    def config(self) -> dict[str, Any]:
         config = resolve_options(agent_class(self.agent), self.options)
         config.pop("lookahead", None)
-        return f"{self.agent}{json.dumps(config, sort_keys=True, separators=(',', ':'))}"
+        return config
+
+    @property
+    def key(self) -> str:
+        return f"{self.agent}{json.dumps(self.config, sort_keys=True, separators=(',', ':'))}"
+
+    def plays(self, key: str) -> bool:
+        """Whether a cached record's ``key`` is this configuration: the same agent and the same value of every
+        option both name (an option added since takes its default, which reproduces the old behaviour)."""
+        agent, brace, text = key.partition("{")
+        if agent != self.agent:
+            return False
+        cached, config = json.loads(brace + text), self.config
+        return all(cached[k] == config[k] for k in cached.keys() & config.keys())
 
 
 def parse_config(text: str) -> Config:
@@ -127,7 +140,9 @@ def main() -> None:
     if args.cache.exists():
         for line in args.cache.read_text().splitlines():
             rec = json.loads(line)
-            cache[rec["config"], rec["lookahead"], rec["instance"], rec["episode"]] = rec
+            for cfg in configs:
+                if cfg.plays(rec["config"]):
+                    cache[cfg.key, rec["lookahead"], rec["instance"], rec["episode"]] = rec
     todo = []
     for cfg in configs:
         for inst in instances:
