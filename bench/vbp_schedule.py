@@ -24,9 +24,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy: BLAS thread
 
 import argparse
 import json
+import signal
 import statistics
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -109,6 +109,10 @@ def play(job: tuple[str, dict[str, str], int, str, int, int]) -> dict[str, Any]:
     return {"return": total, "cpu": cpu, "iterations": iterations, "converged": converged}
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def mean_se(values: list[float]) -> tuple[float, float]:
     if not values:
         return float("nan"), float("nan")
@@ -153,9 +157,9 @@ def main() -> None:
         print(f"{len(todo)} episodes to play ({len(cache)} cached)", flush=True)
         args.cache.parent.mkdir(parents=True, exist_ok=True)
         jobs = [(cfg.agent, cfg.options, args.lookahead, inst, e, seed) for cfg, inst, e, seed in todo]
-        with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool, \
-                args.cache.open("a") as out:
-            for (cfg, inst, e, seed), rec in zip(todo, pool.map(play, jobs), strict=True):
+        signal.signal(signal.SIGTERM, _interrupt)              # leaving the pool's block terminates its workers
+        with get_context("spawn").Pool(args.workers) as pool, args.cache.open("a") as out:
+            for (cfg, inst, e, seed), rec in zip(todo, pool.imap(play, jobs), strict=True):
                 rec = {"config": cfg.key, "lookahead": args.lookahead, "instance": inst, "episode": e,
                        "seed": seed, **rec}
                 cache[cfg.key, args.lookahead, inst, e] = rec
