@@ -24,9 +24,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy: BLAS thread
 
 import argparse
 import json
+import signal
 import statistics
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from client.results.leaderboard import ippc2011_floors
 from client.results.runs import episode_seed
+from client.results.tables import ippc2011_floors
 from planner.agents import agent_class, build_agent
 from planner.agents.base import resolve_options
 from planner.rddl import catalog
@@ -46,18 +46,31 @@ from common import instance_names
 
 @dataclass(frozen=True)
 class Config:
-    """A named agent configuration: ``options`` as given (strings); ``key`` names its fully resolved configuration
-    (every option's value, so a change of the agent's defaults never reuses episodes of the old ones)."""
+    """A named agent configuration: ``options`` as given (strings); ``config`` its fully resolved options (every
+    option's value, so a change of the agent's defaults never reuses episodes of the old ones)."""
 
     name: str
     agent: str
     options: dict[str, str]
 
     @property
-    def key(self) -> str:
+    def config(self) -> dict[str, Any]:
         config = resolve_options(agent_class(self.agent), self.options)
         config.pop("lookahead", None)
-        return f"{self.agent}{json.dumps(config, sort_keys=True, separators=(',', ':'))}"
+        return config
+
+    @property
+    def key(self) -> str:
+        return f"{self.agent}{json.dumps(self.config, sort_keys=True, separators=(',', ':'))}"
+
+    def plays(self, key: str) -> bool:
+        """Whether a cached record's ``key`` is this configuration: the same agent and the same value of every
+        option both name (an option added since takes its default, which reproduces the old behaviour)."""
+        agent, brace, text = key.partition("{")
+        if agent != self.agent:
+            return False
+        cached, config = json.loads(brace + text), self.config
+        return all(cached[k] == config[k] for k in cached.keys() & config.keys())
 
 
 def parse_config(text: str) -> Config:
@@ -96,6 +109,10 @@ def play(job: tuple[str, dict[str, str], int, str, int, int]) -> dict[str, Any]:
     return {"return": total, "cpu": cpu, "iterations": iterations, "converged": converged}
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def mean_se(values: list[float]) -> tuple[float, float]:
     if not values:
         return float("nan"), float("nan")
@@ -127,7 +144,9 @@ def main() -> None:
     if args.cache.exists():
         for line in args.cache.read_text().splitlines():
             rec = json.loads(line)
-            cache[rec["config"], rec["lookahead"], rec["instance"], rec["episode"]] = rec
+            for cfg in configs:
+                if cfg.plays(rec["config"]):
+                    cache[cfg.key, rec["lookahead"], rec["instance"], rec["episode"]] = rec
     todo = []
     for cfg in configs:
         for inst in instances:
@@ -138,9 +157,9 @@ def main() -> None:
         print(f"{len(todo)} episodes to play ({len(cache)} cached)", flush=True)
         args.cache.parent.mkdir(parents=True, exist_ok=True)
         jobs = [(cfg.agent, cfg.options, args.lookahead, inst, e, seed) for cfg, inst, e, seed in todo]
-        with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool, \
-                args.cache.open("a") as out:
-            for (cfg, inst, e, seed), rec in zip(todo, pool.map(play, jobs), strict=True):
+        signal.signal(signal.SIGTERM, _interrupt)              # leaving the pool's block terminates its workers
+        with get_context("spawn").Pool(args.workers) as pool, args.cache.open("a") as out:
+            for (cfg, inst, e, seed), rec in zip(todo, pool.imap(play, jobs), strict=True):
                 rec = {"config": cfg.key, "lookahead": args.lookahead, "instance": inst, "episode": e,
                        "seed": seed, **rec}
                 cache[cfg.key, args.lookahead, inst, e] = rec

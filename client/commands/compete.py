@@ -149,7 +149,7 @@ def run_compete(args: argparse.Namespace) -> int:
             parts = [f"{describe_rounds(result.cut_rounds)} cut short"] if result.cut_rounds else []
             parts += [f"{describe_rounds(result.unplayed_rounds)} not played"] if result.unplayed_rounds else []
             print(f"the server's time limit ended the session: {'; '.join(parts)}")
-        if server and not result.consistent:
+        if not result.total_consistent:
             print(f"warning: the server's total {total} differs from the sum of its round rewards "
                   f"{result.round_total!r}", file=sys.stderr)
 

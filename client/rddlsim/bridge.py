@@ -151,10 +151,14 @@ class SessionResult:
         return self.total_reward is not None and bool(self.cut_rounds or self.unplayed_rounds)
 
     @property
+    def total_consistent(self) -> bool:
+        """The server's total equals the sum of its round rewards (true until the total arrives)."""
+        return self.total_reward is None or _close(self.total_reward, self.round_total)
+
+    @property
     def consistent(self) -> bool:
         """Every round adds up, and the server's total equals the sum of its round rewards."""
-        return all(r.consistent for r in self.rounds) and (
-            self.total_reward is None or _close(self.total_reward, self.round_total))
+        return all(r.consistent for r in self.rounds) and self.total_consistent
 
 
 def _close(a: float, b: float) -> bool:

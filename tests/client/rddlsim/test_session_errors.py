@@ -402,7 +402,13 @@ def test_compete_command_rejects_bad_arguments(capsys: pytest.CaptureFixture[str
 def test_compete_prints_the_totals_the_server_sent(capsys: pytest.CaptureFixture[str]) -> None:
     """Totals and rewards are printed as written, not rounded: 1979.7636376000012 stays, 1072.0 stays."""
     def script(conn: Connection) -> None:
-        opening(conn, 40)
+        assert conn.receive() is not None
+        conn.send(SESSION_INIT.replace("<num-rounds>3</num-rounds>", "<num-rounds>1</num-rounds>"))
+        assert conn.receive() is not None
+        conn.send(ROUND_INIT)
+        for turn in TURNS:
+            conn.send(turn)
+            assert conn.receive() is not None
         conn.send(ROUND_END.replace("<round-reward>254.0</round-reward>", "<round-reward>1979.7636376000012"
                                     "</round-reward>").replace("<immediate-reward>", "<ignored>")
                   .replace("</immediate-reward>", "</ignored>"))
