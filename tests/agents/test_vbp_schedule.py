@@ -131,13 +131,17 @@ def agreement(instance: str, options: dict[str, object]) -> tuple[int, int]:
     return matches, len(rows)
 
 
-@pytest.mark.parametrize("options", [pytest.param({"preset": "paper"}, marks=pytest.mark.slow)], ids=["paper"])
+@pytest.mark.parametrize("options", [{}, pytest.param({"preset": "paper"}, marks=pytest.mark.slow)],
+                         ids=["defaults", "paper"])
 def test_reference_decisions_on_game_of_life_5(options: dict[str, object]) -> None:
+    """The defaults agree in 7 of 7 decisions (measured), the paper preset in 6 of 7; the
+    preset ``fast`` (the earlier defaults) agrees in 2, which is why it is no longer the default."""
     matches, total = agreement("game_of_life_inst_mdp__5", options)
     assert total == 7 and matches >= 6
 
 
-@pytest.mark.parametrize("options", [pytest.param({"preset": "paper"}, marks=pytest.mark.slow)], ids=["paper"])
+@pytest.mark.parametrize("options", [{}, pytest.param({"preset": "paper"}, marks=pytest.mark.slow)],
+                         ids=["defaults", "paper"])
 def test_reference_decisions_on_sysadmin_1_where_costs_do_not_matter(options: dict[str, object]) -> None:
     assert agreement("sysadmin_inst_mdp__1", options) == (4, 4)
 
