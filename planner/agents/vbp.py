@@ -43,16 +43,16 @@ planning; ``shared/docs/reference-implementation-notes.md``):
 Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at
 lookahead 9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against
 ARollout and SOGBOFA), and from agreement with the reference code's decisions (tests/data/reference_vbp): 100 updates
-with damping 0.8 and eps annealed over 75 steps. The earlier defaults (40 updates, eps over 30 steps, chosen by
-regret on instance 1 and kept as the preset ``fast``) collapse on game_of_life_10 (359 against 562) and agree with
-the reference on 2 of 7 game_of_life_5 decisions (7 of 7 now, and 4 of 4 on sysadmin_1); 200 updates over 150 steps cost twice as much and were
-not better on any of the six instances. ``min_eps`` 0.1 is clearly worse than 0.01; the warm start did not save
-iterations (the flooding schedule rarely meets ``tol`` either way) and chose worse in 3 of 4 instances, so it is
-off. ``invariants`` restricts every factor's parent configurations
-to the MDP's exactly-one / at-most-one groups: 8-30x faster on crossing_traffic, elevators and skill_teaching 10, but
-the hard constraint between variables that the (relaxed, per-factor) policy drives sends consistency penalties
-backwards as if they were values, and returns collapse (10 episodes, skill_teaching_1: -94 instead of 70;
-elevators_1: -67 instead of -48), so it is off.
+with damping 0.8 and eps annealed over 75 steps. The earlier defaults (40 updates, eps over 30 steps, chosen by regret
+on instance 1 and kept as the preset ``fast``) collapse on game_of_life_10 (359 against 562) and agree with the
+reference on 2 of 7 game_of_life_5 decisions (7 of 7 now, and 4 of 4 on sysadmin_1); 200 updates over 150 steps cost
+twice as much and were not better on any of the six instances. ``min_eps`` 0.1 is clearly worse than 0.01; the warm
+start did not save iterations (the flooding schedule rarely meets ``tol`` either way) and chose worse in 3 of 4
+instances, so it is off. ``invariants`` restricts every factor's parent configurations to the MDP's exactly-one / at-
+most-one groups: 8-30x faster on crossing_traffic, elevators and skill_teaching 10, but the hard constraint between
+variables that the (relaxed, per-factor) policy drives sends consistency penalties backwards as if they were values,
+and returns collapse (10 episodes, skill_teaching_1: -94 instead of 70; elevators_1: -67 instead of -48), so it is
+off.
 
 Run with ``OPENBLAS_NUM_THREADS=1`` on a shared machine: the small matrix products here lose 10x to BLAS threads
 fighting over busy cores.
