@@ -63,8 +63,8 @@ def test_presets_name_runs_by_the_preset_and_what_differs_from_it() -> None:
     assert paper == '{"preset":"paper"}' and config["schedule"] == "sweep" and config["lookahead"] == 4
     assert spec(preset="paper", iterations="500")[0] == paper  # the preset's own value names nothing new
     assert spec(preset="paper", iterations="7")[0] == '{"iterations":7,"preset":"paper"}'
-    with pytest.raises(AgentError, match="unknown preset 'fast'; presets are paper"):
-        spec(preset="fast")
+    with pytest.raises(AgentError, match="unknown preset 'quick'; presets are fast, paper"):
+        spec(preset="quick")
 
 
 def test_a_stored_run_is_reviewed_under_todays_defaults(test_agents: None) -> None:
