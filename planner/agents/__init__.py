@@ -20,6 +20,8 @@ REGISTRY: dict[str, str] = {
     "vbp": "planner.agents.vbp:VBPAgent",
     "sogbofa": "planner.agents.sogbofa:SogbofaAgent",
     "vilp": "planner.agents.vilp:VILPAgent",
+    "mfvi": "planner.agents.mfvi:MFVIAgent",
+    "csvi": "planner.agents.csvi:CSVIAgent",
 }
 
 

@@ -95,6 +95,16 @@ def one_variable_mdp(rng: np.random.Generator, n_values: int = 4, n_actions: int
                      [int(rng.integers(n_values))], horizon)
 
 
+def independent_mdp(rng: np.random.Generator, cardinality: tuple[int, ...], n_actions: int,
+                    horizon: int) -> FactoredMDP:
+    """Variables that read only themselves (sharing the action), single-variable rewards R_i(x_i, a)."""
+    tables = [rng.dirichlet(np.full(c, 0.7), size=(c, n_actions)) for c in cardinality]
+    rewards = [((i,), rng.normal(size=(c, n_actions))) for i, c in enumerate(cardinality)]
+    init = [int(rng.integers(c)) for c in cardinality]
+    return build_mdp("independent", list(cardinality), [(i,) for i in range(len(cardinality))], tables, rewards,
+                     n_actions, init, horizon)
+
+
 def random_factored_mdp(rng: np.random.Generator, cardinality: tuple[int, ...] = (2, 3, 2), n_actions: int = 3,
                         max_parents: int = 2, horizon: int = 4, deterministic: bool = False) -> FactoredMDP:
     """A random factored MDP: each variable reads itself plus up to ``max_parents - 1`` others."""

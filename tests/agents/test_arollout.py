@@ -10,17 +10,8 @@ import pytest
 from planner.agents import AgentError, build_agent
 from planner.agents.arollout import ARolloutAgent
 from planner.mdp import FactoredMDP, RewardTerm
-from tests.agents.mdps import build_mdp, flat_model, one_variable_mdp, random_factored_mdp, random_rollout_q
-
-
-def independent_mdp(rng: np.random.Generator, cardinality: tuple[int, ...], n_actions: int,
-                    horizon: int) -> FactoredMDP:
-    """Variables that read only themselves (sharing the action), single-variable rewards R_i(x_i, a)."""
-    tables = [rng.dirichlet(np.full(c, 0.7), size=(c, n_actions)) for c in cardinality]
-    rewards = [((i,), rng.normal(size=(c, n_actions))) for i, c in enumerate(cardinality)]
-    init = [int(rng.integers(c)) for c in cardinality]
-    return build_mdp("independent", list(cardinality), [(i,) for i in range(len(cardinality))], tables, rewards,
-                     n_actions, init, horizon)
+from tests.agents.mdps import flat_model, independent_mdp, one_variable_mdp, random_factored_mdp, \
+    random_rollout_q
 
 
 def shifted(mdp: FactoredMDP, constant: float) -> FactoredMDP:

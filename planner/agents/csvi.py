@@ -1,0 +1,125 @@
+"""CSVI-Bwd (Wu and Khardon): collapsed variational inference of the action posterior given the reward evidence.
+
+Same model as MFVI (``planner.agents.evidence``), but every variable except the actions is summed out: the
+variational distribution is ``q(a) = prod_t q_t(a_t)`` over the flat actions and the bound is
+
+    ELBO(q) = E_q[log P(O = 1 | a)] + sum_t E_{q_t}[log pi_t - log q_t]  <=  log P(O = 1),
+
+tighter than MFVI's for the same ``q(a)`` because the states and the reward variables are marginalized instead of
+approximated by independent marginals. For a deterministic action sequence, ``P(O = 1 | a)`` is the mean over slices
+and terms of ``E[rho_r]``, computed by the product-approximation forward pass of ``planner.agents.marginals`` on the
+softened dynamics (exact for one variable, or variables that read only themselves); AISPFS estimates it from 50
+sampled trajectories per action sequence instead.
+
+Coordinate ascent over the decisions, ``q_t(a) ~ pi_t(a) exp(E_{q_-t}[log P(O = 1 | a_t = a, a_-t)])``, in the order
+t = 0 .. K-1 per sweep. The expectation over the other decisions is exact (every joint value, weighted by q) when
+they have at most ``samples`` joint values, otherwise a Monte Carlo average over ``samples`` sequences drawn from q
+with the agent's generator (AISPFS: 20), shared by every candidate a_t; the sequences share their prefix's forward
+pass. With the exact expectation every update maximizes the ELBO over q_t, so the ELBO never decreases; sampled
+updates are noisy and need not. A sweep stops the inference once no probability moved by more than ``tol``, or after
+``iterations`` sweeps (AISPFS csvi_max_iter: 10). The reported ELBO uses the same rule for E_q[log P(O | a)].
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import numpy as np
+from scipy.special import xlogy
+
+from planner.agents.base import Option
+from planner.agents.evidence import EvidenceAgent, Inference
+from planner.agents.marginals import ForwardModel
+from planner.mdp import FactoredMDP
+
+
+class CSVIAgent(EvidenceAgent):
+    """CSVI-Bwd: the most probable first action of the collapsed mean-field posterior over the actions."""
+
+    name = "csvi"
+    options = EvidenceAgent.options + (
+        Option("iterations", int, 10, "maximum coordinate-ascent sweeps per inference (AISPFS csvi_max_iter)",
+               minimum=1),
+        Option("samples", int, 20, "action sequences drawn from q per update (AISPFS act_seq_sample_size); the "
+               "expectation is exact when the other decisions have at most this many joint values", minimum=1),
+    )
+
+    def __init__(self, mdp: FactoredMDP, **options: object) -> None:
+        super().__init__(mdp, **options)
+        self.model = ForwardModel(self.evidence.mdp)
+        self._eye = np.eye(mdp.n_actions)
+
+    # ------------------------------------------------------------------ the collapsed likelihood
+    def likelihood(self, state: np.ndarray, plans: np.ndarray) -> np.ndarray:
+        """P(O = 1 | a) (B,) for deterministic plans (K, B) of flat action indices."""
+        steps = plans.shape[0]
+        return self.model.rollout(self.model.point_marginals(state), list(self._eye[plans])) / steps
+
+    def _branch_values(self, state: np.ndarray, others: np.ndarray, t: int) -> np.ndarray:
+        """(S, N_a): the forward-pass value of every sequence ``others`` (K, S) with its action at slot ``t``
+        replaced by each flat action; the S prefixes before ``t`` are propagated once."""
+        steps, n_seq = others.shape
+        n_a = self.mdp.n_actions
+        mu = self.model.point_marginals(state)
+        value = np.zeros(n_seq)
+        for tau in range(t):
+            pi = self._eye[others[tau]]
+            value = value + self.model.expected_reward(mu, pi)
+            mu = self.model.step(mu, pi)
+        if mu.shape[0] > 1:
+            mu = np.repeat(mu, n_a, axis=0)
+        value = np.repeat(value, n_a)
+        for tau in range(t, steps):
+            pi = self._eye[np.tile(np.arange(n_a), n_seq)] if tau == t else self._eye[np.repeat(others[tau], n_a)]
+            value = value + self.model.expected_reward(mu, pi)
+            if tau + 1 < steps:
+                mu = self.model.step(mu, pi)
+        return value.reshape(n_seq, n_a)
+
+    def _sequences(self, q: np.ndarray, slots: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Values of the decisions ``slots`` (K, S; other rows 0) and their weights (S,): every joint value weighted
+        by q when there are at most ``samples`` of them, else ``samples`` draws from q (weights 1/S)."""
+        steps, n_a = q.shape
+        samples = int(self.config["samples"])
+        if not slots:
+            return np.zeros((steps, 1), dtype=np.int64), np.ones(1)
+        if n_a ** len(slots) <= samples:
+            joint = np.array(list(itertools.product(range(n_a), repeat=len(slots))), dtype=np.int64).T
+            seqs = np.zeros((steps, joint.shape[1]), dtype=np.int64)
+            seqs[slots] = joint
+            return seqs, np.prod([q[s, joint[j]] for j, s in enumerate(slots)], axis=0)
+        cdf = np.cumsum(q, axis=1)
+        draws = self.rng.random((steps, samples))
+        seqs = np.minimum((draws[:, :, None] > cdf[:, None, :]).sum(axis=2), n_a - 1)
+        seqs[[s for s in range(steps) if s not in slots]] = 0
+        return seqs, np.full(samples, 1.0 / samples)
+
+    def expected_log_likelihood(self, state: np.ndarray, q: np.ndarray, t: int) -> np.ndarray:
+        """(N_a,): E over the other decisions (drawn from q) of log P(O = 1 | a_t = a, a_-t)."""
+        others, weights = self._sequences(q, [s for s in range(q.shape[0]) if s != t])
+        return weights @ np.log(self._branch_values(state, others, t) / q.shape[0])
+
+    def elbo(self, state: np.ndarray, q: np.ndarray, log_prior: np.ndarray) -> float:
+        """The collapsed ELBO of ``q`` (K, N_a) under ``log_prior`` (K, N_a)."""
+        seqs, weights = self._sequences(q, list(range(q.shape[0])))
+        fit = float(weights @ np.log(self.likelihood(state, seqs)))
+        return fit + float((q * log_prior).sum()) - float(xlogy(q, q).sum())
+
+    # ------------------------------------------------------------------ inference
+    def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None) -> Inference:
+        q = np.exp(log_prior)
+        sweeps, converged = 0, False
+        while sweeps < int(self.config["iterations"]) and not converged:
+            change = 0.0
+            for t in range(steps):
+                logits = log_prior[t] + self.expected_log_likelihood(state, q, t)
+                new = np.exp(logits - logits.max())
+                new /= new.sum()
+                change = max(change, float(np.abs(new - q[t]).max()))
+                q[t] = new
+                if deadline is not None and time.monotonic() >= deadline:
+                    return Inference(q, self.elbo(state, q, log_prior), sweeps + 1, False)
+            sweeps += 1
+            converged = change <= float(self.config["tol"])
+        return Inference(q, self.elbo(state, q, log_prior), sweeps, converged)

@@ -1,0 +1,350 @@
+"""MFVI-Bwd (Wu and Khardon): mean-field variational inference of the action posterior given the reward evidence.
+
+The model is ``planner.agents.evidence``: states, actions, per-term reward variables ``y``, the same-slice chain ``s``
+and the cross-slice chain ``c`` with the evidence ``c_K = 1``. The variational distribution is fully factorized, one
+marginal per variable: ``mu`` (K, n, C) for the states (slice 0 is the observed state), ``q`` (K, N_a) for the
+actions, and the probabilities of 1 of ``y`` (K, N_r), ``s`` (K, N_r) and ``c`` (K + 1; ``c_0`` and ``c_K`` fixed
+at 1). The ELBO is
+
+    sum over factors f of E_q[log f] + sum_t E_q[log pi_t(a_t)] + sum over free variables of H(q_v)  <=  log P(O = 1).
+
+Coordinate ascent: the update of one variable, ``q_v(value) ~ exp(sum over f containing v of E_{q(-v)}[log f |
+value])``, maximizes the ELBO over that marginal with the others fixed. Variables that share no factor can be updated
+together without losing that property, so a sweep runs blocks of such variables, each block one vectorized update:
+the reward variables, the chains by parity of their position, all actions, then the states by parity of their slice
+and by colour (a greedy colouring of the variables that are parents of a common factor). The ELBO never decreases
+over a sweep. The expectations ``E[log f | value]`` are the partial derivatives of the factors' expected logs with
+respect to the marginals; they come from the grouped contractions of ``planner.agents.marginals`` (each factor's
+log table contracted with the joint of its parents, then differentiated by the reverse pass).
+
+Mean field on the averaging chains is a crude approximation: the bound is far below CSVI's, it has local optima (on
+one-variable MDPs too), and with several reward terms a fixed point can switch one term's variable off (``y = 0``,
+its chain prefix 0) and explain the evidence by the others, so the action need not follow the summed reward even
+with one decision left. With one reward term and one decision the fixed point is the exact posterior.
+
+A sweep stops the inference once no probability moved by more than ``tol`` (AISPFS's criterion, 0.1) or after
+``iterations`` sweeps (AISPFS: 100). State marginals start from the forward pass of the prior policy (AISPFS starts
+every state at 1/2), actions at the prior, reward and chain variables at 1/2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import expit, xlogy
+
+from planner.agents.base import Option
+from planner.agents.evidence import EvidenceAgent, EvidenceModel, Inference, gate_log_tables
+from planner.agents.marginals import ForwardModel, _Contraction, _Group, _build_groups, _contract, \
+    _contraction_grads, _flat_marginals
+from planner.mdp import FactoredMDP
+
+
+@dataclass
+class Belief:
+    """The mean-field marginals of one inference (shapes in the module docstring) and the contractions of the
+    factors' log tables with the current state marginals (``None`` once the states moved)."""
+
+    mu: np.ndarray
+    q: np.ndarray
+    log_prior: np.ndarray
+    y: np.ndarray
+    s: np.ndarray
+    c: np.ndarray
+    contractions: tuple[list[_Contraction], list[_Contraction]] | None = field(default=None, repr=False)
+
+    @property
+    def steps(self) -> int:
+        return int(self.q.shape[0])
+
+
+@dataclass(frozen=True)
+class Block:
+    """Variables updated together: ``kind`` is states / actions / rewards / same_chain / time_chain; for states,
+    ``slices`` (T,), the ``colour`` and its ``variables`` (V,); for the chains, ``parity`` of the position."""
+
+    kind: str
+    slices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    variables: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    parity: int = 0
+    colour: int = 0
+
+
+def _binary(p: np.ndarray) -> np.ndarray:
+    """(..., 2) distributions from probabilities of 1 (...)."""
+    return np.stack([1.0 - p, p], axis=-1)
+
+
+def _binary_entropy(p: np.ndarray) -> float:
+    return float(-(xlogy(p, p) + xlogy(1.0 - p, 1.0 - p)).sum())
+
+
+def _subgroups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndarray, np.ndarray]], cards: list[int],
+               keep: list[int]) -> list[_Group]:
+    """The groups of the factors ``keep`` (indices into ``factors``), their ``outputs`` mapped back to those indices."""
+    index = np.array(keep, dtype=np.int64)
+    groups = _build_groups(mdp, [factors[f] for f in keep], [cards[f] for f in keep]) if keep else []
+    return [dataclasses.replace(g, outputs=index[g.outputs]) for g in groups]
+
+
+def colour_conflicts(mdp: FactoredMDP) -> np.ndarray:
+    """(n,) a greedy colouring (highest degree first) of the graph joining every two parents of a common transition
+    or reward term: state variables of one colour and one slice share no factor."""
+    n = mdp.n_states
+    neighbours: list[set[int]] = [set() for _ in range(n)]
+    for parents in [tr.parents for tr in mdp.transitions] + [term.parents for term in mdp.rewards]:
+        for i in parents:
+            neighbours[i].update(p for p in parents if p != i)
+    colour = np.full(n, -1, dtype=np.int64)
+    for i in sorted(range(n), key=lambda v: (-len(neighbours[v]), v)):
+        taken = {int(colour[j]) for j in neighbours[i] if colour[j] >= 0}
+        colour[i] = next(c for c in range(n) if c not in taken)
+    return colour
+
+
+class MeanFieldModel:
+    """The grouped log tables, colouring and gates of one MDP's evidence model (built once, shared by decisions)."""
+
+    def __init__(self, evidence: EvidenceModel) -> None:
+        mdp = evidence.mdp
+        self.evidence = evidence
+        self.n, self.n_values = mdp.n_states, int(mdp.cardinality.max())
+        self.valid = np.arange(self.n_values)[None, :] < mdp.cardinality[:, None]
+        self.forward = ForwardModel(mdp)
+        transitions = [(tr.parents, tr.action_class, np.log(tr.table)) for tr in mdp.transitions]
+        cards = [int(c) for c in mdp.cardinality]
+        rewards = [(term.parents, term.action_class, np.log(_binary(rho)))
+                   for term, rho in zip(mdp.rewards, evidence.rho)]
+        self.transition_groups = _build_groups(mdp, transitions, cards)
+        self.reward_groups = _build_groups(mdp, rewards, [2] * evidence.n_terms)
+        self.colour = colour_conflicts(mdp)
+        # per colour: the transitions of its variables, and the transitions and reward terms that read one of them
+        self.colour_groups: list[tuple[list[_Group], list[_Group], list[_Group]]] = []
+        for c in range(int(self.colour.max(initial=-1)) + 1):
+            mine = set(np.flatnonzero(self.colour == c).tolist())
+            self.colour_groups.append((
+                _subgroups(mdp, transitions, cards, [i for i in range(self.n) if i in mine]),
+                _subgroups(mdp, transitions, cards, [i for i, f in enumerate(transitions) if mine & set(f[0])]),
+                _subgroups(mdp, rewards, [2] * evidence.n_terms,
+                           [r for r, f in enumerate(rewards) if mine & set(f[0])])))
+        self.same_gates = gate_log_tables(evidence.n_terms, evidence.soften)       # (N_r, 2, 2, 2)
+        self._time_gates: dict[int, np.ndarray] = {}
+        self._blocks: dict[int, list[Block]] = {}
+
+    # ------------------------------------------------------------------ set-up
+    def time_gates(self, steps: int) -> np.ndarray:
+        """(K, 2, 2, 2) log tables of the cross-slice gates."""
+        if steps not in self._time_gates:
+            self._time_gates[steps] = gate_log_tables(steps, self.evidence.soften)
+        return self._time_gates[steps]
+
+    def blocks(self, steps: int) -> list[Block]:
+        """The blocks of one sweep over ``steps`` slices, in update order."""
+        if steps not in self._blocks:
+            blocks = [Block("rewards"), Block("same_chain", parity=0), Block("same_chain", parity=1),
+                      Block("time_chain", parity=1), Block("time_chain", parity=0), Block("actions")]
+            for parity in (1, 0):
+                slices = np.array([t for t in range(1, steps) if t % 2 == parity], dtype=np.int64)
+                if slices.size:
+                    blocks += [Block("states", slices, np.flatnonzero(self.colour == c), colour=c)
+                               for c in range(len(self.colour_groups))]
+            self._blocks[steps] = blocks
+        return self._blocks[steps]
+
+    def initial(self, state: np.ndarray, log_prior: np.ndarray) -> Belief:
+        """Marginals before the first sweep: the prior policy's forward pass for the states, the prior for the
+        actions, 1/2 for the reward and chain variables (``c_0 = c_K = 1``)."""
+        steps = log_prior.shape[0]
+        prior = np.exp(log_prior)
+        mu = np.zeros((steps, self.n, self.n_values))
+        m = self.forward.point_marginals(state)
+        mu[0] = m[0]
+        for t in range(1, steps):
+            m = self.forward.step(m, prior[t - 1:t])
+            mu[t] = m[0]
+        c = np.full(steps + 1, 0.5)
+        c[0] = c[-1] = 1.0
+        n_terms = self.evidence.n_terms
+        return Belief(mu, prior.copy(), log_prior, np.full((steps, n_terms), 0.5), np.full((steps, n_terms), 0.5), c)
+
+    # ------------------------------------------------------------------ factor expectations
+    def _contractions(self, b: Belief) -> tuple[list[_Contraction], list[_Contraction]]:
+        """Every group's log table contracted with its parents' marginals: transitions on slices 0..K-2, reward
+        variables on slices 0..K-1."""
+        if b.contractions is None:
+            flat = _flat_marginals(b.mu)
+            trans = [] if b.steps == 1 else [_contract(g, _flat_marginals(b.mu[:-1]), g.table)
+                                             for g in self.transition_groups]
+            b.contractions = (trans, [_contract(g, flat, g.table) for g in self.reward_groups])
+        return b.contractions
+
+    def _factors(self, b: Belief) -> list[tuple[_Group, _Contraction, np.ndarray, np.ndarray, np.ndarray]]:
+        """Per group: the group, its contraction, the class weights w (G, Kc, B), the expected log table per (class,
+        child value) ``mixed`` (G, Kc, card, B) and the child marginals (G, card, B); B = the group's slices."""
+        trans, rew = self._contractions(b)
+        out = []
+        for g, con in zip(self.transition_groups, trans):
+            child = b.mu[1:, g.outputs, :g.card].transpose(1, 2, 0)
+            out.append((g, con, g.class_weights(b.q[:-1]), con.mixed.reshape(g.size, g.n_classes, g.card, -1), child))
+        for g, con in zip(self.reward_groups, rew):
+            child = _binary(b.y[:, g.outputs]).transpose(1, 2, 0)
+            out.append((g, con, g.class_weights(b.q), con.mixed.reshape(g.size, g.n_classes, 2, -1), child))
+        return out
+
+    def _chains(self, b: Belief) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
+                                          tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The (prev, in, out) distributions of the same-slice gates (K, N_r, 2) each and of the cross-slice gates
+        (K, 2) each."""
+        s = _binary(b.s)
+        prev = np.concatenate([_binary(np.ones((b.steps, 1))), s[:, :-1]], axis=1)
+        c = _binary(b.c)
+        return (prev, _binary(b.y), s), (c[:-1], s[:, -1], c[1:])
+
+    def state_messages(self, b: Belief, slices: np.ndarray, colour: int) -> np.ndarray:
+        """(T, n, C): for the state variables of ``colour`` on ``slices`` (T,), all >= 1, the sum over their factors
+        of E[log f | value]: their own transitions (from slice t-1), their children's transitions and their reward
+        variables (on slice t). Entries of other variables are partial sums."""
+        own, readers, reward_readers = self.colour_groups[colour]
+        msg = np.zeros((len(slices), self.n, self.n_values))
+        before = slices - 1
+        flat, q = _flat_marginals(b.mu[before]), b.q[before]
+        for g in own:
+            mixed = _contract(g, flat, g.table).mixed.reshape(g.size, g.n_classes, g.card, -1)
+            msg[:, g.outputs, :g.card] += np.einsum("gkcb,gkb->bgc", mixed, g.class_weights(q))
+        inner = np.flatnonzero(slices < b.steps - 1)
+        nxt = b.mu[slices[inner] + 1]
+        msg[inner] += self._parent_messages(readers, b.mu[slices[inner]], b.q[slices[inner]],
+                                            [nxt[:, g.outputs, :g.card].transpose(1, 2, 0) for g in readers])
+        y = b.y[slices]
+        msg += self._parent_messages(reward_readers, b.mu[slices], b.q[slices],
+                                     [_binary(y[:, g.outputs]).transpose(1, 2, 0) for g in reward_readers])
+        return msg
+
+    def _parent_messages(self, groups: list[_Group], mu: np.ndarray, q: np.ndarray,
+                         children: list[np.ndarray]) -> np.ndarray:
+        """(B, n, C): the sum over the ``groups``' factors of E[log f | parent value], for parent marginals ``mu``
+        (B, n, C), actions ``q`` (B, N_a) and each group's child marginals (G, card, B)."""
+        batch = mu.shape[0]
+        d_flat = np.zeros(self.n * self.n_values * batch)
+        if batch:
+            flat = _flat_marginals(mu)
+            for g, child in zip(groups, children):
+                if g.parent_cards:
+                    w = g.class_weights(q)
+                    d_mixed = (w[:, :, None, :] * child[:, None, :, :]).reshape(g.size, -1, batch)
+                    _contraction_grads(g, _contract(g, flat, g.table), d_mixed, d_flat)
+        return d_flat.reshape(self.n, self.n_values, batch).transpose(2, 0, 1)
+
+    def action_messages(self, b: Belief) -> np.ndarray:
+        """(K, N_a): log prior plus every coupled factor's E[log f | action]."""
+        msg = b.log_prior.copy()
+        for g, _, _, mixed, child in self._factors(b):
+            d_w = np.einsum("gkcb,gcb->gkb", mixed, child)
+            msg[:d_w.shape[2]] += d_w.reshape(-1, d_w.shape[2]).T @ g.classes.T
+        return msg
+
+    def reward_messages(self, b: Belief) -> np.ndarray:
+        """(K, N_r, 2): each reward variable's factor and its gate."""
+        msg = np.zeros(b.y.shape + (2,))
+        n_trans = len(self._contractions(b)[0])
+        for g, _, w, mixed, _ in self._factors(b)[n_trans:]:
+            msg[:, g.outputs, :] += np.einsum("gkcb,gkb->bgc", mixed, w)
+        (prev, _, out), _ = self._chains(b)
+        return msg + np.einsum("tra,tro,rabo->trb", prev, out, self.same_gates)
+
+    def same_chain_messages(self, b: Belief) -> np.ndarray:
+        """(K, N_r, 2): gate k as output, gate k+1 as input, and the last one's cross-slice gate."""
+        (prev, inp, out), (c_prev, _, c_out) = self._chains(b)
+        msg = np.einsum("tra,trb,rabo->tro", prev, inp, self.same_gates)
+        msg[:, :-1] += np.einsum("trb,tro,rabo->tra", inp[:, 1:], out[:, 1:], self.same_gates[1:])
+        msg[:, -1] += np.einsum("ta,to,tabo->tb", c_prev, c_out, self.time_gates(b.steps))
+        return msg
+
+    def time_chain_messages(self, b: Belief) -> np.ndarray:
+        """(K + 1, 2): each c_k's two gates (entries 0 and K unused)."""
+        _, (prev, inp, out) = self._chains(b)
+        gates = self.time_gates(b.steps)
+        msg = np.zeros((b.steps + 1, 2))
+        msg[1:] += np.einsum("ta,tb,tabo->to", prev, inp, gates)
+        msg[:-1] += np.einsum("tb,to,tabo->ta", inp, out, gates)
+        return msg
+
+    # ------------------------------------------------------------------ updates and bound
+    def update(self, b: Belief, block: Block) -> float:
+        """Set the block's marginals to their coordinate-ascent optimum; returns the largest probability change."""
+        if block.kind == "states":
+            index = np.ix_(block.slices, block.variables)
+            msg = self.state_messages(b, block.slices, block.colour)[:, block.variables]
+            msg = np.where(self.valid[block.variables], msg, -np.inf)
+            new = np.exp(msg - msg.max(axis=-1, keepdims=True))
+            new /= new.sum(axis=-1, keepdims=True)
+            change = float(np.abs(new - b.mu[index]).max(initial=0.0))
+            b.mu[index] = new
+            b.contractions = None
+            return change
+        if block.kind == "actions":
+            msg = self.action_messages(b)
+            new = np.exp(msg - msg.max(axis=1, keepdims=True))
+            new /= new.sum(axis=1, keepdims=True)
+            change = float(np.abs(new - b.q).max())
+            b.q = new
+            return change
+        if block.kind == "rewards":
+            msg = self.reward_messages(b)
+            old, b.y = b.y, expit(msg[..., 1] - msg[..., 0])
+            return float(np.abs(b.y - old).max())
+        if block.kind == "same_chain":
+            msg = self.same_chain_messages(b)[:, block.parity::2]
+            new = expit(msg[..., 1] - msg[..., 0])
+            change = float(np.abs(new - b.s[:, block.parity::2]).max(initial=0.0))
+            b.s[:, block.parity::2] = new
+            return change
+        free = np.array([k for k in range(1, b.steps) if k % 2 == block.parity], dtype=np.int64)
+        msg = self.time_chain_messages(b)[free]
+        new = expit(msg[:, 1] - msg[:, 0])
+        change = float(np.abs(new - b.c[free]).max(initial=0.0))
+        b.c[free] = new
+        return change
+
+    def elbo(self, b: Belief) -> float:
+        """The evidence lower bound of the current marginals (nats): expected log factors plus entropies."""
+        total = float((b.q * b.log_prior).sum())
+        for _, _, w, mixed, child in self._factors(b):
+            total += float(np.einsum("gkcb,gkb,gcb->", mixed, w, child))
+        (prev, inp, out), (c_prev, c_in, c_out) = self._chains(b)
+        total += float(np.einsum("tra,trb,tro,rabo->", prev, inp, out, self.same_gates))
+        total += float(np.einsum("ta,tb,to,tabo->", c_prev, c_in, c_out, self.time_gates(b.steps)))
+        entropy = -float(xlogy(b.mu[1:], b.mu[1:]).sum()) - float(xlogy(b.q, b.q).sum())
+        entropy += _binary_entropy(b.y) + _binary_entropy(b.s) + _binary_entropy(b.c[1:-1])
+        return total + entropy
+
+
+class MFVIAgent(EvidenceAgent):
+    """MFVI-Bwd: the most probable first action of the mean-field posterior given the reward evidence."""
+
+    name = "mfvi"
+    options = EvidenceAgent.options + (
+        Option("iterations", int, 100, "maximum coordinate-ascent sweeps per inference (AISPFS mfvi_max_iter)",
+               minimum=1),
+    )
+
+    def __init__(self, mdp: FactoredMDP, **options: object) -> None:
+        super().__init__(mdp, **options)
+        self.model = MeanFieldModel(self.evidence)
+
+    def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None) -> Inference:
+        belief = self.model.initial(state, log_prior)
+        blocks = self.model.blocks(steps)
+        sweeps, converged = 0, False
+        while sweeps < int(self.config["iterations"]) and not converged:
+            change = 0.0
+            for block in blocks:
+                change = max(change, self.model.update(belief, block))
+                if deadline is not None and time.monotonic() >= deadline:
+                    return Inference(belief.q, self.model.elbo(belief), sweeps + 1, False)
+            sweeps += 1
+            converged = change <= float(self.config["tol"])
+        return Inference(belief.q, self.model.elbo(belief), sweeps, converged)
