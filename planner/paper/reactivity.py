@@ -1,4 +1,6 @@
-"""The reactivity-avoidance MDP of the paper's appendix ("Reactivity avoidance of MAP and MMAP inference")."""
+"""The reactivity-avoidance MDP of the paper's appendix ("Reactivity avoidance of MAP and MMAP inference") and the
+agents of that experiment that are not planners of ``planner.agents``: SOGBOFA-LC* (the best open-loop plan under
+the product approximation) and perfect MAP, each by enumeration, replanning every step."""
 
 from __future__ import annotations
 
@@ -6,8 +8,10 @@ import itertools
 
 import numpy as np
 
+from planner.agents.marginals import ForwardModel
 from planner.mdp import FactoredMDP
-from planner.paper.tables import build_mdp
+from planner.paper.inference import conformant_scores, map_scores
+from planner.paper.tables import build_mdp, flat_model
 
 # The paper's "T = 7 time steps" are the states x_1..x_7: six transitions. (With seven, an open-loop plan can do
 # better than 0.33 — brute force over all 8^7 sequences gives 0.384 — and the example loses its point.)
@@ -46,3 +50,45 @@ def reactivity_mdp() -> FactoredMDP:
     reward[0, :5, T, :] = 0.33
     return build_mdp("reactivity", [6, 6, T + 1], [(0, 1), (1,), (2,)], [loc, knob, clock],
                      [((0, 1, 2), reward)], n_actions, [0, 5, 0], T + 1)
+
+
+class LCStarAgent:
+    """SOGBOFA-LC*: replans every step with the full remaining horizon and plays the first action of the best
+    open-loop plan, every plan scored by the product approximation (``planner.paper.inference.conformant_scores``).
+    Ties are broken by a generator seeded at ``reset``."""
+
+    def __init__(self, mdp: FactoredMDP) -> None:
+        self.mdp = mdp
+        self.model = ForwardModel(mdp)
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, state: np.ndarray, steps_left: int, deadline: float | None = None) -> int:
+        return _tie_break(conformant_scores(self.mdp, np.asarray(state), steps_left, self.model), self.rng)
+
+
+class MAPAgent:
+    """Perfect MAP inference, replanning every step: the first action of the most probable (state, action)
+    trajectory weighted by exp(lam * return) over the remaining horizon (``lam = 0``: the most probable trajectory,
+    the rewards ignored). Ties are broken by a generator seeded at ``reset``."""
+
+    def __init__(self, mdp: FactoredMDP, lam: float) -> None:
+        self.flat, self.lam = flat_model(mdp), lam
+        with np.errstate(divide="ignore"):
+            self.log_p = np.log(self.flat.P)
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, state: np.ndarray, steps_left: int, deadline: float | None = None) -> int:
+        scores = map_scores(self.log_p, self.flat.R, self.flat.index(np.asarray(state)), steps_left, self.lam)
+        return _tie_break(scores, self.rng)
+
+
+def _tie_break(scores: np.ndarray, rng: np.random.Generator, tol: float = 1e-9) -> int:
+    top = float(scores.max())
+    best = np.flatnonzero(scores >= top - tol * max(1.0, abs(top)))
+    return int(best[0]) if best.size == 1 else int(rng.choice(best))
