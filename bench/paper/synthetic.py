@@ -43,6 +43,9 @@ LABELS = {"map": "MAP", "mmap": "MMAP", "planning": "planning", "marginal": "mar
           "arollout": "ARollout", "sogbofa": "SOGBOFA", "vbp": "VBP", "vilp": "VI LP", "mfvi": "MFVI-Bwd",
           "csvi": "CSVI-Bwd", "lc_star": "SOGBOFA-LC*", "vi_cvx": "VI CVX"}
 EXACT_TYPES = ("map", "mmap", "marginal", "marginal_u")
+COLOURS = {"map": "black", "mmap": "dimgrey", "marginal": "sienna", "marginal_u": "darkkhaki", "arollout": "tab:purple",
+           "sogbofa": "tab:pink", "lc_star": "tab:red", "vbp": "tab:blue", "vilp": "tab:green", "vi_cvx": "tab:olive",
+           "mfvi": "tab:orange", "csvi": "tab:cyan"}
 COLUMNS = ["index", "entropy", "exponent", "utility"] + [f"{m}_{k}" for m in METHODS
                                                          for k in ("estimate", "error", "advantage")]
 _STATE: dict[str, object] = {}
@@ -119,7 +122,7 @@ def plot(rows: list[dict[str, float]], out: Path, bins: int) -> str:
             centres, means, errors, _ = binned(entropy, values, bins)
             style = "--" if m in EXACT_TYPES else "-"
             ax.errorbar(centres + (i - len(methods) / 2) * 0.003, means, yerr=errors, label=LABELS[m], ls=style,
-                        marker="o", ms=3, capsize=2, lw=1.2)
+                        color=COLOURS[m], marker="o", ms=3, capsize=2, lw=1.2)
             table.append(f"| {LABELS[m].replace('$^U$', '^U')} | {panel} | "
                          + " | ".join("" if not np.isfinite(v) else f"{v:.3g} ± {e:.1g}"
                                       for v, e in zip(means, errors)) + " |")
