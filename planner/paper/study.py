@@ -75,8 +75,11 @@ def evaluate(mdp: SyntheticMDP, index: int, vbp_lam: float, cvx: ConcaveBound | 
         agent.reset(index)
         if isinstance(agent, VILPAgent):
             values, _ = agent.lp_values(state, steps, None, skip_ties=False, prune=False)
-            action = agent.break_tie(values)
-            estimates[name] = _log(float(values.max()))
+            if not np.isfinite(values).any():          # every LP failed: no estimate, the agent's fallback action
+                action, estimates[name] = agent.act(state, steps), np.nan
+            else:
+                action = agent.break_tie(np.where(np.isfinite(values), values, -np.inf))
+                estimates[name] = _log(float(np.nanmax(values)))
         elif isinstance(agent, ARolloutAgent):
             scores = agent.scores(state, steps)
             action = agent.break_tie(scores)

@@ -4,8 +4,8 @@
 ``T`` time steps (states x_1 .. x_T, actions a_1 .. a_{T-1}), and one all-or-nothing reward: entity 0 (the paper's
 "entity 1") in state 0 at step T. The dynamics are ``P(x'_i | x_pa, a) = Pbar^s / Z`` with ``Pbar ~ U[0, 1]`` drawn
 per (entity, parent values, action, next value), one exponent ``s`` for the whole MDP and ``Z`` normalizing every
-distribution; ``s`` is solved by bisection so that the normalized entropy H_MDP (``planner.stochasticity``) is the
-requested one (``s = 0``: uniform, H = 1; ``s -> infinity``: each distribution a point mass on its largest Pbar,
+distribution (probabilities below ``NEGLIGIBLE`` set to 0); ``s`` is solved by bisection so that the normalized
+entropy H_MDP (``planner.stochasticity``) is the requested one (``s = 0``: uniform, H = 1; ``s -> infinity``: each distribution a point mass on its largest Pbar,
 H = 0). The initial state is drawn uniformly. The paper leaves ``N_e`` open; 4 is the default here.
 
 ``to_factored`` gives the same MDP as a ``FactoredMDP`` for the planners, with rddlsim's stationary rewards: a
@@ -23,6 +23,9 @@ from planner.mdp import FactoredMDP
 from planner.paper.tables import build_mdp
 from planner.stochasticity import normalized_entropies
 
+# Probabilities below this are set to 0 (the others renormalized): they are below double precision next to 1, and
+# GLOP declares the VI LP infeasible when a CPT holds one (e.g. 2.6e-16 at H_MDP = 0.26).
+NEGLIGIBLE = 1e-15
 MAX_JOINT_STATES = 2**10
 MAX_SEQUENCES = 2**12
 _BISECTION_STEPS = 200
@@ -83,6 +86,8 @@ def _tempered(base: np.ndarray, exponent: float) -> np.ndarray:
     logits = exponent * np.log(base)
     logits -= logits.max(axis=-1, keepdims=True)
     probs = np.exp(logits)
+    probs /= probs.sum(axis=-1, keepdims=True)
+    probs[probs < NEGLIGIBLE] = 0.0
     return probs / probs.sum(axis=-1, keepdims=True)
 
 
