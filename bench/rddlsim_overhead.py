@@ -12,8 +12,8 @@ import argparse
 import statistics
 import time
 
-from client.rddlsim import Player, _state_dict, _true_actions
-from client.rddlsim_protocol import actions_message, parse_server_message, split_ground_name
+from client.rddlsim.bridge import Player, _state_dict, _true_actions
+from client.rddlsim.protocol import actions_message, parse_server_message, split_ground_name
 from planner.rddl import catalog
 
 
@@ -40,7 +40,8 @@ def main() -> None:
         data = turn_xml(mdp.state_names)
         player = Player(decide=lambda s, k, t: {}, state_fluents=frozenset(mdp.state_names),
                         action_fluents=frozenset(mdp.action_fluents), max_nondef_actions=mdp.max_nondef_actions)
-        answer = {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[min(1, mdp.n_actions - 1)])}
+        row = mdp.actions[min(1, mdp.n_actions - 1)]
+        answer = {name: bool(v) for name, v in zip(mdp.action_fluents, row, strict=True)}
         times = []
         for _ in range(args.repeat):
             start = time.perf_counter()

@@ -25,9 +25,11 @@ import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import IO, TYPE_CHECKING, Literal
 
 import numpy as np
+
+from planner.errors import IPPCError
 
 if TYPE_CHECKING:
     from planner.dynamics import StackedTables
@@ -38,7 +40,7 @@ _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _PROB_TOL = 1e-9
 
 
-class MDPError(ValueError):
+class MDPError(IPPCError, ValueError):
     """A FactoredMDP is malformed (raised by ``validate``) or a file cannot be loaded."""
 
 
@@ -160,35 +162,35 @@ class FactoredMDP:
 
     def action_name(self, index: int) -> str:
         """Readable name of flat action ``index``: the true action fluents joined by '+', or 'noop'."""
-        true = [f for f, on in zip(self.action_fluents, self.actions[index]) if on]
+        true = [f for f, on in zip(self.action_fluents, self.actions[index], strict=True) if on]
         return "+".join(true) if true else "noop"
 
     # ------------------------------------------------------------ evaluation
     def check_state(self, state: np.ndarray | list[int]) -> np.ndarray:
-        """Return ``state`` as an int array ``(n,)``, or raise ``ValueError`` naming what is wrong."""
+        """Return ``state`` as an int array ``(n,)``, or raise ``MDPError`` naming what is wrong."""
         arr = np.asarray(state)
         if arr.shape != (self.n_states,):
-            raise ValueError(f"state has shape {arr.shape}, expected ({self.n_states},) for {self.name}")
+            raise MDPError(f"state has shape {arr.shape}, expected ({self.n_states},) for {self.name}")
         if arr.dtype == bool:
             arr = arr.astype(np.int64)
         if not np.issubdtype(arr.dtype, np.integer):
             if not np.all(np.equal(np.mod(arr, 1), 0)):
-                raise ValueError(f"state of {self.name} has non-integer values")
+                raise MDPError(f"state of {self.name} has non-integer values")
             arr = arr.astype(np.int64)
         bad = np.flatnonzero((arr < 0) | (arr >= self.cardinality))
         if bad.size:
             i = int(bad[0])
-            raise ValueError(
+            raise MDPError(
                 f"state value {int(arr[i])} of {self.state_names[i]} is outside 0..{int(self.cardinality[i]) - 1}"
             )
         return arr.astype(np.int64)
 
     def check_action(self, action: int) -> int:
-        """Return ``action`` as an int, or raise ``ValueError`` if it is not a legal flat-action index."""
+        """Return ``action`` as an int, or raise ``MDPError`` if it is not a legal flat-action index."""
         if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)):
-            raise ValueError(f"action must be an integer index, got {action!r}")
+            raise MDPError(f"action must be an integer index, got {action!r}")
         if not 0 <= int(action) < self.n_actions:
-            raise ValueError(f"illegal action index {int(action)}: {self.name} has {self.n_actions} legal actions")
+            raise MDPError(f"illegal action index {int(action)}: {self.name} has {self.n_actions} legal actions")
         return int(action)
 
     @cached_property
@@ -277,7 +279,7 @@ class FactoredMDP:
         return problems
 
     # ---------------------------------------------------------------- storage
-    def save(self, path: str | Path) -> None:
+    def save(self, path: str | Path | IO[bytes]) -> None:
         """Write a byte-deterministic ``.npz`` file (fixed zip timestamps, sorted keys)."""
         arrays: dict[str, np.ndarray] = {
             "cardinality": np.asarray(self.cardinality),
@@ -316,7 +318,7 @@ class FactoredMDP:
                             compress_type=zipfile.ZIP_DEFLATED)
 
     @classmethod
-    def load(cls, path: str | Path) -> FactoredMDP:
+    def load(cls, path: str | Path | IO[bytes]) -> FactoredMDP:
         """Read a file written by ``save``; raise ``MDPError`` on a wrong format version or a damaged file."""
         try:
             with zipfile.ZipFile(path) as zf:

@@ -125,7 +125,7 @@ def plot(rows: list[dict[str, float]], out: Path, bins: int) -> str:
                         color=COLOURS[m], marker="o", ms=3, capsize=2, lw=1.2)
             table.append(f"| {LABELS[m].replace('$^U$', '^U')} | {panel} | "
                          + " | ".join("" if not np.isfinite(v) else f"{v:.3g} ± {e:.1g}"
-                                      for v, e in zip(means, errors)) + " |")
+                                      for v, e in zip(means, errors, strict=True)) + " |")
         if key == "error":
             ax.set_yscale("log")
         ax.set_xlabel("normalized entropy H$_{MDP}$")

@@ -37,6 +37,7 @@ import dataclasses
 import time
 from abc import abstractmethod
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -95,7 +96,8 @@ class EvidenceModel:
         rho = tuple(np.clip((t.table - lo) / (hi - lo), soften, 1.0 - soften) for t in terms)
         transitions = tuple(Transition(tr.parents, tr.action_class, soften_table(tr.table, soften))
                             for tr in mdp.transitions)
-        rewards = tuple(RewardTerm(t.parents, t.action_class, r / len(terms), t.label) for t, r in zip(terms, rho))
+        rewards = tuple(RewardTerm(t.parents, t.action_class, r / len(terms), t.label)
+                        for t, r in zip(terms, rho, strict=True))
         soft = dataclasses.replace(mdp, transitions=transitions, rewards=rewards, invariants=())
         return cls(soft, rho, lo, hi, soften)
 
@@ -129,7 +131,7 @@ class Inference:
 class EvidenceAgent(Agent):
     """Base of MFVI and CSVI: EM rounds around ``infer``, then the most probable first action."""
 
-    options = (SEED_OPTION, LOOKAHEAD_OPTION, SOFTEN_OPTION, EM_OPTION, TOL_OPTION)
+    options: ClassVar[tuple[Option, ...]] = (SEED_OPTION, LOOKAHEAD_OPTION, SOFTEN_OPTION, EM_OPTION, TOL_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)

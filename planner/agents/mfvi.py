@@ -38,8 +38,15 @@ from scipy.special import expit, xlogy
 
 from planner.agents.base import Option
 from planner.agents.evidence import EvidenceAgent, EvidenceModel, Inference, gate_log_tables
-from planner.agents.marginals import ForwardModel, _Contraction, _Group, _build_groups, _contract, \
-    _contraction_grads, _flat_marginals
+from planner.agents.marginals import (
+    ForwardModel,
+    _build_groups,
+    _contract,
+    _Contraction,
+    _contraction_grads,
+    _flat_marginals,
+    _Group,
+)
 from planner.mdp import FactoredMDP
 
 
@@ -117,7 +124,7 @@ class MeanFieldModel:
         transitions = [(tr.parents, tr.action_class, np.log(tr.table)) for tr in mdp.transitions]
         cards = [int(c) for c in mdp.cardinality]
         rewards = [(term.parents, term.action_class, np.log(_binary(rho)))
-                   for term, rho in zip(mdp.rewards, evidence.rho)]
+                   for term, rho in zip(mdp.rewards, evidence.rho, strict=True)]
         self.transition_groups = _build_groups(mdp, transitions, cards)
         self.reward_groups = _build_groups(mdp, rewards, [2] * evidence.n_terms)
         self.colour = colour_conflicts(mdp)
@@ -186,10 +193,10 @@ class MeanFieldModel:
         child value) ``mixed`` (G, Kc, card, B) and the child marginals (G, card, B); B = the group's slices."""
         trans, rew = self._contractions(b)
         out = []
-        for g, con in zip(self.transition_groups, trans):
+        for g, con in zip(self.transition_groups if trans else [], trans, strict=True):   # none on one slice
             child = b.mu[1:, g.outputs, :g.card].transpose(1, 2, 0)
             out.append((g, con, g.class_weights(b.q[:-1]), con.mixed.reshape(g.size, g.n_classes, g.card, -1), child))
-        for g, con in zip(self.reward_groups, rew):
+        for g, con in zip(self.reward_groups, rew, strict=True):
             child = _binary(b.y[:, g.outputs]).transpose(1, 2, 0)
             out.append((g, con, g.class_weights(b.q), con.mixed.reshape(g.size, g.n_classes, 2, -1), child))
         return out
@@ -231,7 +238,7 @@ class MeanFieldModel:
         d_flat = np.zeros(self.n * self.n_values * batch)
         if batch:
             flat = _flat_marginals(mu)
-            for g, child in zip(groups, children):
+            for g, child in zip(groups, children, strict=True):
                 if g.parent_cards:
                     w = g.class_weights(q)
                     d_mixed = (w[:, :, None, :] * child[:, None, :, :]).reshape(g.size, -1, batch)

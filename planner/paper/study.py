@@ -86,6 +86,8 @@ def evaluate(mdp: SyntheticMDP, index: int, vbp_lam: float, cvx: ConcaveBound | 
             estimates[name] = _log(float(scores.max()))
         else:
             action = agent.act(state, steps)
+            if agent.last.value is None:
+                raise RuntimeError(f"{name} reported no value estimate")   # every planner of the study reports one
             value = float(agent.last.value)
             if name == "vbp":
                 estimates[name] = _log((np.exp(vbp_lam * value) - 1.0) / (np.exp(vbp_lam) - 1.0))

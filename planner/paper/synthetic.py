@@ -5,8 +5,9 @@
 "entity 1") in state 0 at step T. The dynamics are ``P(x'_i | x_pa, a) = Pbar^s / Z`` with ``Pbar ~ U[0, 1]`` drawn
 per (entity, parent values, action, next value), one exponent ``s`` for the whole MDP and ``Z`` normalizing every
 distribution (probabilities below ``NEGLIGIBLE`` set to 0); ``s`` is solved by bisection so that the normalized
-entropy H_MDP (``planner.stochasticity``) is the requested one (``s = 0``: uniform, H = 1; ``s -> infinity``: each distribution a point mass on its largest Pbar,
-H = 0). The initial state is drawn uniformly. The paper leaves ``N_e`` open; 4 is the default here.
+entropy H_MDP (``planner.stochasticity``) is the requested one (``s = 0``: uniform, H = 1; ``s -> infinity``: each
+distribution a point mass on its largest Pbar, H = 0). The initial state is drawn uniformly. The paper leaves ``N_e``
+open; 4 is the default here.
 
 ``to_factored`` gives the same MDP as a ``FactoredMDP`` for the planners, with rddlsim's stationary rewards: a
 deterministic clock variable (values 0 .. T-1) and a reward term R(x_0, clock) = 1 if x_0 = 0 and clock = T-1, over

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +44,7 @@ def single_fluent_actions(n_actions: int) -> tuple[tuple[str, ...], np.ndarray]:
     return fluents, actions
 
 
-def build_mdp(name: str, cardinality: list[int], parents: list[tuple[int, ...]], full_tables: list[np.ndarray],
+def build_mdp(name: str, cardinality: list[int], parents: Sequence[tuple[int, ...]], full_tables: list[np.ndarray],
               rewards: list[tuple[tuple[int, ...], np.ndarray]], n_actions: int, init_state: list[int],
               horizon: int, invariants: tuple[Invariant, ...] = ()) -> FactoredMDP:
     """Assemble a validated FactoredMDP from full (uncompressed) tables.
@@ -52,7 +53,7 @@ def build_mdp(name: str, cardinality: list[int], parents: list[tuple[int, ...]],
     ``(parents, table (card[p]...) + (n_actions,))``.
     """
     transitions = []
-    for par, table in zip(parents, full_tables):
+    for par, table in zip(parents, full_tables, strict=True):
         cls, compact = compress_actions(table, len(par))
         transitions.append(Transition(par, cls, compact))
     terms = []

@@ -62,7 +62,7 @@ def mean_field_elbo(evidence: EvidenceModel, mu: np.ndarray, q: np.ndarray, log_
             table = np.log(_dense(tr.table, tr.action_class, len(tr.parents)))
             total += _expect(table, [marg[t][p] for p in tr.parents] + [q[t], marg[t + 1][i]])
     for t in range(steps):
-        for r, (term, rho) in enumerate(zip(mdp.rewards, evidence.rho)):
+        for r, (term, rho) in enumerate(zip(mdp.rewards, evidence.rho, strict=True)):
             table = np.log(np.stack([1 - rho, rho], axis=-1))
             table = _dense(table, term.action_class, len(term.parents))
             total += _expect(table, [marg[t][p] for p in term.parents] + [q[t], _bern(y[t, r])])
@@ -98,7 +98,7 @@ def exact_likelihoods(evidence: EvidenceModel, state: np.ndarray, steps: int,
     mdp = evidence.mdp
     flat = flat_model(mdp)
     rho = np.zeros((len(flat.states), mdp.n_actions, evidence.n_terms))
-    for r, (term, table) in enumerate(zip(mdp.rewards, evidence.rho)):
+    for r, (term, table) in enumerate(zip(mdp.rewards, evidence.rho, strict=True)):
         for s, x in enumerate(flat.states):
             rho[s, :, r] = table[tuple(x[list(term.parents)])][term.action_class]
     start = flat.index(state)

@@ -15,11 +15,11 @@ References, for a lookahead of ``steps`` decisions and objective sum_{t<steps} R
 
 from __future__ import annotations
 
-
 import numpy as np
 from scipy.special import logsumexp
 
 from planner.mdp import FactoredMDP
+
 # re-exported for the tests: the constructions and the reactivity MDP live with the paper's experiments
 from planner.paper.reactivity import REACTIVITY_T, reactivity_mdp  # noqa: F401
 from planner.paper.tables import FlatModel, build_mdp, compress_actions, flat_model, single_fluent_actions  # noqa: F401

@@ -10,8 +10,7 @@ import pytest
 from planner.agents import AgentError, build_agent
 from planner.agents.arollout import ARolloutAgent
 from planner.mdp import FactoredMDP, RewardTerm
-from tests.agents.mdps import flat_model, independent_mdp, one_variable_mdp, random_factored_mdp, \
-    random_rollout_q
+from tests.agents.mdps import flat_model, independent_mdp, one_variable_mdp, random_factored_mdp, random_rollout_q
 
 
 def shifted(mdp: FactoredMDP, constant: float) -> FactoredMDP:

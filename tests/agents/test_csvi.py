@@ -71,7 +71,7 @@ def test_bound_never_decreases_with_the_exact_expectation(case: int) -> None:
     mdp = exact_cases()[case]
     agent = CSVIAgent(mdp, **EXACT)
     bounds = coordinate_ascent(agent, mdp.init_state, uniform_prior(4, mdp.n_actions), 6)
-    assert all(b >= a - 1e-12 for a, b in zip(bounds, bounds[1:]))
+    assert all(b >= a - 1e-12 for a, b in itertools.pairwise(bounds))
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -94,7 +94,7 @@ def test_fixed_point_maximizes_its_bound(case: int) -> None:
     steps, n_a = 3, mdp.n_actions
     agent = CSVIAgent(mdp, tol=1e-12, iterations=500, **EXACT)
     plans = np.array(list(itertools.product(range(n_a), repeat=steps)), dtype=np.int64)
-    likelihoods = dict(zip(map(tuple, plans), agent.likelihood(mdp.init_state, plans.T)))
+    likelihoods = dict(zip(map(tuple, plans), agent.likelihood(mdp.init_state, plans.T), strict=True))
     prior = uniform_prior(steps, n_a)
     result = agent.infer(mdp.init_state, steps, prior, None)
     assert result.converged
@@ -120,7 +120,7 @@ def test_em_rounds_never_lower_the_bound() -> None:
         result = agent.infer(mdp.init_state, 3, prior, None)
         bounds.append(result.elbo)
         prior = em_prior(result.q)
-    assert all(b >= a - 1e-9 for a, b in zip(bounds, bounds[1:]))
+    assert all(b >= a - 1e-9 for a, b in itertools.pairwise(bounds))
     assert bounds[-1] > bounds[0]
 
 

@@ -184,7 +184,7 @@ def test_one_decision_is_the_exact_posterior(seed: int) -> None:
 def test_evidence_model_tables() -> None:
     mdp = with_action_cost(random_factored_mdp(np.random.default_rng(2), n_actions=3), [0.0, 1.0, 3.0])
     evidence = EvidenceModel.build(mdp, 1e-3)
-    for raw, soft in zip(mdp.transitions, evidence.mdp.transitions):
+    for raw, soft in zip(mdp.transitions, evidence.mdp.transitions, strict=True):
         np.testing.assert_allclose(soft.table, soften_table(raw.table, 1e-3))
         assert soft.table.min() >= 1e-3 and np.allclose(soft.table.sum(axis=-1), 1.0)
     evidence = EvidenceModel.build(mdp, 1e-10)          # rho is clipped to [soften, 1 - soften]: keep that tiny
@@ -197,9 +197,9 @@ def test_evidence_model_tables() -> None:
     rng = np.random.default_rng(0)
     states = [np.array([int(rng.integers(c)) for c in mdp.cardinality]) for _ in range(4)]
     actions = rng.integers(mdp.n_actions, size=4)
-    rho = [[r[tuple(x[list(t.parents)])][t.action_class[a]] for t, r in zip(mdp.rewards, evidence.rho)]
-           for x, a in zip(states, actions)]
-    total = sum(mdp.reward(x, int(a)) for x, a in zip(states, actions))
+    rho = [[r[tuple(x[list(t.parents)])][t.action_class[a]] for t, r in zip(mdp.rewards, evidence.rho, strict=True)]
+           for x, a in zip(states, actions, strict=True)]
+    total = sum(mdp.reward(x, int(a)) for x, a in zip(states, actions, strict=True))
     assert evidence.expected_return(float(np.mean(rho)), 4) == pytest.approx(total)
 
 

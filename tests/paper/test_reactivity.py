@@ -26,8 +26,9 @@ def test_map_scores_equal_brute_force(lam: float) -> None:
             for states in itertools.product(range(3), repeat=steps - 1):
                 path = (start,) + states
                 with np.errstate(divide="ignore"):
-                    score = sum(np.log(flat.P[a, s, s2]) for a, s, s2 in zip(actions, path, path[1:]))
-                score += lam * sum(flat.R[s, a] for s, a in zip(path, actions))
+                    steps_taken = zip(actions[:-1], itertools.pairwise(path), strict=True)  # no move after the last
+                    score = sum(np.log(flat.P[a, s, s2]) for a, (s, s2) in steps_taken)
+                score += lam * sum(flat.R[s, a] for s, a in zip(path, actions, strict=True))
                 best[actions[0]] = max(best[actions[0]], score)
         with np.errstate(divide="ignore"):
             scores = map_scores(np.log(flat.P), flat.R, start, steps, lam)

@@ -84,8 +84,8 @@ def _trajectories(mdp):
     for actions in itertools.product(range(mdp.n_actions), repeat=T - 1):
         for states in itertools.product(range(S), repeat=T - 1):
             path = (start,) + states
-            yield actions, float(np.prod([P[a, s, s2] for a, s, s2 in zip(actions, path, path[1:])])), \
-                bool(goal[path[-1]])
+            moves = zip(actions, itertools.pairwise(path), strict=True)
+            yield actions, float(np.prod([P[a, s, s2] for a, (s, s2) in moves])), bool(goal[path[-1]])
 
 
 @pytest.mark.parametrize("target", [0.0, 0.2, 0.6])
