@@ -84,7 +84,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--convergence", action="store_true",
                    help="show the fraction of decisions that converged (agents reporting it) in the tables")
     p.add_argument("--domain-order", metavar="D1,D2,...",
-                   help="panel order of returns.png (default: by name); unlisted domains follow by name")
+                   help="panel order of returns.png (default: by increasing mean H_MDP of the domain, the paper's "
+                        "Figure 3 order); unlisted domains follow by name")
     p.add_argument("--runs", action="store_true", help="also list the stored runs with their ids")
     p.set_defaults(func=run_leaderboard)
 

@@ -96,6 +96,8 @@ def is_mdp_file(path: Path) -> bool:
 
 def describe(mdp: FactoredMDP, seconds: float) -> str:
     """A readable summary of a compiled instance."""
+    from planner.stochasticity import normalized_entropy
+
     folded = mdp.metadata.get("max_parents_folded")
     parents = f"{mdp.max_parents}" + (f" (before pruning: {folded})" if folded not in (None, str(mdp.max_parents))
                                       else "")
@@ -109,6 +111,8 @@ def describe(mdp: FactoredMDP, seconds: float) -> str:
         f"max parents       {parents}",
         f"CPT entries       {mdp.cpt_entries} (max action classes per CPT {classes})",
         f"reward terms      {len(mdp.rewards)} ({action_costs} with an action cost)",
+        f"H_MDP             {normalized_entropy(mdp):.4f} (normalized entropy of the dynamics; 0: deterministic, "
+        "1: every next value uniform)",
         f"invariants        {len(mdp.invariants)}"
         + "".join(f"\n  {inv.kind}: {', '.join(mdp.state_names[m] for m in inv.members)}" for inv in mdp.invariants),
         f"compile seconds   {seconds:.3f}",

@@ -1,6 +1,7 @@
 """Leaderboard plots (matplotlib, Agg canvas, no display).
 
-``returns.png``, Figure 3 of the paper as it draws it: one panel per domain, the instances (1-10) on the x axis, mean
+``returns.png``, Figure 3 of the paper as it draws it: one panel per domain (by increasing normalized entropy H_MDP,
+as the paper orders them, unless an order is given), the instances (1-10) on the x axis, mean
 return ± standard error per entry, the IPPC 2011 floor and the exact optimum (where known) drawn per instance in
 black, which no entry uses. ``scores.png``: the overall IPPC score ± bootstrap SE of every entry, competitors with
 their rank, references apart.
@@ -15,11 +16,12 @@ taken. Legends are fitted to the figure width (fewer columns until they fit) and
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+from client.results.tables import domain_entropies, ippc2011_entropies
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -82,10 +84,14 @@ def entry_styles(board: Leaderboard) -> dict[str, Style]:
     return styles
 
 
-def default_domain_order(board: Leaderboard) -> list[str]:
-    """Panels in the order of the domains' names."""
-    # hook: order by the domain's normalized entropy H_MDP (the paper's Figure 3) once planner/ computes it
-    return sorted(board.domain_names)
+def default_domain_order(board: Leaderboard, entropies: Mapping[str, float] | None = None) -> list[str]:
+    """Panels by increasing mean normalized entropy H_MDP of the domain, as the paper orders its Figure 3 (ties and
+    the domains without a known H_MDP after them by name); ``entropies`` maps domains to their H_MDP (None: the
+    means over the shipped IPPC 2011 instances, ``client/results/data/ippc2011_entropy.csv``)."""
+    if entropies is None:
+        entropies = domain_entropies(ippc2011_entropies())
+    known = sorted((d for d in board.domain_names if d in entropies), key=lambda d: (entropies[d], d))
+    return known + sorted(d for d in board.domain_names if d not in entropies)
 
 
 def panel_order(board: Leaderboard, order: Sequence[str] | None) -> list[str]:

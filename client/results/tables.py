@@ -7,6 +7,9 @@ command, the code version, ...) are allowed and ignored here. Rows are keyed by 
   random baselines in the competition (source: ``client/results/data/README.md``).
 * ``client/results/data/ippc2011_exact_optima.csv`` (``optimum``): V*_40 from the initial state, computed by the exact
   agent's backward induction, where it is known. Optional: without the file no instance has a known optimum.
+* ``client/results/data/ippc2011_entropy.csv`` (``h_mdp``): the paper's normalized entropy H_MDP of every shipped
+  instance (``planner.stochasticity``), which orders the plots' domain panels as in the paper's Figure 3; written by
+  ``bench/paper/instance_entropy.py``.
 * a user file given as ``--ceiling FILE`` (``ceiling``, or ``optimum`` so that an optima file can be passed as is).
 """
 
@@ -24,6 +27,7 @@ InstanceKey = tuple[str, int]  # (domain, instance number)
 
 FLOORS_FILE = "ippc2011_min_rewards.csv"
 OPTIMA_FILE = "ippc2011_exact_optima.csv"
+ENTROPY_FILE = "ippc2011_entropy.csv"
 
 
 def read_table(text: str, value_columns: tuple[str, ...], source: str) -> dict[InstanceKey, float]:
@@ -68,6 +72,21 @@ def ippc2011_exact_optima() -> dict[InstanceKey, float]:
     """The shipped exact optima V*_40 (``client/results/data/ippc2011_exact_optima.csv``); empty without the file."""
     text = _shipped(OPTIMA_FILE)
     return {} if text is None else read_table(text, ("optimum",), OPTIMA_FILE)
+
+
+def ippc2011_entropies() -> dict[InstanceKey, float]:
+    """The shipped H_MDP of every IPPC 2011 instance (``client/results/data/ippc2011_entropy.csv``)."""
+    text = _shipped(ENTROPY_FILE)
+    assert text is not None, f"the package data {ENTROPY_FILE} is missing: reinstall ippc-planner"
+    return read_table(text, ("h_mdp",), ENTROPY_FILE)
+
+
+def domain_entropies(entropies: dict[InstanceKey, float]) -> dict[str, float]:
+    """The mean H_MDP of each domain over its instances in ``entropies``."""
+    per_domain: dict[str, list[float]] = {}
+    for (domain, _), value in entropies.items():
+        per_domain.setdefault(domain, []).append(value)
+    return {domain: sum(values) / len(values) for domain, values in per_domain.items()}
 
 
 def read_ceilings(path: str | Path) -> dict[InstanceKey, float]:
