@@ -65,3 +65,11 @@ class StackedTables:
     def lookup(self, state: np.ndarray, action: int) -> np.ndarray:
         """The rows' values: shape (m, width)."""
         return self.values[self.rows(state, action)]
+
+    def batch_rows(self, states: np.ndarray) -> np.ndarray:
+        """For every state of ``states`` (B, n), every table's row at action class 0: shape (B, m); adding
+        ``class_of[:, a]`` gives the rows of flat action a."""
+        if not self.offsets.size:
+            return np.zeros((states.shape[0], 0), dtype=np.int64)
+        extended = np.concatenate([states, np.zeros((states.shape[0], 1), dtype=states.dtype)], axis=1)
+        return self.offsets + (extended[:, self.parent_index].astype(np.int64) * self.strides).sum(axis=2)

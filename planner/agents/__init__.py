@@ -20,6 +20,7 @@ REGISTRY: dict[str, str] = {
     "vbp": "planner.agents.vbp:VBPAgent",
     "sogbofa": "planner.agents.sogbofa:SogbofaAgent",
     "vilp": "planner.agents.vilp:VILPAgent",
+    "thts": "planner.agents.thts:THTSAgent",
 }
 
 

@@ -1,0 +1,163 @@
+"""The most-likely-outcome determinization of a FactoredMDP, searched breadth first (the idea of PROST's IDS heuristic).
+
+In the determinization every next-state variable takes its most probable value given (parents, action) (ties go to
+the lowest value), so a state and an action have one successor. ``Determinization.search`` expands a batch of root
+states to a fixed depth ``d``: layer ``j`` holds the distinct states reachable in ``j`` deterministic steps (from any
+root; duplicates are merged, which keeps the layers of navigation- or crossing-like instances tiny), every layer is
+expanded with every flat action in one gather, and the values are backed up by
+
+    Q_j(x, a) = R(x, a) + V_{j+1}(succ(x, a)),    V_j(x) = max_a Q_j(x, a),    V_d = 0,
+
+so ``q`` is the optimal ``d``-step return of the determinized MDP from every root and first action. The search also
+returns the smallest and largest immediate reward met anywhere in each root's determinized tree (a cheap necessary
+condition for a reward lock, see ``planner.agents.reward_lock``).
+
+``max_depth`` picks the depth of an instance once, deterministically: the deepest search from the initial state
+whose expansion work (layer size x actions x tables) stays within a budget, so a heuristic value is a pure function
+of (state, depth) and can be cached across decisions and episodes.
+
+Arrays: states are ``(B, n)`` of ``state_dtype(mdp)``; rewards and Q-values ``(B, N_a)``; transition rows
+``(B, n, N_a)`` index ``mdp.stacked_transitions.values``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.mdp import FactoredMDP
+
+
+def state_dtype(mdp: FactoredMDP) -> np.dtype:
+    """The compact integer type of states in search structures (uint8 unless a variable has more than 256 values)."""
+    return np.dtype(np.uint8) if int(mdp.cardinality.max(initial=2)) <= 256 else np.dtype(np.int32)
+
+
+def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of ``rows`` (X, n): ``(first index of each distinct row (U,), inverse (X,))``."""
+    contiguous = np.ascontiguousarray(rows)
+    keys = contiguous.view(np.dtype((np.void, contiguous.dtype.itemsize * contiguous.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    return first, inverse.ravel()
+
+
+@dataclass(frozen=True)
+class Expansion:
+    """One batch of states expanded with every flat action: ``rewards`` (B, N_a) = R(s, a); ``rows`` (B, D, N_a) the
+    table rows of the D action-dependent transitions (``Determinization.dependent``) and ``fixed`` (B, n - D) those of
+    the others, so ``canonical[rows]`` tells which actions have the same next-state distribution."""
+
+    rewards: np.ndarray
+    rows: np.ndarray
+    fixed: np.ndarray
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """A determinized search of ``depth`` steps from B roots: ``expansion`` of the roots, ``q`` (B, N_a) the
+    determinized ``depth``-step Q-values, ``reward_min`` / ``reward_max`` (B,) the extreme immediate rewards met in
+    each root's determinized tree (every action at every layer)."""
+
+    depth: int
+    expansion: Expansion
+    q: np.ndarray
+    reward_min: np.ndarray
+    reward_max: np.ndarray
+
+
+class Determinization:
+    """The most-likely-outcome model of one MDP: per transition row its likeliest value and a canonical id (rows with
+    identical distributions share the id). Tables that do not read the action (one action class) are looked up once
+    per state, not once per (state, action)."""
+
+    def __init__(self, mdp: FactoredMDP) -> None:
+        self.mdp = mdp
+        self.dtype = state_dtype(mdp)
+        tables = mdp.stacked_transitions
+        values = tables.values
+        self.likeliest = values.argmax(axis=1).astype(self.dtype)                      # (rows,)
+        if len(values):
+            _, canonical = np.unique(values, axis=0, return_inverse=True)
+            self.canonical = canonical.ravel().astype(np.int64)
+        else:
+            self.canonical = np.zeros(0, dtype=np.int64)
+        n_classes = np.array([tr.n_classes for tr in mdp.transitions], dtype=np.int64)
+        self.dependent = np.flatnonzero(n_classes > 1)                                   # (D,)
+        self.independent = np.flatnonzero(n_classes == 1)
+        self._transitions = tables
+        rewards = mdp.stacked_rewards
+        reward_classes = np.array([term.n_classes for term in mdp.rewards], dtype=np.int64)
+        self._reward_values = rewards.values[:, 0]
+        self._rewards = rewards
+        self._reward_dependent = np.flatnonzero(reward_classes > 1)
+        self._reward_independent = np.flatnonzero(reward_classes == 1)
+
+    def expand(self, states: np.ndarray, transitions: bool = True) -> Expansion:
+        """Rewards and (unless ``transitions`` is False) transition rows of every state in ``states`` (B, n) under
+        every flat action."""
+        b, n_a = states.shape[0], self.mdp.n_actions
+        base = self._rewards.batch_rows(states)                                       # (B, m_r)
+        rewards = np.zeros((b, n_a))
+        if self._reward_independent.size:
+            rows = base[:, self._reward_independent] + self._rewards.class_of[self._reward_independent, 0]
+            rewards += self._reward_values[rows].sum(axis=1)[:, None]
+        if self._reward_dependent.size:
+            rows = base[:, self._reward_dependent, None] + self._rewards.class_of[self._reward_dependent][None]
+            rewards += self._reward_values[rows].sum(axis=1)
+        if not transitions:
+            return Expansion(rewards=rewards, rows=np.zeros((b, 0, n_a), dtype=np.int64),
+                             fixed=np.zeros((b, 0), dtype=np.int64))
+        base = self._transitions.batch_rows(states)                                       # (B, n)
+        rows = base[:, self.dependent, None] + self._transitions.class_of[self.dependent][None]
+        fixed = base[:, self.independent] + self._transitions.class_of[self.independent, 0]
+        return Expansion(rewards=rewards, rows=rows, fixed=fixed)
+
+    def successors(self, expansion: Expansion) -> np.ndarray:
+        """The determinized successor of every (state, action): (B, N_a, n)."""
+        b, _, n_a = expansion.rows.shape
+        succ = np.empty((b, n_a, self.mdp.n_states), dtype=self.dtype)
+        succ[:, :, self.dependent] = self.likeliest[expansion.rows].transpose(0, 2, 1)
+        succ[:, :, self.independent] = self.likeliest[expansion.fixed][:, None, :]
+        return succ
+
+    def search(self, states: np.ndarray, depth: int) -> SearchResult:
+        """Breadth-first search of the determinization, ``depth`` >= 1 steps from every root of ``states`` (B, n)."""
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
+        layer = np.asarray(states, dtype=self.dtype)
+        root_expansion = expansion = self.expand(layer)             # the roots' rows are wanted even at depth 1
+        layer_rewards, layer_links = [expansion.rewards], []
+        for j in range(1, depth):
+            succ = self.successors(expansion).reshape(-1, layer.shape[1])
+            first, inverse = unique_rows(succ)
+            layer_links.append(inverse.reshape(layer.shape[0], -1))
+            layer = succ[first]
+            expansion = self.expand(layer, transitions=j < depth - 1)
+            layer_rewards.append(expansion.rewards)
+        value = layer_rewards[-1].max(axis=1)
+        low, high = layer_rewards[-1].min(axis=1), layer_rewards[-1].max(axis=1)
+        q = layer_rewards[-1]
+        for j in range(depth - 2, -1, -1):
+            links = layer_links[j]
+            q = layer_rewards[j] + value[links]
+            value = q.max(axis=1)
+            low = np.minimum(layer_rewards[j].min(axis=1), low[links].min(axis=1))
+            high = np.maximum(layer_rewards[j].max(axis=1), high[links].max(axis=1))
+        return SearchResult(depth=depth, expansion=root_expansion, q=q, reward_min=low, reward_max=high)
+
+    def max_depth(self, work: int, limit: int) -> int:
+        """The deepest search (1 .. ``limit``) from the initial state whose expansion work, the sum over layers of
+        states x actions x (transition + reward tables), stays within ``work`` (at least depth 1)."""
+        per_state = self.mdp.n_actions * (self.mdp.n_states + len(self.mdp.rewards))
+        layer = np.asarray(self.mdp.init_state, dtype=self.dtype)[None]
+        spent, depth = layer.shape[0] * per_state, 1
+        while depth < limit:
+            succ = self.successors(self.expand(layer)).reshape(-1, layer.shape[1])
+            layer = succ[unique_rows(succ)[0]]
+            spent += layer.shape[0] * per_state
+            if spent > work:
+                break
+            depth += 1
+        return depth
+

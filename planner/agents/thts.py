@@ -1,0 +1,386 @@
+"""THTS: trial-based heuristic tree search over the whole remaining horizon (Keller and Helmert 2013; PROST).
+
+The search graph has decision nodes ``(state, k)`` (k = steps left; transpositions share one node) and one chance
+node per (decision node, representative action). Actions with the same next-state distribution as another action of
+larger (or equal, lower index) immediate reward are folded into that representative: their futures are identical, so
+``Q(s, a) = Q(s, rep) - R(s, rep) + R(s, a)`` exactly and the search never branches on them (PROST's reasonable-action
+pruning).
+
+A trial walks from the root: UCB1 picks an unsolved action (PROST's rule: the least visited one when the visit counts
+drift apart by more than 50x, else ``Q + C sqrt(log N / n)`` with ``C = exploration * |V(s)|``), an outcome is drawn,
+and the trial ends as soon as it created new decision nodes (one expansion per trial, PROST's "-ndn 1"), at a solved
+node, or at a node with one step left. New nodes are made in batches: a chance node draws ``samples`` successors at
+once from its next-state distribution (one vectorized draw), and every distinct new successor is initialized in one
+batched call of the heuristic: the ``d``-step value of the most-likely-outcome determinization
+(``planner.agents.determinization``), scaled to the ``k`` steps left as ``Q_d * k / d`` (PROST's IDS initialization;
+exact when ``d = k``). Nodes with one step left are exact (``max_a R``), reward locks (``planner.agents.reward_lock``)
+are exact (``k R``), and both are labeled solved.
+
+Backups: a decision node's value is the max of its actions' Q; a chance node's future is the partial Bellman backup
+``sum_j p_j V_j / sum_j p_j`` over its distinct successors once they cover its whole distribution (then it is exact and
+can be solved), and the Monte-Carlo average over its draws, ``sum_j n_j V_j / sum_j n_j`` (MaxMC: each sample counted
+as drawn), while they do not. A covered chance node draws its next outcome among its unsolved successors in
+proportion to their probabilities; an uncovered one takes its next pre-drawn sample. A node is solved when every
+action is; a solved root ends the decision.
+
+Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
+than the current decision are dropped), and what is a pure function of a state (rewards, action representatives, the
+heuristic at each depth, reward locks) is cached across decisions and episodes, so caching never changes a decision.
+The agent's own generator draws every sample and breaks every tie, so with a trial budget (``trials``) and no time
+limit a seeded episode replays exactly. With ``seconds`` (CPU time of the process per decision) or a deadline the
+search is anytime: it stops after the trial in flight and recommends the action of largest Q at the root.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+
+import numpy as np
+
+from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
+from planner.agents.determinization import Determinization, state_dtype
+from planner.agents.reward_lock import RewardLockDetector
+from planner.mdp import FactoredMDP
+
+_COVER_TOL = 1e-9
+_BALANCE = 50.0
+_CACHE_LIMIT = 500_000
+
+
+class _Info:
+    """What a search needs of a state, a pure function of it: ``rewards`` (N_a,), ``rep_of`` (N_a,) the
+    representative of each flat action, ``reps`` (R,) the representatives (sorted), ``rep_index`` (N_a,) the position
+    of each action's representative in ``reps``, and ``lock`` (the per-step reward of a reward lock, or None)."""
+
+    __slots__ = ("rewards", "rep_of", "reps", "rep_index", "lock")
+
+    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray, lock: float | None) -> None:
+        self.rewards = rewards
+        self.rep_of = rep_of
+        is_rep = rep_of == np.arange(len(rep_of))
+        self.reps = np.flatnonzero(is_rep)
+        self.rep_index = (np.cumsum(is_rep) - 1)[rep_of]
+        self.lock = lock
+
+
+class _Decision:
+    """A decision node ``(state, steps)``: per representative action (lists of length R, plain Python floats: the
+    hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
+    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits."""
+
+    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total")
+
+    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool) -> None:
+        self.state = state
+        self.steps = steps
+        self.info = info
+        self.q = q
+        self.visits = [1] * len(q)
+        self.total = len(q)
+        self.chances: list[_Chance | None] = [None] * len(q)
+        self.csolved = [solved] * len(q)
+        self.value = max(q)
+        self.solved = solved
+
+
+class _Chance:
+    """A chance node: the next-state distribution ``dist`` (n, C), the distinct successors drawn so far
+    (``children``, their probabilities and how often each was drawn), the probability mass they cover and the number
+    of draws, the pool of drawn samples (child positions) with the number already visited, and the future value
+    estimate."""
+
+    __slots__ = ("dist", "cdf", "children", "index", "probs", "counts", "mass", "draws", "pool", "drawn", "future",
+                 "solved")
+
+    def __init__(self, dist: np.ndarray) -> None:
+        self.dist = dist
+        self.cdf = np.cumsum(dist, axis=1)
+        self.children: list[_Decision] = []
+        self.index: dict[bytes, int] = {}
+        self.probs: list[float] = []
+        self.counts: list[int] = []
+        self.mass = 0.0
+        self.draws = 0
+        self.pool: list[int] = []
+        self.drawn = 0
+        self.future = 0.0
+        self.solved = False
+
+    @property
+    def covered(self) -> bool:
+        return self.mass >= 1.0 - _COVER_TOL
+
+    def backup(self) -> None:
+        """Partial Bellman backup once the successors cover the distribution, Monte-Carlo average before."""
+        if self.covered:
+            self.future = sum(p * c.value for p, c in zip(self.probs, self.children)) / self.mass
+            self.solved = all(c.solved for c in self.children)
+        else:
+            self.future = sum(k * c.value for k, c in zip(self.counts, self.children)) / self.draws
+
+
+class THTSAgent(Agent):
+    """UCT-style trial-based search over the full remaining horizon with a determinization heuristic."""
+
+    name = "thts"
+    options = (
+        SEED_OPTION,
+        Option("trials", int, 0, "maximum trials per decision (0 = no limit; then seconds or the deadline stop it)",
+               minimum=0),
+        Option("seconds", float, 1.0, "CPU seconds of the process per decision (0 = no limit)", minimum=0.0),
+        Option("exploration", float, 1.0, "UCB1 constant as a multiple of |V(s)| (PROST's magic constant)",
+               minimum=0.0),
+        Option("samples", int, 8, "successors drawn at once when a chance node needs outcomes", minimum=1),
+        Option("enumerate_outcomes", int, 16, "a new chance node whose next state takes at most this many values "
+               "gets all of them at once (an exact expectation) instead of samples", minimum=0),
+        Option("heuristic_work", int, 20_000, "expansion budget (states x actions x tables) that sets the depth of "
+               "the determinization heuristic, measured once from the initial state", minimum=1),
+        Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
+        Option("max_nodes", int, 1_000_000, "decision nodes kept in the episode's search graph; no new node is "
+               "created above it", minimum=1),
+        Option("lock_detection", bool, True, "label reward locks solved (exact k * R)"),
+    )
+
+    def __init__(self, mdp: FactoredMDP, **options: object) -> None:
+        super().__init__(mdp, **options)
+        self.det = Determinization(mdp)
+        self.locks = RewardLockDetector(mdp) if self.config["lock_detection"] else None
+        self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon))
+        self.dtype = state_dtype(mdp)
+        self.n_values = int(mdp.cardinality.max())
+        self.cards = mdp.cardinality
+        rng = np.random.default_rng(12345)
+        self._mult = rng.integers(1, 2**62, size=mdp.n_states, dtype=np.int64) | 1
+        self._infos: dict[bytes, _Info] = {}
+        self._heuristic: dict[tuple[bytes, int], np.ndarray] = {}
+        self._graph: dict[int, dict[bytes, _Decision]] = {}
+        self._nodes = 0
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._graph = {}
+        self._nodes = 0
+
+    # ------------------------------------------------------------------ node creation
+    def _representatives(self, rewards: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """``rep_of`` (B, N_a): for each state, each action's representative: among the actions with the same
+        next-state distribution, the one with the largest immediate reward (lowest index on ties)."""
+        ids = self.det.canonical[rows]                                                 # (B, D, N_a)
+        h = (ids * self._mult[None, :ids.shape[1], None]).sum(axis=1)                  # (B, N_a), wraps around
+        b, n_a = h.shape
+        index = np.broadcast_to(np.arange(n_a), (b, n_a))
+        order = np.lexsort((index, -rewards, h), axis=1)
+        hs = np.take_along_axis(h, order, axis=1)
+        start = np.ones((b, n_a), dtype=bool)
+        start[:, 1:] = hs[:, 1:] != hs[:, :-1]
+        first = np.maximum.accumulate(np.where(start, np.arange(n_a), 0), axis=1)
+        rep_of = np.empty((b, n_a), dtype=np.int64)
+        np.put_along_axis(rep_of, order, np.take_along_axis(order, first, axis=1), axis=1)
+        same = (np.take_along_axis(ids, rep_of[:, None, :], axis=2) == ids).all(axis=1)
+        for k in np.flatnonzero(~same.all(axis=1)):                                  # a hash collision: exact grouping
+            _, inverse = np.unique(ids[k].T, axis=0, return_inverse=True)
+            inverse = inverse.ravel()
+            for group in np.unique(inverse):
+                members = np.flatnonzero(inverse == group)
+                rep_of[k, members] = members[np.lexsort((members, -rewards[k, members]))[0]]
+        return rep_of
+
+    def _make_nodes(self, states: np.ndarray, steps: int) -> list[_Decision]:
+        """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic."""
+        keys = [s.tobytes() for s in states]
+        depth = min(self.depth, steps)
+        missing = [j for j, key in enumerate(keys) if key not in self._infos or
+                   (steps > 1 and (key, depth) not in self._heuristic and self._infos[key].lock is None)]
+        if missing:
+            if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
+                self._infos.clear()
+                self._heuristic.clear()
+            result = self.det.search(states[missing], depth if steps > 1 else 1)
+            rewards = result.expansion.rewards
+            rep_of = self._representatives(rewards, result.expansion.rows)
+            locks = np.full(len(missing), np.nan)
+            if self.locks is not None:
+                # a lock has one reward everywhere, in particular in its determinized tree (a cheap filter)
+                flat = np.flatnonzero(result.reward_min == result.reward_max)
+                locks[flat] = self.locks.lock_rewards(states[np.asarray(missing)[flat]])
+            for j, k in enumerate(missing):
+                key = keys[k]
+                if key not in self._infos:
+                    self._infos[key] = _Info(rewards[j], rep_of[j], None if np.isnan(locks[j]) else float(locks[j]))
+                if steps > 1:
+                    self._heuristic[(key, depth)] = result.q[j]
+        nodes = []
+        for state, key in zip(states, keys):
+            info = self._infos[key]
+            if info.lock is not None:
+                node = _Decision(state, steps, info, [steps * info.lock] * len(info.reps), True)
+            elif steps == 1:
+                node = _Decision(state, steps, info, info.rewards[info.reps].tolist(), True)
+            else:
+                q = self._heuristic[(key, depth)][info.reps] * (steps / depth)
+                node = _Decision(state, steps, info, q.tolist(), False)
+            nodes.append(node)
+        self._nodes += len(nodes)
+        return nodes
+
+    def _node(self, state: np.ndarray, steps: int) -> _Decision:
+        level = self._graph.setdefault(steps, {})
+        key = state.tobytes()
+        node = level.get(key)
+        if node is None:
+            node = level[key] = self._make_nodes(state[None], steps)[0]
+        return node
+
+    # ------------------------------------------------------------------ chance nodes
+    def _chance(self, node: _Decision, r: int) -> _Chance:
+        action = int(node.info.reps[r])
+        dist = self.mdp.stacked_transitions.lookup(node.state, action)                 # (n, C)
+        return _Chance(dist)
+
+    def _expand(self, node: _Decision, chance: _Chance) -> bool:
+        """First outcomes of a new chance node: all of them when the successor support has at most
+        ``enumerate_outcomes`` states (the chance node is then covered and its backup exact), else ``samples`` draws.
+        True if new decision nodes were created."""
+        positive = chance.dist > 0                                                     # (n, C)
+        count = positive.sum(axis=1)
+        random = np.flatnonzero(count > 1)
+        if float(np.prod(count[random], dtype=np.float64)) > self.config["enumerate_outcomes"]:
+            return self._draw(node, chance)
+        grid = np.array(list(itertools.product(*[np.flatnonzero(positive[i]) for i in random])), dtype=self.dtype)
+        outcomes = np.repeat(chance.dist.argmax(axis=1).astype(self.dtype)[None], max(len(grid), 1), axis=0)
+        outcomes[:, random] = grid.reshape(len(outcomes), len(random))
+        return self._add_outcomes(node, chance, outcomes, [row.tobytes() for row in outcomes])
+
+    def _draw(self, node: _Decision, chance: _Chance) -> bool:
+        """Draw ``samples`` successors into the chance node's pool (each draw counted in the Monte-Carlo average);
+        True if new decision nodes were created."""
+        u = self.rng.random((int(self.config["samples"]), self.mdp.n_states))
+        nxt = np.minimum((u[:, :, None] >= chance.cdf[None]).sum(axis=2), self.cards - 1).astype(self.dtype)
+        keys = [row.tobytes() for row in nxt]
+        created = self._add_outcomes(node, chance, nxt, keys)
+        drawn = [chance.index[key] for key in keys if key in chance.index]
+        for j in drawn:
+            chance.counts[j] += 1
+        chance.draws += len(drawn)
+        chance.pool.extend(drawn)
+        return created
+
+    def _add_outcomes(self, node: _Decision, chance: _Chance, outcomes: np.ndarray, keys: list[bytes]) -> bool:
+        """Make the distinct states of ``outcomes`` (X, n) (their ``keys``) that the chance node does not have yet
+        its children, creating the decision nodes that do not exist (up to ``max_nodes``) in one batch. True if
+        new decision nodes were created."""
+        fresh: dict[bytes, int] = {}
+        for j, key in enumerate(keys):
+            if key not in chance.index and key not in fresh:
+                fresh[key] = j
+        if not fresh:
+            return False
+        level = self._graph.setdefault(node.steps - 1, {})
+        todo = [j for key, j in fresh.items() if key not in level]
+        created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
+        if created:
+            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1)):
+                level[keys[j]] = made
+        rows = outcomes[list(fresh.values())]
+        probs = chance.dist[np.arange(self.mdp.n_states)[None, :], rows].prod(axis=1)
+        for (key, _), p in zip(fresh.items(), probs.tolist()):
+            child = level.get(key)
+            if child is None:                                                          # node limit reached
+                continue
+            chance.index[key] = len(chance.children)
+            chance.children.append(child)
+            chance.probs.append(p)
+            chance.counts.append(0)
+            chance.mass += p
+        return created
+
+    def _outcome(self, node: _Decision, chance: _Chance) -> tuple[_Decision | None, bool]:
+        """The next successor to visit (None if there is none) and whether new decision nodes were created."""
+        if chance.covered:
+            open_ = [j for j, c in enumerate(chance.children) if not c.solved]
+            if len(open_) <= 1:
+                return (chance.children[open_[0]] if open_ else None), False
+            u = self.rng.random() * sum(chance.probs[j] for j in open_)
+            for j in open_:
+                u -= chance.probs[j]
+                if u < 0:
+                    break
+            return chance.children[j], False
+        created = False
+        if chance.drawn >= len(chance.pool):
+            created = self._draw(node, chance)
+            if chance.drawn >= len(chance.pool):
+                return None, created
+        j = chance.pool[chance.drawn]
+        chance.drawn += 1
+        return chance.children[j], created
+
+    # ------------------------------------------------------------------ the search
+    def _select(self, node: _Decision) -> int:
+        """UCB1 over the unsolved actions of ``node`` (PROST's rule), ties broken by the agent's generator."""
+        csolved, visits, q = node.csolved, node.visits, node.q
+        open_ = [r for r in range(len(q)) if not csolved[r]]
+        if len(open_) == 1:
+            return open_[0]
+        low = min(visits[r] for r in open_)
+        if low * _BALANCE < max(visits[r] for r in open_):
+            best = [r for r in open_ if visits[r] == low]
+        else:
+            scale = self.config["exploration"] * (abs(node.value) if node.value != 0 else 1.0)
+            log_total = math.log(node.total)
+            scores = [q[r] + scale * math.sqrt(log_total / visits[r]) for r in open_]
+            top = max(scores)
+            tol = 1e-12 * max(1.0, abs(top))
+            best = [r for r, v in zip(open_, scores) if v >= top - tol]
+        return best[0] if len(best) == 1 else best[int(self.rng.integers(len(best)))]
+
+    def _trial(self, root: _Decision) -> None:
+        path: list[tuple[_Decision, int, _Chance]] = []
+        node = root
+        while not node.solved:
+            r = self._select(node)
+            chance = node.chances[r]
+            created = False
+            if chance is None:
+                chance = node.chances[r] = self._chance(node, r)
+                created = self._expand(node, chance)
+            child, fresh = self._outcome(node, chance)
+            path.append((node, r, chance))
+            if child is None or created or fresh:
+                break
+            node = child
+        for node, r, chance in reversed(path):
+            if chance.children:
+                chance.backup()
+                node.q[r] = node.info.rewards[node.info.reps[r]] + chance.future
+            node.csolved[r] = chance.solved
+            node.visits[r] += 1
+            node.total += 1
+            node.value = max(node.q)
+            node.solved = all(node.csolved)
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        start = time.process_time()
+        for steps in [s for s in self._graph if s > steps_left]:
+            self._nodes -= len(self._graph.pop(steps))
+        root = self._node(state.astype(self.dtype), steps_left)
+        trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
+        if not trials_limit and not seconds and deadline is None:
+            raise AgentError("agent thts: trials and seconds are both 0 and the decision has no deadline")
+        trials = 0
+        while not root.solved:
+            if trials_limit and trials >= trials_limit:
+                break
+            if seconds and time.process_time() - start >= seconds:
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            self._trial(root)
+            trials += 1
+        info = root.info
+        q_all = np.asarray(root.q)[info.rep_index] - info.rewards[info.rep_of] + info.rewards
+        action = self.break_tie(q_all)
+        return Diagnostics(action=action, value=float(q_all[action]), iterations=trials, converged=root.solved,
+                           extra={"nodes": self._nodes, "heuristic_depth": self.depth, "actions": len(info.reps)})

@@ -1,0 +1,205 @@
+"""THTS against exact backward induction, its determinization heuristic and reward locks against brute force."""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+import planner.agents.thts as thts_module
+from planner.agents import AgentError, build_agent
+from planner.agents.determinization import Determinization
+from planner.agents.reward_lock import RewardLockDetector
+from planner.agents.thts import THTSAgent
+from planner.simulator import run_episode
+from tests.agents.mdps import build_mdp, expected_q, flat_model, one_variable_mdp, random_factored_mdp
+
+
+def _root_q(agent: THTSAgent, state: np.ndarray, steps: int) -> tuple[np.ndarray, bool]:
+    """Q of every flat action at the root of the last decision, and whether the root was solved."""
+    root = agent._graph[steps][np.asarray(state, dtype=agent.dtype).tobytes()]
+    info = root.info
+    return np.asarray(root.q)[info.rep_index] - info.rewards[info.rep_of] + info.rewards, root.solved
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_converges_to_the_exact_optimum_as_the_budget_grows(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=5)
+    model = flat_model(mdp)
+    steps = mdp.horizon
+    exact = expected_q(model, steps)[model.index(mdp.init_state)]
+    errors = []
+    for budget in (1, 30, 300, 3000):
+        agent = THTSAgent(mdp, trials=budget, seconds=0, seed=seed)
+        agent.reset(0)
+        action = agent.act(mdp.init_state, steps)
+        q, solved = _root_q(agent, mdp.init_state, steps)
+        errors.append(float(np.abs(q - exact).max()))
+    assert solved and errors[-1] < 1e-9
+    assert exact[action] == pytest.approx(exact.max(), abs=1e-9)
+    assert errors[0] > errors[-1]
+
+
+def test_one_variable_mdp_every_state_and_horizon() -> None:
+    rng = np.random.default_rng(11)
+    mdp = one_variable_mdp(rng, n_values=4, n_actions=3, horizon=6)
+    model = flat_model(mdp)
+    agent = THTSAgent(mdp, trials=5000, seconds=0)
+    for steps in range(1, mdp.horizon + 1):
+        agent.reset(0)
+        for x in range(4):
+            agent.act(np.array([x]), steps)
+            q, solved = _root_q(agent, np.array([x]), steps)
+            assert solved
+            np.testing.assert_allclose(q, expected_q(model, steps)[model.index([x])], atol=1e-9)
+
+
+def test_deterministic_mdp_is_solved_exactly() -> None:
+    rng = np.random.default_rng(5)
+    mdp = random_factored_mdp(rng, cardinality=(2, 2, 3, 2), n_actions=4, max_parents=3, horizon=6,
+                              deterministic=True)
+    model = flat_model(mdp)
+    agent = THTSAgent(mdp, trials=20000, seconds=0)
+    agent.reset(1)
+    agent.act(mdp.init_state, mdp.horizon)
+    q, solved = _root_q(agent, mdp.init_state, mdp.horizon)
+    assert solved
+    np.testing.assert_allclose(q, expected_q(model, mdp.horizon)[model.index(mdp.init_state)], atol=1e-9)
+
+
+def test_seeded_episodes_replay_and_seeds_matter() -> None:
+    rng = np.random.default_rng(2)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2), n_actions=4, max_parents=2, horizon=8)
+    first = run_episode(mdp, THTSAgent(mdp, trials=40, seconds=0), 7)
+    second = run_episode(mdp, THTSAgent(mdp, trials=40, seconds=0), 7)
+    np.testing.assert_array_equal(first.actions, second.actions)
+    np.testing.assert_array_equal(first.states, second.states)
+    # the agent object is reused across episodes: its caches must not change a decision
+    agent = THTSAgent(mdp, trials=40, seconds=0)
+    run_episode(mdp, agent, 3)
+    again = run_episode(mdp, agent, 7)
+    np.testing.assert_array_equal(first.actions, again.actions)
+
+
+def test_deadline_and_time_budget(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(3)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2), n_actions=4, max_parents=2, horizon=20)
+    agent = THTSAgent(mdp, trials=0, seconds=0)
+    agent.reset(0)
+    action = agent.act(mdp.init_state, 20, deadline=time.monotonic() - 1.0)
+    assert 0 <= action < mdp.n_actions and agent.last.iterations == 0
+    with pytest.raises(AgentError, match="no deadline"):
+        agent.act(mdp.init_state, 20)
+    # a clock that advances one second per reading: readings 0..5 are before the deadline, one trial after each
+    ticks = itertools.count()
+    monkeypatch.setattr(thts_module.time, "monotonic", lambda: float(next(ticks)))
+    agent.reset(0)
+    agent.act(mdp.init_state, 20, deadline=5.5)
+    assert agent.last.iterations == 6
+    cpu = itertools.count()
+    monkeypatch.setattr(thts_module.time, "process_time", lambda: float(next(cpu)))
+    timed = THTSAgent(mdp, trials=0, seconds=3.5)
+    timed.reset(0)
+    timed.act(mdp.init_state, 20)
+    assert timed.last.iterations == 3
+
+
+def test_determinization_search_is_the_determinized_backward_induction() -> None:
+    rng = np.random.default_rng(8)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    model = flat_model(mdp)
+    likeliest = np.zeros(model.P.shape)
+    for a, s in itertools.product(range(mdp.n_actions), range(len(model.states))):
+        nxt = mdp.next_distributions(model.states[s], a).argmax(axis=1)
+        likeliest[a, s, model.index(nxt)] = 1.0
+    det = Determinization(mdp)
+    states = model.states.astype(det.dtype)
+    for depth in (1, 2, 5):
+        reference = expected_q(type(model)(likeliest, model.R, model.states), depth)
+        np.testing.assert_allclose(det.search(states, depth).q, reference, atol=1e-12)
+
+
+def _reachable(mdp, state: np.ndarray) -> list[np.ndarray]:
+    model = flat_model(mdp)
+    seen, frontier = {model.index(state)}, [model.index(state)]
+    while frontier:
+        s = frontier.pop()
+        for t in np.flatnonzero(model.P[:, s].max(axis=0) > 0):
+            if int(t) not in seen:
+                seen.add(int(t))
+                frontier.append(int(t))
+    return [model.states[s] for s in sorted(seen)]
+
+
+def _absorbing_mdp(rng: np.random.Generator, deterministic: bool):
+    """x0 in {0, 1, 2}: value 2 is absorbing; x1, x2 boolean, random; the reward reads x0 (and the action where x0
+    is not 2), so every state with x0 = 2 is a lock and some states with x0 < 2 may be (random zeros)."""
+    n_a = 3
+    def table(shape: tuple[int, ...], card: int) -> np.ndarray:
+        if deterministic:
+            return np.eye(card)[rng.integers(card, size=shape)]
+        return rng.dirichlet(np.full(card, 0.5), size=shape) * (rng.random(shape + (1,)) < 0.7)
+    t0 = table((3, 2, n_a), 3)
+    t0 = np.where(t0.sum(axis=-1, keepdims=True) > 0, t0, np.eye(3)[0])
+    t0 = t0 / t0.sum(axis=-1, keepdims=True)
+    t0[2] = np.eye(3)[2]
+    t1 = table((2, 3, n_a), 2)
+    t1 = np.where(t1.sum(axis=-1, keepdims=True) > 0, t1, np.eye(2)[1])
+    t1 = t1 / t1.sum(axis=-1, keepdims=True)
+    t2 = np.eye(2)[rng.integers(2, size=(2, 2, n_a))]
+    reward = rng.normal(size=(3, n_a)) * (rng.random((3, 1)) < 0.5)
+    reward[2] = -1.0
+    return build_mdp("absorbing", [3, 2, 2], [(0, 1), (1, 0), (2, 1)], [t0, t1, t2], [((0,), reward)], n_a,
+                     [0, 0, 0], 4)
+
+
+def test_reward_locks_are_sound_and_found() -> None:
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=4,
+                                  deterministic=seed % 2 == 0) if seed < 10 else _absorbing_mdp(rng, seed % 2 == 0)
+        model = flat_model(mdp)
+        locks = RewardLockDetector(mdp).lock_rewards(model.states)
+        for state, lock in zip(model.states, locks):
+            if state[0] == 2 and mdp.name == "absorbing":
+                assert lock == -1.0
+            if np.isnan(lock):
+                continue
+            for reached in _reachable(mdp, state):
+                assert model.R[model.index(reached)] == pytest.approx(np.full(mdp.n_actions, lock))
+    # the sets only over-approximate: a lock the detector cannot prove is reported as none
+    dead = np.zeros((2, 2, 3, 2))
+    dead[0, :, :, :] = [0.5, 0.5]
+    dead[1] = [0.0, 1.0]
+    dead[0, :, 2] = [0.0, 1.0]
+    follow = np.zeros((2, 2, 3, 2))
+    follow[:, 0] = [0.3, 0.7]
+    follow[:, 1] = [0.6, 0.4]
+    follow[1] = [1.0, 0.0]
+    mdp = build_mdp("lock", [2, 2], [(0, 1), (0, 1)], [dead, follow],
+                    [((0,), np.array([[-1.0] * 3, [-5.0] * 3]))], 3, [0, 0], 5)
+    detector = RewardLockDetector(mdp)
+    np.testing.assert_array_equal(detector.lock_rewards(np.array([[1, 0], [1, 1]])), [-5.0, -5.0])
+    assert np.isnan(detector.lock_rewards(np.array([[0, 0]]))[0])
+
+
+def test_lock_states_are_solved_at_once() -> None:
+    dead = np.zeros((2, 3, 2))
+    dead[0] = [0.8, 0.2]
+    dead[1] = [0.0, 1.0]
+    mdp = build_mdp("dead", [2], [(0,)], [dead], [((0,), np.array([[0.0, -0.1, -0.2], [-1.0, -1.0, -1.0]]))],
+                    3, [1], 10)
+    agent = THTSAgent(mdp, trials=100, seconds=0)
+    agent.reset(0)
+    agent.act(np.array([1]), 10)
+    assert agent.last.iterations == 0 and agent.last.value == pytest.approx(-10.0)
+
+
+def test_options_and_registry() -> None:
+    mdp = one_variable_mdp(np.random.default_rng(1), n_values=3, n_actions=2)
+    assert isinstance(build_agent("thts", mdp, trials=3), THTSAgent)
+    with pytest.raises(AgentError, match="samples.*below the minimum"):
+        build_agent("thts", mdp, samples=0)
