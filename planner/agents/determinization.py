@@ -121,8 +121,9 @@ class Determinization:
         succ[:, :, self.independent] = self.likeliest[expansion.fixed][:, None, :]
         return succ
 
-    def search(self, states: np.ndarray, depth: int) -> SearchResult:
-        """Breadth-first search of the determinization, ``depth`` >= 1 steps from every root of ``states`` (B, n)."""
+    def _layers(self, states: np.ndarray, depth: int) -> tuple[Expansion, list[np.ndarray], list[np.ndarray]]:
+        """The roots' expansion, the rewards (U_j, N_a) of every layer j < ``depth`` and the links (U_j, N_a) from
+        layer j to the positions of the successors in layer j + 1."""
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
         layer = np.asarray(states, dtype=self.dtype)
@@ -135,6 +136,11 @@ class Determinization:
             layer = succ[first]
             expansion = self.expand(layer, transitions=j < depth - 1)
             layer_rewards.append(expansion.rewards)
+        return root_expansion, layer_rewards, layer_links
+
+    def search(self, states: np.ndarray, depth: int) -> SearchResult:
+        """Breadth-first search of the determinization, ``depth`` >= 1 steps from every root of ``states`` (B, n)."""
+        root_expansion, layer_rewards, layer_links = self._layers(states, depth)
         value = layer_rewards[-1].max(axis=1)
         low, high = layer_rewards[-1].min(axis=1), layer_rewards[-1].max(axis=1)
         q = layer_rewards[-1]
@@ -145,6 +151,18 @@ class Determinization:
             low = np.minimum(layer_rewards[j].min(axis=1), low[links].min(axis=1))
             high = np.maximum(layer_rewards[j].max(axis=1), high[links].max(axis=1))
         return SearchResult(depth=depth, expansion=root_expansion, q=q, reward_min=low, reward_max=high)
+
+    def values(self, states: np.ndarray, depth: int) -> np.ndarray:
+        """The determinized optimal values of every root of ``states`` (B, n) for 1 .. ``depth`` steps: (depth, B),
+        from one forward search (row d-1 backs up the first d layers)."""
+        _, layer_rewards, layer_links = self._layers(states, depth)
+        out = np.empty((depth, np.asarray(states).shape[0]))
+        for d in range(1, depth + 1):
+            value = layer_rewards[d - 1].max(axis=1)
+            for j in range(d - 2, -1, -1):
+                value = (layer_rewards[j] + value[layer_links[j]]).max(axis=1)
+            out[d - 1] = value
+        return out
 
     def max_depth(self, work: int, limit: int) -> int:
         """The deepest search (1 .. ``limit``) from the initial state whose expansion work, the sum over layers of

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, RewardTerm
 
 
 @dataclass(frozen=True)
@@ -198,6 +198,11 @@ class Tape:
     pis: list[np.ndarray]
     rewards: list[list[_Contraction]]
     transitions: list[list[_Contraction]]
+    final: list[_Group]
+
+    def reward_groups(self, model: ForwardModel, t: int) -> list[_Group]:
+        """The reward groups read at step ``t``: the model's, plus the final ones at the last step."""
+        return model.reward_groups + self.final if t == len(self.pis) - 1 else model.reward_groups
 
 
 class ForwardModel:
@@ -261,31 +266,40 @@ class ForwardModel:
             nxt[:, group.outputs, :group.card] = _next_of(group, _contract(group, flat, group.table), pi)
         return nxt
 
+    def final_groups(self, terms: tuple[RewardTerm, ...]) -> list[_Group]:
+        """Reward groups of extra terms read at the last step only (a leaf value, ``planner.agents.leaf``)."""
+        return _build_groups(self.mdp, [(t.parents, t.action_class, t.table) for t in terms], [0] * len(terms))
+
     # ------------------------------------------------------------------ whole lookahead
-    def rollout(self, mu0: np.ndarray, pis: list[np.ndarray]) -> np.ndarray:
+    def rollout(self, mu0: np.ndarray, pis: list[np.ndarray], final: list[_Group] | None = None) -> np.ndarray:
         """Expected accumulated reward (B,) of ``len(pis)`` decisions from ``mu0`` with action distributions ``pis``
-        (each (B|1, N_a))."""
+        (each (B|1, N_a)), plus the expected ``final`` rewards (``final_groups``) at the last decision."""
         mu = mu0
         value = np.zeros(1)
         for t, pi in enumerate(pis):
             value = value + self.expected_reward(mu, pi)
             if t + 1 < len(pis):
                 mu = self.step(mu, pi)
+        flat = _flat_marginals(mu)
+        for group in final or []:
+            value = value + _reward_of(group, _contract(group, flat, group.table), pis[-1])
         return value
 
-    def value_and_grad(self, mu0: np.ndarray, pis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Objective (B,) and its gradient (K, B, N_a) w.r.t. ``pis`` (K, B, N_a), from ``mu0`` (1, n, C)."""
-        tape = self._forward(mu0, pis)
-        values = np.sum([sum((_reward_of(g, con, tape.pis[t]) for g, con in zip(self.reward_groups, cons)),
+    def value_and_grad(self, mu0: np.ndarray, pis: np.ndarray, final: list[_Group] | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Objective (B,) and its gradient (K, B, N_a) w.r.t. ``pis`` (K, B, N_a), from ``mu0`` (1, n, C), with the
+        ``final`` reward groups at the last decision."""
+        tape = self._forward(mu0, pis, final or [])
+        values = np.sum([sum((_reward_of(g, con, tape.pis[t]) for g, con in zip(tape.reward_groups(self, t), cons)),
                              np.zeros(pis.shape[1])) for t, cons in enumerate(tape.rewards)], axis=0)
         return values, self._backward(tape)
 
-    def _forward(self, mu0: np.ndarray, pis: np.ndarray) -> Tape:
+    def _forward(self, mu0: np.ndarray, pis: np.ndarray, final: list[_Group]) -> Tape:
         k_steps, b = pis.shape[:2]
-        tape = Tape([mu0], list(pis), [], [])
+        tape = Tape([mu0], list(pis), [], [], final)
         for t in range(k_steps):
             flat, pi = _flat_marginals(tape.mus[t]), pis[t]
-            tape.rewards.append([_contract(g, flat, g.table) for g in self.reward_groups])
+            tape.rewards.append([_contract(g, flat, g.table) for g in tape.reward_groups(self, t)])
             if t + 1 == k_steps:
                 break
             nxt = np.zeros((b,) + mu0.shape[1:])
@@ -306,7 +320,7 @@ class ForwardModel:
             pi = tape.pis[t]
             b = pi.shape[0]
             d_flat = np.zeros(tape.mus[t].size) if t > 0 else None                        # (n*C*B,)
-            for group, con in zip(self.reward_groups, tape.rewards[t]):
+            for group, con in zip(tape.reward_groups(self, t), tape.rewards[t]):
                 grads[t] += con.mixed.reshape(-1, con.mixed.shape[2]).T @ group.classes.T
                 if d_flat is not None and group.parent_cards:
                     _contraction_grads(group, con, group.class_weights(pi), d_flat)

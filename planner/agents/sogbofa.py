@@ -31,6 +31,9 @@ variables driven by the same random action are treated as independent): on the p
 mixed plan scores above every deterministic one. A deterministic plan of a deterministic MDP is scored exactly.
 The gradient ascent is a local method: on small random deterministic MDPs it misses the optimal open-loop plan on a
 few percent of states, which the constant seeds and the polish reduce but do not remove (see the tests).
+
+With a leaf (option ``leaf``, ``planner.agents.leaf``) the objective adds the expected leaf value of the steps after
+the window at its last decision, in the optimization, the seeds' scores and the polish alike.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ import time
 import numpy as np
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.marginals import ForwardModel, project_simplex
 from planner.mdp import FactoredMDP
 
@@ -71,11 +75,14 @@ class SogbofaAgent(Agent):
                maximum=1.0),
         Option("restarts", int, 3, "plans optimized in parallel (warm start, uniform, then random)", minimum=1),
         Option("warm_start", bool, True, "start one restart from the previous decision's plan, shifted"),
+        LEAF_OPTION,
     )
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.model = ForwardModel(mdp)
+        self.leaf = leaf_for(self.config["leaf"], mdp)
+        self._final: list | None = None       # the leaf's final reward groups of the current decision
         self._entries = mdp.cpt_entries + sum(int(term.table.size) for term in mdp.rewards)
         self._previous: np.ndarray | None = None
 
@@ -101,7 +108,7 @@ class SogbofaAgent(Agent):
         stopped before the update limit and the deadline."""
         mu0 = self.model.point_marginals(state)
         plans = self._initial_plans(steps)
-        values, grads = self.model.value_and_grad(mu0, plans)
+        values, grads = self.model.value_and_grad(mu0, plans, self._final)
         step = np.full(plans.shape[1], float(self.config["step_size"]))
         active = np.ones(plans.shape[1], dtype=bool)
         history = [values.copy()]
@@ -116,7 +123,7 @@ class SogbofaAgent(Agent):
                 break
             move = np.where(active, step / np.where(scale > 0, scale, 1.0), 0.0)
             candidate = project_simplex(plans + move[None, :, None] * tangent)
-            new_values, new_grads = self.model.value_and_grad(mu0, candidate)
+            new_values, new_grads = self.model.value_and_grad(mu0, candidate, self._final)
             updates += 1
             better = active & (new_values > values + _SCORE_TOL * np.maximum(1.0, np.abs(values)))
             plans[:, better] = candidate[:, better]
@@ -148,7 +155,7 @@ class SogbofaAgent(Agent):
             for t in range(k_steps if positions is None else positions):
                 trial = np.repeat(plan_actions, n_a, axis=1)                            # (K, B*N_a)
                 trial[t] = np.tile(np.arange(n_a), b)
-                values = self.model.rollout(mu0, list(eye[trial])).reshape(b, n_a)
+                values = self.model.rollout(mu0, list(eye[trial]), self._final).reshape(b, n_a)
                 pick = _first_best(values, axis=1)
                 gain = values[np.arange(b), pick] > scores + _SCORE_TOL * np.maximum(1.0, np.abs(scores))
                 if gain.any():
@@ -159,12 +166,14 @@ class SogbofaAgent(Agent):
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         steps = self.lookahead_for(steps_left)
+        after = steps_left - steps
+        self._final = self.model.final_groups(self.leaf.final_rewards(after)) if self.leaf and after else None
         plans, values, updates, converged = self.optimize(state, steps, deadline)
         n_a = self.mdp.n_actions
         mu0 = self.model.point_marginals(state)
         # Seeds of the discrete polish: the rounded restarts and the N_a constant plans ("always a").
         seeds = np.concatenate([_first_best(plans, axis=2), np.tile(np.arange(n_a), (steps, 1))], axis=1)  # (K, R+N_a)
-        scores = self.model.rollout(mu0, list(np.eye(n_a)[seeds]))
+        scores = self.model.rollout(mu0, list(np.eye(n_a)[seeds]), self._final)
         # Polish budget, in table entries touched (deterministic, so decisions replay): full sweeps of every restart's
         # best seed when cheap, of the single best seed otherwise, and only the first step on the largest instances.
         work = n_a * steps * steps * self._entries

@@ -18,8 +18,10 @@ are exact (``k R``), and both are labeled solved.
 
 Backups: a decision node's value is the max of its actions' Q; a chance node's future is the partial Bellman backup
 ``sum_j p_j V_j / sum_j p_j`` over its distinct successors once they cover its whole distribution (then it is exact and
-can be solved), and the Monte-Carlo average over its draws, ``sum_j n_j V_j / sum_j n_j`` (MaxMC: each sample counted
-as drawn), while they do not. A covered chance node draws its next outcome among its unsolved successors in
+can be solved), and while they do not, the seen successors' exact share plus the Monte-Carlo average of the draws for
+the mass not seen yet, ``sum_j p_j V_j + (1 - sum_j p_j) sum_j n_j V_j / sum_j n_j`` (each draw counted as drawn, as
+in MaxMC; measured on game_of_life_1, 5 paired episodes at 0.5 s: +3.6 per episode over the plain Monte-Carlo
+average, better in every episode). A covered chance node draws its next outcome among its unsolved successors in
 proportion to their probabilities; an uncovered one takes its next pre-drawn sample. A node is solved when every
 action is; a solved root ends the decision.
 
@@ -113,12 +115,15 @@ class _Chance:
         return self.mass >= 1.0 - _COVER_TOL
 
     def backup(self) -> None:
-        """Partial Bellman backup once the successors cover the distribution, Monte-Carlo average before."""
+        """Partial Bellman backup once the successors cover the distribution; before, the seen successors' exact
+        share plus the Monte-Carlo average of the draws for the mass not seen yet."""
         if self.covered:
             self.future = sum(p * c.value for p, c in zip(self.probs, self.children)) / self.mass
             self.solved = all(c.solved for c in self.children)
         else:
-            self.future = sum(k * c.value for k, c in zip(self.counts, self.children)) / self.draws
+            values = [c.value for c in self.children]
+            mc = sum(k * v for k, v in zip(self.counts, values)) / self.draws
+            self.future = sum(p * v for p, v in zip(self.probs, values)) + (1.0 - self.mass) * mc
 
 
 class THTSAgent(Agent):

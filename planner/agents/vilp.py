@@ -25,6 +25,10 @@ set can break an invariant) that action is re-solved without invariants; an acti
 OPTIMAL (or that the deadline cut off) gets no LP value, and if no action has one the agent falls back to the
 immediate reward R(s, a). ``Diagnostics.extra`` records every such event.
 
+Leaf (option ``leaf``, ``planner.agents.leaf``): the leaf's final reward terms for the steps after the window join the
+reward factors of the LP's last slice (at lookahead 1, the immediate rewards); the leaf changes with the steps left,
+so with a leaf the model is rebuilt when they change.
+
 Deadline: first actions are solved in index order (noop first; when pruning, the previous action first and then best
 bound first); the first solve of a decision always runs to the end, later ones get the remaining time as GLOP's time limit, and no new solve starts once
 the deadline has passed.
@@ -39,9 +43,10 @@ from ortools.linear_solver import pywraplp
 from ortools.linear_solver.python import model_builder_helper as mbh
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.vilp_factors import Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, RewardTerm
 
 # Without presolve GLOP keeps its basis when only bounds change, and a re-solve starts from it (measured on
 # sysadmin_inst_mdp__1, lookahead 9: ~20 dual simplex iterations per re-solve instead of ~450 cold). Maros' initial
@@ -155,12 +160,13 @@ class VILPAgent(Agent):
 
     name = "vilp"
     options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
-               SIMPLEX_OPTION)
+               SIMPLEX_OPTION, LEAF_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
-        self._models: dict[tuple[int, bool], GlopModel] = {}
-        self._layouts: dict[bool, Layout] = {}
+        self._models: dict[tuple[int, bool, int], GlopModel] = {}
+        self._layouts: dict[tuple[bool, int], Layout] = {}
+        self.leaf = leaf_for(self.config["leaf"], mdp)
         self.last_values = np.full(mdp.n_actions, np.nan)
         self.last_bounds = np.full(mdp.n_actions, np.inf)
         self._previous_action: int | None = None
@@ -178,10 +184,10 @@ class VILPAgent(Agent):
             blocks.append(rows[tr.action_class])
         return np.concatenate(blocks, axis=1)
 
-    def immediate_rewards(self, state: np.ndarray) -> np.ndarray:
-        """``R(state, a)`` for every flat action: (N_a,)."""
+    def immediate_rewards(self, state: np.ndarray, terms: tuple[RewardTerm, ...] | None = None) -> np.ndarray:
+        """``R(state, a)`` for every flat action (or the sum of ``terms`` instead of the reward): (N_a,)."""
         total = np.zeros(self.mdp.n_actions)
-        for term in self.mdp.rewards:
+        for term in self.mdp.rewards if terms is None else terms:
             total += term.table[tuple(int(state[p]) for p in term.parents)][term.action_class]
         return total
 
@@ -193,20 +199,29 @@ class VILPAgent(Agent):
                 return False
         return True
 
-    def glop_model(self, lookahead: int, invariants: bool) -> GlopModel:
-        """The cached GLOP model for ``lookahead`` >= 2 decisions."""
-        key = (lookahead, invariants)
+    def glop_model(self, lookahead: int, invariants: bool, steps_after: int = 0) -> GlopModel:
+        """The cached GLOP model for ``lookahead`` >= 2 decisions, with the leaf value of ``steps_after`` steps at its
+        last slice (if the agent has a leaf; the leaf changes with the steps left, so only the latest leaf's models
+        are kept)."""
+        steps_after = steps_after if self.leaf is not None else 0
+        key = (lookahead, invariants, steps_after)
         if key not in self._models:
-            if invariants not in self._layouts:
-                self._layouts[invariants] = build_layout(self.mdp, invariants=invariants,
-                                                         host_rewards=self.config["host_rewards"])
-            self._models[key] = GlopModel(build_model(self.mdp, self._layouts[invariants], lookahead),
+            if steps_after:
+                for stale in [k for k in self._models if k[2] and k[2] != steps_after]:
+                    del self._models[stale]
+                for stale in [k for k in self._layouts if k[1] and k[1] != steps_after]:
+                    del self._layouts[stale]
+            if (invariants, steps_after) not in self._layouts:
+                final = self.leaf.final_rewards(steps_after) if steps_after else ()
+                self._layouts[(invariants, steps_after)] = build_layout(
+                    self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"], final_terms=final)
+            self._models[key] = GlopModel(build_model(self.mdp, self._layouts[(invariants, steps_after)], lookahead),
                                           self.config["simplex"])
         return self._models[key]
 
     # ------------------------------------------------------------------ decision
     def lp_values(self, state: np.ndarray, steps: int, deadline: float | None = None, skip_ties: bool = False,
-                  prune: bool = False) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
+                  prune: bool = False, steps_after: int = 0) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
         """LP value (N_a,) of every first action (NaN where no LP solve finished or the action was pruned) and the
         solve log; ``self.last_bounds`` (N_a,) gets the dual bounds (the value where solved, inf where unknown).
 
@@ -220,7 +235,10 @@ class VILPAgent(Agent):
         log: dict[str, float | int | str | bool] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0,
                                                     "failed_solves": 0, "invariants_dropped": False,
                                                     "deadline_hit": False, "pruned": 0}
+        steps_after = steps_after if self.leaf is not None else 0
         if steps == 1:
+            if steps_after:
+                rewards = rewards + self.immediate_rewards(state, self.leaf.final_rewards(steps_after))
             self.last_bounds = rewards.copy()
             return rewards, log
         use_inv = bool(self.config["invariants"] and self.mdp.invariants)
@@ -231,7 +249,7 @@ class VILPAgent(Agent):
         _, first, inverse = np.unique(np.column_stack([marginals, rewards]), axis=0, return_index=True,
                                       return_inverse=True)
         inverse = inverse.ravel()
-        primary = self.glop_model(steps, use_inv)
+        primary = self.glop_model(steps, use_inv, steps_after)
         used = {id(primary): primary}                 # the models this decision solved on
         log["lp_columns"], log["lp_rows"] = primary.model.n_cols, primary.model.n_rows
         if len(first) == 1 and skip_ties:
@@ -268,7 +286,7 @@ class VILPAgent(Agent):
             log["simplex_iterations"] += iters
             if status == pywraplp.Solver.INFEASIBLE and use_inv:
                 log["invariants_dropped"] = True
-                model = self.glop_model(steps, False)
+                model = self.glop_model(steps, False, steps_after)
                 used[id(model)] = model
                 status, value, iters = model.solve(marginals[a], limit)
                 log["solves"] += 1
@@ -291,7 +309,7 @@ class VILPAgent(Agent):
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         steps = self.lookahead_for(steps_left)
         values, log = self.lp_values(state, steps, deadline, skip_ties=not self.config["solve_ties"],
-                                     prune=self.config["prune"])
+                                     prune=self.config["prune"], steps_after=steps_left - steps)
         self.last_values = values
         solved = np.isfinite(values)
         if "skipped" in log:

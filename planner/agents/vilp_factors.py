@@ -26,11 +26,11 @@ keeps its plain layout (one group per assignment) when the decomposition does no
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, RewardTerm
 
 # A factor is decomposed only when its columns plus the added (w) rows fall below this fraction of its plain columns.
 # Measured (CPU seconds per decision, lookahead 9): 0.9 beats 0.5 on game_of_life_5 (1.26 vs 1.90), sysadmin_10
@@ -250,8 +250,10 @@ def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool) -
 
 
 def build_layout(mdp: FactoredMDP, invariants: bool = True, host_rewards: bool = True,
-                 compress: bool = True) -> Layout:
-    """The interior and last-slice factors of ``mdp`` (``compress``: context decomposition, exact)."""
+                 compress: bool = True, final_terms: tuple[RewardTerm, ...] = ()) -> Layout:
+    """The interior and last-slice factors of ``mdp`` (``compress``: context decomposition, exact); ``final_terms``
+    are extra reward terms of the last slice only (a leaf value, ``planner.agents.leaf``)."""
     interior = tuple(_factor(mdp, d, invariants, compress) for d in _drafts(mdp, True, host_rewards, invariants))
-    final = tuple(_factor(mdp, d, invariants, compress) for d in _drafts(mdp, False, host_rewards, invariants))
+    last = replace(mdp, rewards=mdp.rewards + tuple(final_terms)) if final_terms else mdp
+    final = tuple(_factor(last, d, invariants, compress) for d in _drafts(last, False, host_rewards, invariants))
     return Layout(interior, final, invariants)
