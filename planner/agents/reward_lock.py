@@ -12,9 +12,10 @@ have equal sums, every reachable (state, action) has that reward: a lock. An ove
 locks, never invent one. Possible sets only grow, so the fixpoint stops as soon as the reward range is not a single
 value.
 
-Every sweep is vectorized over all tables: each table's parent configurations are listed once as flat indices into
-``possible`` (n*C,) (padded with an always-true slot), a configuration is consistent when all its entries are
-possible, and the new values of each variable are a ``bincount`` over its consistent rows' supports. Instances whose
+Every sweep is vectorized over the tables and a batch of states: each table's parent configurations are listed once
+as flat indices into ``possible`` (n*C,) (padded with an always-true slot), a configuration is consistent when all its
+entries are possible, and the new values of each variable are the supports of its consistent rows. A sweep only
+revisits the transitions that read a variable whose possible values grew in the previous one. Instances whose
 tables list more than ``max_configurations`` parent configurations in total are not checked (``enabled`` is False).
 """
 
@@ -28,6 +29,9 @@ from planner.mdp import FactoredMDP
 
 _TOL = 1e-12
 DEFAULT_MAX_CONFIGURATIONS = 200_000
+_CHEAP = 64
+_EXPENSIVE_SWEEPS = 2
+_MAX_PATTERNS = 64
 
 
 def _configurations(parents: tuple[int, ...], cards: np.ndarray, n_values: int, width: int) -> np.ndarray:
@@ -60,6 +64,19 @@ class RewardLockDetector:
             support.append(np.where(padded, i * self.n_values + np.arange(self.n_values)[None, :], -1))
         self.t_configs = np.concatenate(configs)                                          # (Q_t, width)
         self.t_targets = np.concatenate(support)                                          # (Q_t, C), -1 = none
+        ends = np.cumsum([len(c) for c in configs])
+        self.t_rows = [np.arange(end - len(c), end) for c, end in zip(configs, ends)]   # each transition's configs
+        # per transition and value: its configurations that give the value a positive probability
+        self.t_value_rows = [[rows[self.t_targets[rows, v] >= 0] for v in range(self.n_values)]
+                             for rows in self.t_rows]
+        readers: list[list[int]] = [[] for _ in range(self.n)]
+        for i, tr in enumerate(mdp.transitions):
+            for p in tr.parents:
+                readers[p].append(i)
+        self.readers = [np.asarray(r, dtype=np.int64) for r in readers]
+        self.cheap = np.array([len(rows) <= _CHEAP for rows in self.t_rows], dtype=bool)
+        self._patterns: list[np.ndarray] = []            # final possible sets of the locks found so far
+        self._pattern_rewards: list[float] = []
         r_configs, r_low, r_high, r_term = [], [], [], []
         for r, term in enumerate(mdp.rewards):
             table = term.table.reshape(-1, term.table.shape[-1])
@@ -87,30 +104,80 @@ class RewardLockDetector:
         np.maximum.at(high, slot, np.broadcast_to(self.r_high, ok.shape)[ok])
         return low.reshape(b, -1).sum(axis=1), high.reshape(b, -1).sum(axis=1)
 
+    def forget(self) -> None:
+        """Drop the locks found so far (their final possible sets answer later queries at once)."""
+        self._patterns.clear()
+        self._pattern_rewards.clear()
+
+    def _sweep(self, possible: np.ndarray, active: np.ndarray, dirty: np.ndarray) -> np.ndarray:
+        """One sweep of the ``dirty`` transitions for the ``active`` rows of ``possible`` (updated in place): the
+        variables whose possible values grew, as a (len(active), n) bool array."""
+        before = possible[active]
+        # only configurations that could add a value not yet possible (for some state) are worth testing
+        missing = (~before[:, :-1]).reshape(len(active), self.n, self.n_values).any(axis=0)  # (n, C)
+        rows = np.concatenate([self.t_value_rows[i][v] for i in dirty for v in np.flatnonzero(missing[i])] +
+                              [np.zeros(0, dtype=np.int64)])
+        hit, configs = np.nonzero(before[:, self.t_configs[rows]].all(axis=2))             # consistent (state, config)
+        targets = self.t_targets[rows[configs]]                                              # (K, C)
+        keep = targets >= 0
+        after = before.copy()
+        after[np.broadcast_to(hit[:, None], targets.shape)[keep], targets[keep]] = True
+        possible[active] = after
+        return (after[:, :-1] != before[:, :-1]).reshape(len(active), self.n, self.n_values).any(axis=2)
+
+    def _readers_of(self, grew: np.ndarray) -> np.ndarray:
+        """The transitions reading any variable of ``grew`` (n,) bool."""
+        changed = np.flatnonzero(grew)
+        return np.unique(np.concatenate([self.readers[v] for v in changed])) if changed.size else changed
+
     def lock_rewards(self, states: np.ndarray) -> np.ndarray:
         """For every state of ``states`` (B, n): its per-step reward if it is a reward lock, else NaN (not a lock,
-        not provably one, or the detector is disabled for this instance)."""
+        not provably one, or the detector is disabled for this instance).
+
+        A state inside the final possible sets of a lock found before is a lock with the same reward (its reachable
+        values are inside that fixpoint), so those are answered at once. The fixpoint runs the cheap transitions
+        (at most ``_CHEAP`` parent configurations) to stability before each sweep of the expensive ones, and gives up
+        (no lock) after ``_EXPENSIVE_SWEEPS`` expensive sweeps.
+        """
         b = states.shape[0]
         out = np.full(b, np.nan)
         if not self.enabled or not b:
             return out
+        index = np.arange(self.n) * self.n_values + np.asarray(states, dtype=np.int64)      # (B, n)
+        if self._patterns:
+            inside = np.stack(self._patterns)[:, index].all(axis=2)                        # (L, B)
+            known = inside.any(axis=0)
+            out[known] = np.asarray(self._pattern_rewards)[inside.argmax(axis=0)[known]]
+        else:
+            known = np.zeros(b, dtype=bool)
         possible = np.zeros((b, self.n * self.n_values + 1), dtype=bool)
         possible[:, -1] = True
-        possible[np.arange(b)[:, None], np.arange(self.n) * self.n_values + np.asarray(states, dtype=np.int64)] = True
-        active = np.arange(b)
-        count = possible.sum(axis=1)
+        possible[np.arange(b)[:, None], index] = True
+        active = np.flatnonzero(~known)
+        dirty = np.ones(self.n, dtype=bool)                  # transitions to (re)compute, per the union of states
+        expensive_sweeps = 0
         while active.size:
             low, high = self._reward_ranges(possible[active])
             constant = high - low <= _TOL * np.maximum(1.0, np.abs(low))
-            active, low, count = active[constant], low[constant], count[constant]
+            active, low = active[constant], low[constant]
             if not active.size:
                 break
-            rows, configs = np.nonzero(possible[active][:, self.t_configs].all(axis=2))     # consistent (state, config)
-            targets = self.t_targets[configs]                                              # (K, C)
-            keep = targets >= 0
-            possible[np.broadcast_to(active[rows][:, None], targets.shape)[keep], targets[keep]] = True
-            grown = possible[active].sum(axis=1)
-            settled = grown == count
-            out[active[settled]] = low[settled]
-            active, count = active[~settled], grown[~settled]
+            cheap = np.flatnonzero(dirty & self.cheap)
+            if cheap.size:
+                grew = self._sweep(possible, active, cheap)
+                dirty[cheap] = False
+            else:
+                heavy = np.flatnonzero(dirty)
+                if not heavy.size:                           # a fixpoint with one reward everywhere: locks
+                    out[active] = low
+                    for row in possible[active[:_MAX_PATTERNS - len(self._patterns)]]:
+                        self._patterns.append(row.copy())
+                    self._pattern_rewards.extend(low[:_MAX_PATTERNS - len(self._pattern_rewards)].tolist())
+                    break
+                if expensive_sweeps == _EXPENSIVE_SWEEPS:
+                    break
+                expensive_sweeps += 1
+                grew = self._sweep(possible, active, heavy)
+                dirty[heavy] = False
+            dirty[self._readers_of(grew.any(axis=0))] = True
         return out

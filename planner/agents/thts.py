@@ -14,7 +14,9 @@ once from its next-state distribution (one vectorized draw), and every distinct 
 batched call of the heuristic: the ``d``-step value of the most-likely-outcome determinization
 (``planner.agents.determinization``), scaled to the ``k`` steps left as ``Q_d * k / d`` (PROST's IDS initialization;
 exact when ``d = k``). Nodes with one step left are exact (``max_a R``), reward locks (``planner.agents.reward_lock``)
-are exact (``k R``), and both are labeled solved.
+are exact (``k R``), and both are labeled solved. The lock fixpoint only runs on states whose determinized tree earns
+one reward and whose actions all have the same effect (in the IPPC domains every lock is such a state: a robot gone
+or at its goal).
 
 Backups: a decision node's value is the max of its actions' Q; a chance node's future is the partial Bellman backup
 ``sum_j p_j V_j / sum_j p_j`` over its distinct successors once they cover its whole distribution (then it is exact and
@@ -26,8 +28,10 @@ proportion to their probabilities; an uncovered one takes its next pre-drawn sam
 action is; a solved root ends the decision.
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
-than the current decision are dropped), and what is a pure function of a state (rewards, action representatives, the
-heuristic at each depth, reward locks) is cached across decisions and episodes, so caching never changes a decision.
+than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
+found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
+representatives, the heuristic at each depth) is cached across decisions and episodes, so caching never changes a
+decision.
 The agent's own generator draws every sample and breaks every tie, so with a trial budget (``trials``) and no time
 limit a seeded episode replays exactly. With ``seconds`` (CPU time of the process per decision) or a deadline the
 search is anytime: it stops after the trial in flight and recommends the action of largest Q at the root.
@@ -54,17 +58,16 @@ _CACHE_LIMIT = 500_000
 class _Info:
     """What a search needs of a state, a pure function of it: ``rewards`` (N_a,), ``rep_of`` (N_a,) the
     representative of each flat action, ``reps`` (R,) the representatives (sorted), ``rep_index`` (N_a,) the position
-    of each action's representative in ``reps``, and ``lock`` (the per-step reward of a reward lock, or None)."""
+    of each action's representative in ``reps``."""
 
-    __slots__ = ("rewards", "rep_of", "reps", "rep_index", "lock")
+    __slots__ = ("rewards", "rep_of", "reps", "rep_index")
 
-    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray, lock: float | None) -> None:
+    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray) -> None:
         self.rewards = rewards
         self.rep_of = rep_of
         is_rep = rep_of == np.arange(len(rep_of))
         self.reps = np.flatnonzero(is_rep)
         self.rep_index = (np.cumsum(is_rep) - 1)[rep_of]
-        self.lock = lock
 
 
 class _Decision:
@@ -159,7 +162,8 @@ class THTSAgent(Agent):
         rng = np.random.default_rng(12345)
         self._mult = rng.integers(1, 2**62, size=mdp.n_states, dtype=np.int64) | 1
         self._infos: dict[bytes, _Info] = {}
-        self._heuristic: dict[tuple[bytes, int], np.ndarray] = {}
+        self._heuristic: dict[tuple[bytes, int], tuple[np.ndarray, bool]] = {}    # q (N_a,), one reward in the tree
+        self._locks: dict[bytes, float | None] = {}
         self._graph: dict[int, dict[bytes, _Decision]] = {}
         self._nodes = 0
 
@@ -167,6 +171,9 @@ class THTSAgent(Agent):
         super().reset(seed)
         self._graph = {}
         self._nodes = 0
+        self._locks = {}
+        if self.locks is not None:
+            self.locks.forget()
 
     # ------------------------------------------------------------------ node creation
     def _representatives(self, rewards: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -195,36 +202,37 @@ class THTSAgent(Agent):
     def _make_nodes(self, states: np.ndarray, steps: int) -> list[_Decision]:
         """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic."""
         keys = [s.tobytes() for s in states]
-        depth = min(self.depth, steps)
-        missing = [j for j, key in enumerate(keys) if key not in self._infos or
-                   (steps > 1 and (key, depth) not in self._heuristic and self._infos[key].lock is None)]
+        depth = min(self.depth, steps) if steps > 1 else 1
+        missing = [j for j, key in enumerate(keys) if key not in self._infos or (key, depth) not in self._heuristic]
         if missing:
             if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
                 self._infos.clear()
                 self._heuristic.clear()
-            result = self.det.search(states[missing], depth if steps > 1 else 1)
+            result = self.det.search(states[missing], depth)
             rewards = result.expansion.rewards
             rep_of = self._representatives(rewards, result.expansion.rows)
-            locks = np.full(len(missing), np.nan)
-            if self.locks is not None:
-                # a lock has one reward everywhere, in particular in its determinized tree (a cheap filter)
-                flat = np.flatnonzero(result.reward_min == result.reward_max)
-                locks[flat] = self.locks.lock_rewards(states[np.asarray(missing)[flat]])
             for j, k in enumerate(missing):
                 key = keys[k]
                 if key not in self._infos:
-                    self._infos[key] = _Info(rewards[j], rep_of[j], None if np.isnan(locks[j]) else float(locks[j]))
-                if steps > 1:
-                    self._heuristic[(key, depth)] = result.q[j]
+                    self._infos[key] = _Info(rewards[j], rep_of[j])
+                self._heuristic[(key, depth)] = (result.q[j], bool(result.reward_min[j] == result.reward_max[j]))
+        if self.locks is not None and steps > 1:
+            # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
+            # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
+            todo = [j for j, key in enumerate(keys) if key not in self._locks and len(self._infos[key].reps) == 1
+                    and self._heuristic[(key, depth)][1]]
+            for j, value in zip(todo, self.locks.lock_rewards(states[todo]) if todo else ()):
+                self._locks[keys[j]] = None if np.isnan(value) else float(value)
         nodes = []
         for state, key in zip(states, keys):
             info = self._infos[key]
-            if info.lock is not None:
-                node = _Decision(state, steps, info, [steps * info.lock] * len(info.reps), True)
+            lock = self._locks.get(key)
+            if lock is not None:
+                node = _Decision(state, steps, info, [steps * lock] * len(info.reps), True)
             elif steps == 1:
                 node = _Decision(state, steps, info, info.rewards[info.reps].tolist(), True)
             else:
-                q = self._heuristic[(key, depth)][info.reps] * (steps / depth)
+                q = self._heuristic[(key, depth)][0][info.reps] * (steps / depth)
                 node = _Decision(state, steps, info, q.tolist(), False)
             nodes.append(node)
         self._nodes += len(nodes)
