@@ -29,6 +29,11 @@ import numpy as np
 from planner.mdp import FactoredMDP
 
 
+# The fixed cost of a search layer (about a dozen numpy calls) in units of table entries, so that a deep search over
+# tiny layers is not taken as free.
+LAYER_WORK = 2000
+
+
 def state_dtype(mdp: FactoredMDP) -> np.dtype:
     """The compact integer type of states in search structures (uint8 unless a variable has more than 256 values)."""
     return np.dtype(np.uint8) if int(mdp.cardinality.max(initial=2)) <= 256 else np.dtype(np.int32)
@@ -166,14 +171,15 @@ class Determinization:
 
     def max_depth(self, work: int, limit: int) -> int:
         """The deepest search (1 .. ``limit``) from the initial state whose expansion work, the sum over layers of
-        states x actions x (transition + reward tables), stays within ``work`` (at least depth 1)."""
+        states x actions x (transition + reward tables) plus ``LAYER_WORK`` per layer (the fixed cost of a layer's
+        numpy calls), stays within ``work`` (at least depth 1)."""
         per_state = self.mdp.n_actions * (self.mdp.n_states + len(self.mdp.rewards))
         layer = np.asarray(self.mdp.init_state, dtype=self.dtype)[None]
-        spent, depth = layer.shape[0] * per_state, 1
+        spent, depth = layer.shape[0] * per_state + LAYER_WORK, 1
         while depth < limit:
             succ = self.successors(self.expand(layer)).reshape(-1, layer.shape[1])
             layer = succ[unique_rows(succ)[0]]
-            spent += layer.shape[0] * per_state
+            spent += layer.shape[0] * per_state + LAYER_WORK
             if spent > work:
                 break
             depth += 1

@@ -47,6 +47,7 @@ import numpy as np
 
 from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
 from planner.agents.determinization import Determinization, state_dtype
+from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.mdp import FactoredMDP
 
@@ -58,9 +59,10 @@ _CACHE_LIMIT = 500_000
 class _Info:
     """What a search needs of a state, a pure function of it: ``rewards`` (N_a,), ``rep_of`` (N_a,) the
     representative of each flat action, ``reps`` (R,) the representatives (sorted), ``rep_index`` (N_a,) the position
-    of each action's representative in ``reps``."""
+    of each action's representative in ``reps``; ``rep_rewards`` and ``rep_actions`` the representatives' rewards
+    and indices as lists."""
 
-    __slots__ = ("rewards", "rep_of", "reps", "rep_index")
+    __slots__ = ("rewards", "rep_of", "reps", "rep_index", "rep_rewards", "rep_actions")
 
     def __init__(self, rewards: np.ndarray, rep_of: np.ndarray) -> None:
         self.rewards = rewards
@@ -68,6 +70,8 @@ class _Info:
         is_rep = rep_of == np.arange(len(rep_of))
         self.reps = np.flatnonzero(is_rep)
         self.rep_index = (np.cumsum(is_rep) - 1)[rep_of]
+        self.rep_rewards: list[float] = rewards[self.reps].tolist()      # plain floats for the hot loops
+        self.rep_actions: list[int] = self.reps.tolist()
 
 
 class _Decision:
@@ -146,6 +150,10 @@ class THTSAgent(Agent):
         Option("heuristic_work", int, 20_000, "expansion budget (states x actions x tables) that sets the depth of "
                "the determinization heuristic, measured once from the initial state", minimum=1),
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
+        Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search) or "
+               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first)",
+               choices=("determinized", "rollout")),
+        Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
         Option("max_nodes", int, 1_000_000, "decision nodes kept in the episode's search graph; no new node is "
                "created above it", minimum=1),
         Option("lock_detection", bool, True, "label reward locks solved (exact k * R)"),
@@ -155,7 +163,11 @@ class THTSAgent(Agent):
         super().__init__(mdp, **options)
         self.det = Determinization(mdp)
         self.locks = RewardLockDetector(mdp) if self.config["lock_detection"] else None
-        self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon))
+        if self.config["heuristic"] == "rollout":
+            self.forward = ForwardModel(mdp)
+            self.depth = min(int(self.config["rollout_depth"]), mdp.horizon)
+        else:
+            self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon))
         self.dtype = state_dtype(mdp)
         self.n_values = int(mdp.cardinality.max())
         self.cards = mdp.cardinality
@@ -166,9 +178,13 @@ class THTSAgent(Agent):
         self._locks: dict[bytes, float | None] = {}
         self._graph: dict[int, dict[bytes, _Decision]] = {}
         self._nodes = 0
+        self._exploration = float(self.config["exploration"])
+        self._uniforms: list[float] = []
+        self._next_uniform = 0
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
+        self._uniforms, self._next_uniform = [], 0
         self._graph = {}
         self._nodes = 0
         self._locks = {}
@@ -208,14 +224,20 @@ class THTSAgent(Agent):
             if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
                 self._infos.clear()
                 self._heuristic.clear()
-            result = self.det.search(states[missing], depth)
-            rewards = result.expansion.rewards
-            rep_of = self._representatives(rewards, result.expansion.rows)
+            if self.config["heuristic"] == "rollout" and depth > 1:
+                expansion = self.det.expand(states[missing])
+                q, low, high = self._rollout_q(states[missing], depth), expansion.rewards.min(axis=1), \
+                    expansion.rewards.max(axis=1)
+            else:
+                result = self.det.search(states[missing], depth)
+                expansion, q, low, high = result.expansion, result.q, result.reward_min, result.reward_max
+            rewards = expansion.rewards
+            rep_of = self._representatives(rewards, expansion.rows)
             for j, k in enumerate(missing):
                 key = keys[k]
                 if key not in self._infos:
                     self._infos[key] = _Info(rewards[j], rep_of[j])
-                self._heuristic[(key, depth)] = (result.q[j], bool(result.reward_min[j] == result.reward_max[j]))
+                self._heuristic[(key, depth)] = (q[j], bool(low[j] == high[j]))
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
@@ -230,13 +252,22 @@ class THTSAgent(Agent):
             if lock is not None:
                 node = _Decision(state, steps, info, [steps * lock] * len(info.reps), True)
             elif steps == 1:
-                node = _Decision(state, steps, info, info.rewards[info.reps].tolist(), True)
+                node = _Decision(state, steps, info, list(info.rep_rewards), True)
             else:
                 q = self._heuristic[(key, depth)][0][info.reps] * (steps / depth)
                 node = _Decision(state, steps, info, q.tolist(), False)
             nodes.append(node)
         self._nodes += len(nodes)
         return nodes
+
+    def _rollout_q(self, states: np.ndarray, depth: int) -> np.ndarray:
+        """ARollout's value (B, N_a) of every first action for ``depth`` steps from every state of ``states``."""
+        b, n_a = states.shape[0], self.mdp.n_actions
+        mu = np.zeros((b * n_a, self.mdp.n_states, self.n_values))
+        mu[np.arange(b * n_a)[:, None], np.arange(self.mdp.n_states), np.repeat(states, n_a, axis=0)] = 1.0
+        first = np.tile(np.eye(n_a), (b, 1))
+        uniform = self.forward.uniform_policy()
+        return self.forward.rollout(mu, [first] + [uniform] * (depth - 1)).reshape(b, n_a)
 
     def _node(self, state: np.ndarray, steps: int) -> _Decision:
         level = self._graph.setdefault(steps, {})
@@ -248,7 +279,7 @@ class THTSAgent(Agent):
 
     # ------------------------------------------------------------------ chance nodes
     def _chance(self, node: _Decision, r: int) -> _Chance:
-        action = int(node.info.reps[r])
+        action = node.info.rep_actions[r]
         dist = self.mdp.stacked_transitions.lookup(node.state, action)                 # (n, C)
         return _Chance(dist)
 
@@ -315,7 +346,7 @@ class THTSAgent(Agent):
             open_ = [j for j, c in enumerate(chance.children) if not c.solved]
             if len(open_) <= 1:
                 return (chance.children[open_[0]] if open_ else None), False
-            u = self.rng.random() * sum(chance.probs[j] for j in open_)
+            u = self._uniform() * sum(chance.probs[j] for j in open_)
             for j in open_:
                 u -= chance.probs[j]
                 if u < 0:
@@ -331,6 +362,14 @@ class THTSAgent(Agent):
         return chance.children[j], created
 
     # ------------------------------------------------------------------ the search
+    def _uniform(self) -> float:
+        """The next uniform of a block drawn from the agent's generator (one numpy call per 4096 draws)."""
+        if self._next_uniform == len(self._uniforms):
+            self._uniforms = self.rng.random(4096).tolist()
+            self._next_uniform = 0
+        self._next_uniform += 1
+        return self._uniforms[self._next_uniform - 1]
+
     def _select(self, node: _Decision) -> int:
         """UCB1 over the unsolved actions of ``node`` (PROST's rule), ties broken by the agent's generator."""
         csolved, visits, q = node.csolved, node.visits, node.q
@@ -341,13 +380,14 @@ class THTSAgent(Agent):
         if low * _BALANCE < max(visits[r] for r in open_):
             best = [r for r in open_ if visits[r] == low]
         else:
-            scale = self.config["exploration"] * (abs(node.value) if node.value != 0 else 1.0)
+            scale = self._exploration * (abs(node.value) if node.value != 0 else 1.0)
             log_total = math.log(node.total)
-            scores = [q[r] + scale * math.sqrt(log_total / visits[r]) for r in open_]
+            sqrt = math.sqrt
+            scores = [q[r] + scale * sqrt(log_total / visits[r]) for r in open_]
             top = max(scores)
             tol = 1e-12 * max(1.0, abs(top))
             best = [r for r, v in zip(open_, scores) if v >= top - tol]
-        return best[0] if len(best) == 1 else best[int(self.rng.integers(len(best)))]
+        return best[0] if len(best) == 1 else best[int(self._uniform() * len(best))]
 
     def _trial(self, root: _Decision) -> None:
         path: list[tuple[_Decision, int, _Chance]] = []
@@ -367,7 +407,7 @@ class THTSAgent(Agent):
         for node, r, chance in reversed(path):
             if chance.children:
                 chance.backup()
-                node.q[r] = node.info.rewards[node.info.reps[r]] + chance.future
+                node.q[r] = node.info.rep_rewards[r] + chance.future
             node.csolved[r] = chance.solved
             node.visits[r] += 1
             node.total += 1
@@ -382,14 +422,18 @@ class THTSAgent(Agent):
         trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
         if not trials_limit and not seconds and deadline is None:
             raise AgentError("agent thts: trials and seconds are both 0 and the decision has no deadline")
-        trials = 0
+        trials, next_check = 0, 0
         while not root.solved:
             if trials_limit and trials >= trials_limit:
                 break
-            if seconds and time.process_time() - start >= seconds:
-                break
             if deadline is not None and time.monotonic() >= deadline:
                 break
+            if seconds and trials >= next_check:
+                # the process clock is a slow system call: read it again after about a quarter of the time left
+                used = time.process_time() - start
+                if used >= seconds:
+                    break
+                next_check = trials + max(1, int(0.25 * (seconds - used) * trials / used)) if trials and used else 1
             self._trial(root)
             trials += 1
         info = root.info
