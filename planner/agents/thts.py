@@ -39,6 +39,7 @@ search is anytime: it stops after the trial in flight and recommends the action 
 
 from __future__ import annotations
 
+import gc
 import itertools
 import math
 import time
@@ -159,6 +160,12 @@ class THTSAgent(Agent):
         Option("lock_detection", bool, True, "label reward locks solved (exact k * R)"),
     )
 
+    presets = {
+        # the competition configuration (planner.agents.PRESETS["competition"]), chosen by evaluation: see the
+        # README's competition section for the measurements
+        "competition": {"seconds": 0.9},
+    }
+
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.det = Determinization(mdp)
@@ -179,6 +186,7 @@ class THTSAgent(Agent):
         self._graph: dict[int, dict[bytes, _Decision]] = {}
         self._nodes = 0
         self._exploration = float(self.config["exploration"])
+        self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
 
@@ -217,6 +225,7 @@ class THTSAgent(Agent):
 
     def _make_nodes(self, states: np.ndarray, steps: int) -> list[_Decision]:
         """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic."""
+        started = time.perf_counter()
         keys = [s.tobytes() for s in states]
         depth = min(self.depth, steps) if steps > 1 else 1
         missing = [j for j, key in enumerate(keys) if key not in self._infos or (key, depth) not in self._heuristic]
@@ -258,6 +267,8 @@ class THTSAgent(Agent):
                 node = _Decision(state, steps, info, q.tolist(), False)
             nodes.append(node)
         self._nodes += len(nodes)
+        self._created += len(nodes)
+        self._init_seconds += time.perf_counter() - started
         return nodes
 
     def _rollout_q(self, states: np.ndarray, depth: int) -> np.ndarray:
@@ -414,14 +425,9 @@ class THTSAgent(Agent):
             node.value = max(node.q)
             node.solved = all(node.csolved)
 
-    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
-        start = time.process_time()
-        for steps in [s for s in self._graph if s > steps_left]:
-            self._nodes -= len(self._graph.pop(steps))
-        root = self._node(state.astype(self.dtype), steps_left)
-        trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
-        if not trials_limit and not seconds and deadline is None:
-            raise AgentError("agent thts: trials and seconds are both 0 and the decision has no deadline")
+    def _search(self, root: _Decision, start: float, deadline: float | None, trials_limit: int,
+                seconds: float) -> int:
+        """Trials from ``root`` until it is solved or a limit is reached; the number of trials."""
         trials, next_check = 0, 0
         while not root.solved:
             if trials_limit and trials >= trials_limit:
@@ -436,8 +442,30 @@ class THTSAgent(Agent):
                 next_check = trials + max(1, int(0.25 * (seconds - used) * trials / used)) if trials and used else 1
             self._trial(root)
             trials += 1
+        return trials
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        start = time.process_time()
+        for steps in [s for s in self._graph if s > steps_left]:
+            self._nodes -= len(self._graph.pop(steps))
+        self._created, self._init_seconds = 0, 0.0
+        root = self._node(state.astype(self.dtype), steps_left)
+        trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
+        if not trials_limit and not seconds and deadline is None:
+            raise AgentError("agent thts: trials and seconds are both 0 and the decision has no deadline")
+        # The graph has no reference cycles (nodes point to children only), so reference counting frees it; the
+        # cyclic collector's full passes over it cost up to a third of a second each (traffic_inst_mdp__1), so it is
+        # paused while the search runs.
+        collecting = gc.isenabled()
+        gc.disable()
+        try:
+            trials = self._search(root, start, deadline, trials_limit, seconds)
+        finally:
+            if collecting:
+                gc.enable()
         info = root.info
         q_all = np.asarray(root.q)[info.rep_index] - info.rewards[info.rep_of] + info.rewards
         action = self.break_tie(q_all)
         return Diagnostics(action=action, value=float(q_all[action]), iterations=trials, converged=root.solved,
-                           extra={"nodes": self._nodes, "heuristic_depth": self.depth, "actions": len(info.reps)})
+                           extra={"nodes": self._nodes, "new_nodes": self._created, "init_seconds": self._init_seconds,
+                                  "heuristic_depth": self.depth, "actions": len(info.reps)})
