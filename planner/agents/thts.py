@@ -428,23 +428,40 @@ class THTSAgent(Agent):
     def _search(self, root: _Decision, start: float, deadline: float | None, trials_limit: int,
                 seconds: float) -> int:
         """Trials from ``root`` until it is solved or a limit is reached; the number of trials."""
-        trials, next_check = 0, 0
+        trials, next_check, wall_check = 0, 0, 0.0
         while not root.solved:
             if trials_limit and trials >= trials_limit:
                 break
-            if deadline is not None and time.monotonic() >= deadline:
+            wall = time.monotonic()
+            if deadline is not None and wall >= deadline:
                 break
-            if seconds and trials >= next_check:
-                # the process clock is a slow system call: read it again after about a quarter of the time left
+            if seconds and (trials >= next_check or wall >= wall_check):
+                # The process clock is a slow system call: read it again after about a quarter of the CPU time left,
+                # as estimated from the trials so far, or once that much wall time passed (CPU time <= wall time,
+                # so the budget is never overrun by more than a quarter of what was left when trials slow down).
                 used = time.process_time() - start
                 if used >= seconds:
                     break
-                next_check = trials + max(1, int(0.25 * (seconds - used) * trials / used)) if trials and used else 1
+                left = seconds - used
+                next_check = trials + max(1, int(0.25 * left * trials / used)) if trials and used else trials + 1
+                wall_check = wall + 0.25 * left
             self._trial(root)
             trials += 1
         return trials
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        # The graph has no reference cycles (nodes point to children only), so reference counting frees it; the
+        # cyclic collector's full passes over it cost up to a third of a second each (traffic_inst_mdp__1), so it is
+        # paused while the agent decides.
+        collecting = gc.isenabled()
+        gc.disable()
+        try:
+            return self._decide_now(state, steps_left, deadline)
+        finally:
+            if collecting:
+                gc.enable()
+
+    def _decide_now(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         start = time.process_time()
         for steps in [s for s in self._graph if s > steps_left]:
             self._nodes -= len(self._graph.pop(steps))
@@ -453,16 +470,7 @@ class THTSAgent(Agent):
         trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
         if not trials_limit and not seconds and deadline is None:
             raise AgentError("agent thts: trials and seconds are both 0 and the decision has no deadline")
-        # The graph has no reference cycles (nodes point to children only), so reference counting frees it; the
-        # cyclic collector's full passes over it cost up to a third of a second each (traffic_inst_mdp__1), so it is
-        # paused while the search runs.
-        collecting = gc.isenabled()
-        gc.disable()
-        try:
-            trials = self._search(root, start, deadline, trials_limit, seconds)
-        finally:
-            if collecting:
-                gc.enable()
+        trials = self._search(root, start, deadline, trials_limit, seconds)
         info = root.info
         q_all = np.asarray(root.q)[info.rep_index] - info.rewards[info.rep_of] + info.rewards
         action = self.break_tie(q_all)
