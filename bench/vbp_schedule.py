@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from client.evaluate import episode_seed
-from client.leaderboard import ippc2011_floors
+from client.results.leaderboard import ippc2011_floors
+from client.results.runs import episode_seed
 from planner.agents import agent_class, build_agent
 from planner.agents.base import resolve_options
 from planner.rddl import catalog
@@ -46,18 +46,31 @@ from common import instance_names
 
 @dataclass(frozen=True)
 class Config:
-    """A named agent configuration: ``options`` as given (strings); ``key`` names its fully resolved configuration
-    (every option's value, so a change of the agent's defaults never reuses episodes of the old ones)."""
+    """A named agent configuration: ``options`` as given (strings); ``config`` its fully resolved options (every
+    option's value, so a change of the agent's defaults never reuses episodes of the old ones)."""
 
     name: str
     agent: str
     options: dict[str, str]
 
     @property
-    def key(self) -> str:
+    def config(self) -> dict[str, Any]:
         config = resolve_options(agent_class(self.agent), self.options)
         config.pop("lookahead", None)
-        return f"{self.agent}{json.dumps(config, sort_keys=True, separators=(',', ':'))}"
+        return config
+
+    @property
+    def key(self) -> str:
+        return f"{self.agent}{json.dumps(self.config, sort_keys=True, separators=(',', ':'))}"
+
+    def plays(self, key: str) -> bool:
+        """Whether a cached record's ``key`` is this configuration: the same agent and the same value of every
+        option both name (an option added since takes its default, which reproduces the old behaviour)."""
+        agent, brace, text = key.partition("{")
+        if agent != self.agent:
+            return False
+        cached, config = json.loads(brace + text), self.config
+        return all(cached[k] == config[k] for k in cached.keys() & config.keys())
 
 
 def parse_config(text: str) -> Config:
@@ -115,6 +128,7 @@ def main() -> None:
                         "(default: the first)")
     parser.add_argument("--cache", type=Path, default=Path("results/vbp_schedule.jsonl"))
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--report", action="store_true", help="only report what the cache holds, play nothing")
     args = parser.parse_args()
     configs = [parse_config(c) for c in args.config] or [parse_config("defaults:")]
     baseline = args.baseline or configs[0].name
@@ -126,20 +140,22 @@ def main() -> None:
     if args.cache.exists():
         for line in args.cache.read_text().splitlines():
             rec = json.loads(line)
-            cache[rec["config"], rec["lookahead"], rec["instance"], rec["episode"]] = rec
+            for cfg in configs:
+                if cfg.plays(rec["config"]):
+                    cache[cfg.key, rec["lookahead"], rec["instance"], rec["episode"]] = rec
     todo = []
     for cfg in configs:
         for inst in instances:
             for e in range(args.episodes):
                 if (cfg.key, args.lookahead, inst, e) not in cache:
                     todo.append((cfg, inst, e, episode_seed(args.seed, inst, e)))
-    if todo:
+    if todo and not args.report:
         print(f"{len(todo)} episodes to play ({len(cache)} cached)", flush=True)
         args.cache.parent.mkdir(parents=True, exist_ok=True)
         jobs = [(cfg.agent, cfg.options, args.lookahead, inst, e, seed) for cfg, inst, e, seed in todo]
         with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool, \
                 args.cache.open("a") as out:
-            for (cfg, inst, e, seed), rec in zip(todo, pool.map(play, jobs)):
+            for (cfg, inst, e, seed), rec in zip(todo, pool.map(play, jobs), strict=True):
                 rec = {"config": cfg.key, "lookahead": args.lookahead, "instance": inst, "episode": e,
                        "seed": seed, **rec}
                 cache[cfg.key, args.lookahead, inst, e] = rec
@@ -169,7 +185,7 @@ def report(configs: list[Config], baseline: str, instances: list[str], episodes:
                 continue
             m, se = mean_se([r["return"] for r in rows])
             means[cfg.name] = m
-            pairs = [r["return"] - b["return"] for r, b in zip(recs[cfg.name], recs[base.name])
+            pairs = [r["return"] - b["return"] for r, b in zip(recs[cfg.name], recs[base.name], strict=True)
                      if r is not None and b is not None]
             dm, dse = mean_se(pairs)
             cpu = [c for r in rows for c in r["cpu"]]

@@ -25,16 +25,18 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal, TypeGuard, overload
 
 import numpy as np
+
+from planner.errors import IPPCError
 
 SCHEMA = 1
 DEFAULT_MAX_PAYLOAD = 4 * 1024 * 1024
 _MAX_SHOWN = 80
 
 
-class ProtocolError(ValueError):
+class ProtocolError(IPPCError, ValueError):
     """A message is malformed; ``field`` names the offending field (``None`` for the message as a whole)."""
 
     def __init__(self, message: str, field: str | None = None) -> None:
@@ -48,10 +50,15 @@ def _show(value: Any) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- field readers
-def _is_int(value: Any) -> bool:
+def _is_int(value: Any) -> TypeGuard[int]:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+@overload
+def _req_str(obj: Mapping[str, Any], name: str, *, optional: Literal[False] = False,
+             max_len: int | None = None) -> str: ...
+@overload
+def _req_str(obj: Mapping[str, Any], name: str, *, optional: bool, max_len: int | None = None) -> str | None: ...
 def _req_str(obj: Mapping[str, Any], name: str, *, optional: bool = False, max_len: int | None = None) -> str | None:
     value = obj.get(name)
     if value is None and optional:
@@ -63,6 +70,10 @@ def _req_str(obj: Mapping[str, Any], name: str, *, optional: bool = False, max_l
     return value
 
 
+@overload
+def _req_int(obj: Mapping[str, Any], name: str, *, minimum: int, optional: Literal[False] = False) -> int: ...
+@overload
+def _req_int(obj: Mapping[str, Any], name: str, *, minimum: int, optional: bool) -> int | None: ...
 def _req_int(obj: Mapping[str, Any], name: str, *, minimum: int, optional: bool = False) -> int | None:
     value = obj.get(name)
     if value is None and optional:
@@ -395,4 +406,4 @@ def state_vector(state: Mapping[str, Any] | Sequence[Any], state_names: Sequence
 
 def action_mapping(action_fluents: Sequence[str], row: np.ndarray) -> dict[str, bool]:
     """The action fluent -> bool mapping of one row ``(n_action_fluents,)`` of ``FactoredMDP.actions``."""
-    return {name: bool(on) for name, on in zip(action_fluents, row)}
+    return {name: bool(on) for name, on in zip(action_fluents, row, strict=True)}

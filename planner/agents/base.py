@@ -12,16 +12,17 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
 
+from planner.errors import IPPCError
 from planner.mdp import FactoredMDP
 
 
-class AgentError(ValueError):
+class AgentError(IPPCError, ValueError):
     """Bad agent name, option or input; the message names the problem."""
 
 

@@ -66,7 +66,6 @@ from planner.agents.vbp_graph import VBPGraph
 from planner.agents.vbp_kernels import Messages, VBPKernel
 from planner.mdp import FactoredMDP
 
-
 READOUT_WINDOW = 10  # readout=best_recent: the number of last outer iterations (sweep schedule) compared
 
 
@@ -102,6 +101,8 @@ class VBPAgent(Agent):
                "forward sweeps over the slices, each slice solved in an inner loop", choices=("flood", "sweep")),
         Option("inner_iterations", int, 1, "flood: message updates per eps step; sweep: at most this many updates "
                "per slice solve", minimum=1),
+        Option("step_tol", float, 0.0, "flood: an eps step also ends once no message changes by more than this "
+               "(0: every step lasts inner_iterations updates)", minimum=0.0),
         Option("inner_tol", float, 0.01, "sweep: a slice solve stops once its messages change by at most this "
                "(summed, log units)", minimum=0.0),
         Option("iterations", int, 40, "flood: maximum number of message updates per decision; sweep: maximum "
@@ -152,26 +153,30 @@ class VBPAgent(Agent):
         if self.config["schedule"] == "sweep":
             return self._plan_sweep(state, steps, deadline)
         cfg = self.config
-        warm = cfg["warm_start"] and self._previous is not None
-        if warm:
-            msg = self.kernel.shifted(self._previous, state, steps)
+        previous = self._previous if cfg["warm_start"] else None
+        warm = previous is not None
+        if previous is not None:
+            msg = self.kernel.shifted(previous, state, steps)
             first_step = cfg["anneal"]
         else:
             msg = self.kernel.initial(state, steps)
             first_step = 0
-        inner = cfg["inner_iterations"]
+        inner, step_tol = cfg["inner_iterations"], cfg["step_tol"]
         final_step = 0 if self.maxent else cfg["anneal"]
         converged = False
-        tau = self.temperature(first_step)
-        for it in range(cfg["iterations"]):
-            step = first_step + it // inner
+        step, in_step = first_step, 0
+        tau = self.temperature(step)
+        for _ in range(cfg["iterations"]):
             tau = self.temperature(step)
             delta = self.kernel.iterate(msg, tau, cfg["damping"])
+            in_step += 1
             if step >= final_step and delta <= cfg["tol"]:
                 converged = True
                 break
             if deadline is not None and time.monotonic() >= deadline:
                 break
+            if in_step >= inner or (step_tol > 0 and delta <= step_tol):
+                step, in_step = step + 1, 0
         msg.extra["warm"] = float(warm)
         return msg, tau, converged
 
@@ -182,8 +187,10 @@ class VBPAgent(Agent):
         summed change of the slice messages is at most ``tol``. ``readout=best_recent`` keeps, of the last
         ``READOUT_WINDOW`` outer iterations at the final eps, the one whose value is highest."""
         cfg, kernel = self.config, self.kernel
-        warm = cfg["warm_start"] and self._previous is not None
-        msg = kernel.shifted(self._previous, state, steps) if warm else kernel.initial(state, steps, sweep=True)
+        previous = self._previous if cfg["warm_start"] else None
+        warm = previous is not None
+        msg = (kernel.shifted(previous, state, steps) if previous is not None
+               else kernel.initial(state, steps, sweep=True))
         assert msg.B is not None
         first_step = cfg["anneal"] if warm else 0
         final_step = 0 if self.maxent else cfg["anneal"]

@@ -241,7 +241,9 @@ class VBPKernel:
             if grp.coupled and T > 0 and grp.span != "last":
                 n = min(T, old_T - 1)
                 if n > 0:
-                    fresh.mu[gi][:, :n] = previous.mu[gi][:, 1:n + 1]
+                    new_mu, old_mu = fresh.mu[gi], previous.mu[gi]
+                    assert new_mu is not None and old_mu is not None  # coupled groups carry action messages
+                    new_mu[:, :n] = old_mu[:, 1:n + 1]
         return fresh
 
     # ---------------------------------------------------------------------------------------------- pieces
@@ -263,7 +265,7 @@ class VBPKernel:
     def _action_totals(self, mu: list[np.ndarray | None], lookahead: int) -> np.ndarray:
         """(K, N_a) Tot(a): the sum of every coupled factor's message to the action of its slice."""
         tot = np.zeros((lookahead, self.graph.n_actions))
-        for grp, lay, m in zip(self.graph.groups, self._layouts, mu):
+        for grp, lay, m in zip(self.graph.groups, self._layouts, mu, strict=True):
             if m is not None and m.shape[1] > 0:
                 t0, T = grp.slices(lookahead)
                 tot[t0:t0 + T] += m.transpose(1, 0, 2).reshape(T, -1) @ lay.class_map.T
@@ -300,6 +302,7 @@ class VBPKernel:
             source = tot if msg.B is None else msg.B
             B = source[grp.members, t0 + 1:t0 + T + 1, :grp.card]                               # (G, T, card)
             table_in = lay.table_in32 if dtype == np.float32 else lay.table_in
+            assert table_in is not None  # transition groups have their tables
             logQ_trans = self._work(gi, "Q", (G, T, C, P), dtype)
             if self.maxent:
                 np.matmul(B.astype(dtype), table_in, out=logQ_trans.reshape(G, T, C * P))
@@ -322,7 +325,9 @@ class VBPKernel:
             logQ = np.broadcast_to(lay.potential[:, None].astype(dtype), (G, T, C, P))
         logmb = self._work(gi, "logmb", (G, T, P))
         if grp.coupled:
-            cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - msg.mu[gi][:, span.offset:span.offset + T]
+            mu = msg.mu[gi]
+            assert mu is not None  # coupled groups carry action messages
+            cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - mu[:, span.offset:span.offset + T]
             logqc = np.add(logQ, cavity[..., None].astype(dtype), out=self._work(gi, "Z", (G, T, C, P), dtype))
             logqc /= tau                                                                     # Z = (logQ + n) / tau
             top = logqc.max(axis=2, keepdims=True, out=self._work(gi, "top", (G, T, 1, P), dtype))
@@ -389,6 +394,7 @@ class VBPKernel:
         """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1 (the
         value's read-out; otherwise, in an update, ``loc.logQ_trans`` is overwritten)."""
         lay = self._layouts[gi]
+        assert loc.logQ_trans is not None  # a transition group's update keeps its transition part
         L = self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type) if normalized else loc.logQ_trans
         if self.maxent:
             np.copyto(L, loc.AQ)
@@ -479,9 +485,11 @@ class VBPKernel:
                     change += float(np.abs(new - msg.nu[grp.edges, t])[valid[grp.parents.reshape(-1)]].sum())
                     msg.nu[grp.edges, t] = new
                 if prop.mu is not None:
+                    mu = msg.mu[prop.group]
+                    assert mu is not None  # only coupled groups propose action messages
                     new_mu = prop.mu[:, 0]
-                    change += float(np.abs(new_mu - msg.mu[prop.group][:, off]).sum())
-                    msg.mu[prop.group][:, off] = new_mu
+                    change += float(np.abs(new_mu - mu[:, off]).sum())
+                    mu[:, off] = new_mu
                 if prop.F is not None and F_next is not None:
                     F_next[grp.members, :grp.card] = prop.F[:, 0]
             updates += 1
@@ -526,6 +534,7 @@ class VBPKernel:
                 continue
             t0, T = span.t0, span.T
             loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
+            assert loc.logqc is not None  # _local keeps log q(c | p) by default
             logq_p = loc.A - _lse(loc.A, -1)[..., None]                           # (G, T, P)
             q_p = np.exp(logq_p)
             q_pc = q_p[:, :, None, :].astype(loc.logqc.dtype) * np.exp(loc.logqc)  # (G, T, C, P)

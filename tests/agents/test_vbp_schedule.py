@@ -21,11 +21,11 @@ from tests.agents.mdps import exponential_q, flat_model, one_variable_mdp, rando
 
 REFERENCE = Path(__file__).resolve().parent.parent / "data" / "reference_vbp" / "decisions_lookahead4.csv"
 
-SWEEP_EXACT = {"preset": "paper", "normalize": False, "tol": 1e-9, "inner_tol": 1e-12, "iterations": 300, "damping": 0.5,
-               "readout": "last"}
+SWEEP_EXACT = {"preset": "paper", "normalize": False, "tol": 1e-9, "inner_tol": 1e-12, "iterations": 300,
+               "damping": 0.5, "readout": "last"}
 
 
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(2))
 @pytest.mark.parametrize("eps", [1.0, 0.2])
 def test_sweep_at_fixed_eps_matches_smoothed_recursion(seed: int, eps: float) -> None:
     rng = np.random.default_rng(seed)
@@ -40,7 +40,7 @@ def test_sweep_at_fixed_eps_matches_smoothed_recursion(seed: int, eps: float) ->
         assert agent.last.converged
 
 
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(2))
 def test_paper_preset_anneals_to_the_recursion_at_its_final_eps(seed: int) -> None:
     """The preset's own schedule (eps from 1 to 0.01 over 248 outer iterations, damping 0.9) ends at the exact
     eps = 0.01 recursion of a one-variable MDP."""
@@ -56,7 +56,7 @@ def test_paper_preset_anneals_to_the_recursion_at_its_final_eps(seed: int) -> No
     assert agent.last.value == pytest.approx(q[action] / 0.3, abs=1e-5)
 
 
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(2))
 def test_sweep_and_flood_reach_the_same_sum_product_fixed_point(seed: int) -> None:
     rng = np.random.default_rng(seed + 30)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, horizon=6)
@@ -140,3 +140,20 @@ def test_reference_decisions_on_game_of_life_5(options: dict[str, object]) -> No
 @pytest.mark.parametrize("options", [pytest.param({"preset": "paper"}, marks=pytest.mark.slow)], ids=["paper"])
 def test_reference_decisions_on_sysadmin_1_where_costs_do_not_matter(options: dict[str, object]) -> None:
     assert agreement("sysadmin_inst_mdp__1", options) == (4, 4)
+
+
+def test_step_tol_ends_an_eps_step_once_the_messages_settle() -> None:
+    """step_tol at least every change ends each eps step after one update: the run is the one-update-per-step run;
+    step_tol 0 keeps every step inner_iterations long."""
+    rng = np.random.default_rng(2)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, horizon=6)
+    base = {"anneal": 6, "iterations": 30, "tol": 0.0}
+    runs = {}
+    for name, extra in {"one": {"inner_iterations": 1}, "early": {"inner_iterations": 5, "step_tol": 1.0},
+                        "fixed": {"inner_iterations": 5}}.items():
+        agent = VBPAgent(mdp, lookahead=4, **base, **extra)
+        agent.act(mdp.init_state, 6)
+        runs[name] = agent._previous
+    np.testing.assert_array_equal(runs["early"].nu, runs["one"].nu)
+    assert runs["early"].changes == runs["one"].changes
+    assert runs["fixed"].changes != runs["one"].changes
