@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.arguments import add_agent_arguments, agent_options, load_instance
+from client.commands.arguments import add_agent_arguments, load_instance, selected_agent
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,8 +20,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_agents(args: argparse.Namespace) -> int:
-    from planner.agents import agent_class, agent_names
+    from planner.agents import PRESETS, agent_class, agent_names
 
+    if args.name in PRESETS:
+        preset = PRESETS[args.name]
+        settings = ", ".join(f"{k}={v}" for k, v in preset.options.items())
+        print(f"preset {preset.name}: {preset.help}\n    agent {preset.agent}, {settings}")
+        return 0
     for name in [args.name] if args.name else agent_names():
         cls = agent_class(name)
         doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
@@ -34,6 +39,10 @@ def run_agents(args: argparse.Namespace) -> int:
         for preset, values in sorted(cls.presets.items()):
             settings = ", ".join(f"{k}={v}" for k, v in values.items())
             print(f"    preset={preset}: {settings}")
+    if not args.name:
+        for preset in sorted(PRESETS.values(), key=lambda p: p.name):
+            settings = ", ".join(f"{k}={v}" for k, v in preset.options.items())
+            print(f"preset {preset.name} (--preset {preset.name}): agent {preset.agent}, {settings}: {preset.help}")
     return 0
 
 
@@ -41,14 +50,15 @@ def run_plan(args: argparse.Namespace) -> int:
     from planner.agents import build_agent
 
     mdp = load_instance(args.instance)
-    agent = build_agent(args.agent, mdp, **agent_options(args))
+    name, options = selected_agent(args)
+    agent = build_agent(name, mdp, **options)
     agent.reset(0)
     steps_left = args.steps_left if args.steps_left is not None else mdp.horizon
     action = agent.act(mdp.init_state, steps_left)
     diag = agent.last
     value = "n/a" if diag.value is None else f"{diag.value:.4f}"
     print(f"instance   {mdp.name} (steps left {steps_left})")
-    print(f"agent      {args.agent} {agent.config}")
+    print(f"agent      {name} {agent.config}")
     print(f"action     {action}: {mdp.action_name(action)}")
     print(f"value      {value}")
     print(f"iterations {diag.iterations} (converged: {diag.converged})")

@@ -12,11 +12,32 @@ if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
 
 
-def add_agent_arguments(p: argparse.ArgumentParser, default_agent: str) -> None:
+def add_agent_arguments(p: argparse.ArgumentParser, default_agent: str | None) -> None:
     """The agent selection arguments shared by every command that builds an agent."""
-    p.add_argument("--agent", default=default_agent, help=f"agent name (default {default_agent}; see 'ippc agents')")
+    default = f"default {default_agent}" if default_agent else "default: the daemon's default agent"
+    p.add_argument("--agent", default=default_agent, help=f"agent name ({default}; see 'ippc agents')")
+    add_preset_argument(p)
     p.add_argument("--lookahead", type=int, help="lookahead in decisions (planners only)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="agent option (repeatable)")
+
+
+def add_preset_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", metavar="NAME", help="a named configuration, an agent and its options, instead of "
+                   "--agent (e.g. competition; see 'ippc agents'); --option values override its options")
+
+
+def selected_agent(args: argparse.Namespace) -> tuple[str | None, dict[str, Any]]:
+    """The agent (None: the daemon's default) and its options: ``--preset`` resolved to its agent and options
+    (overridden by ``--option``), else ``--agent`` with the ``--option`` values."""
+    options = agent_options(args)
+    preset = getattr(args, "preset", None)
+    if not preset:
+        return args.agent, options
+    from planner.agents import PRESETS, resolve_agent
+
+    if preset not in PRESETS:
+        raise UsageError(f"--preset {preset!r}: presets are {', '.join(sorted(PRESETS)) or 'none'}")
+    return resolve_agent(preset, options)
 
 
 def agent_options(args: argparse.Namespace) -> dict[str, Any]:

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from client.commands.arguments import agent_options
+from client.commands.arguments import add_preset_argument, selected_agent
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -30,11 +30,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--local", action="store_true", help="plan in this process instead of on the planner daemon")
     p.add_argument("--agent", default=None,
                    help="agent name (default: the daemon's default agent; vbp with --local; see 'ippc agents')")
+    add_preset_argument(p)
     p.add_argument("--lookahead", type=int, help="lookahead in decisions (planners only)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="agent option (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="agent seed; round r is played with seed SEED+r (default 0)")
     p.add_argument("--step-seconds", type=float, default=None,
-                   help="planning seconds per decision (default: the server's time left over the decisions left)")
+                   help="planning seconds per decision (default: the server's time left, minus a safety margin, over "
+                        "the decisions left)")
+    p.add_argument("--session-seconds", type=float, default=None,
+                   help="the session's time limit, counted here from the connection, for servers that report no "
+                        "time left (pyRDDLGym's; the IPPC 2011 rule: 1080 for 30 rounds)")
     p.add_argument("--reply-timeout", type=float, default=60.0,
                    help="seconds to wait for each server message (default 60)")
     p.add_argument("--transcript", metavar="FILE",
@@ -45,23 +50,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def check_agent(agent: str, options: dict[str, object]) -> None:
-    """``AgentError`` for an unknown agent, an undeclared option or a bad option value."""
-    from planner.agents import AgentError, agent_class
+    """``AgentError`` for an unknown agent, an undeclared option, an unknown preset or a bad option value."""
+    from planner.agents import agent_class
+    from planner.agents.base import resolve_options
 
-    declared = {opt.name: opt for opt in agent_class(agent).options}
-    for key, value in options.items():
-        if key not in declared:
-            raise AgentError(f"agent {agent}: unknown option {key}; options are {', '.join(sorted(declared))}")
-        declared[key].parse(value)
+    resolve_options(agent_class(agent), options)
 
 
-def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Player]:
-    """The ``make_player`` callback for ``play_session`` chosen by the command line."""
+def make_player_factory(args: argparse.Namespace, made: list[Player] | None = None
+                        ) -> Callable[[SessionInfo], Player]:
+    """The ``make_player`` callback for ``play_session`` chosen by the command line (the player it makes is
+    appended to ``made``)."""
     from client.rddlsim import players
 
-    options = agent_options(args)
-    local_agent: str = args.agent or "vbp"
-    agent: str | None = local_agent if args.local else args.agent
+    chosen, options = selected_agent(args)
+    local_agent: str = chosen or "vbp"
+    agent: str | None = local_agent if args.local else chosen
     if args.local:  # bad agent names and options fail before the server starts counting time
         check_agent(local_agent, options)
 
@@ -70,15 +74,19 @@ def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Pla
         print(f"session {info.session_id}: {info.num_rounds} rounds of {info.instance}, task from {source}",
               flush=True)
         if agent == "noop" and not options:
-            return players.noop_player(info)
-        if args.local:
-            return players.local_player(players.compile_task(info), local_agent, options, seed=args.seed,
-                                        step_seconds=args.step_seconds)
-        from server.config import DEFAULT_ENDPOINT
+            player = players.noop_player(info)
+        elif args.local:
+            player = players.local_player(players.compile_task(info), local_agent, options, seed=args.seed,
+                                          step_seconds=args.step_seconds, session_seconds=args.session_seconds)
+        else:
+            from server.config import DEFAULT_ENDPOINT
 
-        return players.daemon_player(info, endpoint=args.endpoint or DEFAULT_ENDPOINT, agent=agent,
-                                     options=options, seed=args.seed, step_seconds=args.step_seconds,
-                                     client_name=args.client_name)
+            player = players.daemon_player(info, endpoint=args.endpoint or DEFAULT_ENDPOINT, agent=agent,
+                                           options=options, seed=args.seed, step_seconds=args.step_seconds,
+                                           client_name=args.client_name, session_seconds=args.session_seconds)
+        if made is not None:
+            made.append(player)
+        return player
 
     return make_player
 
@@ -91,8 +99,9 @@ def run_compete(args: argparse.Namespace) -> int:
     for name in ("reply_timeout", "connect_timeout"):
         if not getattr(args, name) > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive")
-    if args.step_seconds is not None and not args.step_seconds > 0:
-        raise UsageError("--step-seconds must be positive")
+    for name in ("step_seconds", "session_seconds"):
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive")
 
     shown: list[RoundResult] = []
 
@@ -112,9 +121,16 @@ def run_compete(args: argparse.Namespace) -> int:
             print(f"warning: the server's total {result.total_reward:g} differs from the sum of its round rewards "
                   f"{result.round_total:g}", file=sys.stderr)
 
+    made: list[Player] = []
+
+    def show_time() -> None:
+        summary = made[0].summary() if made else ""
+        if summary:
+            print(f"time: {summary}")
+
     transcript = open(args.transcript, "w", encoding="utf-8") if args.transcript else None  # noqa: SIM115
     try:
-        result = play_session(address, args.instance, make_player_factory(args), client_name=args.client_name,
+        result = play_session(address, args.instance, make_player_factory(args, made), client_name=args.client_name,
                               framing=args.framing, connect_timeout=args.connect_timeout,
                               reply_timeout=args.reply_timeout, on_round=show_round, transcript=transcript)
     except RDDLSimError as exc:
@@ -123,10 +139,12 @@ def run_compete(args: argparse.Namespace) -> int:
             for r in partial.rounds[len(shown):]:
                 show_round(r)
             show_total(partial)
+        show_time()
         print(f"ippc: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     finally:
         if transcript is not None:
             transcript.close()
     show_total(result)
+    show_time()
     return 0

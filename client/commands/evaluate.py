@@ -28,7 +28,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "agent. Each finished episode is stored at once, so rerunning the same command "
                                    "resumes where it stopped. An agent that raises fails only its episode (stored "
                                    "with the error); the exit status is then 1.")
-    p.add_argument("--agents", default=DEFAULT_AGENTS, help=f"comma-separated agents (default {DEFAULT_AGENTS})")
+    p.add_argument("--agents", default=None, help=f"comma-separated agents or presets (default {DEFAULT_AGENTS}, or "
+                   "none with --preset)")
+    p.add_argument("--preset", action="append", default=[], metavar="NAME",
+                   help="also evaluate this named configuration (repeatable; e.g. competition, see 'ippc agents'); "
+                        "its options take --option NAME.KEY=VALUE")
     p.add_argument("--instances", required=True, metavar="SPEC",
                    help="ippc2011, a domain (sysadmin), DOMAIN:1-10, DOMAIN:1,3, ippc2011:1 (instance 1 of every "
                         "domain), full names, .npz files; "
@@ -83,7 +87,13 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from client.results.runs import code_version, parse_agent_options, parse_int_list, run_specs
     from client.results.store import Store
 
-    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
+    from planner.agents import PRESETS
+
+    unknown = [name for name in args.preset if name not in PRESETS]
+    if unknown:
+        raise UsageError(f"--preset {unknown[0]!r}: presets are {', '.join(sorted(PRESETS)) or 'none'}")
+    listed = args.agents if args.agents is not None else ("" if args.preset else DEFAULT_AGENTS)
+    agents = [a.strip() for a in listed.split(",") if a.strip()] + list(args.preset)
     if not agents:
         raise UsageError("--agents: give at least one agent")
     specs = run_specs(agents, parse_int_list(args.lookahead, "--lookahead"), parse_agent_options(args.option, agents))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.arguments import add_agent_arguments, agent_options, load_instance
+from client.commands.arguments import add_agent_arguments, load_instance, selected_agent
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,7 +28,8 @@ def run_play(args: argparse.Namespace) -> int:
     from client.daemon.play import play
 
     mdp = load_instance(args.instance)
-    agent_label = args.agent or "the daemon's default agent"
+    agent, options = selected_agent(args)
+    agent_label = args.preset or agent or "the daemon's default agent"
 
     def show(e: int, played) -> None:
         ep = played.episode
@@ -40,8 +41,8 @@ def run_play(args: argparse.Namespace) -> int:
               f"{','.join(dict.fromkeys(played.planners))}{extra}", flush=True)
 
     print(f"{mdp.name}: {args.episodes} episodes, {agent_label}, via {args.endpoint}")
-    report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=args.agent,
-                  options=agent_options(args), planner_id=args.planner_id, timeout=args.timeout,
+    report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=agent,
+                  options=options, planner_id=args.planner_id, timeout=args.timeout,
                   zenoh_config=args.zenoh_config, reconnect_seconds=args.reconnect,
                   step_seconds=args.step_seconds, on_episode=show)
     mean, se = report.mean_se()

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from client.commands.arguments import add_agent_arguments, agent_options, load_instance
+from client.commands.arguments import add_agent_arguments, load_instance, selected_agent
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -103,7 +103,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
     mdp = load_instance(args.instance)
-    agent = build_agent(args.agent, mdp, **agent_options(args))
+    name, options = selected_agent(args)
+    agent = build_agent(name, mdp, **options)
     returns, seconds = [], []
     for e in range(args.episodes):
         episode = run_episode(mdp, agent, args.seed + e)
@@ -115,6 +116,6 @@ def run_simulate(args: argparse.Namespace) -> int:
     se = 0.0 if math.isnan(se) else se  # one episode: no spread to report
     seconds.sort()
     median = seconds[len(seconds) // 2]
-    print(f"{mdp.name} {args.agent}: {mean:.3f} ± {se:.3f} over {args.episodes} episodes "
+    print(f"{mdp.name} {args.preset or name}: {mean:.3f} ± {se:.3f} over {args.episodes} episodes "
           f"(median decision {median * 1000:.2f} ms)")
     return 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.arguments import add_agent_arguments, agent_options
+from client.commands.arguments import add_agent_arguments, selected_agent
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,9 +48,9 @@ def run_serve(args: argparse.Namespace) -> int:
     from server.daemon import serve
 
     cfg, settings = load_config(args.config, listen=args.listen, connect=args.connect, mode=args.mode)
-    options = agent_options(args)
+    agent, options = selected_agent(args)
     settings = settings.with_overrides(
-        agent=args.agent, options=options or None, workers=args.workers, planner_id=args.planner_id,
+        agent=agent, options=options or None, workers=args.workers, planner_id=args.planner_id,
         step_seconds=args.step_seconds, session_ttl=args.session_ttl, shutdown_grace=args.shutdown_grace,
         log_file=args.log_file, mdp_files=args.mdp)
     return serve(settings, cfg)

@@ -75,7 +75,8 @@ class Player:
     ``state_fluents``: the ground state fluents the task has (a sent fluent outside it is an error; one the server
     omits takes ``state_defaults[name]``, and is an error if that default is unknown). ``action_fluents`` and
     ``max_nondef_actions`` validate the decider's answers before they are sent. ``horizon``: decisions per round.
-    ``start_round(round_num, rounds_left)`` is called before each round, ``close()`` after the session.
+    ``start_round(round_num, rounds_left)`` is called before each round, ``close()`` after the session;
+    ``summary()`` describes its time use (per-step budgets, decision times, time left) in one line.
     """
 
     decide: Decider
@@ -86,6 +87,7 @@ class Player:
     max_nondef_actions: int | None = None
     start_round: Callable[[int, int], None] = lambda round_num, rounds_left: None
     close: Callable[[], None] = lambda: None
+    summary: Callable[[], str] = lambda: ""
 
 
 @dataclass(frozen=True)

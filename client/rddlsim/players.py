@@ -2,8 +2,9 @@
 
 Each factory returns a ``client.rddlsim.Player`` whose ``decide(state, steps_left, time_left)`` maps the state
 fluents to the true action fluents. The per-decision budget from the server's ``time-left`` (the whole session's
-time, in rddlsim) is the time left shared evenly over the decisions still to play in the session, unless an
-explicit ``step_seconds`` is given (see ``_Budget``).
+time, in rddlsim; or ``session_seconds`` counted here when the server reports none) is the time left, minus a safety
+margin, shared evenly over the decisions still to play in the session, unless an explicit ``step_seconds`` is given
+(see ``_Budget``). Agents are anytime: a decision returns by its deadline.
 """
 
 from __future__ import annotations
@@ -45,32 +46,72 @@ def compile_task(info: SessionInfo) -> FactoredMDP:
     return compile_text(info.task.domain_text, info.task.instance_text, source=f"session-init of {info.instance}")
 
 
-class _Budget:
-    """Planning time from the server's ``time-left``, which in rddlsim covers every decision left in the session.
+# Held back from the session's time left when sharing it over the decisions left: a fraction of it and a constant
+# (compiling, the connection, replies in flight), so that decisions that overrun their share a little never make the
+# session run out of time.
+SAFETY_FRACTION = 0.05
+SAFETY_SECONDS = 2.0
 
-    ``round_share`` is the part of it for the ``steps_left`` decisions left in this round (the session time shared
-    evenly over the decisions left in the session); ``seconds`` is one decision's part, or ``step_seconds`` if fixed.
+
+class _Budget:
+    """Planning time from the session's time left, shared evenly over the decisions left in the session.
+
+    The time left is the server's ``time-left`` (in rddlsim it covers every decision left in the session) or, when
+    the server reports none (pyRDDLGym's server), ``session_seconds`` minus the time since the player was made.
+    ``round_share`` is the part of it, minus the safety margin, for the ``steps_left`` decisions left in this round;
+    ``seconds`` is one decision's part, or ``step_seconds`` if fixed. Every budget given and every decision's
+    duration are recorded for ``summary``.
     """
 
-    def __init__(self, horizon: int, step_seconds: float | None) -> None:
+    def __init__(self, horizon: int, step_seconds: float | None, session_seconds: float | None = None) -> None:
         self.horizon = horizon
         self.step_seconds = step_seconds
+        self.session_seconds = session_seconds
+        self.started = time.monotonic()
         self.rounds_after = 0
+        self.budgets: list[float] = []
+        self.durations: list[float] = []
+        self.last_time_left: float | None = None
+
+    def time_left(self, reported: float | None) -> float | None:
+        if reported is None and self.session_seconds is not None:
+            reported = self.session_seconds - (time.monotonic() - self.started)
+        if reported is not None:
+            self.last_time_left = reported
+        return reported
 
     def round_share(self, steps_left: int, time_left: float | None) -> float | None:
+        time_left = self.time_left(time_left)
         if time_left is None:
             return None
-        return max(0.0, time_left) * steps_left / (steps_left + self.rounds_after * self.horizon)
+        usable = max(0.0, time_left * (1.0 - SAFETY_FRACTION) - SAFETY_SECONDS)
+        return usable * steps_left / (steps_left + self.rounds_after * self.horizon)
 
     def seconds(self, steps_left: int, time_left: float | None) -> float | None:
+        share = self.round_share(steps_left, time_left)
         if self.step_seconds is not None:
             return self.step_seconds
-        share = self.round_share(steps_left, time_left)
         return None if share is None else share / steps_left
+
+    def record(self, budget: float | None, duration: float) -> None:
+        if budget is not None:
+            self.budgets.append(budget)
+        self.durations.append(duration)
+
+    def summary(self) -> str:
+        """Per-step budgets, decision times and the time left at the last decision, in one line."""
+        def spread(values: list[float]) -> str:
+            return f"median {np.median(values):.3f} s (min {min(values):.3f}, max {max(values):.3f})"
+        parts = [f"{len(self.durations)} decisions {spread(self.durations)}"] if self.durations else []
+        if self.budgets:
+            parts.append(f"per-step budget {spread(self.budgets)}")
+        if self.last_time_left is not None:
+            parts.append(f"time left at the last decision {self.last_time_left:.1f} s")
+        return "; ".join(parts)
 
 
 def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = None, *, seed: int = 0,
-                 step_seconds: float | None = None) -> Player:
+                 step_seconds: float | None = None, session_seconds: float | None = None) -> Player:
     """An agent from ``planner.agents.build_agent`` run in this process on ``mdp``.
 
     Before round ``r`` the agent is reset with seed ``seed + r``. States are converted with ``mdp.state_names``
@@ -81,7 +122,7 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
     if np.any(mdp.cardinality != 2):
         raise UsageError(f"{mdp.name} has multi-valued state variables; the competition bridge plays boolean tasks")
     built = build_agent(agent, mdp, **(options or {}))
-    budget = _Budget(mdp.horizon, step_seconds)
+    budget = _Budget(mdp.horizon, step_seconds, session_seconds)
 
     def start_round(round_num: int, rounds_left: int) -> None:
         built.reset(seed + round_num)
@@ -90,17 +131,19 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
     def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
         vector = np.fromiter((state[name] for name in mdp.state_names), dtype=np.int64, count=mdp.n_states)
         seconds = budget.seconds(steps_left, time_left)
-        index = built.act(vector, min(steps_left, mdp.horizon), None if seconds is None else time.monotonic() + seconds)
+        start = time.monotonic()
+        index = built.act(vector, min(steps_left, mdp.horizon), None if seconds is None else start + seconds)
+        budget.record(seconds, time.monotonic() - start)
         return {name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[index], strict=True)}
 
     return Player(decide=decide, horizon=mdp.horizon, state_fluents=frozenset(mdp.state_names),
                   action_fluents=frozenset(mdp.action_fluents), max_nondef_actions=mdp.max_nondef_actions,
-                  start_round=start_round)
+                  start_round=start_round, summary=budget.summary)
 
 
 def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, options: dict[str, Any] | None = None,
                   seed: int = 0, step_seconds: float | None = None, client_name: str | None = None,
-                  timeout: float = 30.0) -> Player:
+                  timeout: float = 30.0, session_seconds: float | None = None) -> Player:
     """An agent on the planner daemon behind ``endpoint`` (``client.daemon.session.PlannerSession``).
 
     The daemon compiles the session's task text; before round ``r`` the episode is started with seed ``seed + r``.
@@ -114,7 +157,7 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
                              agent=agent, options=dict(options or {}), step_seconds=step_seconds,
                              client_name=client_name, timeout=timeout)
     step = [0]
-    budget = _Budget(session.horizon, None)
+    budget = _Budget(session.horizon, None, session_seconds)
 
     def start_round(round_num: int, rounds_left: int) -> None:
         session.start_episode(seed + round_num)
@@ -123,9 +166,13 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
 
     def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
         share = budget.round_share(steps_left, time_left)
+        start = time.monotonic()
         reply = session.act(step[0], state, min(steps_left, session.horizon), share)
+        budget.record(step_seconds if step_seconds is not None else None if share is None else share / steps_left,
+                      time.monotonic() - start)
         step[0] += 1
         return {name: bool(value) for name, value in reply.action.items()}
 
     return Player(decide=decide, horizon=session.horizon, state_fluents=frozenset(session.state_names),
-                  action_fluents=frozenset(session.action_fluents), start_round=start_round, close=session.close)
+                  action_fluents=frozenset(session.action_fluents), start_round=start_round, close=session.close,
+                  summary=budget.summary)

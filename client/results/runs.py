@@ -30,10 +30,10 @@ class RunSpec:
 def takes_protocol_lookahead(agent: str) -> bool:
     """Whether ``agent`` is a lookahead planner (declares the shared ``LOOKAHEAD_OPTION``) and so runs once per
     ``--lookahead``. noop and random declare none; exact declares its own (default: the whole horizon) and runs once."""
-    from planner.agents import agent_class
+    from planner.agents import agent_class, resolve_agent
     from planner.agents.base import LOOKAHEAD_OPTION
 
-    return any(opt == LOOKAHEAD_OPTION for opt in agent_class(agent).options)
+    return any(opt == LOOKAHEAD_OPTION for opt in agent_class(resolve_agent(agent)[0]).options)
 
 
 def parse_agent_options(items: Iterable[str], agents: Iterable[str]) -> dict[str, dict[str, str]]:
@@ -58,28 +58,27 @@ def run_specs(agents: Iterable[str], lookaheads: Iterable[int],
               options: dict[str, dict[str, str]] | None = None) -> list[RunSpec]:
     """The runs of an evaluation: one per lookahead for lookahead planners, a single one for the others.
 
-    Options are parsed by the agents' declarations (unknown ones are an ``AgentError``); the run key keeps only the
-    options that differ from their defaults, as sorted JSON, so ``vbp.seed=0`` and no option name the same run.
+    A name is an agent or a preset (``planner.agents.PRESETS``: its agent with its options). Options are parsed by
+    the agent's declarations (unknown ones are an ``AgentError``); the run key keeps only the options that differ
+    from their defaults (and from the agent preset named by ``preset``, which it keeps), as sorted JSON, so
+    ``vbp.seed=0`` and no option name the same run.
     """
-    from planner.agents import agent_class
+    from planner.agents import agent_class, resolve_agent
+    from planner.agents.base import canonical_options, resolve_options
 
     lookaheads = list(lookaheads)
     specs: list[RunSpec] = []
-    for agent in dict.fromkeys(agents):
-        declared = {opt.name: opt for opt in agent_class(agent).options}
-        given = (options or {}).get(agent, {})
-        unknown = sorted(set(given) - set(declared))
-        if unknown:
-            from planner.agents import AgentError
-            raise AgentError(f"agent {agent}: unknown option(s) {', '.join(unknown)}; options are "
-                             f"{', '.join(sorted(declared)) or 'none'}")
-        parsed = {name: declared[name].parse(value) for name, value in given.items()}
-        canonical = json.dumps({k: v for k, v in sorted(parsed.items()) if v != declared[k].default},
-                               sort_keys=True, separators=(",", ":"))
-        base_config = {name: parsed.get(name, opt.default) for name, opt in sorted(declared.items())}
+    for name in dict.fromkeys(agents):
+        agent, given = resolve_agent(name, (options or {}).get(name, {}))
+        cls = agent_class(agent)
+        config = resolve_options(cls, given)
+        parsed = {key: config[key] for key in given}
+        canonical = json.dumps(canonical_options(cls, given), sort_keys=True, separators=(",", ":"))
+        base_config = dict(sorted(config.items()))
         if takes_protocol_lookahead(agent):
+            declared = {opt.name: opt for opt in cls.options}
             if not lookaheads:
-                raise UsageError(f"agent {agent} plans with a lookahead: give at least one with --lookahead")
+                raise UsageError(f"agent {name} plans with a lookahead: give at least one with --lookahead")
             for la in dict.fromkeys(lookaheads):
                 value = declared["lookahead"].parse(la)
                 specs.append(RunSpec(RunKey(agent, canonical, value), {**parsed, "lookahead": value},

@@ -14,3 +14,16 @@ def test_agents_lists_options_and_presets(capsys: pytest.CaptureFixture[str]) ->
     for opt in agent_class("vbp").options:
         assert f"    {opt.name} ({opt.type.__name__}, default {opt.default!r}" in out
     assert "preset=paper: schedule=sweep, iterations=500" in out
+
+
+def test_agents_lists_the_named_presets(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["agents"]) == 0
+    assert "preset competition (--preset competition): agent thts, preset=competition" in capsys.readouterr().out
+    assert main(["agents", "competition"]) == 0
+    assert capsys.readouterr().out.startswith("preset competition: the configuration we enter into IPPC")
+    assert main(["plan", "sysadmin_inst_mdp__1", "--preset", "competition", "--option", "trials=5",
+                 "--option", "seconds=0"]) == 0
+    out = capsys.readouterr().out
+    assert "agent      thts {" in out and "'preset': 'competition'" in out and "iterations 5 " in out
+    assert main(["plan", "sysadmin_inst_mdp__1", "--preset", "nope"]) == 2
+    assert "--preset 'nope': presets are competition" in capsys.readouterr().err

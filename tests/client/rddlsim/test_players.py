@@ -7,8 +7,11 @@ import time
 import numpy as np
 import pytest
 
+from client.rddlsim import players
 from client.rddlsim.bridge import SessionInfo
 from client.rddlsim.players import (
+    SAFETY_FRACTION,
+    SAFETY_SECONDS,
     _Budget,
     compile_task,
     daemon_player,
@@ -53,10 +56,26 @@ def test_local_player_decides_like_the_agent_on_the_same_vector(sysadmin: Factor
 def test_budget_shares_the_session_time_over_the_decisions_left() -> None:
     budget = _Budget(horizon=40, step_seconds=None)
     budget.rounds_after = 2
-    assert budget.seconds(10, 90.0) == pytest.approx(90.0 / (10 + 2 * 40))
-    assert budget.round_share(10, 90.0) == pytest.approx(10 * 90.0 / (10 + 2 * 40))
-    assert budget.seconds(10, None) is None and budget.seconds(10, -5.0) == 0.0
+    usable = 90.0 * (1 - SAFETY_FRACTION) - SAFETY_SECONDS
+    assert budget.seconds(10, 90.0) == pytest.approx(usable / (10 + 2 * 40))
+    assert budget.round_share(10, 90.0) == pytest.approx(10 * usable / (10 + 2 * 40))
+    assert budget.seconds(10, None) is None and budget.seconds(10, -5.0) == 0.0 and budget.seconds(1, 1.0) == 0.0
     assert _Budget(horizon=40, step_seconds=0.25).seconds(10, 90.0) == 0.25
+
+
+def test_budget_counts_the_session_time_itself_when_the_server_reports_none(monkeypatch: pytest.MonkeyPatch) -> None:
+    now = [100.0]
+    monkeypatch.setattr(players.time, "monotonic", lambda: now[0])
+    budget = _Budget(horizon=40, step_seconds=None, session_seconds=1080.0)
+    budget.rounds_after = 29
+    now[0] += 80.0                                   # 80 s of the session spent
+    usable = 1000.0 * (1 - SAFETY_FRACTION) - SAFETY_SECONDS
+    assert budget.seconds(40, None) == pytest.approx(usable / (30 * 40))
+    assert budget.seconds(40, 500.0) == pytest.approx((500.0 * (1 - SAFETY_FRACTION) - SAFETY_SECONDS) / 1200)
+    budget.record(0.5, 0.4)
+    budget.record(0.7, 0.6)
+    assert budget.summary() == ("2 decisions median 0.500 s (min 0.400, max 0.600); per-step budget median 0.600 s "
+                                "(min 0.500, max 0.700); time left at the last decision 500.0 s")
 
 
 class FakePlannerSession:
@@ -99,7 +118,8 @@ def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch: p
                                "agent": "vbp", "options": {"lookahead": 4}, "step_seconds": None,
                                "client_name": "me", "timeout": 3.0})
     assert start == ("start", 9) and closed == ("close",)
-    assert first == ("act", 0, 40, pytest.approx(80.0 * 40 / (40 + 40))) and second == ("act", 1, 39, None)
+    usable = 80.0 * (1 - SAFETY_FRACTION) - SAFETY_SECONDS
+    assert first == ("act", 0, 40, pytest.approx(usable * 40 / (40 + 40))) and second == ("act", 1, 39, None)
     assert player.state_fluents == frozenset(("running(c1)", "running(c2)")) and player.horizon == 40
 
 
@@ -122,13 +142,14 @@ def test_local_player_passes_a_deadline_from_the_time_left(sysadmin: FactoredMDP
     player.start_round(1, 1)  # one more round after this one
     state = {name: True for name in sysadmin.state_names}
     before = time.monotonic()
-    player.decide(state, 40, 8.0)  # 8 s for 40 + 40 decisions
+    player.decide(state, 40, 40.0)  # 40 s, less the safety margin, for 40 + 40 decisions
     after = time.monotonic()
+    share = (40.0 * (1 - SAFETY_FRACTION) - SAFETY_SECONDS) / 80
     player.decide(state, 40, None)
     fixed = local_player(sysadmin, "probe", step_seconds=0.5)
     fixed.decide(state, 40, None)
     first, unknown, explicit = ProbeAgent.deadlines
-    assert before + 0.1 <= first <= after + 0.1 and unknown is None
+    assert before + share <= first <= after + share and unknown is None
     assert explicit is not None and explicit - time.monotonic() <= 0.5
 
 

@@ -369,7 +369,7 @@ def test_compete_command_rejects_bad_arguments(capsys: pytest.CaptureFixture[str
     assert "unknown agent 'nope'" in capsys.readouterr().err
     assert main(["compete", "--server", "127.0.0.1:1", "--instance", "x", "--local", "--agent", "random",
                  "--option", "depth=3"]) == 2
-    assert "agent random: unknown option depth; options are seed" in capsys.readouterr().err
+    assert "agent random: unknown option(s) depth; options are seed" in capsys.readouterr().err
     assert main(["compete", "--server", "127.0.0.1:1", "--instance", "x", "--local", "--agent", "arollout",
                  "--lookahead", "0"]) == 2
     assert "option lookahead: 0 is below the minimum 1" in capsys.readouterr().err

@@ -51,3 +51,12 @@ def test_int_lists() -> None:
     assert parse_int_list("4, 9", "--lookahead") == [4, 9]
     with pytest.raises(ValueError, match="--lookahead 'four': expected comma-separated integers"):
         parse_int_list("four", "--lookahead")
+
+
+def test_a_preset_runs_as_its_agent_named_by_the_preset() -> None:
+    spec, = run_specs(["competition"], [4, 9], parse_agent_options(["competition.trials=50"], ["competition"]))
+    assert spec.key.agent == "thts" and spec.key.lookahead == 0
+    assert spec.key.options == '{"preset":"competition","trials":50}'
+    assert spec.config["preset"] == "competition" and spec.config["trials"] == 50
+    plain, = run_specs(["thts"], [], parse_agent_options(["thts.preset=competition"], ["thts"]))
+    assert plain.key == run_specs(["competition"], [])[0].key
