@@ -22,9 +22,10 @@ import time
 
 import numpy as np
 
-from common import instance_names, random_trajectory
 from planner.agents import build_agent
 from planner.rddl import catalog
+
+from common import instance_names, random_trajectory
 
 
 def main() -> int:

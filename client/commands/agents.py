@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.arguments import add_agent_arguments, load_instance, selected_agent
+from client.commands.arguments import add_agent_arguments, load_instance, local_agent
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,13 +36,13 @@ def run_agents(args: argparse.Namespace) -> int:
                               f", <= {opt.maximum:g}" if opt.maximum is not None else "",
                               f", one of {'/'.join(map(str, opt.choices))}" if opt.choices else ""])
             print(f"    {opt.name} ({opt.type.__name__}, default {opt.default!r}{bounds}): {opt.help}")
-        for preset, values in sorted(cls.presets.items()):
+        for own, values in sorted(cls.presets.items()):
             settings = ", ".join(f"{k}={v}" for k, v in values.items())
-            print(f"    preset={preset}: {settings}")
+            print(f"    preset={own}: {settings}")
     if not args.name:
-        for preset in sorted(PRESETS.values(), key=lambda p: p.name):
-            settings = ", ".join(f"{k}={v}" for k, v in preset.options.items())
-            print(f"preset {preset.name} (--preset {preset.name}): agent {preset.agent}, {settings}: {preset.help}")
+        for named in sorted(PRESETS.values(), key=lambda p: p.name):
+            settings = ", ".join(f"{k}={v}" for k, v in named.options.items())
+            print(f"preset {named.name} (--preset {named.name}): agent {named.agent}, {settings}: {named.help}")
     return 0
 
 
@@ -50,7 +50,7 @@ def run_plan(args: argparse.Namespace) -> int:
     from planner.agents import build_agent
 
     mdp = load_instance(args.instance)
-    name, options = selected_agent(args)
+    name, options = local_agent(args)
     agent = build_agent(name, mdp, **options)
     agent.reset(0)
     steps_left = args.steps_left if args.steps_left is not None else mdp.horizon

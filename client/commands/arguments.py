@@ -26,6 +26,14 @@ def add_preset_argument(p: argparse.ArgumentParser) -> None:
                    "--agent (e.g. competition; see 'ippc agents'); --option values override its options")
 
 
+def local_agent(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
+    """``selected_agent`` for commands that build the agent here (so one must be named)."""
+    agent, options = selected_agent(args)
+    if agent is None:
+        raise UsageError("give --agent or --preset")
+    return agent, options
+
+
 def selected_agent(args: argparse.Namespace) -> tuple[str | None, dict[str, Any]]:
     """The agent (None: the daemon's default) and its options: ``--preset`` resolved to its agent and options
     (overridden by ``--option``), else ``--agent`` with the ``--option`` values."""

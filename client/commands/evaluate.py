@@ -86,7 +86,6 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from client.results.instances import parse_instance_spec
     from client.results.runs import code_version, parse_agent_options, parse_int_list, run_specs
     from client.results.store import Store
-
     from planner.agents import PRESETS
 
     unknown = [name for name in args.preset if name not in PRESETS]

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from client.commands.arguments import add_agent_arguments, load_instance, selected_agent
+from client.commands.arguments import add_agent_arguments, load_instance, local_agent
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -103,7 +103,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
     mdp = load_instance(args.instance)
-    name, options = selected_agent(args)
+    name, options = local_agent(args)
     agent = build_agent(name, mdp, **options)
     returns, seconds = [], []
     for e in range(args.episodes):

@@ -28,7 +28,6 @@ import numpy as np
 
 from planner.mdp import FactoredMDP
 
-
 # The fixed cost of a search layer (about a dozen numpy calls) in units of table entries, so that a deep search over
 # tiny layers is not taken as free.
 LAYER_WORK = 2000
@@ -169,12 +168,13 @@ class Determinization:
             out[d - 1] = value
         return out
 
-    def max_depth(self, work: int, limit: int) -> int:
-        """The deepest search (1 .. ``limit``) from the initial state whose expansion work, the sum over layers of
-        states x actions x (transition + reward tables) plus ``LAYER_WORK`` per layer (the fixed cost of a layer's
-        numpy calls), stays within ``work`` (at least depth 1)."""
+    def max_depth(self, work: int, limit: int, roots: np.ndarray | None = None) -> int:
+        """The deepest search (1 .. ``limit``) from ``roots`` (B, n) (default: the initial state) whose expansion work,
+        the sum over layers of states x actions x (transition + reward tables) plus ``LAYER_WORK`` per layer (the
+        fixed cost of a layer's numpy calls), stays within ``work`` (at least depth 1)."""
         per_state = self.mdp.n_actions * (self.mdp.n_states + len(self.mdp.rewards))
-        layer = np.asarray(self.mdp.init_state, dtype=self.dtype)[None]
+        layer = np.asarray(self.mdp.init_state if roots is None else roots, dtype=self.dtype).reshape(-1,
+                                                                                                     self.mdp.n_states)
         spent, depth = layer.shape[0] * per_state + LAYER_WORK, 1
         while depth < limit:
             succ = self.successors(self.expand(layer)).reshape(-1, layer.shape[1])

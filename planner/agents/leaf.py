@@ -42,9 +42,11 @@ LEAF_NAMES = ("none", "determinized", "exact")
 LEAF_OPTION = Option("leaf", str, "none", "value of the steps after the lookahead window, added at its last decision: "
                      "none (the paper's protocol), determinized (per-variable fit of the determinized value), exact "
                      "(V* by backward induction, small instances)", choices=LEAF_NAMES)
-_FIT_EPISODES = 16
-_FIT_WORK = 200_000
+_FIT_EPISODES = 32
+_FIT_WORK = 20_000          # per training state, as THTS's heuristic_work (the depth rule of Determinization.max_depth)
 _GREEDY_EPSILON = 0.3
+_FIT_STATES = 256           # at most this many distinct training states (a seeded subsample)
+_FIT_BATCH = 16            # roots per determinized search (bounds its memory)
 
 
 def push_back(mdp: FactoredMDP, term: RewardTerm) -> RewardTerm:
@@ -142,8 +144,9 @@ class DeterminizedLeaf(Leaf):
         super().__init__(mdp)
         det = Determinization(mdp)
         states = self._training_states(det, episodes)
-        self.depth = det.max_depth(max(1, work // len(states)), mdp.horizon)
-        targets = det.values(states, self.depth)                                                    # (D, B)
+        self.depth = det.max_depth(work * len(states), mdp.horizon, roots=states)
+        targets = np.concatenate([det.values(states[i:i + _FIT_BATCH], self.depth)
+                                  for i in range(0, len(states), _FIT_BATCH)], axis=1)              # (D, B)
         n_values = int(mdp.cardinality.max())
         features = np.zeros((len(states), mdp.n_states * n_values + 1))
         features[np.arange(len(states))[:, None], np.arange(mdp.n_states) * n_values + states] = 1.0
@@ -154,8 +157,8 @@ class DeterminizedLeaf(Leaf):
         self.training_states = states                                                                 # (B, n)
 
     def _training_states(self, det: Determinization, episodes: int) -> np.ndarray:
-        """Distinct states of ``episodes`` seeded episodes: even ones uniformly random, odd ones greedy in the
-        one-step determinization with probability 1 - _GREEDY_EPSILON."""
+        """Distinct states of ``episodes`` seeded episodes (at most ``_FIT_STATES``, a seeded subsample): even ones
+        uniformly random, odd ones greedy in the three-step determinization with probability 1 - _GREEDY_EPSILON."""
         mdp = self.mdp
         rng = np.random.default_rng(0)
         seen = [np.asarray(mdp.init_state, dtype=det.dtype)]
@@ -171,7 +174,10 @@ class DeterminizedLeaf(Leaf):
                 state, _ = sim.step(state, action, t)
                 seen.append(state.astype(det.dtype))
         stacked = np.stack(seen)
-        return stacked[np.sort(unique_rows(stacked)[0])]
+        distinct = stacked[np.sort(unique_rows(stacked)[0])]
+        if len(distinct) > _FIT_STATES:
+            distinct = distinct[np.sort(rng.choice(len(distinct), _FIT_STATES, replace=False))]
+        return distinct
 
     def _terminal(self, steps_after: int) -> tuple[RewardTerm, ...]:
         d = min(steps_after, self.depth)
@@ -200,5 +206,9 @@ def leaf_for(name: str, mdp: FactoredMDP) -> Leaf | None:
     if cached is not None and cached[0]() is mdp:
         return cached[1]
     leaf: Leaf = ExactLeaf(mdp) if name == "exact" else DeterminizedLeaf(mdp)
-    _LEAVES[key] = (weakref.ref(mdp, lambda _ref, key=key, pop=_LEAVES.pop: pop(key, None)), leaf)
+
+    def forget(_ref: weakref.ref, key: tuple[int, str] = key) -> None:
+        _LEAVES.pop(key, None)
+
+    _LEAVES[key] = (weakref.ref(mdp, forget), leaf)
     return leaf

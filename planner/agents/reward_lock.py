@@ -50,11 +50,12 @@ class RewardLockDetector:
 
     def __init__(self, mdp: FactoredMDP, max_configurations: int = DEFAULT_MAX_CONFIGURATIONS) -> None:
         self.n, self.n_values = mdp.n_states, int(mdp.cardinality.max())
-        sizes = [int(np.prod([mdp.cardinality[p] for p in t.parents])) for t in (*mdp.transitions, *mdp.rewards)]
+        parent_sets = [t.parents for t in mdp.transitions] + [t.parents for t in mdp.rewards]
+        sizes = [int(np.prod([mdp.cardinality[p] for p in parents])) for parents in parent_sets]
         self.enabled = sum(sizes) <= max_configurations
         if not self.enabled:
             return
-        width = max([len(t.parents) for t in (*mdp.transitions, *mdp.rewards)] + [1])
+        width = max([len(parents) for parents in parent_sets] + [1])
         configs, support = [], []
         for i, tr in enumerate(mdp.transitions):
             configs.append(_configurations(tr.parents, mdp.cardinality, self.n_values, width))
@@ -65,7 +66,8 @@ class RewardLockDetector:
         self.t_configs = np.concatenate(configs)                                          # (Q_t, width)
         self.t_targets = np.concatenate(support)                                          # (Q_t, C), -1 = none
         ends = np.cumsum([len(c) for c in configs])
-        self.t_rows = [np.arange(end - len(c), end) for c, end in zip(configs, ends)]   # each transition's configs
+        # each transition's configurations
+        self.t_rows = [np.arange(end - len(c), end) for c, end in zip(configs, ends, strict=True)]
         # per transition and value: its configurations that give the value a positive probability
         self.t_value_rows = [[rows[self.t_targets[rows, v] >= 0] for v in range(self.n_values)]
                              for rows in self.t_rows]
@@ -179,5 +181,5 @@ class RewardLockDetector:
                 expensive_sweeps += 1
                 grew = self._sweep(possible, active, heavy)
                 dirty[heavy] = False
-            dirty[self._readers_of(grew.any(axis=0))] = True
+            dirty[self._readers_of(np.asarray(grew.any(axis=0)))] = True
         return out

@@ -126,12 +126,12 @@ class _Chance:
         """Partial Bellman backup once the successors cover the distribution; before, the seen successors' exact
         share plus the Monte-Carlo average of the draws for the mass not seen yet."""
         if self.covered:
-            self.future = sum(p * c.value for p, c in zip(self.probs, self.children)) / self.mass
+            self.future = sum(p * c.value for p, c in zip(self.probs, self.children, strict=True)) / self.mass
             self.solved = all(c.solved for c in self.children)
         else:
             values = [c.value for c in self.children]
-            mc = sum(k * v for k, v in zip(self.counts, values)) / self.draws
-            self.future = sum(p * v for p, v in zip(self.probs, values)) + (1.0 - self.mass) * mc
+            mc = sum(k * v for k, v in zip(self.counts, values, strict=True)) / self.draws
+            self.future = sum(p * v for p, v in zip(self.probs, values, strict=True)) + (1.0 - self.mass) * mc
 
 
 class THTSAgent(Agent):
@@ -252,10 +252,10 @@ class THTSAgent(Agent):
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
             todo = [j for j, key in enumerate(keys) if key not in self._locks and len(self._infos[key].reps) == 1
                     and self._heuristic[(key, depth)][1]]
-            for j, value in zip(todo, self.locks.lock_rewards(states[todo]) if todo else ()):
+            for j, value in zip(todo, self.locks.lock_rewards(states[todo]) if todo else (), strict=True):
                 self._locks[keys[j]] = None if np.isnan(value) else float(value)
         nodes = []
-        for state, key in zip(states, keys):
+        for state, key in zip(states, keys, strict=True):
             info = self._infos[key]
             lock = self._locks.get(key)
             if lock is not None:
@@ -336,11 +336,11 @@ class THTSAgent(Agent):
         todo = [j for key, j in fresh.items() if key not in level]
         created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
         if created:
-            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1)):
+            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1), strict=True):
                 level[keys[j]] = made
         rows = outcomes[list(fresh.values())]
         probs = chance.dist[np.arange(self.mdp.n_states)[None, :], rows].prod(axis=1)
-        for (key, _), p in zip(fresh.items(), probs.tolist()):
+        for (key, _), p in zip(fresh.items(), probs.tolist(), strict=True):
             child = level.get(key)
             if child is None:                                                          # node limit reached
                 continue
@@ -397,7 +397,7 @@ class THTSAgent(Agent):
             scores = [q[r] + scale * sqrt(log_total / visits[r]) for r in open_]
             top = max(scores)
             tol = 1e-12 * max(1.0, abs(top))
-            best = [r for r, v in zip(open_, scores) if v >= top - tol]
+            best = [r for r, v in zip(open_, scores, strict=True) if v >= top - tol]
         return best[0] if len(best) == 1 else best[int(self._uniform() * len(best))]
 
     def _trial(self, root: _Decision) -> None:

@@ -208,12 +208,12 @@ class VILPAgent(Agent):
         key = (lookahead, invariants, steps_after)
         if key not in self._models:
             if steps_after:
-                for stale in [k for k in self._models if k[2] and k[2] != steps_after]:
-                    del self._models[stale]
-                for stale in [k for k in self._layouts if k[1] and k[1] != steps_after]:
-                    del self._layouts[stale]
+                for model_key in [k for k in self._models if k[2] and k[2] != steps_after]:
+                    del self._models[model_key]
+                for layout_key in [k for k in self._layouts if k[1] and k[1] != steps_after]:
+                    del self._layouts[layout_key]
             if (invariants, steps_after) not in self._layouts:
-                final = self.leaf.final_rewards(steps_after) if steps_after else ()
+                final = self.leaf.final_rewards(steps_after) if self.leaf is not None and steps_after else ()
                 self._layouts[(invariants, steps_after)] = build_layout(
                     self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"], final_terms=final)
             self._models[key] = GlopModel(build_model(self.mdp, self._layouts[(invariants, steps_after)], lookahead),
@@ -238,7 +238,7 @@ class VILPAgent(Agent):
                                "invariants_dropped": False, "deadline_hit": False, "pruned": 0}
         steps_after = steps_after if self.leaf is not None else 0
         if steps == 1:
-            if steps_after:
+            if self.leaf is not None and steps_after:
                 rewards = rewards + self.immediate_rewards(state, self.leaf.final_rewards(steps_after))
             self.last_bounds = rewards.copy()
             return rewards, log

@@ -163,7 +163,7 @@ def test_reward_locks_are_sound_and_found() -> None:
                                   deterministic=seed % 2 == 0) if seed < 10 else _absorbing_mdp(rng, seed % 2 == 0)
         model = flat_model(mdp)
         locks = RewardLockDetector(mdp).lock_rewards(model.states)
-        for state, lock in zip(model.states, locks):
+        for state, lock in zip(model.states, locks, strict=True):
             if state[0] == 2 and mdp.name == "absorbing":
                 assert lock == -1.0
             if np.isnan(lock):
