@@ -30,6 +30,7 @@ from __future__ import annotations
 import string
 import weakref
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 import numpy as np
 
@@ -207,8 +208,8 @@ def leaf_for(name: str, mdp: FactoredMDP) -> Leaf | None:
         return cached[1]
     leaf: Leaf = ExactLeaf(mdp) if name == "exact" else DeterminizedLeaf(mdp)
 
-    def forget(_ref: weakref.ref, key: tuple[int, str] = key) -> None:
-        _LEAVES.pop(key, None)
+    def forget(_ref: weakref.ref, key: tuple[int, str] = key, pop: Callable[..., object] = _LEAVES.pop) -> None:
+        pop(key, None)       # bound at definition: the module's globals may be gone when the MDP is freed at exit
 
     _LEAVES[key] = (weakref.ref(mdp, forget), leaf)
     return leaf
