@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping
+from typing import Any
 
 from client.commands.arguments import add_agent_arguments, load_instance, local_agent
 
@@ -22,12 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_agents(args: argparse.Namespace) -> int:
     from planner.agents import PRESETS, agent_class, agent_names
 
-    if args.name in PRESETS:
-        preset = PRESETS[args.name]
-        settings = ", ".join(f"{k}={v}" for k, v in preset.options.items())
-        print(f"preset {preset.name}: {preset.help}\n    agent {preset.agent}, {settings}")
-        return 0
-    for name in [args.name] if args.name else agent_names():
+    names = [] if args.name in PRESETS else [args.name] if args.name else agent_names()
+    for name in names:
         cls = agent_class(name)
         doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
         print(f"{name}: {doc}")
@@ -37,13 +35,15 @@ def run_agents(args: argparse.Namespace) -> int:
                               f", one of {'/'.join(map(str, opt.choices))}" if opt.choices else ""])
             print(f"    {opt.name} ({opt.type.__name__}, default {opt.default!r}{bounds}): {opt.help}")
         for own, values in sorted(cls.presets.items()):
-            settings = ", ".join(f"{k}={v}" for k, v in values.items())
-            print(f"    preset={own}: {settings}")
-    if not args.name:
-        for named in sorted(PRESETS.values(), key=lambda p: p.name):
-            settings = ", ".join(f"{k}={v}" for k, v in named.options.items())
-            print(f"preset {named.name} (--preset {named.name}): agent {named.agent}, {settings}: {named.help}")
+            print(f"    preset={own}: {_settings(values)}")
+    for preset in [PRESETS[args.name]] if args.name in PRESETS else [] if args.name else PRESETS.values():
+        print(f"preset {preset.name} (--preset {preset.name}): agent {preset.agent}, {_settings(preset.options)}: "
+              f"{preset.help}")
     return 0
+
+
+def _settings(values: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in values.items())
 
 
 def run_plan(args: argparse.Namespace) -> int:

@@ -41,11 +41,18 @@ def selected_agent(args: argparse.Namespace) -> tuple[str | None, dict[str, Any]
     preset = getattr(args, "preset", None)
     if not preset:
         return args.agent, options
-    from planner.agents import PRESETS, resolve_agent
+    from planner.agents import resolve_agent
 
-    if preset not in PRESETS:
-        raise UsageError(f"--preset {preset!r}: presets are {', '.join(sorted(PRESETS)) or 'none'}")
-    return resolve_agent(preset, options)
+    return resolve_agent(check_preset(preset), options)
+
+
+def check_preset(name: str) -> str:
+    """``name`` when it names a preset (``planner.agents.PRESETS``), else a ``UsageError`` listing the presets."""
+    from planner.agents import PRESETS
+
+    if name not in PRESETS:
+        raise UsageError(f"--preset {name!r}: presets are {', '.join(sorted(PRESETS)) or 'none'}")
+    return name
 
 
 def agent_options(args: argparse.Namespace) -> dict[str, Any]:

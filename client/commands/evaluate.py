@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from client.commands.arguments import check_preset
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -99,13 +100,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from client.results.instances import parse_instance_spec
     from client.results.runs import code_version, parse_agent_options, parse_int_list, run_specs
     from client.results.store import Store
-    from planner.agents import PRESETS
 
-    unknown = [name for name in args.preset if name not in PRESETS]
-    if unknown:
-        raise UsageError(f"--preset {unknown[0]!r}: presets are {', '.join(sorted(PRESETS)) or 'none'}")
+    presets = [check_preset(name) for name in args.preset]
     listed = args.agents if args.agents is not None else ("" if args.preset else DEFAULT_AGENTS)
-    agents = [a.strip() for a in listed.split(",") if a.strip()] + list(args.preset)
+    agents = [a.strip() for a in listed.split(",") if a.strip()] + presets
     if not agents:
         raise UsageError("--agents: give at least one agent")
     specs = run_specs(agents, parse_int_list(args.lookahead, "--lookahead"), parse_agent_options(args.option, agents))
