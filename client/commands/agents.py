@@ -6,7 +6,8 @@ import argparse
 from collections.abc import Mapping
 from typing import Any
 
-from client.commands.arguments import add_agent_arguments, load_instance, local_agent
+from client.commands.arguments import add_agent_arguments, check_lookahead, load_instance, local_agent
+from planner.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -51,9 +52,13 @@ def run_plan(args: argparse.Namespace) -> int:
 
     mdp = load_instance(args.instance)
     name, options = local_agent(args)
+    check_lookahead(options, mdp)
+    steps_left = args.steps_left if args.steps_left is not None else mdp.horizon
+    if not 1 <= steps_left <= mdp.horizon:
+        raise UsageError(f"--steps-left must be between 1 and the horizon of {mdp.name} ({mdp.horizon}), "
+                         f"got {steps_left}")
     agent = build_agent(name, mdp, **options)
     agent.reset(0)
-    steps_left = args.steps_left if args.steps_left is not None else mdp.horizon
     action = agent.act(mdp.init_state, steps_left)
     diag = agent.last
     value = "n/a" if diag.value is None else f"{diag.value:.4f}"

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from client.commands.arguments import add_agent_arguments, load_instance, selected_agent
+from client.commands.arguments import (
+    add_agent_arguments,
+    check_lookahead,
+    load_instance,
+    require_at_least,
+    require_positive,
+    selected_agent,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,8 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_play(args: argparse.Namespace) -> int:
     from client.daemon.play import play
 
+    require_at_least(args.episodes, 1, "--episodes")
+    require_positive(args.timeout, "--timeout")
+    require_positive(args.step_seconds, "--step-seconds")
     mdp = load_instance(args.instance)
     agent, options = selected_agent(args)
+    check_lookahead(options, mdp)
     agent_label = args.preset or agent or "the daemon's default agent"
 
     def show(e: int, played) -> None:

@@ -14,6 +14,7 @@ from collections import Counter
 from pathlib import Path
 
 from client.results.leaderboard import Cell, Leaderboard, describe
+from planner.errors import UsageError
 
 REFERENCES_ROW = "(references)"  # the separator row of a domain table: no entry label has parentheses first
 OUTPUT_NAMES = ("leaderboard.md", "instances.csv", "domains.csv", "returns.png", "scores.png")
@@ -227,14 +228,20 @@ def output_paths(out: Path, protocol: str) -> dict[str, Path]:
 
 def write_outputs(board: Leaderboard, out: Path, convergence: bool = False,
                   domain_order: list[str] | None = None) -> list[Path]:
-    """Write the Markdown, the two CSVs and the two plots of ``board`` into ``out``; returns the paths."""
+    """Write the Markdown, the two CSVs and the two plots of ``board`` into ``out``, each atomically (files of these
+    names are earlier outputs and are replaced); returns the paths."""
+    from client.files import atomic_path, write_text
     from client.results.plots import plot_returns, plot_scores
 
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file; give a directory for the leaderboard files")
     out.mkdir(parents=True, exist_ok=True)
     paths = output_paths(out, board.protocol)
     for name, text in (("leaderboard.md", render_markdown(board, convergence)),
                        ("instances.csv", render_instances_csv(board)), ("domains.csv", render_domains_csv(board))):
-        paths[name].write_text(text)
-    plot_returns(board, paths["returns.png"], domain_order=domain_order)
-    plot_scores(board, paths["scores.png"])
+        write_text(paths[name], text)
+    with atomic_path(paths["returns.png"]) as temp:
+        plot_returns(board, temp, domain_order=domain_order)
+    with atomic_path(paths["scores.png"]) as temp:
+        plot_scores(board, temp)
     return list(paths.values())
