@@ -12,7 +12,10 @@ The action is the argmax of the slice-0 action belief (the product of every coup
 reported ``value`` is the smoothed Bethe objective of the chosen action in reward units: ``(1/w) log E[exp(w R)]``
 for VBP (the best exponential utility in the one-variable case), ``E[R] + alpha * range * H`` for MaxEnt.
 Messages of the previous decision, shifted one slice, can warm-start the next one (``warm_start``, entering the
-schedule at ``min_eps``).
+schedule at ``min_eps``). With a leaf (option ``leaf``, ``planner.agents.leaf``; default none, the paper's protocol)
+the expected leaf value of the steps after the window is a set of reward factors on the last slice
+(``VBPGraph.with_final``), one graph and kernel per number of steps after the window, sharing the plain graph's
+factors and work arrays; the reported value includes it.
 
 Two schedules. ``flood`` (the default) updates every message of every slice in parallel, damped; eps steps every
 ``inner_iterations`` updates. ``sweep`` is the paper's ("alternating backward and forward schedules in an outer loop,
@@ -66,6 +69,7 @@ from collections import deque
 import numpy as np
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError, Diagnostics, Option
+from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.vbp_graph import VBPGraph
 from planner.agents.vbp_kernels import Messages, VBPKernel
 from planner.mdp import FactoredMDP
@@ -120,6 +124,7 @@ class VBPAgent(Agent):
         Option("warm_start", bool, False, "start from the previous decision's messages shifted by one step"),
         Option("invariants", bool, False, "drop the parent configurations that the MDP's invariants exclude (faster on "
                                               "large factors, but measured harmful: see the module docstring)"),
+        LEAF_OPTION,
     )
 
     presets = {
@@ -141,8 +146,23 @@ class VBPAgent(Agent):
         if cfg["schedule"] == "flood" and cfg["iterations"] < cfg["inner_iterations"]:
             raise AgentError(f"agent vbp: iterations ({cfg['iterations']}) must be at least inner_iterations "
                              f"({cfg['inner_iterations']})")
-        self.kernel = VBPKernel(self.graph, weight, self.maxent)
+        self.kernel = VBPKernel(self.graph, weight, self.maxent)     # the kernel of the current decision
+        self.leaf = leaf_for(cfg["leaf"], mdp)
+        if self.leaf is not None and cfg["warm_start"]:
+            raise AgentError("agent vbp: warm_start needs leaf=none (the window's last slice changes with the leaf)")
+        self._kernels = {0: self.kernel}                              # steps after the window -> kernel
         self._previous: Messages | None = None
+
+    def kernel_for(self, steps_after: int) -> VBPKernel:
+        """The kernel of a window followed by ``steps_after`` steps: the plain one without a leaf or at the horizon,
+        else the plain graph with the leaf's final reward terms (built once per ``steps_after``)."""
+        if self.leaf is None or not steps_after:
+            return self._kernels[0]
+        if steps_after not in self._kernels:
+            base = self._kernels[0]
+            graph = base.graph.with_final(self.leaf.final_rewards(steps_after))
+            self._kernels[steps_after] = VBPKernel(graph, base.weight, self.maxent, base=base)
+        return self._kernels[steps_after]
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
@@ -247,12 +267,14 @@ class VBPAgent(Agent):
         log_q = (scores - tau * _logsumexp(scores / tau)) / tau          # log q(a_0)
         # the smoothing credits tau log N_a to every slice whose action reaches no factor (the last slice of a
         # state-reward MDP): an artefact of eps > 0 that no action can change, so it is not part of the value
-        free = int(np.sum(self.graph.coupled_count(steps) == 0))
+        graph = self.kernel.graph
+        free = int(np.sum(graph.coupled_count(steps) == 0))
         phi -= tau * free * np.log(self.mdp.n_actions)
-        return scores, (phi + tau * log_q) / self.kernel.weight + steps * self.graph.reward_shift
+        return scores, (phi + tau * log_q) / self.kernel.weight + steps * graph.reward_shift + graph.final_shift
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         steps = self.lookahead_for(steps_left)
+        self.kernel = self.kernel_for(steps_left - steps)
         msg, tau, converged = self.plan(state, steps, deadline)
         scores, values = self._action_values(msg, tau, steps)
         action = self.break_tie(scores / tau)

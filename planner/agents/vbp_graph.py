@@ -12,6 +12,10 @@ One time slice ``t`` of a lookahead of ``K`` decisions holds the state variables
   slice when it is absorbed elsewhere. A term without parents is a unary factor on the action;
 * ``state_reward``: a reward term without an action axis, ``R(pa)``, on every slice.
 
+``with_final(terms)`` adds *final* reward terms on the last slice only (a leaf value of the steps after the window,
+``planner.agents.leaf``): factors of span ``last``, their own regions (never absorbed), numbered after the graph's
+own factors, which the new graph shares.
+
 A factor with a single action class does not connect to the action (``coupled`` is false). A reward term with neither
 parents nor classes is a constant (it only enters ``reward_shift``). Rewards are stored shifted by each term's maximum,
 ``R_r - max R_r`` (so every log potential is <= 0); ``reward_shift`` is the sum of the maxima.
@@ -25,6 +29,7 @@ C order of the parent axes.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Literal
 
@@ -172,7 +177,8 @@ class VBPGraph:
     Attributes: ``n`` variables, ``cmax`` largest cardinality, ``n_actions``; ``groups``; ``edge_var`` (E,) parent
     variable of every edge; ``incidence`` sparse (n, E) summing edge messages into variables; ``valid`` (n, cmax) bool,
     the values each variable can take; ``reward_shift`` the sum over reward terms of each term's maximum;
-    ``reward_scale`` the largest peak-to-peak range of a reward term (1 when every term is constant).
+    ``reward_scale`` the largest peak-to-peak range of a reward term (1 when every term is constant);
+    ``final_shift`` the sum of the maxima of the final terms (``with_final``; 0 without).
     """
 
     def __init__(self, mdp: FactoredMDP, use_invariants: bool = True) -> None:
@@ -205,17 +211,35 @@ class VBPGraph:
                                    term.action_class, _shifted(term), empty))
         factors += [_absorb(i, tr, absorbed.get(i, []), cards) for i, tr in enumerate(mdp.transitions)]
 
-        invariants = mdp.invariants if use_invariants else ()
+        self.invariants = mdp.invariants if use_invariants else ()
+        self.final_shift = 0.0
+        self.groups: tuple[FactorGroup, ...] = tuple(self._groups(factors, 0))
+        self._index_edges()
+
+    def with_final(self, terms: tuple[RewardTerm, ...]) -> VBPGraph:
+        """This graph plus ``terms`` as reward factors of the last slice (span ``last``), after its own factors
+        (shared, unchanged; so are their edges); ``final_shift`` is the sum of the terms' maxima."""
+        factors = [_Factor("action_reward" if t.n_classes > 1 else "state_reward", "last", r, t.parents,
+                           t.action_class, _shifted(t), np.zeros((1, 1)))
+                   for r, t in enumerate(terms) if t.parents or t.n_classes > 1]
+        graph = copy.copy(self)
+        graph.groups = self.groups + tuple(self._groups(factors, self.n_edges))
+        graph.final_shift = float(sum(float(t.table.max()) for t in terms))
+        graph._index_edges()
+        return graph
+
+    def _groups(self, factors: list[_Factor], start: int) -> list[FactorGroup]:
+        """``factors`` bucketed into shape groups, their edges numbered from ``start``."""
+        cards = [int(c) for c in self.cardinality]
         buckets: dict[tuple, list[tuple[_Factor, np.ndarray]]] = {}
         for f in factors:
             pcards = tuple(cards[p] for p in f.parents)
-            kept = _allowed_configs(f.parents, pcards, invariants)
+            kept = _allowed_configs(f.parents, pcards, self.invariants)
             key = (f.kind, f.span, pcards, f.table.shape[1], cards[f.member] if f.kind == "transition" else 0,
                    len(kept))
             buckets.setdefault(key, []).append((f, kept))
         order = {"transition": 0, "action_reward": 1, "state_reward": 2}
         groups: list[FactorGroup] = []
-        start = 0
         for key in sorted(buckets, key=lambda k: (order[k[0]], k[1:])):
             kind, span, parent_cards, n_classes, card, n_kept = key
             members = [f for f, _ in buckets[key]]
@@ -236,8 +260,12 @@ class VBPGraph:
                 kind, span, np.array([f.member for f in members], dtype=np.int64), parents, parent_cards, card,
                 n_classes, start, table, reward, onehot, configs, slot_onehot))
             start += parents.size
-        self.groups: tuple[FactorGroup, ...] = tuple(groups)
-        self.n_edges = start
+        return groups
+
+    def _index_edges(self) -> None:
+        """``n_edges``, ``edge_var`` and ``incidence`` of ``groups``."""
+        groups = self.groups
+        self.n_edges = sum(int(g.parents.size) for g in groups)
         self.edge_var = (np.concatenate([g.parents.reshape(-1) for g in groups]) if groups
                          else np.zeros(0, dtype=np.int64))
         self.incidence = scipy.sparse.csr_matrix(

@@ -181,15 +181,24 @@ class VBPKernel:
     """Message updates and values for one MDP graph in one mode (``maxent`` False: VBP; True: MaxEnt, lambda -> 0).
 
     ``weight`` multiplies the shifted rewards into log potentials (VBP: lambda / range; MaxEnt: 1 / range).
+    ``base``: a kernel (same weight and mode) of the graph that ``graph`` extends (``VBPGraph.with_final``), whose
+    layouts of the shared groups and whose work arrays this kernel reuses (so only one of them may run at a time).
     """
 
-    def __init__(self, graph: VBPGraph, weight: float, maxent: bool) -> None:
+    def __init__(self, graph: VBPGraph, weight: float, maxent: bool, base: VBPKernel | None = None) -> None:
         self.graph = graph
         self.weight = float(weight)
         self.maxent = bool(maxent)
-        self._layouts = [_layout(g, self.weight) for g in graph.groups]
+        shared: list[_Layout] = []
         self._scratch: dict[tuple[int, str, type], np.ndarray] = {}
         self._views: dict[tuple[int, str, type, tuple[int, ...]], np.ndarray] = {}
+        if base is not None:
+            own = base.graph.groups
+            extends = len(graph.groups) >= len(own) and all(a is b for a, b in zip(graph.groups, own, strict=False))
+            if (base.weight, base.maxent) != (self.weight, self.maxent) or not extends:
+                raise ValueError("base must be a kernel of the same weight and mode whose graph this one extends")
+            shared, self._scratch, self._views = base._layouts, base._scratch, base._views
+        self._layouts: list[_Layout] = shared + [_layout(g, self.weight) for g in graph.groups[len(shared):]]
 
     def _work(self, gi: int, name: str, shape: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
         """A reusable work array ``name`` of group ``gi``: the large temporaries of an update would otherwise be
@@ -200,7 +209,8 @@ class VBPKernel:
             flat = self._scratch.get((gi, name, dtype))
             if flat is None or flat.size < size:
                 flat = self._scratch[gi, name, dtype] = np.empty(size, dtype=dtype)
-                self._views = {key: v for key, v in self._views.items() if key[:3] != (gi, name, dtype)}
+                for key in [key for key in self._views if key[:3] == (gi, name, dtype)]:
+                    del self._views[key]                    # in place: a kernel with the same base shares them
             view = self._views[gi, name, dtype, shape] = flat[:size].reshape(shape)
         return view
 

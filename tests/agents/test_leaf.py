@@ -12,7 +12,7 @@ from planner.agents.leaf import DeterminizedLeaf, leaf_for, push_back
 from planner.mdp import FactoredMDP, RewardTerm
 from tests.agents.mdps import expected_q, flat_model, one_variable_mdp, random_factored_mdp
 
-PLANNERS = ("arollout", "sogbofa", "vilp")
+PLANNERS = ("arollout", "sogbofa", "vilp", "vbp")
 
 
 def _term_value(term: RewardTerm, state: np.ndarray, action: int) -> float:
