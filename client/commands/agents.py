@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping
+from typing import Any
 
-from client.commands.arguments import add_agent_arguments, agent_options, check_lookahead, load_instance
+from client.commands.arguments import add_agent_arguments, check_lookahead, load_instance, local_agent
 from planner.errors import UsageError
 
 
@@ -21,9 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_agents(args: argparse.Namespace) -> int:
-    from planner.agents import agent_class, agent_names
+    from planner.agents import PRESETS, agent_class, agent_names
 
-    for name in [args.name] if args.name else agent_names():
+    names = [] if args.name in PRESETS else [args.name] if args.name else agent_names()
+    for name in names:
         cls = agent_class(name)
         doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
         print(f"{name}: {doc}")
@@ -32,29 +35,35 @@ def run_agents(args: argparse.Namespace) -> int:
                               f", <= {opt.maximum:g}" if opt.maximum is not None else "",
                               f", one of {'/'.join(map(str, opt.choices))}" if opt.choices else ""])
             print(f"    {opt.name} ({opt.type.__name__}, default {opt.default!r}{bounds}): {opt.help}")
-        for preset, values in sorted(cls.presets.items()):
-            settings = ", ".join(f"{k}={v}" for k, v in values.items())
-            print(f"    preset={preset}: {settings}")
+        for own, values in sorted(cls.presets.items()):
+            print(f"    preset={own}: {_settings(values)}")
+    for preset in [PRESETS[args.name]] if args.name in PRESETS else [] if args.name else PRESETS.values():
+        print(f"preset {preset.name} (--preset {preset.name}): agent {preset.agent}, {_settings(preset.options)}: "
+              f"{preset.help}")
     return 0
+
+
+def _settings(values: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in values.items())
 
 
 def run_plan(args: argparse.Namespace) -> int:
     from planner.agents import build_agent
 
     mdp = load_instance(args.instance)
-    options = agent_options(args)
+    name, options = local_agent(args)
     check_lookahead(options, mdp)
     steps_left = args.steps_left if args.steps_left is not None else mdp.horizon
     if not 1 <= steps_left <= mdp.horizon:
         raise UsageError(f"--steps-left must be between 1 and the horizon of {mdp.name} ({mdp.horizon}), "
                          f"got {steps_left}")
-    agent = build_agent(args.agent, mdp, **options)
+    agent = build_agent(name, mdp, **options)
     agent.reset(0)
     action = agent.act(mdp.init_state, steps_left)
     diag = agent.last
     value = "n/a" if diag.value is None else f"{diag.value:.4f}"
     print(f"instance   {mdp.name} (steps left {steps_left})")
-    print(f"agent      {args.agent} {agent.config}")
+    print(f"agent      {name} {agent.config}")
     print(f"action     {action}: {mdp.action_name(action)}")
     print(f"value      {value}")
     print(f"iterations {diag.iterations} (converged: {diag.converged})")

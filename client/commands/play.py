@@ -6,11 +6,11 @@ import argparse
 
 from client.commands.arguments import (
     add_agent_arguments,
-    agent_options,
     check_lookahead,
     load_instance,
     require_at_least,
     require_positive,
+    selected_agent,
 )
 
 
@@ -39,9 +39,9 @@ def run_play(args: argparse.Namespace) -> int:
     require_positive(args.timeout, "--timeout")
     require_positive(args.step_seconds, "--step-seconds")
     mdp = load_instance(args.instance)
-    options = agent_options(args)
+    agent, options = selected_agent(args)
     check_lookahead(options, mdp)
-    agent_label = args.agent or "the daemon's default agent"
+    agent_label = args.preset or agent or "the daemon's default agent"
 
     def show(e: int, played) -> None:
         ep = played.episode
@@ -58,7 +58,7 @@ def run_play(args: argparse.Namespace) -> int:
               flush=True)
 
     print(f"{mdp.name}: {args.episodes} episodes, {agent_label}, via {args.endpoint}")
-    report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=args.agent,
+    report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=agent,
                   options=options, planner_id=args.planner_id, timeout=args.timeout,
                   zenoh_config=args.zenoh_config, reconnect_seconds=args.reconnect,
                   step_seconds=args.step_seconds, on_episode=show)

@@ -30,10 +30,10 @@ class RunSpec:
 def takes_protocol_lookahead(agent: str) -> bool:
     """Whether ``agent`` is a lookahead planner (declares the shared ``LOOKAHEAD_OPTION``) and so runs once per
     ``--lookahead``. noop and random declare none; exact declares its own (default: the whole horizon) and runs once."""
-    from planner.agents import agent_class
+    from planner.agents import agent_class, resolve_agent
     from planner.agents.base import LOOKAHEAD_OPTION
 
-    return any(opt == LOOKAHEAD_OPTION for opt in agent_class(agent).options)
+    return any(opt == LOOKAHEAD_OPTION for opt in agent_class(resolve_agent(agent)[0]).options)
 
 
 def parse_agent_options(items: Iterable[str], agents: Iterable[str]) -> dict[str, dict[str, str]]:
@@ -80,17 +80,20 @@ def _options_json(options: Mapping[str, Any]) -> str:
 def run_specs(agents: Iterable[str], lookaheads: Iterable[int],
               options: dict[str, dict[str, str]] | None = None) -> list[RunSpec]:
     """The runs of an evaluation: one per lookahead for lookahead planners, a single one for the others
-    (keys and configs from ``run_key``)."""
+    (keys and configs from ``run_key``). A name is an agent or a preset (``planner.agents.PRESETS``): a preset runs
+    as its agent with its options, overridden by the options given for the preset's name."""
+    from planner.agents import resolve_agent
+
     lookaheads = list(lookaheads)
     specs: list[RunSpec] = []
-    for agent in dict.fromkeys(agents):
-        given = (options or {}).get(agent, {})
+    for name in dict.fromkeys(agents):
+        agent, given = resolve_agent(name, (options or {}).get(name, {}))
         if not takes_protocol_lookahead(agent):
             key, config = run_key(agent, given, None)
             specs.append(RunSpec(key, {k: config[k] for k in given}, config))
             continue
         if not lookaheads:
-            raise UsageError(f"agent {agent} plans with a lookahead: give at least one with --lookahead")
+            raise UsageError(f"agent {name} plans with a lookahead: give at least one with --lookahead")
         for la in dict.fromkeys(lookaheads):
             key, config = run_key(agent, given, la)
             specs.append(RunSpec(key, {**{k: config[k] for k in given}, "lookahead": key.lookahead}, config))

@@ -53,6 +53,15 @@ def test_int_lists() -> None:
         parse_int_list("four", "--lookahead")
 
 
+def test_a_preset_runs_as_its_agent_named_by_the_preset() -> None:
+    spec, = run_specs(["competition"], [4, 9], parse_agent_options(["competition.trials=50"], ["competition"]))
+    assert spec.key.agent == "thts" and spec.key.lookahead == 0
+    assert spec.key.options == '{"preset":"competition","trials":50}'
+    assert spec.config["preset"] == "competition" and spec.config["trials"] == 50
+    plain, = run_specs(["thts"], [], parse_agent_options(["thts.preset=competition"], ["thts"]))
+    assert plain.key == run_specs(["competition"], [])[0].key
+
+
 def test_presets_name_runs_by_the_preset_and_what_differs_from_it() -> None:
     """One place parses agent options (``planner.agents.base``): a preset is a run option like any other."""
     def spec(**given: str) -> tuple[str, dict]:
