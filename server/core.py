@@ -281,7 +281,7 @@ class PlannerCore:
                 npz = None if instance.key in worker.loaded else instance.npz
                 resolved = self._call(worker, "open", session.sid, instance.key, npz, session.agent, session.options)
             except RequestError as exc:
-                if not str(exc).startswith("MissingMDP"):
+                if not str(exc).startswith("_MissingMDP"):
                     raise
                 resolved = self._call(worker, "open", session.sid, instance.key, instance.npz, session.agent,
                                       session.options)

@@ -5,7 +5,8 @@ Started with the multiprocessing *spawn* context (never fork: the parent has Zen
 
 * ``open (session, mdp_hash, npz_bytes | None, agent, options)`` -> resolved agent options; ``npz_bytes`` is sent
   the first time a worker sees an MDP (``FactoredMDP.save`` format), later sessions reuse the worker's copy; without
-  the bytes, an MDP the worker does not hold (it released it) fails with ``MissingMDP`` and the daemon sends them.
+  the bytes, an MDP the worker does not hold (it released it) fails with ``_MissingMDP`` (internal, never shown to a
+  client) and the daemon sends them.
 * ``reset (session, seed)`` -> None
 * ``act (session, state list, steps_left, deadline, abandon_at)`` -> ``(action_index, diagnostics dict)``; a request
   still queued at ``abandon_at`` (the daemon already answered noop for it) is skipped, so a planner that overruns
@@ -33,7 +34,7 @@ import numpy as np
 from server.process import exit_with_parent
 
 
-class MissingMDP(KeyError):
+class _MissingMDP(KeyError):
     """``open`` without the MDP's bytes for an MDP this worker does not hold."""
 
 
@@ -58,7 +59,7 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
     def open_session(session: str, mdp_hash: str, npz: bytes | None, agent: str, options: dict[str, Any]) -> Any:
         if mdp_hash not in mdps:
             if npz is None:
-                raise MissingMDP(f"this worker does not hold MDP {mdp_hash[:16]}")
+                raise _MissingMDP(f"this worker does not hold MDP {mdp_hash[:16]}")
             mdps[mdp_hash] = FactoredMDP.load(io.BytesIO(npz))
         try:
             built = build_agent(agent, mdps[mdp_hash], **options)
