@@ -87,9 +87,10 @@ def test_a_client_that_gives_up_cancels_its_compile(served: tuple[Proc, str, Fac
     with session(endpoint, mdp, "warm-up", instance=None, domain_text=SYSADMIN_DOMAIN,
                  instance_text=sysadmin_instance(3)):
         pass                                                   # the compiler process is up
-    with pytest.raises(PlannerUnavailable, match="did not answer open within 3 s"):
+    # SLOW_RDDL takes about 3 CPU seconds to compile on a 2-core machine of ours: the client gives up well before
+    with pytest.raises(PlannerUnavailable, match="did not answer open within 0.5 s"):
         session(endpoint, mdp, "impatient", instance=None, domain_text=SYSADMIN_DOMAIN, instance_text=SLOW_RDDL,
-                timeout=3)
+                timeout=0.5)
     slow_key = text_key(SYSADMIN_DOMAIN, SLOW_RDDL)[:16]
     started = daemon.wait_for_event("compile_started", 10, lambda e: e["key"] == slow_key)
     cancelled = daemon.wait_for_event("compile_cancelled", 30, lambda e: e["key"] == slow_key)
