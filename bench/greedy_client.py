@@ -13,7 +13,10 @@ on the idle daemon, then while a greedy client, a separate process, at once
 * sends 400-object RDDL (refused) and RDDL texts just below the payload limit (0.9 MB) with a 1 s timeout in a loop
   (compilations started, then cancelled: the compiler process is killed and restarted each time).
 
-``--attacks`` runs a subset (to tell which attack costs what).
+``--attacks`` runs a subset (to tell which attack costs what). ``--attacker-niceness N`` runs the greedy client's
+own process at niceness N: on this one-machine bench its CPU (building and sending megabytes of RDDL) competes with the
+victim client's process, which on a real deployment it would not (a remote client spends its own machine's CPU, not
+the daemon's); the CPU seconds the greedy process used are printed either way.
 
 The greedy client is one program: every request names it the same way (``client_identity("greedy")``), as
 ``PlannerSession`` does. (A client that invents a new name per session escapes the per-client quotas; see the
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import subprocess
 import sys
 import threading
@@ -156,6 +160,8 @@ def main() -> None:
     parser.add_argument("--victim-agent", default="random")
     parser.add_argument("--victim-instance", default="sysadmin_inst_mdp__1")
     parser.add_argument("--attacks", default="flood,plan,compile", help="comma-separated subset of flood,plan,compile")
+    parser.add_argument("--attacker-niceness", type=int, default=0,
+                        help="niceness of the greedy client's own process (it stands for a remote machine)")
     parser.add_argument("--greedy", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     attacks = set(args.attacks.split(","))
@@ -165,7 +171,8 @@ def main() -> None:
     from client.daemon.local import LocalDaemon
 
     print(f"load average {os.getloadavg()}, {os.cpu_count()} CPUs; victim {args.victim_agent} on "
-          f"{args.victim_instance}; greedy vbp at the ceilings on {GREEDY_INSTANCE}", flush=True)
+          f"{args.victim_instance}; greedy vbp at the ceilings on {GREEDY_INSTANCE}; greedy client process at "
+          f"niceness {args.attacker_niceness}", flush=True)
     with LocalDaemon(["--workers", "2", "--agent", "noop", "--planner-id", "bench"], timeout=120) as daemon:
         victim_latencies(daemon.endpoint, args.victim_agent, args.victim_instance, 20)        # warm up
         cpu = time.process_time()
@@ -173,7 +180,8 @@ def main() -> None:
         idle_cpu = time.process_time() - cpu
         attacker = subprocess.Popen([sys.executable, __file__, "--greedy", daemon.endpoint, "--attacks",
                                      args.attacks], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, text=True, cwd=ROOT)
+                                    stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                                    preexec_fn=lambda: os.nice(args.attacker_niceness))
         try:
             assert attacker.stdout is not None
             line = attacker.stdout.readline()
@@ -186,7 +194,9 @@ def main() -> None:
             assert attacker.stdin is not None
             attacker.stdin.close()
             attacker.wait(30)
-    print(f"load average {os.getloadavg()}", flush=True)
+    attacker_cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
+    print(f"load average {os.getloadavg()}; the greedy client process used "
+          f"{attacker_cpu.ru_utime + attacker_cpu.ru_stime:.1f} CPU s", flush=True)
     idle_median, idle_p99 = summary("idle daemon", idle)
     median, p99 = summary("under the greedy client", loaded)
     print(f"{'ratio':>26}: median {median / idle_median:8.2f}x     p99 {p99 / idle_p99:8.2f}x   "
