@@ -1,13 +1,17 @@
-"""What the benchmarks share: instance selection and realistic mid-episode states.
+"""What the benchmarks share: instance selection, realistic mid-episode states and timed decisions.
 
 The scripts run as ``python bench/NAME.py``, so they import this module as ``common`` (its folder is on sys.path).
 """
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
+
 import numpy as np
 
 from client.evaluate import COLLECTION, parse_instance_spec
+from planner.agents.base import Agent
 from planner.mdp import FactoredMDP
 from planner.simulator import Simulator
 
@@ -26,3 +30,36 @@ def random_trajectory(mdp: FactoredMDP, length: int) -> list[np.ndarray]:
     for t in range(min(length, mdp.horizon + 1) - 1):
         states.append(sim.step(states[-1], int(rng.integers(mdp.n_actions)), t)[0])
     return states
+
+
+@dataclass(frozen=True)
+class TimedDecisions:
+    """Wall and process CPU seconds of consecutive decisions, and the state after the last one, (n,)."""
+
+    wall: list[float]
+    cpu: list[float]
+    next_state: np.ndarray
+
+
+def time_decisions(mdp: FactoredMDP, agent: Agent, start: int, decisions: int,
+                   states: list[np.ndarray] | None, seed: int = 0) -> TimedDecisions:
+    """Time the decisions at steps ``start`` .. ``start + decisions - 1`` (as in an episode: ``steps_left = horizon
+    - t``, the agent keeps its warm starts from one decision to the next).
+
+    ``states``: the trajectory to decide on (from step ``start``), or None for the agent's own episode (simulator
+    ``seed``; the decisions before ``start`` are played untimed). The caller resets the agent.
+    """
+    sim = Simulator(mdp, seed)
+    state = sim.reset()
+    wall, cpu = [], []
+    for t in range(start if states is not None else 0, min(start + decisions, mdp.horizon)):
+        if states is not None:
+            state = states[t]
+        begin, begin_cpu = time.perf_counter(), time.process_time()
+        action = agent.act(state, mdp.horizon - t)
+        if t >= start:
+            wall.append(time.perf_counter() - begin)
+            cpu.append(time.process_time() - begin_cpu)
+        if states is None:
+            state, _ = sim.step(state, action, t)
+    return TimedDecisions(wall, cpu, state)

@@ -20,19 +20,15 @@ import json
 import os
 import statistics
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the ippc command line does; before numpy is imported
 
 import numpy as np  # noqa: E402
 
-from common import instance_names, random_trajectory  # noqa: E402
+from common import instance_names, random_trajectory, time_decisions  # noqa: E402
 from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
-from planner.agents.base import Agent  # noqa: E402
-from planner.mdp import FactoredMDP  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
-from planner.simulator import Simulator  # noqa: E402
 
 NO_LOOKAHEAD = {"noop", "random", "exact"}
 DEFAULT_AGENTS = "vbp,vilp,sogbofa,arollout,random,noop"
@@ -40,29 +36,6 @@ DEFAULT_AGENTS = "vbp,vilp,sogbofa,arollout,random,noop"
 
 def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
-
-
-def time_decisions(mdp: FactoredMDP, agent: Agent, start: int, decisions: int,
-                   states: list[np.ndarray] | None) -> tuple[list[float], list[float]]:
-    """Wall and CPU seconds of the decisions at steps ``start`` .. ``start + decisions - 1``.
-
-    ``states``: the trajectory to decide on (from step ``start``), or None for the agent's own episode (simulator
-    seed 0; the decisions before ``start`` are played untimed).
-    """
-    sim = Simulator(mdp, 0)
-    state = sim.reset()
-    wall, cpu = [], []
-    for t in range(start if states is not None else 0, min(start + decisions, mdp.horizon)):
-        if states is not None:
-            state = states[t]
-        begin, begin_cpu = time.perf_counter(), time.process_time()
-        action = agent.act(state, mdp.horizon - t)
-        if t >= start:
-            wall.append(time.perf_counter() - begin)
-            cpu.append(time.process_time() - begin_cpu)
-        if states is None:
-            state, _ = sim.step(state, action, t)
-    return wall, cpu
 
 
 def main() -> int:
@@ -106,7 +79,8 @@ def main() -> int:
                     print(f"{agent_name:9} {k or '-':>2} {name:32} skipped: {exc}")
                     continue
                 agent.reset(0)
-                seconds, cpu = time_decisions(mdp, agent, args.start, args.decisions, states)
+                timed = time_decisions(mdp, agent, args.start, args.decisions, states)
+                seconds, cpu = timed.wall, timed.cpu
                 rec = {"agent": agent_name, "lookahead": k, "instance": name, "states": args.states,
                        "seconds": seconds, "median": statistics.median(seconds), "p90": percentile(seconds, 90),
                        "cpu_median": statistics.median(cpu)}

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from planner.agents import AgentError, build_agent
-from planner.agents.exact import ExactAgent, StateSpace, optimal_value, solver_for
+from planner.agents import exact_factors
+from planner.agents.exact import ExactAgent, ExactSolver, optimal_value, solver_for
+from planner.agents.exact_space import StateSpace
 from planner.mdp import FactoredMDP, Invariant
 from planner.simulator import run_episode
 from tests.agents.mdps import build_mdp, expected_q, flat_model, one_variable_mdp, random_factored_mdp
@@ -95,6 +97,44 @@ def test_matches_brute_force_on_invariant_restricted_states(seed: int) -> None:
     action = agent.act(state, 6)
     assert expected_q(flat, 6)[valid_rows[7], action] == pytest.approx(agent.last.value, abs=1e-12)
     assert agent.last.value == pytest.approx(expected_q(flat, 6)[valid_rows[7]].max(), abs=1e-10)
+
+
+def test_signature_groups_and_greedy_orders_give_the_same_tables(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Splitting the signatures into groups (a small ``max_entries``) and the greedy elimination order (above
+    ``_DP_BLOCKS``) change how the expectation is computed, never its value."""
+    rng = np.random.default_rng(20)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2, 4), n_actions=5, max_parents=3, horizon=5)
+    flat = flat_model(mdp)
+    whole = ExactSolver(mdp)
+    single = max(exact_factors.plan(whole.factors, whole.space.shape, np.array([u])).entries
+                 for u in range(len(whole.representative)))
+    split = ExactSolver(mdp, max_entries=single)
+    assert len(whole.groups) == 1 and len(split.groups) > 1
+    with pytest.raises(AgentError, match="one transition signature needs"):
+        ExactSolver(mdp, max_entries=single - 1)
+    monkeypatch.setattr(exact_factors, "_DP_BLOCKS", 0)
+    greedy = ExactSolver(mdp)
+    for steps in (1, 3, 5):
+        expected = expected_q(flat, steps)
+        for solver in (split, greedy):
+            np.testing.assert_allclose(solver.value_table(steps), expected.max(axis=1), atol=1e-10)
+            for s in (0, 7, len(flat.states) - 1):
+                np.testing.assert_allclose(solver.q_values(flat.states[s], steps), expected[s], atol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["sysadmin_inst_mdp__1", "game_of_life_inst_mdp__1"])
+def test_every_state_matches_dense_backward_induction_on_real_instances(name: str) -> None:
+    """The factored contraction against the dense transition matrix on every state of two IPPC instances (1024 and
+    512 states, 11 and 10 actions)."""
+    from planner.rddl import catalog
+
+    mdp = catalog.load(name)
+    flat = flat_model(mdp)
+    solver = ExactSolver(mdp)
+    assert sorted(map(tuple, solver.space.states.tolist())) == sorted(map(tuple, flat.states.tolist()))
+    order = [flat.index(state) for state in solver.space.states]
+    for steps in (1, 4):
+        np.testing.assert_allclose(solver.value_table(steps), expected_q(flat, steps).max(axis=1)[order], atol=1e-9)
 
 
 def test_simulated_return_agrees_with_value() -> None:
