@@ -8,7 +8,8 @@ What one episode costs, as ``ippc evaluate --local`` plays it (a fresh agent per
 * ``steady``: the median of decisions 1 .. ``--decisions - 1`` of the same episode (warm starts kept), charged to
   every step with the full lookahead K after the first (steps 1 .. H - K);
 * ``tail``: the last K - 1 decisions plan for the steps left only (K - 1 down to 1), each lookahead once and often on a
-  model built for it: measured once each with the same agent, on the state its timed decisions reached.
+  model built for it: measured with the same agent, on the state its timed decisions reached, at K - 1, (K + 1) // 2,
+  2 and 1 steps left (in that order), and interpolated linearly in the steps left in between.
 
 Projected CPU seconds of a run on an instance = episodes x (build + first + (H - K) x steady + tail). The machine is
 shared, so every figure is process CPU time (``time.process_time``), not wall time. The sample is the episode of the
@@ -35,6 +36,7 @@ from typing import Any
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the ippc command line does; before numpy is imported
 
+import numpy as np  # noqa: E402
 from common import instance_names, time_decisions  # noqa: E402
 
 from client.evaluate import RunSpec, code_version, episode_seed, parse_agent_options, run_specs  # noqa: E402
@@ -54,12 +56,21 @@ def measure(mdp: FactoredMDP, spec: RunSpec, seed: int, decisions: int) -> dict[
     agent.reset(seed)
     timed = time_decisions(mdp, agent, 0, decisions, None, seed)
     lookahead = min(spec.key.lookahead, mdp.horizon)
-    tail = []
-    for steps_left in range(lookahead - 1, 0, -1):
+    tail = {}
+    for steps_left in sorted({k for k in (lookahead - 1, (lookahead + 1) // 2, 2, 1) if 1 <= k < lookahead},
+                             reverse=True):
         begin = time.process_time()
         agent.act(timed.next_state, steps_left)
-        tail.append(time.process_time() - begin)
+        tail[str(steps_left)] = time.process_time() - begin
     return {"build": build, "decisions": timed.cpu, "tail": tail}
+
+
+def tail_cpu(tail: dict[str, float], lookahead: int) -> float:
+    """CPU seconds of the decisions with 1 .. K-1 steps left, interpolated from the measured ones."""
+    if not tail:
+        return 0.0
+    known = sorted((int(k), v) for k, v in tail.items())
+    return float(np.sum(np.interp(np.arange(1, lookahead), [k for k, _ in known], [v for _, v in known])))
 
 
 def episode_cpu(rec: dict[str, Any], horizon: int, lookahead: int) -> float:
@@ -67,7 +78,7 @@ def episode_cpu(rec: dict[str, Any], horizon: int, lookahead: int) -> float:
     first, rest = rec["decisions"][0], rec["decisions"][1:]
     steady = statistics.median(rest) if rest else first
     full_steps = horizon - max(lookahead, 1) + 1        # steps 0 .. H - K plan with the full lookahead
-    return rec["build"] + first + (full_steps - 1) * steady + sum(rec["tail"])
+    return rec["build"] + first + (full_steps - 1) * steady + tail_cpu(rec["tail"], min(lookahead, horizon))
 
 
 def load_cache(path: Path) -> dict[tuple[str, str, int, str, int], dict[str, Any]]:
@@ -75,6 +86,8 @@ def load_cache(path: Path) -> dict[tuple[str, str, int, str, int], dict[str, Any
     if path.exists():
         for line in path.read_text().splitlines():
             rec = json.loads(line)
+            if isinstance(rec.get("tail"), list):     # every tail lookahead measured, K-1 down to 1
+                rec["tail"] = {str(len(rec["tail"]) - i): v for i, v in enumerate(rec["tail"])}
             cache[(rec["agent"], rec["options"], rec["lookahead"], rec["instance"], rec["n_decisions"])] = rec
     return cache
 
@@ -129,7 +142,7 @@ def main() -> int:
             if "skipped" in rec:
                 skipped.append(f"{label} on {name}: {rec['skipped']}")
                 continue
-            sampled += rec["build"] + sum(rec["decisions"]) + sum(rec["tail"])
+            sampled += rec["build"] + sum(rec["decisions"]) + sum(rec["tail"].values())
             total = args.episodes * episode_cpu(rec, mdp.horizon, spec.key.lookahead)
             steady = statistics.median(rec["decisions"][1:] or rec["decisions"])
             per_run[(spec.key.label, spec.key.lookahead)] += total

@@ -65,6 +65,12 @@ NO_TIME_LIMIT_MS = 10**9
 # An action is pruned only when its dual bound is below the best LP value by more than this (relative to max(1, |best|)):
 # far above GLOP's optimality tolerances, so a bound is never mistaken for a tie-breaking difference.
 PRUNE_TOL = 1e-6
+# A pruning floor handed to GLOP (objective_lower_limit) is lowered by this much more, relative to max(1, |floor|):
+# GLOP stops once its dual objective is below the limit loosened by its solution_feasibility_tolerance (1e-6 relative).
+FLOOR_SLACK = 1e-5
+# ``GlopModel.solve`` status of a dual simplex re-solve stopped because its dual objective (an upper bound on the LP
+# value) fell below the floor it was given.
+BELOW_FLOOR = -1
 
 INVARIANTS_OPTION = Option("invariants", bool, True,
                            "add the MDP's exactly-one / at-most-one invariants as LP constraints")
@@ -105,11 +111,17 @@ class GlopModel:
         self.resolve_iterations: dict[str, list[int]] = {"dual": [], "primal": []}
         self.resolve_seconds: dict[str, list[float]] = {"dual": [], "primal": []}
         self.decisions = 0          # decisions that used this model (the agent counts them)
+        self._parameters = ""
         self._set_algorithm(self.algorithm)
 
+    def _set_parameters(self, text: str) -> None:
+        if text != self._parameters:
+            if not self.solver.SetSolverSpecificParametersAsString(text):
+                raise RuntimeError(f"GLOP rejected the parameters {text!r}")
+            self._parameters = text
+
     def _set_algorithm(self, algorithm: str) -> None:
-        if not self.solver.SetSolverSpecificParametersAsString(SIMPLEX_PARAMETERS[algorithm]):
-            raise RuntimeError(f"GLOP rejected the parameters {SIMPLEX_PARAMETERS[algorithm]!r}")
+        self._set_parameters(SIMPLEX_PARAMETERS[algorithm])
         self.algorithm = algorithm
 
     def _choose_algorithm(self) -> None:
@@ -127,15 +139,23 @@ class GlopModel:
                 self._set_algorithm("dual")
             self.choosing = False
 
-    def solve(self, mu1: np.ndarray, deadline: float | None) -> tuple[int, float, int]:
-        """Fix ``mu_1`` (sum of cardinalities,) and solve: ``(status, objective, simplex iterations)``."""
+    def solve(self, mu1: np.ndarray, deadline: float | None, floor: float | None = None) -> tuple[int, float, int]:
+        """Fix ``mu_1`` (sum of cardinalities,) and solve: ``(status, objective, simplex iterations)``.
+
+        ``floor``: with the dual simplex, stop as soon as the dual objective (an upper bound on the LP value) is
+        below ``floor``; the status is then ``BELOW_FLOOR`` and the objective NaN. The primal simplex ignores it."""
         for var, p in zip(self.mu_vars, mu1.tolist()):
             var.SetBounds(p, p)
         limit = NO_TIME_LIMIT_MS if deadline is None else max(1, int(1000 * (deadline - time.monotonic())))
         self.solver.SetTimeLimit(limit)
+        floored = floor is not None and self.algorithm == "dual"
+        self._set_parameters(SIMPLEX_PARAMETERS[self.algorithm] +
+                             (f", objective_lower_limit: {float(floor)!r}" if floored else ""))
         start = time.process_time()
         status = self.solver.Solve()
         seconds = time.process_time() - start
+        if floored and status == pywraplp.Solver.NOT_SOLVED and (deadline is None or time.monotonic() < deadline):
+            status = BELOW_FLOOR
         value = self.solver.Objective().Value() if status == pywraplp.Solver.OPTIMAL else float("nan")
         iterations = int(self.solver.iterations())
         if self.choosing and self.decisions > 0 and status == pywraplp.Solver.OPTIMAL:
@@ -219,7 +239,7 @@ class VILPAgent(Agent):
         self.last_bounds = np.full(n_actions, np.inf)
         log: dict[str, float | int | str | bool] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0,
                                                     "failed_solves": 0, "invariants_dropped": False,
-                                                    "deadline_hit": False, "pruned": 0}
+                                                    "deadline_hit": False, "pruned": 0, "stopped_at_floor": 0}
         if steps == 1:
             self.last_bounds = rewards.copy()
             return rewards, log
@@ -250,8 +270,8 @@ class VILPAgent(Agent):
             if deadline is not None and time.monotonic() >= deadline and solved.any():
                 log["deadline_hit"] = True
                 break
+            best = float(np.nanmax(unique_values)) if solved.any() else -np.inf
             if prune and solved.any():
-                best = float(np.nanmax(unique_values))
                 kept = [k for k in pending if bounds[k] >= best - PRUNE_TOL * max(1.0, abs(best))]
                 log["pruned"] += int(np.isin(inverse, np.setdiff1d(pending, kept)).sum())
                 pending = kept
@@ -262,17 +282,26 @@ class VILPAgent(Agent):
             a = int(first[k])
             # The first solve of a decision is never cut off, so there is always an LP-based action.
             limit = deadline if solved.any() else None
+            # With pruning, a solve may stop once its bound is below the best value: it cannot be the argmax.
+            prune_at = best - PRUNE_TOL * max(1.0, abs(best)) if prune and solved.any() else None
+            floor = None if prune_at is None else \
+                prune_at - rewards[a] - FLOOR_SLACK * max(1.0, abs(prune_at - rewards[a]))
             model = primary
-            status, value, iters = model.solve(marginals[a], limit)
+            status, value, iters = model.solve(marginals[a], limit, floor)
             log["solves"] += 1
             log["simplex_iterations"] += iters
             if status == pywraplp.Solver.INFEASIBLE and use_inv:
                 log["invariants_dropped"] = True
                 model = self.glop_model(steps, False)
                 used[id(model)] = model
-                status, value, iters = model.solve(marginals[a], limit)
+                status, value, iters = model.solve(marginals[a], limit, floor)
                 log["solves"] += 1
                 log["simplex_iterations"] += iters
+            if status == BELOW_FLOOR:
+                bounds[k] = min(bounds[k], float(prune_at))
+                log["pruned"] += int(np.sum(inverse == k))
+                log["stopped_at_floor"] += 1
+                continue
             if status != pywraplp.Solver.OPTIMAL:
                 log["failed_solves"] += 1
                 log["last_failure_status"] = int(status)

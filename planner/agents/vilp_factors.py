@@ -36,6 +36,9 @@ from planner.mdp import FactoredMDP
 # Measured (CPU seconds per decision, lookahead 9): 0.9 beats 0.5 on game_of_life_5 (1.26 vs 1.90), sysadmin_10
 # (4.39 vs 8.37) and skill_teaching_10 (1.79 vs 2.60).
 COMPRESS_GAIN = 0.9
+# The fewest-groups split tree is computed exactly when the free parents of a factor have at most this many subcubes
+# (3^12 for 12 binary parents; a few int64 arrays of this length); beyond, greedily.
+MAX_SUBCUBES = 3**12
 
 
 @dataclass(frozen=True)
@@ -142,10 +145,90 @@ def decompose(assignments: np.ndarray, labels: np.ndarray, fixed_only: np.ndarra
               cards: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """Split the rows of ``assignments`` (n, d) into product groups on which ``labels`` (n,) is constant.
 
-    ``fixed_only`` (d,) marks parents that may never be free. Parents are split greedily: those of ``fixed_only``
-    first, then the parent whose values leave the most rows in constant children. Returns ``(context (G, d) with -1
-    for free parents, representative row (G,))``.
+    ``fixed_only`` (d,) marks parents that may never be free; the other parents take every combination under each
+    combination of those (``_assignments`` only prunes invariant members). The groups are the leaves of a tree of
+    splits, one parent at a time: the parents of ``fixed_only`` first, then the tree with the fewest leaves
+    (``_fewest_groups``, exact when the subcubes of the free parents number at most ``MAX_SUBCUBES``; greedy
+    beyond, ``_greedy_groups``). Returns ``(context (G, d) with -1 for free parents, representative row (G,))``.
     """
+    n, d = assignments.shape
+    free = np.flatnonzero(~fixed_only)
+    free_cards = tuple(cards[j] for j in free)
+    if int(np.prod([c + 1 for c in free_cards])) > MAX_SUBCUBES:
+        return _greedy_groups(assignments, labels, fixed_only, cards)
+    fixed = np.flatnonzero(fixed_only)
+    _, block = np.unique(assignments[:, fixed], axis=0, return_inverse=True) if fixed.size else \
+        (None, np.zeros(n, dtype=np.int64))
+    contexts, reps = [], []
+    for b in range(int(block.max(initial=-1)) + 1):
+        rows = np.flatnonzero(block.ravel() == b)
+        sub_context, sub_reps = _fewest_groups(assignments[rows][:, free], labels[rows], free_cards)
+        context = np.repeat(assignments[rows[:1]], len(sub_reps), axis=0)
+        context[:, free] = sub_context
+        contexts.append(context)
+        reps.append(rows[sub_reps])
+    return np.concatenate(contexts).reshape(-1, d), np.concatenate(reps).astype(np.int64)
+
+
+def _fewest_groups(assignments: np.ndarray, labels: np.ndarray,
+                   cards: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The split tree with the fewest constant leaves over a full product (every row of ``np.ndindex(cards)``
+    present once), by dynamic programming over its subcubes: a subcube is a digit per parent, its value or
+    ``card`` (free); it is a leaf when its label is constant, else its cost is the cheapest split of one free
+    parent (ties: the first parent). Returns ``(context (G, k), representative row (G,))``."""
+    k = len(cards)
+    if k == 0:
+        return np.zeros((1, 0), dtype=np.int64), np.zeros(1, dtype=np.int64)
+    radix = tuple(c + 1 for c in cards)
+    strides = np.array([int(np.prod(radix[j + 1:])) for j in range(k)], dtype=np.int64)
+    digits = np.indices(radix).reshape(k, -1).T                                      # (P, k)
+    is_free = digits == np.asarray(cards)
+    n_free = is_free.sum(axis=1)
+    row_at = np.full(len(digits), -1, dtype=np.int64)
+    row_at[assignments @ strides] = np.arange(len(assignments))
+    label = np.full(len(digits), -1, dtype=np.int64)                                 # -1: not constant
+    dense = np.unique(labels, return_inverse=True)[1].ravel()
+    leaf = n_free == 0
+    label[leaf] = dense[row_at[leaf]]
+    cost = np.where(leaf, 1, 0).astype(np.int64)
+    split = np.full(len(digits), -1, dtype=np.int64)
+    for f in range(1, k + 1):
+        layer = np.flatnonzero(n_free == f)
+        best = np.full(len(layer), np.iinfo(np.int64).max)
+        same = np.zeros(len(layer), dtype=bool)
+        for j in range(k):
+            has = is_free[layer, j]
+            codes = layer[has]
+            children = codes[:, None] - (cards[j] - np.arange(cards[j]))[None, :] * strides[j]
+            total = cost[children].sum(axis=1)
+            child_labels = label[children]
+            constant = np.all(child_labels == child_labels[:, :1], axis=1) & (child_labels[:, 0] >= 0)
+            where = np.flatnonzero(has)
+            label[codes[constant]] = child_labels[constant, 0]
+            same[where[constant]] = True
+            better = total < best[where]
+            best[where[better]] = total[better]
+            split[codes[better]] = j
+        best[same] = 1
+        cost[layer] = best
+    contexts, reps = [], []
+    stack = [len(digits) - 1]                                                        # every parent free
+    while stack:
+        code = stack.pop()
+        if label[code] >= 0:
+            context = np.where(is_free[code], -1, digits[code])
+            contexts.append(context)
+            reps.append(row_at[int(np.where(is_free[code], 0, digits[code]) @ strides)])
+            continue
+        j = split[code]
+        stack.extend(code - (cards[j] - x) * strides[j] for x in range(cards[j] - 1, -1, -1))
+    return np.array(contexts, dtype=np.int64), np.array(reps, dtype=np.int64)
+
+
+def _greedy_groups(assignments: np.ndarray, labels: np.ndarray, fixed_only: np.ndarray,
+                   cards: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """``decompose`` for large scopes: the parents of ``fixed_only`` first, then the parent whose values leave the
+    most rows in constant children."""
     n, d = assignments.shape
     contexts, reps = [], []
     stack = [(np.arange(n), np.zeros(d, dtype=bool))]

@@ -122,6 +122,25 @@ def test_dual_bounds_bound_every_first_action(seed: int) -> None:
         assert np.all(bounds[~solved] < values.max())
 
 
+def test_floor_stops_a_solve_only_below_its_value(instances: dict[str, FactoredMDP]) -> None:
+    """A dual simplex re-solve given a floor above its LP value stops early (``BELOW_FLOOR``); given one below, it
+    finishes with the same value as without a floor."""
+    from planner.agents.vilp import BELOW_FLOOR
+
+    mdp = instances["sysadmin_inst_mdp__1"]
+    agent = VILPAgent(mdp, lookahead=6)
+    marginals = agent.next_marginals(mdp.init_state)
+    glop = GlopModel(build_model(mdp, build_layout(mdp), 6), "dual")
+    glop.solve(marginals[0], None)
+    status, value, _ = glop.solve(marginals[3], None)
+    assert status == 0
+    glop.solve(marginals[0], None)
+    stopped, nothing, _ = glop.solve(marginals[3], None, floor=value + 1.0)
+    assert stopped == BELOW_FLOOR and np.isnan(nothing)
+    finished, again, _ = glop.solve(marginals[3], None, floor=value - 1.0)
+    assert finished == 0 and again == pytest.approx(value, abs=1e-9)
+
+
 def test_pruning_keeps_every_choice_on_instances(instances: dict[str, FactoredMDP]) -> None:
     """Same actions with and without pruning along a random trajectory, with fewer solves (sysadmin prunes most)."""
     for name in ("sysadmin_inst_mdp__1", "game_of_life_inst_mdp__1", "elevators_inst_mdp__1"):
@@ -239,22 +258,63 @@ def test_context_decomposition_on_multivalued_parents(seed: int) -> None:
     assert np.all(compressed >= brute_q(mdp, mdp.init_state, 5) - TOL)
 
 
-def test_decompose_returns_constant_product_groups() -> None:
+def check_groups(grid: np.ndarray, labels: np.ndarray, cards: tuple[int, ...], context: np.ndarray,
+                 reps: np.ndarray) -> None:
+    """Every row in exactly one group; each group a full product of its free parents with one label."""
+    covered = np.zeros(len(grid), dtype=int)
+    for ctx, rep in zip(context, reps):
+        members = np.all((ctx < 0) | (grid == ctx), axis=1)
+        covered += members
+        assert members[rep]
+        assert np.all(labels[members] == labels[rep])
+        assert members.sum() == np.prod([c for c, x in zip(cards, ctx) if x < 0])
+    assert np.all(covered == 1)
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_decompose_returns_constant_product_groups(exact: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    from planner.agents import vilp_factors
+
+    if not exact:
+        monkeypatch.setattr(vilp_factors, "MAX_SUBCUBES", 0)
     cards = (2, 3, 2, 2)
     grid = np.indices(cards).reshape(4, -1).T
     # label depends on parent 1 only when parent 0 is 1, and on parents 2, 3 otherwise
     labels = np.where(grid[:, 0] == 1, 10 + grid[:, 1], 2 * grid[:, 2] + grid[:, 3])
     fixed_only = np.array([False, False, False, True])
     context, reps = decompose(grid, labels, fixed_only, cards)
-    covered = np.zeros(len(grid), dtype=int)
-    for ctx, rep in zip(context, reps):
-        members = np.all((ctx < 0) | (grid == ctx), axis=1)
-        covered += members
-        assert np.all(labels[members] == labels[rep])
-        assert members.sum() == np.prod([c for c, x in zip(cards, ctx) if x < 0])
-        assert ctx[3] >= 0
-    assert np.all(covered == 1)
+    check_groups(grid, labels, cards, context, reps)
+    assert np.all(context[:, 3] >= 0)
     assert len(context) < len(grid)
+
+
+def test_fewest_groups_is_optimal_and_never_worse_than_greedy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The exact split tree: 4 leaves for x0 or x1 or x2 (the least any tree can do), and on random labels (and a
+    game_of_life-like count threshold) never more leaves than the greedy tree, always valid groups."""
+    from planner.agents import vilp_factors
+
+    cards3 = (2, 2, 2)
+    grid3 = np.indices(cards3).reshape(3, -1).T
+    context, _ = decompose(grid3, grid3.max(axis=1), np.zeros(3, dtype=bool), cards3)
+    assert len(context) == 4
+    rng = np.random.default_rng(0)
+    cases = []
+    for _ in range(6):
+        cards = tuple(int(c) for c in rng.integers(2, 4, size=int(rng.integers(2, 6))))
+        grid = np.indices(cards).reshape(len(cards), -1).T
+        cases.append((cards, grid, rng.integers(0, 3, size=len(grid))))
+    grid8 = np.indices((2,) * 9).reshape(9, -1).T
+    count = grid8[:, 1:].sum(axis=1)
+    cases.append(((2,) * 9, grid8, np.where(grid8[:, 0] == 1, (count >= 2) & (count <= 3), count == 3).astype(int)))
+    for cards, grid, labels in cases:
+        fixed_only = np.zeros(len(cards), dtype=bool)
+        exact = decompose(grid, labels, fixed_only, cards)
+        check_groups(grid, labels, cards, *exact)
+        with monkeypatch.context() as patch:
+            patch.setattr(vilp_factors, "MAX_SUBCUBES", 0)
+            greedy = decompose(grid, labels, fixed_only, cards)
+        check_groups(grid, labels, cards, *greedy)
+        assert len(exact[0]) <= len(greedy[0])
 
 
 # ------------------------------------------------------------------------------------------ failure paths
@@ -266,7 +326,7 @@ def test_solver_failure_falls_back_to_immediate_reward(monkeypatch: pytest.Monke
     rng = np.random.default_rng(2)
     mdp = mdps.random_factored_mdp(rng, n_actions=4, horizon=4)
     monkeypatch.setattr(vilp.GlopModel, "solve",
-                        lambda self, mu1, deadline: (pywraplp.Solver.ABNORMAL, float("nan"), 0))
+                        lambda self, mu1, deadline, floor=None: (pywraplp.Solver.ABNORMAL, float("nan"), 0))
     agent = VILPAgent(mdp, lookahead=3)
     action = agent.act(mdp.init_state, 3)
     immediate = brute_q(mdp, mdp.init_state, 1)
