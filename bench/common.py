@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from client.evaluate import COLLECTION, parse_instance_spec
+from client.results.instances import COLLECTION, parse_instance_spec
 from planner.agents.base import Agent
 from planner.mdp import FactoredMDP
 from planner.simulator import Simulator

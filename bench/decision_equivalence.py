@@ -36,13 +36,14 @@ from typing import Any
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-from common import instance_names  # noqa: E402
 
-from client.evaluate import episode_seed  # noqa: E402
-from client.store import Store, encode_state  # noqa: E402
+from client.results.runs import episode_seed  # noqa: E402
+from client.results.store import Store, encode_state  # noqa: E402
 from planner.agents import build_agent  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
 from planner.simulator import Simulator  # noqa: E402
+
+from common import instance_names  # noqa: E402
 
 TIE_TOL = 1e-6
 
@@ -99,7 +100,7 @@ def own_trajectories(agent_name: str, spec: str, lookaheads: list[int], steps: i
 
 
 def decide(trajectories: Path, out: Path) -> None:
-    from client.store import decode_state
+    from client.results.store import decode_state
 
     done = {json.loads(line)["id"] for line in out.read_text().splitlines()} if out.exists() else set()
     mdps: dict[str, Any] = {}
@@ -138,7 +139,7 @@ def is_tie(mdp: Any, agent_name: str, options: dict[str, Any], state: np.ndarray
 
 
 def compare(trajectories: Path, old: Path, new: Path) -> int:
-    from client.store import decode_state
+    from client.results.store import decode_state
 
     trajs = {t["id"]: t for t in map(json.loads, trajectories.read_text().splitlines())}
     olds = {d["id"]: d["decisions"] for d in map(json.loads, old.read_text().splitlines())}
@@ -152,7 +153,7 @@ def compare(trajectories: Path, old: Path, new: Path) -> int:
     for i in common:
         traj = trajs[i]
         mdp = None
-        for t, (o, n) in enumerate(zip(olds[i], news[i])):
+        for t, (o, n) in enumerate(zip(olds[i], news[i], strict=True)):
             total += 1
             stored_same += int(o["action"] == traj["stored_actions"][t])
             key = f"{traj['agent']} {traj['instance']}@{traj['options'].get('lookahead', '-')}"
@@ -174,8 +175,8 @@ def compare(trajectories: Path, old: Path, new: Path) -> int:
           f"actions {worst_value:.2e}; old version = stored action on {stored_same}")
     for line in problems:
         print("  DIFFERENT:", line)
-    print(f"\n{'agent instance@K':46} {'decisions':>9} {'old median':>10} {'new median':>10} {'old max':>8} {'new max':>8}"
-          " (process CPU s)")
+    print(f"\n{'agent instance@K':46} {'decisions':>9} {'old median':>10} {'new median':>10} {'old max':>8} "
+          f"{'new max':>8} (process CPU s)")
     for key in sorted(cpu_old):
         a, b = cpu_old[key], cpu_new[key]
         print(f"{key:46} {len(a):9d} {statistics.median(a):10.3f} {statistics.median(b):10.3f} {max(a):8.2f} "

@@ -26,9 +26,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the ippc command line d
 
 import numpy as np  # noqa: E402
 
-from common import instance_names, random_trajectory, time_decisions  # noqa: E402
 from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
+
+from common import instance_names, random_trajectory, time_decisions  # noqa: E402
 
 NO_LOOKAHEAD = {"noop", "random", "exact"}
 DEFAULT_AGENTS = "vbp,vilp,sogbofa,arollout,random,noop"

@@ -37,12 +37,13 @@ from typing import Any
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the ippc command line does; before numpy is imported
 
 import numpy as np  # noqa: E402
-from common import instance_names, time_decisions  # noqa: E402
 
-from client.evaluate import RunSpec, code_version, episode_seed, parse_agent_options, run_specs  # noqa: E402
+from client.results.runs import RunSpec, code_version, episode_seed, parse_agent_options, run_specs  # noqa: E402
 from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
 from planner.mdp import FactoredMDP  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
+
+from common import instance_names, time_decisions  # noqa: E402
 
 PROTOCOL_AGENTS = "vbp,vilp,arollout,sogbofa,mfvi,csvi,noop,random"
 
@@ -160,7 +161,7 @@ def main() -> int:
     for label, total in sorted(per_agent.items()):
         print(f"{label:24} {'all':>9} {hours(total)}")
     print(f"{'total':24} {'':>9} {hours(sum(per_agent.values()))}")
-    print(f"\nthe most expensive runs (CPU-h, steady CPU s per decision):")
+    print("\nthe most expensive runs (CPU-h, steady CPU s per decision):")
     for total, label, _, name, steady in sorted(rows, reverse=True)[:args.top]:
         print(f"  {label:14} {name:32} {hours(total)} {steady:8.3f}")
     print(f"\nCPU seconds of the samples behind this projection: {sampled:.0f} (cached ones included)")

@@ -20,8 +20,15 @@ import weakref
 import numpy as np
 
 from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
-from planner.agents.exact_factors import (MAX_ENTRIES, Workspace, block_factors, expected_values, plan, reward_table,
-                                          signature_groups)
+from planner.agents.exact_factors import (
+    MAX_ENTRIES,
+    Workspace,
+    block_factors,
+    expected_values,
+    plan,
+    reward_table,
+    signature_groups,
+)
 from planner.agents.exact_space import StateSpace
 from planner.mdp import FactoredMDP
 
@@ -104,7 +111,9 @@ def solver_for(mdp: FactoredMDP, max_states: int = DEFAULT_MAX_STATES) -> ExactS
             raise AgentError(f"exact: {mdp.name} has {cached[2].space.size} states, above max_states={max_states}")
         return cached[2]
     solver = ExactSolver(mdp, max_states)
-    _SOLVERS[key] = (weakref.ref(mdp, lambda _ref, key=key, pop=_SOLVERS.pop: pop(key, None)), max_states, solver)
+    # mypy cannot infer a lambda with default arguments; they bind key and the dict's pop at definition time
+    _SOLVERS[key] = (weakref.ref(mdp, lambda _ref, key=key, pop=_SOLVERS.pop: pop(key, None)),  # type: ignore[misc]
+                     max_states, solver)
     return solver
 
 

@@ -214,14 +214,16 @@ def _greedy_order(classes: np.ndarray, log_card: np.ndarray, parents: list[int])
     m = len(parents)
     summed, read, order, peak = 0, 0, [], 0.0
     for _ in range(m):
-        best = None
+        best: tuple[float, int] | None = None
         for j in (j for j in range(m) if not (summed >> j) & 1):
             s, r = summed | (1 << j), read | parents[j]
             cols = [b for b in range(m) if (s >> b) & 1]
-            size = 2.0 ** (sum(log_card[b] for b in range(m) if not (s >> b) & 1) +
-                           sum(log_card[b] for b in range(m) if (r >> b) & 1)) * len(np.unique(classes[:, cols], axis=0))
+            log_size = sum(log_card[b] for b in range(m) if not (s >> b) & 1) + \
+                sum(log_card[b] for b in range(m) if (r >> b) & 1)
+            size = 2.0 ** log_size * len(np.unique(classes[:, cols], axis=0))
             if best is None or size < best[0]:
                 best = (size, j)
+        assert best is not None  # the loop runs m times and one block is left to sum each time
         size, j = best
         summed, read, peak = summed | (1 << j), read | parents[j], max(peak, size)
         order.append(j)
@@ -321,7 +323,7 @@ def expected_values(value: np.ndarray, factors: tuple[BlockFactor, ...], shape: 
         spare = work.array(work.free(slot, out_slot), (tensor.shape[0],) + broadcast if card(b) == 2 else
                            result.shape[1:])
         differences: set[int] = set()
-        for k, (old, own) in enumerate(zip(old_of.tolist(), own_of.tolist())):
+        for k, (old, own) in enumerate(zip(old_of.tolist(), own_of.tolist(), strict=True)):
             table = f.table[..., own]                                             # (pa..., |b|)
             if card(b) == 2:                       # spare[old] = source_0 - source_1, once per old class
                 if old not in differences:

@@ -112,7 +112,7 @@ class StateSpace:
     def block_values(self, state: np.ndarray) -> tuple[int, ...]:
         """The value index of every block in ``state`` (n,); ``AgentError`` if it violates an invariant."""
         out = []
-        for block, lookup in zip(self.blocks, self._lookup):
+        for block, lookup in zip(self.blocks, self._lookup, strict=True):
             value = lookup.get(tuple(int(state[m]) for m in block.members))
             if value is None:
                 names = ", ".join(self.state_names[m] for m in block.members)
@@ -123,7 +123,7 @@ class StateSpace:
     def index(self, state: np.ndarray) -> int:
         """The flat index of ``state`` (n,); ``AgentError`` if it violates an invariant."""
         flat = 0
-        for value, size in zip(self.block_values(state), self.shape):
+        for value, size in zip(self.block_values(state), self.shape, strict=True):
             flat = flat * size + value
         return flat
 

@@ -14,9 +14,11 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Literal, Union
+from typing import Literal
 
 import numpy as np
+
+from planner.rddl.errors import RDDLError
 
 FluentKind = Literal["state", "action"]
 
@@ -61,7 +63,7 @@ class KronDelta:
     value: Expr
 
 
-Expr = Union[Const, Fluent, Apply, IfThenElse, Bernoulli, KronDelta]
+Expr = Const | Fluent | Apply | IfThenElse | Bernoulli | KronDelta
 
 TRUE, FALSE, ZERO = Const(True), Const(False), Const(0.0)
 _RELATIONAL = {"==": np.equal, "~=": np.not_equal, "<": np.less, "<=": np.less_equal, ">": np.greater,
@@ -81,7 +83,7 @@ BOOLEAN_OPS = ("and", "or", "not", "<=>")
 OPERATORS = ("+", "*", "neg", "/", "min", "max", *BOOLEAN_OPS, *_RELATIONAL, *FUNCTIONS)
 
 
-class RandomNestingError(ValueError):
+class RandomNestingError(RDDLError):
     """A Bernoulli / KronDelta occurs inside arithmetic, a comparison or a condition."""
 
 
@@ -140,8 +142,9 @@ def apply(op: str, args: tuple[Expr, ...] | list[Expr]) -> Expr:
             return num
         return Apply("/", (num, den))
     if op in ("min", "max"):
-        if all(isinstance(a, Const) for a in args):
-            values = [number(a.value) for a in args]  # type: ignore[union-attr]
+        consts = [a for a in args if isinstance(a, Const)]
+        if len(consts) == len(args):
+            values = [number(a.value) for a in consts]
             return Const(min(values) if op == "min" else max(values))
         return Apply(op, args)
     if op == "<=>":

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
 from pyRDDLGym.core.parser.expr import Expression
 
 from planner.rddl import expr as E
@@ -105,7 +104,7 @@ class _Grounder:
         self.domain = parsed.domain
         self.dsrc, self.isrc = parsed.domain_source, parsed.instance_source
         self.context = "the domain"
-        self.pvars = {}
+        self.pvars: dict[str, Any] = {}  # name -> pyRDDLGym's pvariable declaration
         for pvar in self.domain.pvariables:
             if pvar.name in self.pvars:
                 raise self.dsrc.error(f"fluent {pvar.name} is declared twice", pvar.name)
@@ -183,7 +182,7 @@ class _Grounder:
         return UnsupportedFeatureError(feature, where, located.file, located.line, located.fragment)
 
     def _ground_fluents(self, kind: str) -> list[tuple[str, tuple[str, ...]]]:
-        keys = []
+        keys: list[tuple[str, tuple[str, ...]]] = []
         for name in sorted(p.name for p in self.domain.pvariables if p.fluent_type == kind):
             types = self.pvars[name].param_types or []
             keys.extend((name, objs) for objs in itertools.product(*(self.objects[t] for t in types)))
@@ -196,16 +195,16 @@ class _Grounder:
             raise src.error(f"{section} sets {name!r}, which domain {self.domain.name} does not declare", name)
         if pvar.fluent_type not in kinds:
             raise src.error(f"{section} sets {name!r}, which is a {pvar.fluent_type}", name)
-        args = tuple(args or ())
+        given = tuple(args or ())
         types = pvar.param_types or []
-        if len(args) != len(types):
-            raise src.error(f"{section}: {name} takes {len(types)} argument(s), got {len(args)}", name)
-        for obj, ptype in zip(args, types):
+        if len(given) != len(types):
+            raise src.error(f"{section}: {name} takes {len(types)} argument(s), got {len(given)}", name)
+        for obj, ptype in zip(given, types, strict=True):
             if self.object_type.get(obj) != ptype:
                 what = ("unknown object" if obj not in self.object_type
                         else f"an object of type {self.object_type[obj]!r}")
                 raise src.error(f"{section}: argument {obj!r} of {name} is {what}, expected type {ptype!r}", obj)
-        return args
+        return given
 
     def _non_fluent_values(self) -> dict[str, dict[tuple[str, ...], Any]]:
         values: dict[str, dict[tuple[str, ...], Any]] = {p.name: {} for p in self.domain.pvariables
@@ -262,8 +261,8 @@ class _Grounder:
         for name, objs in self.state_keys:
             params, body = cpf_of[name]
             self.context = ground_name(name + "'", objs)
-            cpfs.append(self._ground(body, dict(zip(params, objs))))
-            syntactic.append(len(self._mentioned_states(body, {p: (o,) for p, o in zip(params, objs)})))
+            cpfs.append(self._ground(body, dict(zip(params, objs, strict=True))))
+            syntactic.append(len(self._mentioned_states(body, {p: (o,) for p, o in zip(params, objs, strict=True)})))
         self.context = "reward"
         reward = self._ground(self.domain.reward, {})
         if self.domain.terminals:
@@ -337,7 +336,7 @@ class _Grounder:
                 out = ("apply", {"~": "not"}.get(op, op), tuple(args))
         elif group == "aggregation" and op in _AGGREGATIONS:
             typed = [a[1] for a in args[:-1]]
-            for var, tname in typed:
+            for _var, tname in typed:
                 if tname not in self.objects:
                     raise self._error(f"quantifier over undeclared type {tname!r}")
             out = ("aggregate", _AGGREGATIONS[op], tuple(typed), args[-1])
@@ -567,7 +566,7 @@ class _Grounder:
             return None
         axes = {v: (q, t) for q, (v, t) in enumerate(typed)}
         index = []
-        for param, ptype in zip(decoded[2], pvar.param_types or []):
+        for param, ptype in zip(decoded[2], pvar.param_types or [], strict=True):
             if param in axes:
                 q, vtype = axes[param]
                 if vtype != ptype:
@@ -613,7 +612,7 @@ class _Grounder:
         result: E.Expr | None = None
         absorbing = op == "or"
         for objs in self._bindings(op, typed, body, binding):
-            inner.update(zip(names, objs))
+            inner.update(zip(names, objs, strict=True))
             g = self._ground(body, inner)
             if op in ("and", "or") and isinstance(g, E.Const):
                 if bool(g.value) == absorbing:

@@ -7,8 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from planner.agents import AgentError, build_agent
-from planner.agents import exact_factors
+from planner.agents import AgentError, build_agent, exact_factors
 from planner.agents.exact import ExactAgent, ExactSolver, optimal_value, solver_for
 from planner.agents.exact_space import StateSpace
 from planner.mdp import FactoredMDP, Invariant

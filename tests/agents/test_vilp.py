@@ -262,12 +262,12 @@ def check_groups(grid: np.ndarray, labels: np.ndarray, cards: tuple[int, ...], c
                  reps: np.ndarray) -> None:
     """Every row in exactly one group; each group a full product of its free parents with one label."""
     covered = np.zeros(len(grid), dtype=int)
-    for ctx, rep in zip(context, reps):
+    for ctx, rep in zip(context, reps, strict=True):
         members = np.all((ctx < 0) | (grid == ctx), axis=1)
         covered += members
         assert members[rep]
         assert np.all(labels[members] == labels[rep])
-        assert members.sum() == np.prod([c for c, x in zip(cards, ctx) if x < 0])
+        assert members.sum() == np.prod([c for c, x in zip(cards, ctx, strict=True) if x < 0])
     assert np.all(covered == 1)
 
 
