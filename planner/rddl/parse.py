@@ -3,7 +3,13 @@
 The domain text and the instance text are parsed separately, so every syntax error is reported with the line of
 its own file. pyRDDLGym's lexer silently skips illegal characters and its error handler crashes at the end of the
 input; both are replaced here so that every problem becomes an ``RDDLError`` with file, line and the offending text.
+A binary file (NUL bytes) is refused by name, and no fragment shown in an error carries control characters.
 After parsing, the blocks are checked against each other (the instance names the domain and its non-fluents block).
+
+Parentheses: ply's LALR parser needs no recursion, however deep the nesting, but pyRDDLGym wraps the expression in
+one more ``Expression`` per pair of parentheses, and its ``etype``/``args`` then recurse through the whole chain (3,000
+pairs around one term exceed Python's recursion limit wherever they are read). ``parse`` collapses every such chain
+to the expression it wraps, without recursion, so later stages see each expression once, whatever its parentheses.
 """
 
 from __future__ import annotations
@@ -16,7 +22,9 @@ from typing import Any
 
 from ply import yacc
 from pyRDDLGym.core.debug.exception import RDDLParseError
+from pyRDDLGym.core.parser.cpf import CPF
 from pyRDDLGym.core.parser.domain import Domain
+from pyRDDLGym.core.parser.expr import Expression
 from pyRDDLGym.core.parser.instance import Instance
 from pyRDDLGym.core.parser.nonfluents import NonFluents
 from pyRDDLGym.core.parser.parser import RDDLlex, RDDLParser
@@ -32,11 +40,11 @@ class Source:
     text: str
 
     def line_of(self, offset: int) -> tuple[int, str]:
-        """The 1-based line number and the text of the line holding character ``offset``."""
+        """The 1-based line number and the text of the line holding character ``offset`` (``printable``)."""
         offset = max(0, min(offset, len(self.text)))
         start = self.text.rfind("\n", 0, offset) + 1
         end = self.text.find("\n", offset)
-        return self.text.count("\n", 0, offset) + 1, self.text[start:end if end >= 0 else len(self.text)]
+        return self.text.count("\n", 0, offset) + 1, printable(self.text[start:end if end >= 0 else len(self.text)])
 
     def error(self, message: str, needle: str | None = None) -> RDDLError:
         """An ``RDDLError`` in this source, located at the first whole-word occurrence of ``needle`` if any."""
@@ -46,6 +54,21 @@ class Source:
                 line, fragment = self.line_of(match.start())
                 return RDDLError(message, self.name, line, fragment)
         return RDDLError(message, self.name)
+
+
+def printable(text: str, limit: int = 200) -> str:
+    """``text`` safe to show on a terminal: control characters (NUL, escapes; tabs excepted) as ``\\xNN``, cut at
+    ``limit`` characters."""
+    shown = "".join(c if c.isprintable() or c == "\t" else repr(c)[1:-1] for c in text[:limit])
+    return shown + (" ..." if len(text) > limit else "")
+
+
+def _check_text(source: Source) -> None:
+    """``RDDLError`` for a binary file (one with NUL bytes): named, located, never echoed."""
+    offset = source.text.find("\0")
+    if offset >= 0:
+        line, _ = source.line_of(offset)
+        raise RDDLError("binary data (a NUL byte), not RDDL text: is this the right file?", source.name, line)
 
 
 @dataclass(frozen=True)
@@ -164,6 +187,7 @@ def parse(domain_text: str, instance_text: str, domain_name: str = "<domain>",
     instance_source = Source(instance_name, _normalize_newlines(instance_text))
     found: dict[str, tuple[Any, Source]] = {}
     for source in (domain_source, instance_source):
+        _check_text(source)
         for kind, block in _parse_blocks(source).items():
             if kind == "policy":
                 raise source.error("policy blocks are not part of a planning problem", "policy")
@@ -176,9 +200,29 @@ def parse(domain_text: str, instance_text: str, domain_name: str = "<domain>",
     if "instance" not in found:
         raise RDDLError("no instance block found", instance_source.name)
     domain, _ = found["domain"]
+    _collapse_parentheses(domain)
     instance, inst_source = found["instance"]
     non_fluents = _matching_non_fluents(domain, instance, inst_source, found.get("non_fluents"))
     return ParsedRDDL(domain, non_fluents, instance, domain_source, instance_source)
+
+
+def _collapse_parentheses(domain: Domain) -> None:
+    """Make every ``Expression`` of ``domain`` whose content is another ``Expression`` (one per pair of parentheses)
+    hold the innermost content itself; iterative. Only objects this parse created are changed."""
+    stack: list[Any] = [domain.cpfs, domain.reward, domain.preconds, domain.terminals, domain.invariants,
+                        domain.constraints]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, Expression):
+            inner = item._expr
+            while isinstance(inner, Expression):
+                inner = inner._expr
+            item._expr = inner
+            stack.append(inner)
+        elif isinstance(item, (list, tuple)):
+            stack.extend(item)
+        elif isinstance(item, CPF):
+            stack.append(item.expr)
 
 
 def _matching_non_fluents(domain: Domain, instance: Instance, inst_source: Source,
