@@ -110,7 +110,7 @@ def main() -> int:
         for line in skipped:
             print(f"  skipped {line}")
         return 0
-    command = "python bench/exact_optima.py " + " ".join(sys.argv[1:])
+    command = " ".join(["python", "bench/exact_optima.py", *sys.argv[1:]])
     version = code_version()
     failed = []
     for _size, name in todo:
