@@ -2,7 +2,8 @@
 module with ``register(subparsers)``; heavy imports happen inside the command functions, so ``ippc list`` stays fast.
 
 Exit status: 0 success (also a competition session that the server's time limit ended with its ``session-end``);
-1 a run that started but failed (an evaluation with failed episodes, a replay mismatch, a competition session cut
+1 a run that started but failed (an evaluation with failed episodes, ``ippc play``
+episodes whose agent failed a decision, a replay mismatch, a competition session cut
 short after it opened, no live planner daemon for ``ippc planners``); 2 a user error: every ``IPPCError`` (bad RDDL,
 unknown instance or agent, bad option or argument, unusable store, no daemon answering, a competition server that
 cannot be reached or refuses the session, ...) and every ``OSError`` (a file that cannot be read or written) print

@@ -9,7 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO, cast
 
-from client.commands.arguments import agent_options, require_positive
+from client.commands.arguments import add_preset_argument, require_positive, selected_agent
 from client.files import atomic_open, check_target
 
 if TYPE_CHECKING:
@@ -32,11 +32,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--local", action="store_true", help="plan in this process instead of on the planner daemon")
     p.add_argument("--agent", default=None,
                    help="agent name (default: the daemon's default agent; vbp with --local; see 'ippc agents')")
+    add_preset_argument(p)
     p.add_argument("--lookahead", type=int, help="lookahead in decisions (planners only)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="agent option (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="agent seed; round r is played with seed SEED+r (default 0)")
     p.add_argument("--step-seconds", type=float, default=None,
-                   help="planning seconds per decision (default: the server's time left over the decisions left)")
+                   help="planning seconds per decision (default: the server's time left, minus a safety margin, over "
+                        "the decisions left)")
+    p.add_argument("--session-seconds", type=float, default=None,
+                   help="the session's time limit, counted here from the connection, for servers that report no "
+                        "time left (pyRDDLGym's; the IPPC 2011 rule: 1080 for 30 rounds)")
     p.add_argument("--reply-timeout", type=float, default=60.0,
                    help="seconds to wait for each server message (default 60)")
     p.add_argument("--transcript", metavar="FILE", type=Path,
@@ -56,16 +61,18 @@ def check_agent(agent: str, options: dict[str, object]) -> None:
     resolve_options(agent_class(agent), options)
 
 
-def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Player]:
-    """The ``make_player`` callback for ``play_session`` chosen by the command line. Everything that can be checked
-    before the session request is checked here, before the server starts counting time: the agent and its options
-    with --local, a live planner daemon at the endpoint otherwise."""
+def make_player_factory(args: argparse.Namespace, made: list[Player] | None = None
+                        ) -> Callable[[SessionInfo], Player]:
+    """The ``make_player`` callback for ``play_session`` chosen by the command line (the player it makes is
+    appended to ``made``). Everything that can be checked before the session request is checked here, before the
+    server starts counting time: the agent and its options with --local, a live planner daemon at the endpoint
+    otherwise."""
     from client.rddlsim import players
     from server.config import DEFAULT_ENDPOINT
 
-    options = agent_options(args)
-    local_agent: str = args.agent or "vbp"
-    agent: str | None = local_agent if args.local else args.agent
+    chosen, options = selected_agent(args)
+    local_agent: str = chosen or "vbp"
+    agent: str | None = local_agent if args.local else chosen
     endpoint = args.endpoint or DEFAULT_ENDPOINT
     noop = agent == "noop" and not options
     if args.local:
@@ -78,12 +85,17 @@ def make_player_factory(args: argparse.Namespace) -> Callable[[SessionInfo], Pla
         print(f"session {info.session_id}: {info.num_rounds} rounds of {info.instance}, task from {source}",
               flush=True)
         if noop:
-            return players.noop_player(info)
-        if args.local:
-            return players.local_player(players.compile_task(info), local_agent, options, seed=args.seed,
-                                        step_seconds=args.step_seconds)
-        return players.daemon_player(info, endpoint=endpoint, agent=agent, options=options, seed=args.seed,
-                                     step_seconds=args.step_seconds, client_name=args.client_name)
+            player = players.noop_player(info)
+        elif args.local:
+            player = players.local_player(players.compile_task(info), local_agent, options, seed=args.seed,
+                                          step_seconds=args.step_seconds, session_seconds=args.session_seconds)
+        else:
+            player = players.daemon_player(info, endpoint=endpoint, agent=agent, options=options, seed=args.seed,
+                                           step_seconds=args.step_seconds, client_name=args.client_name,
+                                           session_seconds=args.session_seconds)
+        if made is not None:
+            made.append(player)
+        return player
 
     return make_player
 
@@ -124,9 +136,11 @@ def run_compete(args: argparse.Namespace) -> int:
     require_positive(args.reply_timeout, "--reply-timeout")
     require_positive(args.connect_timeout, "--connect-timeout")
     require_positive(args.step_seconds, "--step-seconds")
+    require_positive(args.session_seconds, "--session-seconds")
     if args.transcript is not None:
         check_target(args.transcript, is_transcript, "a transcript", force=args.force, flag="--transcript")
-    make_player = make_player_factory(args)
+    made: list[Player] = []
+    make_player = make_player_factory(args, made)
 
     shown: list[RoundResult] = []
 
@@ -153,6 +167,11 @@ def run_compete(args: argparse.Namespace) -> int:
             print(f"warning: the server's total {total} differs from the sum of its round rewards "
                   f"{result.round_total!r}", file=sys.stderr)
 
+    def show_time() -> None:
+        summary = made[0].summary() if made else ""
+        if summary:
+            print(f"time: {summary}")
+
     with contextlib.ExitStack() as stack:
         transcript = None if args.transcript is None else cast(TextIO, stack.enter_context(
             atomic_open(args.transcript, "w", commit_on_error=True, encoding="utf-8")))
@@ -168,7 +187,9 @@ def run_compete(args: argparse.Namespace) -> int:
                 show_round(r)
             if partial.rounds:
                 show_total(partial)
+            show_time()
             print(f"ippc: error: {type(exc).__name__}: {exc}", file=sys.stderr)
             return 1
     show_total(result)
+    show_time()
     return 0

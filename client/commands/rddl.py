@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from client.commands.arguments import add_agent_arguments, agent_options, check_lookahead, load_instance
+from client.commands.arguments import add_agent_arguments, check_lookahead, load_instance, local_agent
 from client.files import atomic_open, check_target
 from planner.errors import UsageError
 
@@ -96,6 +96,8 @@ def is_mdp_file(path: Path) -> bool:
 
 def describe(mdp: FactoredMDP, seconds: float) -> str:
     """A readable summary of a compiled instance."""
+    from planner.stochasticity import normalized_entropy
+
     folded = mdp.metadata.get("max_parents_folded")
     parents = f"{mdp.max_parents}" + (f" (before pruning: {folded})" if folded not in (None, str(mdp.max_parents))
                                       else "")
@@ -109,6 +111,8 @@ def describe(mdp: FactoredMDP, seconds: float) -> str:
         f"max parents       {parents}",
         f"CPT entries       {mdp.cpt_entries} (max action classes per CPT {classes})",
         f"reward terms      {len(mdp.rewards)} ({action_costs} with an action cost)",
+        f"H_MDP             {normalized_entropy(mdp):.4f} (normalized entropy of the dynamics; 0: deterministic, "
+        "1: every next value uniform)",
         f"invariants        {len(mdp.invariants)}"
         + "".join(f"\n  {inv.kind}: {', '.join(mdp.state_names[m] for m in inv.members)}" for inv in mdp.invariants),
         f"compile seconds   {seconds:.3f}",
@@ -124,9 +128,9 @@ def run_simulate(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
     mdp = load_instance(args.instance)
-    options = agent_options(args)
+    name, options = local_agent(args)
     check_lookahead(options, mdp)
-    agent = build_agent(args.agent, mdp, **options)
+    agent = build_agent(name, mdp, **options)
     returns, seconds = [], []
     for e in range(args.episodes):
         episode = run_episode(mdp, agent, args.seed + e)
@@ -138,6 +142,6 @@ def run_simulate(args: argparse.Namespace) -> int:
     se = 0.0 if math.isnan(se) else se  # one episode: no spread to report
     seconds.sort()
     median = seconds[len(seconds) // 2]
-    print(f"{mdp.name} {args.agent}: {mean:.3f} ± {se:.3f} over {args.episodes} episodes "
+    print(f"{mdp.name} {args.preset or name}: {mean:.3f} ± {se:.3f} over {args.episodes} episodes "
           f"(median decision {median * 1000:.2f} ms)")
     return 0

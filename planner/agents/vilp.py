@@ -19,15 +19,23 @@ noop), each solve tightening every bound, until no unsolved action's bound reach
 ``PRUNE_TOL``): the argmax is the same as with every action solved, but the pruned actions have no LP value (NaN in
 ``last_values``; ``last_bounds`` holds the bounds, ``Diagnostics.extra["pruned"]`` their number). Measured on
 sysadmin_inst_mdp__10 at lookahead 9: after the noop's solve alone 32-47 of the 50 other first actions are pruned.
+A re-solve with the dual simplex is also handed that pruning threshold as GLOP's ``objective_lower_limit``: its dual
+objective bounds the LP value from above, so once it falls below the threshold the action cannot be the argmax and
+the solve stops early (``extra["stopped_at_floor"]``; the action counts as pruned).
 
 Failures never crash a decision: when the invariant model is infeasible for an action (a state outside the reachable
 set can break an invariant) that action is re-solved without invariants; an action whose LP still does not reach
 OPTIMAL (or that the deadline cut off) gets no LP value, and if no action has one the agent falls back to the
 immediate reward R(s, a). ``Diagnostics.extra`` records every such event.
 
+Leaf (option ``leaf``, ``planner.agents.leaf``): the leaf's final reward terms for the steps after the window join the
+reward factors of the LP's last slice (at lookahead 1, the immediate rewards); the leaf changes with the steps left,
+so with a leaf the model is rebuilt when they change.
+
 Deadline: first actions are solved in index order (noop first; when pruning, the previous action first and then best
-bound first); the first solve of a decision always runs to the end, later ones get the remaining time as GLOP's time
-limit, and no new solve starts once the deadline has passed.
+bound first); every solve gets the time left as GLOP's time limit, the first one included, and no new solve starts
+once the deadline has passed. A decision whose deadline passes before any solve finished plays the best immediate
+reward R(s, a) (``extra["lp_fallback"]`` says so, ``extra["deadline_hit"]`` is set).
 """
 
 from __future__ import annotations
@@ -40,9 +48,10 @@ from ortools.linear_solver import pywraplp
 from ortools.linear_solver.python import model_builder_helper as mbh
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.vilp_factors import Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, RewardTerm
 
 # Without presolve GLOP keeps its basis when only bounds change, and a re-solve starts from it (measured on
 # sysadmin_inst_mdp__1, lookahead 9: ~20 dual simplex iterations per re-solve instead of ~450 cold). Maros' initial
@@ -176,12 +185,13 @@ class VILPAgent(Agent):
 
     name = "vilp"
     options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
-               SIMPLEX_OPTION)
+               SIMPLEX_OPTION, LEAF_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
-        self._models: dict[tuple[int, bool], GlopModel] = {}
-        self._layouts: dict[bool, Layout] = {}
+        self._models: dict[tuple[int, bool, int], GlopModel] = {}
+        self._layouts: dict[tuple[bool, int], Layout] = {}
+        self.leaf = leaf_for(self.config["leaf"], mdp)
         self.last_values = np.full(mdp.n_actions, np.nan)
         self.last_bounds = np.full(mdp.n_actions, np.inf)
         self._previous_action: int | None = None
@@ -199,10 +209,10 @@ class VILPAgent(Agent):
             blocks.append(rows[tr.action_class])
         return np.concatenate(blocks, axis=1)
 
-    def immediate_rewards(self, state: np.ndarray) -> np.ndarray:
-        """``R(state, a)`` for every flat action: (N_a,)."""
+    def immediate_rewards(self, state: np.ndarray, terms: tuple[RewardTerm, ...] | None = None) -> np.ndarray:
+        """``R(state, a)`` for every flat action (or the sum of ``terms`` instead of the reward): (N_a,)."""
         total = np.zeros(self.mdp.n_actions)
-        for term in self.mdp.rewards:
+        for term in self.mdp.rewards if terms is None else terms:
             total += term.table[tuple(int(state[p]) for p in term.parents)][term.action_class]
         return total
 
@@ -214,20 +224,29 @@ class VILPAgent(Agent):
                 return False
         return True
 
-    def glop_model(self, lookahead: int, invariants: bool) -> GlopModel:
-        """The cached GLOP model for ``lookahead`` >= 2 decisions."""
-        key = (lookahead, invariants)
+    def glop_model(self, lookahead: int, invariants: bool, steps_after: int = 0) -> GlopModel:
+        """The cached GLOP model for ``lookahead`` >= 2 decisions, with the leaf value of ``steps_after`` steps at its
+        last slice (if the agent has a leaf; the leaf changes with the steps left, so only the latest leaf's models
+        are kept)."""
+        steps_after = steps_after if self.leaf is not None else 0
+        key = (lookahead, invariants, steps_after)
         if key not in self._models:
-            if invariants not in self._layouts:
-                self._layouts[invariants] = build_layout(self.mdp, invariants=invariants,
-                                                         host_rewards=self.config["host_rewards"])
-            self._models[key] = GlopModel(build_model(self.mdp, self._layouts[invariants], lookahead),
+            if steps_after:
+                for model_key in [k for k in self._models if k[2] and k[2] != steps_after]:
+                    del self._models[model_key]
+                for layout_key in [k for k in self._layouts if k[1] and k[1] != steps_after]:
+                    del self._layouts[layout_key]
+            if (invariants, steps_after) not in self._layouts:
+                final = self.leaf.final_rewards(steps_after) if self.leaf is not None and steps_after else ()
+                self._layouts[(invariants, steps_after)] = build_layout(
+                    self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"], final_terms=final)
+            self._models[key] = GlopModel(build_model(self.mdp, self._layouts[(invariants, steps_after)], lookahead),
                                           self.config["simplex"])
         return self._models[key]
 
     # ------------------------------------------------------------------ decision
     def lp_values(self, state: np.ndarray, steps: int, deadline: float | None = None, skip_ties: bool = False,
-                  prune: bool = False) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
+                  prune: bool = False, steps_after: int = 0) -> tuple[np.ndarray, dict[str, float | int | str | bool]]:
         """LP value (N_a,) of every first action (NaN where no LP solve finished or the action was pruned) and the
         solve log; ``self.last_bounds`` (N_a,) gets the dual bounds (the value where solved, inf where unknown).
 
@@ -241,7 +260,10 @@ class VILPAgent(Agent):
         # counters (int) and flags (bool) of this decision: Any, so that the counters can be incremented in place
         log: dict[str, Any] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0, "failed_solves": 0,
                                "invariants_dropped": False, "deadline_hit": False, "pruned": 0, "stopped_at_floor": 0}
+        steps_after = steps_after if self.leaf is not None else 0
         if steps == 1:
+            if self.leaf is not None and steps_after:
+                rewards = rewards + self.immediate_rewards(state, self.leaf.final_rewards(steps_after))
             self.last_bounds = rewards.copy()
             return rewards, log
         use_inv = bool(self.config["invariants"] and self.mdp.invariants)
@@ -252,7 +274,7 @@ class VILPAgent(Agent):
         _, first, inverse = np.unique(np.column_stack([marginals, rewards]), axis=0, return_index=True,
                                       return_inverse=True)
         inverse = inverse.ravel()
-        primary = self.glop_model(steps, use_inv)
+        primary = self.glop_model(steps, use_inv, steps_after)
         used = {id(primary): primary}                 # the models this decision solved on
         log["lp_columns"], log["lp_rows"] = primary.model.n_cols, primary.model.n_rows
         if len(first) == 1 and skip_ties:
@@ -268,7 +290,7 @@ class VILPAgent(Agent):
             pending.insert(0, lead)
         while pending:
             solved = np.isfinite(unique_values)
-            if deadline is not None and time.monotonic() >= deadline and solved.any():
+            if deadline is not None and time.monotonic() >= deadline:
                 log["deadline_hit"] = True
                 break
             best = float(np.nanmax(unique_values)) if solved.any() else -np.inf
@@ -281,21 +303,19 @@ class VILPAgent(Agent):
                 pending.sort(key=lambda k: (-bounds[k], first[k]))
             k = pending.pop(0)
             a = int(first[k])
-            # The first solve of a decision is never cut off, so there is always an LP-based action.
-            limit = deadline if solved.any() else None
             # With pruning, a solve may stop once its bound is below the best value: it cannot be the argmax.
             prune_at = best - PRUNE_TOL * max(1.0, abs(best)) if prune and solved.any() else None
             floor = None if prune_at is None else \
                 prune_at - rewards[a] - FLOOR_SLACK * max(1.0, abs(prune_at - rewards[a]))
             model = primary
-            status, value, iters = model.solve(marginals[a], limit, floor)
+            status, value, iters = model.solve(marginals[a], deadline, floor)
             log["solves"] += 1
             log["simplex_iterations"] += iters
             if status == pywraplp.Solver.INFEASIBLE and use_inv:
                 log["invariants_dropped"] = True
-                model = self.glop_model(steps, False)
+                model = self.glop_model(steps, False, steps_after)
                 used[id(model)] = model
-                status, value, iters = model.solve(marginals[a], limit, floor)
+                status, value, iters = model.solve(marginals[a], deadline, floor)
                 log["solves"] += 1
                 log["simplex_iterations"] += iters
             if status == BELOW_FLOOR and prune_at is not None:
@@ -321,7 +341,7 @@ class VILPAgent(Agent):
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         steps = self.lookahead_for(steps_left)
         values, log = self.lp_values(state, steps, deadline, skip_ties=not self.config["solve_ties"],
-                                     prune=self.config["prune"])
+                                     prune=self.config["prune"], steps_after=steps_left - steps)
         self.last_values = values
         solved = np.isfinite(values)
         if "skipped" in log:
@@ -332,7 +352,7 @@ class VILPAgent(Agent):
             action = self.break_tie(scores)
             value = float(values[action])
         else:
-            log["fallback"] = "no LP solve finished: immediate reward R(s, a)"
+            log["lp_fallback"] = "no LP solve finished: immediate reward R(s, a)"
             scores = self.immediate_rewards(state)
             action = self.break_tie(scores)
             value = float(scores[action])

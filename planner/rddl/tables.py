@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.rddl import expr as E
-from planner.rddl.errors import RDDLError
+from planner.rddl.limits import CompileLimitError
 
 MAX_TABLE_ENTRIES = 1 << 24
 
@@ -22,12 +22,13 @@ MAX_TABLE_ENTRIES = 1 << 24
 @dataclass(frozen=True)
 class Tabulated:
     """``table``: ``(2,) * len(parents) + (n_classes,)``; ``action_class``: ``(N_a,)``; ``folded_parents``: the
-    state fluents the expression mentions, before pruning."""
+    state fluents the expression mentions, before pruning; ``grid_entries``: the values evaluated (before pruning)."""
 
     parents: tuple[int, ...]
     action_class: np.ndarray
     table: np.ndarray
     folded_parents: tuple[int, ...]
+    grid_entries: int = 0
 
 
 def first_occurrence_classes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -52,7 +53,8 @@ def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
              max_entries: int = MAX_TABLE_ENTRIES) -> Tabulated:
     """Tabulate ``value(expr, env)`` over the state parents of ``expr`` and the flat ``actions`` (N_a, n_af).
 
-    Raises ``RDDLError`` naming ``what`` when the grid would exceed ``max_entries`` values.
+    Raises ``CompileLimitError`` (an ``RDDLError``) naming ``what`` when the grid would exceed ``max_entries`` values,
+    before building it.
     """
     parents = E.fluents(expr, "state")
     action_vars = E.fluents(expr, "action")
@@ -65,7 +67,7 @@ def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
         rows, inverse = np.zeros((1, 0), dtype=bool), np.zeros(actions.shape[0], dtype=np.int64)
     entries = 2 ** n_p * rows.shape[0]
     if entries > max_entries:
-        raise RDDLError(f"{what} reads {n_p} state fluents after folding non-fluents; its table would have "
+        raise CompileLimitError(f"{what} reads {n_p} state fluents after folding non-fluents; its table would have "
                         f"{entries} entries (limit {max_entries})")
     state_pos = {p: q for q, p in enumerate(parents)}
     action_pos = {a: r for r, a in enumerate(action_vars)}
@@ -85,4 +87,4 @@ def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
     values = values[tuple(slice(None) if q in keep else 0 for q in range(n_p))]
     action_class, first = first_occurrence_classes(_column_ids(values.reshape(-1, rows.shape[0]))[inverse])
     table = np.ascontiguousarray(values[..., inverse[first]])
-    return Tabulated(tuple(parents[q] for q in keep), action_class, table, parents)
+    return Tabulated(tuple(parents[q] for q in keep), action_class, table, parents, entries)
