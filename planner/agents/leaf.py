@@ -48,6 +48,9 @@ _FIT_WORK = 20_000          # per training state, as THTS's heuristic_work (the 
 _GREEDY_EPSILON = 0.3
 _FIT_STATES = 256           # at most this many distinct training states (a seeded subsample)
 _FIT_BATCH = 16            # roots per determinized search (bounds its memory)
+# The exact leaf's tables span every joint assignment of the variables (invariants or not): it stays an oracle for
+# small instances, below the exact agent's own limit.
+EXACT_LEAF_MAX_STATES = 2**16
 
 
 def push_back(mdp: FactoredMDP, term: RewardTerm) -> RewardTerm:
@@ -112,7 +115,7 @@ class ExactLeaf(Leaf):
         from planner.agents.exact import solver_for
 
         super().__init__(mdp)
-        self.solver = solver_for(mdp)
+        self.solver = solver_for(mdp, EXACT_LEAF_MAX_STATES)
         self._cards = tuple(int(c) for c in mdp.cardinality)
         self._index = tuple(self.solver.space.states.T)
 
@@ -128,7 +131,7 @@ class ExactLeaf(Leaf):
             return ()
         if steps_after not in self._final:
             solver = self.solver
-            expected = solver.expected_next(solver.value_table(steps_after), np.arange(solver.space.size))
+            expected = solver.expected_next_all(solver.value_table(steps_after)).T                  # (S, U)
             table = np.zeros(self._cards + (expected.shape[1],))
             table[self._index] = expected
             self._final[steps_after] = (RewardTerm(tuple(range(self.mdp.n_states)), solver.signature, table,

@@ -19,6 +19,9 @@ noop), each solve tightening every bound, until no unsolved action's bound reach
 ``PRUNE_TOL``): the argmax is the same as with every action solved, but the pruned actions have no LP value (NaN in
 ``last_values``; ``last_bounds`` holds the bounds, ``Diagnostics.extra["pruned"]`` their number). Measured on
 sysadmin_inst_mdp__10 at lookahead 9: after the noop's solve alone 32-47 of the 50 other first actions are pruned.
+A re-solve with the dual simplex is also handed that pruning threshold as GLOP's ``objective_lower_limit``: its dual
+objective bounds the LP value from above, so once it falls below the threshold the action cannot be the argmax and
+the solve stops early (``extra["stopped_at_floor"]``; the action counts as pruned).
 
 Failures never crash a decision: when the invariant model is infeasible for an action (a state outside the reachable
 set can break an invariant) that action is re-solved without invariants; an action whose LP still does not reach
@@ -72,6 +75,12 @@ NO_TIME_LIMIT_MS = 10**9
 # An action is pruned only when its dual bound is below the best LP value by more than this (relative to
 # max(1, |best|)): far above GLOP's optimality tolerances, so a bound is never mistaken for a tie-breaking difference.
 PRUNE_TOL = 1e-6
+# A pruning floor handed to GLOP (objective_lower_limit) is lowered by this much more, relative to max(1, |floor|):
+# GLOP stops once its dual objective is below the limit loosened by its solution_feasibility_tolerance (1e-6 relative).
+FLOOR_SLACK = 1e-5
+# ``GlopModel.solve`` status of a dual simplex re-solve stopped because its dual objective (an upper bound on the LP
+# value) fell below the floor it was given.
+BELOW_FLOOR = -1
 
 INVARIANTS_OPTION = Option("invariants", bool, True,
                            "add the MDP's exactly-one / at-most-one invariants as LP constraints")
@@ -112,11 +121,17 @@ class GlopModel:
         self.resolve_iterations: dict[str, list[int]] = {"dual": [], "primal": []}
         self.resolve_seconds: dict[str, list[float]] = {"dual": [], "primal": []}
         self.decisions = 0          # decisions that used this model (the agent counts them)
+        self._parameters = ""
         self._set_algorithm(self.algorithm)
 
+    def _set_parameters(self, text: str) -> None:
+        if text != self._parameters:
+            if not self.solver.SetSolverSpecificParametersAsString(text):
+                raise RuntimeError(f"GLOP rejected the parameters {text!r}")
+            self._parameters = text
+
     def _set_algorithm(self, algorithm: str) -> None:
-        if not self.solver.SetSolverSpecificParametersAsString(SIMPLEX_PARAMETERS[algorithm]):
-            raise RuntimeError(f"GLOP rejected the parameters {SIMPLEX_PARAMETERS[algorithm]!r}")
+        self._set_parameters(SIMPLEX_PARAMETERS[algorithm])
         self.algorithm = algorithm
 
     def _choose_algorithm(self) -> None:
@@ -134,15 +149,23 @@ class GlopModel:
                 self._set_algorithm("dual")
             self.choosing = False
 
-    def solve(self, mu1: np.ndarray, deadline: float | None) -> tuple[int, float, int]:
-        """Fix ``mu_1`` (sum of cardinalities,) and solve: ``(status, objective, simplex iterations)``."""
+    def solve(self, mu1: np.ndarray, deadline: float | None, floor: float | None = None) -> tuple[int, float, int]:
+        """Fix ``mu_1`` (sum of cardinalities,) and solve: ``(status, objective, simplex iterations)``.
+
+        ``floor``: with the dual simplex, stop as soon as the dual objective (an upper bound on the LP value) is
+        below ``floor``; the status is then ``BELOW_FLOOR`` and the objective NaN. The primal simplex ignores it."""
         for var, p in zip(self.mu_vars, mu1.tolist(), strict=True):
             var.SetBounds(p, p)
         limit = NO_TIME_LIMIT_MS if deadline is None else max(1, int(1000 * (deadline - time.monotonic())))
         self.solver.SetTimeLimit(limit)
+        floored = floor is not None and self.algorithm == "dual"
+        limit_text = f", objective_lower_limit: {float(floor)!r}" if floor is not None and floored else ""
+        self._set_parameters(SIMPLEX_PARAMETERS[self.algorithm] + limit_text)
         start = time.process_time()
         status = self.solver.Solve()
         seconds = time.process_time() - start
+        if floored and status == pywraplp.Solver.NOT_SOLVED and (deadline is None or time.monotonic() < deadline):
+            status = BELOW_FLOOR
         value = self.solver.Objective().Value() if status == pywraplp.Solver.OPTIMAL else float("nan")
         iterations = int(self.solver.iterations())
         if self.choosing and self.decisions > 0 and status == pywraplp.Solver.OPTIMAL:
@@ -236,7 +259,7 @@ class VILPAgent(Agent):
         self.last_bounds = np.full(n_actions, np.inf)
         # counters (int) and flags (bool) of this decision: Any, so that the counters can be incremented in place
         log: dict[str, Any] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0, "failed_solves": 0,
-                               "invariants_dropped": False, "deadline_hit": False, "pruned": 0}
+                               "invariants_dropped": False, "deadline_hit": False, "pruned": 0, "stopped_at_floor": 0}
         steps_after = steps_after if self.leaf is not None else 0
         if steps == 1:
             if self.leaf is not None and steps_after:
@@ -270,8 +293,8 @@ class VILPAgent(Agent):
             if deadline is not None and time.monotonic() >= deadline:
                 log["deadline_hit"] = True
                 break
+            best = float(np.nanmax(unique_values)) if solved.any() else -np.inf
             if prune and solved.any():
-                best = float(np.nanmax(unique_values))
                 kept = [k for k in pending if bounds[k] >= best - PRUNE_TOL * max(1.0, abs(best))]
                 log["pruned"] += int(np.isin(inverse, np.setdiff1d(pending, kept)).sum())
                 pending = kept
@@ -280,17 +303,26 @@ class VILPAgent(Agent):
                 pending.sort(key=lambda k: (-bounds[k], first[k]))
             k = pending.pop(0)
             a = int(first[k])
+            # With pruning, a solve may stop once its bound is below the best value: it cannot be the argmax.
+            prune_at = best - PRUNE_TOL * max(1.0, abs(best)) if prune and solved.any() else None
+            floor = None if prune_at is None else \
+                prune_at - rewards[a] - FLOOR_SLACK * max(1.0, abs(prune_at - rewards[a]))
             model = primary
-            status, value, iters = model.solve(marginals[a], deadline)
+            status, value, iters = model.solve(marginals[a], deadline, floor)
             log["solves"] += 1
             log["simplex_iterations"] += iters
             if status == pywraplp.Solver.INFEASIBLE and use_inv:
                 log["invariants_dropped"] = True
                 model = self.glop_model(steps, False, steps_after)
                 used[id(model)] = model
-                status, value, iters = model.solve(marginals[a], deadline)
+                status, value, iters = model.solve(marginals[a], deadline, floor)
                 log["solves"] += 1
                 log["simplex_iterations"] += iters
+            if status == BELOW_FLOOR and prune_at is not None:
+                bounds[k] = min(bounds[k], prune_at)
+                log["pruned"] += int(np.sum(inverse == k))
+                log["stopped_at_floor"] += 1
+                continue
             if status != pywraplp.Solver.OPTIMAL:
                 log["failed_solves"] += 1
                 log["last_failure_status"] = int(status)
