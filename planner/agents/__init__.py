@@ -31,8 +31,6 @@ REGISTRY: dict[str, str] = {
 }
 
 
-
-
 @dataclass(frozen=True)
 class Preset:
     """A named configuration: ``agent`` with ``options``, and one line saying what it is for."""

@@ -161,8 +161,8 @@ class THTSAgent(Agent):
     )
 
     presets = {
-        # the competition configuration (planner.agents.PRESETS["competition"]), chosen by evaluation: see the
-        # README's competition section for the measurements
+        # the competition configuration (planner.agents.PRESETS["competition"]): see the README's section "The
+        # competition preset" for what it scores
         "competition": {"seconds": 0.9},
     }
 
