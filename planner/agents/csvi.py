@@ -7,9 +7,9 @@ variational distribution is ``q(a) = prod_t q_t(a_t)`` over the flat actions and
 
 tighter than MFVI's for the same ``q(a)`` because the states and the reward variables are marginalized instead of
 approximated by independent marginals. For a deterministic action sequence, ``P(O = 1 | a)`` is the mean over slices
-and terms of ``E[rho_r]``, computed by the product-approximation forward pass of ``planner.agents.marginals`` on the
-softened dynamics (exact for one variable, or variables that read only themselves); AISPFS estimates it from 50
-sampled trajectories per action sequence instead.
+and terms of ``E[rho_r]``, computed by the product-approximation forward pass of ``planner.agents.marginals`` (in
+its deterministic-action form, ``planner.agents.plan_forward``) on the softened dynamics (exact for one variable, or
+variables that read only themselves); AISPFS estimates it from 50 sampled trajectories per action sequence instead.
 
 Coordinate ascent over the decisions, ``q_t(a) ~ pi_t(a) exp(E_{q_-t}[log P(O = 1 | a_t = a, a_-t)])``, in the order
 t = 0 .. K-1 per sweep. The expectation over the other decisions is exact (every joint value, weighted by q) when
@@ -31,6 +31,7 @@ from scipy.special import xlogy
 from planner.agents.base import Option
 from planner.agents.evidence import EvidenceAgent, Inference
 from planner.agents.marginals import ForwardModel
+from planner.agents.plan_forward import PlanForwardModel
 from planner.mdp import FactoredMDP
 
 
@@ -48,33 +49,40 @@ class CSVIAgent(EvidenceAgent):
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.model = ForwardModel(self.evidence.mdp)
-        self._eye = np.eye(mdp.n_actions)
+        self.plans = PlanForwardModel(self.model)
 
     # ------------------------------------------------------------------ the collapsed likelihood
     def likelihood(self, state: np.ndarray, plans: np.ndarray) -> np.ndarray:
         """P(O = 1 | a) (B,) for deterministic plans (K, B) of flat action indices."""
         steps = plans.shape[0]
-        return self.model.rollout(self.model.point_marginals(state), list(self._eye[plans])) / steps
+        flat = self.plans.point(state)
+        value = np.zeros(plans.shape[1])
+        for tau in range(steps):
+            value += self.plans.expected_reward(flat, plans[tau])
+            if tau + 1 < steps:
+                flat = self.plans.step(flat, plans[tau])
+        return value / steps
 
     def _branch_values(self, state: np.ndarray, others: np.ndarray, t: int) -> np.ndarray:
         """(S, N_a): the forward-pass value of every sequence ``others`` (K, S) with its action at slot ``t``
-        replaced by each flat action; the S prefixes before ``t`` are propagated once."""
+        replaced by each flat action; the S prefixes before ``t`` are propagated once, and slot ``t`` contracts
+        each prefix's marginals once for all the actions."""
         steps, n_seq = others.shape
         n_a = self.mdp.n_actions
-        mu = self.model.point_marginals(state)
+        flat = self.plans.point(state)
         value = np.zeros(n_seq)
         for tau in range(t):
-            pi = self._eye[others[tau]]
-            value = value + self.model.expected_reward(mu, pi)
-            mu = self.model.step(mu, pi)
-        if mu.shape[0] > 1:
-            mu = np.repeat(mu, n_a, axis=0)
-        value = np.repeat(value, n_a)
-        for tau in range(t, steps):
-            pi = self._eye[np.tile(np.arange(n_a), n_seq)] if tau == t else self._eye[np.repeat(others[tau], n_a)]
-            value = value + self.model.expected_reward(mu, pi)
+            value = value + self.plans.expected_reward(flat, others[tau])
+            flat = self.plans.step(flat, others[tau])
+        rewards, flat = self.plans.branch(flat)                       # (S|1, N_a), (n*C, (S|1)*N_a)
+        value = (value[:, None] + rewards).reshape(-1)
+        if t == 0:                                                    # one prefix, shared by the S sequences
+            flat = np.tile(flat, (1, n_seq))
+        for tau in range(t + 1, steps):
+            actions = np.repeat(others[tau], n_a)
+            value = value + self.plans.expected_reward(flat, actions)
             if tau + 1 < steps:
-                mu = self.model.step(mu, pi)
+                flat = self.plans.step(flat, actions)
         return value.reshape(n_seq, n_a)
 
     def _sequences(self, q: np.ndarray, slots: list[int]) -> tuple[np.ndarray, np.ndarray]:
