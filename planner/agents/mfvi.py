@@ -15,7 +15,9 @@ the reward variables, the chains by parity of their position, all actions, then 
 and by colour (a greedy colouring of the variables that are parents of a common factor). The ELBO never decreases
 over a sweep. The expectations ``E[log f | value]`` are the partial derivatives of the factors' expected logs with
 respect to the marginals; they come from the grouped contractions of ``planner.agents.marginals`` (each factor's
-log table contracted with the joint of its parents, then differentiated by the reverse pass).
+log table contracted with the joint of its parents, then differentiated by the reverse pass). In the factors a block
+reads as a parent, the block's variable (one per factor, by the colouring) is made the factor's last parent, so only
+its derivative is taken, from the table's product with the other parents' joint.
 
 Mean field on the averaging chains is a crude approximation: the bound is far below CSVI's, it has local optima (on
 one-variable MDPs too), and with several reward terms a fixed point can switch one term's variable off (``y = 0``,
@@ -90,11 +92,43 @@ def _binary_entropy(p: np.ndarray) -> float:
 
 
 def _subgroups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndarray, np.ndarray]], cards: list[int],
-               keep: list[int]) -> list[_Group]:
-    """The groups of the factors ``keep`` (indices into ``factors``), their ``outputs`` mapped back to those indices."""
+               keep: list[int], last: set[int] | None = None) -> list[_Group]:
+    """The groups of the factors ``keep`` (indices into ``factors``), their ``outputs`` mapped back to those indices;
+    with ``last``, each factor's parent in ``last`` (one per factor) becomes its last parent (the table's axes
+    follow), so that it is the last of the right parents of its group's split."""
     index = np.array(keep, dtype=np.int64)
-    groups = _build_groups(mdp, [factors[f] for f in keep], [cards[f] for f in keep]) if keep else []
+    chosen = [factors[f] for f in keep]
+    if last is not None:
+        chosen = [_parent_last(parents, action_class, table, last) for parents, action_class, table in chosen]
+    groups = _build_groups(mdp, chosen, [cards[f] for f in keep]) if keep else []
     return [dataclasses.replace(g, outputs=index[g.outputs]) for g in groups]
+
+
+def _parent_last(parents: tuple[int, ...], action_class: np.ndarray, table: np.ndarray,
+                 last: set[int]) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    """The factor with its parent in ``last`` moved to the end of ``parents`` and of the table's parent axes."""
+    (pos,) = [k for k, p in enumerate(parents) if p in last]
+    order = parents[:pos] + parents[pos + 1:] + (parents[pos],)
+    return order, action_class, np.moveaxis(table, pos, len(parents) - 1)
+
+
+def _last_parent_grads(group: _Group, flat: np.ndarray, d_mixed: np.ndarray, n_values: int,
+                       d_flat: np.ndarray) -> None:
+    """Accumulate into ``d_flat`` (n*C*B,) the gradient of sum(d_mixed * mixed), ``mixed`` the group's table
+    contracted with the parent marginals ``flat`` (n*C, B), with respect to the marginals of each factor's last
+    parent only, when that parent is the last of the group's right parents: the table's product with the left joint
+    holds every left parent, so neither the right joint, nor a second pass over the table, nor any other parent's
+    gradient is needed. ``d_mixed`` is (G, W, B)."""
+    g, b = group.size, flat.shape[1]
+    card = group.parent_cards[-1]
+    left = flat[group.gather[0]].prod(axis=0)                                             # (G, L, B)
+    partial = (np.swapaxes(group.table, 1, 2) @ left).reshape(g, group.right_size, -1, b)  # (G, R, W, B)
+    d_right = (partial * d_mixed[:, None, :, :]).sum(axis=2).reshape(g, -1, card, b)      # (G, R/c, c, B)
+    others = flat[group.gather[1][:-1, :, ::card]].prod(axis=0)                           # (G, R/c, B)
+    grad = np.einsum("gqvb,gqb->gvb", d_right, others)                                    # (G, c, B)
+    rows = group.gather[1][-1, :, 0] // n_values                                           # (G,) the last parents
+    cells = ((rows[:, None] * n_values + np.arange(card))[:, :, None] * b + np.arange(b)).ravel()
+    d_flat += np.bincount(cells, grad.ravel(), minlength=d_flat.size)
 
 
 def colour_conflicts(mdp: FactoredMDP) -> np.ndarray:
@@ -134,9 +168,10 @@ class MeanFieldModel:
             mine = set(np.flatnonzero(self.colour == c).tolist())
             self.colour_groups.append((
                 _subgroups(mdp, transitions, cards, [i for i in range(self.n) if i in mine]),
-                _subgroups(mdp, transitions, cards, [i for i, f in enumerate(transitions) if mine & set(f[0])]),
+                _subgroups(mdp, transitions, cards, [i for i, f in enumerate(transitions) if mine & set(f[0])],
+                           mine),
                 _subgroups(mdp, rewards, [2] * evidence.n_terms,
-                           [r for r, f in enumerate(rewards) if mine & set(f[0])])))
+                           [r for r, f in enumerate(rewards) if mine & set(f[0])], mine)))
         self.same_gates = gate_log_tables(evidence.n_terms, evidence.soften)       # (N_r, 2, 2, 2)
         self._time_gates: dict[int, np.ndarray] = {}
         self._blocks: dict[int, list[Block]] = {}
@@ -233,7 +268,8 @@ class MeanFieldModel:
     def _parent_messages(self, groups: list[_Group], mu: np.ndarray, q: np.ndarray,
                          children: list[np.ndarray]) -> np.ndarray:
         """(B, n, C): the sum over the ``groups``' factors of E[log f | parent value], for parent marginals ``mu``
-        (B, n, C), actions ``q`` (B, N_a) and each group's child marginals (G, card, B)."""
+        (B, n, C), actions ``q`` (B, N_a) and each group's child marginals (G, card, B); with the colour's parent the
+        last of the right ones, only its entries are computed (the others are not needed)."""
         batch = mu.shape[0]
         d_flat = np.zeros(self.n * self.n_values * batch)
         if batch:
@@ -242,7 +278,10 @@ class MeanFieldModel:
                 if g.parent_cards:
                     w = g.class_weights(q)
                     d_mixed = (w[:, :, None, :] * child[:, None, :, :]).reshape(g.size, -1, batch)
-                    _contraction_grads(g, _contract(g, flat, g.table), d_mixed, d_flat)
+                    if g.split < len(g.parent_cards):
+                        _last_parent_grads(g, flat, d_mixed, self.n_values, d_flat)
+                    else:
+                        _contraction_grads(g, _contract(g, flat, g.table), d_mixed, d_flat)
         return d_flat.reshape(self.n, self.n_values, batch).transpose(2, 0, 1)
 
     def action_messages(self, b: Belief) -> np.ndarray:

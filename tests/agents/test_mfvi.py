@@ -93,6 +93,35 @@ def test_blocks_hold_variables_that_share_no_factor() -> None:
     assert sorted(covered) == [(t, i) for t in range(1, 5) for i in range(5)]
 
 
+def test_state_messages_are_the_gradient_of_the_expected_log_factors() -> None:
+    """Every colour block's message of a state value equals d(ELBO)/d mu + log mu + 1 (the entropy's part removed),
+    by central differences; the readers' groups include ones whose colour parent closes the right side of the split
+    (only its gradient is computed) and ones without a right side (the full gradient)."""
+    rng = np.random.default_rng(11)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2, 3), n_actions=3, max_parents=4)
+    agent = MFVIAgent(mdp, lookahead=4)
+    readers = [g for _, trans, rew in agent.model.colour_groups for g in trans + rew if g.parent_cards]
+    assert {g.split < len(g.parent_cards) for g in readers} == {True, False}
+    b = random_belief(agent, mdp.init_state, 4, rng)
+    eps = 1e-6
+    for block in agent.model.blocks(4):
+        if block.kind != "states":
+            continue
+        msg = agent.model.state_messages(b, block.slices, block.colour)
+        for k, t in enumerate(block.slices):
+            for i in block.variables:
+                for v in range(int(mdp.cardinality[i])):
+                    values = []
+                    for step in (eps, -eps):
+                        b.mu[t, i, v] += step
+                        b.contractions = None
+                        values.append(agent.model.elbo(b))
+                        b.mu[t, i, v] -= step
+                    b.contractions = None
+                    numeric = (values[0] - values[1]) / (2 * eps)
+                    assert msg[k, i, v] == pytest.approx(numeric + np.log(b.mu[t, i, v]) + 1.0, abs=1e-5)
+
+
 def _unpack(agent: MFVIAgent, base: Belief, x: np.ndarray) -> Belief:
     """Marginals from unconstrained logits ``x`` (softmax per categorical, sigmoid per binary)."""
     steps, cards = base.steps, [int(c) for c in agent.mdp.cardinality]
