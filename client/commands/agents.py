@@ -6,7 +6,13 @@ import argparse
 from collections.abc import Mapping
 from typing import Any
 
-from client.commands.arguments import add_agent_arguments, check_lookahead, load_instance, local_agent
+from client.commands.arguments import (
+    add_agent_arguments,
+    add_instance_argument,
+    check_lookahead,
+    load_instance,
+    local_agent,
+)
 from planner.errors import UsageError
 
 
@@ -16,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_agents)
 
     p = sub.add_parser("plan", help="plan one decision for the initial state and print it")
-    p.add_argument("instance", help="a shipped instance name or a compiled .npz file")
+    add_instance_argument(p)
     add_agent_arguments(p, default_agent="vbp")
     p.add_argument("--steps-left", type=int, help="steps left in the episode (default: the horizon)")
     p.set_defaults(func=run_plan)

@@ -1,15 +1,20 @@
-"""Arguments shared by the commands: ``--agent``, ``--lookahead``, ``--option KEY=VALUE``, an instance given by name
-or as a compiled ``.npz``, and the checks of numeric arguments that run before anything is created or contacted."""
+"""Arguments shared by the commands: ``--agent``, ``--lookahead``, ``--option KEY=VALUE``, an instance given by name,
+as a compiled ``.npz`` or as a domain file and an instance file, and the
+checks of numeric arguments that run before anything is created or contacted."""
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
+    from client.results.instances import InstanceRef
     from planner.mdp import FactoredMDP
+
+INSTANCE_METAVAR = "NAME | FILE.npz | DOMAIN.rddl INSTANCE.rddl"
 
 
 def add_agent_arguments(p: argparse.ArgumentParser, default_agent: str | None) -> None:
@@ -68,14 +73,25 @@ def agent_options(args: argparse.Namespace) -> dict[str, Any]:
     return options
 
 
-def load_instance(source: str) -> FactoredMDP:
-    """A shipped instance by name, or a FactoredMDP saved with ``ippc compile -o``."""
-    from planner.mdp import FactoredMDP
-    from planner.rddl import catalog
+def add_instance_argument(p: argparse.ArgumentParser, served: str = "") -> None:
+    """The positional instance of a command (``resolve``/``load_instance`` read it): one shipped instance name, a
+    compiled ``.npz`` file, or a domain file and an instance file, as ``ippc compile`` takes them."""
+    p.add_argument("instance", nargs="+", metavar=INSTANCE_METAVAR,
+                   help="a shipped instance name, a compiled .npz file, or a domain file and an instance file" + served)
 
-    if source.endswith(".npz"):
-        return FactoredMDP.load(source)
-    return catalog.load(source)
+
+def resolve(tokens: Sequence[str]) -> InstanceRef:
+    """The instance the positional arguments name (``client.results.instances.resolve_instance``)."""
+    from client.results.instances import resolve_instance
+
+    return resolve_instance(tokens)
+
+
+def load_instance(tokens: Sequence[str]) -> FactoredMDP:
+    """The FactoredMDP of the positional instance arguments: compiled from a name or RDDL files, or loaded."""
+    from client.results.instances import load_mdp
+
+    return load_mdp(resolve(tokens))
 
 
 def require_positive(value: float | None, flag: str) -> None:

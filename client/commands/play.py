@@ -6,17 +6,19 @@ import argparse
 
 from client.commands.arguments import (
     add_agent_arguments,
+    add_instance_argument,
     check_lookahead,
-    load_instance,
     require_at_least,
     require_positive,
+    resolve,
     selected_agent,
 )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("play", help="play episodes against a planner daemon (the simulator runs here)")
-    p.add_argument("instance", help="a shipped instance name, or a compiled .npz served by the daemon (--mdp)")
+    add_instance_argument(p, served=" (a .npz must be served by the daemon, --mdp; RDDL files are sent to the daemon "
+                                 "to compile)")
     add_agent_arguments(p, default_agent="vbp")
     p.set_defaults(agent=None)
     p.add_argument("--episodes", type=int, default=30, help="number of episodes (default 30)")
@@ -34,11 +36,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_play(args: argparse.Namespace) -> int:
     """Play the episodes; exit status 1 if any of them failed (an agent that failed a decision)."""
     from client.daemon.play import play
+    from client.results.instances import load_mdp
+    from planner.rddl import read_rddl
 
     require_at_least(args.episodes, 1, "--episodes")
     require_positive(args.timeout, "--timeout")
     require_positive(args.step_seconds, "--step-seconds")
-    mdp = load_instance(args.instance)
+    ref = resolve(args.instance)
+    mdp = load_mdp(ref)
+    files = ref.rddl_files
+    rddl = (read_rddl(files[0]), read_rddl(files[1])) if files is not None else None
     agent, options = selected_agent(args)
     check_lookahead(options, mdp)
     agent_label = args.preset or agent or "the daemon's default agent"
@@ -59,7 +66,7 @@ def run_play(args: argparse.Namespace) -> int:
 
     print(f"{mdp.name}: {args.episodes} episodes, {agent_label}, via {args.endpoint}")
     report = play(mdp, episodes=args.episodes, seed=args.seed, endpoint=args.endpoint, agent=agent,
-                  options=options, planner_id=args.planner_id, timeout=args.timeout,
+                  options=options, rddl=rddl, planner_id=args.planner_id, timeout=args.timeout,
                   zenoh_config=args.zenoh_config, reconnect_seconds=args.reconnect,
                   step_seconds=args.step_seconds, on_episode=show)
     played = [e for e in report.episodes if not e.failed]

@@ -8,7 +8,13 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from client.commands.arguments import add_agent_arguments, check_lookahead, load_instance, local_agent
+from client.commands.arguments import (
+    add_agent_arguments,
+    add_instance_argument,
+    check_lookahead,
+    load_instance,
+    local_agent,
+)
 from client.files import atomic_open, check_target
 from planner.errors import UsageError
 
@@ -23,8 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_list)
 
     p = sub.add_parser("compile", help="compile an instance and print its structure")
-    p.add_argument("source", nargs="+", metavar="NAME | DOMAIN.rddl INSTANCE.rddl",
-                   help="a shipped instance name, or a domain file and an instance file")
+    add_instance_argument(p)
     p.add_argument("-o", "--output", type=Path,
                    help="write the FactoredMDP to this .npz file (an existing file is replaced only if it is a "
                         "compiled instance too, or with --force)")
@@ -32,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_compile)
 
     p = sub.add_parser("simulate", help="simulate episodes of an agent in-process and print mean ± SE")
-    p.add_argument("instance", help="a shipped instance name or a compiled .npz file")
+    add_instance_argument(p)
     add_agent_arguments(p, default_agent="noop")
     p.add_argument("--episodes", type=int, default=30, help="number of episodes (default 30)")
     p.add_argument("--seed", type=int, default=0, help="base seed; episode e uses seed + e (default 0)")
@@ -60,20 +65,13 @@ def run_list(args: argparse.Namespace) -> int:
 
 
 def run_compile(args: argparse.Namespace) -> int:
-    from planner.rddl import catalog, compile_files
-
     if args.output is not None:  # before compiling: a refused output costs nothing
         check_target(args.output, is_mdp_file, "a compiled instance (.npz)", force=args.force)
         if args.output.suffix != ".npz":
             raise UsageError(f"-o {args.output}: the file name must end in .npz (commands recognise compiled "
                              "instances by that suffix)")
     start = time.perf_counter()
-    if len(args.source) == 1:
-        mdp = catalog.load(args.source[0])
-    elif len(args.source) == 2:
-        mdp = compile_files(Path(args.source[0]), Path(args.source[1]))
-    else:
-        raise UsageError("compile takes an instance name, or a domain file and an instance file")
+    mdp = load_instance(args.instance)
     seconds = time.perf_counter() - start
     print(describe(mdp, seconds))
     if args.output:

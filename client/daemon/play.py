@@ -140,11 +140,12 @@ def play_episode(planner: _Planner, mdp: FactoredMDP, seed: int, max_reconnects:
 
 
 def play(mdp: FactoredMDP, *, episodes: int, seed: int, endpoint: str, agent: str | None = None,
-         options: dict[str, Any] | None = None, instance: str | None = None, planner_id: str | None = None,
-         timeout: float = 30.0, zenoh_config: str | None = None, reconnect_seconds: float = 0.0,
-         max_reconnects: int = 3, step_seconds: float | None = None,
+         options: dict[str, Any] | None = None, instance: str | None = None, rddl: tuple[str, str] | None = None,
+         planner_id: str | None = None, timeout: float = 30.0, zenoh_config: str | None = None,
+         reconnect_seconds: float = 0.0, max_reconnects: int = 3, step_seconds: float | None = None,
          on_episode: Callable[[int, PlayedEpisode], None] | None = None) -> PlayReport:
-    """Play ``episodes`` episodes of ``mdp`` (served by the daemon as ``instance``, default ``mdp.name``)."""
+    """Play ``episodes`` episodes of ``mdp`` (served by the daemon as ``instance``, default ``mdp.name``; or compiled
+    by the daemon from ``rddl``, the texts of the domain and the instance file)."""
     if episodes < 1:
         raise UsageError(f"episodes must be >= 1, got {episodes}")
     if seed < 0:
@@ -152,7 +153,9 @@ def play(mdp: FactoredMDP, *, episodes: int, seed: int, endpoint: str, agent: st
     name = instance or mdp.name
 
     def factory() -> PlannerSession:
-        return PlannerSession(endpoint=endpoint, instance=name, agent=agent, options=options, planner_id=planner_id,
+        texts = rddl or (None, None)
+        return PlannerSession(endpoint=endpoint, instance=None if rddl else name, domain_text=texts[0],
+                              instance_text=texts[1], agent=agent, options=options, planner_id=planner_id,
                               timeout=timeout, zenoh_config=zenoh_config, step_seconds=step_seconds,
                               client_name="ippc play")
 

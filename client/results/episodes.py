@@ -24,7 +24,8 @@ class RunnerUnavailable(IPPCError, RuntimeError):
 @dataclass(frozen=True)
 class EpisodeJob:
     """One episode to play (picklable: it crosses to spawn-started workers); ``source`` is where its MDP loads from
-    (a shipped name or a ``.npz`` file), ``instance`` the name it is stored under (and asked of a daemon)."""
+    (a shipped name or a ``.npz`` file), ``instance`` the name it is stored under (and asked of a daemon), ``rddl``
+    the domain and instance file of an instance given as RDDL (a daemon compiles their texts)."""
 
     run_id: int
     agent: str
@@ -34,6 +35,7 @@ class EpisodeJob:
     index: int
     seed: int
     step_seconds: float | None = None
+    rddl: tuple[str, str] | None = None
 
 
 @dataclass(frozen=True)

@@ -73,7 +73,7 @@ def plan_jobs(store: Store, specs: list[RunSpec], refs: list[InstanceRef], episo
                         summary.skipped += 1
                         continue
                 jobs.append(EpisodeJob(run_id, spec.key.agent, spec.options, source, record.name, e, seed,
-                                       step_seconds))
+                                       step_seconds, ref.rddl_files))
     return jobs, summary
 
 

@@ -1,11 +1,13 @@
-"""The instances of an evaluation: ``SPEC`` strings resolved to shipped names or ``.npz`` files, their MDPs, and
-what the store keeps about each (name, domain, fluents, a fingerprint of the dynamics)."""
+"""The instances of an evaluation and of every command: ``SPEC`` strings resolved to shipped names, ``.npz`` files or
+RDDL files (a domain file and its instance file), their MDPs, and what the store keeps about each (name, domain,
+fluents, a fingerprint of the dynamics)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -19,17 +21,54 @@ if TYPE_CHECKING:
     from planner.mdp import FactoredMDP, RewardTerm, Transition
 
 COLLECTION = "ippc2011"
+RDDL_PAIR = "\n"  # separates the domain file from the instance file in the source of an RDDL pair
 
 
 @dataclass(frozen=True)
 class InstanceRef:
-    """An instance to evaluate: ``source`` is a shipped instance name or the path of a saved ``.npz`` FactoredMDP."""
+    """An instance: ``source`` is a shipped instance name, the path of a saved ``.npz`` FactoredMDP, or an RDDL pair
+    (the absolute paths of a domain file and its instance file joined by ``RDDL_PAIR``, see ``rddl_pair``)."""
 
     source: str
 
     @property
     def is_file(self) -> bool:
+        """A compiled ``.npz`` file (served to a daemon with ``--mdp``)."""
         return self.source.endswith(".npz")
+
+    @property
+    def rddl_files(self) -> tuple[str, str] | None:
+        """The domain and instance file of an RDDL pair, else None."""
+        domain, sep, instance = self.source.partition(RDDL_PAIR)
+        return (domain, instance) if sep else None
+
+    @property
+    def is_named(self) -> bool:
+        """A shipped instance, compiled from its name wherever it is needed (a daemon included)."""
+        return not self.is_file and self.rddl_files is None
+
+
+def rddl_pair(domain: str | Path, instance: str | Path) -> InstanceRef:
+    """The instance of a domain file and an instance file; a clear error when either is missing."""
+    for path in (domain, instance):
+        if not Path(path).is_file():
+            raise UsageError(f"no such RDDL file {str(path)!r}")
+    return InstanceRef(f"{Path(domain).resolve()}{RDDL_PAIR}{Path(instance).resolve()}")
+
+
+def resolve_instance(tokens: Sequence[str]) -> InstanceRef:
+    """The instance of a command line: ``NAME`` (shipped), ``FILE.npz`` or ``DOMAIN.rddl INSTANCE.rddl``."""
+    if len(tokens) == 2:
+        return rddl_pair(*tokens)
+    if len(tokens) != 1:
+        raise UsageError(f"expected an instance name, a compiled .npz file, or a domain file and an instance file; "
+                         f"got {len(tokens)} arguments")
+    (token,) = tokens
+    if token.endswith(".rddl"):
+        raise UsageError(f"{token!r}: give the domain file and the instance file (DOMAIN.rddl INSTANCE.rddl)")
+    if token.endswith(".npz") and not Path(token).is_file():
+        raise UsageError(f"no such file {token!r}")
+    return InstanceRef(token)
 
 
 def parse_instance_spec(spec: str) -> list[InstanceRef]:
@@ -38,7 +77,8 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
     Items are comma separated: ``ippc2011`` (all shipped), ``sysadmin`` (its ten instances), ``sysadmin:1-3``,
     ``sysadmin:2`` and bare numbers/ranges continuing the previous domain (``sysadmin:1,3,5-6``), the same
     numbers in every domain (``ippc2011:1,5,10``), full names
-    (``sysadmin_inst_mdp__3``) and ``.npz`` files written by ``ippc compile -o``.
+    (``sysadmin_inst_mdp__3``), ``.npz`` files written by ``ippc compile -o``, and RDDL files in pairs: an item
+    ending in ``.rddl`` is a domain file and the next item its instance file (``domain.rddl,instance.rddl``).
     """
     from planner.rddl import catalog
 
@@ -51,7 +91,7 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
     def bad(item: str, why: str) -> UsageError:
         return UsageError(f"instance spec {spec!r}: {why} in {item!r}; use {COLLECTION}, a domain "
                           f"({', '.join(domains)}), DOMAIN:1-10, DOMAIN:1,3,5, {COLLECTION}:1,5, a full instance name "
-                          f"such as sysadmin_inst_mdp__3, or a .npz file")
+                          f"such as sysadmin_inst_mdp__3, a .npz file, or DOMAIN.rddl,INSTANCE.rddl")
 
     def indices(item: str, domain: str, text: str) -> list[str]:
         match = re.fullmatch(r"(\d+)(?:-(\d+))?", text.strip())
@@ -71,8 +111,19 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
     items = [item.strip() for item in spec.split(",")]
     if not spec.strip() or any(not item for item in items):
         raise bad(spec, "an empty item")
+    pending_domain: str | None = None  # the domain file of an RDDL pair, waiting for its instance file
     for item in items:
-        if item == COLLECTION:
+        if pending_domain is not None:
+            if not item.endswith(".rddl"):
+                raise bad(pending_domain, "a domain file without its instance file after it")
+            try:
+                out.append(rddl_pair(pending_domain, item).source)
+            except UsageError as exc:
+                raise bad(item, str(exc)) from None
+            pending_domain = None
+        elif item.endswith(".rddl"):
+            pending_domain = item
+        elif item == COLLECTION:
             out += catalog.names()
             current = None
         elif item in domains:
@@ -96,20 +147,25 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
             out.append(item)
         else:
             raise bad(item, "an unknown domain or instance")
+    if pending_domain is not None:
+        raise bad(pending_domain, "a domain file without its instance file after it")
     return [InstanceRef(source) for source in dict.fromkeys(out)]
 
 
 def load_mdp(ref: InstanceRef) -> FactoredMDP:
-    """Compile a shipped instance or load a ``.npz`` file."""
+    """Compile a shipped instance or an RDDL pair, or load a ``.npz`` file."""
     from planner.mdp import FactoredMDP
-    from planner.rddl import catalog
+    from planner.rddl import catalog, compile_files
 
-    return FactoredMDP.load(ref.source) if ref.is_file else catalog.load(ref.source)
+    if ref.is_file:
+        return FactoredMDP.load(ref.source)
+    files = ref.rddl_files
+    return compile_files(*files) if files is not None else catalog.load(ref.source)
 
 
 def instance_name(ref: InstanceRef, mdp: FactoredMDP) -> str:
     """The name episodes are stored under: the shipped name, or the MDP's own name for a file."""
-    return mdp.name if ref.is_file else ref.source
+    return ref.source if ref.is_named else mdp.name
 
 
 def fingerprint(mdp: FactoredMDP) -> str:
@@ -139,8 +195,8 @@ def instance_record(ref: InstanceRef, mdp: FactoredMDP) -> InstanceRecord:
     """What the store keeps about an instance; a shipped one is filed under its catalog domain (``sysadmin``)."""
     from planner.rddl import catalog
 
-    domain = mdp.domain if ref.is_file else catalog.find(ref.source).domain
-    return InstanceRecord(instance_name(ref, mdp), ref.source if ref.is_file else "catalog", domain,
+    domain = catalog.find(ref.source).domain if ref.is_named else mdp.domain
+    return InstanceRecord(instance_name(ref, mdp), "catalog" if ref.is_named else ref.source, domain,
                           mdp.horizon, mdp.state_names, fingerprint(mdp))
 
 

@@ -149,10 +149,13 @@ def play_daemon_job(job: EpisodeJob, version: str, endpoint: str, timeout: float
                     zenoh_config: str | None = None) -> EpisodeRecord:
     """Play one job through a fresh planning session (the least loaded daemon behind ``endpoint``)."""
     from client.daemon.session import PlannerError, PlannerSession, PlannerUnavailable
+    from planner.rddl import read_rddl
 
     mdp = cached_mdp(job.source)
+    texts = (read_rddl(job.rddl[0]), read_rddl(job.rddl[1])) if job.rddl is not None else (None, None)
     try:
-        session = PlannerSession(endpoint=endpoint, instance=job.instance, agent=job.agent, options=job.options,
+        session = PlannerSession(endpoint=endpoint, instance=None if job.rddl else job.instance,
+                                 domain_text=texts[0], instance_text=texts[1], agent=job.agent, options=job.options,
                                  timeout=timeout, zenoh_config=zenoh_config, step_seconds=job.step_seconds,
                                  client_name="ippc-evaluate")
     except PlannerUnavailable as exc:

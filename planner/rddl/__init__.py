@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
     from planner.rddl.limits import CompileLimits
 
-__all__ = ["RDDLError", "UnsupportedFeatureError", "compile_files", "compile_text", "ground_name"]
+__all__ = ["RDDLError", "UnsupportedFeatureError", "compile_files", "compile_text", "ground_name", "read_rddl"]
 
 
 def compile_text(domain_text: str, instance_text: str, source: str = "<text>",
@@ -30,19 +30,21 @@ def compile_text(domain_text: str, instance_text: str, source: str = "<text>",
     return _pipeline(domain_text, instance_text, f"{source}:domain", f"{source}:instance", limits)
 
 
+def read_rddl(path: str | Path) -> str:
+    """The text of an RDDL file: UTF-8, else Latin-1 (some IPPC 2014 files have Latin-1 bytes in comments)."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise RDDLError(f"cannot read RDDL file: {exc}", str(path)) from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")
+
+
 def compile_files(domain_path: str | Path, instance_path: str | Path) -> FactoredMDP:
     """Compile a domain file and an instance file (holding the non-fluents and instance blocks)."""
-    texts = []
-    for path in (domain_path, instance_path):
-        try:
-            raw = Path(path).read_bytes()
-        except OSError as exc:
-            raise RDDLError(f"cannot read RDDL file: {exc}", str(path)) from None
-        try:
-            texts.append(raw.decode("utf-8"))
-        except UnicodeDecodeError:  # some IPPC 2014 files have Latin-1 bytes in comments
-            texts.append(raw.decode("latin-1"))
-    return _pipeline(texts[0], texts[1], str(domain_path), str(instance_path))
+    return _pipeline(read_rddl(domain_path), read_rddl(instance_path), str(domain_path), str(instance_path))
 
 
 def _pipeline(domain_text: str, instance_text: str, domain_name: str, instance_name: str,
