@@ -19,13 +19,19 @@ from planner.rddl.ground import GroundTask
 MAX_CANDIDATES = 2_000_000
 
 
-def candidate_actions(n_fluents: int, max_true: int) -> np.ndarray:
-    """All joint actions with at most ``max_true`` of ``n_fluents`` true, in the documented order: (N, n) bool."""
+def candidate_actions(n_fluents: int, max_true: int, bounded: bool = True) -> np.ndarray:
+    """All joint actions with at most ``max_true`` of ``n_fluents`` true, in the documented order: (N, n) bool.
+
+    ``bounded``: ``max_true`` comes from the instance's ``max-nondef-actions`` line (the limit's message then says to
+    lower it; otherwise it names the real cause: candidates enumerated before the constraints filter them)."""
     max_true = min(max_true, n_fluents)
     count = sum(math.comb(n_fluents, k) for k in range(max_true + 1))
     if count > MAX_CANDIDATES:
+        hint = ("lower max-nondef-actions" if bounded else
+                "the instance does not bound concurrency with max-nondef-actions, and this compiler enumerates "
+                "every joint action before its constraints filter them")
         raise RDDLError(f"{count} joint actions with at most {max_true} of {n_fluents} action fluents true; "
-                        f"the limit is {MAX_CANDIDATES} (lower max-nondef-actions)")
+                        f"the limit is {MAX_CANDIDATES} ({hint})")
     out = np.zeros((count, n_fluents), dtype=bool)
     row = 1
     for k in range(1, max_true + 1):
@@ -42,7 +48,7 @@ def legal_actions(task: GroundTask) -> np.ndarray:
     A constraint that folded to false (it reads only non-fluents) is an ``RDDLError`` naming it; one that reads
     state fluents is an ``UnsupportedFeatureError``.
     """
-    candidates = candidate_actions(len(task.action_names), task.max_nondef_actions)
+    candidates = candidate_actions(len(task.action_names), task.max_nondef_actions, task.max_nondef_declared)
     legal = np.ones(candidates.shape[0], dtype=bool)
     for constraint in task.constraints:
         expr = constraint.expr

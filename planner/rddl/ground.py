@@ -62,7 +62,9 @@ class GroundTask:
 
     ``init_state``: one 0/1 value per state fluent; ``declared_invariants``: the domain's state-invariants as
     ground expression text; ``syntactic_parents[i]``: how many state fluents CPF i mentions before non-fluents
-    are folded (quantifiers expanded over all objects), for comparison with the folded parent count.
+    are folded (quantifiers expanded over all objects), for comparison with the folded parent count;
+    ``max_nondef_declared``: whether the instance bounds concurrency with a ``max-nondef-actions`` line (without one,
+    or with ``pos-inf``, ``max_nondef_actions`` is the number of action fluents).
     """
 
     domain: str
@@ -80,6 +82,7 @@ class GroundTask:
     domain_file: str
     instance_file: str
     syntactic_parents: tuple[int, ...] = ()
+    max_nondef_declared: bool = True
 
 
 def ground(parsed: ParsedRDDL) -> GroundTask:
@@ -90,7 +93,7 @@ def ground(parsed: ParsedRDDL) -> GroundTask:
 # ----------------------------------------------------------------------------------------------- helpers
 def _block_statements(source: Source, keyword: str) -> list[str]:
     """The statements of block ``keyword { s1; s2; };`` as ``file:line: text`` labels (comments removed)."""
-    text = re.sub(r"//[^\n]*", lambda m: " " * len(m.group(0)), source.text)
+    text = source.code
     match = re.search(rf"(?<![\w\-]){re.escape(keyword)}\s*\{{", text)
     if not match:
         return []
@@ -119,7 +122,7 @@ class _Grounder:
         self.pvars: dict[str, Any] = {}  # name -> pyRDDLGym's pvariable declaration
         for pvar in self.domain.pvariables:
             if pvar.name in self.pvars:
-                raise self.dsrc.error(f"fluent {pvar.name} is declared twice", pvar.name)
+                raise self.dsrc.error(f"fluent {pvar.name} is declared twice", pvar.name, declared=True)
             self.pvars[pvar.name] = pvar
         self.objects = self._objects()
         self.object_type = {obj: t for t, objs in self.objects.items() for obj in objs}
@@ -188,10 +191,10 @@ class _Grounder:
             for ptype in pvar.param_types or []:
                 if ptype not in self.objects:
                     raise self.dsrc.error(f"fluent {pvar.name} has a parameter of undeclared type {ptype!r}",
-                                          pvar.name)
+                                          pvar.name, declared=True)
 
     def _unsupported(self, feature: str, where: str) -> UnsupportedFeatureError:
-        located = self.dsrc.error("", where.split("(")[0])
+        located = self.dsrc.error("", where.split("(")[0], declared=True)
         return UnsupportedFeatureError(feature, where, located.file, located.line, located.fragment)
 
     def _ground_fluents(self, kind: str) -> list[tuple[str, tuple[str, ...]]]:
@@ -244,7 +247,7 @@ class _Grounder:
         for name, _ in self.state_keys:
             default = self.pvars[name].default
             if not isinstance(default, bool):
-                raise self.dsrc.error(f"state fluent {name} needs a bool default", name)
+                raise self.dsrc.error(f"state fluent {name} needs a bool default", name, declared=True)
         for (name, args), value in (getattr(self.parsed.instance, "init_state", None) or []):
             objs = self._check_args(self.isrc, name, args, ("state-fluent",), "init-state")
             init[self.state_index[(name, objs)]] = int(self._value(self.isrc, name, "bool", value, "init-state"))
@@ -266,7 +269,8 @@ class _Grounder:
         if not 0.0 < discount <= 1.0:
             raise self.isrc.error(f"discount {discount} is outside (0, 1]", "discount")
         max_nondef = getattr(inst, "max_nondef_actions", None)
-        max_nondef = len(self.action_keys) if max_nondef in (None, "pos-inf") else int(max_nondef)
+        bounded = max_nondef is not None and max_nondef != "pos-inf"
+        max_nondef = int(max_nondef) if max_nondef is not None and bounded else len(self.action_keys)
         if max_nondef < 1:
             raise self.isrc.error("max-nondef-actions must be at least 1", "max-nondef-actions")
         cpf_of = self._cpf_table()
@@ -303,7 +307,7 @@ class _Grounder:
             domain=self.domain.name, instance=inst.name, state_names=self.state_names,
             action_names=self.action_names, cpfs=tuple(cpfs), reward=reward, constraints=tuple(constraints),
             declared_invariants=tuple(invariants), init_state=self._init_state(), horizon=horizon,
-            discount=discount, max_nondef_actions=max_nondef, domain_file=self.dsrc.name,
+            discount=discount, max_nondef_actions=max_nondef, max_nondef_declared=bounded, domain_file=self.dsrc.name,
             instance_file=self.isrc.name, syntactic_parents=tuple(syntactic))
 
     def _cpf_table(self) -> dict[str, tuple[list[str], Expression]]:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import re
 import threading
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, cached_property
 from typing import Any
 
 from ply import yacc
@@ -46,10 +46,18 @@ class Source:
         end = self.text.find("\n", offset)
         return self.text.count("\n", 0, offset) + 1, printable(self.text[start:end if end >= 0 else len(self.text)])
 
-    def error(self, message: str, needle: str | None = None) -> RDDLError:
-        """An ``RDDLError`` in this source, located at the first whole-word occurrence of ``needle`` if any."""
+    @cached_property
+    def code(self) -> str:
+        """The text with every ``//`` comment blanked (same length, so offsets and lines are the text's)."""
+        return re.sub(r"//[^\n]*", lambda m: " " * len(m.group(0)), self.text)
+
+    def error(self, message: str, needle: str | None = None, declared: bool = False) -> RDDLError:
+        """An ``RDDLError`` in this source, located at the first whole-word occurrence of ``needle`` outside comments
+        (``declared``: at its declaration ``needle(...) : { <kind>-fluent`` if there is one)."""
         if needle:
-            match = re.search(rf"(?<![\w\-]){re.escape(needle)}(?![\w\-])", self.text)
+            word = rf"(?<![\w\-]){re.escape(needle)}(?![\w\-])"
+            declaration = word + r"\s*(\([^)]*\))?\s*:\s*\{\s*[a-z]+-fluent"
+            match = (re.search(declaration, self.code) if declared else None) or re.search(word, self.code)
             if match:
                 line, fragment = self.line_of(match.start())
                 return RDDLError(message, self.name, line, fragment)

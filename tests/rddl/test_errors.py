@@ -223,3 +223,35 @@ def test_mutated_rddl_gives_rddl_errors_only() -> None:
         except RDDLError:
             outcomes["rejected"] += 1
     assert outcomes["rejected"] > 100 and outcomes["compiled"] > 10
+
+
+# ------------------------------------------------------------------------------- locations and limit hints
+
+
+def test_an_unsupported_fluent_is_located_at_its_declaration_not_at_a_comment() -> None:
+    """earth_observation (IPPC 2018) names a fluent in a comment long before declaring it: the error names the
+    declaration's line."""
+    domain = DOMAIN.replace("domain toy_mdp {\n  types { box : object; };\n  pvariables {\n",
+                            "domain toy_mdp {\n  // colour(box) says which colour a box is\n"
+                            "  types { box : object; colour : {@red, @blue}; };\n  pvariables {\n"
+                            "    colour(box) : { state-fluent, colour, default = @red };\n")
+    assert "// colour(box)" in domain and "colour(box) : {" in domain
+    with pytest.raises(UnsupportedFeatureError, match=rf":{_line_of(domain, 'colour(box) : {')}: unsupported"):
+        compile_text(domain, INSTANCE)
+
+
+def _many_actions(max_nondef: str) -> tuple[str, str]:
+    """The toy with 21 boxes (2^21 joint actions > MAX_CANDIDATES) and the given max-nondef-actions line."""
+    boxes = ", ".join(f"b{k}" for k in range(1, 22))
+    instance = INSTANCE.replace("box : {b1, b2};", f"box : {{{boxes}}};").replace(
+        "  max-nondef-actions = 1;\n", max_nondef)
+    return DOMAIN, instance
+
+
+def test_the_limit_hint_names_max_nondef_actions_only_where_the_instance_has_that_line() -> None:
+    with pytest.raises(RDDLError, match=r"the limit is 2000000 \(lower max-nondef-actions\)"):
+        compile_text(*_many_actions("  max-nondef-actions = 20;\n"))
+    for line in ("", "  max-nondef-actions = pos-inf;\n"):
+        with pytest.raises(RDDLError, match=r"\(the instance does not bound concurrency with max-nondef") as info:
+            compile_text(*_many_actions(line))
+        assert "lower max-nondef-actions" not in str(info.value)
