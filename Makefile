@@ -1,5 +1,5 @@
-# make test: create .venv if missing, install the project with its test extras, lint, then run pytest under an outer
-#            timeout.
+# make test: create .venv if missing, install the project with its test extras and the domains extra (rddlrepository:
+#            the IPPC 2014/2018 tests need it), lint, then run pytest under an outer timeout.
 # make lint: ruff (style, imports, bugbear, pyupgrade) over the repository and mypy over planner/, server/, client/.
 # make demo: the main job on the shipped data.
 PYTHON ?= python3
@@ -13,7 +13,7 @@ PYTEST_ARGS ?=
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,domains]'
 	touch $@
 
 lint: $(VENV)/.installed

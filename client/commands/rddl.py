@@ -23,8 +23,11 @@ if TYPE_CHECKING:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("list", help="list the shipped instances with their sizes")
-    p.add_argument("--domain", help="only this domain")
+    p = sub.add_parser("list", help="list the shipped instances (or rddlrepository's) with their sizes")
+    p.add_argument("--source", choices=("shipped", "rddlrepository"), default="shipped",
+                   help="shipped: the IPPC 2011 instances of the project (default); rddlrepository: the IPPC 2014 and "
+                        "2018 MDP instances of the optional rddlrepository package (pip install -e '.[domains]')")
+    p.add_argument("--domain", help="only this domain (rddlrepository: e.g. ippc2018/academic_advising)")
     p.add_argument("--sizes", action="store_true", help="compile each instance and show its sizes")
     p.set_defaults(func=run_list)
 
@@ -46,21 +49,33 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_list(args: argparse.Namespace) -> int:
-    from planner.rddl import catalog
+    from planner.rddl import RDDLError, catalog
 
-    names = [n for n in catalog.names() if args.domain is None or catalog.find(n).domain == args.domain]
+    if args.source == "rddlrepository":
+        every = catalog.repository_names()
+        known = sorted({catalog.find(n).domain for n in every})
+    else:
+        every, known = catalog.names(), catalog.domains()
+    names = [n for n in every if args.domain is None or catalog.find(n).domain == args.domain]
     if args.domain is not None and not names:
-        raise UsageError(f"unknown domain {args.domain!r}; domains are {', '.join(catalog.domains())}")
+        raise UsageError(f"unknown domain {args.domain!r}; domains are {', '.join(known)}")
     if not args.sizes:
         for name in names:
             print(name)
         print(f"{len(names)} instances")
         return 0
-    print(f"{'instance':34} {'states':>6} {'actions':>7} {'parents':>7} {'rewards':>7}")
+    width = max(34, *(len(n) + 1 for n in names))
+    print(f"{'instance':{width}} {'states':>6} {'actions':>7} {'parents':>7} {'rewards':>7}")
+    failed = 0
     for name in names:
-        mdp = catalog.load(name)
-        print(f"{name:34} {mdp.n_states:6d} {mdp.n_actions:7d} {mdp.max_parents:7d} {len(mdp.rewards):7d}")
-    print(f"{len(names)} instances")
+        try:
+            mdp = catalog.load(name)
+        except RDDLError as exc:  # the repository holds domains this compiler cannot compile yet: say why, go on
+            failed += 1
+            print(f"{name:{width}} does not compile: {str(exc).splitlines()[0]}")
+            continue
+        print(f"{name:{width}} {mdp.n_states:6d} {mdp.n_actions:7d} {mdp.max_parents:7d} {len(mdp.rewards):7d}")
+    print(f"{len(names)} instances" + (f", {failed} do not compile" if failed else ""))
     return 0
 
 

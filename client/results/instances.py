@@ -78,20 +78,29 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
     ``sysadmin:2`` and bare numbers/ranges continuing the previous domain (``sysadmin:1,3,5-6``), the same
     numbers in every domain (``ippc2011:1,5,10``), full names
     (``sysadmin_inst_mdp__3``), ``.npz`` files written by ``ippc compile -o``, and RDDL files in pairs: an item
-    ending in ``.rddl`` is a domain file and the next item its instance file (``domain.rddl,instance.rddl``).
+    ending in ``.rddl`` is a domain file and the next item its instance file (``domain.rddl,instance.rddl``). With the
+    optional ``rddlrepository`` package the same forms take its collections and domains (``ippc2014``,
+    ``ippc2018:1,5``, ``ippc2018/academic_advising:1-3``) and its own names (``AcademicAdvising_ippc2018:1``).
     """
-    from planner.rddl import catalog
+    from planner.rddl import catalog, repository
 
     domains = catalog.domains()
     by_domain: dict[str, dict[int, str]] = {}
     for name in catalog.names():
         files = catalog.find(name)
         by_domain.setdefault(files.domain, {})[files.index] = name
+    collections = {COLLECTION: domains}
+    heads = {item.strip().split(":")[0] for item in spec.split(",")}
+    if any("/" in head or head in repository.COLLECTIONS for head in heads):  # the optional repository, if asked
+        for key, entry in repository.domains().items():
+            by_domain[key] = {k: entry.name(k) for k in entry.indices}
+            collections.setdefault(entry.collection, []).append(key)
 
     def bad(item: str, why: str) -> UsageError:
         return UsageError(f"instance spec {spec!r}: {why} in {item!r}; use {COLLECTION}, a domain "
                           f"({', '.join(domains)}), DOMAIN:1-10, DOMAIN:1,3,5, {COLLECTION}:1,5, a full instance name "
-                          f"such as sysadmin_inst_mdp__3, a .npz file, or DOMAIN.rddl,INSTANCE.rddl")
+                          f"such as sysadmin_inst_mdp__3, a .npz file, DOMAIN.rddl,INSTANCE.rddl, or with "
+                          f"rddlrepository ippc2014, ippc2018:1, ippc2018/academic_advising:1-5")
 
     def indices(item: str, domain: str, text: str) -> list[str]:
         match = re.fullmatch(r"(\d+)(?:-(\d+))?", text.strip())
@@ -123,22 +132,25 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
             pending_domain = None
         elif item.endswith(".rddl"):
             pending_domain = item
-        elif item == COLLECTION:
-            out += catalog.names()
+        elif item in collections:
+            out += [name for d in collections[item] for name in by_domain[d].values()]
             current = None
-        elif item in domains:
+        elif item in by_domain:
             out += list(by_domain[item].values())
             current = item
+        elif ":" in item and repository.looks_like_repository_name(item) and item.split(":")[0] not in by_domain:
+            out.append(catalog.find(item).name)  # the repository's own name (AcademicAdvising_ippc2018:1)
+            current = None
         elif ":" in item:
             domain, _, rest = item.partition(":")
-            if domain != COLLECTION and domain not in domains:
+            if domain not in collections and domain not in by_domain:
                 raise bad(item, f"unknown domain {domain!r}")
             current = domain
-            out += [name for d in (domains if domain == COLLECTION else [domain]) for name in indices(item, d, rest)]
+            out += [name for d in collections.get(domain, [domain]) for name in indices(item, d, rest)]
         elif re.fullmatch(r"\d+(-\d+)?", item):
             if current is None:
                 raise bad(item, "an instance number without a domain before it")
-            out += [name for d in (domains if current == COLLECTION else [current]) for name in indices(item, d, item)]
+            out += [name for d in collections.get(current, [current]) for name in indices(item, d, item)]
         elif item.endswith(".npz"):
             if not Path(item).is_file():
                 raise bad(item, f"no such file {item!r}")

@@ -1,7 +1,8 @@
-"""The shipped RDDL instances, addressed by their competition names (``sysadmin_inst_mdp__3``).
+"""The RDDL instances by name: the shipped ones by their competition names (``sysadmin_inst_mdp__3``), and those of
+the optional ``rddlrepository`` package (``ippc2018/academic_advising:1``, ``planner.rddl.repository``).
 
-Files live in the ``rddl_domains`` package (``rddl_domains/ippc2011/<domain>/{domain,instanceK}.rddl``), found
-through ``importlib.resources`` so that a plain non-editable ``pip install .`` finds them too.
+Shipped files live in the ``rddl_domains`` package (``rddl_domains/ippc2011/<domain>/{domain,instanceK}.rddl``),
+found through ``importlib.resources`` so that a plain non-editable ``pip install .`` finds them too.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from planner.errors import IPPCError
+from planner.rddl import repository
 
 if TYPE_CHECKING:
     from planner.mdp import FactoredMDP
@@ -29,7 +31,8 @@ class UnknownInstanceError(IPPCError, LookupError):
 
 @dataclass(frozen=True)
 class InstanceFiles:
-    """Where one shipped instance lives: ``name`` is the competition name."""
+    """Where one instance lives: ``name`` is the competition name (a repository instance: ``domain:index``, its
+    ``domain`` the repository key ``ippc2018/academic_advising``)."""
 
     name: str
     collection: str
@@ -67,20 +70,43 @@ def domains() -> list[str]:
     return sorted({files.domain for files in _index().values()})
 
 
+def repository_names(domain: str | None = None) -> list[str]:
+    """The instance names of the ``rddlrepository`` package (all, or of one domain key), ordered by domain and index;
+    ``RepositoryUnavailableError`` when it is not installed."""
+    return [d.name(k) for d in repository.domains().values() if domain in (None, d.key) for k in d.indices]
+
+
+def _repository_files(name: str) -> InstanceFiles:
+    parsed = repository.parse_name(name)
+    if parsed is None:
+        keys = list(repository.domains())
+        close = difflib.get_close_matches(name.split(":")[0], keys, n=3, cutoff=0.6)
+        hint = f"did you mean {', '.join(close)}?" if close else f"its domains are {', '.join(keys)}"
+        raise UnknownInstanceError(f"unknown rddlrepository instance {name!r}; {hint}")
+    domain, index = parsed
+    if index not in domain.indices:
+        raise UnknownInstanceError(f"unknown rddlrepository instance {name!r}: {domain.key} has instances "
+                                   f"{min(domain.indices)}-{max(domain.indices)}")
+    return InstanceFiles(domain.name(index), domain.collection, domain.key, index, domain.folder / "domain.rddl",
+                         domain.folder / f"instance{index}.rddl")
+
+
 def find(name: str) -> InstanceFiles:
     """The files of instance ``name``; ``UnknownInstanceError`` lists close matches otherwise."""
     index = _index()
     if name in index:
         return index[name]
+    if repository.looks_like_repository_name(name):
+        return _repository_files(name)
     close = difflib.get_close_matches(name, list(index), n=5, cutoff=0.6)
     hint = f"; did you mean {', '.join(close)}?" if close else f"; run 'ippc list' to see the {len(index)} instances"
     if not _NAME.match(name):
-        hint += " (names look like sysadmin_inst_mdp__3)"
+        hint += " (names look like sysadmin_inst_mdp__3, or ippc2018/academic_advising:1 with rddlrepository)"
     raise UnknownInstanceError(f"unknown instance {name!r}{hint}")
 
 
 def load(name: str) -> FactoredMDP:
-    """Compile shipped instance ``name`` into a FactoredMDP."""
+    """Compile instance ``name`` (shipped or of the repository) into a FactoredMDP."""
     files = find(name)
     from planner.rddl import compile_files
 
