@@ -30,3 +30,21 @@ def split_ground_name(name: str) -> tuple[str, tuple[str, ...]]:
         if not _OBJECT.fullmatch(arg):
             raise ValueError(f"{name!r}: argument {arg!r} is not an object name")
     return match.group("fluent"), args
+
+
+# pyRDDLGym 2.7 grounds running(c1) as running___c1 and at(x1,y2) as at___x1__y2 (RDDLPlanningModel.ground_var)
+PYRDDLGYM_FLUENT_SEP = "___"
+PYRDDLGYM_OBJECT_SEP = "__"
+
+
+def pyrddlgym_name(name: str) -> str:
+    """Our ground name as pyRDDLGym names it: ``running(c1)`` -> ``running___c1``, ``at(x1,y2)`` ->
+    ``at___x1__y2``, ``move-north`` -> ``move-north``."""
+    fluent, objects = split_ground_name(name)
+    return fluent + PYRDDLGYM_FLUENT_SEP + PYRDDLGYM_OBJECT_SEP.join(objects) if objects else fluent
+
+
+def from_pyrddlgym_name(key: str) -> str:
+    """Inverse of ``pyrddlgym_name``: ``running___c1`` -> ``running(c1)``."""
+    fluent, sep, objects = key.partition(PYRDDLGYM_FLUENT_SEP)
+    return ground_name(fluent, objects.split(PYRDDLGYM_OBJECT_SEP) if sep else ())

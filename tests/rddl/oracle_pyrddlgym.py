@@ -33,6 +33,8 @@ from pyRDDLGym.core.parser.parser import RDDLParser
 from pyRDDLGym.core.parser.reader import RDDLReader
 from pyRDDLGym.core.simulator import RDDLSimulator
 
+from planner.rddl.naming import ground_name
+
 _SAFE_RANDOM = {"Bernoulli", "KronDelta", "DiracDelta"}
 _SAFE_KINDS = {"constant", "pvar", "arithmetic", "relational", "boolean", "func"}
 MAX_BATCH = 1 << 17
@@ -128,7 +130,7 @@ def _groundings(model: RDDLLiftedModel, fluents: dict) -> tuple[list[str], list[
     ours, theirs = [], []
     for var in fluents:
         for objects in model.ground_types(model.variable_params[var]):
-            ours.append(f"{var}({','.join(objects)})" if objects else var)
+            ours.append(ground_name(var, objects))
             theirs.append(RDDLPlanningModel.ground_var(var, objects))
     return ours, theirs
 

@@ -7,6 +7,7 @@ import pytest
 
 from client.rddlsim.bridge import Player, SessionInfo, play_session
 from client.rddlsim.players import local_player, noop_player
+from planner.rddl.naming import from_pyrddlgym_name, pyrddlgym_name
 from tests.client.rddlsim.fakes import DOMAINS, ROUNDS, PyRDDLGymServer, check_totals
 
 
@@ -45,7 +46,7 @@ def test_scripted_reboots_reach_the_server_with_auto_framing() -> None:
                           connect_timeout=60, reply_timeout=60, probe_seconds=5, on_turn=on_turn)
     server.join()
     check_totals(result, server)
-    server_actions = [[sorted(f"{k.split('___')[0]}({k.split('___')[1]})" for k in step) for step in log]
+    server_actions = [[sorted(from_pyrddlgym_name(k) for k in step) for step in log]
                       for log in server.actions()]
     assert server_actions == sent and any(any(step) for step in sent[0])
     assert steps == [39 - t for _ in range(ROUNDS) for t in range(39)]
@@ -72,22 +73,11 @@ def test_local_agent_sessions_and_the_compiled_rewards_match_the_server(domain: 
     chosen_any = set()
     for log in server.server.logs:
         for step in log[:-1]:
-            state = np.array([int(step["state"][_pyrddlgym_key(n)]) for n in mdp.state_names])
+            state = np.array([int(step["state"][pyrddlgym_name(n)]) for n in mdp.state_names])
             assert len(step["state"]) == mdp.n_states
-            chosen = {_project_name(k) for k in step["actions"]}
+            chosen = {from_pyrddlgym_name(k) for k in step["actions"]}
             row = np.array([f in chosen for f in mdp.action_fluents])
             index = int(np.flatnonzero((mdp.actions == row).all(axis=1))[0])
             chosen_any.add(index)
             assert mdp.reward(state, index) == pytest.approx(step["reward"])
     assert len(chosen_any) > 1
-
-
-def _pyrddlgym_key(name: str) -> str:
-    """``elevator-at-floor(e0,f1)`` -> ``elevator-at-floor___e0__f1`` (pyRDDLGym 2.7's grounded names)."""
-    base, _, args = name.partition("(")
-    return f"{base}___{'__'.join(args.rstrip(')').split(','))}" if args else base
-
-
-def _project_name(key: str) -> str:
-    base, _, args = key.partition("___")
-    return f"{base}({','.join(args.split('__'))})" if args else base
