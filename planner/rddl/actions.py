@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 
 import numpy as np
 
@@ -58,12 +59,20 @@ def legal_actions(task: GroundTask) -> np.ndarray:
                                 f"{constraint.label}")
             continue
         if E.fluents(expr, "state"):
-            raise UnsupportedFeatureError(f"state-dependent {constraint.block}", task.domain, task.domain_file)
+            raise _unsupported(f"state-dependent {constraint.block}", task, constraint.label)
         if E.is_random(expr):
-            raise UnsupportedFeatureError(f"random draws in {constraint.block}", task.domain, task.domain_file)
+            raise _unsupported(f"random draws in {constraint.block}", task, constraint.label)
         value = E.evaluate(expr, lambda f: candidates[:, f.index])
         legal &= np.broadcast_to(np.asarray(value) != 0, legal.shape)
     if not legal[0]:
         raise RDDLError(f"the state-action constraints / action preconditions of {task.domain} forbid noop, "
                         "which this compiler requires to be legal")
     return candidates[legal]
+
+
+def _unsupported(feature: str, task: GroundTask, label: str) -> UnsupportedFeatureError:
+    """``feature`` of the constraint ``label`` (``file:line: text``), located at its line."""
+    located = re.fullmatch(r"(?s)(.*):(\d+): (.*)", label)
+    if located is None:
+        return UnsupportedFeatureError(feature, task.domain, task.domain_file)
+    return UnsupportedFeatureError(feature, task.domain, located.group(1), int(located.group(2)), located.group(3))

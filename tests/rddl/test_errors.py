@@ -186,7 +186,9 @@ def test_action_preconditions_act_as_constraints() -> None:
     assert [compile_text(pre, INSTANCE).action_name(k) for k in range(2)] == ["noop", "flip(b2)"]
     state_dependent = DOMAIN.replace("  reward =", "  action-preconditions { forall_{?b : box} [flip(?b) => on(?b)]; };"
                                                   "\n  reward =")
-    with pytest.raises(UnsupportedFeatureError, match=r"unsupported: state-dependent action-preconditions in toy_mdp"):
+    line = _line_of(state_dependent, "action-preconditions {")
+    with pytest.raises(UnsupportedFeatureError, match=rf":{line}: unsupported: state-dependent action-preconditions "
+                                                      r"in toy_mdp\n    forall_\{\?b : box\} \[flip"):
         compile_text(state_dependent, INSTANCE)
 
 
