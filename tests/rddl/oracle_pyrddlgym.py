@@ -225,6 +225,16 @@ class PyRDDLGymOracle:
         reward = reward.reshape(-1, n_samples)
         return counts.astype(np.int64), reward[:, 0].copy(), reward.max(axis=1) - reward.min(axis=1)
 
+    def legal(self, action: np.ndarray) -> bool:
+        """Whether pyRDDLGym's action preconditions (evaluated at the initial state) accept ``action`` (a boolean
+        vector in the oracle's name order) and it sets at most ``max_nondef_actions`` fluents."""
+        sim = RDDLSimulator(self.lifted, rng=np.random.default_rng(0))
+        sim.reset()
+        grounded_action = {key: True for key, on in zip(self._action_keys, action, strict=True) if on}
+        prepared = sim.prepare_actions_for_sim(grounded_action)
+        return int(np.sum(action)) <= self.max_nondef_actions and bool(
+            sim.check_action_preconditions(prepared, silent=True))
+
     # ------------------------------------------------------------------------ lifted reference (slow)
     def lifted_counts(self, state: np.ndarray, action: np.ndarray, n_samples: int,
                       rng: np.random.Generator) -> tuple[np.ndarray, float]:
