@@ -56,18 +56,36 @@ class _TableBudget:
 
 
 def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str | None = None,
-                       budget: _TableBudget | None = None) -> tuple[Transition, int]:
-    """The CPT of one fluent, and its number of parents before pruning; errors name ``source``."""
+                       budget: _TableBudget | None = None,
+                       names: tuple[tuple[str, ...], tuple[str, ...]] | None = None) -> tuple[Transition, int]:
+    """The CPT of one fluent, and its number of parents before pruning; errors name ``source`` (and, with ``names``
+    = (state names, action fluent names), the parent values and the action of a bad probability)."""
     if not _distribution_ok(cpf):
         raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name, source)
     budget = budget or _TableBudget(None, name)
     tab = budget.tabulate(cpf, actions, f"the CPF of {name}", value=E.probability_true)
     p_true = tab.table
-    if not np.all(np.isfinite(p_true)) or np.any(p_true < 0.0) or np.any(p_true > 1.0):
+    bad = ~np.isfinite(p_true) | (p_true < 0.0) | (p_true > 1.0)
+    if bad.any():
         raise RDDLError(f"the CPF of {name} gives a Bernoulli probability outside [0, 1] "
-                        f"(range {np.nanmin(p_true):g} .. {np.nanmax(p_true):g})", source)
+                        f"(range {np.nanmin(p_true):g} .. {np.nanmax(p_true):g}){_first_bad(tab, bad, actions, names)}",
+                        source)
     table = np.stack([1.0 - p_true, p_true], axis=-1)
     return Transition(tab.parents, tab.action_class, table), len(tab.folded_parents)
+
+
+def _first_bad(tab: Tabulated, bad: np.ndarray, actions: np.ndarray,
+               names: tuple[tuple[str, ...], tuple[str, ...]] | None) -> str:
+    """``; e.g. p = 1.06 where running(c1)=1, running(c2)=0 under reboot(c1)``: the first bad entry of ``tab``."""
+    if names is None:
+        return ""
+    index = tuple(int(i) for i in np.argwhere(bad)[0])
+    state_names, action_names = names
+    where = ", ".join(f"{state_names[p]}={v}" for p, v in zip(tab.parents, index[:-1], strict=True))
+    action = actions[int(np.flatnonzero(tab.action_class == index[-1])[0])]
+    label = "+".join(a for a, on in zip(action_names, action, strict=True) if on) or "noop"
+    return (f"; e.g. p = {tab.table[index]:g} where {where or 'in every state'} under {label} (unless such states "
+            "are unreachable, the domain is wrong; this compiler does not yet prove unreachability)")
 
 
 def compile_rewards(task: GroundTask, actions: np.ndarray,
@@ -94,7 +112,8 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None) -> Factor
     budget = _TableBudget(limits, task.instance)
     transitions, folded = [], []
     for name, cpf in zip(task.state_names, task.cpfs, strict=True):
-        transition, n_folded = compile_transition(cpf, name, actions, task.domain_file, budget)
+        transition, n_folded = compile_transition(cpf, name, actions, task.domain_file, budget,
+                                                  (task.state_names, task.action_names))
         transitions.append(transition)
         folded.append(n_folded)
     metadata = {

@@ -110,6 +110,14 @@ def test_bernoulli_probability_out_of_range() -> None:
         compile_text(DOMAIN, INSTANCE.replace("P(b2) = 0.9;", "P(b2) = 1.9;"))
 
 
+def test_an_out_of_range_probability_names_the_state_and_action_where_it_occurs() -> None:
+    """As cooperative_recon (IPPC 2018) does on states it cannot reach: the message says where, so a user can judge."""
+    domain = DOMAIN.replace("Bernoulli(P(?b))", "Bernoulli(P(?b) + 0.2 * on(?b))")
+    with pytest.raises(RDDLError, match=r"on\(b2\) gives a Bernoulli probability outside \[0, 1\] \(range 0 \.\. "
+                                        r"1\.1\); e\.g\. p = 1\.1 where on\(b2\)=1 under noop \(unless"):
+        compile_text(domain, INSTANCE)
+
+
 def test_action_constraint_filters_and_noop_must_stay_legal() -> None:
     constrained = DOMAIN.replace("  reward =", "  state-action-constraints { ~flip(b2); };\n  reward =")
     assert compile_text(constrained, INSTANCE).action_fluents == ("flip(b1)", "flip(b2)")
