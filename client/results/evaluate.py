@@ -56,7 +56,7 @@ def plan_jobs(store: Store, specs: list[RunSpec], refs: list[InstanceRef], episo
         store.ensure_instance(record)
         source = ref.source
         if mdp_dir is not None and not ref.is_file:
-            source = str(Path(mdp_dir) / f"{record.name}.npz")
+            source = str(Path(mdp_dir) / mdp_file_name(record.name))
             mdp.save(source)
         for spec, run_id in zip(specs, run_ids, strict=True):
             existing = store.existing_episodes(run_id, record.name)
@@ -75,6 +75,16 @@ def plan_jobs(store: Store, specs: list[RunSpec], refs: list[InstanceRef], episo
                 jobs.append(EpisodeJob(run_id, spec.key.agent, spec.options, source, record.name, e, seed,
                                        step_seconds, ref.rddl_files))
     return jobs, summary
+
+
+def mdp_file_name(instance: str) -> str:
+    """A file name for the compiled MDP of ``instance``: repository names (``ippc2018/academic_advising:1``) hold
+    characters a file name cannot, so they are replaced, and a digest of the name keeps distinct names apart."""
+    import hashlib
+    import re
+
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", instance)
+    return safe + ".npz" if safe == instance else f"{safe}-{hashlib.sha256(instance.encode()).hexdigest()[:10]}.npz"
 
 
 def evaluate(store: Store, runner: EpisodeRunner, jobs: list[EpisodeJob], summary: EvaluationSummary,

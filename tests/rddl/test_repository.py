@@ -67,6 +67,15 @@ def test_ippc_list_source_rddlrepository(capsys: pytest.CaptureFixture[str]) -> 
 
 
 @needs_repository
+def test_evaluate_and_replay_a_repository_instance(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    db = str(tmp_path / "store.sqlite")
+    assert main(["evaluate", "--local", "--workers", "2", "--agents", "noop,random", "--instances",
+                 "ippc2014/wildfire:1", "--episodes", "2", "--db", db, "--no-progress"]) == 0
+    assert main(["replay", "--db", db, "--run", "2", "--verify"]) == 0
+    assert "2 episodes replay identically" in capsys.readouterr().out
+
+
+@needs_repository
 def test_earth_observation_error_points_at_the_declaration_not_the_comment() -> None:
     """IPPC 2018 earth_observation mentions its enum fluent in a comment (line 32) before declaring it (line 96)."""
     files = catalog.find("ippc2018/earth_observation:1")
