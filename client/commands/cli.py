@@ -35,6 +35,7 @@ COMMAND_MODULES = (
     "client.commands.evaluate",
     "client.commands.runs",
     "client.commands.compete",
+    "client.commands.host",
 )
 
 

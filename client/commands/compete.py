@@ -36,6 +36,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lookahead", type=int, help="lookahead in decisions (planners only)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="agent option (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="agent seed; round r is played with seed SEED+r (default 0)")
+    p.add_argument("--evaluate-seeds", action="store_true",
+                   help="reset the agent before round r with the seed 'ippc evaluate --seed SEED' gives episode r-1 "
+                        "of the instance (the seed 'ippc host --seed SEED' simulates a first session's round r with): "
+                        "against ippc host the rounds are then exactly evaluate's episodes")
     p.add_argument("--step-seconds", type=float, default=None,
                    help="planning seconds per decision (default: the server's time left, minus a safety margin, over "
                         "the decisions left)")
@@ -81,6 +85,7 @@ def make_player_factory(args: argparse.Namespace, made: list[Player] | None = No
         check_daemon(endpoint, args.connect_timeout)
 
     def make_player(info: SessionInfo) -> Player:
+        round_seed = players.round_seeds(args.seed, info.instance if args.evaluate_seeds else None)
         source = "session-init" if info.task is not None else "the shipped catalog (the server sent no task)"
         print(f"session {info.session_id}: {info.num_rounds} rounds of {info.instance}, task from {source}",
               flush=True)
@@ -88,11 +93,12 @@ def make_player_factory(args: argparse.Namespace, made: list[Player] | None = No
             player = players.noop_player(info)
         elif args.local:
             player = players.local_player(players.compile_task(info), local_agent, options, seed=args.seed,
-                                          step_seconds=args.step_seconds, session_seconds=args.session_seconds)
+                                          step_seconds=args.step_seconds, session_seconds=args.session_seconds,
+                                          round_seed=round_seed)
         else:
             player = players.daemon_player(info, endpoint=endpoint, agent=agent, options=options, seed=args.seed,
                                            step_seconds=args.step_seconds, client_name=args.client_name,
-                                           session_seconds=args.session_seconds)
+                                           session_seconds=args.session_seconds, round_seed=round_seed)
         if made is not None:
             made.append(player)
         return player

@@ -184,11 +184,12 @@ def connect(host: str, port: int, timeout: float) -> socket.socket:
             raise ConnectError(f"cannot connect to {host}:{port}: {exc}") from None
 
 
-def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` -> (host, port); ``UsageError`` naming the problem otherwise."""
+def parse_address(text: str, what: str = "server address", any_port: bool = False) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port); ``UsageError`` naming ``what`` and the problem otherwise. ``any_port``
+    allows port 0 (an address to listen on: any free port)."""
     host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise UsageError(f"server address {text!r} is not HOST:PORT (e.g. 127.0.0.1:2323)")
+    if not sep or not host or not port.isdigit() or not (0 if any_port else 1) <= int(port) < 65536:
+        raise UsageError(f"{what} {text!r} is not HOST:PORT (e.g. 127.0.0.1:2323)")
     return host.strip("[]"), int(port)
 
 

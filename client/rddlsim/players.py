@@ -10,6 +10,7 @@ margin, shared evenly over the decisions still to play in the session, unless an
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -110,12 +111,24 @@ class _Budget:
         return "; ".join(parts)
 
 
+def round_seeds(seed: int, instance: str | None = None) -> Callable[[int], int]:
+    """The agent's seed before round ``r`` (from 1): ``seed + r``; or, given the ``instance``, ``ippc evaluate``'s
+    seed of episode ``r - 1`` under base seed ``seed`` (what ``ippc host`` simulates round ``r`` of a first session
+    with, so the agent then plays exactly the episodes ``ippc evaluate`` plays)."""
+    if instance is None:
+        return lambda round_num: seed + round_num
+    from client.results.runs import episode_seed
+
+    return lambda round_num: episode_seed(seed, instance, round_num - 1)
+
+
 def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = None, *, seed: int = 0,
-                 step_seconds: float | None = None, session_seconds: float | None = None) -> Player:
+                 step_seconds: float | None = None, session_seconds: float | None = None,
+                 round_seed: Callable[[int], int] | None = None) -> Player:
     """An agent from ``planner.agents.build_agent`` run in this process on ``mdp``.
 
-    Before round ``r`` the agent is reset with seed ``seed + r``. States are converted with ``mdp.state_names``
-    (booleans, 0 = false) and flat action ``k`` becomes ``{fluent: mdp.actions[k, j]}``.
+    Before round ``r`` the agent is reset with seed ``round_seed(r)`` (default ``seed + r``). States are converted
+    with ``mdp.state_names`` (booleans, 0 = false) and flat action ``k`` becomes ``{fluent: mdp.actions[k, j]}``.
     """
     from planner.agents import build_agent
 
@@ -123,9 +136,10 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
         raise UsageError(f"{mdp.name} has multi-valued state variables; the competition bridge plays boolean tasks")
     built = build_agent(agent, mdp, **(options or {}))
     budget = _Budget(mdp.horizon, step_seconds, session_seconds)
+    seed_of = round_seed or round_seeds(seed)
 
     def start_round(round_num: int, rounds_left: int) -> None:
-        built.reset(seed + round_num)
+        built.reset(seed_of(round_num))
         budget.rounds_after = rounds_left
 
     def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
@@ -143,10 +157,12 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
 
 def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, options: dict[str, Any] | None = None,
                   seed: int = 0, step_seconds: float | None = None, client_name: str | None = None,
-                  timeout: float = 30.0, session_seconds: float | None = None) -> Player:
+                  timeout: float = 30.0, session_seconds: float | None = None,
+                  round_seed: Callable[[int], int] | None = None) -> Player:
     """An agent on the planner daemon behind ``endpoint`` (``client.daemon.session.PlannerSession``).
 
-    The daemon compiles the session's task text; before round ``r`` the episode is started with seed ``seed + r``.
+    The daemon compiles the session's task text; before round ``r`` the episode is started with seed
+    ``round_seed(r)`` (default ``seed + r``).
     The daemon reads ``time_left`` as the seconds for the decisions left in the episode, so it is sent this round's
     share of the session time.
     """
@@ -158,9 +174,10 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
                              client_name=client_name, timeout=timeout)
     step = [0]
     budget = _Budget(session.horizon, None, session_seconds)
+    seed_of = round_seed or round_seeds(seed)
 
     def start_round(round_num: int, rounds_left: int) -> None:
-        session.start_episode(seed + round_num)
+        session.start_episode(seed_of(round_num))
         step[0] = 0
         budget.rounds_after = rounds_left
 

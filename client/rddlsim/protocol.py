@@ -171,11 +171,12 @@ class Channel:
     ``quickack=False`` leaves delayed ACKs on (only for measuring what ``TCP_QUICKACK`` saves). Every message sent
     and received is written to ``transcript`` if one is given.
     Every ``receive`` is bounded by its timeout and every send by ``send_timeout``; nothing here blocks without one.
+    ``peer`` names the other side in error messages (``server`` for the bridge, ``client`` for ``ippc host``).
     """
 
     def __init__(self, sock: socket.socket, framing: str = "nul", *, probe_seconds: float = 1.0,
                  max_message_bytes: int = MAX_MESSAGE_BYTES, quickack: bool = True, send_timeout: float = 30.0,
-                 transcript: Transcript | None = None) -> None:
+                 transcript: Transcript | None = None, peer: str = "server") -> None:
         if framing not in FRAMINGS:
             raise UsageError(f"framing must be one of {', '.join(FRAMINGS)}, got {framing!r}")
         self.sock = sock
@@ -184,6 +185,7 @@ class Channel:
         self.max_message_bytes = int(max_message_bytes)
         self.send_timeout = float(send_timeout)
         self.transcript = transcript
+        self.peer = peer
         self._buffer = bytearray()
         self._received = 0  # complete messages received: once there is one, the framing is known to work
         self._nul_probe_pending = False
@@ -193,6 +195,14 @@ class Channel:
         except OSError:
             pass
         self._rearm_quickack()
+
+    @property
+    def _outgoing(self) -> str:
+        return "S>C" if self.peer == "client" else "C>S"
+
+    @property
+    def _incoming(self) -> str:
+        return "C>S" if self.peer == "client" else "S>C"
 
     def _rearm_quickack(self) -> None:
         if self._quickack is not None:
@@ -205,7 +215,7 @@ class Channel:
         """Send one message (``text`` without terminator); ``ServerClosed`` if the connection is gone."""
         payload = text.encode("utf-8")
         if self.transcript is not None:
-            self.transcript.write("C>S", payload)
+            self.transcript.write(self._outgoing, payload)
         if self.framing is None:
             payload += TERMINATORS["newlines"]
             self._nul_probe_pending = True
@@ -213,12 +223,18 @@ class Channel:
             payload += TERMINATORS[self.framing]
         self._sendall(payload, where)
 
+    def send_frame(self, payload: bytes, where: str) -> None:
+        """Send ``payload`` exactly as given (the caller framed it); written to the transcript without change."""
+        if self.transcript is not None:
+            self.transcript.write(self._outgoing, payload)
+        self._sendall(payload, where)
+
     def _sendall(self, payload: bytes, where: str) -> None:
         try:
             self.sock.settimeout(self.send_timeout)
             self.sock.sendall(payload)
         except TimeoutError:
-            raise ReplyTimeout("the server stopped reading our messages", where) from None
+            raise ReplyTimeout(f"the {self.peer} stopped reading our messages", where) from None
         except OSError as exc:
             raise ServerClosed(f"the connection broke while sending: {exc}", where) from None
 
@@ -244,7 +260,7 @@ class Channel:
         probe_at = time.monotonic() + self.probe_seconds if self._nul_probe_pending else None
         while (message := self._split()) is None:
             if len(self._buffer) > self.max_message_bytes:
-                raise ProtocolError(f"a server message exceeds {self.max_message_bytes} bytes without a terminator"
+                raise ProtocolError(f"a {self.peer} message exceeds {self.max_message_bytes} bytes without a terminator"
                                     f" ({self.framing or 'framing not yet detected'})", where)
             now = time.monotonic()
             if probe_at is not None and (self._buffer or now >= probe_at):
@@ -253,7 +269,7 @@ class Channel:
                 probe_at = None
             wait_until = deadline if probe_at is None else min(deadline, probe_at)
             if now >= deadline:
-                raise ReplyTimeout(f"no complete server message within {timeout:g} s"
+                raise ReplyTimeout(f"no complete {self.peer} message within {timeout:g} s"
                                    + (f"; {len(self._buffer)} bytes of an unterminated message received"
                                       if self._buffer else "")
                                    + self._framing_hint(), where)
@@ -266,19 +282,19 @@ class Channel:
                 raise ServerClosed(f"the connection broke: {exc}", where) from None
             if not chunk:
                 if self.transcript is not None:
-                    self.transcript.write("S>C", None)
+                    self.transcript.write(self._incoming, None)
                 tail = f"; {len(self._buffer)} bytes of an unterminated message before it" if self._buffer else ""
-                raise ServerClosed(f"the server closed the connection{tail}", where)
+                raise ServerClosed(f"the {self.peer} closed the connection{tail}", where)
             self._rearm_quickack()
             self._buffer += chunk
         if self.transcript is not None:
-            self.transcript.write("S>C", message)
+            self.transcript.write(self._incoming, message)
         self._received += 1
         return message
 
     def _framing_hint(self) -> str:
         """A hint to try the other framing, while no message has arrived yet (after one, the framing works)."""
-        if self._received:
+        if self._received or self.peer != "server":
             return ""
         if self.framing == "nul":
             return "; if the server is pyRDDLGym's RDDLSimServer, use framing 'newlines' (or 'auto')"
@@ -288,14 +304,14 @@ class Channel:
 
 
 # ---------------------------------------------------------------------------------------------------- XML in
-def parse_xml(data: bytes, where: str) -> ET.Element:
-    """Parse one message; ``ProtocolError`` for a document type declaration or anything that is not XML."""
+def parse_xml(data: bytes, where: str, peer: str = "server") -> ET.Element:
+    """Parse one message of ``peer``; ``ProtocolError`` for a document type declaration or anything that is not XML."""
     if b"<!doctype" in data.lower():
-        raise ProtocolError("the server message declares a document type or entities, which are refused", where)
+        raise ProtocolError(f"the {peer} message declares a document type or entities, which are refused", where)
     try:
         return ET.fromstring(data.strip())
     except ET.ParseError as exc:
-        raise ProtocolError(f"malformed server message ({exc}): {_preview(data)}", where) from None
+        raise ProtocolError(f"malformed {peer} message ({exc}): {_preview(data)}", where) from None
 
 
 def _preview(data: bytes, limit: int = 80) -> str:

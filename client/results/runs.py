@@ -17,6 +17,8 @@ from typing import Any
 from client.results.store import Run, RunInfo, RunKey, StoreError
 from planner.errors import IPPCError, UsageError
 
+HOSTED_PREFIX = "host:"  # the runs of the clients of ``ippc host``: host:<client-name>
+
 
 @dataclass(frozen=True)
 class RunSpec:
@@ -173,10 +175,13 @@ class RunReview:
 
 def review_run(run: Run) -> RunReview:
     """Compare a stored run's config with today's defaults of its agent (options missing from an old config are at
-    today's defaults, which by rule reproduce the old behaviour)."""
+    today's defaults, which by rule reproduce the old behaviour). A hosted client's run (``HOSTED_PREFIX``) has no
+    agent here, so its name stays as it is."""
     from planner.agents import agent_class
     from planner.agents.base import PRESET, resolve_options
 
+    if run.key.agent.startswith(HOSTED_PREFIX):
+        return RunReview(run, run.key.options)
     try:
         cls = agent_class(run.key.agent)
     except IPPCError as exc:
