@@ -53,23 +53,22 @@ def run_host(args: argparse.Namespace) -> int:
     refs = parse_instance_spec(args.instances)
     time_limit = args.time_limit if args.time_limit is not None else default_time_limit(args.rounds)
     store = HostStore(args.db, args.seed, f"rddlsim host {args.listen}")
-    instances = {}
-    for ref in refs:
-        print(f"compiling {ref.source}", file=sys.stderr, flush=True)
-        hosted = host_instance(ref)
-        with store.open() as opened:
-            opened.ensure_instance(hosted.record)
-        instances[hosted.name] = hosted
     try:
-        server = HostServer(address, instances, store, args.rounds, time_limit, grace=args.grace,
+        server = HostServer(address, {}, store, args.rounds, time_limit, grace=args.grace,
                             max_sessions=args.max_sessions)
     except OSError as exc:
         raise UsageError(f"cannot listen on {args.listen}: {exc.strerror or exc}") from None
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
-    host, port = server.address
-    print(f"ippc host: serving {len(instances)} instance(s), {args.rounds} rounds of {time_limit:g} s per session, on "
-          f"{host}:{port}; results in {args.db}", flush=True)
     try:
+        for ref in refs:
+            print(f"compiling {ref.source}", flush=True)
+            hosted = host_instance(ref)
+            with store.open() as opened:
+                opened.ensure_instance(hosted.record)
+            server.instances[hosted.name] = hosted
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
+        host, port = server.address
+        print(f"ippc host: serving {len(server.instances)} instance(s), {args.rounds} rounds of {time_limit:g} s per "
+              f"session, on {host}:{port}; results in {args.db}", flush=True)
         server.serve_forever()
     finally:
         server.close()
