@@ -57,6 +57,7 @@ def run_host(args: argparse.Namespace) -> int:
         server = HostServer(address, {}, store, args.rounds, time_limit, grace=args.grace,
                             max_sessions=args.max_sessions)
     except OSError as exc:
+        store.close()
         raise UsageError(f"cannot listen on {args.listen}: {exc.strerror or exc}") from None
     try:
         for ref in refs:
@@ -72,4 +73,5 @@ def run_host(args: argparse.Namespace) -> int:
         server.serve_forever()
     finally:
         server.close()
+        store.close()
     return 0

@@ -10,19 +10,23 @@ has rounds when it opens, and gives back the ones it did not store when it ends.
 
 A round is written whole, its episode and all its steps in one transaction, before its ``round-end`` is sent; a
 round the client never finished is not written at all. Each session opens its own connection to the store (SQLite
-in WAL mode serialises the writers), so sessions on several threads never share one.
+in WAL mode serialises the writers), so sessions on several threads never share one. One ``ippc host`` serves a store
+at a time (``STORE.host-lock``); ``ippc evaluate`` may write other runs into it meanwhile.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 from client.rddlsim.host_messages import SessionRequest
 from client.results.runs import HOSTED_PREFIX, RunSpec, code_version, episode_seed, run_info
-from client.results.store import RunKey, Store
+from client.results.store import RunKey, Store, StoreError
 
 
 def run_key(request: SessionRequest) -> RunKey:
@@ -56,6 +60,29 @@ class HostStore:
         self._lock = threading.Lock()
         self._held: list[Reservation] = []
         Store(self.path).close()  # the one place a missing or unwritable store is reported, before listening
+        self._owner = self._claim()
+
+    def _claim(self) -> TextIO:
+        """Hold ``STORE.host-lock`` for as long as this host serves: the reservations live in this process, so a
+        second ``ippc host`` on the same store (which could reserve the same indices) is refused."""
+        lock_path = self.path.with_name(self.path.name + ".host-lock")
+        owner = open(lock_path, "a+", encoding="utf-8")  # noqa: SIM115 - held until close()
+        try:
+            fcntl.flock(owner.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            owner.seek(0)
+            pid = owner.read().strip() or "?"
+            owner.close()
+            raise StoreError(f"another ippc host (pid {pid}) serves {self.path}; one host per store, or another "
+                             "--db") from None
+        owner.truncate(0)
+        owner.write(str(os.getpid()))
+        owner.flush()
+        return owner
+
+    def close(self) -> None:
+        """Give up the store (another host may then serve it)."""
+        self._owner.close()
 
     def open(self) -> Store:
         """A connection of the calling thread's own."""

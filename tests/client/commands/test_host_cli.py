@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from tests.client.commands.test_cli_errors import error_line
-from tests.client.rddlsim.hosting import WAIT, RawClient, session_request
+from tests.client.rddlsim.hosting import WAIT, RawClient, running_host, session_request
 from tests.client.readonly import read_only_directory
 
 
@@ -50,6 +50,13 @@ def test_a_store_that_cannot_be_written(tmp_path: Path, capsys: pytest.CaptureFi
     (tmp_path / "ro").mkdir()
     with read_only_directory(tmp_path / "ro", tmp_path / "ro-view") as ro:
         assert "read-only" in error_line(capsys, host(ro / "h.sqlite"))
+
+
+def test_one_host_per_store(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with running_host(tmp_path / "h.sqlite", ["sysadmin_inst_mdp__1"]):
+        assert "another ippc host (pid " in error_line(capsys, host(tmp_path / "h.sqlite"))
+    with running_host(tmp_path / "h.sqlite", ["sysadmin_inst_mdp__1"]):  # free again once it closed
+        pass
 
 
 def test_the_command_serves_and_reports_where(tmp_path: Path) -> None:

@@ -59,6 +59,7 @@ def running_host(db: Path, names: list[str], rounds: int = 3, time_limit: float 
         yield server
     finally:
         server.close()
+        store.close()
 
 
 def next_event(server: HostServer, kind: str, session_id: int | None = None) -> HostEvent:
