@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -18,7 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "IPPC client) on our simulator. Round k of a client's first session on an instance is simulated "
                     "with the seed of episode k-1 of 'ippc evaluate --seed SEED', so it faces the random numbers our "
                     "agents faced; every round is stored with all its steps as an episode of the run "
-                    "host:CLIENT-NAME, for 'ippc leaderboard' and 'ippc replay --verify'.")
+                    "host:CLIENT-NAME, for 'ippc leaderboard' and 'ippc replay --verify'. Ctrl-C or SIGTERM stops "
+                    "it: the sessions in play end, their finished rounds stored.")
     p.add_argument("--instances", required=True, metavar="SPEC",
                    help="instances to serve, as for evaluate: ippc2011, sysadmin:1-3, ippc2011:1, a full name")
     p.add_argument("--rounds", type=int, default=30, help="rounds per session (default 30)")
@@ -70,7 +72,11 @@ def run_host(args: argparse.Namespace) -> int:
         host, port = server.address
         print(f"ippc host: serving {len(server.instances)} instance(s), {args.rounds} rounds of {time_limit:g} s per "
               f"session, on {host}:{port}; results in {args.db}", flush=True)
-        server.serve_forever()
+        previous = signal.signal(signal.SIGTERM, lambda signum, frame: server.stop())
+        try:
+            server.serve_forever()
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     finally:
         server.close()
         store.close()

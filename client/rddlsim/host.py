@@ -37,6 +37,7 @@ from __future__ import annotations
 import logging
 import queue
 import socket
+import sqlite3
 import threading
 import time
 from collections.abc import Callable
@@ -149,7 +150,7 @@ class HostSession:
         """Play the session; whatever ends it early is logged and reported, never raised."""
         try:
             self._play()
-        except (RDDLSimError, StoreError) as exc:
+        except (RDDLSimError, StoreError, sqlite3.Error) as exc:
             LOG.warning("%s ended: %s", self.describe(), exc)
             self.report("session-error", detail=str(exc))
         except Exception as exc:  # a bug: logged with its traceback, and the server goes on serving the others
@@ -303,6 +304,10 @@ class HostServer:
             thread = threading.Thread(target=session.run, name=f"ippc-host-{self._count}", daemon=True)
             self._sessions[self._count] = (thread, sock)
         thread.start()
+
+    def stop(self) -> None:
+        """Make ``serve_forever`` return (safe from a signal handler); ``close`` then ends the sessions."""
+        self._stop.set()
 
     def start(self) -> HostServer:
         self._thread = threading.Thread(target=self.serve_forever, name="ippc-host", daemon=True)

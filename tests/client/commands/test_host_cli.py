@@ -60,7 +60,7 @@ def test_one_host_per_store(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 
 
 def test_the_command_serves_and_reports_where(tmp_path: Path) -> None:
-    """The real command line in a process of its own: it says where it listens, and serves."""
+    """The real command line in a process of its own: it says where it listens, serves, and stops on SIGTERM."""
     process = subprocess.Popen([sys.executable, "-m", "client", *host(tmp_path / "h.sqlite", "--rounds", "1")],
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
@@ -77,6 +77,9 @@ def test_the_command_serves_and_reports_where(tmp_path: Path) -> None:
         raw.send(session_request("sysadmin_inst_mdp__1", "cli"))
         init = raw.receive_xml()
         assert init.tag == "session-init" and init.findtext("time-allowed") == "36000.0"
+        process.terminate()  # SIGTERM: the session in play is ended, the server exits cleanly
+        assert raw.closed_by_server()
+        assert process.wait(WAIT) == 0
         raw.close()
     finally:
         process.kill()
