@@ -274,3 +274,19 @@ def test_a_request_for_an_unknown_instance_is_closed_without_a_reply(tmp_path: P
         raw = start_session(server.address, "after")
         raw.close()
     assert episodes_of(tmp_path / "h.sqlite", "x") == []
+
+
+def test_a_clients_run_is_named_by_what_it_says_of_itself(tmp_path: Path) -> None:
+    db = tmp_path / "h.sqlite"
+    with running_host(db, [SYSADMIN], rounds=1) as server:
+        for extra in ("", "<client-version>2.1</client-version>"):
+            raw = RawClient(server.address)
+            raw.send(session_request(SYSADMIN, "mine", extra=extra))
+            assert raw.receive_xml().tag == "session-init"
+            assert play_turns(raw, 40).tag == "round-end"
+            raw.close()
+    with Store(db) as store:
+        keys = sorted((r.key.agent, r.key.options, r.key.lookahead) for r in store.runs())
+        labels = sorted(r.key.label for r in store.runs())
+    assert keys == [("host:mine", '{"client-version":"2.1"}', 0), ("host:mine", "{}", 0)]
+    assert labels == ["host:mine", "host:mine[client-version=2.1]"]
