@@ -324,3 +324,46 @@ def test_mdp_without_rewards_is_uninformative() -> None:
     for name in ("mfvi", "csvi"):
         agent = build_agent(name, mdp, lookahead=3)
         assert 0 <= agent.act([0], 4) < 3
+
+
+def goal_mdp(n_stay: int) -> FactoredMDP:
+    """One binary variable from 0: actions 0 .. n_stay-1 keep it, action n_stay sets it to 1, 1 is absorbing;
+    reward 1 at x = 1 (crossing_traffic's structure in one variable: a goal behind deterministic moves, and several
+    actions that do not move)."""
+    n_actions = n_stay + 1
+    table = np.zeros((2, n_actions, 2))
+    table[0, :, 0] = 1.0
+    table[0, n_stay] = [0.0, 1.0]
+    table[1, :, 1] = 1.0
+    reward = np.array([[0.0] * n_actions, [1.0] * n_actions])
+    return build_mdp("goal", [2], [(0,)], [table], [((0,), reward)], n_actions, [0], 6)
+
+
+@pytest.mark.parametrize("steps", [2, 3, 4])
+def test_majority_of_staying_actions_locks_mean_field_at_the_start(steps: int) -> None:
+    """Why MFVI plays noop on crossing_traffic 1, in one variable: the exact optimum (and CSVI) moves to the goal,
+    MFVI stays. Not a bug of the updates: started from the plan that moves, the same coordinate ascent reaches a
+    fixed point that moves with a strictly higher bound. The agent's start (the forward pass of the uniform prior)
+    puts x_1 = 1 at 1/3; the first action update scores each action by E[log P(x_1 | x_0, a)], which the two
+    staying actions explain best (log soften on 1/3 of the mass, against 2/3 for the move), and every later update
+    agrees with the stay: deterministic transitions make the mean-field bound zero-forcing, a local optimum."""
+    mdp = goal_mdp(n_stay=2)
+    move = 2
+    assert build_agent("exact", mdp).act([0], steps) == move
+    assert build_agent("csvi", mdp, lookahead=steps).act([0], steps) == move
+    agent = MFVIAgent(mdp, lookahead=steps, tol=1e-9, iterations=2000)
+    assert agent.act([0], steps) != move
+    own = agent.last.value
+
+    prior = uniform_prior(steps, 3)
+    plan = np.log(np.full((steps, 3), 1e-6) + np.eye(3)[move])
+    b = dataclasses.replace(agent.model.initial(np.array([0]), plan - np.log(1 + 2e-6)), log_prior=prior)
+    for _ in range(2000):
+        if max(agent.model.update(b, block) for block in agent.model.blocks(steps)) < 1e-9:
+            break
+    assert int(np.argmax(b.q[0])) == move
+    assert agent.model.elbo(b) > own + 0.3
+
+    first = agent.model.initial(np.array([0]), prior)
+    scores = agent.model.action_messages(first)[0]
+    assert scores[move] < scores[0] - 1.0
