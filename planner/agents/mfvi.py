@@ -30,8 +30,8 @@ prefers the actions that most actions agree with, and every later update keeps t
 (robot at (x3,y1), goal (x3,y3)) three of the five actions leave the robot where it is: from this start the fixed
 point stays (ELBO -11.17 at lookahead 4) while the same sweeps started from the plan "north, north, ..." reach a
 fixed point that moves north with ELBO -4.63, so MFVI plays noop (-40) where CSVI moves (-14.7). AISPFS's start
-(every state marginal 1/2) stalls at the same stay (ELBO -10.84). ``test_majority_of_staying_actions_locks_mean_
-field_at_the_start`` pins it on one variable.
+(every state marginal 1/2, with our sweep order) stalls at the same stay (ELBO -10.84).
+``test_majority_of_staying_actions_locks_mean_field_at_the_start`` pins it on one variable.
 
 A sweep stops the inference once no probability moved by more than ``tol`` (AISPFS's criterion, 0.1) or after
 ``iterations`` sweeps (AISPFS: 100). State marginals start from the forward pass of the prior policy (AISPFS starts
