@@ -18,6 +18,10 @@ with the agent's generator (AISPFS: 20), shared by every candidate a_t; the sequ
 pass. With the exact expectation every update maximizes the ELBO over q_t, so the ELBO never decreases; sampled
 updates are noisy and need not. A sweep stops the inference once no probability moved by more than ``tol``, or after
 ``iterations`` sweeps (AISPFS csvi_max_iter: 10). The reported ELBO uses the same rule for E_q[log P(O | a)].
+
+With a leaf (option ``leaf``, ``planner.agents.leaf``; default none) ``P(O = 1 | a)`` adds the leaf's final reward
+terms (``EvidenceModel.final``, on the steps' scale) at the last decision: the forward pass of
+``evidence_for(steps_after)``, built once per number of steps after the window.
 """
 
 from __future__ import annotations
@@ -50,39 +54,52 @@ class CSVIAgent(EvidenceAgent):
         super().__init__(mdp, **options)
         self.model = ForwardModel(self.evidence.mdp)
         self.plans = PlanForwardModel(self.model)
+        self._leaf_plans: dict[int, PlanForwardModel] = {}
+
+    def plans_for(self, steps_after: int) -> PlanForwardModel:
+        """The forward pass of ``evidence_for(steps_after)``, its leaf terms final (cached per ``steps_after``)."""
+        evidence = self.evidence_for(steps_after)
+        if evidence is self.evidence:
+            return self.plans
+        if steps_after not in self._leaf_plans:
+            self._leaf_plans[steps_after] = PlanForwardModel(ForwardModel(evidence.mdp), evidence.final)
+        return self._leaf_plans[steps_after]
 
     # ------------------------------------------------------------------ the collapsed likelihood
-    def likelihood(self, state: np.ndarray, plans: np.ndarray) -> np.ndarray:
-        """P(O = 1 | a) (B,) for deterministic plans (K, B) of flat action indices."""
+    def likelihood(self, state: np.ndarray, plans: np.ndarray, steps_after: int = 0) -> np.ndarray:
+        """P(O = 1 | a) (B,) for deterministic plans (K, B) of flat action indices, in ``evidence_for(steps_after)``
+        (its leaf terms at the last step)."""
+        model = self.plans_for(steps_after)
         steps = plans.shape[0]
-        flat = self.plans.point(state)
+        flat = model.point(state)
         value = np.zeros(plans.shape[1])
         for tau in range(steps):
-            value += self.plans.expected_reward(flat, plans[tau])
+            value += model.expected_reward(flat, plans[tau], last=tau + 1 == steps)
             if tau + 1 < steps:
-                flat = self.plans.step(flat, plans[tau])
+                flat = model.step(flat, plans[tau])
         return value / steps
 
-    def _branch_values(self, state: np.ndarray, others: np.ndarray, t: int) -> np.ndarray:
+    def _branch_values(self, state: np.ndarray, others: np.ndarray, t: int, steps_after: int = 0) -> np.ndarray:
         """(S, N_a): the forward-pass value of every sequence ``others`` (K, S) with its action at slot ``t``
         replaced by each flat action; the S prefixes before ``t`` are propagated once, and slot ``t`` contracts
         each prefix's marginals once for all the actions."""
+        model = self.plans_for(steps_after)
         steps, n_seq = others.shape
         n_a = self.mdp.n_actions
-        flat = self.plans.point(state)
+        flat = model.point(state)
         value = np.zeros(n_seq)
         for tau in range(t):
-            value = value + self.plans.expected_reward(flat, others[tau])
-            flat = self.plans.step(flat, others[tau])
-        rewards, flat = self.plans.branch(flat)                       # (S|1, N_a), (n*C, (S|1)*N_a)
+            value = value + model.expected_reward(flat, others[tau])
+            flat = model.step(flat, others[tau])
+        rewards, flat = model.branch(flat, last=t + 1 == steps)       # (S|1, N_a), (n*C, (S|1)*N_a)
         value = (value[:, None] + rewards).reshape(-1)
         if t == 0:                                                    # one prefix, shared by the S sequences
             flat = np.tile(flat, (1, n_seq))
         for tau in range(t + 1, steps):
             actions = np.repeat(others[tau], n_a)
-            value = value + self.plans.expected_reward(flat, actions)
+            value = value + model.expected_reward(flat, actions, last=tau + 1 == steps)
             if tau + 1 < steps:
-                flat = self.plans.step(flat, actions)
+                flat = model.step(flat, actions)
         return value.reshape(n_seq, n_a)
 
     def _sequences(self, q: np.ndarray, slots: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -103,31 +120,32 @@ class CSVIAgent(EvidenceAgent):
         seqs[[s for s in range(steps) if s not in slots]] = 0
         return seqs, np.full(samples, 1.0 / samples)
 
-    def expected_log_likelihood(self, state: np.ndarray, q: np.ndarray, t: int) -> np.ndarray:
+    def expected_log_likelihood(self, state: np.ndarray, q: np.ndarray, t: int, steps_after: int = 0) -> np.ndarray:
         """(N_a,): E over the other decisions (drawn from q) of log P(O = 1 | a_t = a, a_-t)."""
         others, weights = self._sequences(q, [s for s in range(q.shape[0]) if s != t])
-        return weights @ np.log(self._branch_values(state, others, t) / q.shape[0])
+        return weights @ np.log(self._branch_values(state, others, t, steps_after) / q.shape[0])
 
-    def elbo(self, state: np.ndarray, q: np.ndarray, log_prior: np.ndarray) -> float:
+    def elbo(self, state: np.ndarray, q: np.ndarray, log_prior: np.ndarray, steps_after: int = 0) -> float:
         """The collapsed ELBO of ``q`` (K, N_a) under ``log_prior`` (K, N_a)."""
         seqs, weights = self._sequences(q, list(range(q.shape[0])))
-        fit = float(weights @ np.log(self.likelihood(state, seqs)))
+        fit = float(weights @ np.log(self.likelihood(state, seqs, steps_after)))
         return fit + float((q * log_prior).sum()) - float(xlogy(q, q).sum())
 
     # ------------------------------------------------------------------ inference
-    def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None) -> Inference:
+    def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None,
+              steps_after: int = 0) -> Inference:
         q = np.exp(log_prior)
         sweeps, converged = 0, False
         while sweeps < int(self.config["iterations"]) and not converged:
             change = 0.0
             for t in range(steps):
-                logits = log_prior[t] + self.expected_log_likelihood(state, q, t)
+                logits = log_prior[t] + self.expected_log_likelihood(state, q, t, steps_after)
                 new = np.exp(logits - logits.max())
                 new /= new.sum()
                 change = max(change, float(np.abs(new - q[t]).max()))
                 q[t] = new
                 if deadline is not None and time.monotonic() >= deadline:
-                    return Inference(q, self.elbo(state, q, log_prior), sweeps + 1, False)
+                    return Inference(q, self.elbo(state, q, log_prior, steps_after), sweeps + 1, False)
             sweeps += 1
             converged = change <= float(self.config["tol"])
-        return Inference(q, self.elbo(state, q, log_prior), sweeps, converged)
+        return Inference(q, self.elbo(state, q, log_prior, steps_after), sweeps, converged)

@@ -42,6 +42,7 @@ from typing import ClassVar
 import numpy as np
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 
 EM_FLOOR = 1e-9
@@ -73,11 +74,15 @@ def gate_log_tables(count: int, soften: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class EvidenceModel:
-    """The reward-as-evidence model of one MDP.
+    """The reward-as-evidence model of one MDP, with the terms of a leaf value at the window's last slice (if any).
 
-    ``mdp``: the softened transitions and, as reward terms, ``rho_r / N_r`` (so an expected return of that MDP over
-    K slices is ``K * P(O = 1)``); ``rho``: the terms' rho tables (shape of each term's table); ``lo``, ``hi``: the
-    affine map ``rho = (R - lo) / (hi - lo)``; ``n_terms``: N_r.
+    ``mdp``: the softened transitions and, as reward terms, ``rho_r / N`` with ``N = n_terms`` (so an expected
+    return of that MDP over K slices is ``K * P(O = 1)``); ``rho``: the terms' rho tables (shape of each term's
+    table); ``lo``, ``hi``: the affine map ``rho = (R - lo) / (hi - lo)``; ``final``: the leaf's final reward terms
+    (``planner.agents.leaf``) as ``rho_l / N`` terms, read at the last slice only (their reward variables are 0 on
+    the other slices), each mapped by ``rho_l = (L_l - lo_l) / (hi - lo)`` with its own offset ``lo_l`` (their sum
+    ``final_lo``) and the steps' scale, so that ``P(O = 1)`` stays affine in the return plus the leaf value; the
+    scale widens to hold every leaf term's range; ``final_rho``: their rho tables. N = N_r + N_L.
     """
 
     mdp: FactoredMDP
@@ -85,30 +90,45 @@ class EvidenceModel:
     lo: float
     hi: float
     soften: float
+    final: tuple[RewardTerm, ...] = ()
+    final_rho: tuple[np.ndarray, ...] = ()
+    final_lo: float = 0.0
 
     @classmethod
-    def build(cls, mdp: FactoredMDP, soften: float) -> EvidenceModel:
+    def build(cls, mdp: FactoredMDP, soften: float, final: tuple[RewardTerm, ...] = ()) -> EvidenceModel:
         terms = mdp.rewards or (RewardTerm((), np.zeros(mdp.n_actions, dtype=np.int32), np.zeros(1), "none"),)
         low = min(float(t.table.min()) for t in terms)
         high = max(float(t.table.max()) for t in terms)
         span = high - low if high > low else 1.0
         lo, hi = low - 1e-3 * span, high if high > low else low + 1.0
-        rho = tuple(np.clip((t.table - lo) / (hi - lo), soften, 1.0 - soften) for t in terms)
+        widest = max((float(t.table.max() - t.table.min()) for t in final), default=0.0)
+        scale = max(hi - lo, widest * (1.0 + 1e-3))
+        if final:
+            hi = lo + scale
+        n_all = len(terms) + len(final)
+        rho = tuple(np.clip((t.table - lo) / scale, soften, 1.0 - soften) for t in terms)
+        offsets = [float(t.table.min()) - 1e-3 * scale for t in final]
+        final_rho = tuple(np.clip((t.table - o) / scale, soften, 1.0 - soften)
+                          for t, o in zip(final, offsets, strict=True))
         transitions = tuple(Transition(tr.parents, tr.action_class, soften_table(tr.table, soften))
                             for tr in mdp.transitions)
-        rewards = tuple(RewardTerm(t.parents, t.action_class, r / len(terms), t.label)
+        rewards = tuple(RewardTerm(t.parents, t.action_class, r / n_all, t.label)
                         for t, r in zip(terms, rho, strict=True))
+        finals = tuple(RewardTerm(t.parents, t.action_class, r / n_all, t.label)
+                       for t, r in zip(final, final_rho, strict=True))
         soft = dataclasses.replace(mdp, transitions=transitions, rewards=rewards, invariants=())
-        return cls(soft, rho, lo, hi, soften)
+        return cls(soft, rho, lo, hi, soften, finals, final_rho, float(sum(offsets)))
 
     @property
     def n_terms(self) -> int:
-        return len(self.rho)
+        """N: the reward variables per slice, the MDP's terms and the leaf's."""
+        return len(self.rho) + len(self.final_rho)
 
     def expected_return(self, p_evidence: float, steps: int) -> float:
-        """The expected return over ``steps`` decisions that corresponds to ``P(O = 1) = p_evidence`` (ignoring the
-        clipping of rho)."""
-        return steps * self.n_terms * (self.lo + (self.hi - self.lo) * p_evidence)
+        """The expected return (plus the leaf value) over ``steps`` decisions that corresponds to ``P(O = 1) =
+        p_evidence`` (ignoring the clipping of rho)."""
+        return (steps * self.n_terms * (self.hi - self.lo) * p_evidence + steps * len(self.rho) * self.lo
+                + self.final_lo)
 
 
 def em_prior(q: np.ndarray) -> np.ndarray:
@@ -129,29 +149,47 @@ class Inference:
 
 
 class EvidenceAgent(Agent):
-    """Base of MFVI and CSVI: EM rounds around ``infer``, then the most probable first action."""
+    """Base of MFVI and CSVI: EM rounds around ``infer``, then the most probable first action. With a leaf (option
+    ``leaf``, ``planner.agents.leaf``; default none) the evidence model of a window followed by ``r`` steps holds the
+    leaf's final reward terms at its last slice (``evidence_for(r)``, built once per r)."""
 
-    options: ClassVar[tuple[Option, ...]] = (SEED_OPTION, LOOKAHEAD_OPTION, SOFTEN_OPTION, EM_OPTION, TOL_OPTION)
+    options: ClassVar[tuple[Option, ...]] = (SEED_OPTION, LOOKAHEAD_OPTION, SOFTEN_OPTION, EM_OPTION, TOL_OPTION,
+                                             LEAF_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.evidence = EvidenceModel.build(mdp, float(self.config["soften"]))
+        self.leaf = leaf_for(self.config["leaf"], mdp)
+        self._leaf_evidence: dict[int, EvidenceModel] = {}
+
+    def evidence_for(self, steps_after: int) -> EvidenceModel:
+        """The evidence model of a window followed by ``steps_after`` steps: the plain one without a leaf or at the
+        horizon, else the one with the leaf's final reward terms (cached per ``steps_after``)."""
+        if self.leaf is None or not steps_after:
+            return self.evidence
+        if steps_after not in self._leaf_evidence:
+            self._leaf_evidence[steps_after] = EvidenceModel.build(self.mdp, float(self.config["soften"]),
+                                                                   self.leaf.final_rewards(steps_after))
+        return self._leaf_evidence[steps_after]
 
     @abstractmethod
-    def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None) -> Inference:
-        """Posterior action marginals for ``state`` (n,) over ``steps`` decisions under ``log_prior`` (K, N_a)."""
+    def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None,
+              steps_after: int = 0) -> Inference:
+        """Posterior action marginals for ``state`` (n,) over ``steps`` decisions under ``log_prior`` (K, N_a), in
+        the evidence model ``evidence_for(steps_after)``."""
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         steps = self.lookahead_for(steps_left)
+        after = steps_left - steps if self.leaf is not None else 0
         log_prior = np.full((steps, self.mdp.n_actions), -np.log(self.mdp.n_actions))
-        result = self.infer(state, steps, log_prior, deadline)
+        result = self.infer(state, steps, log_prior, deadline, after)
         sweeps, rounds = result.sweeps, 0
         while rounds < int(self.config["em_steps"]) and not (deadline is not None and time.monotonic() >= deadline):
-            result = self.infer(state, steps, em_prior(result.q), deadline)
+            result = self.infer(state, steps, em_prior(result.q), deadline, after)
             sweeps, rounds = sweeps + result.sweeps, rounds + 1
         with np.errstate(divide="ignore"):
             action = self.break_tie(np.log(result.q[0]))
+        estimate = self.evidence_for(after).expected_return(float(np.exp(result.elbo)), steps)
         return Diagnostics(action=action, value=result.elbo, iterations=sweeps, converged=result.converged,
                            extra={"lookahead": steps, "em_rounds": rounds, "q_first": float(result.q[0, action]),
-                                  "return_estimate": self.evidence.expected_return(float(np.exp(result.elbo)),
-                                                                                   steps)})
+                                  "return_estimate": estimate})

@@ -33,6 +33,11 @@ fixed point that moves north with ELBO -4.63, so MFVI plays noop (-40) where CSV
 (every state marginal 1/2, with our sweep order) stalls at the same stay (ELBO -10.84).
 ``test_majority_of_staying_actions_locks_mean_field_at_the_start`` pins it on one variable.
 
+With a leaf (option ``leaf``, ``planner.agents.leaf``; default none) the evidence model holds the leaf's final
+reward terms on the last slice (``EvidenceModel.final``): their reward variables are free on slice K-1 and the
+constant 0 before it (no factor, no entropy; the same-slice gates read them), their groups are contracted on slice
+K-1 only, and the colouring also separates their parents. One model per number of steps after the window.
+
 A sweep stops the inference once no probability moved by more than ``tol`` (AISPFS's criterion, 0.1) or after
 ``iterations`` sweeps (AISPFS: 100). State marginals start from the forward pass of the prior policy (AISPFS starts
 every state at 1/2), actions at the prior, reward and chain variables at 1/2.
@@ -58,7 +63,7 @@ from planner.agents.marginals import (
     _flat_marginals,
     _Group,
 )
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, RewardTerm
 
 
 @dataclass
@@ -140,12 +145,12 @@ def _last_parent_grads(group: _Group, flat: np.ndarray, d_mixed: np.ndarray, n_v
     d_flat += np.bincount(cells, grad.ravel(), minlength=d_flat.size)
 
 
-def colour_conflicts(mdp: FactoredMDP) -> np.ndarray:
-    """(n,) a greedy colouring (highest degree first) of the graph joining every two parents of a common transition
-    or reward term: state variables of one colour and one slice share no factor."""
+def colour_conflicts(mdp: FactoredMDP, final: tuple[RewardTerm, ...] = ()) -> np.ndarray:
+    """(n,) a greedy colouring (highest degree first) of the graph joining every two parents of a common transition,
+    reward term or ``final`` term: state variables of one colour and one slice share no factor."""
     n = mdp.n_states
     neighbours: list[set[int]] = [set() for _ in range(n)]
-    for parents in [tr.parents for tr in mdp.transitions] + [term.parents for term in mdp.rewards]:
+    for parents in [tr.parents for tr in mdp.transitions] + [term.parents for term in mdp.rewards + final]:
         for i in parents:
             neighbours[i].update(p for p in parents if p != i)
     colour = np.full(n, -1, dtype=np.int64)
@@ -168,22 +173,33 @@ class MeanFieldModel:
         cards = [int(c) for c in mdp.cardinality]
         rewards = [(term.parents, term.action_class, np.log(_binary(rho)))
                    for term, rho in zip(mdp.rewards, evidence.rho, strict=True)]
+        finals = [(term.parents, term.action_class, np.log(_binary(rho)))
+                  for term, rho in zip(evidence.final, evidence.final_rho, strict=True)]
+        self.n_step_terms = len(rewards)
         self.transition_groups = _build_groups(mdp, transitions, cards)
-        self.reward_groups = _build_groups(mdp, rewards, [2] * evidence.n_terms)
-        self.colour = colour_conflicts(mdp)
-        # per colour: the transitions of its variables, and the transitions and reward terms that read one of them
-        self.colour_groups: list[tuple[list[_Group], list[_Group], list[_Group]]] = []
+        self.reward_groups = _build_groups(mdp, rewards, [2] * len(rewards))
+        self.final_groups = self._shifted(_build_groups(mdp, finals, [2] * len(finals)) if finals else [])
+        self.colour = colour_conflicts(mdp, evidence.final)
+        # per colour: the transitions of its variables, the transitions, reward terms and final terms that read one
+        # of them
+        self.colour_groups: list[tuple[list[_Group], list[_Group], list[_Group], list[_Group]]] = []
         for c in range(int(self.colour.max(initial=-1)) + 1):
             mine = set(np.flatnonzero(self.colour == c).tolist())
             self.colour_groups.append((
                 _subgroups(mdp, transitions, cards, [i for i in range(self.n) if i in mine]),
                 _subgroups(mdp, transitions, cards, [i for i, f in enumerate(transitions) if mine & set(f[0])],
                            mine),
-                _subgroups(mdp, rewards, [2] * evidence.n_terms,
-                           [r for r, f in enumerate(rewards) if mine & set(f[0])], mine)))
+                _subgroups(mdp, rewards, [2] * len(rewards),
+                           [r for r, f in enumerate(rewards) if mine & set(f[0])], mine),
+                self._shifted(_subgroups(mdp, finals, [2] * len(finals),
+                                         [r for r, f in enumerate(finals) if mine & set(f[0])], mine))))
         self.same_gates = gate_log_tables(evidence.n_terms, evidence.soften)       # (N_r, 2, 2, 2)
         self._time_gates: dict[int, np.ndarray] = {}
         self._blocks: dict[int, list[Block]] = {}
+
+    def _shifted(self, groups: list[_Group]) -> list[_Group]:
+        """Final-term groups with their outputs moved to the final terms' reward variables (after the steps')."""
+        return [dataclasses.replace(g, outputs=g.outputs + self.n_step_terms) for g in groups]
 
     # ------------------------------------------------------------------ set-up
     def time_gates(self, steps: int) -> np.ndarray:
@@ -207,7 +223,8 @@ class MeanFieldModel:
 
     def initial(self, state: np.ndarray, log_prior: np.ndarray) -> Belief:
         """Marginals before the first sweep: the prior policy's forward pass for the states, the prior for the
-        actions, 1/2 for the reward and chain variables (``c_0 = c_K = 1``)."""
+        actions, 1/2 for the reward and chain variables (``c_0 = c_K = 1``; the final terms' reward variables 0
+        before the last slice)."""
         steps = log_prior.shape[0]
         prior = np.exp(log_prior)
         mu = np.zeros((steps, self.n, self.n_values))
@@ -219,30 +236,38 @@ class MeanFieldModel:
         c = np.full(steps + 1, 0.5)
         c[0] = c[-1] = 1.0
         n_terms = self.evidence.n_terms
-        return Belief(mu, prior.copy(), log_prior, np.full((steps, n_terms), 0.5), np.full((steps, n_terms), 0.5), c)
+        y = np.full((steps, n_terms), 0.5)
+        y[:-1, self.n_step_terms:] = 0.0
+        return Belief(mu, prior.copy(), log_prior, y, np.full((steps, n_terms), 0.5), c)
 
     # ------------------------------------------------------------------ factor expectations
     def _contractions(self, b: Belief) -> tuple[list[_Contraction], list[_Contraction]]:
         """Every group's log table contracted with its parents' marginals: transitions on slices 0..K-2, reward
-        variables on slices 0..K-1."""
+        variables on slices 0..K-1, final terms on slice K-1."""
         if b.contractions is None:
             flat = _flat_marginals(b.mu)
             trans = [] if b.steps == 1 else [_contract(g, _flat_marginals(b.mu[:-1]), g.table)
                                              for g in self.transition_groups]
-            b.contractions = (trans, [_contract(g, flat, g.table) for g in self.reward_groups])
+            last = _flat_marginals(b.mu[-1:])
+            b.contractions = (trans, [_contract(g, flat, g.table) for g in self.reward_groups]
+                              + [_contract(g, last, g.table) for g in self.final_groups])
         return b.contractions
 
-    def _factors(self, b: Belief) -> list[tuple[_Group, _Contraction, np.ndarray, np.ndarray, np.ndarray]]:
+    def _factors(self, b: Belief) -> list[tuple[_Group, _Contraction, np.ndarray, np.ndarray, np.ndarray, int]]:
         """Per group: the group, its contraction, the class weights w (G, Kc, B), the expected log table per (class,
-        child value) ``mixed`` (G, Kc, card, B) and the child marginals (G, card, B); B = the group's slices."""
+        child value) ``mixed`` (G, Kc, card, B), the child marginals (G, card, B) and the first of the group's B
+        consecutive slices."""
         trans, rew = self._contractions(b)
         out = []
         for g, con in zip(self.transition_groups if trans else [], trans, strict=True):   # none on one slice
             child = b.mu[1:, g.outputs, :g.card].transpose(1, 2, 0)
-            out.append((g, con, g.class_weights(b.q[:-1]), con.mixed.reshape(g.size, g.n_classes, g.card, -1), child))
-        for g, con in zip(self.reward_groups, rew, strict=True):
-            child = _binary(b.y[:, g.outputs]).transpose(1, 2, 0)
-            out.append((g, con, g.class_weights(b.q), con.mixed.reshape(g.size, g.n_classes, 2, -1), child))
+            out.append((g, con, g.class_weights(b.q[:-1]), con.mixed.reshape(g.size, g.n_classes, g.card, -1), child,
+                        0))
+        firsts = [0] * len(self.reward_groups) + [b.steps - 1] * len(self.final_groups)
+        for g, con, first in zip(self.reward_groups + self.final_groups, rew, firsts, strict=True):
+            child = _binary(b.y[first:, g.outputs]).transpose(1, 2, 0)
+            out.append((g, con, g.class_weights(b.q[first:]), con.mixed.reshape(g.size, g.n_classes, 2, -1), child,
+                        first))
         return out
 
     def _chains(self, b: Belief) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
@@ -258,7 +283,7 @@ class MeanFieldModel:
         """(T, n, C): for the state variables of ``colour`` on ``slices`` (T,), all >= 1, the sum over their factors
         of E[log f | value]: their own transitions (from slice t-1), their children's transitions and their reward
         variables (on slice t). Entries of other variables are partial sums."""
-        own, readers, reward_readers = self.colour_groups[colour]
+        own, readers, reward_readers, final_readers = self.colour_groups[colour]
         msg = np.zeros((len(slices), self.n, self.n_values))
         before = slices - 1
         flat, q = _flat_marginals(b.mu[before]), b.q[before]
@@ -272,6 +297,11 @@ class MeanFieldModel:
         y = b.y[slices]
         msg += self._parent_messages(reward_readers, b.mu[slices], b.q[slices],
                                      [_binary(y[:, g.outputs]).transpose(1, 2, 0) for g in reward_readers])
+        last = np.flatnonzero(slices == b.steps - 1)
+        if final_readers and last.size:
+            msg[last] += self._parent_messages(final_readers, b.mu[-1:], b.q[-1:],
+                                               [_binary(b.y[-1:, g.outputs]).transpose(1, 2, 0)
+                                                for g in final_readers])
         return msg
 
     def _parent_messages(self, groups: list[_Group], mu: np.ndarray, q: np.ndarray,
@@ -296,17 +326,18 @@ class MeanFieldModel:
     def action_messages(self, b: Belief) -> np.ndarray:
         """(K, N_a): log prior plus every coupled factor's E[log f | action]."""
         msg = b.log_prior.copy()
-        for g, _, _, mixed, child in self._factors(b):
+        for g, _, _, mixed, child, first in self._factors(b):
             d_w = np.einsum("gkcb,gcb->gkb", mixed, child)
-            msg[:d_w.shape[2]] += d_w.reshape(-1, d_w.shape[2]).T @ g.classes.T
+            msg[first:first + d_w.shape[2]] += d_w.reshape(-1, d_w.shape[2]).T @ g.classes.T
         return msg
 
     def reward_messages(self, b: Belief) -> np.ndarray:
-        """(K, N_r, 2): each reward variable's factor and its gate."""
+        """(K, N, 2): each reward variable's factor and its gate (the final terms' variables before the last slice
+        are constants: their entries are not used)."""
         msg = np.zeros(b.y.shape + (2,))
         n_trans = len(self._contractions(b)[0])
-        for g, _, w, mixed, _ in self._factors(b)[n_trans:]:
-            msg[:, g.outputs, :] += np.einsum("gkcb,gkb->bgc", mixed, w)
+        for g, _, w, mixed, _, first in self._factors(b)[n_trans:]:
+            msg[first:, g.outputs, :] += np.einsum("gkcb,gkb->bgc", mixed, w)
         (prev, _, out), _ = self._chains(b)
         return msg + np.einsum("tra,tro,rabo->trb", prev, out, self.same_gates)
 
@@ -350,6 +381,7 @@ class MeanFieldModel:
         if block.kind == "rewards":
             msg = self.reward_messages(b)
             old, b.y = b.y, expit(msg[..., 1] - msg[..., 0])
+            b.y[:-1, self.n_step_terms:] = 0.0
             return float(np.abs(b.y - old).max())
         if block.kind == "same_chain":
             msg = self.same_chain_messages(b)[:, block.parity::2]
@@ -367,7 +399,7 @@ class MeanFieldModel:
     def elbo(self, b: Belief) -> float:
         """The evidence lower bound of the current marginals (nats): expected log factors plus entropies."""
         total = float((b.q * b.log_prior).sum())
-        for _, _, w, mixed, child in self._factors(b):
+        for _, _, w, mixed, child, _ in self._factors(b):
             total += float(np.einsum("gkcb,gkb,gcb->", mixed, w, child))
         (prev, inp, out), (c_prev, c_in, c_out) = self._chains(b)
         total += float(np.einsum("tra,trb,tro,rabo->", prev, inp, out, self.same_gates))
@@ -389,17 +421,29 @@ class MFVIAgent(EvidenceAgent):
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.model = MeanFieldModel(self.evidence)
+        self._leaf_models: dict[int, MeanFieldModel] = {}
 
-    def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None) -> Inference:
-        belief = self.model.initial(state, log_prior)
-        blocks = self.model.blocks(steps)
+    def model_for(self, steps_after: int) -> MeanFieldModel:
+        """The mean-field model of ``evidence_for(steps_after)`` (cached per ``steps_after``)."""
+        evidence = self.evidence_for(steps_after)
+        if evidence is self.evidence:
+            return self.model
+        if steps_after not in self._leaf_models:
+            self._leaf_models[steps_after] = MeanFieldModel(evidence)
+        return self._leaf_models[steps_after]
+
+    def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None,
+              steps_after: int = 0) -> Inference:
+        model = self.model_for(steps_after)
+        belief = model.initial(state, log_prior)
+        blocks = model.blocks(steps)
         sweeps, converged = 0, False
         while sweeps < int(self.config["iterations"]) and not converged:
             change = 0.0
             for block in blocks:
-                change = max(change, self.model.update(belief, block))
+                change = max(change, model.update(belief, block))
                 if deadline is not None and time.monotonic() >= deadline:
-                    return Inference(belief.q, self.model.elbo(belief), sweeps + 1, False)
+                    return Inference(belief.q, model.elbo(belief), sweeps + 1, False)
             sweeps += 1
             converged = change <= float(self.config["tol"])
-        return Inference(belief.q, self.model.elbo(belief), sweeps, converged)
+        return Inference(belief.q, model.elbo(belief), sweeps, converged)

@@ -11,6 +11,9 @@ values are those of ``ForwardModel.step`` and ``expected_reward`` with one-hot a
 ``branch`` gives the step from a batch of marginals under every flat action at once: one contraction of the whole
 table per distinct marginal, then the per-action selection of its classes.
 
+``final`` terms (a leaf value, ``planner.agents.leaf``) are reward terms read at the last step only: ``last=True``
+adds them to ``expected_reward`` and ``branch``.
+
 Arrays: flattened marginals ``flat`` (n*C, B), the batch last and contiguous (``planner.agents.marginals`` keeps
 (B, n, C)); flat actions ``actions`` (B,) int; C' is max(card, 1) (1 for reward terms).
 """
@@ -23,6 +26,7 @@ import numpy as np
 
 from planner.agents.joints import JointGroup
 from planner.agents.marginals import ForwardModel, _flat_marginals, _Group
+from planner.mdp import RewardTerm
 
 
 @dataclass(frozen=True)
@@ -60,10 +64,11 @@ class PlanForwardModel:
     """Steps and expected rewards of one ``ForwardModel`` under deterministic flat actions, on flattened marginals
     ``flat`` (n*C, B), the batch last and contiguous (so that a factor's parent rows are read in one piece)."""
 
-    def __init__(self, model: ForwardModel) -> None:
+    def __init__(self, model: ForwardModel, final: tuple[RewardTerm, ...] = ()) -> None:
         self.model = model
         self.transitions = [_PlanGroup.build(g, model.n_values) for g in model.transition_groups]
         self.rewards = [_PlanGroup.build(g, model.n_values) for g in model.reward_groups]
+        self.final = [_PlanGroup.build(g, model.n_values) for g in model.final_groups(final)] if final else []
         self.shape = (model.mdp.n_states, model.n_values)
 
     def point(self, state: np.ndarray) -> np.ndarray:
@@ -98,20 +103,22 @@ class PlanForwardModel:
             nxt[plan.group.outputs, :plan.group.card] = self._chosen(plan, flat, actions)
         return nxt.reshape(-1, actions.shape[0])
 
-    def expected_reward(self, flat: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """E[R(s_t, a_t)] (B,) under the product of ``flat`` (n*C, B|1) and ``actions`` (B,)."""
+    def expected_reward(self, flat: np.ndarray, actions: np.ndarray, last: bool = False) -> np.ndarray:
+        """E[R(s_t, a_t)] (B,) under the product of ``flat`` (n*C, B|1) and ``actions`` (B,); with ``last``, plus
+        the final terms."""
         total = np.zeros(actions.shape[0])
-        for plan in self.rewards:
+        for plan in self.rewards + self.final if last else self.rewards:
             total += self._chosen(plan, flat, actions).sum(axis=(0, 1))
         return total
 
-    def branch(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """From ``flat`` (n*C, S) under every flat action: the expected rewards (S, N_a) and the next marginals
-        (n*C, S*N_a), element s*N_a + a for sequence s and action a."""
+    def branch(self, flat: np.ndarray, last: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """From ``flat`` (n*C, S) under every flat action: the expected rewards (S, N_a; with ``last``, plus the
+        final terms) and the next marginals (n*C, S*N_a), element s*N_a + a for sequence s and action a."""
         n_seq, n_a = flat.shape[1], self.model.mdp.n_actions
         rewards = np.zeros((n_seq, n_a))
         nxt = np.zeros(self.shape + (n_seq, n_a))
-        for plans, is_reward in ((self.rewards, True), (self.transitions, False)):
+        for plans, is_reward in ((self.rewards + self.final if last else self.rewards, True),
+                                 (self.transitions, False)):
             for plan in plans:
                 group = plan.group
                 out = max(group.card, 1)

@@ -10,9 +10,10 @@ from planner.agents import AgentError, build_agent
 from planner.agents.exact import solver_for
 from planner.agents.leaf import DeterminizedLeaf, leaf_for, push_back
 from planner.mdp import FactoredMDP, RewardTerm
-from tests.agents.mdps import expected_q, flat_model, one_variable_mdp, random_factored_mdp
+from tests.agents.mdps import build_mdp, expected_q, flat_model, one_variable_mdp, random_factored_mdp
 
 PLANNERS = ("arollout", "sogbofa", "vilp", "vbp")
+EVIDENCE_PLANNERS = ("mfvi", "csvi")
 
 
 def _term_value(term: RewardTerm, state: np.ndarray, action: int) -> float:
@@ -56,7 +57,7 @@ def test_a_window_that_ends_at_the_horizon_gets_a_zero_leaf() -> None:
     for name in ("exact", "determinized"):
         leaf = leaf_for(name, mdp)
         assert leaf.terminal_terms(0) == () and leaf.final_rewards(0) == ()
-    for planner in PLANNERS:
+    for planner in PLANNERS + EVIDENCE_PLANNERS:
         plain = build_agent(planner, mdp, lookahead=4)
         leafed = build_agent(planner, mdp, lookahead=4, leaf="exact")
         for steps_left in (4, 3, 1):
@@ -87,6 +88,54 @@ def test_exact_leaf_makes_every_planner_choose_as_the_full_horizon_exact_agent(s
                 agent.reset(0)
                 assert agent.act(state, steps_left) in best, (planner, state, steps_left)
     assert differ > 0          # the leaf matters: the one-step greedy choice is not optimal somewhere
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_exact_leaf_makes_csvi_at_lookahead_one_choose_as_the_full_horizon_exact_agent(seed: int) -> None:
+    """At lookahead 1 CSVI's posterior is q(a) ~ P(O = 1 | x_0, a), affine in R(x_0, a) + E[V*(x')] when the leaf's
+    terms share the steps' scale: its argmax is the optimal action (a wrong scale or offset of the leaf breaks it)."""
+    rng = np.random.default_rng(seed)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=8)
+    agent = build_agent("csvi", mdp, lookahead=1, leaf="exact")
+    plain = build_agent("csvi", mdp, lookahead=1)
+    plain_optimal = 0
+    for state in flat_model(mdp).states:
+        for steps_left in (8, 5, 2):
+            best = _optimal(mdp, state, steps_left)
+            agent.reset(0)
+            plain.reset(0)
+            assert agent.act(state, steps_left) in best, (state, steps_left)
+            plain_optimal += int(plain.act(state, steps_left) in best)
+    assert plain_optimal < 36           # without the leaf it is not optimal everywhere
+
+
+def costly_goal_mdp() -> FactoredMDP:
+    """One binary variable from 0: actions 0 and 1 keep it, action 2 sets it to 1 at a cost of 0.5; 1 is absorbing
+    and pays 1 per step. With two or more steps left moving is optimal; one step ahead it only costs."""
+    table = np.zeros((2, 3, 2))
+    table[0, :, 0] = 1.0
+    table[0, 2] = [0.0, 1.0]
+    table[1, :, 1] = 1.0
+    reward = np.array([[0.0, 0.0, -0.5], [1.0, 1.0, 0.5]])
+    return build_mdp("costly_goal", [2], [(0,)], [table], [((0,), reward)], 3, [0], 6)
+
+
+@pytest.mark.parametrize("planner", EVIDENCE_PLANNERS)
+def test_exact_leaf_makes_the_evidence_planners_pay_for_the_goal(planner: str) -> None:
+    """Lookahead 1 on the costly goal: without a leaf MFVI and CSVI stay (the move only costs within the window);
+    with the exact leaf they move whenever the full-horizon optimum does, and the return estimate follows the leaf
+    (V*_{h-1} grows with the steps left)."""
+    mdp = costly_goal_mdp()
+    agent = build_agent(planner, mdp, lookahead=1, leaf="exact")
+    plain = build_agent(planner, mdp, lookahead=1)
+    estimates = []
+    for steps_left in range(1, 7):
+        agent.reset(0)
+        plain.reset(0)
+        assert agent.act([0], steps_left) in _optimal(mdp, np.array([0]), steps_left)
+        assert plain.act([0], steps_left) != 2
+        estimates.append(agent.last.extra["return_estimate"])
+    assert np.all(np.diff(estimates[1:]) > 0)
 
 
 def test_exact_leaf_with_the_lp_on_a_one_variable_mdp() -> None:

@@ -100,7 +100,7 @@ def test_state_messages_are_the_gradient_of_the_expected_log_factors() -> None:
     rng = np.random.default_rng(11)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2, 3), n_actions=3, max_parents=4)
     agent = MFVIAgent(mdp, lookahead=4)
-    readers = [g for _, trans, rew in agent.model.colour_groups for g in trans + rew if g.parent_cards]
+    readers = [g for _, trans, rew, _ in agent.model.colour_groups for g in trans + rew if g.parent_cards]
     assert {g.split < len(g.parent_cards) for g in readers} == {True, False}
     b = random_belief(agent, mdp.init_state, 4, rng)
     eps = 1e-6
@@ -367,3 +367,44 @@ def test_majority_of_staying_actions_locks_mean_field_at_the_start(steps: int) -
     first = agent.model.initial(np.array([0]), prior)
     scores = agent.model.action_messages(first)[0]
     assert scores[move] < scores[0] - 1.0
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_leaf_model_ascends_and_its_state_messages_are_gradients(case: int) -> None:
+    """With the exact leaf's final terms on the last slice (reward variables pinned to 0 before it): the ELBO never
+    decreases over block updates, and the state messages of the last slice, which read the final terms, are the
+    gradient of the expected log factors (central differences)."""
+    _, mdp = cases()[case]
+    agent = MFVIAgent(mdp, lookahead=3, leaf="exact")
+    model = agent.model_for(1)
+    assert model.final_groups and model is not agent.model
+    rng = np.random.default_rng(case)
+    b = model.initial(mdp.init_state, uniform_prior(3, mdp.n_actions))
+    b.mu[1:] = rng.dirichlet(np.ones(b.mu.shape[2]), size=b.mu[1:].shape[:2]) * model.valid[None]
+    b.mu[1:] /= b.mu[1:].sum(axis=-1, keepdims=True)
+    b.y[-1] = rng.random(b.y.shape[1])
+    b.contractions = None
+    eps = 1e-6
+    for block in model.blocks(3):
+        if block.kind == "states" and 2 in block.slices:
+            k = int(np.flatnonzero(block.slices == 2)[0])
+            msg = model.state_messages(b, block.slices, block.colour)
+            for i in block.variables:
+                for v in range(int(mdp.cardinality[i])):
+                    values = []
+                    for step in (eps, -eps):
+                        b.mu[2, i, v] += step
+                        b.contractions = None
+                        values.append(model.elbo(b))
+                        b.mu[2, i, v] -= step
+                    b.contractions = None
+                    numeric = (values[0] - values[1]) / (2 * eps)
+                    assert msg[k, i, v] == pytest.approx(numeric + np.log(b.mu[2, i, v]) + 1.0, abs=1e-5)
+    previous = model.elbo(b)
+    for _ in range(10):
+        for block in model.blocks(3):
+            model.update(b, block)
+            now = model.elbo(b)
+            assert now >= previous - 1e-9 * max(1.0, abs(previous)), block.kind
+            previous = now
+    assert np.all(b.y[:-1, model.n_step_terms:] == 0.0)
