@@ -31,7 +31,9 @@ prefers the actions that most actions agree with, and every later update keeps t
 point stays (ELBO -11.17 at lookahead 4) while the same sweeps started from the plan "north, north, ..." reach a
 fixed point that moves north with ELBO -4.63, so MFVI plays noop (-40) where CSVI moves (-14.7). AISPFS's start
 (every state marginal 1/2, with our sweep order) stalls at the same stay (ELBO -10.84).
-``test_majority_of_staying_actions_locks_mean_field_at_the_start`` pins it on one variable.
+``test_majority_of_staying_actions_locks_mean_field_at_the_start`` pins it on one variable. Option ``starts=plans``
+(default ``prior``, AISPFS's single neutral start) also starts from every constant plan and keeps the fixed point
+with the highest ELBO, the same objective searched from N_a + 1 starts.
 
 With a leaf (option ``leaf``, ``planner.agents.leaf``; default none) the evidence model holds the leaf's final
 reward terms on the last slice (``EvidenceModel.final``): their reward variables are free on slice K-1 and the
@@ -64,6 +66,8 @@ from planner.agents.marginals import (
     _Group,
 )
 from planner.mdp import FactoredMDP, RewardTerm
+
+_PLAN_FLOOR = 1e-6          # the other actions' weight in a constant plan's start (its logarithm stays finite)
 
 
 @dataclass
@@ -221,12 +225,12 @@ class MeanFieldModel:
             self._blocks[steps] = blocks
         return self._blocks[steps]
 
-    def initial(self, state: np.ndarray, log_prior: np.ndarray) -> Belief:
-        """Marginals before the first sweep: the prior policy's forward pass for the states, the prior for the
-        actions, 1/2 for the reward and chain variables (``c_0 = c_K = 1``; the final terms' reward variables 0
-        before the last slice)."""
+    def initial(self, state: np.ndarray, log_prior: np.ndarray, start: np.ndarray | None = None) -> Belief:
+        """Marginals before the first sweep: the forward pass of the action distributions ``start`` (K, N_a; default
+        the prior) for the states, ``start`` for the actions, 1/2 for the reward and chain variables (``c_0 = c_K =
+        1``; the final terms' reward variables 0 before the last slice)."""
         steps = log_prior.shape[0]
-        prior = np.exp(log_prior)
+        prior = np.exp(log_prior) if start is None else start
         mu = np.zeros((steps, self.n, self.n_values))
         m = self.forward.point_marginals(state)
         mu[0] = m[0]
@@ -416,6 +420,9 @@ class MFVIAgent(EvidenceAgent):
     options = EvidenceAgent.options + (
         Option("iterations", int, 100, "maximum coordinate-ascent sweeps per inference (AISPFS mfvi_max_iter)",
                minimum=1),
+        Option("starts", str, "prior", "where coordinate ascent starts: prior (the forward pass of the prior, as "
+               "AISPFS starts from a neutral point) or plans (also from every constant plan 'a at every step'; the "
+               "fixed point with the highest ELBO decides, N_a + 1 times the work)", choices=("prior", "plans")),
     )
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
@@ -435,8 +442,26 @@ class MFVIAgent(EvidenceAgent):
     def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None,
               steps_after: int = 0) -> Inference:
         model = self.model_for(steps_after)
-        belief = model.initial(state, log_prior)
-        blocks = model.blocks(steps)
+        n_a = self.mdp.n_actions
+        starts: list[np.ndarray | None] = [None]
+        if self.config["starts"] == "plans":
+            plans = np.full((n_a, steps, n_a), _PLAN_FLOOR) + np.eye(n_a)[:, None, :]
+            starts += list(plans / plans.sum(axis=2, keepdims=True))
+        best: Inference | None = None
+        sweeps = 0
+        for start in starts:
+            result = self._ascend(model, model.initial(state, log_prior, start), deadline)
+            sweeps += result.sweeps
+            if best is None or result.elbo > best.elbo:
+                best = dataclasses.replace(result, converged=result.converged and (best is None or best.converged))
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+        assert best is not None
+        return dataclasses.replace(best, sweeps=sweeps)
+
+    def _ascend(self, model: MeanFieldModel, belief: Belief, deadline: float | None) -> Inference:
+        """Coordinate ascent from ``belief`` until converged, ``iterations`` sweeps or the deadline."""
+        blocks = model.blocks(belief.steps)
         sweeps, converged = 0, False
         while sweeps < int(self.config["iterations"]) and not converged:
             change = 0.0

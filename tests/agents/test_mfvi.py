@@ -307,6 +307,7 @@ def test_em_rounds_run_and_are_reported(name: str) -> None:
     ({"iterations": 0}, "below the minimum"),
     ({"tol": -1.0}, "below the minimum"),
     ({"em_steps": "x"}, "not a valid int"),
+    ({"leaf": "oracle"}, "leaf: 'oracle' is not one of"),
 ])
 def test_bad_options_are_named(name: str, options: dict, message: str) -> None:
     mdp = random_factored_mdp(np.random.default_rng(0))
@@ -408,3 +409,16 @@ def test_leaf_model_ascends_and_its_state_messages_are_gradients(case: int) -> N
             assert now >= previous - 1e-9 * max(1.0, abs(previous)), block.kind
             previous = now
     assert np.all(b.y[:-1, model.n_step_terms:] == 0.0)
+
+
+@pytest.mark.parametrize("steps", [2, 3, 4])
+def test_starts_from_constant_plans_find_the_move(steps: int) -> None:
+    """``starts=plans`` also starts from every constant plan and keeps the fixed point with the highest ELBO: on the
+    goal MDP that is the one that moves (the exact optimum), and its bound is above the prior start's."""
+    mdp = goal_mdp(n_stay=2)
+    plain = MFVIAgent(mdp, lookahead=steps)
+    plans = MFVIAgent(mdp, lookahead=steps, starts="plans")
+    assert plain.act([0], steps) != 2
+    assert plans.act([0], steps) == 2
+    assert plans.last.value > plain.last.value + 0.3
+    assert plans.last.iterations > plain.last.iterations
