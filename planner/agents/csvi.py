@@ -33,13 +33,13 @@ import numpy as np
 from scipy.special import xlogy
 
 from planner.agents.base import Option
-from planner.agents.evidence import EvidenceAgent, Inference
+from planner.agents.evidence import EvidenceAgent, EvidenceModel, Inference
 from planner.agents.marginals import ForwardModel
 from planner.agents.plan_forward import PlanForwardModel
 from planner.mdp import FactoredMDP
 
 
-class CSVIAgent(EvidenceAgent):
+class CSVIAgent(EvidenceAgent[PlanForwardModel]):
     """CSVI-Bwd: the most probable first action of the collapsed mean-field posterior over the actions."""
 
     name = "csvi"
@@ -52,24 +52,18 @@ class CSVIAgent(EvidenceAgent):
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
-        self.model = ForwardModel(self.evidence.mdp)
-        self.plans = PlanForwardModel(self.model)
-        self._leaf_plans: dict[int, PlanForwardModel] = {}
+        self.plans = self.model_for(0)
+        self.model = self.plans.model
 
-    def plans_for(self, steps_after: int) -> PlanForwardModel:
-        """The forward pass of ``evidence_for(steps_after)``, its leaf terms final (cached per ``steps_after``)."""
-        evidence = self.evidence_for(steps_after)
-        if evidence is self.evidence:
-            return self.plans
-        if steps_after not in self._leaf_plans:
-            self._leaf_plans[steps_after] = PlanForwardModel(ForwardModel(evidence.mdp), evidence.final)
-        return self._leaf_plans[steps_after]
+    def build_model(self, evidence: EvidenceModel) -> PlanForwardModel:
+        """The forward pass of ``evidence``, its leaf terms final."""
+        return PlanForwardModel(ForwardModel(evidence.mdp), evidence.final)
 
     # ------------------------------------------------------------------ the collapsed likelihood
     def likelihood(self, state: np.ndarray, plans: np.ndarray, steps_after: int = 0) -> np.ndarray:
         """P(O = 1 | a) (B,) for deterministic plans (K, B) of flat action indices, in ``evidence_for(steps_after)``
         (its leaf terms at the last step)."""
-        model = self.plans_for(steps_after)
+        model = self.model_for(steps_after)
         steps = plans.shape[0]
         flat = model.point(state)
         value = np.zeros(plans.shape[1])
@@ -83,7 +77,7 @@ class CSVIAgent(EvidenceAgent):
         """(S, N_a): the forward-pass value of every sequence ``others`` (K, S) with its action at slot ``t``
         replaced by each flat action; the S prefixes before ``t`` are propagated once, and slot ``t`` contracts
         each prefix's marginals once for all the actions."""
-        model = self.plans_for(steps_after)
+        model = self.model_for(steps_after)
         steps, n_seq = others.shape
         n_a = self.mdp.n_actions
         flat = model.point(state)

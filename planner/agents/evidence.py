@@ -37,7 +37,7 @@ import dataclasses
 import time
 from abc import abstractmethod
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
 
@@ -46,6 +46,7 @@ from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 
 EM_FLOOR = 1e-9
+M = TypeVar("M")
 
 SOFTEN_OPTION = Option("soften", float, 1e-4, "weight of the uniform distribution mixed into every transition and "
                        "reward gate, so that their logarithms are finite (AISPFS clips to [1e-4, 1 - 1e-4])",
@@ -148,10 +149,11 @@ class Inference:
     converged: bool
 
 
-class EvidenceAgent(Agent):
+class EvidenceAgent(Agent, Generic[M]):
     """Base of MFVI and CSVI: EM rounds around ``infer``, then the most probable first action. With a leaf (option
     ``leaf``, ``planner.agents.leaf``; default none) the evidence model of a window followed by ``r`` steps holds the
-    leaf's final reward terms at its last slice (``evidence_for(r)``, built once per r)."""
+    leaf's final reward terms at its last slice (``evidence_for(r)``), and the agent's inference model ``M`` of it
+    (``model_for(r)``) is built once per r."""
 
     options: ClassVar[tuple[Option, ...]] = (SEED_OPTION, LOOKAHEAD_OPTION, SOFTEN_OPTION, EM_OPTION, TOL_OPTION,
                                              LEAF_OPTION)
@@ -161,6 +163,7 @@ class EvidenceAgent(Agent):
         self.evidence = EvidenceModel.build(mdp, float(self.config["soften"]))
         self.leaf = leaf_for(self.config["leaf"], mdp)
         self._leaf_evidence: dict[int, EvidenceModel] = {}
+        self._models: dict[int, M] = {}
 
     def evidence_for(self, steps_after: int) -> EvidenceModel:
         """The evidence model of a window followed by ``steps_after`` steps: the plain one without a leaf or at the
@@ -171,6 +174,17 @@ class EvidenceAgent(Agent):
             self._leaf_evidence[steps_after] = EvidenceModel.build(self.mdp, float(self.config["soften"]),
                                                                    self.leaf.final_rewards(steps_after))
         return self._leaf_evidence[steps_after]
+
+    @abstractmethod
+    def build_model(self, evidence: EvidenceModel) -> M:
+        """The agent's inference model of one evidence model."""
+
+    def model_for(self, steps_after: int) -> M:
+        """The inference model of ``evidence_for(steps_after)`` (one per ``steps_after`` with a leaf, else one)."""
+        key = steps_after if self.leaf is not None else 0
+        if key not in self._models:
+            self._models[key] = self.build_model(self.evidence_for(key))
+        return self._models[key]
 
     @abstractmethod
     def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None,

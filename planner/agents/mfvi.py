@@ -413,7 +413,7 @@ class MeanFieldModel:
         return total + entropy
 
 
-class MFVIAgent(EvidenceAgent):
+class MFVIAgent(EvidenceAgent[MeanFieldModel]):
     """MFVI-Bwd: the most probable first action of the mean-field posterior given the reward evidence."""
 
     name = "mfvi"
@@ -427,17 +427,10 @@ class MFVIAgent(EvidenceAgent):
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
-        self.model = MeanFieldModel(self.evidence)
-        self._leaf_models: dict[int, MeanFieldModel] = {}
+        self.model = self.model_for(0)
 
-    def model_for(self, steps_after: int) -> MeanFieldModel:
-        """The mean-field model of ``evidence_for(steps_after)`` (cached per ``steps_after``)."""
-        evidence = self.evidence_for(steps_after)
-        if evidence is self.evidence:
-            return self.model
-        if steps_after not in self._leaf_models:
-            self._leaf_models[steps_after] = MeanFieldModel(evidence)
-        return self._leaf_models[steps_after]
+    def build_model(self, evidence: EvidenceModel) -> MeanFieldModel:
+        return MeanFieldModel(evidence)
 
     def infer(self, state: np.ndarray, steps: int, log_prior: np.ndarray, deadline: float | None,
               steps_after: int = 0) -> Inference:
