@@ -100,7 +100,7 @@ def test_state_messages_are_the_gradient_of_the_expected_log_factors() -> None:
     rng = np.random.default_rng(11)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2, 3), n_actions=3, max_parents=4)
     agent = MFVIAgent(mdp, lookahead=4)
-    readers = [g for _, trans, rew in agent.model.colour_groups for g in trans + rew if g.parent_cards]
+    readers = [g for _, trans, rew, _ in agent.model.colour_groups for g in trans + rew if g.parent_cards]
     assert {g.split < len(g.parent_cards) for g in readers} == {True, False}
     b = random_belief(agent, mdp.init_state, 4, rng)
     eps = 1e-6
@@ -307,6 +307,7 @@ def test_em_rounds_run_and_are_reported(name: str) -> None:
     ({"iterations": 0}, "below the minimum"),
     ({"tol": -1.0}, "below the minimum"),
     ({"em_steps": "x"}, "not a valid int"),
+    ({"leaf": "oracle"}, "leaf: 'oracle' is not one of"),
 ])
 def test_bad_options_are_named(name: str, options: dict, message: str) -> None:
     mdp = random_factored_mdp(np.random.default_rng(0))
@@ -324,3 +325,100 @@ def test_mdp_without_rewards_is_uninformative() -> None:
     for name in ("mfvi", "csvi"):
         agent = build_agent(name, mdp, lookahead=3)
         assert 0 <= agent.act([0], 4) < 3
+
+
+def goal_mdp(n_stay: int) -> FactoredMDP:
+    """One binary variable from 0: actions 0 .. n_stay-1 keep it, action n_stay sets it to 1, 1 is absorbing;
+    reward 1 at x = 1 (crossing_traffic's structure in one variable: a goal behind deterministic moves, and several
+    actions that do not move)."""
+    n_actions = n_stay + 1
+    table = np.zeros((2, n_actions, 2))
+    table[0, :, 0] = 1.0
+    table[0, n_stay] = [0.0, 1.0]
+    table[1, :, 1] = 1.0
+    reward = np.array([[0.0] * n_actions, [1.0] * n_actions])
+    return build_mdp("goal", [2], [(0,)], [table], [((0,), reward)], n_actions, [0], 6)
+
+
+@pytest.mark.parametrize("steps", [2, 3, 4])
+def test_majority_of_staying_actions_locks_mean_field_at_the_start(steps: int) -> None:
+    """Why MFVI plays noop on crossing_traffic 1, in one variable: the exact optimum (and CSVI) moves to the goal,
+    MFVI stays. Not a bug of the updates: started from the plan that moves, the same coordinate ascent reaches a
+    fixed point that moves with a strictly higher bound. The agent's start (the forward pass of the uniform prior)
+    puts x_1 = 1 at 1/3; the first action update scores each action by E[log P(x_1 | x_0, a)], which the two
+    staying actions explain best (log soften on 1/3 of the mass, against 2/3 for the move), and every later update
+    agrees with the stay: deterministic transitions make the mean-field bound zero-forcing, a local optimum."""
+    mdp = goal_mdp(n_stay=2)
+    move = 2
+    assert build_agent("exact", mdp).act([0], steps) == move
+    assert build_agent("csvi", mdp, lookahead=steps).act([0], steps) == move
+    agent = MFVIAgent(mdp, lookahead=steps, tol=1e-9, iterations=2000)
+    assert agent.act([0], steps) != move
+    own = agent.last.value
+
+    prior = uniform_prior(steps, 3)
+    plan = np.log(np.full((steps, 3), 1e-6) + np.eye(3)[move])
+    b = dataclasses.replace(agent.model.initial(np.array([0]), plan - np.log(1 + 2e-6)), log_prior=prior)
+    for _ in range(2000):
+        if max(agent.model.update(b, block) for block in agent.model.blocks(steps)) < 1e-9:
+            break
+    assert int(np.argmax(b.q[0])) == move
+    assert agent.model.elbo(b) > own + 0.3
+
+    first = agent.model.initial(np.array([0]), prior)
+    scores = agent.model.action_messages(first)[0]
+    assert scores[move] < scores[0] - 1.0
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_leaf_model_ascends_and_its_state_messages_are_gradients(case: int) -> None:
+    """With the exact leaf's final terms on the last slice (reward variables pinned to 0 before it): the ELBO never
+    decreases over block updates, and the state messages of the last slice, which read the final terms, are the
+    gradient of the expected log factors (central differences)."""
+    _, mdp = cases()[case]
+    agent = MFVIAgent(mdp, lookahead=3, leaf="exact")
+    model = agent.model_for(1)
+    assert model.final_groups and model is not agent.model
+    rng = np.random.default_rng(case)
+    b = model.initial(mdp.init_state, uniform_prior(3, mdp.n_actions))
+    b.mu[1:] = rng.dirichlet(np.ones(b.mu.shape[2]), size=b.mu[1:].shape[:2]) * model.valid[None]
+    b.mu[1:] /= b.mu[1:].sum(axis=-1, keepdims=True)
+    b.y[-1] = rng.random(b.y.shape[1])
+    b.contractions = None
+    eps = 1e-6
+    for block in model.blocks(3):
+        if block.kind == "states" and 2 in block.slices:
+            k = int(np.flatnonzero(block.slices == 2)[0])
+            msg = model.state_messages(b, block.slices, block.colour)
+            for i in block.variables:
+                for v in range(int(mdp.cardinality[i])):
+                    values = []
+                    for step in (eps, -eps):
+                        b.mu[2, i, v] += step
+                        b.contractions = None
+                        values.append(model.elbo(b))
+                        b.mu[2, i, v] -= step
+                    b.contractions = None
+                    numeric = (values[0] - values[1]) / (2 * eps)
+                    assert msg[k, i, v] == pytest.approx(numeric + np.log(b.mu[2, i, v]) + 1.0, abs=1e-5)
+    previous = model.elbo(b)
+    for _ in range(10):
+        for block in model.blocks(3):
+            model.update(b, block)
+            now = model.elbo(b)
+            assert now >= previous - 1e-9 * max(1.0, abs(previous)), block.kind
+            previous = now
+    assert np.all(b.y[:-1, model.n_step_terms:] == 0.0)
+
+
+@pytest.mark.parametrize("steps", [2, 3, 4])
+def test_starts_from_constant_plans_find_the_move(steps: int) -> None:
+    """``starts=plans`` also starts from every constant plan and keeps the fixed point with the highest ELBO: on the
+    goal MDP that is the one that moves (the exact optimum), and its bound is above the prior start's."""
+    mdp = goal_mdp(n_stay=2)
+    plain = MFVIAgent(mdp, lookahead=steps)
+    plans = MFVIAgent(mdp, lookahead=steps, starts="plans")
+    assert plain.act([0], steps) != 2
+    assert plans.act([0], steps) == 2
+    assert plans.last.value > plain.last.value + 0.3
+    assert plans.last.iterations > plain.last.iterations
