@@ -94,6 +94,10 @@ SOLVE_TIES_OPTION = Option("solve_ties", bool, False,
 PRUNE_OPTION = Option("prune", bool, True,
                        "skip first actions whose LP-duality bound is below the best LP value (exact: same argmax, "
                        "fewer solves); false solves every distinct first action")
+SPLIT_TREE_OPTION = Option("split_tree", str, "greedy",
+                           "context decomposition of the factors: greedy splits, or the split tree with the fewest "
+                           "groups (smaller LPs, but GLOP stalls on some, e.g. sysadmin_inst_mdp__10 at lookahead 4)",
+                           choices=("greedy", "fewest"))
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
@@ -185,7 +189,7 @@ class VILPAgent(Agent):
 
     name = "vilp"
     options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
-               SIMPLEX_OPTION, LEAF_OPTION)
+               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
@@ -239,7 +243,8 @@ class VILPAgent(Agent):
             if (invariants, steps_after) not in self._layouts:
                 final = self.leaf.final_rewards(steps_after) if self.leaf is not None and steps_after else ()
                 self._layouts[(invariants, steps_after)] = build_layout(
-                    self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"], final_terms=final)
+                    self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"], final_terms=final,
+                    tree=self.config["split_tree"])
             self._models[key] = GlopModel(build_model(self.mdp, self._layouts[(invariants, steps_after)], lookahead),
                                           self.config["simplex"])
         return self._models[key]

@@ -142,19 +142,26 @@ def _depends(assignments: np.ndarray, labels: np.ndarray, j: int, cards: tuple[i
 
 
 def decompose(assignments: np.ndarray, labels: np.ndarray, fixed_only: np.ndarray,
-              cards: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+              cards: tuple[int, ...], tree: str = "greedy") -> tuple[np.ndarray, np.ndarray]:
     """Split the rows of ``assignments`` (n, d) into product groups on which ``labels`` (n,) is constant.
 
     ``fixed_only`` (d,) marks parents that may never be free; the other parents take every combination under each
     combination of those (``_assignments`` only prunes invariant members). The groups are the leaves of a tree of
     splits, one parent at a time: the parents of ``fixed_only`` first, then the tree with the fewest leaves
-    (``_fewest_groups``, exact when the subcubes of the free parents number at most ``MAX_SUBCUBES``; greedy
-    beyond, ``_greedy_groups``). Returns ``(context (G, d) with -1 for free parents, representative row (G,))``.
+    (``tree="fewest"``: ``_fewest_groups``, exact when the subcubes of the free parents number at most
+    ``MAX_SUBCUBES``, greedy beyond) or the greedy tree (``tree="greedy"``, the default: ``_greedy_groups``).
+    Returns ``(context (G, d) with -1 for free parents, representative row (G,))``.
+
+    The fewest-groups tree gives smaller LPs (game_of_life_10: 6498 -> 4729 interior columns per slice) but GLOP stalls
+    on some of them: sysadmin_inst_mdp__10 at lookahead 4, first decision, more than 10 CPU minutes unsolved against
+    0.9 s with the greedy tree. So it is opt-in (VI LP's option ``split_tree``) until that is understood.
     """
+    if tree not in ("greedy", "fewest"):
+        raise ValueError(f"tree must be 'greedy' or 'fewest', got {tree!r}")
     n, d = assignments.shape
     free = np.flatnonzero(~fixed_only)
     free_cards = tuple(cards[j] for j in free)
-    if int(np.prod([c + 1 for c in free_cards])) > MAX_SUBCUBES:
+    if tree == "greedy" or int(np.prod([c + 1 for c in free_cards])) > MAX_SUBCUBES:
         return _greedy_groups(assignments, labels, fixed_only, cards)
     fixed = np.flatnonzero(fixed_only)
     _, block = np.unique(assignments[:, fixed], axis=0, return_inverse=True) if fixed.size else \
@@ -300,7 +307,7 @@ def _drafts(mdp: FactoredMDP, interior: bool, host_rewards: bool, invariants: bo
     return drafts
 
 
-def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool) -> Factor:
+def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool, tree: str) -> Factor:
     scope = draft.scope
     cards = tuple(int(mdp.cardinality[v]) for v in scope)
     assignments = _assignments(mdp, scope, invariants)
@@ -321,7 +328,7 @@ def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool) -
         _, labels = np.unique(payload, axis=0, return_inverse=True)
         members = {m for inv in mdp.invariants for m in inv.members} if invariants else set()
         fixed_only = np.array([v in members for v in scope], dtype=bool)
-        context, reps = decompose(assignments, labels.ravel(), fixed_only, cards)
+        context, reps = decompose(assignments, labels.ravel(), fixed_only, cards, tree)
         free = np.any(context < 0, axis=0)
         extra = int(np.sum(free * (np.asarray(cards) - 1))) + int(free.sum())  # W columns and (w) rows
         if context.shape[0] * n_cls + extra > COMPRESS_GAIN * assignments.shape[0] * n_cls:
@@ -333,10 +340,11 @@ def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool) -
 
 
 def build_layout(mdp: FactoredMDP, invariants: bool = True, host_rewards: bool = True,
-                 compress: bool = True, final_terms: tuple[RewardTerm, ...] = ()) -> Layout:
-    """The interior and last-slice factors of ``mdp`` (``compress``: context decomposition, exact); ``final_terms``
-    are extra reward terms of the last slice only (a leaf value, ``planner.agents.leaf``)."""
-    interior = tuple(_factor(mdp, d, invariants, compress) for d in _drafts(mdp, True, host_rewards, invariants))
+                 compress: bool = True, final_terms: tuple[RewardTerm, ...] = (), tree: str = "greedy") -> Layout:
+    """The interior and last-slice factors of ``mdp`` (``compress``: context decomposition, exact, with the split
+    ``tree`` of ``decompose``); ``final_terms`` are extra reward terms of the last slice only (a leaf value,
+    ``planner.agents.leaf``)."""
+    interior = tuple(_factor(mdp, d, invariants, compress, tree) for d in _drafts(mdp, True, host_rewards, invariants))
     last = replace(mdp, rewards=mdp.rewards + tuple(final_terms)) if final_terms else mdp
-    final = tuple(_factor(last, d, invariants, compress) for d in _drafts(last, False, host_rewards, invariants))
+    final = tuple(_factor(last, d, invariants, compress, tree) for d in _drafts(last, False, host_rewards, invariants))
     return Layout(interior, final, invariants)

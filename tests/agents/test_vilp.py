@@ -234,6 +234,20 @@ def test_context_decomposition_keeps_the_lp_value(instances: dict[str, FactoredM
         assert small < large / 2
 
 
+@pytest.mark.parametrize("name", ["elevators_inst_mdp__1", "game_of_life_inst_mdp__1"])
+def test_both_split_trees_give_the_same_decision_and_value(instances: dict[str, FactoredMDP], name: str) -> None:
+    """``split_tree`` changes the LP's size, never its value: the decomposition is exact either way."""
+    mdp = instances[name]
+    state = mdp.init_state
+    agents = {tree: build_agent("vilp", mdp, lookahead=3, split_tree=tree) for tree in ("greedy", "fewest")}
+    actions = {tree: agent.act(state, mdp.horizon) for tree, agent in agents.items()}
+    assert actions["greedy"] == actions["fewest"]
+    np.testing.assert_allclose(agents["greedy"].last_values, agents["fewest"].last_values, atol=TOL)
+    sizes = {tree: sum(len(f.context) for layout in agent._layouts.values() for f in layout.interior)
+             for tree, agent in agents.items()}
+    assert sizes["fewest"] < sizes["greedy"]                # the option reaches the agent's own layout
+
+
 def context_specific_mdp(rng: np.random.Generator) -> FactoredMDP:
     """x0 (3 values) reads x1 (3 values) and x2 only when x0 == 0; x1, x2 read themselves; rewards on x0 and x1."""
     n_actions = 3
@@ -272,31 +286,25 @@ def check_groups(grid: np.ndarray, labels: np.ndarray, cards: tuple[int, ...], c
     assert np.all(covered == 1)
 
 
-@pytest.mark.parametrize("exact", [True, False])
-def test_decompose_returns_constant_product_groups(exact: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    from planner.agents import vilp_factors
-
-    if not exact:
-        monkeypatch.setattr(vilp_factors, "MAX_SUBCUBES", 0)
+@pytest.mark.parametrize("tree", ["fewest", "greedy"])
+def test_decompose_returns_constant_product_groups(tree: str) -> None:
     cards = (2, 3, 2, 2)
     grid = np.indices(cards).reshape(4, -1).T
     # label depends on parent 1 only when parent 0 is 1, and on parents 2, 3 otherwise
     labels = np.where(grid[:, 0] == 1, 10 + grid[:, 1], 2 * grid[:, 2] + grid[:, 3])
     fixed_only = np.array([False, False, False, True])
-    context, reps = decompose(grid, labels, fixed_only, cards)
+    context, reps = decompose(grid, labels, fixed_only, cards, tree)
     check_groups(grid, labels, cards, context, reps)
     assert np.all(context[:, 3] >= 0)
     assert len(context) < len(grid)
 
 
-def test_fewest_groups_is_optimal_and_never_worse_than_greedy(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_fewest_groups_is_optimal_and_never_worse_than_greedy() -> None:
     """The exact split tree: 4 leaves for x0 or x1 or x2 (the least any tree can do), and on random labels (and a
     game_of_life-like count threshold) never more leaves than the greedy tree, always valid groups."""
-    from planner.agents import vilp_factors
-
     cards3 = (2, 2, 2)
     grid3 = np.indices(cards3).reshape(3, -1).T
-    context, _ = decompose(grid3, grid3.max(axis=1), np.zeros(3, dtype=bool), cards3)
+    context, _ = decompose(grid3, grid3.max(axis=1), np.zeros(3, dtype=bool), cards3, "fewest")
     assert len(context) == 4
     rng = np.random.default_rng(0)
     cases = []
@@ -309,11 +317,9 @@ def test_fewest_groups_is_optimal_and_never_worse_than_greedy(monkeypatch: pytes
     cases.append(((2,) * 9, grid8, np.where(grid8[:, 0] == 1, (count >= 2) & (count <= 3), count == 3).astype(int)))
     for cards, grid, labels in cases:
         fixed_only = np.zeros(len(cards), dtype=bool)
-        exact = decompose(grid, labels, fixed_only, cards)
+        exact = decompose(grid, labels, fixed_only, cards, "fewest")
         check_groups(grid, labels, cards, *exact)
-        with monkeypatch.context() as patch:
-            patch.setattr(vilp_factors, "MAX_SUBCUBES", 0)
-            greedy = decompose(grid, labels, fixed_only, cards)
+        greedy = decompose(grid, labels, fixed_only, cards, "greedy")
         check_groups(grid, labels, cards, *greedy)
         assert len(exact[0]) <= len(greedy[0])
 
