@@ -90,7 +90,8 @@ def parse_instance_spec(spec: str) -> list[InstanceRef]:
         files = catalog.find(name)
         by_domain.setdefault(files.domain, {})[files.index] = name
     collections = {COLLECTION: domains}
-    heads = {item.strip().split(":")[0] for item in spec.split(",")}
+    heads = {item.strip().split(":")[0] for item in spec.split(",")
+             if not item.strip().endswith((".rddl", ".npz"))}            # files: their paths hold "/" too
     if any("/" in head or head in repository.COLLECTIONS for head in heads):  # the optional repository, if asked
         for key, entry in repository.domains().items():
             by_domain[key] = {k: entry.name(k) for k in entry.indices}

@@ -60,3 +60,17 @@ def test_fingerprint_covers_the_dynamics_not_the_metadata() -> None:
                                                                mdp.transitions[0].action_class, table),
                                                     *mdp.transitions[1:]))
     assert len({fingerprint(m) for m in (mdp, moved, shorter, flipped)}) == 4
+
+
+def test_file_items_never_ask_for_the_optional_repository(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Paths hold "/" like repository names (ippc2018/academic_advising:1) do: a spec of files must resolve without
+    the optional rddlrepository package."""
+    from planner.rddl import repository
+
+    def absent() -> None:
+        raise AssertionError("the repository was consulted")
+
+    monkeypatch.setattr(repository, "domains", absent)
+    files = catalog.find("sysadmin_inst_mdp__1")
+    refs = parse_instance_spec(f"{files.domain_path},{files.instance_path},sysadmin:2")
+    assert len(refs) == 2 and refs[0].rddl_files is not None
