@@ -4,6 +4,8 @@ daemons behind an endpoint). See server/daemon.py, server/config.py and docker/R
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 
 from client.commands.arguments import add_agent_arguments, require_positive, selected_agent
 
@@ -53,7 +55,13 @@ def run_serve(args: argparse.Namespace) -> int:
         agent=agent, options=options or None, workers=args.workers, planner_id=args.planner_id,
         step_seconds=args.step_seconds, session_ttl=args.session_ttl, shutdown_grace=args.shutdown_grace,
         log_file=args.log_file, mdp_files=args.mdp)
-    return serve(settings, cfg)
+    status = serve(settings, cfg)
+    # The daemon has stopped all it owns (workers, compilers, requests, its zenoh session, the log). Finalizing the
+    # interpreter now can still abort the process ("FATAL: exception not rethrown", exit status -6): a zenoh runtime
+    # thread that calls back into Python is force-unwound through Rust frames, which swallow the unwind. Leave at once.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
 
 
 def run_router(args: argparse.Namespace) -> int:
