@@ -49,7 +49,7 @@ from ortools.linear_solver.python import model_builder_helper as mbh
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
 from planner.agents.leaf import LEAF_OPTION, leaf_for
-from planner.agents.vilp_factors import Layout, build_layout
+from planner.agents.vilp_factors import SPLIT_TREES, Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
 from planner.mdp import FactoredMDP, RewardTerm
 
@@ -97,7 +97,7 @@ PRUNE_OPTION = Option("prune", bool, True,
 SPLIT_TREE_OPTION = Option("split_tree", str, "greedy",
                            "context decomposition of the factors: greedy splits, or the split tree with the fewest "
                            "groups (smaller LPs, but GLOP stalls on some, e.g. sysadmin_inst_mdp__10 at lookahead 4)",
-                           choices=("greedy", "fewest"))
+                           choices=SPLIT_TREES)
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")

@@ -39,6 +39,8 @@ COMPRESS_GAIN = 0.9
 # The fewest-groups split tree is computed exactly when the free parents of a factor have at most this many subcubes
 # (3^12 for 12 binary parents; a few int64 arrays of this length); beyond, greedily.
 MAX_SUBCUBES = 3**12
+# The split trees ``decompose`` knows (VI LP's option ``split_tree``).
+SPLIT_TREES = ("greedy", "fewest")
 
 
 @dataclass(frozen=True)
@@ -156,8 +158,8 @@ def decompose(assignments: np.ndarray, labels: np.ndarray, fixed_only: np.ndarra
     on some of them: sysadmin_inst_mdp__10 at lookahead 4, first decision, more than 10 CPU minutes unsolved against
     0.9 s with the greedy tree. So it is opt-in (VI LP's option ``split_tree``) until that is understood.
     """
-    if tree not in ("greedy", "fewest"):
-        raise ValueError(f"tree must be 'greedy' or 'fewest', got {tree!r}")
+    if tree not in SPLIT_TREES:
+        raise ValueError(f"tree must be one of {', '.join(SPLIT_TREES)}, got {tree!r}")
     n, d = assignments.shape
     free = np.flatnonzero(~fixed_only)
     free_cards = tuple(cards[j] for j in free)
