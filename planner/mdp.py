@@ -3,7 +3,9 @@
 Conventions (see the design guide):
 
 * ``n`` state variables; variable ``i`` takes values ``0 .. cardinality[i]-1``. For a boolean RDDL fluent,
-  0 is false and 1 is true.
+  0 is false and 1 is true. For an enum- or object-valued fluent, value ``v`` is the ``v``-th value of its type in
+  declaration order, and ``value_names[i]`` names them as RDDL writes them (``("@low", "@high")``, ``("c1", "c2")``);
+  ``value_names`` is ``()`` when no variable has named values, else one tuple per variable (``()`` for a boolean).
 * ``N_a`` legal flat joint actions, ``actions[k]`` is the boolean assignment of every action fluent; row 0 is noop.
 * A ``Transition`` for variable ``i`` holds ``P(x'_i = v | x_parents, action class)`` as an array of shape
   ``tuple(cardinality[p] for p in parents) + (n_classes, cardinality[i])``. ``action_class[k]`` maps flat action
@@ -35,6 +37,10 @@ if TYPE_CHECKING:
     from planner.dynamics import StackedTables
 
 FORMAT_VERSION = 1
+# A file whose variables have value names (enum-valued fluents) is version 2: older code refuses it by its version check
+# instead of loading a state it would name as booleans. Files without value names stay version 1, byte for byte.
+VALUE_NAMES_VERSION = 2
+READABLE_VERSIONS = (FORMAT_VERSION, VALUE_NAMES_VERSION)
 INVARIANT_KINDS = ("exactly_one", "at_most_one")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _PROB_TOL = 1e-9
@@ -129,6 +135,7 @@ class FactoredMDP:
     invariants: tuple[Invariant, ...] = ()
     max_nondef_actions: int = 1
     metadata: dict[str, str] = field(default_factory=dict)
+    value_names: tuple[tuple[str, ...], ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "state_names", tuple(self.state_names))
@@ -146,6 +153,8 @@ class FactoredMDP:
         object.__setattr__(self, "discount", float(self.discount))
         object.__setattr__(self, "max_nondef_actions", int(self.max_nondef_actions))
         object.__setattr__(self, "metadata", dict(sorted(self.metadata.items())))
+        names = tuple(tuple(str(v) for v in values) for values in self.value_names)
+        object.__setattr__(self, "value_names", names if any(names) else ())
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -165,6 +174,14 @@ class FactoredMDP:
     @property
     def cpt_entries(self) -> int:
         return int(sum(t.table.size for t in self.transitions))
+
+    def value_name(self, variable: int, value: int) -> str:
+        """How RDDL writes value ``value`` of state variable ``variable``: ``true``/``false`` for a boolean, the enum
+        value (``@high``) or object (``c1``) otherwise."""
+        names = self.value_names[variable] if self.value_names else ()
+        if names:
+            return names[int(value)]
+        return "true" if int(value) else "false"
 
     def action_name(self, index: int) -> str:
         """Readable name of flat action ``index``: the true action fluents joined by '+', or 'noop'."""
@@ -245,6 +262,10 @@ class FactoredMDP:
             problems.append("init_state has out-of-range values")
         if self.horizon < 1:
             problems.append("horizon must be >= 1")
+        if self.value_names and (len(self.value_names) != n or any(
+                names and len(names) != int(card)
+                for names, card in zip(self.value_names, self.cardinality, strict=True))):
+            problems.append("value_names must have one tuple per state variable, () or one name per value")
         for i, tr in enumerate(self.transitions):
             problems += self._check_table(f"transition of {self.state_names[i]}", tr.parents, tr.action_class,
                                           tr.table.shape[:-1], n_a)
@@ -299,8 +320,8 @@ class FactoredMDP:
             arrays[f"r{r}_parents"] = np.asarray(term.parents, dtype=np.int64)
             arrays[f"r{r}_class"] = np.asarray(term.action_class)
             arrays[f"r{r}_table"] = np.asarray(term.table)
-        header = {
-            "format_version": FORMAT_VERSION,
+        header: dict[str, object] = {
+            "format_version": VALUE_NAMES_VERSION if self.value_names else FORMAT_VERSION,
             "name": self.name,
             "domain": self.domain,
             "state_names": list(self.state_names),
@@ -313,6 +334,8 @@ class FactoredMDP:
             "invariants": [[inv.kind, list(inv.members)] for inv in self.invariants],
             "metadata": self.metadata,
         }
+        if self.value_names:
+            header["value_names"] = [list(names) for names in self.value_names]
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             zf.writestr(zipfile.ZipInfo("header.json", _ZIP_DATE),
                         json.dumps(header, sort_keys=True).encode(), compress_type=zipfile.ZIP_DEFLATED)
@@ -328,9 +351,9 @@ class FactoredMDP:
         try:
             with zipfile.ZipFile(path) as zf:
                 header = json.loads(zf.read("header.json"))
-                if header.get("format_version") != FORMAT_VERSION:
-                    raise MDPError(f"{path}: format version {header.get('format_version')} is not "
-                                   f"{FORMAT_VERSION}; recompile the instance")
+                if header.get("format_version") not in READABLE_VERSIONS:
+                    raise MDPError(f"{path}: format version {header.get('format_version')} is not one of "
+                                   f"{READABLE_VERSIONS}; recompile the instance")
                 arrays = {name[:-4]: np.lib.format.read_array(io.BytesIO(zf.read(name)), allow_pickle=False)
                           for name in zf.namelist() if name.endswith(".npy")}
         except (OSError, zipfile.BadZipFile, KeyError, json.JSONDecodeError, ValueError) as exc:
@@ -349,4 +372,5 @@ class FactoredMDP:
             horizon=header["horizon"], discount=header["discount"],
             invariants=tuple(Invariant(kind, tuple(members)) for kind, members in header["invariants"]),
             max_nondef_actions=header["max_nondef_actions"], metadata=header["metadata"],
+            value_names=tuple(tuple(names) for names in header.get("value_names", ())),
         ).validate()
