@@ -25,11 +25,15 @@ from planner.rddl.tables import MAX_TABLE_ENTRIES, Tabulated, tabulate
 
 
 def _distribution_ok(expr: E.Expr) -> bool:
-    """Random draws only where a CPF may hold them: at the top or in if-then-else branches."""
+    """Random draws only where a CPF may hold them: at the top, in if-then-else branches, or as an if-then-else
+    condition that is itself a Bernoulli draw."""
     if isinstance(expr, (E.Bernoulli, E.KronDelta)):
         return not E.is_random(expr.prob if isinstance(expr, E.Bernoulli) else expr.value)
+    if isinstance(expr, E.Discrete):
+        return not any(E.is_random(p) for p in expr.probs)
     if isinstance(expr, E.IfThenElse):
-        return not E.is_random(expr.cond) and _distribution_ok(expr.then) and _distribution_ok(expr.other)
+        cond_ok = not E.is_random(expr.cond) or (isinstance(expr.cond, E.Bernoulli) and _distribution_ok(expr.cond))
+        return cond_ok and _distribution_ok(expr.then) and _distribution_ok(expr.other)
     return not E.is_random(expr)
 
 
@@ -57,13 +61,19 @@ class _TableBudget:
 
 def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str | None = None,
                        budget: _TableBudget | None = None,
-                       names: tuple[tuple[str, ...], tuple[str, ...]] | None = None) -> tuple[Transition, int]:
+                       names: tuple[tuple[str, ...], tuple[str, ...]] | None = None,
+                       cardinality: np.ndarray | None = None, values: tuple[str, ...] = ()) -> tuple[Transition, int]:
     """The CPT of one fluent, and its number of parents before pruning; errors name ``source`` (and, with ``names``
-    = (state names, action fluent names), the parent values and the action of a bad probability)."""
+    = (state names, action fluent names), the parent values and the action of a bad probability).
+
+    ``cardinality``: ``(n_state,)`` of every state fluent (None: all boolean); ``values``: the value names of an
+    enum-valued fluent (its CPF is then a distribution over them), ``()`` for a boolean one."""
     if not _distribution_ok(cpf):
         raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name, source)
     budget = budget or _TableBudget(None, name)
-    tab = budget.tabulate(cpf, actions, f"the CPF of {name}", value=E.probability_true)
+    if values:
+        return _enum_transition(cpf, name, actions, source, budget, names, cardinality, values)
+    tab = budget.tabulate(cpf, actions, f"the CPF of {name}", value=E.probability_true, cardinality=cardinality)
     p_true = tab.table
     bad = ~np.isfinite(p_true) | (p_true < 0.0) | (p_true > 1.0)
     if bad.any():
@@ -74,9 +84,36 @@ def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str 
     return Transition(tab.parents, tab.action_class, table), len(tab.folded_parents)
 
 
+# Discrete probabilities may miss 1 by rounding in the RDDL text (chromatic_dice: 0.166666666 * 2 + 0.166666667 * 4);
+# within this tolerance a row is renormalized, beyond it the CPF is an error.
+DISCRETE_SUM_TOLERANCE = 1e-6
+
+
+def _enum_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str | None, budget: _TableBudget,
+                     names: tuple[tuple[str, ...], tuple[str, ...]] | None, cardinality: np.ndarray | None,
+                     values: tuple[str, ...]) -> tuple[Transition, int]:
+    """The CPT of an enum-valued fluent with the value names ``values``: a distribution over them per row."""
+    k = len(values)
+    tab = budget.tabulate(cpf, actions, f"the CPF of {name}", value=lambda e, env: E.distribution(e, env, k),
+                          cardinality=cardinality, values=k)
+    table = tab.table
+    total = table.sum(axis=-1)
+    bad = (~np.isfinite(table) | (table < 0.0) | (table > 1.0)).any(axis=-1)
+    if bad.any():
+        raise RDDLError(f"the CPF of {name} gives a Discrete probability outside [0, 1] (range {np.nanmin(table):g} "
+                        f".. {np.nanmax(table):g}){_first_bad(tab, bad, actions, names, 'probabilities')}", source)
+    bad = np.abs(total - 1.0) > DISCRETE_SUM_TOLERANCE
+    if bad.any():
+        raise RDDLError(f"the CPF of {name} gives Discrete probabilities that do not sum to 1 (sums "
+                        f"{total.min():g} .. {total.max():g}){_first_bad(tab, bad, actions, names, 'probabilities')}",
+                        source)
+    return Transition(tab.parents, tab.action_class, table / total[..., None]), len(tab.folded_parents)
+
+
 def _first_bad(tab: Tabulated, bad: np.ndarray, actions: np.ndarray,
-               names: tuple[tuple[str, ...], tuple[str, ...]] | None) -> str:
-    """``; e.g. p = 1.06 where running(c1)=1, running(c2)=0 under reboot(c1)``: the first bad entry of ``tab``."""
+               names: tuple[tuple[str, ...], tuple[str, ...]] | None, what: str = "p") -> str:
+    """``; e.g. p = 1.06 where running(c1)=1, running(c2)=0 under reboot(c1)``: the first bad entry of ``tab``
+    (``bad``: a mask over its parent and class axes)."""
     if names is None:
         return ""
     index = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -84,20 +121,23 @@ def _first_bad(tab: Tabulated, bad: np.ndarray, actions: np.ndarray,
     where = ", ".join(f"{state_names[p]}={v}" for p, v in zip(tab.parents, index[:-1], strict=True))
     action = actions[int(np.flatnonzero(tab.action_class == index[-1])[0])]
     label = "+".join(a for a, on in zip(action_names, action, strict=True) if on) or "noop"
-    return (f"; e.g. p = {tab.table[index]:g} where {where or 'in every state'} under {label} (unless such states "
+    row = tab.table[index]
+    shown = f"{row:g}" if np.ndim(row) == 0 else "[" + ", ".join(f"{x:g}" for x in row) + "]"
+    return (f"; e.g. {what} = {shown} where {where or 'in every state'} under {label} (unless such states "
             "are unreachable, the domain is wrong; this compiler does not yet prove unreachability)")
 
 
 def compile_rewards(task: GroundTask, actions: np.ndarray,
                     budget: _TableBudget | None = None) -> tuple[RewardTerm, ...]:
     """The additive reward terms of ``task``, each over its state parents x action classes."""
+    cardinality = task.cardinalities
     budget = budget or _TableBudget(None, task.instance)
     if E.is_random(task.reward):
         raise UnsupportedFeatureError("random draws in the reward", "reward", task.domain_file)
     terms = []
     for piece in split_reward(task.reward):
         label = E.to_text(piece.expr, task.state_names, task.action_names)
-        tab = budget.tabulate(piece.expr, actions, f"reward term {label[:80]}")
+        tab = budget.tabulate(piece.expr, actions, f"reward term {label[:80]}", cardinality=cardinality)
         if not np.all(np.isfinite(tab.table)):
             raise RDDLError(f"reward term {label[:80]} of {task.instance} is not finite in some state",
                             task.domain_file)
@@ -111,9 +151,11 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None) -> Factor
     actions = legal_actions(task)
     budget = _TableBudget(limits, task.instance)
     transitions, folded = [], []
-    for name, cpf in zip(task.state_names, task.cpfs, strict=True):
+    cardinality = task.cardinalities
+    for i, (name, cpf) in enumerate(zip(task.state_names, task.cpfs, strict=True)):
         transition, n_folded = compile_transition(cpf, name, actions, task.domain_file, budget,
-                                                  (task.state_names, task.action_names))
+                                                  (task.state_names, task.action_names), cardinality,
+                                                  task.value_names[i] if task.value_names else ())
         transitions.append(transition)
         folded.append(n_folded)
     metadata = {
@@ -127,8 +169,8 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None) -> Factor
         metadata["declared_invariants"] = " ; ".join(task.declared_invariants)
     return FactoredMDP(
         name=task.instance, domain=task.domain, state_names=task.state_names,
-        cardinality=np.full(len(task.state_names), 2, dtype=np.int64), action_fluents=task.action_names,
+        cardinality=cardinality, action_fluents=task.action_names,
         actions=actions, transitions=tuple(transitions), rewards=compile_rewards(task, actions, budget),
         init_state=np.asarray(task.init_state, dtype=np.int64), horizon=task.horizon, discount=task.discount,
-        max_nondef_actions=task.max_nondef_actions, metadata=metadata,
+        max_nondef_actions=task.max_nondef_actions, metadata=metadata, value_names=task.value_names,
     ).validate()

@@ -1,12 +1,18 @@
 """Ground expressions: the intermediate representation between the grounder and the table compiler.
 
 A ground expression mentions only constants, ground state fluents and ground action fluents (by index); every
-quantifier, aggregation and non-fluent has been expanded or folded. The constructors ``apply``, ``if_then_else``,
+quantifier, aggregation and non-fluent has been expanded or folded. A state fluent evaluates to its value index: 0/1
+for a boolean, the position of its value in the declaration of its enum (or object) type otherwise; an enum or object
+constant is an ``EnumConst`` holding that index, so ``==`` / ``~=`` compare indices (the grounder checks that both
+sides have the same type). The constructors ``apply``, ``if_then_else``,
 ``bernoulli`` and ``kron_delta`` simplify as they build (constant folding, flattening, short circuits), so parent
 sets are the fluents the value can really depend on.
 
 ``evaluate`` computes an expression with numpy broadcasting over arrays of fluent values; ``probability_true``
-computes P(value = true) of a CPF expression (Bernoulli / KronDelta leaves under deterministic if-then-else).
+computes P(value = true) of a boolean CPF expression (Bernoulli / KronDelta leaves under if-then-else), and
+``distribution`` the probabilities of the k values of an enum-valued one (Discrete / KronDelta / deterministic
+leaves). An if-then-else whose condition is itself a ``Bernoulli(p)`` (rddlsim draws it once per evaluation) mixes its
+branches with weights p and 1 - p.
 """
 
 from __future__ import annotations
@@ -63,7 +69,25 @@ class KronDelta:
     value: Expr
 
 
-Expr = Const | Fluent | Apply | IfThenElse | Bernoulli | KronDelta
+@dataclass(frozen=True, slots=True)
+class EnumConst:
+    """Value ``index`` of the enum (or object) type ``type``, written ``name`` (``@east``, ``c1``)."""
+
+    index: int
+    name: str
+    type: str
+
+
+@dataclass(frozen=True, slots=True)
+class Discrete:
+    """``Discrete(type, ...)``: ``probs[v]`` is the probability of value ``v`` of enum type ``type`` (values the RDDL
+    does not list have probability 0)."""
+
+    type: str
+    probs: tuple[Expr, ...]
+
+
+Expr = Const | Fluent | Apply | IfThenElse | Bernoulli | KronDelta | EnumConst | Discrete
 
 TRUE, FALSE, ZERO = Const(True), Const(False), Const(0.0)
 _RELATIONAL = {"==": np.equal, "~=": np.not_equal, "<": np.less, "<=": np.less_equal, ">": np.greater,
@@ -154,6 +178,8 @@ def apply(op: str, args: tuple[Expr, ...] | list[Expr]) -> Expr:
         return Apply("<=>", (a, b))
     if op in _RELATIONAL:
         a, b = args
+        if isinstance(a, EnumConst) and isinstance(b, EnumConst):
+            return Const(bool(_RELATIONAL[op](a.index, b.index)))
         if isinstance(a, Const) and isinstance(b, Const):
             return Const(bool(_RELATIONAL[op](number(a.value), number(b.value))))
         return Apply(op, (a, b))
@@ -252,12 +278,14 @@ def fluents(expr: Expr, kind: FluentKind) -> tuple[int, ...]:
             stack.append(node.prob)
         elif isinstance(node, KronDelta):
             stack.append(node.value)
+        elif isinstance(node, Discrete):
+            stack.extend(node.probs)
     return tuple(sorted(found))
 
 
 def is_random(expr: Expr) -> bool:
-    """True if ``expr`` contains a Bernoulli or KronDelta node."""
-    if isinstance(expr, (Bernoulli, KronDelta)):
+    """True if ``expr`` contains a Bernoulli, KronDelta or Discrete node."""
+    if isinstance(expr, (Bernoulli, KronDelta, Discrete)):
         return True
     if isinstance(expr, Apply):
         return any(is_random(a) for a in expr.args)
@@ -275,12 +303,14 @@ def evaluate(expr: Expr, env: Env) -> np.ndarray:
     broadcast together. Booleans count 0/1 in arithmetic; numbers are true when non-zero."""
     if isinstance(expr, Const):
         return np.asarray(expr.value)
+    if isinstance(expr, EnumConst):
+        return np.asarray(expr.index)
     if isinstance(expr, Fluent):
         return env(expr)
     if isinstance(expr, IfThenElse):
         return np.where(_as_bool(evaluate(expr.cond, env)), evaluate(expr.then, env), evaluate(expr.other, env))
-    if isinstance(expr, (Bernoulli, KronDelta)):
-        raise RandomNestingError("a random draw (Bernoulli/KronDelta) nested inside an expression")
+    if isinstance(expr, (Bernoulli, KronDelta, Discrete)):
+        raise RandomNestingError("a random draw (Bernoulli/KronDelta/Discrete) nested inside an expression")
     values = [evaluate(a, env) for a in expr.args]
     op = expr.op
     if op == "and":
@@ -320,9 +350,30 @@ def probability_true(expr: Expr, env: Env) -> np.ndarray:
     if isinstance(expr, KronDelta):
         return _as_bool(evaluate(expr.value, env)).astype(np.float64)
     if isinstance(expr, IfThenElse):
+        if isinstance(expr.cond, Bernoulli):
+            p = _as_float(evaluate(expr.cond.prob, env))
+            return p * probability_true(expr.then, env) + (1.0 - p) * probability_true(expr.other, env)
         return np.where(_as_bool(evaluate(expr.cond, env)), probability_true(expr.then, env),
                         probability_true(expr.other, env))
     return _as_bool(evaluate(expr, env)).astype(np.float64)
+
+
+def distribution(expr: Expr, env: Env, k: int) -> np.ndarray:
+    """The probabilities of the ``k`` values of an enum-valued CPF expression, on a new last axis of length ``k``:
+    ``Discrete`` gives its listed probabilities, ``KronDelta(v)`` and a deterministic expression one-hot rows at the
+    value index, if-then-else selects per assignment (or mixes, under a ``Bernoulli`` condition)."""
+    if isinstance(expr, Discrete):
+        probs = [_as_float(evaluate(p, env)) for p in expr.probs]
+        return np.stack(np.broadcast_arrays(*probs), axis=-1)
+    if isinstance(expr, IfThenElse):
+        then, other = distribution(expr.then, env, k), distribution(expr.other, env, k)
+        if isinstance(expr.cond, Bernoulli):
+            p = _as_float(evaluate(expr.cond.prob, env))[..., None]
+            return p * then + (1.0 - p) * other
+        return np.where(_as_bool(evaluate(expr.cond, env))[..., None], then, other)
+    value = evaluate(expr.value if isinstance(expr, KronDelta) else expr, env)
+    index = np.asarray(value).astype(np.int64)
+    return (index[..., None] == np.arange(k)).astype(np.float64)
 
 
 def _as_bool(value: np.ndarray) -> np.ndarray:
@@ -347,6 +398,10 @@ def to_text(expr: Expr, state_names: Mapping[int, str] | tuple[str, ...],
         if isinstance(node, Const):
             v = node.value
             return ("true" if v else "false") if isinstance(v, bool) else repr(float(v))
+        if isinstance(node, EnumConst):
+            return node.name
+        if isinstance(node, Discrete):
+            return f"Discrete({node.type}, {', '.join(show(p) for p in node.probs)})"
         if isinstance(node, Fluent):
             return (state_names if node.kind == "state" else action_names)[node.index]
         if isinstance(node, IfThenElse):

@@ -14,8 +14,17 @@ anything recursive walks an expression: deeper than ``MAX_DEPTH`` levels is an `
 reward or the constraint, never a ``RecursionError``.
 
 Naming rule for ground fluents (used by the wire protocol and the rddlsim bridge): ``fluent(obj1,obj2)``, or
-``fluent`` for a fluent without parameters (``ground_name``). Ground state and action fluents are sorted by
-(fluent name, object indices in the instance's declaration order).
+``fluent`` for a fluent without parameters (``ground_name``); an enum value as an argument keeps its ``@``
+(``slew(@east)``, as rddlsim writes it). Ground state and action fluents are sorted by (fluent name, object indices
+in the instance's declaration order).
+
+Enum and object values: an enum type ``{@a, @b}`` is a type whose objects are its values, so quantifiers and
+parameters range over them like over objects. A state fluent or non-fluent whose range is an enum or object type is
+one variable of that type's cardinality; its value is an ``EnumConst`` / the value index (declaration order of the
+type). ``switch`` becomes a chain of if-then-else on ``==``; ``Discrete(type, @v : p, ...)`` one ``E.Discrete`` with a
+probability per value (values not listed: 0), ``UnnormDiscrete`` the same with each weight divided by their sum.
+Types are checked where values meet: both sides of ``==`` / ``~=``, the branches of an if-then-else, a CPF and its
+fluent; arithmetic and ordering on enum values are errors.
 """
 
 from __future__ import annotations
@@ -64,7 +73,9 @@ class GroundTask:
     ground expression text; ``syntactic_parents[i]``: how many state fluents CPF i mentions before non-fluents
     are folded (quantifiers expanded over all objects), for comparison with the folded parent count;
     ``max_nondef_declared``: whether the instance bounds concurrency with a ``max-nondef-actions`` line (without one,
-    or with ``pos-inf``, ``max_nondef_actions`` is the number of action fluents).
+    or with ``pos-inf``, ``max_nondef_actions`` is the number of action fluents); ``cardinality`` and
+    ``value_names``: per state fluent, its number of values and, for an enum- or object-valued one, their names (``()``
+    for a boolean; both empty when every state fluent is boolean).
     """
 
     domain: str
@@ -83,6 +94,15 @@ class GroundTask:
     instance_file: str
     syntactic_parents: tuple[int, ...] = ()
     max_nondef_declared: bool = True
+    cardinality: tuple[int, ...] = ()
+    value_names: tuple[tuple[str, ...], ...] = ()
+
+    @property
+    def cardinalities(self) -> np.ndarray:
+        """``(n_state,)`` the number of values of every state fluent (2 for a boolean)."""
+        if self.cardinality:
+            return np.asarray(self.cardinality, dtype=np.int64)
+        return np.full(len(self.state_names), 2, dtype=np.int64)
 
 
 def ground(parsed: ParsedRDDL) -> GroundTask:
@@ -180,14 +200,20 @@ class _Grounder:
             where = pvar.name
             if pvar.fluent_type in ("interm-fluent", "derived-fluent", "observ-fluent"):
                 raise self._unsupported(f"{pvar.fluent_type}s", where)
-            if pvar.fluent_type in ("state-fluent", "action-fluent") and pvar.range != "bool":
-                feature = ("enum/object-valued fluents" if pvar.range not in _RANGES
-                           else f"non-boolean {pvar.fluent_type}s ({pvar.range})")
+            if pvar.range not in _RANGES and pvar.range not in self.objects:
+                raise self.dsrc.error(f"fluent {pvar.name} has a range of undeclared type {pvar.range!r}", pvar.name,
+                                      declared=True)
+            if pvar.fluent_type == "action-fluent" and pvar.range != "bool":
+                feature = ("enum/object-valued action-fluents" if pvar.range not in _RANGES
+                           else f"non-boolean action-fluents ({pvar.range})")
                 raise self._unsupported(feature, where)
+            if pvar.fluent_type == "state-fluent" and pvar.range in ("int", "real"):
+                raise self._unsupported(f"non-boolean state-fluents ({pvar.range}; only bool, enum and object "
+                                        "ranges are)", where)
+            if pvar.fluent_type == "state-fluent" and pvar.range in self.objects and len(self.objects[pvar.range]) < 2:
+                raise self._unsupported(f"a state fluent whose type {pvar.range!r} has fewer than 2 values", where)
             if pvar.fluent_type == "action-fluent" and pvar.default is not False:
                 raise self._unsupported("action fluents whose default is not false", where)
-            if pvar.fluent_type == "non-fluent" and pvar.range not in _RANGES:
-                raise self._unsupported("enum/object-valued fluents", where)
             for ptype in pvar.param_types or []:
                 if ptype not in self.objects:
                     raise self.dsrc.error(f"fluent {pvar.name} has a parameter of undeclared type {ptype!r}",
@@ -230,8 +256,14 @@ class _Grounder:
             values[name][objs] = self._value(self.isrc, name, self.pvars[name].range, value, "non-fluents")
         return values
 
-    @staticmethod
-    def _value(src: Source, name: str, range_type: str, value: Any, section: str) -> bool | float:
+    def _value(self, src: Source, name: str, range_type: str, value: Any, section: str) -> bool | float | str:
+        """``value`` given for fluent ``name`` of range ``range_type``, checked: a bool, a float, or for an enum or
+        object range the value's name (``@high``, ``c1``)."""
+        if range_type in self.objects:
+            if not isinstance(value, str) or value not in self.objects[range_type]:
+                raise src.error(f"{section}: value {value!r} of {name} is not a value of type {range_type!r} (its "
+                                f"values: {', '.join(self.objects[range_type])})", name)
+            return value
         if isinstance(value, str):
             raise src.error(f"{section}: value {value!r} of {name} is not a {range_type}", name)
         if range_type == "bool" and not isinstance(value, bool):
@@ -243,15 +275,30 @@ class _Grounder:
         return value if isinstance(value, bool) else float(value)
 
     def _init_state(self) -> tuple[int, ...]:
-        init = [1 if self.pvars[name].default else 0 for name, _ in self.state_keys]
+        init = []
         for name, _ in self.state_keys:
-            default = self.pvars[name].default
-            if not isinstance(default, bool):
-                raise self.dsrc.error(f"state fluent {name} needs a bool default", name, declared=True)
+            pvar = self.pvars[name]
+            if pvar.range == "bool":
+                if not isinstance(pvar.default, bool):
+                    raise self.dsrc.error(f"state fluent {name} needs a bool default", name, declared=True)
+                init.append(int(pvar.default))
+            else:
+                default = self._value(self.dsrc, name, pvar.range, pvar.default, "default")
+                init.append(self.object_position[str(default)])
         for (name, args), value in (getattr(self.parsed.instance, "init_state", None) or []):
             objs = self._check_args(self.isrc, name, args, ("state-fluent",), "init-state")
-            init[self.state_index[(name, objs)]] = int(self._value(self.isrc, name, "bool", value, "init-state"))
+            given = self._value(self.isrc, name, self.pvars[name].range, value, "init-state")
+            init[self.state_index[(name, objs)]] = (self.object_position[given] if isinstance(given, str)
+                                                    else int(given))
         return tuple(init)
+
+    def _state_types(self) -> tuple[tuple[int, ...], tuple[tuple[str, ...], ...]]:
+        """Cardinality and value names of every ground state fluent (both empty when all are boolean)."""
+        ranges = [self.pvars[name].range for name, _ in self.state_keys]
+        if all(r == "bool" for r in ranges):
+            return (), ()
+        names = tuple(() if r == "bool" else self.objects[r] for r in ranges)
+        return tuple(len(v) if v else 2 for v in names), names
 
     # ------------------------------------------------------------------------------- the task
     def task(self) -> GroundTask:
@@ -283,7 +330,9 @@ class _Grounder:
         for name, objs in self.state_keys:
             params, body = cpf_of[name]
             self.context = ground_name(name + "'", objs)
-            cpfs.append(self._ground(body, dict(zip(params, objs, strict=True))))
+            cpf = self._ground(body, dict(zip(params, objs, strict=True)))
+            self._check_cpf_type(name, cpf)
+            cpfs.append(cpf)
             syntactic.append(len(self._mentioned_states(body, {p: (o,) for p, o in zip(params, objs, strict=True)})))
         self.context = "reward"
         reward = self._ground(self.domain.reward, {})
@@ -303,7 +352,9 @@ class _Grounder:
             self.context = "state-invariants"
             self._check_depth(lifted)
             invariants.append(E.to_text(self._ground(lifted, {}), self.state_names, self.action_names))
+        cardinality, value_names = self._state_types()
         return GroundTask(
+            cardinality=cardinality, value_names=value_names,
             domain=self.domain.name, instance=inst.name, state_names=self.state_names,
             action_names=self.action_names, cpfs=tuple(cpfs), reward=reward, constraints=tuple(constraints),
             declared_invariants=tuple(invariants), init_state=self._init_state(), horizon=horizon,
@@ -329,6 +380,49 @@ class _Grounder:
         if missing:
             raise self.dsrc.error(f"state fluent {missing[0]} has no CPF", missing[0])
         return table
+
+    # ------------------------------------------------------------------------------- value types
+    def _value_type(self, expr: E.Expr) -> str | None:
+        """The enum or object type of the values of ``expr``, or None for a boolean or numeric expression."""
+        while True:
+            if isinstance(expr, (E.EnumConst, E.Discrete)):
+                return expr.type
+            if isinstance(expr, E.Fluent):
+                if expr.kind != "state":
+                    return None
+                rng = self.pvars[self.state_keys[expr.index][0]].range
+                return rng if rng in self.objects else None
+            if isinstance(expr, E.KronDelta):
+                expr = expr.value
+            elif isinstance(expr, E.IfThenElse):
+                expr = expr.then
+            else:
+                return None
+
+    def _check_cpf_type(self, name: str, cpf: E.Expr) -> None:
+        rng = self.pvars[name].range
+        expected = rng if rng in self.objects else None
+        found = self._value_type(cpf)
+        if found != expected:
+            shown = f"a value of type {found!r}" if found else "a bool or number"
+            raise self._error(f"the CPF gives {shown}, but {name} has range {rng!r}")
+
+    def _check_operands(self, op: str, args: list[E.Expr]) -> None:
+        """``==`` / ``~=`` need operands of one type; other operators take no enum or object values."""
+        types = [self._value_type(a) for a in args]
+        if not any(types):
+            return
+        if op in ("==", "~="):
+            if types[0] != types[1]:
+                shown = [f"type {t!r}" if t else "a bool or number" for t in types]
+                raise self._error(f"{op} compares {shown[0]} with {shown[1]}")
+            return
+        raise self._error(f"operator {op} applied to a value of type {next(t for t in types if t)!r} (enum and object "
+                          "values can only be compared with == and ~=)")
+
+    def _enum_const(self, obj: str) -> E.EnumConst:
+        tname = self.object_type[obj]
+        return E.EnumConst(self.object_position[obj], obj, tname)
 
     # ------------------------------------------------------------------------------- expressions
     def _error(self, message: str) -> RDDLError:
@@ -373,14 +467,47 @@ class _Grounder:
             out = ("apply", op, tuple(args))
         elif group == "control" and op == "if":
             out = ("if", *args)
+        elif group == "control" and op == "switch":
+            out = self._decode_switch(args)
         elif group == "randomvar" and op in ("Bernoulli", "KronDelta"):
             out = (op, args[0])
+        elif group == "randomvar" and op in ("Discrete", "UnnormDiscrete"):
+            (_, tname), *cases = args
+            if tname not in self.objects:
+                raise self._error(f"{op} over undeclared type {tname!r}")
+            out = ("Discrete", tname, tuple(self._case_value(v) for _, (v, _) in cases),
+                   tuple(e for _, (_, e) in cases), op == "UnnormDiscrete")
         elif group == "randomvar":
             raise self._unsupported(f"non-Bernoulli distributions ({op})", self.context)
         else:
             raise self._unsupported(f"{group} {op}".replace("_", " "), self.context)
         self._decoded[key] = out
         return out
+
+    def _case_value(self, item: Any) -> str:
+        """The enum value or object a ``case`` / ``Discrete`` entry names."""
+        if isinstance(item, Expression) and item.etype[0] == "pvar" and not item.args[1]:
+            item = item.args[0]
+        if not isinstance(item, str) or item not in self.object_type:
+            raise self._error(f"case {item!r} is not an enum value or object")
+        return item
+
+    def _decode_switch(self, args: Any) -> tuple[Any, ...]:
+        """``("switch", predicate, case values, case expressions, default expression or None)``."""
+        pred, *cases = args
+        values, exprs, default = [], [], None
+        for kind, item in cases:
+            if kind == "default":
+                if default is not None:
+                    raise self._error("switch with two default cases")
+                default = item
+            else:
+                value, expr = item
+                values.append(self._case_value(value))
+                exprs.append(expr)
+        if len(set(values)) != len(values):
+            raise self._error("switch with a repeated case")
+        return ("switch", pred, tuple(values), tuple(exprs), default)
 
     def _object_term(self, node: Any) -> str | None:
         """The variable (``?s``) or object constant that ``node`` denotes, or None if it is something else."""
@@ -392,8 +519,8 @@ class _Grounder:
 
     def _param(self, item: Any) -> str:
         if isinstance(item, str):
-            if item.startswith("@"):
-                raise self._unsupported("enum values as arguments", self.context)
+            if item.startswith("@") and item not in self.object_type:
+                raise self._error(f"unknown enum value {item!r} as an argument")
             return item
         if isinstance(item, Expression) and item.etype[0] == "pvar" and not item.args[1]:
             obj = item.args[0]
@@ -439,7 +566,7 @@ class _Grounder:
                 pvar = self.pvars.get(decoded[1])
                 value = (pvar is not None and pvar.fluent_type == "non-fluent") or (
                     not decoded[2] and (decoded[1].startswith("?") or decoded[1] in self.object_type))
-            elif kind in ("Bernoulli", "KronDelta"):
+            elif kind in ("Bernoulli", "KronDelta", "Discrete"):
                 value = False
             else:
                 value = True
@@ -499,12 +626,14 @@ class _Grounder:
             args = []
             for arg in decoded[2]:  # loops, not comprehensions: one Python frame per level of nesting
                 args.append(self._ground(arg, binding))
+            self._check_operands(decoded[1], args)
             return E.apply(decoded[1], args)
         if kind == "sum":
             terms = []
             for part, negated in decoded[1]:
                 term = self._ground(part, binding)
                 terms.append(E.apply("neg", (term,)) if negated else term)
+            self._check_operands("+", terms)
             return E.apply("+", terms)
         if kind == "objcmp":
             try:
@@ -516,12 +645,69 @@ class _Grounder:
             return self._ground_aggregate(node, decoded, binding)
         if kind == "if":
             cond = self._ground(decoded[1], binding)
+            if isinstance(cond, E.KronDelta):  # also a Bernoulli whose probability folded to 0 or 1
+                cond = cond.value
             if isinstance(cond, E.Const):
                 return self._ground(decoded[2] if bool(cond.value) else decoded[3], binding)
-            return E.if_then_else(cond, self._ground(decoded[2], binding), self._ground(decoded[3], binding))
+            return self._if(cond, self._ground(decoded[2], binding), self._ground(decoded[3], binding))
+        if kind == "switch":
+            return self._ground_switch(decoded, binding)
+        if kind == "Discrete":
+            return self._ground_discrete(decoded, binding)
         if kind == "Bernoulli":
             return E.bernoulli(self._ground(decoded[1], binding))
         return E.kron_delta(self._ground(decoded[1], binding))
+
+    def _if(self, cond: E.Expr, then: E.Expr, other: E.Expr) -> E.Expr:
+        """``E.if_then_else`` with both branches of one value type."""
+        types = (self._value_type(then), self._value_type(other))
+        if types[0] != types[1]:
+            shown = [f"a value of type {t!r}" if t else "a bool or number" for t in types]
+            raise self._error(f"the branches of an if-then-else or switch give {shown[0]} and {shown[1]}")
+        return E.if_then_else(cond, then, other)
+
+    def _ground_switch(self, decoded: tuple[Any, ...], binding: dict[str, str]) -> E.Expr:
+        _, pred, values, exprs, default = decoded
+        subject = self._ground(pred, binding)
+        tname = self._value_type(subject)
+        if tname is None:
+            raise self._error("switch on a value that is not of an enum or object type")
+        for value in values:
+            if self.object_type[value] != tname:
+                raise self._error(f"switch on type {tname!r} has case {value!r} of type {self.object_type[value]!r}")
+        if default is None and len(values) != len(self.objects[tname]):
+            missing = [v for v in self.objects[tname] if v not in values]
+            raise self._error(f"switch on type {tname!r} has no default and no case for {', '.join(missing)}")
+        cases = list(zip(values, exprs, strict=True))
+        if default is None:
+            result = self._ground(cases.pop()[1], binding)
+        else:
+            result = self._ground(default, binding)
+        for value, expr in reversed(cases):
+            cond = E.apply("==", (subject, self._enum_const(value)))
+            if isinstance(cond, E.Const):
+                if bool(cond.value):
+                    result = self._ground(expr, binding)
+                continue
+            result = self._if(cond, self._ground(expr, binding), result)
+        return result
+
+    def _ground_discrete(self, decoded: tuple[Any, ...], binding: dict[str, str]) -> E.Expr:
+        _, tname, values, exprs, unnormalized = decoded
+        if len(set(values)) != len(values):
+            raise self._error(f"Discrete({tname}, ...) lists a value twice")
+        probs: list[E.Expr] = [E.ZERO] * len(self.objects[tname])
+        for value, expr in zip(values, exprs, strict=True):
+            if self.object_type[value] != tname:
+                raise self._error(f"Discrete({tname}, ...) lists {value!r}, a value of type "
+                                  f"{self.object_type[value]!r}")
+            prob = self._ground(expr, binding)
+            self._check_operands("Discrete", [prob])
+            probs[self.object_position[value]] = prob
+        if unnormalized:
+            total = E.apply("+", probs)
+            probs = [E.apply("/", (p, total)) for p in probs]
+        return E.Discrete(tname, tuple(probs))
 
     def _mentioned_states(self, node: Expression, scope: dict[str, tuple[str, ...]]) -> set[int]:
         """State fluents that ``node`` mentions with every quantified variable ranging over all its objects
@@ -553,14 +739,18 @@ class _Grounder:
         return E.apply(op, out)
 
     def _ground_pvar(self, name: str, params: tuple[str, ...], binding: dict[str, str]) -> E.Expr:
-        if name.startswith(("?", "@")):
-            raise self._unsupported("object-valued expressions", self.context)
+        if name.startswith("?") and not params:
+            if name not in binding:
+                raise self._error(f"variable {name} is not bound")
+            return self._enum_const(binding[name])
+        if name in self.object_type and name not in self.pvars and not params:
+            return self._enum_const(name)
         pvar = self.pvars.get(name)
         if pvar is None:
             if name.endswith("'") and name[:-1] in self.pvars:
                 raise self._unsupported("next-state fluents inside expressions", self.context)
-            if name in self.object_type:
-                raise self._unsupported("object-valued expressions", self.context)
+            if name.startswith("@"):
+                raise self._error(f"unknown enum value {name!r}")
             raise self._error(f"unknown fluent {name!r}")
         if len(params) != pvar.arity:
             raise self._error(f"{name} takes {pvar.arity} argument(s), got {len(params)}")
@@ -573,6 +763,8 @@ class _Grounder:
             value = self.nf_values[name].get(objs, pvar.default)
             if value is None:
                 raise self.isrc.error(f"non-fluent {ground_name(name, objs)} has no value and no default", name)
+            if pvar.range in self.objects:
+                return self._enum_const(str(self._value(self.dsrc, name, pvar.range, value, "default")))
             return E.Const(value if isinstance(value, bool) else float(value))
         index = (self.state_index if kind == "state-fluent" else self.action_index).get((name, objs))
         if index is None:
@@ -618,7 +810,7 @@ class _Grounder:
         if decoded[0] != "pvar":
             return None
         pvar = self.pvars.get(decoded[1])
-        if pvar is None or pvar.fluent_type != "non-fluent" or len(decoded[2]) != pvar.arity:
+        if pvar is None or pvar.fluent_type != "non-fluent" or len(decoded[2]) != pvar.arity or pvar.range != "bool":
             return None
         table = self._non_fluent_array(decoded[1])
         if table is None:
@@ -734,4 +926,8 @@ def _children(decoded: tuple[Any, ...]) -> tuple[Any, ...]:
         return tuple(part for part, _ in decoded[1])
     if kind == "aggregate":
         return (decoded[3],)
+    if kind == "switch":
+        return (decoded[1], *decoded[3], *((decoded[4],) if decoded[4] is not None else ()))
+    if kind == "Discrete":
+        return tuple(decoded[3])
     return tuple(decoded[1:])  # if (condition, then, else), Bernoulli, KronDelta

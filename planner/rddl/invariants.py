@@ -96,7 +96,8 @@ def candidate_groups(mdp: FactoredMDP) -> tuple[Candidate, ...]:
     by_fluent: dict[str, list[tuple[int, tuple[str, ...]]]] = {}
     for i, name in enumerate(mdp.state_names):
         parsed = parse_state_name(name)
-        if parsed is not None and int(mdp.cardinality[i]) == 2:
+        named = bool(mdp.value_names and mdp.value_names[i])  # a two-valued enum is not a boolean
+        if parsed is not None and int(mdp.cardinality[i]) == 2 and not named:
             by_fluent.setdefault(parsed[0], []).append((i, parsed[1]))
     found: dict[tuple[int, ...], Candidate] = {}
 

@@ -1,13 +1,15 @@
 """Tabulating a ground expression over its state parents and the legal flat actions.
 
-The expression is evaluated once, vectorized, on a grid: one axis of length 2 per state parent and one axis over
-the distinct restrictions of the legal flat actions to the action fluents the expression reads. Parents along
-whose axis the table is constant are pruned, and flat actions with identical columns share one action class,
-numbered by first occurrence in flat-action order (so class 0 contains noop, row 0).
+The expression is evaluated once, vectorized, on a grid: one axis per state parent (of its cardinality: 2 for a
+boolean, k for a k-valued enum) and one axis over the distinct restrictions of the legal flat actions to the action
+fluents the expression reads; a distribution over the k values of an enum-valued CPF adds a last axis of length k.
+Parents along whose axis the table is constant are pruned, and flat actions with identical columns share one action
+class, numbered by first occurrence in flat-action order (so class 0 contains noop, row 0).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -21,8 +23,9 @@ MAX_TABLE_ENTRIES = 1 << 24
 
 @dataclass(frozen=True)
 class Tabulated:
-    """``table``: ``(2,) * len(parents) + (n_classes,)``; ``action_class``: ``(N_a,)``; ``folded_parents``: the
-    state fluents the expression mentions, before pruning; ``grid_entries``: the values evaluated (before pruning)."""
+    """``table``: ``(card[p] for p in parents) + (n_classes,) + values``, where ``values`` is ``(k,)`` for a
+    distribution over k values and ``()`` otherwise; ``action_class``: ``(N_a,)``; ``folded_parents``: the state
+    fluents the expression mentions, before pruning; ``grid_entries``: the values evaluated (before pruning)."""
 
     parents: tuple[int, ...]
     action_class: np.ndarray
@@ -50,9 +53,12 @@ def _column_ids(columns: np.ndarray) -> np.ndarray:
 
 def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
              value: Callable[[E.Expr, E.Env], np.ndarray] = E.evaluate,
-             max_entries: int = MAX_TABLE_ENTRIES) -> Tabulated:
+             max_entries: int = MAX_TABLE_ENTRIES, cardinality: np.ndarray | None = None,
+             values: int = 0) -> Tabulated:
     """Tabulate ``value(expr, env)`` over the state parents of ``expr`` and the flat ``actions`` (N_a, n_af).
 
+    ``cardinality``: ``(n_state,)`` the number of values of every state fluent (all 2 when None); ``values``: the
+    length of the last axis ``value`` adds (a distribution over that many values), 0 for none.
     Raises ``CompileLimitError`` (an ``RDDLError``) naming ``what`` when the grid would exceed ``max_entries`` values,
     before building it.
     """
@@ -65,26 +71,30 @@ def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
         inverse = inverse.reshape(-1)
     else:
         rows, inverse = np.zeros((1, 0), dtype=bool), np.zeros(actions.shape[0], dtype=np.int64)
-    entries = 2 ** n_p * rows.shape[0]
+    cards = [2 if cardinality is None else int(cardinality[p]) for p in parents]
+    entries = math.prod(cards) * rows.shape[0] * max(values, 1)
     if entries > max_entries:
         raise CompileLimitError(f"{what} reads {n_p} state fluents after folding non-fluents; its table would have "
                         f"{entries} entries (limit {max_entries})")
     state_pos = {p: q for q, p in enumerate(parents)}
     action_pos = {a: r for r, a in enumerate(action_vars)}
-    grid_values = np.arange(2)
 
     def env(fluent: E.Fluent) -> np.ndarray:
         if fluent.kind == "state":
+            q = state_pos[fluent.index]
             shape = [1] * (n_p + 1)
-            shape[state_pos[fluent.index]] = 2
-            return grid_values.reshape(shape)
+            shape[q] = cards[q]
+            return np.arange(cards[q]).reshape(shape)
         return rows[:, action_pos[fluent.index]].astype(np.int64).reshape((1,) * n_p + (-1,))
 
-    full_shape = (2,) * n_p + (rows.shape[0],)
+    tail = (values,) if values else ()
+    full_shape = (*cards, rows.shape[0], *tail)
     with np.errstate(divide="ignore", invalid="ignore"):
-        values = np.broadcast_to(np.asarray(value(expr, env), dtype=np.float64), full_shape)
-    keep = tuple(q for q in range(n_p) if not np.array_equal(values.take(0, axis=q), values.take(1, axis=q)))
-    values = values[tuple(slice(None) if q in keep else 0 for q in range(n_p))]
-    action_class, first = first_occurrence_classes(_column_ids(values.reshape(-1, rows.shape[0]))[inverse])
-    table = np.ascontiguousarray(values[..., inverse[first]])
+        grid = np.broadcast_to(np.asarray(value(expr, env), dtype=np.float64), full_shape)
+    keep = tuple(q for q in range(n_p)
+                 if not all(np.array_equal(grid.take(0, axis=q), grid.take(v, axis=q)) for v in range(1, cards[q])))
+    grid = grid[tuple(slice(None) if q in keep else 0 for q in range(n_p))]
+    columns = np.moveaxis(grid, len(keep), -1) if tail else grid  # the action axis last
+    action_class, first = first_occurrence_classes(_column_ids(columns.reshape(-1, rows.shape[0]))[inverse])
+    table = np.ascontiguousarray(np.take(grid, inverse[first], axis=len(keep)))
     return Tabulated(tuple(parents[q] for q in keep), action_class, table, parents, entries)

@@ -80,7 +80,7 @@ def test_missing_non_fluents_block() -> None:
 
 @pytest.mark.parametrize("old, new, message", [
     ("on(box) : { state-fluent, bool, default = false };", "on(box) : { state-fluent, int, default = 0 };",
-     r"unsupported: non-boolean state-fluents \(int\) in on"),
+     r"unsupported: non-boolean state-fluents \(int; only bool, enum and object ranges are\) in on"),
     ("flip(box) : { action-fluent, bool, default = false };",
      "flip(box) : { action-fluent, bool, default = false };\n    tmp(box) : { interm-fluent, bool };",
      r"unsupported: interm-fluents in tmp"),
@@ -243,8 +243,8 @@ def test_an_unsupported_fluent_is_located_at_its_declaration_not_at_a_comment() 
     declaration's line."""
     domain = DOMAIN.replace("domain toy_mdp {\n  types { box : object; };\n  pvariables {\n",
                             "domain toy_mdp {\n  // colour(box) says which colour a box is\n"
-                            "  types { box : object; colour : {@red, @blue}; };\n  pvariables {\n"
-                            "    colour(box) : { state-fluent, colour, default = @red };\n")
+                            "  types { box : object; };\n  pvariables {\n"
+                            "    colour(box) : { state-fluent, int, default = 0 };\n")
     assert "// colour(box)" in domain and "colour(box) : {" in domain
     with pytest.raises(UnsupportedFeatureError, match=rf":{_line_of(domain, 'colour(box) : {')}: unsupported"):
         compile_text(domain, INSTANCE)

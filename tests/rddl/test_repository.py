@@ -77,14 +77,15 @@ def test_evaluate_and_replay_a_repository_instance(tmp_path: Path, capsys: pytes
 
 @needs_repository
 def test_earth_observation_error_points_at_the_declaration_not_the_comment() -> None:
-    """IPPC 2018 earth_observation mentions its enum fluent in a comment (line 32) before declaring it (line 96)."""
+    """IPPC 2018 earth_observation mentions its fluents in comments long before declaring them; its first error
+    (since its enum fluent compiles: a state-dependent action precondition) names the statement's line."""
     files = catalog.find("ippc2018/earth_observation:1")
     lines = files.domain_path.read_text().splitlines()
-    with pytest.raises(RDDLError) as info:
+    with pytest.raises(RDDLError, match="unsupported: state-dependent action-preconditions") as info:
         catalog.load(files.name)
     line = info.value.line
     assert line is not None and not lines[line - 1].lstrip().startswith("//")
-    assert re.search(r"\w+\s*(\([^)]*\))?\s*:\s*\{\s*[a-z]+-fluent", lines[line - 1]), lines[line - 1]
+    assert info.value.fragment and lines[line - 1].strip().startswith(info.value.fragment.strip()[:40])
 
 
 def test_without_the_package_the_error_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
