@@ -1,0 +1,85 @@
+"""pyRDDLGym's ordinary lifted simulator as an oracle for instances with enum-valued state fluents (tests only).
+
+The batched oracle (``oracle_pyrddlgym``) takes boolean fluents only; this one runs ``RDDLSimulator.step`` once per
+sample, so it is slow but takes everything pyRDDLGym simulates (``Discrete``, ``switch``, enum comparisons).
+States are our vectors of value indices: pyRDDLGym stores an enum-valued fluent as the index of its value in the
+type's declaration order (the same index as ours) and observes it as the value's name without ``@`` ('east');
+grounded names and enum arguments are mapped by ``planner.rddl.naming``. pyRDDLGym evaluates the reward after the
+CPFs, which is R(s_t, a_t) for domains whose reward reads no next-state fluent (true of every domain checked here).
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+from pyRDDLGym.core.compiler.model import RDDLLiftedModel, RDDLPlanningModel
+from pyRDDLGym.core.simulator import RDDLSimulator
+
+from planner.mdp import FactoredMDP
+from planner.rddl.naming import pyrddlgym_name, pyrddlgym_value
+from tests.rddl.oracle_pyrddlgym import _parse
+from tests.rddl.oracle_stats import Comparison, compare
+
+
+class LiftedOracle:
+    """pyRDDLGym's simulator of one instance, addressed in our state names, value indices and flat actions."""
+
+    def __init__(self, domain_path: str | Path, instance_path: str | Path, mdp: FactoredMDP, seed: int = 7) -> None:
+        self.mdp = mdp
+        self.model = RDDLLiftedModel(_parse(Path(domain_path), Path(instance_path)))
+        self.sim = RDDLSimulator(self.model, rng=np.random.default_rng(seed))
+        self.sim.reset()
+        self.keys = [pyrddlgym_name(n) for n in mdp.state_names]
+        names = mdp.value_names or ((),) * mdp.n_states
+        self.index = [{pyrddlgym_value(v): k for k, v in enumerate(values)} for values in names]
+
+    def observe(self, obs: dict) -> np.ndarray:
+        """Our state vector ``(n,)`` of a pyRDDLGym observation."""
+        return np.array([index[str(obs[key])] if index else int(obs[key])
+                         for key, index in zip(self.keys, self.index, strict=True)])
+
+    def step(self, state: np.ndarray, action: int) -> tuple[np.ndarray, float]:
+        """One sampled next state ``(n,)`` and the reward from ``state`` under our flat ``action``."""
+        sim = self.sim
+        sim.subs = dict(sim.init_values)
+        for key, value in zip(self.keys, state.tolist(), strict=True):
+            var, objects = RDDLPlanningModel.parse_grounded(key)
+            if objects:
+                tensor = np.array(sim.subs[var], copy=True)
+                tensor[self.model.object_indices(objects)] = value
+                sim.subs[var] = tensor
+            else:
+                sim.subs[var] = np.asarray(value, dtype=np.asarray(sim.subs[var]).dtype)
+        true = {pyrddlgym_name(f): True
+                for f, on in zip(self.mdp.action_fluents, self.mdp.actions[action], strict=True) if on}
+        obs, reward, _ = sim.step(sim.prepare_actions_for_sim(true))
+        return self.observe(obs), float(reward)
+
+
+def random_states(mdp: FactoredMDP, count: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """``count`` states ``(n,)`` drawn uniformly over every variable's values (the initial state first)."""
+    return [mdp.init_state.copy()] + [rng.integers(0, mdp.cardinality) for _ in range(count - 1)]
+
+
+def check_against_pyrddlgym(mdp: FactoredMDP, oracle: LiftedOracle, states: list[np.ndarray], actions: list[int],
+                            n_samples: int) -> Comparison:
+    """Sample ``n_samples`` next states of every (state, action) pair from pyRDDLGym and compare each variable's
+    value counts with ``mdp.next_distributions`` (binomial tests); the reward must equal ``mdp.reward`` exactly."""
+    width = int(mdp.cardinality.max())
+    valid = np.arange(width)[None, :] < mdp.cardinality[:, None]
+    counts, probs = [], []
+    for state, action in itertools.product(states, actions):
+        count = np.zeros((mdp.n_states, width), dtype=np.int64)
+        expected_reward = mdp.reward(state, action)
+        for _ in range(n_samples):
+            nxt, reward = oracle.step(state, action)
+            count[np.arange(mdp.n_states), nxt] += 1
+            if not np.isclose(reward, expected_reward, rtol=1e-9, atol=1e-9):
+                raise AssertionError(f"reward {reward} from pyRDDLGym, {expected_reward} compiled, at state "
+                                     f"{state.tolist()} under {mdp.action_name(action)}")
+        counts.append(count)
+        probs.append(mdp.next_distributions(state, action))
+    mask = np.broadcast_to(valid, (len(counts), *valid.shape))
+    return compare(np.array(counts), n_samples, np.array(probs), mask=mask)
