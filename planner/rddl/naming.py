@@ -1,9 +1,14 @@
-"""The one naming rule for ground fluents, shared by the compiler, the wire protocol and the rddlsim bridge."""
+"""The one naming rule for ground fluents, shared by the compiler, the wire protocol and the rddlsim bridge.
+
+Enum values keep their ``@`` in our names and on rddlsim's wire (``slew(@east)``; rddlsim writes an enum argument or
+value with its ``@``, an object without one); pyRDDLGym strips it (``slew___east``, and an enum state fluent's value
+in its observation is ``'east'``).
+"""
 
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 
 def ground_name(fluent: str, objects: Sequence[str] = ()) -> str:
@@ -37,14 +42,23 @@ PYRDDLGYM_FLUENT_SEP = "___"
 PYRDDLGYM_OBJECT_SEP = "__"
 
 
+def pyrddlgym_value(value: str) -> str:
+    """An enum value or object as pyRDDLGym names it: ``@east`` -> ``east``, ``c1`` -> ``c1``."""
+    return value[1:] if value.startswith("@") else value
+
+
 def pyrddlgym_name(name: str) -> str:
     """Our ground name as pyRDDLGym names it: ``running(c1)`` -> ``running___c1``, ``at(x1,y2)`` ->
-    ``at___x1__y2``, ``move-north`` -> ``move-north``."""
+    ``at___x1__y2``, ``slew(@east)`` -> ``slew___east``, ``move-north`` -> ``move-north``."""
     fluent, objects = split_ground_name(name)
-    return fluent + PYRDDLGYM_FLUENT_SEP + PYRDDLGYM_OBJECT_SEP.join(objects) if objects else fluent
+    if not objects:
+        return fluent
+    return fluent + PYRDDLGYM_FLUENT_SEP + PYRDDLGYM_OBJECT_SEP.join(pyrddlgym_value(o) for o in objects)
 
 
-def from_pyrddlgym_name(key: str) -> str:
-    """Inverse of ``pyrddlgym_name``: ``running___c1`` -> ``running(c1)``."""
+def from_pyrddlgym_name(key: str, enum_values: Collection[str] = ()) -> str:
+    """Inverse of ``pyrddlgym_name``: ``running___c1`` -> ``running(c1)``; an argument that is one of
+    ``enum_values`` (our names, ``@east``) gets its ``@`` back (``slew___east`` -> ``slew(@east)``)."""
     fluent, sep, objects = key.partition(PYRDDLGYM_FLUENT_SEP)
-    return ground_name(fluent, objects.split(PYRDDLGYM_OBJECT_SEP) if sep else ())
+    restore = {pyrddlgym_value(v): v for v in enum_values}
+    return ground_name(fluent, [restore.get(o, o) for o in objects.split(PYRDDLGYM_OBJECT_SEP)] if sep else ())
