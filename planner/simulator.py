@@ -2,8 +2,10 @@
 
 An episode has ``mdp.horizon`` decisions. At step ``t`` (0-based) the reward is ``R(s_t, a_t)``, evaluated on the
 pre-transition state and the action; the return is the sum of the rewards (discount 1, as in IPPC 2011). Next-state
-variables are sampled independently given ``(s_t, a_t)`` by inverse CDF from one uniform ``u[t, i]`` per variable;
-the uniforms depend only on ``(seed, t, i)``, never on the actions, so every agent faces the same randomness.
+variables are sampled independently given ``(s_t, a_t)`` by inverse CDF from one uniform ``u[t, i]`` per variable,
+whatever its cardinality (a k-valued variable takes the value v with ``cdf[v-1] <= u < cdf[v]``; a boolean is the case
+k = 2, true when ``u >= P(false)``); the uniforms depend only on ``(seed, t, i)``, never on the actions, so every agent
+faces the same randomness.
 """
 
 from __future__ import annotations

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from planner.agents import build_agent
+from planner.mdp import FactoredMDP
 from planner.simulator import Simulator, run_episode
 from tests.agents.mdps import build_mdp, random_factored_mdp
 
@@ -54,6 +55,25 @@ def test_sampling_frequencies_match_the_table() -> None:
     counts = np.bincount([Simulator(mdp, seed).step([0], 0, 0)[0][0] for seed in range(n)], minlength=3)
     # each count within 4.5 binomial standard deviations (false alarm < 1e-5 per cell)
     assert np.all(np.abs(counts - n * probs) <= 4.5 * np.sqrt(n * probs * (1 - probs)))
+
+
+def test_a_k_valued_variable_draws_one_uniform_like_a_boolean() -> None:
+    # x0, x2 boolean coins; x1 boolean in one MDP and 3-valued in the other: x0 and x2 see the same uniforms (one per
+    # variable and step, whatever its cardinality), so their successors agree seed by seed
+    def coins(middle: int) -> FactoredMDP:
+        coin = np.full((1, 2), 0.5)
+        three = np.full((1, 3), 1 / 3)
+        tables = [coin, three if middle == 3 else coin, coin]
+        return build_mdp(f"coins{middle}", [2, middle, 2], [(), (), ()], tables,
+                         [((), np.zeros(1))], 1, [0, 0, 0], horizon=1)
+
+    two, three = coins(2), coins(3)
+    for seed in range(200):
+        a, _ = Simulator(two, seed).step([0, 0, 0], 0, 0)
+        b, _ = Simulator(three, seed).step([0, 0, 0], 0, 0)
+        assert (a[0], a[2]) == (b[0], b[2])
+        u = Simulator(three, seed).uniforms(0)[1]
+        assert b[1] == int(u >= 1 / 3) + int(u >= 2 / 3)  # inverse CDF of the 3-valued variable
 
 
 def test_bad_steps_raise_clear_errors() -> None:
