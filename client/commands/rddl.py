@@ -107,6 +107,15 @@ def is_mdp_file(path: Path) -> bool:
         return False
 
 
+def _valued(mdp: FactoredMDP) -> str:
+    """`` (3 enum/object-valued: facing 4, weather 3, ...)`` for an instance with such fluents, else ``''``."""
+    named = [i for i, values in enumerate(mdp.value_names) if values]
+    if not named:
+        return ""
+    shown = ", ".join(f"{mdp.state_names[i]} {int(mdp.cardinality[i])}" for i in named[:4])
+    return f" ({len(named)} enum/object-valued: {shown}{', ...' if len(named) > 4 else ''})"
+
+
 def describe(mdp: FactoredMDP, seconds: float) -> str:
     """A readable summary of a compiled instance."""
     from planner.stochasticity import normalized_entropy
@@ -118,7 +127,7 @@ def describe(mdp: FactoredMDP, seconds: float) -> str:
     action_costs = sum(1 for t in mdp.rewards if t.action_dependent)
     lines = [
         f"instance          {mdp.name} (domain {mdp.domain}, horizon {mdp.horizon}, discount {mdp.discount:g})",
-        f"state fluents     {mdp.n_states}",
+        f"state fluents     {mdp.n_states}" + _valued(mdp),
         f"action fluents    {len(mdp.action_fluents)} (max-nondef-actions {mdp.max_nondef_actions})",
         f"legal flat actions {mdp.n_actions}",
         f"max parents       {parents}",
