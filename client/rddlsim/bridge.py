@@ -50,12 +50,15 @@ from client.rddlsim.protocol import (
 )
 from planner.errors import UsageError
 
-# (state fluent -> value, decisions left in the round, seconds left (rddlsim: for the whole session) or None)
+# A turn's state: ground state fluent -> its value, a bool, or for an enum- or object-valued fluent the value's name
+# as rddlsim writes it (``@high``, ``c1``).
+State = dict[str, bool | str]
+# (state, decisions left in the round, seconds left (rddlsim: for the whole session) or None)
 # -> action fluent -> value; the fluents mapped to True are sent, the others keep their default (false for every
 # IPPC 2011 action fluent).
-Decider = Callable[[dict[str, bool], int, float | None], dict[str, bool]]
+Decider = Callable[[State, int, float | None], dict[str, bool]]
 # (round number from 1, turn number from 1, state, true action fluents sent)
-TurnHook = Callable[[int, int, dict[str, bool], list[str]], None]
+TurnHook = Callable[[int, int, State, list[str]], None]
 IPPC_HORIZON = 40  # decisions per round when the player does not know the task's horizon
 _BOOLEANS = {"true": True, "false": False}
 
@@ -76,7 +79,9 @@ class Player:
     """A decider plus what the bridge needs to validate its answers.
 
     ``state_fluents``: the ground state fluents the task has (a sent fluent outside it is an error; one the server
-    omits takes ``state_defaults[name]``, and is an error if that default is unknown). ``action_fluents`` and
+    omits takes ``state_defaults[name]``, and is an error if that default is unknown); ``state_values[name]``: the
+    values an enum- or object-valued fluent may take, as rddlsim writes them (its value then stays that string; any
+    other fluent's must be ``true`` or ``false``). ``action_fluents`` and
     ``max_nondef_actions`` validate the decider's answers before they are sent. ``horizon``: decisions per round.
     ``start_round(round_num, rounds_left)`` is called before each round, ``close()`` after the session;
     ``summary()`` describes its time use (per-step budgets, decision times, time left) in one line.
@@ -86,6 +91,7 @@ class Player:
     horizon: int | None = None
     state_fluents: frozenset[str] | None = None
     state_defaults: Mapping[str, bool] = field(default_factory=dict)
+    state_values: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     action_fluents: frozenset[str] | None = None
     max_nondef_actions: int | None = None
     start_round: Callable[[int, int], None] = lambda round_num, rounds_left: None
@@ -193,13 +199,21 @@ def parse_address(text: str, what: str = "server address", any_port: bool = Fals
     return host.strip("[]"), int(port)
 
 
-def _state_dict(turn: Turn, player: Player, where: str) -> dict[str, bool]:
-    """Boolean state from a turn, with omitted fluents at their defaults (``ProtocolError`` for anything else)."""
+def _state_dict(turn: Turn, player: Player, where: str) -> State:
+    """The state of a turn (booleans, and value names of the player's enum-valued fluents), with omitted fluents at
+    their defaults (``ProtocolError`` for anything else)."""
     if not turn.observed:
         raise ProtocolError("the turn carries no observations (a POMDP task); the bridge plays fully observed MDPs",
                             where)
-    state: dict[str, bool] = {}
+    state: State = {}
     for name, raw in turn.fluents.items():
+        values = player.state_values.get(name)
+        if values:
+            if raw not in values:
+                raise ProtocolError(f"state fluent {name} has the value {raw!r}, not one of {', '.join(values)}",
+                                    where)
+            state[name] = raw
+            continue
         value = _BOOLEANS.get(raw.lower())
         if value is None:
             raise ProtocolError(f"state fluent {name} has the value {raw!r}; only boolean fluents are supported",

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from client.rddlsim.bridge import Player, SessionInfo
+from client.rddlsim.bridge import Player, SessionInfo, State
 from client.rddlsim.protocol import TaskText
 from planner.errors import UsageError
 
@@ -128,12 +128,16 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
     """An agent from ``planner.agents.build_agent`` run in this process on ``mdp``.
 
     Before round ``r`` the agent is reset with seed ``round_seed(r)`` (default ``seed + r``). States are converted
-    with ``mdp.state_names`` (booleans, 0 = false) and flat action ``k`` becomes ``{fluent: mdp.actions[k, j]}``.
+    with ``mdp.state_names`` (booleans, 0 = false; an enum-valued fluent's value name, ``@high``, to its index in
+    ``mdp.value_names``) and flat action ``k`` becomes ``{fluent: mdp.actions[k, j]}``.
     """
     from planner.agents import build_agent
 
-    if np.any(mdp.cardinality != 2):
-        raise UsageError(f"{mdp.name} has multi-valued state variables; the competition bridge plays boolean tasks")
+    named = mdp.value_names or ((),) * mdp.n_states
+    if any(int(c) != 2 and not names for c, names in zip(mdp.cardinality, named, strict=True)):
+        raise UsageError(f"{mdp.name} has multi-valued state variables without value names; the competition bridge "
+                         "plays boolean and enum-valued tasks")
+    value_index = [{value: k for k, value in enumerate(names)} for names in named]
     built = build_agent(agent, mdp, **(options or {}))
     budget = _Budget(mdp.horizon, step_seconds, session_seconds)
     seed_of = round_seed or round_seeds(seed)
@@ -142,8 +146,10 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
         built.reset(seed_of(round_num))
         budget.rounds_after = rounds_left
 
-    def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
-        vector = np.fromiter((state[name] for name in mdp.state_names), dtype=np.int64, count=mdp.n_states)
+    def decide(state: State, steps_left: int, time_left: float | None) -> dict[str, bool]:
+        vector = np.fromiter((values[state[name]] if values else state[name]  # type: ignore[index]
+                              for name, values in zip(mdp.state_names, value_index, strict=True)),
+                             dtype=np.int64, count=mdp.n_states)
         seconds = budget.seconds(steps_left, time_left)
         start = time.monotonic()
         index = built.act(vector, min(steps_left, mdp.horizon), None if seconds is None else start + seconds)
@@ -152,7 +158,8 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
 
     return Player(decide=decide, horizon=mdp.horizon, state_fluents=frozenset(mdp.state_names),
                   action_fluents=frozenset(mdp.action_fluents), max_nondef_actions=mdp.max_nondef_actions,
-                  start_round=start_round, summary=budget.summary)
+                  start_round=start_round, summary=budget.summary,
+                  state_values={n: v for n, v in zip(mdp.state_names, named, strict=True) if v})
 
 
 def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, options: dict[str, Any] | None = None,
@@ -172,6 +179,10 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
     session = PlannerSession(endpoint=endpoint, domain_text=task.domain_text, instance_text=task.instance_text,
                              agent=agent, options=dict(options or {}), step_seconds=step_seconds,
                              client_name=client_name, timeout=timeout)
+    if any(int(c) != 2 for c in session.cardinality):
+        session.close()
+        raise UsageError(f"{info.instance} has enum- or multi-valued state variables; the daemon player sends "
+                         "boolean states (play it with the local player, --local)")
     step = [0]
     budget = _Budget(session.horizon, None, session_seconds)
     seed_of = round_seed or round_seeds(seed)
@@ -181,10 +192,10 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
         step[0] = 0
         budget.rounds_after = rounds_left
 
-    def decide(state: dict[str, bool], steps_left: int, time_left: float | None) -> dict[str, bool]:
+    def decide(state: State, steps_left: int, time_left: float | None) -> dict[str, bool]:
         share = budget.round_share(steps_left, time_left)
         start = time.monotonic()
-        reply = session.act(step[0], state, min(steps_left, session.horizon), share)
+        reply = session.act(step[0], {k: bool(v) for k, v in state.items()}, min(steps_left, session.horizon), share)
         budget.record(step_seconds if step_seconds is not None else None if share is None else share / steps_left,
                       time.monotonic() - start)
         step[0] += 1

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from client.rddlsim import players
-from client.rddlsim.bridge import SessionInfo
+from client.rddlsim.bridge import SessionInfo, _state_dict
 from client.rddlsim.players import (
     SAFETY_FRACTION,
     SAFETY_SECONDS,
@@ -19,11 +20,13 @@ from client.rddlsim.players import (
     noop_player,
     resolve_task,
 )
-from client.rddlsim.protocol import TaskText
+from client.rddlsim.protocol import ProtocolError, TaskText, Turn
 from planner.agents import REGISTRY, Agent, Diagnostics, build_agent
 from planner.mdp import FactoredMDP
-from planner.rddl import catalog
+from planner.rddl import catalog, compile_files
 from tests.agents.mdps import random_factored_mdp
+
+ENUM_DATA = Path(__file__).resolve().parents[2] / "data" / "enum"
 
 
 @pytest.fixture(scope="module")
@@ -87,6 +90,7 @@ class FakePlannerSession:
         self.calls.append(("open", kwargs))
         self.horizon = 40
         self.state_names = ("running(c1)", "running(c2)")
+        self.cardinality = (2, 2)
         self.action_fluents = ("reboot(c1)", "reboot(c2)")
 
     def start_episode(self, seed: int) -> None:
@@ -98,6 +102,22 @@ class FakePlannerSession:
 
     def close(self) -> None:
         self.calls.append(("close",))
+
+
+def test_daemon_player_refuses_enum_valued_tasks_and_closes_its_session(monkeypatch: pytest.MonkeyPatch) -> None:
+    import client.daemon.session
+
+    class EnumSession(FakePlannerSession):
+        def __init__(self, **kwargs: object) -> None:
+            super().__init__(**kwargs)
+            self.cardinality = (3, 2)
+
+    monkeypatch.setattr(client.daemon.session, "PlannerSession", EnumSession)
+    monkeypatch.setattr(FakePlannerSession, "calls", [])
+    task = TaskText("domain d {}", "instance i {}")
+    with pytest.raises(ValueError, match=r"has enum- or multi-valued state variables; the daemon player sends boolean"):
+        daemon_player(SessionInfo("enum_inst", 1, 3, 9e5, task), endpoint="tcp/x:1", agent="vbp")
+    assert [call[0] for call in FakePlannerSession.calls] == ["open", "close"]
 
 
 def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -167,7 +187,34 @@ def test_noop_player_and_task_resolution(sysadmin: FactoredMDP) -> None:
         resolve_task(SessionInfo("nope_inst_mdp__1", 1, 3, None, None))
 
 
-def test_local_player_refuses_multi_valued_tasks() -> None:
+def test_local_player_refuses_multi_valued_tasks_without_value_names() -> None:
     mdp = random_factored_mdp(np.random.default_rng(1), cardinality=(3, 2), n_actions=2, horizon=5)
-    with pytest.raises(ValueError, match="has multi-valued state variables; the competition bridge plays boolean"):
+    with pytest.raises(ValueError, match="has multi-valued state variables without value names; the competition "
+                                         "bridge plays boolean and enum-valued tasks"):
         local_player(mdp, "noop")
+
+
+def test_enum_values_cross_the_bridge_by_their_rddlsim_names() -> None:
+    """rddlsim sends an enum-valued fluent as its value with the @ (``<fluent-value>@east</fluent-value>``): the
+    bridge keeps the name, the local player turns it into the value index the agent plans with."""
+    mdp = compile_files(ENUM_DATA / "compass_domain.rddl", ENUM_DATA / "compass_instance.rddl")
+    player = local_player(mdp, "exact", seed=5)
+    assert player.state_values == {"facing": ("@north", "@east", "@south", "@west"), "robot-at": ("@left", "@right"),
+                                   "weather": ("@sunny", "@cloudy", "@rainy")}
+    reference = build_agent("exact", mdp)
+    player.start_round(1, 0)
+    reference.reset(5 + 1)  # the player's round 1 seed (ties are broken at random)
+    rng = np.random.default_rng(2)
+    for steps_left in (6, 5, 4):
+        vector = rng.integers(0, mdp.cardinality)
+        raw = {name: mdp.value_name(i, int(v)) for i, (name, v) in enumerate(zip(mdp.state_names, vector,
+                                                                                 strict=True))}
+        turn = Turn(turn_num=1, time_left_ms=None, immediate_reward=None, fluents=raw, observed=True)
+        state = _state_dict(turn, player, "turn 1")
+        assert state["facing"] == raw["facing"] and state["seen(@left)"] is (raw["seen(@left)"] == "true")
+        index = reference.act(vector, steps_left)
+        assert player.decide(state, steps_left, None) == {
+            name: bool(v) for name, v in zip(mdp.action_fluents, mdp.actions[index], strict=True)}
+    bad = Turn(turn_num=1, time_left_ms=None, immediate_reward=None, fluents={**raw, "facing": "@up"}, observed=True)
+    with pytest.raises(ProtocolError, match=r"state fluent facing has the value '@up', not one of @north, @east"):
+        _state_dict(bad, player, "turn 1")
