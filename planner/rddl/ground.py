@@ -475,6 +475,8 @@ class _Grounder:
             (_, tname), *cases = args
             if tname not in self.objects:
                 raise self._error(f"{op} over undeclared type {tname!r}")
+            if any(isinstance(e, str) for _, (_, e) in cases):  # pyRDDLGym's grammar takes it first, rddlsim last
+                raise self._unsupported(f"{op} with an 'otherwise' probability", self.context)
             out = ("Discrete", tname, tuple(self._case_value(v) for _, (v, _) in cases),
                    tuple(e for _, (_, e) in cases), op == "UnnormDiscrete")
         elif group == "randomvar":

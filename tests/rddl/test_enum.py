@@ -191,6 +191,7 @@ def _line(text: str, needle: str) -> int:
 
 
 COMPASS = DOMAIN.read_text()
+CPF_OF_WEATHER = "weather' ="
 
 
 @pytest.mark.parametrize("old, new, message", [
@@ -208,6 +209,8 @@ COMPASS = DOMAIN.read_text()
     ("else facing;", "else true;", r"branches of an if-then-else or switch give a value of type 'dir' and a bool"),
     ("Discrete(sky, @sunny : 0.7, @cloudy : 0.3, @rainy : 0.0)", "Discrete(sky, @sunny : 0.7, @north : 0.3)",
      r"Discrete\(sky, \.\.\.\) lists '@north', a value of type 'dir'"),
+    ("Discrete(sky, @sunny : 0.1, @cloudy", "Discrete(sky, @sunny : otherwise, @cloudy",
+     f":{_line(COMPASS, CPF_OF_WEATHER)}: " + r"unsupported: Discrete with an 'otherwise' probability in weather'"),
 ])
 def test_ill_typed_enum_expressions_are_errors(old: str, new: str, message: str, tmp_path: Path) -> None:
     assert old in COMPASS
