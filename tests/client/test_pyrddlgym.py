@@ -72,3 +72,30 @@ def test_an_observation_of_another_instance_is_a_clear_error(toy_files: tuple[Pa
     agent = PlannerAgent(*toy_files, agent="noop")
     with pytest.raises(UsageError, match=r"lacks state fluent on\(b2\) \(on___b2\)"):
         agent.sample_action({"on___b1": True})
+
+
+ENUM_DATA = Path(__file__).resolve().parents[1] / "data" / "enum"
+
+
+def test_enum_valued_observations_and_enum_arguments_cross_with_pyrddlgym_names() -> None:
+    """pyRDDLGym observes an enum fluent as its value without the @ ('east') and grounds slew(@east) as
+    slew___east: the agent reads the one and answers with the other, and pyRDDLGym's rewards are our R(s, a)."""
+    domain, instance = ENUM_DATA / "compass_domain.rddl", ENUM_DATA / "compass_instance.rddl"
+    env = pyRDDLGym.make(str(domain), str(instance))
+    agent = PlannerAgent(domain, instance, agent="exact")
+    mdp = agent.mdp
+    state, _ = env.reset(seed=1)
+    assert state["facing"] == "north" and agent.state_vector(state).tolist() == mdp.init_state.tolist()
+    chosen, rewards, ours = set(), [], []
+    for _ in range(env.horizon):
+        action = agent.sample_action(state)
+        chosen |= set(action)
+        row = np.array([pyrddlgym_name(f) in action for f in mdp.action_fluents])
+        index = int(np.flatnonzero((mdp.actions == row).all(axis=1))[0])
+        ours.append(mdp.reward(agent.state_vector(state), index))
+        state, reward, _, _, _ = env.step(action)
+        rewards.append(reward)
+    assert rewards == pytest.approx(ours)
+    assert chosen & {"slew___east", "slew___west", "slew___north", "slew___south"}
+    with pytest.raises(UsageError, match=r"gives facing the value 'up', which is not one of north, east"):
+        agent.state_vector({**state, "facing": "up"})
