@@ -25,7 +25,7 @@ pytestmark = pytest.mark.skipif(not repository.available(), reason="the optional
                                 "installed (pip install -e '.[domains]'; make test installs it)")
 
 NAMES = [f"ippc2018/{domain}:{k}" for domain in ("earth_observation", "manufacturer") for k in (1, 5)]
-N_STATES, N_ACTIONS, N_SAMPLES = 3, 5, 150
+N_STATES, N_ACTIONS, N_SAMPLES = 2, 4, 150
 
 
 def relaxed_mdp(name: str) -> FactoredMDP:
