@@ -12,9 +12,14 @@ so ``q`` is the optimal ``d``-step return of the determinized MDP from every roo
 returns the smallest and largest immediate reward met anywhere in each root's determinized tree (a cheap necessary
 condition for a reward lock, see ``planner.agents.reward_lock``).
 
-``max_depth`` picks the depth of an instance once, deterministically: the deepest search from the initial state
-whose expansion work (layer size x actions x tables) stays within a budget, so a heuristic value is a pure function
-of (state, depth) and can be cached across decisions and episodes.
+``max_depth`` picks the depth of an instance once, deterministically: the deepest search whose expansion work
+(layer size x actions x tables) stays within a budget, from a batch of roots together or (``per_root``) from each of
+them alone; ``training_states`` gives seeded roots that look like play (random and near-greedy episodes), so a depth
+chosen on them bounds the work of a search from the states the planner meets, not only from the initial state (where
+sysadmin's layers stay one state deep while a state with a few computers down branches on every reboot). A search
+also stops deepening at ``SEARCH_WORK_CAP`` (a memory bound that the chosen depths leave far away on the IPPC 2011
+instances), so a heuristic value is a pure function of (state, depth) and can be cached across decisions and
+episodes except where that cap binds.
 
 Arrays: states are ``(B, n)`` of ``state_dtype(mdp)``; rewards and Q-values ``(B, N_a)``; transition rows
 ``(B, n, N_a)`` index ``mdp.stacked_transitions.values``.
@@ -27,10 +32,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.mdp import FactoredMDP
+from planner.simulator import Simulator
 
 # The fixed cost of a search layer (about a dozen numpy calls) in units of table entries, so that a deep search over
 # tiny layers is not taken as free.
 LAYER_WORK = 2000
+# The most work (layer states x actions x tables, summed over the layers) one search call may spend: about 8 bytes
+# of transition rows per unit at its largest layer, so at most a few hundred MB.
+SEARCH_WORK_CAP = 1 << 25
+TRAINING_GREEDY_EPSILON = 0.3
 
 
 def state_dtype(mdp: FactoredMDP) -> np.dtype:
@@ -125,17 +135,27 @@ class Determinization:
         succ[:, :, self.independent] = self.likeliest[expansion.fixed][:, None, :]
         return succ
 
+    @property
+    def work_per_state(self) -> int:
+        """The work units of expanding one state with every action (actions x (transition + reward tables))."""
+        return self.mdp.n_actions * (self.mdp.n_states + len(self.mdp.rewards))
+
     def _layers(self, states: np.ndarray, depth: int) -> tuple[Expansion, list[np.ndarray], list[np.ndarray]]:
         """The roots' expansion, the rewards (U_j, N_a) of every layer j < ``depth`` and the links (U_j, N_a) from
-        layer j to the positions of the successors in layer j + 1."""
+        layer j to the positions of the successors in layer j + 1; fewer layers (at least one) if the next layer
+        would take the search's work past ``SEARCH_WORK_CAP``."""
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
         layer = np.asarray(states, dtype=self.dtype)
         root_expansion = expansion = self.expand(layer)             # the roots' rows are wanted even at depth 1
         layer_rewards, layer_links = [expansion.rewards], []
+        spent = layer.shape[0] * self.work_per_state + LAYER_WORK
         for j in range(1, depth):
             succ = self.successors(expansion).reshape(-1, layer.shape[1])
             first, inverse = unique_rows(succ)
+            spent += first.size * self.work_per_state + LAYER_WORK
+            if spent > SEARCH_WORK_CAP:
+                break
             layer_links.append(inverse.reshape(layer.shape[0], -1))
             layer = succ[first]
             expansion = self.expand(layer, transitions=j < depth - 1)
@@ -143,8 +163,10 @@ class Determinization:
         return root_expansion, layer_rewards, layer_links
 
     def search(self, states: np.ndarray, depth: int) -> SearchResult:
-        """Breadth-first search of the determinization, ``depth`` >= 1 steps from every root of ``states`` (B, n)."""
+        """Breadth-first search of the determinization, ``depth`` >= 1 steps from every root of ``states`` (B, n);
+        the result's ``depth`` is smaller where ``SEARCH_WORK_CAP`` stopped it."""
         root_expansion, layer_rewards, layer_links = self._layers(states, depth)
+        depth = len(layer_rewards)
         value = layer_rewards[-1].max(axis=1)
         low, high = layer_rewards[-1].min(axis=1), layer_rewards[-1].max(axis=1)
         q = layer_rewards[-1]
@@ -158,8 +180,12 @@ class Determinization:
 
     def values(self, states: np.ndarray, depth: int) -> np.ndarray:
         """The determinized optimal values of every root of ``states`` (B, n) for 1 .. ``depth`` steps: (depth, B),
-        from one forward search (row d-1 backs up the first d layers)."""
+        from one forward search (row d-1 backs up the first d layers); ``ValueError`` if ``SEARCH_WORK_CAP`` stops
+        it (callers choose ``depth`` with ``max_depth`` on the same roots, far below the cap)."""
         _, layer_rewards, layer_links = self._layers(states, depth)
+        if len(layer_rewards) < depth:
+            raise ValueError(f"a determinized search of depth {depth} from {len(states)} roots exceeds "
+                             f"SEARCH_WORK_CAP ({SEARCH_WORK_CAP} units)")
         out = np.empty((depth, np.asarray(states).shape[0]))
         for d in range(1, depth + 1):
             value = layer_rewards[d - 1].max(axis=1)
@@ -168,13 +194,21 @@ class Determinization:
             out[d - 1] = value
         return out
 
-    def max_depth(self, work: int, limit: int, roots: np.ndarray | None = None) -> int:
+    def max_depth(self, work: int, limit: int, roots: np.ndarray | None = None, per_root: bool = False) -> int:
         """The deepest search (1 .. ``limit``) from ``roots`` (B, n) (default: the initial state) whose expansion work,
         the sum over layers of states x actions x (transition + reward tables) plus ``LAYER_WORK`` per layer (the
-        fixed cost of a layer's numpy calls), stays within ``work`` (at least depth 1)."""
-        per_state = self.mdp.n_actions * (self.mdp.n_states + len(self.mdp.rewards))
+        fixed cost of a layer's numpy calls), stays within ``work`` (at least depth 1): from all roots together, or
+        with ``per_root`` from each root alone (the smallest such depth over the roots)."""
         layer = np.asarray(self.mdp.init_state if roots is None else roots, dtype=self.dtype).reshape(-1,
                                                                                                      self.mdp.n_states)
+        if per_root:
+            depth = limit
+            for root in layer:
+                depth = self.max_depth(work, depth, root[None])        # a root can only lower the depth
+                if depth == 1:
+                    break
+            return depth
+        per_state = self.work_per_state
         spent, depth = layer.shape[0] * per_state + LAYER_WORK, 1
         while depth < limit:
             succ = self.successors(self.expand(layer)).reshape(-1, layer.shape[1])
@@ -185,3 +219,27 @@ class Determinization:
             depth += 1
         return depth
 
+
+
+def training_states(det: Determinization, episodes: int, limit: int, rng: np.random.Generator) -> np.ndarray:
+    """Distinct states (B, n) of ``episodes`` seeded episodes (simulator seed = episode index; at most ``limit``, a
+    subsample drawn with ``rng``): even episodes uniformly random, odd ones greedy in the three-step determinization
+    with probability 1 - ``TRAINING_GREEDY_EPSILON`` (``rng`` draws the actions and breaks the ties)."""
+    mdp = det.mdp
+    seen = [np.asarray(mdp.init_state, dtype=det.dtype)]
+    for e in range(episodes):
+        sim = Simulator(mdp, e)
+        state = sim.reset()
+        for t in range(mdp.horizon - 1):
+            if e % 2 and rng.random() >= TRAINING_GREEDY_EPSILON:
+                q = det.search(state[None].astype(det.dtype), min(3, mdp.horizon - t)).q[0]
+                action = int(rng.choice(np.flatnonzero(q >= q.max() - 1e-9)))
+            else:
+                action = int(rng.integers(mdp.n_actions))
+            state, _ = sim.step(state, action, t)
+            seen.append(state.astype(det.dtype))
+    stacked = np.stack(seen)
+    distinct = stacked[np.sort(unique_rows(stacked)[0])]
+    if len(distinct) > limit:
+        distinct = distinct[np.sort(rng.choice(len(distinct), limit, replace=False))]
+    return distinct

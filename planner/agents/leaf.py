@@ -35,17 +35,15 @@ from collections.abc import Callable
 import numpy as np
 
 from planner.agents.base import AgentError, Option
-from planner.agents.determinization import Determinization, unique_rows
+from planner.agents.determinization import Determinization, training_states
 from planner.mdp import FactoredMDP, RewardTerm
-from planner.simulator import Simulator
 
 LEAF_NAMES = ("none", "determinized", "exact")
 LEAF_OPTION = Option("leaf", str, "none", "value of the steps after the lookahead window, added at its last decision: "
                      "none (the paper's protocol), determinized (per-variable fit of the determinized value), exact "
                      "(V* by backward induction, small instances)", choices=LEAF_NAMES)
 _FIT_EPISODES = 32
-_FIT_WORK = 20_000          # per training state, as THTS's heuristic_work (the depth rule of Determinization.max_depth)
-_GREEDY_EPSILON = 0.3
+_FIT_WORK = 20_000          # per training state (the depth rule of Determinization.max_depth)
 _FIT_STATES = 256           # at most this many distinct training states (a seeded subsample)
 _FIT_BATCH = 16            # roots per determinized search (bounds its memory)
 # The exact leaf's tables span every joint assignment of the variables (invariants or not): it stays an oracle for
@@ -147,7 +145,7 @@ class DeterminizedLeaf(Leaf):
     def __init__(self, mdp: FactoredMDP, episodes: int = _FIT_EPISODES, work: int = _FIT_WORK) -> None:
         super().__init__(mdp)
         det = Determinization(mdp)
-        states = self._training_states(det, episodes)
+        states = training_states(det, episodes, _FIT_STATES, np.random.default_rng(0))
         self.depth = det.max_depth(work * len(states), mdp.horizon, roots=states)
         targets = np.concatenate([det.values(states[i:i + _FIT_BATCH], self.depth)
                                   for i in range(0, len(states), _FIT_BATCH)], axis=1)              # (D, B)
@@ -159,29 +157,6 @@ class DeterminizedLeaf(Leaf):
         self.offsets = weights[-1]                                                                    # (D,)
         self.weights = weights[:-1].T.reshape(self.depth, mdp.n_states, n_values)                    # (D, n, C)
         self.training_states = states                                                                 # (B, n)
-
-    def _training_states(self, det: Determinization, episodes: int) -> np.ndarray:
-        """Distinct states of ``episodes`` seeded episodes (at most ``_FIT_STATES``, a seeded subsample): even ones
-        uniformly random, odd ones greedy in the three-step determinization with probability 1 - _GREEDY_EPSILON."""
-        mdp = self.mdp
-        rng = np.random.default_rng(0)
-        seen = [np.asarray(mdp.init_state, dtype=det.dtype)]
-        for e in range(episodes):
-            sim = Simulator(mdp, e)
-            state = sim.reset()
-            for t in range(mdp.horizon - 1):
-                if e % 2 and rng.random() >= _GREEDY_EPSILON:
-                    q = det.search(state[None].astype(det.dtype), min(3, mdp.horizon - t)).q[0]
-                    action = int(rng.choice(np.flatnonzero(q >= q.max() - 1e-9)))
-                else:
-                    action = int(rng.integers(mdp.n_actions))
-                state, _ = sim.step(state, action, t)
-                seen.append(state.astype(det.dtype))
-        stacked = np.stack(seen)
-        distinct = stacked[np.sort(unique_rows(stacked)[0])]
-        if len(distinct) > _FIT_STATES:
-            distinct = distinct[np.sort(rng.choice(len(distinct), _FIT_STATES, replace=False))]
-        return distinct
 
     def _terminal(self, steps_after: int) -> tuple[RewardTerm, ...]:
         d = min(steps_after, self.depth)

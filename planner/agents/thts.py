@@ -13,10 +13,13 @@ node, or at a node with one step left. New nodes are made in batches: a chance n
 once from its next-state distribution (one vectorized draw), and every distinct new successor is initialized in one
 batched call of the heuristic: the ``d``-step value of the most-likely-outcome determinization
 (``planner.agents.determinization``), scaled to the ``k`` steps left as ``Q_d * k / d`` (PROST's IDS initialization;
-exact when ``d = k``). Nodes with one step left are exact (``max_a R``), reward locks (``planner.agents.reward_lock``)
-are exact (``k R``), and both are labeled solved. The lock fixpoint only runs on states whose determinized tree earns
-one reward and whose actions all have the same effect (in the IPPC domains every lock is such a state: a robot gone
-or at its goal).
+exact when ``d = k``). The depth ``d`` is chosen once per instance: the deepest whose search from each of the initial
+state and 64 training states (``determinization.training_states``: 8 seeded episodes, random and near-greedy) stays
+within ``heuristic_work`` work units; measured from the initial state alone, sysadmin_5's depth was 20 and one search
+from a state with a few computers down took 23 GB. Nodes with one step left are exact (``max_a R``), reward locks
+(``planner.agents.reward_lock``) are exact (``k R``), and both are labeled solved. The lock fixpoint only runs on
+states whose determinized tree earns one reward and whose actions all have the same effect (in the IPPC domains every
+lock is such a state: a robot gone or at its goal).
 
 Backups: a decision node's value is the max of its actions' Q; a chance node's future is the partial Bellman backup
 ``sum_j p_j V_j / sum_j p_j`` over its distinct successors once they cover its whole distribution (then it is exact and
@@ -47,7 +50,7 @@ import time
 import numpy as np
 
 from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
-from planner.agents.determinization import Determinization, state_dtype
+from planner.agents.determinization import Determinization, state_dtype, training_states
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.mdp import FactoredMDP
@@ -55,6 +58,8 @@ from planner.mdp import FactoredMDP
 _COVER_TOL = 1e-9
 _BALANCE = 50.0
 _CACHE_LIMIT = 500_000
+_TRAINING_EPISODES = 8      # seeded episodes whose states set the heuristic's depth (half random, half greedy)
+_TRAINING_STATES = 64
 
 
 class _Info:
@@ -148,8 +153,9 @@ class THTSAgent(Agent):
         Option("samples", int, 8, "successors drawn at once when a chance node needs outcomes", minimum=1),
         Option("enumerate_outcomes", int, 16, "a new chance node whose next state takes at most this many values "
                "gets all of them at once (an exact expectation) instead of samples", minimum=0),
-        Option("heuristic_work", int, 20_000, "expansion budget (states x actions x tables) that sets the depth of "
-               "the determinization heuristic, measured once from the initial state", minimum=1),
+        Option("heuristic_work", int, 300_000, "expansion budget (states x actions x tables) that sets the depth of "
+               "the determinization heuristic: the deepest search within it from each of the initial state and the "
+               "training states", minimum=1),
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
         Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search) or "
                "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first)",
@@ -174,14 +180,18 @@ class THTSAgent(Agent):
             self.forward = ForwardModel(mdp)
             self.depth = min(int(self.config["rollout_depth"]), mdp.horizon)
         else:
-            self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon))
+            training = training_states(self.det, _TRAINING_EPISODES, _TRAINING_STATES, np.random.default_rng(0))
+            roots = np.vstack([np.asarray(mdp.init_state, dtype=self.det.dtype)[None], training])
+            self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon),
+                                            roots=roots, per_root=True)
         self.dtype = state_dtype(mdp)
         self.n_values = int(mdp.cardinality.max())
         self.cards = mdp.cardinality
         rng = np.random.default_rng(12345)
         self._mult = rng.integers(1, 2**62, size=mdp.n_states, dtype=np.int64) | 1
         self._infos: dict[bytes, _Info] = {}
-        self._heuristic: dict[tuple[bytes, int], tuple[np.ndarray, bool]] = {}    # q (N_a,), one reward in the tree
+        # (state, depth) -> q (N_a,), one reward in the tree, the depth searched (smaller where the work cap binds)
+        self._heuristic: dict[tuple[bytes, int], tuple[np.ndarray, bool, int]] = {}
         self._locks: dict[bytes, float | None] = {}
         self._graph: dict[int, dict[bytes, _Decision]] = {}
         self._nodes = 0
@@ -237,16 +247,18 @@ class THTSAgent(Agent):
                 expansion = self.det.expand(states[missing])
                 q, low, high = self._rollout_q(states[missing], depth), expansion.rewards.min(axis=1), \
                     expansion.rewards.max(axis=1)
+                searched = depth
             else:
                 result = self.det.search(states[missing], depth)
                 expansion, q, low, high = result.expansion, result.q, result.reward_min, result.reward_max
+                searched = result.depth
             rewards = expansion.rewards
             rep_of = self._representatives(rewards, expansion.rows)
             for j, k in enumerate(missing):
                 key = keys[k]
                 if key not in self._infos:
                     self._infos[key] = _Info(rewards[j], rep_of[j])
-                self._heuristic[(key, depth)] = (q[j], bool(low[j] == high[j]))
+                self._heuristic[(key, depth)] = (q[j], bool(low[j] == high[j]), searched)
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
@@ -263,7 +275,8 @@ class THTSAgent(Agent):
             elif steps == 1:
                 node = _Decision(state, steps, info, list(info.rep_rewards), True)
             else:
-                q = self._heuristic[(key, depth)][0][info.reps] * (steps / depth)
+                q_d, _, searched = self._heuristic[(key, depth)]
+                q = q_d[info.reps] * (steps / searched)
                 node = _Decision(state, steps, info, q.tolist(), False)
             nodes.append(node)
         self._nodes += len(nodes)

@@ -8,11 +8,13 @@ import time
 import numpy as np
 import pytest
 
+import planner.agents.determinization as determinization
 import planner.agents.thts as thts_module
 from planner.agents import AgentError, build_agent
 from planner.agents.determinization import Determinization
 from planner.agents.reward_lock import RewardLockDetector
 from planner.agents.thts import THTSAgent
+from planner.rddl import catalog
 from planner.simulator import run_episode
 from tests.agents.mdps import build_mdp, expected_q, flat_model, one_variable_mdp, random_factored_mdp
 
@@ -120,6 +122,47 @@ def test_determinization_search_is_the_determinized_backward_induction() -> None
     for depth in (1, 2, 5):
         reference = expected_q(type(model)(likeliest, model.R, model.states), depth)
         np.testing.assert_allclose(det.search(states, depth).q, reference, atol=1e-12)
+
+
+def test_search_work_cap_stops_deepening(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(8)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    det = Determinization(mdp)
+    states = flat_model(mdp).states.astype(det.dtype)
+    full = det.search(states, 5)
+    assert full.depth == 5
+    # room for the roots' layer and one more: the search stops at depth 2 and is the depth-2 search
+    monkeypatch.setattr(determinization, "SEARCH_WORK_CAP", 2 * len(states) * det.work_per_state
+                        + 2 * determinization.LAYER_WORK)
+    capped = det.search(states, 5)
+    assert capped.depth == 2
+    np.testing.assert_array_equal(capped.q, det.search(states, 2).q)
+    with pytest.raises(ValueError, match="exceeds SEARCH_WORK_CAP"):
+        det.values(states, 5)
+
+
+def test_max_depth_per_root_is_the_smallest_over_the_roots() -> None:
+    rng = np.random.default_rng(3)
+    mdp = random_factored_mdp(rng, cardinality=(2, 2, 2, 2), n_actions=4, max_parents=2, horizon=30)
+    det = Determinization(mdp)
+    states = flat_model(mdp).states.astype(det.dtype)
+    work = 40 * det.work_per_state + 5 * determinization.LAYER_WORK
+    alone = [det.max_depth(work, 30, root[None]) for root in states]
+    assert det.max_depth(work, 30, states, per_root=True) == min(alone)
+    assert len(set(alone)) > 1                                             # the roots disagree: the test can fail
+
+
+def test_heuristic_depth_bounds_the_work_from_states_met_in_play() -> None:
+    """From the initial state (every computer up) sysadmin_5's determinized layers stay one state wide, so a depth
+    measured there alone was 20 at 100,000 work units, and one search from a state with computers down then took
+    23 GB; the depth is now the deepest within the budget from each training state as well."""
+    mdp = catalog.load("sysadmin_inst_mdp__5")
+    agent = THTSAgent(mdp, heuristic_work=100_000)
+    det = agent.det
+    assert det.max_depth(100_000, 40) > agent.depth                        # the initial state alone allows more
+    down = np.asarray(mdp.init_state, dtype=det.dtype).copy()
+    down[::3] = 0                                                          # a third of the computers down
+    assert det.max_depth(100_000, agent.depth, down[None]) == agent.depth  # within the budget from there too
 
 
 def _reachable(mdp, state: np.ndarray) -> list[np.ndarray]:
