@@ -40,8 +40,7 @@ planning; ``shared/docs/reference-implementation-notes.md``):
   inner messages, which include the variable-to-factor ones);
 * eps = 1/(1 + c it) with c = (1/0.01 - 1)/248 = 0.399 (the reference: c = 0.4, floored at 247.5);
 * the last slice is solved and damped like the others (the reference sets it directly);
-* the best of the last 10 is judged by the smoothed Bethe value of the best action (the reference: its S_0);
-* large arrays are processed in float32 (the reference: float64 throughout).
+* the best of the last 10 is judged by the smoothed Bethe value of the best action (the reference: its S_0).
 
 Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at
 lookahead 9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against

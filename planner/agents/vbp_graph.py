@@ -100,6 +100,49 @@ class FactorGroup:
 
 
 @dataclass(frozen=True)
+class Signatures:
+    """The parent configurations of each factor of a group that the factor cannot tell apart: the same transition row
+    and absorbed reward in every class (transitions), the same rewards (reward groups). Everything a factor computes
+    per configuration except the messages from its parents (its Q, policy and message to the action) is a function
+    of the configuration's signature.
+
+    ``label`` (G, P): the signature of each kept configuration, numbered by first appearance (0 .. S_g - 1; so
+    ``label`` is ``arange(P)`` when every configuration is its own signature); ``first`` (G, S): the first
+    configuration of each signature, S = max S_g, padded with the factor's first configuration; ``count`` (G,): S_g.
+    """
+
+    label: np.ndarray
+    first: np.ndarray
+    count: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """S, the largest number of signatures of a factor of the group."""
+        return int(self.first.shape[1])
+
+
+def signatures(group: FactorGroup) -> Signatures:
+    """The configuration signatures of ``group``: configurations whose rows are equal (by value, so -0.0 and 0.0 are
+    one) share one."""
+    G, P = group.size, group.n_configs
+    rows = group.table.reshape(G, P, -1)
+    if group.kind == "transition":
+        rows = np.concatenate([rows, group.reward.reshape(G, P, -1)], axis=2)
+    labels, firsts = [], []
+    for g in range(G):
+        _, first, inverse = np.unique(rows[g], axis=0, return_index=True, return_inverse=True)
+        order = np.argsort(first)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(order.size)
+        labels.append(rank[inverse.reshape(-1)])
+        firsts.append(first[order])
+    count = np.array([f.size for f in firsts], dtype=np.int64)
+    S = int(count.max(initial=1))
+    first = np.stack([np.concatenate([f, np.full(S - f.size, f[0])]) for f in firsts]).astype(np.int64)
+    return Signatures(np.stack(labels).astype(np.int64).reshape(G, P), first.reshape(G, S), count)
+
+
+@dataclass(frozen=True)
 class _Factor:
     kind: Kind
     span: Span

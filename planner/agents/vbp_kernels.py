@@ -22,10 +22,19 @@ All messages are updated in parallel (flooding, Jacobi in time and across factor
 fixed points are those of the sequential schedule. The value is the smoothed Bethe objective (1/w)(-E + H) evaluated
 at the current pseudo-marginals (``free_energy``), exact on trees such as a one-variable MDP.
 
+Signatures. ``logQ``, ``n``, ``log q(c|p)`` and ``log m_b`` depend on a configuration p only through its signature
+s(p) (``vbp_graph.signatures``: the configurations with the same transition rows and absorbed rewards in every
+class), and ``A(p) = M(p) + log m_b(s(p))``. So the kernel computes them on the S signatures of each factor, never on
+the (C, P) grid: the configurations enter through ``M`` and ``A`` (G, T, P) and through their log-sums per signature
+``logSA(s) = LSE_{p: s(p) = s} A(p)``, and the messages to the action and the child are sums over (s, c):
+``mu(c) = tau LSE_s(logSA(s) + log q(c|s)) - n(c)``, ``F(x') = log sum_{s,c} exp(logSA + log q - log Q) P(x'|s, c)``.
+On the IPPC domains S is small (crossing_traffic_10: 2,048 configurations, 32 signatures); a group with more than
+``MAX_SIGNATURES`` keeps one signature per configuration. Everything is float64.
+
 Arrays: ``nu`` (E, K, cmax) factor-to-parent messages; ``mu[g]`` (G, T, C) factor-to-action messages of coupled
 groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (slice 0 is the observed state). The
-per-group temporaries, up to (G, T, C, P), live in work arrays that the kernel keeps across updates and decisions
-(``VBPKernel._work``): allocating them afresh cost as much as the arithmetic (page faults on every update).
+per-group temporaries of size (G, T, P) live in work arrays that the kernel keeps across updates and decisions
+(``VBPKernel._work``): allocating them afresh costs page faults on every update.
 """
 
 from __future__ import annotations
@@ -35,13 +44,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner.agents.vbp_graph import FactorGroup, VBPGraph
+from planner.agents.vbp_graph import FactorGroup, VBPGraph, signatures
 
 FLOOR = -1e3   # log of "impossible": exp(FLOOR) is 0 in float64
 TINY = 1e-300  # added before a log of a sum of exponentials that may underflow
-TINY32 = 1e-37  # the same floor for float32 arrays
-FAST_EXP_SIZE = 1 << 16  # arrays at least this large get their summed weights exponentiated in float32
 PARENT_FLOOR = -50.0  # messages from parents below this (relative weight e^-50) are raised to it
+SAFE_RANGE = 700.0  # exp(-SAFE_RANGE) is a normal float64 (> 2.2e-308): sums of such weights keep full precision
+MAX_SIGNATURES = 64  # a group whose factors have more signatures keeps one per configuration
 
 
 @dataclass
@@ -69,14 +78,14 @@ class Messages:
 
 @dataclass
 class _Local:
-    """Per-group quantities of one update, in the layout (G, T, C, P) (classes before configurations)."""
+    """Per-group quantities of one update on its signatures (S) and configurations (P)."""
 
     lam: np.ndarray                 # (G, T, d * cmax) messages from the parents (floored at PARENT_FLOOR)
-    logQ: np.ndarray                # (G, T, C, P)
-    logQ_trans: np.ndarray | None   # (G, T, C, P) the transition part of logQ (without absorbed rewards)
-    logmb: np.ndarray               # (G, T, P)
-    logqc: np.ndarray | None        # (G, T, C, P) log q(c | p)
-    AQ: np.ndarray                  # (G, T, C, P) A + log q(c | p): log pseudo-marginal q(p, c), up to a constant
+    logQ: np.ndarray                # (G, T, S, C)
+    logQ_trans: np.ndarray | None   # (G, T, S, C) the transition part of logQ (without absorbed rewards)
+    logmb: np.ndarray               # (G, T, P) log m_b of each configuration
+    logqc: np.ndarray               # (G, T, S, C) log q(c | s)
+    logSA: np.ndarray               # (G, T, S) LSE of A over each signature's configurations (-inf: padding)
     cavity: np.ndarray              # (G, T, C) the action's message to the factor, per class
     A: np.ndarray                   # (G, T, P)
     B: np.ndarray | None            # (G, T, card) backward messages into the children (transitions)
@@ -137,44 +146,74 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Layout:
-    """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
-    ``table_in32`` / ``table_out32`` their float32 copies, ``row_floor`` the smallest over (factor, p, c) of
-    ``max_x' P(x' | p, c)`` in float32 (0 for reward groups), ``potential`` (G, C, P) weighted shifted rewards
-    (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class), ``config_map``
-    (G, P, d*cmax), or (P, d*cmax) when every factor keeps the same configurations, configuration -> (slot, value),
-    and its transpose ``config_map_t``."""
+    """Arrays of one group on its S signatures (padded to the group's largest S_g) arranged for matrix products.
 
-    table_in: np.ndarray | None
-    table_in32: np.ndarray | None
-    table_out: np.ndarray | None
-    table_out32: np.ndarray | None
-    row_floor: float
+    ``rows_in`` (G, card, S*C) and ``rows_out`` (G, S*C, card): P(x' | s, c) (None for reward groups); ``potential``
+    (G, S, C) weighted shifted rewards (``has_potential``: not all 0); ``present`` (G, 1, S) false on padding;
+    ``scatter`` (P, S) or (G, P, S), one-hot configuration -> signature (``x @ scatter`` sums configurations per
+    signature), ``gather`` its transpose (``y @ gather`` reads each configuration's signature), both None when the
+    signatures are the configurations (S = P); ``segment_max``: the parent weights exp(M - max M) of the group's
+    configurations may fall below exp(-SAFE_RANGE), so the sums per signature shift by each signature's maximum,
+    found on ``order`` (G, P), each factor's configurations sorted by signature, cut at ``starts`` (G arrays of
+    S_g); ``class_map`` (N_a, G*C) flat action -> (factor, class); ``config_map`` (G, P, d*cmax), or (P, d*cmax)
+    when every factor keeps the same configurations, configuration -> (slot, value), and its transpose
+    ``config_map_t``."""
+
+    rows_in: np.ndarray | None
+    rows_out: np.ndarray | None
     potential: np.ndarray
     has_potential: bool
+    present: np.ndarray
+    scatter: np.ndarray | None
+    gather: np.ndarray | None
+    segment_max: bool
+    order: np.ndarray
+    starts: tuple[np.ndarray, ...]
     class_map: np.ndarray
     config_map: np.ndarray
     config_map_t: np.ndarray
 
+    @property
+    def n_signatures(self) -> int:
+        return int(self.present.shape[-1])
+
+
+def _shared(per_factor: np.ndarray) -> np.ndarray:
+    """``per_factor`` (G, ...) as one (...) array when every factor has the same (one 2-D product instead of G)."""
+    return np.ascontiguousarray(per_factor[0] if np.all(per_factor == per_factor[:1]) else per_factor)
+
 
 def _layout(grp: FactorGroup, weight: float) -> _Layout:
     G, P, C = grp.size, grp.n_configs, grp.n_classes
-    table_in = table_out = None
-    row_floor = 0.0
+    sig = signatures(grp)
+    label, first, count = sig.label, sig.first, sig.count
+    if sig.size > MAX_SIGNATURES:                                       # one signature per configuration
+        label = first = np.broadcast_to(np.arange(P), (G, P))
+        count = np.full(G, P)
+    S = int(first.shape[1])
+    by_factor = np.arange(G)[:, None]
+    rows_in = rows_out = None
     if grp.kind == "transition":
-        row_floor = float(grp.table.astype(np.float32).max(axis=-1).min(initial=1.0))
-        table_in = np.ascontiguousarray(grp.table.transpose(0, 3, 2, 1).reshape(G, grp.card, C * P))
-        table_out = np.ascontiguousarray(grp.table.transpose(0, 2, 1, 3).reshape(G, C * P, grp.card))
-        potential = weight * grp.reward.transpose(0, 2, 1)
+        rows = grp.table[by_factor, first]                             # (G, S, C, card)
+        rows_in = np.ascontiguousarray(rows.transpose(0, 3, 1, 2).reshape(G, grp.card, S * C))
+        rows_out = np.ascontiguousarray(rows.reshape(G, S * C, grp.card))
+        potential = weight * grp.reward[by_factor, first]
     else:
-        potential = weight * grp.table.transpose(0, 2, 1)
+        potential = weight * grp.table[by_factor, first]
+    scatter = gather = None
+    if S < P or np.any(label != np.arange(P)):
+        onehot = np.zeros((G, P, S))
+        onehot[by_factor, np.arange(P)[None, :], label] = 1.0
+        scatter = _shared(onehot)
+        gather = np.ascontiguousarray(np.swapaxes(scatter, -1, -2))
+    order = np.argsort(label, axis=1, kind="stable")
+    starts = tuple(np.flatnonzero(np.r_[True, np.diff(np.sort(row)) != 0]) for row in label)
     class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
-    config_map = grp.slot_onehot
-    if np.all(grp.configs == grp.configs[:1]):
-        config_map = config_map[0]                       # shared by the group: one 2-D product instead of G
-    return _Layout(table_in, None if table_in is None else table_in.astype(np.float32), table_out,
-                   None if table_out is None else table_out.astype(np.float32), row_floor,
-                   np.ascontiguousarray(potential), bool(np.any(potential != 0)), class_map,
-                   np.ascontiguousarray(config_map), np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
+    config_map = _shared(grp.slot_onehot)
+    return _Layout(rows_in, rows_out, np.ascontiguousarray(potential), bool(np.any(potential != 0)),
+                   (np.arange(S)[None, :] < count[:, None])[:, None, :], scatter, gather,
+                   scatter is not None and grp.degree * -PARENT_FLOOR > SAFE_RANGE, order, starts, class_map,
+                   config_map, np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
 
 
 class VBPKernel:
@@ -290,81 +329,76 @@ class VBPKernel:
         return out.reshape(-1, grp.size, grp.n_classes).transpose(1, 0, 2)
 
     def _local(self, gi: int, msg: Messages, lam: np.ndarray, tot: np.ndarray, action_tot: np.ndarray,
-               tau: float, span: _Span, keep: bool = True) -> _Local:
-        """The group's quantities on the slices of ``span``; ``keep`` False lets AQ overwrite log q(c|p) (``logqc``
-        is then None). The large arrays are the group's work arrays (``_work``): valid until the next update of the
-        group. Transitions read their children's backward messages from ``msg.B`` when it is set (the sweep
-        schedule's damped slice messages), else from ``tot``."""
+               tau: float, span: _Span) -> _Local:
+        """The group's quantities on the slices of ``span``. The (G, T, P) arrays are the group's work arrays
+        (``_work``): valid until the next update of the group. Transitions read their children's backward messages
+        from ``msg.B`` when it is set (the sweep schedule's damped slice messages), else from ``tot``."""
         grp, lay = self.graph.groups[gi], self._layouts[gi]
         K = msg.lookahead
         t0, T = span.t0, span.T
-        G, d, P, C = grp.size, grp.degree, grp.n_configs, grp.n_classes
+        G, d, P, C, S = grp.size, grp.degree, grp.n_configs, grp.n_classes, lay.n_signatures
         cmax = self.graph.cmax
         lam_g = lam[grp.edges].reshape(G, d, K, cmax)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, d * cmax)
         M = _apply(lam_g, lay.config_map_t, self._work(gi, "M", (G, T, P))) if d else np.zeros((G, T, P))
-        B = None
-        # large (G, T, C, P) arrays are processed in float32 (log potentials relative to their class maximum keep
-        # ~1e-3 absolute precision after the 1/tau scaling; float32 exp, log and sums take 2-3x less time than
-        # float64; float32 weights reach down to e^-87 of their maximum); small ones, as in the exactness tests, in
-        # float64
-        dtype = np.float32 if G * T * C * P >= FAST_EXP_SIZE else np.float64
+        B = logQ_trans = None
         if grp.kind == "transition":
+            assert lay.rows_in is not None  # transition groups have their rows
             source = tot if msg.B is None else msg.B
             B = source[grp.members, t0 + 1:t0 + T + 1, :grp.card]                               # (G, T, card)
-            table_in = lay.table_in32 if dtype == np.float32 else lay.table_in
-            assert table_in is not None  # transition groups have their tables
-            logQ_trans = self._work(gi, "Q", (G, T, C, P), dtype)
             if self.maxent:
-                np.matmul(B.astype(dtype), table_in, out=logQ_trans.reshape(G, T, C * P))
+                logQ_trans = np.matmul(B, lay.rows_in)
             else:
                 top = B.max(axis=-1, keepdims=True)
-                weights = np.exp(B - top).astype(dtype)                                          # max 1 per (g, t)
-                np.matmul(weights, table_in, out=logQ_trans.reshape(G, T, C * P))
-                # Q(p, c) >= max_x' P(x'|p, c) * min weight: the floor only binds when some weight is tiny
-                tiny = TINY32 if dtype == np.float32 else TINY
-                if 0.5 * lay.row_floor * float(weights.min(initial=1.0)) < tiny:
-                    np.maximum(logQ_trans, tiny, out=logQ_trans)
-                np.log(logQ_trans, out=logQ_trans)
-                logQ_trans += top[..., None].astype(dtype)
-            logQ = logQ_trans
-            if lay.has_potential:
-                logQ = np.add(logQ_trans, lay.potential[:, None].astype(dtype),
-                              out=self._work(gi, "logQ", (G, T, C, P), dtype))
+                logQ_trans = np.matmul(np.exp(B - top), lay.rows_in)
+                np.log(np.maximum(logQ_trans, TINY, out=logQ_trans), out=logQ_trans)
+                logQ_trans += top
+            logQ_trans = logQ_trans.reshape(G, T, S, C)
+            logQ = logQ_trans + lay.potential[:, None] if lay.has_potential else logQ_trans
         else:
-            logQ_trans = None
-            logQ = np.broadcast_to(lay.potential[:, None].astype(dtype), (G, T, C, P))
-        logmb = self._work(gi, "logmb", (G, T, P))
+            logQ = np.broadcast_to(lay.potential[:, None], (G, T, S, C))
         if grp.coupled:
             mu = msg.mu[gi]
             assert mu is not None  # coupled groups carry action messages
             cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - mu[:, span.offset:span.offset + T]
-            logqc = np.add(logQ, cavity[..., None].astype(dtype), out=self._work(gi, "Z", (G, T, C, P), dtype))
-            logqc /= tau                                                                     # Z = (logQ + n) / tau
-            top = logqc.max(axis=2, keepdims=True, out=self._work(gi, "top", (G, T, 1, P), dtype))
-            logqc -= top
-            lse_c = np.exp(logqc, out=self._work(gi, "W", (G, T, C, P), dtype)).sum(
-                axis=2, keepdims=True, out=self._work(gi, "lse_c", (G, T, 1, P), dtype))     # the class sums
-            lse = self._work(gi, "lse", (G, T, 1, P))
-            np.copyto(lse, lse_c)
-            np.log(lse, out=lse)                                                             # their log in float64
-            np.copyto(lse_c, lse)                                                            # ... and in dtype
-            logqc -= lse_c                                                                   # log q(c | p)
-            np.add(lse[:, :, 0, :], top[:, :, 0, :], out=logmb)
-            logmb *= tau
+            Z = (logQ + cavity[:, :, None, :]) / tau                                       # (G, T, S, C)
+            lse = _lse(Z, -1)
+            logqc = Z - lse[..., None]                                                     # log q(c | s)
+            logmb_s = tau * lse
         else:
-            cavity = np.zeros((G, T, 1))
-            np.copyto(logmb, logQ[:, :, 0, :])
-            logqc = np.zeros((G, T, 1, P), dtype=dtype) if keep else None
-        A = M if self.maxent else np.add(M, logmb, out=self._work(gi, "A", (G, T, P)))
-        A_c = self._work(gi, "A_c", (G, T, 1, P), dtype)
-        np.copyto(A_c, A[:, :, None, :])
-        if keep:
-            AQ = A_c + logqc
-        elif grp.coupled:
-            AQ, logqc = np.add(logqc, A_c, out=logqc), None
+            cavity = np.zeros((G, T, C))
+            logqc = np.zeros((G, T, S, C))
+            logmb_s = logQ[..., 0]
+        logSM = self._segment_lse(gi, M)                                                   # (G, T, S)
+        if lay.gather is None:
+            logmb = logmb_s
         else:
-            AQ = A_c                                                                         # log q(c | p) = 0
-        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, AQ, cavity, A, B)
+            logmb = _apply(np.ascontiguousarray(logmb_s), lay.gather, self._work(gi, "logmb", (G, T, P)))
+        if self.maxent:
+            return _Local(lam_g, logQ, logQ_trans, logmb, logqc, logSM, cavity, M, B)
+        A = np.add(M, logmb, out=self._work(gi, "A", (G, T, P)))
+        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, logSM + logmb_s, cavity, A, B)
+
+    def _segment_lse(self, gi: int, M: np.ndarray) -> np.ndarray:
+        """(G, T, S) LSE of ``M`` (G, T, P) over the configurations of each signature; -inf on padding."""
+        lay = self._layouts[gi]
+        if lay.scatter is None:
+            return M.copy()                                                 # one configuration per signature
+        G, T, P = M.shape
+        if lay.segment_max:
+            top = np.zeros((G, T, lay.n_signatures))
+            for g, (order, starts) in enumerate(zip(lay.order, lay.starts, strict=True)):
+                top[g, :, :starts.size] = np.maximum.reduceat(M[g][:, order], starts, axis=-1)
+            assert lay.gather is not None  # set together with scatter
+            shift = _apply(top, lay.gather, self._work(gi, "shift", (G, T, P)))
+        else:
+            # M - max M >= degree * PARENT_FLOOR >= -SAFE_RANGE: no weight underflows
+            top = M.max(axis=-1, keepdims=True)
+            shift = top
+        weights = np.subtract(M, shift, out=self._work(gi, "EM", (G, T, P)))
+        sums = _apply(np.exp(weights, out=weights), lay.scatter)
+        out = np.full_like(sums, -np.inf)
+        np.log(sums, out=out, where=np.broadcast_to(lay.present, sums.shape))
+        return out + top
 
     def _to_parents(self, gi: int, loc: _Local) -> np.ndarray:
         """(G, d, T, cmax) proposals of the messages to the parents, max-normalized.
@@ -390,33 +424,25 @@ class VBPKernel:
 
     @staticmethod
     def _to_action(loc: _Local, tau: float) -> np.ndarray:
-        """(G, T, C) proposals of the messages to the action, max-normalized; overwrites ``loc.AQ``.
+        """(G, T, C) proposals of the messages to the action, max-normalized.
 
-        ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``.
+        ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``, summed per signature.
         """
-        top = loc.AQ.max(axis=-1, keepdims=True)
-        shifted = np.subtract(loc.AQ, top, out=loc.AQ)
-        sums = np.exp(shifted, out=shifted).sum(axis=-1, dtype=np.float64)
-        mu = tau * (np.log(sums) + top[..., 0].astype(np.float64)) - loc.cavity
+        mu = tau * _lse(loc.logSA[..., None] + loc.logqc, 2) - loc.cavity
         return mu - mu.max(axis=-1, keepdims=True)
 
     def _to_child(self, gi: int, loc: _Local, normalized: bool) -> np.ndarray:
         """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1 (the
-        value's read-out; otherwise, in an update, ``loc.logQ_trans`` is overwritten)."""
+        value's read-out)."""
         lay = self._layouts[gi]
-        assert loc.logQ_trans is not None  # a transition group's update keeps its transition part
-        L = self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type) if normalized else loc.logQ_trans
-        if self.maxent:
-            np.copyto(L, loc.AQ)
-        else:
-            np.subtract(loc.AQ, loc.logQ_trans, out=L)                  # VBP divides by the transition part of Q
+        assert loc.logQ_trans is not None and lay.rows_out is not None  # a transition group
+        L = loc.logSA[..., None] + loc.logqc                                # log q(s, c), up to a constant
+        if not self.maxent:
+            L -= loc.logQ_trans                                             # VBP divides by the transition part of Q
         G, T = L.shape[:2]
         L = L.reshape(G, T, -1)
-        top = _lse(loc.A, -1)[..., None] if normalized else L.max(axis=-1, keepdims=True)
-        L -= top.astype(L.dtype)
-        w = np.exp(L, out=L)
-        table = lay.table_out32 if w.dtype == np.float32 else lay.table_out
-        out = np.log((w @ table).astype(np.float64) + TINY)
+        top = _lse(loc.logSA, -1)[..., None] if normalized else L.max(axis=-1, keepdims=True)
+        out = np.log(np.matmul(np.exp(L - top), lay.rows_out) + TINY)
         if normalized:
             return out
         out -= out.max(axis=-1, keepdims=True)
@@ -436,7 +462,7 @@ class VBPKernel:
             span = _span(grp, K, window)
             if span is None:
                 continue
-            loc = self._local(gi, msg, lam, tot, action_tot, tau, span, keep=False)
+            loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
             nu = self._to_parents(gi, loc).reshape(grp.size * grp.degree, span.T, -1) if grp.degree else None
             F = (self._to_child(gi, loc, normalized=False) if grp.kind == "transition" and child else None)
             mu = self._to_action(loc, tau) if grp.coupled else None
@@ -544,22 +570,21 @@ class VBPKernel:
                 continue
             t0, T = span.t0, span.T
             loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
-            assert loc.logqc is not None  # _local keeps log q(c | p) by default
-            logq_p = loc.A - _lse(loc.A, -1)[..., None]                           # (G, T, P)
-            q_p = np.exp(logq_p)
-            q_pc = q_p[:, :, None, :].astype(loc.logqc.dtype) * np.exp(loc.logqc)  # (G, T, C, P)
+            lse_A = _lse(loc.logSA, -1)[..., None]
+            logq_p = loc.A - lse_A                                              # (G, T, P)
+            q_sc = np.exp(loc.logSA - lse_A)[..., None] * np.exp(loc.logqc)   # (G, T, S, C) q(s, c)
             if not self.maxent:
-                total -= float((q_p * logq_p).sum())                            # H(p)
+                total -= float((np.exp(logq_p) * logq_p).sum())                 # H(p)
             if grp.kind == "transition":
                 if not self.maxent:
                     q_child = np.exp(self._to_child(gi, loc, normalized=True) + loc.B)
-                    total += float((q_pc * loc.logQ).sum(dtype=np.float64) - (q_child * loc.B).sum())
+                    total += float((q_sc * loc.logQ).sum() - (q_child * loc.B).sum())
                 else:
-                    total += float((q_pc * self._layouts[gi].potential[:, None]).sum(dtype=np.float64))
+                    total += float((q_sc * self._layouts[gi].potential[:, None]).sum())
             else:
-                total += float((q_pc * loc.logQ).sum(dtype=np.float64))
+                total += float((q_sc * loc.logQ).sum())
             if grp.coupled:
-                total += tau * self._policy_entropy(grp, q_pc, loc.logqc, action_tot[t0:t0 + T], tau)
+                total += tau * self._policy_entropy(grp, q_sc, loc.logqc, action_tot[t0:t0 + T], tau)
         if not self.maxent:
             b = msg.F + tot
             b = b - _lse(b, -1)[..., None]
@@ -568,16 +593,17 @@ class VBPKernel:
         total += tau * float(((1 - self.graph.coupled_count(K)) * self._action_entropy(action_tot, tau)).sum())
         return total
 
-    def _policy_entropy(self, grp: FactorGroup, q_pc: np.ndarray, logqc: np.ndarray, action_tot: np.ndarray,
+    def _policy_entropy(self, grp: FactorGroup, q_sc: np.ndarray, logqc: np.ndarray, action_tot: np.ndarray,
                         tau: float) -> float:
-        """sum over factors and slices of H(a | p) over flat actions: H(c | p) + sum_c q(c) H(a | c)."""
+        """sum over factors and slices of H(a | p) over flat actions: H(c | p) + sum_c q(c) H(a | c), from q(s, c)
+        and log q(c | s) (G, T, S, C)."""
         s = (action_tot - action_tot.max(axis=-1, keepdims=True)) / tau
         e = np.exp(s)
         s1 = np.einsum("ta,gac->gtc", e, grp.action_onehot)
         s2 = np.einsum("ta,gac->gtc", e * s, grp.action_onehot)
         within = np.where(s1 > 0, np.log(np.maximum(s1, TINY)) - s2 / np.maximum(s1, TINY), 0.0)
-        q_c = q_pc.sum(axis=-1, dtype=np.float64)
-        return float(-(q_pc * logqc).sum(dtype=np.float64) + (q_c * within).sum(dtype=np.float64))
+        q_c = q_sc.sum(axis=2)
+        return float(-(q_sc * logqc).sum() + (q_c * within).sum())
 
     @staticmethod
     def _action_entropy(action_tot: np.ndarray, tau: float) -> np.ndarray:

@@ -254,11 +254,11 @@ def test_warm_start_reaches_the_same_exact_decisions() -> None:
 
 
 @pytest.mark.parametrize("mode", ["vbp", "maxent"])
-@pytest.mark.parametrize("fast_size", [1, 1 << 16])
-def test_reused_work_arrays_change_no_decision(mode: str, fast_size: int, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("max_signatures", [0, vbp_kernels.MAX_SIGNATURES])
+def test_reused_work_arrays_change_no_decision(mode: str, max_signatures: int, monkeypatch: pytest.MonkeyPatch) -> None:
     """One agent deciding with lookaheads that shrink and grow again (its kernel reuses its work arrays) decides
-    exactly as a fresh agent per decision; ``fast_size`` 1 sends every group through the float32 path."""
-    monkeypatch.setattr(vbp_kernels, "FAST_EXP_SIZE", fast_size)
+    exactly as a fresh agent per decision; ``max_signatures`` 0 gives every configuration its own signature."""
+    monkeypatch.setattr(vbp_kernels, "MAX_SIGNATURES", max_signatures)
     rng = np.random.default_rng(10)
     mdp = random_factored_mdp(rng, cardinality=(3, 2, 2, 2), n_actions=4, max_parents=3, horizon=12)
     reused = VBPAgent(mdp, mode=mode, lookahead=5)
@@ -267,32 +267,6 @@ def test_reused_work_arrays_change_no_decision(mode: str, fast_size: int, monkey
         fresh = VBPAgent(mdp, mode=mode, lookahead=5)
         assert reused.act(state, steps_left) == fresh.act(state, steps_left)
         assert reused.last.value == fresh.last.value
-
-
-@pytest.mark.parametrize("fast_size", [1, 1 << 16])
-def test_skipping_the_q_floor_is_exact(fast_size: int, monkeypatch: pytest.MonkeyPatch) -> None:
-    """log Q = log E[exp B] is floored only when some weight exp(B - max B) could reach the floor; a kernel that
-    always floors computes the same log Q, with message gaps too small and large enough to underflow."""
-    monkeypatch.setattr(vbp_kernels, "FAST_EXP_SIZE", fast_size)
-    rng = np.random.default_rng(11)
-    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, deterministic=True)
-    graph = VBPGraph(mdp, use_invariants=False)
-    skipping = vbp_kernels.VBPKernel(graph, 0.3, maxent=False)
-    flooring = vbp_kernels.VBPKernel(graph, 0.3, maxent=False)
-    flooring._layouts = [dataclasses.replace(lay, row_floor=0.0) for lay in flooring._layouts]
-    for gap in (1.0, 1e3):
-        msg = skipping.initial(mdp.init_state, 4)
-        msg.nu = -gap * rng.random(msg.nu.shape)
-        logq = []
-        for kernel in (skipping, flooring):
-            tot = kernel._totals(msg.nu)
-            lam, action_tot = kernel._parent_messages(msg, tot), kernel._action_totals(msg.mu, 4)
-            logq.append([kernel._local(gi, msg, lam, tot, action_tot, 0.5,
-                                      vbp_kernels._span(grp, 4, None)).logQ_trans.copy()
-                         for gi, grp in enumerate(graph.groups) if grp.kind == "transition"])
-        for a, b in zip(*logq, strict=True):
-            np.testing.assert_array_equal(a, b)
-        assert (min(a.min() for a in logq[0]) < -80) == (gap > 1)         # the floor bound for the large gap
 
 
 def test_lookahead_one_picks_best_immediate_reward() -> None:

@@ -1,7 +1,8 @@
 """VBP with a leaf value (``planner.agents.leaf``): without one (``leaf=none``, the default) every decision and every
-message is bitwise what it was before leaves existed (``tests/data/vbp_decisions/decisions.json``, recorded by this
-module's ``__main__`` from the code before the change); with one, the value of the steps after the window changes
-the decision where it should.
+message is bitwise as recorded (``tests/data/vbp_decisions/decisions.json``, recorded by this module's ``__main__``
+from the code before leaves existed; re-recorded for the signature kernel, whose float64 arithmetic changes the
+messages' last bits: the same actions and iterations, values within 1.3e-13 relative of the first recording); with
+one, the value of the steps after the window changes the decision where it should.
 
 Regenerate the recording only when VBP's behaviour is meant to change: ``python -m tests.agents.test_vbp_leaf``.
 """
