@@ -1,5 +1,5 @@
-"""Do two versions of an agent (vilp, exact) decide alike? Same states, same order, same seeds; compare actions and
-values.
+"""Do two versions of an agent (vilp, exact, vbp) decide alike? Same states, same order, same seeds; compare actions
+and values.
 
 Three steps, so that each version runs in its own interpreter (``PYTHONPATH`` pointing at a checkout of the other
 version) on exactly the same input:
@@ -17,6 +17,12 @@ trajectory, reset with its seed, decides on its states in order (warm starts as 
 action, the value the agent reports for it, solves and process CPU seconds (resumable). ``compare``: identical
 actions, largest value difference, and for every differing action whether it is a tie: both actions' values (vilp:
 LP values with every first action solved, no pruning; exact: Q-values) within ``TIE_TOL`` (relative) of the best.
+VBP has no per-action values to recompute: ``decide`` records its action scores Tot(a_0) / eps (what it takes the
+argmax of), and ``compare`` prints, for a differing action, each version's margin between the two actions (relative
+to the best score): 0 up to ``Agent.break_tie``'s 1e-9 is a tie, broken by the seeded generator.
+
+    python bench/decision_equivalence.py trajectories --agent vbp --own all:1,5,10 --lookaheads 9 --steps 4 \
+        --out traj.jsonl
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from planner.simulator import Simulator  # noqa: E402
 from common import instance_names  # noqa: E402
 
 TIE_TOL = 1e-6
+VBP_TIE_TOL = 1e-9  # Agent.break_tie's tolerance
 
 
 def stored_trajectories(db: Path, agent: str, episodes: int) -> list[dict[str, Any]]:
@@ -115,13 +122,30 @@ def decide(trajectories: Path, out: Path) -> None:
         for t, text in enumerate(traj["states"]):
             begin = time.process_time()
             action = agent.act(decode_state(text), mdp.horizon - t)
-            rows.append({"action": action, "value": agent.last.value, "cpu": time.process_time() - begin,
-                         "solves": agent.last.extra.get("solves", 0)})
+            cpu = time.process_time() - begin
+            row = {"action": action, "value": agent.last.value, "cpu": cpu, "solves": agent.last.extra.get("solves", 0)}
+            if traj["agent"] == "vbp":
+                row["scores"] = vbp_scores(agent)
+            rows.append(row)
         with out.open("a") as fh:
             fh.write(json.dumps({"id": traj["id"], "decisions": rows}) + "\n")
         cpu = [r["cpu"] for r in rows]
         print(f"{traj['id']:48} {len(rows):3d} decisions, median CPU {statistics.median(cpu):.3f} s, "
               f"max {max(cpu):.3f} s", flush=True)
+
+
+def vbp_scores(agent: Any) -> list[float]:
+    """(N_a,) the scores a VBP agent took the argmax of at its last decision: Tot(a_0) / eps."""
+    scores = agent.kernel.action_scores(agent._previous) / agent.last.extra["eps"]
+    return [float(x) for x in scores]
+
+
+def vbp_margins(old: dict[str, Any], new: dict[str, Any]) -> tuple[float, float]:
+    """Each version's margin, relative to its best score, of its own action over the other's (>= 0)."""
+    a, b = old["action"], new["action"]
+    so, sn = np.asarray(old["scores"]), np.asarray(new["scores"])
+    return (float(so[a] - so[b]) / max(1.0, float(np.abs(so).max())),
+            float(sn[b] - sn[a]) / max(1.0, float(np.abs(sn).max())))
 
 
 def is_tie(mdp: Any, agent_name: str, options: dict[str, Any], state: np.ndarray, steps_left: int, a: int,
@@ -149,7 +173,8 @@ def compare(trajectories: Path, old: Path, new: Path) -> int:
     worst_value = 0.0
     cpu_old: dict[str, list[float]] = {}
     cpu_new: dict[str, list[float]] = {}
-    problems = []
+    problems: list[str] = []
+    ties_seen: list[str] = []
     for i in common:
         traj = trajs[i]
         mdp = None
@@ -164,15 +189,24 @@ def compare(trajectories: Path, old: Path, new: Path) -> int:
                 if o["value"] is not None and n["value"] is not None:
                     worst_value = max(worst_value, abs(o["value"] - n["value"]) / max(1.0, abs(o["value"])))
                 continue
+            if traj["agent"] == "vbp":
+                m_old, m_new = vbp_margins(o, n)
+                tie = max(m_old, m_new) <= VBP_TIE_TOL
+                ties += int(tie)
+                (ties_seen if tie else problems).append(
+                    f"{i} step {t}: old {o['action']} new {n['action']}, margins old {m_old:.3g} new {m_new:.3g}")
+                continue
             mdp = mdp or catalog.load(traj["instance"])
             tie, gap = is_tie(mdp, traj["agent"], traj["options"], decode_state(traj["states"][t]), mdp.horizon - t,
                               o["action"], n["action"])
             ties += int(tie)
             if not tie:
                 problems.append(f"{i} step {t}: old {o['action']} new {n['action']}, LP gap {gap:.3g}")
-    print(f"{len(common)} trajectories, {total} decisions: {same} identical actions, {ties} differ within an LP tie "
+    print(f"{len(common)} trajectories, {total} decisions: {same} identical actions, {ties} differ within a tie "
           f"(TIE_TOL {TIE_TOL}), {len(problems)} differ otherwise; largest relative value difference on identical "
           f"actions {worst_value:.2e}; old version = stored action on {stored_same}")
+    for line in ties_seen:
+        print("  TIE:", line)
     for line in problems:
         print("  DIFFERENT:", line)
     print(f"\n{'agent instance@K':46} {'decisions':>9} {'old median':>10} {'new median':>10} {'old max':>8} "
@@ -189,7 +223,7 @@ def main() -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("trajectories")
     p.add_argument("--db", type=Path, help="a results store (.sqlite or .sqlite.gz)")
-    p.add_argument("--agent", default="vilp", choices=("vilp", "exact"))
+    p.add_argument("--agent", default="vilp", choices=("vilp", "exact", "vbp"))
     p.add_argument("--episodes", type=int, default=10, help="stored episodes per run and instance")
     p.add_argument("--own", help="instance spec for the agent's own episodes (e.g. all:5,10)")
     p.add_argument("--lookaheads", default="9")
