@@ -31,6 +31,15 @@ the (C, P) grid: the configurations enter through ``M`` and ``A`` (G, T, P) and 
 On the IPPC domains S is small (crossing_traffic_10: 2,048 configurations, 32 signatures); a group with more than
 ``MAX_SIGNATURES`` keeps one signature per configuration. Everything is float64.
 
+No exponential over the configurations: the parent messages are max-normalized and floored (``lambda`` in
+[PARENT_FLOOR, 0]), so the parent weights ``exp(M(p)) = prod_k exp(lambda_k(p_k))`` lie in [e^(d PARENT_FLOOR), 1]
+and, when every configuration is kept, are an outer product of d small vectors (as ``M`` is an outer sum).
+``logSA(s) = log m_b(s) + log sum_{p in s} exp(M(p))``, and the message to the parents sums ``exp(A(p) - top) =
+exp(M(p)) exp(log m_b(s(p)) - top)`` with ``top = max_s logSA(s)`` (between max A and max A + log P). With more
+than SAFE_RANGE / -PARENT_FLOOR = 14 parents the weights may leave the normal float64 range: the group then checks
+that every signature's sum is at least exp(-CHECK_RANGE) and otherwise recomputes the update from ``M`` with a
+maximum per signature.
+
 Arrays: ``nu`` (E, K, cmax) factor-to-parent messages; ``mu[g]`` (G, T, C) factor-to-action messages of coupled
 groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (slice 0 is the observed state). The
 per-group temporaries of size (G, T, P) live in work arrays that the kernel keeps across updates and decisions
@@ -50,6 +59,7 @@ FLOOR = -1e3   # log of "impossible": exp(FLOOR) is 0 in float64
 TINY = 1e-300  # added before a log of a sum of exponentials that may underflow
 PARENT_FLOOR = -50.0  # messages from parents below this (relative weight e^-50) are raised to it
 SAFE_RANGE = 700.0  # exp(-SAFE_RANGE) is a normal float64 (> 2.2e-308): sums of such weights keep full precision
+CHECK_RANGE = 350.0  # parent weights that may leave the normal range: exact again unless a signature's sum is below
 MAX_SIGNATURES = 64  # a group whose factors have more signatures keeps one per configuration
 
 
@@ -83,12 +93,13 @@ class _Local:
     lam: np.ndarray                 # (G, T, d * cmax) messages from the parents (floored at PARENT_FLOOR)
     logQ: np.ndarray                # (G, T, S, C)
     logQ_trans: np.ndarray | None   # (G, T, S, C) the transition part of logQ (without absorbed rewards)
-    logmb: np.ndarray               # (G, T, P) log m_b of each configuration
+    logmb: np.ndarray               # (G, T, S) log m_b of each signature
     logqc: np.ndarray               # (G, T, S, C) log q(c | s)
     logSA: np.ndarray               # (G, T, S) LSE of A over each signature's configurations (-inf: padding)
     cavity: np.ndarray              # (G, T, C) the action's message to the factor, per class
-    A: np.ndarray                   # (G, T, P)
     B: np.ndarray | None            # (G, T, card) backward messages into the children (transitions)
+    M: np.ndarray | None            # (G, T, P) M, when computed (one signature per configuration, or exactly)
+    EM: np.ndarray | None           # (G, T, P) exp(M), in the normal range (signatures' sums, no M)
 
 
 @dataclass(frozen=True)
@@ -151,13 +162,14 @@ class _Layout:
     ``rows_in`` (G, card, S*C) and ``rows_out`` (G, S*C, card): P(x' | s, c) (None for reward groups); ``potential``
     (G, S, C) weighted shifted rewards (``has_potential``: not all 0); ``present`` (G, 1, S) false on padding;
     ``scatter`` (P, S) or (G, P, S), one-hot configuration -> signature (``x @ scatter`` sums configurations per
-    signature), ``gather`` its transpose (``y @ gather`` reads each configuration's signature), both None when the
-    signatures are the configurations (S = P); ``segment_max``: the parent weights exp(M - max M) of the group's
-    configurations may fall below exp(-SAFE_RANGE), so the sums per signature shift by each signature's maximum,
-    found on ``order`` (G, P), each factor's configurations sorted by signature, cut at ``starts`` (G arrays of
-    S_g); ``class_map`` (N_a, G*C) flat action -> (factor, class); ``config_map`` (G, P, d*cmax), or (P, d*cmax)
-    when every factor keeps the same configurations, configuration -> (slot, value), and its transpose
-    ``config_map_t``."""
+    signature), None when the signatures are the configurations (S = P); ``label`` (P,) or (G, P) the signature of
+    each configuration; ``grid``: every factor keeps every configuration (C order), so that ``M`` and ``exp(M)`` are
+    outer sums and products of the parent messages; ``checked``: the parent weights exp(M) >= exp(d *
+    PARENT_FLOOR) may leave the normal range (d * -PARENT_FLOOR > SAFE_RANGE), so the signatures' sums are checked
+    and recomputed exactly, each shifted by its signature's maximum (found on ``order`` (G, P), each factor's
+    configurations sorted by signature, cut at ``starts``, G arrays of S_g), when one is below exp(-CHECK_RANGE);
+    ``class_map`` (N_a, G*C) flat action -> (factor, class); ``config_map`` (G, P, d*cmax), or (P, d*cmax) when every
+    factor keeps the same configurations, configuration -> (slot, value), and its transpose ``config_map_t``."""
 
     rows_in: np.ndarray | None
     rows_out: np.ndarray | None
@@ -165,8 +177,9 @@ class _Layout:
     has_potential: bool
     present: np.ndarray
     scatter: np.ndarray | None
-    gather: np.ndarray | None
-    segment_max: bool
+    label: np.ndarray
+    grid: bool
+    checked: bool
     order: np.ndarray
     starts: tuple[np.ndarray, ...]
     class_map: np.ndarray
@@ -200,20 +213,43 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
         potential = weight * grp.reward[by_factor, first]
     else:
         potential = weight * grp.table[by_factor, first]
-    scatter = gather = None
+    scatter = None
     if S < P or np.any(label != np.arange(P)):
         onehot = np.zeros((G, P, S))
         onehot[by_factor, np.arange(P)[None, :], label] = 1.0
         scatter = _shared(onehot)
-        gather = np.ascontiguousarray(np.swapaxes(scatter, -1, -2))
     order = np.argsort(label, axis=1, kind="stable")
     starts = tuple(np.flatnonzero(np.r_[True, np.diff(np.sort(row)) != 0]) for row in label)
     class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
     config_map = _shared(grp.slot_onehot)
+    grid = P == math.prod(grp.parent_cards) and bool(np.all(grp.configs == np.arange(P)))
     return _Layout(rows_in, rows_out, np.ascontiguousarray(potential), bool(np.any(potential != 0)),
-                   (np.arange(S)[None, :] < count[:, None])[:, None, :], scatter, gather,
-                   scatter is not None and grp.degree * -PARENT_FLOOR > SAFE_RANGE, order, starts, class_map,
-                   config_map, np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
+                   (np.arange(S)[None, :] < count[:, None])[:, None, :], scatter, _shared(np.asarray(label)), grid,
+                   grp.degree * -PARENT_FLOOR > SAFE_RANGE, order, starts, class_map, config_map,
+                   np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
+
+
+def _outer(factors: list[np.ndarray], op: np.ufunc, out: np.ndarray) -> np.ndarray:
+    """``op`` (add or multiply) of one value of each of the d ``factors`` (N, c_k), for every configuration in C
+    order, into ``out`` (N, prod c_k). Built from the last parent on, so that the long axis is the inner loop."""
+    if len(factors) == 1:
+        np.copyto(out, factors[0])
+        return out
+    acc = factors[-1]
+    for f in factors[-2:0:-1]:
+        acc = op(f[:, :, None], acc[:, None, :]).reshape(acc.shape[0], -1)
+    first = factors[0]
+    op(first[:, :, None], acc[:, None, :], out=out.reshape(acc.shape[0], first.shape[1], acc.shape[1]))
+    return out
+
+
+def _take(values: np.ndarray, label: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``values`` (G, T, S) of each configuration's signature (``label`` (P,) or (G, P)) into ``out`` (G, T, P)."""
+    if label.ndim == 1:
+        return np.take(values, label, axis=-1, out=out)
+    for g in range(label.shape[0]):
+        np.take(values[g], label[g], axis=-1, out=out[g])
+    return out
 
 
 class VBPKernel:
@@ -336,10 +372,9 @@ class VBPKernel:
         grp, lay = self.graph.groups[gi], self._layouts[gi]
         K = msg.lookahead
         t0, T = span.t0, span.T
-        G, d, P, C, S = grp.size, grp.degree, grp.n_configs, grp.n_classes, lay.n_signatures
+        G, d, C, S = grp.size, grp.degree, grp.n_classes, lay.n_signatures
         cmax = self.graph.cmax
         lam_g = lam[grp.edges].reshape(G, d, K, cmax)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, d * cmax)
-        M = _apply(lam_g, lay.config_map_t, self._work(gi, "M", (G, T, P))) if d else np.zeros((G, T, P))
         B = logQ_trans = None
         if grp.kind == "transition":
             assert lay.rows_in is not None  # transition groups have their rows
@@ -368,37 +403,80 @@ class VBPKernel:
             cavity = np.zeros((G, T, C))
             logqc = np.zeros((G, T, S, C))
             logmb_s = logQ[..., 0]
-        logSM = self._segment_lse(gi, M)                                                   # (G, T, S)
-        if lay.gather is None:
-            logmb = logmb_s
+        M = EM = None
+        if lay.scatter is None:                                             # one configuration per signature
+            logSM = M = self._parent_sum(gi, lam_g)
         else:
-            logmb = _apply(np.ascontiguousarray(logmb_s), lay.gather, self._work(gi, "logmb", (G, T, P)))
-        if self.maxent:
-            return _Local(lam_g, logQ, logQ_trans, logmb, logqc, logSM, cavity, M, B)
-        A = np.add(M, logmb, out=self._work(gi, "A", (G, T, P)))
-        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, logSM + logmb_s, cavity, A, B)
+            EM = self._parent_weights(gi, lam_g)
+            sums = _apply(EM, lay.scatter)                                                 # (G, T, S)
+            present = np.broadcast_to(lay.present, sums.shape)
+            if lay.checked and float(sums.min(where=present, initial=np.inf)) < math.exp(-CHECK_RANGE):
+                EM, M = None, self._parent_sum(gi, lam_g)
+                logSM = self._segment_lse(gi, M)
+            else:
+                logSM = np.full_like(sums, -np.inf)
+                np.log(sums, out=logSM, where=present)
+        logSA = logSM if self.maxent else logSM + logmb_s
+        return _Local(lam_g, logQ, logQ_trans, logmb_s, logqc, logSA, cavity, B, M, EM)
+
+    def _parent_sum(self, gi: int, lam_g: np.ndarray) -> np.ndarray:
+        """(G, T, P) M, the sum of the messages from the parents (``lam_g`` (G, T, d*cmax)) of each configuration."""
+        grp, lay = self.graph.groups[gi], self._layouts[gi]
+        G, T = lam_g.shape[:2]
+        out = self._work(gi, "M", (G, T, grp.n_configs))
+        if not grp.degree:
+            out[...] = 0.0
+        elif lay.grid:
+            per_slot = lam_g.reshape(G * T, grp.degree, -1)
+            _outer([per_slot[:, k, :c] for k, c in enumerate(grp.parent_cards)], np.add, out.reshape(G * T, -1))
+        else:
+            _apply(lam_g, lay.config_map_t, out)
+        return out
+
+    def _parent_weights(self, gi: int, lam_g: np.ndarray) -> np.ndarray:
+        """(G, T, P) exp(M) of each configuration: products of the parents' exp(lambda), each in [e^PARENT_FLOOR, 1],
+        so no shift (M <= 0, and the largest M is 0 when every configuration is kept)."""
+        grp, lay = self.graph.groups[gi], self._layouts[gi]
+        G, T = lam_g.shape[:2]
+        out = self._work(gi, "EM", (G, T, grp.n_configs))
+        if not grp.degree:
+            out[...] = 1.0
+        elif lay.grid:
+            per_slot = np.exp(lam_g).reshape(G * T, grp.degree, -1)
+            _outer([per_slot[:, k, :c] for k, c in enumerate(grp.parent_cards)], np.multiply,
+                   out.reshape(G * T, -1))
+        else:
+            np.exp(_apply(lam_g, lay.config_map_t, out), out=out)
+        return out
 
     def _segment_lse(self, gi: int, M: np.ndarray) -> np.ndarray:
-        """(G, T, S) LSE of ``M`` (G, T, P) over the configurations of each signature; -inf on padding."""
+        """(G, T, S) LSE of ``M`` (G, T, P) over the configurations of each signature, each shifted by its
+        signature's maximum; -inf on padding."""
         lay = self._layouts[gi]
-        if lay.scatter is None:
-            return M.copy()                                                 # one configuration per signature
+        assert lay.scatter is not None  # signatures that group configurations
         G, T, P = M.shape
-        if lay.segment_max:
-            top = np.zeros((G, T, lay.n_signatures))
-            for g, (order, starts) in enumerate(zip(lay.order, lay.starts, strict=True)):
-                top[g, :, :starts.size] = np.maximum.reduceat(M[g][:, order], starts, axis=-1)
-            assert lay.gather is not None  # set together with scatter
-            shift = _apply(top, lay.gather, self._work(gi, "shift", (G, T, P)))
-        else:
-            # M - max M >= degree * PARENT_FLOOR >= -SAFE_RANGE: no weight underflows
-            top = M.max(axis=-1, keepdims=True)
-            shift = top
-        weights = np.subtract(M, shift, out=self._work(gi, "EM", (G, T, P)))
+        top = np.zeros((G, T, lay.n_signatures))
+        for g, (order, starts) in enumerate(zip(lay.order, lay.starts, strict=True)):
+            top[g, :, :starts.size] = np.maximum.reduceat(M[g][:, order], starts, axis=-1)
+        weights = np.subtract(M, _take(top, lay.label, self._work(gi, "shift", (G, T, P))),
+                              out=self._work(gi, "W", (G, T, P)))
         sums = _apply(np.exp(weights, out=weights), lay.scatter)
         out = np.full_like(sums, -np.inf)
         np.log(sums, out=out, where=np.broadcast_to(lay.present, sums.shape))
         return out + top
+
+    def _config_logmb(self, gi: int, loc: _Local) -> np.ndarray:
+        """(G, T, P) log m_b of each configuration."""
+        lay = self._layouts[gi]
+        if lay.scatter is None:
+            return loc.logmb
+        G, T = loc.logmb.shape[:2]
+        return _take(loc.logmb, lay.label, self._work(gi, "logmb", (G, T, self.graph.groups[gi].n_configs)))
+
+    def _config_log_marginal(self, gi: int, loc: _Local) -> np.ndarray:
+        """(G, T, P) A = M + log m_b (VBP) or M (MaxEnt) of each configuration."""
+        M = loc.M if loc.M is not None else self._parent_sum(gi, loc.lam)
+        return M if self.maxent else M + self._config_logmb(gi, loc)
 
     def _to_parents(self, gi: int, loc: _Local) -> np.ndarray:
         """(G, d, T, cmax) proposals of the messages to the parents, max-normalized.
@@ -407,17 +485,29 @@ class VBPKernel:
         entered A). MaxEnt: E[log m_b | p_k = v] under the product of the forward marginals.
         """
         grp, lay = self.graph.groups[gi], self._layouts[gi]
-        G, T, P = loc.A.shape
-        d = grp.degree
+        G, T = loc.lam.shape[:2]
+        P, d = grp.n_configs, grp.degree
         weights = self._work(gi, "E", (G, T, P))
         if self.maxent:
-            np.exp(loc.A, out=weights)
-            sums = _apply(np.multiply(weights, loc.logmb, out=weights), lay.config_map)         # (G, T, d*cmax)
+            # weights exp(M) log m_b
+            if loc.EM is None:
+                assert loc.M is not None  # computed when EM is not
+                np.exp(loc.M, out=weights)
+            else:
+                np.copyto(weights, loc.EM)
+            sums = _apply(np.multiply(weights, self._config_logmb(gi, loc), out=weights), lay.config_map)
             out = sums * np.exp(-loc.lam)
         else:
-            top = loc.A.max(axis=-1, keepdims=True)
-            np.exp(np.subtract(loc.A, top, out=weights), out=weights)
-            sums = _apply(weights, lay.config_map)
+            # weights exp(A - top): top = max A from M, or top = max_s logSA (in [max A, max A + log P]) from the
+            # normal-range exp(M) times exp(log m_b - top) per signature
+            if loc.EM is None:
+                A = self._config_log_marginal(gi, loc)
+                top = A.max(axis=-1, keepdims=True)
+                np.exp(np.subtract(A, top, out=weights), out=weights)
+            else:
+                top = loc.logSA.max(axis=-1, keepdims=True)
+                np.multiply(loc.EM, _take(np.exp(loc.logmb - top), lay.label, weights), out=weights)
+            sums = _apply(weights, lay.config_map)                                              # (G, T, d*cmax)
             out = np.log(sums + TINY) + top - loc.lam
         out = out.reshape(G, T, d, self.graph.cmax).transpose(0, 2, 1, 3)
         return out - out.max(axis=-1, keepdims=True)
@@ -571,7 +661,7 @@ class VBPKernel:
             t0, T = span.t0, span.T
             loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
             lse_A = _lse(loc.logSA, -1)[..., None]
-            logq_p = loc.A - lse_A                                              # (G, T, P)
+            logq_p = self._config_log_marginal(gi, loc) - lse_A                 # (G, T, P)
             q_sc = np.exp(loc.logSA - lse_A)[..., None] * np.exp(loc.logqc)   # (G, T, S, C) q(s, c)
             if not self.maxent:
                 total -= float((np.exp(logq_p) * logq_p).sum())                 # H(p)

@@ -72,21 +72,39 @@ def _run(instance: str, options: dict[str, Any], decisions: int) -> tuple[list[t
     return out, messages, agent
 
 
+# the kernel's paths for signatures that group configurations: exp(M) in the normal range (the default on these
+# instances); checked sums that pass (SAFE_RANGE 0: every group with parents checks); checked sums that fail, so
+# that every update is recomputed with M and a maximum per signature (CHECK_RANGE -700: no sum is above e^700)
+NORMAL: dict[str, float] = {}
+CHECKED = {"SAFE_RANGE": 0.0}
+RECOMPUTED = {"SAFE_RANGE": 0.0, "CHECK_RANGE": -700.0}
 CASES = [
-    ("sysadmin_inst_mdp__1", {}),
-    ("sysadmin_inst_mdp__1", {"mode": "maxent"}),
-    ("crossing_traffic_inst_mdp__1", {"warm_start": True}),
-    ("crossing_traffic_inst_mdp__1", {"mode": "maxent"}),
-    ("game_of_life_inst_mdp__1", {"preset": "paper", "iterations": 15}),
-    ("elevators_inst_mdp__1", {}),
-    ("elevators_inst_mdp__1", {"invariants": True}),
+    ("sysadmin_inst_mdp__1", {}, NORMAL),
+    ("sysadmin_inst_mdp__1", {}, RECOMPUTED),
+    ("sysadmin_inst_mdp__1", {"mode": "maxent"}, NORMAL),
+    ("crossing_traffic_inst_mdp__1", {"warm_start": True}, NORMAL),
+    ("crossing_traffic_inst_mdp__1", {}, CHECKED),
+    ("crossing_traffic_inst_mdp__1", {"mode": "maxent"}, NORMAL),
+    ("crossing_traffic_inst_mdp__1", {"mode": "maxent"}, RECOMPUTED),
+    ("game_of_life_inst_mdp__1", {"preset": "paper", "iterations": 15}, NORMAL),
+    ("elevators_inst_mdp__1", {}, NORMAL),
+    ("elevators_inst_mdp__1", {"invariants": True}, NORMAL),
+    ("elevators_inst_mdp__1", {"invariants": True}, RECOMPUTED),
 ]
 
 
-@pytest.mark.parametrize(("instance", "options"), CASES, ids=[f"{c[0]}-{c[1]}" for c in CASES])
+@pytest.mark.parametrize(("instance", "options", "constants"), CASES, ids=[f"{c[0]}-{c[1]}-{c[2]}" for c in CASES])
 def test_signature_kernel_decides_as_the_per_configuration_kernel(instance: str, options: dict[str, Any],
+                                                                  constants: dict[str, float],
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    for name, value in constants.items():
+        monkeypatch.setattr(vbp_kernels, name, value)
+    recomputed: list[int] = []
+    segment_lse = vbp_kernels.VBPKernel._segment_lse
+    monkeypatch.setattr(vbp_kernels.VBPKernel, "_segment_lse",
+                        lambda kernel, gi, M: recomputed.append(gi) or segment_lse(kernel, gi, M))
     decided, messages, agent = _run(instance, options, 3)
+    assert bool(recomputed) == (constants is RECOMPUTED)
     layouts = agent.kernel._layouts
     assert any(lay.n_signatures < grp.n_configs for grp, lay in zip(agent.graph.groups, layouts, strict=True))
     monkeypatch.setattr(vbp_kernels, "MAX_SIGNATURES", 0)                      # every configuration its own
