@@ -51,10 +51,10 @@ reference on 2 of 7 game_of_life_5 decisions (7 of 7 now, and 4 of 4 on sysadmin
 twice as much and were not better on any of the six instances. ``min_eps`` 0.1 is clearly worse than 0.01; the warm
 start did not save iterations (the flooding schedule rarely meets ``tol`` either way) and chose worse in 3 of 4
 instances, so it is off. ``invariants`` restricts every factor's parent configurations to the MDP's exactly-one / at-
-most-one groups: 8-30x faster on crossing_traffic, elevators and skill_teaching 10, but the hard constraint between
-variables that the (relaxed, per-factor) policy drives sends consistency penalties backwards as if they were values,
-and returns collapse (10 episodes, skill_teaching_1: -94 instead of 70; elevators_1: -67 instead of -48), so it is
-off.
+most-one groups: 8-30x faster on crossing_traffic, elevators and skill_teaching 10 (measured with the earlier
+per-configuration kernel), but the hard constraint between variables that the (relaxed, per-factor) policy drives
+sends consistency penalties backwards as if they were values, and returns collapse (10 episodes, skill_teaching_1:
+-94 instead of 70; elevators_1: -67 instead of -48), so it is off.
 
 Run with ``OPENBLAS_NUM_THREADS=1`` on a shared machine: the small matrix products here lose 10x to BLAS threads
 fighting over busy cores.
