@@ -61,6 +61,8 @@ PARENT_FLOOR = -50.0  # messages from parents below this (relative weight e^-50)
 SAFE_RANGE = 700.0  # exp(-SAFE_RANGE) is a normal float64 (> 2.2e-308): sums of such weights keep full precision
 CHECK_RANGE = 350.0  # parent weights that may leave the normal range: exact again unless a signature's sum is below
 MAX_SIGNATURES = 64  # a group whose factors have more signatures keeps one per configuration
+# ... and so does a group with more than half as many signatures as configurations (little to save, and the
+# signature sums and look-ups cost more numpy calls)
 
 
 @dataclass
@@ -162,14 +164,15 @@ class _Layout:
     ``rows_in`` (G, card, S*C) and ``rows_out`` (G, S*C, card): P(x' | s, c) (None for reward groups); ``potential``
     (G, S, C) weighted shifted rewards (``has_potential``: not all 0); ``present`` (G, 1, S) false on padding;
     ``scatter`` (P, S) or (G, P, S), one-hot configuration -> signature (``x @ scatter`` sums configurations per
-    signature), None when the signatures are the configurations (S = P); ``label`` (P,) or (G, P) the signature of
-    each configuration; ``grid``: every factor keeps every configuration (C order), so that ``M`` and ``exp(M)`` are
-    outer sums and products of the parent messages; ``checked``: the parent weights exp(M) >= exp(d *
-    PARENT_FLOOR) may leave the normal range (d * -PARENT_FLOOR > SAFE_RANGE), so the signatures' sums are checked
-    and recomputed exactly, each shifted by its signature's maximum (found on ``order`` (G, P), each factor's
-    configurations sorted by signature, cut at ``starts``, G arrays of S_g), when one is below exp(-CHECK_RANGE);
-    ``class_map`` (N_a, G*C) flat action -> (factor, class); ``config_map`` (G, P, d*cmax), or (P, d*cmax) when every
-    factor keeps the same configurations, configuration -> (slot, value), and its transpose ``config_map_t``."""
+    signature), None when the signatures are the configurations (S = P); ``label`` (P,), or (G, P) offset by g * S,
+    the signature of each configuration; ``grid``: every factor keeps every configuration (C order), so that ``M``
+    and ``exp(M)`` are outer sums and products of the parent messages; ``checked``: the parent weights exp(M) >=
+    exp(d * PARENT_FLOOR) may leave the normal range (d * -PARENT_FLOOR > SAFE_RANGE), so the signatures' sums are
+    checked and recomputed exactly, each shifted by its signature's maximum (found on ``order`` (G, P), each
+    factor's configurations sorted by signature, cut at ``starts``, G arrays of S_g), when one is below
+    exp(-CHECK_RANGE); ``class_map`` (N_a, G*C) flat action -> (factor, class); ``config_map`` (G, P, d*cmax), or
+    (P, d*cmax) when every factor keeps the same configurations, configuration -> (slot, value), and its transpose
+    ``config_map_t``."""
 
     rows_in: np.ndarray | None
     rows_out: np.ndarray | None
@@ -200,7 +203,7 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
     G, P, C = grp.size, grp.n_configs, grp.n_classes
     sig = signatures(grp)
     label, first, count = sig.label, sig.first, sig.count
-    if sig.size > MAX_SIGNATURES:                                       # one signature per configuration
+    if sig.size > MAX_SIGNATURES or 2 * sig.size > P:                  # one signature per configuration
         label = first = np.broadcast_to(np.arange(P), (G, P))
         count = np.full(G, P)
     S = int(first.shape[1])
@@ -224,9 +227,15 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
     config_map = _shared(grp.slot_onehot)
     grid = P == math.prod(grp.parent_cards) and bool(np.all(grp.configs == np.arange(P)))
     return _Layout(rows_in, rows_out, np.ascontiguousarray(potential), bool(np.any(potential != 0)),
-                   (np.arange(S)[None, :] < count[:, None])[:, None, :], scatter, _shared(np.asarray(label)), grid,
+                   (np.arange(S)[None, :] < count[:, None])[:, None, :], scatter, _flat_labels(label, S), grid,
                    grp.degree * -PARENT_FLOOR > SAFE_RANGE, order, starts, class_map, config_map,
                    np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
+
+
+def _flat_labels(label: np.ndarray, S: int) -> np.ndarray:
+    """The signature of each configuration, (P,) when every factor has the same, else (G, P) offset by g * S."""
+    shared = _shared(np.asarray(label))
+    return shared if shared.ndim == 1 else np.ascontiguousarray(shared + S * np.arange(shared.shape[0])[:, None])
 
 
 def _outer(factors: list[np.ndarray], op: np.ufunc, out: np.ndarray) -> np.ndarray:
@@ -244,11 +253,13 @@ def _outer(factors: list[np.ndarray], op: np.ufunc, out: np.ndarray) -> np.ndarr
 
 
 def _take(values: np.ndarray, label: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """``values`` (G, T, S) of each configuration's signature (``label`` (P,) or (G, P)) into ``out`` (G, T, P)."""
+    """``values`` (G, T, S) of each configuration's signature (``label`` (P,), or (G, P) offset by g * S: the
+    signatures of each factor in the (G*S) flattening) into ``out`` (G, T, P)."""
     if label.ndim == 1:
         return np.take(values, label, axis=-1, out=out)
-    for g in range(label.shape[0]):
-        np.take(values[g], label[g], axis=-1, out=out[g])
+    G, T, S = values.shape
+    picked = np.take(values.transpose(1, 0, 2).reshape(T, G * S), label.reshape(-1), axis=1)      # (T, G*P)
+    np.copyto(out, picked.reshape(T, G, -1).transpose(1, 0, 2))
     return out
 
 
