@@ -2,9 +2,13 @@
 
 Per instance, one episode (simulator seed 0) played by this checkout's VBP agent; at steps ``--start`` ..
 ``--start + --decisions - 1`` an agent whose kernel is the other file's (same graph, weight and mode) decides on the
-same state right before, so that both are timed within seconds of each other (process CPU seconds; the machine may
-be shared). Prints per instance the median CPU seconds of each, the median of the per-decision ratios, and whether
-the actions agree; appends every decision to ``--out`` (JSON lines; instances already there are skipped).
+same state right before, with this agent's generator state (so that ties break alike), so that both are timed
+within seconds of each other (process CPU seconds; the machine may be shared). Prints per instance the median CPU
+seconds of each, the median of the per-decision ratios, how many actions agree and, of those that differ, how many
+are ties of this kernel (its two actions' scores Tot(a_0) / eps within ``Agent.break_tie``'s 1e-9, relative: the
+seeded generator chose); appends every decision, with both kernels' scores, to ``--out`` (JSON lines; instances
+already there are skipped). ``--other-constant NAME=VALUE`` sets a module constant of the other kernel (e.g. the
+float32 threshold of an older one, ``FAST_EXP_SIZE``).
 
     python bench/vbp_kernel_paired.py --other /path/to/old/planner/agents/vbp_kernels.py \\
         --instances "all:10" --lookahead 9 --start 10 --decisions 5
@@ -50,6 +54,16 @@ def with_kernel(agent: VBPAgent, kernels: ModuleType) -> VBPAgent:
     return agent
 
 
+def scores(agent: VBPAgent) -> list[float]:
+    """(N_a,) what the agent took the argmax of at its last decision: Tot(a_0) / eps."""
+    return [float(x) for x in agent.kernel.action_scores(agent._previous) / agent.last.extra["eps"]]
+
+
+def is_tie(values: list[float], a: int, b: int, tol: float = 1e-9) -> bool:
+    """Whether actions a and b score the same within ``tol`` relative (``Agent.break_tie``'s test)."""
+    return abs(values[a] - values[b]) <= tol * max(1.0, abs(max(values)))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--other", type=Path, required=True, help="the other checkout's vbp_kernels.py")
@@ -57,12 +71,16 @@ def main() -> None:
     parser.add_argument("--lookahead", type=int, default=9)
     parser.add_argument("--start", type=int, default=10)
     parser.add_argument("--decisions", type=int, default=5)
+    parser.add_argument("--other-constant", action="append", default=[], help="NAME=VALUE (a number; repeatable)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/vbp_kernel_paired.jsonl"))
     args = parser.parse_args()
     other = load_kernels(args.other)
+    for pair in args.other_constant:
+        name, _, value = pair.partition("=")
+        setattr(other, name, type(getattr(other, name))(float(value)))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     done = {json.loads(line)["instance"] for line in args.out.read_text().splitlines()} if args.out.exists() else set()
-    print(f"{'instance':32} {'other s':>8} {'this s':>8} {'ratio':>6} agree (median process CPU s per decision)")
+    print(f"{'instance':32} {'other s':>8} {'this s':>8} {'ratio':>6} agree ties (median process CPU s per decision)")
     for name in instance_names(args.instances):
         if name in done:
             continue
@@ -79,6 +97,7 @@ def main() -> None:
         for t in range(min(args.start + args.decisions, mdp.horizon)):
             steps_left = mdp.horizon - t
             if t >= args.start:
+                them.rng.bit_generator.state = this.rng.bit_generator.state      # the same draws on the same ties
                 begin = time.process_time()
                 their_action = them.act(state, steps_left)
                 their_cpu = time.process_time() - begin
@@ -87,14 +106,18 @@ def main() -> None:
             cpu = time.process_time() - begin
             if t >= args.start:
                 rows.append({"step": t, "other_cpu": their_cpu, "cpu": cpu, "other_action": their_action,
-                             "action": action, "other_value": them.last.value, "value": this.last.value})
+                             "action": action, "other_value": them.last.value, "value": this.last.value,
+                             "other_scores": scores(them), "scores": scores(this)})
             state, _ = sim.step(state, action, t)
         with args.out.open("a") as fh:
             fh.write(json.dumps({"instance": name, "lookahead": args.lookahead, "decisions": rows}) + "\n")
         ratio = statistics.median(r["other_cpu"] / r["cpu"] for r in rows)
         agree = sum(r["action"] == r["other_action"] for r in rows)
+        ties = sum(r["action"] != r["other_action"] and is_tie(r["scores"], r["action"], r["other_action"])
+                   for r in rows)
         print(f"{name:32} {statistics.median(r['other_cpu'] for r in rows):8.3f} "
-              f"{statistics.median(r['cpu'] for r in rows):8.3f} {ratio:6.2f} {agree}/{len(rows)}", flush=True)
+              f"{statistics.median(r['cpu'] for r in rows):8.3f} {ratio:6.2f} {agree}/{len(rows)} {ties:4d}",
+              flush=True)
 
 
 if __name__ == "__main__":
