@@ -93,10 +93,10 @@ class _Local:
     """Per-group quantities of one update on its signatures (S) and configurations (P)."""
 
     lam: np.ndarray                 # (G, T, d * cmax) messages from the parents (floored at PARENT_FLOOR)
-    logQ: np.ndarray                # (G, T, S, C)
-    logQ_trans: np.ndarray | None   # (G, T, S, C) the transition part of logQ (without absorbed rewards)
+    logQ: np.ndarray                # (G, T, C, S)
+    logQ_trans: np.ndarray | None   # (G, T, C, S) the transition part of logQ (without absorbed rewards)
     logmb: np.ndarray               # (G, T, S) log m_b of each signature
-    logqc: np.ndarray               # (G, T, S, C) log q(c | s)
+    logqc: np.ndarray               # (G, T, C, S) log q(c | s)
     logSA: np.ndarray               # (G, T, S) LSE of A over each signature's configurations (-inf: padding)
     cavity: np.ndarray              # (G, T, C) the action's message to the factor, per class
     B: np.ndarray | None            # (G, T, card) backward messages into the children (transitions)
@@ -161,8 +161,8 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 class _Layout:
     """Arrays of one group on its S signatures (padded to the group's largest S_g) arranged for matrix products.
 
-    ``rows_in`` (G, card, S*C) and ``rows_out`` (G, S*C, card): P(x' | s, c) (None for reward groups); ``potential``
-    (G, S, C) weighted shifted rewards (``has_potential``: not all 0); ``present`` (G, 1, S) false on padding;
+    ``rows_in`` (G, card, C*S) and ``rows_out`` (G, C*S, card): P(x' | s, c) (None for reward groups); ``potential``
+    (G, C, S) weighted shifted rewards (``has_potential``: not all 0); ``present`` (G, 1, S) false on padding;
     ``scatter`` (P, S) or (G, P, S), one-hot configuration -> signature (``x @ scatter`` sums configurations per
     signature), None when the signatures are the configurations (S = P); ``label`` (P,), or (G, P) offset by g * S,
     the signature of each configuration; ``grid``: every factor keeps every configuration (C order), so that ``M``
@@ -211,11 +211,11 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
     rows_in = rows_out = None
     if grp.kind == "transition":
         rows = grp.table[by_factor, first]                             # (G, S, C, card)
-        rows_in = np.ascontiguousarray(rows.transpose(0, 3, 1, 2).reshape(G, grp.card, S * C))
-        rows_out = np.ascontiguousarray(rows.reshape(G, S * C, grp.card))
-        potential = weight * grp.reward[by_factor, first]
+        rows_in = np.ascontiguousarray(rows.transpose(0, 3, 2, 1).reshape(G, grp.card, C * S))
+        rows_out = np.ascontiguousarray(rows.transpose(0, 2, 1, 3).reshape(G, C * S, grp.card))
+        potential = weight * grp.reward[by_factor, first].transpose(0, 2, 1)
     else:
-        potential = weight * grp.table[by_factor, first]
+        potential = weight * grp.table[by_factor, first].transpose(0, 2, 1)
     scatter = None
     if S < P or np.any(label != np.arange(P)):
         onehot = np.zeros((G, P, S))
@@ -398,22 +398,22 @@ class VBPKernel:
                 logQ_trans = np.matmul(np.exp(B - top), lay.rows_in)
                 np.log(np.maximum(logQ_trans, TINY, out=logQ_trans), out=logQ_trans)
                 logQ_trans += top
-            logQ_trans = logQ_trans.reshape(G, T, S, C)
+            logQ_trans = logQ_trans.reshape(G, T, C, S)
             logQ = logQ_trans + lay.potential[:, None] if lay.has_potential else logQ_trans
         else:
-            logQ = np.broadcast_to(lay.potential[:, None], (G, T, S, C))
+            logQ = np.broadcast_to(lay.potential[:, None], (G, T, C, S))
         if grp.coupled:
             mu = msg.mu[gi]
             assert mu is not None  # coupled groups carry action messages
             cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - mu[:, span.offset:span.offset + T]
-            Z = (logQ + cavity[:, :, None, :]) / tau                                       # (G, T, S, C)
-            lse = _lse(Z, -1)
-            logqc = Z - lse[..., None]                                                     # log q(c | s)
+            Z = (logQ + cavity[..., None]) / tau                                           # (G, T, C, S)
+            lse = _lse(Z, 2)
+            logqc = Z - lse[:, :, None, :]                                                 # log q(c | s)
             logmb_s = tau * lse
         else:
             cavity = np.zeros((G, T, C))
-            logqc = np.zeros((G, T, S, C))
-            logmb_s = logQ[..., 0]
+            logqc = np.zeros((G, T, C, S))
+            logmb_s = logQ[:, :, 0, :]
         M = EM = None
         if lay.scatter is None:                                             # one configuration per signature
             logSM = M = self._parent_sum(gi, lam_g)
@@ -529,7 +529,7 @@ class VBPKernel:
 
         ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``, summed per signature.
         """
-        mu = tau * _lse(loc.logSA[..., None] + loc.logqc, 2) - loc.cavity
+        mu = tau * _lse(loc.logSA[:, :, None, :] + loc.logqc, -1) - loc.cavity
         return mu - mu.max(axis=-1, keepdims=True)
 
     def _to_child(self, gi: int, loc: _Local, normalized: bool) -> np.ndarray:
@@ -537,7 +537,7 @@ class VBPKernel:
         value's read-out)."""
         lay = self._layouts[gi]
         assert loc.logQ_trans is not None and lay.rows_out is not None  # a transition group
-        L = loc.logSA[..., None] + loc.logqc                                # log q(s, c), up to a constant
+        L = loc.logSA[:, :, None, :] + loc.logqc                            # log q(s, c), up to a constant
         if not self.maxent:
             L -= loc.logQ_trans                                             # VBP divides by the transition part of Q
         G, T = L.shape[:2]
@@ -673,7 +673,7 @@ class VBPKernel:
             loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
             lse_A = _lse(loc.logSA, -1)[..., None]
             logq_p = self._config_log_marginal(gi, loc) - lse_A                 # (G, T, P)
-            q_sc = np.exp(loc.logSA - lse_A)[..., None] * np.exp(loc.logqc)   # (G, T, S, C) q(s, c)
+            q_sc = np.exp(loc.logSA - lse_A)[:, :, None, :] * np.exp(loc.logqc)   # (G, T, C, S) q(s, c)
             if not self.maxent:
                 total -= float((np.exp(logq_p) * logq_p).sum())                 # H(p)
             if grp.kind == "transition":
@@ -697,13 +697,13 @@ class VBPKernel:
     def _policy_entropy(self, grp: FactorGroup, q_sc: np.ndarray, logqc: np.ndarray, action_tot: np.ndarray,
                         tau: float) -> float:
         """sum over factors and slices of H(a | p) over flat actions: H(c | p) + sum_c q(c) H(a | c), from q(s, c)
-        and log q(c | s) (G, T, S, C)."""
+        and log q(c | s) (G, T, C, S)."""
         s = (action_tot - action_tot.max(axis=-1, keepdims=True)) / tau
         e = np.exp(s)
         s1 = np.einsum("ta,gac->gtc", e, grp.action_onehot)
         s2 = np.einsum("ta,gac->gtc", e * s, grp.action_onehot)
         within = np.where(s1 > 0, np.log(np.maximum(s1, TINY)) - s2 / np.maximum(s1, TINY), 0.0)
-        q_c = q_sc.sum(axis=2)
+        q_c = q_sc.sum(axis=-1)
         return float(-(q_sc * logqc).sum() + (q_c * within).sum())
 
     @staticmethod
