@@ -40,8 +40,7 @@ planning; ``shared/docs/reference-implementation-notes.md``):
   inner messages, which include the variable-to-factor ones);
 * eps = 1/(1 + c it) with c = (1/0.01 - 1)/248 = 0.399 (the reference: c = 0.4, floored at 247.5);
 * the last slice is solved and damped like the others (the reference sets it directly);
-* the best of the last 10 is judged by the smoothed Bethe value of the best action (the reference: its S_0);
-* large arrays are processed in float32 (the reference: float64 throughout).
+* the best of the last 10 is judged by the smoothed Bethe value of the best action (the reference: its S_0).
 
 Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at
 lookahead 9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against
@@ -52,10 +51,10 @@ reference on 2 of 7 game_of_life_5 decisions (7 of 7 now, and 4 of 4 on sysadmin
 twice as much and were not better on any of the six instances. ``min_eps`` 0.1 is clearly worse than 0.01; the warm
 start did not save iterations (the flooding schedule rarely meets ``tol`` either way) and chose worse in 3 of 4
 instances, so it is off. ``invariants`` restricts every factor's parent configurations to the MDP's exactly-one / at-
-most-one groups: 8-30x faster on crossing_traffic, elevators and skill_teaching 10, but the hard constraint between
-variables that the (relaxed, per-factor) policy drives sends consistency penalties backwards as if they were values,
-and returns collapse (10 episodes, skill_teaching_1: -94 instead of 70; elevators_1: -67 instead of -48), so it is
-off.
+most-one groups: 8-30x faster on crossing_traffic, elevators and skill_teaching 10 (measured with the earlier
+per-configuration kernel), but the hard constraint between variables that the (relaxed, per-factor) policy drives
+sends consistency penalties backwards as if they were values, and returns collapse (10 episodes, skill_teaching_1:
+-94 instead of 70; elevators_1: -67 instead of -48), so it is off.
 
 Run with ``OPENBLAS_NUM_THREADS=1`` on a shared machine: the small matrix products here lose 10x to BLAS threads
 fighting over busy cores.

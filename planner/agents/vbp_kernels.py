@@ -22,10 +22,28 @@ All messages are updated in parallel (flooding, Jacobi in time and across factor
 fixed points are those of the sequential schedule. The value is the smoothed Bethe objective (1/w)(-E + H) evaluated
 at the current pseudo-marginals (``free_energy``), exact on trees such as a one-variable MDP.
 
+Signatures. ``logQ``, ``n``, ``log q(c|p)`` and ``log m_b`` depend on a configuration p only through its signature
+s(p) (``vbp_graph.signatures``: the configurations with the same transition rows and absorbed rewards in every
+class), and ``A(p) = M(p) + log m_b(s(p))``. So the kernel computes them on the S signatures of each factor, never on
+the (C, P) grid: the configurations enter through ``M`` and ``A`` (G, T, P) and through their log-sums per signature
+``logSA(s) = LSE_{p: s(p) = s} A(p)``, and the messages to the action and the child are sums over (s, c):
+``mu(c) = tau LSE_s(logSA(s) + log q(c|s)) - n(c)``, ``F(x') = log sum_{s,c} exp(logSA + log q - log Q) P(x'|s, c)``.
+On the IPPC domains S is small (crossing_traffic_10: 2,048 configurations, 32 signatures); a group with more than
+``MAX_SIGNATURES`` keeps one signature per configuration. Everything is float64.
+
+No exponential over the configurations: the parent messages are max-normalized and floored (``lambda`` in
+[PARENT_FLOOR, 0]), so the parent weights ``exp(M(p)) = prod_k exp(lambda_k(p_k))`` lie in [e^(d PARENT_FLOOR), 1]
+and, when every configuration is kept, are an outer product of d small vectors (as ``M`` is an outer sum).
+``logSA(s) = log m_b(s) + log sum_{p in s} exp(M(p))``, and the message to the parents sums ``exp(A(p) - top) =
+exp(M(p)) exp(log m_b(s(p)) - top)`` with ``top = max_s logSA(s)`` (between max A and max A + log P). With more
+than SAFE_RANGE / -PARENT_FLOOR = 14 parents the weights may leave the normal float64 range: the group then checks
+that every signature's sum is at least exp(-CHECK_RANGE) and otherwise recomputes the update from ``M`` with a
+maximum per signature.
+
 Arrays: ``nu`` (E, K, cmax) factor-to-parent messages; ``mu[g]`` (G, T, C) factor-to-action messages of coupled
 groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (slice 0 is the observed state). The
-per-group temporaries, up to (G, T, C, P), live in work arrays that the kernel keeps across updates and decisions
-(``VBPKernel._work``): allocating them afresh cost as much as the arithmetic (page faults on every update).
+per-group temporaries of size (G, T, P) live in work arrays that the kernel keeps across updates and decisions
+(``VBPKernel._work``): allocating them afresh costs page faults on every update.
 """
 
 from __future__ import annotations
@@ -35,13 +53,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner.agents.vbp_graph import FactorGroup, VBPGraph
+from planner.agents.vbp_graph import FactorGroup, VBPGraph, signatures
 
 FLOOR = -1e3   # log of "impossible": exp(FLOOR) is 0 in float64
 TINY = 1e-300  # added before a log of a sum of exponentials that may underflow
-TINY32 = 1e-37  # the same floor for float32 arrays
-FAST_EXP_SIZE = 1 << 16  # arrays at least this large get their summed weights exponentiated in float32
 PARENT_FLOOR = -50.0  # messages from parents below this (relative weight e^-50) are raised to it
+SAFE_RANGE = 700.0  # exp(-SAFE_RANGE) is a normal float64 (> 2.2e-308): sums of such weights keep full precision
+CHECK_RANGE = 350.0  # parent weights that may leave the normal range: exact again unless a signature's sum is below
+MAX_SIGNATURES = 64  # a group whose factors have more signatures keeps one per configuration
+# ... and so does a group with more than half as many signatures as configurations (little to save, and the
+# signature sums and look-ups cost more numpy calls)
 
 
 @dataclass
@@ -69,17 +90,18 @@ class Messages:
 
 @dataclass
 class _Local:
-    """Per-group quantities of one update, in the layout (G, T, C, P) (classes before configurations)."""
+    """Per-group quantities of one update on its signatures (S) and configurations (P)."""
 
     lam: np.ndarray                 # (G, T, d * cmax) messages from the parents (floored at PARENT_FLOOR)
-    logQ: np.ndarray                # (G, T, C, P)
-    logQ_trans: np.ndarray | None   # (G, T, C, P) the transition part of logQ (without absorbed rewards)
-    logmb: np.ndarray               # (G, T, P)
-    logqc: np.ndarray | None        # (G, T, C, P) log q(c | p)
-    AQ: np.ndarray                  # (G, T, C, P) A + log q(c | p): log pseudo-marginal q(p, c), up to a constant
+    logQ: np.ndarray                # (G, T, C, S)
+    logQ_trans: np.ndarray | None   # (G, T, C, S) the transition part of logQ (without absorbed rewards)
+    logmb: np.ndarray               # (G, T, S) log m_b of each signature
+    logqc: np.ndarray               # (G, T, C, S) log q(c | s)
+    logSA: np.ndarray               # (G, T, S) LSE of A over each signature's configurations (-inf: padding)
     cavity: np.ndarray              # (G, T, C) the action's message to the factor, per class
-    A: np.ndarray                   # (G, T, P)
     B: np.ndarray | None            # (G, T, card) backward messages into the children (transitions)
+    M: np.ndarray | None            # (G, T, P) M, when computed (one signature per configuration, or exactly)
+    EM: np.ndarray | None           # (G, T, P) exp(M), in the normal range (signatures' sums, no M)
 
 
 @dataclass(frozen=True)
@@ -137,44 +159,108 @@ def _lse(x: np.ndarray, axis: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Layout:
-    """Arrays of one group arranged for matrix products: ``table_in`` (G, card, C*P), ``table_out`` (G, C*P, card),
-    ``table_in32`` / ``table_out32`` their float32 copies, ``row_floor`` the smallest over (factor, p, c) of
-    ``max_x' P(x' | p, c)`` in float32 (0 for reward groups), ``potential`` (G, C, P) weighted shifted rewards
-    (``has_potential``: not all 0), ``class_map`` (N_a, G*C) flat action -> (factor, class), ``config_map``
-    (G, P, d*cmax), or (P, d*cmax) when every factor keeps the same configurations, configuration -> (slot, value),
-    and its transpose ``config_map_t``."""
+    """Arrays of one group on its S signatures (padded to the group's largest S_g) arranged for matrix products.
 
-    table_in: np.ndarray | None
-    table_in32: np.ndarray | None
-    table_out: np.ndarray | None
-    table_out32: np.ndarray | None
-    row_floor: float
+    ``rows_in`` (G, card, C*S) and ``rows_out`` (G, C*S, card): P(x' | s, c) (None for reward groups); ``potential``
+    (G, C, S) weighted shifted rewards (``has_potential``: not all 0); ``present`` (G, 1, S) false on padding;
+    ``scatter`` (P, S) or (G, P, S), one-hot configuration -> signature (``x @ scatter`` sums configurations per
+    signature), None when the signatures are the configurations (S = P); ``label`` (P,), or (G, P) offset by g * S,
+    the signature of each configuration; ``grid``: every factor keeps every configuration (C order), so that ``M``
+    and ``exp(M)`` are outer sums and products of the parent messages; ``checked``: the parent weights exp(M) >=
+    exp(d * PARENT_FLOOR) may leave the normal range (d * -PARENT_FLOOR > SAFE_RANGE), so the signatures' sums are
+    checked and recomputed exactly, each shifted by its signature's maximum (found on ``order`` (G, P), each
+    factor's configurations sorted by signature, cut at ``starts``, G arrays of S_g), when one is below
+    exp(-CHECK_RANGE); ``class_map`` (N_a, G*C) flat action -> (factor, class); ``config_map`` (G, P, d*cmax), or
+    (P, d*cmax) when every factor keeps the same configurations, configuration -> (slot, value), and its transpose
+    ``config_map_t``."""
+
+    rows_in: np.ndarray | None
+    rows_out: np.ndarray | None
     potential: np.ndarray
     has_potential: bool
+    present: np.ndarray
+    scatter: np.ndarray | None
+    label: np.ndarray
+    grid: bool
+    checked: bool
+    order: np.ndarray
+    starts: tuple[np.ndarray, ...]
     class_map: np.ndarray
     config_map: np.ndarray
     config_map_t: np.ndarray
 
+    @property
+    def n_signatures(self) -> int:
+        return int(self.present.shape[-1])
+
+
+def _shared(per_factor: np.ndarray) -> np.ndarray:
+    """``per_factor`` (G, ...) as one (...) array when every factor has the same (one 2-D product instead of G)."""
+    return np.ascontiguousarray(per_factor[0] if np.all(per_factor == per_factor[:1]) else per_factor)
+
 
 def _layout(grp: FactorGroup, weight: float) -> _Layout:
     G, P, C = grp.size, grp.n_configs, grp.n_classes
-    table_in = table_out = None
-    row_floor = 0.0
+    sig = signatures(grp)
+    label, first, count = sig.label, sig.first, sig.count
+    if sig.size > MAX_SIGNATURES or 2 * sig.size > P:                  # one signature per configuration
+        label = first = np.broadcast_to(np.arange(P), (G, P))
+        count = np.full(G, P)
+    S = int(first.shape[1])
+    by_factor = np.arange(G)[:, None]
+    rows_in = rows_out = None
     if grp.kind == "transition":
-        row_floor = float(grp.table.astype(np.float32).max(axis=-1).min(initial=1.0))
-        table_in = np.ascontiguousarray(grp.table.transpose(0, 3, 2, 1).reshape(G, grp.card, C * P))
-        table_out = np.ascontiguousarray(grp.table.transpose(0, 2, 1, 3).reshape(G, C * P, grp.card))
-        potential = weight * grp.reward.transpose(0, 2, 1)
+        rows = grp.table[by_factor, first]                             # (G, S, C, card)
+        rows_in = np.ascontiguousarray(rows.transpose(0, 3, 2, 1).reshape(G, grp.card, C * S))
+        rows_out = np.ascontiguousarray(rows.transpose(0, 2, 1, 3).reshape(G, C * S, grp.card))
+        potential = weight * grp.reward[by_factor, first].transpose(0, 2, 1)
     else:
-        potential = weight * grp.table.transpose(0, 2, 1)
+        potential = weight * grp.table[by_factor, first].transpose(0, 2, 1)
+    scatter = None
+    if S < P or np.any(label != np.arange(P)):
+        onehot = np.zeros((G, P, S))
+        onehot[by_factor, np.arange(P)[None, :], label] = 1.0
+        scatter = _shared(onehot)
+    order = np.argsort(label, axis=1, kind="stable")
+    starts = tuple(np.flatnonzero(np.r_[True, np.diff(np.sort(row)) != 0]) for row in label)
     class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
-    config_map = grp.slot_onehot
-    if np.all(grp.configs == grp.configs[:1]):
-        config_map = config_map[0]                       # shared by the group: one 2-D product instead of G
-    return _Layout(table_in, None if table_in is None else table_in.astype(np.float32), table_out,
-                   None if table_out is None else table_out.astype(np.float32), row_floor,
-                   np.ascontiguousarray(potential), bool(np.any(potential != 0)), class_map,
-                   np.ascontiguousarray(config_map), np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
+    config_map = _shared(grp.slot_onehot)
+    grid = P == math.prod(grp.parent_cards) and bool(np.all(grp.configs == np.arange(P)))
+    return _Layout(rows_in, rows_out, np.ascontiguousarray(potential), bool(np.any(potential != 0)),
+                   (np.arange(S)[None, :] < count[:, None])[:, None, :], scatter, _flat_labels(label, S), grid,
+                   grp.degree * -PARENT_FLOOR > SAFE_RANGE, order, starts, class_map, config_map,
+                   np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
+
+
+def _flat_labels(label: np.ndarray, S: int) -> np.ndarray:
+    """The signature of each configuration, (P,) when every factor has the same, else (G, P) offset by g * S."""
+    shared = _shared(np.asarray(label))
+    return shared if shared.ndim == 1 else np.ascontiguousarray(shared + S * np.arange(shared.shape[0])[:, None])
+
+
+def _outer(factors: list[np.ndarray], op: np.ufunc, out: np.ndarray) -> np.ndarray:
+    """``op`` (add or multiply) of one value of each of the d ``factors`` (N, c_k), for every configuration in C
+    order, into ``out`` (N, prod c_k). Built from the last parent on, so that the long axis is the inner loop."""
+    if len(factors) == 1:
+        np.copyto(out, factors[0])
+        return out
+    acc = factors[-1]
+    for f in factors[-2:0:-1]:
+        acc = op(f[:, :, None], acc[:, None, :]).reshape(acc.shape[0], -1)
+    first = factors[0]
+    op(first[:, :, None], acc[:, None, :], out=out.reshape(acc.shape[0], first.shape[1], acc.shape[1]))
+    return out
+
+
+def _take(values: np.ndarray, label: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``values`` (G, T, S) of each configuration's signature (``label`` (P,), or (G, P) offset by g * S: the
+    signatures of each factor in the (G*S) flattening) into ``out`` (G, T, P)."""
+    if label.ndim == 1:
+        return np.take(values, label, axis=-1, out=out)
+    G, T, S = values.shape
+    picked = np.take(values.transpose(1, 0, 2).reshape(T, G * S), label.reshape(-1), axis=1)      # (T, G*P)
+    np.copyto(out, picked.reshape(T, G, -1).transpose(1, 0, 2))
+    return out
 
 
 class VBPKernel:
@@ -290,81 +376,118 @@ class VBPKernel:
         return out.reshape(-1, grp.size, grp.n_classes).transpose(1, 0, 2)
 
     def _local(self, gi: int, msg: Messages, lam: np.ndarray, tot: np.ndarray, action_tot: np.ndarray,
-               tau: float, span: _Span, keep: bool = True) -> _Local:
-        """The group's quantities on the slices of ``span``; ``keep`` False lets AQ overwrite log q(c|p) (``logqc``
-        is then None). The large arrays are the group's work arrays (``_work``): valid until the next update of the
-        group. Transitions read their children's backward messages from ``msg.B`` when it is set (the sweep
-        schedule's damped slice messages), else from ``tot``."""
+               tau: float, span: _Span) -> _Local:
+        """The group's quantities on the slices of ``span``. The (G, T, P) arrays are the group's work arrays
+        (``_work``): valid until the next update of the group. Transitions read their children's backward messages
+        from ``msg.B`` when it is set (the sweep schedule's damped slice messages), else from ``tot``."""
         grp, lay = self.graph.groups[gi], self._layouts[gi]
         K = msg.lookahead
         t0, T = span.t0, span.T
-        G, d, P, C = grp.size, grp.degree, grp.n_configs, grp.n_classes
+        G, d, C, S = grp.size, grp.degree, grp.n_classes, lay.n_signatures
         cmax = self.graph.cmax
         lam_g = lam[grp.edges].reshape(G, d, K, cmax)[:, :, t0:t0 + T].transpose(0, 2, 1, 3).reshape(G, T, d * cmax)
-        M = _apply(lam_g, lay.config_map_t, self._work(gi, "M", (G, T, P))) if d else np.zeros((G, T, P))
-        B = None
-        # large (G, T, C, P) arrays are processed in float32 (log potentials relative to their class maximum keep
-        # ~1e-3 absolute precision after the 1/tau scaling; float32 exp, log and sums take 2-3x less time than
-        # float64; float32 weights reach down to e^-87 of their maximum); small ones, as in the exactness tests, in
-        # float64
-        dtype = np.float32 if G * T * C * P >= FAST_EXP_SIZE else np.float64
+        B = logQ_trans = None
         if grp.kind == "transition":
+            assert lay.rows_in is not None  # transition groups have their rows
             source = tot if msg.B is None else msg.B
             B = source[grp.members, t0 + 1:t0 + T + 1, :grp.card]                               # (G, T, card)
-            table_in = lay.table_in32 if dtype == np.float32 else lay.table_in
-            assert table_in is not None  # transition groups have their tables
-            logQ_trans = self._work(gi, "Q", (G, T, C, P), dtype)
             if self.maxent:
-                np.matmul(B.astype(dtype), table_in, out=logQ_trans.reshape(G, T, C * P))
+                logQ_trans = np.matmul(B, lay.rows_in)
             else:
                 top = B.max(axis=-1, keepdims=True)
-                weights = np.exp(B - top).astype(dtype)                                          # max 1 per (g, t)
-                np.matmul(weights, table_in, out=logQ_trans.reshape(G, T, C * P))
-                # Q(p, c) >= max_x' P(x'|p, c) * min weight: the floor only binds when some weight is tiny
-                tiny = TINY32 if dtype == np.float32 else TINY
-                if 0.5 * lay.row_floor * float(weights.min(initial=1.0)) < tiny:
-                    np.maximum(logQ_trans, tiny, out=logQ_trans)
-                np.log(logQ_trans, out=logQ_trans)
-                logQ_trans += top[..., None].astype(dtype)
-            logQ = logQ_trans
-            if lay.has_potential:
-                logQ = np.add(logQ_trans, lay.potential[:, None].astype(dtype),
-                              out=self._work(gi, "logQ", (G, T, C, P), dtype))
+                logQ_trans = np.matmul(np.exp(B - top), lay.rows_in)
+                np.log(np.maximum(logQ_trans, TINY, out=logQ_trans), out=logQ_trans)
+                logQ_trans += top
+            logQ_trans = logQ_trans.reshape(G, T, C, S)
+            logQ = logQ_trans + lay.potential[:, None] if lay.has_potential else logQ_trans
         else:
-            logQ_trans = None
-            logQ = np.broadcast_to(lay.potential[:, None].astype(dtype), (G, T, C, P))
-        logmb = self._work(gi, "logmb", (G, T, P))
+            logQ = np.broadcast_to(lay.potential[:, None], (G, T, C, S))
         if grp.coupled:
             mu = msg.mu[gi]
             assert mu is not None  # coupled groups carry action messages
             cavity = self._class_lse(gi, action_tot[t0:t0 + T], tau) - mu[:, span.offset:span.offset + T]
-            logqc = np.add(logQ, cavity[..., None].astype(dtype), out=self._work(gi, "Z", (G, T, C, P), dtype))
-            logqc /= tau                                                                     # Z = (logQ + n) / tau
-            top = logqc.max(axis=2, keepdims=True, out=self._work(gi, "top", (G, T, 1, P), dtype))
-            logqc -= top
-            lse_c = np.exp(logqc, out=self._work(gi, "W", (G, T, C, P), dtype)).sum(
-                axis=2, keepdims=True, out=self._work(gi, "lse_c", (G, T, 1, P), dtype))     # the class sums
-            lse = self._work(gi, "lse", (G, T, 1, P))
-            np.copyto(lse, lse_c)
-            np.log(lse, out=lse)                                                             # their log in float64
-            np.copyto(lse_c, lse)                                                            # ... and in dtype
-            logqc -= lse_c                                                                   # log q(c | p)
-            np.add(lse[:, :, 0, :], top[:, :, 0, :], out=logmb)
-            logmb *= tau
+            Z = (logQ + cavity[..., None]) / tau                                           # (G, T, C, S)
+            lse = _lse(Z, 2)
+            logqc = Z - lse[:, :, None, :]                                                 # log q(c | s)
+            logmb_s = tau * lse
         else:
-            cavity = np.zeros((G, T, 1))
-            np.copyto(logmb, logQ[:, :, 0, :])
-            logqc = np.zeros((G, T, 1, P), dtype=dtype) if keep else None
-        A = M if self.maxent else np.add(M, logmb, out=self._work(gi, "A", (G, T, P)))
-        A_c = self._work(gi, "A_c", (G, T, 1, P), dtype)
-        np.copyto(A_c, A[:, :, None, :])
-        if keep:
-            AQ = A_c + logqc
-        elif grp.coupled:
-            AQ, logqc = np.add(logqc, A_c, out=logqc), None
+            cavity = np.zeros((G, T, C))
+            logqc = np.zeros((G, T, C, S))
+            logmb_s = logQ[:, :, 0, :]
+        M = EM = None
+        if lay.scatter is None:                                             # one configuration per signature
+            logSM = M = self._parent_sum(gi, lam_g)
         else:
-            AQ = A_c                                                                         # log q(c | p) = 0
-        return _Local(lam_g, logQ, logQ_trans, logmb, logqc, AQ, cavity, A, B)
+            EM = self._parent_weights(gi, lam_g)
+            sums = _apply(EM, lay.scatter)                                                 # (G, T, S)
+            present = np.broadcast_to(lay.present, sums.shape)
+            if lay.checked and float(sums.min(where=present, initial=np.inf)) < math.exp(-CHECK_RANGE):
+                EM, M = None, self._parent_sum(gi, lam_g)
+                logSM = self._segment_lse(gi, M)
+            else:
+                logSM = np.full_like(sums, -np.inf)
+                np.log(sums, out=logSM, where=present)
+        logSA = logSM if self.maxent else logSM + logmb_s
+        return _Local(lam_g, logQ, logQ_trans, logmb_s, logqc, logSA, cavity, B, M, EM)
+
+    def _parent_sum(self, gi: int, lam_g: np.ndarray) -> np.ndarray:
+        """(G, T, P) M, the sum of the messages from the parents (``lam_g`` (G, T, d*cmax)) of each configuration."""
+        grp, lay = self.graph.groups[gi], self._layouts[gi]
+        G, T = lam_g.shape[:2]
+        out = self._work(gi, "M", (G, T, grp.n_configs))
+        if not grp.degree:
+            out[...] = 0.0
+        elif lay.grid:
+            per_slot = lam_g.reshape(G * T, grp.degree, -1)
+            _outer([per_slot[:, k, :c] for k, c in enumerate(grp.parent_cards)], np.add, out.reshape(G * T, -1))
+        else:
+            _apply(lam_g, lay.config_map_t, out)
+        return out
+
+    def _parent_weights(self, gi: int, lam_g: np.ndarray) -> np.ndarray:
+        """(G, T, P) exp(M) of each configuration: products of the parents' exp(lambda), each in [e^PARENT_FLOOR, 1],
+        so no shift (M <= 0, and the largest M is 0 when every configuration is kept)."""
+        grp, lay = self.graph.groups[gi], self._layouts[gi]
+        G, T = lam_g.shape[:2]
+        out = self._work(gi, "EM", (G, T, grp.n_configs))
+        if not grp.degree:
+            out[...] = 1.0
+        elif lay.grid:
+            per_slot = np.exp(lam_g).reshape(G * T, grp.degree, -1)
+            _outer([per_slot[:, k, :c] for k, c in enumerate(grp.parent_cards)], np.multiply,
+                   out.reshape(G * T, -1))
+        else:
+            np.exp(_apply(lam_g, lay.config_map_t, out), out=out)
+        return out
+
+    def _segment_lse(self, gi: int, M: np.ndarray) -> np.ndarray:
+        """(G, T, S) LSE of ``M`` (G, T, P) over the configurations of each signature, each shifted by its
+        signature's maximum; -inf on padding."""
+        lay = self._layouts[gi]
+        assert lay.scatter is not None  # signatures that group configurations
+        G, T, P = M.shape
+        top = np.zeros((G, T, lay.n_signatures))
+        for g, (order, starts) in enumerate(zip(lay.order, lay.starts, strict=True)):
+            top[g, :, :starts.size] = np.maximum.reduceat(M[g][:, order], starts, axis=-1)
+        weights = np.subtract(M, _take(top, lay.label, self._work(gi, "shift", (G, T, P))),
+                              out=self._work(gi, "W", (G, T, P)))
+        sums = _apply(np.exp(weights, out=weights), lay.scatter)
+        out = np.full_like(sums, -np.inf)
+        np.log(sums, out=out, where=np.broadcast_to(lay.present, sums.shape))
+        return out + top
+
+    def _config_logmb(self, gi: int, loc: _Local) -> np.ndarray:
+        """(G, T, P) log m_b of each configuration."""
+        lay = self._layouts[gi]
+        if lay.scatter is None:
+            return loc.logmb
+        G, T = loc.logmb.shape[:2]
+        return _take(loc.logmb, lay.label, self._work(gi, "logmb", (G, T, self.graph.groups[gi].n_configs)))
+
+    def _config_log_marginal(self, gi: int, loc: _Local) -> np.ndarray:
+        """(G, T, P) A = M + log m_b (VBP) or M (MaxEnt) of each configuration."""
+        M = loc.M if loc.M is not None else self._parent_sum(gi, loc.lam)
+        return M if self.maxent else M + self._config_logmb(gi, loc)
 
     def _to_parents(self, gi: int, loc: _Local) -> np.ndarray:
         """(G, d, T, cmax) proposals of the messages to the parents, max-normalized.
@@ -373,50 +496,54 @@ class VBPKernel:
         entered A). MaxEnt: E[log m_b | p_k = v] under the product of the forward marginals.
         """
         grp, lay = self.graph.groups[gi], self._layouts[gi]
-        G, T, P = loc.A.shape
-        d = grp.degree
+        G, T = loc.lam.shape[:2]
+        P, d = grp.n_configs, grp.degree
         weights = self._work(gi, "E", (G, T, P))
         if self.maxent:
-            np.exp(loc.A, out=weights)
-            sums = _apply(np.multiply(weights, loc.logmb, out=weights), lay.config_map)         # (G, T, d*cmax)
+            # weights exp(M) log m_b
+            if loc.EM is None:
+                assert loc.M is not None  # computed when EM is not
+                np.exp(loc.M, out=weights)
+            else:
+                np.copyto(weights, loc.EM)
+            sums = _apply(np.multiply(weights, self._config_logmb(gi, loc), out=weights), lay.config_map)
             out = sums * np.exp(-loc.lam)
         else:
-            top = loc.A.max(axis=-1, keepdims=True)
-            np.exp(np.subtract(loc.A, top, out=weights), out=weights)
-            sums = _apply(weights, lay.config_map)
+            # weights exp(A - top): top = max A from M, or top = max_s logSA (in [max A, max A + log P]) from the
+            # normal-range exp(M) times exp(log m_b - top) per signature
+            if loc.EM is None:
+                A = self._config_log_marginal(gi, loc)
+                top = A.max(axis=-1, keepdims=True)
+                np.exp(np.subtract(A, top, out=weights), out=weights)
+            else:
+                top = loc.logSA.max(axis=-1, keepdims=True)
+                np.multiply(loc.EM, _take(np.exp(loc.logmb - top), lay.label, weights), out=weights)
+            sums = _apply(weights, lay.config_map)                                              # (G, T, d*cmax)
             out = np.log(sums + TINY) + top - loc.lam
         out = out.reshape(G, T, d, self.graph.cmax).transpose(0, 2, 1, 3)
         return out - out.max(axis=-1, keepdims=True)
 
     @staticmethod
     def _to_action(loc: _Local, tau: float) -> np.ndarray:
-        """(G, T, C) proposals of the messages to the action, max-normalized; overwrites ``loc.AQ``.
+        """(G, T, C) proposals of the messages to the action, max-normalized.
 
-        ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``.
+        ``tau LSE_p(A + (logQ - log m_b) / tau) = tau LSE_p(A + log q(c|p)) - n(c)``, summed per signature.
         """
-        top = loc.AQ.max(axis=-1, keepdims=True)
-        shifted = np.subtract(loc.AQ, top, out=loc.AQ)
-        sums = np.exp(shifted, out=shifted).sum(axis=-1, dtype=np.float64)
-        mu = tau * (np.log(sums) + top[..., 0].astype(np.float64)) - loc.cavity
+        mu = tau * _lse(loc.logSA[:, :, None, :] + loc.logqc, -1) - loc.cavity
         return mu - mu.max(axis=-1, keepdims=True)
 
     def _to_child(self, gi: int, loc: _Local, normalized: bool) -> np.ndarray:
         """(G, T, card) log of the message to the child; ``normalized``: the pseudo-marginal q(p, c) sums to 1 (the
-        value's read-out; otherwise, in an update, ``loc.logQ_trans`` is overwritten)."""
+        value's read-out)."""
         lay = self._layouts[gi]
-        assert loc.logQ_trans is not None  # a transition group's update keeps its transition part
-        L = self._work(gi, "W", loc.AQ.shape, loc.AQ.dtype.type) if normalized else loc.logQ_trans
-        if self.maxent:
-            np.copyto(L, loc.AQ)
-        else:
-            np.subtract(loc.AQ, loc.logQ_trans, out=L)                  # VBP divides by the transition part of Q
+        assert loc.logQ_trans is not None and lay.rows_out is not None  # a transition group
+        L = loc.logSA[:, :, None, :] + loc.logqc                            # log q(s, c), up to a constant
+        if not self.maxent:
+            L -= loc.logQ_trans                                             # VBP divides by the transition part of Q
         G, T = L.shape[:2]
         L = L.reshape(G, T, -1)
-        top = _lse(loc.A, -1)[..., None] if normalized else L.max(axis=-1, keepdims=True)
-        L -= top.astype(L.dtype)
-        w = np.exp(L, out=L)
-        table = lay.table_out32 if w.dtype == np.float32 else lay.table_out
-        out = np.log((w @ table).astype(np.float64) + TINY)
+        top = _lse(loc.logSA, -1)[..., None] if normalized else L.max(axis=-1, keepdims=True)
+        out = np.log(np.matmul(np.exp(L - top), lay.rows_out) + TINY)
         if normalized:
             return out
         out -= out.max(axis=-1, keepdims=True)
@@ -436,7 +563,7 @@ class VBPKernel:
             span = _span(grp, K, window)
             if span is None:
                 continue
-            loc = self._local(gi, msg, lam, tot, action_tot, tau, span, keep=False)
+            loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
             nu = self._to_parents(gi, loc).reshape(grp.size * grp.degree, span.T, -1) if grp.degree else None
             F = (self._to_child(gi, loc, normalized=False) if grp.kind == "transition" and child else None)
             mu = self._to_action(loc, tau) if grp.coupled else None
@@ -544,22 +671,21 @@ class VBPKernel:
                 continue
             t0, T = span.t0, span.T
             loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
-            assert loc.logqc is not None  # _local keeps log q(c | p) by default
-            logq_p = loc.A - _lse(loc.A, -1)[..., None]                           # (G, T, P)
-            q_p = np.exp(logq_p)
-            q_pc = q_p[:, :, None, :].astype(loc.logqc.dtype) * np.exp(loc.logqc)  # (G, T, C, P)
+            lse_A = _lse(loc.logSA, -1)[..., None]
+            logq_p = self._config_log_marginal(gi, loc) - lse_A                 # (G, T, P)
+            q_sc = np.exp(loc.logSA - lse_A)[:, :, None, :] * np.exp(loc.logqc)   # (G, T, C, S) q(s, c)
             if not self.maxent:
-                total -= float((q_p * logq_p).sum())                            # H(p)
+                total -= float((np.exp(logq_p) * logq_p).sum())                 # H(p)
             if grp.kind == "transition":
                 if not self.maxent:
                     q_child = np.exp(self._to_child(gi, loc, normalized=True) + loc.B)
-                    total += float((q_pc * loc.logQ).sum(dtype=np.float64) - (q_child * loc.B).sum())
+                    total += float((q_sc * loc.logQ).sum() - (q_child * loc.B).sum())
                 else:
-                    total += float((q_pc * self._layouts[gi].potential[:, None]).sum(dtype=np.float64))
+                    total += float((q_sc * self._layouts[gi].potential[:, None]).sum())
             else:
-                total += float((q_pc * loc.logQ).sum(dtype=np.float64))
+                total += float((q_sc * loc.logQ).sum())
             if grp.coupled:
-                total += tau * self._policy_entropy(grp, q_pc, loc.logqc, action_tot[t0:t0 + T], tau)
+                total += tau * self._policy_entropy(grp, q_sc, loc.logqc, action_tot[t0:t0 + T], tau)
         if not self.maxent:
             b = msg.F + tot
             b = b - _lse(b, -1)[..., None]
@@ -568,16 +694,17 @@ class VBPKernel:
         total += tau * float(((1 - self.graph.coupled_count(K)) * self._action_entropy(action_tot, tau)).sum())
         return total
 
-    def _policy_entropy(self, grp: FactorGroup, q_pc: np.ndarray, logqc: np.ndarray, action_tot: np.ndarray,
+    def _policy_entropy(self, grp: FactorGroup, q_sc: np.ndarray, logqc: np.ndarray, action_tot: np.ndarray,
                         tau: float) -> float:
-        """sum over factors and slices of H(a | p) over flat actions: H(c | p) + sum_c q(c) H(a | c)."""
+        """sum over factors and slices of H(a | p) over flat actions: H(c | p) + sum_c q(c) H(a | c), from q(s, c)
+        and log q(c | s) (G, T, C, S)."""
         s = (action_tot - action_tot.max(axis=-1, keepdims=True)) / tau
         e = np.exp(s)
         s1 = np.einsum("ta,gac->gtc", e, grp.action_onehot)
         s2 = np.einsum("ta,gac->gtc", e * s, grp.action_onehot)
         within = np.where(s1 > 0, np.log(np.maximum(s1, TINY)) - s2 / np.maximum(s1, TINY), 0.0)
-        q_c = q_pc.sum(axis=-1, dtype=np.float64)
-        return float(-(q_pc * logqc).sum(dtype=np.float64) + (q_c * within).sum(dtype=np.float64))
+        q_c = q_sc.sum(axis=-1)
+        return float(-(q_sc * logqc).sum() + (q_c * within).sum())
 
     @staticmethod
     def _action_entropy(action_tot: np.ndarray, tau: float) -> np.ndarray:
