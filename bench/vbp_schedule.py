@@ -133,6 +133,9 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("results/vbp_schedule.jsonl"))
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--report", action="store_true", help="only report what the cache holds, play nothing")
+    parser.add_argument("--frontier-out", type=Path, default=None, help="also write the summary as JSON: every "
+                        "configuration's options, resolved options, score, CPU, whether it is on the frontier and its "
+                        "per-instance means and paired differences")
     args = parser.parse_args()
     configs = [parse_config(c) for c in args.config] or [parse_config("defaults:")]
     baseline = args.baseline or configs[0].name
@@ -167,14 +170,21 @@ def main() -> None:
                 out.flush()
                 print(f"  {cfg.name:>14} {inst} episode {e}: {rec['return']:.2f} "
                       f"({statistics.median(rec['cpu']):.2f} s/decision)", flush=True)
-    report(configs, baseline, instances, args.episodes, args.lookahead, cache)
+    summary = report(configs, baseline, instances, args.episodes, args.lookahead, cache)
+    if args.frontier_out is not None:
+        run = {"instances": instances, "episodes": args.episodes, "lookahead": args.lookahead, "seed": args.seed,
+               "baseline": baseline, "configs": summary}
+        args.frontier_out.write_text(json.dumps(run, indent=1, sort_keys=True) + "\n")
 
 
 def report(configs: list[Config], baseline: str, instances: list[str], episodes: int, lookahead: int,
-           cache: dict[tuple[str, int, str, int], dict[str, Any]]) -> None:
+           cache: dict[tuple[str, int, str, int], dict[str, Any]]) -> list[dict[str, Any]]:
+    """Print the per-instance tables and the summary; returns the summary rows (name, agent, options, config,
+    score, cpu, frontier, and per instance mean, se, diff, diff_se) of the configurations scored everywhere."""
     floors = ippc2011_floors()
     base = next(c for c in configs if c.name == baseline)
     scores: dict[str, list[float]] = {c.name: [] for c in configs}
+    rows_by: dict[str, dict[str, dict[str, float]]] = {c.name: {} for c in configs}
     cpu_all: dict[str, list[float]] = {c.name: [] for c in configs}
     width = max(len(c.name) for c in configs)
     for inst in instances:
@@ -192,6 +202,7 @@ def report(configs: list[Config], baseline: str, instances: list[str], episodes:
             pairs = [r["return"] - b["return"] for r, b in zip(recs[cfg.name], recs[base.name], strict=True)
                      if r is not None and b is not None]
             dm, dse = mean_se(pairs)
+            rows_by[cfg.name][inst] = {"mean": m, "se": se, "diff": dm, "diff_se": dse, "episodes": len(rows)}
             cpu = [c for r in rows for c in r["cpu"]]
             cpu_all[cfg.name] += cpu
             conv = [bool(c) for r in rows for c in r["converged"] if c is not None]
@@ -209,9 +220,15 @@ def report(configs: list[Config], baseline: str, instances: list[str], episodes:
           "frontier (*) is not beaten on both score and CPU time")
     summary = {c.name: (statistics.fmean(scores[c.name]), statistics.median(cpu_all[c.name]))
                for c in configs if scores[c.name] and len(scores[c.name]) == len(instances)}
+    out = []
+    by_name = {c.name: c for c in configs}
     for name, (score, cpu) in sorted(summary.items(), key=lambda kv: kv[1][1]):
         dominated = any(s >= score and c <= cpu and (s, c) != (score, cpu) for s, c in summary.values())
         print(f"  {'' if dominated else '*'}{name:>{width}}  score {score:.3f}  CPU {cpu:.3f} s/decision")
+        cfg = by_name[name]
+        out.append({"name": name, "agent": cfg.agent, "options": cfg.options, "config": cfg.config, "score": score,
+                    "cpu": cpu, "frontier": not dominated, "instances": rows_by[name]})
+    return out
 
 
 if __name__ == "__main__":

@@ -57,6 +57,23 @@ variables that the (relaxed, per-factor) policy drives sends consistency penalti
 and returns collapse (10 episodes, skill_teaching_1: -94 instead of 70; elevators_1: -67 instead of -48), so it is
 off.
 
+On elevators_1 at lookahead 9 these defaults lose to ``fast`` (10 episodes, paired: -61.9 against -45.0, +17.0 +- 4.0
+for fast; exact -43.85 over 30), for two reasons measured with bench/vbp_iterations.py (regret against the exact Q of
+the steps left, on states the agents visit). At eps 0.01 the flooding updates do not converge (largest change 0.1-0.8
+for damping 0.8, 0.9 and 0.95) and the slice-0 argmax alternates in step across states, so a fixed number of updates is
+a lottery on the phase: on the defaults' own states update 100 has regret 0.467 per decision, updates 85 and 125 0.003.
+``hold`` (stop once eps is final and the argmax has held that many updates) removes the lottery (regret 0.003 there,
+stops at 85 on average); ``hold=10, iterations=150`` gains +5.8 +- 2.1 on elevators_1 but loses -36.4 +- 16.1 on
+game_of_life_5 (5 episodes: there the argmax holds through the end of the anneal and the rule stops at update 77 on
+average, where the defaults run to 98 and choose better), so it is off. The rest of the loss on elevators is the
+annealing path: on the states the better policies reach, the slowly annealed messages (anneal 75) choose with regret
+0.30-0.48 wherever they stop, also once they nearly converge, and so do the converged smoother objectives (``min_eps``
+0.03: 0.32, 0.1: 0.27, ``lam`` 0.1: 0.36), while anneal 30 chooses with 0.05-0.14: there the eps path carries the smooth
+solution's plan down to eps 0.01. game_of_life needs that slow path (the reference decisions: 7 of 7 with anneal 75, 4
+of 7 with anneal 30 and hold), so no flooding schedule tried fixes both; choosing between the two runs by their reported
+value does not either (regret 0.16 on elevators, 4 of 7 reference decisions). Neither damping 0.9 (-1.5 +- 1.3), lam 1
+(-1.8 +- 1.5), anneal 30 with 100 updates (+4.4 +- 4.8) nor 85 updates (3 episodes, +1.8) closed the gap on elevators_1.
+
 Run with ``OPENBLAS_NUM_THREADS=1`` on a shared machine: the small matrix products here lose 10x to BLAS threads
 fighting over busy cores.
 """
@@ -65,6 +82,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 
@@ -115,6 +133,8 @@ class VBPAgent(Agent):
                "(summed, log units)", minimum=0.0),
         Option("iterations", int, 100, "flood: maximum number of message updates per decision; sweep: maximum "
                "number of outer iterations (one backward and one forward sweep, one eps step each)", minimum=1),
+        Option("hold", int, 0, "flood: also stop once eps is final and the slice-0 action (the argmax of its scores) "
+               "has not changed for this many updates (0: off; see the module docstring)", minimum=0),
         Option("tol", float, 1e-3, "stop once eps is final and no message changes by more than this (flood: "
                "largest change of a message read as a distribution; sweep: summed change of the slice messages, "
                "log units)", minimum=0.0),
@@ -152,6 +172,8 @@ class VBPAgent(Agent):
             raise AgentError("agent vbp: warm_start needs leaf=none (the window's last slice changes with the leaf)")
         self._kernels = {0: self.kernel}                              # steps after the window -> kernel
         self._previous: Messages | None = None
+        # diagnostics (bench/vbp_iterations.py): called after every flooding update with (messages, eps)
+        self.on_update: Callable[[Messages, float], None] | None = None
 
     def kernel_for(self, steps_after: int) -> VBPKernel:
         """The kernel of a window followed by ``steps_after`` steps: the plain one without a leaf or at the horizon,
@@ -187,23 +209,34 @@ class VBPAgent(Agent):
         else:
             msg = self.kernel.initial(state, steps)
             first_step = 0
-        inner, step_tol = cfg["inner_iterations"], cfg["step_tol"]
+        inner, step_tol, hold = cfg["inner_iterations"], cfg["step_tol"], cfg["hold"]
         final_step = 0 if self.maxent else cfg["anneal"]
-        converged = False
+        converged = held = False
         step, in_step = first_step, 0
+        action, same = -1, 0                  # hold: the slice-0 argmax and for how many updates it has not changed
         tau = self.temperature(step)
         for _ in range(cfg["iterations"]):
             tau = self.temperature(step)
             delta = self.kernel.iterate(msg, tau, cfg["damping"])
             in_step += 1
+            if self.on_update is not None:
+                self.on_update(msg, tau)
             if step >= final_step and delta <= cfg["tol"]:
                 converged = True
                 break
+            if hold:
+                best = int(np.argmax(self.kernel.action_scores(msg)))
+                same = same + 1 if best == action else 1
+                action = best
+                if step >= final_step and same >= hold:
+                    held = True
+                    break
             if deadline is not None and time.monotonic() >= deadline:
                 break
             if in_step >= inner or (step_tol > 0 and delta <= step_tol):
                 step, in_step = step + 1, 0
         msg.extra["warm"] = float(warm)
+        msg.extra["held"] = float(held)
         return msg, tau, converged
 
     def _plan_sweep(self, state: np.ndarray, steps: int, deadline: float | None) -> tuple[Messages, float, bool]:
@@ -281,6 +314,8 @@ class VBPAgent(Agent):
         self._previous = msg
         extra: dict[str, float | int | str | bool] = {"lookahead": steps, "eps": tau, "delta": msg.delta,
                                                       "warm": bool(msg.extra["warm"])}
+        if "held" in msg.extra:
+            extra["held"] = bool(msg.extra["held"])
         if "slice_updates" in msg.extra:
             extra["slice_updates"] = int(msg.extra["slice_updates"])
         return Diagnostics(action=action, value=float(values[action]), iterations=msg.iterations,

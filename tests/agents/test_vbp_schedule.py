@@ -92,6 +92,32 @@ def test_stops_at_the_first_final_eps_iteration_within_tol(schedule: dict[str, o
     assert agent._previous.changes == changes[:expected]
 
 
+@pytest.mark.parametrize(("seed", "anneal", "hold"), [(21, 12, 3), (21, 12, 4), (1, 8, 3)])
+def test_hold_stops_once_the_action_held_at_the_final_eps(seed: int, anneal: int, hold: int) -> None:
+    """Undamped flooding at a low final eps makes the slice-0 argmax alternate (as on elevators_1 at lookahead 9):
+    hold=H stops at the first update from the final eps (update anneal + 1) whose argmax is the one of the H - 1
+    updates before it, and decides from that update's messages; where the argmax never holds (seed 1) the run lasts
+    ``iterations`` updates. The cases are chosen so that the stop is not the first final-eps update."""
+    rng = np.random.default_rng(seed)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, horizon=6)
+    schedule = {"anneal": anneal, "iterations": 40, "tol": 0.0, "damping": 0.0, "normalize": False, "lam": 2.0}
+    free = VBPAgent(mdp, lookahead=4, **schedule)
+    best: list[int] = []
+    free.on_update = lambda msg, tau: best.append(int(np.argmax(free.kernel.action_scores(msg))))
+    free.act(mdp.init_state, 6)
+    assert len(best) == 40 and not free.last.extra["held"]
+    expected = next((k for k in range(anneal + 1, 41) if len(set(best[k - hold:k])) == 1), None)
+    agent = VBPAgent(mdp, lookahead=4, **schedule, hold=hold)
+    agent.act(mdp.init_state, 6)
+    if expected is None:
+        assert agent.last.iterations == 40 and not agent.last.extra["held"]
+        return
+    assert expected > anneal + 1
+    assert agent.last.iterations == expected and agent.last.extra["held"] and not agent.last.converged
+    assert agent._previous.changes == free._previous.changes[:expected]
+    assert agent.last.action == best[expected - 1]
+
+
 def test_best_recent_readout_reports_the_best_value_of_the_last_iterations() -> None:
     rng = np.random.default_rng(7)
     mdp = random_factored_mdp(rng, cardinality=(2, 2, 3), n_actions=4, horizon=8)
