@@ -50,19 +50,19 @@ def run_runs(args: argparse.Namespace) -> int:
 
 
 def runs_table(store: Store, reviews: list[RunReview] | None = None) -> str:
-    """The stored runs: id, label, lookahead, episodes ok/failed, code version, transport, times; below a run, the
+    """The stored runs: id, label, lookahead, episodes ok/cut/failed, code version, transport, times; below a run, the
     options whose stored values differ from today's defaults and the name it gets by them, when that differs."""
     from client.results.runs import review_run
     from client.results.store import RunKey
 
     reviews = reviews if reviews is not None else [review_run(run) for run in store.runs()]
     counts = store.episode_counts()
-    lines = [f"{'run':>4}  {'agent':24} {'lookahead':>9} {'ok':>6} {'failed':>6}  {'code':18} {'transport':10} "
-             "created -> finished"]
+    lines = [f"{'run':>4}  {'agent':24} {'lookahead':>9} {'ok':>6} {'cut':>5} {'failed':>6}  {'code':18} "
+             f"{'transport':10} created -> finished"]
     for review in reviews:
         run = review.run
-        ok, failed = counts.get(run.id, (0, 0))
-        lines.append(f"{run.id:>4}  {run.key.label:24} {run.key.lookahead or '-':>9} {ok:>6} {failed:>6}  "
+        ok, cut, failed = counts.get(run.id, (0, 0, 0))
+        lines.append(f"{run.id:>4}  {run.key.label:24} {run.key.lookahead or '-':>9} {ok:>6} {cut:>5} {failed:>6}  "
                      f"{run.code_version:18} {run.transport:10} {run.created} -> {run.finished or 'unfinished'}")
         notes = []
         if review.differences:

@@ -28,8 +28,10 @@ do not wait for each other, and any of them failing ends only its own session. A
   happened and where; its finished rounds are stored and the round in flight is not.
 
 Every round is stored (``client.rddlsim.host_store``) before its ``round-end`` is sent: a full round as an ``ok``
-episode, a round an illegal action or the time limit cut short as a ``failed`` one holding the steps it played and
-an error saying why (the leaderboard counts only full rounds and says how many it left out).
+episode, a round an illegal action or the time limit cut short as a ``cut`` one holding the steps it played, the
+reason, the step it was cut at and, as its total, the reward of those steps -- what rddlsim's round-end reports and
+adds to the session's total (``rddl.competition.Server``: both cases leave the turn loop with ``break`` and then add
+the round's accumulated reward). The leaderboard counts a cut round at that total, as IPPC did, and says so.
 """
 
 from __future__ import annotations
@@ -83,12 +85,14 @@ class HostEvent:
 
 @dataclass
 class RoundPlay:
-    """One round as played: its steps, the state after the last, why it ended before the horizon (None: it did not),
-    and whether the session's time is used up."""
+    """One round as played: its steps, the state after the last, why it ended before the horizon (``cut_reason``,
+    one of ``client.results.store.CUT_REASONS``, and ``cut_detail`` in words; None: it did not), and whether the
+    session's time is used up."""
 
     steps: list[StepRecord] = field(default_factory=list)
     final_state: np.ndarray | None = None
-    cut_short: str | None = None
+    cut_reason: str | None = None
+    cut_detail: str | None = None
     out_of_time: bool = False
 
     @property
@@ -202,7 +206,7 @@ class HostSession:
             self.report("round-stored", round_num, f"episode {index}, reward {play.reward!r}")
             LOG.info("%s round %d: reward %s in %d turns (episode %d%s)", self.describe(), round_num,
                      msg.java_double(play.reward), len(play.steps), index,
-                     f", {play.cut_short}" if play.cut_short else "")
+                     f", {play.cut_detail}" if play.cut_detail else "")
             self.send(msg.round_end(self.instance.name, self.client, round_num - 1, play.reward, len(play.steps),
                                     self.ms_left(), play.last_reward), f"round {round_num}, round-end")
             if play.out_of_time:
@@ -228,9 +232,10 @@ class HostSession:
             action = instance.resolve(msg.actions_of(self.next_message("actions", where), where), where)
             seconds = time.perf_counter() - sent
             if action.index is None:
-                play.cut_short = (f"illegal action at step {t} ({', '.join(action.true_fluents)}): {action.illegal}; "
-                                  f"rddlsim ends the round there, its reward is the {t} steps before it")
-                LOG.info("%s %s", self.describe(), play.cut_short)
+                play.cut_reason = "illegal-action"
+                play.cut_detail = (f"illegal action at step {t} ({', '.join(action.true_fluents)}): {action.illegal}; "
+                                   f"rddlsim ends the round there, its reward is the {t} steps before it")
+                LOG.info("%s %s", self.describe(), play.cut_detail)
                 break
             nxt, reward = sim.step(state, action.index, t)
             play.steps.append(StepRecord(t, state, action.index, reward, seconds))
@@ -238,7 +243,9 @@ class HostSession:
             if self.seconds_left() < 0:  # rddlsim: elapsed > allowed, checked after each step
                 play.out_of_time = True
                 if t + 1 < mdp.horizon:
-                    play.cut_short = f"the session time limit ended the round after {t + 1} of {mdp.horizon} steps"
+                    play.cut_reason = "time-limit"
+                    play.cut_detail = (f"the session time limit ended the round after {t + 1} of {mdp.horizon} "
+                                       "steps")
                 break
         play.final_state = state
         return play
@@ -246,12 +253,11 @@ class HostSession:
     def _record(self, held: Reservation, index: int, seed: int, play: RoundPlay, seconds: float) -> EpisodeRecord:
         version = self.server.store.version
         steps = tuple(play.steps)
-        if play.cut_short is None:
+        if play.cut_reason is None:
             return EpisodeRecord(held.run_id, held.instance, index, seed, "ok", play.reward, seconds, steps,
                                  play.final_state, None, version)
-        error = f"{play.cut_short} (round reward {msg.java_double(play.reward)})"
-        return EpisodeRecord(held.run_id, held.instance, index, seed, "failed", None, seconds, steps,
-                             play.final_state, error, version)
+        return EpisodeRecord(held.run_id, held.instance, index, seed, "cut", play.reward, seconds, steps,
+                             play.final_state, play.cut_detail, version, play.cut_reason, len(steps))
 
 
 class HostServer:

@@ -8,10 +8,11 @@ numbers our agents faced. A later session of the same client on the same instanc
 stored (and those other sessions in flight have reserved): each session reserves as many consecutive indices as it
 has rounds when it opens, and gives back the ones it did not store when it ends.
 
-A round is written whole, its episode and all its steps in one transaction, before its ``round-end`` is sent; a
-round the client never finished is not written at all. Each session opens its own connection to the store (SQLite
-in WAL mode serialises the writers), so sessions on several threads never share one. One ``ippc host`` serves a store
-at a time (``STORE.host-lock``); ``ippc evaluate`` may write other runs into it meanwhile.
+A round is written whole, its episode and all its steps in one transaction, before its ``round-end`` is sent (a
+round that an illegal action or the time limit cut short is a ``cut`` episode); a round the client never finished
+(it vanished, or broke the protocol, mid-round) is not written at all. Each session opens its own connection to the
+store (SQLite in WAL mode serialises the writers), so sessions on several threads never share one. One ``ippc
+host`` serves a store at a time (``STORE.host-lock``); ``ippc evaluate`` may write other runs into it meanwhile.
 """
 
 from __future__ import annotations

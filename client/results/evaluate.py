@@ -17,7 +17,7 @@ from pathlib import Path
 from client.results.episodes import EpisodeJob, EpisodeRunner
 from client.results.instances import InstanceRef, instance_record, load_mdp
 from client.results.runs import RunSpec, code_version, episode_seed, run_info
-from client.results.store import DuplicateEpisode, Store, StoreError
+from client.results.store import COUNTED, DuplicateEpisode, Store, StoreError
 from planner.errors import UsageError
 
 
@@ -69,7 +69,7 @@ def plan_jobs(store: Store, specs: list[RunSpec], refs: list[InstanceRef], episo
                         raise StoreError(f"{store.path} holds episode {e} of {spec.key.agent} on {record.name} with "
                                          f"seed {stored_seed}, but this evaluation's base seed gives {seed}; "
                                          "use the base seed of the stored evaluation or another --db")
-                    if status == "ok" or not retry_failed:
+                    if status in COUNTED or not retry_failed:  # a result (ok, cut) is never played again
                         summary.skipped += 1
                         continue
                 jobs.append(EpisodeJob(run_id, spec.key.agent, spec.options, source, record.name, e, seed,

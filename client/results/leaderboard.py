@@ -70,7 +70,8 @@ class Yardstick:
 @dataclass(frozen=True)
 class Cell:
     """One entry on one instance: its (chosen) run, mean ± SE (NaN with one episode), score (None: not scored or
-    undefined), and the fraction of its decisions that converged (None when the agent does not report it)."""
+    undefined), the fraction of its decisions that converged (None when the agent does not report it), and how many
+    of its episodes are ``cut`` rounds (counted at the reward they had, as IPPC counted them)."""
 
     entry: str
     instance: str
@@ -86,6 +87,7 @@ class Cell:
     score: float | None = None
     decisions: int = 0
     converged: float | None = None
+    cut: int = 0
 
 
 @dataclass(frozen=True)
@@ -148,6 +150,11 @@ class Leaderboard:
     def references(self) -> list[str]:
         return [e for e in self.entries if self.info[e].is_reference]
 
+    def cut_episodes(self, entry: str) -> tuple[int, int]:
+        """``(cut episodes, counted episodes)`` over the entry's cells."""
+        cells = [c for c in self.cells.values() if c.entry == entry]
+        return sum(c.cut for c in cells), sum(c.episodes for c in cells)
+
     def converged(self, entry: str) -> float | None:
         """The fraction of the entry's decisions (over its cells) that converged; None if it never reports it."""
         cells = [c for c in self.cells.values() if c.entry == entry and c.converged is not None]
@@ -173,7 +180,8 @@ def _fixed_ceilings(ceiling: str) -> tuple[dict[InstanceKey, float], str]:
 def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
           floors: dict[InstanceKey, float] | None = None, resamples: int = DEFAULT_RESAMPLES, seed: int = 0,
           optima: dict[InstanceKey, float] | None = None) -> Leaderboard:
-    """Compute the leaderboard of every ``ok`` episode in ``store``; ``resamples`` bootstrap resamples from
+    """Compute the leaderboard of every counted (``ok`` or ``cut``) episode in ``store``; ``resamples`` bootstrap
+    resamples from
     ``seed``. ``floors`` and ``optima`` (the ceilings of ``ceiling="exact"``, and drawn in the plots) default to the
     shipped tables."""
     if protocol not in PROTOCOLS:
@@ -231,6 +239,11 @@ def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
                                                              resamples, seed))
 
     convergence = {(r, inst): (n, reporting, ok) for r, inst, n, reporting, ok in store.convergence_counts()}
+    cut: dict[tuple[int, str], int] = defaultdict(int)
+    for run_id, instance, reason, n in store.cut_counts():
+        cut[run_id, instance] += n
+        warnings.append(f"{instance}: {n} episode(s) of {run_label(runs[run_id].key)} are rounds cut short by "
+                        f"{reason.replace('-', ' ')} and count at the reward they had (as IPPC counted them)")
     cells: dict[tuple[str, str], Cell] = {}
     for e, label in enumerate(labels):
         for i, (instance, domain, number) in enumerate(instances):
@@ -246,7 +259,7 @@ def build(store: Store, protocol: str = "best-lookahead", ceiling: str = "best",
                 label, instance, domain, number, r, run_lookahead(runs[r].key) or 0, len(returns[r, instance]), mean,
                 se, yardsticks[instance].floor, None if math.isnan(ceiling_value) else float(ceiling_value),
                 None if math.isnan(point.scores[0, e, i]) or not point.scored[i] else float(point.scores[0, e, i]),
-                reporting, ok / reporting if reporting else None)
+                reporting, ok / reporting if reporting else None, cut.get((r, instance), 0))
     for instance, _, _ in instances:
         if not math.isnan(point.ceilings[0, index[instance]]):
             yardsticks[instance] = replace(yardsticks[instance], ceiling=float(point.ceilings[0, index[instance]]))

@@ -31,7 +31,8 @@ def _percent(value: float | None) -> str:
 def cell_text(board: Leaderboard, entry: str, instance: str, convergence: bool = False,
               usual_episodes: int | None = None) -> str:
     """``-12.30 ± 1.05 (0.73) @9``: mean ± SE, the score, the lookahead taken (best-lookahead protocol), the
-    episodes when they differ from the usual count, and with ``convergence`` the fraction of converged decisions.
+    episodes when they differ from the usual count, how many were cut (``cut=2``), and with ``convergence`` the
+    fraction of converged decisions.
     A missing cell: ``-`` for a competitor (it scores 0), ``n/a`` for a reference, with its failed episodes."""
     cell: Cell | None = board.cells.get((entry, instance))
     if cell is None:
@@ -45,6 +46,8 @@ def cell_text(board: Leaderboard, entry: str, instance: str, convergence: bool =
         text += f" @{cell.lookahead}"
     if usual_episodes is not None and cell.episodes != usual_episodes:
         text += f" n={cell.episodes}"
+    if cell.cut:
+        text += f" cut={cell.cut}"
     if convergence and cell.converged is not None:
         text += f" c={_percent(cell.converged)}"
     return text
@@ -64,6 +67,9 @@ def _overall_text(board: Leaderboard, entry: str) -> str:
     text = f"{_num(o.score, 3)} ± {_num(o.se, 3)}" if o.score is not None else "n/a"
     if board.info[entry].is_reference and o.score is not None and o.domains < o.of_domains:
         text += f" ({o.domains} of {o.of_domains} domains)"
+    cut, counted = board.cut_episodes(entry)
+    if cut:
+        text += f" ({cut} of {counted} episodes cut)"
     return text
 
 
@@ -137,7 +143,10 @@ _CEILING_KEY = ("Ceiling row: the value and its source (best: the best competito
 
 def _sections(board: Leaderboard, convergence: bool) -> list[tuple[str, list[str], list[list[str]], str]]:
     """(title, header, rows, note) of every table in order."""
-    sections = [("Competitors", *competitor_rows(board, convergence), "")]
+    cut_note = ("(k of n episodes cut), cut=k: k of the entry's counted episodes are rounds of ippc host that an "
+                "illegal action or the session time limit cut short; they count at the reward they had, as IPPC "
+                "counted them." if any(c.cut for c in board.cells.values()) else "")
+    sections = [("Competitors", *competitor_rows(board, convergence), cut_note)]
     if board.references:
         sections.append(("References (yardsticks, never ranked)", *reference_rows(board, convergence),
                          "n/a: not available (no finished episode there: refused or not run); (k/n): the domain's "
@@ -170,7 +179,7 @@ def render_markdown(board: Leaderboard, convergence: bool = False) -> str:
 
 
 INSTANCE_COLUMNS = ("domain", "instance", "name", "entry", "kind", "run", "lookahead", "episodes", "mean", "se",
-                    "floor", "ceiling", "ceiling_source", "score", "decisions_reporting", "converged_fraction")
+                    "floor", "ceiling", "ceiling_source", "score", "decisions_reporting", "converged_fraction", "cut")
 DOMAIN_COLUMNS = ("entry", "kind", "domain", "score", "se", "instances", "available", "missing", "rank")
 
 
@@ -197,7 +206,7 @@ def render_instances_csv(board: Leaderboard) -> str:
                 writer.writerow([_csv_value(v) for v in (
                     c.domain, c.number, c.instance, c.entry, _kind(board, entry), c.run_id, c.lookahead, c.episodes,
                     c.mean, c.se, c.floor, c.ceiling, source if c.ceiling is not None else None, c.score,
-                    c.decisions, c.converged)])
+                    c.decisions, c.converged, c.cut)])
     return out.getvalue()
 
 

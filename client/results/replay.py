@@ -15,7 +15,7 @@ import numpy as np
 
 from client.results.episodes import episode_return
 from client.results.instances import load_stored_instance
-from client.results.store import StepRecord, Store, StoredEpisode
+from client.results.store import COUNTED, StepRecord, Store, StoredEpisode
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -63,13 +63,17 @@ def _state_difference(mdp: FactoredMDP, stored: np.ndarray, replayed: np.ndarray
 def first_difference(mdp: FactoredMDP, episode: StoredEpisode, steps: Sequence[StepRecord]) -> str | None:
     """The first place where the stored episode and its re-simulation differ, or None when they are identical.
 
-    Checked in order: the step numbering and count (a full horizon for an ``ok`` episode); at every step t the state
-    s_t, the reward R(s_t, a_t) and that the action is legal; then the final state and the return.
+    Checked in order: the step numbering and count (a full horizon for an ``ok`` episode; for a ``cut`` one the step
+    it was cut at, before the horizon); at every step t the state s_t, the reward R(s_t, a_t) and that the action is
+    legal; then the final state and the return (of the steps played, for a cut episode).
     """
     if [s.t for s in steps] != list(range(len(steps))):
         return "the stored steps are not numbered 0, 1, 2, ..."
     if episode.status == "ok" and len(steps) != mdp.horizon:
         return f"the episode has {len(steps)} stored steps, the horizon is {mdp.horizon}"
+    if episode.status == "cut" and not (episode.cut_at is not None and len(steps) == episode.cut_at < mdp.horizon):
+        return (f"the episode was cut at step {episode.cut_at} ({episode.cut_reason}) but has {len(steps)} stored "
+                f"steps (horizon {mdp.horizon})")
     replay = resimulate(mdp, episode.seed, [s.action for s in steps])
     for t, step in enumerate(steps):
         if t >= len(replay.states):
@@ -88,7 +92,7 @@ def first_difference(mdp: FactoredMDP, episode: StoredEpisode, steps: Sequence[S
         diff = _state_difference(mdp, episode.final_state, replay.states[-1])
         if diff:
             return f"final state after step {len(steps) - 1}: {diff}"
-    if episode.status == "ok" and episode.total != episode_return(replay.rewards):
+    if episode.status in COUNTED and episode.total != episode_return(replay.rewards):
         return f"return {episode.total!r} in the store but {episode_return(replay.rewards)!r} on replay"
     return None
 
@@ -103,8 +107,9 @@ def describe_trajectory(mdp: FactoredMDP, episode: StoredEpisode, replay: Replay
             return ", ".join(n for n, v in zip(mdp.state_names, state, strict=True) if v) or "(none true)"
         return ", ".join(f"{n}={int(v)}" for n, v in zip(mdp.state_names, state, strict=True))
 
+    cut = f" at step {episode.cut_at} ({episode.cut_reason})" if episode.status == "cut" else ""
     yield (f"episode {episode.index} of run {episode.run_id} on {episode.instance}: seed {episode.seed}, "
-           f"status {episode.status}, return {episode.total}")
+           f"status {episode.status}{cut}, return {episode.total}")
     yield f"  s0: {fluents(replay.states[0])}"
     for t, reward in enumerate(replay.rewards):
         before, after = replay.states[t], replay.states[t + 1]

@@ -8,14 +8,22 @@ Tables (schema version ``SCHEMA_VERSION``, kept in ``PRAGMA user_version``):
 * ``instances`` (since v2): per instance name, where it came from (``catalog`` or a ``.npz`` path), its domain,
   horizon, state names and a fingerprint (sha256 of the deterministic ``FactoredMDP.save`` bytes), so replay can tell
   "the instance compiles differently now" apart from "the episode does not replay".
-* ``episodes``: UNIQUE (run, instance, index); simulator seed, status ``ok`` or ``failed`` (with the error), the
-  return, wall time, the final state and the code version that produced it.
+* ``episodes``: UNIQUE (run, instance, index); simulator seed, status, the return, wall time, the final state and
+  the code version that produced it. Status ``ok``: a full episode; ``failed``: the agent (or building it) failed,
+  ``error`` says how, the steps it completed are kept and it has no return; ``cut`` (since v3): a round of ``ippc
+  host`` that an illegal action or the session time limit ended early, as rddlsim ends it: ``cut_reason``
+  (``illegal-action`` or ``time-limit``), ``cut_at`` (the step it was cut at, which is the number of steps played:
+  steps ``0 .. cut_at - 1`` are stored), ``error`` the details, and its return the sum of the rewards of the steps
+  played (IPPC counted such a round with the reward it had). ``ok`` and ``cut`` episodes are results
+  (``COUNTED``): the leaderboard counts them, and no evaluation replaces them.
 * ``steps``: PRIMARY KEY (episode, t); the pre-decision state s_t (``encode_state``), the flat action index, the
   reward R(s_t, a_t), the decision seconds and the agent's diagnostics JSON.
 
 An episode and all its steps are written in one transaction, so a killed evaluation loses only the episodes in flight.
 Migrations: ``MIGRATIONS[v]`` brings a store from version ``v`` to ``v + 1``; opening a store applies the missing
-ones in order, each in its own transaction.
+ones in order, each in its own transaction, with foreign-key enforcement off while it runs (a migration may rebuild
+a table, as SQLite's documented procedure for schema changes does) and ``PRAGMA foreign_key_check`` before it
+commits.
 """
 
 from __future__ import annotations
@@ -131,9 +139,47 @@ def _migrate_to_v2(conn: sqlite3.Connection) -> None:
     """)
 
 
-MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (_migrate_to_v1, _migrate_to_v2)
+_EPISODE_COLUMNS = ("id, run_id, instance, idx, seed, status, total, wall_seconds, error, final_state, code_version, "
+                    "finished")
+
+
+def _migrate_to_v3(conn: sqlite3.Connection) -> None:
+    """Status ``cut`` with its reason and step: SQLite cannot change a CHECK constraint in place, so the episodes
+    table is rebuilt (create, copy every row, drop, rename; foreign keys are off meanwhile, see ``migrate``)."""
+    _script(conn, f"""
+        CREATE TABLE episodes_v3 (
+            id INTEGER PRIMARY KEY,
+            run_id INTEGER NOT NULL REFERENCES runs(id),
+            instance TEXT NOT NULL,
+            idx INTEGER NOT NULL,
+            seed INTEGER NOT NULL,
+            status TEXT NOT NULL CHECK (status IN ('ok', 'failed', 'cut')),
+            total REAL,
+            wall_seconds REAL NOT NULL,
+            error TEXT,
+            final_state TEXT,
+            code_version TEXT NOT NULL,
+            finished TEXT NOT NULL,
+            cut_reason TEXT CHECK (cut_reason IN ('illegal-action', 'time-limit')),
+            cut_at INTEGER CHECK (cut_at >= 0),
+            UNIQUE (run_id, instance, idx),
+            CHECK ((status = 'cut') = (cut_reason IS NOT NULL)),
+            CHECK ((status = 'cut') = (cut_at IS NOT NULL)),
+            CHECK (status = 'failed' OR total IS NOT NULL)
+        );
+        INSERT INTO episodes_v3 ({_EPISODE_COLUMNS}) SELECT {_EPISODE_COLUMNS} FROM episodes;
+        DROP TABLE episodes;
+        ALTER TABLE episodes_v3 RENAME TO episodes;
+        CREATE INDEX episodes_by_instance ON episodes (instance, run_id);
+    """)
+
+
+MIGRATIONS: tuple[Callable[[sqlite3.Connection], None], ...] = (_migrate_to_v1, _migrate_to_v2, _migrate_to_v3)
 SCHEMA_VERSION = len(MIGRATIONS)
 _TABLES = {"runs", "episodes", "steps", "instances"}
+STATUSES = ("ok", "failed", "cut")
+COUNTED = ("ok", "cut")  # the statuses of results: counted by the leaderboard, never replaced by an evaluation
+CUT_REASONS = ("illegal-action", "time-limit")
 
 
 def migrate(conn: sqlite3.Connection, migrations: Sequence[Callable[[sqlite3.Connection], None]] = MIGRATIONS,
@@ -142,20 +188,32 @@ def migrate(conn: sqlite3.Connection, migrations: Sequence[Callable[[sqlite3.Con
 
     The version is read inside each ``BEGIN IMMEDIATE`` transaction, so two processes opening the same new store
     at once do not both apply a migration: the second waits for the first and then finds nothing left to do.
+    Foreign keys are not enforced while migrating (``PRAGMA foreign_keys`` cannot change inside a transaction, and
+    dropping a rebuilt table would otherwise delete the rows that refer to it); each migration commits only if
+    ``PRAGMA foreign_key_check`` finds nothing, and the connection's setting is restored afterwards.
     """
-    while True:
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            version = _check_version(conn, len(migrations), path)
-            if version == len(migrations):
+    enforced = int(conn.execute("PRAGMA foreign_keys").fetchone()[0])
+    conn.execute("PRAGMA foreign_keys = OFF")
+    try:
+        while True:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                version = _check_version(conn, len(migrations), path)
+                if version == len(migrations):
+                    conn.execute("COMMIT")
+                    return version
+                migrations[version](conn)
+                broken = conn.execute("PRAGMA foreign_key_check").fetchall()
+                if broken:
+                    raise StoreError(f"{path}: migration to schema version {version + 1} would leave {len(broken)} "
+                                     f"rows referring to missing ones (first: {broken[0]}); nothing was changed")
+                conn.execute(f"PRAGMA user_version = {version + 1}")
                 conn.execute("COMMIT")
-                return version
-            migrations[version](conn)
-            conn.execute(f"PRAGMA user_version = {version + 1}")
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+    finally:
+        conn.execute(f"PRAGMA foreign_keys = {'ON' if enforced else 'OFF'}")
 
 
 def _check_version(conn: sqlite3.Connection, latest: int, path: str) -> int:
@@ -242,7 +300,9 @@ class StepRecord:
 
 @dataclass(frozen=True)
 class EpisodeRecord:
-    """A finished (``ok``) or failed episode with its steps (a failed one keeps the steps it completed)."""
+    """An episode with its steps: ``ok`` (finished), ``failed`` (keeps the steps it completed, no total) or ``cut``
+    (a hosted round ended early: ``cut_reason`` in ``CUT_REASONS``, ``cut_at`` = the number of steps played, total =
+    the sum of their rewards)."""
 
     run_id: int
     instance: str
@@ -255,6 +315,8 @@ class EpisodeRecord:
     final_state: np.ndarray | None
     error: str | None = None
     code_version: str = ""
+    cut_reason: str | None = None
+    cut_at: int | None = None
 
 
 @dataclass(frozen=True)
@@ -273,6 +335,8 @@ class StoredEpisode:
     final_state: np.ndarray | None
     code_version: str
     finished: str
+    cut_reason: str | None = None
+    cut_at: int | None = None
 
 
 def config_differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
@@ -290,6 +354,20 @@ def _json_default(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
     return str(value)
+
+
+def _check_record(record: EpisodeRecord) -> None:
+    """``StoreError`` for a record whose status and fields disagree (before SQLite's CHECK constraints would)."""
+    if record.status not in STATUSES:
+        raise StoreError(f"episode status must be one of {', '.join(STATUSES)}, got {record.status!r}")
+    if record.status == "cut":
+        if record.cut_reason not in CUT_REASONS:
+            raise StoreError(f"a cut episode needs a reason in {', '.join(CUT_REASONS)}, got {record.cut_reason!r}")
+        if record.cut_at != len(record.steps) or record.total is None:
+            raise StoreError(f"a cut episode is cut at the number of steps it played ({len(record.steps)}, got "
+                             f"{record.cut_at}) and has their total (got {record.total})")
+    elif record.cut_reason is not None or record.cut_at is not None:
+        raise StoreError(f"only a cut episode has a cut reason and step (status {record.status!r})")
 
 
 # ------------------------------------------------------------------------------------------------ opening
@@ -519,10 +597,9 @@ class Store:
         """Insert an episode and its steps in one transaction; returns its id.
 
         With ``replace_failed`` a stored *failed* episode with the same (run, instance, index) is replaced; a stored
-        ``ok`` episode is never replaced (the UNIQUE constraint raises ``StoreError``).
+        ``ok`` or ``cut`` episode (a result) is never replaced (the UNIQUE constraint raises ``DuplicateEpisode``).
         """
-        if record.status not in ("ok", "failed"):
-            raise StoreError(f"episode status must be 'ok' or 'failed', got {record.status!r}")
+        _check_record(record)
         conn = self.conn
         conn.execute("BEGIN IMMEDIATE")
         try:
@@ -531,11 +608,11 @@ class Store:
                              (record.run_id, record.instance, record.index))
             cur = conn.execute(
                 "INSERT INTO episodes (run_id, instance, idx, seed, status, total, wall_seconds, error, final_state, "
-                "code_version, finished) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "code_version, finished, cut_reason, cut_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (record.run_id, record.instance, record.index, record.seed, record.status, record.total,
                  record.wall_seconds, record.error,
                  None if record.final_state is None else encode_state(record.final_state),
-                 record.code_version, now_iso()))
+                 record.code_version, now_iso(), record.cut_reason, record.cut_at))
             episode_id = cur.lastrowid
             assert episode_id is not None  # sqlite3 sets it after every successful INSERT
             conn.executemany(
@@ -562,11 +639,10 @@ class Store:
             if value is not None:
                 where.append(f"{column} = ?")
                 args.append(value)
-        sql = ("SELECT id, run_id, instance, idx, seed, status, total, wall_seconds, error, final_state, code_version, "
-               "finished FROM episodes" + (" WHERE " + " AND ".join(where) if where else "")
-               + " ORDER BY run_id, instance, idx")
+        sql = (f"SELECT {_EPISODE_COLUMNS}, cut_reason, cut_at FROM episodes"
+               + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY run_id, instance, idx")
         return [StoredEpisode(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8],
-                              None if r[9] is None else decode_state(r[9]), r[10], r[11])
+                              None if r[9] is None else decode_state(r[9]), r[10], r[11], r[12], r[13])
                 for r in self.conn.execute(sql, args)]
 
     def episode(self, episode_id: int) -> StoredEpisode:
@@ -581,10 +657,11 @@ class Store:
         return [StepRecord(int(t), decode_state(s), int(a), float(r), float(d), json.loads(g))
                 for t, s, a, r, d, g in rows]
 
-    def episode_counts(self) -> dict[int, tuple[int, int]]:
-        """``{run id: (ok episodes, failed episodes)}`` of the runs that have any."""
-        return {int(r): (int(ok), int(n) - int(ok)) for r, ok, n in self.conn.execute(
-            "SELECT run_id, SUM(status = 'ok'), COUNT(*) FROM episodes GROUP BY run_id")}
+    def episode_counts(self) -> dict[int, tuple[int, int, int]]:
+        """``{run id: (ok episodes, cut episodes, failed episodes)}`` of the runs that have any."""
+        return {int(r): (int(ok), int(cut), int(failed)) for r, ok, cut, failed in self.conn.execute(
+            "SELECT run_id, SUM(status = 'ok'), SUM(status = 'cut'), SUM(status = 'failed') FROM episodes "
+            "GROUP BY run_id")}
 
     def failed_counts(self) -> list[tuple[int, str, int]]:
         """``(run_id, instance, number of failed episodes)`` wherever there are some."""
@@ -592,15 +669,22 @@ class Store:
             "SELECT run_id, instance, COUNT(*) FROM episodes WHERE status = 'failed' GROUP BY run_id, instance "
             "ORDER BY run_id, instance")]
 
+    def cut_counts(self) -> list[tuple[int, str, str, int]]:
+        """``(run_id, instance, cut reason, number of cut episodes)`` wherever there are some."""
+        return [(int(r), i, why, int(n)) for r, i, why, n in self.conn.execute(
+            "SELECT run_id, instance, cut_reason, COUNT(*) FROM episodes WHERE status = 'cut' "
+            "GROUP BY run_id, instance, cut_reason ORDER BY run_id, instance, cut_reason")]
+
     def iter_returns(self) -> Iterator[tuple[int, str, int, float]]:
-        """``(run_id, instance, index, return)`` of every ``ok`` episode."""
-        yield from self.conn.execute("SELECT run_id, instance, idx, total FROM episodes WHERE status = 'ok' "
+        """``(run_id, instance, index, return)`` of every counted (``ok`` or ``cut``) episode."""
+        yield from self.conn.execute("SELECT run_id, instance, idx, total FROM episodes WHERE status IN ('ok', 'cut') "
                                      "ORDER BY run_id, instance, idx")
 
     def convergence_counts(self) -> Iterator[tuple[int, str, int, int, int]]:
         """``(run_id, instance, decisions, decisions reporting 'converged', decisions that converged)`` over the
-        steps of the ``ok`` episodes (``converged`` is null in the diagnostics of agents that do not report it)."""
+        steps of the counted episodes (``converged`` is null in the diagnostics of agents that do not report it)."""
         yield from self.conn.execute(
             "SELECT e.run_id, e.instance, COUNT(*), COUNT(json_extract(s.diagnostics, '$.converged')), "
             "COALESCE(SUM(json_extract(s.diagnostics, '$.converged') = 1), 0) FROM steps s JOIN episodes e "
-            "ON e.id = s.episode_id WHERE e.status = 'ok' GROUP BY e.run_id, e.instance ORDER BY e.run_id, e.instance")
+            "ON e.id = s.episode_id WHERE e.status IN ('ok', 'cut') GROUP BY e.run_id, e.instance "
+            "ORDER BY e.run_id, e.instance")

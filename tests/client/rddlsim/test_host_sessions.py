@@ -12,6 +12,7 @@ import sys
 import threading
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -19,9 +20,12 @@ import pytest
 from client.rddlsim import players
 from client.rddlsim.bridge import Player, SessionInfo, SessionResult, play_session
 from client.rddlsim.host import default_time_limit
+from client.results.leaderboard import build
+from client.results.render import render_text
 from client.results.replay import first_difference, mdp_for
 from client.results.runs import episode_seed
 from client.results.store import Store
+from client.stats import mean_se
 from tests.client.rddlsim.hosting import (
     WAIT,
     ManualClock,
@@ -204,12 +208,28 @@ def test_an_illegal_action_ends_the_round_as_in_rddlsim(tmp_path: Path) -> None:
         raw.close()
         next_event(server, "session-end")
     first, second = episodes_of(db, "greedy")
-    assert (first.status, second.status) == ("failed", "ok")
+    assert (first.status, first.cut_reason, first.cut_at, second.status) == ("cut", "illegal-action", 2, "ok")
     assert "Number of non-default actions (2) exceeds limit (1)" in (first.error or "")
+    assert first.total == sum(rewards)  # the partial sum, as rddlsim's round-end and session total count it
     with Store(db) as store:
         steps = store.steps(first.id)
         assert [s.reward for s in steps] == rewards
-        assert first_difference(mdp_for(store, SYSADMIN), first, steps) is None
+        mdp = mdp_for(store, SYSADMIN)
+        assert first_difference(mdp, first, steps) is None
+        assert "return" in (first_difference(mdp, replace(first, total=first.total + 1), steps) or "")
+        assert "cut at step 3" in (first_difference(mdp, replace(first, cut_at=3), steps) or "")
+    assert_ranked_with_cut(db, "host:greedy", SYSADMIN, [first.total, second.total], 1)
+
+
+def assert_ranked_with_cut(db: Path, entry: str, instance: str, totals: list, cut: int) -> None:
+    """The leaderboard counts the cut rounds at their partial totals, ranks the entry and says how many were cut."""
+    with Store(db, readonly=True) as store:
+        board = build(store, "per-lookahead", resamples=20)
+    cell = board.cells[entry, instance]
+    assert (cell.episodes, cell.cut, cell.mean) == (len(totals), cut, mean_se(totals)[0])
+    assert board.overall[entry].rank == 1 and board.failed == {}
+    text = render_text(board)
+    assert f"cut={cut}" in text and f"({cut} of {len(totals)} episodes cut)" in text
 
 
 def test_actions_are_read_as_rddlsim_reads_them(tmp_path: Path) -> None:
@@ -243,22 +263,30 @@ def test_actions_are_read_as_rddlsim_reads_them(tmp_path: Path) -> None:
 
 def test_the_session_time_limit_ends_the_session_after_the_step_that_used_it_up(tmp_path: Path) -> None:
     db = tmp_path / "h.sqlite"
-    clock = ManualClock()
-    with running_host(db, [SYSADMIN], rounds=3, time_limit=100.0, clock=clock) as server:
+    clock = ManualClock()  # the server's only clock: time passes when the test says so, never on its own
+    with running_host(db, [SYSADMIN], rounds=3, time_limit=0.001, clock=clock) as server:
         raw = start_session(server.address, "slow")
         assert play_turns(raw, 40).tag == "round-end"
         play_turns(raw, 4)
-        clock.advance(150.0)  # the client thinks past the session's limit on turn 5
+        clock.advance(0.003)  # the client thinks past the session's 1 ms on turn 5
         raw.send(NOOP)
         end = raw.receive_xml()
         assert (end.tag, end.findtext("turns-used"), end.findtext("round-num")) == ("round-end", "5", "1")
-        assert int(end.findtext("time-left") or "0") == -50000
+        assert int(end.findtext("time-left") or "0") == -2  # ms
         session_end = raw.receive_xml()
         assert (session_end.tag, session_end.findtext("rounds-used")) == ("session-end", "2")
+        total = float(session_end.findtext("total-reward") or "nan")
         assert raw.closed_by_server()
         raw.close()
     first, second = episodes_of(db, "slow")
-    assert first.status == "ok" and second.status == "failed" and "time limit" in (second.error or "")
+    assert first.status == "ok" and "time limit" in (second.error or "")
+    assert (second.status, second.cut_reason, second.cut_at) == ("cut", "time-limit", 5)
+    with Store(db) as store:
+        steps = store.steps(second.id)
+        assert len(steps) == 5 and second.total == sum(s.reward for s in steps)
+        assert first_difference(mdp_for(store, SYSADMIN), second, steps) is None
+    assert first.total + second.total == pytest.approx(total)  # the session total counts the cut round, as rddlsim
+    assert_ranked_with_cut(db, "host:slow", SYSADMIN, [first.total, second.total], 1)
     assert default_time_limit(30) == 18 * 60
 
 

@@ -18,7 +18,7 @@ from client.results.evaluate import evaluate, plan_jobs
 from client.results.instances import InstanceRef
 from client.results.runners import InProcessRunner, ProcessPoolRunner, play_local_job
 from client.results.runs import episode_seed, parse_agent_options, run_specs
-from client.results.store import Store
+from client.results.store import EpisodeRecord, Store
 from planner.agents import build_agent
 from planner.simulator import run_episode
 from tests.client.results.eval_fixtures import TEST_AGENTS, costly_mdp, save_costly
@@ -86,6 +86,21 @@ def test_a_raising_agent_is_stored_as_failed_and_the_evaluation_goes_on(tmp_path
         assert run_eval(store, ["test_failing"], [InstanceRef(str(path))], 8, retry=True,
                         options=["test_failing.fail_at=3"])[2] == len(failed)
         assert len(store.episodes()) == 8
+
+
+def test_resuming_never_plays_a_cut_episode_again(tmp_path: Path) -> None:
+    """A cut round (ippc host) is a result, not a failure: neither a rerun nor --retry-failed replaces it."""
+    ref = InstanceRef(str(save_costly(tmp_path)))
+    with Store(tmp_path / "r.sqlite") as store:
+        run_eval(store, ["noop"], [ref], 1)
+        [first] = store.episodes()
+        played = store.steps(first.id)[:2]
+        store.write_episode(EpisodeRecord(first.run_id, "costly", 1, episode_seed(0, "costly", 1), "cut", 1.25, 0.0,
+                                          tuple(played), None, "cut on purpose", "test", "time-limit", 2))
+        cut_id = store.episodes(status="cut")[0].id
+        assert run_eval(store, ["noop"], [ref], 3, retry=True) == (3, 2, 1)
+        assert [(e.index, e.status) for e in store.episodes()] == [(0, "ok"), (1, "cut"), (2, "ok")]
+        assert store.episodes(status="cut")[0].id == cut_id
 
 
 def test_an_agent_refusing_the_instance_fails_its_episodes_only(tmp_path: Path, test_agents: None) -> None:

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from client.results.store import (
     MIGRATIONS,
     SCHEMA_VERSION,
+    DuplicateEpisode,
     EpisodeRecord,
     InstanceRecord,
     RunInfo,
@@ -285,3 +286,78 @@ def test_instance_fingerprint_must_not_change(tmp_path: Path) -> None:
         store.ensure_instance(record)
         with pytest.raises(StoreError, match="compiles to a different MDP"):
             store.ensure_instance(InstanceRecord("inst", "catalog", "d", 40, ("a",), "b" * 64))
+
+
+def cut_episode(run_id: int, index: int, n_steps: int = 2, reason: str = "illegal-action") -> EpisodeRecord:
+    played = episode(run_id, index, n_steps=n_steps)
+    return EpisodeRecord(**{**played.__dict__, "status": "cut", "error": "illegal action at step 2",
+                            "cut_reason": reason, "cut_at": n_steps})
+
+
+def _rows(conn: sqlite3.Connection, table: str, columns: str = "*") -> list[tuple]:
+    return conn.execute(f"SELECT {columns} FROM {table} ORDER BY 1, 2").fetchall()
+
+
+def test_v2_store_is_migrated_to_v3_keeping_every_row(tmp_path: Path) -> None:
+    """v3 rebuilds the episodes table (a CHECK constraint cannot change in place): every run, instance, episode and
+    step is still there, unchanged, the steps still refer to their episodes, and foreign keys are enforced again."""
+    path = tmp_path / "v2.sqlite"
+    conn = sqlite3.connect(path, isolation_level=None)
+    assert migrate(conn, MIGRATIONS[:2]) == 2
+    conn.execute("PRAGMA foreign_keys = ON")
+    for agent in ("noop", "vbp"):
+        conn.execute("INSERT INTO runs (agent, options, lookahead, config, code_version, hostname, cpu, cores, "
+                     "transport, created) VALUES (?, '{}', 4, '{\"seed\":0}', 'old', 'h', 'c', 2, 'local', 'then')",
+                     (agent,))
+    conn.execute("INSERT INTO instances VALUES ('inst', 'catalog', 'd', 3, '[\"a\",\"b\"]', ?)", ("f" * 64,))
+    for k, (run, status) in enumerate([(1, "ok"), (1, "failed"), (2, "ok")]):
+        conn.execute("INSERT INTO episodes (run_id, instance, idx, seed, status, total, wall_seconds, error, "
+                     "final_state, code_version, finished) VALUES (?, 'inst', ?, ?, ?, ?, 0.5, ?, ?, 'old', 'then')",
+                     (run, k, 100 + k, status, None if status == "failed" else 1.5 * k,
+                      "boom" if status == "failed" else None, None if status == "failed" else "01"))
+        for t in range(3 - (status == "failed")):
+            conn.execute("INSERT INTO steps VALUES (?, ?, '10', ?, ?, 0.01, ?)", (k + 1, t, t, 0.5 * t, f'{{"t":{t}}}'))
+    before = {table: _rows(conn, table) for table in ("runs", "instances", "episodes", "steps")}
+    conn.close()
+    with Store(path, readonly=True) as store:  # a reader upgrades an older store first
+        assert store.version == SCHEMA_VERSION == 3
+        after = {table: _rows(store.conn, table) for table in ("runs", "instances", "steps")}
+        episodes = _rows(store.conn, "episodes", "*")
+        assert after == {t: before[t] for t in after}
+        assert [row[:12] for row in episodes] == before["episodes"] and all(row[12:] == (None, None)
+                                                                             for row in episodes)
+        assert store.conn.execute("PRAGMA foreign_key_check").fetchall() == []
+        assert [len(store.steps(e.id)) for e in store.episodes()] == [3, 2, 3]
+    with Store(path) as store:
+        assert store.conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
+        with pytest.raises(sqlite3.IntegrityError):  # the steps' foreign key points at the rebuilt table
+            store.conn.execute("INSERT INTO steps VALUES (99, 0, '00', 0, 0.0, 0.0, '{}')")
+        store.write_episode(episode(1, 1), replace_failed=True)  # ON DELETE CASCADE still removes its steps
+        assert store.conn.execute("SELECT COUNT(*) FROM steps").fetchone()[0] == 9
+        store.write_episode(cut_episode(2, 5))
+        with pytest.raises(sqlite3.IntegrityError, match="CHECK"):
+            store.conn.execute("UPDATE episodes SET status = 'bogus' WHERE idx = 5")
+        with pytest.raises(sqlite3.IntegrityError, match="CHECK"):
+            store.conn.execute("UPDATE episodes SET cut_reason = NULL WHERE idx = 5")
+
+
+def test_a_cut_episode_is_a_result_with_its_reason_and_step(tmp_path: Path) -> None:
+    with Store(tmp_path / "s.sqlite") as store:
+        run = store.ensure_run(RunKey("host:x", "{}", 0), INFO)
+        store.write_episode(cut_episode(run, 0, n_steps=2, reason="time-limit"))
+        [e] = store.episodes()
+        assert (e.status, e.total, e.cut_reason, e.cut_at, len(store.steps(e.id))) == ("cut", 1.0, "time-limit", 2, 2)
+        assert store.existing_episodes(run, "inst") == {0: (11, "cut")}
+        assert store.episode_counts() == {run: (0, 1, 0)} and store.cut_counts() == [(run, "inst", "time-limit", 1)]
+        assert list(store.iter_returns()) == [(run, "inst", 0, 1.0)]
+        with pytest.raises(DuplicateEpisode):  # never replaced, not even when failed episodes are
+            store.write_episode(episode(run, 0), replace_failed=True)
+        assert store.episodes()[0].status == "cut"
+        for bad, message in ((dict(cut_at=5), "cut at the number of steps it played"),
+                             (dict(cut_reason="tired"), "needs a reason in illegal-action, time-limit"),
+                             (dict(total=None), "has their total"),
+                             (dict(status="ok"), "only a cut episode has a cut reason"),
+                             (dict(status="lost"), "status must be one of ok, failed, cut")):
+            with pytest.raises(StoreError, match=message):
+                store.write_episode(EpisodeRecord(**{**cut_episode(run, 1).__dict__, **bad}))
+        assert len(store.episodes()) == 1
