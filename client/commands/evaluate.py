@@ -180,7 +180,8 @@ def run_replay(args: argparse.Namespace) -> int:
                 bad += 1
                 print(f"MISMATCH {where}: {problem}", file=sys.stderr)
             elif not args.show:
-                print(f"ok {where}: {len(steps)} steps, return {episode.total}")
+                cut = f" (cut at step {episode.cut_at}: {episode.cut_reason})" if episode.status == "cut" else ""
+                print(f"ok {where}: {len(steps)} steps{cut}, return {episode.total}")
     if bad:
         print(f"{bad} of {len(episodes)} episodes do not replay identically", file=sys.stderr)
         return 1

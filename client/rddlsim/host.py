@@ -203,7 +203,8 @@ class HostSession:
             store.write_episode(self._record(held, index, seed, play, time.perf_counter() - started))
             total += play.reward
             played += 1
-            self.report("round-stored", round_num, f"episode {index}, reward {play.reward!r}")
+            cut = f", cut at step {len(play.steps)} ({play.cut_reason})" if play.cut_reason else ""
+            self.report("round-stored", round_num, f"episode {index}, reward {play.reward!r}{cut}")
             LOG.info("%s round %d: reward %s in %d turns (episode %d%s)", self.describe(), round_num,
                      msg.java_double(play.reward), len(play.steps), index,
                      f", {play.cut_detail}" if play.cut_detail else "")

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from client.commands.cli import main
 from client.rddlsim import players
 from client.rddlsim.bridge import Player, SessionInfo, SessionResult, play_session
 from client.rddlsim.host import default_time_limit
@@ -188,7 +189,7 @@ def test_malformed_xml_or_an_unknown_action_fluent_ends_only_that_session(tmp_pa
     assert sum("malformed client message" in r.message for r in caplog.records) == 1
 
 
-def test_an_illegal_action_ends_the_round_as_in_rddlsim(tmp_path: Path) -> None:
+def test_an_illegal_action_ends_the_round_as_in_rddlsim(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     db = tmp_path / "h.sqlite"
     with running_host(db, [SYSADMIN], rounds=2) as server:
         raw = start_session(server.address, "greedy")
@@ -219,6 +220,80 @@ def test_an_illegal_action_ends_the_round_as_in_rddlsim(tmp_path: Path) -> None:
         assert "return" in (first_difference(mdp, replace(first, total=first.total + 1), steps) or "")
         assert "cut at step 3" in (first_difference(mdp, replace(first, cut_at=3), steps) or "")
     assert_ranked_with_cut(db, "host:greedy", SYSADMIN, [first.total, second.total], 1)
+    capsys.readouterr()
+    assert main(["replay", "--db", str(db), "--run", str(first.run_id), "--verify"]) == 0
+    out = capsys.readouterr().out
+    assert "2 steps (cut at step 2: illegal-action)" in out and "2 episodes replay identically" in out
+
+
+def test_an_illegal_first_action_cuts_the_round_at_step_0(tmp_path: Path) -> None:
+    """rddlsim breaks out of the turn loop before any step is applied: round-end with 0 turns and reward 0.0; the
+    round is a cut episode with no steps, its final state the initial one, and it replays."""
+    db = tmp_path / "h.sqlite"
+    with running_host(db, [SYSADMIN], rounds=1) as server:
+        raw = start_session(server.address, "hasty")
+        raw.send("<round-request/>")
+        raw.receive_xml(), raw.receive_xml()
+        raw.send(actions(action("reboot", "c1"), action("reboot", "c2"), action("reboot", "c3")))
+        end = raw.receive_xml()
+        assert (end.tag, end.findtext("turns-used"), end.findtext("round-reward")) == ("round-end", "0", "0.0")
+        session_end = raw.receive_xml()
+        assert (session_end.tag, session_end.findtext("rounds-used")) == ("session-end", "1")
+        raw.close()
+        assert "cut at step 0 (illegal-action)" in next_event(server, "round-stored").detail
+    (episode,) = episodes_of(db, "hasty")
+    assert (episode.status, episode.cut_reason, episode.cut_at, episode.total) == ("cut", "illegal-action", 0, 0.0)
+    assert "Number of non-default actions (3) exceeds limit (1)" in (episode.error or "")
+    with Store(db) as store:
+        mdp = mdp_for(store, SYSADMIN)
+        assert store.steps(episode.id) == []
+        assert episode.final_state is not None and (episode.final_state == mdp.init_state).all()
+        assert first_difference(mdp, episode, []) is None
+    with Store(db, readonly=True) as store:
+        cell = build(store, "per-lookahead", resamples=20).cells["host:hasty", SYSADMIN]
+    assert (cell.episodes, cell.cut, cell.mean) == (1, 1, 0.0)
+
+
+def test_the_time_limit_used_up_on_the_last_step_leaves_a_full_round(tmp_path: Path) -> None:
+    """The round the time ran out in had all its steps: an ok episode (not cut), and the session ends after it."""
+    db = tmp_path / "h.sqlite"
+    clock = ManualClock()
+    with running_host(db, [SYSADMIN], rounds=3, time_limit=0.001, clock=clock) as server:
+        raw = start_session(server.address, "just-in-time")
+        play_turns(raw, 39)
+        clock.advance(0.003)
+        raw.send(NOOP)
+        end = raw.receive_xml()
+        assert (end.tag, end.findtext("turns-used")) == ("round-end", "40")
+        session_end = raw.receive_xml()
+        assert (session_end.tag, session_end.findtext("rounds-used")) == ("session-end", "1")
+        raw.close()
+    (episode,) = episodes_of(db, "just-in-time")
+    assert (episode.status, episode.cut_reason, episode.cut_at, episode.error) == ("ok", None, None, None)
+    with Store(db) as store:
+        assert len(store.steps(episode.id)) == 40
+
+
+def test_a_cut_round_the_store_refuses_is_not_half_stored(tmp_path: Path) -> None:
+    """Writing a cut round fails after its episode row and first step (a trigger aborts its second step): the
+    transaction leaves nothing of it, no round-end is sent, and only that session ends."""
+    db = tmp_path / "h.sqlite"
+    with running_host(db, [SYSADMIN], rounds=2) as server:
+        with Store(db) as store:
+            store.conn.execute("CREATE TRIGGER refuse BEFORE INSERT ON steps WHEN NEW.t = 1 "
+                               "BEGIN SELECT RAISE(ABORT, 'the disk is full'); END")
+        raw = start_session(server.address, "unlucky")
+        play_turns(raw, 2)
+        raw.send(actions(action("reboot", "c1"), action("reboot", "c2")))  # cut at step 2
+        assert raw.closed_by_server()
+        raw.close()
+        assert "the disk is full" in next_event(server, "session-error").detail
+        bystander = start_session(server.address, "bystander")
+        assert play_turns(bystander, 1).tag == "turn"
+        bystander.close()
+    assert episodes_of(db, "unlucky") == []
+    with Store(db) as store:
+        assert store.conn.execute("SELECT COUNT(*) FROM steps").fetchone()[0] == 0
 
 
 def assert_ranked_with_cut(db: Path, entry: str, instance: str, totals: list, cut: int) -> None:
