@@ -1,5 +1,6 @@
 """``ippc runs``: the stored runs of a results store, how their configs compare with today's agent defaults, and
-``--relabel`` to rename them by those defaults after a change of defaults (so that ``--option`` names reach them)."""
+``--relabel`` to rename them by those defaults after a change of defaults (so that ``--option`` names reach them);
+``ippc runs copy`` copies whole runs into another store (``client.results.copy``)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import argparse
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from planner.errors import UsageError
 
 if TYPE_CHECKING:
     from client.results.runs import RunReview
@@ -20,17 +23,51 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "the options that differ from the defaults of the day it was created; after a "
                                    "change of defaults, --relabel renames every run by the options its stored config "
                                    "differs in today, so that naming those options with --option continues it.")
-    p.add_argument("--db", type=Path, required=True, help="the SQLite results store")
+    p.add_argument("--db", type=Path, help="the SQLite results store (required unless copying)")
     p.add_argument("--relabel", action="store_true",
                    help="rename the runs by today's defaults (one transaction; refused if two runs would share a "
                         "name); prints what changed")
     p.set_defaults(func=run_runs)
+    sub_runs = p.add_subparsers(dest="runs_command", metavar="copy")
+    c = sub_runs.add_parser(
+        "copy", help="copy whole runs into another store",
+        description="Copy whole runs (the run, its episodes, their steps and diagnostics, the instances they refer "
+                    "to) from one results store into another, in one transaction: on any error nothing is written. "
+                    "Run and episode ids are remapped (the new ids are printed). A run whose name (agent, options, "
+                    "lookahead) the destination already has is never overwritten or merged: the copy is refused. "
+                    "Both stores must be at this code's schema version ('ippc runs --db STORE' upgrades an older "
+                    "one).")
+    c.add_argument("--from", dest="source", type=Path, required=True, metavar="SRC",
+                   help="the store to copy from (only read)")
+    c.add_argument("--to", dest="destination", type=Path, required=True, metavar="DST",
+                   help="the store to copy into (created if missing)")
+    c.add_argument("--run", dest="run_ids", type=int, action="append", required=True, metavar="ID",
+                   help="id of a run of SRC to copy (repeatable; see 'ippc runs --db SRC')")
+    c.set_defaults(func=run_copy)
+
+
+def run_copy(args: argparse.Namespace) -> int:
+    from client.results.copy import copy_runs
+
+    if args.db is not None or args.relabel:
+        raise UsageError("ippc runs copy takes --from SRC and --to DST, not --db or --relabel")
+    copied = copy_runs(args.source, args.destination, args.run_ids)
+    for run in copied:
+        name = run.label + (f"@{run.lookahead}" if run.lookahead else "")
+        print(f"run {run.source_id} ({name}) of {args.source} -> run {run.id} of {args.destination}: "
+              f"{run.episodes} episodes, {run.steps} steps")
+    print(f"copied {len(copied)} run{'' if len(copied) == 1 else 's'} ({sum(r.episodes for r in copied)} episodes, "
+          f"{sum(r.steps for r in copied)} steps) into {args.destination} in one transaction; check them with "
+          f"'ippc replay --db {args.destination} --run ID --verify'")
+    return 0
 
 
 def run_runs(args: argparse.Namespace) -> int:
     from client.results.runs import relabel_plan, review_run
     from client.results.store import RunKey, Store
 
+    if args.db is None:
+        raise UsageError("ippc runs: give --db STORE (or 'ippc runs copy --from SRC --to DST --run ID')")
     with Store(args.db, create=False, readonly=not args.relabel) as store:
         reviews = [review_run(run) for run in store.runs()]
         print(runs_table(store, reviews))

@@ -454,6 +454,20 @@ def _probe(conn: sqlite3.Connection) -> sqlite3.Connection:
     return conn
 
 
+def schema_version(path: str | Path) -> int:
+    """The schema version of the store at ``path``, read without upgrading it (opening a ``Store`` would);
+    ``StoreError`` when it is missing, not a store, or newer than this code."""
+    path = Path(path)
+    problem = _missing(path, create=False)
+    if problem is not None:
+        raise problem
+    conn = _open_readonly(path)
+    try:
+        return _check_version(conn, SCHEMA_VERSION, str(path))
+    finally:
+        conn.close()
+
+
 # ------------------------------------------------------------------------------------------------ the store
 class Store:
     """An open results store; use as a context manager or call ``close()``. One writer at a time (SQLite locks).
