@@ -55,7 +55,8 @@ def run_copy(args: argparse.Namespace) -> int:
     for run in copied:
         name = run.label + (f"@{run.lookahead}" if run.lookahead else "")
         print(f"run {run.source_id} ({name}) of {args.source} -> run {run.id} of {args.destination}: "
-              f"{run.episodes} episodes, {run.steps} steps")
+              f"{run.episodes} episodes, {run.steps} steps"
+              + ("" if run.finished else " (the run is not marked finished in the source: the episodes stored so far)"))
     print(f"copied {len(copied)} run{'' if len(copied) == 1 else 's'} ({sum(r.episodes for r in copied)} episodes, "
           f"{sum(r.steps for r in copied)} steps) into {args.destination} in one transaction; check them with "
           f"'ippc replay --db {args.destination} --run ID --verify'")

@@ -37,7 +37,8 @@ from planner.errors import UsageError
 
 @dataclass(frozen=True)
 class CopiedRun:
-    """One copied run: its id in the source and in the destination, its name, and what it brought along."""
+    """One copied run: its id in the source and in the destination, its name, what it brought along, and whether
+    the source had marked it finished (an unfinished run is copied with the episodes stored so far)."""
 
     source_id: int
     id: int
@@ -45,6 +46,7 @@ class CopiedRun:
     lookahead: int
     episodes: int
     steps: int
+    finished: bool
 
 
 def _require_current(path: Path, role: str) -> None:
@@ -130,7 +132,8 @@ def _copy(src: Store, dst: Store, runs: list[Run]) -> list[CopiedRun]:
                 conn.executemany(insert("steps", ["episode_id", *step_columns]),
                                  [(episode_id, *r) for r in rows])
                 steps += len(rows)
-            copied.append(CopiedRun(run.id, run_id, run.key.label, run.key.lookahead, len(episodes), steps))
+            copied.append(CopiedRun(run.id, run_id, run.key.label, run.key.lookahead, len(episodes), steps,
+                                    run.finished is not None))
         broken = conn.execute("PRAGMA foreign_key_check").fetchall()
         if broken:
             raise StoreError(f"the copy into {dst.path} would leave {len(broken)} rows referring to missing ones "

@@ -91,7 +91,9 @@ def test_copied_runs_get_new_ids_keep_every_row_and_replay(source: Path, destina
     out = capsys.readouterr().out
     assert "copied 2 runs (5 episodes, 165 steps)" in out
     copied = {agent: run_id(destination, agent) for agent in ("random", "host:x")}
-    assert f"run {random} (random) of {source} -> run {copied['random']} of {destination}: 3 episodes, 120 steps" in out
+    line = f"run {random} (random) of {source} -> run {copied['random']} of {destination}: 3 episodes, 120 steps\n"
+    assert line in out
+    assert f"-> run {copied['host:x']} of {destination}: 2 episodes, 45 steps (the run is not marked finished" in out
     with Store(destination, readonly=True) as store:
         assert [(r.id, r.key.agent) for r in store.runs()] == before + [(2, "random"), (3, "host:x")]
         assert {e.id for e in store.episodes()} & old_episode_ids == old_episode_ids  # the old ones are untouched
