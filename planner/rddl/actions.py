@@ -3,43 +3,79 @@
 Every joint action with at most ``max_nondef_actions`` true fluents that satisfies the state-action constraints
 and the action preconditions.
 Row 0 is noop; then actions are ordered by their number of true fluents, then lexicographically by fluent index.
+
+The candidates are generated from the constraints, never by listing all 2^n joint actions (IPPC 2018 instances have
+no ``max-nondef-actions`` line and bound concurrency by preconditions such as ``sum_{?c} take-course(?c) <= K``):
+``possible_actions`` grows the sets of true fluents one fluent at a time, in the documented order, and drops a set
+as soon as some constraint is false for it and for every set it can still grow into, whatever the state
+(``planner.rddl.intervals``: the fluents it holds are 1, those before its last fluent that it does not hold are 0,
+the later ones and every state fluent range over their values). A cardinality bound (``sum <= K`` over all or some of
+the action fluents, weighted or not), a pairwise exclusion (``~(a ^ b)``, ``a => ~b``), a fluent that can never be
+true (``a => false`` after folding) and the ``forall`` / ``exists`` forms of these prune in this way; so does the
+state-independent part of a constraint that reads state fluents (manufacturer's ``sum of its actions <= sum_{?g}
+have-factory(?g)`` allows at most as many actions as there are goods). ``legal_actions`` then filters the candidates
+with every constraint exactly, as rddlsim does.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 import re
+from dataclasses import dataclass
 
 import numpy as np
 
 from planner.rddl import expr as E
 from planner.rddl.errors import RDDLError, UnsupportedFeatureError
-from planner.rddl.ground import GroundTask
+from planner.rddl.ground import GroundConstraint, GroundTask
+from planner.rddl.intervals import Interval, IntervalEnv, bounds, surely_false
 
 MAX_CANDIDATES = 2_000_000
+_CHUNK = 1 << 16  # growths of the sets tested together (arrays of this length per node of a constraint)
 
 
-def candidate_actions(n_fluents: int, max_true: int, bounded: bool = True) -> np.ndarray:
-    """All joint actions with at most ``max_true`` of ``n_fluents`` true, in the documented order: (N, n) bool.
+@dataclass(frozen=True)
+class _Test:
+    """One conjunct of a constraint that reads action fluents: ``mentions[f]`` counts the action fluents < ``f`` it
+    reads, shape (n + 1,), so a growth from last fluent ``i`` to ``j`` can change its value only if it reads one in
+    (i, j]."""
 
-    ``bounded``: ``max_true`` comes from the instance's ``max-nondef-actions`` line (the limit's message then says to
-    lower it; otherwise it names the real cause: candidates enumerated before the constraints filter them)."""
-    max_true = min(max_true, n_fluents)
-    count = sum(math.comb(n_fluents, k) for k in range(max_true + 1))
-    if count > MAX_CANDIDATES:
-        hint = ("lower max-nondef-actions" if bounded else
-                "the instance does not bound concurrency with max-nondef-actions, and this compiler enumerates "
-                "every joint action before its constraints filter them")
-        raise RDDLError(f"{count} joint actions with at most {max_true} of {n_fluents} action fluents true; "
-                        f"the limit is {MAX_CANDIDATES} ({hint})")
-    out = np.zeros((count, n_fluents), dtype=bool)
-    row = 1
-    for k in range(1, max_true + 1):
-        combos = np.array(list(itertools.combinations(range(n_fluents), k)), dtype=np.int64).reshape(-1, k)
-        rows = np.arange(row, row + combos.shape[0])
-        out[rows[:, None], combos] = True
-        row += combos.shape[0]
+    expr: E.Expr
+    mentions: np.ndarray
+
+
+class _TooMany(Exception):
+    """More than ``MAX_CANDIDATES`` candidates; ``witness`` is a candidate with the most true fluents so far."""
+
+    def __init__(self, witness: np.ndarray) -> None:
+        super().__init__()
+        self.witness = witness
+
+
+def possible_actions(task: GroundTask) -> np.ndarray:
+    """The candidate joint actions of ``task`` in the documented order: (N, n_action_fluents) bool, row 0 noop.
+
+    Every set of at most ``max_nondef_actions`` true fluents that the constraints do not exclude in every state (see
+    the module docstring): a superset of the legal actions of every state. ``RDDLError`` naming the cause when there
+    would be more than ``MAX_CANDIDATES``.
+    """
+    n = len(task.action_names)
+    limit = min(task.max_nondef_actions, n)
+    tests = _tests(task.constraints, n)
+    cardinality = task.cardinalities
+    levels = [np.zeros((1, 0), dtype=np.int64)]
+    try:
+        while len(levels) - 1 < limit and levels[-1].shape[0]:
+            budget = MAX_CANDIDATES - sum(level.shape[0] for level in levels)
+            levels.append(_grow(levels[-1], n, tests, cardinality, budget))
+    except _TooMany as many:
+        raise _too_many(task, many.witness) from None
+    out = np.zeros((sum(level.shape[0] for level in levels), n), dtype=bool)
+    row = 0
+    for level in levels:
+        rows = np.arange(row, row + level.shape[0])
+        out[rows[:, None], level] = True
+        row += level.shape[0]
     return out
 
 
@@ -49,7 +85,7 @@ def legal_actions(task: GroundTask) -> np.ndarray:
     A constraint that folded to false (it reads only non-fluents) is an ``RDDLError`` naming it; one that reads
     state fluents is an ``UnsupportedFeatureError``.
     """
-    candidates = candidate_actions(len(task.action_names), task.max_nondef_actions, task.max_nondef_declared)
+    candidates = possible_actions(task)
     legal = np.ones(candidates.shape[0], dtype=bool)
     for constraint in task.constraints:
         expr = constraint.expr
@@ -68,6 +104,110 @@ def legal_actions(task: GroundTask) -> np.ndarray:
         raise RDDLError(f"the state-action constraints / action preconditions of {task.domain} forbid noop, "
                         "which this compiler requires to be legal")
     return candidates[legal]
+
+
+def _tests(constraints: tuple[GroundConstraint, ...], n: int) -> list[_Test]:
+    """The conjuncts of the deterministic constraints that read action fluents (a ``forall`` is one per object)."""
+    tests = []
+    for constraint in constraints:
+        expr = constraint.expr
+        if E.is_random(expr):
+            continue
+        for part in expr.args if isinstance(expr, E.Apply) and expr.op == "and" else (expr,):
+            read = E.fluents(part, "action")
+            if read:
+                mentioned = np.zeros(n, dtype=np.int64)
+                mentioned[list(read)] = 1
+                tests.append(_Test(part, np.concatenate([[0], np.cumsum(mentioned)])))
+    return tests
+
+
+def _grow(level: np.ndarray, n: int, tests: list[_Test], cardinality: np.ndarray, budget: int) -> np.ndarray:
+    """The sets of k + 1 true fluents grown from the sets ``level`` ((N, k) fluent indices, increasing in each row,
+    rows in lexicographic order) by one later fluent and not excluded by ``tests``: (N', k + 1), lexicographic.
+    ``_TooMany`` when there are more than ``budget``."""
+    last = level[:, -1] if level.shape[1] else np.full(level.shape[0], -1, dtype=np.int64)
+    growths = n - 1 - last
+    upto = np.cumsum(growths)
+    kept: list[np.ndarray] = []
+    found = 0
+    start = 0
+    while start < level.shape[0]:
+        done = upto[start - 1] if start else 0
+        stop = max(start + 1, int(np.searchsorted(upto, done + _CHUNK, side="right")))
+        parent = np.repeat(np.arange(start, stop), growths[start:stop])
+        first = np.cumsum(growths[start:stop]) - growths[start:stop]
+        new = last[parent] + 1 + np.arange(parent.shape[0]) - np.repeat(first, growths[start:stop])
+        keep = _not_excluded(level[start:stop], parent - start, new, last[parent], n, tests, cardinality)
+        grown = np.concatenate([level[parent[keep]], new[keep, None]], axis=1)
+        found += grown.shape[0]
+        if found > budget:
+            raise _TooMany((kept[0] if kept else grown)[0])
+        kept.append(grown)
+        start = stop
+    return np.concatenate(kept) if kept else np.zeros((0, level.shape[1] + 1), dtype=np.int64)
+
+
+def _not_excluded(sets: np.ndarray, parent: np.ndarray, new: np.ndarray, last: np.ndarray, n: int,
+                  tests: list[_Test], cardinality: np.ndarray) -> np.ndarray:
+    """Which growths (set ``sets[parent[g]]`` plus fluent ``new[g]`` > ``last[g]``, its set's last fluent; (G,)
+    arrays) no test excludes: (G,) bool. A test is evaluated only on the growths that change a fluent it reads."""
+    keep = np.ones(parent.shape[0], dtype=bool)
+    if not tests:
+        return keep
+    held = np.zeros((sets.shape[0], n), dtype=bool)
+    held[np.arange(sets.shape[0])[:, None], sets] = True
+    for test in tests:
+        rows = np.flatnonzero(keep & (test.mentions[new + 1] > test.mentions[last + 1]))
+        if rows.shape[0]:
+            value = bounds(test.expr, _growth_env(held, parent[rows], new[rows], cardinality))
+            keep[rows[np.broadcast_to(surely_false(value), rows.shape)]] = False
+    return keep
+
+
+def _growth_env(held: np.ndarray, parent: np.ndarray, new: np.ndarray, cardinality: np.ndarray) -> IntervalEnv:
+    """The ranges of the fluents for growths (``held[parent]`` plus ``new``): an action fluent of the set is 1, one
+    before ``new`` outside it 0, one after ``new`` 0 or 1; a state fluent any of its values."""
+
+    def env(fluent: E.Fluent) -> Interval:
+        if fluent.kind == "state":
+            return np.asarray(0.0), np.asarray(cardinality[fluent.index] - 1.0)
+        f = fluent.index
+        chosen = (new == f) | held[parent, f]
+        return chosen.astype(np.float64), (chosen | (new < f)).astype(np.float64)
+
+    return env
+
+
+def _too_many(task: GroundTask, witness: np.ndarray) -> RDDLError:
+    """The error for more than ``MAX_CANDIDATES`` candidates, ``witness`` being one with the most true fluents: names
+    the bound to lower, or the constraints whose bounds depend on the state, located at the first of those."""
+    n, k = len(task.action_names), witness.shape[0]
+    names = [task.action_names[f] for f in witness]
+    shown = ", ".join(names[:6]) + (", ..." if k > 6 else "")
+    message = (f"more than {MAX_CANDIDATES} candidate joint actions: the constraints let {k} of the {n} action "
+               f"fluents be true together ({shown})")
+    if task.max_nondef_declared:
+        total = sum(math.comb(n, j) for j in range(min(task.max_nondef_actions, n) + 1))
+        return RDDLError(f"{message}; {total} joint actions have at most {task.max_nondef_actions} true; the limit "
+                         f"is {MAX_CANDIDATES} (lower max-nondef-actions)")
+    message += (f"; the limit is {MAX_CANDIDATES} (the instance does not bound concurrency with max-nondef-actions, "
+                "and no state-action constraint or action precondition bounds how many of these are true together")
+    reading = {int(f) for f in witness}
+    dependent = [c for c in task.constraints
+                 if E.fluents(c.expr, "state") and reading & set(E.fluents(c.expr, "action"))]
+    if dependent:
+        message += " in every state: the bound shown depends on the state)"
+        return _located(message, dependent[0].label, task.domain_file)
+    return _located(message + ")", task.instance_label, task.instance_file)
+
+
+def _located(message: str, label: str, file: str) -> RDDLError:
+    """An ``RDDLError`` located at ``label`` (``file:line: text``), else in ``file``."""
+    located = re.fullmatch(r"(?s)(.*):(\d+): (.*)", label)
+    if located is None:
+        return RDDLError(message, file)
+    return RDDLError(message, located.group(1), int(located.group(2)), located.group(3))
 
 
 def _unsupported(feature: str, task: GroundTask, label: str) -> UnsupportedFeatureError:

@@ -73,7 +73,8 @@ class GroundTask:
     ground expression text; ``syntactic_parents[i]``: how many state fluents CPF i mentions before non-fluents
     are folded (quantifiers expanded over all objects), for comparison with the folded parent count;
     ``max_nondef_declared``: whether the instance bounds concurrency with a ``max-nondef-actions`` line (without one,
-    or with ``pos-inf``, ``max_nondef_actions`` is the number of action fluents); ``cardinality`` and
+    or with ``pos-inf``, ``max_nondef_actions`` is the number of action fluents; ``instance_label`` locates the
+    ``instance`` block that lacks it as ``file:line: text``); ``cardinality`` and
     ``value_names``: per state fluent, its number of values and, for an enum- or object-valued one, their names (``()``
     for a boolean; both empty when every state fluent is boolean).
     """
@@ -94,6 +95,7 @@ class GroundTask:
     instance_file: str
     syntactic_parents: tuple[int, ...] = ()
     max_nondef_declared: bool = True
+    instance_label: str = ""
     cardinality: tuple[int, ...] = ()
     value_names: tuple[tuple[str, ...], ...] = ()
 
@@ -353,13 +355,16 @@ class _Grounder:
             self._check_depth(lifted)
             invariants.append(E.to_text(self._ground(lifted, {}), self.state_names, self.action_names))
         cardinality, value_names = self._state_types()
+        found = re.search(rf"(?<![\w\-])instance\s+{re.escape(inst.name)}\s*\{{", self.isrc.code)
+        line, text = self.isrc.line_of(found.start()) if found else (0, "")
         return GroundTask(
             cardinality=cardinality, value_names=value_names,
             domain=self.domain.name, instance=inst.name, state_names=self.state_names,
             action_names=self.action_names, cpfs=tuple(cpfs), reward=reward, constraints=tuple(constraints),
             declared_invariants=tuple(invariants), init_state=self._init_state(), horizon=horizon,
             discount=discount, max_nondef_actions=max_nondef, max_nondef_declared=bounded, domain_file=self.dsrc.name,
-            instance_file=self.isrc.name, syntactic_parents=tuple(syntactic))
+            instance_file=self.isrc.name, syntactic_parents=tuple(syntactic),
+            instance_label=f"{self.isrc.name}:{line}: {text.strip()}" if found else "")
 
     def _cpf_table(self) -> dict[str, tuple[list[str], Expression]]:
         table: dict[str, tuple[list[str], Expression]] = {}
