@@ -191,13 +191,14 @@ def _too_many(task: GroundTask, witness: np.ndarray) -> RDDLError:
         total = sum(math.comb(n, j) for j in range(min(task.max_nondef_actions, n) + 1))
         return RDDLError(f"{message}; {total} joint actions have at most {task.max_nondef_actions} true; the limit "
                          f"is {MAX_CANDIDATES} (lower max-nondef-actions)")
-    message += (f"; the limit is {MAX_CANDIDATES} (the instance does not bound concurrency with max-nondef-actions, "
-                "and no state-action constraint or action precondition bounds how many of these are true together")
+    message += (f" in some state; the limit is {MAX_CANDIDATES} (the instance does not bound concurrency with "
+                "max-nondef-actions, and its state-action constraints / action preconditions do not bound it below "
+                f"{k} true fluents")
     reading = {int(f) for f in witness}
     dependent = [c for c in task.constraints
                  if E.fluents(c.expr, "state") and reading & set(E.fluents(c.expr, "action"))]
     if dependent:
-        message += " in every state: the bound shown depends on the state)"
+        message += "; the one shown reads the state, which the candidates cannot know)"
         return _located(message, dependent[0].label, task.domain_file)
     return _located(message + ")", task.instance_label, task.instance_file)
 
