@@ -28,10 +28,11 @@ import numpy as np
 from planner.rddl import expr as E
 from planner.rddl.errors import RDDLError, UnsupportedFeatureError
 from planner.rddl.ground import GroundConstraint, GroundTask
-from planner.rddl.intervals import Interval, IntervalEnv, bounds, surely_false
+from planner.rddl.intervals import Interval, IntervalEnv, LinearEnv, bounds, surely_false
 
 MAX_CANDIDATES = 2_000_000
 _CHUNK = 1 << 16  # growths of the sets tested together (arrays of this length per node of a constraint)
+_SMALL = 10  # a conjunct reading at most this many action fluents is tried on all their assignments
 
 
 @dataclass(frozen=True)
@@ -61,13 +62,13 @@ def possible_actions(task: GroundTask) -> np.ndarray:
     """
     n = len(task.action_names)
     limit = min(task.max_nondef_actions, n)
-    tests = _tests(task.constraints, n)
     cardinality = task.cardinalities
+    tests, allowed = _tests(task.constraints, n, cardinality)
     levels = [np.zeros((1, 0), dtype=np.int64)]
     try:
         while len(levels) - 1 < limit and levels[-1].shape[0]:
             budget = MAX_CANDIDATES - sum(level.shape[0] for level in levels)
-            levels.append(_grow(levels[-1], n, tests, cardinality, budget))
+            levels.append(_grow(levels[-1], allowed, tests, cardinality, budget))
     except _TooMany as many:
         raise _too_many(task, many.witness) from None
     out = np.zeros((sum(level.shape[0] for level in levels), n), dtype=bool)
@@ -106,26 +107,50 @@ def legal_actions(task: GroundTask) -> np.ndarray:
     return candidates[legal]
 
 
-def _tests(constraints: tuple[GroundConstraint, ...], n: int) -> list[_Test]:
-    """The conjuncts of the deterministic constraints that read action fluents (a ``forall`` is one per object)."""
+def _tests(constraints: tuple[GroundConstraint, ...], n: int,
+           cardinality: np.ndarray) -> tuple[list[_Test], np.ndarray]:
+    """The conjuncts of the deterministic constraints that read action fluents (a ``forall`` is one per object) and
+    can exclude a set, and which fluents can be true at all: (n,) bool. A conjunct that reads at most ``_SMALL``
+    action fluents is kept only if some assignment of them makes it false in every state (``a => running(c)`` never
+    is); one that reads a single fluent and is false whenever it is true (``~a``) forbids that fluent."""
     tests = []
+    allowed = np.ones(n, dtype=bool)
     for constraint in constraints:
         expr = constraint.expr
         if E.is_random(expr):
             continue
         for part in expr.args if isinstance(expr, E.Apply) and expr.op == "and" else (expr,):
             read = E.fluents(part, "action")
-            if read:
+            excluding = _excluding(part, read, cardinality) if read and len(read) <= _SMALL else None
+            if len(read) == 1 and excluding is not None:
+                allowed[read[0]] &= not excluding[1]
+            elif read and (excluding is None or excluding.any()):
                 mentioned = np.zeros(n, dtype=np.int64)
                 mentioned[list(read)] = 1
                 tests.append(_Test(part, np.concatenate([[0], np.cumsum(mentioned)])))
-    return tests
+    return tests, allowed
 
 
-def _grow(level: np.ndarray, n: int, tests: list[_Test], cardinality: np.ndarray, budget: int) -> np.ndarray:
+def _excluding(expr: E.Expr, read: tuple[int, ...], cardinality: np.ndarray) -> np.ndarray:
+    """Which 0/1 assignments of the action fluents ``read`` make ``expr`` false whatever the state: (2^m,) bool,
+    assignment ``i`` setting ``read[k]`` to bit ``k`` of ``i``."""
+    points = (np.arange(2 ** len(read))[:, None] >> np.arange(len(read))) & 1  # (2^m, m)
+    column = {f: points[:, k].astype(np.float64) for k, f in enumerate(read)}
+
+    def env(fluent: E.Fluent) -> Interval:
+        if fluent.kind == "state":
+            return np.asarray(0.0), np.asarray(cardinality[fluent.index] - 1.0)
+        return column[fluent.index], column[fluent.index]
+
+    return np.broadcast_to(surely_false(bounds(expr, env)), (points.shape[0],))
+
+
+def _grow(level: np.ndarray, allowed: np.ndarray, tests: list[_Test], cardinality: np.ndarray,
+          budget: int) -> np.ndarray:
     """The sets of k + 1 true fluents grown from the sets ``level`` ((N, k) fluent indices, increasing in each row,
-    rows in lexicographic order) by one later fluent and not excluded by ``tests``: (N', k + 1), lexicographic.
-    ``_TooMany`` when there are more than ``budget``."""
+    rows in lexicographic order) by one later ``allowed`` fluent and not excluded by ``tests``: (N', k + 1),
+    lexicographic. ``_TooMany`` when there are more than ``budget``."""
+    n = allowed.shape[0]
     last = level[:, -1] if level.shape[1] else np.full(level.shape[0], -1, dtype=np.int64)
     growths = n - 1 - last
     upto = np.cumsum(growths)
@@ -138,7 +163,10 @@ def _grow(level: np.ndarray, n: int, tests: list[_Test], cardinality: np.ndarray
         parent = np.repeat(np.arange(start, stop), growths[start:stop])
         first = np.cumsum(growths[start:stop]) - growths[start:stop]
         new = last[parent] + 1 + np.arange(parent.shape[0]) - np.repeat(first, growths[start:stop])
-        keep = _not_excluded(level[start:stop], parent - start, new, last[parent], n, tests, cardinality)
+        usable = allowed[new]
+        keep = usable.copy()
+        keep[usable] = _not_excluded(level[start:stop], (parent - start)[usable], new[usable], last[parent][usable],
+                                     n, tests, cardinality)
         grown = np.concatenate([level[parent[keep]], new[keep, None]], axis=1)
         found += grown.shape[0]
         if found > budget:
@@ -155,28 +183,40 @@ def _not_excluded(sets: np.ndarray, parent: np.ndarray, new: np.ndarray, last: n
     keep = np.ones(parent.shape[0], dtype=bool)
     if not tests:
         return keep
-    held = np.zeros((sets.shape[0], n), dtype=bool)
-    held[np.arange(sets.shape[0])[:, None], sets] = True
+    held = np.zeros((n, sets.shape[0]), dtype=bool)  # held[f, p]: set p holds fluent f
+    held[sets, np.arange(sets.shape[0])[:, None]] = True
     for test in tests:
         rows = np.flatnonzero(keep & (test.mentions[new + 1] > test.mentions[last + 1]))
         if rows.shape[0]:
-            value = bounds(test.expr, _growth_env(held, parent[rows], new[rows], cardinality))
-            keep[rows[np.broadcast_to(surely_false(value), rows.shape)]] = False
+            env, linear = _growth_env(held, parent[rows], new[rows], cardinality)
+            keep[rows[np.broadcast_to(surely_false(bounds(test.expr, env, linear)), rows.shape)]] = False
     return keep
 
 
-def _growth_env(held: np.ndarray, parent: np.ndarray, new: np.ndarray, cardinality: np.ndarray) -> IntervalEnv:
-    """The ranges of the fluents for growths (``held[parent]`` plus ``new``): an action fluent of the set is 1, one
-    before ``new`` outside it 0, one after ``new`` 0 or 1; a state fluent any of its values."""
+def _growth_env(held: np.ndarray, parent: np.ndarray, new: np.ndarray,
+                cardinality: np.ndarray) -> tuple[IntervalEnv, LinearEnv]:
+    """The ranges of the fluents for growths (``held[:, parent]`` plus ``new``): an action fluent of the set is 1,
+    one before ``new`` outside it 0, one after ``new`` 0 or 1; a state fluent any of its values. The second function
+    bounds a weighted sum of action fluents: the weights of the set's fluents, plus those of the later fluents of one
+    sign."""
 
     def env(fluent: E.Fluent) -> Interval:
         if fluent.kind == "state":
             return np.asarray(0.0), np.asarray(cardinality[fluent.index] - 1.0)
         f = fluent.index
-        chosen = (new == f) | held[parent, f]
+        chosen = (new == f) | held[f, parent]
         return chosen.astype(np.float64), (chosen | (new < f)).astype(np.float64)
 
-    return env
+    def linear(indices: np.ndarray, weights: np.ndarray) -> Interval:
+        w = np.zeros(held.shape[0])
+        np.add.at(w, indices, weights)
+        later_up = np.concatenate([np.cumsum(np.maximum(w, 0.0)[::-1])[::-1], [0.0]])  # (n + 1,)
+        later_down = np.concatenate([np.cumsum(np.minimum(w, 0.0)[::-1])[::-1], [0.0]])
+        read = np.unique(indices)
+        load = (w[read] @ held[read].astype(np.float64))[parent] + w[new]
+        return load + later_down[new + 1], load + later_up[new + 1]
+
+    return env, linear
 
 
 def _too_many(task: GroundTask, witness: np.ndarray) -> RDDLError:

@@ -21,20 +21,46 @@ from planner.rddl import expr as E
 
 Interval = tuple[np.ndarray, np.ndarray]
 IntervalEnv = Callable[[E.Fluent], Interval]
+# the range of sum_k weights[k] * action fluent indices[k]: (indices (m,), weights (m,)) -> Interval
+LinearEnv = Callable[[np.ndarray, np.ndarray], Interval]
 _INF = np.float64(np.inf)
 
 
-def bounds(expr: E.Expr, env: IntervalEnv) -> Interval:
-    """``(lo, hi)`` float arrays bounding the value of the deterministic ``expr`` under ``env``."""
+def bounds(expr: E.Expr, env: IntervalEnv, linear: LinearEnv | None = None) -> Interval:
+    """``(lo, hi)`` float arrays bounding the value of the deterministic ``expr`` under ``env``. ``linear``, if
+    given, bounds the terms ``c * a`` / ``a`` (action fluents) of every sum with two or more of them at once (tighter
+    and faster than term by term when it knows how the fluents are tied)."""
     memo: dict[int, Interval] = {}
 
     def walk(node: E.Expr) -> Interval:
         key = id(node)
         if key not in memo:
-            memo[key] = _node(node, walk, env)
+            if linear is not None and isinstance(node, E.Apply) and node.op == "+":
+                memo[key] = _sum(node, walk, linear)
+            else:
+                memo[key] = _node(node, walk, env)
         return memo[key]
 
     return walk(expr)
+
+
+def _sum(node: E.Apply, walk: Callable[[E.Expr], Interval], linear: LinearEnv) -> Interval:
+    """A sum whose action-fluent terms (``a``, ``c * a``) are bounded together by ``linear``, the rest by ``walk``."""
+    indices, weights, rest = [], [], []
+    for arg in node.args:
+        if isinstance(arg, E.Fluent) and arg.kind == "action":
+            indices.append(arg.index)
+            weights.append(1.0)
+        elif (isinstance(arg, E.Apply) and arg.op == "*" and len(arg.args) == 2 and isinstance(arg.args[0], E.Const)
+              and isinstance(arg.args[1], E.Fluent) and arg.args[1].kind == "action"):
+            indices.append(arg.args[1].index)
+            weights.append(float(arg.args[0].value))
+        else:
+            rest.append(arg)
+    if len(indices) < 2:
+        return _apply("+", [walk(a) for a in node.args])
+    parts = [linear(np.asarray(indices, dtype=np.int64), np.asarray(weights)), *(walk(a) for a in rest)]
+    return _apply("+", parts)
 
 
 def surely_false(value: Interval) -> np.ndarray:
