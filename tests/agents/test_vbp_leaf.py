@@ -1,15 +1,15 @@
-"""VBP with a leaf value (``planner.agents.leaf``): without one (``leaf=none``, the default) every decision and every
-message is bitwise as recorded (``tests/data/vbp_decisions/decisions.json``, recorded by this module's ``__main__``
-from the code before leaves existed; re-recorded for the signature kernel, whose float64 arithmetic changes the
-messages' last bits: the same actions and iterations, values within 1.3e-13 relative of the first recording); with
-one, the value of the steps after the window changes the decision where it should.
+"""VBP with a leaf value (``planner.agents.leaf``): without one (``leaf=none``, the default) every decision is as
+recorded (``tests/data/vbp_decisions/decisions.json``, recorded by this module's ``__main__`` from the code before
+leaves existed; re-recorded for the signature kernel: the same actions and iterations, values within 1.3e-13 relative
+of the first recording): the same action and iterations, and the value and the sum and sum of squares of every message
+array within 1e-9 relative (a bitwise digest broke with numpy's own last-bit changes between releases); with one, the
+value of the steps after the window changes the decision where it should.
 
 Regenerate the recording only when VBP's behaviour is meant to change: ``python -m tests.agents.test_vbp_leaf``.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -38,17 +38,14 @@ CASES: tuple[tuple[str, int, dict[str, Any]], ...] = (
 )
 
 
-def _digest(msg: Any) -> str:
-    """sha256 of every message array of a VBP run (nu, F, B and the action messages), bitwise."""
-    h = hashlib.sha256()
-    for array in [msg.nu, msg.F, msg.B, *msg.mu]:
-        if array is not None:
-            h.update(np.ascontiguousarray(array).tobytes())
-    return h.hexdigest()
+def _summary(msg: Any) -> list[list[float]]:
+    """[sum, sum of squares] of every message array of a VBP run (nu, F, B and the action messages), in order."""
+    return [[float(np.sum(a)), float(np.sum(np.square(a)))] for a in [msg.nu, msg.F, msg.B, *msg.mu]
+            if a is not None]
 
 
 def record(instance: str, lookahead: int, options: dict[str, Any], **extra: Any) -> list[dict[str, Any]]:
-    """The first ``DECISIONS`` decisions of episode seed 0: action, value (repr), iterations, message digest."""
+    """The first ``DECISIONS`` decisions of episode seed 0: action, value, iterations, message summaries."""
     mdp = catalog.load(instance)
     agent = build_agent("vbp", mdp, lookahead=lookahead, **options, **extra)
     agent.reset(0)
@@ -57,8 +54,8 @@ def record(instance: str, lookahead: int, options: dict[str, Any], **extra: Any)
     out = []
     for t in range(DECISIONS):
         action = agent.act(state, mdp.horizon - t)
-        out.append({"action": action, "value": repr(agent.last.value), "iterations": agent.last.iterations,
-                    "messages": _digest(agent._previous)})
+        out.append({"action": action, "value": float(agent.last.value), "iterations": agent.last.iterations,
+                    "messages": _summary(agent._previous)})
         state, _ = sim.step(state, action, t)
     return out
 
@@ -70,7 +67,12 @@ def _key(instance: str, lookahead: int, options: dict[str, Any]) -> str:
 @pytest.mark.parametrize("case", CASES, ids=lambda case: f"{case[0]}-{case[1]}-{sorted(case[2].items())}")
 def test_without_a_leaf_every_decision_and_message_is_as_recorded(case: tuple[str, int, dict[str, Any]]) -> None:
     assert build_agent("vbp", catalog.load(case[0]), **case[2]).config["leaf"] == "none"     # the default
-    assert record(*case, leaf="none") == json.loads(RECORDING.read_text())[_key(*case)]
+    recorded = json.loads(RECORDING.read_text())[_key(*case)]
+    played = record(*case, leaf="none")
+    assert [(d["action"], d["iterations"]) for d in played] == [(d["action"], d["iterations"]) for d in recorded]
+    for now, then in zip(played, recorded, strict=True):
+        assert now["value"] == pytest.approx(then["value"], rel=1e-9, abs=1e-12)
+        assert np.allclose(now["messages"], then["messages"], rtol=1e-9, atol=1e-9)
 
 
 def chain_mdp(length: int = 6, horizon: int = 12, bonus: float = 0.2) -> FactoredMDP:
@@ -124,7 +126,10 @@ def test_leaf_kernels_share_the_plain_kernels_work_without_changing_it() -> None
     for steps_left in (3, 2):
         assert leafed.act(state, steps_left) == plain.act(state, steps_left)
         assert leafed.kernel is leafed._kernels[0]
-        assert (leafed.last.value, _digest(leafed._previous)) == (plain.last.value, _digest(plain._previous))
+        assert leafed.last.value == plain.last.value
+        for a, b in zip([leafed._previous.nu, leafed._previous.F, leafed._previous.B, *leafed._previous.mu],
+                        [plain._previous.nu, plain._previous.F, plain._previous.B, *plain._previous.mu], strict=True):
+            assert (a is None and b is None) or np.array_equal(a, b)
 
 
 def test_a_leaf_and_a_warm_start_are_refused() -> None:
