@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import time
 import urllib.parse
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -395,11 +396,26 @@ def _not_sqlite(path: Path, exc: sqlite3.DatabaseError) -> StoreError:
     return StoreError(f"{path} is not an SQLite results store ({exc})")
 
 
+def _enter_wal(conn: sqlite3.Connection, timeout: float) -> None:
+    """Switch ``conn``'s store to WAL mode. SQLite answers "database is locked" at once, without its busy handler,
+    while another connection converts the same new file: retried for up to ``timeout`` seconds (two evaluations
+    creating one store at once)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            conn.execute("PRAGMA journal_mode = WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
+
+
 def _open_writable(path: Path) -> sqlite3.Connection:
     """A read-write connection in WAL mode; ``StoreError`` naming why the store cannot be written."""
     try:
         conn = sqlite3.connect(str(path), timeout=30.0, isolation_level=None)
-        conn.execute("PRAGMA journal_mode = WAL")
+        _enter_wal(conn, 30.0)
         return conn
     except sqlite3.DatabaseError as exc:
         if not isinstance(exc, sqlite3.OperationalError):

@@ -132,6 +132,32 @@ class _BarrierConnection(sqlite3.Connection):
         return super().execute(sql, *args)
 
 
+class _LockedOnceConnection(sqlite3.Connection):
+    """Answers the first switch to WAL mode with "database is locked", as SQLite does at once (no busy handler)
+    while another connection converts the same new file."""
+
+    refused = 0
+
+    def execute(self, sql: str, *args: object) -> sqlite3.Cursor:  # type: ignore[override]
+        if sql == "PRAGMA journal_mode = WAL" and not _LockedOnceConnection.refused:
+            _LockedOnceConnection.refused += 1
+            raise sqlite3.OperationalError("database is locked")
+        return super().execute(sql, *args)
+
+
+def test_a_store_being_converted_to_wal_by_another_opening_is_waited_for(tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    connect = sqlite3.connect
+    monkeypatch.setattr(sqlite3, "connect", lambda *a, **k: connect(*a, **k, factory=_LockedOnceConnection))
+    with Store(tmp_path / "new.sqlite") as store:
+        run = store.ensure_run(RunKey("noop", "{}", 0), INFO)
+        store.write_episode(episode(run, 0))
+    assert _LockedOnceConnection.refused == 1
+    monkeypatch.undo()
+    with Store(tmp_path / "new.sqlite", readonly=True) as store:
+        assert store.conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
 def test_concurrent_openings_of_a_new_store_do_not_race(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Two evaluations creating one store at once: each migration reads the version inside its transaction, so the
     second opening finds the schema done (before: ``table runs already exists``)."""
