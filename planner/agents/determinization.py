@@ -140,10 +140,11 @@ class Determinization:
         """The work units of expanding one state with every action (actions x (transition + reward tables))."""
         return self.mdp.n_actions * (self.mdp.n_states + len(self.mdp.rewards))
 
-    def _layers(self, states: np.ndarray, depth: int) -> tuple[Expansion, list[np.ndarray], list[np.ndarray]]:
+    def _layers(self, states: np.ndarray, depth: int, work: int | None = None
+                ) -> tuple[Expansion, list[np.ndarray], list[np.ndarray]]:
         """The roots' expansion, the rewards (U_j, N_a) of every layer j < ``depth`` and the links (U_j, N_a) from
         layer j to the positions of the successors in layer j + 1; fewer layers (at least one) if the next layer
-        would take the search's work past ``SEARCH_WORK_CAP``."""
+        would take the search's work (see ``max_depth``) past ``work`` (default ``SEARCH_WORK_CAP``)."""
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
         layer = np.asarray(states, dtype=self.dtype)
@@ -154,7 +155,7 @@ class Determinization:
             succ = self.successors(expansion).reshape(-1, layer.shape[1])
             first, inverse = unique_rows(succ)
             spent += first.size * self.work_per_state + LAYER_WORK
-            if spent > SEARCH_WORK_CAP:
+            if spent > (SEARCH_WORK_CAP if work is None else work):
                 break
             layer_links.append(inverse.reshape(layer.shape[0], -1))
             layer = succ[first]
@@ -208,17 +209,7 @@ class Determinization:
                 if depth == 1:
                     break
             return depth
-        per_state = self.work_per_state
-        spent, depth = layer.shape[0] * per_state + LAYER_WORK, 1
-        while depth < limit:
-            succ = self.successors(self.expand(layer)).reshape(-1, layer.shape[1])
-            layer = succ[unique_rows(succ)[0]]
-            spent += layer.shape[0] * per_state + LAYER_WORK
-            if spent > work:
-                break
-            depth += 1
-        return depth
-
+        return len(self._layers(layer, limit, work)[1])
 
 
 def training_states(det: Determinization, episodes: int, limit: int, rng: np.random.Generator) -> np.ndarray:
