@@ -41,18 +41,21 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 GREEDY_INSTANCE = "crossing_traffic_inst_mdp__10"
 
 
 def victim_latencies(endpoint: str, agent: str, instance: str, steps: int) -> np.ndarray:
-    """Seconds of ``steps`` act round trips of one session (episodes played back to back on the local simulator)."""
+    """Seconds ``(steps, 2)`` of ``steps`` act round trips of one session (episodes played back to back on the local
+    simulator): the client's wall clock, and the part of it the daemon measured from reading the request to having
+    the worker's decision (``decision_seconds``)."""
     from client.daemon.session import PlannerSession
     from planner.rddl import catalog
     from planner.simulator import Simulator
 
     mdp = catalog.load(instance)
-    seconds: list[float] = []
+    seconds: list[tuple[float, float]] = []
     with PlannerSession(endpoint=endpoint, instance=instance, agent=agent, timeout=120, client_name="victim") as s:
         episode = 0
         while len(seconds) < steps:
@@ -62,7 +65,7 @@ def victim_latencies(endpoint: str, agent: str, instance: str, steps: int) -> np
             for t in range(mdp.horizon):
                 start = time.perf_counter()
                 reply = s.act(t, state, mdp.horizon - t)
-                seconds.append(time.perf_counter() - start)
+                seconds.append((time.perf_counter() - start, reply.decision_seconds))
                 assert "fallback" not in reply.diagnostics, reply.diagnostics
                 state, _ = sim.step(state, reply.action_index, t)
                 if len(seconds) == steps:
@@ -73,6 +76,7 @@ def victim_latencies(endpoint: str, agent: str, instance: str, steps: int) -> np
 
 def greedy(endpoint: str, attacks: set[str]) -> None:
     """The greedy client (run as its own process): prints ``GREEDY-RUNNING`` once every attack is under way."""
+    import dataclasses
     import json
 
     import zenoh
@@ -92,10 +96,18 @@ def greedy(endpoint: str, attacks: set[str]) -> None:
     planner = discover_planners(endpoint, timeout=10)[0]
     zs = zenoh.open(client_config(endpoint, 10.0))
 
-    def send(**body: object) -> P.Reply:
-        replies = list(zs.get(f"ippc/planner/{planner}/rpc", payload=json.dumps({"schema": P.SCHEMA, **body}),
-                              timeout=60))
+    def send(payload: bytes | None = None, **body: object) -> P.Reply:
+        replies = list(zs.get(f"ippc/planner/{planner}/rpc", timeout=60,
+                              payload=payload or json.dumps({"schema": P.SCHEMA, **body})))
         return P.decode_reply(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok else P.ErrorReply("?")
+
+    def send_rddl(domain: str, instance: str, **body: object) -> P.Reply:
+        """An open with RDDL texts, in the cheapest form for the client that the daemon accepts (the texts after
+        the JSON object; as JSON strings for the daemons before that form, to measure them too)."""
+        if "domain_rddl" not in {f.name for f in dataclasses.fields(P.OpenRequest)}:
+            return send(type="open", domain_text=domain, instance_text=instance, **body)
+        return send(P.encode(P.OpenRequest(domain_rddl=domain.encode(), instance_rddl=instance.encode(),
+                                           **body)))  # type: ignore[arg-type]
 
     me = client_identity("greedy")
     flood: list[P.OpenedReply] = []
@@ -130,8 +142,8 @@ def greedy(endpoint: str, attacks: set[str]) -> None:
         slow = sysadmin_instance(50, 45_000)          # 0.9 MB, below the default max_payload_bytes (1 MiB)
         k = 0
         while not stop.is_set():
-            send(type="open", domain_text=SYSADMIN_DOMAIN, instance_text=sysadmin_instance(400), client=me)
-            send(type="open", domain_text=SYSADMIN_DOMAIN, instance_text=slow + f"// {k}\n", client=me, timeout=1.0)
+            send_rddl(SYSADMIN_DOMAIN, sysadmin_instance(400), client=me)
+            send_rddl(SYSADMIN_DOMAIN, slow + f"// {k}\n", client=me, timeout=1.0)
             k += 1
 
     threads = [threading.Thread(target=plan_forever, daemon=True) for _ in range(4 if "plan" in attacks else 0)]
@@ -148,10 +160,59 @@ def greedy(endpoint: str, attacks: set[str]) -> None:
 
 
 def summary(name: str, seconds: np.ndarray) -> tuple[float, float]:
-    median, p99 = float(np.median(seconds)), float(np.percentile(seconds, 99))
-    print(f"{name:>26}: median {1000 * median:8.2f} ms  p99 {1000 * p99:8.2f} ms  max {1000 * seconds.max():8.2f} ms"
-          f"  ({len(seconds)} acts)", flush=True)
-    return median, p99
+    """Prints median, p99 and max of the round trips ``seconds[:, 0]`` and of the daemon's part ``seconds[:, 1]``
+    (in the worker) and the rest (``[:, 0] - [:, 1]``: transport, the daemon's request thread, the client);
+    returns the round trips' median and p99."""
+    parts = (("round trip", seconds[:, 0]), ("in the worker", seconds[:, 1]), ("rest", seconds[:, 0] - seconds[:, 1]))
+    for i, (part, values) in enumerate(parts):
+        print(f"{name if i == 0 else '':>26}: {part:>13} median {1000 * np.median(values):8.2f} ms  p99 "
+              f"{1000 * np.percentile(values, 99):8.2f} ms  max {1000 * values.max():8.2f} ms"
+              + (f"  ({len(values)} acts)" if i == 0 else ""), flush=True)
+    return float(np.median(seconds[:, 0])), float(np.percentile(seconds[:, 0], 99))
+
+
+def cpu_summary(name: str, used: dict) -> None:
+    """The daemon's CPU during one phase: per request kind (ms per request) and its busiest threads."""
+    kinds = ", ".join(f"{kind} {n} x {1000 * used['cpu'][kind] / n:.2f} ms"
+                      for kind, n in sorted(used["count"].items()))
+    threads = sorted(used["threads"].items(), key=lambda item: -item[1])[:6]
+    print(f"{name:>26}: daemon process {used['process']:.2f} CPU s; request/compile threads: {kinds}", flush=True)
+    print(f"{'':>26}  busiest threads (CPU s): " + ", ".join(f"{t} {s:.2f}" for t, s in threads), flush=True)
+
+
+class AccountedDaemon:
+    """``ippc serve ARGS`` on a free loopback port, run by bench/daemon_cpu.py (CPU accounting in ``stats``)."""
+
+    def __init__(self, args: list[str], stats: Path, timeout: float = 120.0) -> None:
+        from client.daemon.local import free_loopback_port
+        from server.daemon import READY
+
+        self.endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+        self.stats = stats
+        self.log = open(stats.with_suffix(".log"), "w")  # noqa: SIM115 -- closed in stop()
+        self.proc = subprocess.Popen([sys.executable, str(ROOT / "bench" / "daemon_cpu.py"), str(stats), "serve",
+                                      *args, "--listen", self.endpoint], stdout=subprocess.PIPE, stderr=self.log,
+                                     text=True, cwd=ROOT)
+        assert self.proc.stdout is not None
+        end = time.monotonic() + timeout
+        while not (line := self.proc.stdout.readline()).startswith(READY):
+            if not line or time.monotonic() > end:
+                raise RuntimeError(f"the daemon did not start; see {self.log.name}")
+        self.seq = 0
+
+    def snapshot(self) -> dict:
+        """The daemon's CPU accounts now (a snapshot taken after this call)."""
+        from daemon_cpu import read_after
+
+        snap = read_after(self.stats, self.seq)
+        self.seq = snap["seq"]
+        return snap
+
+    def stop(self) -> None:
+        from client.daemon.local import terminate
+
+        terminate(self.proc, 15.0)
+        self.log.close()
 
 
 def main() -> None:
@@ -162,22 +223,27 @@ def main() -> None:
     parser.add_argument("--attacks", default="flood,plan,compile", help="comma-separated subset of flood,plan,compile")
     parser.add_argument("--attacker-niceness", type=int, default=0,
                         help="niceness of the greedy client's own process (it stands for a remote machine)")
+    parser.add_argument("--stats", type=Path, default=Path("greedy_client_daemon.json"),
+                        help="where the daemon's CPU accounts go (and its log, with the suffix .log)")
     parser.add_argument("--greedy", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     attacks = set(args.attacks.split(","))
     if args.greedy:
         greedy(args.greedy, attacks)
         return
-    from client.daemon.local import LocalDaemon
+    from daemon_cpu import difference
 
     print(f"load average {os.getloadavg()}, {os.cpu_count()} CPUs; victim {args.victim_agent} on "
           f"{args.victim_instance}; greedy vbp at the ceilings on {GREEDY_INSTANCE}; greedy client process at "
           f"niceness {args.attacker_niceness}", flush=True)
-    with LocalDaemon(["--workers", "2", "--agent", "noop", "--planner-id", "bench"], timeout=120) as daemon:
+    daemon = AccountedDaemon(["--workers", "2", "--agent", "noop", "--planner-id", "bench"], args.stats.resolve())
+    try:
         victim_latencies(daemon.endpoint, args.victim_agent, args.victim_instance, 20)        # warm up
+        before = daemon.snapshot()
         cpu = time.process_time()
         idle = victim_latencies(daemon.endpoint, args.victim_agent, args.victim_instance, args.steps)
         idle_cpu = time.process_time() - cpu
+        idle_used = difference(daemon.snapshot(), before)
         attacker = subprocess.Popen([sys.executable, __file__, "--greedy", daemon.endpoint, "--attacks",
                                      args.attacks], stdin=subprocess.PIPE,
                                     stdout=subprocess.PIPE, text=True, cwd=ROOT,
@@ -187,20 +253,26 @@ def main() -> None:
             line = attacker.stdout.readline()
             assert line.startswith("GREEDY-RUNNING"), line
             print(f"greedy client: {line.strip()}", flush=True)
+            before = daemon.snapshot()
             cpu = time.process_time()
             loaded = victim_latencies(daemon.endpoint, args.victim_agent, args.victim_instance, args.steps)
             loaded_cpu = time.process_time() - cpu
+            loaded_used = difference(daemon.snapshot(), before)
         finally:
             assert attacker.stdin is not None
             attacker.stdin.close()
             attacker.wait(30)
-    attacker_cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
-    print(f"load average {os.getloadavg()}; the greedy client process used "
-          f"{attacker_cpu.ru_utime + attacker_cpu.ru_stime:.1f} CPU s", flush=True)
+            used = resource.getrusage(resource.RUSAGE_CHILDREN)     # the attacker is the first child waited for
+    finally:
+        daemon.stop()
+    print(f"load average {os.getloadavg()}; the greedy client process used {used.ru_utime + used.ru_stime:.1f} "
+          "CPU s", flush=True)
     idle_median, idle_p99 = summary("idle daemon", idle)
     median, p99 = summary("under the greedy client", loaded)
     print(f"{'ratio':>26}: median {median / idle_median:8.2f}x     p99 {p99 / idle_p99:8.2f}x   "
           f"(victim client CPU {idle_cpu:.2f} s idle, {loaded_cpu:.2f} s loaded)")
+    cpu_summary("daemon, idle phase", idle_used)
+    cpu_summary("daemon, loaded phase", loaded_used)
 
 
 if __name__ == "__main__":
