@@ -7,10 +7,12 @@
   ``open-rddl``), read from the payload after the request was answered;
 * every compilation thread (``CompileService._run``) adds its thread CPU seconds to ``compile-thread``;
 * the CPU seconds of every OS thread of the process (``/proc/self/task/*/stat``; Python threads by their name,
-  zenoh's runtime threads by their OS name) and of the whole process.
+  zenoh's runtime threads by their OS name), of the whole process, and of its child processes: the live ones by
+  name (``ippc-compiler``, ``ippc-worker-N``) and the ones that ended (``reaped``, such as killed compilers).
 
-Every ``PERIOD`` seconds the totals so far are written (atomically) to STATS.json with an increasing ``seq``;
-``read_after(path, seq)`` waits for a snapshot newer than ``seq``. CPU seconds do not depend on what else the machine
+The totals so far are written (atomically) to STATS.json with an increasing ``seq`` when asked for: ``snapshot(path,
+seq)`` asks (it creates STATS.json.want, which the daemon looks for every ``PERIOD`` seconds) and waits for a
+snapshot newer than ``seq``. CPU seconds do not depend on what else the machine
 runs, unlike wall-clock latencies.
 """
 
@@ -65,9 +67,29 @@ def thread_seconds() -> dict[str, float]:
         except OSError:
             continue
         comm = stat[stat.index("(") + 1:stat.rindex(")")]
-        fields = stat[stat.rindex(")") + 2:].split()
         name = python_names.get(int(task.name), comm)
-        out[re.sub(r"-\d+$", "-N", name)] += (int(fields[11]) + int(fields[12])) / _TICK
+        out[re.sub(r"-\d+$", "-N", name)] += _ticks(stat)
+    return dict(out)
+
+
+def _ticks(stat: str) -> float:
+    fields = stat[stat.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / _TICK
+
+
+def child_seconds() -> dict[str, float]:
+    """CPU seconds of the live child processes by name (``/proc``), and of all that ended and were reaped so far
+    (``reaped``: their whole lives)."""
+    import multiprocessing
+
+    out: defaultdict[str, float] = defaultdict(float)
+    for child in multiprocessing.active_children():
+        try:
+            out[re.sub(r"-\d+$", "-N", child.name)] += _ticks(Path(f"/proc/{child.pid}/stat").read_text())
+        except (OSError, ValueError):
+            pass
+    times = os.times()
+    out["reaped"] = times.children_user + times.children_system
     return dict(out)
 
 
@@ -91,26 +113,33 @@ def install(stats_path: str) -> None:
         finally:
             accounts.add("compile-thread", time.thread_time() - start)
 
-    daemon._answer = accounted_answer  # type: ignore[assignment]
+    daemon._answer = accounted_answer
     compiler.CompileService._run = accounted_run  # type: ignore[method-assign]
+
+    want = Path(stats_path + ".want")
 
     def write() -> None:
         seq = 0
         while True:
             time.sleep(PERIOD)
+            if not want.exists():
+                continue
             seq += 1
             with accounts.lock:
                 snapshot = {"seq": seq, "cpu": dict(accounts.cpu), "count": dict(accounts.count),
-                            "threads": thread_seconds(), "process": time.process_time()}
+                            "threads": thread_seconds(), "process": time.process_time(),
+                            "children": child_seconds()}
             tmp = stats_path + ".tmp"
             Path(tmp).write_text(json.dumps(snapshot))
             os.replace(tmp, stats_path)
+            want.unlink()
 
     threading.Thread(target=write, daemon=True, name="bench-accounts").start()
 
 
-def read_after(path: Path, seq: int, timeout: float = 30.0) -> dict[str, Any]:
-    """The first snapshot in ``path`` with ``seq`` above ``seq``."""
+def snapshot(path: Path, seq: int, timeout: float = 30.0) -> dict[str, Any]:
+    """Ask the daemon for a snapshot and return it (the first in ``path`` with ``seq`` above ``seq``)."""
+    Path(f"{path}.want").touch()
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         try:
@@ -127,7 +156,7 @@ def difference(after: dict[str, Any], before: dict[str, Any]) -> dict[str, Any]:
     """What happened between two snapshots: CPU seconds and counts by kind, by thread, and of the process."""
     def sub(key: str) -> dict[str, float]:
         return {k: v - before[key].get(k, 0) for k, v in after[key].items() if v - before[key].get(k, 0) > 0}
-    return {"cpu": sub("cpu"), "count": sub("count"), "threads": sub("threads"),
+    return {"cpu": sub("cpu"), "count": sub("count"), "threads": sub("threads"), "children": sub("children"),
             "process": after["process"] - before["process"]}
 
 

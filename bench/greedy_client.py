@@ -101,13 +101,13 @@ def greedy(endpoint: str, attacks: set[str]) -> None:
                               payload=payload or json.dumps({"schema": P.SCHEMA, **body})))
         return P.decode_reply(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok else P.ErrorReply("?")
 
-    def send_rddl(domain: str, instance: str, **body: object) -> P.Reply:
+    def send_rddl(domain: str, instance: str, timeout: float | None = None) -> P.Reply:
         """An open with RDDL texts, in the cheapest form for the client that the daemon accepts (the texts after
         the JSON object; as JSON strings for the daemons before that form, to measure them too)."""
         if "domain_rddl" not in {f.name for f in dataclasses.fields(P.OpenRequest)}:
-            return send(type="open", domain_text=domain, instance_text=instance, **body)
+            return send(type="open", domain_text=domain, instance_text=instance, client=me, timeout=timeout)
         return send(P.encode(P.OpenRequest(domain_rddl=domain.encode(), instance_rddl=instance.encode(),
-                                           **body)))  # type: ignore[arg-type]
+                                           client=me, timeout=timeout)))
 
     me = client_identity("greedy")
     flood: list[P.OpenedReply] = []
@@ -142,8 +142,8 @@ def greedy(endpoint: str, attacks: set[str]) -> None:
         slow = sysadmin_instance(50, 45_000)          # 0.9 MB, below the default max_payload_bytes (1 MiB)
         k = 0
         while not stop.is_set():
-            send_rddl(SYSADMIN_DOMAIN, sysadmin_instance(400), client=me)
-            send_rddl(SYSADMIN_DOMAIN, slow + f"// {k}\n", client=me, timeout=1.0)
+            send_rddl(SYSADMIN_DOMAIN, sysadmin_instance(400))
+            send_rddl(SYSADMIN_DOMAIN, slow + f"// {k}\n", timeout=1.0)
             k += 1
 
     threads = [threading.Thread(target=plan_forever, daemon=True) for _ in range(4 if "plan" in attacks else 0)]
@@ -178,6 +178,8 @@ def cpu_summary(name: str, used: dict) -> None:
     threads = sorted(used["threads"].items(), key=lambda item: -item[1])[:6]
     print(f"{name:>26}: daemon process {used['process']:.2f} CPU s; request/compile threads: {kinds}", flush=True)
     print(f"{'':>26}  busiest threads (CPU s): " + ", ".join(f"{t} {s:.2f}" for t, s in threads), flush=True)
+    print(f"{'':>26}  its child processes (CPU s): " + ", ".join(f"{c} {s:.2f}" for c, s in
+                                                              sorted(used["children"].items())), flush=True)
 
 
 class AccountedDaemon:
@@ -202,9 +204,9 @@ class AccountedDaemon:
 
     def snapshot(self) -> dict:
         """The daemon's CPU accounts now (a snapshot taken after this call)."""
-        from daemon_cpu import read_after
+        from daemon_cpu import snapshot
 
-        snap = read_after(self.stats, self.seq)
+        snap = snapshot(self.stats, self.seq)
         self.seq = snap["seq"]
         return snap
 

@@ -8,10 +8,14 @@ memory and threads stay out of its reach. Each compiler process serves one compi
 * memory: the address-space limit (``RLIMIT_AS``) of the process during the compilation (``compile_memory_mb``);
 * time: the process is killed after ``compile_seconds``;
 * the client's patience: every request waiting for a compilation has a deadline (its ``timeout``); when the last one
-  has given up, the process is killed. ``close`` (daemon shutdown) kills every compiler process at once.
+  has given up, the compilation is interrupted (``CANCEL_SIGNAL``) and the process kept for the next one, or
+  killed if it does not stop within ``CANCEL_GRACE`` seconds. ``close`` (daemon shutdown) kills every compiler
+  process at once.
 
 A compiler process runs niced (+10), so that planning, which answers clients, goes first. It is reused for the next
-compilation unless it was killed, ran out of memory or grew past half the memory limit. Errors are classified: bad
+compilation unless it was killed, hit a compiler bug, ran out of memory or grew past half the memory limit: starting
+one costs about a CPU second (imports, parser tables), which a client that sends RDDL and gives up, or RDDL that is
+refused, would otherwise make the daemon's machine spend again and again. Errors are classified: bad
 RDDL and exceeded limits go back to the client (``RequestError`` with reason ``request`` / ``limit``); any other
 exception is a compiler bug, logged with its traceback and reported as an ``internal`` error.
 
@@ -24,6 +28,7 @@ evicted instance lives as long as its sessions do. The daemon keeps only what it
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import multiprocessing
@@ -51,11 +56,16 @@ _SPAWN = multiprocessing.get_context("spawn")
 STARTUP_SECONDS = 120.0          # a compiler process imports the RDDL front end and builds the parser tables
 COMPILER_NICENESS = 10
 COMPILE_FUNCTION = "planner.rddl:compile_text"
+CANCEL_SIGNAL = signal.SIGUSR1   # interrupts a compilation; the compiler process stays for the next one
+CANCEL_GRACE = 2.0               # seconds a cancelled compilation may take to stop before its process is killed
 
 
-def text_key(domain_text: str, instance_text: str) -> str:
-    """The content hash of an RDDL pair: sha256 over both texts, separated by a NUL."""
-    return hashlib.sha256(domain_text.encode() + b"\0" + instance_text.encode()).hexdigest()
+def text_key(domain_rddl: bytes, instance_rddl: bytes) -> str:
+    """The content hash of an RDDL pair (UTF-8 bytes): sha256 over both, separated by a NUL."""
+    digest = hashlib.sha256(domain_rddl)        # hashlib releases the GIL while it hashes large inputs
+    digest.update(b"\0")
+    digest.update(instance_rddl)
+    return digest.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -117,12 +127,21 @@ def _address_space_mb() -> float:
 
 
 def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION) -> None:
-    """Compile the jobs ``(domain_text, instance_text, source, limits, memory_mb)`` read from ``conn`` with ``target``
-    (``"module:function"`` with the signature of ``planner.rddl.compile_text``); answer
-    ``("ok", npz_bytes, InstanceInfo)``, ``("rddl", message)``, ``("limit", message)`` or ``("bug", message,
-    traceback)``. Sends ``("ready",)`` once the parser is built; exits on EOF, after running out of memory, or when
-    its address space passed half the memory limit."""
+    """Compile the jobs ``(domain_rddl, instance_rddl, source, limits, memory_mb)`` read from ``conn`` (the RDDL as
+    the client sent it: UTF-8 bytes, decoded here) with ``target`` (``"module:function"`` with the signature of
+    ``planner.rddl.compile_text``); answer ``(reply, stays)`` where ``reply`` is ``("ok", npz_bytes, InstanceInfo)``,
+    ``("rddl", message)``, ``("limit", message)``, ``("bug", message, traceback)`` or ``("cancelled",)`` (SIGUSR1
+    during a compilation: the daemon cancels it, and the process stays for the next one) and ``stays`` says whether
+    the process serves another job: it exits after a compiler bug, after running out of memory, or when its address
+    space passed half the memory limit. Sends ``("ready",)`` once the parser is built; exits on EOF."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the daemon decides when compilers stop
+    compiling = False
+
+    def cancel(*_: Any) -> None:
+        if compiling:
+            raise _Cancelled
+
+    signal.signal(CANCEL_SIGNAL, cancel)
     exit_with_parent()
     try:
         os.nice(COMPILER_NICENESS)
@@ -141,18 +160,22 @@ def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION) -> None:
     soft, hard = resource.getrlimit(resource.RLIMIT_AS)
     while True:
         try:
-            domain_text, instance_text, source, limits, memory_mb = conn.recv()
+            domain_rddl, instance_rddl, source, limits, memory_mb = conn.recv()
         except (EOFError, OSError):
             return
         wanted = memory_mb * 2**20
         resource.setrlimit(resource.RLIMIT_AS, (wanted if hard == resource.RLIM_INFINITY else min(wanted, hard), hard))
         recycle = False
         try:
-            mdp = compile_text(domain_text, instance_text, source, limits)
+            compiling = True
+            mdp = compile_text(_text(domain_rddl, "domain"), _text(instance_rddl, "instance"), source, limits)
             buf = io.BytesIO()
             mdp.save(buf)
             reply: tuple[Any, ...] = ("ok", buf.getvalue(), InstanceInfo.of(mdp))
             del mdp
+            compiling = False
+        except _Cancelled:
+            reply = ("cancelled",)
         except CompileLimitError as exc:
             reply = ("limit", str(exc))
         except MemoryError:
@@ -160,15 +183,32 @@ def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION) -> None:
         except IPPCError as exc:
             reply = ("rddl", str(exc))
         except Exception as exc:  # noqa: BLE001 -- a compiler bug (RecursionError, ...): reported with its traceback
-            reply = ("bug", f"{type(exc).__name__}: {exc}"[:2000], traceback.format_exc()[-20000:])
+            reply, recycle = ("bug", f"{type(exc).__name__}: {exc}"[:2000], traceback.format_exc()[-20000:]), True
         finally:
+            compiling = False
             resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+        stays = not recycle and _address_space_mb() <= memory_mb / 2
         try:
-            conn.send(reply)
+            conn.send((reply, stays))
         except (BrokenPipeError, OSError):
             return
-        if recycle or _address_space_mb() > memory_mb / 2:
+        if not stays:
             return
+
+
+class _Cancelled(BaseException):
+    """Raised in a compiler process by ``CANCEL_SIGNAL`` during a compilation (a ``BaseException``: the compiler's
+    own ``except Exception`` clauses do not catch it)."""
+
+
+def _text(rddl: bytes, which: str) -> str:
+    """``rddl`` decoded from UTF-8; ``IPPCError`` (bad RDDL, the client's) naming the byte if it is not UTF-8."""
+    from planner.errors import IPPCError
+
+    try:
+        return rddl.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise IPPCError(f"the {which} RDDL is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
 
 
 def compile_limits(settings: DaemonSettings) -> CompileLimits:
@@ -190,6 +230,13 @@ class _Compiler:
         self.process.start()
         child.close()
         self.ready = False
+        self.stays = False          # the process said it serves another job after its last answer
+
+    def interrupt(self) -> None:
+        """Send ``CANCEL_SIGNAL``: a running compilation stops and answers ``("cancelled",)``."""
+        if self.process.pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.process.pid, CANCEL_SIGNAL)
 
     def wait(self, seconds: float) -> bool:
         """True once the pipe has a message or the process ended (EOF to read), False after ``seconds``."""
@@ -203,9 +250,9 @@ class _Compiler:
 
 
 class _Job:
-    """One compilation, shared by the requests waiting for it; killed when the last of them gives up."""
+    """One compilation, shared by the requests waiting for it; cancelled when the last of them gives up."""
 
-    def __init__(self, key: str, texts: tuple[str, str], source: str, field: str) -> None:
+    def __init__(self, key: str, texts: tuple[bytes, bytes], source: str, field: str) -> None:
         self.key, self.texts, self.source, self.field = key, texts, source, field
         self.waiters = 0
         self.cancelled: str | None = None           # why the job was cancelled
@@ -213,6 +260,8 @@ class _Job:
         self.result: CompiledInstance | None = None
         self.error: RequestError | None = None
         self.compiler: _Compiler | None = None
+        self.sent = False                           # the job went to the compiler process
+        self.answered = False                       # ... and the process answered it
 
 
 class CompileService:
@@ -259,11 +308,12 @@ class CompileService:
             return instance
 
     # ------------------------------------------------------------------------------------------- requests
-    def instance(self, domain_text: str, instance_text: str, source: str, field: str,
+    def instance(self, domain_rddl: bytes, instance_rddl: bytes, source: str, field: str,
                  until: float | None) -> CompiledInstance:
-        """The compiled instance of an RDDL pair, from the cache or compiled now; waits at most until ``until``
-        (``time.monotonic()``; ``None``: as long as the compilation takes). ``RequestError`` names ``field``."""
-        key = text_key(domain_text, instance_text)
+        """The compiled instance of an RDDL pair (UTF-8 bytes, as the client sent them: only the compiler process
+        decodes them), from the cache or compiled now; waits at most until ``until`` (``time.monotonic()``;
+        ``None``: as long as the compilation takes). ``RequestError`` names ``field``."""
+        key = text_key(domain_rddl, instance_rddl)
         with self._lock:
             if self._closed:
                 raise RequestError("the daemon is shutting down", reason="busy")
@@ -272,7 +322,7 @@ class CompileService:
                 return self._cache[key]
             job = self._jobs.get(key)
             if job is None:
-                job = self._jobs[key] = _Job(key, (domain_text, instance_text), source, field)
+                job = self._jobs[key] = _Job(key, (domain_rddl, instance_rddl), source, field)
                 threading.Thread(target=self._run, args=(job,), daemon=True, name="ippc-compile").start()
             job.waiters += 1
         finished = job.done.wait(None if until is None else max(0.0, until - time.monotonic()))
@@ -287,13 +337,28 @@ class CompileService:
         assert job.result is not None
         return job.result
 
-    def _cancel(self, job: _Job, why: str) -> None:
-        """Cancel ``job`` (caller holds the lock): kill its process, or keep it from starting."""
+    def _cancel(self, job: _Job, why: str, kill: bool = False) -> None:
+        """Cancel ``job`` (caller holds the lock), or keep it from starting. A running compilation is interrupted
+        (its process stays for the next job; killed if it has not answered within ``CANCEL_GRACE`` s); a compiler
+        process still starting finishes starting and waits for the next job; ``kill``: kill the process at once."""
         if job.cancelled is None and not job.done.is_set():
             job.cancelled = why
-            if job.compiler is not None:
-                job.compiler.process.kill()
+            compiler = job.compiler
+            if compiler is not None and kill:
+                compiler.process.kill()
+            elif compiler is not None and job.sent:
+                compiler.interrupt()
+                timer = threading.Timer(CANCEL_GRACE, self._kill_unanswered, (job, compiler))
+                timer.daemon = True
+                timer.start()
             self._slots.notify_all()
+
+    def _kill_unanswered(self, job: _Job, compiler: _Compiler) -> None:
+        with self._lock:
+            if not job.answered and compiler.process.is_alive():
+                compiler.process.kill()
+                self.log("compile_killed", source=job.source, key=job.key[:16], seconds=CANCEL_GRACE,
+                         why="a cancelled compilation did not stop")
 
     def prestart(self) -> None:
         """Start one compiler process now (the daemon does at start), so that the first compilation does not wait
@@ -307,7 +372,7 @@ class CompileService:
         with self._lock:
             self._closed = True
             for job in list(self._jobs.values()):
-                self._cancel(job, "the daemon is shutting down")
+                self._cancel(job, "the daemon is shutting down", kill=True)
             idle, self._idle = self._idle, []
         for compiler in idle:
             compiler.kill()
@@ -322,7 +387,7 @@ class CompileService:
         except RequestError as exc:
             job.error = exc
         finally:
-            reusable = compiler is not None and job.error is None and job.cancelled is None
+            keep = False
             with self._lock:
                 if job.cancelled is not None:
                     job.error = RequestError(f"compilation of {job.source} was cancelled: {job.cancelled}",
@@ -331,11 +396,12 @@ class CompileService:
                              seconds=round(time.monotonic() - start, 3))
                 if compiler is not None:
                     self._busy -= 1
-                    if reusable and compiler.process.is_alive() and not self._closed:
+                    keep = compiler.stays and compiler.process.is_alive() and not self._closed
+                    if keep:
                         self._idle.append(compiler)
                     self._slots.notify_all()
                 self._jobs.pop(job.key, None)
-            if compiler is not None and not reusable:
+            if compiler is not None and not keep:
                 compiler.kill()
             job.done.set()
 
@@ -352,18 +418,21 @@ class CompileService:
             compiler = _Compiler(self.compile_function)
         with self._lock:
             job.compiler = compiler
-            if job.cancelled is not None:
-                compiler.process.kill()
         return compiler
 
     def _compile(self, job: _Job, compiler: _Compiler) -> CompiledInstance | None:
+        """Run ``job`` on ``compiler`` (waiting for it to start first); None if cancelled before it was sent.
+        ``compiler.stays`` says afterwards whether the process serves another job."""
         settings = self.settings
         if not compiler.ready:
-            if not compiler.wait(STARTUP_SECONDS) or job.cancelled is not None:
+            if not compiler.wait(STARTUP_SECONDS):
                 raise RequestError(f"the compiler process did not start within {STARTUP_SECONDS:g} s", job.field,
                                    "internal")
-            message = self._receive(job, compiler)
-            compiler.ready = message == ("ready",)
+            compiler.ready = compiler.stays = self._receive(job, compiler) == ("ready",)
+        with self._lock:
+            if job.cancelled is not None:
+                return None                 # cancelled while its process started: the process waits for the next
+            job.sent, compiler.stays = True, False
         start = time.monotonic()
         compiler.conn.send((*job.texts, job.source, compile_limits(settings), settings.compile_memory_mb))
         self.log("compile_started", source=job.source, key=job.key[:16], pid=compiler.process.pid)
@@ -372,7 +441,12 @@ class CompileService:
             self.log("compile_killed", source=job.source, key=job.key[:16], seconds=settings.compile_seconds)
             raise RequestError(f"compiling {job.source} took longer than {settings.compile_seconds:g} s "
                                "(compile_seconds); the compilation was stopped", job.field, "limit")
-        kind, *rest = self._receive(job, compiler)
+        reply, stays = self._receive(job, compiler)
+        with self._lock:
+            job.answered, compiler.stays = True, stays
+        kind, *rest = reply
+        if kind == "cancelled":
+            raise RequestError(f"compilation of {job.source} was cancelled", job.field, "busy")
         seconds = round(time.monotonic() - start, 3)
         if kind == "ok":
             npz, info = rest

@@ -28,7 +28,7 @@ from typing import Any
 
 from planner.agents.exact import DEFAULT_MAX_STATES
 from planner.errors import IPPCError
-from server.protocol import DEFAULT_MAX_PAYLOAD
+from server.protocol import DEFAULT_MAX_JSON, DEFAULT_MAX_PAYLOAD
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 KEY_PREFIX = "ippc/planner"
@@ -85,6 +85,9 @@ class DaemonSettings:
     * ``shutdown_grace``: in-flight steps get this long to finish on SIGINT/SIGTERM; the daemon exits right after.
     * ``mdp_files``: ``FactoredMDP.save()`` files served under their MDP's name (precompiled or synthetic MDPs).
     * ``agents``: extra agents, name -> ``"module:Class"``, added to the registry in every worker.
+    * ``max_payload_bytes``: the largest request; ``max_json_bytes``: the largest JSON object of a request (decoded
+      on a request thread; an open request's RDDL travels after it, see ``server.protocol``). Both are checked
+      before anything is decoded.
 
     Client RDDL is compiled in separate processes (``server.compiler``), at most ``max_compiles`` at a time, each
     refused or stopped beyond ``compile_max_objects`` objects, ``compile_max_fluents`` ground state + action
@@ -109,6 +112,7 @@ class DaemonSettings:
     session_ttl: float = 900.0
     max_sessions: int = 256
     max_payload_bytes: int = DEFAULT_MAX_PAYLOAD
+    max_json_bytes: int = DEFAULT_MAX_JSON
     shutdown_grace: float = 5.0
     log_file: str | None = None
     mdp_files: tuple[str, ...] = ()
@@ -128,8 +132,8 @@ class DaemonSettings:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "planner_id", check_planner_id(self.planner_id or default_planner_id()))
-        for name in ("workers", "max_sessions", "max_payload_bytes", "max_compiles", "compile_memory_mb",
-                     "compile_max_objects", "compile_max_fluents", "compile_max_table_entries",
+        for name in ("workers", "max_sessions", "max_payload_bytes", "max_json_bytes", "max_compiles",
+                     "compile_memory_mb", "compile_max_objects", "compile_max_fluents", "compile_max_table_entries",
                      "compile_cache_entries", "compile_cache_mb", "client_sessions", "client_inflight"):
             _check_count(name, getattr(self, name), minimum=1)
         _check_count("client_workers", self.client_workers, minimum=0)

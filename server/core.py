@@ -110,7 +110,7 @@ class PlannerCore:
         try:
             if not self.accepting:
                 raise RequestError(f"planner {self.settings.planner_id} is shutting down", reason="busy")
-            request = P.decode_request(payload, self.settings.max_payload_bytes)
+            request = P.decode_request(payload, self.settings.max_payload_bytes, self.settings.max_json_bytes)
             reply = self._dispatch(request, time.monotonic())
         except P.ProtocolError as exc:
             reply = P.ErrorReply(str(exc), exc.field)
@@ -211,9 +211,9 @@ class PlannerCore:
                 files = catalog.find(request.instance)
             except catalog.UnknownInstanceError as exc:
                 raise RequestError(str(exc), "instance") from None
-            return self.compiler.instance(files.domain_path.read_text(), files.instance_path.read_text(),
+            return self.compiler.instance(files.domain_path.read_bytes(), files.instance_path.read_bytes(),
                                           request.instance, "instance", until)
-        return self.compiler.instance(request.domain_text or "", request.instance_text or "", "<open request>",
+        return self.compiler.instance(request.domain_rddl or b"", request.instance_rddl or b"", "<open request>",
                                       "instance_text", until)
 
     def _reserve(self, client: str) -> None:

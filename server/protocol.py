@@ -2,11 +2,11 @@
 
 Every message is one UTF-8 JSON object with ``"schema": 2`` and a ``"type"``. Requests (client -> daemon):
 
-* ``open``   -- ``instance`` (a shipped competition name) or ``domain_text`` + ``instance_text`` (RDDL), optional
-  ``agent``, ``options`` (name -> bool/int/float/str), ``seed`` (episode seed), ``step_seconds`` (per-step budget),
-  ``client`` (the client's name: per-client quotas and the logs; one program should send one name) and ``timeout``
-  (seconds the client waits for the reply: the daemon abandons the open, and cancels its compilation, after that).
-  Reply: ``opened``, whose ``token`` is the session's secret.
+* ``open``   -- ``instance`` (a shipped competition name) or RDDL texts (below), optional ``agent``, ``options``
+  (name -> bool/int/float/str), ``seed`` (episode seed), ``step_seconds`` (per-step budget), ``client`` (the
+  client's name: per-client quotas and the logs; one program should send one name) and ``timeout`` (seconds the
+  client waits for the reply: the daemon abandons the open, and cancels its compilation, after that). Reply:
+  ``opened``, whose ``token`` is the session's secret.
 * ``act``    -- ``session``, ``token``, ``step`` (0-based, strictly consecutive), ``state``, ``steps_left`` (>= 1) and
   optional ``time_left`` (seconds available for the ``steps_left`` remaining decisions). ``state`` is either an
   object ``{fluent: bool}`` naming every state fluent exactly once (an integer value is accepted only for a
@@ -16,6 +16,12 @@ Every message is one UTF-8 JSON object with ``"schema": 2`` and a ``"type"``. Re
   resuming an episode after a daemon restart). Reply: ``ok``.
 * ``close``  -- ``session``, ``token``. Reply: ``ok``.
 * ``status`` -- no fields. Reply: ``status``.
+
+RDDL texts travel after the JSON object: the payload is the JSON object, one NUL byte, then the domain's and the
+instance's UTF-8 bytes, whose lengths the object gives in ``domain_size`` and ``instance_size``. The daemon decodes
+only the JSON object (at most ``max_json_bytes``, checked before decoding) and hands the RDDL bytes, undecoded, to its
+compiler process, so a large text costs the daemon's request thread a copy, not a parse. (The texts may also be JSON
+strings ``domain_text`` and ``instance_text`` in the object, as long as the object stays within ``max_json_bytes``.)
 
 The ``token`` of a session is sent only in the ``opened`` reply (which zenoh routes to the requesting client alone)
 and in the payloads of that client's requests, never in a key expression: a session is usable only by who opened it.
@@ -45,6 +51,7 @@ SCHEMA = 2
 TOKEN_LENGTH = 64
 REASONS = ("request", "limit", "busy", "planner", "internal")
 DEFAULT_MAX_PAYLOAD = 1024 * 1024     # 100x the largest shipped RDDL file
+DEFAULT_MAX_JSON = 64 * 1024          # the JSON object of a request: decoded on the daemon's request thread
 _MAX_SHOWN = 80
 
 
@@ -132,12 +139,13 @@ def _options(obj: Mapping[str, Any]) -> dict[str, bool | int | float | str]:
 # ---------------------------------------------------------------------------------------------------- requests
 @dataclass(frozen=True)
 class OpenRequest:
-    """Open a planning session on an instance (by name or RDDL text) with an agent and its options."""
+    """Open a planning session on an instance (by name, or by RDDL texts as UTF-8 bytes, undecoded) with an agent and
+    its options."""
 
     TYPE: ClassVar[str] = "open"
     instance: str | None = None
-    domain_text: str | None = None
-    instance_text: str | None = None
+    domain_rddl: bytes | None = None
+    instance_rddl: bytes | None = None
     agent: str | None = None
     options: dict[str, bool | int | float | str] = field(default_factory=dict)
     seed: int | None = None
@@ -146,22 +154,50 @@ class OpenRequest:
     timeout: float | None = None
 
     @classmethod
-    def parse(cls, obj: Mapping[str, Any]) -> OpenRequest:
-        _check_keys(obj, {f.name for f in fields(cls)}, cls.TYPE)
+    def parse(cls, obj: Mapping[str, Any], rddl: bytes | None = None) -> OpenRequest:
+        """The request of JSON object ``obj``; ``rddl``: the bytes after it (``None``: the payload had none)."""
+        _check_keys(obj, {f.name for f in fields(cls)} - {"domain_rddl", "instance_rddl"}
+                    | {"domain_text", "instance_text", "domain_size", "instance_size"}, cls.TYPE)
         instance = _req_str(obj, "instance", optional=True, max_len=200)
-        domain_text = _req_str(obj, "domain_text", optional=True)
-        instance_text = _req_str(obj, "instance_text", optional=True)
-        if instance is None and (domain_text is None or instance_text is None):
-            raise ProtocolError("open needs 'instance' (a name) or both 'domain_text' and 'instance_text'",
-                                "instance")
-        if instance is not None and (domain_text is not None or instance_text is not None):
+        texts = _rddl_texts(obj, rddl)
+        if instance is None and texts is None:
+            raise ProtocolError("open needs 'instance' (a name) or the domain's and the instance's RDDL", "instance")
+        if instance is not None and texts is not None:
             raise ProtocolError("open takes 'instance' or RDDL texts, not both", "instance")
-        return cls(instance=instance, domain_text=domain_text, instance_text=instance_text,
+        domain_rddl, instance_rddl = texts or (None, None)
+        return cls(instance=instance, domain_rddl=domain_rddl, instance_rddl=instance_rddl,
                    agent=_req_str(obj, "agent", optional=True, max_len=100), options=_options(obj),
                    seed=_req_int(obj, "seed", minimum=0, optional=True),
                    step_seconds=_req_seconds(obj, "step_seconds", positive=True),
                    client=_req_str(obj, "client", optional=True, max_len=200),
                    timeout=_req_seconds(obj, "timeout", positive=True))
+
+
+def _rddl_texts(obj: Mapping[str, Any], rddl: bytes | None) -> tuple[bytes, bytes] | None:
+    """The (domain, instance) RDDL bytes of an open request: after the JSON object (``domain_size``,
+    ``instance_size``) or as JSON strings (``domain_text``, ``instance_text``); ``None`` if it has none."""
+    as_json = [name for name in ("domain_text", "instance_text") if obj.get(name) is not None]
+    sizes = [name for name in ("domain_size", "instance_size") if obj.get(name) is not None]
+    if as_json and (sizes or rddl is not None):
+        raise ProtocolError("open takes the RDDL texts as JSON strings or after the JSON object, not both",
+                            as_json[0])
+    if as_json:
+        if len(as_json) < 2:
+            missing = ({"domain_text", "instance_text"} - set(as_json)).pop()
+            raise ProtocolError(f"open with RDDL texts needs both 'domain_text' and 'instance_text' ({missing!r} "
+                                "is missing)", missing)
+        domain, inst = (_req_str(obj, name) for name in ("domain_text", "instance_text"))
+        return domain.encode("utf-8", "surrogatepass"), inst.encode("utf-8", "surrogatepass")
+    if rddl is None and not sizes:
+        return None
+    if rddl is None:
+        raise ProtocolError(f"field {sizes[0]!r} announces RDDL bytes, but nothing follows the JSON object", sizes[0])
+    domain_size = _req_int(obj, "domain_size", minimum=0)
+    instance_size = _req_int(obj, "instance_size", minimum=0)
+    if domain_size + instance_size != len(rddl):
+        raise ProtocolError(f"{len(rddl)} bytes of RDDL follow the JSON object, but domain_size + instance_size is "
+                            f"{domain_size + instance_size}", "instance_size")
+    return rddl[:domain_size], rddl[domain_size:]
 
 
 @dataclass(frozen=True)
@@ -329,18 +365,24 @@ def json_safe(value: Any) -> Any:
 
 
 def encode(message: Request | Reply) -> bytes:
-    """The wire form of ``message``: compact JSON with ``schema`` and ``type`` first."""
-    body = {"schema": SCHEMA, "type": message.TYPE, **json_safe(asdict(message))}
-    return json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+    """The wire form of ``message``: compact JSON with ``schema`` and ``type`` first (an open request's RDDL bytes
+    after it, behind a NUL byte)."""
+    rddl = b""
+    body = asdict(message)
+    if isinstance(message, OpenRequest):
+        domain, inst = body.pop("domain_rddl"), body.pop("instance_rddl")
+        if domain is not None and inst is not None:
+            body.update(domain_size=len(domain), instance_size=len(inst))
+            rddl = b"\0" + domain + inst
+    body = {"schema": SCHEMA, "type": message.TYPE, **json_safe(body)}
+    return json.dumps(body, separators=(",", ":"), allow_nan=False).encode() + rddl
 
 
-def _load_object(data: bytes | bytearray | memoryview | str, max_bytes: int) -> dict[str, Any]:
-    size = len(data.encode() if isinstance(data, str) else bytes(data))
-    if size > max_bytes:
-        raise ProtocolError(f"payload of {size} bytes exceeds the limit of {max_bytes} bytes")
+def _load_object(data: bytes, max_bytes: int) -> dict[str, Any]:
+    if len(data) > max_bytes:
+        raise ProtocolError(f"payload of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
     try:
-        text = data if isinstance(data, str) else bytes(data).decode("utf-8")
-        obj = json.loads(text, parse_constant=_reject_constant)
+        obj = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
     except UnicodeDecodeError as exc:
         raise ProtocolError(f"payload is not UTF-8 ({exc.reason} at byte {exc.start})") from None
     except json.JSONDecodeError as exc:
@@ -362,18 +404,37 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not allowed")
 
 
-def decode_request(data: bytes | bytearray | memoryview | str, max_bytes: int = DEFAULT_MAX_PAYLOAD) -> Request:
-    """Parse and validate one request; raises only ``ProtocolError``."""
-    obj = _load_object(data, max_bytes)
+def _as_bytes(data: bytes | bytearray | memoryview | str) -> bytes:
+    return data.encode("utf-8", "surrogatepass") if isinstance(data, str) else bytes(data)
+
+
+def decode_request(data: bytes | bytearray | memoryview | str, max_bytes: int = DEFAULT_MAX_PAYLOAD,
+                   max_json_bytes: int = DEFAULT_MAX_JSON) -> Request:
+    """Parse and validate one request; raises only ``ProtocolError``. Sizes are checked before anything is decoded:
+    the payload against ``max_bytes``, its JSON object (up to the first NUL byte, if any) against
+    ``max_json_bytes``; the bytes after the NUL (an open request's RDDL) are not decoded here."""
+    data = _as_bytes(data)
+    if len(data) > max_bytes:
+        raise ProtocolError(f"payload of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+    end = data.find(b"\0", 0, max_json_bytes + 1)
+    if end < 0 and len(data) > max_json_bytes:
+        raise ProtocolError(f"the JSON object of the request is over {max_json_bytes} bytes (max_json_bytes): "
+                            "send RDDL texts after it (domain_size, instance_size), not as JSON strings")
+    header, rddl = (data, None) if end < 0 else (data[:end], data[end + 1:])
+    obj = _load_object(header, max_bytes)
     kind = obj.get("type")
     if not isinstance(kind, str) or kind not in _REQUESTS:
         raise ProtocolError(f"unknown message type {_show(kind)}; expected one of {', '.join(_REQUESTS)}", "type")
+    if kind == OpenRequest.TYPE:
+        return OpenRequest.parse(obj, rddl)
+    if rddl is not None:
+        raise ProtocolError(f"a {kind} request has nothing after its JSON object (a NUL byte ends it)")
     return _REQUESTS[kind].parse(obj)
 
 
 def decode_reply(data: bytes | bytearray | memoryview | str, max_bytes: int = 64 * DEFAULT_MAX_PAYLOAD) -> Reply:
     """Parse one reply from the daemon; raises only ``ProtocolError``."""
-    obj = _load_object(data, max_bytes)
+    obj = _load_object(_as_bytes(data), max_bytes)
     kind = obj.get("type")
     if not isinstance(kind, str) or kind not in _REPLIES:
         raise ProtocolError(f"unknown reply type {_show(kind)}", "type")

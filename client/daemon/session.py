@@ -216,9 +216,9 @@ class PlannerSession:
                 ids = self._wait_for_planners()
                 planner_id = ids[0] if len(ids) == 1 else _choose_planner(self._zs, ids, self.timeout)
             self.planner_id: str = planner_id
-            request = P.OpenRequest(instance=instance, domain_text=domain_text, instance_text=instance_text,
-                                    agent=agent, options=dict(options or {}), seed=seed,
-                                    step_seconds=step_seconds, client=client_identity(client_name),
+            request = P.OpenRequest(instance=instance, domain_rddl=_utf8(domain_text),
+                                    instance_rddl=_utf8(instance_text), agent=agent, options=dict(options or {}),
+                                    seed=seed, step_seconds=step_seconds, client=client_identity(client_name),
                                     timeout=self.timeout)
             opened = _expect(self._send(request), P.OpenedReply, planner_id)
         except BaseException:
@@ -301,6 +301,12 @@ class PlannerSession:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _utf8(text: str | None) -> bytes | None:
+    """``text`` as the UTF-8 bytes the daemon receives (``surrogatepass``: a text that is not valid Unicode reaches
+    the daemon, which names its first bad byte)."""
+    return None if text is None else text.encode("utf-8", "surrogatepass")
 
 
 def _plain(value: Any) -> Any:

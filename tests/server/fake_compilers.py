@@ -31,3 +31,19 @@ def slow(domain_text: str, instance_text: str, source: str, limits: Any = None) 
     first, rest = domain_text.split("\n", 1)
     time.sleep(float(first.split()[1]))
     return compile_text(rest, instance_text, source, limits)
+
+
+def stubborn(domain_text: str, instance_text: str, source: str, limits: Any = None) -> Any:
+    """For the domain text ``stubborn``: never returns and swallows every interruption (as a compilation stuck in
+    native code would); other texts compile for real."""
+    import time
+
+    from planner.rddl import compile_text
+
+    if domain_text != "stubborn":
+        return compile_text(domain_text, instance_text, source, limits)
+    while True:
+        try:
+            time.sleep(60)
+        except BaseException:  # noqa: BLE001, S110 -- on purpose: the daemon must kill this process
+            pass

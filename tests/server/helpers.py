@@ -68,6 +68,11 @@ class Proc:
                     self._events.append(json.loads(line))
                 self._logged.notify_all()
 
+    def events(self, event: str) -> list[dict[str, Any]]:
+        """The ``event`` lines logged so far."""
+        with self._logged:
+            return [e for e in self._events if e.get("event") == event]
+
     def wait_for_event(self, event: str, timeout: float, where: Callable[[dict[str, Any]], bool] = lambda e: True,
                        ) -> dict[str, Any]:
         """The first logged ``event`` satisfying ``where``, waiting up to ``timeout`` s for it (AssertionError)."""

@@ -54,7 +54,7 @@ def service() -> Iterator[tuple[CompileService, Log]]:
 
 
 def compile_sysadmin(svc: CompileService, instance_text: str, until: float | None = None) -> CompiledInstance:
-    return svc.instance(SYSADMIN_DOMAIN, instance_text, "<test>", "instance_text", until)
+    return svc.instance(SYSADMIN_DOMAIN.encode(), instance_text.encode(), "<test>", "instance_text", until)
 
 
 def test_each_text_compiles_once_and_equal_mdps_are_shared(service: tuple[CompileService, Log]) -> None:
@@ -69,6 +69,15 @@ def test_each_text_compiles_once_and_equal_mdps_are_shared(service: tuple[Compil
     assert svc.compiles == before + 2 and other is first
     assert svc.cached == (entries + 1, size)
     assert log.of("compiled")[-1]["instance"] == "sysadmin_4"
+
+
+def test_the_compiler_process_decodes_the_rddl_bytes(service: tuple[CompileService, Log]) -> None:
+    svc, _ = service
+    text = sysadmin_instance(3).encode()
+    with pytest.raises(RequestError, match=r"cannot compile the instance: the instance RDDL is not UTF-8 text "
+                                           r"\(invalid start byte at byte 10\)") as bad:
+        svc.instance(SYSADMIN_DOMAIN.encode(), text[:10] + b"\xff" + text[10:], "<test>", "instance_text", None)
+    assert bad.value.reason == "request" and bad.value.field == "instance_text"
 
 
 def test_bad_rddl_and_exceeded_limits_are_the_clients_errors(service: tuple[CompileService, Log]) -> None:
@@ -117,12 +126,42 @@ def test_a_compile_past_compile_seconds_is_killed(service: tuple[CompileService,
 def test_a_client_that_gives_up_cancels_its_compile(service: tuple[CompileService, Log]) -> None:
     svc, log = service
     compile_sysadmin(svc, sysadmin_instance(2))
+    killed = len(log.of("compile_killed"))
     with pytest.raises(RequestError, match="gave up compiling") as info:
         compile_sysadmin(svc, sysadmin_instance(50, 100_001), until=time.monotonic() + 2.0)
     assert info.value.reason == "busy"
     cancelled = log.wait("compile_cancelled", 10.0)
     assert cancelled["why"] == "every request waiting for it gave up"
-    assert wait_all_gone([log.of("compile_started")[-1]["pid"]], 10.0) == []
+    pid = log.of("compile_started")[-1]["pid"]
+    # the compilation was interrupted, not its process: the process compiles the next text
+    assert compile_sysadmin(svc, sysadmin_instance(6)).info.n_states == 6
+    assert log.of("compile_started")[-1]["pid"] == pid and len(log.of("compile_killed")) == killed
+
+
+def test_a_refused_compile_keeps_its_compiler_process(service: tuple[CompileService, Log]) -> None:
+    svc, log = service
+    compile_sysadmin(svc, sysadmin_instance(2))
+    pid = log.of("compile_started")[-1]["pid"]
+    with pytest.raises(RequestError, match="compile_max_objects"):
+        compile_sysadmin(svc, sysadmin_instance(400))
+    with pytest.raises(RequestError, match="cannot compile the instance"):
+        compile_sysadmin(svc, sysadmin_instance(3).replace("horizon = 20;", "horizon = ;"))
+    assert compile_sysadmin(svc, sysadmin_instance(7)).info.n_states == 7
+    assert {e["pid"] for e in log.of("compile_started")[-4:]} == {pid}
+
+
+def test_a_cancelled_compile_that_does_not_stop_is_killed() -> None:
+    svc, log = make_service("tests.server.fake_compilers:stubborn")
+    try:
+        compile_sysadmin(svc, sysadmin_instance(2))                          # the compiler process is up
+        with pytest.raises(RequestError, match="gave up compiling"):
+            svc.instance(b"stubborn", b"instance", "<s>", "instance_text", time.monotonic() + 1.0)
+        killed = log.wait("compile_killed", 30.0)
+        assert killed["why"] == "a cancelled compilation did not stop"
+        assert wait_all_gone([log.of("compile_started")[-1]["pid"]], 10.0) == []
+        log.wait("compile_cancelled", 10.0)
+    finally:
+        svc.close()
 
 
 def test_a_compile_shared_by_two_requests_goes_on_while_one_of_them_waits() -> None:
@@ -132,13 +171,14 @@ def test_a_compile_shared_by_two_requests_goes_on_while_one_of_them_waits() -> N
         results: dict[str, Any] = {}
 
         def patient() -> None:
-            results["patient"] = svc.instance(domain, sysadmin_instance(3), "<p>", "instance_text", None)
+            results["patient"] = svc.instance(domain.encode(), sysadmin_instance(3).encode(), "<p>",
+                                              "instance_text", None)
 
         thread = threading.Thread(target=patient)
         thread.start()
         log.wait("compile_started", 120.0)
         with pytest.raises(RequestError, match="gave up"):
-            svc.instance(domain, sysadmin_instance(3), "<i>", "instance_text", time.monotonic() + 0.5)
+            svc.instance(domain.encode(), sysadmin_instance(3).encode(), "<i>", "instance_text", time.monotonic() + 0.5)
         thread.join(120.0)
         assert results["patient"].info.n_states == 3 and not log.of("compile_cancelled")
     finally:
@@ -151,7 +191,8 @@ def test_close_kills_a_running_compile_at_once() -> None:
 
     def wait_for_it() -> None:
         try:
-            svc.instance("sleep 600\n" + SYSADMIN_DOMAIN, sysadmin_instance(3), "<c>", "instance_text", None)
+            svc.instance(f"sleep 600\n{SYSADMIN_DOMAIN}".encode(), sysadmin_instance(3).encode(), "<c>",
+                         "instance_text", None)
         except RequestError as exc:
             outcome["error"] = exc
 

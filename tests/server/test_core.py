@@ -19,6 +19,7 @@ from server import protocol as P
 from server.compiler import CompileService
 from server.config import DaemonSettings
 from server.core import JsonLog, PlannerCore
+from server.errors import RequestError
 from server.pool import WorkerPool
 from tests.server.fake_agents import AGENTS
 
@@ -318,3 +319,25 @@ def test_random_requests_never_cause_an_internal_error(pool: WorkerPool, mdp_fil
         assert not h.events("internal_error")
     finally:
         h.close_all()
+
+
+class RecordingCompiler(CompileService):
+    """A compile service that records what ``instance`` receives and refuses it (no compiler process)."""
+
+    def __init__(self, settings: DaemonSettings) -> None:
+        super().__init__(settings, lambda *args, **kwargs: None)
+        self.received: list[tuple[Any, ...]] = []
+
+    def instance(self, *args: Any) -> Any:
+        self.received.append(args)
+        raise RequestError("recorded", "instance_text")
+
+
+def test_rddl_reaches_the_compile_service_as_the_bytes_the_client_sent(pool: WorkerPool, mdp_file: Path) -> None:
+    compiler = RecordingCompiler(DaemonSettings(planner_id="core"))
+    h = Harness(pool, mdp_file, compiler)
+    domain, instance = "domain d { // é\n}".encode(), b"instance i { \xff\xfe }"       # the daemon never decodes them
+    reply = P.decode_reply(h.core.handle(P.encode(P.OpenRequest(domain_rddl=domain, instance_rddl=instance))))
+    assert reply == P.ErrorReply("recorded", "instance_text", "request")
+    assert [args[:2] for args in compiler.received] == [(domain, instance)]
+    h.close_all()

@@ -91,11 +91,16 @@ def test_a_client_that_gives_up_cancels_its_compile(served: tuple[Proc, str, Fac
     with pytest.raises(PlannerUnavailable, match="did not answer open within 0.5 s"):
         session(endpoint, mdp, "impatient", instance=None, domain_text=SYSADMIN_DOMAIN, instance_text=SLOW_RDDL,
                 timeout=0.5)
-    slow_key = text_key(SYSADMIN_DOMAIN, SLOW_RDDL)[:16]
+    slow_key = text_key(SYSADMIN_DOMAIN.encode(), SLOW_RDDL.encode())[:16]
     started = daemon.wait_for_event("compile_started", 10, lambda e: e["key"] == slow_key)
     cancelled = daemon.wait_for_event("compile_cancelled", 30, lambda e: e["key"] == slow_key)
     assert cancelled["why"] == "every request waiting for it gave up"
-    assert wait_all_gone([started["pid"]], 10) == []           # the compiler process was killed
+    # the compilation was interrupted, not its process: the same process compiles the next text
+    with session(endpoint, mdp, "next", instance=None, domain_text=SYSADMIN_DOMAIN, instance_text=sysadmin_instance(4)):
+        pass
+    next_key = text_key(SYSADMIN_DOMAIN.encode(), sysadmin_instance(4).encode())[:16]
+    assert daemon.wait_for_event("compile_started", 10, lambda e: e["key"] == next_key)["pid"] == started["pid"]
+    assert not [e for e in daemon.events("compile_killed") if e["key"] == slow_key]
 
 
 def test_a_session_flood_locks_out_only_the_flooder(served: tuple[Proc, str, FactoredMDP]) -> None:

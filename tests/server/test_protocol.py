@@ -20,7 +20,7 @@ def test_requests_round_trip() -> None:
     messages = [
         P.OpenRequest(instance="sysadmin_inst_mdp__1", agent="vbp", options={"lookahead": 4, "damping": 0.5},
                       seed=3, step_seconds=1.5, client="me", timeout=30.0),
-        P.OpenRequest(domain_text="domain d {}", instance_text="instance i {}"),
+        P.OpenRequest(domain_rddl=b"domain d {}", instance_rddl="instance \u00e9 {}".encode(), client="me"),
         P.ActRequest("s1", "t1", 3, {"running(c1)": True, "running(c2)": False}, 37, 12.5),
         P.ActRequest("s1", "t1", 0, [0, 1, 2], 40),
         P.ResetRequest("s1", "t1", 7, 5), P.CloseRequest("s1", "t1"), P.StatusRequest(),
@@ -59,7 +59,15 @@ def test_encode_makes_numpy_and_non_finite_values_json() -> None:
     (raw(), "unknown message type None", "type"),
     (raw(type="status", extra=1), "unknown field", "extra"),
     (raw(type="open"), "needs 'instance'", "instance"),
-    (raw(type="open", domain_text="d"), "needs 'instance'", "instance"),
+    (raw(type="open", domain_text="d"), "needs both 'domain_text' and 'instance_text'", "instance_text"),
+    (raw(type="open", domain_size=1, instance_size=0), "nothing follows the JSON object", "domain_size"),
+    (raw(type="open", domain_size=1, instance_size=1) + b"\0abc", "3 bytes of RDDL follow", "instance_size"),
+    (raw(type="open", domain_size=-1, instance_size=2) + b"\0a", "'domain_size' must be an integer >= 0",
+     "domain_size"),
+    (raw(type="open", domain_text="d", instance_text="i", domain_size=0, instance_size=0) + b"\0",
+     "as JSON strings or after the JSON object, not both", "domain_text"),
+    (raw(type="open", instance="a", domain_size=1, instance_size=1) + b"\0ab", "not both", "instance"),
+    (raw(type="status") + b"\0x", "a status request has nothing after its JSON object", None),
     (raw(type="open", instance="a", domain_text="d", instance_text="i"), "not both", "instance"),
     (raw(type="open", instance=3), "'instance' must be a non-empty string, got 3", "instance"),
     (raw(type="open", instance="a", options=[1]), "'options' must be an object", "options"),
@@ -87,7 +95,7 @@ def test_encode_makes_numpy_and_non_finite_values_json() -> None:
     (raw(type="act", session="s", step=0, state={}, steps_left=1), "'token' must be a non-empty string", "token"),
     (raw(type="reset", session="s", token="t" * 65), "'token' is longer than 64 characters", "token"),
     (raw(type="open", instance="a", timeout=0), "'timeout' must be a finite number of seconds > 0", "timeout"),
-    (b"[" * 100_000 + b"]" * 100_000, "nested too deeply", None),
+    (b"[" * 30_000 + b"]" * 30_000, "nested too deeply", None),       # within max_json_bytes
     (b'{"schema": 2, "type": "act", "step": 1' + b"0" * 5000 + b"}", "not acceptable JSON", None),
 ])
 def test_malformed_requests_name_the_problem(payload: bytes, match: str, field: str | None) -> None:
@@ -100,6 +108,43 @@ def test_oversized_payload_is_refused_before_parsing() -> None:
     payload = raw(type="open", domain_text="x" * 2000, instance_text="y")
     with pytest.raises(P.ProtocolError, match=r"payload of \d+ bytes exceeds the limit of 1000 bytes"):
         P.decode_request(payload, max_bytes=1000)
+
+
+def test_rddl_travels_after_the_json_object_and_is_not_decoded(monkeypatch: pytest.MonkeyPatch) -> None:
+    domain, instance = b"domain d { \xff }", b"instance i {" + b"x" * 500_000 + b"}"      # not even UTF-8
+    payload = P.encode(P.OpenRequest(domain_rddl=domain, instance_rddl=instance, client="me"))
+    assert payload.endswith(b"\0" + domain + instance)
+    decoded_lengths: list[int] = []
+    loads = json.loads
+
+    def recording_loads(text: str, **kwargs: object) -> object:
+        decoded_lengths.append(len(text))
+        return loads(text, **kwargs)
+
+    monkeypatch.setattr(P.json, "loads", recording_loads)
+    request = P.decode_request(payload)
+    assert isinstance(request, P.OpenRequest)
+    assert (request.domain_rddl, request.instance_rddl, request.client) == (domain, instance, "me")
+    assert decoded_lengths == [payload.index(b"\0")] and decoded_lengths[0] < 200     # only the JSON object
+
+
+def test_rddl_as_json_strings_decodes_to_the_same_bytes() -> None:
+    request = P.decode_request(raw(type="open", domain_text="domain d {}", instance_text="instance \u00e9 {}"))
+    assert request == P.OpenRequest(domain_rddl=b"domain d {}", instance_rddl="instance \u00e9 {}".encode())
+
+
+def test_a_json_object_over_max_json_bytes_is_refused_before_decoding(monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_loads(*args: object, **kwargs: object) -> object:
+        raise AssertionError("json.loads was called")
+
+    payload = raw(type="open", domain_text="x" * 5000, instance_text="y")
+    monkeypatch.setattr(P.json, "loads", no_loads)
+    with pytest.raises(P.ProtocolError, match=r"JSON object of the request is over 1000 bytes \(max_json_bytes\): "
+                                              "send RDDL texts after it"):
+        P.decode_request(payload, max_json_bytes=1000)
+    framed = P.encode(P.OpenRequest(domain_rddl=b"d" * 5000, instance_rddl=b"i"))   # the same texts, after the object
+    monkeypatch.undo()
+    assert isinstance(P.decode_request(framed, max_json_bytes=1000), P.OpenRequest)
 
 
 NAMES = ("a(x1)", "b", "level")
