@@ -4,7 +4,8 @@
 
 * every request answered by a request thread (``server.daemon._answer``) adds its thread CPU seconds
   (``time.thread_time``) and its count to its kind: the request's ``type`` (``open`` with RDDL texts is
-  ``open-rddl``), read from the payload after the request was answered;
+  ``open-rddl``), read from the payload after the request was answered; where opens are served on threads of their
+  own (``server.daemon._serve_open``), that part counts as ``open-served``;
 * every compilation thread (``CompileService._run``) adds its thread CPU seconds to ``compile-thread``;
 * the CPU seconds of every OS thread of the process (``/proc/self/task/*/stat``; Python threads by their name,
   zenoh's runtime threads by their OS name), of the whole process, and of its child processes: the live ones by
@@ -31,7 +32,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD = 0.25
 _TYPE = re.compile(rb'"type"\s*:\s*"(\w+)"')
-_RDDL = re.compile(rb'"domain_text"\s*:\s*"')
+_RDDL = re.compile(rb'"domain_(text"\s*:\s*"|size"\s*:\s*\d)')     # RDDL as JSON strings, or after the JSON object
 _TICK = os.sysconf("SC_CLK_TCK")
 
 
@@ -100,10 +101,10 @@ def install(stats_path: str) -> None:
     accounts = Accounts()
     answer, run = daemon._answer, compiler.CompileService._run
 
-    def accounted_answer(query: Any, core: Any) -> None:
+    def accounted_answer(query: Any, core: Any, *opens: Any) -> None:
         start = time.thread_time()
         payload = b"" if query.payload is None else query.payload.to_bytes()
-        answer(query, core)
+        answer(query, core, *opens)
         accounts.add(request_kind(payload), time.thread_time() - start)
 
     def accounted_run(self: Any, job: Any) -> None:
@@ -113,8 +114,17 @@ def install(stats_path: str) -> None:
         finally:
             accounts.add("compile-thread", time.thread_time() - start)
 
-    daemon._answer = accounted_answer
+    daemon._answer = accounted_answer  # type: ignore[assignment]
     compiler.CompileService._run = accounted_run  # type: ignore[method-assign]
+    if hasattr(daemon, "_serve_open"):            # opens served on threads of their own (after their decoding)
+        serve_open = daemon._serve_open
+
+        def accounted_open(query: Any, core: Any, request: Any) -> None:
+            start = time.thread_time()
+            serve_open(query, core, request)
+            accounts.add("open-served", time.thread_time() - start)
+
+        daemon._serve_open = accounted_open
 
     want = Path(stats_path + ".want")
 

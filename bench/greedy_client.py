@@ -11,7 +11,8 @@ on the idle daemon, then while a greedy client, a separate process, at once
 * asks for options above the ceilings (refused) and then plans with vbp at the ceilings (lookahead = the horizon,
   ``iterations`` at its ceiling, no deadline) on the largest shipped instance, from four sessions and threads,
 * sends 400-object RDDL (refused) and RDDL texts just below the payload limit (0.9 MB) with a 1 s timeout in a loop
-  (compilations started, then cancelled: the compiler process is killed and restarted each time).
+  (compilations started, then cancelled), the RDDL in the cheapest form the daemon accepts (after the JSON object;
+  as JSON strings for daemons before that form).
 
 ``--attacks`` runs a subset (to tell which attack costs what). ``--attacker-niceness N`` runs the greedy client's
 own process at niceness N: on this one-machine bench its CPU (building and sending megabytes of RDDL) competes with the
@@ -23,7 +24,13 @@ The greedy client is one program: every request names it the same way (``client_
 threat model in docker/README.md.)
 
 Prints the median and the 99th percentile of both phases and their ratios (the target: within 2x), with the
-machine's load average: the machine may be shared, so compare the ratios of one run.
+machine's load average: the machine may be shared, so compare the ratios of one run. Each round trip is split into
+the daemon's part from reading the act request to having the worker's decision (``decision_seconds``) and the rest
+(transport, the daemon's request thread, the client). The daemon runs under bench/daemon_cpu.py, so the run also
+prints what does not depend on the machine's load: the CPU seconds of the daemon's request threads per request kind
+(``open-rddl``: an open with RDDL texts), of its threads and of its child processes (``reaped``: the ones that
+ended, such as killed compiler processes) in each phase. ``--stats FILE`` names where those accounts (and the
+daemon's log, FILE with the suffix ``.log``) go.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The daemon's request handling, independent of Zenoh: sessions, their owners and quotas, deadlines and failures.
 
-``PlannerCore.handle(payload) -> bytes`` turns one request into one reply and never raises. Malformed input, unknown
+``PlannerCore.handle(payload) -> bytes`` turns one request into one reply and never raises (``decode`` then
+``serve``, which the daemon runs on different threads for opens). Malformed input, unknown
 sessions, refused work and failing planners become ``error`` replies whose ``reason`` says which (``request``,
 ``limit``, ``planner``, ``internal``); a planner failure is logged with the worker's traceback. The one decision that
 is not the planner's own is a deadline overrun: noop is played (a late decision is useless to the simulator) and
@@ -105,12 +106,28 @@ class PlannerCore:
     # ------------------------------------------------------------------------------------------ entry point
     def handle(self, payload: bytes) -> bytes:
         """Serve one request; always returns an encoded reply."""
+        request = self.decode(payload)
+        return request if isinstance(request, bytes) else self.serve(request)
+
+    def decode(self, payload: bytes) -> P.Request | bytes:
+        """The request of ``payload``, or the encoded error reply if it is malformed (logged)."""
+        try:
+            return P.decode_request(payload, self.settings.max_payload_bytes, self.settings.max_json_bytes)
+        except P.ProtocolError as exc:
+            self.log("error", message=str(exc), field=exc.field, reason="request")
+            return P.encode(P.ErrorReply(str(exc), exc.field))
+        except Exception as exc:  # noqa: BLE001 -- the daemon keeps serving whatever happens
+            self.log("internal_error", message=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
+            return P.encode(P.ErrorReply(f"internal error in planner {self.settings.planner_id}: "
+                                         f"{type(exc).__name__}: {exc}", reason="internal"))
+
+    def serve(self, request: P.Request) -> bytes:
+        """Serve one decoded request; always returns an encoded reply."""
         with self._lock:
             self._inflight += 1
         try:
             if not self.accepting:
                 raise RequestError(f"planner {self.settings.planner_id} is shutting down", reason="busy")
-            request = P.decode_request(payload, self.settings.max_payload_bytes, self.settings.max_json_bytes)
             reply = self._dispatch(request, time.monotonic())
         except P.ProtocolError as exc:
             reply = P.ErrorReply(str(exc), exc.field)

@@ -4,7 +4,10 @@ Keys (``<id>`` is the planner id): requests go to ``ippc/planner/<id>/rpc`` (a `
 ``server.protocol`` request; the reply is one encoded reply), and ``ippc/planner/<id>/alive`` is the daemon's
 liveliness token. Queries arrive on a FIFO channel, a loop thread hands each to a pool of request threads, and the
 threads block on the worker and compiler processes (planning and compiling never run on Zenoh's threads nor in this
-process). Request threads are daemon threads: the interpreter never waits for one at exit.
+process). A request thread decodes the request; an ``open`` (which may wait for a compilation and for a worker to
+build an agent) goes on to a pool of its own (``OPEN_THREADS``), so that however many opens wait, the acts, resets
+and closes of open sessions never queue behind them. Request threads are daemon threads: the interpreter never waits
+for one at exit.
 
 Payload sizes: zenoh hands a query over only once its payload is complete, so the earliest check is on the
 delivered ``ZBytes``, before it is copied or decoded (``max_payload_bytes``). Zenoh's own receive limit
@@ -20,19 +23,23 @@ whatever its requests were doing, and no child process outlives it.
 
 from __future__ import annotations
 
+import functools
 import json
 import queue
 import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any, TextIO
 
+from server import protocol as P
 from server.config import ConfigError, DaemonSettings, key_of, zenoh_message
 from server.core import JsonLog, PlannerCore
 from server.pool import WorkerPool
 
 READY = "IPPC-PLANNER-READY"
+OPEN_THREADS = 8
 _QUEUE = 4096
 RX_LIMIT_FACTOR = 4
 _MiB = 2**20
@@ -62,6 +69,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     limit_receive_size(zenoh_config, settings.max_payload_bytes)
     pool = WorkerPool(settings.workers, settings.agents)        # spawn before zenoh.open, as the notes advise
     requests = RequestThreads(max(8, 4 * settings.workers + 16))
+    opens = RequestThreads(OPEN_THREADS, "ippc-open")
     core: PlannerCore | None = None
     try:
         core = PlannerCore(settings, pool, log)
@@ -74,7 +82,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
             queryable = session.declare_queryable(key_of(settings.planner_id, "rpc"),
                                                   zenoh.handlers.FifoChannel(_QUEUE))
             token = session.liveliness().declare_token(key_of(settings.planner_id, "alive"))
-            loop = threading.Thread(target=_query_loop, args=(queryable, requests, core), daemon=True,
+            loop = threading.Thread(target=_query_loop, args=(queryable, requests, opens, core), daemon=True,
                                     name="ippc-queries")
             loop.start()
             reaper = threading.Thread(target=_reap, args=(core, stop), daemon=True, name="ippc-reaper")
@@ -93,6 +101,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
             pool.stop(timeout=1.0)              # abandoned steps fail now, so their threads reply and end
             replied = core.wait_idle(1.0)
             requests.stop()
+            opens.stop()
             queryable.undeclare()
             loop.join(2.0)
             log("stopped", planner=settings.planner_id, in_flight_finished=finished, all_replied=replied)
@@ -101,6 +110,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
             core.close()
         pool.stop(timeout=1.0)
         requests.stop()
+        opens.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if log_file:
@@ -118,25 +128,26 @@ def limit_receive_size(zenoh_config: Any, max_payload_bytes: int) -> None:
 
 
 class RequestThreads:
-    """``n`` daemon threads answering the queries put on a queue (``put``); ``stop`` ends them without waiting for
-    the ones still busy (they are daemon threads: a request stuck on a dead process never holds up the exit)."""
+    """``n`` daemon threads running the calls put on a queue (``put``); ``stop`` ends them without waiting for the
+    ones still busy (they are daemon threads: a request stuck on a dead process never holds up the exit). After
+    ``stop``, ``put`` runs the call at once (it finalizes its query with the shutting-down reply)."""
 
-    def __init__(self, n: int) -> None:
-        self._queue: queue.SimpleQueue[tuple[Any, PlannerCore] | None] = queue.SimpleQueue()
-        self._threads = [threading.Thread(target=self._serve, daemon=True, name=f"ippc-req-{i}") for i in range(n)]
+    def __init__(self, n: int, name: str = "ippc-req") -> None:
+        self._queue: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
+        self._threads = [threading.Thread(target=self._serve, daemon=True, name=f"{name}-{i}") for i in range(n)]
         self._stopped = False
         for thread in self._threads:
             thread.start()
 
-    def put(self, query: Any, core: PlannerCore) -> None:
+    def put(self, call: Callable[[], None]) -> None:
         if self._stopped:
-            _answer(query, core)            # finalize the query here: it gets the shutting-down reply
+            call()
         else:
-            self._queue.put((query, core))
+            self._queue.put(call)
 
     def _serve(self) -> None:
-        while (item := self._queue.get()) is not None:
-            _answer(*item)
+        while (call := self._queue.get()) is not None:
+            call()
 
     def stop(self) -> None:
         if not self._stopped:
@@ -145,20 +156,35 @@ class RequestThreads:
                 self._queue.put(None)
 
 
-def _query_loop(queryable: Any, requests: RequestThreads, core: PlannerCore) -> None:
+def _query_loop(queryable: Any, requests: RequestThreads, opens: RequestThreads, core: PlannerCore) -> None:
     """Hand every query to the request threads; ends when the queryable is undeclared or the session closes."""
     for query in queryable.handler:
-        requests.put(query, core)
+        requests.put(functools.partial(_answer, query, core, opens))
 
 
-def _answer(query: Any, core: PlannerCore) -> None:
+def _answer(query: Any, core: PlannerCore, opens: RequestThreads) -> None:
+    """Decode ``query`` (its size checked first, before it is copied) and answer it, an open on ``opens``."""
+    size = 0 if query.payload is None else len(query.payload)
+    if size > core.settings.max_payload_bytes:          # before the payload is copied or decoded
+        _reply(query, core, core.refuse(f"payload of {size} bytes exceeds the limit of "
+                                        f"{core.settings.max_payload_bytes} bytes (max_payload_bytes)"))
+        return
+    request = core.decode(query.payload.to_bytes() if query.payload is not None else b"")
+    if isinstance(request, bytes):
+        _reply(query, core, request)
+    elif isinstance(request, P.OpenRequest):
+        opens.put(functools.partial(_serve_open, query, core, request))
+    else:
+        _reply(query, core, core.serve(request))
+
+
+def _serve_open(query: Any, core: PlannerCore, request: P.OpenRequest) -> None:
+    _reply(query, core, core.serve(request))
+
+
+def _reply(query: Any, core: PlannerCore, reply: bytes) -> None:
+    """Send ``reply`` and finalize ``query``."""
     with query:
-        size = 0 if query.payload is None else len(query.payload)
-        if size > core.settings.max_payload_bytes:          # before the payload is copied or decoded
-            reply = core.refuse(f"payload of {size} bytes exceeds the limit of {core.settings.max_payload_bytes} "
-                                "bytes (max_payload_bytes)")
-        else:
-            reply = core.handle(query.payload.to_bytes() if query.payload is not None else b"")
         try:
             query.reply(query.key_expr, reply)
         except Exception as exc:  # noqa: BLE001 -- the client may have gone; keep serving
