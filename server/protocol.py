@@ -154,7 +154,7 @@ class OpenRequest:
     timeout: float | None = None
 
     @classmethod
-    def parse(cls, obj: Mapping[str, Any], rddl: bytes | None = None) -> OpenRequest:
+    def parse(cls, obj: Mapping[str, Any], rddl: memoryview | None = None) -> OpenRequest:
         """The request of JSON object ``obj``; ``rddl``: the bytes after it (``None``: the payload had none)."""
         _check_keys(obj, {f.name for f in fields(cls)} - {"domain_rddl", "instance_rddl"}
                     | {"domain_text", "instance_text", "domain_size", "instance_size"}, cls.TYPE)
@@ -173,7 +173,7 @@ class OpenRequest:
                    timeout=_req_seconds(obj, "timeout", positive=True))
 
 
-def _rddl_texts(obj: Mapping[str, Any], rddl: bytes | None) -> tuple[bytes, bytes] | None:
+def _rddl_texts(obj: Mapping[str, Any], rddl: memoryview | None) -> tuple[bytes, bytes] | None:
     """The (domain, instance) RDDL bytes of an open request: after the JSON object (``domain_size``,
     ``instance_size``) or as JSON strings (``domain_text``, ``instance_text``); ``None`` if it has none."""
     as_json = [name for name in ("domain_text", "instance_text") if obj.get(name) is not None]
@@ -197,7 +197,7 @@ def _rddl_texts(obj: Mapping[str, Any], rddl: bytes | None) -> tuple[bytes, byte
     if domain_size + instance_size != len(rddl):
         raise ProtocolError(f"{len(rddl)} bytes of RDDL follow the JSON object, but domain_size + instance_size is "
                             f"{domain_size + instance_size}", "instance_size")
-    return rddl[:domain_size], rddl[domain_size:]
+    return bytes(rddl[:domain_size]), bytes(rddl[domain_size:])
 
 
 @dataclass(frozen=True)
@@ -420,7 +420,7 @@ def decode_request(data: bytes | bytearray | memoryview | str, max_bytes: int = 
     if end < 0 and len(data) > max_json_bytes:
         raise ProtocolError(f"the JSON object of the request is over {max_json_bytes} bytes (max_json_bytes): "
                             "send RDDL texts after it (domain_size, instance_size), not as JSON strings")
-    header, rddl = (data, None) if end < 0 else (data[:end], data[end + 1:])
+    header, rddl = (data, None) if end < 0 else (data[:end], memoryview(data)[end + 1:])     # the RDDL: not copied
     obj = _load_object(header, max_bytes)
     kind = obj.get("type")
     if not isinstance(kind, str) or kind not in _REQUESTS:
