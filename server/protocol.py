@@ -21,7 +21,8 @@ RDDL texts travel after the JSON object: the payload is the JSON object, one NUL
 instance's UTF-8 bytes, whose lengths the object gives in ``domain_size`` and ``instance_size``. The daemon decodes
 only the JSON object (at most ``max_json_bytes``, checked before decoding) and hands the RDDL bytes, undecoded, to its
 compiler process, so a large text costs the daemon's request thread a copy, not a parse. (The texts may also be JSON
-strings ``domain_text`` and ``instance_text`` in the object, as long as the object stays within ``max_json_bytes``.)
+strings ``domain_text`` and ``instance_text`` in the object, as long as the object stays within ``max_json_bytes``;
+daemons older than this form answer an open with RDDL after the object with "payload is not valid JSON".)
 
 The ``token`` of a session is sent only in the ``opened`` reply (which zenoh routes to the requesting client alone)
 and in the payloads of that client's requests, never in a key expression: a session is usable only by who opened it.
