@@ -6,7 +6,13 @@ Conventions (see the design guide):
   0 is false and 1 is true. For an enum- or object-valued fluent, value ``v`` is the ``v``-th value of its type in
   declaration order, and ``value_names[i]`` names them as RDDL writes them (``("@low", "@high")``, ``("c1", "c2")``);
   ``value_names`` is ``()`` when no variable has named values, else one tuple per variable (``()`` for a boolean).
-* ``N_a`` legal flat joint actions, ``actions[k]`` is the boolean assignment of every action fluent; row 0 is noop.
+* ``N_a`` candidate flat joint actions, ``actions[k]`` is the boolean assignment of every action fluent; row 0 is noop
+  whenever noop is a candidate (the state-independent constraints allow it), and no other row is.
+* ``legality``: the state-dependent constraints, one ``Legality`` factor per constraint conjunct that reads the state:
+  flat action ``k`` is legal in state ``s`` iff ``table[s[parents] + (action_class[k],)]`` holds for every factor, with
+  ``table`` a bool array ``tuple(cardinality[p] for p in parents) + (n_classes,)``. Without factors every candidate
+  is legal in every state. ``legal_mask`` evaluates them for one state or a batch; ``default_action`` is what plays
+  "noop" where noop is illegal (the first legal row).
 * A ``Transition`` for variable ``i`` holds ``P(x'_i = v | x_parents, action class)`` as an array of shape
   ``tuple(cardinality[p] for p in parents) + (n_classes, cardinality[i])``. ``action_class[k]`` maps flat action
   ``k`` to the class index of the table (flat actions that the table cannot tell apart share a class).
@@ -40,7 +46,10 @@ FORMAT_VERSION = 1
 # A file whose variables have value names (enum-valued fluents) is version 2: older code refuses it by its version check
 # instead of loading a state it would name as booleans. Files without value names stay version 1, byte for byte.
 VALUE_NAMES_VERSION = 2
-READABLE_VERSIONS = (FORMAT_VERSION, VALUE_NAMES_VERSION)
+# A file with legality factors (state-dependent preconditions) is version 3, whatever its value names; files without
+# them keep version 1 or 2 byte for byte.
+LEGALITY_VERSION = 3
+READABLE_VERSIONS = (FORMAT_VERSION, VALUE_NAMES_VERSION, LEGALITY_VERSION)
 INVARIANT_KINDS = ("exactly_one", "at_most_one")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _PROB_TOL = 1e-9
@@ -107,6 +116,28 @@ class RewardTerm:
 
 
 @dataclass(frozen=True)
+class Legality:
+    """One state-dependent legality factor: flat action ``k`` may be played in state ``s`` only if
+    ``table[s[parents] + (action_class[k],)]``. ``table``: ``(card[p] for p in parents) + (n_classes,)`` bool;
+    ``action_class``: ``(N_a,)`` int; ``label``: the constraint it comes from (``file:line: text``)."""
+
+    parents: tuple[int, ...]
+    action_class: np.ndarray
+    table: np.ndarray
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "parents", tuple(int(p) for p in self.parents))
+        object.__setattr__(self, "action_class", _frozen(self.action_class, np.int32))
+        object.__setattr__(self, "table", _frozen(self.table, bool))
+
+    def allows(self, states: np.ndarray) -> np.ndarray:
+        """Which flat actions this factor allows in ``states`` (B, n) int: (B, N_a) bool."""
+        rows = self.table[tuple(states[:, p] for p in self.parents)] if self.parents else self.table[None]
+        return rows[:, self.action_class]
+
+
+@dataclass(frozen=True)
 class Invariant:
     """Exactly-one or at-most-one of the boolean variables ``members`` is true in every reachable state."""
 
@@ -136,6 +167,7 @@ class FactoredMDP:
     max_nondef_actions: int = 1
     metadata: dict[str, str] = field(default_factory=dict)
     value_names: tuple[tuple[str, ...], ...] = ()
+    legality: tuple[Legality, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "state_names", tuple(self.state_names))
@@ -149,6 +181,7 @@ class FactoredMDP:
         object.__setattr__(self, "transitions", tuple(self.transitions))
         object.__setattr__(self, "rewards", tuple(self.rewards))
         object.__setattr__(self, "invariants", tuple(self.invariants))
+        object.__setattr__(self, "legality", tuple(self.legality))
         object.__setattr__(self, "horizon", int(self.horizon))
         object.__setattr__(self, "discount", float(self.discount))
         object.__setattr__(self, "max_nondef_actions", int(self.max_nondef_actions))
@@ -207,13 +240,40 @@ class FactoredMDP:
             )
         return arr.astype(np.int64)
 
-    def check_action(self, action: int) -> int:
-        """Return ``action`` as an int, or raise ``MDPError`` if it is not a legal flat-action index."""
+    def check_action(self, action: int, state: np.ndarray | None = None) -> int:
+        """Return ``action`` as an int, or raise ``MDPError`` if it is not a flat-action index or (given the validated
+        ``state`` (n,)) it violates a state-dependent constraint there; the error names the action and the
+        constraint."""
         if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)):
             raise MDPError(f"action must be an integer index, got {action!r}")
         if not 0 <= int(action) < self.n_actions:
             raise MDPError(f"illegal action index {int(action)}: {self.name} has {self.n_actions} legal actions")
+        if state is not None:
+            for factor in self.legality:
+                if not factor.allows(np.asarray(state)[None])[0, int(action)]:
+                    shown = ", ".join(f"{self.state_names[p]}={self.value_name(p, state[p])}" for p in factor.parents)
+                    raise MDPError(f"illegal action {self.action_name(int(action))} in this state of {self.name}: "
+                                   f"it violates {factor.label} (where {shown or 'in every state'})")
         return int(action)
+
+    def legal_mask(self, states: np.ndarray) -> np.ndarray:
+        """Which flat actions are legal in ``states``: (N_a,) bool for one state (n,), (B, N_a) for a batch (B, n)."""
+        arr = np.asarray(states, dtype=np.int64)
+        batch = arr.reshape(-1, self.n_states)
+        mask = np.ones((batch.shape[0], self.n_actions), dtype=bool)
+        for factor in self.legality:
+            mask &= factor.allows(batch)
+        return mask[0] if arr.ndim == 1 else mask
+
+    def default_action(self, state: np.ndarray) -> int:
+        """What plays noop in ``state`` (n,): row 0 when it is legal there, else the first legal row; ``MDPError``
+        when no action is legal (the domain has a dead end)."""
+        if not self.legality:
+            return 0
+        legal = np.flatnonzero(self.legal_mask(state))
+        if not legal.size:
+            raise MDPError(f"no action is legal in this state of {self.name}")
+        return int(legal[0])
 
     @cached_property
     def stacked_transitions(self) -> StackedTables:
@@ -248,8 +308,8 @@ class FactoredMDP:
             problems.append("cardinality must have one entry >= 2 per state variable")
         if n_a == 0:
             problems.append("there are no legal actions")
-        elif self.actions[0].any():
-            problems.append("row 0 of actions must be noop (all false)")
+        elif self.actions[0].any() and not self.actions.any(axis=1).all():
+            problems.append("row 0 of actions must be noop (all false) when noop is a candidate")
         if len({tuple(row) for row in self.actions.tolist()}) != n_a:
             problems.append("flat actions are not unique")
         if int(self.actions.sum(axis=1).max(initial=0)) > self.max_nondef_actions:
@@ -284,6 +344,9 @@ class FactoredMDP:
                 problems.append(f"invariant kind {inv.kind!r} is not one of {INVARIANT_KINDS}")
             if not inv.members or any(not 0 <= m < n or self.cardinality[m] != 2 for m in inv.members):
                 problems.append(f"invariant {inv.kind} has members that are not boolean state variables")
+        for j, factor in enumerate(self.legality):
+            problems += self._check_table(f"legality factor {j}", factor.parents, factor.action_class,
+                                          factor.table.shape, n_a)
         if problems:
             raise MDPError(f"invalid FactoredMDP {self.name!r}: " + "; ".join(problems))
         return self
@@ -320,8 +383,13 @@ class FactoredMDP:
             arrays[f"r{r}_parents"] = np.asarray(term.parents, dtype=np.int64)
             arrays[f"r{r}_class"] = np.asarray(term.action_class)
             arrays[f"r{r}_table"] = np.asarray(term.table)
+        for j, factor in enumerate(self.legality):
+            arrays[f"l{j}_parents"] = np.asarray(factor.parents, dtype=np.int64)
+            arrays[f"l{j}_class"] = np.asarray(factor.action_class)
+            arrays[f"l{j}_table"] = np.asarray(factor.table)
+        version = VALUE_NAMES_VERSION if self.value_names else FORMAT_VERSION
         header: dict[str, object] = {
-            "format_version": VALUE_NAMES_VERSION if self.value_names else FORMAT_VERSION,
+            "format_version": LEGALITY_VERSION if self.legality else version,
             "name": self.name,
             "domain": self.domain,
             "state_names": list(self.state_names),
@@ -336,6 +404,8 @@ class FactoredMDP:
         }
         if self.value_names:
             header["value_names"] = [list(names) for names in self.value_names]
+        if self.legality:
+            header["legality_labels"] = [factor.label for factor in self.legality]
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             zf.writestr(zipfile.ZipInfo("header.json", _ZIP_DATE),
                         json.dumps(header, sort_keys=True).encode(), compress_type=zipfile.ZIP_DEFLATED)
@@ -365,6 +435,8 @@ class FactoredMDP:
                             for i in range(n))
         rewards = tuple(RewardTerm(tuple(arrays[f"r{r}_parents"]), arrays[f"r{r}_class"], arrays[f"r{r}_table"],
                                    header["reward_labels"][r]) for r in range(header["n_rewards"]))
+        legality = tuple(Legality(tuple(arrays[f"l{j}_parents"]), arrays[f"l{j}_class"], arrays[f"l{j}_table"], label)
+                         for j, label in enumerate(header.get("legality_labels", ())))
         return cls(
             name=header["name"], domain=header["domain"], state_names=tuple(header["state_names"]),
             cardinality=arrays["cardinality"], action_fluents=tuple(header["action_fluents"]),
@@ -372,5 +444,5 @@ class FactoredMDP:
             horizon=header["horizon"], discount=header["discount"],
             invariants=tuple(Invariant(kind, tuple(members)) for kind, members in header["invariants"]),
             max_nondef_actions=header["max_nondef_actions"], metadata=header["metadata"],
-            value_names=tuple(tuple(names) for names in header.get("value_names", ())),
+            value_names=tuple(tuple(names) for names in header.get("value_names", ())), legality=legality,
         ).validate()

@@ -14,7 +14,9 @@ the action fluents, weighted or not), a pairwise exclusion (``~(a ^ b)``, ``a =>
 true (``a => false`` after folding) and the ``forall`` / ``exists`` forms of these prune in this way; so does the
 state-independent part of a constraint that reads state fluents (manufacturer's ``sum of its actions <= sum_{?g}
 have-factory(?g)`` allows at most as many actions as there are goods). ``legal_actions`` then filters the candidates
-with every constraint exactly, as rddlsim does.
+with every constraint that reads no state fluent exactly, as rddlsim does; each conjunct of a constraint that reads
+the state becomes a legality factor (``planner.mdp.Legality``: a boolean table over the state fluents it reads x
+the candidates), and a candidate that a factor forbids in every state is dropped.
 """
 
 from __future__ import annotations
@@ -25,10 +27,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.mdp import Legality
 from planner.rddl import expr as E
 from planner.rddl.errors import RDDLError, UnsupportedFeatureError
 from planner.rddl.ground import GroundConstraint, GroundTask
 from planner.rddl.intervals import Interval, IntervalEnv, LinearEnv, bounds, surely_false
+from planner.rddl.tables import tabulate
 
 MAX_CANDIDATES = 2_000_000
 _CHUNK = 1 << 16  # growths of the sets tested together (arrays of this length per node of a constraint)
@@ -81,13 +85,25 @@ def possible_actions(task: GroundTask) -> np.ndarray:
 
 
 def legal_actions(task: GroundTask) -> np.ndarray:
-    """The legal flat actions of ``task``: (N_a, n_action_fluents) bool, row 0 noop.
+    """The flat actions of ``task`` (N_a, n_action_fluents) bool: the candidates every constraint that reads no state
+    fluent allows and no state-dependent one forbids in every state; row 0 is noop when noop is among them (see
+    ``legality``)."""
+    return legality(task)[0]
 
-    A constraint that folded to false (it reads only non-fluents) is an ``RDDLError`` naming it; one that reads
-    state fluents is an ``UnsupportedFeatureError``.
+
+def legality(task: GroundTask) -> tuple[np.ndarray, tuple[Legality, ...]]:
+    """The flat actions of ``task`` and the legality factors of its state-dependent constraints over them.
+
+    The actions: (N_a, n_action_fluents) bool, in the documented order. The factors: one per conjunct (a ``forall``
+    is one per object) of a constraint that reads state fluents and action fluents, over the state fluents it reads
+    after folding, each table pruned of the fluents it does not depend on. A constraint that folded to false (it reads
+    only non-fluents) is an ``RDDLError`` naming it; random draws in a constraint are an ``UnsupportedFeatureError``;
+    no legal action at all is an ``RDDLError``. A conjunct that reads state fluents but no action fluent constrains
+    the states, not the actions, and is no factor.
     """
     candidates = possible_actions(task)
     legal = np.ones(candidates.shape[0], dtype=bool)
+    dependent: list[tuple[GroundConstraint, E.Expr]] = []
     for constraint in task.constraints:
         expr = constraint.expr
         if isinstance(expr, E.Const):
@@ -95,16 +111,60 @@ def legal_actions(task: GroundTask) -> np.ndarray:
                 raise RDDLError(f"{constraint.block} statement violated by the instance's non-fluents: "
                                 f"{constraint.label}")
             continue
-        if E.fluents(expr, "state"):
-            raise _unsupported(f"state-dependent {constraint.block}", task, constraint.label)
         if E.is_random(expr):
             raise _unsupported(f"random draws in {constraint.block}", task, constraint.label)
+        if E.fluents(expr, "state"):
+            dependent += [(constraint, part) for part in _conjuncts(expr)
+                          if E.fluents(part, "state") and E.fluents(part, "action")]
+            legal &= _always_true_parts(expr, candidates)
+            continue
         value = E.evaluate(expr, lambda f: candidates[:, f.index])
         legal &= np.broadcast_to(np.asarray(value) != 0, legal.shape)
-    if not legal[0]:
-        raise RDDLError(f"the state-action constraints / action preconditions of {task.domain} forbid noop, "
-                        "which this compiler requires to be legal")
-    return candidates[legal]
+    factors = _factors(task, dependent, candidates[legal])
+    if factors:
+        somewhere = np.ones(int(legal.sum()), dtype=bool)
+        for factor in factors:
+            anywhere = np.asarray(factor.table.reshape(-1, factor.table.shape[-1]).any(axis=0))  # (n_classes,)
+            somewhere &= anywhere[factor.action_class]
+        if not somewhere.all():
+            legal[np.flatnonzero(legal)[~somewhere]] = False
+            factors = _factors(task, dependent, candidates[legal])
+    if not legal.any():
+        raise RDDLError(f"the state-action constraints / action preconditions of {task.domain} allow no action in "
+                        "any state", task.domain_file)
+    return candidates[legal], factors
+
+
+def _conjuncts(expr: E.Expr) -> list[E.Expr]:
+    """The conjuncts of ``expr``, nested ``and``s flattened."""
+    if isinstance(expr, E.Apply) and expr.op == "and":
+        return [part for arg in expr.args for part in _conjuncts(arg)]
+    return [expr]
+
+
+def _always_true_parts(expr: E.Expr, candidates: np.ndarray) -> np.ndarray:
+    """The candidates (N,) bool that the conjuncts of ``expr`` reading no state fluent allow."""
+    ok = np.ones(candidates.shape[0], dtype=bool)
+    for part in _conjuncts(expr):
+        if not E.fluents(part, "state"):
+            ok &= np.broadcast_to(np.asarray(E.evaluate(part, lambda f: candidates[:, f.index])) != 0, ok.shape)
+    return ok
+
+
+def _factors(task: GroundTask, dependent: list[tuple[GroundConstraint, E.Expr]],
+             actions: np.ndarray) -> tuple[Legality, ...]:
+    """One legality factor per state-dependent conjunct over ``actions`` (N_a, n_af); a conjunct true for every state
+    and action gives none."""
+    out = []
+    for constraint, part in dependent:
+        text = E.to_text(part, task.state_names, task.action_names)
+        tab = tabulate(part, actions, f"the {constraint.block} {text[:80]}",
+                       value=lambda e, env: np.asarray(E.evaluate(e, env)) != 0, cardinality=task.cardinalities)
+        table = tab.table != 0
+        if not table.all():
+            label = constraint.label if len(text) > 200 else f"{constraint.label} [{text}]"
+            out.append(Legality(tab.parents, tab.action_class, table, label))
+    return tuple(out)
 
 
 def _tests(constraints: tuple[GroundConstraint, ...], n: int,

@@ -1,11 +1,12 @@
 """Stage 3, ``compile_mdp``: a ground task -> ``planner.mdp.FactoredMDP``.
 
 Per next-state fluent: the parents are the state fluents its folded CPF reads; the CPT is tabulated over parents x
-action classes (``planner.rddl.tables``), and parents the table ignores are pruned. Legal flat actions come from
-``planner.rddl.actions``; the reward is split into additive terms (``planner.rddl.rewards``), each tabulated the
-same way; with ``CompileLimits``, the entries of all tables together are checked before each table is built. The
-parent counts are kept in the metadata: ``max_parents_syntactic`` (what the CPFs mention before
-folding), ``max_parents_folded`` (after folding non-fluents) and ``max_parents`` (after pruning).
+action classes (``planner.rddl.tables``), and parents the table ignores are pruned. The flat actions and the legality
+factors of the state-dependent constraints come from ``planner.rddl.actions``; the reward is split into additive
+terms (``planner.rddl.rewards``), each tabulated the same way; with ``CompileLimits``, the entries of all tables
+together are checked before each table is built. The parent counts are kept in the metadata:
+``max_parents_syntactic`` (what the CPFs mention before folding), ``max_parents_folded`` (after folding non-fluents)
+and ``max_parents`` (after pruning).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 from planner.rddl import expr as E
-from planner.rddl.actions import legal_actions
+from planner.rddl.actions import legality
 from planner.rddl.errors import RDDLError, UnsupportedFeatureError
 from planner.rddl.ground import GroundTask
 from planner.rddl.limits import CompileLimitError, CompileLimits
@@ -148,7 +149,7 @@ def compile_rewards(task: GroundTask, actions: np.ndarray,
 def compile_mdp(task: GroundTask, limits: CompileLimits | None = None) -> FactoredMDP:
     """Compile ``task`` (not modified) into a validated FactoredMDP without invariants; ``CompileLimitError`` when
     its tables would exceed ``limits.table_entries``."""
-    actions = legal_actions(task)
+    actions, factors = legality(task)
     budget = _TableBudget(limits, task.instance)
     transitions, folded = [], []
     cardinality = task.cardinalities
@@ -173,4 +174,5 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None) -> Factor
         actions=actions, transitions=tuple(transitions), rewards=compile_rewards(task, actions, budget),
         init_state=np.asarray(task.init_state, dtype=np.int64), horizon=task.horizon, discount=task.discount,
         max_nondef_actions=task.max_nondef_actions, metadata=metadata, value_names=task.value_names,
+        legality=factors,
     ).validate()

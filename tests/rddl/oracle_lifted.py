@@ -40,8 +40,8 @@ class LiftedOracle:
         return np.array([index[str(obs[key])] if index else int(obs[key])
                          for key, index in zip(self.keys, self.index, strict=True)])
 
-    def step(self, state: np.ndarray, action: int) -> tuple[np.ndarray, float]:
-        """One sampled next state ``(n,)`` and the reward from ``state`` under our flat ``action``."""
+    def _load(self, state: np.ndarray) -> None:
+        """Set the simulator's state fluents to our state vector ``(n,)``."""
         sim = self.sim
         sim.subs = dict(sim.init_values)
         for key, value in zip(self.keys, state.tolist(), strict=True):
@@ -52,10 +52,21 @@ class LiftedOracle:
                 sim.subs[var] = tensor
             else:
                 sim.subs[var] = np.asarray(value, dtype=np.asarray(sim.subs[var]).dtype)
+
+    def step(self, state: np.ndarray, action: int) -> tuple[np.ndarray, float]:
+        """One sampled next state ``(n,)`` and the reward from ``state`` under our flat ``action``."""
+        self._load(state)
         true = {pyrddlgym_name(f): True
                 for f, on in zip(self.mdp.action_fluents, self.mdp.actions[action], strict=True) if on}
-        obs, reward, _ = sim.step(sim.prepare_actions_for_sim(true))
+        obs, reward, _ = self.sim.step(self.sim.prepare_actions_for_sim(true))
         return self.observe(obs), float(reward)
+
+    def legal(self, state: np.ndarray, action: np.ndarray) -> bool:
+        """Whether pyRDDLGym's action preconditions accept the joint ``action`` (bool, in our action-fluent order)
+        in ``state`` (n,)."""
+        self._load(state)
+        true = {pyrddlgym_name(f): True for f, on in zip(self.mdp.action_fluents, action, strict=True) if on}
+        return bool(self.sim.check_action_preconditions(self.sim.prepare_actions_for_sim(true), silent=True))
 
 
 def random_states(mdp: FactoredMDP, count: int, rng: np.random.Generator) -> list[np.ndarray]:

@@ -13,7 +13,6 @@ import pytest
 
 from planner.rddl import (
     RDDLError,
-    UnsupportedFeatureError,
     actions,
     catalog,
     compile_files,
@@ -91,15 +90,21 @@ def test_forty_fluents_with_at_most_two_true_give_exactly_the_small_combinations
     assert np.array_equal(legal, expected)
 
 
-def test_a_bound_mixed_with_state_fluents_bounds_the_candidates_and_stays_unsupported() -> None:
+def test_a_bound_mixed_with_state_fluents_bounds_the_candidates_and_becomes_a_legality_factor() -> None:
     """``sum pick <= MAX_PICKS + there(i01)`` allows 3 picks in some state: the candidates have at most 3; the
-    legality itself reads the state (another part of issue 13)."""
+    legality reads ``there(i01)`` alone."""
     domain = read_rddl(PICK[0]).replace(PICK_BOUND, "( sum_{?i : item} [ pick(?i) ] ) <= MAX_PICKS + there(i01);")
     task = _task(domain, read_rddl(PICK[1]))
     candidates = possible_actions(task)
     assert candidates.shape[0] == sum(math.comb(40, k) for k in range(4))
-    with pytest.raises(UnsupportedFeatureError, match="state-dependent action-preconditions"):
-        legal_actions(task)
+    legal, factors = actions.legality(task)
+    assert np.array_equal(legal, candidates)
+    there = task.state_names.index("there(i01)")
+    (factor,) = factors
+    assert factor.parents == (there,)
+    picks = candidates.sum(axis=1)
+    assert np.array_equal(factor.table[0][factor.action_class], picks <= 2)
+    assert factor.table[1].all()
 
 
 def _line_of(text: str, needle: str) -> int:

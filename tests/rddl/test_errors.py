@@ -5,6 +5,7 @@ from __future__ import annotations
 import random
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from planner.rddl import RDDLError, UnsupportedFeatureError, catalog, compile_files, compile_text
@@ -87,8 +88,8 @@ def test_missing_non_fluents_block() -> None:
     ("Bernoulli(P(?b))", "Normal(P(?b), 1.0)", r"unsupported: non-Bernoulli distributions \(Normal\) in on'\(b1\)"),
     ("KronDelta(~on(?b))", "KronDelta(1 + Bernoulli(0.5))",
      r"unsupported: a random draw nested inside arithmetic or a condition in on\(b1\)"),
-    ("  reward =", "  state-action-constraints { forall_{?b : box} [flip(?b) => on(?b)]; };\n  reward =",
-     r"unsupported: state-dependent state-action-constraints in toy_mdp"),
+    ("  reward =", "  state-action-constraints { forall_{?b : box} [flip(?b) => Bernoulli(0.5)]; };\n  reward =",
+     r"unsupported: random draws in state-action-constraints in toy_mdp"),
 ])
 def test_unsupported_features(old: str, new: str, message: str) -> None:
     assert old in DOMAIN
@@ -118,13 +119,17 @@ def test_an_out_of_range_probability_names_the_state_and_action_where_it_occurs(
         compile_text(domain, INSTANCE)
 
 
-def test_action_constraint_filters_and_noop_must_stay_legal() -> None:
+def test_action_constraint_filters_and_noop_need_not_be_legal() -> None:
     constrained = DOMAIN.replace("  reward =", "  state-action-constraints { ~flip(b2); };\n  reward =")
     assert compile_text(constrained, INSTANCE).action_fluents == ("flip(b1)", "flip(b2)")
     assert compile_text(constrained, INSTANCE).n_actions == 2
     forced = DOMAIN.replace("  reward =", "  state-action-constraints { flip(b1) | flip(b2); };\n  reward =")
-    with pytest.raises(RDDLError, match="forbid noop"):
-        compile_text(forced, INSTANCE)
+    mdp = compile_text(forced, INSTANCE)
+    assert [mdp.action_name(k) for k in range(mdp.n_actions)] == ["flip(b1)", "flip(b2)"]
+    assert mdp.default_action(mdp.init_state) == 0
+    nothing = DOMAIN.replace("  reward =", "  state-action-constraints { flip(b1) ^ ~flip(b1); };\n  reward =")
+    with pytest.raises(RDDLError, match="allow no action in any state"):
+        compile_text(nothing, INSTANCE)
 
 
 def test_zero_horizon() -> None:
@@ -194,10 +199,14 @@ def test_action_preconditions_act_as_constraints() -> None:
     assert [compile_text(pre, INSTANCE).action_name(k) for k in range(2)] == ["noop", "flip(b2)"]
     state_dependent = DOMAIN.replace("  reward =", "  action-preconditions { forall_{?b : box} [flip(?b) => on(?b)]; };"
                                                   "\n  reward =")
+    mdp = compile_text(state_dependent, INSTANCE)
     line = _line_of(state_dependent, "action-preconditions {")
-    with pytest.raises(UnsupportedFeatureError, match=rf":{line}: unsupported: state-dependent action-preconditions "
-                                                      r"in toy_mdp\n    forall_\{\?b : box\} \[flip"):
-        compile_text(state_dependent, INSTANCE)
+    assert [(f.parents, f.label.split(": ")[0]) for f in mdp.legality] == [((0,), f"<text>:domain:{line}"),
+                                                                         ((1,), f"<text>:domain:{line}")]
+    on = mdp.state_names.index("on(b1)")
+    state = np.zeros(mdp.n_states, dtype=np.int64)
+    state[on] = 1
+    assert [mdp.action_name(k) for k in np.flatnonzero(mdp.legal_mask(state))] == ["noop", "flip(b1)"]
 
 
 def test_zero_discount_is_refused_not_replaced() -> None:

@@ -10,7 +10,7 @@ import pytest
 
 from client.commands.cli import main
 from client.results.instances import parse_instance_spec
-from planner.rddl import RDDLError, catalog, repository
+from planner.rddl import RDDLError, catalog, compile_text, repository
 
 ROOT = Path(__file__).resolve().parents[2]
 needs_repository = pytest.mark.skipif(not repository.available(), reason="the optional rddlrepository package is not "
@@ -76,13 +76,20 @@ def test_evaluate_and_replay_a_repository_instance(tmp_path: Path, capsys: pytes
 
 
 @needs_repository
-def test_earth_observation_error_points_at_the_declaration_not_the_comment() -> None:
-    """IPPC 2018 earth_observation mentions its fluents in comments long before declaring them; its first error
-    (since its enum fluent compiles: a state-dependent action precondition) names the statement's line."""
+def test_earth_observation_compiles_without_noop_and_its_errors_point_at_the_declaration() -> None:
+    """IPPC 2018 earth_observation forbids noop (exactly one of its slews or take-image) and reads the state in a
+    precondition: it compiles, with legality factors. It mentions its fluents in comments long before declaring
+    them; an error in a precondition (a random draw made up here) names the statement's line."""
     files = catalog.find("ippc2018/earth_observation:1")
-    lines = files.domain_path.read_text().splitlines()
-    with pytest.raises(RDDLError, match="unsupported: state-dependent action-preconditions") as info:
-        catalog.load(files.name)
+    mdp = catalog.load(files.name)
+    assert mdp.legality and mdp.actions.any(axis=1).all()
+    assert mdp.legal_mask(mdp.init_state).any()
+    text = files.domain_path.read_text()
+    broken = text.replace("take-image => slew(@east);", "take-image => Bernoulli(0.5);")
+    assert broken != text
+    lines = broken.splitlines()
+    with pytest.raises(RDDLError, match="unsupported: random draws in action-preconditions") as info:
+        compile_text(broken, files.instance_path.read_text())
     line = info.value.line
     assert line is not None and not lines[line - 1].lstrip().startswith("//")
     assert info.value.fragment and lines[line - 1].strip().startswith(info.value.fragment.strip()[:40])
