@@ -51,12 +51,13 @@ class Simulator:
     def step(self, state: np.ndarray, action_index: int, t: int) -> tuple[np.ndarray, float]:
         """Apply flat action ``action_index`` at step ``t``: returns ``(next_state (n,), R(state, action))``.
 
-        Raises ``MDPError`` for an illegal action index or a malformed state, ``UsageError`` for a step outside
+        Raises ``MDPError`` for an action index out of range or illegal in ``state`` (naming the action and the
+        violated constraint) or a malformed state, ``UsageError`` for a step outside
         the horizon (both are ``ValueError``s).
         """
         mdp = self.mdp
         state = mdp.check_state(state)
-        action = mdp.check_action(action_index)
+        action = mdp.check_action(action_index, state)
         if not 0 <= int(t) < mdp.horizon:
             raise UsageError(f"step {t} is outside the horizon 0..{mdp.horizon - 1} of {mdp.name}")
         reward = mdp.reward(state, action)
