@@ -137,6 +137,25 @@ class Legality:
         return rows[:, self.action_class]
 
 
+def legal_mask_of(legality: tuple[Legality, ...], n_actions: int, states: np.ndarray) -> np.ndarray:
+    """Which of ``n_actions`` flat actions every factor of ``legality`` allows in ``states`` (B, n) int: (B, N_a)."""
+    mask = np.ones((states.shape[0], n_actions), dtype=bool)
+    for factor in legality:
+        mask &= factor.allows(states)
+    return mask
+
+
+def default_action_of(legality: tuple[Legality, ...], n_actions: int, state: np.ndarray) -> int:
+    """What plays noop in ``state`` (n,): row 0 when it is legal there, else the first legal row; ``MDPError`` when
+    no action is legal (the domain has a dead end)."""
+    if not legality:
+        return 0
+    legal = np.flatnonzero(legal_mask_of(legality, n_actions, np.asarray(state, dtype=np.int64)[None])[0])
+    if not legal.size:
+        raise MDPError("no action is legal in this state")
+    return int(legal[0])
+
+
 @dataclass(frozen=True)
 class Invariant:
     """Exactly-one or at-most-one of the boolean variables ``members`` is true in every reachable state."""
@@ -259,21 +278,13 @@ class FactoredMDP:
     def legal_mask(self, states: np.ndarray) -> np.ndarray:
         """Which flat actions are legal in ``states``: (N_a,) bool for one state (n,), (B, N_a) for a batch (B, n)."""
         arr = np.asarray(states, dtype=np.int64)
-        batch = arr.reshape(-1, self.n_states)
-        mask = np.ones((batch.shape[0], self.n_actions), dtype=bool)
-        for factor in self.legality:
-            mask &= factor.allows(batch)
+        mask = legal_mask_of(self.legality, self.n_actions, arr.reshape(-1, self.n_states))
         return mask[0] if arr.ndim == 1 else mask
 
     def default_action(self, state: np.ndarray) -> int:
         """What plays noop in ``state`` (n,): row 0 when it is legal there, else the first legal row; ``MDPError``
         when no action is legal (the domain has a dead end)."""
-        if not self.legality:
-            return 0
-        legal = np.flatnonzero(self.legal_mask(state))
-        if not legal.size:
-            raise MDPError(f"no action is legal in this state of {self.name}")
-        return int(legal[0])
+        return default_action_of(self.legality, self.n_actions, state)
 
     @cached_property
     def stacked_transitions(self) -> StackedTables:

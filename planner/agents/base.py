@@ -4,6 +4,11 @@ A planner subclasses ``Agent``, declares its ``options`` and implements ``_decid
 state, truncates nothing itself (planners call ``self.lookahead_for(steps_left)``), times the decision and keeps
 the ``Diagnostics`` of the last decision in ``self.last``.
 
+Legality: ``act`` computes the actions legal in the decision's state (``FactoredMDP.legal_mask``) into
+``self.legal_now`` (None when the MDP has no state-dependent constraints: every action is legal) before ``_decide``;
+``break_tie``, which every planner uses for its root choice, picks only among them, and ``act`` refuses an illegal
+choice (``MDPError`` naming the action and the constraint: a bug in the planner, never replaced by another action).
+
 Deadlines are absolute ``time.monotonic()`` values; an anytime planner returns its best action so far when the
 deadline passes.
 """
@@ -111,6 +116,7 @@ class Agent(ABC):
         self.config: dict[str, Any] = resolve_options(type(self), options)
         self.rng = np.random.default_rng(self.config.get("seed", 0))
         self.last = Diagnostics()
+        self.legal_now: np.ndarray | None = None
 
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode; ``seed`` (e.g. the episode's simulator seed) re-seeds the agent's generator."""
@@ -127,9 +133,12 @@ class Agent(ABC):
         if isinstance(steps_left, bool) or not isinstance(steps_left, (int, np.integer)) or steps_left < 1:
             raise AgentError(f"steps_left must be a positive integer, got {steps_left!r}")
         start = time.perf_counter()
+        self.legal_now = self.mdp.legal_mask(state_arr) if self.mdp.legality else None
+        if self.legal_now is not None and not self.legal_now.any():
+            raise AgentError(f"no action is legal in this state of {self.mdp.name}")
         diag = self._decide(state_arr, int(steps_left), deadline)
         diag.seconds = time.perf_counter() - start
-        diag.action = self.mdp.check_action(diag.action)
+        diag.action = self.mdp.check_action(diag.action, state_arr)
         self.last = diag
         return diag.action
 
@@ -138,8 +147,13 @@ class Agent(ABC):
         """Plan for ``state`` (int array ``(n,)``, validated) and return the decision's diagnostics."""
 
     def break_tie(self, scores: np.ndarray, tol: float = 1e-9) -> int:
-        """Index of the maximum of ``scores`` (N_a,), ties within ``tol`` broken by the agent's generator."""
+        """Index of the maximum of ``scores`` (N_a,) over the actions legal in the decision's state
+        (``legal_now``), ties within ``tol`` broken by the agent's generator."""
         scores = np.asarray(scores, dtype=np.float64)
+        if self.legal_now is not None:
+            scores = np.where(self.legal_now, scores, -np.inf)
+            if scores.max() == -np.inf:  # no legal action has a score: any legal one
+                scores = np.where(self.legal_now, 0.0, -np.inf)
         best = np.flatnonzero(scores >= scores.max() - tol * max(1.0, abs(float(scores.max()))))
         return int(best[0]) if best.size == 1 else int(self.rng.choice(best))
 

@@ -8,12 +8,13 @@ from planner.agents.base import Agent, Diagnostics
 
 
 class NoopAgent(Agent):
-    """Always plays flat action 0 (every action fluent at its default)."""
+    """Plays flat action 0 (every action fluent at its default) where it is legal, else the first legal action
+    (``FactoredMDP.default_action``)."""
 
     name = "noop"
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
-        return Diagnostics(action=0)
+        return Diagnostics(action=self.mdp.default_action(state))
 
 
 class RandomAgent(Agent):
@@ -22,4 +23,6 @@ class RandomAgent(Agent):
     name = "random"
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
-        return Diagnostics(action=int(self.rng.integers(self.mdp.n_actions)))
+        if self.legal_now is None:
+            return Diagnostics(action=int(self.rng.integers(self.mdp.n_actions)))
+        return Diagnostics(action=int(self.rng.choice(np.flatnonzero(self.legal_now))))

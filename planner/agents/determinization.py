@@ -222,11 +222,13 @@ def training_states(det: Determinization, episodes: int, limit: int, rng: np.ran
         sim = Simulator(mdp, e)
         state = sim.reset()
         for t in range(mdp.horizon - 1):
+            legal = mdp.legal_mask(state) if mdp.legality else None  # the simulator refuses illegal actions
             if e % 2 and rng.random() >= TRAINING_GREEDY_EPSILON:
                 q = det.search(state[None].astype(det.dtype), min(3, mdp.horizon - t)).q[0]
+                q = q if legal is None else np.where(legal, q, -np.inf)
                 action = int(rng.choice(np.flatnonzero(q >= q.max() - 1e-9)))
             else:
-                action = int(rng.integers(mdp.n_actions))
+                action = int(rng.integers(mdp.n_actions)) if legal is None else int(rng.choice(np.flatnonzero(legal)))
             state, _ = sim.step(state, action, t)
             seen.append(state.astype(det.dtype))
     stacked = np.stack(seen)

@@ -132,6 +132,11 @@ class EvidenceModel:
                 + self.final_lo)
 
 
+# The first decision's log prior of an action illegal in the decision's state: a probability of 1e-304, not 0, so
+# that q log prior stays finite (0) where its marginal q vanishes; the choice itself is masked (``Agent.break_tie``).
+ILLEGAL_LOG_PRIOR = -700.0
+
+
 def em_prior(q: np.ndarray) -> np.ndarray:
     """The next EM round's log prior (K, N_a) from the posterior ``q`` (K, N_a): floored at 1e-9, renormalized."""
     floored = np.maximum(q, EM_FLOOR)
@@ -196,6 +201,8 @@ class EvidenceAgent(Agent, Generic[M]):
         steps = self.lookahead_for(steps_left)
         after = steps_left - steps if self.leaf is not None else 0
         log_prior = np.full((steps, self.mdp.n_actions), -np.log(self.mdp.n_actions))
+        if self.legal_now is not None:  # the first decision's prior is uniform over the legal actions
+            log_prior[0] = np.where(self.legal_now, -np.log(self.legal_now.sum()), ILLEGAL_LOG_PRIOR)
         result = self.infer(state, steps, log_prior, deadline, after)
         sweeps, rounds = result.sweeps, 0
         while rounds < int(self.config["em_steps"]) and not (deadline is not None and time.monotonic() >= deadline):

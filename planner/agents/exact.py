@@ -6,8 +6,10 @@ dense vector over them. ``V_k(s) = max_a R(s, a) + E[V_{k-1}(s') | s, a]``, wher
 factored contraction, one next-state block at a time (``planner.agents.exact_factors``), for every state and
 transition signature at once: memory and time grow with the number of states times a small frontier, never with
 its square. Flat actions that no transition can tell apart share one signature, so the contraction is paid per
-signature, and an action-independent block once. Probability mass that the dynamics put outside the restricted set
-(an invariant the dynamics do not preserve) is an error.
+signature, and an action-independent block once. The max runs over the actions legal in each state
+(``FactoredMDP.legal_mask`` of every state, (N_a, S)); a state where none is (a dead end of the domain, which
+rddlsim would refuse to leave) keeps every action, so values stay finite. Probability mass that the dynamics put
+outside the restricted set (an invariant the dynamics do not preserve) is an error.
 
 Value tables are computed once per MDP, extended on demand, and shared by every agent and by ``optimal_value`` for
 the same MDP object.
@@ -52,6 +54,11 @@ class ExactSolver:
         self.signature = signature.reshape(-1)
         self.factors = block_factors(mdp, self.space, self.representative)
         self._rewards = reward_table(mdp, self.space)                                    # (N_a, S)
+        self._legal: np.ndarray | None = None                                            # (N_a, S) bool
+        if mdp.legality:
+            legal = mdp.legal_mask(self.space.states)                                    # (S, N_a)
+            legal[~legal.any(axis=1)] = True
+            self._legal = np.ascontiguousarray(legal.T)
         n_sig, shape = len(self.representative), self.space.shape
         self.groups = signature_groups(self.factors, shape, n_sig, max_entries)
         self._state_plan = plan(tuple(f.at((0,) * len(shape)) for f in self.factors), shape, np.arange(n_sig))
@@ -87,13 +94,14 @@ class ExactSolver:
             future = self.expected_next_all(self.values[-1])                             # (U, S)
             table = np.full(self.space.size, -np.inf)
             for a, u in enumerate(self.signature.tolist()):
-                np.maximum(table, self._rewards[a] + future[u], out=table)
+                q = self._rewards[a] + future[u]
+                np.maximum(table, q if self._legal is None else np.where(self._legal[a], q, -np.inf), out=table)
             table.setflags(write=False)
             self.values.append(table)
         return self.values[steps]
 
     def q_values(self, state: np.ndarray, steps: int) -> np.ndarray:
-        """Q_steps(state, a) (N_a,) for every flat action, ``steps >= 1``."""
+        """Q_steps(state, a) (N_a,) for every flat action (legal in ``state`` or not), ``steps >= 1``."""
         index = self.space.index(state)
         future = self.value_table(steps - 1)
         return self._rewards[:, index] + self.expected_next(future, np.array([index]))[0, self.signature]

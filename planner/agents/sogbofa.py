@@ -140,7 +140,8 @@ class SogbofaAgent(Agent):
                max_sweeps: int = _MAX_SWEEPS, positions: int | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         """Coordinate ascent on deterministic plans ``plan_actions`` (K, B) with values ``scores`` (B,): sweep the
         steps 0..positions-1 (default all K), at each trying every flat action for every plan in one batched pass,
-        keep improvements, until a sweep improves nothing or ``max_sweeps`` sweeps. Returns the improved plans, their
+        keep improvements (at step 0 among the actions legal in the decision's state only), until a sweep improves
+        nothing or ``max_sweeps`` sweeps. Returns the improved plans, their
         values and the number of sweeps."""
         k_steps, b = plan_actions.shape
         n_a = self.mdp.n_actions
@@ -156,6 +157,8 @@ class SogbofaAgent(Agent):
                 trial = np.repeat(plan_actions, n_a, axis=1)                            # (K, B*N_a)
                 trial[t] = np.tile(np.arange(n_a), b)
                 values = self.model.rollout(mu0, list(eye[trial]), self._final).reshape(b, n_a)
+                if t == 0 and self.legal_now is not None:  # the first step tries the legal actions only
+                    values = np.where(self.legal_now, values, -np.inf)
                 pick = _first_best(values, axis=1)
                 gain = values[np.arange(b), pick] > scores + _SCORE_TOL * np.maximum(1.0, np.abs(scores))
                 if gain.any():
@@ -173,7 +176,12 @@ class SogbofaAgent(Agent):
         mu0 = self.model.point_marginals(state)
         # Seeds of the discrete polish: the rounded restarts and the N_a constant plans ("always a").
         seeds = np.concatenate([_first_best(plans, axis=2), np.tile(np.arange(n_a), (steps, 1))], axis=1)  # (K, R+N_a)
+        legal = self.legal_now
+        if legal is not None:  # the seeds start with a legal action: the rounded restarts' best legal one
+            seeds[0, :plans.shape[1]] = _first_best(np.where(legal, plans[0], -np.inf), axis=1)
         scores = self.model.rollout(mu0, list(np.eye(n_a)[seeds]), self._final)
+        if legal is not None:  # the constant plans of an illegal action are never polished
+            scores = np.where(legal[seeds[0]], scores, -np.inf)
         # Polish budget, in table entries touched (deterministic, so decisions replay): full sweeps of every restart's
         # best seed when cheap, of the single best seed otherwise, and only the first step on the largest instances.
         work = n_a * steps * steps * self._entries

@@ -66,14 +66,17 @@ class _Info:
     """What a search needs of a state, a pure function of it: ``rewards`` (N_a,), ``rep_of`` (N_a,) the
     representative of each flat action, ``reps`` (R,) the representatives (sorted), ``rep_index`` (N_a,) the position
     of each action's representative in ``reps``; ``rep_rewards`` and ``rep_actions`` the representatives' rewards
-    and indices as lists."""
+    and indices as lists. With ``legal`` (N_a,) bool (the state's legal actions), only legal representatives are
+    listed (all of them in a state where none is legal)."""
 
     __slots__ = ("rewards", "rep_of", "reps", "rep_index", "rep_rewards", "rep_actions")
 
-    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray) -> None:
+    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray, legal: np.ndarray | None = None) -> None:
         self.rewards = rewards
         self.rep_of = rep_of
         is_rep = rep_of == np.arange(len(rep_of))
+        if legal is not None and legal.any():
+            is_rep &= legal
         self.reps = np.flatnonzero(is_rep)
         self.rep_index = (np.cumsum(is_rep) - 1)[rep_of]
         self.rep_rewards: list[float] = rewards[self.reps].tolist()      # plain floats for the hot loops
@@ -253,11 +256,13 @@ class THTSAgent(Agent):
                 expansion, q, low, high = result.expansion, result.q, result.reward_min, result.reward_max
                 searched = result.depth
             rewards = expansion.rewards
-            rep_of = self._representatives(rewards, expansion.rows)
+            legal = self.mdp.legal_mask(states[missing]) if self.mdp.legality else None           # (B, N_a)
+            rep_of = self._representatives(rewards if legal is None else np.where(legal, rewards, -np.inf),
+                                           expansion.rows)  # a legal representative wherever its group has one
             for j, k in enumerate(missing):
                 key = keys[k]
                 if key not in self._infos:
-                    self._infos[key] = _Info(rewards[j], rep_of[j])
+                    self._infos[key] = _Info(rewards[j], rep_of[j], None if legal is None else legal[j])
                 self._heuristic[(key, depth)] = (q[j], bool(low[j] == high[j]), searched)
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its

@@ -224,7 +224,8 @@ class VBPAgent(Agent):
                 converged = True
                 break
             if hold:
-                best = int(np.argmax(self.kernel.action_scores(msg)))
+                scores = self.kernel.action_scores(msg)
+                best = int(np.argmax(scores if self.legal_now is None else np.where(self.legal_now, scores, -np.inf)))
                 same = same + 1 if best == action else 1
                 action = best
                 if step >= final_step and same >= hold:

@@ -288,7 +288,10 @@ class VILPAgent(Agent):
         unique_values = np.full(len(first), np.nan)
         bounds = np.full(len(first), np.inf)
         pending = list(np.argsort(first))      # unique actions in index order: noop first
-        if prune and self._previous_action is not None:
+        if self.legal_now is not None:         # only the unique actions with a legal member are solved
+            with_legal = np.bincount(inverse, self.legal_now, len(first)) > 0
+            pending = [k for k in pending if with_legal[k]]
+        if prune and self._previous_action is not None and int(inverse[self._previous_action]) in pending:
             # the previous decision's action usually stays good, and a good first value prunes the most
             lead = int(inverse[self._previous_action])
             pending.remove(lead)
@@ -364,6 +367,8 @@ class VILPAgent(Agent):
         self._previous_action = action
         # every first action solved or pruned by its bound, none failed
         settled = solved | (self.last_bounds < np.max(np.where(solved, values, -np.inf)))
+        if self.legal_now is not None:
+            settled |= ~self.legal_now
         converged = bool(settled.all() and log["failed_solves"] == 0)
         return Diagnostics(action=action, value=value, iterations=int(log["simplex_iterations"]),
                            converged=converged, extra=log)
