@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.mdp import FactoredMDP, action_label
+from planner.mdp import FactoredMDP, Legality, action_label, default_action_of
 from planner.rddl.limits import CompileLimits
 from server.config import DaemonSettings
 from server.errors import RequestError
@@ -69,11 +69,16 @@ class InstanceInfo:
     action_fluents: tuple[str, ...]
     actions: np.ndarray
     horizon: int
+    legality: tuple[Legality, ...] = ()
 
     @classmethod
     def of(cls, mdp: FactoredMDP) -> InstanceInfo:
         return cls(mdp.name, tuple(mdp.state_names), tuple(int(c) for c in mdp.cardinality),
-                   tuple(mdp.action_fluents), np.asarray(mdp.actions, dtype=bool), int(mdp.horizon))
+                   tuple(mdp.action_fluents), np.asarray(mdp.actions, dtype=bool), int(mdp.horizon), mdp.legality)
+
+    def default_action(self, state: np.ndarray) -> int:
+        """Noop where it is legal in ``state`` (n,), else the first legal action (``FactoredMDP.default_action``)."""
+        return default_action_of(self.legality, self.n_actions, state)
 
     @property
     def n_states(self) -> int:

@@ -346,9 +346,11 @@ class PlannerCore:
                                            start + wait)
             action, diagnostics = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
         except FutureTimeout:
-            fallback = f"overrun: no decision within {wait:.3f} s (budget {budget:.3f} s); played noop"
+            action = info.default_action(state)  # noop, or the first legal action where noop is illegal
+            fallback = (f"overrun: no decision within {wait:.3f} s (budget {budget:.3f} s); played "
+                        f"{info.action_name(action)}")
             fallback += self._kill_if_stuck(session.worker)
-            action, diagnostics = 0, {"fallback": fallback}
+            diagnostics = {"fallback": fallback}
         except (CommandFailed, WorkerDied, RequestError) as exc:
             trace = getattr(exc, "traceback", "")
             self.log("decision_failed", session=session.sid, step=request.step, agent=session.agent,

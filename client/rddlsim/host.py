@@ -20,7 +20,7 @@ do not wait for each other, and any of them failing ends only its own session. A
   with the turns used) and ``session-end`` follows at once. A client silent for longer than its time left plus
   ``grace`` seconds loses its session (rddlsim would wait for ever).
 * An illegal action (more non-default actions than ``max-nondef-actions``, or one the state-action constraints
-  forbid) is not applied and ends the round at once, as in rddlsim: ``round-end`` carries the reward of the steps
+  forbid, in the current state for those that read it) is not applied and ends the round at once, as in rddlsim: ``round-end`` carries the reward of the steps
   before it and their number as turns-used; the session goes on with the next round. An action on objects the
   fluent does not take is ignored, as rddlsim ignores it; an action fluent the task does not have ends the session
   (rddlsim fails on it the same way).
@@ -232,6 +232,7 @@ class HostSession:
             sent = time.perf_counter()
             action = instance.resolve(msg.actions_of(self.next_message("actions", where), where), where)
             seconds = time.perf_counter() - sent
+            action = instance.legal_in(state, action)
             if action.index is None:
                 play.cut_reason = "illegal-action"
                 play.cut_detail = (f"illegal action at step {t} ({', '.join(action.true_fluents)}): {action.illegal}; "

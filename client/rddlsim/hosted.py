@@ -18,7 +18,7 @@ from client.rddlsim.protocol import ProtocolError
 from client.results.instances import InstanceRef, instance_record, load_mdp
 from client.results.store import InstanceRecord
 from planner.errors import UsageError
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, MDPError
 from planner.rddl import naming
 
 
@@ -75,6 +75,18 @@ class HostedInstance:
         why = (f"Number of non-default actions ({len(true)}) exceeds limit ({limit})" if len(true) > limit
                else "the actions violate the state-action constraints")
         return ResolvedAction(None, true, why, tuple(ignored))
+
+
+    def legal_in(self, state: np.ndarray, action: ResolvedAction) -> ResolvedAction:
+        """``action`` as played in ``state`` (n,): illegal (``index`` None) when it violates a state-dependent
+        precondition there, ``illegal`` naming the constraint."""
+        if action.index is None or not self.mdp.legality:
+            return action
+        try:
+            self.mdp.check_action(action.index, state)
+        except MDPError as exc:
+            return ResolvedAction(None, action.true_fluents, str(exc), action.ignored)
+        return action
 
 
 def task_text(name: str) -> str:
