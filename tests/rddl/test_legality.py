@@ -116,3 +116,12 @@ def test_validate_refuses_a_factor_of_the_wrong_shape(guard: FactoredMDP) -> Non
     bad = Legality(factor.parents, factor.action_class, np.ones((3, factor.table.shape[-1]), dtype=bool), "x")
     with pytest.raises(MDPError, match="legality factor 0: parent axes"):
         replace(guard, legality=(bad,)).validate()
+
+
+def test_the_daemon_falls_back_to_the_first_legal_action_where_noop_is_illegal(guard: FactoredMDP) -> None:
+    from server.compiler import InstanceInfo
+
+    info = InstanceInfo.of(guard)
+    for state in _every_state(guard):
+        assert info.default_action(state) == guard.default_action(state)
+    assert info.default_action(guard.init_state) == 0
