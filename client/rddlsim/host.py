@@ -20,8 +20,9 @@ do not wait for each other, and any of them failing ends only its own session. A
   with the turns used) and ``session-end`` follows at once. A client silent for longer than its time left plus
   ``grace`` seconds loses its session (rddlsim would wait for ever).
 * An illegal action (more non-default actions than ``max-nondef-actions``, or one the state-action constraints
-  forbid, in the current state for those that read it) is not applied and ends the round at once, as in rddlsim: ``round-end`` carries the reward of the steps
-  before it and their number as turns-used; the session goes on with the next round. An action on objects the
+  forbid, in the current state for those that read it) is not applied and ends the round at once, as in rddlsim:
+  ``round-end`` carries the reward of the steps before it and their number as turns-used; the session goes on with
+  the next round. An action on objects the
   fluent does not take is ignored, as rddlsim ignores it; an action fluent the task does not have ends the session
   (rddlsim fails on it the same way).
 * Malformed XML, a message out of sequence, or a client that vanishes end that session only, logged with what
