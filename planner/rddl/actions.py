@@ -32,6 +32,7 @@ from planner.rddl import expr as E
 from planner.rddl.errors import RDDLError, UnsupportedFeatureError
 from planner.rddl.ground import GroundConstraint, GroundTask
 from planner.rddl.intervals import Interval, IntervalEnv, LinearEnv, bounds, surely_false
+from planner.rddl.limits import CompileLimitError
 from planner.rddl.tables import tabulate
 
 MAX_CANDIDATES = 2_000_000
@@ -158,8 +159,12 @@ def _factors(task: GroundTask, dependent: list[tuple[GroundConstraint, E.Expr]],
     out = []
     for constraint, part in dependent:
         text = E.to_text(part, task.state_names, task.action_names)
-        tab = tabulate(part, actions, f"the {constraint.block} {text[:80]}",
-                       value=lambda e, env: np.asarray(E.evaluate(e, env)) != 0, cardinality=task.cardinalities)
+        try:
+            tab = tabulate(part, actions, f"the legality factor {text[:80]}",
+                           value=lambda e, env: np.asarray(E.evaluate(e, env)) != 0, cardinality=task.cardinalities)
+        except CompileLimitError as exc:
+            located = _located(exc.message, constraint.label, task.domain_file)
+            raise CompileLimitError(located.message, located.file, located.line, located.fragment) from None
         table = tab.table != 0
         if not table.all():
             label = constraint.label if len(text) > 200 else f"{constraint.label} [{text}]"

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from planner.mdp import LEGALITY_VERSION, FactoredMDP, MDPError
-from planner.rddl import catalog, compile_files
+from planner.rddl import catalog, compile_files, repository
+from planner.rddl.limits import CompileLimitError
 from planner.simulator import Simulator
 from tests.rddl.oracle_lifted import LiftedOracle
 
@@ -125,3 +126,14 @@ def test_the_daemon_falls_back_to_the_first_legal_action_where_noop_is_illegal(g
     for state in _every_state(guard):
         assert info.default_action(state) == guard.default_action(state)
     assert info.default_action(guard.init_state) == 0
+
+
+@pytest.mark.skipif(not repository.available(), reason="the optional rddlrepository package is not installed")
+def test_a_legality_factor_too_large_is_an_error_at_its_constraint() -> None:
+    """cooperative_recon 5: ``support-agent(?a1, ?a2) => exists_{?x, ?y} [agent-at(?a1, ?x, ?y) & agent-at(?a2, ?x,
+    ?y)]`` reads both agents' 32 position fluents."""
+    files = catalog.find("ippc2018/cooperative_recon:5")
+    with pytest.raises(CompileLimitError, match=r"the legality factor .* reads 32 state fluents") as info:
+        catalog.load(files.name)
+    lines = files.domain_path.read_text().splitlines()
+    assert info.value.line is not None and "support-agent(?a1, ?a2) =>" in lines[info.value.line - 1]
