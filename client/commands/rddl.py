@@ -129,7 +129,9 @@ def describe(mdp: FactoredMDP, seconds: float) -> str:
         f"instance          {mdp.name} (domain {mdp.domain}, horizon {mdp.horizon}, discount {mdp.discount:g})",
         f"state fluents     {mdp.n_states}" + _valued(mdp),
         f"action fluents    {len(mdp.action_fluents)} (max-nondef-actions {mdp.max_nondef_actions})",
-        f"legal flat actions {mdp.n_actions}",
+        f"legal flat actions {mdp.n_actions}" + (
+            f" (candidates; {len(mdp.legality)} legality factors from state-dependent preconditions, "
+            f"{int(mdp.legal_mask(mdp.init_state).sum())} legal in the initial state)" if mdp.legality else ""),
         f"max parents       {parents}",
         f"CPT entries       {mdp.cpt_entries} (max action classes per CPT {classes})",
         f"reward terms      {len(mdp.rewards)} ({action_costs} with an action cost)",
