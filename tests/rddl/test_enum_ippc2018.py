@@ -1,10 +1,10 @@
 """The enum-valued CPFs of IPPC 2018 against pyRDDLGym's simulator: earth_observation and manufacturer, instances 1
 and 5 (of the optional ``rddlrepository`` package).
 
-Neither domain compiles as a whole yet: the action preconditions of both read the state (another part of issue
-13). What its enum support decides, the CPTs (``Discrete``, enum comparisons, a ``Bernoulli`` as an
-if-condition) and the reward terms, is compiled here over noop and the single-fluent actions with the legal-action
-step skipped, and checked with ``oracle_lifted``: per-variable value frequencies within binomial tolerance, rewards
+Both domains compile as a whole with their state-dependent legality (``tests/rddl/test_legality_ippc2018.py``
+checks that); here what the enum support decides, the CPTs (``Discrete``, enum comparisons, a ``Bernoulli`` as an
+if-condition) and the reward terms, is compiled over noop and the single-fluent actions whatever the constraints say
+(earth_observation forbids noop), and checked with ``oracle_lifted``: per-variable value frequencies within binomial tolerance, rewards
 exact, at the initial state and random states.
 """
 
