@@ -4,8 +4,8 @@ and 5 (of the optional ``rddlrepository`` package).
 Both domains compile as a whole with their state-dependent legality (``tests/rddl/test_legality_ippc2018.py``
 checks that); here what the enum support decides, the CPTs (``Discrete``, enum comparisons, a ``Bernoulli`` as an
 if-condition) and the reward terms, is compiled over noop and the single-fluent actions whatever the constraints say
-(earth_observation forbids noop), and checked with ``oracle_lifted``: per-variable value frequencies within binomial tolerance, rewards
-exact, at the initial state and random states.
+(earth_observation forbids noop), and checked with ``oracle_lifted``: per-variable value frequencies within
+binomial tolerance, rewards exact, at the initial state and random states.
 """
 
 from __future__ import annotations
