@@ -85,7 +85,7 @@ class _Decision:
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
     (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits."""
 
-    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total")
+    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks")
 
     def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool) -> None:
         self.state = state
@@ -98,6 +98,7 @@ class _Decision:
         self.csolved = [solved] * len(q)
         self.value = max(q)
         self.solved = solved
+        self.blocks: list[np.ndarray] = []           # with common draws: the uniforms (samples, n) of every draw
 
 
 class _Chance:
@@ -107,9 +108,9 @@ class _Chance:
     estimate."""
 
     __slots__ = ("dist", "cdf", "children", "index", "probs", "counts", "mass", "draws", "pool", "drawn", "future",
-                 "solved")
+                 "solved", "blocks", "prior", "prior_visits")
 
-    def __init__(self, dist: np.ndarray) -> None:
+    def __init__(self, dist: np.ndarray, prior: float = 0.0, prior_visits: float = 0.0) -> None:
         self.dist = dist
         self.cdf = np.cumsum(dist, axis=1)
         self.children: list[_Decision] = []
@@ -122,6 +123,9 @@ class _Chance:
         self.drawn = 0
         self.future = 0.0
         self.solved = False
+        self.blocks = 0                              # draws of ``samples`` successors made so far
+        self.prior = prior                           # the heuristic's future value, worth ``prior_visits`` draws
+        self.prior_visits = prior_visits
 
     @property
     def covered(self) -> bool:
@@ -129,13 +133,15 @@ class _Chance:
 
     def backup(self) -> None:
         """Partial Bellman backup once the successors cover the distribution; before, the seen successors' exact
-        share plus the Monte-Carlo average of the draws for the mass not seen yet."""
+        share plus the Monte-Carlo average of the draws for the mass not seen yet, where the heuristic's future
+        ``prior`` counts as ``prior_visits`` draws."""
         if self.covered:
             self.future = sum(p * c.value for p, c in zip(self.probs, self.children, strict=True)) / self.mass
             self.solved = all(c.solved for c in self.children)
         else:
             values = [c.value for c in self.children]
-            mc = sum(k * v for k, v in zip(self.counts, values, strict=True)) / self.draws
+            mc = (self.prior_visits * self.prior + sum(k * v for k, v in zip(self.counts, values, strict=True))) \
+                / (self.prior_visits + self.draws)
             self.future = sum(p * v for p, v in zip(self.probs, values, strict=True)) + (1.0 - self.mass) * mc
 
 
@@ -164,6 +170,12 @@ class THTSAgent(Agent):
         Option("max_nodes", int, 1_000_000, "decision nodes kept in the episode's search graph; no new node is "
                "created above it", minimum=1),
         Option("lock_detection", bool, True, "label reward locks solved (exact k * R)"),
+        Option("prior_visits", float, 0.0, "the heuristic's value of a new chance node counts as this many draws "
+               "in its Monte-Carlo average until its successors cover its distribution (PROST's initial visits)",
+               minimum=0.0),
+        Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
+               "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
+               "not by the luck of their draws"),
     )
 
     presets = {
@@ -196,6 +208,8 @@ class THTSAgent(Agent):
         self._graph: dict[int, dict[bytes, _Decision]] = {}
         self._nodes = 0
         self._exploration = float(self.config["exploration"])
+        self._common = bool(self.config["common_draws"])
+        self._prior_visits = float(self.config["prior_visits"])
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
@@ -305,7 +319,8 @@ class THTSAgent(Agent):
     def _chance(self, node: _Decision, r: int) -> _Chance:
         action = node.info.rep_actions[r]
         dist = self.mdp.stacked_transitions.lookup(node.state, action)                 # (n, C)
-        return _Chance(dist)
+        # q[r] is still the heuristic's value here: it changes only in backups through this chance node
+        return _Chance(dist, node.q[r] - node.info.rep_rewards[r], self._prior_visits)
 
     def _expand(self, node: _Decision, chance: _Chance) -> bool:
         """First outcomes of a new chance node: all of them when the successor support has at most
@@ -324,7 +339,13 @@ class THTSAgent(Agent):
     def _draw(self, node: _Decision, chance: _Chance) -> bool:
         """Draw ``samples`` successors into the chance node's pool (each draw counted in the Monte-Carlo average);
         True if new decision nodes were created."""
-        u = self.rng.random((int(self.config["samples"]), self.mdp.n_states))
+        if self._common:
+            while len(node.blocks) <= chance.blocks:
+                node.blocks.append(self.rng.random((int(self.config["samples"]), self.mdp.n_states)))
+            u = node.blocks[chance.blocks]
+        else:
+            u = self.rng.random((int(self.config["samples"]), self.mdp.n_states))
+        chance.blocks += 1
         nxt = np.minimum((u[:, :, None] >= chance.cdf[None]).sum(axis=2), self.cards - 1).astype(self.dtype)
         keys = [row.tobytes() for row in nxt]
         created = self._add_outcomes(node, chance, nxt, keys)

@@ -246,3 +246,45 @@ def test_options_and_registry() -> None:
     assert isinstance(build_agent("thts", mdp, trials=3), THTSAgent)
     with pytest.raises(AgentError, match="samples.*below the minimum"):
         build_agent("thts", mdp, samples=0)
+
+
+@pytest.mark.parametrize("prior_visits", [0.0, 4.0])
+def test_prior_visits_weigh_the_heuristic_in_the_monte_carlo_average(prior_visits: float) -> None:
+    rng = np.random.default_rng(3)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=5)
+    options = {"seconds": 0, "samples": 1, "enumerate_outcomes": 0, "prior_visits": prior_visits,
+               "lock_detection": False}
+    agent = THTSAgent(mdp, trials=1, **options)
+    agent.reset(0)
+    agent.act(mdp.init_state, 5)
+    root = agent._graph[5][np.asarray(mdp.init_state, dtype=agent.dtype).tobytes()]
+    [r] = [r for r, c in enumerate(root.chances) if c is not None]
+    chance = root.chances[r]
+    assert chance is not None and not chance.covered and chance.draws == 1
+    fresh = THTSAgent(mdp, trials=1, **options)                      # the heuristic's value, before any backup
+    fresh.reset(0)
+    initial = fresh._node(np.asarray(mdp.init_state, dtype=fresh.dtype), 5)
+    prior = initial.q[r] - initial.info.rep_rewards[r]
+    p, v = chance.probs[0], chance.children[0].value
+    mc = (prior_visits * prior + v) / (prior_visits + 1)
+    assert root.q[r] == pytest.approx(initial.info.rep_rewards[r] + p * v + (1 - p) * mc, abs=1e-12)
+
+
+@pytest.mark.parametrize("common", [False, True])
+def test_common_draws_share_the_uniforms_of_a_decision_node(common: bool) -> None:
+    rng = np.random.default_rng(4)
+    acting = rng.dirichlet(np.full(2, 0.7), size=(2, 3))                 # variable 0 reads the action
+    blind = np.repeat(rng.dirichlet(np.full(3, 0.7), size=(3, 1)), 3, axis=1)  # variable 1 does not
+    mdp = build_mdp("blind", [2, 3], [(0,), (1,)], [acting, blind], [((0,), rng.normal(size=(2, 3)))], 3, [0, 0], 6)
+    agent = THTSAgent(mdp, trials=12, seconds=0, samples=6, enumerate_outcomes=0, common_draws=common, seed=1)
+    agent.reset(0)
+    agent.act(mdp.init_state, 6)
+    root = agent._graph[6][np.asarray(mdp.init_state, dtype=agent.dtype).tobytes()]
+    assert len(root.chances) == 3 and all(c is not None for c in root.chances)
+    # the value of the action-blind variable in each draw, in the order drawn (every draw made a new child or
+    # reused one: the pool holds all of them)
+    blind_draws = [[int(c.children[j].state[1]) for j in c.pool] for c in root.chances if c is not None]
+    assert all(len(d) == 6 * c.blocks for d, c in zip(blind_draws, root.chances, strict=True) if c is not None)
+    shortest = min(len(d) for d in blind_draws)
+    same = all(d[:shortest] == blind_draws[0][:shortest] for d in blind_draws)
+    assert same == common
