@@ -30,6 +30,14 @@ average, better in every episode). A covered chance node draws its next outcome 
 proportion to their probabilities; an uncovered one takes its next pre-drawn sample. A node is solved when every
 action is; a solved root ends the decision.
 
+Options that reduce the noise of sampled chance nodes (off by default): with ``common_draws`` every chance node of a
+decision node draws its j-th sample from the same uniforms (common random numbers; on sysadmin_5, where a failure
+is independent of the action, the actions' sampled successors then differ only in what the actions change; each
+chance node's draws stay independent and identically distributed); with ``prior_visits`` the heuristic's value of a
+chance node counts as that many draws in its Monte-Carlo average (PROST's initial visits), until its successors cover
+its distribution. ``heuristic=auto`` takes ARollout's value where the determinization's depth (set by
+``heuristic_work``) is below ``rollout_depth``, else the determinization.
+
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
@@ -163,9 +171,10 @@ class THTSAgent(Agent):
                "the determinization heuristic: the deepest search within it from each of the initial state and the "
                "training states", minimum=1),
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
-        Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search) or "
-               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first)",
-               choices=("determinized", "rollout")),
+        Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search), "
+               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first) "
+               "or auto (rollout where the determinization's depth is below rollout_depth, else determinized)",
+               choices=("determinized", "rollout", "auto")),
         Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
         Option("max_nodes", int, 1_000_000, "decision nodes kept in the episode's search graph; no new node is "
                "created above it", minimum=1),
@@ -188,14 +197,17 @@ class THTSAgent(Agent):
         super().__init__(mdp, **options)
         self.det = Determinization(mdp)
         self.locks = RewardLockDetector(mdp) if self.config["lock_detection"] else None
-        if self.config["heuristic"] == "rollout":
-            self.forward = ForwardModel(mdp)
-            self.depth = min(int(self.config["rollout_depth"]), mdp.horizon)
-        else:
+        rollout_depth = min(int(self.config["rollout_depth"]), mdp.horizon)
+        self.rollout = self.config["heuristic"] == "rollout"
+        if not self.rollout:
             training = training_states(self.det, _TRAINING_EPISODES, _TRAINING_STATES, np.random.default_rng(0))
             roots = np.vstack([np.asarray(mdp.init_state, dtype=self.det.dtype)[None], training])
             self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon),
                                             roots=roots, per_root=True)
+            self.rollout = self.config["heuristic"] == "auto" and self.depth < rollout_depth
+        if self.rollout:
+            self.forward = ForwardModel(mdp)
+            self.depth = rollout_depth
         self.dtype = state_dtype(mdp)
         self.n_values = int(mdp.cardinality.max())
         self.cards = mdp.cardinality
@@ -257,7 +269,7 @@ class THTSAgent(Agent):
             if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
                 self._infos.clear()
                 self._heuristic.clear()
-            if self.config["heuristic"] == "rollout" and depth > 1:
+            if self.rollout and depth > 1:
                 expansion = self.det.expand(states[missing])
                 q, low, high = self._rollout_q(states[missing], depth), expansion.rewards.min(axis=1), \
                     expansion.rewards.max(axis=1)

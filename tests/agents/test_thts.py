@@ -288,3 +288,20 @@ def test_common_draws_share_the_uniforms_of_a_decision_node(common: bool) -> Non
     shortest = min(len(d) for d in blind_draws)
     same = all(d[:shortest] == blind_draws[0][:shortest] for d in blind_draws)
     assert same == common
+
+
+def test_auto_heuristic_is_the_rollout_where_the_determinization_is_shallower() -> None:
+    rng = np.random.default_rng(6)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    state = np.asarray(mdp.init_state)
+    deep = THTSAgent(mdp, trials=1, seconds=0, heuristic="auto", rollout_depth=3)
+    shallow = THTSAgent(mdp, trials=1, seconds=0, heuristic="auto", rollout_depth=3, heuristic_work=1)
+    determinized = THTSAgent(mdp, trials=1, seconds=0)
+    rollout = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_depth=3)
+    assert determinized.depth == 6 and not deep.rollout and deep.depth == 6
+    assert shallow.rollout and shallow.depth == 3
+    for agent, same in ((deep, determinized), (shallow, rollout)):
+        agent.reset(0)
+        same.reset(0)
+        q = agent._node(state.astype(agent.dtype), 6).q
+        assert q == pytest.approx(same._node(state.astype(same.dtype), 6).q, abs=1e-12)
