@@ -36,7 +36,8 @@ is independent of the action, the actions' sampled successors then differ only i
 chance node's draws stay independent and identically distributed); with ``prior_visits`` the heuristic's value of a
 chance node counts as that many draws in its Monte-Carlo average (PROST's initial visits), until its successors cover
 its distribution. ``heuristic=auto`` takes ARollout's value where the determinization's depth (set by
-``heuristic_work``) is below ``rollout_depth``, else the determinization.
+``heuristic_work``) is below ``auto_depth``, else the determinization (sysadmin_5: depth 2, ARollout's 9 steps
+play at ARollout's level; elevators_5: depth 3, the rollout's random policy loses about 24 per episode).
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
@@ -173,9 +174,11 @@ class THTSAgent(Agent):
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
         Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search), "
                "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first) "
-               "or auto (rollout where the determinization's depth is below rollout_depth, else determinized)",
+               "or auto (rollout where the determinization's depth is below auto_depth, else determinized)",
                choices=("determinized", "rollout", "auto")),
         Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
+        Option("auto_depth", int, 3, "heuristic=auto takes the rollout where the determinization's depth (set by "
+               "heuristic_work) is below this", minimum=1),
         Option("max_nodes", int, 1_000_000, "decision nodes kept in the episode's search graph; no new node is "
                "created above it", minimum=1),
         Option("lock_detection", bool, True, "label reward locks solved (exact k * R)"),
@@ -189,8 +192,10 @@ class THTSAgent(Agent):
 
     presets = {
         # the competition configuration (planner.agents.PRESETS["competition"]): see the README's section "The
-        # competition preset" for what it scores
-        "competition": {"seconds": 0.9},
+        # competition preset" for what it scores. Runs stored before common draws and the auto heuristic joined it
+        # (bench/evaluations/competition_wip/README.md) were played with {"seconds": 0.9} alone.
+        "competition": {"seconds": 0.9, "common_draws": True, "heuristic": "auto", "auto_depth": 3,
+                        "rollout_depth": 9},
     }
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
@@ -204,7 +209,7 @@ class THTSAgent(Agent):
             roots = np.vstack([np.asarray(mdp.init_state, dtype=self.det.dtype)[None], training])
             self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon),
                                             roots=roots, per_root=True)
-            self.rollout = self.config["heuristic"] == "auto" and self.depth < rollout_depth
+            self.rollout = self.config["heuristic"] == "auto" and self.depth < int(self.config["auto_depth"])
         if self.rollout:
             self.forward = ForwardModel(mdp)
             self.depth = rollout_depth

@@ -290,16 +290,17 @@ def test_common_draws_share_the_uniforms_of_a_decision_node(common: bool) -> Non
     assert same == common
 
 
-def test_auto_heuristic_is_the_rollout_where_the_determinization_is_shallower() -> None:
+def test_auto_heuristic_is_the_rollout_where_the_determinization_is_shallow() -> None:
     rng = np.random.default_rng(6)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
     state = np.asarray(mdp.init_state)
-    deep = THTSAgent(mdp, trials=1, seconds=0, heuristic="auto", rollout_depth=3)
-    shallow = THTSAgent(mdp, trials=1, seconds=0, heuristic="auto", rollout_depth=3, heuristic_work=1)
+    deep = THTSAgent(mdp, trials=1, seconds=0, heuristic="auto", auto_depth=6, rollout_depth=3)
+    shallow = THTSAgent(mdp, trials=1, seconds=0, heuristic="auto", auto_depth=2, rollout_depth=3, heuristic_work=1)
     determinized = THTSAgent(mdp, trials=1, seconds=0)
     rollout = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_depth=3)
     assert determinized.depth == 6 and not deep.rollout and deep.depth == 6
     assert shallow.rollout and shallow.depth == 3
+    assert THTSAgent(mdp, trials=1, seconds=0, heuristic="auto", auto_depth=7).rollout          # 6 is below 7
     for agent, same in ((deep, determinized), (shallow, rollout)):
         agent.reset(0)
         same.reset(0)
