@@ -30,6 +30,15 @@ average, better in every episode). A covered chance node draws its next outcome 
 proportion to their probabilities; an uncovered one takes its next pre-drawn sample. A node is solved when every
 action is; a solved root ends the decision.
 
+Options that reduce the noise of sampled chance nodes (off by default): with ``common_draws`` every chance node of a
+decision node draws its j-th sample from the same uniforms (common random numbers; on sysadmin_5, where a failure
+is independent of the action, the actions' sampled successors then differ only in what the actions change; each
+chance node's draws stay independent and identically distributed); with ``prior_visits`` the heuristic's value of a
+chance node counts as that many draws in its Monte-Carlo average (PROST's initial visits), until its successors cover
+its distribution. ``heuristic=auto`` takes ARollout's value where the determinization's depth (set by
+``heuristic_work``) is below ``auto_depth``, else the determinization (sysadmin_5: depth 2, ARollout's 9 steps
+play at ARollout's level; elevators_5: depth 3, the rollout's random policy loses about 24 per episode).
+
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
@@ -88,7 +97,7 @@ class _Decision:
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
     (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits."""
 
-    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total")
+    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks")
 
     def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool) -> None:
         self.state = state
@@ -101,6 +110,7 @@ class _Decision:
         self.csolved = [solved] * len(q)
         self.value = max(q)
         self.solved = solved
+        self.blocks: list[np.ndarray] = []           # with common draws: the uniforms (samples, n) of every draw
 
 
 class _Chance:
@@ -110,9 +120,9 @@ class _Chance:
     estimate."""
 
     __slots__ = ("dist", "cdf", "children", "index", "probs", "counts", "mass", "draws", "pool", "drawn", "future",
-                 "solved")
+                 "solved", "blocks", "prior", "prior_visits")
 
-    def __init__(self, dist: np.ndarray) -> None:
+    def __init__(self, dist: np.ndarray, prior: float = 0.0, prior_visits: float = 0.0) -> None:
         self.dist = dist
         self.cdf = np.cumsum(dist, axis=1)
         self.children: list[_Decision] = []
@@ -125,6 +135,9 @@ class _Chance:
         self.drawn = 0
         self.future = 0.0
         self.solved = False
+        self.blocks = 0                              # draws of ``samples`` successors made so far
+        self.prior = prior                           # the heuristic's future value, worth ``prior_visits`` draws
+        self.prior_visits = prior_visits
 
     @property
     def covered(self) -> bool:
@@ -132,13 +145,15 @@ class _Chance:
 
     def backup(self) -> None:
         """Partial Bellman backup once the successors cover the distribution; before, the seen successors' exact
-        share plus the Monte-Carlo average of the draws for the mass not seen yet."""
+        share plus the Monte-Carlo average of the draws for the mass not seen yet, where the heuristic's future
+        ``prior`` counts as ``prior_visits`` draws."""
         if self.covered:
             self.future = sum(p * c.value for p, c in zip(self.probs, self.children, strict=True)) / self.mass
             self.solved = all(c.solved for c in self.children)
         else:
             values = [c.value for c in self.children]
-            mc = sum(k * v for k, v in zip(self.counts, values, strict=True)) / self.draws
+            mc = (self.prior_visits * self.prior + sum(k * v for k, v in zip(self.counts, values, strict=True))) \
+                / (self.prior_visits + self.draws)
             self.future = sum(p * v for p, v in zip(self.probs, values, strict=True)) + (1.0 - self.mass) * mc
 
 
@@ -160,33 +175,47 @@ class THTSAgent(Agent):
                "the determinization heuristic: the deepest search within it from each of the initial state and the "
                "training states", minimum=1),
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
-        Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search) or "
-               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first)",
-               choices=("determinized", "rollout")),
+        Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search), "
+               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first) "
+               "or auto (rollout where the determinization's depth is below auto_depth, else determinized)",
+               choices=("determinized", "rollout", "auto")),
         Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
+        Option("auto_depth", int, 3, "heuristic=auto takes the rollout where the determinization's depth (set by "
+               "heuristic_work) is below this", minimum=1),
         Option("max_nodes", int, 1_000_000, "decision nodes kept in the episode's search graph; no new node is "
                "created above it", minimum=1),
         Option("lock_detection", bool, True, "label reward locks solved (exact k * R)"),
+        Option("prior_visits", float, 0.0, "the heuristic's value of a new chance node counts as this many draws "
+               "in its Monte-Carlo average until its successors cover its distribution (PROST's initial visits)",
+               minimum=0.0),
+        Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
+               "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
+               "not by the luck of their draws"),
     )
 
     presets = {
         # the competition configuration (planner.agents.PRESETS["competition"]): see the README's section "The
-        # competition preset" for what it scores
-        "competition": {"seconds": 0.9},
+        # competition preset" for what it scores. Runs stored before common draws and the auto heuristic joined it
+        # (bench/evaluations/competition_wip/README.md) were played with {"seconds": 0.9} alone.
+        "competition": {"seconds": 0.9, "common_draws": True, "heuristic": "auto", "auto_depth": 3,
+                        "rollout_depth": 9},
     }
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.det = Determinization(mdp)
         self.locks = RewardLockDetector(mdp) if self.config["lock_detection"] else None
-        if self.config["heuristic"] == "rollout":
-            self.forward = ForwardModel(mdp)
-            self.depth = min(int(self.config["rollout_depth"]), mdp.horizon)
-        else:
+        rollout_depth = min(int(self.config["rollout_depth"]), mdp.horizon)
+        self.rollout = self.config["heuristic"] == "rollout"
+        if not self.rollout:
             training = training_states(self.det, _TRAINING_EPISODES, _TRAINING_STATES, np.random.default_rng(0))
             roots = np.vstack([np.asarray(mdp.init_state, dtype=self.det.dtype)[None], training])
             self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon),
                                             roots=roots, per_root=True)
+            self.rollout = self.config["heuristic"] == "auto" and self.depth < int(self.config["auto_depth"])
+        if self.rollout:
+            self.forward = ForwardModel(mdp)
+            self.depth = rollout_depth
         self.dtype = state_dtype(mdp)
         self.n_values = int(mdp.cardinality.max())
         self.cards = mdp.cardinality
@@ -199,6 +228,8 @@ class THTSAgent(Agent):
         self._graph: dict[int, dict[bytes, _Decision]] = {}
         self._nodes = 0
         self._exploration = float(self.config["exploration"])
+        self._common = bool(self.config["common_draws"])
+        self._prior_visits = float(self.config["prior_visits"])
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
@@ -246,7 +277,7 @@ class THTSAgent(Agent):
             if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
                 self._infos.clear()
                 self._heuristic.clear()
-            if self.config["heuristic"] == "rollout" and depth > 1:
+            if self.rollout and depth > 1:
                 expansion = self.det.expand(states[missing])
                 q, low, high = self._rollout_q(states[missing], depth), expansion.rewards.min(axis=1), \
                     expansion.rewards.max(axis=1)
@@ -310,7 +341,8 @@ class THTSAgent(Agent):
     def _chance(self, node: _Decision, r: int) -> _Chance:
         action = node.info.rep_actions[r]
         dist = self.mdp.stacked_transitions.lookup(node.state, action)                 # (n, C)
-        return _Chance(dist)
+        # q[r] is still the heuristic's value here: it changes only in backups through this chance node
+        return _Chance(dist, node.q[r] - node.info.rep_rewards[r], self._prior_visits)
 
     def _expand(self, node: _Decision, chance: _Chance) -> bool:
         """First outcomes of a new chance node: all of them when the successor support has at most
@@ -329,7 +361,13 @@ class THTSAgent(Agent):
     def _draw(self, node: _Decision, chance: _Chance) -> bool:
         """Draw ``samples`` successors into the chance node's pool (each draw counted in the Monte-Carlo average);
         True if new decision nodes were created."""
-        u = self.rng.random((int(self.config["samples"]), self.mdp.n_states))
+        if self._common:
+            while len(node.blocks) <= chance.blocks:
+                node.blocks.append(self.rng.random((int(self.config["samples"]), self.mdp.n_states)))
+            u = node.blocks[chance.blocks]
+        else:
+            u = self.rng.random((int(self.config["samples"]), self.mdp.n_states))
+        chance.blocks += 1
         nxt = np.minimum((u[:, :, None] >= chance.cdf[None]).sum(axis=2), self.cards - 1).astype(self.dtype)
         keys = [row.tobytes() for row in nxt]
         created = self._add_outcomes(node, chance, nxt, keys)
