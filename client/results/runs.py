@@ -148,7 +148,12 @@ def cpu_name() -> str:
 
 
 def run_info(spec: RunSpec, transport: str, version: str) -> RunInfo:
-    return RunInfo(spec.config, version, socket.gethostname(), cpu_name(), os.cpu_count() or 1, transport)
+    """What the store records about ``spec``'s run, with its agent's declared defaults as the values of options an
+    older stored config lacks."""
+    from planner.agents import agent_class
+
+    absent = {opt.name: opt.default for opt in agent_class(spec.key.agent).options}
+    return RunInfo(spec.config, version, socket.gethostname(), cpu_name(), os.cpu_count() or 1, transport, absent)
 
 
 # ------------------------------------------------------------------------------------------------ stored runs
@@ -175,7 +180,7 @@ class RunReview:
 
 def review_run(run: Run) -> RunReview:
     """Compare a stored run's config with today's defaults of its agent (options missing from an old config are at
-    today's defaults, which by rule reproduce the old behaviour). A hosted client's run (``HOSTED_PREFIX``) has no
+    their declared defaults, which by rule reproduce the old behaviour, even where its preset now sets them). A hosted client's run (``HOSTED_PREFIX``) has no
     agent here, so its name stays as it is."""
     from planner.agents import agent_class
     from planner.agents.base import PRESET, resolve_options
@@ -189,6 +194,8 @@ def review_run(run: Run) -> RunReview:
     declared = {opt.name for opt in cls.options}
     kept = {k: v for k, v in run.config.items() if k in declared or k == PRESET}
     dropped = tuple(sorted(set(run.config) - set(kept)))
+    # an option the old config lacks was at its declared default, not at what today's preset may set
+    kept = {**{opt.name: opt.default for opt in cls.options if opt.name not in kept}, **kept}
     protocol = takes_protocol_lookahead(run.key.agent)
     try:
         key, _ = run_key(run.key.agent, kept, run.key.lookahead if protocol else None)

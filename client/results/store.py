@@ -257,6 +257,9 @@ class RunInfo:
     cpu: str
     cores: int
     transport: str
+    #: what an option missing from an older stored config was: the agent's declared default (by rule, a new option's
+    #: default reproduces the behaviour from before it existed), even where today's preset sets another value
+    absent: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -529,9 +532,9 @@ class Store:
     def ensure_run(self, key: RunKey, info: RunInfo) -> int:
         """The id of the run ``key``, created with ``info`` if it does not exist yet (INSERT OR IGNORE + SELECT).
 
-        An existing run is reused only if its stored config agrees with ``info.config`` on every option both name
-        (an option missing from the older config is taken to be at its default, which by rule reproduces the old
-        behaviour); otherwise ``StoreError`` says which options differ and how to name the stored configuration.
+        An existing run is reused only if its stored config agrees with ``info.config`` on every option (an option
+        missing from the older config is taken to be at ``info.absent``, its declared default, which by rule
+        reproduces the old behaviour, even where a preset now sets it otherwise); otherwise ``StoreError`` says which options differ and how to name the stored configuration.
         """
         self.conn.execute(
             "INSERT OR IGNORE INTO runs (agent, options, lookahead, config, code_version, hostname, cpu, cores, "
@@ -541,6 +544,8 @@ class Store:
         row = self.conn.execute("SELECT id, config FROM runs WHERE agent = ? AND options = ? AND lookahead = ?",
                                 (key.agent, key.options, key.lookahead)).fetchone()
         run_id, stored, current = int(row[0]), json.loads(row[1]), json.loads(_json(info.config))
+        absent = json.loads(_json(info.absent))
+        stored = {**{name: value for name, value in absent.items() if name in current}, **stored}
         differ = config_differences(stored, current)
         if differ:
             raise StoreError(self._config_conflict(run_id, key, stored, current, differ))

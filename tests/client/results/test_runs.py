@@ -90,3 +90,23 @@ def test_a_stored_run_is_reviewed_under_todays_defaults(test_agents: None) -> No
     assert old.differences == (("bias", 0.25, 0.0),) and old.dropped == ("retired",)
     gone = review_run(Run(2, RunKey("no_such_agent", "{}", 0), {}, "v", "h", "c", 1, "local", "then", None))
     assert gone.name_now is None and "unknown agent 'no_such_agent'" in (gone.problem or "")
+
+
+def test_a_stored_preset_run_is_named_with_the_options_it_lacked_at_their_declared_defaults() -> None:
+    """The competition preset gained ``common_draws=true`` after runs of it were stored without that option: those
+    runs played ``common_draws=false`` (its declared default), and their name under today's preset must say so."""
+    from client.results.runs import review_run
+    from client.results.store import Run, RunKey
+    from planner.agents import agent_class
+    from planner.agents.base import resolve_options
+
+    cls = agent_class("thts")
+    old = resolve_options(cls, {"preset": "competition"})
+    old.update(heuristic="determinized", rollout_depth=4)
+    for added in ("common_draws", "auto_depth"):
+        old.pop(added)
+    review = review_run(Run(1, RunKey("thts", '{"preset":"competition"}', 0), old, "v", "h", "c", 1, "local", "then",
+                            None))
+    assert review.name_now == ('{"common_draws":false,"heuristic":"determinized","preset":"competition",'
+                               '"rollout_depth":4}')
+    assert ("common_draws", False, True) in review.differences

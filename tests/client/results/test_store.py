@@ -387,3 +387,19 @@ def test_a_cut_episode_is_a_result_with_its_reason_and_step(tmp_path: Path) -> N
             with pytest.raises(StoreError, match=message):
                 store.write_episode(EpisodeRecord(**{**cut_episode(run, 1).__dict__, **bad}))
         assert len(store.episodes()) == 1
+
+
+def test_an_option_an_old_config_lacks_is_compared_at_its_declared_default(tmp_path: Path) -> None:
+    """A preset may set a new option away from its default: the old run (which lacks the option, so played at the
+    default) must not take episodes of today's preset."""
+    stored = {"seed": 0, "preset": "competition", "seconds": 0.9}
+    with Store(tmp_path / "s.sqlite") as store:
+        run = store.ensure_run(RunKey("thts", '{"preset":"competition"}', 0), RunInfo(stored, "old", "h", "c", 1, "l"))
+        today = {**stored, "common_draws": True}
+        with pytest.raises(StoreError, match="was played with common_draws=false, but the same options now mean "
+                                             "common_draws=true"):
+            store.ensure_run(RunKey("thts", '{"preset":"competition"}', 0),
+                             RunInfo(today, "new", "h", "c", 1, "l", absent={"common_draws": False}))
+        assert store.ensure_run(RunKey("thts", '{"preset":"competition"}', 0),
+                                RunInfo(today, "new", "h", "c", 1, "l", absent={"common_draws": True})) == run
+        assert store.run(run).config == stored
