@@ -180,8 +180,8 @@ class RunReview:
 
 def review_run(run: Run) -> RunReview:
     """Compare a stored run's config with today's defaults of its agent (options missing from an old config are at
-    their declared defaults, which by rule reproduce the old behaviour, even where its preset now sets them). A hosted client's run (``HOSTED_PREFIX``) has no
-    agent here, so its name stays as it is."""
+    their declared defaults, which by rule reproduce the old behaviour, even where its preset now sets them). A
+    hosted client's run (``HOSTED_PREFIX``) has no agent here, so its name stays as it is."""
     from planner.agents import agent_class
     from planner.agents.base import PRESET, resolve_options
 

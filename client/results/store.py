@@ -534,7 +534,8 @@ class Store:
 
         An existing run is reused only if its stored config agrees with ``info.config`` on every option (an option
         missing from the older config is taken to be at ``info.absent``, its declared default, which by rule
-        reproduces the old behaviour, even where a preset now sets it otherwise); otherwise ``StoreError`` says which options differ and how to name the stored configuration.
+        reproduces the old behaviour, even where a preset now sets it otherwise); otherwise ``StoreError`` says
+        which options differ and how to name the stored configuration.
         """
         self.conn.execute(
             "INSERT OR IGNORE INTO runs (agent, options, lookahead, config, code_version, hostname, cpu, cores, "
