@@ -149,10 +149,11 @@ def cpu_name() -> str:
 
 def run_info(spec: RunSpec, transport: str, version: str) -> RunInfo:
     """What the store records about ``spec``'s run, with its agent's declared defaults as the values of options an
-    older stored config lacks."""
+    older stored config lacks (none for a hosted client's run, ``HOSTED_PREFIX``: it has no agent here)."""
     from planner.agents import agent_class
 
-    absent = {opt.name: opt.default for opt in agent_class(spec.key.agent).options}
+    hosted = spec.key.agent.startswith(HOSTED_PREFIX)
+    absent = {} if hosted else {opt.name: opt.default for opt in agent_class(spec.key.agent).options}
     return RunInfo(spec.config, version, socket.gethostname(), cpu_name(), os.cpu_count() or 1, transport, absent)
 
 
