@@ -181,6 +181,7 @@ def slow_compile_in_flight(tmp_path: Path, grace: float) -> tuple[Proc, threadin
         try:
             session(endpoint, mdp, "compiling", instance=None, domain_text=SYSADMIN_DOMAIN, instance_text=SLOW_RDDL,
                     timeout=120)
+            outcome["opened"] = True  # the compile finished within the shutdown's grace period
         except (PlannerError, PlannerUnavailable) as exc:
             outcome["error"] = exc
 
@@ -199,7 +200,9 @@ def test_sigterm_during_a_compile_exits_within_the_grace_period(tmp_path: Path) 
         assert daemon.wait(2.0 + 8.0) == 0                     # the grace period, then a few seconds of cleanup
         assert wait_all_gone(family, 10) == []                 # no child outlives it, not even the resource tracker
         thread.join(30)
-        assert not thread.is_alive() and "error" in outcome    # the client was told, not left hanging
+        # the client was told (an error, or its session if the warm compiler finished within the grace period),
+        # not left hanging
+        assert not thread.is_alive() and ("error" in outcome or "opened" in outcome)
     finally:
         daemon.stop()
 
