@@ -33,7 +33,7 @@ import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Literal
+from typing import IO, TYPE_CHECKING, ClassVar, Literal
 
 import numpy as np
 
@@ -93,8 +93,11 @@ class Transition:
 
 
 @dataclass(frozen=True)
-class RewardTerm:
-    """One additive reward term. ``table``: ``(card[p] for p in parents) + (n_classes,)``."""
+class _ActionTable:
+    """A table over (state parents, action class): ``(card[p] for p in parents) + (n_classes,)`` of ``TABLE_DTYPE``;
+    ``action_class``: ``(N_a,)`` int, the class of each flat action; ``label``: where it comes from."""
+
+    TABLE_DTYPE: ClassVar[type] = np.float64
 
     parents: tuple[int, ...]
     action_class: np.ndarray
@@ -104,11 +107,16 @@ class RewardTerm:
     def __post_init__(self) -> None:
         object.__setattr__(self, "parents", tuple(int(p) for p in self.parents))
         object.__setattr__(self, "action_class", _frozen(self.action_class, np.int32))
-        object.__setattr__(self, "table", _frozen(self.table, np.float64))
+        object.__setattr__(self, "table", _frozen(self.table, self.TABLE_DTYPE))
 
     @property
     def n_classes(self) -> int:
         return int(self.table.shape[-1])
+
+
+@dataclass(frozen=True)
+class RewardTerm(_ActionTable):
+    """One additive reward term. ``table``: ``(card[p] for p in parents) + (n_classes,)`` float."""
 
     @property
     def action_dependent(self) -> bool:
@@ -116,20 +124,12 @@ class RewardTerm:
 
 
 @dataclass(frozen=True)
-class Legality:
+class Legality(_ActionTable):
     """One state-dependent legality factor: flat action ``k`` may be played in state ``s`` only if
     ``table[s[parents] + (action_class[k],)]``. ``table``: ``(card[p] for p in parents) + (n_classes,)`` bool;
     ``action_class``: ``(N_a,)`` int; ``label``: the constraint it comes from (``file:line: text``)."""
 
-    parents: tuple[int, ...]
-    action_class: np.ndarray
-    table: np.ndarray
-    label: str = ""
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "parents", tuple(int(p) for p in self.parents))
-        object.__setattr__(self, "action_class", _frozen(self.action_class, np.int32))
-        object.__setattr__(self, "table", _frozen(self.table, bool))
+    TABLE_DTYPE: ClassVar[type] = bool
 
     def allows(self, states: np.ndarray) -> np.ndarray:
         """Which flat actions this factor allows in ``states`` (B, n) int: (B, N_a) bool."""
