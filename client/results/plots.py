@@ -29,7 +29,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from matplotlib.legend import Legend
 
-    from client.results.leaderboard import Leaderboard, Yardstick
+    from client.results.leaderboard import Cell, Leaderboard, Yardstick
 
 # Fixed colours of the known families (tab10 without its grey), then distinct extras for other families; black and
 # grey stay free for floors, optima and ceilings.
@@ -176,7 +176,10 @@ def returns_figure(board: Leaderboard, columns: int = 4, domain_order: Sequence[
             cells = [board.cells[entry, inst] for inst, _ in instances if (entry, inst) in board.cells]
             if cells:
                 x = [xs[c.instance] + offset for c in cells]
-                bars = ax.errorbar(x, [c.mean for c in cells], yerr=[0.0 if math.isnan(c.se) else c.se for c in cells],
+                # every instance of the panel, NaN where the entry has none: the line breaks at a gap instead of
+                # joining the instances on either side of it
+                line_x, line_y, line_se = _with_gaps(cells, instances, xs, offset)
+                bars = ax.errorbar(line_x, line_y, yerr=line_se,
                                    color=style.colour, marker=style.marker, linestyle=style.linestyle,
                                    markerfacecolor=style.colour if style.filled else "white", markersize=5,
                                    capsize=2.5, linewidth=1.2, elinewidth=1.0)
@@ -211,6 +214,22 @@ def returns_figure(board: Leaderboard, columns: int = 4, domain_order: Sequence[
     fit_legend(fig, [handles[k] for k in order], order)
     fig.suptitle(title + ")", fontsize=11)
     return fig
+
+
+def _with_gaps(cells: list[Cell], instances: list[tuple[str, int | None]], xs: dict[str, float],
+               offset: float) -> tuple[list[float], list[float], list[float]]:
+    """x, mean and SE of one entry at every instance of a panel, in panel order; NaN mean and SE where ``cells``
+    has no cell of that instance (so a drawn line breaks there). SE NaN (one episode) is drawn as 0."""
+    by_instance = {c.instance: c for c in cells}
+    line_x: list[float] = []
+    line_y: list[float] = []
+    line_se: list[float] = []
+    for inst, _ in instances:
+        cell = by_instance.get(inst)
+        line_x.append(xs[inst] + offset)
+        line_y.append(cell.mean if cell else math.nan)
+        line_se.append(math.nan if cell is None else 0.0 if math.isnan(cell.se) else cell.se)
+    return line_x, line_y, line_se
 
 
 def _draw_yardsticks(board: Leaderboard, ax: Axes, instances: list[tuple[str, int | None]], xs: dict[str, float],

@@ -121,3 +121,12 @@ def test_best_lookahead_files_and_per_lookahead_files_share_a_folder(tmp_path: P
     assert "_per_lookahead.png" in per[3].name
     ax_titles = [ax.get_title() for ax in returns_figure(make_board(tmp_path, 1), domain_order=["sysadmin"]).axes]
     assert ax_titles[:3] == ["sysadmin", "elevators", "recon"]  # the given order, then the others by name
+
+
+def test_an_entry_line_breaks_at_an_instance_it_has_no_episodes_of(tmp_path: Path) -> None:
+    board = make_board(tmp_path, 2)  # the second entry never played sysadmin 3
+    fig = returns_figure(board)
+    panel = next(ax for ax in fig.axes if ax.get_title() == "sysadmin")
+    lines = [line for line in panel.lines if line.get_linestyle() != "None"]  # the entries' lines, not the caps
+    gaps = [[k for k, y in enumerate(line.get_ydata()) if y != y] for line in lines]
+    assert sorted(gaps) == [[], [2]]
