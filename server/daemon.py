@@ -9,11 +9,13 @@ build an agent) goes on to a pool of its own (``OPEN_THREADS``), so that however
 and closes of open sessions never queue behind them. Request threads are daemon threads: the interpreter never waits
 for one at exit.
 
-Payload sizes: zenoh hands a query over only once its payload is complete, so the earliest check is on the
-delivered ``ZBytes``, before it is copied or decoded (``max_payload_bytes``). Zenoh's own receive limit
-(``transport/link/rx/max_message_size``) is set to ``RX_LIMIT_FACTOR`` times that, as a backstop against absurd
-payloads; it does not give the client an error (the query just times out) and, measured with eclipse-zenoh 1.10.2
-on loopback, it drops only the first oversized message of a link, so it is no substitute for the check here.
+Payload sizes: zenoh hands a query over only once its payload is complete; the daemon checks the delivered ``ZBytes``
+before it is copied or decoded (``max_payload_bytes``, an error reply). Above ``RX_LIMIT_FACTOR`` times that, zenoh
+itself drops the request before it reaches this process's Python side (``limit_message_sizes``): an ingress
+``low_pass_filter`` on queries under ``ippc/planner/**`` (every oversized query is dropped, the client's ``get`` ends
+at once with no reply) and ``transport/link/rx/max_message_size`` (which, measured with eclipse-zenoh 1.10.2 on
+loopback, drops only the first oversized message of a link, reassembled up to the limit; later ones are reassembled
+in full before the filter drops them, so zenoh bounds what the daemon serves, not what it buffers in transit).
 
 Shutdown on SIGINT/SIGTERM: the token is withdrawn and new requests get an error reply; in-flight steps get
 ``shutdown_grace`` seconds to finish; then compilations are killed, the workers get one second to exit and are
@@ -34,7 +36,7 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from server import protocol as P
-from server.config import ConfigError, DaemonSettings, key_of, zenoh_message
+from server.config import KEY_PREFIX, ConfigError, DaemonSettings, key_of, zenoh_message
 from server.core import JsonLog, PlannerCore
 from server.pool import WorkerPool
 
@@ -66,7 +68,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     except OSError as exc:
         raise ConfigError(f"cannot open the log file {settings.log_file}: {exc.strerror}") from None
     log = JsonLog(log_file or log_stream or sys.stderr)
-    limit_receive_size(zenoh_config, settings.max_payload_bytes)
+    limit_message_sizes(zenoh_config, settings.max_payload_bytes)
     pool = WorkerPool(settings.workers, settings.agents)        # spawn before zenoh.open, as the notes advise
     requests = RequestThreads(max(8, 4 * settings.workers + 16))
     opens = RequestThreads(OPEN_THREADS, "ippc-open")
@@ -118,13 +120,19 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     return 0
 
 
-def limit_receive_size(zenoh_config: Any, max_payload_bytes: int) -> None:
-    """Set zenoh's receive limit to ``RX_LIMIT_FACTOR * max_payload_bytes`` (at least 1 MiB), unless the config
-    file sets one (a backstop only: see the module docstring)."""
+def limit_message_sizes(zenoh_config: Any, max_payload_bytes: int) -> None:
+    """Let zenoh drop requests over ``RX_LIMIT_FACTOR * max_payload_bytes`` (at least 1 MiB) before they reach the
+    daemon: the receive limit, unless the config file sets one, and an ingress ``low_pass_filter`` on queries under
+    ``ippc/planner/**``, after the config file's own filters (see the module docstring)."""
+    limit = max(_MiB, RX_LIMIT_FACTOR * max_payload_bytes)
     key = "transport/link/rx/max_message_size"
     default = json.loads(type(zenoh_config)().get_json(key))
     if json.loads(zenoh_config.get_json(key)) == default:
-        zenoh_config.insert_json5(key, str(max(_MiB, RX_LIMIT_FACTOR * max_payload_bytes)))
+        zenoh_config.insert_json5(key, str(limit))
+    filters = json.loads(zenoh_config.get_json("low_pass_filter")) or []
+    filters.append({"id": "ippc-requests", "flows": ["ingress"], "messages": ["query"],
+                    "key_exprs": [f"{KEY_PREFIX}/**"], "size_limit": limit})
+    zenoh_config.insert_json5("low_pass_filter", json.dumps(filters))
 
 
 class RequestThreads:

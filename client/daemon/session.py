@@ -146,8 +146,9 @@ def _close_quietly(zs: Any) -> None:
 
 def _request(zs: Any, planner_id: str, message: P.Request, timeout: float) -> P.Reply:
     """Send one request and decode the one reply; ``PlannerUnavailable`` if none, ``PlannerError`` if an error."""
+    payload = P.encode(message)
     try:
-        replies = list(zs.get(key_of(planner_id, "rpc"), payload=P.encode(message), timeout=timeout))
+        replies = list(zs.get(key_of(planner_id, "rpc"), payload=payload, timeout=timeout))
     except Exception as exc:  # noqa: BLE001 -- a closed or broken zenoh session
         raise PlannerUnavailable(f"cannot send to planner {planner_id}: {exc}") from None
     for reply in replies:
@@ -162,10 +163,19 @@ def _request(zs: Any, planner_id: str, message: P.Request, timeout: float) -> P.
             return decoded
         text = reply.err.payload.to_string() if reply.err is not None else "?"
         if text == "Timeout":
-            raise PlannerUnavailable(f"planner {planner_id} did not answer {message.TYPE} within {timeout:g} s")
+            raise PlannerUnavailable(f"planner {planner_id} did not answer {message.TYPE} within {timeout:g} s"
+                                     f"{_size_hint(payload)}")
         raise PlannerError(f"planner {planner_id}: {text}")
     raise PlannerUnavailable(f"no answer from planner {planner_id} to {message.TYPE}: the daemon is not running, "
-                             "died or is unreachable")
+                             f"died or is unreachable{_size_hint(payload)}")
+
+
+def _size_hint(payload: bytes) -> str:
+    """Why a large request may go unanswered (zenoh drops it: ``server.daemon.limit_message_sizes``)."""
+    if len(payload) <= P.DEFAULT_MAX_PAYLOAD:
+        return ""
+    return (f", or it dropped this request of {len(payload)} bytes (requests over 4 times a daemon's "
+            "max_payload_bytes, 1 MiB by default, are dropped unanswered)")
 
 
 _R = TypeVar("_R", P.OpenedReply, P.ActionReply, P.OkReply, P.StatusReply, P.ErrorReply)

@@ -132,3 +132,22 @@ def test_serve_names_a_bad_log_file_or_mdp_file(tmp_path: Path) -> None:
         out = subprocess.run([sys.executable, "-m", "client", "serve", "--agent", "noop", *args], cwd=ROOT,
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 2 and out.stderr.startswith(message), out.stderr
+
+
+def test_zenoh_drops_oversized_requests_after_the_files_own_limits(tmp_path: Path) -> None:
+    import zenoh
+
+    from server.daemon import limit_message_sizes
+
+    cfg = zenoh.Config()
+    limit_message_sizes(cfg, 2**21)
+    assert json.loads(cfg.get_json("transport/link/rx/max_message_size")) == 2**23
+    [ours] = json.loads(cfg.get_json("low_pass_filter"))
+    assert (ours["flows"], ours["messages"], ours["key_exprs"], ours["size_limit"]) == (
+        ["ingress"], ["query"], ["ippc/planner/**"], 2**23)
+    cfg = zenoh.Config.from_json5('{transport: {link: {rx: {max_message_size: 5000000}}}, low_pass_filter: '
+                                  '[{id: "site", messages: ["put"], key_exprs: ["a/**"], size_limit: 10}]}')
+    limit_message_sizes(cfg, 10)                       # the file's receive limit stays; ours is at least 1 MiB
+    assert json.loads(cfg.get_json("transport/link/rx/max_message_size")) == 5000000
+    assert [(f["id"], f["size_limit"]) for f in json.loads(cfg.get_json("low_pass_filter"))] == [
+        ("site", 10), ("ippc-requests", 2**20)]

@@ -5,6 +5,7 @@ the router's access control keeps a client from doing (and what it could do with
 
 from __future__ import annotations
 
+import json
 import re
 import shlex
 import shutil
@@ -23,6 +24,7 @@ from client.daemon.session import PlannerSession, PlannerUnavailable, discover_p
 from planner.agents import build_agent
 from planner.simulator import Simulator, run_episode
 from server.config import load_config
+from server.daemon import RX_LIMIT_FACTOR
 from tests.server.helpers import ROOT, boolean_mdp, free_port, start_daemon, start_router, wait_for_planners
 
 DOCKER = ROOT / "docker"
@@ -146,6 +148,11 @@ def test_the_configs_parse_with_zenoh() -> None:
     assert router.get_json("transport/link/tls/enable_mtls") == "true"
     assert router.get_json("access_control/enabled") == "true"
     assert router.get_json("access_control/default_permission") == '"deny"'
+    limit = RX_LIMIT_FACTOR * settings.max_payload_bytes            # the router drops what the daemons would
+    assert json.loads(router.get_json("transport/link/rx/max_message_size")) == limit
+    [request_filter] = json.loads(router.get_json("low_pass_filter"))
+    assert request_filter["flows"] == ["ingress"] and request_filter["messages"] == ["query"]
+    assert request_filter["key_exprs"] == ["ippc/planner/**"] and request_filter["size_limit"] == limit
     for path in [DOCKER / "evaluator.json5", *sorted((ROOT / "server" / "examples").glob("*.json5"))]:
         zenoh.Config.from_file(str(path))
 

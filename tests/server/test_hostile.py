@@ -165,6 +165,34 @@ def test_a_foreign_client_cannot_act_on_or_close_a_session(served: tuple[Proc, s
         mallory.close()
 
 
+def test_oversized_requests_never_reach_the_daemon_and_the_others_play_on(
+        served: tuple[Proc, str, FactoredMDP]) -> None:
+    """Requests over 4x max_payload_bytes (1 MiB by default) are dropped by zenoh (the daemon's low_pass_filter):
+    the client gets no reply, which the daemon would have sent for any request it was handed. The same
+    link carries three of them (zenoh's receive limit alone drops only the first of a link). A request between 1x
+    and 4x reaches the daemon, which refuses it before decoding."""
+    daemon, endpoint, mdp = served
+    raw = RawClient(endpoint)
+    try:
+        huge = b"{" + b" " * (8 * 2**20) + b"}"
+        for _ in range(3):       # the first of a link times out (dropped by the receive limit), the others end at once
+            assert all(r.ok is None for r in raw.zs.get("ippc/planner/shared/rpc", payload=huge, timeout=5))
+        middle = b"{" + b" " * (2 * 2**20) + b"}"
+        replies = list(raw.zs.get("ippc/planner/shared/rpc", payload=middle, timeout=30))
+        assert len(replies) == 1 and replies[0].ok is not None
+        reply = P.decode_reply(replies[0].ok.payload.to_bytes())
+        assert isinstance(reply, P.ErrorReply) and f"payload of {len(middle)} bytes exceeds" in reply.message
+        refused = [e["message"] for e in daemon.log_events() if "bytes exceeds the limit" in e.get("message", "")]
+        assert not any(str(len(huge)) in message for message in refused)
+    finally:
+        raw.close()
+    with pytest.raises(PlannerUnavailable, match=r"dropped this request of \d+ bytes"):
+        session(endpoint, mdp, "hoarder", instance=None, domain_text=SYSADMIN_DOMAIN, instance_text=" " * 2**23,
+                timeout=5)
+    with session(endpoint, mdp, "bystander") as s:
+        assert plays(s, 3, mdp)
+
+
 def slow_compile_in_flight(tmp_path: Path, grace: float) -> tuple[Proc, threading.Thread, dict[str, Any],
                                                                    list[int]]:
     """A daemon of its own, in the middle of compiling ``SLOW_RDDL`` for a client; returns it, the client's thread,
