@@ -33,6 +33,7 @@ from server.protocol import DEFAULT_MAX_JSON, DEFAULT_MAX_PAYLOAD
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 KEY_PREFIX = "ippc/planner"
 _ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+_IDENTITY = re.compile(r"^[A-Za-z0-9_.@\-]{1,64}$")
 
 
 class ConfigError(IPPCError, ValueError):
@@ -47,6 +48,29 @@ def zenoh_message(exc: BaseException) -> str:
 def key_of(planner_id: str, leaf: str) -> str:
     """The Zenoh key ``ippc/planner/<planner_id>/<leaf>`` (``rpc`` for requests, ``alive`` for liveliness)."""
     return f"{KEY_PREFIX}/{planner_id}/{leaf}"
+
+
+def rpc_key(planner_id: str, identity: str | None = None) -> str:
+    """The key of ``planner_id``'s requests: ``ippc/planner/<id>/rpc``, or ``.../rpc/<identity>`` for a client that
+    names its peer identity (the key its access-control rule lets it query; see ``identity_from_key``)."""
+    return key_of(planner_id, "rpc" if identity is None else f"rpc/{check_identity(identity)}")
+
+
+def identity_of_key(key: str) -> str | None:
+    """The ``<peer>`` of a request key ``ippc/planner/<id>/rpc/<peer>``, or ``None`` (no such chunk, or not one
+    ``check_identity`` accepts: wildcards never name a peer)."""
+    parts = key.split("/")
+    if len(parts) == 5 and "/".join(parts[:2]) == KEY_PREFIX and parts[3] == "rpc" and _IDENTITY.match(parts[4]):
+        return parts[4]
+    return None
+
+
+def check_identity(identity: str) -> str:
+    """Return ``identity`` or raise ``ConfigError``: 1-64 letters, digits, '_', '.', '@', '-' (one key chunk)."""
+    if not isinstance(identity, str) or not _IDENTITY.match(identity):
+        raise ConfigError(f"client identity {identity!r} must be 1-64 characters of letters, digits, "
+                          "'_', '.', '@', '-'")
+    return identity
 
 
 def check_planner_id(planner_id: str) -> str:
@@ -99,6 +123,11 @@ class DaemonSettings:
     ``client_inflight`` requests in progress, and sessions on at most ``client_workers`` workers (0: all workers but
     one when there are several, so that no single client can occupy every worker). ``option_ceilings`` caps option
     values by name (``lookahead`` is always capped by the instance's horizon).
+
+    ``identity_from_key``: the client of a request is the last chunk of its key, ``ippc/planner/<id>/rpc/<peer>``,
+    not the ``client`` field its sender chose; requests without one are refused. Only meaningful where zenoh's
+    access control lets each authenticated user query only its own key (``server/examples/identity-daemon.json5``):
+    then the quotas count per user, whatever names the user's programs claim.
     """
 
     planner_id: str = ""
@@ -129,6 +158,7 @@ class DaemonSettings:
     client_inflight: int = 16
     client_workers: int = 0
     option_ceilings: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_OPTION_CEILINGS))
+    identity_from_key: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "planner_id", check_planner_id(self.planner_id or default_planner_id()))
@@ -146,6 +176,8 @@ class DaemonSettings:
                 raise ConfigError(f"setting {name} must be a positive number of seconds, got {value!r}")
         if isinstance(self.margin, bool) or not isinstance(self.margin, (int, float)) or not 0 <= self.margin < 1:
             raise ConfigError(f"setting margin must be a fraction in [0, 1), got {self.margin!r}")
+        if not isinstance(self.identity_from_key, bool):
+            raise ConfigError(f"setting identity_from_key must be true or false, got {self.identity_from_key!r}")
         if not isinstance(self.options, dict):
             raise ConfigError(f"setting options must be an object, got {self.options!r}")
         if not isinstance(self.option_ceilings, dict) or not all(

@@ -1,7 +1,8 @@
 """The planner daemon's Zenoh shell: one queryable, one liveliness token, a thread pool, signal handling.
 
-Keys (``<id>`` is the planner id): requests go to ``ippc/planner/<id>/rpc`` (a ``get`` whose payload is one
-``server.protocol`` request; the reply is one encoded reply), and ``ippc/planner/<id>/alive`` is the daemon's
+Keys (``<id>`` is the planner id): requests go to ``ippc/planner/<id>/rpc`` or ``ippc/planner/<id>/rpc/<peer>`` (a
+``get`` whose payload is one ``server.protocol`` request; the reply is one encoded reply; ``<peer>`` is the client's
+identity with ``identity_from_key``, ignored otherwise), and ``ippc/planner/<id>/alive`` is the daemon's
 liveliness token. Queries arrive on a FIFO channel, a loop thread hands each to a pool of request threads, and the
 threads block on the worker and compiler processes (planning and compiling never run on Zenoh's threads nor in this
 process). A request thread decodes the request; an ``open`` (which may wait for a compilation and for a worker to
@@ -25,6 +26,7 @@ whatever its requests were doing, and no child process outlives it.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import queue
@@ -36,7 +38,7 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from server import protocol as P
-from server.config import KEY_PREFIX, ConfigError, DaemonSettings, key_of, zenoh_message
+from server.config import KEY_PREFIX, ConfigError, DaemonSettings, identity_of_key, key_of, zenoh_message
 from server.core import JsonLog, PlannerCore
 from server.pool import WorkerPool
 
@@ -81,7 +83,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
         except zenoh.ZError as exc:
             raise ConfigError(f"cannot start the daemon's zenoh session: {zenoh_message(exc)}") from None
         with session:
-            queryable = session.declare_queryable(key_of(settings.planner_id, "rpc"),
+            queryable = session.declare_queryable(key_of(settings.planner_id, "rpc/**"),   # rpc and rpc/<peer>
                                                   zenoh.handlers.FifoChannel(_QUEUE))
             token = session.liveliness().declare_token(key_of(settings.planner_id, "alive"))
             loop = threading.Thread(target=_query_loop, args=(queryable, requests, opens, core), daemon=True,
@@ -177,10 +179,18 @@ def _answer(query: Any, core: PlannerCore, opens: RequestThreads) -> None:
         _reply(query, core, core.refuse(f"payload of {size} bytes exceeds the limit of "
                                         f"{core.settings.max_payload_bytes} bytes (max_payload_bytes)"))
         return
+    identity = identity_of_key(str(query.key_expr))
+    if core.settings.identity_from_key and identity is None:
+        _reply(query, core, core.refuse(f"this daemon counts clients by their key: send requests to "
+                                        f"{key_of(core.settings.planner_id, 'rpc')}/<your user name> "
+                                        "(setting identity_from_key)", "key", reason="request"))
+        return
     request = core.decode(query.payload.to_bytes() if query.payload is not None else b"")
     if isinstance(request, bytes):
         _reply(query, core, request)
     elif isinstance(request, P.OpenRequest):
+        if core.settings.identity_from_key:         # the key access control let it query, not the name it chose
+            request = dataclasses.replace(request, client=identity)
         opens.put(functools.partial(_serve_open, query, core, request))
     else:
         _reply(query, core, core.serve(request))

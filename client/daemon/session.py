@@ -8,13 +8,15 @@ The client opens its own Zenoh session in client mode (connected to ``endpoint``
 the daemon (``planner_id``, or the least loaded one that ``discover_planners`` reports), opens a planning session
 and then sends one request per call, with the session's secret token (which only this object knows). The client
 name sent to the daemon is ``<client_name>@<host>:<pid>``: the daemon's per-client quotas count every session of one
-process together. ``PlannerUnavailable`` is raised when nothing answers within ``timeout`` (no daemon, a daemon that
-died, a timeout); ``PlannerError`` when the daemon answers with an error, ``DecisionFailed`` (a ``PlannerError``) when
-that error is the agent failing on the request.
+process together; a client whose zenoh config names a user sends its requests to ``.../rpc/<user>`` instead
+(``peer_identity``), which a daemon with ``identity_from_key`` counts its quotas by. ``PlannerUnavailable`` is raised
+when nothing answers within ``timeout`` (no daemon, a daemon that died, a timeout); ``PlannerError`` when the daemon
+answers with an error, ``DecisionFailed`` (a ``PlannerError``) when that error is the agent failing on the request.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 from collections.abc import Mapping, Sequence
@@ -25,7 +27,7 @@ import numpy as np
 
 from planner.errors import IPPCError, UsageError
 from server import protocol as P
-from server.config import DEFAULT_ENDPOINT, KEY_PREFIX, ConfigError, key_of, zenoh_message
+from server.config import DEFAULT_ENDPOINT, KEY_PREFIX, ConfigError, check_identity, rpc_key, zenoh_message
 
 
 class PlannerUnavailable(IPPCError, RuntimeError):
@@ -85,11 +87,33 @@ def client_config(endpoint: str, timeout: float, zenoh_config: str | None = None
     return cfg
 
 
-def _open_zenoh(endpoint: str, timeout: float, zenoh_config: str | None) -> Any:
+def peer_identity(cfg: Any) -> str | None:
+    """The identity this client names in its request keys (``ippc/planner/<id>/rpc/<identity>``, which a daemon
+    with ``identity_from_key`` counts its quotas by): ``plugins/ippc/identity`` of its zenoh config, else the user
+    name it logs in with (``transport/auth/usrpwd/user``), else none (requests go to ``.../rpc``)."""
     import zenoh
 
+    for key in ("plugins/ippc/identity", "transport/auth/usrpwd/user"):
+        try:
+            value = json.loads(cfg.get_json(key))
+        except zenoh.ZError:                # no plugins/ippc section
+            continue
+        if value is not None:
+            try:
+                return check_identity(value)
+            except ConfigError as exc:
+                raise ConfigError(f"zenoh config {key}: {exc}") from None
+    return None
+
+
+def _open_zenoh(endpoint: str, timeout: float, zenoh_config: str | None) -> tuple[Any, str | None]:
+    """A zenoh session connected to ``endpoint`` and the client's ``peer_identity``."""
+    import zenoh
+
+    cfg = client_config(endpoint, timeout, zenoh_config)
+    identity = peer_identity(cfg)
     try:
-        return zenoh.open(client_config(endpoint, timeout, zenoh_config))
+        return zenoh.open(cfg), identity
     except zenoh.ZError as exc:
         raise PlannerUnavailable(f"cannot connect to a planner daemon or router at {endpoint} within "
                                  f"{timeout:g} s ({zenoh_message(exc)}); is 'ippc serve' running there?") from None
@@ -108,7 +132,7 @@ def _planner_ids(zs: Any, timeout: float) -> list[str]:
 def discover_planners(endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.0,
                       zenoh_config: str | None = None) -> list[str]:
     """The ids of the planner daemons alive behind ``endpoint`` (their liveliness tokens), sorted."""
-    zs = _open_zenoh(endpoint, timeout, zenoh_config)
+    zs, _ = _open_zenoh(endpoint, timeout, zenoh_config)
     try:
         return _planner_ids(zs, timeout)
     finally:
@@ -121,12 +145,13 @@ def planner_status(endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.0,
 
     A daemon that is alive but does not answer its status request is listed with ``"error"``.
     """
-    zs = _open_zenoh(endpoint, timeout, zenoh_config)
+    zs, identity = _open_zenoh(endpoint, timeout, zenoh_config)
     try:
         out: list[dict[str, Any]] = []
         for planner_id in _planner_ids(zs, timeout):
             try:
-                reply = _expect(_request(zs, planner_id, P.StatusRequest(), timeout), P.StatusReply, planner_id)
+                reply = _expect(_request(zs, planner_id, P.StatusRequest(), timeout, identity), P.StatusReply,
+                                planner_id)
             except (PlannerUnavailable, PlannerError) as exc:
                 out.append({"planner": planner_id, "error": str(exc)})
                 continue
@@ -144,11 +169,12 @@ def _close_quietly(zs: Any) -> None:
         pass
 
 
-def _request(zs: Any, planner_id: str, message: P.Request, timeout: float) -> P.Reply:
-    """Send one request and decode the one reply; ``PlannerUnavailable`` if none, ``PlannerError`` if an error."""
+def _request(zs: Any, planner_id: str, message: P.Request, timeout: float, identity: str | None = None) -> P.Reply:
+    """Send one request (to ``rpc/<identity>`` if given) and decode the one reply; ``PlannerUnavailable`` if none,
+    ``PlannerError`` if an error."""
     payload = P.encode(message)
     try:
-        replies = list(zs.get(key_of(planner_id, "rpc"), payload=payload, timeout=timeout))
+        replies = list(zs.get(rpc_key(planner_id, identity), payload=payload, timeout=timeout))
     except Exception as exc:  # noqa: BLE001 -- a closed or broken zenoh session
         raise PlannerUnavailable(f"cannot send to planner {planner_id}: {exc}") from None
     for reply in replies:
@@ -188,12 +214,13 @@ def _expect(reply: P.Reply, kind: type[_R], planner_id: str) -> _R:
     return reply
 
 
-def _choose_planner(zs: Any, ids: list[str], timeout: float) -> str:
+def _choose_planner(zs: Any, ids: list[str], timeout: float, identity: str | None) -> str:
     """The daemon with the fewest open sessions (ties: the smallest id)."""
     loads = []
     for planner_id in ids:
         try:
-            status = _expect(_request(zs, planner_id, P.StatusRequest(), timeout), P.StatusReply, planner_id)
+            status = _expect(_request(zs, planner_id, P.StatusRequest(), timeout, identity), P.StatusReply,
+                             planner_id)
         except (PlannerUnavailable, PlannerError):
             continue
         loads.append((status.sessions, planner_id))
@@ -219,12 +246,13 @@ class PlannerSession:
             raise UsageError(f"timeout must be positive, got {timeout!r}")
         self.endpoint = endpoint
         self.timeout = float(timeout)
-        self._zs = _open_zenoh(endpoint, self.timeout, zenoh_config)
+        self._zs, self.identity = _open_zenoh(endpoint, self.timeout, zenoh_config)
         self._closed = False
         try:
             if planner_id is None:
                 ids = self._wait_for_planners()
-                planner_id = ids[0] if len(ids) == 1 else _choose_planner(self._zs, ids, self.timeout)
+                planner_id = ids[0] if len(ids) == 1 else _choose_planner(self._zs, ids, self.timeout,
+                                                                           self.identity)
             self.planner_id: str = planner_id
             request = P.OpenRequest(instance=instance, domain_rddl=_utf8(domain_text),
                                     instance_rddl=_utf8(instance_text), agent=agent, options=dict(options or {}),
@@ -261,7 +289,7 @@ class PlannerSession:
     def _send(self, message: P.Request) -> P.Reply:
         if self._closed:
             raise PlannerUnavailable("this PlannerSession is closed")
-        return _request(self._zs, self.planner_id, message, self.timeout)
+        return _request(self._zs, self.planner_id, message, self.timeout, self.identity)
 
     # ------------------------------------------------------------------------------------------------ calls
     def start_episode(self, seed: int | None = None, *, step: int = 0) -> None:
@@ -284,8 +312,8 @@ class PlannerSession:
                                None if time_left is None else float(time_left))
         if self._closed:
             raise PlannerUnavailable("this PlannerSession is closed")
-        reply = _expect(_request(self._zs, self.planner_id, request, self.timeout + budget), P.ActionReply,
-                        self.planner_id)
+        reply = _expect(_request(self._zs, self.planner_id, request, self.timeout + budget, self.identity),
+                        P.ActionReply, self.planner_id)
         return ActReply(reply.action, reply.action_index, reply.decision_seconds, reply.diagnostics)
 
     def status(self) -> dict[str, Any]:
@@ -299,7 +327,8 @@ class PlannerSession:
         if self._closed:
             return
         try:
-            _request(self._zs, self.planner_id, P.CloseRequest(self.session_id, self._token), min(self.timeout, 2.0))
+            _request(self._zs, self.planner_id, P.CloseRequest(self.session_id, self._token), min(self.timeout, 2.0),
+                     self.identity)
         except (PlannerUnavailable, PlannerError):
             pass
         finally:

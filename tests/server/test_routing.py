@@ -38,9 +38,9 @@ class Payload:
 class Query:
     """What the daemon uses of a zenoh ``Query``; ``answered`` is set by its reply."""
 
-    def __init__(self, message: P.Request) -> None:
+    def __init__(self, message: P.Request, key_expr: str = "ippc/planner/routing/rpc") -> None:
         self.payload = Payload(P.encode(message))
-        self.key_expr = "ippc/planner/routing/rpc"
+        self.key_expr = key_expr
         self.answered = threading.Event()
         self.reply_bytes = b""
 
@@ -105,3 +105,35 @@ def test_acts_do_not_queue_behind_opens_that_wait(pool: WorkerPool, mdp_file: Pa
         opens.stop()
         for sid in list(core._sessions):
             core._drop(core._sessions[sid], "close")
+
+
+def test_with_identity_from_key_the_client_is_the_key_not_the_claimed_name(pool: WorkerPool, mdp_file: Path) -> None:
+    settings = DaemonSettings(planner_id="routing", agent="random", mdp_files=(str(mdp_file),), agents=AGENTS,
+                              workers=len(pool.workers), identity_from_key=True, client_sessions=1)
+    log = io.StringIO()
+    core = PlannerCore(settings, pool, JsonLog(log))
+    requests, opens = daemon.RequestThreads(2), daemon.RequestThreads(2, "ippc-open")
+    name = next(iter(core._named))
+
+    def answer(key: str, message: P.Request) -> P.Reply:
+        query = Query(message, key)
+        requests.put(functools.partial(daemon._answer, query, core, opens))
+        return query.decoded()
+
+    try:
+        for key in ("ippc/planner/routing/rpc", "ippc/planner/routing/rpc/*", "ippc/planner/routing/rpc/a/b"):
+            refused = answer(key, P.OpenRequest(instance=name, client="bob"))
+            assert isinstance(refused, P.ErrorReply) and refused.field == "key" and refused.reason == "request"
+        opened = answer("ippc/planner/routing/rpc/bob", P.OpenRequest(instance=name, client="first-name"))
+        assert isinstance(opened, P.OpenedReply)
+        assert [s.client for s in core._sessions.values()] == ["bob"]
+        again = answer("ippc/planner/*/rpc/bob", P.OpenRequest(instance=name, client="second-name"))
+        assert isinstance(again, P.ErrorReply) and again.reason == "busy" and "client 'bob'" in again.message
+        other = answer("ippc/planner/routing/rpc/carol", P.OpenRequest(instance=name, client="first-name"))
+        assert isinstance(other, P.OpenedReply)
+    finally:
+        requests.stop()
+        opens.stop()
+        for sid in list(core._sessions):
+            core._drop(core._sessions[sid], "close")
+        core.close()

@@ -9,10 +9,11 @@ import shutil
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from client.daemon.session import PlannerSession, PlannerUnavailable, discover_planners
+from client.daemon.session import PlannerError, PlannerSession, PlannerUnavailable, discover_planners
 from tests.server.helpers import ROOT, Proc, boolean_mdp, free_port, start_daemon, wait_for_planners
 
 EXAMPLES = ROOT / "server" / "examples"
@@ -97,3 +98,42 @@ def test_user_password_and_access_control_refuse_unauthorized_clients(workdir: P
                                 zenoh_config="mallory.json5"):
                 pass
         assert wait_for_planners(endpoint, ["secure"], timeout=2.0, zenoh_config="usrpwd-client.json5") == ["secure"]
+
+
+def test_quotas_count_per_user_whatever_names_its_programs_claim(workdir: Path) -> None:
+    """identity-daemon.json5: access control lets each user query only ippc/planner/<id>/rpc/<user>, and the daemon
+    takes the client from that key: two sessions of alice under different client names share her quota (one
+    session here), mallory has her own, and neither can send on the other's key or on the plain one."""
+    text = (workdir / "identity-daemon.json5").read_text()
+    assert "client_sessions: 8" in text
+    (workdir / "identity-daemon.json5").write_text(text.replace("client_sessions: 8", "client_sessions: 1"))
+    (workdir / "mallory.json5").write_text(
+        '{mode: "client", transport: {auth: {usrpwd: {user: "mallory", password: "mallory-secret"}}}}')
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def open_as(config: str, name: str, **kwargs: Any) -> PlannerSession:
+        return PlannerSession(endpoint=endpoint, instance="random_factored", agent=None, planner_id="secure",
+                              zenoh_config=config, client_name=name, **{"timeout": 8.0, **kwargs})
+
+    with serve_example(workdir, "identity-daemon.json5", endpoint) as daemon:
+        with open_as("usrpwd-client.json5", "first-program") as first:
+            assert first.identity == "alice"
+            with pytest.raises(PlannerError, match="client 'alice' already has 1 sessions") as refused:
+                open_as("usrpwd-client.json5", "second-program")
+            assert refused.value.reason == "busy"
+            with open_as("mallory.json5", "first-program") as other:            # her own quota
+                first.start_episode(0)
+                other.start_episode(0)
+            opened = daemon.events("open")
+            assert sorted(e["client"] for e in opened) == ["alice", "mallory"]
+        import zenoh
+
+        from client.daemon.session import client_config
+
+        zs = zenoh.open(client_config(endpoint, 8.0, "mallory.json5"))
+        try:
+            for key in ("ippc/planner/secure/rpc/alice", "ippc/planner/secure/rpc"):
+                replies = zs.get(key, payload=b'{"schema": 2, "type": "status"}', timeout=2)
+                assert all(r.ok is None for r in replies), key
+        finally:
+            zs.close()
