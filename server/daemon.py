@@ -14,9 +14,11 @@ Payload sizes: zenoh hands a query over only once its payload is complete; the d
 before it is copied or decoded (``max_payload_bytes``, an error reply). Above ``RX_LIMIT_FACTOR`` times that, zenoh
 itself drops the request before it reaches this process's Python side (``limit_message_sizes``): an ingress
 ``low_pass_filter`` on queries under ``ippc/planner/**`` (every oversized query is dropped, the client's ``get`` ends
-at once with no reply) and ``transport/link/rx/max_message_size`` (which, measured with eclipse-zenoh 1.10.2 on
-loopback, drops only the first oversized message of a link, reassembled up to the limit; later ones are reassembled
-in full before the filter drops them, so zenoh bounds what the daemon serves, not what it buffers in transit).
+at once with no reply) and ``transport/link/rx/max_message_size`` (the client's ``get`` times out). Measured with
+eclipse-zenoh 1.10.2 on loopback (4 MiB limit, one link): the receive limit drops the first oversized message of a
+link and every later one of 16 or 32 MiB, but lets later ones of 5-8 MiB through, reassembled in full (the daemon's
+peak memory grew by 20 MiB), for the filter to drop; so zenoh buffers about twice the limit per message at most, and
+none of it reaches this process's Python side.
 
 Shutdown on SIGINT/SIGTERM: the token is withdrawn and new requests get an error reply; in-flight steps get
 ``shutdown_grace`` seconds to finish; then compilations are killed, the workers get one second to exit and are

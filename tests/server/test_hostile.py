@@ -169,8 +169,8 @@ def test_oversized_requests_never_reach_the_daemon_and_the_others_play_on(
         served: tuple[Proc, str, FactoredMDP]) -> None:
     """Requests over 4x max_payload_bytes (1 MiB by default) are dropped by zenoh (the daemon's low_pass_filter):
     the client gets no reply, which the daemon would have sent for any request it was handed. The same
-    link carries three of them (zenoh's receive limit alone drops only the first of a link). A request between 1x
-    and 4x reaches the daemon, which refuses it before decoding."""
+    link carries three of them (zenoh's receive limit alone drops the first 8 MiB one of a link, not the next ones).
+    A request between 1x and 4x reaches the daemon, which refuses it before decoding."""
     daemon, endpoint, mdp = served
     raw = RawClient(endpoint)
     try:
