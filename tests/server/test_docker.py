@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 from client.commands.cli import build_parser
-from client.daemon.session import PlannerSession, PlannerUnavailable, discover_planners
+from client.daemon.session import PlannerSession, PlannerUnavailable, discover_planners, peer_identity
 from planner.agents import build_agent
 from planner.simulator import Simulator, run_episode
 from server.config import load_config
@@ -138,6 +138,8 @@ def test_the_configs_parse_with_zenoh() -> None:
 
     cfg, settings = load_config(DOCKER / "planner.json5")
     assert settings.agent == "vbp" and settings.options == {"lookahead": 9} and settings.workers == 2
+    assert settings.identity_from_key                   # a client is the key the router lets it query
+    assert peer_identity(zenoh.Config.from_file(EVALUATOR)) == "evaluator"
     assert cfg.get_json("mode") == '"client"'
     assert cfg.get_json("connect/endpoints") == '["tls/router:7447"]'
     assert cfg.get_json("listen/endpoints") == "[]"
@@ -168,14 +170,14 @@ def test_the_readme_section_names_existing_commands() -> None:
 
 def test_the_compose_topology_on_loopback(site: Path) -> None:
     """The router, two daemons started with the image's command, and four clients, over loopback with the shipped
-    configs: mTLS and access control."""
+    configs: mTLS, access control, and quotas counted by the key the router lets the evaluator query."""
     mdp = boolean_mdp(seed=6, n=6, n_actions=4, horizon=6)
     mdp.save(site / "mdp.npz")
     listen, endpoint = tls_endpoints()
     serve = serve_args(endpoint, site / "mdp.npz")
     with start_router(site, listen, str(DOCKER / "router.json5"), cwd=site):
-        with start_daemon(site, *serve, "--planner-id", "replica-1", name="replica-1", cwd=site), \
-                start_daemon(site, *serve, "--planner-id", "replica-2", name="replica-2", cwd=site):
+        with start_daemon(site, *serve, "--planner-id", "replica-1", name="replica-1", cwd=site) as first, \
+                start_daemon(site, *serve, "--planner-id", "replica-2", name="replica-2", cwd=site) as second:
             replicas = ["replica-1", "replica-2"]
             assert wait_for_planners(endpoint, replicas, timeout=5.0, zenoh_config=EVALUATOR) == replicas
             listing = subprocess.run([sys.executable, "-m", "client", "planners", "--endpoint", endpoint,
@@ -210,6 +212,8 @@ def test_the_compose_topology_on_loopback(site: Path) -> None:
                 for thread in threads:
                     thread.join(120)
                 assert sorted(actions) == [0, 1, 2, 3]
+                opened = first.events("open") + second.events("open")     # counted by the router-checked key
+                assert [e["client"] for e in opened] == ["evaluator"] * 4
             finally:
                 for s in sessions:
                     s.close()
@@ -294,7 +298,8 @@ def test_daemons_come_back_after_a_router_restart(site: Path) -> None:
 def test_access_control_keeps_a_client_from_serving_or_posing_as_a_planner(site: Path, access_control: bool) -> None:
     """Mallory holds a client certificate (she may use the planners). With the shipped router she can neither read
     alice's requests by declaring the planner's queryable, nor pose as a planner with a liveliness token and a
-    status of 0 sessions (which would draw every new session to her). Without access control she can do both."""
+    status of 0 sessions (which would draw every new session to her), nor send under another key than the one her
+    quotas are counted by (rpc/evaluator). Without access control she can do all three."""
     import zenoh
 
     from client.daemon.session import client_config
@@ -319,11 +324,11 @@ def test_access_control_keeps_a_client_from_serving_or_posing_as_a_planner(site:
             start_daemon(site, *serve_args(endpoint, site / "mdp.npz"), "--planner-id", "real", cwd=site), \
             zenoh.open(client_config(endpoint, 10.0, EVALUATOR)) as mallory:
         assert wait_for_planners(endpoint, ["real"], timeout=5.0, zenoh_config=EVALUATOR) == ["real"]
-        spy = mallory.declare_queryable("ippc/planner/real/rpc", eavesdrop)
+        spy = mallory.declare_queryable("ippc/planner/real/rpc/**", eavesdrop)
         fake = mallory.declare_queryable("ippc/planner/evil/rpc", pose)
         token = mallory.liveliness().declare_token("ippc/planner/evil/alive")
         # a round trip on mallory's link: the router has processed her declarations before it answers this
-        list(mallory.get("ippc/planner/real/alive", timeout=5.0))
+        list(mallory.get("ippc/planner/nobody/rpc/evaluator", timeout=5.0))     # (no queryable of hers matches)
         listed = discover_planners(endpoint, timeout=5.0, zenoh_config=EVALUATOR)
         with PlannerSession(endpoint=endpoint, instance=mdp.name, agent=None, planner_id="real", timeout=10,
                             zenoh_config=EVALUATOR) as alice:
@@ -331,8 +336,14 @@ def test_access_control_keeps_a_client_from_serving_or_posing_as_a_planner(site:
             alice.act(0, mdp.init_state, mdp.horizon)
         for entity in (spy, fake, token):
             entity.undeclare()
+        # her quotas are the evaluator's: she cannot send under another key (the router drops it)
+        status = b'{"schema": 2, "type": "status"}'
+        chosen = [[r.ok is not None for r in mallory.get(key, payload=status, timeout=2.0)]
+                  for key in ("ippc/planner/real/rpc", "ippc/planner/real/rpc/someone-else")]
     if access_control:
+        assert not any(ok for oks in chosen for ok in oks)
         assert listed == ["real"] and overheard == []
     else:
+        assert chosen == [[True], [True]]           # the daemon answers (the plain key with an error)
         assert listed == ["evil", "real"]
         assert any(alice.session_id in text and '"token"' in text for text in overheard)   # she has alice's token
