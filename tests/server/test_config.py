@@ -151,3 +151,29 @@ def test_zenoh_drops_oversized_requests_after_the_files_own_limits(tmp_path: Pat
     assert json.loads(cfg.get_json("transport/link/rx/max_message_size")) == 5000000
     assert [(f["id"], f["size_limit"]) for f in json.loads(cfg.get_json("low_pass_filter"))] == [
         ("site", 10), ("ippc-requests", 2**20)]
+
+
+def test_request_keys_name_a_peer_in_one_chunk_without_wildcards() -> None:
+    from server.config import identity_of_key, rpc_key
+
+    assert rpc_key("p1") == "ippc/planner/p1/rpc" and rpc_key("p1", "alice@site") == "ippc/planner/p1/rpc/alice@site"
+    assert identity_of_key("ippc/planner/p1/rpc/alice@site") == "alice@site"
+    assert identity_of_key("ippc/planner/*/rpc/alice") == "alice"          # a query for every planner, as alice
+    for key in ("ippc/planner/p1/rpc", "ippc/planner/p1/rpc/*", "ippc/planner/p1/rpc/**", "ippc/planner/p1/rpc/a$*",
+                "ippc/planner/p1/rpc/a/b", "other/planner/p1/rpc/alice", "ippc/planner/p1/alive/alice"):
+        assert identity_of_key(key) is None, key
+    with pytest.raises(ConfigError, match="client identity"):
+        rpc_key("p1", "a/b")
+
+
+def test_a_client_names_its_identity_from_its_zenoh_config(tmp_path: Path) -> None:
+    import zenoh
+
+    from client.daemon.session import peer_identity
+
+    assert peer_identity(zenoh.Config()) is None
+    user = '{transport: {auth: {usrpwd: {user: "alice", password: "pw"}}}'
+    assert peer_identity(zenoh.Config.from_json5(user + "}")) == "alice"
+    assert peer_identity(zenoh.Config.from_json5(user + ', plugins: {ippc: {identity: "lab-1"}}}')) == "lab-1"
+    with pytest.raises(ConfigError, match="plugins/ippc/identity"):
+        peer_identity(zenoh.Config.from_json5('{plugins: {ippc: {identity: "a b"}}}'))
