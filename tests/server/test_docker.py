@@ -23,6 +23,7 @@ from client.commands.cli import build_parser
 from client.daemon.session import PlannerSession, PlannerUnavailable, discover_planners, peer_identity
 from planner.agents import build_agent
 from planner.simulator import Simulator, run_episode
+from server import protocol as P
 from server.config import load_config
 from server.daemon import RX_LIMIT_FACTOR
 from tests.server.helpers import ROOT, boolean_mdp, free_port, start_daemon, start_router, wait_for_planners
@@ -347,3 +348,34 @@ def test_access_control_keeps_a_client_from_serving_or_posing_as_a_planner(site:
         assert chosen == [[True], [True]]           # the daemon answers (the plain key with an error)
         assert listed == ["evil", "real"]
         assert any(alice.session_id in text and '"token"' in text for text in overheard)   # she has alice's token
+
+
+def test_the_router_drops_oversized_requests_before_any_daemon(site: Path) -> None:
+    """The shipped router drops requests over 4 MiB on the way in (low_pass_filter): a daemon that would take 8 MiB
+    (max_payload_bytes 16 MiB here, so that only the router can be what drops them) never sees them, and serves on."""
+    import zenoh
+
+    from client.daemon.session import client_config
+
+    mdp = boolean_mdp(seed=3, n=4, n_actions=3, horizon=4)
+    mdp.save(site / "mdp.npz")
+    text = (DOCKER / "planner.json5").read_text()
+    assert "shutdown_grace: 10," in text
+    (site / "planner.json5").write_text(text.replace("shutdown_grace: 10,", "shutdown_grace: 10, "
+                                                                             "max_payload_bytes: 16777216,"))
+    listen, endpoint = tls_endpoints()
+    serve = serve_args(endpoint, site / "mdp.npz")
+    serve[1] = str(site / "planner.json5")
+    with start_router(site, listen, str(DOCKER / "router.json5"), cwd=site), \
+            start_daemon(site, *serve, "--planner-id", "big", cwd=site) as daemon, \
+            zenoh.open(client_config(endpoint, 10.0, EVALUATOR)) as evaluator:
+        assert wait_for_planners(endpoint, ["big"], timeout=5.0, zenoh_config=EVALUATOR) == ["big"]
+        huge = b"{" + b" " * (8 * 2**20) + b"}"
+        for _ in range(2):        # the first of the link is dropped by the receive limit, the next by the filter
+            assert all(r.ok is None for r in evaluator.get("ippc/planner/big/rpc/evaluator", payload=huge,
+                                                           timeout=5.0))
+        replies = list(evaluator.get("ippc/planner/big/rpc/evaluator", payload=b"{" + b" " * 2**21 + b"}",
+                                     timeout=10.0))           # 2 MiB: through the router, decoded by the daemon
+        assert len(replies) == 1 and replies[0].ok is not None
+        assert isinstance(P.decode_reply(replies[0].ok.payload.to_bytes()), P.ErrorReply)
+        assert not any("exceeds the limit" in e.get("message", "") for e in daemon.log_events())
