@@ -1,7 +1,8 @@
 """The planner daemon's Zenoh shell: one queryable, one liveliness token, a thread pool, signal handling.
 
-Keys (``<id>`` is the planner id): requests go to ``ippc/planner/<id>/rpc`` (a ``get`` whose payload is one
-``server.protocol`` request; the reply is one encoded reply), and ``ippc/planner/<id>/alive`` is the daemon's
+Keys (``<id>`` is the planner id): requests go to ``ippc/planner/<id>/rpc`` or ``ippc/planner/<id>/rpc/<peer>`` (a
+``get`` whose payload is one ``server.protocol`` request; the reply is one encoded reply; ``<peer>`` is the client's
+identity with ``identity_from_key``, ignored otherwise), and ``ippc/planner/<id>/alive`` is the daemon's
 liveliness token. Queries arrive on a FIFO channel, a loop thread hands each to a pool of request threads, and the
 threads block on the worker and compiler processes (planning and compiling never run on Zenoh's threads nor in this
 process). A request thread decodes the request; an ``open`` (which may wait for a compilation and for a worker to
@@ -9,11 +10,15 @@ build an agent) goes on to a pool of its own (``OPEN_THREADS``), so that however
 and closes of open sessions never queue behind them. Request threads are daemon threads: the interpreter never waits
 for one at exit.
 
-Payload sizes: zenoh hands a query over only once its payload is complete, so the earliest check is on the
-delivered ``ZBytes``, before it is copied or decoded (``max_payload_bytes``). Zenoh's own receive limit
-(``transport/link/rx/max_message_size``) is set to ``RX_LIMIT_FACTOR`` times that, as a backstop against absurd
-payloads; it does not give the client an error (the query just times out) and, measured with eclipse-zenoh 1.10.2
-on loopback, it drops only the first oversized message of a link, so it is no substitute for the check here.
+Payload sizes: zenoh hands a query over only once its payload is complete; the daemon checks the delivered ``ZBytes``
+before it is copied or decoded (``max_payload_bytes``, an error reply). Above ``RX_LIMIT_FACTOR`` times that, zenoh
+itself drops the request before it reaches this process's Python side (``limit_message_sizes``): an ingress
+``low_pass_filter`` on queries under ``ippc/planner/**`` (every oversized query is dropped, the client's ``get`` ends
+at once with no reply) and ``transport/link/rx/max_message_size`` (the client's ``get`` times out). Measured with
+eclipse-zenoh 1.10.2 on loopback (4 MiB limit, one link): the receive limit drops the first oversized message of a
+link and every later one of 16 or 32 MiB, but lets later ones of 5-8 MiB through, reassembled in full (the daemon's
+peak memory grew by 20 MiB), for the filter to drop; so zenoh buffers about twice the limit per message at most, and
+none of it reaches this process's Python side.
 
 Shutdown on SIGINT/SIGTERM: the token is withdrawn and new requests get an error reply; in-flight steps get
 ``shutdown_grace`` seconds to finish; then compilations are killed, the workers get one second to exit and are
@@ -23,6 +28,7 @@ whatever its requests were doing, and no child process outlives it.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import queue
@@ -34,7 +40,7 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from server import protocol as P
-from server.config import ConfigError, DaemonSettings, key_of, zenoh_message
+from server.config import KEY_PREFIX, ConfigError, DaemonSettings, identity_of_key, key_of, zenoh_message
 from server.core import JsonLog, PlannerCore
 from server.pool import WorkerPool
 
@@ -66,7 +72,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     except OSError as exc:
         raise ConfigError(f"cannot open the log file {settings.log_file}: {exc.strerror}") from None
     log = JsonLog(log_file or log_stream or sys.stderr)
-    limit_receive_size(zenoh_config, settings.max_payload_bytes)
+    limit_message_sizes(zenoh_config, settings.max_payload_bytes)
     pool = WorkerPool(settings.workers, settings.agents)        # spawn before zenoh.open, as the notes advise
     requests = RequestThreads(max(8, 4 * settings.workers + 16))
     opens = RequestThreads(OPEN_THREADS, "ippc-open")
@@ -79,7 +85,7 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
         except zenoh.ZError as exc:
             raise ConfigError(f"cannot start the daemon's zenoh session: {zenoh_message(exc)}") from None
         with session:
-            queryable = session.declare_queryable(key_of(settings.planner_id, "rpc"),
+            queryable = session.declare_queryable(key_of(settings.planner_id, "rpc/**"),   # rpc and rpc/<peer>
                                                   zenoh.handlers.FifoChannel(_QUEUE))
             token = session.liveliness().declare_token(key_of(settings.planner_id, "alive"))
             loop = threading.Thread(target=_query_loop, args=(queryable, requests, opens, core), daemon=True,
@@ -118,13 +124,19 @@ def serve(settings: DaemonSettings, zenoh_config: Any, *, log_stream: TextIO | N
     return 0
 
 
-def limit_receive_size(zenoh_config: Any, max_payload_bytes: int) -> None:
-    """Set zenoh's receive limit to ``RX_LIMIT_FACTOR * max_payload_bytes`` (at least 1 MiB), unless the config
-    file sets one (a backstop only: see the module docstring)."""
+def limit_message_sizes(zenoh_config: Any, max_payload_bytes: int) -> None:
+    """Let zenoh drop requests over ``RX_LIMIT_FACTOR * max_payload_bytes`` (at least 1 MiB) before they reach the
+    daemon: the receive limit, unless the config file sets one, and an ingress ``low_pass_filter`` on queries under
+    ``ippc/planner/**``, after the config file's own filters (see the module docstring)."""
+    limit = max(_MiB, RX_LIMIT_FACTOR * max_payload_bytes)
     key = "transport/link/rx/max_message_size"
     default = json.loads(type(zenoh_config)().get_json(key))
     if json.loads(zenoh_config.get_json(key)) == default:
-        zenoh_config.insert_json5(key, str(max(_MiB, RX_LIMIT_FACTOR * max_payload_bytes)))
+        zenoh_config.insert_json5(key, str(limit))
+    filters = json.loads(zenoh_config.get_json("low_pass_filter")) or []
+    filters.append({"id": "ippc-requests", "flows": ["ingress"], "messages": ["query"],
+                    "key_exprs": [f"{KEY_PREFIX}/**"], "size_limit": limit})
+    zenoh_config.insert_json5("low_pass_filter", json.dumps(filters))
 
 
 class RequestThreads:
@@ -169,10 +181,18 @@ def _answer(query: Any, core: PlannerCore, opens: RequestThreads) -> None:
         _reply(query, core, core.refuse(f"payload of {size} bytes exceeds the limit of "
                                         f"{core.settings.max_payload_bytes} bytes (max_payload_bytes)"))
         return
+    identity = identity_of_key(str(query.key_expr))
+    if core.settings.identity_from_key and identity is None:
+        _reply(query, core, core.refuse(f"this daemon counts clients by their key: send requests to "
+                                        f"{key_of(core.settings.planner_id, 'rpc')}/<your user name> "
+                                        "(setting identity_from_key)", "key", reason="request"))
+        return
     request = core.decode(query.payload.to_bytes() if query.payload is not None else b"")
     if isinstance(request, bytes):
         _reply(query, core, request)
     elif isinstance(request, P.OpenRequest):
+        if core.settings.identity_from_key:         # the key access control let it query, not the name it chose
+            request = dataclasses.replace(request, client=identity)
         opens.put(functools.partial(_serve_open, query, core, request))
     else:
         _reply(query, core, core.serve(request))
