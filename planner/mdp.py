@@ -19,6 +19,15 @@ Conventions (see the design guide):
 * A ``RewardTerm`` holds a table of shape ``tuple(cardinality[p] for p in parents) + (n_classes,)``, also indexed
   by ``action_class``. ``R(s, a) = sum of every term``; an action-independent term has one class.
 * ``init_state``: integer array ``(n,)``.
+* ``intermediates``: variables of the *same* time slice computed from (s_t, a_t) before s_{t+1} is sampled.
+  Intermediate ``j`` is variable ``n + j`` (named ``intermediate_names[j]``); its ``Transition`` has the shape of a
+  CPT (parents' cardinalities, action classes, its own cardinality ``table.shape[-1]``) and its parents are state
+  variables (``< n``) and earlier intermediates (``n .. n + j - 1``), so index order is a topological order.
+  Transitions and reward terms may name parents ``>= n`` (legality factors may not). ``intermediate_kinds[j]`` is
+  ``"decomposition"`` (a piece of a CPF the compiler split; its rows are one-hot, checked by ``validate``) or
+  ``"interm"`` (an RDDL interm-fluent; may be stochastic). ``extended_cardinality`` is ``(n + m,)``, and
+  ``evaluate_intermediates`` computes the extended state ``(n + m,)`` of one (s, a). Without intermediates the MDP
+  and its file are exactly those of earlier versions.
 * ``Invariant``: a group of boolean variables of which exactly one (``kind == "exactly_one"``) or at most one
   (``kind == "at_most_one"``) is true in every reachable state.
 
@@ -49,8 +58,12 @@ VALUE_NAMES_VERSION = 2
 # A file with legality factors (state-dependent preconditions) is version 3, whatever its value names; files without
 # them keep version 1 or 2 byte for byte.
 LEGALITY_VERSION = 3
-READABLE_VERSIONS = (FORMAT_VERSION, VALUE_NAMES_VERSION, LEGALITY_VERSION)
+# A file with intermediate variables is version 4, whatever else it holds; files without them keep versions 1-3 byte for
+# byte.
+INTERMEDIATES_VERSION = 4
+READABLE_VERSIONS = (FORMAT_VERSION, VALUE_NAMES_VERSION, LEGALITY_VERSION, INTERMEDIATES_VERSION)
 INVARIANT_KINDS = ("exactly_one", "at_most_one")
+INTERMEDIATE_KINDS = ("decomposition", "interm")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _PROB_TOL = 1e-9
 
@@ -187,6 +200,9 @@ class FactoredMDP:
     metadata: dict[str, str] = field(default_factory=dict)
     value_names: tuple[tuple[str, ...], ...] = ()
     legality: tuple[Legality, ...] = ()
+    intermediates: tuple[Transition, ...] = ()
+    intermediate_names: tuple[str, ...] = ()
+    intermediate_kinds: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "state_names", tuple(self.state_names))
@@ -207,6 +223,10 @@ class FactoredMDP:
         object.__setattr__(self, "metadata", dict(sorted(self.metadata.items())))
         names = tuple(tuple(str(v) for v in values) for values in self.value_names)
         object.__setattr__(self, "value_names", names if any(names) else ())
+        object.__setattr__(self, "intermediates", tuple(self.intermediates))
+        object.__setattr__(self, "intermediate_names", tuple(str(x) for x in self.intermediate_names))
+        kinds = tuple(str(k) for k in self.intermediate_kinds) or ("decomposition",) * len(self.intermediates)
+        object.__setattr__(self, "intermediate_kinds", kinds)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -218,6 +238,18 @@ class FactoredMDP:
     def n_actions(self) -> int:
         """Number of legal flat joint actions (N_a)."""
         return int(self.actions.shape[0])
+
+    @property
+    def n_intermediates(self) -> int:
+        """Number of intermediate variables (m); intermediate ``j`` is variable ``n + j``."""
+        return len(self.intermediates)
+
+    @cached_property
+    def extended_cardinality(self) -> np.ndarray:
+        """The cardinalities of the state variables and then the intermediates: ``(n + m,)`` int."""
+        out = np.concatenate([self.cardinality, [int(t.table.shape[-1]) for t in self.intermediates]]).astype(np.int64)
+        out.setflags(write=False)
+        return out
 
     @property
     def max_parents(self) -> int:
@@ -291,22 +323,65 @@ class FactoredMDP:
         """Every transition table stacked for one-gather lookups (built on first use)."""
         from planner.dynamics import StackedTables
 
-        return StackedTables.build(self.transitions, self.n_states, self.n_actions, self.cardinality, True)
+        return StackedTables.build(self.transitions, self.n_states + self.n_intermediates, self.n_actions,
+                                   self.extended_cardinality, True)
+
+    @cached_property
+    def stacked_intermediates(self) -> StackedTables:
+        """Every intermediate's table stacked like ``stacked_transitions`` (parents index the extended state)."""
+        from planner.dynamics import StackedTables
+
+        return StackedTables.build(self.intermediates, self.n_states + self.n_intermediates, self.n_actions,
+                                   self.extended_cardinality, True)
+
+    def evaluate_intermediates(self, state: np.ndarray, action: int, uniforms: np.ndarray | None = None) -> np.ndarray:
+        """The extended state ``(n + m,)`` of ``state`` (n,) under flat ``action``: the state, then every
+        intermediate in index order. A deterministic row gives its value; a stochastic one takes the value ``v``
+        with ``cdf[v-1] <= uniforms[j] < cdf[v]`` (``uniforms`` (m,) in [0, 1), required when a row is stochastic)."""
+        n, m = self.n_states, self.n_intermediates
+        extended = np.zeros(n + m + 1, dtype=np.int64)  # the last slot: the constant 0 that padded parents read
+        extended[:n] = state
+        if not m:
+            return extended[:n]
+        tables = self.stacked_intermediates
+        for j in range(m):
+            row = tables.values[tables.offsets[j] + int(extended[tables.parent_index[j]] @ tables.strides[j])
+                                + tables.class_of[j, int(action)]]
+            top = int(np.argmax(row))
+            if row[top] >= 1.0 - _PROB_TOL:
+                extended[n + j] = top
+            elif uniforms is None:
+                raise MDPError(f"intermediate {self.intermediate_names[j]} of {self.name} is stochastic here; "
+                               "its value needs a uniform")
+            else:
+                card = int(self.extended_cardinality[n + j])
+                extended[n + j] = min(int((uniforms[j] >= np.cumsum(row)).sum()), card - 1)
+        return extended[:-1]
 
     @cached_property
     def stacked_rewards(self) -> StackedTables:
         """Every reward table stacked for one-gather lookups (built on first use)."""
         from planner.dynamics import StackedTables
 
-        return StackedTables.build(self.rewards, self.n_states, self.n_actions, self.cardinality, False)
+        return StackedTables.build(self.rewards, self.n_states + self.n_intermediates, self.n_actions,
+                                   self.extended_cardinality, False)
 
     def reward(self, state: np.ndarray, action: int) -> float:
         """R(s, a): the sum of the reward terms on the current state (n,) and flat action."""
-        return float(self.stacked_rewards.lookup(np.asarray(state), int(action)).sum())
+        return float(self.stacked_rewards.lookup(self._extended(state, action), int(action)).sum())
 
     def next_distributions(self, state: np.ndarray, action: int) -> np.ndarray:
-        """``P(x'_i = v | state, action)`` for every variable: shape (n, max cardinality), zero-padded."""
-        return self.stacked_transitions.lookup(np.asarray(state), int(action))
+        """``P(x'_i = v | state, action)`` for every variable: shape (n, max cardinality), zero-padded. ``state`` is
+        (n,), or the extended state (n + m,) of ``evaluate_intermediates`` (needed when an intermediate is
+        stochastic)."""
+        return self.stacked_transitions.lookup(self._extended(state, action), int(action))
+
+    def _extended(self, state: np.ndarray, action: int) -> np.ndarray:
+        """``state`` (n,) or (n + m,) as the extended state (n + m,) of (state, action)."""
+        state = np.asarray(state)
+        if not self.intermediates or state.shape[0] == self.n_states + self.n_intermediates:
+            return state
+        return self.evaluate_intermediates(state, action)
 
     # ------------------------------------------------------------- validation
     def validate(self) -> FactoredMDP:
@@ -337,9 +412,11 @@ class FactoredMDP:
                 names and len(names) != int(card)
                 for names, card in zip(self.value_names, self.cardinality, strict=True))):
             problems.append("value_names must have one tuple per state variable, () or one name per value")
+        problems += self._check_intermediates(n_a)
+        n_all = n + self.n_intermediates
         for i, tr in enumerate(self.transitions):
             problems += self._check_table(f"transition of {self.state_names[i]}", tr.parents, tr.action_class,
-                                          tr.table.shape[:-1], n_a)
+                                          tr.table.shape[:-1], n_a, n_all)
             if tr.table.shape[-1:] != (int(self.cardinality[i]),):
                 problems.append(f"transition of {self.state_names[i]}: last axis must be its cardinality")
             if np.any(tr.table < -_PROB_TOL) or np.any(tr.table > 1 + _PROB_TOL) or not np.all(np.isfinite(tr.table)):
@@ -347,7 +424,8 @@ class FactoredMDP:
             elif not np.allclose(tr.table.sum(axis=-1), 1.0, atol=1e-9):
                 problems.append(f"transition of {self.state_names[i]}: probabilities do not sum to 1")
         for r, term in enumerate(self.rewards):
-            problems += self._check_table(f"reward term {r}", term.parents, term.action_class, term.table.shape, n_a)
+            problems += self._check_table(f"reward term {r}", term.parents, term.action_class, term.table.shape, n_a,
+                                          n_all)
             if not np.all(np.isfinite(term.table)):
                 problems.append(f"reward term {r}: non-finite values")
         for inv in self.invariants:
@@ -362,12 +440,41 @@ class FactoredMDP:
             raise MDPError(f"invalid FactoredMDP {self.name!r}: " + "; ".join(problems))
         return self
 
-    def _check_table(self, what: str, parents: tuple[int, ...], action_class: np.ndarray,
-                     shape: tuple[int, ...], n_a: int) -> list[str]:
+    def _check_intermediates(self, n_a: int) -> list[str]:
+        """The problems of the intermediates: names, kinds, parents earlier in index order, distributions."""
+        n, m = self.n_states, self.n_intermediates
         problems = []
-        if any(not 0 <= p < self.n_states for p in parents) or len(set(parents)) != len(parents):
-            return [f"{what}: parents must be distinct state indices"]
-        expected = tuple(int(self.cardinality[p]) for p in parents)
+        if len(self.intermediate_names) != m or len(self.intermediate_kinds) != m:
+            return [f"{m} intermediates need {m} names and kinds"]
+        if len(set(self.intermediate_names) | set(self.state_names)) != n + m:
+            problems.append("intermediate names are not unique among the variables")
+        for j, (tr, name, kind) in enumerate(zip(self.intermediates, self.intermediate_names, self.intermediate_kinds,
+                                                 strict=True)):
+            what = f"intermediate {name}"
+            if kind not in INTERMEDIATE_KINDS:
+                problems.append(f"{what}: kind {kind!r} is not one of {INTERMEDIATE_KINDS}")
+            if tr.table.shape[-1] < 2:
+                problems.append(f"{what}: cardinality must be >= 2")
+            problems += self._check_table(what, tr.parents, tr.action_class, tr.table.shape[:-1], n_a, n + j)
+            if np.any(tr.table < -_PROB_TOL) or np.any(tr.table > 1 + _PROB_TOL) or not np.all(np.isfinite(tr.table)):
+                problems.append(f"{what}: probabilities outside [0, 1]")
+            elif not np.allclose(tr.table.sum(axis=-1), 1.0, atol=1e-9):
+                problems.append(f"{what}: probabilities do not sum to 1")
+            elif kind == "decomposition" and not np.all(tr.table.max(axis=-1) >= 1.0 - _PROB_TOL):
+                problems.append(f"{what}: a decomposition intermediate must be deterministic (one-hot rows)")
+        return problems
+
+    def _check_table(self, what: str, parents: tuple[int, ...], action_class: np.ndarray,
+                     shape: tuple[int, ...], n_a: int, n_parents: int | None = None) -> list[str]:
+        """The problems of one table whose parents must be distinct variables below ``n_parents`` (default: the
+        state variables)."""
+        problems = []
+        limit = self.n_states if n_parents is None else n_parents
+        if any(not 0 <= p < limit for p in parents) or len(set(parents)) != len(parents):
+            kind = "state indices" if limit == self.n_states else f"variable indices below {limit}"
+            return [f"{what}: parents must be distinct {kind}"]
+        cards = self.extended_cardinality if limit > self.n_states else self.cardinality
+        expected = tuple(int(cards[p]) for p in parents)
         if tuple(shape[:-1]) != expected:
             problems.append(f"{what}: parent axes {tuple(shape[:-1])} do not match cardinalities {expected}")
         if action_class.shape != (n_a,):
@@ -394,13 +501,18 @@ class FactoredMDP:
             arrays[f"r{r}_parents"] = np.asarray(term.parents, dtype=np.int64)
             arrays[f"r{r}_class"] = np.asarray(term.action_class)
             arrays[f"r{r}_table"] = np.asarray(term.table)
+        for j, tr in enumerate(self.intermediates):
+            arrays[f"y{j}_parents"] = np.asarray(tr.parents, dtype=np.int64)
+            arrays[f"y{j}_class"] = np.asarray(tr.action_class)
+            arrays[f"y{j}_table"] = np.asarray(tr.table)
         for j, factor in enumerate(self.legality):
             arrays[f"l{j}_parents"] = np.asarray(factor.parents, dtype=np.int64)
             arrays[f"l{j}_class"] = np.asarray(factor.action_class)
             arrays[f"l{j}_table"] = np.asarray(factor.table)
         version = VALUE_NAMES_VERSION if self.value_names else FORMAT_VERSION
+        version = LEGALITY_VERSION if self.legality else version
         header: dict[str, object] = {
-            "format_version": LEGALITY_VERSION if self.legality else version,
+            "format_version": INTERMEDIATES_VERSION if self.intermediates else version,
             "name": self.name,
             "domain": self.domain,
             "state_names": list(self.state_names),
@@ -417,6 +529,9 @@ class FactoredMDP:
             header["value_names"] = [list(names) for names in self.value_names]
         if self.legality:
             header["legality_labels"] = [factor.label for factor in self.legality]
+        if self.intermediates:
+            header["intermediate_names"] = list(self.intermediate_names)
+            header["intermediate_kinds"] = list(self.intermediate_kinds)
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             zf.writestr(zipfile.ZipInfo("header.json", _ZIP_DATE),
                         json.dumps(header, sort_keys=True).encode(), compress_type=zipfile.ZIP_DEFLATED)
@@ -448,6 +563,8 @@ class FactoredMDP:
                                    header["reward_labels"][r]) for r in range(header["n_rewards"]))
         legality = tuple(Legality(tuple(arrays[f"l{j}_parents"]), arrays[f"l{j}_class"], arrays[f"l{j}_table"], label)
                          for j, label in enumerate(header.get("legality_labels", ())))
+        intermediates = tuple(Transition(tuple(arrays[f"y{j}_parents"]), arrays[f"y{j}_class"], arrays[f"y{j}_table"])
+                              for j in range(len(header.get("intermediate_names", ()))))
         return cls(
             name=header["name"], domain=header["domain"], state_names=tuple(header["state_names"]),
             cardinality=arrays["cardinality"], action_fluents=tuple(header["action_fluents"]),
@@ -456,4 +573,6 @@ class FactoredMDP:
             invariants=tuple(Invariant(kind, tuple(members)) for kind, members in header["invariants"]),
             max_nondef_actions=header["max_nondef_actions"], metadata=header["metadata"],
             value_names=tuple(tuple(names) for names in header.get("value_names", ())), legality=legality,
+            intermediates=intermediates, intermediate_names=tuple(header.get("intermediate_names", ())),
+            intermediate_kinds=tuple(header.get("intermediate_kinds", ())),
         ).validate()
