@@ -5,7 +5,9 @@ pre-transition state and the action; the return is the sum of the rewards (disco
 variables are sampled independently given ``(s_t, a_t)`` by inverse CDF from one uniform ``u[t, i]`` per variable,
 whatever its cardinality (a k-valued variable takes the value v with ``cdf[v-1] <= u < cdf[v]``; a boolean is the case
 k = 2, true when ``u >= P(false)``); the uniforms depend only on ``(seed, t, i)``, never on the actions, so every agent
-faces the same randomness.
+faces the same randomness. Intermediate variables (``FactoredMDP.intermediates``) are evaluated on ``(s_t, a_t)`` in
+index order first; a stochastic one draws from its own stream, uniform ``(seed, t, n + j)``, so the state's uniforms
+(and every episode of an MDP without intermediates) are those of an MDP without them.
 """
 
 from __future__ import annotations
@@ -48,6 +50,16 @@ class Simulator:
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(t)]))
         return rng.random(self.mdp.n_states)
 
+    def intermediate_uniforms(self, t: int) -> np.ndarray:
+        """The uniforms of the intermediates at step ``t``: shape ``(m,)``, entry j from the stream
+        ``(seed, t, n + j)`` (drawn only for the intermediates that are stochastic somewhere)."""
+        mdp = self.mdp
+        out = np.zeros(mdp.n_intermediates)
+        for j, kind in enumerate(mdp.intermediate_kinds):
+            if kind != "decomposition":
+                out[j] = np.random.default_rng(np.random.SeedSequence([self.seed, int(t), mdp.n_states + j])).random()
+        return out
+
     def step(self, state: np.ndarray, action_index: int, t: int) -> tuple[np.ndarray, float]:
         """Apply flat action ``action_index`` at step ``t``: returns ``(next_state (n,), R(state, action))``.
 
@@ -60,9 +72,11 @@ class Simulator:
         action = mdp.check_action(action_index, state)
         if not 0 <= int(t) < mdp.horizon:
             raise UsageError(f"step {t} is outside the horizon 0..{mdp.horizon - 1} of {mdp.name}")
-        reward = mdp.reward(state, action)
+        extended = mdp.evaluate_intermediates(state, action, self.intermediate_uniforms(t)) if mdp.intermediates \
+            else state
+        reward = mdp.reward(extended, action)
         u = self.uniforms(t)
-        cdf = np.cumsum(mdp.next_distributions(state, action), axis=1)
+        cdf = np.cumsum(mdp.next_distributions(extended, action), axis=1)
         nxt = np.minimum((u[:, None] >= cdf).sum(axis=1), mdp.cardinality - 1)
         return nxt.astype(np.int64), reward
 
