@@ -251,6 +251,18 @@ class FactoredMDP:
         out.setflags(write=False)
         return out
 
+    def state_ancestors(self, parents: tuple[int, ...]) -> tuple[int, ...]:
+        """The state variables that ``parents`` (indices of the extended state) read, directly or through
+        intermediates: sorted, each ``< n``."""
+        n, found, stack = self.n_states, set(), list(parents)
+        while stack:
+            p = stack.pop()
+            if p < n:
+                found.add(p)
+            else:
+                stack.extend(self.intermediates[p - n].parents)
+        return tuple(sorted(found))
+
     @property
     def max_parents(self) -> int:
         return max((len(t.parents) for t in self.transitions), default=0)

@@ -7,6 +7,10 @@ terms (``planner.rddl.rewards``), each tabulated the same way; with ``CompileLim
 together are checked before each table is built. The parent counts are kept in the metadata:
 ``max_parents_syntactic`` (what the CPFs mention before folding), ``max_parents_folded`` (after folding non-fluents)
 and ``max_parents`` (after pruning).
+
+A CPF or reward term whose table would be larger than the per-table limit (``MAX_TABLE_ENTRIES``, or the
+``max_table_entries`` of ``compile_mdp``) is first split into deterministic intermediate variables
+(``planner.rddl.decompose``); every other table is built exactly as without that step.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import numpy as np
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 from planner.rddl import expr as E
 from planner.rddl.actions import legality
+from planner.rddl.decompose import Intermediates, decompose
 from planner.rddl.errors import RDDLError, UnsupportedFeatureError
 from planner.rddl.ground import GroundTask
 from planner.rddl.limits import CompileLimitError, CompileLimits
@@ -63,17 +68,28 @@ class _TableBudget:
 def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str | None = None,
                        budget: _TableBudget | None = None,
                        names: tuple[tuple[str, ...], tuple[str, ...]] | None = None,
-                       cardinality: np.ndarray | None = None, values: tuple[str, ...] = ()) -> tuple[Transition, int]:
+                       cardinality: np.ndarray | None = None, values: tuple[str, ...] = (),
+                       store: Intermediates | None = None,
+                       max_table_entries: int = MAX_TABLE_ENTRIES) -> tuple[Transition, int]:
     """The CPT of one fluent, and its number of parents before pruning; errors name ``source`` (and, with ``names``
     = (state names, action fluent names), the parent values and the action of a bad probability).
 
     ``cardinality``: ``(n_state,)`` of every state fluent (None: all boolean); ``values``: the value names of an
-    enum-valued fluent (its CPF is then a distribution over them), ``()`` for a boolean one."""
+    enum-valued fluent (its CPF is then a distribution over them), ``()`` for a boolean one. With ``store``, a CPF
+    whose table would exceed ``max_table_entries`` is first decomposed into intermediates added to ``store``
+    (``cardinality`` is then ``store``'s extended one, and ``names`` must name the intermediates too)."""
     if not _distribution_ok(cpf):
         raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name, source)
     budget = budget or _TableBudget(None, name)
+    n_folded = len(E.fluents(cpf, "state"))
+    if store is not None:
+        cpf = decompose(cpf, actions, f"the CPF of {name}", name, store, budget.tabulate, max_table_entries,
+                        len(values))
+        cardinality = store.extended_cardinality
+        if names is not None:
+            names = (names[0] + tuple(store.names), names[1])
     if values:
-        return _enum_transition(cpf, name, actions, source, budget, names, cardinality, values)
+        return _enum_transition(cpf, name, actions, source, budget, names, cardinality, values)[0], n_folded
     tab = budget.tabulate(cpf, actions, f"the CPF of {name}", value=E.probability_true, cardinality=cardinality)
     p_true = tab.table
     bad = ~np.isfinite(p_true) | (p_true < 0.0) | (p_true > 1.0)
@@ -82,7 +98,7 @@ def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str 
                         f"(range {np.nanmin(p_true):g} .. {np.nanmax(p_true):g}){_first_bad(tab, bad, actions, names)}",
                         source)
     table = np.stack([1.0 - p_true, p_true], axis=-1)
-    return Transition(tab.parents, tab.action_class, table), len(tab.folded_parents)
+    return Transition(tab.parents, tab.action_class, table), n_folded
 
 
 # Discrete probabilities may miss 1 by rounding in the RDDL text (chromatic_dice: 0.166666666 * 2 + 0.166666667 * 4);
@@ -128,9 +144,11 @@ def _first_bad(tab: Tabulated, bad: np.ndarray, actions: np.ndarray,
             "are unreachable, the domain is wrong; this compiler does not yet prove unreachability)")
 
 
-def compile_rewards(task: GroundTask, actions: np.ndarray,
-                    budget: _TableBudget | None = None) -> tuple[RewardTerm, ...]:
-    """The additive reward terms of ``task``, each over its state parents x action classes."""
+def compile_rewards(task: GroundTask, actions: np.ndarray, budget: _TableBudget | None = None,
+                    store: Intermediates | None = None,
+                    max_table_entries: int = MAX_TABLE_ENTRIES) -> tuple[RewardTerm, ...]:
+    """The additive reward terms of ``task``, each over its state parents x action classes (with ``store``, a term
+    whose table would exceed ``max_table_entries`` is decomposed first, as in ``compile_transition``)."""
     cardinality = task.cardinalities
     budget = budget or _TableBudget(None, task.instance)
     if E.is_random(task.reward):
@@ -138,7 +156,12 @@ def compile_rewards(task: GroundTask, actions: np.ndarray,
     terms = []
     for piece in split_reward(task.reward):
         label = E.to_text(piece.expr, task.state_names, task.action_names)
-        tab = budget.tabulate(piece.expr, actions, f"reward term {label[:80]}", cardinality=cardinality)
+        term = piece.expr
+        if store is not None:
+            term = decompose(term, actions, f"reward term {label[:80]}", "reward", store, budget.tabulate,
+                             max_table_entries)
+            cardinality = store.extended_cardinality
+        tab = budget.tabulate(term, actions, f"reward term {label[:80]}", cardinality=cardinality)
         if not np.all(np.isfinite(tab.table)):
             raise RDDLError(f"reward term {label[:80]} of {task.instance} is not finite in some state",
                             task.domain_file)
@@ -146,17 +169,21 @@ def compile_rewards(task: GroundTask, actions: np.ndarray,
     return tuple(terms)
 
 
-def compile_mdp(task: GroundTask, limits: CompileLimits | None = None) -> FactoredMDP:
+def compile_mdp(task: GroundTask, limits: CompileLimits | None = None,
+                max_table_entries: int = MAX_TABLE_ENTRIES) -> FactoredMDP:
     """Compile ``task`` (not modified) into a validated FactoredMDP without invariants; ``CompileLimitError`` when
-    its tables would exceed ``limits.table_entries``."""
+    its tables would exceed ``limits.table_entries``. A table larger than ``max_table_entries`` is decomposed into
+    intermediates (``planner.rddl.decompose``; a lower value than the default only to test the decomposition)."""
     actions, factors = legality(task)
     budget = _TableBudget(limits, task.instance)
     transitions, folded = [], []
     cardinality = task.cardinalities
+    store = Intermediates(len(task.state_names), np.asarray(cardinality, dtype=np.int64))
     for i, (name, cpf) in enumerate(zip(task.state_names, task.cpfs, strict=True)):
         transition, n_folded = compile_transition(cpf, name, actions, task.domain_file, budget,
                                                   (task.state_names, task.action_names), cardinality,
-                                                  task.value_names[i] if task.value_names else ())
+                                                  task.value_names[i] if task.value_names else (), store,
+                                                  max_table_entries)
         transitions.append(transition)
         folded.append(n_folded)
     metadata = {
@@ -168,11 +195,12 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None) -> Factor
     }
     if task.declared_invariants:
         metadata["declared_invariants"] = " ; ".join(task.declared_invariants)
+    rewards = compile_rewards(task, actions, budget, store, max_table_entries)
     return FactoredMDP(
         name=task.instance, domain=task.domain, state_names=task.state_names,
         cardinality=cardinality, action_fluents=task.action_names,
-        actions=actions, transitions=tuple(transitions), rewards=compile_rewards(task, actions, budget),
+        actions=actions, transitions=tuple(transitions), rewards=rewards,
         init_state=np.asarray(task.init_state, dtype=np.int64), horizon=task.horizon, discount=task.discount,
         max_nondef_actions=task.max_nondef_actions, metadata=metadata, value_names=task.value_names,
-        legality=factors,
+        legality=factors, intermediates=tuple(store.transitions), intermediate_names=tuple(store.names),
     ).validate()

@@ -256,6 +256,8 @@ def _covering(mdp: FactoredMDP, members: tuple[int, ...], budget: int) -> bool:
 def _verdict(mdp: FactoredMDP, cand: Candidate, budget: int) -> tuple[str | None, str]:
     """``(kind or None, reason)`` for one candidate."""
     members = cand.members
+    if any(p >= mdp.n_states for m in members for p in mdp.transitions[m].parents):
+        return None, "not proved: a member's CPT reads intermediate variables"
     n_init = int(np.sum(mdp.init_state[list(members)]))
     if n_init > 1:
         return None, f"{n_init} members are true in the initial state"

@@ -51,6 +51,15 @@ def _column_ids(columns: np.ndarray) -> np.ndarray:
     return np.array([ids.setdefault(col.tobytes(), len(ids)) for col in normalized], dtype=np.int64)
 
 
+def grid_entries(expr: E.Expr, actions: np.ndarray, cardinality: np.ndarray | None = None, values: int = 0) -> int:
+    """The entries ``tabulate`` would evaluate for ``expr``: the joint values of its state parents times the distinct
+    restrictions of ``actions`` (N_a, n_af) to the action fluents it reads, times ``max(values, 1)``."""
+    action_vars = E.fluents(expr, "action")
+    n_rows = len(np.unique(actions[:, list(action_vars)], axis=0)) if action_vars else 1
+    cards = [2 if cardinality is None else int(cardinality[p]) for p in E.fluents(expr, "state")]
+    return math.prod(cards) * n_rows * max(values, 1)
+
+
 def tabulate(expr: E.Expr, actions: np.ndarray, what: str,
              value: Callable[[E.Expr, E.Env], np.ndarray] = E.evaluate,
              max_entries: int = MAX_TABLE_ENTRIES, cardinality: np.ndarray | None = None,

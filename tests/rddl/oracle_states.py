@@ -64,11 +64,12 @@ def probe_pairs(mdp: FactoredMDP, n_rollout: int, n_uniform: int,
 
 
 def flip_non_parents(mdp: FactoredMDP, state: np.ndarray, var: int, rng: np.random.Generator) -> np.ndarray:
-    """``state`` with each variable that is not a parent of ``var`` changed with probability 1/2.
+    """``state`` with each variable that is not a parent of ``var`` (directly or through intermediates) changed with
+    probability 1/2.
 
     Invariant groups that contain a parent keep their original values; the others are re-drawn to hold.
     """
-    parents = set(mdp.transitions[var].parents)
+    parents = set(mdp.state_ancestors(mdp.transitions[var].parents))
     out = state.copy()
     free = np.array([j for j in range(mdp.n_states) if j not in parents], dtype=np.int64)
     change = free[rng.random(len(free)) < 0.5]

@@ -29,8 +29,11 @@ REWARD_RTOL, REWARD_ATOL = 1e-12, 1e-9
 
 
 def our_p_true(mdp: FactoredMDP, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """``P(x'_i = true | s, a)`` for every pair and variable: ``(P, n)`` from the compiled tables."""
+    """``P(x'_i = true | s, a)`` for every pair and variable: ``(P, n)`` from the compiled tables (their parents
+    indexing the states extended by the deterministic intermediates of each pair)."""
     out = np.empty(states.shape, dtype=float)
+    if mdp.intermediates:
+        states = np.array([mdp.evaluate_intermediates(s, int(a)) for s, a in zip(states, actions, strict=True)])
     for i, tr in enumerate(mdp.transitions):
         index = tuple(states[:, p] for p in tr.parents) + (tr.action_class[actions],)
         out[:, i] = tr.table[index][..., 1]

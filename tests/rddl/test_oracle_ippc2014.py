@@ -2,9 +2,10 @@
 domain of the optional ``rddlrepository`` package: names, initial state and header; next-state frequencies within
 binomial tolerance, rewards exact; non-parents ignored; legality agrees with pyRDDLGym's action preconditions.
 
-What cannot be checked is named, not skipped silently: triangle_tireworld 5 does not compile yet (``hasspare`` reads
-57 state fluents: the intermediate-variable decomposition of issue 13), and pyRDDLGym 2.7's grounder cannot ground
-tamarisk (a free parameter outside a pvariable), so the batched oracle has no model of it.
+triangle_tireworld 3-10 compile only with intermediate variables (``hasspare``'s CPF, an OR over every location,
+is decomposed, ``planner.rddl.decompose``): pyRDDLGym sees the original CPF, we the chain, and their transitions are
+checked on every one of them. What cannot be checked is named, not skipped silently: pyRDDLGym 2.7's grounder cannot
+ground tamarisk (a free parameter outside a pvariable), so the batched oracle has no model of it.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ pytestmark = [pytest.mark.skipif(not repository.available(), reason="the optiona
 DOMAINS = ("academic_advising", "crossing_traffic", "elevators", "skill_teaching", "tamarisk", "traffic",
            "triangle_tireworld", "wildfire")
 NAMES = [f"ippc2014/{domain}:{k}" for domain in DOMAINS for k in (1, 5)]
-DOES_NOT_COMPILE = {"ippc2014/triangle_tireworld:5": "the CPF of hasspare reads 57 state fluents"}
+DOES_NOT_COMPILE: dict[str, str] = {}
+DECOMPOSED = [f"ippc2014/triangle_tireworld:{k}" for k in range(3, 11)]
 NO_ORACLE = {"ippc2014/tamarisk": "pyRDDLGym 2.7's grounder cannot ground tamarisk's free parameters"}
 # pyRDDLGym 2.7 ignores state-action-constraints (it warns so): where a domain has some, its legality is checked
 # from our side only (elevators: at most one action fluent per elevator, as in test_oracle)
@@ -80,3 +82,12 @@ def test_transitions_and_rewards(name: str) -> None:
 def test_transitions_ignore_non_parents(name: str) -> None:
     check_non_parents(compiled(checked(name)), oracle(name), DEFAULT["n_flip_pairs"], DEFAULT["n_flip_vars"],
                       DEFAULT["flip_samples"], seed=2)
+
+
+@pytest.mark.parametrize("name", DECOMPOSED)
+def test_decomposed_transitions_and_rewards(name: str) -> None:
+    """triangle_tireworld 3-10: compiled with intermediates, checked against pyRDDLGym on the original CPFs."""
+    mdp = compiled(name)
+    assert mdp.n_intermediates > 0 and any(p >= mdp.n_states for tr in mdp.transitions for p in tr.parents)
+    check_transitions_and_rewards(mdp, oracle(name), DEFAULT["n_rollout"], DEFAULT["n_uniform"], DEFAULT["n_samples"],
+                                  seed=1)
