@@ -378,6 +378,19 @@ class FactoredMDP:
         return StackedTables.build(self.rewards, self.n_states + self.n_intermediates, self.n_actions,
                                    self.extended_cardinality, False)
 
+    def extend_states(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The extended states ``(B, n + m)`` of ``states`` (B, n) under the flat ``actions`` (B,), for deterministic
+        intermediates (``MDPError`` when a row reached is stochastic)."""
+        n, states = self.n_states, np.asarray(states, dtype=np.int64)
+        out = np.zeros((states.shape[0], n + self.n_intermediates), dtype=np.int64)
+        out[:, :n] = states
+        for j, tr in enumerate(self.intermediates):
+            rows = tr.table[tuple(out[:, p] for p in tr.parents) + (tr.action_class[np.asarray(actions)],)]
+            if not np.all(rows.max(axis=-1, initial=0.0) >= 1.0 - _PROB_TOL):
+                raise MDPError(f"intermediate {self.intermediate_names[j]} of {self.name} is stochastic")
+            out[:, n + j] = rows.argmax(axis=-1)
+        return out
+
     def reward(self, state: np.ndarray, action: int) -> float:
         """R(s, a): the sum of the reward terms on the current state (n,) and flat action."""
         return float(self.stacked_rewards.lookup(self._extended(state, action), int(action)).sum())

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics
+from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError, Diagnostics
 from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.marginals import ForwardModel
 from planner.mdp import FactoredMDP
@@ -22,11 +22,14 @@ class ARolloutAgent(Agent):
     """Argmax over first actions of the product-approximation value of "a, then uniformly random"."""
 
     name = "arollout"
+    supports_intermediates = True  # the forward marginals propagate them (no leaf on such an MDP)
     options = (SEED_OPTION, LOOKAHEAD_OPTION, LEAF_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.model = ForwardModel(mdp)
+        if mdp.intermediates and self.config["leaf"] != "none":
+            raise AgentError(f"{self.name}: leaf={self.config['leaf']} does not support intermediate variables")
         self.leaf = leaf_for(self.config["leaf"], mdp)
         self._first = np.eye(mdp.n_actions)
 

@@ -110,8 +110,13 @@ class Agent(ABC):
     name: ClassVar[str]
     options: ClassVar[tuple[Option, ...]] = (SEED_OPTION,)
     presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {}
+    # Whether the planner handles FactoredMDP.intermediates; building one that does not on such an MDP is an error.
+    supports_intermediates: ClassVar[bool] = False
 
     def __init__(self, mdp: FactoredMDP, **options: Any) -> None:
+        if mdp.intermediates and not self.supports_intermediates:
+            raise AgentError(f"agent {self.name} does not support intermediate variables, and {mdp.name} has "
+                             f"{mdp.n_intermediates} (a decomposed CPF or RDDL interm-fluents)")
         self.mdp = mdp
         self.config: dict[str, Any] = resolve_options(type(self), options)
         self.rng = np.random.default_rng(self.config.get("seed", 0))

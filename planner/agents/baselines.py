@@ -12,6 +12,7 @@ class NoopAgent(Agent):
     (``FactoredMDP.default_action``)."""
 
     name = "noop"
+    supports_intermediates = True
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         return Diagnostics(action=self.mdp.default_action(state))
@@ -21,6 +22,7 @@ class RandomAgent(Agent):
     """Plays a legal flat action drawn uniformly by the agent's own generator."""
 
     name = "random"
+    supports_intermediates = True
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         if self.legal_now is None:

@@ -13,6 +13,12 @@ outside the restricted set (an invariant the dynamics do not preserve) is an err
 
 Value tables are computed once per MDP, extended on demand, and shared by every agent and by ``optimal_value`` for
 the same MDP object.
+
+Intermediate variables (deterministic ones: a decomposed CPF) are evaluated for every enumerated state and transition
+signature (the signatures tell the intermediates' action classes apart too); a block whose members read one gets a
+factor over the whole current state (``planner.agents.exact_factors``), which composes to the undecomposed
+P(s' | s, a). A stochastic intermediate (an RDDL interm-fluent) is refused: its draw is shared by the variables that
+read it, which the independent next-state blocks cannot express.
 """
 
 from __future__ import annotations
@@ -48,8 +54,8 @@ class ExactSolver:
 
     def __init__(self, mdp: FactoredMDP, max_states: int = DEFAULT_MAX_STATES, max_entries: int = MAX_ENTRIES) -> None:
         self.space = StateSpace(mdp, max_states)
-        signatures = np.stack([tr.action_class for tr in mdp.transitions], axis=1) if mdp.transitions else \
-            np.zeros((mdp.n_actions, 0), dtype=np.int32)
+        classes = [tr.action_class for tr in (*mdp.transitions, *mdp.intermediates)]
+        signatures = np.stack(classes, axis=1) if classes else np.zeros((mdp.n_actions, 0), dtype=np.int32)
         _, self.representative, signature = np.unique(signatures, axis=0, return_index=True, return_inverse=True)
         self.signature = signature.reshape(-1)
         self.factors = block_factors(mdp, self.space, self.representative)
@@ -138,6 +144,7 @@ class ExactAgent(Agent):
     """Plays argmax_a Q*_k(s, a) from the cached backward-induction tables (k = lookahead truncated to steps left)."""
 
     name = "exact"
+    supports_intermediates = True
     options = (
         SEED_OPTION,
         Option("lookahead", int, 0, "decisions to plan for, truncated to the steps left; 0 = the whole remaining "

@@ -27,7 +27,7 @@ import numpy as np
 
 from planner.agents.base import AgentError
 from planner.agents.exact_space import StateSpace
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, MDPError
 
 # Entries (float64) of the largest intermediate tensor of one contraction: 2^26 entries = 512 MiB (a step holds up
 # to four such buffers).
@@ -71,10 +71,15 @@ def _parent_blocks(space: StateSpace, variables: tuple[int, ...]) -> tuple[int, 
 def block_factors(mdp: FactoredMDP, space: StateSpace, representative: np.ndarray) -> tuple[BlockFactor, ...]:
     """One factor per block of ``space``; ``representative`` (U,) a flat action of each transition signature.
 
-    Raises ``AgentError`` when the dynamics put probability outside the values a block allows (an invariant that
-    the dynamics do not preserve)."""
+    A block whose members read intermediates gets a factor over every block of the current state, its classes the
+    signatures themselves. Raises ``AgentError`` when the dynamics put probability outside the values a block allows
+    (an invariant that the dynamics do not preserve) or an intermediate is stochastic."""
     factors = []
+    extended = _extended_states(mdp, space, representative) if mdp.intermediates else None
     for b, block in enumerate(space.blocks):
+        if extended is not None and any(p >= mdp.n_states for i in block.members for p in mdp.transitions[i].parents):
+            factors.append(_whole_state_factor(mdp, space, b, representative, extended))
+            continue
         member_classes = np.stack([mdp.transitions[i].action_class[representative] for i in block.members], axis=1)
         _, first, classes = np.unique(member_classes, axis=0, return_index=True, return_inverse=True)
         classes = classes.reshape(-1)
@@ -95,10 +100,46 @@ def block_factors(mdp: FactoredMDP, space: StateSpace, representative: np.ndarra
     return tuple(factors)
 
 
+def _extended_states(mdp: FactoredMDP, space: StateSpace, actions: np.ndarray) -> np.ndarray:
+    """Every state of ``space`` extended by its intermediates under each of ``actions`` (U,): (U, S, n + m)."""
+    states = space.states
+    try:
+        flat = mdp.extend_states(np.tile(states, (len(actions), 1)), np.repeat(actions, states.shape[0]))
+    except MDPError as exc:
+        raise AgentError(f"exact: {exc}; only deterministic intermediates are supported") from None
+    return flat.reshape(len(actions), states.shape[0], -1)
+
+
+def _whole_state_factor(mdp: FactoredMDP, space: StateSpace, b: int, representative: np.ndarray,
+                        extended: np.ndarray) -> BlockFactor:
+    """The factor of block ``b`` over every current block, one class per signature, from the ``extended`` states
+    (U, S, n + m) of ``_extended_states``."""
+    block, n_sig = space.blocks[b], len(representative)
+    table = np.ones(space.shape + (block.size, n_sig))
+    for j, i in enumerate(block.members):
+        tr = mdp.transitions[i]
+        rows = tr.table[tuple(extended[:, :, p] for p in tr.parents) + (tr.action_class[representative][:, None],)]
+        rows = rows[..., block.values[:, j]]                                    # (U, S, |b|)
+        table *= np.transpose(rows, (1, 2, 0)).reshape(table.shape)
+    leak = float(np.abs(1.0 - table.sum(axis=-2)).max(initial=0.0))
+    if leak > _LEAK_TOL:
+        raise AgentError(f"exact: the dynamics of {mdp.name} put probability {leak:.3g} outside the states "
+                         f"allowed by its invariants")
+    table.setflags(write=False)
+    return BlockFactor(b, tuple(range(len(space.shape))), table, np.arange(n_sig))
+
+
 def reward_table(mdp: FactoredMDP, space: StateSpace) -> np.ndarray:
     """R(s, a) for every flat action and state: (N_a, S)."""
     m = len(space.shape)
     total = np.zeros((mdp.n_actions,) + space.shape)
+    n = mdp.n_states
+    if any(p >= n for term in mdp.rewards for p in term.parents):
+        extended = _extended_states(mdp, space, np.arange(mdp.n_actions))               # (N_a, S, n + m)
+        for term in mdp.rewards:
+            values = term.table[tuple(extended[:, :, p] for p in term.parents) + (term.action_class[:, None],)]
+            total += np.broadcast_to(values, extended.shape[:2]).reshape(total.shape)
+        return total.reshape(mdp.n_actions, -1)
     for term in mdp.rewards:
         parents = _parent_blocks(space, term.parents)
         table = term.table[_broadcast_index(space, parents, term.parents)] if term.parents else \

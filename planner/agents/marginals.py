@@ -20,13 +20,20 @@ of its first parents by one matrix product, then with the joint of the others, s
 square root of the table's size. An action distribution shared by the whole batch (ARollout's uniform policy) is
 mixed into the tables first, once per model.
 
+Intermediate variables (``FactoredMDP.intermediates``, variables ``n + j`` of the same slice) get the rows
+``n .. n + m - 1`` of the marginals: at every step, before the rewards and the next marginals are read,
+``complete`` computes ``q(y_j)`` from the step's marginals and action distribution with the same product rule,
+level by level (a level: intermediates whose parents are state variables or intermediates of lower levels), so
+transitions and reward terms may read them. For a deterministic OR tree over independent inputs this is exact.
+Without intermediates every computation is the one of a model without them.
+
 ``ForwardModel.value_and_grad`` adds the exact gradient of the objective with respect to every ``pi_t`` through a
 hand-written reverse pass (used by the SOGBOFA-style planner).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -95,15 +102,17 @@ def _gather_indices(parents: np.ndarray, cards: tuple[int, ...], n_values: int) 
 
 
 def _build_groups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndarray, np.ndarray]],
-                  cards: list[int]) -> list[_Group]:
+                  cards: list[int], cardinality: np.ndarray | None = None) -> list[_Group]:
     """Group ``factors`` = [(parents, action_class, table)] by (parent cardinalities, output card); ``cards[f]`` is
-    the output cardinality of factor f (0 for reward terms, whose table has no output axis)."""
+    the output cardinality of factor f (0 for reward terms, whose table has no output axis); ``cardinality`` that
+    of every variable a factor may read (default the state variables')."""
+    cardinality = mdp.cardinality if cardinality is None else cardinality
     keys: dict[tuple[tuple[int, ...], int], list[int]] = {}
     for f, (factor_parents, _, _) in enumerate(factors):
-        key = (tuple(int(mdp.cardinality[p]) for p in factor_parents), cards[f])
+        key = (tuple(int(cardinality[p]) for p in factor_parents), cards[f])
         keys.setdefault(key, []).append(f)
     groups = []
-    n_a, n_values = mdp.n_actions, int(mdp.cardinality.max())
+    n_a, n_values = mdp.n_actions, int(cardinality.max())
     for (parent_cards, card), members in sorted(keys.items()):
         n_classes = max(int(factors[f][2].shape[len(parent_cards)]) for f in members)
         size = int(np.prod(parent_cards, dtype=np.int64))
@@ -199,6 +208,7 @@ class Tape:
     rewards: list[list[_Contraction]]
     transitions: list[list[_Contraction]]
     final: list[_Group]
+    intermediates: list[list[list[_Contraction]]] = field(default_factory=list)  # per step, level, group
 
     def reward_groups(self, model: ForwardModel, t: int) -> list[_Group]:
         """The reward groups read at step ``t``: the model's, plus the final ones at the last step."""
@@ -210,19 +220,23 @@ class ForwardModel:
 
     def __init__(self, mdp: FactoredMDP) -> None:
         self.mdp = mdp
-        self.n_values = int(mdp.cardinality.max())
+        cards = mdp.extended_cardinality
+        self.n_rows = mdp.n_states + mdp.n_intermediates
+        self.n_values = int(cards.max())
         self.transition_groups = _build_groups(
             mdp, [(tr.parents, tr.action_class, tr.table) for tr in mdp.transitions],
-            [int(c) for c in mdp.cardinality])
+            [int(c) for c in mdp.cardinality], cards)
         self.reward_groups = _build_groups(
-            mdp, [(term.parents, term.action_class, term.table) for term in mdp.rewards], [0] * len(mdp.rewards))
+            mdp, [(term.parents, term.action_class, term.table) for term in mdp.rewards], [0] * len(mdp.rewards),
+            cards)
+        self.intermediate_levels = _intermediate_levels(mdp)
         self._premixed_for: bytes | None = None
-        self._premixed: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])
+        self._premixed: tuple[list[np.ndarray], list[np.ndarray], list[list[np.ndarray]]] = ([], [], [])
 
     # ------------------------------------------------------------------ helpers
     def point_marginals(self, state: np.ndarray) -> np.ndarray:
-        """The delta marginals of a known state: (1, n, C)."""
-        mu = np.zeros((1, self.mdp.n_states, self.n_values))
+        """The delta marginals of a known state: (1, n + m, C) (the intermediates' rows 0 until ``complete``)."""
+        mu = np.zeros((1, self.n_rows, self.n_values))
         mu[0, np.arange(self.mdp.n_states), state] = 1.0
         return mu
 
@@ -230,20 +244,52 @@ class ForwardModel:
         """The uniform distribution over the legal flat actions: (1, N_a)."""
         return np.full((1, self.mdp.n_actions), 1.0 / self.mdp.n_actions)
 
-    def premixed_tables(self, pi: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Every transition group's (G, L, R*C) and reward group's (G, L, R) table averaged over the action classes
-        under one distribution ``pi`` (1, N_a); the last such ``pi``'s tables are kept (ARollout's uniform policy is
-        mixed once per model)."""
+    def premixed_tables(self, pi: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], list[list[np.ndarray]]]:
+        """Every transition group's (G, L, R*C), reward group's (G, L, R) and intermediate group's (per level)
+        table averaged over the action classes under one distribution ``pi`` (1, N_a); the last such ``pi``'s tables
+        are kept (ARollout's uniform policy is mixed once per model)."""
         key = pi.tobytes()
         if key != self._premixed_for:
             self._premixed = ([g.premixed(pi) for g in self.transition_groups],
-                              [g.premixed(pi) for g in self.reward_groups])
+                              [g.premixed(pi) for g in self.reward_groups],
+                              [[g.premixed(pi) for g in level] for level in self.intermediate_levels])
             self._premixed_for = key
         return self._premixed
 
+    def complete(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
+        """``mu`` (B|1, n + m, C) with the intermediates' rows computed from its state rows under ``pi`` (B|1, N_a):
+        (max(B), n + m, C); ``mu`` itself when the MDP has no intermediates."""
+        if not self.intermediate_levels:
+            return mu
+        if pi.shape[0] != 1:
+            return self._complete_taped(mu, pi)[0]
+        out = np.array(np.broadcast_to(mu, (mu.shape[0],) + mu.shape[1:]))
+        for level, tables in zip(self.intermediate_levels, self.premixed_tables(pi)[2], strict=True):
+            flat = _flat_marginals(out)
+            for group, table in zip(level, tables, strict=True):
+                out[:, group.outputs, :group.card] = _contract(group, flat, table).mixed.transpose(2, 0, 1)
+        return out
+
+    def _complete_taped(self, mu: np.ndarray, pi: np.ndarray) -> tuple[np.ndarray, list[list[_Contraction]]]:
+        """``complete`` under per-element ``pi`` (B, N_a), and every intermediate group's contraction (per level)."""
+        b = max(mu.shape[0], pi.shape[0])
+        out = np.array(np.broadcast_to(mu, (b,) + mu.shape[1:]))
+        taped = []
+        for level in self.intermediate_levels:
+            flat = _flat_marginals(out)
+            cons = [_contract(group, flat, group.table) for group in level]
+            for group, con in zip(level, cons, strict=True):
+                out[:, group.outputs, :group.card] = _next_of(group, con, pi)
+            taped.append(cons)
+        return out, taped
+
     # ------------------------------------------------------------------ one step
     def expected_reward(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
-        """E[R(s_t, a_t)] under the product of ``mu`` (B|1, n, C) and ``pi`` (B|1, N_a): shape (B,)."""
+        """E[R(s_t, a_t)] under the product of ``mu`` (B|1, n + m, C) and ``pi`` (B|1, N_a): shape (B,)."""
+        return self._expected_reward(self.complete(mu, pi), pi)
+
+    def _expected_reward(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
+        """``expected_reward`` of completed marginals ``mu``."""
         flat = _flat_marginals(mu)
         total = np.zeros(max(mu.shape[0], pi.shape[0]))
         if pi.shape[0] == 1:
@@ -255,9 +301,14 @@ class ForwardModel:
         return total
 
     def step(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
-        """The next marginals (B, n, C) from ``mu`` (B|1, n, C) and ``pi`` (B|1, N_a)."""
+        """The next marginals (B, n + m, C) from ``mu`` (B|1, n + m, C) and ``pi`` (B|1, N_a) (the intermediates'
+        rows of the result 0 until ``complete``)."""
+        return self._step(self.complete(mu, pi), pi)
+
+    def _step(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
+        """``step`` from completed marginals ``mu``."""
         flat = _flat_marginals(mu)
-        nxt = np.zeros((max(mu.shape[0], pi.shape[0]), self.mdp.n_states, self.n_values))
+        nxt = np.zeros((max(mu.shape[0], pi.shape[0]), self.n_rows, self.n_values))
         if pi.shape[0] == 1:
             for group, table in zip(self.transition_groups, self.premixed_tables(pi)[0], strict=True):
                 nxt[:, group.outputs, :group.card] = _contract(group, flat, table).mixed.transpose(2, 0, 1)
@@ -268,7 +319,8 @@ class ForwardModel:
 
     def final_groups(self, terms: tuple[RewardTerm, ...]) -> list[_Group]:
         """Reward groups of extra terms read at the last step only (a leaf value, ``planner.agents.leaf``)."""
-        return _build_groups(self.mdp, [(t.parents, t.action_class, t.table) for t in terms], [0] * len(terms))
+        return _build_groups(self.mdp, [(t.parents, t.action_class, t.table) for t in terms], [0] * len(terms),
+                             self.mdp.extended_cardinality)
 
     # ------------------------------------------------------------------ whole lookahead
     def rollout(self, mu0: np.ndarray, pis: list[np.ndarray], final: list[_Group] | None = None) -> np.ndarray:
@@ -277,9 +329,10 @@ class ForwardModel:
         mu = mu0
         value = np.zeros(1)
         for t, pi in enumerate(pis):
-            value = value + self.expected_reward(mu, pi)
+            mu = self.complete(mu, pi)
+            value = value + self._expected_reward(mu, pi)
             if t + 1 < len(pis):
-                mu = self.step(mu, pi)
+                mu = self._step(mu, pi)
         flat = _flat_marginals(mu)
         for group in final or []:
             value = value + _reward_of(group, _contract(group, flat, group.table), pis[-1])
@@ -299,6 +352,9 @@ class ForwardModel:
         k_steps, b = pis.shape[:2]
         tape = Tape([mu0], list(pis), [], [], final)
         for t in range(k_steps):
+            if self.intermediate_levels:
+                tape.mus[t], taped = self._complete_taped(tape.mus[t], pis[t])
+                tape.intermediates.append(taped)
             flat, pi = _flat_marginals(tape.mus[t]), pis[t]
             tape.rewards.append([_contract(g, flat, g.table) for g in tape.reward_groups(self, t)])
             if t + 1 == k_steps:
@@ -320,7 +376,7 @@ class ForwardModel:
         for t in range(k_steps - 1, -1, -1):
             pi = tape.pis[t]
             b = pi.shape[0]
-            d_flat = np.zeros(tape.mus[t].size) if t > 0 else None                        # (n*C*B,)
+            d_flat = np.zeros(tape.mus[t].size) if t > 0 or tape.intermediates else None   # (n*C*B,)
             for group, con in zip(tape.reward_groups(self, t), tape.rewards[t], strict=True):
                 grads[t] += con.mixed.reshape(-1, con.mixed.shape[2]).T @ group.classes.T
                 if d_flat is not None and group.parent_cards:
@@ -335,8 +391,47 @@ class ForwardModel:
                         w = group.class_weights(pi)                                        # (G, K, B)
                         d_mixed = (w[:, :, None, :] * d_out[:, None, :, :]).reshape(group.size, -1, b)
                         _contraction_grads(group, con, d_mixed, d_flat)
-            d_next = None if d_flat is None else d_flat.reshape(-1, b).T.reshape(b, -1, self.n_values)
+            if tape.intermediates and d_flat is not None:
+                self._intermediate_grads(tape.intermediates[t], pi, d_flat, grads[t])
+            d_next = None if d_flat is None or t == 0 else d_flat.reshape(-1, b).T.reshape(b, -1, self.n_values)
         return grads
+
+
+    def _intermediate_grads(self, taped: list[list[_Contraction]], pi: np.ndarray, d_flat: np.ndarray,
+                            grads: np.ndarray) -> None:
+        """Push the gradient w.r.t. the intermediates' rows of one step's marginals (in ``d_flat`` (n*C*B,), the
+        layout of ``_flat_marginals``) into ``grads`` (B, N_a) and into the rows of their parents, the highest level
+        first (its parents' rows are complete once every higher level has added to them)."""
+        b = pi.shape[0]
+        d3 = d_flat.reshape(self.n_rows, self.n_values, b)                                   # a view of d_flat
+        for level, cons in zip(reversed(self.intermediate_levels), reversed(taped), strict=True):
+            for group, con in zip(level, cons, strict=True):
+                d_out = d3[group.outputs, :group.card, :]                                     # (G, C, B)
+                mixed = con.mixed.reshape(group.size, group.n_classes, group.card, -1)
+                d_w = (mixed * d_out[:, None, :, :]).sum(axis=2)                              # (G, K, B)
+                grads += d_w.reshape(-1, b).T @ group.classes.T
+                if group.parent_cards:
+                    w = group.class_weights(pi)
+                    d_mixed = (w[:, :, None, :] * d_out[:, None, :, :]).reshape(group.size, -1, b)
+                    _contraction_grads(group, con, d_mixed, d_flat)
+
+
+def _intermediate_levels(mdp: FactoredMDP) -> list[list[_Group]]:
+    """The intermediates grouped by level (0: every parent a state variable; else 1 + the highest level among
+    their intermediate parents), each level's groups with ``outputs`` the intermediates' rows ``n + j``."""
+    n, levels = mdp.n_states, []
+    level_of: list[int] = []
+    for tr in mdp.intermediates:
+        level_of.append(1 + max((level_of[p - n] for p in tr.parents if p >= n), default=-1))
+    for level in range(max(level_of, default=-1) + 1):
+        members = [j for j, lv in enumerate(level_of) if lv == level]
+        factors = [(mdp.intermediates[j].parents, mdp.intermediates[j].action_class, mdp.intermediates[j].table)
+                   for j in members]
+        cards = [int(mdp.extended_cardinality[n + j]) for j in members]
+        rows = np.array([n + j for j in members], dtype=np.int64)
+        levels.append([replace(g, outputs=rows[g.outputs]) for g in _build_groups(mdp, factors, cards,
+                                                                                   mdp.extended_cardinality)])
+    return levels
 
 
 def _reward_of(group: _Group, con: _Contraction, pi: np.ndarray) -> np.ndarray:

@@ -42,7 +42,7 @@ import time
 
 import numpy as np
 
-from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError, Diagnostics, Option
 from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.marginals import ForwardModel, project_simplex
 from planner.mdp import FactoredMDP
@@ -67,6 +67,7 @@ class SogbofaAgent(Agent):
     """Conformant gradient planner over per-step flat-action distributions."""
 
     name = "sogbofa"
+    supports_intermediates = True  # the forward marginals propagate them (no leaf on such an MDP)
     options = (
         SEED_OPTION,
         LOOKAHEAD_OPTION,
@@ -81,9 +82,12 @@ class SogbofaAgent(Agent):
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         self.model = ForwardModel(mdp)
+        if mdp.intermediates and self.config["leaf"] != "none":
+            raise AgentError(f"{self.name}: leaf={self.config['leaf']} does not support intermediate variables")
         self.leaf = leaf_for(self.config["leaf"], mdp)
         self._final: list | None = None       # the leaf's final reward groups of the current decision
-        self._entries = mdp.cpt_entries + sum(int(term.table.size) for term in mdp.rewards)
+        self._entries = (mdp.cpt_entries + sum(int(term.table.size) for term in mdp.rewards)
+                         + sum(int(tr.table.size) for tr in mdp.intermediates))
         self._previous: np.ndarray | None = None
 
     def reset(self, seed: int | None = None) -> None:
