@@ -183,7 +183,7 @@ def instance_name(ref: InstanceRef, mdp: FactoredMDP) -> str:
 
 def fingerprint(mdp: FactoredMDP) -> str:
     """sha256 of what the simulation depends on: state fluents and cardinalities, flat actions, initial state,
-    horizon, discount, and every transition and reward table (parents, action classes, values).
+    horizon, discount, and every transition, reward and intermediate table (parents, action classes, values).
 
     Names, metadata (file paths, compile statistics) and invariants are left out, so a compiler change that only
     touches those, or another install location, does not change it.
@@ -194,7 +194,7 @@ def fingerprint(mdp: FactoredMDP) -> str:
     digest.update(json.dumps(header, sort_keys=True).encode())
     arrays: list[np.ndarray] = [mdp.cardinality.astype(np.int64), mdp.actions.astype(np.uint8),
                                 mdp.init_state.astype(np.int64)]
-    parts: list[Transition | RewardTerm] = [*mdp.transitions, *mdp.rewards]
+    parts: list[Transition | RewardTerm] = [*mdp.transitions, *mdp.rewards, *mdp.intermediates]  # none: as before
     for part in parts:
         arrays += [np.asarray(part.parents, dtype=np.int64), part.action_class.astype(np.int64),
                    part.table.astype(np.float64)]

@@ -109,3 +109,16 @@ def test_a_stochastic_intermediate_has_its_own_stream() -> None:
     assert abs(hits / trials - expected) < 4 * np.sqrt(expected * (1 - expected) / trials)
     u = Simulator(mdp, 7).uniforms(3)
     assert np.array_equal(u, np.random.default_rng(np.random.SeedSequence([7, 3])).random(mdp.n_states))
+
+
+def test_fingerprint_covers_the_intermediates() -> None:
+    from client.results.instances import fingerprint
+
+    mdp = or_tree_mdp(np.random.default_rng(0))
+    first = mdp.intermediates[0]
+    and_table = np.zeros_like(first.table)
+    and_table[..., 0] = 1.0
+    and_table[1, 1, :, 0], and_table[1, 1, :, 1] = 0.0, 1.0
+    changed = dataclasses.replace(mdp, intermediates=(Transition(first.parents, first.action_class, and_table),
+                                                      *mdp.intermediates[1:]))
+    assert fingerprint(changed.validate()) != fingerprint(mdp)
