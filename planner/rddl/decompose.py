@@ -28,6 +28,8 @@ from planner.rddl.limits import CompileLimitError
 from planner.rddl.tables import Tabulated, grid_entries
 
 BLOCK_ENTRIES = 1 << 8
+# Splits tried on one expression before it is refused (each split replaces one node; triangle_tireworld needs one).
+MAX_SPLITS = 16
 _SPLITTABLE = ("or", "and")
 
 Tabulate = Callable[..., Tabulated]
@@ -141,16 +143,21 @@ def decompose(expr: E.Expr, actions: np.ndarray, what: str, owner: str, store: I
               max_entries: int, values: int = 0) -> E.Expr:
     """``expr`` unchanged when its grid has at most ``max_entries`` entries, else with its largest splittable nodes
     replaced by intermediates (added to ``store``, named after ``owner``) until it has; ``CompileLimitError`` naming
-    ``what`` when no node can be split further."""
-    while (entries := grid_entries(expr, actions, store.extended_cardinality, values)) > max_entries:
+    ``what`` when no node can be split further or ``MAX_SPLITS`` splits did not suffice."""
+    rows: dict[tuple[int, ...], int] = {}
+    splits = 0
+    while (entries := grid_entries(expr, actions, store.extended_cardinality, values, rows)) > max_entries:
         cards = store.extended_cardinality
         options = [node for node in _candidates(expr)
                    if len(E.fluents(node, "state")) > 1
-                   and all(_value_count(a, cards) <= BLOCK_ENTRIES for a in node.args)]
+                   and all(_value_count(a, cards) <= BLOCK_ENTRIES for a in node.args)] if splits < MAX_SPLITS else []
         if not options:
+            reason = (f"still too large after {splits} splits into intermediates" if splits else
+                      "and no or/and over operands that each read few fluents splits it")
             raise CompileLimitError(f"{what} reads {len(E.fluents(expr, 'state'))} state fluents after folding "
                                     f"non-fluents; its table would have {entries} entries (limit {max_entries}), "
-                                    "and no or/and over operands that each read few fluents splits it")
+                                    f"{reason}")
+        splits += 1
         node = max(options, key=lambda a: (len(E.fluents(a, "state")), len(a.args)))
         expr = _replace(expr, node, _tree(node.op, node.args, owner, store, tabulate, actions))
     return expr

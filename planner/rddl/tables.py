@@ -51,11 +51,16 @@ def _column_ids(columns: np.ndarray) -> np.ndarray:
     return np.array([ids.setdefault(col.tobytes(), len(ids)) for col in normalized], dtype=np.int64)
 
 
-def grid_entries(expr: E.Expr, actions: np.ndarray, cardinality: np.ndarray | None = None, values: int = 0) -> int:
+def grid_entries(expr: E.Expr, actions: np.ndarray, cardinality: np.ndarray | None = None, values: int = 0,
+                 action_rows: dict[tuple[int, ...], int] | None = None) -> int:
     """The entries ``tabulate`` would evaluate for ``expr``: the joint values of its state parents times the distinct
-    restrictions of ``actions`` (N_a, n_af) to the action fluents it reads, times ``max(values, 1)``."""
+    restrictions of ``actions`` (N_a, n_af) to the action fluents it reads, times ``max(values, 1)``;
+    ``action_rows`` caches the number of distinct restrictions by the action fluents read."""
     action_vars = E.fluents(expr, "action")
-    n_rows = len(np.unique(actions[:, list(action_vars)], axis=0)) if action_vars else 1
+    cache = {} if action_rows is None else action_rows
+    if action_vars not in cache:
+        cache[action_vars] = len(np.unique(actions[:, list(action_vars)], axis=0)) if action_vars else 1
+    n_rows = cache[action_vars]
     cards = [2 if cardinality is None else int(cardinality[p]) for p in E.fluents(expr, "state")]
     return math.prod(cards) * n_rows * max(values, 1)
 

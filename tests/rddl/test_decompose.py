@@ -15,7 +15,7 @@ import pytest
 
 from planner.rddl import expr as E
 from planner.rddl import repository
-from planner.rddl.decompose import BLOCK_ENTRIES, Intermediates, decompose
+from planner.rddl.decompose import BLOCK_ENTRIES, MAX_SPLITS, Intermediates, decompose
 from planner.rddl.limits import CompileLimitError
 from planner.rddl.tables import tabulate
 from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
@@ -100,3 +100,8 @@ def test_identical_blocks_share_one_intermediate_and_sums_are_not_split() -> Non
     total = E.apply("+", [E.Fluent("state", i) for i in range(n)])
     with pytest.raises(CompileLimitError, match="no or/and over operands"):
         decompose(total, actions, "the sum", "s", Intermediates(n, cards), tabulate, 1 << 10)
+    # a sum of 20 two-fluent ors: each split only halves the grid, and MAX_SPLITS of them do not suffice
+    wide = 2 * (MAX_SPLITS + 4)
+    pairs = E.apply("+", [E.apply("or", [E.Fluent("state", i), E.Fluent("state", i + 1)]) for i in range(0, wide, 2)])
+    with pytest.raises(CompileLimitError, match=f"still too large after {MAX_SPLITS} splits"):
+        decompose(pairs, actions, "the pairs", "p", Intermediates(wide, np.full(wide, 2)), tabulate, 1 << 10)
