@@ -22,6 +22,14 @@ unchanged while, e.g., a crossing_traffic robot factor shrinks from every obstac
 groups. Members of invariants in the scope are never free (their allowed combinations are not a product). A factor
 keeps its plain layout (one group per assignment) when the decomposition does not shrink it by at least 10%
 (``COMPRESS_GAIN``).
+
+Cells per class (``cells="class"``, exact for the same reason): the LP needs a product cell per (group, class) pair
+only, so each action class may have groups of its own, cut on that class's payload alone; a class whose transitions
+ignore some parents (game_of_life's "set this cell", sysadmin's "reboot") then needs one cell where the shared
+decomposition repeats every group of the other classes. A factor takes the per-class cells when they are fewer
+(columns plus (w) rows) than the shared ones. Measured at lookahead 9 (interior columns of the factors, shared /
+per class): game_of_life_10 6566 / 3667, sysadmin_10 2304 / 1505, crossing_traffic_10 3085 / 2274, recon_10 1312 /
+1256, skill_teaching_10 1886 / 1834, navigation_10 unchanged (plain).
 """
 
 from __future__ import annotations
@@ -41,21 +49,26 @@ COMPRESS_GAIN = 0.9
 MAX_SUBCUBES = 3**12
 # The split trees ``decompose`` knows (VI LP's option ``split_tree``).
 SPLIT_TREES = ("greedy", "fewest")
+# How ``build_layout`` cuts a factor's (assignment, class) pairs into cells: one decomposition per action class, kept
+# when smaller than the shared one ("class"), or one decomposition shared by every class ("shared").
+CELLS = ("class", "shared")
 
 
 @dataclass(frozen=True)
 class Factor:
-    """One pseudomarginal block of a slice.
+    """One pseudomarginal block of a slice: cells, each a context (fixed parent values, the other parents free) under
+    one action class, with one LP column ``m_g`` (its mass) each.
 
-    ``scope`` (d,) state variables; ``context`` (G, d) the fixed parent values of each group, -1 where the parent is
-    free; ``action_class`` (N_a,) -> class in 0..n_classes-1; ``reward`` (G, n_classes) objective coefficients (sum of
-    the hosted terms); ``variable``: the state variable whose transition the factor carries (None for reward-only
-    factors), with ``probs`` (G, n_classes, card) = T(x' | group, c).
+    ``scope`` (d,) state variables; ``context`` (G, d) the fixed parent values of each cell, -1 where the parent is
+    free; ``cell_class`` (G,) the class of each cell; ``action_class`` (N_a,) -> class in 0..n_classes-1; ``reward``
+    (G,) objective coefficients (sum of the hosted terms); ``variable``: the state variable whose transition the factor
+    carries (None for reward-only factors), with ``probs`` (G, card) = T(x' | cell).
     """
 
     scope: tuple[int, ...]
     cards: tuple[int, ...]
     context: np.ndarray
+    cell_class: np.ndarray
     action_class: np.ndarray
     n_classes: int
     reward: np.ndarray
@@ -64,11 +77,12 @@ class Factor:
 
     @property
     def n_groups(self) -> int:
+        """Cells (LP columns ``m``)."""
         return int(self.context.shape[0])
 
     @property
     def free_positions(self) -> np.ndarray:
-        """Parent positions that are free in at least one group (each has one aggregated marginal ``W_j``)."""
+        """Parent positions that are free in at least one cell (each has one aggregated marginal ``W_j``)."""
         return np.flatnonzero(np.any(self.context < 0, axis=0)) if self.context.size else np.zeros(0, np.int64)
 
     @property
@@ -78,8 +92,8 @@ class Factor:
 
     @property
     def size(self) -> int:
-        """LP columns of the factor: ``m`` (G * n_classes) then ``W``."""
-        return self.n_groups * self.n_classes + self.n_marginal_columns
+        """LP columns of the factor: ``m`` (G) then ``W``."""
+        return self.n_groups + self.n_marginal_columns
 
 
 @dataclass(frozen=True)
@@ -309,44 +323,70 @@ def _drafts(mdp: FactoredMDP, interior: bool, host_rewards: bool, invariants: bo
     return drafts
 
 
-def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool, tree: str) -> Factor:
+def _cells_size(context: np.ndarray, cards: tuple[int, ...]) -> int:
+    """LP columns ``m`` and ``W`` plus (w) rows of a factor whose cells have ``context`` (G, d)."""
+    free = np.any(context < 0, axis=0)
+    return context.shape[0] + int(np.sum(free * (np.asarray(cards) - 1))) + int(free.sum())
+
+
+def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool, tree: str, cells: str) -> Factor:
     scope = draft.scope
     cards = tuple(int(mdp.cardinality[v]) for v in scope)
     assignments = _assignments(mdp, scope, invariants)
+    n_pa = assignments.shape[0]
     n_cls = int(draft.action_class.max()) + 1
-    reward = np.zeros((assignments.shape[0], n_cls))
+    reward = np.zeros((n_pa, n_cls))
     for r in draft.terms:
         term = mdp.rewards[r]
         reward += _term_values(term.table, term.parents, term.action_class, scope, assignments,
                                draft.representatives)
-    probs = None
-    payload = reward
+    probs = np.zeros((n_pa, n_cls, 0))
     if draft.variable is not None:
         tr = mdp.transitions[draft.variable]
         rows = tr.table[tuple(assignments.T)] if scope else np.broadcast_to(tr.table, (1,) + tr.table.shape)
         probs = rows[:, tr.action_class[draft.representatives], :]
-        payload = np.concatenate([probs.reshape(probs.shape[0], -1), reward], axis=1)
+    # candidate cells: (context (G, d), class (G,), representative assignment (G,)); plain = every assignment x class,
+    # assignment-major
+    best: tuple[np.ndarray, np.ndarray, np.ndarray] = (
+        np.repeat(assignments, n_cls, axis=0), np.tile(np.arange(n_cls), n_pa), np.repeat(np.arange(n_pa), n_cls))
     if compress and scope:
-        _, labels = np.unique(payload, axis=0, return_inverse=True)
         members = {m for inv in mdp.invariants for m in inv.members} if invariants else set()
         fixed_only = np.array([v in members for v in scope], dtype=bool)
+        payload = np.concatenate([probs.reshape(n_pa, -1), reward], axis=1)
+        limit = COMPRESS_GAIN * n_pa * n_cls
+        _, labels = np.unique(payload, axis=0, return_inverse=True)
         context, reps = decompose(assignments, labels.ravel(), fixed_only, cards, tree)
-        free = np.any(context < 0, axis=0)
-        extra = int(np.sum(free * (np.asarray(cards) - 1))) + int(free.sum())  # W columns and (w) rows
-        if context.shape[0] * n_cls + extra > COMPRESS_GAIN * assignments.shape[0] * n_cls:
-            context, reps = assignments, np.arange(assignments.shape[0])
-    else:
-        context, reps = assignments, np.arange(assignments.shape[0])
-    return Factor(scope, cards, context, draft.action_class, n_cls, reward[reps], draft.variable,
-                  None if probs is None else probs[reps])
+        if context.shape[0] * n_cls - context.shape[0] + _cells_size(context, cards) <= limit:
+            best = (np.repeat(context, n_cls, axis=0), np.tile(np.arange(n_cls), len(reps)), np.repeat(reps, n_cls))
+        if cells == "class" and n_cls > 1:
+            parts = []
+            for c in range(n_cls):
+                _, labels = np.unique(np.column_stack([probs[:, c, :], reward[:, c]]), axis=0, return_inverse=True)
+                context, reps = decompose(assignments, labels.ravel(), fixed_only, cards, tree)
+                parts.append((context, np.full(len(reps), c), reps))
+            per_class = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                         np.concatenate([p[2] for p in parts]))
+            size = _cells_size(per_class[0], cards)
+            if size <= limit and size < _cells_size(best[0], cards):
+                best = per_class
+    context, cell_class, reps = best
+    return Factor(scope, cards, context.astype(np.int64), cell_class.astype(np.int64), draft.action_class, n_cls,
+                  reward[reps, cell_class], draft.variable,
+                  None if draft.variable is None else probs[reps, cell_class])
 
 
 def build_layout(mdp: FactoredMDP, invariants: bool = True, host_rewards: bool = True,
-                 compress: bool = True, final_terms: tuple[RewardTerm, ...] = (), tree: str = "greedy") -> Layout:
+                 compress: bool = True, final_terms: tuple[RewardTerm, ...] = (), tree: str = "greedy",
+                 cells: str = "class") -> Layout:
     """The interior and last-slice factors of ``mdp`` (``compress``: context decomposition, exact, with the split
-    ``tree`` of ``decompose``); ``final_terms`` are extra reward terms of the last slice only (a leaf value,
+    ``tree`` of ``decompose``, and ``cells`` "class" (groups per action class where smaller) or "shared" (one
+    decomposition for every class)); ``final_terms`` are extra reward terms of the last slice only (a leaf value,
     ``planner.agents.leaf``)."""
-    interior = tuple(_factor(mdp, d, invariants, compress, tree) for d in _drafts(mdp, True, host_rewards, invariants))
+    if cells not in CELLS:
+        raise ValueError(f"cells must be one of {', '.join(CELLS)}, got {cells!r}")
+    drafts = _drafts(mdp, True, host_rewards, invariants)
+    interior = tuple(_factor(mdp, d, invariants, compress, tree, cells) for d in drafts)
     last = replace(mdp, rewards=mdp.rewards + tuple(final_terms)) if final_terms else mdp
-    final = tuple(_factor(last, d, invariants, compress, tree) for d in _drafts(last, False, host_rewards, invariants))
+    final = tuple(_factor(last, d, invariants, compress, tree, cells)
+                  for d in _drafts(last, False, host_rewards, invariants))
     return Layout(interior, final, invariants)

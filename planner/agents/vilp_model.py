@@ -9,28 +9,28 @@ covers slices ``t = 1 .. K-1`` and the state and first action enter only through
 
 The factors of a slice (``planner.agents.vilp_factors``): one per transition at interior slices (t <= K-2), with
 the reward terms hosted in them, and reward-only factors; at the last slice only reward factors. Each factor is a set
-of groups g (a context of fixed parent values, the other parents free) with per-class masses ``m_g(c)`` and, for
-every parent j free in some group an aggregated marginal ``W_j(x)``; without compression every group is one parent
-assignment, and then ``m_g(c)`` is the Lemma's pseudomarginal ``q_t^i(x_pa(i), c)``.
+of cells g (a context of fixed parent values, the other parents free, under one action class c(g)) with a mass
+``m_g`` each and, for every parent j free in some cell, an aggregated marginal ``W_j(x)``; without compression every
+cell is one (parent assignment, class) pair, and then ``m_g`` is the Lemma's pseudomarginal ``q_t^i(x_pa(i), c)``.
 
 Variables per slice t (all >= 0), laid out slice after slice, each slice as ``[mu | q | factor blocks]``:
 
 * ``mu_t^v(x)`` for every variable v and value x < card(v): singleton marginals;
 * ``q_t(a)`` for every flat action a: the action marginal shared by every factor of the slice;
-* per factor: ``m_g(c)`` (G x n_classes, group-major), then ``W_j(x)`` for every free position j, x < card_j - 1.
+* per factor: ``m_g`` (G cells), then ``W_j(x)`` for every free position j, x < card_j - 1.
 
 Rows, for every slice t = 1 .. K-1:
 
 * (a) ``sum_a q_t(a) = 1``;
 * (b) singleton consistency, for every factor, parent position j (variable v) and value x < card(v) - 1:
-  ``sum_{g: context_j = x, c} m_g(c) + W_j(x) = mu_t^v(x)`` (the last value follows from normalization);
-* (c) action consistency, for every factor and class c: ``sum_g m_g(c) = sum_{a in c} q_t(a)``;
-* (w) free marginals, for every free position j: ``sum_{x < card_j - 1} W_j(x) <= sum_{g: j free, c} m_g(c)``;
-* (d) prediction, for t >= 2, every variable v and value x: ``mu_t^v(x) = sum_{g, c} T_v(x | g, c) m_g(c)`` over the
+  ``sum_{g: context_j = x} m_g + W_j(x) = mu_t^v(x)`` (the last value follows from normalization);
+* (c) action consistency, for every factor and class c: ``sum_{g: c(g) = c} m_g = sum_{a in c} q_t(a)``;
+* (w) free marginals, for every free position j: ``sum_{x < card_j - 1} W_j(x) <= sum_{g: j free} m_g``;
+* (d) prediction, for t >= 2, every variable v and value x: ``mu_t^v(x) = sum_g T_v(x | g) m_g`` over the
   transition factor of v at slice t-1;
 * (e) invariants, for t >= 2: ``sum_{v in G} mu_t^v(1) = 1`` (exactly one) or ``<= 1`` (at most one).
 
-Objective: ``sum_{t, factor, g, c} r(g, c) m_g(c)`` (plus the constant ``R(s, a0)`` added by the agent).
+Objective: ``sum_{t, factor, g} r(g) m_g`` (plus the constant ``R(s, a0)`` added by the agent).
 Normalization (``sum mu = 1``, ``sum m = 1``) follows from (a), (c) and (d), and ``mu_1`` is fixed to a distribution.
 Why it is an upper bound: the exact marginals of any policy (state-dependent, non-stationary) satisfy every row, the
 invariant rows and the pruned assignments included, so ``LP(a0) >= Q*_K(s, a0)``. For a one-variable MDP the hosted
@@ -104,24 +104,23 @@ class _Triplets:
 def _factor_rows(f: Factor, col: int, base: int, q0: int, offsets: np.ndarray, tri: _Triplets,
                  objective: list[tuple[np.ndarray, np.ndarray]]) -> None:
     """Rows (b), (c), (w) and the objective of factor ``f`` whose columns start at ``col``."""
-    n_g, n_cls = f.n_groups, f.n_classes
-    m = col + np.arange(n_g * n_cls).reshape(n_g, n_cls)
+    m = col + np.arange(f.n_groups)
     cards = np.asarray(f.cards, dtype=np.int64)
     free = f.free_positions
-    w_first = col + n_g * n_cls + np.concatenate([[0], np.cumsum(cards[free] - 1)])[:-1]
+    w_first = col + f.n_groups + np.concatenate([[0], np.cumsum(cards[free] - 1)])[:-1]
     # (b) singleton consistency, values 0 .. card-2 of every parent position
     first_b = tri.new_rows(int(np.sum(cards - 1)), 0.0, 0.0)
     row_of_position = first_b + np.concatenate([[0], np.cumsum(cards - 1)])[:-1]
     for j, v in enumerate(f.scope):
         values = f.context[:, j]
         hit = (values >= 0) & (values < cards[j] - 1)
-        tri.add(np.repeat(row_of_position[j] + values[hit], n_cls), m[hit], 1.0)
+        tri.add(row_of_position[j] + values[hit], m[hit], 1.0)
         tri.add(row_of_position[j] + np.arange(cards[j] - 1), base + offsets[v] + np.arange(cards[j] - 1), -1.0)
     # (c) action consistency
-    first_c = tri.new_rows(n_cls, 0.0, 0.0)
-    tri.add(np.broadcast_to(first_c + np.arange(n_cls), (n_g, n_cls)), m, 1.0)
+    first_c = tri.new_rows(f.n_classes, 0.0, 0.0)
+    tri.add(first_c + f.cell_class, m, 1.0)
     tri.add(first_c + f.action_class, q0 + np.arange(f.action_class.size), -1.0)
-    # W_j enters row (b) of parent j and (w): sum_x W_j(x) <= mass of the groups where j is free
+    # W_j enters row (b) of parent j and (w): sum_x W_j(x) <= mass of the cells where j is free
     if free.size:
         first_w = tri.new_rows(free.size, -np.inf, 0.0)
         for k, j in enumerate(free):
@@ -129,7 +128,7 @@ def _factor_rows(f: Factor, col: int, base: int, q0: int, offsets: np.ndarray, t
             tri.add(row_of_position[j] + np.arange(cards[j] - 1), w_cols, 1.0)
             tri.add(first_w + k, w_cols, 1.0)
             tri.add(first_w + k, m[f.context[:, j] < 0], -1.0)
-    objective.append((m.ravel(), f.reward.ravel()))
+    objective.append((m, f.reward))
 
 
 def _slice_rows(mdp: FactoredMDP, factors: tuple[Factor, ...], base: int, offsets: np.ndarray, tri: _Triplets,
@@ -155,10 +154,9 @@ def _prediction_rows(previous: dict[int, tuple[int, Factor]], base: int, offsets
     first = tri.new_rows(n_mu, 0.0, 0.0)
     tri.add(first + np.arange(n_mu), base + np.arange(n_mu), 1.0)
     for v, (col, f) in previous.items():
-        assert f.probs is not None  # transition factors carry T(x' | group, c)
-        probs = f.probs.reshape(f.n_groups * f.n_classes, -1)
-        pos, x = np.nonzero(probs)
-        tri.add(first + offsets[v] + x, col + pos, -probs[pos, x])
+        assert f.probs is not None  # transition factors carry T(x' | cell)
+        pos, x = np.nonzero(f.probs)
+        tri.add(first + offsets[v] + x, col + pos, -f.probs[pos, x])
 
 
 def _invariant_rows(mdp: FactoredMDP, base: int, offsets: np.ndarray, tri: _Triplets) -> None:

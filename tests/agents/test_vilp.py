@@ -215,8 +215,8 @@ def test_state_violating_an_invariant_drops_invariants(instances: dict[str, Fact
     assert np.isfinite(agent.last_values[agent.last.action])
 
 
-def lp_values_of(mdp: FactoredMDP, compress: bool, steps: int) -> tuple[np.ndarray, int]:
-    model = build_model(mdp, build_layout(mdp, compress=compress), steps)
+def lp_values_of(mdp: FactoredMDP, compress: bool, steps: int, cells: str = "class") -> tuple[np.ndarray, int]:
+    model = build_model(mdp, build_layout(mdp, compress=compress, cells=cells), steps)
     glop = GlopModel(model)
     agent = VILPAgent(mdp)
     marginals, rewards = agent.next_marginals(mdp.init_state), agent.immediate_rewards(mdp.init_state)
@@ -232,6 +232,25 @@ def test_context_decomposition_keeps_the_lp_value(instances: dict[str, FactoredM
     np.testing.assert_allclose(compressed, plain, atol=TOL)
     if name.startswith("crossing"):
         assert small < large / 2
+
+
+@pytest.mark.parametrize("name", ["game_of_life_inst_mdp__1", "sysadmin_inst_mdp__1", "crossing_traffic_inst_mdp__1"])
+def test_cells_per_class_keep_the_lp_value_with_fewer_columns(instances: dict[str, FactoredMDP], name: str) -> None:
+    """Per-class cells are an exact reformulation of the shared decomposition: same LP value of every first action, and
+    on these instances (a class that ignores some parents) fewer columns."""
+    mdp = instances[name]
+    per_class, small = lp_values_of(mdp, True, 4, "class")
+    shared, large = lp_values_of(mdp, True, 4, "shared")
+    np.testing.assert_allclose(per_class, shared, atol=TOL)
+    assert small < large
+    layout = build_layout(mdp)
+    assert any(len(np.unique(f.cell_class)) > 1 and np.any(f.context[f.cell_class == 1] < 0)
+               for f in layout.interior)
+
+
+def test_cells_must_be_known(instances: dict[str, FactoredMDP]) -> None:
+    with pytest.raises(ValueError, match="cells must be one of"):
+        build_layout(instances["sysadmin_inst_mdp__1"], cells="joint")
 
 
 @pytest.mark.parametrize("name", ["elevators_inst_mdp__1", "game_of_life_inst_mdp__1"])
