@@ -62,9 +62,11 @@ SIMPLEX_PARAMETERS = {
 }
 # simplex=auto: re-solves use the dual simplex, which suits bound changes, until the median of its first PROBE_SOLVES
 # re-solves after the model's first decision (whose re-solves start from the cold basis) exceeds EXPLORE_FRACTION x
-# rows iterations; then the next PROBE_SOLVES re-solves use the primal simplex and the model keeps the one with the
-# smaller median CPU seconds per re-solve (iterations do not compare: a primal iteration costs 1.5-2.5x a dual one
-# here). The choice changes no decision: both reach the same LP optimum (values agree to 1e-10, far inside the
+# rows iterations; then the next PROBE_SOLVES re-solves without a pruning floor use the primal simplex (those with a
+# floor keep the dual simplex, which can stop at it: probing them with the primal simplex, which cannot, cost recon_10
+# 12.7 instead of 2.3 CPU s in the probing decision, game_of_life_10 9.7 instead of 5.2) and the model keeps the one
+# with the smaller median CPU seconds per re-solve (iterations do not compare: a primal iteration costs 1.5-2.5x a
+# dual one here). The choice changes no decision: both reach the same LP optimum (values agree to 1e-10, far inside the
 # tie tolerance), and pruning only drops actions whose bounds are below the best value by PRUNE_TOL. Measured at
 # lookahead 9 from random-trajectory states (CPU seconds per decision, dual / primal): crossing_traffic_10 23.0 / 7.4
 # (dual re-solves take 5-12K iterations on 8.4K rows, primal 0.3-2.5K), navigation_10 20.3 / 3.6, game_of_life_10
@@ -162,9 +164,11 @@ class GlopModel:
             var.SetBounds(p, p)
         limit = NO_TIME_LIMIT_MS if deadline is None else max(1, int(1000 * (deadline - time.monotonic())))
         self.solver.SetTimeLimit(limit)
-        floored = floor is not None and self.algorithm == "dual"
+        # while the auto rule probes the primal simplex, a solve with a floor keeps the dual simplex and its early stop
+        algorithm = "dual" if self.choosing and self.algorithm == "primal" and floor is not None else self.algorithm
+        floored = floor is not None and algorithm == "dual"
         limit_text = f", objective_lower_limit: {float(floor)!r}" if floor is not None and floored else ""
-        self._set_parameters(SIMPLEX_PARAMETERS[self.algorithm] + limit_text)
+        self._set_parameters(SIMPLEX_PARAMETERS[algorithm] + limit_text)
         start = time.process_time()
         status = self.solver.Solve()
         seconds = time.process_time() - start
@@ -172,7 +176,7 @@ class GlopModel:
             status = BELOW_FLOOR
         value = self.solver.Objective().Value() if status == pywraplp.Solver.OPTIMAL else float("nan")
         iterations = int(self.solver.iterations())
-        if self.choosing and self.decisions > 0 and status == pywraplp.Solver.OPTIMAL:
+        if self.choosing and self.decisions > 0 and status == pywraplp.Solver.OPTIMAL and algorithm == self.algorithm:
             self.resolve_iterations[self.algorithm].append(iterations)
             self.resolve_seconds[self.algorithm].append(seconds)
             self._choose_algorithm()

@@ -452,6 +452,28 @@ def test_auto_simplex_probes_primal_only_when_dual_resolves_are_nearly_cold(
     assert after([rows, rows, rows], [(1, 2.0)] * 3) == "dual"
 
 
+def test_primal_probe_keeps_the_floor_of_floored_solves(instances: dict[str, FactoredMDP]) -> None:
+    """While the auto rule probes the primal simplex, a solve with a floor runs the dual simplex (it can stop at the
+    floor, and is no primal sample); a solve without one is a primal sample with the same value."""
+    from planner.agents.vilp import BELOW_FLOOR
+
+    mdp = instances["sysadmin_inst_mdp__1"]
+    marginals = VILPAgent(mdp, lookahead=6).next_marginals(mdp.init_state)
+    dual = GlopModel(build_model(mdp, build_layout(mdp), 6), "dual")
+    dual.solve(marginals[0], None)
+    _, value, _ = dual.solve(marginals[3], None)
+    glop = GlopModel(build_model(mdp, build_layout(mdp), 6))
+    glop.solve(marginals[0], None)
+    glop.decisions = 1
+    glop._set_algorithm("primal")                   # as after nearly cold dual re-solves
+    stopped, nothing, _ = glop.solve(marginals[3], None, floor=value + 1.0)
+    assert stopped == BELOW_FLOOR and np.isnan(nothing)
+    assert glop.resolve_iterations["primal"] == [] and glop.algorithm == "primal" and glop.choosing
+    finished, again, _ = glop.solve(marginals[3], None)
+    assert finished == 0 and again == pytest.approx(value, abs=1e-9)
+    assert len(glop.resolve_iterations["primal"]) == 1
+
+
 def test_auto_simplex_stops_recording_once_settled(instances: dict[str, FactoredMDP]) -> None:
     """A long-running agent keeps no growing history: after the rule settles, re-solves are not recorded."""
     mdp = instances["sysadmin_inst_mdp__1"]
