@@ -215,8 +215,8 @@ def test_state_violating_an_invariant_drops_invariants(instances: dict[str, Fact
     assert np.isfinite(agent.last_values[agent.last.action])
 
 
-def lp_values_of(mdp: FactoredMDP, compress: bool, steps: int) -> tuple[np.ndarray, int]:
-    model = build_model(mdp, build_layout(mdp, compress=compress), steps)
+def lp_values_of(mdp: FactoredMDP, compress: bool, steps: int, cells: str = "class") -> tuple[np.ndarray, int]:
+    model = build_model(mdp, build_layout(mdp, compress=compress, cells=cells), steps)
     glop = GlopModel(model)
     agent = VILPAgent(mdp)
     marginals, rewards = agent.next_marginals(mdp.init_state), agent.immediate_rewards(mdp.init_state)
@@ -232,6 +232,25 @@ def test_context_decomposition_keeps_the_lp_value(instances: dict[str, FactoredM
     np.testing.assert_allclose(compressed, plain, atol=TOL)
     if name.startswith("crossing"):
         assert small < large / 2
+
+
+@pytest.mark.parametrize("name", ["game_of_life_inst_mdp__1", "sysadmin_inst_mdp__1", "crossing_traffic_inst_mdp__1"])
+def test_cells_per_class_keep_the_lp_value_with_fewer_columns(instances: dict[str, FactoredMDP], name: str) -> None:
+    """Per-class cells are an exact reformulation of the shared decomposition: same LP value of every first action, and
+    on these instances (a class that ignores some parents) fewer columns."""
+    mdp = instances[name]
+    per_class, small = lp_values_of(mdp, True, 4, "class")
+    shared, large = lp_values_of(mdp, True, 4, "shared")
+    np.testing.assert_allclose(per_class, shared, atol=TOL)
+    assert small < large
+    layout = build_layout(mdp)
+    assert any(len(np.unique(f.cell_class)) > 1 and np.any(f.context[f.cell_class == 1] < 0)
+               for f in layout.interior)
+
+
+def test_cells_must_be_known(instances: dict[str, FactoredMDP]) -> None:
+    with pytest.raises(ValueError, match="cells must be one of"):
+        build_layout(instances["sysadmin_inst_mdp__1"], cells="joint")
 
 
 @pytest.mark.parametrize("name", ["elevators_inst_mdp__1", "game_of_life_inst_mdp__1"])
@@ -431,6 +450,28 @@ def test_auto_simplex_probes_primal_only_when_dual_resolves_are_nearly_cold(
     assert after([rows, rows, rows]) == "primal"
     assert after([rows, rows, rows], [(2 * rows, 0.5)] * 3) == "primal"    # more iterations, but faster
     assert after([rows, rows, rows], [(1, 2.0)] * 3) == "dual"
+
+
+def test_primal_probe_keeps_the_floor_of_floored_solves(instances: dict[str, FactoredMDP]) -> None:
+    """While the auto rule probes the primal simplex, a solve with a floor runs the dual simplex (it can stop at the
+    floor, and is no primal sample); a solve without one is a primal sample with the same value."""
+    from planner.agents.vilp import BELOW_FLOOR
+
+    mdp = instances["sysadmin_inst_mdp__1"]
+    marginals = VILPAgent(mdp, lookahead=6).next_marginals(mdp.init_state)
+    dual = GlopModel(build_model(mdp, build_layout(mdp), 6), "dual")
+    dual.solve(marginals[0], None)
+    _, value, _ = dual.solve(marginals[3], None)
+    glop = GlopModel(build_model(mdp, build_layout(mdp), 6))
+    glop.solve(marginals[0], None)
+    glop.decisions = 1
+    glop._set_algorithm("primal")                   # as after nearly cold dual re-solves
+    stopped, nothing, _ = glop.solve(marginals[3], None, floor=value + 1.0)
+    assert stopped == BELOW_FLOOR and np.isnan(nothing)
+    assert glop.resolve_iterations["primal"] == [] and glop.algorithm == "primal" and glop.choosing
+    finished, again, _ = glop.solve(marginals[3], None)
+    assert finished == 0 and again == pytest.approx(value, abs=1e-9)
+    assert len(glop.resolve_iterations["primal"]) == 1
 
 
 def test_auto_simplex_stops_recording_once_settled(instances: dict[str, FactoredMDP]) -> None:
