@@ -59,7 +59,7 @@ import time
 import numpy as np
 
 from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
-from planner.agents.determinization import Determinization, state_dtype, training_states
+from planner.agents.determinization import Determinization, Expansion, state_dtype, training_states
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.mdp import FactoredMDP
@@ -279,7 +279,7 @@ class THTSAgent(Agent):
                 self._heuristic.clear()
             if self.rollout and depth > 1:
                 expansion = self.det.expand(states[missing])
-                q, low, high = self._rollout_q(states[missing], depth), expansion.rewards.min(axis=1), \
+                q, low, high = self._rollout_q(expansion, depth), expansion.rewards.min(axis=1), \
                     expansion.rewards.max(axis=1)
                 searched = depth
             else:
@@ -320,14 +320,20 @@ class THTSAgent(Agent):
         self._init_seconds += time.perf_counter() - started
         return nodes
 
-    def _rollout_q(self, states: np.ndarray, depth: int) -> np.ndarray:
-        """ARollout's value (B, N_a) of every first action for ``depth`` steps from every state of ``states``."""
-        b, n_a = states.shape[0], self.mdp.n_actions
-        mu = np.zeros((b * n_a, self.mdp.n_states, self.n_values))
-        mu[np.arange(b * n_a)[:, None], np.arange(self.mdp.n_states), np.repeat(states, n_a, axis=0)] = 1.0
-        first = np.tile(np.eye(n_a), (b, 1))
+    def _rollout_q(self, expansion: Expansion, depth: int) -> np.ndarray:
+        """ARollout's value (B, N_a) of every first action for ``depth`` >= 2 steps from the B states of
+        ``expansion``. The first step is exact from a known state (reward R(s, a), next marginals the transition
+        rows of (s, a)), so it is read from the tables instead of propagated: one uniform-policy pass of
+        ``depth - 1`` steps over the B * N_a next-state marginals."""
+        rows, fixed = expansion.rows, expansion.fixed                                  # (B, D, N_a), (B, n - D)
+        b, _, n_a = rows.shape
+        values = self.mdp.stacked_transitions.values                                   # (rows, C)
+        mu = np.empty((b, n_a, self.mdp.n_states, values.shape[1]))
+        mu[:, :, self.det.dependent] = values[rows].transpose(0, 2, 1, 3)
+        mu[:, :, self.det.independent] = values[fixed][:, None]
         uniform = self.forward.uniform_policy()
-        return self.forward.rollout(mu, [first] + [uniform] * (depth - 1)).reshape(b, n_a)
+        future = self.forward.rollout(mu.reshape(b * n_a, *mu.shape[2:]), [uniform] * (depth - 1))
+        return expansion.rewards + future.reshape(b, n_a)
 
     def _node(self, state: np.ndarray, steps: int) -> _Decision:
         level = self._graph.setdefault(steps, {})

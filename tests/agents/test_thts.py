@@ -16,7 +16,15 @@ from planner.agents.reward_lock import RewardLockDetector
 from planner.agents.thts import THTSAgent
 from planner.rddl import catalog
 from planner.simulator import run_episode
-from tests.agents.mdps import build_mdp, expected_q, flat_model, one_variable_mdp, random_factored_mdp
+from tests.agents.mdps import (
+    build_mdp,
+    expected_q,
+    flat_model,
+    independent_mdp,
+    one_variable_mdp,
+    random_factored_mdp,
+    random_rollout_q,
+)
 
 
 def _root_q(agent: THTSAgent, state: np.ndarray, steps: int) -> tuple[np.ndarray, bool]:
@@ -306,3 +314,27 @@ def test_auto_heuristic_is_the_rollout_where_the_determinization_is_shallow() ->
         same.reset(0)
         q = agent._node(state.astype(agent.dtype), 6).q
         assert q == pytest.approx(same._node(state.astype(same.dtype), 6).q, abs=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_rollout_heuristic_reads_the_first_step_from_the_tables(seed: int) -> None:
+    """The batched rollout heuristic (first step read from the transition rows) equals ARollout's forward pass with
+    the first action as a point distribution, for every state and action; where the product of marginals is exact
+    (independent variables) it equals the brute-force value of "a, then uniformly random actions"."""
+    rng = np.random.default_rng(seed)
+    depth = 4
+    coupled = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    independent = independent_mdp(rng, cardinality=(3, 2), n_actions=4, horizon=6)
+    for mdp in (coupled, independent):
+        agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_depth=depth)
+        model = flat_model(mdp)
+        states = np.array(list(itertools.product(*[range(c) for c in mdp.cardinality])), dtype=agent.dtype)
+        q = agent._rollout_q(agent.det.expand(states), depth)                          # (S, N_a)
+        forward, n_a = agent.forward, mdp.n_actions
+        for state, row in zip(states, q, strict=True):
+            mu = np.repeat(forward.point_marginals(state), n_a, axis=0)
+            per_action = forward.rollout(mu, [np.eye(n_a)] + [forward.uniform_policy()] * (depth - 1))
+            np.testing.assert_allclose(row, per_action, atol=1e-12)
+        if mdp is independent:
+            exact = random_rollout_q(model, depth)
+            np.testing.assert_allclose(q, exact[[model.index(s) for s in states]], atol=1e-12)
