@@ -95,11 +95,15 @@ class _Info:
 class _Decision:
     """A decision node ``(state, steps)``: per representative action (lists of length R, plain Python floats: the
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
-    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits."""
+    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits. A ``pending``
+    node (``lazy_init``) has not been evaluated by the heuristic yet: every q is its parent chance node's estimate of
+    the future, until a trial first selects an action at it."""
 
-    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks")
+    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks",
+                 "pending")
 
-    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool) -> None:
+    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool,
+                 pending: bool = False) -> None:
         self.state = state
         self.steps = steps
         self.info = info
@@ -111,6 +115,7 @@ class _Decision:
         self.value = max(q)
         self.solved = solved
         self.blocks: list[np.ndarray] = []           # with common draws: the uniforms (samples, n) of every draw
+        self.pending = pending                       # lazy_init: q is the parent's estimate until first selected
 
 
 class _Chance:
@@ -188,6 +193,9 @@ class THTSAgent(Agent):
         Option("prior_visits", float, 0.0, "the heuristic's value of a new chance node counts as this many draws "
                "in its Monte-Carlo average until its successors cover its distribution (PROST's initial visits)",
                minimum=0.0),
+        Option("lazy_init", bool, False, "a new decision node below a chance node starts with the chance node's "
+               "estimate of the future as every action's value and is evaluated by the heuristic (all actions in one "
+               "batch) only when a trial first selects an action at it"),
         Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
                "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
                "not by the luck of their draws"),
@@ -230,6 +238,8 @@ class THTSAgent(Agent):
         self._exploration = float(self.config["exploration"])
         self._common = bool(self.config["common_draws"])
         self._prior_visits = float(self.config["prior_visits"])
+        self._lazy = bool(self.config["lazy_init"])
+        self._evaluations = 0                               # per decision: pending nodes evaluated
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
@@ -267,16 +277,59 @@ class THTSAgent(Agent):
                 rep_of[k, members] = members[np.lexsort((members, -rewards[k, members]))[0]]
         return rep_of
 
-    def _make_nodes(self, states: np.ndarray, steps: int) -> list[_Decision]:
-        """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic."""
+    def _make_nodes(self, states: np.ndarray, steps: int, prior: float | None = None) -> list[_Decision]:
+        """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic; with
+        ``lazy_init`` and the parent chance node's future estimate ``prior``, pending nodes whose every q is
+        ``prior`` (nodes with one step left are exact and never pending)."""
         started = time.perf_counter()
         keys = [s.tobytes() for s in states]
+        self._trim_caches()
+        if prior is not None and self._lazy and steps > 1:
+            missing = [j for j, key in enumerate(keys) if key not in self._infos]
+            if missing:
+                self._add_infos(states[missing], [keys[j] for j in missing], self.det.expand(states[missing]))
+            nodes = [_Decision(state, steps, self._infos[key], [prior] * len(self._infos[key].reps), False, True)
+                     for state, key in zip(states, keys, strict=True)]
+        else:
+            nodes = [_Decision(state, steps, self._infos[key], q, solved) for state, key, (q, solved)
+                     in zip(states, keys, self._initial_values(states, keys, steps), strict=True)]
+        self._nodes += len(nodes)
+        self._created += len(nodes)
+        self._init_seconds += time.perf_counter() - started
+        return nodes
+
+    def _evaluate(self, node: _Decision) -> None:
+        """Give a pending node the heuristic's values (and its lock's, if it is one)."""
+        started = time.perf_counter()
+        self._trim_caches()
+        [(q, solved)] = self._initial_values(node.state[None], [node.state.tobytes()], node.steps)
+        node.q, node.value, node.solved, node.csolved = q, max(q), solved, [solved] * len(q)
+        node.pending = False
+        self._evaluations += 1
+        self._init_seconds += time.perf_counter() - started
+
+    def _trim_caches(self) -> None:
+        """Empty the per-state caches once they are too large (before a batch reads them)."""
+        if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
+            self._infos.clear()
+            self._heuristic.clear()
+
+    def _add_infos(self, states: np.ndarray, keys: list[bytes], expansion: Expansion) -> None:
+        """Cache the ``_Info`` of ``states`` (B, n) (their ``keys``) from their ``expansion``."""
+        rewards = expansion.rewards
+        legal = self.mdp.legal_mask(states) if self.mdp.legality else None                      # (B, N_a)
+        rep_of = self._representatives(rewards if legal is None else np.where(legal, rewards, -np.inf),
+                                       expansion.rows)  # a legal representative wherever its group has one
+        for j, key in enumerate(keys):
+            self._infos[key] = _Info(rewards[j], rep_of[j], None if legal is None else legal[j])
+
+    def _initial_values(self, states: np.ndarray, keys: list[bytes], steps: int) -> list[tuple[list[float], bool]]:
+        """The initial q (over the representatives) and solved flag of every state of ``states`` (B, n) (their
+        ``keys``) with ``steps`` >= 1 steps left: a lock's exact ``steps * R``, with one step left the rewards, else
+        the heuristic's scaled value."""
         depth = min(self.depth, steps) if steps > 1 else 1
         missing = [j for j, key in enumerate(keys) if key not in self._infos or (key, depth) not in self._heuristic]
         if missing:
-            if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
-                self._infos.clear()
-                self._heuristic.clear()
             if self.rollout and depth > 1:
                 expansion = self.det.expand(states[missing])
                 q, low, high = self._rollout_q(expansion, depth), expansion.rewards.min(axis=1), \
@@ -286,15 +339,9 @@ class THTSAgent(Agent):
                 result = self.det.search(states[missing], depth)
                 expansion, q, low, high = result.expansion, result.q, result.reward_min, result.reward_max
                 searched = result.depth
-            rewards = expansion.rewards
-            legal = self.mdp.legal_mask(states[missing]) if self.mdp.legality else None           # (B, N_a)
-            rep_of = self._representatives(rewards if legal is None else np.where(legal, rewards, -np.inf),
-                                           expansion.rows)  # a legal representative wherever its group has one
+            self._add_infos(states[missing], [keys[j] for j in missing], expansion)
             for j, k in enumerate(missing):
-                key = keys[k]
-                if key not in self._infos:
-                    self._infos[key] = _Info(rewards[j], rep_of[j], None if legal is None else legal[j])
-                self._heuristic[(key, depth)] = (q[j], bool(low[j] == high[j]), searched)
+                self._heuristic[(keys[k], depth)] = (q[j], bool(low[j] == high[j]), searched)
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
@@ -302,23 +349,18 @@ class THTSAgent(Agent):
                     and self._heuristic[(key, depth)][1]]
             for j, value in zip(todo, self.locks.lock_rewards(states[todo]) if todo else (), strict=True):
                 self._locks[keys[j]] = None if np.isnan(value) else float(value)
-        nodes = []
-        for state, key in zip(states, keys, strict=True):
+        values = []
+        for key in keys:
             info = self._infos[key]
             lock = self._locks.get(key)
             if lock is not None:
-                node = _Decision(state, steps, info, [steps * lock] * len(info.reps), True)
+                values.append(([steps * lock] * len(info.reps), True))
             elif steps == 1:
-                node = _Decision(state, steps, info, list(info.rep_rewards), True)
+                values.append((list(info.rep_rewards), True))
             else:
                 q_d, _, searched = self._heuristic[(key, depth)]
-                q = q_d[info.reps] * (steps / searched)
-                node = _Decision(state, steps, info, q.tolist(), False)
-            nodes.append(node)
-        self._nodes += len(nodes)
-        self._created += len(nodes)
-        self._init_seconds += time.perf_counter() - started
-        return nodes
+                values.append(((q_d[info.reps] * (steps / searched)).tolist(), False))
+        return values
 
     def _rollout_q(self, expansion: Expansion, depth: int) -> np.ndarray:
         """ARollout's value (B, N_a) of every first action for ``depth`` >= 2 steps from the B states of
@@ -341,6 +383,8 @@ class THTSAgent(Agent):
         node = level.get(key)
         if node is None:
             node = level[key] = self._make_nodes(state[None], steps)[0]
+        elif node.pending:
+            self._evaluate(node)
         return node
 
     # ------------------------------------------------------------------ chance nodes
@@ -398,7 +442,7 @@ class THTSAgent(Agent):
         todo = [j for key, j in fresh.items() if key not in level]
         created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
         if created:
-            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1), strict=True):
+            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1, chance.prior), strict=True):
                 level[keys[j]] = made
         rows = outcomes[list(fresh.values())]
         probs = chance.dist[np.arange(self.mdp.n_states)[None, :], rows].prod(axis=1)
@@ -465,7 +509,11 @@ class THTSAgent(Agent):
     def _trial(self, root: _Decision) -> None:
         path: list[tuple[_Decision, int, _Chance]] = []
         node = root
-        while not node.solved:
+        while True:
+            if node.pending:
+                self._evaluate(node)
+            if node.solved:
+                break
             r = self._select(node)
             chance = node.chances[r]
             created = False
@@ -527,7 +575,7 @@ class THTSAgent(Agent):
         start = time.process_time()
         for steps in [s for s in self._graph if s > steps_left]:
             self._nodes -= len(self._graph.pop(steps))
-        self._created, self._init_seconds = 0, 0.0
+        self._created, self._init_seconds, self._evaluations = 0, 0.0, 0
         root = self._node(state.astype(self.dtype), steps_left)
         trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
         if not trials_limit and not seconds and deadline is None:
@@ -538,4 +586,5 @@ class THTSAgent(Agent):
         action = self.break_tie(q_all)
         return Diagnostics(action=action, value=float(q_all[action]), iterations=trials, converged=root.solved,
                            extra={"nodes": self._nodes, "new_nodes": self._created, "init_seconds": self._init_seconds,
+                                  "evaluations": self._evaluations,
                                   "heuristic_depth": self.depth, "actions": len(info.reps)})
