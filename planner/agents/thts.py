@@ -92,12 +92,17 @@ class _Info:
         self.rep_actions: list[int] = self.reps.tolist()
 
 
+_PENDING = _Info(np.zeros(0), np.zeros(0, dtype=np.int64))      # the placeholder info of a pending node
+
+
 class _Decision:
     """A decision node ``(state, steps)``: per representative action (lists of length R, plain Python floats: the
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
     (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits. A ``pending``
-    node (``lazy_init``) has not been evaluated by the heuristic yet: every q is its parent chance node's estimate of
-    the future, until a trial first selects an action at it."""
+    node (``lazy_init``) has not been evaluated by the heuristic yet: its one placeholder q is the parent chance node's
+    estimate of the future, ``value`` that estimate (plus the episode's mean gap with ``lazy_correction``), and its
+    ``info`` a placeholder without actions, until a trial first selects at it (then it gets the heuristic's values,
+    one per representative action)."""
 
     __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks",
                  "pending")
@@ -115,7 +120,7 @@ class _Decision:
         self.value = max(q)
         self.solved = solved
         self.blocks: list[np.ndarray] = []           # with common draws: the uniforms (samples, n) of every draw
-        self.pending = pending                       # lazy_init: q is the parent's estimate until first selected
+        self.pending = pending                       # lazy_init: not evaluated yet (see the class docstring)
 
 
 class _Chance:
@@ -196,6 +201,9 @@ class THTSAgent(Agent):
         Option("lazy_init", bool, False, "a new decision node below a chance node starts with the chance node's "
                "estimate of the future as every action's value and is evaluated by the heuristic (all actions in one "
                "batch) only when a trial first selects an action at it"),
+        Option("lazy_correction", bool, False, "with lazy_init, a pending node's value is the chance node's estimate "
+               "plus the mean gap per step left between the evaluated values and the estimates of the nodes evaluated "
+               "so far in the episode"),
         Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
                "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
                "not by the luck of their draws"),
@@ -239,6 +247,8 @@ class THTSAgent(Agent):
         self._common = bool(self.config["common_draws"])
         self._prior_visits = float(self.config["prior_visits"])
         self._lazy = bool(self.config["lazy_init"])
+        self._correct = bool(self.config["lazy_correction"])
+        self._gap_sum, self._gaps = 0.0, 0                  # per episode: sum of (evaluated - estimate) / steps
         self._evaluations = 0                               # per decision: pending nodes evaluated
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
@@ -250,6 +260,7 @@ class THTSAgent(Agent):
         self._graph = {}
         self._nodes = 0
         self._locks = {}
+        self._gap_sum, self._gaps = 0.0, 0
         if self.locks is not None:
             self.locks.forget()
 
@@ -279,17 +290,17 @@ class THTSAgent(Agent):
 
     def _make_nodes(self, states: np.ndarray, steps: int, prior: float | None = None) -> list[_Decision]:
         """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic; with
-        ``lazy_init`` and the parent chance node's future estimate ``prior``, pending nodes whose every q is
-        ``prior`` (nodes with one step left are exact and never pending)."""
+        ``lazy_init`` and the parent chance node's future estimate ``prior``, pending nodes of value ``prior`` that
+        cost no table lookup (nodes with one step left are exact and never pending)."""
         started = time.perf_counter()
         keys = [s.tobytes() for s in states]
         self._trim_caches()
         if prior is not None and self._lazy and steps > 1:
-            missing = [j for j, key in enumerate(keys) if key not in self._infos]
-            if missing:
-                self._add_infos(states[missing], [keys[j] for j in missing], self.det.expand(states[missing]))
-            nodes = [_Decision(state, steps, self._infos[key], [prior] * len(self._infos[key].reps), False, True)
-                     for state, key in zip(states, keys, strict=True)]
+            nodes = [_Decision(state, steps, _PENDING, [prior], False, True) for state in states]
+            if self._correct and self._gaps:
+                shift = steps * self._gap_sum / self._gaps
+                for node in nodes:
+                    node.value = prior + shift
         else:
             nodes = [_Decision(state, steps, self._infos[key], q, solved) for state, key, (q, solved)
                      in zip(states, keys, self._initial_values(states, keys, steps), strict=True)]
@@ -299,12 +310,15 @@ class THTSAgent(Agent):
         return nodes
 
     def _evaluate(self, node: _Decision) -> None:
-        """Give a pending node the heuristic's values (and its lock's, if it is one)."""
+        """Give a pending node its actions and the heuristic's values (or its lock's, if it is one)."""
         started = time.perf_counter()
         self._trim_caches()
-        [(q, solved)] = self._initial_values(node.state[None], [node.state.tobytes()], node.steps)
-        node.q, node.value, node.solved, node.csolved = q, max(q), solved, [solved] * len(q)
-        node.pending = False
+        key = node.state.tobytes()
+        [(q, solved)] = self._initial_values(node.state[None], [key], node.steps)
+        self._gap_sum += (max(q) - node.q[0]) / node.steps
+        self._gaps += 1
+        node.info, node.q, node.value, node.solved, node.pending = self._infos[key], q, max(q), solved, False
+        node.visits, node.total, node.chances, node.csolved = [1] * len(q), len(q), [None] * len(q), [solved] * len(q)
         self._evaluations += 1
         self._init_seconds += time.perf_counter() - started
 
