@@ -39,6 +39,17 @@ its distribution. ``heuristic=auto`` takes ARollout's value where the determiniz
 ``heuristic_work``) is below ``auto_depth``, else the determinization (sysadmin_5: depth 2, ARollout's 9 steps
 play at ARollout's level; elevators_5: depth 3, the rollout's random policy loses about 24 per episode).
 
+With ``lazy_init`` (off by default) a new node below a chance node is not evaluated when it is made: it is pending,
+its value the chance node's estimate of the future (the parent's heuristic ``Q - R`` of the action), so the
+``samples`` successors of a draw cost no heuristic call and no table lookup. A pending node is evaluated (all its
+actions in one batched heuristic call, its lock checked) when a trial first reaches it, before an action is selected
+at it; nodes no trial reaches keep the estimate. Each node's heuristic is computed at most once, only where the
+search goes: on sysadmin_10 and game_of_life_10 about 4x the trials per decision. It changes the values backed up
+from unvisited successors (the estimate is biased: an evaluated node is on average 90 below its estimate on
+sysadmin_10 and 16 above on game_of_life_10; shifting the estimate by the episode's mean gap lost on both, 3
+episodes), and it is not in the competition preset: paired against the eager search it scores +12.3 +- 13.6 on
+sysadmin_10 (5 episodes) but -17.0 +- 7.8 on game_of_life_10 (3 episodes).
+
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
@@ -100,9 +111,8 @@ class _Decision:
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
     (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits. A ``pending``
     node (``lazy_init``) has not been evaluated by the heuristic yet: its one placeholder q is the parent chance node's
-    estimate of the future, ``value`` that estimate (plus the episode's mean gap with ``lazy_correction``), and its
-    ``info`` a placeholder without actions, until a trial first selects at it (then it gets the heuristic's values,
-    one per representative action)."""
+    estimate of the future, ``value`` that estimate, and its ``info`` a placeholder without actions, until a trial
+    first selects at it (then it gets the heuristic's values, one per representative action)."""
 
     __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks",
                  "pending")
@@ -198,12 +208,9 @@ class THTSAgent(Agent):
         Option("prior_visits", float, 0.0, "the heuristic's value of a new chance node counts as this many draws "
                "in its Monte-Carlo average until its successors cover its distribution (PROST's initial visits)",
                minimum=0.0),
-        Option("lazy_init", bool, False, "a new decision node below a chance node starts with the chance node's "
-               "estimate of the future as every action's value and is evaluated by the heuristic (all actions in one "
-               "batch) only when a trial first selects an action at it"),
-        Option("lazy_correction", bool, False, "with lazy_init, a pending node's value is the chance node's estimate "
-               "plus the mean gap per step left between the evaluated values and the estimates of the nodes evaluated "
-               "so far in the episode"),
+        Option("lazy_init", bool, False, "a new decision node below a chance node takes the chance node's estimate "
+               "of the future as its value and is evaluated by the heuristic (all actions in one batch) only when a "
+               "trial first reaches it"),
         Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
                "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
                "not by the luck of their draws"),
@@ -247,8 +254,6 @@ class THTSAgent(Agent):
         self._common = bool(self.config["common_draws"])
         self._prior_visits = float(self.config["prior_visits"])
         self._lazy = bool(self.config["lazy_init"])
-        self._correct = bool(self.config["lazy_correction"])
-        self._gap_sum, self._gaps = 0.0, 0                  # per episode: sum of (evaluated - estimate) / steps
         self._evaluations = 0                               # per decision: pending nodes evaluated
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
@@ -260,7 +265,6 @@ class THTSAgent(Agent):
         self._graph = {}
         self._nodes = 0
         self._locks = {}
-        self._gap_sum, self._gaps = 0.0, 0
         if self.locks is not None:
             self.locks.forget()
 
@@ -297,10 +301,6 @@ class THTSAgent(Agent):
         self._trim_caches()
         if prior is not None and self._lazy and steps > 1:
             nodes = [_Decision(state, steps, _PENDING, [prior], False, True) for state in states]
-            if self._correct and self._gaps:
-                shift = steps * self._gap_sum / self._gaps
-                for node in nodes:
-                    node.value = prior + shift
         else:
             nodes = [_Decision(state, steps, self._infos[key], q, solved) for state, key, (q, solved)
                      in zip(states, keys, self._initial_values(states, keys, steps), strict=True)]
@@ -315,8 +315,6 @@ class THTSAgent(Agent):
         self._trim_caches()
         key = node.state.tobytes()
         [(q, solved)] = self._initial_values(node.state[None], [key], node.steps)
-        self._gap_sum += (max(q) - node.q[0]) / node.steps
-        self._gaps += 1
         node.info, node.q, node.value, node.solved, node.pending = self._infos[key], q, max(q), solved, False
         node.visits, node.total, node.chances, node.csolved = [1] * len(q), len(q), [None] * len(q), [solved] * len(q)
         self._evaluations += 1

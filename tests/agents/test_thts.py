@@ -342,16 +342,15 @@ def test_rollout_heuristic_reads_the_first_step_from_the_tables(seed: int) -> No
             np.testing.assert_allclose(q, exact[[model.index(s) for s in states]], atol=1e-12)
 
 
-@pytest.mark.parametrize(("heuristic", "correction"), [("determinized", False), ("rollout", False), ("rollout", True)])
-def test_lazy_init_evaluates_a_node_once_when_first_selected(heuristic: str, correction: bool,
-                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("heuristic", ["determinized", "rollout"])
+def test_lazy_init_evaluates_a_node_once_when_first_selected(heuristic: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """With lazy_init, a node below a chance node keeps the chance node's estimate of the future as every action's
     value until a trial first selects at it; it is then evaluated once, to the values the eager agent gives it."""
     rng = np.random.default_rng(8)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2), n_actions=4, max_parents=2, horizon=8)
     options = {"trials": 60, "seconds": 0, "samples": 3, "enumerate_outcomes": 0, "heuristic": heuristic,
                "rollout_depth": 3, "lock_detection": False}
-    agent = THTSAgent(mdp, lazy_init=True, lazy_correction=correction, **options)
+    agent = THTSAgent(mdp, lazy_init=True, **options)
     eager = THTSAgent(mdp, **options)
     evaluated: list[int] = []
     evaluate = agent._evaluate
@@ -376,6 +375,5 @@ def test_lazy_init_evaluates_a_node_once_when_first_selected(heuristic: str, cor
             for child in chance.children if chance is not None else ():
                 priors.setdefault(id(child), set()).add(chance.prior)
     for node in pending:                                           # never selected at: the creating chance's prior
-        assert len(node.q) == 1 and node.q[0] in priors[id(node)] and (correction or node.value == node.q[0])
+        assert node.q == [node.value] and node.value in priors[id(node)]
     assert all(node.steps > 1 for node in pending)                  # one step left: exact, never pending
-    assert correction == any(node.value != node.q[0] for node in pending)   # shifted by the episode's mean gap
