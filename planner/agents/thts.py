@@ -47,8 +47,8 @@ at it; nodes no trial reaches keep the estimate. Each node's heuristic is comput
 search goes: on sysadmin_10 and game_of_life_10 about 4x the trials per decision. It changes the values backed up
 from unvisited successors (the estimate is biased: an evaluated node is on average 90 below its estimate on
 sysadmin_10 and 16 above on game_of_life_10; shifting the estimate by the episode's mean gap lost on both, 3
-episodes), and it is not in the competition preset: paired against the eager search it scores +12.3 +- 13.6 on
-sysadmin_10 (5 episodes) but -17.0 +- 7.8 on game_of_life_10 (3 episodes).
+episodes), and it is not in the competition preset: paired against the eager search over 5 episodes it scores
++12.3 +- 13.6 on sysadmin_10 and +8.0 +- 16.5 on game_of_life_10 (-17.0 +- 7.8 after the first 3).
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
