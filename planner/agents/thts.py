@@ -39,6 +39,17 @@ its distribution. ``heuristic=auto`` takes ARollout's value where the determiniz
 ``heuristic_work``) is below ``auto_depth``, else the determinization (sysadmin_5: depth 2, ARollout's 9 steps
 play at ARollout's level; elevators_5: depth 3, the rollout's random policy loses about 24 per episode).
 
+With ``lazy_init`` (off by default) a new node below a chance node is not evaluated when it is made: it is pending,
+its value the chance node's estimate of the future (the parent's heuristic ``Q - R`` of the action), so the
+``samples`` successors of a draw cost no heuristic call and no table lookup. A pending node is evaluated (all its
+actions in one batched heuristic call, its lock checked) when a trial first reaches it, before an action is selected
+at it; nodes no trial reaches keep the estimate. Each node's heuristic is computed at most once, only where the
+search goes: on sysadmin_10 and game_of_life_10 about 4x the trials per decision. It changes the values backed up
+from unvisited successors (the estimate is biased: an evaluated node is on average 90 below its estimate on
+sysadmin_10 and 16 above on game_of_life_10; shifting the estimate by the episode's mean gap lost on both, 3
+episodes), and it is not in the competition preset: paired against the eager search over 5 episodes it scores
++12.3 +- 13.6 on sysadmin_10 and +8.0 +- 16.5 on game_of_life_10 (-17.0 +- 7.8 after the first 3).
+
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
@@ -59,7 +70,7 @@ import time
 import numpy as np
 
 from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
-from planner.agents.determinization import Determinization, state_dtype, training_states
+from planner.agents.determinization import Determinization, Expansion, state_dtype, training_states
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.mdp import FactoredMDP
@@ -92,14 +103,22 @@ class _Info:
         self.rep_actions: list[int] = self.reps.tolist()
 
 
+_PENDING = _Info(np.zeros(0), np.zeros(0, dtype=np.int64))      # the placeholder info of a pending node
+
+
 class _Decision:
     """A decision node ``(state, steps)``: per representative action (lists of length R, plain Python floats: the
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
-    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits."""
+    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits. A ``pending``
+    node (``lazy_init``) has not been evaluated by the heuristic yet: its one placeholder q is the parent chance node's
+    estimate of the future, ``value`` that estimate, and its ``info`` a placeholder without actions, until a trial
+    first selects at it (then it gets the heuristic's values, one per representative action)."""
 
-    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks")
+    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks",
+                 "pending")
 
-    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool) -> None:
+    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool,
+                 pending: bool = False) -> None:
         self.state = state
         self.steps = steps
         self.info = info
@@ -111,6 +130,7 @@ class _Decision:
         self.value = max(q)
         self.solved = solved
         self.blocks: list[np.ndarray] = []           # with common draws: the uniforms (samples, n) of every draw
+        self.pending = pending                       # lazy_init: not evaluated yet (see the class docstring)
 
 
 class _Chance:
@@ -188,6 +208,9 @@ class THTSAgent(Agent):
         Option("prior_visits", float, 0.0, "the heuristic's value of a new chance node counts as this many draws "
                "in its Monte-Carlo average until its successors cover its distribution (PROST's initial visits)",
                minimum=0.0),
+        Option("lazy_init", bool, False, "a new decision node below a chance node takes the chance node's estimate "
+               "of the future as its value and is evaluated by the heuristic (all actions in one batch) only when a "
+               "trial first reaches it"),
         Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
                "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
                "not by the luck of their draws"),
@@ -230,6 +253,8 @@ class THTSAgent(Agent):
         self._exploration = float(self.config["exploration"])
         self._common = bool(self.config["common_draws"])
         self._prior_visits = float(self.config["prior_visits"])
+        self._lazy = bool(self.config["lazy_init"])
+        self._evaluations = 0                               # per decision: pending nodes evaluated
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
@@ -267,34 +292,68 @@ class THTSAgent(Agent):
                 rep_of[k, members] = members[np.lexsort((members, -rewards[k, members]))[0]]
         return rep_of
 
-    def _make_nodes(self, states: np.ndarray, steps: int) -> list[_Decision]:
-        """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic."""
+    def _make_nodes(self, states: np.ndarray, steps: int, prior: float | None = None) -> list[_Decision]:
+        """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic; with
+        ``lazy_init`` and the parent chance node's future estimate ``prior``, pending nodes of value ``prior`` that
+        cost no table lookup (nodes with one step left are exact and never pending)."""
         started = time.perf_counter()
         keys = [s.tobytes() for s in states]
+        self._trim_caches()
+        if prior is not None and self._lazy and steps > 1:
+            nodes = [_Decision(state, steps, _PENDING, [prior], False, True) for state in states]
+        else:
+            nodes = [_Decision(state, steps, self._infos[key], q, solved) for state, key, (q, solved)
+                     in zip(states, keys, self._initial_values(states, keys, steps), strict=True)]
+        self._nodes += len(nodes)
+        self._created += len(nodes)
+        self._init_seconds += time.perf_counter() - started
+        return nodes
+
+    def _evaluate(self, node: _Decision) -> None:
+        """Give a pending node its actions and the heuristic's values (or its lock's, if it is one)."""
+        started = time.perf_counter()
+        self._trim_caches()
+        key = node.state.tobytes()
+        [(q, solved)] = self._initial_values(node.state[None], [key], node.steps)
+        node.info, node.q, node.value, node.solved, node.pending = self._infos[key], q, max(q), solved, False
+        node.visits, node.total, node.chances, node.csolved = [1] * len(q), len(q), [None] * len(q), [solved] * len(q)
+        self._evaluations += 1
+        self._init_seconds += time.perf_counter() - started
+
+    def _trim_caches(self) -> None:
+        """Empty the per-state caches once they are too large (before a batch reads them)."""
+        if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
+            self._infos.clear()
+            self._heuristic.clear()
+
+    def _add_infos(self, states: np.ndarray, keys: list[bytes], expansion: Expansion) -> None:
+        """Cache the ``_Info`` of ``states`` (B, n) (their ``keys``) from their ``expansion``."""
+        rewards = expansion.rewards
+        legal = self.mdp.legal_mask(states) if self.mdp.legality else None                      # (B, N_a)
+        rep_of = self._representatives(rewards if legal is None else np.where(legal, rewards, -np.inf),
+                                       expansion.rows)  # a legal representative wherever its group has one
+        for j, key in enumerate(keys):
+            self._infos[key] = _Info(rewards[j], rep_of[j], None if legal is None else legal[j])
+
+    def _initial_values(self, states: np.ndarray, keys: list[bytes], steps: int) -> list[tuple[list[float], bool]]:
+        """The initial q (over the representatives) and solved flag of every state of ``states`` (B, n) (their
+        ``keys``) with ``steps`` >= 1 steps left: a lock's exact ``steps * R``, with one step left the rewards, else
+        the heuristic's scaled value."""
         depth = min(self.depth, steps) if steps > 1 else 1
         missing = [j for j, key in enumerate(keys) if key not in self._infos or (key, depth) not in self._heuristic]
         if missing:
-            if len(self._infos) > _CACHE_LIMIT or len(self._heuristic) > _CACHE_LIMIT:
-                self._infos.clear()
-                self._heuristic.clear()
             if self.rollout and depth > 1:
                 expansion = self.det.expand(states[missing])
-                q, low, high = self._rollout_q(states[missing], depth), expansion.rewards.min(axis=1), \
+                q, low, high = self._rollout_q(expansion, depth), expansion.rewards.min(axis=1), \
                     expansion.rewards.max(axis=1)
                 searched = depth
             else:
                 result = self.det.search(states[missing], depth)
                 expansion, q, low, high = result.expansion, result.q, result.reward_min, result.reward_max
                 searched = result.depth
-            rewards = expansion.rewards
-            legal = self.mdp.legal_mask(states[missing]) if self.mdp.legality else None           # (B, N_a)
-            rep_of = self._representatives(rewards if legal is None else np.where(legal, rewards, -np.inf),
-                                           expansion.rows)  # a legal representative wherever its group has one
+            self._add_infos(states[missing], [keys[j] for j in missing], expansion)
             for j, k in enumerate(missing):
-                key = keys[k]
-                if key not in self._infos:
-                    self._infos[key] = _Info(rewards[j], rep_of[j], None if legal is None else legal[j])
-                self._heuristic[(key, depth)] = (q[j], bool(low[j] == high[j]), searched)
+                self._heuristic[(keys[k], depth)] = (q[j], bool(low[j] == high[j]), searched)
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
@@ -302,32 +361,33 @@ class THTSAgent(Agent):
                     and self._heuristic[(key, depth)][1]]
             for j, value in zip(todo, self.locks.lock_rewards(states[todo]) if todo else (), strict=True):
                 self._locks[keys[j]] = None if np.isnan(value) else float(value)
-        nodes = []
-        for state, key in zip(states, keys, strict=True):
+        values = []
+        for key in keys:
             info = self._infos[key]
             lock = self._locks.get(key)
             if lock is not None:
-                node = _Decision(state, steps, info, [steps * lock] * len(info.reps), True)
+                values.append(([steps * lock] * len(info.reps), True))
             elif steps == 1:
-                node = _Decision(state, steps, info, list(info.rep_rewards), True)
+                values.append((list(info.rep_rewards), True))
             else:
                 q_d, _, searched = self._heuristic[(key, depth)]
-                q = q_d[info.reps] * (steps / searched)
-                node = _Decision(state, steps, info, q.tolist(), False)
-            nodes.append(node)
-        self._nodes += len(nodes)
-        self._created += len(nodes)
-        self._init_seconds += time.perf_counter() - started
-        return nodes
+                values.append(((q_d[info.reps] * (steps / searched)).tolist(), False))
+        return values
 
-    def _rollout_q(self, states: np.ndarray, depth: int) -> np.ndarray:
-        """ARollout's value (B, N_a) of every first action for ``depth`` steps from every state of ``states``."""
-        b, n_a = states.shape[0], self.mdp.n_actions
-        mu = np.zeros((b * n_a, self.mdp.n_states, self.n_values))
-        mu[np.arange(b * n_a)[:, None], np.arange(self.mdp.n_states), np.repeat(states, n_a, axis=0)] = 1.0
-        first = np.tile(np.eye(n_a), (b, 1))
+    def _rollout_q(self, expansion: Expansion, depth: int) -> np.ndarray:
+        """ARollout's value (B, N_a) of every first action for ``depth`` >= 2 steps from the B states of
+        ``expansion``. The first step is exact from a known state (reward R(s, a), next marginals the transition
+        rows of (s, a)), so it is read from the tables instead of propagated: one uniform-policy pass of
+        ``depth - 1`` steps over the B * N_a next-state marginals."""
+        rows, fixed = expansion.rows, expansion.fixed                                  # (B, D, N_a), (B, n - D)
+        b, _, n_a = rows.shape
+        values = self.mdp.stacked_transitions.values                                   # (rows, C)
+        mu = np.empty((b, n_a, self.mdp.n_states, values.shape[1]))
+        mu[:, :, self.det.dependent] = values[rows].transpose(0, 2, 1, 3)
+        mu[:, :, self.det.independent] = values[fixed][:, None]
         uniform = self.forward.uniform_policy()
-        return self.forward.rollout(mu, [first] + [uniform] * (depth - 1)).reshape(b, n_a)
+        future = self.forward.rollout(mu.reshape(b * n_a, *mu.shape[2:]), [uniform] * (depth - 1))
+        return expansion.rewards + future.reshape(b, n_a)
 
     def _node(self, state: np.ndarray, steps: int) -> _Decision:
         level = self._graph.setdefault(steps, {})
@@ -335,6 +395,8 @@ class THTSAgent(Agent):
         node = level.get(key)
         if node is None:
             node = level[key] = self._make_nodes(state[None], steps)[0]
+        elif node.pending:
+            self._evaluate(node)
         return node
 
     # ------------------------------------------------------------------ chance nodes
@@ -392,7 +454,7 @@ class THTSAgent(Agent):
         todo = [j for key, j in fresh.items() if key not in level]
         created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
         if created:
-            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1), strict=True):
+            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1, chance.prior), strict=True):
                 level[keys[j]] = made
         rows = outcomes[list(fresh.values())]
         probs = chance.dist[np.arange(self.mdp.n_states)[None, :], rows].prod(axis=1)
@@ -459,7 +521,11 @@ class THTSAgent(Agent):
     def _trial(self, root: _Decision) -> None:
         path: list[tuple[_Decision, int, _Chance]] = []
         node = root
-        while not node.solved:
+        while True:
+            if node.pending:
+                self._evaluate(node)
+            if node.solved:
+                break
             r = self._select(node)
             chance = node.chances[r]
             created = False
@@ -521,7 +587,7 @@ class THTSAgent(Agent):
         start = time.process_time()
         for steps in [s for s in self._graph if s > steps_left]:
             self._nodes -= len(self._graph.pop(steps))
-        self._created, self._init_seconds = 0, 0.0
+        self._created, self._init_seconds, self._evaluations = 0, 0.0, 0
         root = self._node(state.astype(self.dtype), steps_left)
         trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
         if not trials_limit and not seconds and deadline is None:
@@ -532,4 +598,5 @@ class THTSAgent(Agent):
         action = self.break_tie(q_all)
         return Diagnostics(action=action, value=float(q_all[action]), iterations=trials, converged=root.solved,
                            extra={"nodes": self._nodes, "new_nodes": self._created, "init_seconds": self._init_seconds,
+                                  "evaluations": self._evaluations,
                                   "heuristic_depth": self.depth, "actions": len(info.reps)})
