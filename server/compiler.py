@@ -71,7 +71,8 @@ def text_key(domain_rddl: bytes, instance_rddl: bytes) -> str:
 @dataclass(frozen=True)
 class InstanceInfo:
     """What the daemon needs of a compiled MDP to check states and name actions: ``actions`` is the
-    ``(N_a, n_action_fluents)`` bool array of ``FactoredMDP.actions``."""
+    ``(N_a, n_action_fluents)`` bool array of ``FactoredMDP.actions``; ``value_names`` is ``FactoredMDP.value_names``
+    (``()`` when no variable has named values)."""
 
     name: str
     state_names: tuple[str, ...]
@@ -80,11 +81,13 @@ class InstanceInfo:
     actions: np.ndarray
     horizon: int
     legality: tuple[Legality, ...] = ()
+    value_names: tuple[tuple[str, ...], ...] = ()
 
     @classmethod
     def of(cls, mdp: FactoredMDP) -> InstanceInfo:
         return cls(mdp.name, tuple(mdp.state_names), tuple(int(c) for c in mdp.cardinality),
-                   tuple(mdp.action_fluents), np.asarray(mdp.actions, dtype=bool), int(mdp.horizon), mdp.legality)
+                   tuple(mdp.action_fluents), np.asarray(mdp.actions, dtype=bool), int(mdp.horizon), mdp.legality,
+                   mdp.value_names)
 
     def default_action(self, state: np.ndarray) -> int:
         """Noop where it is legal in ``state`` (n,), else the first legal action (``FactoredMDP.default_action``)."""

@@ -286,8 +286,10 @@ class PlannerCore:
         session.ready = True
         self.log("open", session=session.sid, instance=info.name, agent=agent, options=resolved,
                  worker=worker.index, client=client)
+        value_names = [list(names) for names in info.value_names] or [[] for _ in info.state_names]
         return P.OpenedReply(session.sid, session.token, settings.planner_id, info.name, list(info.state_names),
-                             list(info.cardinality), list(info.action_fluents), info.horizon, agent, resolved)
+                             list(info.cardinality), list(info.action_fluents), info.horizon, agent, resolved,
+                             value_names)
 
     def _open_agent(self, session: PlanningSession) -> dict[str, Any]:
         worker, instance = session.worker, session.instance

@@ -6,7 +6,9 @@ Every message is one UTF-8 JSON object with ``"schema": 2`` and a ``"type"``. Re
   (name -> bool/int/float/str), ``seed`` (episode seed), ``step_seconds`` (per-step budget), ``client`` (the
   client's name: per-client quotas and the logs; one program should send one name) and ``timeout`` (seconds the
   client waits for the reply: the daemon abandons the open, and cancels its compilation, after that). Reply:
-  ``opened``, whose ``token`` is the session's secret.
+  ``opened``, whose ``token`` is the session's secret and whose ``value_names`` give, per state variable, the names
+  of its values as RDDL writes them (``["@north", "@east", ...]``; ``[]`` for a boolean or a variable without
+  names). Daemons older than ``value_names`` omit it: a client reads that as ``None`` (unknown), never as booleans.
 * ``act``    -- ``session``, ``token``, ``step`` (0-based, strictly consecutive), ``state``, ``steps_left`` (>= 1) and
   optional ``time_left`` (seconds available for the ``steps_left`` remaining decisions). ``state`` is either an
   object ``{fluent: bool}`` naming every state fluent exactly once (an integer value is accepted only for a
@@ -282,7 +284,8 @@ _REQUESTS: dict[str, Any] = {c.TYPE: c for c in (OpenRequest, ActRequest, ResetR
 @dataclass(frozen=True)
 class OpenedReply:
     """A session was opened: its id and secret ``token``, the daemon's id, the fluent names, horizon, agent and
-    resolved options."""
+    resolved options. ``value_names[i]``: the value names of state variable ``i`` (``[]`` for a boolean); ``None``
+    from a daemon older than the field (clients ignore fields they do not know, so older clients ignore it)."""
 
     TYPE: ClassVar[str] = "opened"
     session: str
@@ -295,6 +298,7 @@ class OpenedReply:
     horizon: int
     agent: str
     options: dict[str, Any]
+    value_names: list[list[str]] | None = None
 
 
 @dataclass(frozen=True)

@@ -232,9 +232,11 @@ def _choose_planner(zs: Any, ids: list[str], timeout: float, identity: str | Non
 class PlannerSession:
     """A planning session on one daemon; a context manager (``close`` on exit).
 
-    ``state_names``/``action_fluents``/``horizon``/``cardinality`` describe the compiled instance; ``agent`` and
-    ``options`` are what the daemon resolved. ``step_seconds`` asks for an explicit per-step planning budget.
-    ``client_name`` names the program to the daemon (sent as ``<client_name>@<host>:<pid>``).
+    ``state_names``/``action_fluents``/``horizon``/``cardinality`` describe the compiled instance, and
+    ``value_names[i]`` names the values of state variable ``i`` as RDDL writes them (``("@north", "@east", ...)``;
+    ``()`` for a boolean), or is ``None`` when the daemon is older than value names (see ``require_value_names``);
+    ``agent`` and ``options`` are what the daemon resolved. ``step_seconds`` asks for an explicit per-step planning
+    budget. ``client_name`` names the program to the daemon (sent as ``<client_name>@<host>:<pid>``).
     """
 
     def __init__(self, *, endpoint: str = DEFAULT_ENDPOINT, instance: str | None = None,
@@ -272,6 +274,19 @@ class PlannerSession:
         self.horizon: int = int(opened.horizon)
         self.agent: str = opened.agent
         self.options: dict[str, Any] = dict(opened.options)
+        try:
+            self.value_names: tuple[tuple[str, ...], ...] | None = _value_names(opened, planner_id)
+        except PlannerError:
+            self.close()
+            raise
+
+    def require_value_names(self) -> tuple[tuple[str, ...], ...]:
+        """``value_names``, or a ``PlannerError`` saying that the daemon is too old to send them."""
+        if self.value_names is None:
+            raise PlannerError(f"planner {self.planner_id} does not send the value names of state variables (a "
+                               "daemon older than value names in its open reply); this task has enum-valued state "
+                               "variables: upgrade the daemon", "value_names")
+        return self.value_names
 
     def _wait_for_planners(self) -> list[str]:
         import time
@@ -340,6 +355,21 @@ class PlannerSession:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _value_names(opened: P.OpenedReply, planner_id: str) -> tuple[tuple[str, ...], ...] | None:
+    """The checked ``value_names`` of an open reply: one list per state variable, of strings, empty or one per value;
+    ``None`` if the daemon sent none."""
+    names = opened.value_names
+    if names is None:
+        return None
+    ok = isinstance(names, list) and len(names) == len(opened.state_names) and all(
+        isinstance(values, list) and all(isinstance(v, str) for v in values) and len(values) in (0, card)
+        for values, card in zip(names, opened.cardinality, strict=False))
+    if not ok:
+        raise PlannerError(f"planner {planner_id} sent malformed value_names in its open reply: one list of value "
+                           "names (or an empty one) per state variable expected", "value_names")
+    return tuple(tuple(values) for values in names)
 
 
 def _utf8(text: str | None) -> bytes | None:

@@ -24,7 +24,9 @@ do not wait for each other, and any of them failing ends only its own session. A
   ``round-end`` carries the reward of the steps before it and their number as turns-used; the session goes on with
   the next round. An action on objects the
   fluent does not take is ignored, as rddlsim ignores it; an action fluent the task does not have ends the session
-  (rddlsim fails on it the same way).
+  (rddlsim fails on it the same way), and so does an enum value (``slew(@up)``) the argument cannot take.
+* Enum-valued state fluents are sent by their value's name as rddlsim writes it (``<fluent-value>@east``), and enum
+  arguments of action fluents are read by theirs (``<action-arg>@east``).
 * Malformed XML, a message out of sequence, or a client that vanishes end that session only, logged with what
   happened and where; its finished rounds are stored and the round in flight is not.
 

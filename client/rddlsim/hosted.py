@@ -49,9 +49,11 @@ class HostedInstance:
     flat_index: dict[bytes, int]
 
     def observed(self, state: np.ndarray) -> list[tuple[str, tuple[str, ...], str]]:
-        """The turn's observed fluents for ``state`` (n,): every ground state fluent with ``true``/``false``."""
-        return [(name, args, "true" if value else "false")
-                for (name, args), value in zip(self.fluents, state.tolist(), strict=True)]
+        """The turn's observed fluents for ``state`` (n,): every ground state fluent with ``true``/``false``, or an
+        enum-valued one with its value's name as rddlsim writes it (``@east``)."""
+        named = self.mdp.value_names or ((),) * len(self.fluents)
+        return [(name, args, values[value] if values else "true" if value else "false")
+                for (name, args), value, values in zip(self.fluents, state.tolist(), named, strict=True)]
 
     def resolve(self, assignments: list[ActionAssignment], where: str) -> ResolvedAction:
         """The flat action of ``assignments``. An unknown action fluent name is a ``ProtocolError`` (rddlsim fails
@@ -64,6 +66,7 @@ class HostedInstance:
                                     f"(its action fluents: {', '.join(sorted(self.action_names))})", where)
             column = self.action_columns.get((a.name, a.args))
             if column is None:
+                self._check_enum_args(a, where)
                 ignored.append(naming.ground_name(a.name, a.args))
             elif a.value:
                 row[column] = True
@@ -76,6 +79,18 @@ class HostedInstance:
                else "the actions violate the state-action constraints")
         return ResolvedAction(None, true, why, tuple(ignored))
 
+    def _check_enum_args(self, a: ActionAssignment, where: str) -> None:
+        """A ``ProtocolError`` if an argument of ``a`` is an enum value (``@...``) that its position of the action
+        fluent never takes (an unknown object is ignored, as rddlsim ignores it; an unknown enum value is refused)."""
+        for position, arg in enumerate(a.args):
+            if not arg.startswith("@"):
+                continue
+            taken = sorted({args[position] for name, args in self.action_columns
+                            if name == a.name and len(args) == len(a.args)})
+            if taken and arg not in taken:
+                raise ProtocolError(f"the client set action {naming.ground_name(a.name, a.args)}: {arg} is not a "
+                                    f"value of argument {position + 1} of {a.name} (its values: {', '.join(taken)})",
+                                    where)
 
     def legal_in(self, state: np.ndarray, action: ResolvedAction) -> ResolvedAction:
         """``action`` as played in ``state`` (n,): illegal (``index`` None) when it violates a state-dependent
@@ -100,13 +115,16 @@ def task_text(name: str) -> str:
 
 def host_instance(ref: InstanceRef) -> HostedInstance:
     """Compile a shipped instance for hosting (``UsageError`` for a compiled ``.npz``: it has no RDDL text to send,
-    or a task with multi-valued state variables)."""
+    or a task with multi-valued state variables that have no value names: rddlsim clients read booleans and enum
+    values by name)."""
     if ref.is_file:
         raise UsageError(f"{ref.source}: ippc host serves shipped instances (it sends their RDDL text to the "
                          "client); a compiled .npz has none")
     mdp = load_mdp(ref)
-    if np.any(mdp.cardinality != 2):
-        raise UsageError(f"{ref.source} has multi-valued state variables; rddlsim clients see boolean fluents")
+    named = mdp.value_names or ((),) * mdp.n_states
+    if any(int(c) != 2 and not names for c, names in zip(mdp.cardinality, named, strict=True)):
+        raise UsageError(f"{ref.source} has multi-valued state variables without value names; rddlsim clients see "
+                         "boolean and enum-valued fluents")
     fluents = tuple(naming.split_ground_name(n) for n in mdp.state_names)
     columns = {naming.split_ground_name(f): j for j, f in enumerate(mdp.action_fluents)}
     flat = {np.asarray(row, dtype=bool).tobytes(): k for k, row in enumerate(mdp.actions)}

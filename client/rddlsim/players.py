@@ -10,13 +10,13 @@ margin, shared evenly over the decisions still to play in the session, unless an
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from client.rddlsim.bridge import Player, SessionInfo, State
-from client.rddlsim.protocol import TaskText
+from client.rddlsim.protocol import ProtocolError, TaskText
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -122,6 +122,35 @@ def round_seeds(seed: int, instance: str | None = None) -> Callable[[int], int]:
     return lambda round_num: episode_seed(seed, instance, round_num - 1)
 
 
+def value_indices(task: str, cardinality: Sequence[int] | np.ndarray,
+                  value_names: Sequence[Sequence[str]]) -> list[dict[str, int]]:
+    """Per state variable, value name -> index (``{}`` for a boolean); ``UsageError`` for a multi-valued variable
+    without value names (the bridge could not read it from a turn)."""
+    if any(int(c) != 2 and not names for c, names in zip(cardinality, value_names, strict=True)):
+        raise UsageError(f"{task} has multi-valued state variables without value names; the competition bridge "
+                         "plays boolean and enum-valued tasks")
+    return [{value: k for k, value in enumerate(names)} for names in value_names]
+
+
+def state_vector(state: State, state_names: Sequence[str], value_index: list[dict[str, int]]) -> np.ndarray:
+    """The int array ``(n,)`` of a turn's ``state`` (fluent -> bool, or an enum value's name as rddlsim writes it)
+    in ``state_names`` order; ``ProtocolError`` names a fluent that is missing or has a value it cannot take."""
+    out = np.empty(len(state_names), dtype=np.int64)
+    for i, (name, values) in enumerate(zip(state_names, value_index, strict=True)):
+        if name not in state:
+            raise ProtocolError(f"the state has no value for state fluent {name}")
+        value = state[name]
+        if values:
+            if not isinstance(value, str) or value not in values:
+                raise ProtocolError(f"state fluent {name} has the value {value!r}, not one of {', '.join(values)}")
+            out[i] = values[value]
+        elif isinstance(value, bool):
+            out[i] = int(value)
+        else:
+            raise ProtocolError(f"state fluent {name} has the value {value!r}; it is a boolean fluent")
+    return out
+
+
 def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = None, *, seed: int = 0,
                  step_seconds: float | None = None, session_seconds: float | None = None,
                  round_seed: Callable[[int], int] | None = None) -> Player:
@@ -134,10 +163,7 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
     from planner.agents import build_agent
 
     named = mdp.value_names or ((),) * mdp.n_states
-    if any(int(c) != 2 and not names for c, names in zip(mdp.cardinality, named, strict=True)):
-        raise UsageError(f"{mdp.name} has multi-valued state variables without value names; the competition bridge "
-                         "plays boolean and enum-valued tasks")
-    value_index = [{value: k for k, value in enumerate(names)} for names in named]
+    value_index = value_indices(mdp.name, mdp.cardinality, named)
     built = build_agent(agent, mdp, **(options or {}))
     budget = _Budget(mdp.horizon, step_seconds, session_seconds)
     seed_of = round_seed or round_seeds(seed)
@@ -147,9 +173,7 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
         budget.rounds_after = rounds_left
 
     def decide(state: State, steps_left: int, time_left: float | None) -> dict[str, bool]:
-        vector = np.fromiter((values[state[name]] if values else state[name]  # type: ignore[index]
-                              for name, values in zip(mdp.state_names, value_index, strict=True)),
-                             dtype=np.int64, count=mdp.n_states)
+        vector = state_vector(state, mdp.state_names, value_index)
         seconds = budget.seconds(steps_left, time_left)
         start = time.monotonic()
         index = built.act(vector, min(steps_left, mdp.horizon), None if seconds is None else start + seconds)
@@ -169,7 +193,9 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
     """An agent on the planner daemon behind ``endpoint`` (``client.daemon.session.PlannerSession``).
 
     The daemon compiles the session's task text; before round ``r`` the episode is started with seed
-    ``round_seed(r)`` (default ``seed + r``).
+    ``round_seed(r)`` (default ``seed + r``). States go to the daemon as one integer per state variable (an
+    enum-valued fluent's value name, ``@east``, as its index in the open reply's ``value_names``); a daemon older
+    than value names can play boolean tasks only (``PlannerError`` otherwise).
     The daemon reads ``time_left`` as the seconds for the decisions left in the episode, so it is sent this round's
     share of the session time.
     """
@@ -179,10 +205,15 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
     session = PlannerSession(endpoint=endpoint, domain_text=task.domain_text, instance_text=task.instance_text,
                              agent=agent, options=dict(options or {}), step_seconds=step_seconds,
                              client_name=client_name, timeout=timeout)
-    if any(int(c) != 2 for c in session.cardinality):
+    try:
+        named = session.value_names
+        if named is None:       # a daemon older than value names: right only if every variable is boolean
+            named = ((),) * len(session.state_names) if all(int(c) == 2 for c in session.cardinality) \
+                else session.require_value_names()
+        value_index = value_indices(info.instance, session.cardinality, named)
+    except BaseException:
         session.close()
-        raise UsageError(f"{info.instance} has enum- or multi-valued state variables; the daemon player sends "
-                         "boolean states (play it with the local player, --local)")
+        raise
     step = [0]
     budget = _Budget(session.horizon, None, session_seconds)
     seed_of = round_seed or round_seeds(seed)
@@ -195,7 +226,8 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
     def decide(state: State, steps_left: int, time_left: float | None) -> dict[str, bool]:
         share = budget.round_share(steps_left, time_left)
         start = time.monotonic()
-        reply = session.act(step[0], {k: bool(v) for k, v in state.items()}, min(steps_left, session.horizon), share)
+        vector = state_vector(state, session.state_names, value_index)
+        reply = session.act(step[0], vector, min(steps_left, session.horizon), share)
         budget.record(step_seconds if step_seconds is not None else None if share is None else share / steps_left,
                       time.monotonic() - start)
         step[0] += 1
@@ -203,4 +235,5 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
 
     return Player(decide=decide, horizon=session.horizon, state_fluents=frozenset(session.state_names),
                   action_fluents=frozenset(session.action_fluents), start_round=start_round, close=session.close,
-                  summary=budget.summary)
+                  summary=budget.summary,
+                  state_values={n: v for n, v in zip(session.state_names, named, strict=True) if v})

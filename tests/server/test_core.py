@@ -239,11 +239,29 @@ def test_multi_valued_state_in_list_form(pool: WorkerPool, tmp_path: Path) -> No
     mdp.save(tmp_path / "multi.npz")
     h = Harness(pool, tmp_path / "multi.npz")
     try:
-        sid = h.open().session
+        opened = h.open()
+        assert opened.value_names == [[], [], []]       # no names: one empty list per variable
+        sid = opened.session
         ok = h.call(type="act", session=sid, step=0, state=[2, 1, 3], steps_left=5)
         assert isinstance(ok, P.ActionReply)
         bad = h.call(type="act", session=sid, step=1, state=[2, 1, 4], steps_left=4)
         assert isinstance(bad, P.ErrorReply) and "state value 4 of x2 (position 2) is outside 0..3" in bad.message
+    finally:
+        h.close_all()
+
+
+def test_the_open_reply_names_the_values_of_enum_valued_state_variables(pool: WorkerPool, tmp_path: Path) -> None:
+    from planner.rddl import compile_files
+
+    enum = Path(__file__).resolve().parents[1] / "data" / "enum"
+    mdp = compile_files(enum / "compass_domain.rddl", enum / "compass_instance.rddl")
+    mdp.save(tmp_path / "compass.npz")
+    h = Harness(pool, tmp_path / "compass.npz")
+    try:
+        opened = h.open()
+        assert opened.value_names == [list(names) for names in mdp.value_names]
+        assert opened.value_names[opened.state_names.index("facing")] == ["@north", "@east", "@south", "@west"]
+        assert opened.value_names[opened.state_names.index("seen(@left)")] == []
     finally:
         h.close_all()
 

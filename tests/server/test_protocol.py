@@ -32,12 +32,26 @@ def test_requests_round_trip() -> None:
 def test_replies_round_trip() -> None:
     replies = [
         P.OpenedReply("s", "secret", "p", "i", ["a", "b"], [2, 3], ["f"], 40, "noop", {"seed": 0}),
+        P.OpenedReply("s", "secret", "p", "i", ["a", "b"], [2, 3], ["f"], 40, "noop", {}, [[], ["@x", "@y", "@z"]]),
         P.ActionReply("s", 2, {"f": True}, 1, 0.01, {"value": 1.5, "fallback": "x"}),
         P.OkReply("s"), P.StatusReply("p", "vbp", 2, 5, 1), P.ErrorReply("bad", "step"),
         P.ErrorReply("failed", None, "planner"),
     ]
     for reply in replies:
         assert P.decode_reply(P.encode(reply)) == reply
+
+
+def test_value_names_in_the_open_reply_are_backward_compatible() -> None:
+    """An older daemon's open reply (no ``value_names``) decodes with ``None``, never as booleans; a reply with
+    fields a client does not know (what an older client sees of ``value_names``) decodes without them."""
+    old = raw(type="opened", session="s", token="t", planner="p", instance="i", state_names=["a"], cardinality=[3],
+              action_fluents=["f"], horizon=5, agent="noop", options={})
+    decoded = P.decode_reply(old)
+    assert isinstance(decoded, P.OpenedReply) and decoded.value_names is None
+    newer = json.loads(P.encode(P.OpenedReply("s", "t", "p", "i", ["a"], [3], ["f"], 5, "noop", {},
+                                              [["@x", "@y", "@z"]])))
+    reply = P.decode_reply(raw(**{k: v for k, v in newer.items() if k != "schema"}, future_field=[1]))
+    assert isinstance(reply, P.OpenedReply) and reply.value_names == [["@x", "@y", "@z"]]
 
 
 def test_encode_makes_numpy_and_non_finite_values_json() -> None:

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from client.daemon.session import PlannerError, PlannerSession
 from client.rddlsim import players
-from client.rddlsim.bridge import SessionInfo, _state_dict
+from client.rddlsim.bridge import Player, SessionInfo, _state_dict
 from client.rddlsim.players import (
     SAFETY_FRACTION,
     SAFETY_SECONDS,
@@ -88,36 +89,86 @@ class FakePlannerSession:
 
     def __init__(self, **kwargs: object) -> None:
         self.calls.append(("open", kwargs))
+        self.planner_id = "fake"
         self.horizon = 40
-        self.state_names = ("running(c1)", "running(c2)")
-        self.cardinality = (2, 2)
+        self.state_names: tuple[str, ...] = ("running(c1)", "running(c2)")
+        self.cardinality: tuple[int, ...] = (2, 2)
+        self.value_names: tuple[tuple[str, ...], ...] | None = ((), ())
         self.action_fluents = ("reboot(c1)", "reboot(c2)")
+
+    require_value_names = PlannerSession.require_value_names
 
     def start_episode(self, seed: int) -> None:
         self.calls.append(("start", seed))
 
-    def act(self, step: int, state: dict[str, bool], steps_left: int, time_left: float | None) -> object:
-        self.calls.append(("act", step, steps_left, time_left))
+    def act(self, step: int, state: object, steps_left: int, time_left: float | None) -> object:
+        self.calls.append(("act", step, steps_left, time_left, np.asarray(state).tolist()))
         return type("Reply", (), {"action": {"reboot(c1)": True, "reboot(c2)": False}})()
 
     def close(self) -> None:
         self.calls.append(("close",))
 
 
-def test_daemon_player_refuses_enum_valued_tasks_and_closes_its_session(monkeypatch: pytest.MonkeyPatch) -> None:
+class EnumSession(FakePlannerSession):
+    """A task with a four-valued enum fluent and a boolean one."""
+
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__(**kwargs)
+        self.state_names = ("facing", "seen(@left)")
+        self.cardinality = (4, 2)
+        self.value_names = (("@north", "@east", "@south", "@west"), ())
+
+
+def _enum_player(monkeypatch: pytest.MonkeyPatch, session: type[FakePlannerSession]) -> Player:
     import client.daemon.session
 
-    class EnumSession(FakePlannerSession):
-        def __init__(self, **kwargs: object) -> None:
-            super().__init__(**kwargs)
-            self.cardinality = (3, 2)
-
-    monkeypatch.setattr(client.daemon.session, "PlannerSession", EnumSession)
+    monkeypatch.setattr(client.daemon.session, "PlannerSession", session)
     monkeypatch.setattr(FakePlannerSession, "calls", [])
     task = TaskText("domain d {}", "instance i {}")
-    with pytest.raises(ValueError, match=r"has enum- or multi-valued state variables; the daemon player sends boolean"):
-        daemon_player(SessionInfo("enum_inst", 1, 3, 9e5, task), endpoint="tcp/x:1", agent="vbp")
+    return daemon_player(SessionInfo("enum_inst", 1, 3, 9e5, task), endpoint="tcp/x:1", agent="vbp")
+
+
+def test_daemon_player_sends_enum_values_by_index(monkeypatch: pytest.MonkeyPatch) -> None:
+    player = _enum_player(monkeypatch, EnumSession)
+    assert player.state_values == {"facing": ("@north", "@east", "@south", "@west")}
+    player.start_round(1, 0)
+    player.decide({"facing": "@south", "seen(@left)": True}, 6, None)
+    player.decide({"facing": "@north", "seen(@left)": False}, 5, None)
+    assert [call[4] for call in FakePlannerSession.calls if call[0] == "act"] == [[2, 1], [0, 0]]
+    with pytest.raises(ProtocolError, match=r"state fluent facing has the value '@up', not one of @north, @east"):
+        player.decide({"facing": "@up", "seen(@left)": False}, 4, None)
+    with pytest.raises(ProtocolError, match=r"state fluent seen\(@left\) has the value '@left'; it is a boolean"):
+        player.decide({"facing": "@east", "seen(@left)": "@left"}, 4, None)
+    with pytest.raises(ProtocolError, match=r"the state has no value for state fluent seen\(@left\)"):
+        player.decide({"facing": "@east"}, 4, None)
+
+
+def test_daemon_player_refuses_enum_tasks_on_a_daemon_without_value_names(monkeypatch: pytest.MonkeyPatch) -> None:
+    class OldDaemon(EnumSession):
+        def __init__(self, **kwargs: object) -> None:
+            super().__init__(**kwargs)
+            self.value_names = None
+
+    class Unnamed(EnumSession):
+        def __init__(self, **kwargs: object) -> None:
+            super().__init__(**kwargs)
+            self.value_names = ((), ())
+
+    with pytest.raises(PlannerError, match=r"planner fake does not send the value names .* upgrade the daemon"):
+        _enum_player(monkeypatch, OldDaemon)
     assert [call[0] for call in FakePlannerSession.calls] == ["open", "close"]
+    with pytest.raises(ValueError, match=r"enum_inst has multi-valued state variables without value names"):
+        _enum_player(monkeypatch, Unnamed)
+    assert [call[0] for call in FakePlannerSession.calls] == ["open", "close"]
+
+    class OldBooleanDaemon(FakePlannerSession):
+        def __init__(self, **kwargs: object) -> None:
+            super().__init__(**kwargs)
+            self.value_names = None
+
+    player = _enum_player(monkeypatch, OldBooleanDaemon)    # a boolean task: an older daemon is fine
+    player.decide({"running(c1)": True, "running(c2)": False}, 3, None)
+    assert FakePlannerSession.calls[-1][4] == [1, 0] and player.state_values == {}
 
 
 def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -139,7 +190,8 @@ def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch: p
                                "client_name": "me", "timeout": 3.0})
     assert start == ("start", 9) and closed == ("close",)
     usable = 80.0 * (1 - SAFETY_FRACTION) - SAFETY_SECONDS
-    assert first == ("act", 0, 40, pytest.approx(usable * 40 / (40 + 40))) and second == ("act", 1, 39, None)
+    assert first == ("act", 0, 40, pytest.approx(usable * 40 / (40 + 40)), [0, 1])
+    assert second == ("act", 1, 39, None, [0, 1])
     assert player.state_fluents == frozenset(("running(c1)", "running(c2)")) and player.horizon == 40
 
 
