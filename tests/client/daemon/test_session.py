@@ -9,11 +9,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client.daemon.session import ActReply, PlannerError, PlannerSession, PlannerUnavailable, discover_planners
+from client.daemon.session import (
+    ActReply,
+    PlannerError,
+    PlannerSession,
+    PlannerUnavailable,
+    _value_names,
+    discover_planners,
+)
 from planner.agents import build_agent
 from planner.mdp import FactoredMDP
 from planner.rddl import catalog
 from planner.simulator import Simulator
+from server import protocol as P
 from tests.server.fake_agents import AGENTS
 from tests.server.helpers import boolean_mdp, free_port, start_daemon, wait_for_planners, write_config
 
@@ -30,6 +38,13 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Fact
         yield endpoint, mdp
 
 
+@pytest.mark.parametrize("names", [[["@x", "@y", "@z"]], [["@x", "@y"], []], [[1, 2, 3], []], "ab"])
+def test_malformed_value_names_in_an_open_reply_are_a_planner_error(names: object) -> None:
+    opened = P.OpenedReply("s", "t", "p", "i", ["a", "b"], [3, 2], ["f"], 5, "noop", {}, names)  # type: ignore[arg-type]
+    with pytest.raises(PlannerError, match="planner p sent malformed value_names in its open reply"):
+        _value_names(opened, "p")
+
+
 def test_session_api(daemon: tuple[str, FactoredMDP]) -> None:
     endpoint, mdp = daemon
     assert wait_for_planners(endpoint, ["sess"]) == ["sess"]
@@ -37,6 +52,7 @@ def test_session_api(daemon: tuple[str, FactoredMDP]) -> None:
         assert isinstance(s.session_id, str) and s.planner_id == "sess"
         assert s.state_names == mdp.state_names and s.action_fluents == mdp.action_fluents
         assert s.horizon == mdp.horizon and s.cardinality == (2,) * mdp.n_states
+        assert s.value_names == ((),) * mdp.n_states and s.require_value_names() == s.value_names
         assert s.agent == "random" and s.options == {"seed": 2}
         s.start_episode(seed=4)
         reference = build_agent("random", mdp, seed=2)
