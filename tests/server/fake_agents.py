@@ -84,6 +84,18 @@ class BlockingAgent(Agent):
         return Diagnostics(action=1)
 
 
+class StateHashAgent(Agent):
+    """Plays the legal action numbered ``sum_i (i + 1) * state[i]`` modulo the number of legal actions: a pure
+    function of every state variable's value, so a client that sends a wrong value gets other actions."""
+
+    name = "statehash"
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        legal = np.flatnonzero(self.legal_now) if self.legal_now is not None else np.arange(self.mdp.n_actions)
+        key = int(np.dot(np.arange(1, state.size + 1), state))
+        return Diagnostics(action=int(legal[key % legal.size]))
+
+
 AGENTS = {
     "sleepy": "tests.server.fake_agents:SleepyAgent",
     "failing": "tests.server.fake_agents:FailingAgent",
@@ -91,6 +103,7 @@ AGENTS = {
     "crash": "tests.server.fake_agents:CrashAgent",
     "slowbuild": "tests.server.fake_agents:SlowBuildAgent",
     "blocking": "tests.server.fake_agents:BlockingAgent",
+    "statehash": "tests.server.fake_agents:StateHashAgent",
 }
 
 

@@ -21,28 +21,39 @@ from client.results.replay import first_difference, mdp_for
 from client.results.runners import InProcessRunner
 from client.results.runs import run_specs
 from client.results.store import Store
+from planner.agents import REGISTRY
 from planner.rddl import repository
 from tests.client.rddlsim.hosting import RawClient, action, actions, hosted, next_event, running_host, session_request
-from tests.server.helpers import free_port, start_daemon
+from tests.server.fake_agents import AGENTS
+from tests.server.helpers import free_port, start_daemon, write_config
 
 pytestmark = pytest.mark.skipif(not repository.available(), reason="the optional rddlrepository package is not "
                                 "installed (pip install -e '.[domains]'; make test installs it)")
 INSTANCE = "ippc2018/earth_observation:1"
 ROUNDS = 2
+AGENT = "statehash"     # its action is a function of every state value: a wrong enum index changes it
 
 
 @pytest.fixture(scope="module")
 def endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A planner daemon (default agent random) listening on a free loopback port."""
+    """A planner daemon (with the test agents) listening on a free loopback port."""
+    tmp = tmp_path_factory.mktemp("daemon")
+    config = write_config(tmp / "d.json5", {"plugins": {"ippc": {"agents": AGENTS}}})
     where = f"tcp/127.0.0.1:{free_port()}"
-    with start_daemon(tmp_path_factory.mktemp("daemon"), "--agent", "random", "--listen", where, "--workers", "1"):
+    with start_daemon(tmp, "--config", str(config), "--agent", "random", "--listen", where, "--workers", "1"):
         yield where
 
 
+@pytest.fixture()
+def statehash(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The test agent, also for the local player and ippc evaluate in this process."""
+    monkeypatch.setitem(REGISTRY, AGENT, AGENTS[AGENT])
+
+
 def compete(address: tuple[str, int], client: str, capsys: pytest.CaptureFixture[str], *extra: str) -> list[float]:
-    """Run ``ippc compete --agent random`` against the host and read back the round rewards it printed."""
+    """Run ``ippc compete`` with ``AGENT`` against the host and read back the round rewards it printed."""
     host, port = address
-    status = main(["compete", "--server", f"{host}:{port}", "--instance", INSTANCE, "--agent", "random",
+    status = main(["compete", "--server", f"{host}:{port}", "--instance", INSTANCE, "--agent", AGENT,
                    "--client-name", client, "--evaluate-seeds", "--seed", "0", "--reply-timeout", "60",
                    "--connect-timeout", "60", *extra])
     out, err = capsys.readouterr()
@@ -75,6 +86,7 @@ def test_turns_name_enum_values_and_an_unknown_enum_argument_ends_the_session(tm
         raw.close()
 
 
+@pytest.mark.usefixtures("statehash")
 def test_compete_against_host_plays_an_enum_task_as_evaluate_does(tmp_path: Path, endpoint: str,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     db = tmp_path / "enum.sqlite"
@@ -85,7 +97,7 @@ def test_compete_against_host_plays_an_enum_task_as_evaluate_does(tmp_path: Path
         next_event(server, "session-end")
     with Store(db) as store:
         hosted_runs = {r.key.agent: r for r in store.runs()}
-        specs = run_specs(["random"], [])
+        specs = run_specs([AGENT], [])
         jobs, summary = plan_jobs(store, specs, parse_instance_spec(INSTANCE), ROUNDS, 0, "local")
         evaluate(store, InProcessRunner("test"), jobs, summary, progress=False)
         evaluated = store.episodes(run_id=summary.run_ids[0])
