@@ -12,8 +12,9 @@ Every message is one UTF-8 JSON object with ``"schema": 2`` and a ``"type"``. Re
 * ``act``    -- ``session``, ``token``, ``step`` (0-based, strictly consecutive), ``state``, ``steps_left`` (>= 1) and
   optional ``time_left`` (seconds available for the ``steps_left`` remaining decisions). ``state`` is either an
   object ``{fluent: bool}`` naming every state fluent exactly once (an integer value is accepted only for a
-  multi-valued variable), or a list of one integer value per state variable in ``state_names`` order. Reply:
-  ``action``.
+  multi-valued variable), or a list of one integer value per state variable in ``state_names`` order (an enum
+  value as its index in the open reply's ``value_names``: the form for enum tasks, since a two-valued enum takes a
+  boolean in the object form). Reply: ``action``.
 * ``reset``  -- ``session``, ``token``, optional ``seed`` and ``step`` (the first step of the new episode, 0 unless
   resuming an episode after a daemon restart). Reply: ``ok``.
 * ``close``  -- ``session``, ``token``. Reply: ``ok``.
