@@ -89,6 +89,7 @@ from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError
 from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.vbp_graph import VBPGraph
 from planner.agents.vbp_kernels import Messages, VBPKernel
+from planner.agents.vbp_sweep import SliceSolver
 from planner.mdp import FactoredMDP
 
 READOUT_WINDOW = 10  # readout=best_recent: the number of last outer iterations (sweep schedule) compared
@@ -106,6 +107,9 @@ class VBPAgent(Agent):
     """Value belief propagation (the paper's main planner); ``mode=maxent`` for MaxEnt VBP."""
 
     name = "vbp"
+    # sweep schedule: solve slices with the fused arrays of ``planner.agents.vbp_sweep`` where they apply (the same
+    # updates up to float rounding, 5-10x fewer numpy calls); False: ``VBPKernel.solve_slice`` (tests compare the two)
+    fused_slices = True
     options = (
         SEED_OPTION,
         LOOKAHEAD_OPTION,
@@ -171,6 +175,7 @@ class VBPAgent(Agent):
             raise AgentError("agent vbp: warm_start needs leaf=none (the window's last slice changes with the leaf)")
         self._kernels = {0: self.kernel}                              # steps after the window -> kernel
         self._previous: Messages | None = None
+        self._solvers: dict[int, SliceSolver | None] = {}               # id(kernel) -> its fused slice solver
         # diagnostics (bench/vbp_iterations.py): called after every flooding update with (messages, eps)
         self.on_update: Callable[[Messages, float], None] | None = None
 
@@ -184,6 +189,15 @@ class VBPAgent(Agent):
             graph = base.graph.with_final(self.leaf.final_rewards(steps_after))
             self._kernels[steps_after] = VBPKernel(graph, base.weight, self.maxent, base=base)
         return self._kernels[steps_after]
+
+    def slice_solve(self) -> Callable[..., tuple[np.ndarray | None, int, float]]:
+        """The slice solve of the current kernel: the fused one (``fused_slices``) where it applies, else the
+        kernel's own; same signature and returns as ``VBPKernel.solve_slice``."""
+        kernel = self.kernel
+        if id(kernel) not in self._solvers:
+            self._solvers[id(kernel)] = SliceSolver(kernel) if SliceSolver.supports(kernel) else None
+        solver = self._solvers[id(kernel)]
+        return solver.solve if solver is not None and self.fused_slices else kernel.solve_slice
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
@@ -254,7 +268,8 @@ class VBPAgent(Agent):
         first_step = cfg["anneal"] if warm else 0
         final_step = 0 if self.maxent else cfg["anneal"]
         damping, inner, inner_tol = cfg["damping"], cfg["inner_iterations"], cfg["inner_tol"]
-        recent: deque[tuple[float, Messages]] = deque(maxlen=READOUT_WINDOW)
+        solve_slice = self.slice_solve()
+        recent: deque[tuple[float, Messages]] = deque(maxlen=READOUT_WINDOW)       # (tau, messages), valued at the end
         converged = False
         tau = self.temperature(first_step)
         updates = 0
@@ -263,12 +278,12 @@ class VBPAgent(Agent):
             tau = self.temperature(step)
             change = 0.0
             for t in range(steps - 1, -1, -1):
-                _, n, _ = kernel.solve_slice(msg, t, tau, inner, inner_tol, child=False)
+                _, n, _ = solve_slice(msg, t, tau, inner, inner_tol, child=False)
                 updates += n
                 msg.B[:, t], c = kernel.damp(msg.B[:, t], kernel.backward_message(msg, t), damping)
                 change += c
             for t in range(steps - 1):
-                proposal, n, _ = kernel.solve_slice(msg, t, tau, inner, inner_tol, child=True)
+                proposal, n, _ = solve_slice(msg, t, tau, inner, inner_tol, child=True)
                 updates += n
                 assert proposal is not None
                 msg.F[:, t + 1], c = kernel.damp(msg.F[:, t + 1], proposal, damping)
@@ -278,7 +293,7 @@ class VBPAgent(Agent):
             msg.changes.append(change)
             final = step >= final_step
             if final and cfg["readout"] == "best_recent":
-                recent.append((float(self._action_values(msg, tau, steps)[1].max()), msg.copy()))
+                recent.append((tau, msg.copy()))
             if final and change <= cfg["tol"]:
                 converged = True
                 break
@@ -287,7 +302,7 @@ class VBPAgent(Agent):
         msg.extra["warm"] = float(warm)
         msg.extra["slice_updates"] = float(updates)
         if recent:
-            best = max(recent, key=lambda item: item[0])[1]
+            best = max(recent, key=lambda item: float(self._action_values(item[1], item[0], steps)[1].max()))[1]
             best.extra, best.iterations, best.delta, best.changes = msg.extra, msg.iterations, msg.delta, msg.changes
             msg = best
         return msg, tau, converged
