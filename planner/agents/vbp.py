@@ -42,6 +42,21 @@ planning; ``shared/docs/reference-implementation-notes.md``):
 * the last slice is solved and damped like the others (the reference sets it directly);
 * the best of the last 10 is judged by the smoothed Bethe value of the best action (the reference: its S_0).
 
+Cost of ``preset=paper`` (bench/vbp_paper_profile.py, first decision of episode 0 of the evaluation's seeds, lookahead
+9, CPU s): the schedule itself fixes most of the work, as eps steps once per outer iteration and the run stops only
+at the final eps: game_of_life_5 runs 406 outer iterations (6,902 slice solves, 11,563 updates: 1 update per solve
+at the median, 3 at the 90th percentile, 7 at most; never the cap of 300), game_of_life_10 all 500 (not converged;
+24,408 updates, median 2, up to 77), sysadmin_5 279 (9,605 updates), sysadmin_10 412 (17,446). The arrays are tiny
+(game_of_life_5: 5 groups, 2,700 parent configurations), so an update was numpy call overhead: about 80 calls per
+group, each on quantities of all K slices. The sweep therefore solves slices with ``planner.agents.vbp_sweep`` (every
+factor of the slice in one set of arrays; the same updates up to float rounding) and values only the last 10 outer
+iterations for ``readout=best_recent``. CPU s per decision, the kernel's solve against the fused one's first version
+paired in one process (``--compare``): game_of_life_5 17.1 / 7.0, game_of_life_10 46.5 / 18.0, sysadmin_5 16.2 / 5.1,
+sysadmin_10 63.9 / 15.8; the current version in a later run: 5.2, 14.6, 4.6 and 13.1 (0.4-0.7 ms per update). The
+same actions, outer iterations and slice updates, values within 1e-11 (tests/agents/test_vbp_sweep.py; the reference
+decisions of tests/data/reference_vbp: the same 14 actions, 6 of 7 on game_of_life_5 and 4 of 4 on sysadmin_1 as
+the reference code). The rest is the schedule's 4,700-8,500 slice solves per decision.
+
 Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at
 lookahead 9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against
 ARollout and SOGBOFA), and from agreement with the reference code's decisions (tests/data/reference_vbp): 100 updates
