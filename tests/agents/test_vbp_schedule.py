@@ -81,6 +81,8 @@ def test_stops_at_the_first_final_eps_iteration_within_tol(schedule: dict[str, o
     rng = np.random.default_rng(4)
     mdp = random_factored_mdp(rng, cardinality=(2, 2, 2), n_actions=3, horizon=6)
     free = VBPAgent(mdp, lookahead=4, **{**schedule, "iterations": 14, "tol": 0.0})
+    if schedule.get("preset") == "paper":
+        assert free.slice_solve() != free.kernel.solve_slice      # binary variables: the fused slice solve
     free.act(mdp.init_state, 6)
     changes = free._previous.changes
     assert len(changes) == 14 and not free.last.converged
@@ -129,6 +131,26 @@ def test_best_recent_readout_reports_the_best_value_of_the_last_iterations() -> 
         values[readout] = agent.last.value
         assert agent.last.iterations == 30 and agent.last.extra["slice_updates"] > 0
     assert values["best_recent"] >= values["last"] - 1e-12
+
+
+@pytest.mark.parametrize("cardinality", [(2, 2, 3), (2, 2, 2)], ids=["kernel-solve", "fused-solve"])
+def test_best_recent_is_the_best_valued_of_the_last_ten_iterations(cardinality: tuple[int, ...]) -> None:
+    """best_recent over 30 outer iterations reports the value and action of the best of the runs stopped after 21 ..
+    30 iterations (readout=last; each a prefix of the 30-iteration run), the first of them on a tie."""
+    rng = np.random.default_rng(7)
+    mdp = random_factored_mdp(rng, cardinality=cardinality, n_actions=4, horizon=8)
+    common = {"preset": "paper", "anneal": 10, "tol": 0.0, "inner_iterations": 5}
+    prefixes = []
+    for n in range(21, 31):
+        agent = VBPAgent(mdp, lookahead=5, iterations=n, readout="last", **common)
+        prefixes.append((agent.act(mdp.init_state, 8), agent.last.value))
+    agent = VBPAgent(mdp, lookahead=5, iterations=30, readout="best_recent", **common)
+    assert (agent.slice_solve() != agent.kernel.solve_slice) == (max(cardinality) == 2)
+    action = agent.act(mdp.init_state, 8)
+    best = max(range(10), key=lambda k: prefixes[k][1])
+    assert action == prefixes[best][0]
+    assert agent.last.value == pytest.approx(prefixes[best][1], rel=1e-12, abs=1e-12)
+    assert agent.last.iterations == 30
 
 
 def test_paper_preset_is_an_option_set_that_explicit_options_override() -> None:
