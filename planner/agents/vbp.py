@@ -55,7 +55,13 @@ paired in one process (``--compare``): game_of_life_5 17.1 / 7.0, game_of_life_1
 sysadmin_10 63.9 / 15.8; the current version in a later run: 5.2, 14.6, 4.6 and 13.1 (0.4-0.7 ms per update). The
 same actions, outer iterations and slice updates, values within 1e-11 (tests/agents/test_vbp_sweep.py; the reference
 decisions of tests/data/reference_vbp: the same 14 actions, 6 of 7 on game_of_life_5 and 4 of 4 on sysadmin_1 as
-the reference code). The rest is the schedule's 4,700-8,500 slice solves per decision.
+the reference code). The rest is the schedule's 4,700-8,500 slice solves per decision. Played (``ippc evaluate
+--local``, lookahead 9, the evaluation's seeds, episodes 0 and 1 only, paired against the full store's runs of the
+defaults, ARollout and SOGBOFA-style on the same episodes): game_of_life_10 611 (1 episode; defaults 507, ARollout
+585, SOGBOFA 564), game_of_life_5 273 (2 episodes: -48.5 +- 17.5 against the defaults, +17.0 +- 34.0 against
+ARollout, -25.0 +- 11.0 against SOGBOFA), sysadmin_5 554 (1 episode; 557, 614, 563), sysadmin_10 685.5 (1; 676.5,
+696.8, 742.8): too few episodes to choose defaults by. The preset reaches its final eps on every decision but meets
+``tol`` on only half of them at lookahead 9 (game_of_life_10 21 of 40, sysadmin_5 23 of 40).
 
 Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at
 lookahead 9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against
