@@ -59,9 +59,10 @@ the reference code). The rest is the schedule's 4,700-8,500 slice solves per dec
 --local``, lookahead 9, the evaluation's seeds, episodes 0 and 1 only, paired against the full store's runs of the
 defaults, ARollout and SOGBOFA-style on the same episodes): game_of_life_10 611 (1 episode; defaults 507, ARollout
 585, SOGBOFA 564), game_of_life_5 273 (2 episodes: -48.5 +- 17.5 against the defaults, +17.0 +- 34.0 against
-ARollout, -25.0 +- 11.0 against SOGBOFA), sysadmin_5 554 (1 episode; 557, 614, 563), sysadmin_10 685.5 (1; 676.5,
+ARollout, -25.0 +- 11.0 against SOGBOFA), sysadmin_5 547.6 (2 episodes: -5.0 +- 2.0, -51.5 +- 8.5, -23.0 +- 14.0),
+sysadmin_10 685.5 (1; 676.5,
 696.8, 742.8): too few episodes to choose defaults by. The preset reaches its final eps on every decision but meets
-``tol`` within 500 outer iterations on 135 of the 200 (game_of_life_10 21 of 40, sysadmin_5 23 of 40).
+``tol`` within 500 outer iterations on 164 of the 240 (game_of_life_10 21 of 40, sysadmin_5 episode 0 23 of 40).
 
 Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at
 lookahead 9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against
