@@ -42,6 +42,28 @@ planning; ``shared/docs/reference-implementation-notes.md``):
 * the last slice is solved and damped like the others (the reference sets it directly);
 * the best of the last 10 is judged by the smoothed Bethe value of the best action (the reference: its S_0).
 
+Cost of ``preset=paper`` (bench/vbp_paper_profile.py, first decision of episode 0 of the evaluation's seeds, lookahead
+9, CPU s): the schedule itself fixes most of the work, as eps steps once per outer iteration and the run stops only
+at the final eps: game_of_life_5 runs 406 outer iterations (6,902 slice solves, 11,563 updates: 1 update per solve
+at the median, 3 at the 90th percentile, 7 at most; never the cap of 300), game_of_life_10 all 500 (not converged;
+24,408 updates, median 2, up to 77), sysadmin_5 279 (9,605 updates), sysadmin_10 412 (17,446). The arrays are tiny
+(game_of_life_5: 5 groups, 2,700 parent configurations), so an update was numpy call overhead: about 80 calls per
+group, each on quantities of all K slices. The sweep therefore solves slices with ``planner.agents.vbp_sweep`` (every
+factor of the slice in one set of arrays; the same updates up to float rounding) and values only the last 10 outer
+iterations for ``readout=best_recent``. CPU s per decision, the kernel's solve against the fused one's first version
+paired in one process (``--compare``): game_of_life_5 17.1 / 7.0, game_of_life_10 46.5 / 18.0, sysadmin_5 16.2 / 5.1,
+sysadmin_10 63.9 / 15.8; the current version in a later run: 5.2, 14.6, 4.6 and 13.1 (0.4-0.7 ms per update). The
+same actions, outer iterations and slice updates, values within 1e-11 (tests/agents/test_vbp_sweep.py; the reference
+decisions of tests/data/reference_vbp: the same 14 actions, 6 of 7 on game_of_life_5 and 4 of 4 on sysadmin_1 as
+the reference code). The rest is the schedule's 4,700-8,500 slice solves per decision. Played (``ippc evaluate
+--local``, lookahead 9, the evaluation's seeds, episodes 0 and 1 only, paired against the full store's runs of the
+defaults, ARollout and SOGBOFA-style on the same episodes): game_of_life_10 611 (1 episode; defaults 507, ARollout
+585, SOGBOFA 564), game_of_life_5 273 (2 episodes: -48.5 +- 17.5 against the defaults, +17.0 +- 34.0 against
+ARollout, -25.0 +- 11.0 against SOGBOFA), sysadmin_5 547.6 (2 episodes: -5.0 +- 2.0, -51.5 +- 8.5, -23.0 +- 14.0),
+sysadmin_10 685.5 (1; 676.5,
+696.8, 742.8): too few episodes to choose defaults by. The preset reaches its final eps on every decision but meets
+``tol`` within 500 outer iterations on 164 of the 240 (game_of_life_10 21 of 40, sysadmin_5 episode 0 23 of 40).
+
 Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at
 lookahead 9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against
 ARollout and SOGBOFA), and from agreement with the reference code's decisions (tests/data/reference_vbp): 100 updates
@@ -89,6 +111,7 @@ from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError
 from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.vbp_graph import VBPGraph
 from planner.agents.vbp_kernels import Messages, VBPKernel
+from planner.agents.vbp_sweep import SliceSolver
 from planner.mdp import FactoredMDP
 
 READOUT_WINDOW = 10  # readout=best_recent: the number of last outer iterations (sweep schedule) compared
@@ -106,6 +129,9 @@ class VBPAgent(Agent):
     """Value belief propagation (the paper's main planner); ``mode=maxent`` for MaxEnt VBP."""
 
     name = "vbp"
+    # sweep schedule: solve slices with the fused arrays of ``planner.agents.vbp_sweep`` where they apply (the same
+    # updates up to float rounding, 5-10x fewer numpy calls); False: ``VBPKernel.solve_slice`` (tests compare the two)
+    fused_slices = True
     options = (
         SEED_OPTION,
         LOOKAHEAD_OPTION,
@@ -171,6 +197,7 @@ class VBPAgent(Agent):
             raise AgentError("agent vbp: warm_start needs leaf=none (the window's last slice changes with the leaf)")
         self._kernels = {0: self.kernel}                              # steps after the window -> kernel
         self._previous: Messages | None = None
+        self._solvers: dict[int, SliceSolver | None] = {}               # id(kernel) -> its fused slice solver
         # diagnostics (bench/vbp_iterations.py): called after every flooding update with (messages, eps)
         self.on_update: Callable[[Messages, float], None] | None = None
 
@@ -184,6 +211,15 @@ class VBPAgent(Agent):
             graph = base.graph.with_final(self.leaf.final_rewards(steps_after))
             self._kernels[steps_after] = VBPKernel(graph, base.weight, self.maxent, base=base)
         return self._kernels[steps_after]
+
+    def slice_solve(self) -> Callable[..., tuple[np.ndarray | None, int, float]]:
+        """The slice solve of the current kernel: the fused one (``fused_slices``) where it applies, else the
+        kernel's own; same signature and returns as ``VBPKernel.solve_slice``."""
+        kernel = self.kernel
+        if id(kernel) not in self._solvers:
+            self._solvers[id(kernel)] = SliceSolver(kernel) if SliceSolver.supports(kernel) else None
+        solver = self._solvers[id(kernel)]
+        return solver.solve if solver is not None and self.fused_slices else kernel.solve_slice
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
@@ -254,7 +290,8 @@ class VBPAgent(Agent):
         first_step = cfg["anneal"] if warm else 0
         final_step = 0 if self.maxent else cfg["anneal"]
         damping, inner, inner_tol = cfg["damping"], cfg["inner_iterations"], cfg["inner_tol"]
-        recent: deque[tuple[float, Messages]] = deque(maxlen=READOUT_WINDOW)
+        solve_slice = self.slice_solve()
+        recent: deque[tuple[float, Messages]] = deque(maxlen=READOUT_WINDOW)       # (tau, messages), valued at the end
         converged = False
         tau = self.temperature(first_step)
         updates = 0
@@ -263,12 +300,12 @@ class VBPAgent(Agent):
             tau = self.temperature(step)
             change = 0.0
             for t in range(steps - 1, -1, -1):
-                _, n, _ = kernel.solve_slice(msg, t, tau, inner, inner_tol, child=False)
+                _, n, _ = solve_slice(msg, t, tau, inner, inner_tol, child=False)
                 updates += n
                 msg.B[:, t], c = kernel.damp(msg.B[:, t], kernel.backward_message(msg, t), damping)
                 change += c
             for t in range(steps - 1):
-                proposal, n, _ = kernel.solve_slice(msg, t, tau, inner, inner_tol, child=True)
+                proposal, n, _ = solve_slice(msg, t, tau, inner, inner_tol, child=True)
                 updates += n
                 assert proposal is not None
                 msg.F[:, t + 1], c = kernel.damp(msg.F[:, t + 1], proposal, damping)
@@ -278,7 +315,7 @@ class VBPAgent(Agent):
             msg.changes.append(change)
             final = step >= final_step
             if final and cfg["readout"] == "best_recent":
-                recent.append((float(self._action_values(msg, tau, steps)[1].max()), msg.copy()))
+                recent.append((tau, msg.copy()))
             if final and change <= cfg["tol"]:
                 converged = True
                 break
@@ -287,7 +324,7 @@ class VBPAgent(Agent):
         msg.extra["warm"] = float(warm)
         msg.extra["slice_updates"] = float(updates)
         if recent:
-            best = max(recent, key=lambda item: item[0])[1]
+            best = max(recent, key=lambda item: float(self._action_values(item[1], item[0], steps)[1].max()))[1]
             best.extra, best.iterations, best.delta, best.changes = msg.extra, msg.iterations, msg.delta, msg.changes
             msg = best
         return msg, tau, converged
