@@ -199,16 +199,21 @@ def parse_address(text: str, what: str = "server address", any_port: bool = Fals
     return host.strip("[]"), int(port)
 
 
-def _state_dict(turn: Turn, player: Player, where: str) -> State:
+def _state_dict(turn: Turn, player: Player, where: str, dialect: str = "rddlsim") -> State:
     """The state of a turn (booleans, and value names of the player's enum-valued fluents), with omitted fluents at
-    their defaults (``ProtocolError`` for anything else)."""
+    their defaults (``ProtocolError`` for anything else). rddlsim writes an enum value with its ``@`` (``@north``);
+    pyRDDLGym's server without it (``north``), which the ``pyrddlgym`` dialect reads as the ``@`` value."""
     if not turn.observed:
         raise ProtocolError("the turn carries no observations (a POMDP task); the bridge plays fully observed MDPs",
                             where)
     state: State = {}
+    unmarked = _unmarked_names(player.state_fluents) if dialect == "pyrddlgym" else {}
     for name, raw in turn.fluents.items():
+        name = unmarked.get(name, name)
         values = player.state_values.get(name)
         if values:
+            if dialect == "pyrddlgym" and not raw.startswith("@") and f"@{raw}" in values:
+                raw = f"@{raw}"
             if raw not in values:
                 raise ProtocolError(f"state fluent {name} has the value {raw!r}, not one of {', '.join(values)}",
                                     where)
@@ -229,6 +234,17 @@ def _state_dict(turn: Turn, player: Player, where: str) -> State:
                 raise ProtocolError(f"the server omitted state fluent {name} and its default is unknown", where)
             state[name] = bool(player.state_defaults[name])
     return state
+
+
+def _unmarked_names(names: frozenset[str] | None) -> dict[str, str]:
+    """pyRDDLGym's server writes enum arguments without their ``@`` (``seen(left)`` for ``seen(@left)``): each of
+    ``names`` that has an enum argument, by its name with every ``@`` dropped (names that would collide are left
+    out, so nothing is guessed)."""
+    by_unmarked: dict[str, list[str]] = {}
+    for name in names or ():
+        if "@" in name:
+            by_unmarked.setdefault(name.replace("@", ""), []).append(name)
+    return {key: found[0] for key, found in by_unmarked.items() if len(found) == 1 and key not in (names or ())}
 
 
 def _true_actions(answer: object, player: Player, where: str) -> list[str]:
@@ -309,7 +325,7 @@ class _Session:
                     rewards_complete = False
                 else:
                     rewards.append(message.immediate_reward)
-            state = _state_dict(message, player, where)
+            state = _state_dict(message, player, where, init.dialect)
             steps_left = max(1, decisions - actions_sent)
             time_left = None if init.dialect == "pyrddlgym" or message.time_left_ms is None \
                 else message.time_left_ms / 1000.0
@@ -319,7 +335,9 @@ class _Session:
             true = _true_actions(answer, player, where)
             if on_turn is not None:
                 on_turn(round_num, message.turn_num, state, true)
-            self.channel.send(actions_message(true), where)
+            # pyRDDLGym's server names enum arguments without their '@' (slew(east)), rddlsim with it
+            wire = [name.replace("@", "") for name in true] if init.dialect == "pyrddlgym" else true
+            self.channel.send(actions_message(wire), where)
             actions_sent += 1
         end = message
         assert isinstance(end, RoundEnd)

@@ -81,3 +81,17 @@ def test_local_agent_sessions_and_the_compiled_rewards_match_the_server(domain: 
             chosen_any.add(index)
             assert mdp.reward(state, index) == pytest.approx(step["reward"])
     assert len(chosen_any) > 1
+
+
+def test_the_pyrddlgym_dialect_reads_enum_values_and_arguments_without_their_at_sign() -> None:
+    from client.rddlsim.bridge import _state_dict
+    from client.rddlsim.protocol import ProtocolError, Turn
+
+    player = Player(decide=lambda state, steps_left, time_left: {},
+                    state_fluents=frozenset({"facing", "seen(@left)", "seen(@right)"}),
+                    state_values={"facing": ("@north", "@east")})
+    turn = Turn(1, None, None, {"facing": "east", "seen(left)": "true", "seen(right)": "false"}, True)
+    assert _state_dict(turn, player, "t", "pyrddlgym") == {"facing": "@east", "seen(@left)": True,
+                                                           "seen(@right)": False}
+    with pytest.raises(ProtocolError, match="the value 'east'"):  # rddlsim writes the '@'; nothing is guessed
+        _state_dict(turn, player, "t", "rddlsim")
