@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.dynamics import StackedTables
 from planner.mdp import FactoredMDP
 from planner.simulator import Simulator
 
@@ -96,34 +97,48 @@ class Determinization:
             self.canonical = canonical.ravel().astype(np.int64)
         else:
             self.canonical = np.zeros(0, dtype=np.int64)
-        n_classes = np.array([tr.n_classes for tr in mdp.transitions], dtype=np.int64)
-        self.dependent = np.flatnonzero(n_classes > 1)                                   # (D,)
-        self.independent = np.flatnonzero(n_classes == 1)
+        self._intermediates = _Intermediates(mdp) if mdp.intermediates else None
+        reads = self._intermediates.reads_dependent if self._intermediates else (lambda parents: False)
+        dependent = np.array([tr.n_classes > 1 or reads(tr.parents) for tr in mdp.transitions], dtype=bool)
+        self.dependent = np.flatnonzero(dependent)                                       # (D,)
+        self.independent = np.flatnonzero(~dependent)
         self._transitions = tables
         rewards = mdp.stacked_rewards
-        reward_classes = np.array([term.n_classes for term in mdp.rewards], dtype=np.int64)
+        reward_dependent = np.array([term.n_classes > 1 or reads(term.parents) for term in mdp.rewards], dtype=bool)
         self._reward_values = rewards.values[:, 0]
         self._rewards = rewards
-        self._reward_dependent = np.flatnonzero(reward_classes > 1)
-        self._reward_independent = np.flatnonzero(reward_classes == 1)
+        self._reward_dependent = np.flatnonzero(reward_dependent)
+        self._reward_independent = np.flatnonzero(~reward_dependent)
+        if self._intermediates:
+            self._transition_links = self._intermediates.links(tables, self.dependent)
+            self._reward_links = self._intermediates.links(rewards, self._reward_dependent)
 
     def expand(self, states: np.ndarray, transitions: bool = True) -> Expansion:
         """Rewards and (unless ``transitions`` is False) transition rows of every state in ``states`` (B, n) under
-        every flat action."""
+        every flat action. With intermediates, the rows are those of the extended states of the determinization
+        (every intermediate at its likeliest value, ``_Intermediates``)."""
         b, n_a = states.shape[0], self.mdp.n_actions
-        base = self._rewards.batch_rows(states)                                       # (B, m_r)
+        if self._intermediates:
+            extended, per_action = self._intermediates.extend(states)              # (B, n + m), (B, N_a, m)
+        else:
+            extended, per_action = states, None
+        base = self._rewards.batch_rows(extended)                                     # (B, m_r)
         rewards = np.zeros((b, n_a))
         if self._reward_independent.size:
             rows = base[:, self._reward_independent] + self._rewards.class_of[self._reward_independent, 0]
             rewards += self._reward_values[rows].sum(axis=1)[:, None]
         if self._reward_dependent.size:
             rows = base[:, self._reward_dependent, None] + self._rewards.class_of[self._reward_dependent][None]
+            if per_action is not None:
+                _add_links(rows, per_action, self._reward_links)
             rewards += self._reward_values[rows].sum(axis=1)
         if not transitions:
             return Expansion(rewards=rewards, rows=np.zeros((b, 0, n_a), dtype=np.int64),
                              fixed=np.zeros((b, 0), dtype=np.int64))
-        base = self._transitions.batch_rows(states)                                       # (B, n)
+        base = self._transitions.batch_rows(extended)                                     # (B, n)
         rows = base[:, self.dependent, None] + self._transitions.class_of[self.dependent][None]
+        if per_action is not None:
+            _add_links(rows, per_action, self._transition_links)
         fixed = base[:, self.independent] + self._transitions.class_of[self.independent, 0]
         return Expansion(rewards=rewards, rows=rows, fixed=fixed)
 
@@ -137,8 +152,10 @@ class Determinization:
 
     @property
     def work_per_state(self) -> int:
-        """The work units of expanding one state with every action (actions x (transition + reward tables))."""
-        return self.mdp.n_actions * (self.mdp.n_states + len(self.mdp.rewards))
+        """The work units of expanding one state with every action (actions x (transition, intermediate and reward
+        tables))."""
+        mdp = self.mdp
+        return mdp.n_actions * (mdp.n_states + mdp.n_intermediates + len(mdp.rewards))
 
     def _layers(self, states: np.ndarray, depth: int, work: int | None = None
                 ) -> tuple[Expansion, list[np.ndarray], list[np.ndarray]]:
@@ -210,6 +227,71 @@ class Determinization:
                     break
             return depth
         return len(self._layers(layer, limit, work)[1])
+
+
+class _Intermediates:
+    """The intermediates of the determinization: each at its likeliest value given its parents and the action (the
+    value of a deterministic row; the most probable one, ties to the lowest, of a stochastic row). An intermediate is
+    *action-dependent* when its table reads the action or it reads an action-dependent intermediate; the others are
+    computed once per state, the dependent ones once per (state, action). A table that reads a dependent
+    intermediate gets, per flat action, its row at the state's extension (dependent intermediates 0) plus
+    ``value x stride`` for each dependent intermediate it reads (``links``)."""
+
+    def __init__(self, mdp: FactoredMDP) -> None:
+        self.n, self.m, self.n_actions = mdp.n_states, mdp.n_intermediates, mdp.n_actions
+        self.tables = mdp.stacked_intermediates
+        self.likeliest = self.tables.values.argmax(axis=1).astype(np.int64)            # (rows,)
+        dependent = np.zeros(self.m, dtype=bool)
+        for j, tr in enumerate(mdp.intermediates):                                     # index order is topological
+            dependent[j] = tr.n_classes > 1 or self._reads(dependent, tr.parents)
+        self.dependent = dependent
+        self.independent_order = np.flatnonzero(~dependent)
+        self.dependent_order = np.flatnonzero(dependent)
+        self.own_links = [self._links_of(self.tables, j) for j in range(self.m)]
+
+    def _reads(self, dependent: np.ndarray, parents: tuple[int, ...]) -> bool:
+        return any(p >= self.n and dependent[p - self.n] for p in parents)
+
+    def reads_dependent(self, parents: tuple[int, ...]) -> bool:
+        """Whether a table with ``parents`` (extended indices) reads an action-dependent intermediate."""
+        return self._reads(self.dependent, parents)
+
+    def _links_of(self, tables: StackedTables, t: int) -> list[tuple[int, int]]:
+        """(intermediate j, stride) for every action-dependent intermediate that table ``t`` of ``tables`` reads."""
+        return [(int(p) - self.n, int(stride)) for p, stride in zip(tables.parent_index[t], tables.strides[t],
+                                                                     strict=True)
+                if self.n <= p < self.n + self.m and self.dependent[p - self.n]]
+
+    def links(self, tables: StackedTables, selected: np.ndarray) -> list[tuple[int, int, int]]:
+        """(position in ``selected``, intermediate j, stride) of every dependent intermediate the ``selected``
+        tables (D,) of ``tables`` read."""
+        return [(k, j, stride) for k, t in enumerate(selected) for j, stride in self._links_of(tables, int(t))]
+
+    def extend(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The determinized extension of ``states`` (B, n): ``(B, n + m)`` with the action-independent intermediates
+        (the dependent ones 0), and ``(B, N_a, m)`` the dependent ones under every flat action (the others 0)."""
+        n, t = self.n, self.tables
+        b = states.shape[0]
+        extended = np.zeros((b, n + self.m + 1), dtype=np.int64)           # the last slot: the padding's constant 0
+        extended[:, :n] = states
+        for j in self.independent_order:
+            row = t.offsets[j] + (extended[:, t.parent_index[j]] * t.strides[j]).sum(axis=1) + t.class_of[j, 0]
+            extended[:, n + j] = self.likeliest[row]
+        per_action = np.zeros((b, self.n_actions, self.m), dtype=np.int64)
+        for j in self.dependent_order:
+            row = (t.offsets[j] + (extended[:, t.parent_index[j]] * t.strides[j]).sum(axis=1))[:, None] \
+                + t.class_of[j][None, :]                                                  # (B, N_a)
+            for i, stride in self.own_links[j]:
+                row += per_action[:, :, i] * stride
+            per_action[:, :, j] = self.likeliest[row]
+        return extended[:, :-1], per_action
+
+
+def _add_links(rows: np.ndarray, per_action: np.ndarray, links: list[tuple[int, int, int]]) -> None:
+    """Add to ``rows`` (B, D, N_a) the rows' offsets of the dependent intermediates ``per_action`` (B, N_a, m) that
+    the tables read (``links``: (position in D, intermediate, stride)), in place."""
+    for k, j, stride in links:
+        rows[:, k, :] += per_action[:, :, j] * stride
 
 
 def training_states(det: Determinization, episodes: int, limit: int, rng: np.random.Generator) -> np.ndarray:

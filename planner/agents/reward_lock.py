@@ -17,6 +17,12 @@ as flat indices into ``possible`` (n*C,) (padded with an always-true slot), a co
 entries are possible, and the new values of each variable are the supports of its consistent rows. A sweep only
 revisits the transitions that read a variable whose possible values grew in the previous one. Instances whose
 tables list more than ``max_configurations`` parent configurations in total are not checked (``enabled`` is False).
+
+Intermediate variables (``FactoredMDP.intermediates``, variables ``n + j`` of the same slice) have entries in
+``possible`` too: after the start and after every sweep they are closed in index order (value ``v`` of intermediate
+``j`` is possible when some row of its table whose parent values are all possible gives it a positive probability
+under some action), so the transitions and reward terms that read them see an over-approximation of their values at
+every step from the state on. Without intermediates nothing changes.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import itertools
 
 import numpy as np
 
-from planner.mdp import FactoredMDP
+from planner.mdp import FactoredMDP, Transition
 
 _TOL = 1e-12
 DEFAULT_MAX_CONFIGURATIONS = 200_000
@@ -49,29 +55,30 @@ class RewardLockDetector:
     rows over every action class, and of every reward term with its minimum and maximum over action classes."""
 
     def __init__(self, mdp: FactoredMDP, max_configurations: int = DEFAULT_MAX_CONFIGURATIONS) -> None:
-        self.n, self.n_values = mdp.n_states, int(mdp.cardinality.max())
-        parent_sets = [t.parents for t in mdp.transitions] + [t.parents for t in mdp.rewards]
-        sizes = [int(np.prod([mdp.cardinality[p] for p in parents])) for parents in parent_sets]
+        self.n, self.m = mdp.n_states, mdp.n_intermediates
+        self.n_all = self.n + self.m
+        cards = mdp.extended_cardinality
+        self.n_values = int(cards.max())
+        parent_sets = [t.parents for t in (*mdp.transitions, *mdp.intermediates)] + [t.parents for t in mdp.rewards]
+        sizes = [int(np.prod([cards[p] for p in parents])) for parents in parent_sets]
         self.enabled = sum(sizes) <= max_configurations
         if not self.enabled:
             return
         width = max([len(parents) for parents in parent_sets] + [1])
-        configs, support = [], []
-        for i, tr in enumerate(mdp.transitions):
-            configs.append(_configurations(tr.parents, mdp.cardinality, self.n_values, width))
-            rows = (tr.table > 0).any(axis=-2).reshape(-1, int(mdp.cardinality[i]))     # (Q_i, card_i)
-            padded = np.zeros((rows.shape[0], self.n_values), dtype=bool)
-            padded[:, :rows.shape[1]] = rows
-            support.append(np.where(padded, i * self.n_values + np.arange(self.n_values)[None, :], -1))
+        configs = [_configurations(tr.parents, cards, self.n_values, width) for tr in mdp.transitions]
+        support = [self._support(tr, i) for i, tr in enumerate(mdp.transitions)]
         self.t_configs = np.concatenate(configs)                                          # (Q_t, width)
         self.t_targets = np.concatenate(support)                                          # (Q_t, C), -1 = none
+        # per intermediate: its configurations (Q_j, width) and their supports (Q_j, C)
+        self.y_configs = [_configurations(tr.parents, cards, self.n_values, width) for tr in mdp.intermediates]
+        self.y_targets = [self._support(tr, self.n + j) for j, tr in enumerate(mdp.intermediates)]
         ends = np.cumsum([len(c) for c in configs])
         # each transition's configurations
         self.t_rows = [np.arange(end - len(c), end) for c, end in zip(configs, ends, strict=True)]
         # per transition and value: its configurations that give the value a positive probability
         self.t_value_rows = [[rows[self.t_targets[rows, v] >= 0] for v in range(self.n_values)]
                              for rows in self.t_rows]
-        readers: list[list[int]] = [[] for _ in range(self.n)]
+        readers: list[list[int]] = [[] for _ in range(self.n_all)]
         for i, tr in enumerate(mdp.transitions):
             for p in tr.parents:
                 readers[p].append(i)
@@ -82,7 +89,7 @@ class RewardLockDetector:
         r_configs, r_low, r_high, r_term = [], [], [], []
         for r, term in enumerate(mdp.rewards):
             table = term.table.reshape(-1, term.table.shape[-1])
-            r_configs.append(_configurations(term.parents, mdp.cardinality, self.n_values, width))
+            r_configs.append(_configurations(term.parents, cards, self.n_values, width))
             r_low.append(table.min(axis=1))
             r_high.append(table.max(axis=1))
             r_term.append(np.full(table.shape[0], r))
@@ -91,6 +98,30 @@ class RewardLockDetector:
         self.r_low = np.concatenate(r_low) if r_low else np.zeros(0)
         self.r_high = np.concatenate(r_high) if r_high else np.zeros(0)
         self.r_term = np.concatenate(r_term) if r_term else np.zeros(0, dtype=np.int64)
+
+    def _support(self, tr: Transition, variable: int) -> np.ndarray:
+        """The flat targets ``variable * C + v`` (-1 where none) of every parent configuration of ``tr``: the values
+        some action class gives a positive probability, (Q, C)."""
+        rows = (tr.table > 0).any(axis=-2).reshape(-1, tr.table.shape[-1])                 # (Q, card)
+        padded = np.zeros((rows.shape[0], self.n_values), dtype=bool)
+        padded[:, :rows.shape[1]] = rows
+        return np.where(padded, variable * self.n_values + np.arange(self.n_values)[None, :], -1)
+
+    def _close(self, possible: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """Add to the ``active`` rows of ``possible`` (in place) the intermediates' values that their possible parent
+        values allow, in index order: the intermediates whose possible values grew, (len(active), m) bool."""
+        grew = np.zeros((len(active), self.m), dtype=bool)
+        for j, (configs, targets) in enumerate(zip(self.y_configs, self.y_targets, strict=True)):
+            before = possible[active]
+            hit, rows = np.nonzero(before[:, configs].all(axis=2))
+            chosen = targets[rows]
+            keep = chosen >= 0
+            after = before.copy()
+            after[np.broadcast_to(hit[:, None], chosen.shape)[keep], chosen[keep]] = True
+            possible[active] = after
+            span = slice((self.n + j) * self.n_values, (self.n + j + 1) * self.n_values)
+            grew[:, j] = (after[:, span] != before[:, span]).any(axis=1)
+        return grew
 
     def _reward_ranges(self, possible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per row of ``possible`` (B, n*C + 1): the sum over reward terms of their minimum and maximum over the
@@ -112,11 +143,11 @@ class RewardLockDetector:
         self._pattern_rewards.clear()
 
     def _sweep(self, possible: np.ndarray, active: np.ndarray, dirty: np.ndarray) -> np.ndarray:
-        """One sweep of the ``dirty`` transitions for the ``active`` rows of ``possible`` (updated in place): the
-        variables whose possible values grew, as a (len(active), n) bool array."""
+        """One sweep of the ``dirty`` transitions for the ``active`` rows of ``possible`` (updated in place), then
+        the intermediates closed: the variables whose possible values grew, as a (len(active), n + m) bool array."""
         before = possible[active]
         # only configurations that could add a value not yet possible (for some state) are worth testing
-        missing = (~before[:, :-1]).reshape(len(active), self.n, self.n_values).any(axis=0)  # (n, C)
+        missing = (~before[:, :-1]).reshape(len(active), self.n_all, self.n_values).any(axis=0)  # (n + m, C)
         rows = np.concatenate([self.t_value_rows[i][v] for i in dirty for v in np.flatnonzero(missing[i])] +
                               [np.zeros(0, dtype=np.int64)])
         hit, configs = np.nonzero(before[:, self.t_configs[rows]].all(axis=2))             # consistent (state, config)
@@ -125,10 +156,13 @@ class RewardLockDetector:
         after = before.copy()
         after[np.broadcast_to(hit[:, None], targets.shape)[keep], targets[keep]] = True
         possible[active] = after
-        return (after[:, :-1] != before[:, :-1]).reshape(len(active), self.n, self.n_values).any(axis=2)
+        grew = (after[:, :-1] != before[:, :-1]).reshape(len(active), self.n_all, self.n_values).any(axis=2)
+        if self.m:
+            grew[:, self.n:] = self._close(possible, active)
+        return grew
 
     def _readers_of(self, grew: np.ndarray) -> np.ndarray:
-        """The transitions reading any variable of ``grew`` (n,) bool."""
+        """The transitions reading any variable of ``grew`` (n + m,) bool."""
         changed = np.flatnonzero(grew)
         return np.unique(np.concatenate([self.readers[v] for v in changed])) if changed.size else changed
 
@@ -152,10 +186,12 @@ class RewardLockDetector:
             out[known] = np.asarray(self._pattern_rewards)[inside.argmax(axis=0)[known]]
         else:
             known = np.zeros(b, dtype=bool)
-        possible = np.zeros((b, self.n * self.n_values + 1), dtype=bool)
+        possible = np.zeros((b, self.n_all * self.n_values + 1), dtype=bool)
         possible[:, -1] = True
         possible[np.arange(b)[:, None], index] = True
         active = np.flatnonzero(~known)
+        if self.m and active.size:
+            self._close(possible, active)
         dirty = np.ones(self.n, dtype=bool)                  # transitions to (re)compute, per the union of states
         expensive_sweeps = 0
         while active.size:

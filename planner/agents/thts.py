@@ -55,6 +55,12 @@ than the current decision are dropped), and so are the reward locks found (the d
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
 representatives, the heuristic at each depth) is cached across decisions and episodes, so caching never changes a
 decision.
+Intermediate variables (``FactoredMDP.intermediates``): the determinization computes them at every (state, action)
+(``Determinization`` takes the likeliest value of each), a chance node's distribution is ``next_distributions`` of
+its (state, action), the rollout heuristic's forward marginals complete them at every step, and the reward-lock
+fixpoint closes their possible values. Only deterministic ones are supported: a stochastic intermediate is read by
+several next-state variables, whose outcomes are then no product of independent marginals, so such an MDP is refused.
+
 The agent's own generator draws every sample and breaks every tie, so with a trial budget (``trials``) and no time
 limit a seeded episode replays exactly. With ``seconds`` (CPU time of the process per decision) or a deadline the
 search is anytime: it stops after the trial in flight and recommends the action of largest Q at the root.
@@ -181,6 +187,7 @@ class THTSAgent(Agent):
     """UCT-style trial-based search over the full remaining horizon with a determinization heuristic."""
 
     name = "thts"
+    supports_intermediates = True  # deterministic ones (see the module docstring)
     options = (
         SEED_OPTION,
         Option("trials", int, 0, "maximum trials per decision (0 = no limit; then seconds or the deadline stop it)",
@@ -226,6 +233,11 @@ class THTSAgent(Agent):
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
+        stochastic = [name for name, tr in zip(mdp.intermediate_names, mdp.intermediates, strict=True)
+                      if not np.all(tr.table.max(axis=-1) >= 1.0 - 1e-9)]
+        if stochastic:
+            raise AgentError(f"agent thts: intermediate {stochastic[0]} of {mdp.name} is stochastic; only "
+                             "deterministic intermediates are supported (a chance node's outcomes are a product)")
         self.det = Determinization(mdp)
         self.locks = RewardLockDetector(mdp) if self.config["lock_detection"] else None
         rollout_depth = min(int(self.config["rollout_depth"]), mdp.horizon)
@@ -382,9 +394,10 @@ class THTSAgent(Agent):
         rows, fixed = expansion.rows, expansion.fixed                                  # (B, D, N_a), (B, n - D)
         b, _, n_a = rows.shape
         values = self.mdp.stacked_transitions.values                                   # (rows, C)
-        mu = np.empty((b, n_a, self.mdp.n_states, values.shape[1]))
-        mu[:, :, self.det.dependent] = values[rows].transpose(0, 2, 1, 3)
-        mu[:, :, self.det.independent] = values[fixed][:, None]
+        # the intermediates' rows (n .. n + m - 1) stay 0: the forward model completes them at every step
+        mu = np.zeros((b, n_a, self.forward.n_rows, self.forward.n_values))
+        mu[:, :, self.det.dependent, :values.shape[1]] = values[rows].transpose(0, 2, 1, 3)
+        mu[:, :, self.det.independent, :values.shape[1]] = values[fixed][:, None]
         uniform = self.forward.uniform_policy()
         future = self.forward.rollout(mu.reshape(b * n_a, *mu.shape[2:]), [uniform] * (depth - 1))
         return expansion.rewards + future.reshape(b, n_a)
@@ -402,7 +415,7 @@ class THTSAgent(Agent):
     # ------------------------------------------------------------------ chance nodes
     def _chance(self, node: _Decision, r: int) -> _Chance:
         action = node.info.rep_actions[r]
-        dist = self.mdp.stacked_transitions.lookup(node.state, action)                 # (n, C)
+        dist = self.mdp.next_distributions(node.state, action)                         # (n, C)
         # q[r] is still the heuristic's value here: it changes only in backups through this chance node
         return _Chance(dist, node.q[r] - node.info.rep_rewards[r], self._prior_visits)
 

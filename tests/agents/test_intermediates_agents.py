@@ -47,7 +47,7 @@ def test_exact_refuses_a_stochastic_intermediate() -> None:
         build_agent("exact", mdp)
 
 
-@pytest.mark.parametrize("name", ["vbp", "vilp", "mfvi", "csvi", "thts"])
+@pytest.mark.parametrize("name", ["vbp", "vilp", "mfvi", "csvi"])
 def test_agents_without_support_refuse_by_name(name: str) -> None:
     mdp = or_tree_mdp(np.random.default_rng(0))
     with pytest.raises(AgentError, match=f"agent {name} does not support intermediate variables"):
