@@ -1,10 +1,15 @@
 """The most-likely-outcome determinization of a FactoredMDP, searched breadth first (the idea of PROST's IDS heuristic).
 
 In the determinization every next-state variable takes its most probable value given (parents, action) (ties go to
-the lowest value), so a state and an action have one successor. ``Determinization.search`` expands a batch of root
-states to a fixed depth ``d``: layer ``j`` holds the distinct states reachable in ``j`` deterministic steps (from any
-root; duplicates are merged, which keeps the layers of navigation- or crossing-like instances tiny), every layer is
-expanded with every flat action in one gather, and the values are backed up by
+the lowest value), so a state and an action have one successor. Intermediate variables (``FactoredMDP.intermediates``)
+are computed first, in index order, each at its likeliest value given its parents and the action (the value of a
+deterministic row), and the rewards and transitions read that extended state: the determinization of the MDP with
+its deterministic intermediates folded into the tables that read them.
+
+``Determinization.search`` expands a batch of root states to a fixed depth ``d``: layer ``j`` holds the distinct
+states reachable in ``j`` deterministic steps (from any root; duplicates are merged, which keeps the layers of
+navigation- or crossing-like instances tiny), every layer is expanded with every flat action in one gather, and the
+values are backed up by
 
     Q_j(x, a) = R(x, a) + V_{j+1}(succ(x, a)),    V_j(x) = max_a Q_j(x, a),    V_d = 0,
 
@@ -152,10 +157,10 @@ class Determinization:
 
     @property
     def work_per_state(self) -> int:
-        """The work units of expanding one state with every action (actions x (transition, intermediate and reward
-        tables))."""
-        mdp = self.mdp
-        return mdp.n_actions * (mdp.n_states + mdp.n_intermediates + len(mdp.rewards))
+        """The work units of expanding one state with every action (actions x (transition + reward tables)). The
+        intermediates are not counted, so an instance whose CPFs were decomposed gets the depth of its whole
+        compilation (and the same search)."""
+        return self.mdp.n_actions * (self.mdp.n_states + len(self.mdp.rewards))
 
     def _layers(self, states: np.ndarray, depth: int, work: int | None = None
                 ) -> tuple[Expansion, list[np.ndarray], list[np.ndarray]]:

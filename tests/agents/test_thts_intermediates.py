@@ -16,7 +16,7 @@ from planner.agents.reward_lock import RewardLockDetector
 from planner.agents.thts import THTSAgent
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 from planner.rddl import repository
-from planner.simulator import run_episode
+from planner.simulator import Simulator, run_episode
 from tests.agents.intermediates import compose, or_tree_mdp
 from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
@@ -155,6 +155,35 @@ def test_thts_converges_to_the_exact_optimum_on_decomposed_tireworld() -> None:
         errors.append(float(np.abs(_root_q(agent, state, steps) - exact).max()))
     assert errors[-1] < 1e-9 and errors[0] > errors[-1]
     assert exact[action] == pytest.approx(exact.max(), abs=1e-9)
+
+
+@pytest.mark.skipif(not repository.available(), reason="needs the optional rddlrepository package")
+@pytest.mark.parametrize("preset", [None, "competition"])
+def test_thts_on_decomposed_tireworld_plays_as_on_the_whole_one(preset: str | None) -> None:
+    # same heuristic depth, values, representatives, locks and draws: the same seeded episode, decision by decision
+    whole, parts = compiled_with_limit(SMALL_TIREWORLD, 1 << 24), compiled_with_limit(SMALL_TIREWORLD, LOW_LIMIT)
+    options = {"trials": 100, "seconds": 0.0, **({"preset": preset} if preset else {})}
+    a, b = THTSAgent(whole, **options), THTSAgent(parts, **options)
+    assert a.depth == b.depth
+    a.reset(0)
+    b.reset(0)
+    sim = Simulator(whole, 0)
+    state = sim.reset()
+    for t in range(whole.horizon):
+        action = a.act(state, whole.horizon - t)
+        assert b.act(state, whole.horizon - t) == action
+        assert b.last.value == pytest.approx(a.last.value, abs=1e-9)
+        state, _ = sim.step(state, action, t)
+
+
+@pytest.mark.skipif(not repository.available(), reason="needs the optional rddlrepository package")
+def test_rollout_heuristic_on_decomposed_tireworld_equals_that_of_the_whole_one() -> None:
+    whole, parts = compiled_with_limit(SMALL_TIREWORLD, 1 << 24), compiled_with_limit(SMALL_TIREWORLD, LOW_LIMIT)
+    states = np.stack(run_episode(whole, build_agent("random", whole, seed=0), 0).states[:10]).astype(np.uint8)
+    a, b = (THTSAgent(mdp, trials=1, seconds=0.0, heuristic="rollout") for mdp in (whole, parts))
+    q_whole, q_parts = a._rollout_q(a.det.expand(states), 5), b._rollout_q(b.det.expand(states), 5)
+    # the product rule treats the blocks of an OR under the uniform action mixture as independent (README)
+    np.testing.assert_allclose(q_parts, q_whole, rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("preset", [None, "competition"])
