@@ -65,8 +65,9 @@ def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 @dataclass(frozen=True)
 class Expansion:
     """One batch of states expanded with every flat action: ``rewards`` (B, N_a) = R(s, a); ``rows`` (B, D, N_a) the
-    table rows of the D action-dependent transitions (``Determinization.dependent``) and ``fixed`` (B, n - D) those of
-    the others, so ``canonical[rows]`` tells which actions have the same next-state distribution."""
+    table rows of the D action-dependent transitions (``Determinization.dependent``: their table reads the action, or
+    an intermediate that does) and ``fixed`` (B, n - D) those of the others, so ``canonical[rows]`` tells which
+    actions have the same next-state distribution."""
 
     rewards: np.ndarray
     rows: np.ndarray
