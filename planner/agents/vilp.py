@@ -7,9 +7,12 @@ K-step reward ``Q*_K(s, a0)``; the agent plays the argmax (ties broken by ``brea
 One GLOP model per (lookahead, invariants) is built once from sparse arrays (``fill_model_from_sparse_data`` ->
 ``MPModelProto`` -> ``pywraplp.Solver.LoadModelFromProto``) and kept: a decision only changes the bounds of the
 slice-1 singleton marginals (the exact next-state distributions under (s, a0)), so GLOP re-solves warm from its last
-basis. First actions with the same next-state distributions and immediate reward share one solve; when all of them
-are the same (e.g. crossing_traffic once the robot is gone) the choice is a pure tie and no LP is solved
-(``Diagnostics.value`` is None, ``extra["skipped"]`` says why) unless ``solve_ties`` is set.
+basis. The arrays (and the layout they come from) are shared by the process's later agents of the same MDP and
+options (``share_models``, ``planner.agents.vilp_cache``): each agent loads them into its own solver, so its decisions
+are unchanged; the solver state is not shared. First actions with the same next-state distributions and immediate
+reward share one solve; when all of them are the same (e.g. crossing_traffic once the robot is gone) the choice is a
+pure tie and no LP is solved (``Diagnostics.value`` is None, ``extra["skipped"]`` says why) unless ``solve_ties`` is
+set.
 
 Pruning by LP duality (``prune``, exact): only the bounds of the fixed ``mu_1`` columns differ between first actions,
 so an optimal dual solution of one first action's LP stays dual feasible for every other, and weak duality gives
@@ -49,6 +52,7 @@ from ortools.linear_solver.python import model_builder_helper as mbh
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
 from planner.agents.leaf import LEAF_OPTION, leaf_for
+from planner.agents.vilp_cache import SHARED
 from planner.agents.vilp_factors import SPLIT_TREES, Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
 from planner.mdp import FactoredMDP, RewardTerm
@@ -100,6 +104,10 @@ SPLIT_TREE_OPTION = Option("split_tree", str, "greedy",
                            "context decomposition of the factors: greedy splits, or the split tree with the fewest "
                            "groups (smaller LPs, but GLOP stalls on some, e.g. sysadmin_inst_mdp__10 at lookahead 4)",
                            choices=SPLIT_TREES)
+SHARE_MODELS_OPTION = Option("share_models", bool, True,
+                             "reuse the layouts and LP arrays built by earlier agents of the same MDP object and "
+                             "options in this process (planner.agents.vilp_cache; identical decisions, each agent "
+                             "keeps its own GLOP solver)")
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
@@ -193,7 +201,7 @@ class VILPAgent(Agent):
 
     name = "vilp"
     options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
-               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION)
+               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION, SHARE_MODELS_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
@@ -244,13 +252,22 @@ class VILPAgent(Agent):
                     del self._models[model_key]
                 for layout_key in [k for k in self._layouts if k[1] and k[1] != steps_after]:
                     del self._layouts[layout_key]
+            # without leaf terms, layout and LP arrays are shared across the process's agents (vilp_cache)
+            shared = SHARED if self.config["share_models"] and not steps_after else None
+            shape = (invariants, self.config["host_rewards"], self.config["split_tree"])
             if (invariants, steps_after) not in self._layouts:
                 final = self.leaf.final_rewards(steps_after) if self.leaf is not None and steps_after else ()
-                self._layouts[(invariants, steps_after)] = build_layout(
-                    self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"], final_terms=final,
-                    tree=self.config["split_tree"])
-            self._models[key] = GlopModel(build_model(self.mdp, self._layouts[(invariants, steps_after)], lookahead),
-                                          self.config["simplex"])
+
+                def layout() -> Layout:
+                    return build_layout(self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"],
+                                        final_terms=final, tree=self.config["split_tree"])
+                self._layouts[(invariants, steps_after)] = \
+                    layout() if shared is None else shared.get(self.mdp, ("layout", *shape), layout)
+
+            def arrays() -> LPModel:
+                return build_model(self.mdp, self._layouts[(invariants, steps_after)], lookahead)
+            model = arrays() if shared is None else shared.get(self.mdp, ("model", *shape, lookahead), arrays)
+            self._models[key] = GlopModel(model, self.config["simplex"])
         return self._models[key]
 
     # ------------------------------------------------------------------ decision
