@@ -18,6 +18,7 @@ is freed and its ``id`` reused) and the options; the cache keeps the ``CACHE_ENT
 
 from __future__ import annotations
 
+import threading
 import weakref
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
@@ -36,13 +37,15 @@ CACHE_ENTRIES = 24
 
 
 class SharedModels:
-    """An LRU of built objects per (MDP object, key); ``hits`` and ``misses`` count the look-ups."""
+    """An LRU of built objects per (MDP object, key), safe across threads; ``hits`` and ``misses`` count the
+    look-ups."""
 
     def __init__(self, entries: int = CACHE_ENTRIES) -> None:
         self.entries = entries
         self._items: OrderedDict[tuple[int, Hashable], tuple[weakref.ref[FactoredMDP], Any]] = OrderedDict()
         self.hits = 0
         self.misses = 0
+        self._lock = threading.Lock()          # agents of one process may be built in several threads (server/)
 
     def __len__(self) -> int:
         return len(self._items)
@@ -50,24 +53,27 @@ class SharedModels:
     def get(self, mdp: FactoredMDP, key: Hashable, build: Callable[[], T]) -> T:
         """The object of ``(mdp, key)``, built by ``build()`` if this process has none (or the entry is stale)."""
         full = (id(mdp), key)
-        item = self._items.get(full)
-        if item is not None and item[0]() is mdp:
+        with self._lock:
+            item = self._items.get(full)
+            if item is not None and item[0]() is mdp:
+                self._items.move_to_end(full)
+                self.hits += 1
+                value: T = item[1]
+                return value
+            self.misses += 1
+        built = build()            # outside the lock: two threads may both build, and either result is the same
+        with self._lock:
+            self._items[full] = (weakref.ref(mdp), built)
             self._items.move_to_end(full)
-            self.hits += 1
-            value: T = item[1]
-            return value
-        self.misses += 1
-        built = build()
-        self._items[full] = (weakref.ref(mdp), built)
-        self._items.move_to_end(full)
-        while len(self._items) > self.entries:
-            self._items.popitem(last=False)
+            while len(self._items) > self.entries:
+                self._items.popitem(last=False)
         return built
 
     def clear(self) -> None:
         """Forget every entry and reset the counters."""
-        self._items.clear()
-        self.hits = self.misses = 0
+        with self._lock:
+            self._items.clear()
+            self.hits = self.misses = 0
 
 
 SHARED = SharedModels()

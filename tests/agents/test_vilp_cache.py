@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import threading
 
 import numpy as np
 import pytest
@@ -127,3 +128,24 @@ def test_leaf_models_are_not_shared() -> None:
     assert len(SHARED) == 0
     agent.glop_model(4, False)
     assert len(SHARED) == 2                        # its layout and model
+
+
+def test_cache_serves_threads() -> None:
+    """Agents built in several threads (as the server's) share one cache: every look-up gets its key's object and
+    the bound holds."""
+    mdp = catalog.load("sysadmin_inst_mdp__1")
+    cache = SharedModels(entries=2)
+    wrong: list[tuple[int, int]] = []
+
+    def look_up(worker: int) -> None:
+        for i in range(300):
+            key = (worker + i) % 5
+            if cache.get(mdp, key, lambda key=key: key) != key:
+                wrong.append((worker, key))
+
+    threads = [threading.Thread(target=look_up, args=(w,)) for w in range(6)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert wrong == [] and len(cache) <= 2 and cache.hits + cache.misses == 6 * 300
