@@ -78,22 +78,11 @@ def compose(mdp: FactoredMDP) -> FactoredMDP:
     variables its intermediates read (enumerated: small MDPs only); each flat action its own class there."""
     n = mdp.n_states
 
-    def ancestors(parents: tuple[int, ...]) -> tuple[int, ...]:
-        out: set[int] = set()
-        stack = list(parents)
-        while stack:
-            p = stack.pop()
-            if p < n:
-                out.add(p)
-            else:
-                stack.extend(mdp.intermediates[p - n].parents)
-        return tuple(sorted(out))
-
     def composed(parents: tuple[int, ...], action_class: np.ndarray, table: np.ndarray
                  ) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
         if all(p < n for p in parents):
             return parents, action_class, table
-        base = ancestors(parents)
+        base = mdp.state_ancestors(parents)
         out = np.zeros((2,) * len(base) + (mdp.n_actions,) + table.shape[len(parents) + 1:])
         for values in itertools.product((0, 1), repeat=len(base)):
             state = np.zeros(n, dtype=np.int64)
