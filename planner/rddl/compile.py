@@ -31,16 +31,16 @@ from planner.rddl.tables import MAX_TABLE_ENTRIES, Tabulated, tabulate
 
 
 def _distribution_ok(expr: E.Expr) -> bool:
-    """Random draws only where a CPF may hold them: at the top, in if-then-else branches, or as an if-then-else
-    condition that is itself a Bernoulli draw."""
+    """Random draws only where a CPF may hold them: at the top, in if-then-else branches, or in an if-then-else
+    condition made of draws and deterministic parts by and / or / not (``E.is_random_condition``)."""
     if isinstance(expr, (E.Bernoulli, E.KronDelta)):
         return not E.is_random(expr.prob if isinstance(expr, E.Bernoulli) else expr.value)
     if isinstance(expr, E.Discrete):
         return not any(E.is_random(p) for p in expr.probs)
     if isinstance(expr, E.IfThenElse):
-        cond_ok = not E.is_random(expr.cond) or (isinstance(expr.cond, E.Bernoulli) and _distribution_ok(expr.cond))
+        cond_ok = E.is_random_condition(expr.cond)
         return cond_ok and _distribution_ok(expr.then) and _distribution_ok(expr.other)
-    return not E.is_random(expr)
+    return E.is_random_condition(expr)
 
 
 class _TableBudget:
@@ -155,7 +155,7 @@ def compile_rewards(task: GroundTask, actions: np.ndarray, budget: _TableBudget 
         raise UnsupportedFeatureError("random draws in the reward", "reward", task.domain_file)
     terms = []
     for piece in split_reward(task.reward):
-        label = E.to_text(piece.expr, task.state_names, task.action_names)
+        label = E.to_text(piece.expr, task.state_names + task.interm_names, task.action_names)
         term = piece.expr
         if store is not None:
             term = decompose(term, actions, f"reward term {label[:80]}", "reward", store, budget.tabulate,
@@ -179,6 +179,12 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None,
     transitions, folded = [], []
     cardinality = task.cardinalities
     store = Intermediates(len(task.state_names), np.asarray(cardinality, dtype=np.int64))
+    for j, (name, cpf) in enumerate(zip(task.interm_names, task.interm_cpfs, strict=True)):
+        # an interm-fluent's own CPF is tabulated whole (a decomposition would have to come before it in index order)
+        transition, _ = compile_transition(cpf, name, actions, task.domain_file, budget,
+                                           (task.state_names + tuple(store.names), task.action_names),
+                                           store.extended_cardinality, task.interm_values[j])
+        store.add(transition, name, "interm")
     for i, (name, cpf) in enumerate(zip(task.state_names, task.cpfs, strict=True)):
         transition, n_folded = compile_transition(cpf, name, actions, task.domain_file, budget,
                                                   (task.state_names, task.action_names), cardinality,
@@ -203,4 +209,5 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None,
         init_state=np.asarray(task.init_state, dtype=np.int64), horizon=task.horizon, discount=task.discount,
         max_nondef_actions=task.max_nondef_actions, metadata=metadata, value_names=task.value_names,
         legality=factors, intermediates=tuple(store.transitions), intermediate_names=tuple(store.names),
+        intermediate_kinds=tuple(store.kinds),
     ).validate()

@@ -37,18 +37,28 @@ Tabulate = Callable[..., Tabulated]
 
 @dataclass
 class Intermediates:
-    """The intermediates built so far for one compilation: intermediate ``j`` is variable ``n_states + j``."""
+    """The intermediates built so far for one compilation: intermediate ``j`` is variable ``n_states + j``, of kind
+    ``kinds[j]`` (``planner.mdp.INTERMEDIATE_KINDS``: the RDDL interm-fluents first, then the decompositions)."""
 
     n_states: int
     cardinality: np.ndarray
     transitions: list[Transition] = field(default_factory=list)
     names: list[str] = field(default_factory=list)
+    kinds: list[str] = field(default_factory=list)
     _by_expr: dict[E.Expr, int] = field(default_factory=dict)
 
     @property
     def extended_cardinality(self) -> np.ndarray:
-        """``(n + m,)``: the state fluents' cardinalities, then 2 per (boolean) intermediate."""
-        return np.concatenate([self.cardinality, np.full(len(self.transitions), 2)]).astype(np.int64)
+        """``(n + m,)``: the state fluents' cardinalities, then each intermediate's (2 for a boolean one)."""
+        own = [int(t.table.shape[-1]) for t in self.transitions]
+        return np.concatenate([self.cardinality, np.asarray(own, dtype=np.int64)]).astype(np.int64)
+
+    def add(self, transition: Transition, name: str, kind: str) -> E.Fluent:
+        """Append one intermediate; its fluent (``Fluent("state", n + j)``)."""
+        self.transitions.append(transition)
+        self.names.append(name)
+        self.kinds.append(kind)
+        return E.Fluent("state", self.n_states + len(self.transitions) - 1)
 
     def fluent(self, node: E.Expr, owner: str, tabulate: Tabulate, actions: np.ndarray) -> E.Fluent:
         """The intermediate that holds the boolean ``node`` (built on first use, named ``owner~or<j>``, ``owner`` the
@@ -57,9 +67,10 @@ class Intermediates:
             tab = tabulate(node, actions, f"an intermediate of {owner}", value=E.probability_true,
                            cardinality=self.extended_cardinality)
             p_true = tab.table
-            self.transitions.append(Transition(tab.parents, tab.action_class, np.stack([1.0 - p_true, p_true], -1)))
-            self.names.append(f"{owner}~{node.op if isinstance(node, E.Apply) else 'node'}{len(self.names)}")
-            self._by_expr[node] = self.n_states + len(self.transitions) - 1
+            fluent = self.add(Transition(tab.parents, tab.action_class, np.stack([1.0 - p_true, p_true], -1)),
+                              f"{owner}~{node.op if isinstance(node, E.Apply) else 'node'}{len(self.names)}",
+                              "decomposition")
+            self._by_expr[node] = fluent.index
         return E.Fluent("state", self._by_expr[node])
 
 
@@ -74,7 +85,7 @@ def _candidates(expr: E.Expr) -> list[E.Apply]:
     while stack:
         node = stack.pop()
         if isinstance(node, E.Apply):
-            if node.op in _SPLITTABLE and len(node.args) > 1:
+            if node.op in _SPLITTABLE and len(node.args) > 1 and not E.is_random(node):
                 found.append(node)
             stack.extend(node.args)
         elif isinstance(node, E.IfThenElse):

@@ -11,8 +11,9 @@ sets are the fluents the value can really depend on.
 ``evaluate`` computes an expression with numpy broadcasting over arrays of fluent values; ``probability_true``
 computes P(value = true) of a boolean CPF expression (Bernoulli / KronDelta leaves under if-then-else), and
 ``distribution`` the probabilities of the k values of an enum-valued one (Discrete / KronDelta / deterministic
-leaves). An if-then-else whose condition is itself a ``Bernoulli(p)`` (rddlsim draws it once per evaluation) mixes its
-branches with weights p and 1 - p.
+leaves). An if-then-else whose condition draws (a ``Bernoulli(p)``, or and / or / not over draws and deterministic
+parts, each draw its own: ``condition_probability``) mixes its branches with weights p and 1 - p, p the probability
+of the condition; a boolean CPF may be such a condition itself.
 """
 
 from __future__ import annotations
@@ -202,7 +203,9 @@ def _junction(op: str, args: tuple[Expr, ...]) -> Expr:
                 if truth(part.value) == absorbing:
                     return Const(absorbing)
                 continue
-            if part not in seen:
+            if is_random(part):  # each random draw is its own draw: two equal ones are not one
+                out.append(part)
+            elif part not in seen:
                 seen.add(part)
                 out.append(part)
     if not out:
@@ -343,18 +346,48 @@ def evaluate(expr: Expr, env: Env) -> np.ndarray:
 
 def probability_true(expr: Expr, env: Env) -> np.ndarray:
     """P(next value = true) of a CPF expression: Bernoulli(p) gives p, KronDelta(b) and a plain deterministic
-    expression give 1.0 where b holds; if-then-else selects per assignment. Raises ``RandomNestingError`` for a
-    random draw elsewhere (inside arithmetic or a condition)."""
+    expression give 1.0 where b holds, a condition over draws its ``condition_probability``; if-then-else selects
+    per assignment. Raises ``RandomNestingError`` for a random draw elsewhere (inside arithmetic or a comparison)."""
     if isinstance(expr, Bernoulli):
         return _as_float(evaluate(expr.prob, env))
     if isinstance(expr, KronDelta):
         return _as_bool(evaluate(expr.value, env)).astype(np.float64)
     if isinstance(expr, IfThenElse):
-        if isinstance(expr.cond, Bernoulli):
-            p = _as_float(evaluate(expr.cond.prob, env))
+        if is_random(expr.cond):
+            p = condition_probability(expr.cond, env)
             return p * probability_true(expr.then, env) + (1.0 - p) * probability_true(expr.other, env)
         return np.where(_as_bool(evaluate(expr.cond, env)), probability_true(expr.then, env),
                         probability_true(expr.other, env))
+    return condition_probability(expr, env)
+
+
+def is_random_condition(expr: Expr) -> bool:
+    """Whether ``expr`` is a condition ``condition_probability`` takes: ``and`` / ``or`` / ``not`` over deterministic
+    parts and Bernoulli / KronDelta draws of deterministic arguments (or one such draw)."""
+    if isinstance(expr, Bernoulli):
+        return not is_random(expr.prob)
+    if isinstance(expr, KronDelta):
+        return not is_random(expr.value)
+    if isinstance(expr, Apply) and expr.op in ("and", "or", "not"):
+        return all(is_random_condition(a) for a in expr.args)
+    return not is_random(expr)
+
+
+def condition_probability(expr: Expr, env: Env) -> np.ndarray:
+    """P(``expr`` is true) for a condition of ``is_random_condition``: every draw in it is its own, so the draws are
+    independent (``and``: the product of its parts' probabilities, ``or``: one minus the product of their
+    complements, ``not``: the complement); a deterministic part is 0 or 1."""
+    if isinstance(expr, Bernoulli):
+        return _as_float(evaluate(expr.prob, env))
+    if isinstance(expr, KronDelta):
+        return _as_bool(evaluate(expr.value, env)).astype(np.float64)
+    if isinstance(expr, Apply) and expr.op in ("and", "or", "not") and is_random(expr):
+        parts = [condition_probability(a, env) for a in expr.args]
+        if expr.op == "not":
+            return 1.0 - parts[0]
+        if expr.op == "and":
+            return functools.reduce(np.multiply, parts)
+        return 1.0 - functools.reduce(np.multiply, [1.0 - q for q in parts])
     return _as_bool(evaluate(expr, env)).astype(np.float64)
 
 
@@ -367,8 +400,8 @@ def distribution(expr: Expr, env: Env, k: int) -> np.ndarray:
         return np.stack(np.broadcast_arrays(*probs), axis=-1)
     if isinstance(expr, IfThenElse):
         then, other = distribution(expr.then, env, k), distribution(expr.other, env, k)
-        if isinstance(expr.cond, Bernoulli):
-            p = _as_float(evaluate(expr.cond.prob, env))[..., None]
+        if is_random(expr.cond):
+            p = condition_probability(expr.cond, env)[..., None]
             return p * then + (1.0 - p) * other
         return np.where(_as_bool(evaluate(expr.cond, env))[..., None], then, other)
     value = evaluate(expr.value if isinstance(expr, KronDelta) else expr, env)

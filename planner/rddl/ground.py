@@ -25,6 +25,13 @@ type). ``switch`` becomes a chain of if-then-else on ``==``; ``Discrete(type, @v
 probability per value (values not listed: 0), ``UnnormDiscrete`` the same with each weight divided by their sum.
 Types are checked where values meet: both sides of ``==`` / ``~=``, the branches of an if-then-else, a CPF and its
 fluent; arithmetic and ordering on enum values are errors.
+
+Interm-fluents (boolean, enum- or object-valued): ground interm-fluent ``j`` is ``Fluent("state", n + j)``, ``n`` the
+number of ground state fluents, ordered by the depth of what their CPFs read (0: no interm-fluent, else one more
+than the deepest one read), ties by declared ``level``, name and objects: a topological order. Their CPFs
+(``GroundTask.interm_cpfs``, of the same time slice, random draws allowed) read state fluents, action fluents and
+earlier interm-fluents; state CPFs and the reward read them like state fluents. A cycle among them, or an
+interm-fluent in a constraint or state invariant, is an error at its declaration.
 """
 
 from __future__ import annotations
@@ -76,7 +83,8 @@ class GroundTask:
     or with ``pos-inf``, ``max_nondef_actions`` is the number of action fluents; ``instance_label`` locates the
     ``instance`` block that lacks it as ``file:line: text``); ``cardinality`` and
     ``value_names``: per state fluent, its number of values and, for an enum- or object-valued one, their names (``()``
-    for a boolean; both empty when every state fluent is boolean).
+    for a boolean; both empty when every state fluent is boolean); ``interm_names``, ``interm_cpfs`` and
+    ``interm_values`` (value names, ``()`` for a boolean) of the ground interm-fluents in index order (``n + j``).
     """
 
     domain: str
@@ -98,6 +106,9 @@ class GroundTask:
     instance_label: str = ""
     cardinality: tuple[int, ...] = ()
     value_names: tuple[tuple[str, ...], ...] = ()
+    interm_names: tuple[str, ...] = ()
+    interm_cpfs: tuple[E.Expr, ...] = ()
+    interm_values: tuple[tuple[str, ...], ...] = ()
 
     @property
     def cardinalities(self) -> np.ndarray:
@@ -156,6 +167,10 @@ class _Grounder:
         self.state_index = {key: i for i, key in enumerate(self.state_keys)}
         self.action_index = {key: i for i, key in enumerate(self.action_keys)}
         self.state_names = tuple(ground_name(n, objs) for n, objs in self.state_keys)
+        # ground interm-fluents by (declared level, name, objects); ``task`` reorders them topologically
+        self.interm_keys = sorted(self._ground_fluents("interm-fluent"),
+                                  key=lambda key: (self.pvars[key[0]].level or 0, key[0]))
+        self.interm_index = {key: i for i, key in enumerate(self.interm_keys)}
         self.action_names = tuple(ground_name(n, objs) for n, objs in self.action_keys)
         self._decoded: dict[int, tuple[Any, ...]] = {}
         self._free: dict[int, frozenset[str]] = {}
@@ -200,8 +215,11 @@ class _Grounder:
     def _check_fluent_kinds(self) -> None:
         for pvar in self.domain.pvariables:
             where = pvar.name
-            if pvar.fluent_type in ("interm-fluent", "derived-fluent", "observ-fluent"):
+            if pvar.fluent_type in ("derived-fluent", "observ-fluent"):
                 raise self._unsupported(f"{pvar.fluent_type}s", where)
+            if pvar.fluent_type == "interm-fluent" and pvar.range in ("int", "real"):
+                raise self._unsupported(f"{pvar.range}-valued interm-fluents (only bool, enum and object ranges are)",
+                                        where)
             if pvar.range not in _RANGES and pvar.range not in self.objects:
                 raise self.dsrc.error(f"fluent {pvar.name} has a range of undeclared type {pvar.range!r}", pvar.name,
                                       declared=True)
@@ -212,8 +230,10 @@ class _Grounder:
             if pvar.fluent_type == "state-fluent" and pvar.range in ("int", "real"):
                 raise self._unsupported(f"non-boolean state-fluents ({pvar.range}; only bool, enum and object "
                                         "ranges are)", where)
-            if pvar.fluent_type == "state-fluent" and pvar.range in self.objects and len(self.objects[pvar.range]) < 2:
-                raise self._unsupported(f"a state fluent whose type {pvar.range!r} has fewer than 2 values", where)
+            if (pvar.fluent_type in ("state-fluent", "interm-fluent") and pvar.range in self.objects
+                    and len(self.objects[pvar.range]) < 2):
+                kind = pvar.fluent_type.replace("-", " ")
+                raise self._unsupported(f"a {kind} whose type {pvar.range!r} has fewer than 2 values", where)
             if pvar.fluent_type == "action-fluent" and pvar.default is not False:
                 raise self._unsupported("action fluents whose default is not false", where)
             for ptype in pvar.param_types or []:
@@ -328,6 +348,7 @@ class _Grounder:
             self._check_depth(body)
         self.context = "reward"
         self._check_depth(self.domain.reward)
+        interm_cpfs = self._interm_cpfs(cpf_of)
         cpfs, syntactic = [], []
         for name, objs in self.state_keys:
             params, body = cpf_of[name]
@@ -348,12 +369,13 @@ class _Grounder:
                 label = labels[k] if k < len(labels) else f"{block} statement {k + 1}"
                 self.context = label
                 self._check_depth(lifted)
-                constraints.append(GroundConstraint(label, self._ground(lifted, {}), block))
+                constraints.append(GroundConstraint(label, self._no_interm(self._ground(lifted, {}), block), block))
         invariants = []
         for lifted in self.domain.invariants or []:
             self.context = "state-invariants"
             self._check_depth(lifted)
-            invariants.append(E.to_text(self._ground(lifted, {}), self.state_names, self.action_names))
+            invariant = self._no_interm(self._ground(lifted, {}), "state-invariants")
+            invariants.append(E.to_text(invariant, self.state_names, self.action_names))
         cardinality, value_names = self._state_types()
         found = re.search(rf"(?<![\w\-])instance\s+{re.escape(inst.name)}\s*\{{", self.isrc.code)
         line, text = self.isrc.line_of(found.start()) if found else (0, "")
@@ -364,7 +386,52 @@ class _Grounder:
             declared_invariants=tuple(invariants), init_state=self._init_state(), horizon=horizon,
             discount=discount, max_nondef_actions=max_nondef, max_nondef_declared=bounded, domain_file=self.dsrc.name,
             instance_file=self.isrc.name, syntactic_parents=tuple(syntactic),
-            instance_label=f"{self.isrc.name}:{line}: {text.strip()}" if found else "")
+            instance_label=f"{self.isrc.name}:{line}: {text.strip()}" if found else "",
+            interm_names=tuple(ground_name(n, objs) for n, objs in self.interm_keys), interm_cpfs=interm_cpfs,
+            interm_values=tuple(self.objects.get(self.pvars[n].range, ()) for n, _ in self.interm_keys))
+
+    def _interm_cpfs(self, cpf_of: dict[str, tuple[list[str], Expression]]) -> tuple[E.Expr, ...]:
+        """The ground CPFs of the interm-fluents, which are put in a topological order of what they read: by depth
+        (the longest chain of interm-fluents below one), then in the order of ``interm_keys``; ``RDDLError`` at the
+        declaration of one on a cycle."""
+        n = len(self.state_keys)
+
+        def ground_all() -> list[E.Expr]:
+            out = []
+            for name, objs in self.interm_keys:
+                params, body = cpf_of[name]
+                self.context = ground_name(name, objs)
+                cpf = self._ground(body, dict(zip(params, objs, strict=True)))
+                self._check_cpf_type(name, cpf)
+                out.append(cpf)
+            return out
+
+        cpfs = ground_all()
+        reads = [{p - n for p in E.fluents(cpf, "state") if p >= n} for cpf in cpfs]
+        depth: dict[int, int] = {}  # 0: reads no interm-fluent, else 1 + the deepest one it reads
+        while len(depth) < len(cpfs):
+            ready = [j for j in range(len(cpfs)) if j not in depth and reads[j] <= depth.keys()]
+            if not ready:
+                j = min(j for j in range(len(cpfs)) if j not in depth)
+                raise self.dsrc.error(f"interm-fluent {ground_name(*self.interm_keys[j])} is on a cycle of "
+                                      "interm-fluents that read each other", self.interm_keys[j][0], declared=True)
+            for j in ready:
+                depth[j] = 1 + max((depth[q] for q in reads[j]), default=-1)
+        order = sorted(range(len(cpfs)), key=lambda j: (depth[j], j))
+        if order == sorted(order):
+            return tuple(cpfs)
+        self.interm_keys = [self.interm_keys[j] for j in order]
+        self.interm_index = {key: i for i, key in enumerate(self.interm_keys)}
+        self._memo.clear()  # grounded aggregates hold the old indices
+        return tuple(ground_all())
+
+    def _no_interm(self, expr: E.Expr, where: str) -> E.Expr:
+        """``expr``, or ``UnsupportedFeatureError`` at the declaration of an interm-fluent it reads."""
+        n = len(self.state_keys)
+        read = [p - n for p in E.fluents(expr, "state") if p >= n]
+        if read:
+            raise self._unsupported(f"an interm-fluent in {where}", self.interm_keys[read[0]][0])
+        return expr
 
     def _cpf_table(self) -> dict[str, tuple[list[str], Expression]]:
         table: dict[str, tuple[list[str], Expression]] = {}
@@ -373,8 +440,9 @@ class _Grounder:
             primed, params = cpf.pvar[1]
             name = primed.rstrip("'")
             pvar = self.pvars.get(name)
-            if pvar is None or pvar.fluent_type != "state-fluent" or not primed.endswith("'"):
-                raise self.dsrc.error(f"CPF {primed} does not define a next-state fluent", primed)
+            kind = (pvar.fluent_type, primed.endswith("'")) if pvar is not None else None
+            if pvar is None or kind not in (("state-fluent", True), ("interm-fluent", False)):
+                raise self.dsrc.error(f"CPF {primed} does not define a next-state fluent or an interm-fluent", primed)
             params = list(params or [])
             if len(params) != pvar.arity or len(set(params)) != len(params):
                 raise self.dsrc.error(f"CPF {primed} must have {pvar.arity} distinct parameters", primed)
@@ -384,6 +452,9 @@ class _Grounder:
         missing = sorted({n for n, _ in self.state_keys} - set(table))
         if missing:
             raise self.dsrc.error(f"state fluent {missing[0]} has no CPF", missing[0])
+        missing = sorted({n for n, _ in self.interm_keys} - set(table))
+        if missing:
+            raise self.dsrc.error(f"interm-fluent {missing[0]} has no CPF", missing[0], declared=True)
         return table
 
     # ------------------------------------------------------------------------------- value types
@@ -395,7 +466,9 @@ class _Grounder:
             if isinstance(expr, E.Fluent):
                 if expr.kind != "state":
                     return None
-                rng = self.pvars[self.state_keys[expr.index][0]].range
+                n = len(self.state_keys)
+                key = self.state_keys[expr.index] if expr.index < n else self.interm_keys[expr.index - n]
+                rng = self.pvars[key[0]].range
                 return rng if rng in self.objects else None
             if isinstance(expr, E.KronDelta):
                 expr = expr.value
@@ -773,10 +846,14 @@ class _Grounder:
             if pvar.range in self.objects:
                 return self._enum_const(str(self._value(self.dsrc, name, pvar.range, value, "default")))
             return E.Const(value if isinstance(value, bool) else float(value))
-        index = (self.state_index if kind == "state-fluent" else self.action_index).get((name, objs))
+        if kind == "interm-fluent":
+            found = self.interm_index.get((name, objs))
+            index = None if found is None else len(self.state_keys) + found
+        else:
+            index = (self.state_index if kind == "state-fluent" else self.action_index).get((name, objs))
         if index is None:
             raise self._error(f"{ground_name(name, objs)} has arguments of the wrong type")
-        return E.Fluent("state" if kind == "state-fluent" else "action", index)
+        return E.Fluent("action" if kind == "action-fluent" else "state", index)
 
     def _bindings(self, op: str, typed: tuple[tuple[str, str], ...], body: Expression,
                   binding: dict[str, str]) -> Iterator[tuple[str, ...]]:

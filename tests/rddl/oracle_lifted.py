@@ -74,23 +74,50 @@ def random_states(mdp: FactoredMDP, count: int, rng: np.random.Generator) -> lis
     return [mdp.init_state.copy()] + [rng.integers(0, mdp.cardinality) for _ in range(count - 1)]
 
 
+def intermediate_outcomes(mdp: FactoredMDP, state: np.ndarray, action: int) -> list[tuple[np.ndarray, float]]:
+    """Every extended state ``(n + m,)`` that (``state`` (n,), flat ``action``) can give, with its probability: the
+    values of the stochastic intermediates enumerated in index order (one outcome without stochastic ones)."""
+    n = mdp.n_states
+    outcomes = [(np.concatenate([np.asarray(state, dtype=np.int64), np.zeros(mdp.n_intermediates, dtype=np.int64)]),
+                 1.0)]
+    for j, tr in enumerate(mdp.intermediates):
+        grown = []
+        for extended, prob in outcomes:
+            row = tr.table[tuple(int(extended[p]) for p in tr.parents) + (int(tr.action_class[action]),)]
+            for value in np.flatnonzero(row > 0.0).tolist():
+                out = extended.copy()
+                out[n + j] = value
+                grown.append((out, prob * float(row[value])))
+        outcomes = grown
+    return outcomes
+
+
 def check_against_pyrddlgym(mdp: FactoredMDP, oracle: LiftedOracle, states: list[np.ndarray], actions: list[int],
                             n_samples: int) -> Comparison:
     """Sample ``n_samples`` next states of every (state, action) pair from pyRDDLGym and compare each variable's
-    value counts with ``mdp.next_distributions`` (binomial tests); the reward must equal ``mdp.reward`` exactly."""
+    value counts with ``mdp.next_distributions`` (binomial tests), averaged over the intermediates' outcomes
+    (``intermediate_outcomes``); every sampled next state must have a positive probability under the compiled model
+    (which checks that variables that share an intermediate move together), and the reward must equal ``mdp.reward``
+    of one outcome exactly (of every outcome when they agree)."""
     width = int(mdp.cardinality.max())
     valid = np.arange(width)[None, :] < mdp.cardinality[:, None]
+    rows = np.arange(mdp.n_states)
     counts, probs = [], []
     for state, action in itertools.product(states, actions):
         count = np.zeros((mdp.n_states, width), dtype=np.int64)
-        expected_reward = mdp.reward(state, action)
+        outcomes = intermediate_outcomes(mdp, state, action)
+        dists = [mdp.next_distributions(ext if mdp.intermediates else state, action) for ext, _ in outcomes]
+        rewards = {mdp.reward(ext if mdp.intermediates else state, action) for ext, _ in outcomes}
         for _ in range(n_samples):
             nxt, reward = oracle.step(state, action)
-            count[np.arange(mdp.n_states), nxt] += 1
-            if not np.isclose(reward, expected_reward, rtol=1e-9, atol=1e-9):
-                raise AssertionError(f"reward {reward} from pyRDDLGym, {expected_reward} compiled, at state "
+            count[rows, nxt] += 1
+            if not any(np.isclose(reward, r, rtol=1e-9, atol=1e-9) for r in rewards):
+                raise AssertionError(f"reward {reward} from pyRDDLGym, {sorted(rewards)} compiled, at state "
+                                     f"{state.tolist()} under {mdp.action_name(action)}")
+            if not any(np.all(d[rows, nxt] > 0.0) for d in dists):
+                raise AssertionError(f"next state {nxt.tolist()} from pyRDDLGym has probability 0 compiled, at state "
                                      f"{state.tolist()} under {mdp.action_name(action)}")
         counts.append(count)
-        probs.append(mdp.next_distributions(state, action))
+        probs.append(sum(p * d for (_, p), d in zip(outcomes, dists, strict=True)))
     mask = np.broadcast_to(valid, (len(counts), *valid.shape))
     return compare(np.array(counts), n_samples, np.array(probs), mask=mask)

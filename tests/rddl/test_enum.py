@@ -226,8 +226,8 @@ def test_ill_typed_enum_expressions_are_errors(old: str, new: str, message: str,
     ("weather    : { state-fluent, sky, default = @cloudy };", "weather    : { state-fluent, int, default = 0 };",
      r"non-boolean state-fluents \(int; only bool, enum and object ranges are\) in weather"),
     ("weather    : { state-fluent, sky, default = @cloudy };",
-     "weather    : { state-fluent, sky, default = @cloudy };\n        gust : { interm-fluent, sky, level = 1 };",
-     "interm-fluents in gust"),
+     "weather    : { state-fluent, sky, default = @cloudy };\n        gust : { interm-fluent, int, level = 1 };",
+     "int-valued interm-fluents"),
 ])
 def test_unsupported_fluents_point_at_their_declaration(old: str, new: str, feature: str, tmp_path: Path) -> None:
     text = "// a comment naming spin, weather and gust first\n" + COMPASS.replace(old, new)
