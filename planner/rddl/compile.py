@@ -26,8 +26,8 @@ from planner.rddl.decompose import Intermediates, decompose
 from planner.rddl.errors import RDDLError, UnsupportedFeatureError
 from planner.rddl.ground import GroundTask
 from planner.rddl.limits import CompileLimitError, CompileLimits
-from planner.rddl.rewards import split_reward
-from planner.rddl.tables import MAX_TABLE_ENTRIES, Tabulated, tabulate
+from planner.rddl.rewards import exclusive_pieces, split_reward
+from planner.rddl.tables import MAX_TABLE_ENTRIES, Tabulated, grid_entries, tabulate
 
 
 def _distribution_ok(expr: E.Expr) -> bool:
@@ -154,9 +154,14 @@ def compile_rewards(task: GroundTask, actions: np.ndarray, budget: _TableBudget 
     if E.is_random(task.reward):
         raise UnsupportedFeatureError("random draws in the reward", "reward", task.domain_file)
     terms = []
-    for piece in split_reward(task.reward):
-        label = E.to_text(piece.expr, task.state_names + task.interm_names, task.action_names)
-        term = piece.expr
+    exprs: list[E.Expr] = []
+    rows: dict[tuple[int, ...], int] = {}
+    for piece in split_reward(task.reward):  # a chain too large to tabulate: one term per branch, if they exclude
+        too_large = store is not None and isinstance(piece.expr, E.IfThenElse) and grid_entries(
+            piece.expr, actions, store.extended_cardinality, action_rows=rows) > max_table_entries
+        exprs.extend((too_large and exclusive_pieces(piece.expr, actions)) or [piece.expr])
+    for term in exprs:
+        label = E.to_text(term, task.state_names + task.interm_names, task.action_names)
         if store is not None:
             term = decompose(term, actions, f"reward term {label[:80]}", "reward", store, budget.tabulate,
                              max_table_entries)

@@ -11,7 +11,12 @@ about ``log_b k``), and the root's fluent replaces the node. Intermediate ``j`` 
 state extended by the intermediates'. Identical blocks (the same sub-expression in two CPFs) share one
 intermediate.
 
-Not decomposed (yet): sums (``+``, RDDL ``sum``), whose blocks would be integer-valued intermediates, and products.
+Where no ``or``/``and`` node can be split (so every table that compiled before compiles to the same bytes), the largest
+deterministic sum (``+``, RDDL ``sum``) over operands that read different state variables is split into a chain of
+integer-valued partial sums: its operands are grouped in order into blocks as above, ``p_1`` is the sum of the first
+block and ``p_k = p_{k-1} + (the sum of block k)``; each ``p_k`` is one deterministic intermediate whose values are the
+integers ``lo .. hi`` its table takes (value index ``v`` is the number ``lo + v``; a partial sum that takes a value
+that is not an integer is not split), and the sum's node is replaced by ``p_last + lo``. Products are not decomposed.
 """
 
 from __future__ import annotations
@@ -28,6 +33,9 @@ from planner.rddl.limits import CompileLimitError
 from planner.rddl.tables import Tabulated, grid_entries
 
 BLOCK_ENTRIES = 1 << 8
+# A boolean sub-expression whose own grid has at most this many entries may become one intermediate as a whole.
+EXTRACT_ENTRIES = 1 << 16
+_CONDITIONS = ("and", "or", "not", "<=>", "==", "~=", "<", "<=", ">", ">=")
 # Splits tried on one expression before it is refused (each split replaces one node; triangle_tireworld needs one).
 MAX_SPLITS = 16
 _SPLITTABLE = ("or", "and")
@@ -53,6 +61,8 @@ class Intermediates:
         own = [int(t.table.shape[-1]) for t in self.transitions]
         return np.concatenate([self.cardinality, np.asarray(own, dtype=np.int64)]).astype(np.int64)
 
+    _by_sum: dict[E.Expr, E.Expr] = field(default_factory=dict)
+
     def add(self, transition: Transition, name: str, kind: str) -> E.Fluent:
         """Append one intermediate; its fluent (``Fluent("state", n + j)``)."""
         self.transitions.append(transition)
@@ -74,18 +84,46 @@ class Intermediates:
         return E.Fluent("state", self._by_expr[node])
 
 
+    def truncate(self, m: int) -> None:
+        """Drop the intermediates from ``m`` on (those of a split that was given up)."""
+        del self.transitions[m:], self.names[m:], self.kinds[m:]
+        first = self.n_states + m
+        self._by_expr = {k: v for k, v in self._by_expr.items() if v < first}
+        self._by_sum = {k: v for k, v in self._by_sum.items() if max(E.fluents(v, "state")) < first}
+
+    def partial_sum(self, node: E.Expr, owner: str, tabulate: Tabulate, actions: np.ndarray,
+                    max_entries: int) -> E.Expr | None:
+        """``p + lo``: the integer intermediate ``p`` that holds the number ``node`` (its values ``lo .. hi``, built on
+        first use, named ``owner~sum<j>``), or None when ``node`` takes a value that is not an integer;
+        ``CompileLimitError`` when its one-hot table would have more than ``max_entries`` entries."""
+        if node not in self._by_sum:
+            tab = tabulate(node, actions, f"a partial sum of {owner}", cardinality=self.extended_cardinality)
+            values = tab.table
+            if not np.all(np.isfinite(values)) or not np.array_equal(values, np.round(values)):
+                return None
+            lo, hi = int(values.min()), int(values.max())
+            if values.size * (hi - lo + 1) > max_entries:
+                raise CompileLimitError(f"a partial sum of {owner} takes {hi - lo + 1} values over a table of "
+                                        f"{values.size} rows (limit {max_entries} entries)")
+            onehot = np.eye(hi - lo + 1)[(values - lo).astype(np.int64)]
+            fluent = self.add(Transition(tab.parents, tab.action_class, onehot), f"{owner}~sum{len(self.names)}",
+                              "decomposition")
+            self._by_sum[node] = E.apply("+", (fluent, E.Const(float(lo)))) if lo else fluent
+        return self._by_sum[node]
+
+
 def _value_count(expr: E.Expr, cardinality: np.ndarray) -> int:
     """The joint values of the state parents ``expr`` reads."""
     return math.prod(int(cardinality[p]) for p in E.fluents(expr, "state"))
 
 
-def _candidates(expr: E.Expr) -> list[E.Apply]:
-    """Every ``or``/``and`` node of ``expr`` with at least two operands."""
+def _candidates(expr: E.Expr, ops: tuple[str, ...] = _SPLITTABLE) -> list[E.Apply]:
+    """Every deterministic node of ``expr`` with an operator of ``ops`` and at least two operands."""
     found, stack = [], [expr]
     while stack:
         node = stack.pop()
         if isinstance(node, E.Apply):
-            if node.op in _SPLITTABLE and len(node.args) > 1 and not E.is_random(node):
+            if node.op in ops and len(node.args) > 1 and not E.is_random(node):
                 found.append(node)
             stack.extend(node.args)
         elif isinstance(node, E.IfThenElse):
@@ -150,6 +188,20 @@ def _tree(op: str, operands: tuple[E.Expr, ...], owner: str, store: Intermediate
         level = fluents
 
 
+def _sum_chain(node: E.Apply, owner: str, store: Intermediates, tabulate: Tabulate, actions: np.ndarray,
+               max_entries: int) -> E.Expr | None:
+    """The chain of partial sums that replaces the sum ``node`` (None if a partial sum is not integer-valued)."""
+    total: E.Expr | None = None
+    built = len(store.transitions)
+    for block in _blocks(node.args, store.extended_cardinality):
+        part = E.apply("+", block if total is None else (total, *block))
+        total = store.partial_sum(part, owner, tabulate, actions, max_entries)
+        if total is None:
+            store.truncate(built)
+            return None
+    return total
+
+
 def decompose(expr: E.Expr, actions: np.ndarray, what: str, owner: str, store: Intermediates, tabulate: Tabulate,
               max_entries: int, values: int = 0) -> E.Expr:
     """``expr`` unchanged when its grid has at most ``max_entries`` entries, else with its largest splittable nodes
@@ -159,12 +211,20 @@ def decompose(expr: E.Expr, actions: np.ndarray, what: str, owner: str, store: I
     splits = 0
     while (entries := grid_entries(expr, actions, store.extended_cardinality, values, rows)) > max_entries:
         cards = store.extended_cardinality
+        whole = min(EXTRACT_ENTRIES, max_entries)  # a node with a grid this small becomes one intermediate
         options = [node for node in _candidates(expr)
-                   if len(E.fluents(node, "state")) > 1
+                   if len(E.fluents(node, "state")) > 1 and grid_entries(node, actions, cards, 0, rows) > whole
                    and all(_value_count(a, cards) <= BLOCK_ENTRIES for a in node.args)] if splits < MAX_SPLITS else []
+        if not options and splits < MAX_SPLITS:
+            smaller = (_extract_a_condition(expr, owner, store, tabulate, actions, rows, whole)
+                       or _split_a_sum(expr, owner, store, tabulate, actions, max_entries))
+            if smaller is not None:
+                splits += 1
+                expr = smaller
+                continue
         if not options:
             reason = (f"still too large after {splits} splits into intermediates" if splits else
-                      "and no or/and over operands that each read few fluents splits it")
+                      "and no or/and over operands that each read few fluents, and no integer-valued sum, splits it")
             raise CompileLimitError(f"{what} reads {len(E.fluents(expr, 'state'))} state fluents after folding "
                                     f"non-fluents; its table would have {entries} entries (limit {max_entries}), "
                                     f"{reason}")
@@ -172,3 +232,46 @@ def decompose(expr: E.Expr, actions: np.ndarray, what: str, owner: str, store: I
         node = max(options, key=lambda a: (len(E.fluents(a, "state")), len(a.args)))
         expr = _replace(expr, node, _tree(node.op, node.args, owner, store, tabulate, actions))
     return expr
+
+
+def _split_a_sum(expr: E.Expr, owner: str, store: Intermediates, tabulate: Tabulate, actions: np.ndarray,
+                 max_entries: int) -> E.Expr | None:
+    """``expr`` with its largest splittable sum (over operands that read different state variables) replaced by a
+    chain of partial sums, or None if it has none."""
+    sums = [node for node in _candidates(expr, ("+",))
+            if len({E.fluents(a, "state") for a in node.args} - {()}) > 1]
+    for node in sorted(sums, key=lambda a: (len(E.fluents(a, "state")), len(a.args)), reverse=True):
+        chained = _sum_chain(node, owner, store, tabulate, actions, max_entries)
+        if chained is not None:
+            return _replace(expr, node, chained)
+    return None
+
+
+def _extract_a_condition(expr: E.Expr, owner: str, store: Intermediates, tabulate: Tabulate, actions: np.ndarray,
+                         rows: dict[tuple[int, ...], int], limit: int) -> E.Expr | None:
+    """``expr`` with its largest maximal deterministic boolean node (a junction, negation or comparison) that reads
+    at least two state variables and whose own grid has at most ``limit`` entries replaced by one boolean
+    intermediate; None if it has none (``expr`` itself is never replaced)."""
+    cards = store.extended_cardinality
+    found: list[E.Apply] = []
+    stack = [expr]
+    while stack:
+        node = stack.pop()
+        if (node is not expr and isinstance(node, E.Apply) and node.op in _CONDITIONS and not E.is_random(node)
+                and len(E.fluents(node, "state")) > 1
+                and grid_entries(node, actions, cards, 0, rows) <= limit):
+            found.append(node)
+        elif isinstance(node, E.Apply):
+            stack.extend(node.args)
+        elif isinstance(node, E.IfThenElse):
+            stack.extend((node.cond, node.then, node.other))
+        elif isinstance(node, E.Bernoulli):
+            stack.append(node.prob)
+        elif isinstance(node, E.KronDelta):
+            stack.append(node.value)
+        elif isinstance(node, E.Discrete):
+            stack.extend(node.probs)
+    if not found:
+        return None
+    node = max(found, key=lambda a: (len(E.fluents(a, "state")), _value_count(a, cards)))
+    return _replace(expr, node, store.fluent(node, owner, tabulate, actions))

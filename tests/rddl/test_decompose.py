@@ -82,7 +82,7 @@ def test_triangle_tireworld_3_to_10_compile_with_small_tables() -> None:
         assert max(t.table.size for t in (*mdp.transitions, *mdp.intermediates)) < 1 << 24
 
 
-def test_identical_blocks_share_one_intermediate_and_sums_are_not_split() -> None:
+def test_identical_blocks_share_one_intermediate_and_sums_chain_integer_partial_sums() -> None:
     n = 24
     cards = np.full(n, 2)
     actions = np.zeros((1, 0), dtype=bool)
@@ -98,8 +98,21 @@ def test_identical_blocks_share_one_intermediate_and_sums_are_not_split() -> Non
         ext.append(int(tr.table[tuple(ext[p] for p in tr.parents) + (0,)].argmax()))
     assert ext[first.index] == int(any(env_state[i] and env_state[i + 1] for i in range(0, n, 2)))
     total = E.apply("+", [E.Fluent("state", i) for i in range(n)])
-    with pytest.raises(CompileLimitError, match="no or/and over operands"):
-        decompose(total, actions, "the sum", "s", Intermediates(n, cards), tabulate, 1 << 10)
+    sums = Intermediates(n, cards)
+    chained = decompose(E.apply(">=", [total, E.Const(7.0)]), actions, "the sum", "s", sums, tabulate, 1 << 17)
+    assert sums.names == ["s~sum0", "s~sum1", "s~sum2"]  # blocks of 8 fluents: 0..8, then 0..16, then 0..24
+    assert sums.extended_cardinality[n:].tolist() == [9, 17, 25] and sums.kinds == ["decomposition"] * 3
+    assert chained == E.apply(">=", [E.Fluent("state", n + 2), E.Const(7.0)])
+    for seed in range(5):
+        ext = list(np.random.default_rng(seed).integers(0, 2, n))
+        for tr in sums.transitions:
+            row = tr.table[tuple(ext[p] for p in tr.parents) + (0,)]
+            assert row.max() == 1.0
+            ext.append(int(row.argmax()))
+        assert ext[-1] == sum(ext[:n])
+    halves = E.apply("+", [E.apply("*", [E.Const(0.5), E.Fluent("state", i)]) for i in range(n)])
+    with pytest.raises(CompileLimitError, match="no or/and over operands .*, and no integer-valued sum, splits it"):
+        decompose(halves, actions, "the sum", "s", Intermediates(n, cards), tabulate, 1 << 10)
     # a sum of 20 two-fluent ors: each split only halves the grid, and MAX_SPLITS of them do not suffice
     wide = 2 * (MAX_SPLITS + 4)
     pairs = E.apply("+", [E.apply("or", [E.Fluent("state", i), E.Fluent("state", i + 1)]) for i in range(0, wide, 2)])

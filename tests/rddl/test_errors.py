@@ -160,11 +160,12 @@ def test_windows_line_ends_are_accepted_and_lines_still_count() -> None:
 
 
 def test_table_too_large_is_a_clear_error() -> None:
-    # a sum is not decomposed into intermediates (an exists would be: planner.rddl.decompose)
-    domain = DOMAIN.replace("Bernoulli(P(?b))", "KronDelta((sum_{?c : box} on(?c)) >= 2)")
+    # a sum that is not integer-valued is not decomposed into intermediates (an integer one is: test_decompose)
+    domain = DOMAIN.replace("Bernoulli(P(?b))", "KronDelta((sum_{?c : box} 0.5 * on(?c)) >= 2)")
     boxes = ", ".join(f"b{k}" for k in range(1, 26))
     with pytest.raises(RDDLError, match=r"the CPF of on\(b1\) reads 25 state fluents after folding non-fluents; "
-                                        r"its table would have 67108864 entries \(limit 16777216\), and no or/and"):
+                                        r"its table would have 67108864 entries \(limit 16777216\), and no or/and "
+                                        r"over operands that each read few fluents, and no integer-valued sum"):
         compile_text(domain, INSTANCE.replace("box : {b1, b2};", f"box : {{{boxes}}};"))
 
 
