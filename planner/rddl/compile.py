@@ -15,11 +15,13 @@ A CPF or reward term whose table would be larger than the per-table limit (``MAX
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from planner.mdp import FactoredMDP, RewardTerm, Transition
+from planner.mdp import FactoredMDP, Invariant, RewardTerm, Transition
 from planner.rddl import expr as E
 from planner.rddl.actions import legality
 from planner.rddl.decompose import Intermediates, decompose
@@ -65,19 +67,53 @@ class _TableBudget:
         return tab
 
 
+@dataclass(frozen=True)
+class Clipped:
+    """A boolean CPF whose Bernoulli probability was outside [0, 1]: ``bad`` marks those entries of its table
+    (shape: the cardinalities of ``parents``, then the action classes), ``error`` says where."""
+
+    name: str
+    parents: tuple[int, ...]
+    bad: np.ndarray
+    error: RDDLError
+
+
+def unreachable_rows(clip: Clipped, invariants: tuple[Invariant, ...], clipped_vars: set[int]) -> bool:
+    """Whether every parent assignment of ``clip.bad`` contradicts one of ``invariants`` (two members true, or, for
+    an exactly-one group whose members are all parents, none), counting only groups with no member in
+    ``clipped_vars`` (their proof must not rest on a clipped table)."""
+    rows = np.unique(np.argwhere(clip.bad)[:, :-1], axis=0)
+    position = {p: q for q, p in enumerate(clip.parents)}
+    covered = np.zeros(len(rows), dtype=bool)
+    for inv in invariants:
+        if set(inv.members) & clipped_vars:
+            continue
+        columns = [position[m] for m in inv.members if m in position]
+        if not columns:
+            continue
+        true = rows[:, columns].sum(axis=1)
+        covered |= true >= 2
+        if inv.kind == "exactly_one" and len(columns) == len(inv.members):
+            covered |= true == 0
+    return bool(covered.all())
+
+
 def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str | None = None,
                        budget: _TableBudget | None = None,
                        names: tuple[tuple[str, ...], tuple[str, ...]] | None = None,
                        cardinality: np.ndarray | None = None, values: tuple[str, ...] = (),
                        store: Intermediates | None = None,
-                       max_table_entries: int = MAX_TABLE_ENTRIES) -> tuple[Transition, int]:
+                       max_table_entries: int = MAX_TABLE_ENTRIES,
+                       clipped: list[Clipped] | None = None) -> tuple[Transition, int]:
     """The CPT of one fluent, and its number of parents before pruning; errors name ``source`` (and, with ``names``
     = (state names, action fluent names), the parent values and the action of a bad probability).
 
     ``cardinality``: ``(n_state,)`` of every state fluent (None: all boolean); ``values``: the value names of an
     enum-valued fluent (its CPF is then a distribution over them), ``()`` for a boolean one. With ``store``, a CPF
     whose table would exceed ``max_table_entries`` is first decomposed into intermediates added to ``store``
-    (``cardinality`` is then ``store``'s extended one, and ``names`` must name the intermediates too)."""
+    (``cardinality`` is then ``store``'s extended one, and ``names`` must name the intermediates too). With
+    ``clipped``, a finite Bernoulli probability outside [0, 1] is clipped to it and recorded there (``Clipped``),
+    to be proved unreachable; without it, it is an error."""
     if not _distribution_ok(cpf):
         raise UnsupportedFeatureError("a random draw nested inside arithmetic or a condition", name, source)
     budget = budget or _TableBudget(None, name)
@@ -94,9 +130,13 @@ def compile_transition(cpf: E.Expr, name: str, actions: np.ndarray, source: str 
     p_true = tab.table
     bad = ~np.isfinite(p_true) | (p_true < 0.0) | (p_true > 1.0)
     if bad.any():
-        raise RDDLError(f"the CPF of {name} gives a Bernoulli probability outside [0, 1] "
-                        f"(range {np.nanmin(p_true):g} .. {np.nanmax(p_true):g}){_first_bad(tab, bad, actions, names)}",
-                        source)
+        error = RDDLError(f"the CPF of {name} gives a Bernoulli probability outside [0, 1] (range "
+                          f"{np.nanmin(p_true):g} .. {np.nanmax(p_true):g}){_first_bad(tab, bad, actions, names)}",
+                          source)
+        if clipped is None or not np.all(np.isfinite(p_true)):
+            raise error
+        clipped.append(Clipped(name, tab.parents, bad, error))
+        p_true = np.clip(p_true, 0.0, 1.0)
     table = np.stack([1.0 - p_true, p_true], axis=-1)
     return Transition(tab.parents, tab.action_class, table), n_folded
 
@@ -140,8 +180,8 @@ def _first_bad(tab: Tabulated, bad: np.ndarray, actions: np.ndarray,
     label = "+".join(a for a, on in zip(action_names, action, strict=True) if on) or "noop"
     row = tab.table[index]
     shown = f"{row:g}" if np.ndim(row) == 0 else "[" + ", ".join(f"{x:g}" for x in row) + "]"
-    return (f"; e.g. {what} = {shown} where {where or 'in every state'} under {label} (unless such states "
-            "are unreachable, the domain is wrong; this compiler does not yet prove unreachability)")
+    return f"; e.g. {what} = {shown} where {where or 'in every state'} under {label} (unless such states are " \
+           "unreachable)"
 
 
 def compile_rewards(task: GroundTask, actions: np.ndarray, budget: _TableBudget | None = None,
@@ -190,11 +230,12 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None,
                                            (task.state_names + tuple(store.names), task.action_names),
                                            store.extended_cardinality, task.interm_values[j])
         store.add(transition, name, "interm")
+    clipped: list[Clipped] = []
     for i, (name, cpf) in enumerate(zip(task.state_names, task.cpfs, strict=True)):
         transition, n_folded = compile_transition(cpf, name, actions, task.domain_file, budget,
                                                   (task.state_names, task.action_names), cardinality,
                                                   task.value_names[i] if task.value_names else (), store,
-                                                  max_table_entries)
+                                                  max_table_entries, clipped)
         transitions.append(transition)
         folded.append(n_folded)
     metadata = {
@@ -207,7 +248,7 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None,
     if task.declared_invariants:
         metadata["declared_invariants"] = " ; ".join(task.declared_invariants)
     rewards = compile_rewards(task, actions, budget, store, max_table_entries)
-    return FactoredMDP(
+    mdp = FactoredMDP(
         name=task.instance, domain=task.domain, state_names=task.state_names,
         cardinality=cardinality, action_fluents=task.action_names,
         actions=actions, transitions=tuple(transitions), rewards=rewards,
@@ -216,3 +257,22 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None,
         legality=factors, intermediates=tuple(store.transitions), intermediate_names=tuple(store.names),
         intermediate_kinds=tuple(store.kinds),
     ).validate()
+    if clipped:
+        mdp = dataclasses.replace(mdp, metadata={**metadata, "clipped": _check_unreachable(mdp, task, clipped)})
+    return mdp
+
+
+def _check_unreachable(mdp: FactoredMDP, task: GroundTask, clipped: list[Clipped]) -> str:
+    """The clipped fluents and entries (``metadata["clipped"]``), when the invariants proved on ``mdp`` (from the
+    initial state and the CPTs of their members, none of them clipped) make every clipped row unreachable; else the
+    first one's error."""
+    from planner.rddl.invariants import find_invariants
+
+    invariants = find_invariants(mdp, task.declared_invariants)
+    index = {name: i for i, name in enumerate(task.state_names)}
+    clipped_vars = {index[c.name] for c in clipped}
+    for clip in clipped:
+        if not unreachable_rows(clip, invariants, clipped_vars):
+            raise RDDLError(f"{clip.error.message}; no invariant proved from the initial state rules those states "
+                            "out", clip.error.file, clip.error.line, clip.error.fragment)
+    return " ; ".join(f"{c.name}: {int(c.bad.sum())} entries" for c in clipped)
