@@ -218,7 +218,9 @@ def compile_mdp(task: GroundTask, limits: CompileLimits | None = None,
                 max_table_entries: int = MAX_TABLE_ENTRIES) -> FactoredMDP:
     """Compile ``task`` (not modified) into a validated FactoredMDP without invariants; ``CompileLimitError`` when
     its tables would exceed ``limits.table_entries``. A table larger than ``max_table_entries`` is decomposed into
-    intermediates (``planner.rddl.decompose``; a lower value than the default only to test the decomposition)."""
+    intermediates (``planner.rddl.decompose``; a lower value than the default only to test the decomposition).
+    Interm-fluents come first among the intermediates. A Bernoulli probability outside [0, 1] is clipped only where
+    the invariants proved on the result rule its states out (``_check_unreachable``), else it is an error."""
     actions, factors = legality(task)
     budget = _TableBudget(limits, task.instance)
     transitions, folded = [], []
