@@ -18,9 +18,11 @@ Steps left: rddlsim plays ``horizon`` turns per round; pyRDDLGym's server plays 
 
 from __future__ import annotations
 
+import functools
 import math
 import socket
 import time
+import types
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
@@ -207,7 +209,7 @@ def _state_dict(turn: Turn, player: Player, where: str, dialect: str = "rddlsim"
         raise ProtocolError("the turn carries no observations (a POMDP task); the bridge plays fully observed MDPs",
                             where)
     state: State = {}
-    unmarked = _unmarked_names(player.state_fluents) if dialect == "pyrddlgym" else {}
+    unmarked: Mapping[str, str] = _unmarked_names(player.state_fluents) if dialect == "pyrddlgym" else {}
     for name, raw in turn.fluents.items():
         name = unmarked.get(name, name)
         values = player.state_values.get(name)
@@ -236,15 +238,17 @@ def _state_dict(turn: Turn, player: Player, where: str, dialect: str = "rddlsim"
     return state
 
 
-def _unmarked_names(names: frozenset[str] | None) -> dict[str, str]:
+@functools.lru_cache(maxsize=8)
+def _unmarked_names(names: frozenset[str] | None) -> Mapping[str, str]:
     """pyRDDLGym's server writes enum arguments without their ``@`` (``seen(left)`` for ``seen(@left)``): each of
     ``names`` that has an enum argument, by its name with every ``@`` dropped (names that would collide are left
-    out, so nothing is guessed)."""
+    out, so nothing is guessed). Cached: a round asks it on every turn for the same task's fluents."""
     by_unmarked: dict[str, list[str]] = {}
     for name in names or ():
         if "@" in name:
             by_unmarked.setdefault(name.replace("@", ""), []).append(name)
-    return {key: found[0] for key, found in by_unmarked.items() if len(found) == 1 and key not in (names or ())}
+    return types.MappingProxyType({key: found[0] for key, found in by_unmarked.items()
+                                   if len(found) == 1 and key not in (names or ())})
 
 
 def _true_actions(answer: object, player: Player, where: str) -> list[str]:
