@@ -53,7 +53,8 @@ def run_means(db: Path, labels: tuple[str, ...]) -> dict[tuple[str, str], list[f
             if label not in labels:
                 continue
             for episode in store.episodes(run.id, status="ok"):
-                out.setdefault((label, episode.instance), []).append(episode.total)
+                if episode.total is not None:
+                    out.setdefault((label, episode.instance), []).append(episode.total)
     return out
 
 
