@@ -14,7 +14,13 @@ on the idle daemon, then while a greedy client, a separate process, at once
   (compilations started, then cancelled), the RDDL in the cheapest form the daemon accepts (after the JSON object;
   as JSON strings for daemons before that form).
 
-``--attacks`` runs a subset (to tell which attack costs what). ``--attacker-niceness N`` runs the greedy client's
+``--attacks`` runs a subset (to tell which attack costs what). ``--warmup S`` starts timing the loaded phase S
+seconds after every attack is under way: the daemon's fair share (``server.fairshare``) lowers a client's priority
+as its recent CPU use grows, so the first seconds of a new greedy client differ from a greedy client that has been
+at it for a while. ``--alone STEPS`` measures instead what the greedy client's planning costs itself, alone on the
+daemon: ``STEPS`` decisions of one vbp session at lookahead = the horizon and ``--alone-iterations`` (a fixed amount
+of work per decision), their round trips and the worker's CPU seconds (with fair share, after its first decisions
+they run at the lowest priority: alone, that should cost nothing). ``--attacker-niceness N`` runs the greedy client's
 own process at niceness N: on this one-machine bench its CPU (building and sending megabytes of RDDL) competes with the
 victim client's process, which on a real deployment it would not (a remote client spends its own machine's CPU, not
 the daemon's); the CPU seconds the greedy process used are printed either way.
@@ -78,6 +84,25 @@ def victim_latencies(endpoint: str, agent: str, instance: str, steps: int) -> np
                 if len(seconds) == steps:
                     break
             episode += 1
+    return np.array(seconds)
+
+
+def heavy_alone(endpoint: str, steps: int, iterations: int) -> np.ndarray:
+    """Seconds ``(steps, 2)`` of ``steps`` decisions of one greedy vbp session alone on the daemon (as
+    ``victim_latencies``)."""
+    from client.daemon.session import PlannerSession
+    from planner.rddl import catalog
+
+    mdp = catalog.load(GREEDY_INSTANCE)
+    seconds: list[tuple[float, float]] = []
+    with PlannerSession(endpoint=endpoint, instance=GREEDY_INSTANCE, agent="vbp", timeout=900,
+                        options={"lookahead": mdp.horizon, "iterations": iterations, "tol": 0.0},
+                        client_name="greedy") as s:
+        s.start_episode(0)
+        for t in range(steps):
+            start = time.perf_counter()
+            reply = s.act(t, mdp.init_state, mdp.horizon - t)
+            seconds.append((time.perf_counter() - start, reply.decision_seconds))
     return np.array(seconds)
 
 
@@ -232,6 +257,11 @@ def main() -> None:
     parser.add_argument("--attacks", default="flood,plan,compile", help="comma-separated subset of flood,plan,compile")
     parser.add_argument("--attacker-niceness", type=int, default=0,
                         help="niceness of the greedy client's own process (it stands for a remote machine)")
+    parser.add_argument("--warmup", type=float, default=0.0,
+                        help="seconds between the start of the attacks and the timed loaded phase")
+    parser.add_argument("--alone", type=int, default=0, metavar="STEPS",
+                        help="time STEPS decisions of the greedy client's planning alone instead")
+    parser.add_argument("--alone-iterations", type=int, default=20)
     parser.add_argument("--stats", type=Path, default=Path("greedy_client_daemon.json"),
                         help="where the daemon's CPU accounts go (and its log, with the suffix .log)")
     parser.add_argument("--greedy", metavar="ENDPOINT", help=argparse.SUPPRESS)
@@ -246,6 +276,18 @@ def main() -> None:
           f"{args.victim_instance}; greedy vbp at the ceilings on {GREEDY_INSTANCE}; greedy client process at "
           f"niceness {args.attacker_niceness}", flush=True)
     daemon = AccountedDaemon(["--workers", "2", "--agent", "noop", "--planner-id", "bench"], args.stats.resolve())
+    if args.alone:
+        try:
+            heavy_alone(daemon.endpoint, 2, args.alone_iterations)                          # warm up
+            before = daemon.snapshot()
+            alone = heavy_alone(daemon.endpoint, args.alone, args.alone_iterations)
+            alone_used = difference(daemon.snapshot(), before)
+        finally:
+            daemon.stop()
+        print(f"load average {os.getloadavg()}", flush=True)
+        summary(f"greedy alone, {args.alone_iterations} iterations", alone)
+        cpu_summary("daemon", alone_used)
+        return
     try:
         victim_latencies(daemon.endpoint, args.victim_agent, args.victim_instance, 20)        # warm up
         before = daemon.snapshot()
@@ -262,6 +304,7 @@ def main() -> None:
             line = attacker.stdout.readline()
             assert line.startswith("GREEDY-RUNNING"), line
             print(f"greedy client: {line.strip()}", flush=True)
+            time.sleep(args.warmup)
             before = daemon.snapshot()
             cpu = time.process_time()
             loaded = victim_latencies(daemon.endpoint, args.victim_agent, args.victim_instance, args.steps)

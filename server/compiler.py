@@ -12,7 +12,8 @@ memory and threads stay out of its reach. Each compiler process serves one compi
   killed if it does not stop within ``CANCEL_GRACE`` seconds. ``close`` (daemon shutdown) kills every compiler
   process at once.
 
-A compiler process runs niced (+10), so that planning, which answers clients, goes first. It is reused for the next
+A compiler process runs at the lowest priority (``DaemonSettings.compile_priority``: niceness 19, ``SCHED_IDLE``
+with ``fair_idle``), so that planning, which answers clients, goes first. It is reused for the next
 compilation unless it was killed, hit a compiler bug, ran out of memory or grew past half the memory limit: starting
 one costs about a CPU second (imports, parser tables), which a client that sends RDDL and gives up, or RDDL that is
 refused, would otherwise make the daemon's machine spend again and again. Errors are classified: bad
@@ -50,11 +51,11 @@ from planner.mdp import FactoredMDP, Legality, action_label, default_action_of
 from planner.rddl.limits import CompileLimits
 from server.config import DaemonSettings
 from server.errors import RequestError
+from server.fairshare import LOWEST, Priority, set_thread_priority
 from server.process import exit_with_parent
 
 _SPAWN = multiprocessing.get_context("spawn")
 STARTUP_SECONDS = 120.0          # a compiler process imports the RDDL front end and builds the parser tables
-COMPILER_NICENESS = 10
 COMPILE_FUNCTION = "planner.rddl:compile_text"
 CANCEL_SIGNAL = signal.SIGUSR1   # interrupts a compilation; the compiler process stays for the next one
 CANCEL_GRACE = 2.0               # seconds a cancelled compilation may take to stop before its process is killed
@@ -134,14 +135,15 @@ def _address_space_mb() -> float:
         return int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION) -> None:
+def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION, priority: Priority = LOWEST) -> None:
     """Compile the jobs ``(domain_rddl, instance_rddl, source, limits, memory_mb)`` read from ``conn`` (the RDDL as
     the client sent it: UTF-8 bytes, decoded here) with ``target`` (``"module:function"`` with the signature of
     ``planner.rddl.compile_text``); answer ``(reply, stays)`` where ``reply`` is ``("ok", npz_bytes, InstanceInfo)``,
     ``("rddl", message)``, ``("limit", message)``, ``("bug", message, traceback)`` or ``("cancelled",)`` (SIGUSR1
     during a compilation: the daemon cancels it, and the process stays for the next one) and ``stays`` says whether
     the process serves another job: it exits after a compiler bug, after running out of memory, or when its address
-    space passed half the memory limit. Sends ``("ready",)`` once the parser is built; exits on EOF."""
+    space passed half the memory limit. Sends ``("ready",)`` once the parser is built; exits on EOF. The process
+    compiles at ``priority``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the daemon decides when compilers stop
     compiling = False
 
@@ -151,10 +153,7 @@ def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION) -> None:
 
     signal.signal(CANCEL_SIGNAL, cancel)
     exit_with_parent()
-    try:
-        os.nice(COMPILER_NICENESS)
-    except OSError:
-        pass
+    set_thread_priority(threading.get_native_id(), priority)       # the main thread, which compiles
     import importlib
 
     from planner.errors import IPPCError
@@ -230,10 +229,10 @@ def compile_limits(settings: DaemonSettings) -> CompileLimits:
 class _Compiler:
     """One compiler process and the daemon's end of its pipe."""
 
-    def __init__(self, target: str) -> None:
+    def __init__(self, target: str, priority: Priority) -> None:
         parent, child = _SPAWN.Pipe(duplex=True)
         self.conn = parent
-        self.process = _SPAWN.Process(target=compiler_main, args=(child, target), name="ippc-compiler",
+        self.process = _SPAWN.Process(target=compiler_main, args=(child, target, priority), name="ippc-compiler",
                                       daemon=True)
         self.process.start()
         child.close()
@@ -373,7 +372,7 @@ class CompileService:
         for the RDDL front end to load."""
         with self._lock:
             if not self._idle and not self._closed:
-                self._idle.append(_Compiler(self.compile_function))
+                self._idle.append(_Compiler(self.compile_function, self.settings.compile_priority))
 
     def close(self) -> None:
         """Cancel every compilation and stop every compiler process (daemon shutdown); never blocks for long."""
@@ -423,7 +422,7 @@ class CompileService:
             self._busy += 1
             compiler = self._idle.pop() if self._idle else None
         if compiler is None:
-            compiler = _Compiler(self.compile_function)
+            compiler = _Compiler(self.compile_function, self.settings.compile_priority)
         with self._lock:
             job.compiler = compiler
         return compiler

@@ -28,6 +28,7 @@ from typing import Any
 
 from planner.agents.exact import DEFAULT_MAX_STATES
 from planner.errors import IPPCError
+from server.fairshare import Priority, SharePolicy
 from server.protocol import DEFAULT_MAX_JSON, DEFAULT_MAX_PAYLOAD
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -124,6 +125,11 @@ class DaemonSettings:
     one when there are several, so that no single client can occupy every worker). ``option_ceilings`` caps option
     values by name (``lookahead`` is always capped by the instance's horizon).
 
+    Fair share (``server.fairshare``): with ``fair_share``, a client's decisions run at a priority chosen from its
+    recent CPU share (its decayed CPU seconds, half-life ``fair_half_life``, over the mean lifetime of a charge):
+    normal below ``fair_light_share`` cores, lower in steps up to ``fair_heavy_share`` and above, lowest (niceness 19,
+    and ``SCHED_IDLE`` with ``fair_idle``); compilations always run at that lowest priority.
+
     ``identity_from_key``: the client of a request is the last chunk of its key, ``ippc/planner/<id>/rpc/<peer>``,
     not the ``client`` field its sender chose; requests without one are refused. Only meaningful where zenoh's
     access control lets each authenticated user query only its own key (``server/examples/identity-daemon.json5``):
@@ -159,6 +165,11 @@ class DaemonSettings:
     client_workers: int = 0
     option_ceilings: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_OPTION_CEILINGS))
     identity_from_key: bool = False
+    fair_share: bool = True
+    fair_half_life: float = 10.0
+    fair_light_share: float = 0.02
+    fair_heavy_share: float = 0.1
+    fair_idle: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "planner_id", check_planner_id(self.planner_id or default_planner_id()))
@@ -168,7 +179,7 @@ class DaemonSettings:
             _check_count(name, getattr(self, name), minimum=1)
         _check_count("client_workers", self.client_workers, minimum=0)
         for name in ("overrun_grace", "max_step_seconds", "session_ttl", "shutdown_grace", "step_seconds",
-                     "compile_seconds"):
+                     "compile_seconds", "fair_half_life"):
             value = getattr(self, name)
             if value is None and name == "step_seconds":
                 continue
@@ -176,8 +187,14 @@ class DaemonSettings:
                 raise ConfigError(f"setting {name} must be a positive number of seconds, got {value!r}")
         if isinstance(self.margin, bool) or not isinstance(self.margin, (int, float)) or not 0 <= self.margin < 1:
             raise ConfigError(f"setting margin must be a fraction in [0, 1), got {self.margin!r}")
-        if not isinstance(self.identity_from_key, bool):
-            raise ConfigError(f"setting identity_from_key must be true or false, got {self.identity_from_key!r}")
+        for name in ("identity_from_key", "fair_share", "fair_idle"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"setting {name} must be true or false, got {getattr(self, name)!r}")
+        light, heavy = self.fair_light_share, self.fair_heavy_share
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in (light, heavy)) or \
+                not 0 <= light < heavy:
+            raise ConfigError(f"settings fair_light_share and fair_heavy_share must be shares of a core with "
+                              f"0 <= fair_light_share < fair_heavy_share, got {light!r} and {heavy!r}")
         if not isinstance(self.options, dict):
             raise ConfigError(f"setting options must be an object, got {self.options!r}")
         if not isinstance(self.option_ceilings, dict) or not all(
@@ -199,6 +216,18 @@ class DaemonSettings:
         if self.client_workers:
             return min(self.client_workers, self.workers)
         return max(1, self.workers - 1)
+
+    @property
+    def share_policy(self) -> SharePolicy | None:
+        """The fair-share policy of these settings (``None`` without ``fair_share``)."""
+        if not self.fair_share:
+            return None
+        return SharePolicy(self.fair_half_life, self.fair_light_share, self.fair_heavy_share, self.fair_idle)
+
+    @property
+    def compile_priority(self) -> Priority:
+        """The priority of compilations: the lowest of a heavy client's planning."""
+        return Priority(self.fair_idle, 19)
 
     def with_overrides(self, **overrides: Any) -> DaemonSettings:
         """A copy with the non-``None`` ``overrides`` applied.

@@ -10,7 +10,8 @@ is not the planner's own is a deadline overrun: noop is played (a late decision 
 Sessions: a session is usable only with the secret ``token`` of its ``opened`` reply. It counts against its client's
 quotas (``DaemonSettings``: ``client_sessions``, ``client_inflight``), is placed by ``server.quotas.place``, and its
 idle time (``session_ttl``) runs from the moment it became usable. A worker holds an MDP as long as one of its sessions
-uses it.
+uses it. Each decision's CPU seconds are charged to its client (``server.fairshare``), whose decisions run at the
+priority of its decayed usage (``DaemonSettings.share_policy``).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from server import protocol as P
 from server.compiler import CompiledInstance, CompileService
 from server.config import DaemonSettings
 from server.errors import RequestError
+from server.fairshare import Usage
 from server.pool import CommandFailed, Worker, WorkerDied, WorkerPool
 from server.quotas import place, resolved_options
 
@@ -99,6 +101,8 @@ class PlannerCore:
         self._inflight = 0
         self._idle = threading.Condition(self._lock)
         self._named: dict[str, CompiledInstance] = {}
+        self.share_policy = settings.share_policy
+        self.usage = Usage(settings.fair_half_life)       # decayed CPU seconds of decisions, by client
         for path in settings.mdp_files:
             instance = CompiledInstance.of_file(path)
             self._named[instance.info.name] = instance
@@ -362,8 +366,9 @@ class PlannerCore:
         try:
             self._ensure_agent(session)
             future = session.worker.submit("act", session.sid, state.tolist(), request.steps_left, start + budget,
-                                           start + wait)
-            action, diagnostics = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
+                                           start + wait, self.share_policy, self.usage.of(session.client))
+            future.add_done_callback(lambda done: self._charge(session.client, done))
+            action, diagnostics, _ = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
         except FutureTimeout:
             action = info.default_action(state)  # noop, or the first legal action where noop is illegal
             fallback = (f"overrun: no decision within {wait:.3f} s (budget {budget:.3f} s); played "
@@ -384,6 +389,12 @@ class PlannerCore:
                  fallback=fallback)
         return P.ActionReply(session.sid, request.step, P.action_mapping(info.action_fluents, info.actions[action]),
                              int(action), seconds, P.json_safe(diagnostics))
+
+    def _charge(self, client: str, done: Any) -> None:
+        """Charge the CPU seconds of a finished decision (``done``, its future) to ``client``, also when the daemon
+        stopped waiting for it (an overrun)."""
+        if not done.cancelled() and done.exception() is None:
+            self.usage.charge(client, done.result()[2])
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def _drop(self, session: PlanningSession, why: str) -> None:

@@ -8,9 +8,11 @@ Started with the multiprocessing *spawn* context (never fork: the parent has Zen
   the bytes, an MDP the worker does not hold (it released it) fails with ``_MissingMDP`` (internal, never shown to a
   client) and the daemon sends them.
 * ``reset (session, seed)`` -> None
-* ``act (session, state list, steps_left, deadline, abandon_at)`` -> ``(action_index, diagnostics dict)``; a request
-  still queued at ``abandon_at`` (the daemon already answered noop for it) is skipped, so a planner that overruns
-  does not leave a growing backlog behind it.
+* ``act (session, state list, steps_left, deadline, abandon_at, policy, usage)`` -> ``(action_index, diagnostics
+  dict, cpu_seconds)``; a request still queued at ``abandon_at`` (the daemon already answered noop for it) is skipped,
+  so a planner that overruns does not leave a growing backlog behind it. With a ``server.fairshare.SharePolicy``, the
+  decision runs on a thread at the priority of its client's decayed CPU ``usage`` (lowered as the decision's own CPU
+  adds to it); ``cpu_seconds`` is the process's CPU time during the decision.
 * ``drop (session,)`` -> None; the session's MDP is released when no other session of this worker uses it.
 * ``held ()`` -> the hashes of the MDPs this worker holds.
 * ``stop ()`` -> the worker exits.
@@ -31,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from server.fairshare import PriorityThreads, SharePolicy
 from server.process import exit_with_parent
 
 
@@ -51,6 +54,7 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
     REGISTRY.update(extra_agents)
     mdps: dict[str, FactoredMDP] = {}
     agents: dict[str, tuple[Any, str]] = {}        # session -> (agent, hash of its MDP)
+    threads = PriorityThreads()
 
     def release_unused(mdp_hash: str) -> None:
         if all(used != mdp_hash for _, used in agents.values()):
@@ -69,13 +73,22 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
         agents[session] = (built, mdp_hash)
         return dict(built.config)
 
-    def act(session: str, state: list[int], steps_left: int, deadline: float | None,
-            abandon_at: float | None) -> Any:
+    def act(session: str, state: list[int], steps_left: int, deadline: float | None, abandon_at: float | None,
+            policy: SharePolicy | None = None, usage: float = 0.0) -> Any:
         if abandon_at is not None and time.monotonic() > abandon_at:
             raise TimeoutError("request was abandoned by the daemon before this worker got to it")
         agent = agents[session][0]
-        index = agent.act(np.asarray(state, dtype=np.int64), steps_left, deadline)
-        return index, agent.last.as_dict()
+
+        def decide() -> Any:
+            return agent.act(np.asarray(state, dtype=np.int64), steps_left, deadline)
+
+        if policy is None:
+            start = time.process_time()
+            index = decide()
+            cpu = time.process_time() - start
+        else:
+            index, cpu = threads.run(decide, policy, usage)
+        return index, agent.last.as_dict(), cpu
 
     def drop(session: str) -> None:
         entry = agents.pop(session, None)

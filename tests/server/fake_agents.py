@@ -96,6 +96,36 @@ class StateHashAgent(Agent):
         return Diagnostics(action=int(legal[key % legal.size]))
 
 
+def thread_sched(pid: int, tid: int) -> tuple[int, int]:
+    """The niceness and the scheduling policy (``os.SCHED_*``) of thread ``tid`` of process ``pid``, from its
+    ``/proc`` stat (fields 19 and 41)."""
+    with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()          # fields[0] is field 3, the state
+    return int(fields[16]), int(fields[38])
+
+
+class BurnAgent(Agent):
+    """Burns up to ``burn`` CPU seconds per decision, stopping early once its thread has the ``SCHED_IDLE`` policy (the
+    worker demoted it), then plays noop; reports its process and thread ids and its thread's niceness and policy
+    before and after."""
+
+    name = "burn"
+    options = (SEED_OPTION, Option("burn", float, 0.0, "CPU seconds to burn at most", minimum=0.0))
+
+    def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
+        import os
+        import threading
+
+        pid, tid = os.getpid(), threading.get_native_id()
+        before = after = thread_sched(pid, tid)
+        start = time.thread_time()
+        while time.thread_time() - start < self.config["burn"] and after[1] != os.SCHED_IDLE:
+            after = thread_sched(pid, tid)
+        return Diagnostics(action=0, extra={"pid": pid, "tid": tid, "niceness_before": before[0],
+                                            "policy_before": before[1], "niceness_after": after[0],
+                                            "policy_after": after[1]})
+
+
 AGENTS = {
     "sleepy": "tests.server.fake_agents:SleepyAgent",
     "failing": "tests.server.fake_agents:FailingAgent",
@@ -104,6 +134,7 @@ AGENTS = {
     "slowbuild": "tests.server.fake_agents:SlowBuildAgent",
     "blocking": "tests.server.fake_agents:BlockingAgent",
     "statehash": "tests.server.fake_agents:StateHashAgent",
+    "burn": "tests.server.fake_agents:BurnAgent",
 }
 
 

@@ -274,8 +274,8 @@ def test_a_worker_skips_requests_the_daemon_already_abandoned(harness: Harness) 
     with pytest.raises(RuntimeError, match="TimeoutError: request was abandoned by the daemon"):
         stale.result(timeout=10)
     fresh = worker.submit("act", sid, state, 3, None, time.monotonic() + 60.0)
-    action, diagnostics = fresh.result(timeout=10)
-    assert 0 <= action < harness.mdp.n_actions and diagnostics["action"] == action
+    action, diagnostics, cpu = fresh.result(timeout=10)
+    assert 0 <= action < harness.mdp.n_actions and diagnostics["action"] == action and cpu >= 0
 
 
 def test_a_stuck_worker_is_killed_and_restarted(mdp_file: Path) -> None:

@@ -1,0 +1,199 @@
+"""Fair-share CPU priority by client (decay-usage scheduling, as in 4.4BSD): the planning of a client that has used
+much CPU recently runs at a low priority, so that the decisions of a light client, which wake up now and then for
+a millisecond of work, preempt it at once.
+
+The daemon charges every decision's CPU seconds (measured in the worker) to the decision's client (``Usage``); the
+charge decays exponentially with ``fair_half_life``. A client's decayed usage divided by the mean lifetime of a
+charge (``half_life / ln 2``) is its recent CPU *share*: the number of cores it kept busy lately (a client planning
+on one core without pause tends to 1). ``SharePolicy.priority`` maps the share to a ``Priority``: normal below
+``fair_light_share``; niceness 5, 10, 15 between; at and above ``fair_heavy_share`` niceness 19, or the
+``SCHED_IDLE`` policy (``fair_idle``: the kernel preempts an idle-policy thread whenever a normal one wakes up).
+
+Niceness matters only when threads compete for a core: a heavy client alone on the daemon's machine plans as fast
+as before. The worker runs each decision on a thread of its priority (``PriorityThreads``) and lowers the thread's
+priority during a long decision as its CPU use grows; an unprivileged process can lower a thread's priority but never
+raise it again, so threads are kept per priority and a thread is never moved back up.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+DEMOTE_POLL = 0.1       # seconds between the checks of a running decision's CPU use
+_PRUNE_AT = 1024        # clients remembered before charges decayed to nothing are forgotten
+_NEGLIGIBLE = 1e-3      # CPU seconds
+
+
+@dataclass(frozen=True, order=True)
+class Priority:
+    """A thread's scheduling priority, lowest last in the order: ``idle`` (``SCHED_IDLE``), then ``niceness``."""
+
+    idle: bool = False
+    niceness: int = 0
+
+
+NORMAL = Priority()
+LOWEST = Priority(True, 19)
+
+
+@dataclass(frozen=True)
+class SharePolicy:
+    """The priority of a client's planning from its decayed CPU usage (module docstring). Picklable: the daemon sends
+    it with each decision, the worker uses it to demote a long decision."""
+
+    half_life: float = 10.0
+    light_share: float = 0.02
+    heavy_share: float = 0.1
+    idle: bool = True
+
+    def share(self, usage: float) -> float:
+        """The recent share of a core of ``usage`` decayed CPU seconds."""
+        return usage * math.log(2) / self.half_life
+
+    def priority(self, usage: float) -> Priority:
+        """``NORMAL`` below ``light_share``; niceness 5, 10 or 15 in three equal steps up to ``heavy_share``; at and
+        above it, niceness 19 with ``SCHED_IDLE`` if ``idle``."""
+        share = self.share(usage)
+        if share < self.light_share:
+            return NORMAL
+        if share >= self.heavy_share:
+            return Priority(self.idle, 19)
+        step = int(3 * (share - self.light_share) / (self.heavy_share - self.light_share))
+        return Priority(False, 5 * (1 + min(step, 2)))
+
+
+class Usage:
+    """Decayed CPU seconds by client (thread-safe). ``now`` is ``time.monotonic()`` unless given (tests)."""
+
+    def __init__(self, half_life: float) -> None:
+        self.half_life = half_life
+        self._charged: dict[str, tuple[float, float]] = {}     # client -> (usage, at)
+        self._lock = threading.Lock()
+
+    def _decayed(self, client: str, now: float) -> float:
+        usage, at = self._charged.get(client, (0.0, now))
+        return usage * 0.5 ** (max(0.0, now - at) / self.half_life)
+
+    def of(self, client: str, now: float | None = None) -> float:
+        """``client``'s decayed CPU seconds at ``now``."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            return self._decayed(client, now)
+
+    def charge(self, client: str, seconds: float, now: float | None = None) -> float:
+        """Add ``seconds`` of CPU to ``client``'s usage; returns the new usage."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            usage = self._decayed(client, now) + max(0.0, seconds)
+            self._charged[client] = (usage, now)
+            if len(self._charged) > _PRUNE_AT:
+                self._charged = {c: (self._decayed(c, now), now) for c in self._charged
+                                 if self._decayed(c, now) >= _NEGLIGIBLE or c == client}
+            return usage
+
+    def __len__(self) -> int:
+        return len(self._charged)
+
+
+def set_thread_priority(tid: int, priority: Priority, base: int = 0) -> None:
+    """Give native thread ``tid`` niceness ``base + priority.niceness`` (at most 19) and, if ``priority.idle``, the
+    ``SCHED_IDLE`` policy. Only ever lowers a priority (an unprivileged process cannot raise one); where the system
+    refuses ``SCHED_IDLE``, the niceness alone stays."""
+    niceness = min(19, base + priority.niceness)
+    if os.getpriority(os.PRIO_PROCESS, tid) < niceness:
+        os.setpriority(os.PRIO_PROCESS, tid, niceness)
+    if priority.idle and os.sched_getscheduler(tid) != os.SCHED_IDLE:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+        except OSError:
+            pass
+
+
+class _Lane:
+    """One thread running calls at one priority (which only goes down)."""
+
+    def __init__(self, priority: Priority, base: int) -> None:
+        self.priority = priority
+        self.base = base
+        self._calls: list[tuple[Callable[[], Any], Future] | None] = []
+        self._ready = threading.Condition()
+        started = threading.Event()
+        self.tid = 0
+
+        def serve() -> None:
+            self.tid = threading.get_native_id()
+            set_thread_priority(self.tid, priority, base)
+            started.set()
+            while True:
+                with self._ready:
+                    while not self._calls:
+                        self._ready.wait()
+                    item = self._calls.pop(0)
+                if item is None:
+                    return
+                call, future = item
+                if future.set_running_or_notify_cancel():
+                    try:
+                        future.set_result(call())
+                    except BaseException as exc:  # noqa: BLE001 -- the caller re-raises it
+                        future.set_exception(exc)
+
+        threading.Thread(target=serve, daemon=True, name=f"ippc-plan-{priority.niceness}"
+                         f"{'-idle' if priority.idle else ''}").start()
+        started.wait()
+
+    def submit(self, call: Callable[[], Any]) -> Future:
+        future: Future = Future()
+        with self._ready:
+            self._calls.append((call, future))
+            self._ready.notify()
+        return future
+
+    def close(self) -> None:
+        """End the thread once its calls are done."""
+        with self._ready:
+            self._calls.append(None)
+            self._ready.notify()
+
+    def lower(self, priority: Priority) -> None:
+        set_thread_priority(self.tid, priority, self.base)
+        self.priority = priority
+
+
+class PriorityThreads:
+    """Runs one call at a time on a thread of a given priority (the worker's main thread waits for it). Threads are
+    kept per priority; a thread whose priority was lowered during a call is filed under its new priority."""
+
+    def __init__(self) -> None:
+        self.base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        self._lanes: dict[Priority, _Lane] = {}
+
+    def run(self, call: Callable[[], T], policy: SharePolicy, usage: float) -> tuple[T, float]:
+        """``call()`` on a thread at ``policy.priority(usage)``, lowered every ``DEMOTE_POLL`` s while it runs as its
+        CPU seconds add to ``usage``; returns its result and the process's CPU seconds meanwhile (the call's)."""
+        priority = policy.priority(usage)
+        lane = self._lanes.pop(priority, None) or _Lane(priority, self.base)
+        start = time.process_time()
+        future = lane.submit(call)
+        try:
+            while True:
+                try:
+                    result: T = future.result(timeout=DEMOTE_POLL)
+                    break
+                except FutureTimeout:
+                    lower = policy.priority(usage + time.process_time() - start)
+                    if lower > lane.priority:
+                        lane.lower(lower)
+        finally:
+            if self._lanes.setdefault(lane.priority, lane) is not lane:
+                lane.close()                # demoted to a priority that has its thread already
+        return result, time.process_time() - start

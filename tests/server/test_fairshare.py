@@ -1,0 +1,177 @@
+"""Fair-share priority by client (server.fairshare): the usage accounting, the priority chosen per decision, the
+threads that run decisions at it, and a real daemon on loopback that runs a heavy client's decisions at the lowest
+priority and a light client's at normal priority (read from the worker's /proc)."""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from client.daemon.session import PlannerSession
+from planner.mdp import FactoredMDP
+from server.config import ConfigError, DaemonSettings
+from server.fairshare import LOWEST, NORMAL, Priority, PriorityThreads, SharePolicy, Usage
+from tests.server.fake_agents import AGENTS, thread_sched
+from tests.server.helpers import Proc, boolean_mdp, free_port, start_daemon, write_config
+
+LN2 = math.log(2)
+
+
+def test_the_share_is_the_decayed_usage_over_the_mean_lifetime_of_a_charge() -> None:
+    policy = SharePolicy(half_life=10.0)
+    assert policy.share(10.0 / LN2) == pytest.approx(1.0)     # one core busy without pause, in the limit
+    assert policy.share(0.0) == 0.0
+
+
+@pytest.mark.parametrize(("share", "expected"), [
+    (0.0, NORMAL), (0.0999, NORMAL), (0.1001, Priority(False, 5)), (0.2, Priority(False, 5)),
+    (0.24, Priority(False, 10)), (0.4, Priority(False, 15)), (0.4999, Priority(False, 15)), (0.5001, LOWEST),
+    (7.0, LOWEST)])
+def test_the_priority_falls_in_steps_from_the_light_share_to_the_heavy_share(share: float,
+                                                                             expected: Priority) -> None:
+    policy = SharePolicy(half_life=LN2, light_share=0.1, heavy_share=0.5)     # share == usage (to rounding)
+    assert policy.priority(share) == expected
+    assert SharePolicy(LN2, 0.1, 0.5, idle=False).priority(share) == \
+        (Priority(False, 19) if expected == LOWEST else expected)
+
+
+def test_priorities_order_from_normal_to_idle() -> None:
+    assert NORMAL < Priority(False, 5) < Priority(False, 19) < LOWEST
+
+
+def test_usage_decays_with_the_half_life_and_adds_charges() -> None:
+    usage = Usage(half_life=10.0)
+    assert usage.of("a", now=0.0) == 0.0
+    assert usage.charge("a", 4.0, now=0.0) == 4.0
+    assert usage.of("a", now=10.0) == pytest.approx(2.0)
+    assert usage.of("a", now=20.0) == pytest.approx(1.0)
+    assert usage.charge("a", 1.0, now=20.0) == pytest.approx(2.0)
+    assert usage.of("a", now=30.0) == pytest.approx(1.0)
+    assert usage.of("b", now=30.0) == 0.0
+    assert usage.charge("b", -1.0, now=30.0) == 0.0          # nothing is ever refunded
+
+
+def test_clients_whose_usage_decayed_to_nothing_are_forgotten() -> None:
+    usage = Usage(half_life=1.0)
+    for i in range(1100):
+        usage.charge(f"c{i}", 1.0, now=float(i))            # after 20 half-lives a charge is below 1 ms
+    assert len(usage) < 1100
+    assert usage.of("c1099", now=1099.0) == pytest.approx(1.0)
+    assert usage.of("c1090", now=1099.0) == pytest.approx(0.5 ** 9)
+
+
+def own_sched() -> tuple[int, int, int]:
+    """(native thread id, niceness, policy) of the calling thread."""
+    tid = threading.get_native_id()
+    return (tid, *thread_sched(os.getpid(), tid))
+
+
+def test_decisions_run_on_threads_of_their_clients_priority_and_never_move_back_up() -> None:
+    threads = PriorityThreads()
+    base = threads.base
+    policy = SharePolicy(half_life=LN2, light_share=0.1, heavy_share=0.5)
+    (light_tid, light_nice, light_policy), cpu = threads.run(own_sched, policy, 0.0)
+    assert (light_nice, light_policy) == (base, os.SCHED_OTHER) and light_tid != threading.get_native_id()
+    assert cpu >= 0.0
+    (heavy_tid, heavy_nice, heavy_policy), _ = threads.run(own_sched, policy, 3.0)
+    assert heavy_tid != light_tid and (heavy_nice, heavy_policy) == (19, os.SCHED_IDLE)
+    (middle_tid, middle_nice, middle_policy), _ = threads.run(own_sched, policy, 0.3)
+    assert middle_tid not in (light_tid, heavy_tid)
+    assert (middle_nice, middle_policy) == (min(19, base + 10), os.SCHED_OTHER)
+    assert threads.run(own_sched, policy, 0.0)[0] == (light_tid, light_nice, light_policy)   # the same thread
+    assert threads.run(own_sched, policy, 9.0)[0] == (heavy_tid, heavy_nice, heavy_policy)
+
+
+def test_a_long_decision_is_demoted_as_its_cpu_adds_to_its_clients_usage() -> None:
+    threads = PriorityThreads()
+    policy = SharePolicy(half_life=LN2, light_share=0.05, heavy_share=0.1)    # heavy after 0.1 CPU s
+
+    def burn_until_demoted() -> tuple[int, int]:
+        tid, start = threading.get_native_id(), time.thread_time()
+        while time.thread_time() - start < 30.0 and thread_sched(os.getpid(), tid)[1] != os.SCHED_IDLE:
+            pass
+        return tid, thread_sched(os.getpid(), tid)[1]
+
+    (tid, sched_policy), cpu = threads.run(burn_until_demoted, policy, 0.0)
+    assert sched_policy == os.SCHED_IDLE and cpu >= 0.1
+    assert threads.run(own_sched, policy, 1.0)[0] == (tid, 19, os.SCHED_IDLE)   # filed under its new priority
+    assert threads.run(own_sched, policy, 0.0)[0][0] != tid
+
+
+def test_a_failing_decision_raises_in_the_caller_and_its_thread_serves_on() -> None:
+    threads = PriorityThreads()
+    policy = SharePolicy()
+
+    def fail() -> None:
+        raise ZeroDivisionError("planned badly")
+
+    with pytest.raises(ZeroDivisionError, match="planned badly"):
+        threads.run(fail, policy, 0.0)
+    assert threads.run(lambda: 7, policy, 0.0)[0] == 7
+
+
+@pytest.mark.parametrize(("settings", "message"), [
+    ({"fair_share": 1}, "fair_share must be true or false"),
+    ({"fair_idle": "yes"}, "fair_idle must be true or false"),
+    ({"fair_half_life": 0}, "fair_half_life must be a positive number"),
+    ({"fair_light_share": 0.6, "fair_heavy_share": 0.5}, "fair_light_share < fair_heavy_share"),
+    ({"fair_light_share": -0.1}, "0 <= fair_light_share")])
+def test_bad_fair_share_settings_are_refused(settings: dict[str, Any], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        DaemonSettings(**settings)
+
+
+def test_the_settings_give_the_policy_and_compilations_the_lowest_priority() -> None:
+    assert DaemonSettings().share_policy == SharePolicy(10.0, 0.02, 0.1, True) == SharePolicy()
+    assert DaemonSettings(fair_share=False).share_policy is None
+    assert DaemonSettings().compile_priority == LOWEST
+    assert DaemonSettings(fair_idle=False).compile_priority == Priority(False, 19)
+
+
+# ------------------------------------------------------------------------------------------- a real daemon
+HALF_LIFE = 3600.0       # no decay to speak of during the test
+HEAVY_CPU = 0.25         # CPU seconds of decisions that make a client heavy
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Proc, str, FactoredMDP]]:
+    """A daemon with two workers on which 0.05 CPU s of decisions make a client less than normal, 0.25 s heavy."""
+    tmp = tmp_path_factory.mktemp("fairshare")
+    mdp = boolean_mdp(seed=3, n=4, n_actions=3, horizon=10)
+    mdp.save(tmp / "mdp.npz")
+    share = LN2 / HALF_LIFE                                   # of one CPU second
+    config = write_config(tmp / "daemon.json5", {"plugins": {"ippc": {
+        "agents": AGENTS, "fair_half_life": HALF_LIFE, "fair_light_share": 0.05 * share,
+        "fair_heavy_share": HEAVY_CPU * share}}})
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with start_daemon(tmp, "--config", str(config), "--agent", "burn", "--workers", "2", "--listen", endpoint,
+                      "--planner-id", "fair", "--mdp", str(tmp / "mdp.npz")) as daemon:
+        yield daemon, endpoint, mdp
+
+
+def decide(endpoint: str, mdp: FactoredMDP, client: str, burn: float) -> dict[str, Any]:
+    """The diagnostics of one decision of a new ``burn`` session of ``client``."""
+    with PlannerSession(endpoint=endpoint, instance=mdp.name, agent="burn", options={"burn": burn}, timeout=60,
+                        client_name=client) as s:
+        s.start_episode(0)
+        return s.act(0, mdp.init_state, mdp.horizon).diagnostics
+
+
+def test_a_heavy_clients_decisions_run_at_the_lowest_priority_and_a_light_clients_at_normal(
+        served: tuple[Proc, str, FactoredMDP]) -> None:
+    _, endpoint, mdp = served
+    first = decide(endpoint, mdp, "heavy", burn=30.0)          # stops once demoted, after HEAVY_CPU CPU seconds
+    assert (first["niceness_after"], first["policy_after"]) == (19, os.SCHED_IDLE)
+    worker_nice = thread_sched(first["pid"], first["pid"])[0]       # the worker's main thread
+    assert (first["niceness_before"], first["policy_before"]) == (worker_nice, os.SCHED_OTHER)
+    later = decide(endpoint, mdp, "heavy", burn=0.0)
+    assert thread_sched(later["pid"], later["tid"]) == (19, os.SCHED_IDLE)
+    light = decide(endpoint, mdp, "light", burn=0.0)
+    assert thread_sched(light["pid"], light["tid"]) == (thread_sched(light["pid"], light["pid"])[0], os.SCHED_OTHER)
+    assert light["tid"] != later["tid"]
