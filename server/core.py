@@ -10,8 +10,8 @@ is not the planner's own is a deadline overrun: noop is played (a late decision 
 Sessions: a session is usable only with the secret ``token`` of its ``opened`` reply. It counts against its client's
 quotas (``DaemonSettings``: ``client_sessions``, ``client_inflight``), is placed by ``server.quotas.place``, and its
 idle time (``session_ttl``) runs from the moment it became usable. A worker holds an MDP as long as one of its sessions
-uses it. Each decision's CPU seconds are charged to its client (``server.fairshare``), whose decisions run at the
-priority of its decayed usage (``DaemonSettings.share_policy``).
+uses it. The CPU seconds of each decision and agent build are charged to its client (``server.fairshare``), whose
+decisions and builds run at the priority of its decayed usage (``DaemonSettings.share_policy``).
 """
 
 from __future__ import annotations
@@ -299,19 +299,22 @@ class PlannerCore:
         worker, instance = session.worker, session.instance
         worker.ensure_alive()
         session.worker_generation = worker.generation
+        fair = (self.share_policy, self.usage.of(session.client))
         try:
             try:
                 npz = None if instance.key in worker.loaded else instance.npz
-                resolved = self._call(worker, "open", session.sid, instance.key, npz, session.agent, session.options)
+                resolved, cpu = self._call(worker, "open", session.sid, instance.key, npz, session.agent,
+                                           session.options, *fair)
             except RequestError as exc:
                 if not str(exc).startswith("_MissingMDP"):
                     raise
-                resolved = self._call(worker, "open", session.sid, instance.key, instance.npz, session.agent,
-                                      session.options)
+                resolved, cpu = self._call(worker, "open", session.sid, instance.key, instance.npz, session.agent,
+                                           session.options, *fair)
         except RequestError as exc:
             unknown_agent = str(exc).startswith("AgentError: unknown agent")
             raise RequestError(str(exc), "agent" if unknown_agent else "options", exc.reason) from None
         worker.loaded.add(instance.key)
+        self.usage.charge(session.client, cpu)
         return resolved
 
     def _ensure_agent(self, session: PlanningSession) -> None:

@@ -3,7 +3,8 @@
 Started with the multiprocessing *spawn* context (never fork: the parent has Zenoh open). It reads
 ``(request_id, command, args)`` tuples from its pipe and answers ``(request_id, ok, result)``. Commands:
 
-* ``open (session, mdp_hash, npz_bytes | None, agent, options)`` -> resolved agent options; ``npz_bytes`` is sent
+* ``open (session, mdp_hash, npz_bytes | None, agent, options, policy, usage)`` -> ``(resolved agent options,
+  cpu_seconds)``, the agent built as a decision is run (below); ``npz_bytes`` is sent
   the first time a worker sees an MDP (``FactoredMDP.save`` format), later sessions reuse the worker's copy; without
   the bytes, an MDP the worker does not hold (it released it) fails with ``_MissingMDP`` (internal, never shown to a
   client) and the daemon sends them.
@@ -60,18 +61,27 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
         if all(used != mdp_hash for _, used in agents.values()):
             mdps.pop(mdp_hash, None)
 
-    def open_session(session: str, mdp_hash: str, npz: bytes | None, agent: str, options: dict[str, Any]) -> Any:
+    def run(call: Callable[[], Any], policy: SharePolicy | None, usage: float) -> tuple[Any, float]:
+        """``call()`` and its CPU seconds: here, or on a thread of the client's priority with a ``policy``."""
+        if policy is not None:
+            return threads.run(call, policy, usage)
+        start = time.process_time()
+        result = call()
+        return result, time.process_time() - start
+
+    def open_session(session: str, mdp_hash: str, npz: bytes | None, agent: str, options: dict[str, Any],
+                     policy: SharePolicy | None = None, usage: float = 0.0) -> Any:
         if mdp_hash not in mdps:
             if npz is None:
                 raise _MissingMDP(f"this worker does not hold MDP {mdp_hash[:16]}")
             mdps[mdp_hash] = FactoredMDP.load(io.BytesIO(npz))
         try:
-            built = build_agent(agent, mdps[mdp_hash], **options)
+            built, cpu = run(lambda: build_agent(agent, mdps[mdp_hash], **options), policy, usage)
         except BaseException:
             release_unused(mdp_hash)
             raise
         agents[session] = (built, mdp_hash)
-        return dict(built.config)
+        return dict(built.config), cpu
 
     def act(session: str, state: list[int], steps_left: int, deadline: float | None, abandon_at: float | None,
             policy: SharePolicy | None = None, usage: float = 0.0) -> Any:
@@ -79,15 +89,7 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
             raise TimeoutError("request was abandoned by the daemon before this worker got to it")
         agent = agents[session][0]
 
-        def decide() -> Any:
-            return agent.act(np.asarray(state, dtype=np.int64), steps_left, deadline)
-
-        if policy is None:
-            start = time.process_time()
-            index = decide()
-            cpu = time.process_time() - start
-        else:
-            index, cpu = threads.run(decide, policy, usage)
+        index, cpu = run(lambda: agent.act(np.asarray(state, dtype=np.int64), steps_left, deadline), policy, usage)
         return index, agent.last.as_dict(), cpu
 
     def drop(session: str) -> None:

@@ -105,12 +105,19 @@ def thread_sched(pid: int, tid: int) -> tuple[int, int]:
 
 
 class BurnAgent(Agent):
-    """Burns up to ``burn`` CPU seconds per decision, stopping early once its thread has the ``SCHED_IDLE`` policy (the
-    worker demoted it), then plays noop; reports its process and thread ids and its thread's niceness and policy
-    before and after."""
+    """Burns ``build`` CPU seconds while it is built and up to ``burn`` CPU seconds per decision, stopping early once
+    its thread has the ``SCHED_IDLE`` policy (the worker demoted it), then plays noop; reports its process and thread
+    ids and its thread's niceness and policy before and after."""
 
     name = "burn"
-    options = (SEED_OPTION, Option("burn", float, 0.0, "CPU seconds to burn at most", minimum=0.0))
+    options = (SEED_OPTION, Option("burn", float, 0.0, "CPU seconds to burn at most", minimum=0.0),
+               Option("build", float, 0.0, "CPU seconds to burn while the agent is built", minimum=0.0))
+
+    def __init__(self, mdp: Any, **options: Any) -> None:
+        super().__init__(mdp, **options)
+        start = time.thread_time()
+        while time.thread_time() - start < self.config["build"]:
+            pass
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         import os

@@ -155,10 +155,10 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Proc, str
         yield daemon, endpoint, mdp
 
 
-def decide(endpoint: str, mdp: FactoredMDP, client: str, burn: float) -> dict[str, Any]:
+def decide(endpoint: str, mdp: FactoredMDP, client: str, burn: float, build: float = 0.0) -> dict[str, Any]:
     """The diagnostics of one decision of a new ``burn`` session of ``client``."""
-    with PlannerSession(endpoint=endpoint, instance=mdp.name, agent="burn", options={"burn": burn}, timeout=60,
-                        client_name=client) as s:
+    with PlannerSession(endpoint=endpoint, instance=mdp.name, agent="burn", options={"burn": burn, "build": build},
+                        timeout=60, client_name=client) as s:
         s.start_episode(0)
         return s.act(0, mdp.init_state, mdp.horizon).diagnostics
 
@@ -175,3 +175,10 @@ def test_a_heavy_clients_decisions_run_at_the_lowest_priority_and_a_light_client
     light = decide(endpoint, mdp, "light", burn=0.0)
     assert thread_sched(light["pid"], light["tid"]) == (thread_sched(light["pid"], light["pid"])[0], os.SCHED_OTHER)
     assert light["tid"] != later["tid"]
+
+
+def test_the_cpu_of_agent_builds_is_charged_to_their_client(served: tuple[Proc, str, FactoredMDP]) -> None:
+    _, endpoint, mdp = served
+    assert decide(endpoint, mdp, "light-builder", burn=0.0)["policy_before"] == os.SCHED_OTHER
+    first = decide(endpoint, mdp, "builder", burn=0.0, build=2 * HEAVY_CPU)     # its first decision, after the build
+    assert (first["niceness_before"], first["policy_before"]) == (19, os.SCHED_IDLE)
