@@ -101,7 +101,8 @@ class PlannerCore:
         self._inflight = 0
         self._idle = threading.Condition(self._lock)
         self._named: dict[str, CompiledInstance] = {}
-        self.share_policy = settings.share_policy
+        policy = settings.share_policy
+        self._fair = None if policy is None else policy.wire         # sent with each decision and agent build
         self.usage = Usage(settings.fair_half_life)       # decayed CPU seconds of decisions, by client
         for path in settings.mdp_files:
             instance = CompiledInstance.of_file(path)
@@ -299,7 +300,7 @@ class PlannerCore:
         worker, instance = session.worker, session.instance
         worker.ensure_alive()
         session.worker_generation = worker.generation
-        fair = (self.share_policy, self.usage.of(session.client))
+        fair = (self._fair, self.usage.of(session.client))
         try:
             try:
                 npz = None if instance.key in worker.loaded else instance.npz
@@ -369,7 +370,7 @@ class PlannerCore:
         try:
             self._ensure_agent(session)
             future = session.worker.submit("act", session.sid, state.tolist(), request.steps_left, start + budget,
-                                           start + wait, self.share_policy, self.usage.of(session.client))
+                                           start + wait, self._fair, self.usage.of(session.client))
             future.add_done_callback(lambda done: self._charge(session.client, done))
             action, diagnostics, _ = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
         except FutureTimeout:

@@ -12,7 +12,8 @@ on one core without pause tends to 1). ``SharePolicy.priority`` maps the share t
 Niceness matters only when threads compete for a core: a heavy client alone on the daemon's machine plans as fast
 as before. The worker runs each decision on a thread of its priority (``PriorityThreads``) and lowers the thread's
 priority during a long decision as its CPU use grows; an unprivileged process can lower a thread's priority but never
-raise it again, so threads are kept per priority and a thread is never moved back up.
+raise it again, so threads are kept per priority and a thread is never moved back up (a worker's command loop
+that was lowered during a decision hands its work to a new thread at normal priority).
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
-from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -47,13 +47,19 @@ LOWEST = Priority(True, 19)
 
 @dataclass(frozen=True)
 class SharePolicy:
-    """The priority of a client's planning from its decayed CPU usage (module docstring). Picklable: the daemon sends
-    it with each decision, the worker uses it to demote a long decision."""
+    """The priority of a client's planning from its decayed CPU usage (module docstring). The daemon sends it
+    (``wire``) with each decision; the worker uses it to lower a long decision."""
 
     half_life: float = 10.0
     light_share: float = 0.02
     heavy_share: float = 0.1
     idle: bool = True
+
+    @property
+    def wire(self) -> tuple[float, float, float, bool]:
+        """The policy as a plain tuple, as the daemon sends it with each decision (``SharePolicy(*wire)``; a tuple
+        pickles in a tenth of the time of the dataclass)."""
+        return self.half_life, self.light_share, self.heavy_share, self.idle
 
     def share(self, usage: float) -> float:
         """The recent share of a core of ``usage`` decayed CPU seconds."""
@@ -164,36 +170,72 @@ class _Lane:
             self._calls.append(None)
             self._ready.notify()
 
-    def lower(self, priority: Priority) -> None:
-        set_thread_priority(self.tid, priority, self.base)
-        self.priority = priority
-
 
 class PriorityThreads:
-    """Runs one call at a time on a thread of a given priority (the worker's main thread waits for it). Threads are
-    kept per priority; a thread whose priority was lowered during a call is filed under its new priority."""
+    """Runs one call at a time (the worker's decisions and agent builds) at its client's priority: a call at normal
+    priority on the calling thread (no hand-over: light clients' decisions pay nothing), any other on a thread kept
+    for that priority while the caller waits. A watchdog thread wakes every ``DEMOTE_POLL`` s and lowers the thread
+    of a running call as the call's CPU seconds add to its client's usage. A caller lowered that way must not serve
+    light clients afterwards: ``lowered`` tells it so, and ``carry_on`` continues its work on a fresh thread at normal
+    priority (made by the watchdog, which stays at normal priority)."""
 
     def __init__(self) -> None:
         self.base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
         self._lanes: dict[Priority, _Lane] = {}
+        self._watch = threading.Condition()
+        self._running: tuple[int, SharePolicy, float, float] | None = None   # tid, policy, usage, CPU at start
+        self._priority: dict[int, Priority] = {}        # by tid: the threads the watchdog lowered
+        self._spawn: list[tuple[Callable[[], None], threading.Event]] = []
+        threading.Thread(target=self._watchdog, daemon=True, name="ippc-plan-watchdog").start()
 
     def run(self, call: Callable[[], T], policy: SharePolicy, usage: float) -> tuple[T, float]:
-        """``call()`` on a thread at ``policy.priority(usage)``, lowered every ``DEMOTE_POLL`` s while it runs as its
-        CPU seconds add to ``usage``; returns its result and the process's CPU seconds meanwhile (the call's)."""
+        """``call()`` at ``policy.priority(usage)``, lowered as it runs; its result and the process's CPU seconds
+        meanwhile (the call's: the caller only waits)."""
         priority = policy.priority(usage)
-        lane = self._lanes.pop(priority, None) or _Lane(priority, self.base)
+        lane = None if priority == NORMAL else (self._lanes.pop(priority, None) or _Lane(priority, self.base))
+        tid = threading.get_native_id() if lane is None else lane.tid
         start = time.process_time()
-        future = lane.submit(call)
+        with self._watch:                   # the watchdog sees it at its next tick (no wake-up: light calls are short)
+            self._running = (tid, policy, usage, start)
+            self._priority.setdefault(tid, priority)
         try:
-            while True:
-                try:
-                    result: T = future.result(timeout=DEMOTE_POLL)
-                    break
-                except FutureTimeout:
-                    lower = policy.priority(usage + time.process_time() - start)
-                    if lower > lane.priority:
-                        lane.lower(lower)
+            result: T = call() if lane is None else lane.submit(call).result()
         finally:
-            if self._lanes.setdefault(lane.priority, lane) is not lane:
-                lane.close()                # demoted to a priority that has its thread already
+            with self._watch:
+                self._running = None
+            if lane is not None:
+                lane.priority = self._priority.pop(tid, lane.priority)
+                if self._lanes.setdefault(lane.priority, lane) is not lane:
+                    lane.close()                # lowered to a priority that has its thread already
         return result, time.process_time() - start
+
+    def lowered(self) -> bool:
+        """Whether the watchdog lowered the calling thread's priority."""
+        with self._watch:
+            return self._priority.get(threading.get_native_id(), NORMAL) != NORMAL
+
+    def carry_on(self, work: Callable[[], None]) -> None:
+        """Run ``work`` on a new non-daemon thread at normal priority; returns once it has started (so that the
+        process lives on if the calling thread, the main one, ends next)."""
+        started = threading.Event()
+        with self._watch:
+            self._priority.pop(threading.get_native_id(), None)
+            self._spawn.append((work, started))
+            self._watch.notify_all()
+        started.wait()
+
+    def _watchdog(self) -> None:
+        while True:
+            with self._watch:
+                self._watch.wait(DEMOTE_POLL)
+                for work, started in self._spawn:
+                    threading.Thread(target=work, name="ippc-worker-loop", daemon=False).start()
+                    started.set()
+                self._spawn.clear()
+                running = self._running
+                if running is not None:
+                    tid, policy, usage, start = running
+                    lower = policy.priority(usage + time.process_time() - start)
+                    if lower > self._priority.get(tid, NORMAL):
+                        set_thread_priority(tid, lower, self.base)
+                        self._priority[tid] = lower

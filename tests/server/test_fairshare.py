@@ -8,8 +8,8 @@ import math
 import os
 import threading
 import time
-from collections.abc import Iterator
-from typing import Any
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
 
 import pytest
 
@@ -21,6 +21,7 @@ from tests.server.fake_agents import AGENTS, thread_sched
 from tests.server.helpers import Proc, boolean_mdp, free_port, start_daemon, write_config
 
 LN2 = math.log(2)
+T = TypeVar("T")
 
 
 def test_the_share_is_the_decayed_usage_over_the_mean_lifetime_of_a_charge() -> None:
@@ -72,48 +73,91 @@ def own_sched() -> tuple[int, int, int]:
     return (tid, *thread_sched(os.getpid(), tid))
 
 
-def test_decisions_run_on_threads_of_their_clients_priority_and_never_move_back_up() -> None:
-    threads = PriorityThreads()
-    base = threads.base
-    policy = SharePolicy(half_life=LN2, light_share=0.1, heavy_share=0.5)
-    (light_tid, light_nice, light_policy), cpu = threads.run(own_sched, policy, 0.0)
-    assert (light_nice, light_policy) == (base, os.SCHED_OTHER) and light_tid != threading.get_native_id()
-    assert cpu >= 0.0
-    (heavy_tid, heavy_nice, heavy_policy), _ = threads.run(own_sched, policy, 3.0)
-    assert heavy_tid != light_tid and (heavy_nice, heavy_policy) == (19, os.SCHED_IDLE)
-    (middle_tid, middle_nice, middle_policy), _ = threads.run(own_sched, policy, 0.3)
-    assert middle_tid not in (light_tid, heavy_tid)
-    assert (middle_nice, middle_policy) == (min(19, base + 10), os.SCHED_OTHER)
-    assert threads.run(own_sched, policy, 0.0)[0] == (light_tid, light_nice, light_policy)   # the same thread
-    assert threads.run(own_sched, policy, 9.0)[0] == (heavy_tid, heavy_nice, heavy_policy)
+def in_thread(work: Callable[[], T]) -> T:
+    """``work()`` on a new thread (whose priority it may lower), its result or exception here."""
+    out: list[Any] = []
+
+    def run() -> None:
+        try:
+            out.append((True, work()))
+        except BaseException as exc:  # noqa: BLE001 -- re-raised below
+            out.append((False, exc))
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    thread.join(120)
+    ok, value = out[0]
+    if not ok:
+        raise value
+    return value  # type: ignore[no-any-return]
 
 
-def test_a_long_decision_is_demoted_as_its_cpu_adds_to_its_clients_usage() -> None:
-    threads = PriorityThreads()
+def test_light_decisions_run_on_the_calling_thread_others_on_threads_of_their_priority() -> None:
+    def check() -> None:
+        threads = PriorityThreads()
+        base, me = threads.base, threading.get_native_id()
+        policy = SharePolicy(half_life=LN2, light_share=0.1, heavy_share=0.5)
+        (light_tid, light_nice, light_policy), cpu = threads.run(own_sched, policy, 0.0)
+        assert (light_tid, light_nice, light_policy) == (me, base, os.SCHED_OTHER) and cpu >= 0.0
+        (heavy_tid, heavy_nice, heavy_policy), _ = threads.run(own_sched, policy, 3.0)
+        assert heavy_tid != me and (heavy_nice, heavy_policy) == (19, os.SCHED_IDLE)
+        (middle_tid, middle_nice, middle_policy), _ = threads.run(own_sched, policy, 0.3)
+        assert middle_tid not in (me, heavy_tid)
+        assert (middle_nice, middle_policy) == (min(19, base + 10), os.SCHED_OTHER)
+        assert threads.run(own_sched, policy, 9.0)[0] == (heavy_tid, heavy_nice, heavy_policy)   # the same thread
+        assert threads.run(own_sched, policy, 0.0)[0] == (me, base, os.SCHED_OTHER)     # never moved back up
+        assert not threads.lowered()
+
+    in_thread(check)
+
+
+def burn_until_idle(limit: float = 30.0) -> tuple[int, int]:
+    """Burn CPU until the calling thread has the SCHED_IDLE policy (at most ``limit`` CPU s): (tid, policy)."""
+    tid, start = threading.get_native_id(), time.thread_time()
+    while time.thread_time() - start < limit and thread_sched(os.getpid(), tid)[1] != os.SCHED_IDLE:
+        pass
+    return tid, thread_sched(os.getpid(), tid)[1]
+
+
+def test_a_long_decision_is_lowered_as_its_cpu_adds_to_its_clients_usage() -> None:
     policy = SharePolicy(half_life=LN2, light_share=0.05, heavy_share=0.1)    # heavy after 0.1 CPU s
 
-    def burn_until_demoted() -> tuple[int, int]:
-        tid, start = threading.get_native_id(), time.thread_time()
-        while time.thread_time() - start < 30.0 and thread_sched(os.getpid(), tid)[1] != os.SCHED_IDLE:
-            pass
-        return tid, thread_sched(os.getpid(), tid)[1]
+    threads = PriorityThreads()
 
-    (tid, sched_policy), cpu = threads.run(burn_until_demoted, policy, 0.0)
-    assert sched_policy == os.SCHED_IDLE and cpu >= 0.1
-    assert threads.run(own_sched, policy, 1.0)[0] == (tid, 19, os.SCHED_IDLE)   # filed under its new priority
-    assert threads.run(own_sched, policy, 0.0)[0][0] != tid
+    def lowered_here() -> None:
+        (tid, sched_policy), cpu = threads.run(burn_until_idle, policy, 0.0)     # here, lowered as it burns
+        assert tid == threading.get_native_id() and sched_policy == os.SCHED_IDLE and cpu >= 0.1
+        assert threads.lowered()
+        carried: list[tuple[int, int, int]] = []
+        threads.carry_on(lambda: carried.append(own_sched()))       # as the worker's lowered command loop does
+        for thread in threading.enumerate():
+            if thread.name == "ippc-worker-loop":
+                thread.join(60)
+        assert carried[0][0] != tid and carried[0][1:] == (threads.base, os.SCHED_OTHER)
+
+    def lowered_on_a_thread() -> None:
+        (lane_tid, lane_policy), _ = threads.run(burn_until_idle, policy, 0.06)  # on a thread, lowered as it burns
+        assert lane_tid != threading.get_native_id() and lane_policy == os.SCHED_IDLE and not threads.lowered()
+        assert threads.run(own_sched, policy, 1.0)[0] == (lane_tid, 19, os.SCHED_IDLE)  # filed under its new priority
+
+    in_thread(lowered_here)
+    in_thread(lowered_on_a_thread)
 
 
 def test_a_failing_decision_raises_in_the_caller_and_its_thread_serves_on() -> None:
-    threads = PriorityThreads()
-    policy = SharePolicy()
+    def check() -> None:
+        threads = PriorityThreads()
+        policy = SharePolicy()
 
-    def fail() -> None:
-        raise ZeroDivisionError("planned badly")
+        def fail() -> None:
+            raise ZeroDivisionError("planned badly")
 
-    with pytest.raises(ZeroDivisionError, match="planned badly"):
-        threads.run(fail, policy, 0.0)
-    assert threads.run(lambda: 7, policy, 0.0)[0] == 7
+        for usage in (0.0, 100.0):
+            with pytest.raises(ZeroDivisionError, match="planned badly"):
+                threads.run(fail, policy, usage)
+            assert threads.run(lambda: 7, policy, usage)[0] == 7
+
+    in_thread(check)
 
 
 @pytest.mark.parametrize(("settings", "message"), [
@@ -166,15 +210,14 @@ def decide(endpoint: str, mdp: FactoredMDP, client: str, burn: float, build: flo
 def test_a_heavy_clients_decisions_run_at_the_lowest_priority_and_a_light_clients_at_normal(
         served: tuple[Proc, str, FactoredMDP]) -> None:
     _, endpoint, mdp = served
-    first = decide(endpoint, mdp, "heavy", burn=30.0)          # stops once demoted, after HEAVY_CPU CPU seconds
+    first = decide(endpoint, mdp, "heavy", burn=30.0)          # stops once lowered, after HEAVY_CPU CPU seconds
     assert (first["niceness_after"], first["policy_after"]) == (19, os.SCHED_IDLE)
-    worker_nice = thread_sched(first["pid"], first["pid"])[0]       # the worker's main thread
-    assert (first["niceness_before"], first["policy_before"]) == (worker_nice, os.SCHED_OTHER)
+    assert first["policy_before"] == os.SCHED_OTHER and first["niceness_before"] < 19
     later = decide(endpoint, mdp, "heavy", burn=0.0)
     assert thread_sched(later["pid"], later["tid"]) == (19, os.SCHED_IDLE)
     light = decide(endpoint, mdp, "light", burn=0.0)
-    assert thread_sched(light["pid"], light["tid"]) == (thread_sched(light["pid"], light["pid"])[0], os.SCHED_OTHER)
-    assert light["tid"] != later["tid"]
+    assert thread_sched(light["pid"], light["tid"]) == (first["niceness_before"], os.SCHED_OTHER)
+    assert light["tid"] not in (first["tid"], later["tid"])    # the lowered command loop went on on a new thread
 
 
 def test_the_cpu_of_agent_builds_is_charged_to_their_client(served: tuple[Proc, str, FactoredMDP]) -> None:
