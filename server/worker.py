@@ -12,8 +12,9 @@ Started with the multiprocessing *spawn* context (never fork: the parent has Zen
 * ``act (session, state list, steps_left, deadline, abandon_at, fair, usage)`` -> ``(action_index, diagnostics
   dict, cpu_seconds)``; a request still queued at ``abandon_at`` (the daemon already answered noop for it) is skipped,
   so a planner that overruns does not leave a growing backlog behind it. With ``fair`` (``SharePolicy.wire``), the
-  decision runs on a thread at the priority of its client's decayed CPU ``usage`` (lowered as the decision's own CPU
-  adds to it); ``cpu_seconds`` is the process's CPU time during the decision.
+  decision runs at the priority of its client's decayed CPU ``usage`` (``server.fairshare.PriorityThreads``: on the
+  command thread at normal priority, else on a thread of that priority; lowered as the decision's own CPU adds up);
+  ``cpu_seconds`` is the process's CPU time during the decision.
 * ``drop (session,)`` -> None; the session's MDP is released when no other session of this worker uses it.
 * ``held ()`` -> the hashes of the MDPs this worker holds.
 * ``stop ()`` -> the worker exits.
