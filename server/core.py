@@ -11,7 +11,8 @@ Sessions: a session is usable only with the secret ``token`` of its ``opened`` r
 quotas (``DaemonSettings``: ``client_sessions``, ``client_inflight``), is placed by ``server.quotas.place``, and its
 idle time (``session_ttl``) runs from the moment it became usable. A worker holds an MDP as long as one of its sessions
 uses it. The CPU seconds of each decision and agent build are charged to its client (``server.fairshare``), whose
-decisions and builds run at the priority of its decayed usage (``DaemonSettings.share_policy``).
+decisions and builds run at the priority of its decayed usage (``DaemonSettings.share_policy``) while several
+clients are active (``WorkerPool.contended``).
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ class PlannerCore:
         policy = settings.share_policy
         self._fair = None if policy is None else policy.wire         # sent with each decision and agent build
         self.usage = Usage(settings.fair_half_life)       # decayed CPU seconds of decisions, by client
+        self._seen: dict[str, float] = {}                  # when each recently active client was last seen
         for path in settings.mdp_files:
             instance = CompiledInstance.of_file(path)
             self._named[instance.info.name] = instance
@@ -203,6 +205,7 @@ class PlannerCore:
                 raise RequestError(f"client {client!r} already has {self._busy[client]} requests in progress on "
                                    f"planner {self.settings.planner_id} (client_inflight {limit})", reason="busy")
             self._busy[client] += 1
+            self._note_activity(client)
         try:
             yield
         finally:
@@ -210,6 +213,16 @@ class PlannerCore:
                 self._busy[client] -= 1
                 if not self._busy[client]:
                     del self._busy[client]
+                self._note_activity(client)
+
+    def _note_activity(self, client: str) -> None:
+        """Record a request of ``client`` (caller holds the lock) and set the pool's ``contended`` flag: whether
+        several clients are active (a request in progress or made within ``fair_half_life`` seconds)."""
+        now = time.monotonic()
+        self._seen[client] = now
+        window = self.settings.fair_half_life
+        self._seen = {c: t for c, t in self._seen.items() if now - t <= window or c in self._busy}
+        self.pool.contended.value = int(len(self._seen) >= 2)
 
     def _session(self, sid: str, token: str) -> PlanningSession:
         with self._lock:

@@ -9,8 +9,9 @@ on one core without pause tends to 1). ``SharePolicy.priority`` maps the share t
 ``fair_light_share``; niceness 5, 10, 15 between; at and above ``fair_heavy_share`` niceness 19, or the
 ``SCHED_IDLE`` policy (``fair_idle``: the kernel preempts an idle-policy thread whenever a normal one wakes up).
 
-Niceness matters only when threads compete for a core: a heavy client alone on the daemon's machine plans as fast
-as before. The worker runs each decision on a thread of its priority (``PriorityThreads``) and lowers the thread's
+Priorities are lowered only while several clients are active on the daemon (``WorkerPool.contended``): a heavy
+client alone plans at normal priority, so that it does not yield to other work on a shared machine either (measured
+before this rule, on a machine at load 6: 1.6x slower decisions alone). The worker runs each decision on a thread of its priority (``PriorityThreads``) and lowers the thread's
 priority during a long decision as its CPU use grows; an unprivileged process can lower a thread's priority but never
 raise it again, so threads are kept per priority and a thread is never moved back up (a worker's command loop
 that was lowered during a decision hands its work to a new thread at normal priority).
@@ -175,12 +176,15 @@ class PriorityThreads:
     """Runs one call at a time (the worker's decisions and agent builds) at its client's priority: a call at normal
     priority on the calling thread (no hand-over: light clients' decisions pay nothing), any other on a thread kept
     for that priority while the caller waits. A watchdog thread wakes every ``DEMOTE_POLL`` s and lowers the thread
-    of a running call as the call's CPU seconds add to its client's usage. A caller lowered that way must not serve
+    of a running call as the call's CPU seconds add to its client's usage. All this only while ``contended()``:
+    otherwise (one client alone on the daemon) every call runs at normal priority, so that it does not yield to
+    other work on the machine either. A caller lowered that way must not serve
     light clients afterwards: ``lowered`` tells it so, and ``carry_on`` continues its work on a fresh thread at normal
     priority (made by the watchdog, which stays at normal priority)."""
 
-    def __init__(self) -> None:
+    def __init__(self, contended: Callable[[], bool] = lambda: True) -> None:
         self.base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        self._contended = contended
         self._lanes: dict[Priority, _Lane] = {}
         self._watch = threading.Condition()
         self._running: tuple[int, SharePolicy, float, float] | None = None   # tid, policy, usage, CPU at start
@@ -191,7 +195,7 @@ class PriorityThreads:
     def run(self, call: Callable[[], T], policy: SharePolicy, usage: float) -> tuple[T, float]:
         """``call()`` at ``policy.priority(usage)``, lowered as it runs; its result and the process's CPU seconds
         meanwhile (the call's: the caller only waits)."""
-        priority = policy.priority(usage)
+        priority = policy.priority(usage) if self._contended() else NORMAL
         lane = None if priority == NORMAL else (self._lanes.pop(priority, None) or _Lane(priority, self.base))
         tid = threading.get_native_id() if lane is None else lane.tid
         start = time.process_time()
@@ -233,7 +237,7 @@ class PriorityThreads:
                     started.set()
                 self._spawn.clear()
                 running = self._running
-                if running is not None:
+                if running is not None and self._contended():
                     tid, policy, usage, start = running
                     lower = policy.priority(usage + time.process_time() - start)
                     if lower > self._priority.get(tid, NORMAL):

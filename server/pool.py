@@ -40,9 +40,10 @@ class Worker:
     """One planning process. ``loaded`` holds the hashes of the MDPs the daemon believes the process holds (a hint:
     the daemon resends an MDP the worker reports missing)."""
 
-    def __init__(self, index: int, extra_agents: dict[str, str] | None = None) -> None:
+    def __init__(self, index: int, extra_agents: dict[str, str] | None = None, contended: Any = None) -> None:
         self.index = index
         self.extra_agents = dict(extra_agents or {})
+        self.contended = contended
         self.generation = 0
         self.loaded: set[str] = set()
         self._ids = itertools.count()
@@ -53,7 +54,7 @@ class Worker:
     def _start(self) -> None:
         parent, child = _SPAWN.Pipe(duplex=True)
         self._conn = parent
-        self.process = _SPAWN.Process(target=worker_main, args=(child, self.extra_agents),
+        self.process = _SPAWN.Process(target=worker_main, args=(child, self.extra_agents, self.contended),
                                       name=f"ippc-worker-{self.index}",
                                       daemon=True)
         self.process.start()
@@ -153,10 +154,13 @@ class Worker:
 
 
 class WorkerPool:
-    """``n`` workers (the daemon places sessions on them: ``server.core``)."""
+    """``n`` workers (the daemon places sessions on them: ``server.core``). ``contended`` is a flag shared with every
+    worker process (``multiprocessing.Value``): the daemon sets it while several clients are active, and only then
+    does fair share lower a heavy client's priority (``server.fairshare.PriorityThreads``)."""
 
     def __init__(self, n: int, extra_agents: dict[str, str] | None = None) -> None:
-        self.workers = [Worker(i, extra_agents) for i in range(n)]
+        self.contended = _SPAWN.Value("b", 0, lock=False)
+        self.workers = [Worker(i, extra_agents, self.contended) for i in range(n)]
 
     def stop(self, timeout: float) -> None:
         """Ask every worker to exit, wait up to ``timeout`` seconds for all of them together, kill the rest."""

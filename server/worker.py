@@ -45,10 +45,12 @@ class _MissingMDP(KeyError):
     """``open`` without the MDP's bytes for an MDP this worker does not hold."""
 
 
-def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
+def worker_main(conn: Connection, extra_agents: dict[str, str], contended: Any = None) -> None:
     """Serve commands from ``conn`` until ``stop`` or until the parent goes away.
 
-    ``extra_agents`` (name -> ``"module:Class"``) are added to the agent registry first.
+    ``extra_agents`` (name -> ``"module:Class"``) are added to the agent registry first. ``contended`` is the pool's
+    shared flag (``WorkerPool.contended``; ``None``: always contended): fair share lowers priorities only while it is
+    set.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the daemon decides when workers stop
     exit_with_parent()
@@ -58,7 +60,7 @@ def worker_main(conn: Connection, extra_agents: dict[str, str]) -> None:
     REGISTRY.update(extra_agents)
     mdps: dict[str, FactoredMDP] = {}
     agents: dict[str, tuple[Any, str]] = {}        # session -> (agent, hash of its MDP)
-    threads = PriorityThreads()
+    threads = PriorityThreads((lambda: True) if contended is None else (lambda: bool(contended.value)))
     policies = functools.lru_cache(maxsize=4)(SharePolicy)
 
     def release_unused(mdp_hash: str) -> None:

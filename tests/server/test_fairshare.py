@@ -9,6 +9,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any, TypeVar
 
 import pytest
@@ -144,6 +145,18 @@ def test_a_long_decision_is_lowered_as_its_cpu_adds_to_its_clients_usage() -> No
     in_thread(lowered_on_a_thread)
 
 
+def test_without_contention_every_call_runs_here_at_normal_priority() -> None:
+    policy = SharePolicy(half_life=LN2, light_share=0.05, heavy_share=0.1)
+
+    def check() -> None:
+        threads = PriorityThreads(lambda: False)
+        (tid, sched_policy), cpu = threads.run(lambda: burn_until_idle(limit=0.5), policy, 9.0)   # heavy, alone
+        assert tid == threading.get_native_id() and sched_policy == os.SCHED_OTHER and cpu >= 0.5
+        assert not threads.lowered()
+
+    in_thread(check)
+
+
 def test_a_failing_decision_raises_in_the_caller_and_its_thread_serves_on() -> None:
     def check() -> None:
         threads = PriorityThreads()
@@ -183,10 +196,8 @@ HALF_LIFE = 3600.0       # no decay to speak of during the test
 HEAVY_CPU = 0.25         # CPU seconds of decisions that make a client heavy
 
 
-@pytest.fixture(scope="module")
-def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Proc, str, FactoredMDP]]:
+def fair_daemon(tmp: Path) -> tuple[Proc, str, FactoredMDP]:
     """A daemon with two workers on which 0.05 CPU s of decisions make a client less than normal, 0.25 s heavy."""
-    tmp = tmp_path_factory.mktemp("fairshare")
     mdp = boolean_mdp(seed=3, n=4, n_actions=3, horizon=10)
     mdp.save(tmp / "mdp.npz")
     share = LN2 / HALF_LIFE                                   # of one CPU second
@@ -194,8 +205,17 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Proc, str
         "agents": AGENTS, "fair_half_life": HALF_LIFE, "fair_light_share": 0.05 * share,
         "fair_heavy_share": HEAVY_CPU * share}}})
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with start_daemon(tmp, "--config", str(config), "--agent", "burn", "--workers", "2", "--listen", endpoint,
-                      "--planner-id", "fair", "--mdp", str(tmp / "mdp.npz")) as daemon:
+    daemon = start_daemon(tmp, "--config", str(config), "--agent", "burn", "--workers", "2", "--listen", endpoint,
+                          "--planner-id", "fair", "--mdp", str(tmp / "mdp.npz"))
+    return daemon, endpoint, mdp
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Proc, str, FactoredMDP]]:
+    """``fair_daemon`` on which a light client is active (for the half-life of an hour): fair share is on."""
+    daemon, endpoint, mdp = fair_daemon(tmp_path_factory.mktemp("fairshare"))
+    with daemon:
+        decide(endpoint, mdp, "bystander", burn=0.0)
         yield daemon, endpoint, mdp
 
 
@@ -225,3 +245,14 @@ def test_the_cpu_of_agent_builds_is_charged_to_their_client(served: tuple[Proc, 
     assert decide(endpoint, mdp, "light-builder", burn=0.0)["policy_before"] == os.SCHED_OTHER
     first = decide(endpoint, mdp, "builder", burn=0.0, build=2 * HEAVY_CPU)     # its first decision, after the build
     assert (first["niceness_before"], first["policy_before"]) == (19, os.SCHED_IDLE)
+
+
+def test_a_client_alone_on_the_daemon_plans_at_normal_priority_until_another_comes(tmp_path: Path) -> None:
+    daemon, endpoint, mdp = fair_daemon(tmp_path)
+    with daemon:
+        alone = decide(endpoint, mdp, "alone", burn=2 * HEAVY_CPU, build=2 * HEAVY_CPU)   # heavy, but alone
+        assert alone["policy_before"] == alone["policy_after"] == os.SCHED_OTHER
+        assert alone["niceness_after"] == alone["niceness_before"] < 19
+        decide(endpoint, mdp, "newcomer", burn=0.0)
+        later = decide(endpoint, mdp, "alone", burn=0.0)
+        assert thread_sched(later["pid"], later["tid"]) == (19, os.SCHED_IDLE)
