@@ -11,10 +11,11 @@ on one core without pause tends to 1). ``SharePolicy.priority`` maps the share t
 
 Priorities are lowered only while several clients are active on the daemon (``WorkerPool.contended``): a heavy
 client alone plans at normal priority, so that it does not yield to other work on a shared machine either (measured
-before this rule, on a machine at load 6: 1.6x slower decisions alone). The worker runs each decision on a thread of its priority (``PriorityThreads``) and lowers the thread's
-priority during a long decision as its CPU use grows; an unprivileged process can lower a thread's priority but never
-raise it again, so threads are kept per priority and a thread is never moved back up (a worker's command loop
-that was lowered during a decision hands its work to a new thread at normal priority).
+before this rule, on a machine at load 6: 1.6x slower decisions alone). The worker runs each decision at its
+priority (``PriorityThreads``) and lowers it during a long decision as its CPU use grows; an unprivileged process
+can lower a thread's priority but never raise it again, so threads are kept per priority and a thread is never moved
+back up (a worker's command loop that was lowered during a decision hands its work to a new thread at normal
+priority).
 """
 
 from __future__ import annotations
