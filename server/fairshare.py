@@ -20,6 +20,7 @@ priority).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
@@ -179,9 +180,9 @@ class PriorityThreads:
     for that priority while the caller waits. A watchdog thread wakes every ``DEMOTE_POLL`` s and lowers the thread
     of a running call as the call's CPU seconds add to its client's usage. All this only while ``contended()``:
     otherwise (one client alone on the daemon) every call runs at normal priority, so that it does not yield to
-    other work on the machine either. A caller lowered that way must not serve
-    light clients afterwards: ``lowered`` tells it so, and ``carry_on`` continues its work on a fresh thread at normal
-    priority (made by the watchdog, which stays at normal priority)."""
+    other work on the machine either. A caller lowered that way must not serve light clients afterwards: ``lowered``
+    tells it so, and ``carry_on`` continues its work on a fresh thread at normal priority (made by the watchdog,
+    which stays at normal priority)."""
 
     def __init__(self, contended: Callable[[], bool] = lambda: True) -> None:
         self.base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
@@ -242,5 +243,6 @@ class PriorityThreads:
                     tid, policy, usage, start = running
                     lower = policy.priority(usage + time.process_time() - start)
                     if lower > self._priority.get(tid, NORMAL):
-                        set_thread_priority(tid, lower, self.base)
-                        self._priority[tid] = lower
+                        with contextlib.suppress(OSError):      # tried again at the next tick
+                            set_thread_priority(tid, lower, self.base)
+                            self._priority[tid] = lower
