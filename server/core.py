@@ -10,7 +10,9 @@ is not the planner's own is a deadline overrun: noop is played (a late decision 
 Sessions: a session is usable only with the secret ``token`` of its ``opened`` reply. It counts against its client's
 quotas (``DaemonSettings``: ``client_sessions``, ``client_inflight``), is placed by ``server.quotas.place``, and its
 idle time (``session_ttl``) runs from the moment it became usable. A worker holds an MDP as long as one of its sessions
-uses it.
+uses it. The CPU seconds of each decision and agent build are charged to its client (``server.fairshare``), whose
+decisions and builds run at the priority of its decayed usage (``DaemonSettings.share_policy``) while several
+clients are active (``WorkerPool.contended``).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from server import protocol as P
 from server.compiler import CompiledInstance, CompileService
 from server.config import DaemonSettings
 from server.errors import RequestError
+from server.fairshare import Usage
 from server.pool import CommandFailed, Worker, WorkerDied, WorkerPool
 from server.quotas import place, resolved_options
 
@@ -99,6 +102,10 @@ class PlannerCore:
         self._inflight = 0
         self._idle = threading.Condition(self._lock)
         self._named: dict[str, CompiledInstance] = {}
+        policy = settings.share_policy
+        self._fair = None if policy is None else policy.wire         # sent with each decision and agent build
+        self.usage = Usage(settings.fair_half_life)       # decayed CPU seconds of decisions, by client
+        self._seen: dict[str, float] = {}                  # when each recently active client was last seen
         for path in settings.mdp_files:
             instance = CompiledInstance.of_file(path)
             self._named[instance.info.name] = instance
@@ -198,6 +205,7 @@ class PlannerCore:
                 raise RequestError(f"client {client!r} already has {self._busy[client]} requests in progress on "
                                    f"planner {self.settings.planner_id} (client_inflight {limit})", reason="busy")
             self._busy[client] += 1
+            self._note_activity(client)
         try:
             yield
         finally:
@@ -205,6 +213,16 @@ class PlannerCore:
                 self._busy[client] -= 1
                 if not self._busy[client]:
                     del self._busy[client]
+                self._note_activity(client)
+
+    def _note_activity(self, client: str) -> None:
+        """Record a request of ``client`` (caller holds the lock) and set the pool's ``contended`` flag: whether
+        several clients are active (a request in progress or made within ``fair_half_life`` seconds)."""
+        now = time.monotonic()
+        self._seen[client] = now
+        window = self.settings.fair_half_life
+        self._seen = {c: t for c, t in self._seen.items() if now - t <= window or c in self._busy}
+        self.pool.contended.value = int(len(self._seen) >= 2)
 
     def _session(self, sid: str, token: str) -> PlanningSession:
         with self._lock:
@@ -295,19 +313,22 @@ class PlannerCore:
         worker, instance = session.worker, session.instance
         worker.ensure_alive()
         session.worker_generation = worker.generation
+        fair = (self._fair, self.usage.of(session.client))
         try:
             try:
                 npz = None if instance.key in worker.loaded else instance.npz
-                resolved = self._call(worker, "open", session.sid, instance.key, npz, session.agent, session.options)
+                resolved, cpu = self._call(worker, "open", session.sid, instance.key, npz, session.agent,
+                                           session.options, *fair)
             except RequestError as exc:
                 if not str(exc).startswith("_MissingMDP"):
                     raise
-                resolved = self._call(worker, "open", session.sid, instance.key, instance.npz, session.agent,
-                                      session.options)
+                resolved, cpu = self._call(worker, "open", session.sid, instance.key, instance.npz, session.agent,
+                                           session.options, *fair)
         except RequestError as exc:
             unknown_agent = str(exc).startswith("AgentError: unknown agent")
             raise RequestError(str(exc), "agent" if unknown_agent else "options", exc.reason) from None
         worker.loaded.add(instance.key)
+        self.usage.charge(session.client, cpu)
         return resolved
 
     def _ensure_agent(self, session: PlanningSession) -> None:
@@ -362,8 +383,9 @@ class PlannerCore:
         try:
             self._ensure_agent(session)
             future = session.worker.submit("act", session.sid, state.tolist(), request.steps_left, start + budget,
-                                           start + wait)
-            action, diagnostics = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
+                                           start + wait, self._fair, self.usage.of(session.client))
+            future.add_done_callback(lambda done: self._charge(session.client, done))
+            action, diagnostics, _ = future.result(timeout=max(0.0, wait - (time.monotonic() - start)))
         except FutureTimeout:
             action = info.default_action(state)  # noop, or the first legal action where noop is illegal
             fallback = (f"overrun: no decision within {wait:.3f} s (budget {budget:.3f} s); played "
@@ -384,6 +406,12 @@ class PlannerCore:
                  fallback=fallback)
         return P.ActionReply(session.sid, request.step, P.action_mapping(info.action_fluents, info.actions[action]),
                              int(action), seconds, P.json_safe(diagnostics))
+
+    def _charge(self, client: str, done: Any) -> None:
+        """Charge the CPU seconds of a finished decision (``done``, its future) to ``client``, also when the daemon
+        stopped waiting for it (an overrun)."""
+        if not done.cancelled() and done.exception() is None:
+            self.usage.charge(client, done.result()[2])
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def _drop(self, session: PlanningSession, why: str) -> None:
