@@ -129,6 +129,7 @@ class VBPAgent(Agent):
     """Value belief propagation (the paper's main planner); ``mode=maxent`` for MaxEnt VBP."""
 
     name = "vbp"
+    supports_intermediates = True   # schedule=flood only, leaf=none (see ``__init__``)
     # sweep schedule: solve slices with the fused arrays of ``planner.agents.vbp_sweep`` where they apply (the same
     # updates up to float rounding, 5-10x fewer numpy calls); False: ``VBPKernel.solve_slice`` (tests compare the two)
     fused_slices = True
@@ -184,6 +185,10 @@ class VBPAgent(Agent):
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
         cfg = self.config
+        if mdp.intermediates and (cfg["schedule"] != "flood" or cfg["leaf"] != "none"):
+            raise AgentError(f"agent vbp: {mdp.name} has {mdp.n_intermediates} intermediate variables, which only "
+                             f"schedule=flood with leaf=none supports (got schedule={cfg['schedule']}, "
+                             f"leaf={cfg['leaf']})")
         self.maxent = cfg["mode"] == "maxent"
         self.graph = VBPGraph(mdp, use_invariants=cfg["invariants"])
         scale = self.graph.reward_scale if cfg["normalize"] else 1.0

@@ -16,6 +16,13 @@ One time slice ``t`` of a lookahead of ``K`` decisions holds the state variables
 ``planner.agents.leaf``): factors of span ``last``, their own regions (never absorbed), numbered after the graph's
 own factors, which the new graph shares.
 
+Intermediate variables (``FactoredMDP.intermediates``) are variables ``n .. n + m - 1`` of every slice, beside the
+state variables: intermediate ``j`` of slice t has a ``transition`` factor ``P(y_{t,j} | pa, class(a_t))`` of slice t
+whose child lies in the *same* slice (``lag`` 0; a next-state transition has lag 1), with the intermediates of slice
+t among its parents; the transitions and reward terms of slice t read them like state variables. Such a factor lives on
+slices ``0 .. K-2`` (span ``transition``), and on the last slice too (span ``all``) when a reward term reads it,
+directly or through other intermediates. Without intermediates the graph is exactly the one of earlier versions.
+
 A factor with a single action class does not connect to the action (``coupled`` is false). A reward term with neither
 parents nor classes is a constant (it only enters ``reward_shift``). Rewards are stored shifted by each term's maximum,
 ``R_r - max R_r`` (so every log potential is <= 0); ``reward_shift`` is the sum of the maxima.
@@ -52,6 +59,8 @@ class FactorGroup:
     ``action_onehot`` (G, N_a, C): flat action -> class of each factor. ``configs`` (G, P): the parent configurations
     each factor keeps (indices into the C-order grid; every configuration, or those the MDP's invariants allow).
     ``slot_onehot`` (G, P, d * cmax): 1 where parent slot k takes value v in kept configuration p (column k*cmax + v).
+    ``lag``: transitions: the child is variable ``members[g]`` of slice t + lag (1: a next-state variable; 0: an
+    intermediate of the same slice).
     """
 
     kind: Kind
@@ -67,6 +76,7 @@ class FactorGroup:
     action_onehot: np.ndarray
     configs: np.ndarray
     slot_onehot: np.ndarray
+    lag: int = 1
 
     @property
     def size(self) -> int:
@@ -151,6 +161,7 @@ class _Factor:
     action_class: np.ndarray
     table: np.ndarray       # (P, C, card) or (P, C)
     reward: np.ndarray      # (P, C)
+    lag: int = 1            # transitions: the child's slice minus the factor's
 
 
 def _config_digits(cards: tuple[int, ...]) -> np.ndarray:
@@ -214,10 +225,22 @@ def _host(term: RewardTerm, transitions: tuple[Transition, ...], cards: list[int
     return best
 
 
+def _intermediates_read(mdp: FactoredMDP, parents: tuple[int, ...]) -> set[int]:
+    """The intermediates (variable indices ``>= n``) that ``parents`` read, directly or through other intermediates."""
+    n, found, stack = mdp.n_states, set(), [p for p in parents if p >= mdp.n_states]
+    while stack:
+        v = stack.pop()
+        if v not in found:
+            found.add(v)
+            stack.extend(p for p in mdp.intermediates[v - n].parents if p >= n)
+    return found
+
+
 class VBPGraph:
     """Shape groups, edges and incidence of one MDP (built once per MDP, shared by every decision).
 
-    Attributes: ``n`` variables, ``cmax`` largest cardinality, ``n_actions``; ``groups``; ``edge_var`` (E,) parent
+    Attributes: ``n`` variables per slice (the state variables, then the intermediates), ``n_states`` state variables
+    (the observed ones of slice 0), ``cmax`` largest cardinality, ``n_actions``; ``groups``; ``edge_var`` (E,) parent
     variable of every edge; ``incidence`` sparse (n, E) summing edge messages into variables; ``valid`` (n, cmax) bool,
     the values each variable can take; ``reward_shift`` the sum over reward terms of each term's maximum;
     ``reward_scale`` the largest peak-to-peak range of a reward term (1 when every term is constant);
@@ -227,9 +250,10 @@ class VBPGraph:
     def __init__(self, mdp: FactoredMDP, use_invariants: bool = True) -> None:
         """``use_invariants``: drop the parent configurations that the MDP's invariants exclude (no reachable state
         has them), i.e. constrain every factor's parent pseudo-marginal to the invariants' support."""
-        self.n = mdp.n_states
+        self.n = mdp.n_states + mdp.n_intermediates
+        self.n_states = mdp.n_states
         self.n_actions = mdp.n_actions
-        self.cardinality = np.asarray(mdp.cardinality, dtype=np.int64)
+        self.cardinality = np.asarray(mdp.extended_cardinality, dtype=np.int64)
         self.cmax = int(self.cardinality.max(initial=2))
         self.valid = np.arange(self.cmax)[None, :] < self.cardinality[:, None]
         cards = [int(c) for c in self.cardinality]
@@ -253,6 +277,13 @@ class VBPGraph:
             factors.append(_Factor("action_reward", "all" if host is None else "last", r, term.parents,
                                    term.action_class, _shifted(term), empty))
         factors += [_absorb(i, tr, absorbed.get(i, []), cards) for i, tr in enumerate(mdp.transitions)]
+        read_last = _intermediates_read(mdp, tuple(p for term in mdp.rewards for p in term.parents))
+        for j, tr in enumerate(mdp.intermediates):
+            v = self.n_states + j
+            P = int(np.prod([cards[p] for p in tr.parents], dtype=np.int64))
+            factors.append(_Factor("transition", "all" if v in read_last else "transition", v, tr.parents,
+                                   tr.action_class, tr.table.reshape(P, tr.n_classes, cards[v]),
+                                   np.zeros((P, tr.n_classes)), lag=0))
 
         self.invariants = mdp.invariants if use_invariants else ()
         self.final_shift = 0.0
@@ -279,12 +310,12 @@ class VBPGraph:
             pcards = tuple(cards[p] for p in f.parents)
             kept = _allowed_configs(f.parents, pcards, self.invariants)
             key = (f.kind, f.span, pcards, f.table.shape[1], cards[f.member] if f.kind == "transition" else 0,
-                   len(kept))
+                   len(kept), f.lag)
             buckets.setdefault(key, []).append((f, kept))
         order = {"transition": 0, "action_reward": 1, "state_reward": 2}
         groups: list[FactorGroup] = []
         for key in sorted(buckets, key=lambda k: (order[k[0]], k[1:])):
-            kind, span, parent_cards, n_classes, card, n_kept = key
+            kind, span, parent_cards, n_classes, card, n_kept, lag = key
             members = [f for f, _ in buckets[key]]
             configs = np.stack([kept for _, kept in buckets[key]])                      # (G, P)
             size, d = len(members), len(parent_cards)
@@ -301,7 +332,7 @@ class VBPGraph:
             reward = np.stack([f.reward[kept] if kind == "transition" else f.reward for f, kept in buckets[key]])
             groups.append(FactorGroup(
                 kind, span, np.array([f.member for f in members], dtype=np.int64), parents, parent_cards, card,
-                n_classes, start, table, reward, onehot, configs, slot_onehot))
+                n_classes, start, table, reward, onehot, configs, slot_onehot, lag))
             start += parents.size
         return groups
 

@@ -41,7 +41,8 @@ that every signature's sum is at least exp(-CHECK_RANGE) and otherwise recompute
 maximum per signature.
 
 Arrays: ``nu`` (E, K, cmax) factor-to-parent messages; ``mu[g]`` (G, T, C) factor-to-action messages of coupled
-groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (slice 0 is the observed state). The
+groups; ``F`` (n, K, cmax) forward messages into the variables of each slice (slice 0 is the observed state; n counts
+the intermediates, whose factors send theirs within the slice: ``FactorGroup.lag``). The
 per-group temporaries of size (G, T, P) live in work arrays that the kernel keeps across updates and decisions
 (``VBPKernel._work``): allocating them afresh costs page faults on every update.
 """
@@ -314,9 +315,11 @@ class VBPKernel:
         return msg
 
     def clamp(self, msg: Messages, state: np.ndarray) -> None:
-        """Set the slice-0 forward messages to the observed ``state`` (n,)."""
-        msg.F[:, 0, :] = FLOOR
-        msg.F[np.arange(self.graph.n), 0, state] = 0.0
+        """Set the slice-0 forward messages of the state variables to the observed ``state`` (n_states,) (those of
+        the intermediates come from their factors)."""
+        n = self.graph.n_states
+        msg.F[:n, 0, :] = FLOOR
+        msg.F[np.arange(n), 0, state] = 0.0
 
     def shifted(self, previous: Messages, state: np.ndarray, lookahead: int) -> Messages:
         """Warm start: the previous decision's messages moved one slice earlier (slice t <- t + 1), re-clamped."""
@@ -325,6 +328,7 @@ class VBPKernel:
         if keep <= 0:
             return fresh
         fresh.F[:, 1:keep] = previous.F[:, 2:keep + 1]
+        fresh.F[self.graph.n_states:, 0] = previous.F[self.graph.n_states:, 1]       # intermediates of slice 0
         if fresh.B is not None and previous.B is not None:
             fresh.B[:, :keep] = previous.B[:, 1:keep + 1]
         fresh.nu[:, :keep] = previous.nu[:, 1:keep + 1]
@@ -390,7 +394,7 @@ class VBPKernel:
         if grp.kind == "transition":
             assert lay.rows_in is not None  # transition groups have their rows
             source = tot if msg.B is None else msg.B
-            B = source[grp.members, t0 + 1:t0 + T + 1, :grp.card]                               # (G, T, card)
+            B = source[grp.members, t0 + grp.lag:t0 + T + grp.lag, :grp.card]                   # (G, T, card)
             if self.maxent:
                 logQ_trans = np.matmul(B, lay.rows_in)
             else:
@@ -582,7 +586,7 @@ class VBPKernel:
             if prop.nu is not None:
                 nu_new[grp.edges, span.t0:span.t0 + span.T] = prop.nu
             if prop.F is not None:
-                F_new[grp.members, span.t0 + 1:span.t0 + span.T + 1, :grp.card] = prop.F
+                F_new[grp.members, span.t0 + grp.lag:span.t0 + span.T + grp.lag, :grp.card] = prop.F
             if prop.mu is not None:
                 mu_new[prop.group] = prop.mu
         keep = damping
@@ -608,6 +612,8 @@ class VBPKernel:
 
         Returns the proposed forward messages into x_{t+1} (n, cmax) (None unless ``child`` and t < K - 1), the
         number of updates and the last summed change."""
+        if self.graph.n != self.graph.n_states:
+            raise ValueError("the slice solve (sweep schedule) does not support intermediate variables")
         valid = self.graph.valid
         F_next = msg.F[:, t + 1].copy() if child and t + 1 < msg.lookahead else None
         change = np.inf

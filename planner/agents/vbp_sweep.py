@@ -82,8 +82,9 @@ class SliceSolver:
 
     @staticmethod
     def supports(kernel: VBPKernel) -> bool:
-        """Whether the fused solve applies: VBP mode, every variable with ``cmax`` values, no checked group."""
-        return (not kernel.maxent and bool(kernel.graph.valid.all())
+        """Whether the fused solve applies: VBP mode, every variable with ``cmax`` values, no checked group, no
+        intermediate variables."""
+        return (not kernel.maxent and bool(kernel.graph.valid.all()) and kernel.graph.n == kernel.graph.n_states
                 and not any(lay.checked for lay in kernel._layouts))
 
     def _layout(self, active: tuple[int, ...]) -> _SliceLayout:

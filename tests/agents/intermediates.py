@@ -4,6 +4,9 @@ intermediates folded into the tables that read them (the undecomposed MDP).
 ``or_tree_mdp``: boolean state variables x_0..x_{k-1} and z; flat actions noop and set(i) (max one at a time);
 x_i' persists noisily or is set; intermediates y_b = OR of a block of two inputs, then an OR tree up to the root;
 z' reads (z, root) and a reward term reads the root, another the action.
+
+``tree_mdp``: one state variable and one intermediate of it, read by the dynamics and the reward: the factor graph of
+every slice is a chain, so message passing and the local-polytope LP are exact on it.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import itertools
 import numpy as np
 
 from planner.mdp import FactoredMDP, RewardTerm, Transition
+from planner.paper.tables import compress_actions, single_fluent_actions
 
 
 def _or_table(arity: int, n_actions: int) -> Transition:
@@ -73,6 +77,29 @@ def or_tree_mdp(rng: np.random.Generator, k: int = 5, block: int = 2, horizon: i
         intermediate_kinds=tuple(kinds)).validate()
 
 
+def tree_mdp(rng: np.random.Generator, coupled: bool, n_values: int = 4, n_actions: int = 3,
+             card_y: int = 3) -> FactoredMDP:
+    """One state variable x and one deterministic intermediate y = f(x) (``coupled`` False; then x' reads (y, a) and
+    a reward R(y, a)) or y = f(x, a) (``coupled``; x' reads y alone, a state reward R(y)): a chain per slice."""
+    fluents, actions = single_fluent_actions(n_actions)
+    y_of = rng.integers(card_y, size=(n_values, n_actions if coupled else 1))
+    y_of[:card_y, 0] = np.arange(card_y)                                     # every value of y is reached
+    y_cls, y_table = compress_actions(np.eye(card_y)[y_of], 1) if coupled else (
+        np.zeros(n_actions, dtype=np.int32), np.eye(card_y)[y_of])
+    x_shape = (card_y,) + ((1,) if coupled else (n_actions,))
+    x_cls, x_table = compress_actions(rng.dirichlet(np.full(n_values, 0.7), size=x_shape), 1)
+    if coupled:
+        x_cls = np.zeros(n_actions, dtype=np.int32)
+    reward = rng.normal(size=(card_y, 1 if coupled else n_actions))
+    r_cls, r_table = (np.zeros(n_actions, dtype=np.int32), reward) if coupled else compress_actions(reward, 1)
+    return FactoredMDP(
+        name="tree", domain="synthetic", state_names=("x0",), cardinality=np.array([n_values]),
+        action_fluents=fluents, actions=actions, transitions=(Transition((1,), x_cls, x_table),),
+        rewards=(RewardTerm((1,), r_cls, r_table),), init_state=np.array([1]), horizon=6,
+        intermediates=(Transition((0,), y_cls, y_table),), intermediate_names=("y",),
+        intermediate_kinds=("decomposition",)).validate()
+
+
 def compose(mdp: FactoredMDP) -> FactoredMDP:
     """``mdp`` without intermediates: every transition and reward term that reads one gets the table over the state
     variables its intermediates read (enumerated: small MDPs only); each flat action its own class there."""
@@ -83,8 +110,9 @@ def compose(mdp: FactoredMDP) -> FactoredMDP:
         if all(p < n for p in parents):
             return parents, action_class, table
         base = mdp.state_ancestors(parents)
-        out = np.zeros((2,) * len(base) + (mdp.n_actions,) + table.shape[len(parents) + 1:])
-        for values in itertools.product((0, 1), repeat=len(base)):
+        cards = tuple(int(mdp.cardinality[p]) for p in base)
+        out = np.zeros(cards + (mdp.n_actions,) + table.shape[len(parents) + 1:])
+        for values in itertools.product(*(range(c) for c in cards)):
             state = np.zeros(n, dtype=np.int64)
             state[list(base)] = values
             for a in range(mdp.n_actions):
