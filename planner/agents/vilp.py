@@ -35,6 +35,11 @@ Leaf (option ``leaf``, ``planner.agents.leaf``): the leaf's final reward terms f
 reward factors of the LP's last slice (at lookahead 1, the immediate rewards); the leaf changes with the steps left,
 so with a leaf the model is rebuilt when they change.
 
+Intermediate variables (deterministic ones; ``FactoredMDP.intermediates``): every slice of the LP has singleton
+marginals for them and their tables as factors of the slice (``planner.agents.vilp_model``, rows (i)); the first
+action's slice-0 quantities (R(s, a0), ``mu_1``) are exact, computed on the extended state of (s, a0). The LP still
+bounds the optimum from above. A stochastic intermediate, and a leaf, are refused by name.
+
 Deadline: first actions are solved in index order (noop first; when pruning, the previous action first and then best
 bound first); every solve gets the time left as GLOP's time limit, the first one included, and no new solve starts
 once the deadline has passed. A decision whose deadline passes before any solve finished plays the best immediate
@@ -50,7 +55,7 @@ import numpy as np
 from ortools.linear_solver import pywraplp
 from ortools.linear_solver.python import model_builder_helper as mbh
 
-from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, Diagnostics, Option
+from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError, Diagnostics, Option
 from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.vilp_cache import SHARED
 from planner.agents.vilp_factors import SPLIT_TREES, Layout, build_layout
@@ -200,11 +205,18 @@ class VILPAgent(Agent):
     """Argmax over first actions of the VI LP upper bound on the K-step expected reward."""
 
     name = "vilp"
+    supports_intermediates = True   # deterministic ones, leaf=none (see ``__init__``)
     options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
                SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION, SHARE_MODELS_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
+        stochastic = [name for name, kind in zip(mdp.intermediate_names, mdp.intermediate_kinds, strict=True)
+                      if kind != "decomposition"]
+        if stochastic or (mdp.intermediates and self.config["leaf"] != "none"):
+            raise AgentError(f"agent vilp supports only deterministic intermediates with leaf=none; {mdp.name} has "
+                             + (f"the stochastic intermediate {stochastic[0]}" if stochastic else
+                                f"{mdp.n_intermediates} intermediates and leaf={self.config['leaf']}"))
         self._models: dict[tuple[int, bool, int], GlopModel] = {}
         self._layouts: dict[tuple[bool, int], Layout] = {}
         self.leaf = leaf_for(self.config["leaf"], mdp)
@@ -220,6 +232,11 @@ class VILPAgent(Agent):
     def next_marginals(self, state: np.ndarray) -> np.ndarray:
         """``P(x'_v = x | state, a)`` for every flat action: (N_a, sum of cardinalities), variables in order."""
         blocks = []
+        if self.mdp.intermediates:
+            ext = self._extended(state)
+            for tr in self.mdp.transitions:
+                blocks.append(tr.table[tuple(ext[:, p] for p in tr.parents) + (tr.action_class,)])
+            return np.concatenate(blocks, axis=1)
         for tr in self.mdp.transitions:
             rows = tr.table[tuple(int(state[p]) for p in tr.parents)]
             blocks.append(rows[tr.action_class])
@@ -228,9 +245,19 @@ class VILPAgent(Agent):
     def immediate_rewards(self, state: np.ndarray, terms: tuple[RewardTerm, ...] | None = None) -> np.ndarray:
         """``R(state, a)`` for every flat action (or the sum of ``terms`` instead of the reward): (N_a,)."""
         total = np.zeros(self.mdp.n_actions)
+        if self.mdp.intermediates:
+            ext = self._extended(state)
+            for term in self.mdp.rewards if terms is None else terms:
+                total += term.table[tuple(ext[:, p] for p in term.parents) + (term.action_class,)]
+            return total
         for term in self.mdp.rewards if terms is None else terms:
             total += term.table[tuple(int(state[p]) for p in term.parents)][term.action_class]
         return total
+
+    def _extended(self, state: np.ndarray) -> np.ndarray:
+        """The extended state (N_a, n + m) of ``state`` (n,) under every flat action."""
+        n_a = self.mdp.n_actions
+        return self.mdp.extend_states(np.repeat(np.asarray(state)[None], n_a, axis=0), np.arange(n_a))
 
     def satisfies_invariants(self, state: np.ndarray) -> bool:
         """Whether ``state`` (n,) respects every exactly-one / at-most-one group of the MDP."""

@@ -7,6 +7,11 @@ terms without such a host (every term at the last slice) are merged into reward-
 existing one whose scope contains its parents. Terms without state parents stay on their own (a factor over the action
 classes alone is already exact). Without ``host_rewards`` every reward term is its own factor, as in the Lemma.
 
+Intermediate variables (``FactoredMDP.intermediates``, variables ``n + j`` of the same slice) have a factor of their
+own in every interior slice, like a transition whose child lies in its own slice, and in the last slice when a reward
+term reads them (directly or through other intermediates); reward terms may be hosted in them. Without intermediates
+every factor is the one of earlier versions.
+
 Invariants remove the parent assignments that violate them (two true members of a group, or no true member when the
 whole exactly-one group lies in the scope).
 
@@ -59,9 +64,10 @@ class Factor:
     """One pseudomarginal block of a slice: cells, each a context (fixed parent values, the other parents free) under
     one action class, with one LP column ``m_g`` (its mass) each.
 
-    ``scope`` (d,) state variables; ``context`` (G, d) the fixed parent values of each cell, -1 where the parent is
-    free; ``cell_class`` (G,) the class of each cell; ``action_class`` (N_a,) -> class in 0..n_classes-1; ``reward``
-    (G,) objective coefficients (sum of the hosted terms); ``variable``: the state variable whose transition the factor
+    ``scope`` (d,) variables (state variables and intermediates); ``context`` (G, d) the fixed parent values of each
+    cell, -1 where the parent is free; ``cell_class`` (G,) the class of each cell; ``action_class`` (N_a,) -> class in
+    0..n_classes-1; ``reward`` (G,) objective coefficients (sum of the hosted terms); ``variable``: the state variable
+    whose transition the factor carries, or the intermediate (``>= n``, of the factor's own slice) whose table it
     carries (None for reward-only factors), with ``probs`` (G, card) = T(x' | cell).
     """
 
@@ -107,7 +113,7 @@ class Layout:
 
 def _assignments(mdp: FactoredMDP, scope: tuple[int, ...], invariants: bool) -> np.ndarray:
     """Joint values (n_pa, d) of ``scope`` in C order, without those that violate an invariant when asked."""
-    cards = [int(mdp.cardinality[v]) for v in scope]
+    cards = [int(mdp.extended_cardinality[v]) for v in scope]
     grid = np.indices(cards, dtype=np.int64).reshape(len(scope), -1).T if scope else np.zeros((1, 0), np.int64)
     if not invariants:
         return grid
@@ -301,12 +307,29 @@ class _Draft:
         self.terms.append(index)
 
 
+def intermediates_read(mdp: FactoredMDP, parents: tuple[int, ...]) -> set[int]:
+    """The intermediates (variable indices ``>= n``) that ``parents`` read, directly or through other intermediates."""
+    n, found, stack = mdp.n_states, set(), [p for p in parents if p >= mdp.n_states]
+    while stack:
+        v = stack.pop()
+        if v not in found:
+            found.add(v)
+            stack.extend(p for p in mdp.intermediates[v - n].parents if p >= n)
+    return found
+
+
 def _drafts(mdp: FactoredMDP, interior: bool, host_rewards: bool, invariants: bool) -> list[_Draft]:
     drafts: list[_Draft] = []
     if interior:
         for v, tr in enumerate(mdp.transitions):
             classes, reps = _refine(tr.action_class, tr.action_class)
             drafts.append(_Draft(tr.parents, classes, reps, [], v))
+    needed = (set(range(mdp.n_states, mdp.n_states + mdp.n_intermediates)) if interior else
+              intermediates_read(mdp, tuple(p for term in mdp.rewards for p in term.parents)))
+    for v in sorted(needed):
+        tr = mdp.intermediates[v - mdp.n_states]
+        classes, reps = _refine(tr.action_class, tr.action_class)
+        drafts.append(_Draft(tr.parents, classes, reps, [], v))
     n_pa: dict[tuple[int, ...], int] = {}
     for r in sorted(range(len(mdp.rewards)), key=lambda r: (-len(mdp.rewards[r].parents), r)):
         term = mdp.rewards[r]
@@ -331,7 +354,7 @@ def _cells_size(context: np.ndarray, cards: tuple[int, ...]) -> int:
 
 def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool, tree: str, cells: str) -> Factor:
     scope = draft.scope
-    cards = tuple(int(mdp.cardinality[v]) for v in scope)
+    cards = tuple(int(mdp.extended_cardinality[v]) for v in scope)
     assignments = _assignments(mdp, scope, invariants)
     n_pa = assignments.shape[0]
     n_cls = int(draft.action_class.max()) + 1
@@ -342,7 +365,8 @@ def _factor(mdp: FactoredMDP, draft: _Draft, invariants: bool, compress: bool, t
                                draft.representatives)
     probs = np.zeros((n_pa, n_cls, 0))
     if draft.variable is not None:
-        tr = mdp.transitions[draft.variable]
+        n = mdp.n_states
+        tr = mdp.transitions[draft.variable] if draft.variable < n else mdp.intermediates[draft.variable - n]
         rows = tr.table[tuple(assignments.T)] if scope else np.broadcast_to(tr.table, (1,) + tr.table.shape)
         probs = rows[:, tr.action_class[draft.representatives], :]
     # candidate cells: (context (G, d), class (G,), representative assignment (G,)); plain = every assignment x class,

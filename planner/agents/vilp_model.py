@@ -30,11 +30,16 @@ Rows, for every slice t = 1 .. K-1:
   transition factor of v at slice t-1;
 * (e) invariants, for t >= 2: ``sum_{v in G} mu_t^v(1) = 1`` (exactly one) or ``<= 1`` (at most one).
 
+* (i) intermediates, for t >= 1, every intermediate v with a factor in slice t and value x: ``mu_t^v(x) = sum_g
+  T_v(x | g) m_g`` over that factor of the *same* slice (an intermediate of the last slice that no reward reads has
+  no factor there, and its marginal columns are free). The (d) rows cover the state variables only.
+
 Objective: ``sum_{t, factor, g} r(g) m_g`` (plus the constant ``R(s, a0)`` added by the agent).
 Normalization (``sum mu = 1``, ``sum m = 1``) follows from (a), (c) and (d), and ``mu_1`` is fixed to a distribution.
 Why it is an upper bound: the exact marginals of any policy (state-dependent, non-stationary) satisfy every row, the
-invariant rows and the pruned assignments included, so ``LP(a0) >= Q*_K(s, a0)``. For a one-variable MDP the hosted
-layout is the exact occupancy LP of the paper's Corollary, so ``LP(a0) = Q*_K(s, a0)``.
+invariant rows, the intermediates' rows and the pruned assignments included, so ``LP(a0) >= Q*_K(s, a0)``. For a
+one-variable MDP the hosted layout is the exact occupancy LP of the paper's Corollary, so ``LP(a0) = Q*_K(s, a0)``
+(also with an intermediate between the variable and its dynamics, a chain per slice).
 """
 
 from __future__ import annotations
@@ -53,8 +58,9 @@ class LPModel:
     """The VI LP for one (MDP, layout, lookahead K >= 2), as sparse arrays.
 
     ``matrix`` (n_rows, n_cols) CSR; ``col_lb, col_ub, objective`` (n_cols,); ``row_lb, row_ub`` (n_rows,);
-    ``mu1`` (sum of cardinalities,) the columns of ``mu_1``, whose bounds encode state and first action (variable v
-    value x at position ``value_offsets[v] + x``).
+    ``mu1`` (sum of the state variables' cardinalities,) the columns of ``mu_1``, whose bounds encode state and first
+    action (variable v value x at position ``value_offsets[v] + x``; ``value_offsets`` (n + m + 1,) counts the
+    intermediates' values after the state variables').
     """
 
     lookahead: int
@@ -147,16 +153,34 @@ def _slice_rows(mdp: FactoredMDP, factors: tuple[Factor, ...], base: int, offset
     return carriers
 
 
-def _prediction_rows(previous: dict[int, tuple[int, Factor]], base: int, offsets: np.ndarray,
+def _prediction_rows(previous: dict[int, tuple[int, Factor]], base: int, offsets: np.ndarray, n_states: int,
                      tri: _Triplets) -> None:
-    """Rows (d): mu_t^v(x) - sum T_v(x | g, c) m_g(c) = 0 for every variable and value."""
-    n_mu = int(offsets[-1])
+    """Rows (d): mu_t^v(x) - sum T_v(x | g, c) m_g(c) = 0 for every state variable and value, over the factors
+    ``previous`` of slice t-1 (its intermediates' factors are skipped)."""
+    n_mu = int(offsets[n_states])
     first = tri.new_rows(n_mu, 0.0, 0.0)
     tri.add(first + np.arange(n_mu), base + np.arange(n_mu), 1.0)
     for v, (col, f) in previous.items():
+        if v >= n_states:
+            continue
         assert f.probs is not None  # transition factors carry T(x' | cell)
         pos, x = np.nonzero(f.probs)
         tri.add(first + offsets[v] + x, col + pos, -f.probs[pos, x])
+
+
+def _intermediate_rows(carriers: dict[int, tuple[int, Factor]], base: int, offsets: np.ndarray, n_states: int,
+                       tri: _Triplets) -> None:
+    """Rows (i): mu_t^v(x) - sum T_v(x | g, c) m_g(c) = 0 for every intermediate v with a factor among ``carriers``
+    of slice t (the same slice) and every value x."""
+    for v, (col, f) in sorted(carriers.items()):
+        if v < n_states:
+            continue
+        assert f.probs is not None  # intermediate factors carry T(y | cell)
+        card = int(offsets[v + 1] - offsets[v])
+        first = tri.new_rows(card, 0.0, 0.0)
+        tri.add(first + np.arange(card), base + offsets[v] + np.arange(card), 1.0)
+        pos, x = np.nonzero(f.probs)
+        tri.add(first + x, col + pos, -f.probs[pos, x])
 
 
 def _invariant_rows(mdp: FactoredMDP, base: int, offsets: np.ndarray, tri: _Triplets) -> None:
@@ -170,8 +194,8 @@ def build_model(mdp: FactoredMDP, layout: Layout, lookahead: int) -> LPModel:
     """Assemble the VI LP for ``lookahead`` >= 2 decisions (slices 1 .. lookahead-1 in the LP)."""
     if lookahead < 2:
         raise ValueError(f"the VI LP needs a lookahead of at least 2 decisions, got {lookahead}")
-    offsets = np.concatenate([[0], np.cumsum(mdp.cardinality)]).astype(np.int64)
-    n_mu = int(offsets[-1])
+    offsets = np.concatenate([[0], np.cumsum(mdp.extended_cardinality)]).astype(np.int64)
+    n_mu, n = int(offsets[-1]), mdp.n_states
     tri = _Triplets()
     objective: list[tuple[np.ndarray, np.ndarray]] = []
     base = 0
@@ -179,10 +203,11 @@ def build_model(mdp: FactoredMDP, layout: Layout, lookahead: int) -> LPModel:
     for t in range(1, lookahead):
         factors = layout.interior if t < lookahead - 1 else layout.final
         if t >= 2:
-            _prediction_rows(previous, base, offsets, tri)
+            _prediction_rows(previous, base, offsets, n, tri)
             if layout.invariants:
                 _invariant_rows(mdp, base, offsets, tri)
         previous = _slice_rows(mdp, factors, base, offsets, tri, objective)
+        _intermediate_rows(previous, base, offsets, n, tri)
         base += n_mu + mdp.n_actions + sum(f.size for f in factors)
     matrix = sp.csr_matrix((np.concatenate(tri.vals), (np.concatenate(tri.rows), np.concatenate(tri.cols))),
                            shape=(tri.n_rows, base))
@@ -191,7 +216,7 @@ def build_model(mdp: FactoredMDP, layout: Layout, lookahead: int) -> LPModel:
     for cols, vals in objective:
         obj[cols] += vals
     col_ub = np.full(base, np.inf)
-    mu1 = np.arange(n_mu)
+    mu1 = np.arange(int(offsets[n]))
     col_ub[mu1] = 0.0
     return LPModel(lookahead, matrix, np.zeros(base), col_ub, obj, np.concatenate(tri.lb), np.concatenate(tri.ub),
                    mu1, offsets)
