@@ -19,6 +19,11 @@ pass. With the exact expectation every update maximizes the ELBO over q_t, so th
 updates are noisy and need not. A sweep stops the inference once no probability moved by more than ``tol``, or after
 ``iterations`` sweeps (AISPFS csvi_max_iter: 10). The reported ELBO uses the same rule for E_q[log P(O | a)].
 
+Intermediate variables (``FactoredMDP.intermediates``): the forward pass completes their marginals at every step
+under each plan's action, level by level with the same product rule, before the step's rewards and transitions read
+them (``IntermediatePlans``; ``ForwardModel.complete`` under one-hot actions), exact on a chain per slice. With
+intermediates a leaf is refused by name.
+
 With a leaf (option ``leaf``, ``planner.agents.leaf``; default none) ``P(O = 1 | a)`` adds the leaf's final reward
 terms (``EvidenceModel.final``, on the steps' scale) at the last decision: the forward pass of
 ``evidence_for(steps_after)``, built once per number of steps after the window.
@@ -32,17 +37,50 @@ import time
 import numpy as np
 from scipy.special import xlogy
 
-from planner.agents.base import Option
+from planner.agents.base import AgentError, Option
 from planner.agents.evidence import EvidenceAgent, EvidenceModel, Inference
 from planner.agents.marginals import ForwardModel
-from planner.agents.plan_forward import PlanForwardModel
-from planner.mdp import FactoredMDP
+from planner.agents.plan_forward import PlanForwardModel, _PlanGroup
+from planner.mdp import FactoredMDP, RewardTerm
+
+
+class IntermediatePlans(PlanForwardModel):
+    """``PlanForwardModel`` of an MDP with intermediates: flattened marginals ``flat`` ((n + m)*C, B) whose
+    intermediate rows every step, expected reward and branch first complete under the elements' actions."""
+
+    def __init__(self, model: ForwardModel, final: tuple[RewardTerm, ...] = ()) -> None:
+        super().__init__(model, final)
+        self.shape = (model.n_rows, model.n_values)
+        self.levels = [[_PlanGroup.build(g, model.n_values) for g in level] for level in model.intermediate_levels]
+
+    def complete(self, flat: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``flat`` ((n + m)*C, B|1) with the intermediates' rows computed under ``actions`` (B,): ((n + m)*C, B)."""
+        out = np.array(np.broadcast_to(flat, (flat.shape[0], actions.shape[0])))
+        rows = out.reshape(self.shape + (actions.shape[0],))
+        for level in self.levels:
+            for plan in level:
+                rows[plan.group.outputs, :plan.group.card] = self._chosen(plan, out, actions)
+        return out
+
+    def step(self, flat: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return super().step(self.complete(flat, actions), actions)
+
+    def expected_reward(self, flat: np.ndarray, actions: np.ndarray, last: bool = False) -> np.ndarray:
+        return super().expected_reward(self.complete(flat, actions), actions, last)
+
+    def branch(self, flat: np.ndarray, last: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        n_seq, n_a = flat.shape[1], self.model.mdp.n_actions
+        actions = np.tile(np.arange(n_a), n_seq)                        # element s*N_a + a
+        done = self.complete(np.repeat(flat, n_a, axis=1), actions)
+        rewards = super().expected_reward(done, actions, last).reshape(n_seq, n_a)
+        return rewards, super().step(done, actions)
 
 
 class CSVIAgent(EvidenceAgent[PlanForwardModel]):
     """CSVI-Bwd: the most probable first action of the collapsed mean-field posterior over the actions."""
 
     name = "csvi"
+    supports_intermediates = True   # leaf=none (see ``__init__``)
     options = EvidenceAgent.options + (
         Option("iterations", int, 10, "maximum coordinate-ascent sweeps per inference (AISPFS csvi_max_iter)",
                minimum=1),
@@ -52,12 +90,16 @@ class CSVIAgent(EvidenceAgent[PlanForwardModel]):
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
+        if mdp.intermediates and self.config["leaf"] != "none":
+            raise AgentError(f"agent csvi: {mdp.name} has {mdp.n_intermediates} intermediate variables, which only "
+                             f"leaf=none supports (got leaf={self.config['leaf']})")
         self.plans = self.model_for(0)
         self.model = self.plans.model
 
     def build_model(self, evidence: EvidenceModel) -> PlanForwardModel:
         """The forward pass of ``evidence``, its leaf terms final."""
-        return PlanForwardModel(ForwardModel(evidence.mdp), evidence.final)
+        plans = IntermediatePlans if evidence.mdp.intermediates else PlanForwardModel
+        return plans(ForwardModel(evidence.mdp), evidence.final)
 
     # ------------------------------------------------------------------ the collapsed likelihood
     def likelihood(self, state: np.ndarray, plans: np.ndarray, steps_after: int = 0) -> np.ndarray:

@@ -47,14 +47,14 @@ def test_exact_refuses_a_stochastic_intermediate() -> None:
         build_agent("exact", mdp)
 
 
-@pytest.mark.parametrize("name", ["vbp", "vilp", "mfvi", "csvi"])
+@pytest.mark.parametrize("name", ["mfvi"])
 def test_agents_without_support_refuse_by_name(name: str) -> None:
     mdp = or_tree_mdp(np.random.default_rng(0))
     with pytest.raises(AgentError, match=f"agent {name} does not support intermediate variables"):
         build_agent(name, mdp)
 
 
-@pytest.mark.parametrize("name", ["noop", "random", "exact", "arollout", "sogbofa"])
+@pytest.mark.parametrize("name", ["noop", "random", "exact", "arollout", "sogbofa", "vbp", "vilp", "csvi"])
 def test_supporting_agents_play_an_episode(name: str) -> None:
     mdp = or_tree_mdp(np.random.default_rng(0), horizon=3)
     episode = run_episode(mdp, build_agent(name, mdp), seed=1)
