@@ -12,7 +12,10 @@ import pytest
 
 from planner.agents.base import AgentError
 from planner.agents.csvi import CSVIAgent, IntermediatePlans
+from planner.rddl import repository
+from planner.simulator import Simulator
 from tests.agents.intermediates import compose, or_tree_mdp, tree_mdp
+from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
 
 @pytest.mark.parametrize("stochastic_root", [False, True])
@@ -50,3 +53,20 @@ def test_chain_inference_equals_csvi_on_the_folded_mdp(coupled: bool) -> None:
 def test_leaves_are_refused_by_name() -> None:
     with pytest.raises(AgentError, match="agent csvi: .* intermediate variables, which only leaf=none supports"):
         CSVIAgent(or_tree_mdp(np.random.default_rng(0)), leaf="exact")
+
+
+@pytest.mark.skipif(not repository.available(), reason="needs the optional rddlrepository package")
+def test_decomposed_tireworld_plays_as_the_whole_one() -> None:
+    """triangle_tireworld 1 with a low table limit (3 intermediates) against its whole compilation: a seeded episode
+    with the same decisions and ELBOs."""
+    whole, parts = compiled_with_limit(SMALL_TIREWORLD, 1 << 24), compiled_with_limit(SMALL_TIREWORLD, LOW_LIMIT)
+    a, b = CSVIAgent(whole, lookahead=4), CSVIAgent(parts, lookahead=4)
+    a.reset(0)
+    b.reset(0)
+    sim = Simulator(whole, 0)
+    state = sim.reset()
+    for t in range(whole.horizon):
+        action = a.act(state, whole.horizon - t)
+        assert b.act(state, whole.horizon - t) == action
+        assert b.last.value == pytest.approx(a.last.value, abs=1e-9)
+        state, _ = sim.step(state, action, t)

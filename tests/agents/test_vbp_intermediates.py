@@ -13,8 +13,11 @@ import pytest
 
 from planner.agents.base import AgentError
 from planner.agents.vbp import VBPAgent
+from planner.rddl import repository
+from planner.simulator import Simulator
 from tests.agents.intermediates import compose, or_tree_mdp, tree_mdp
 from tests.agents.mdps import exponential_q, flat_model, maxent_q
+from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
 EXACT = {"normalize": False, "tol": 1e-10, "iterations": 400, "warm_start": False, "damping": 0.5}
 
@@ -56,3 +59,21 @@ def test_maxent_on_a_tree_with_an_intermediate_is_the_soft_recursion(coupled: bo
 def test_sweep_and_leaves_are_refused_by_name(options: dict[str, object]) -> None:
     with pytest.raises(AgentError, match="intermediate variables.*schedule=flood with leaf=none"):
         VBPAgent(or_tree_mdp(np.random.default_rng(0)), **options)
+
+
+@pytest.mark.skipif(not repository.available(), reason="needs the optional rddlrepository package")
+def test_decomposed_tireworld_plays_as_the_whole_one() -> None:
+    """triangle_tireworld 1 compiled with a low table limit (3 intermediates) against its whole compilation: the same
+    decisions and values within 1e-3 along the first decisions of a seeded episode (loopy graphs of different shapes:
+    not equal in general; all 200 decisions of 5 episodes agreed when measured, values within 4.5e-4)."""
+    whole, parts = compiled_with_limit(SMALL_TIREWORLD, 1 << 24), compiled_with_limit(SMALL_TIREWORLD, LOW_LIMIT)
+    a, b = VBPAgent(whole, lookahead=4), VBPAgent(parts, lookahead=4)
+    a.reset(0)
+    b.reset(0)
+    sim = Simulator(whole, 0)
+    state = sim.reset()
+    for t in range(3):
+        action = a.act(state, whole.horizon - t)
+        assert b.act(state, whole.horizon - t) == action
+        assert b.last.value == pytest.approx(a.last.value, abs=1e-3)
+        state, _ = sim.step(state, action, t)

@@ -13,8 +13,11 @@ import pytest
 from planner.agents.base import AgentError
 from planner.agents.exact import ExactSolver
 from planner.agents.vilp import VILPAgent
+from planner.rddl import repository
+from planner.simulator import Simulator
 from tests.agents.intermediates import compose, or_tree_mdp, tree_mdp
 from tests.agents.mdps import expected_q, flat_model
+from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
 TOL = 1e-6
 
@@ -64,3 +67,22 @@ def test_stochastic_intermediates_and_leaves_are_refused_by_name(options: dict[s
                                                                 mdp_options: dict[str, object], match: str) -> None:
     with pytest.raises(AgentError, match=f"agent vilp supports only deterministic intermediates.*{match}"):
         VILPAgent(or_tree_mdp(np.random.default_rng(0), **mdp_options), **options)
+
+
+@pytest.mark.skipif(not repository.available(), reason="needs the optional rddlrepository package")
+def test_decomposed_tireworld_plays_as_the_whole_one() -> None:
+    """triangle_tireworld 1 with a low table limit (3 intermediates) against its whole compilation: a seeded episode
+    with the same decisions and LP values."""
+    whole, parts = compiled_with_limit(SMALL_TIREWORLD, 1 << 24), compiled_with_limit(SMALL_TIREWORLD, LOW_LIMIT)
+    a, b = VILPAgent(whole, lookahead=4), VILPAgent(parts, lookahead=4)
+    a.reset(0)
+    b.reset(0)
+    sim = Simulator(whole, 0)
+    state = sim.reset()
+    for t in range(whole.horizon):
+        action = a.act(state, whole.horizon - t)
+        assert b.act(state, whole.horizon - t) == action
+        assert (a.last.value is None) == (b.last.value is None)
+        if a.last.value is not None:
+            assert b.last.value == pytest.approx(a.last.value, abs=1e-8)
+        state, _ = sim.step(state, action, t)
