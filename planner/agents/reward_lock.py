@@ -62,6 +62,8 @@ class RewardLockDetector:
         parent_sets = [t.parents for t in (*mdp.transitions, *mdp.intermediates)] + [t.parents for t in mdp.rewards]
         sizes = [int(np.prod([cards[p] for p in parents])) for parents in parent_sets]
         self.enabled = sum(sizes) <= max_configurations
+        self._patterns: list[np.ndarray] = []            # final possible sets of the locks found so far
+        self._pattern_rewards: list[float] = []
         if not self.enabled:
             return
         width = max([len(parents) for parents in parent_sets] + [1])
@@ -84,8 +86,6 @@ class RewardLockDetector:
                 readers[p].append(i)
         self.readers = [np.asarray(r, dtype=np.int64) for r in readers]
         self.cheap = np.array([len(rows) <= _CHEAP for rows in self.t_rows], dtype=bool)
-        self._patterns: list[np.ndarray] = []            # final possible sets of the locks found so far
-        self._pattern_rewards: list[float] = []
         r_configs, r_low, r_high, r_term = [], [], [], []
         for r, term in enumerate(mdp.rewards):
             table = term.table.reshape(-1, term.table.shape[-1])

@@ -239,6 +239,16 @@ def test_reward_locks_are_sound_and_found() -> None:
     assert np.isnan(detector.lock_rewards(np.array([[0, 0]]))[0])
 
 
+def test_a_detector_over_its_size_limit_finds_no_locks_and_forgets_nothing() -> None:
+    """Above ``max_configurations`` the detector is off (chromatic_dice's tables): it proves no lock, and the
+    agent's ``forget`` between episodes still works on it."""
+    mdp = build_mdp("dead", [2], [(0,)], [np.tile([[0.0, 1.0]], (2, 3, 1))], [((0,), np.zeros((2, 3)))], 3, [1], 5)
+    detector = RewardLockDetector(mdp, max_configurations=1)
+    assert not detector.enabled
+    detector.forget()
+    assert np.all(np.isnan(detector.lock_rewards(np.array([[0], [1]]))))
+
+
 def test_lock_states_are_solved_at_once() -> None:
     dead = np.zeros((2, 3, 2))
     dead[0] = [0.8, 0.2]
