@@ -40,6 +40,17 @@ reward terms on the last slice (``EvidenceModel.final``): their reward variables
 constant 0 before it (no factor, no entropy; the same-slice gates read them), their groups are contracted on slice
 K-1 only, and the colouring also separates their parents. One model per number of steps after the window.
 
+Intermediate variables (``FactoredMDP.intermediates``, variables ``n + j`` of a slice; leaf=none only): on slices
+1..K-1 they are mean-field variables like the states (``mu`` is (K, n + m, C)), their tables, softened like the
+transitions', factors of their own slice, and the colouring also separates an intermediate from its parents. On
+slice 0 they are not free: the observed state extended by the intermediates under each flat action
+(``ForwardModel.complete`` under the one-hot action; exact for deterministic ones and for stochastic ones that read
+only state variables) makes every slice-0 transition and reward term a table over the flat action, its expectation
+exact under q(a_0); their own factors and entropies are left out (for the exact conditional they cancel). Free
+slice-0 intermediates would be forced by the zero-forcing bound to one value against a spread q(a_0), as
+deterministic moves are (above), and would lose the exact one-decision posterior; computed, the first slice is that
+of the MDP with the intermediates folded into its tables (``tests/agents/test_mfvi_intermediates.py``).
+
 A sweep stops the inference once no probability moved by more than ``tol`` (AISPFS's criterion, 0.1) or after
 ``iterations`` sweeps (AISPFS: 100). State marginals start from the forward pass of the prior policy (AISPFS starts
 every state at 1/2), actions at the prior, reward and chain variables at 1/2.
@@ -54,8 +65,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import expit, xlogy
 
-from planner.agents.base import Option
-from planner.agents.evidence import EvidenceAgent, EvidenceModel, Inference, gate_log_tables
+from planner.agents.base import AgentError, Option
+from planner.agents.evidence import EvidenceAgent, EvidenceModel, Inference, gate_log_tables, soften_table
 from planner.agents.marginals import (
     ForwardModel,
     _build_groups,
@@ -68,6 +79,7 @@ from planner.agents.marginals import (
 from planner.mdp import FactoredMDP, RewardTerm
 
 _PLAN_FLOOR = 1e-6          # the other actions' weight in a constant plan's start (its logarithm stays finite)
+_Term = tuple[_Group, np.ndarray, np.ndarray, np.ndarray, int]   # group, w, mixed, child, first slice (_factors)
 
 
 @dataclass
@@ -82,6 +94,7 @@ class Belief:
     s: np.ndarray
     c: np.ndarray
     contractions: tuple[list[_Contraction], list[_Contraction]] | None = field(default=None, repr=False)
+    origin: tuple[list[np.ndarray], list[np.ndarray]] = field(default=([], []), repr=False)
 
     @property
     def steps(self) -> int:
@@ -110,15 +123,16 @@ def _binary_entropy(p: np.ndarray) -> float:
 
 
 def _subgroups(mdp: FactoredMDP, factors: list[tuple[tuple[int, ...], np.ndarray, np.ndarray]], cards: list[int],
-               keep: list[int], last: set[int] | None = None) -> list[_Group]:
-    """The groups of the factors ``keep`` (indices into ``factors``), their ``outputs`` mapped back to those indices;
-    with ``last``, each factor's parent in ``last`` (one per factor) becomes its last parent (the table's axes
-    follow), so that it is the last of the right parents of its group's split."""
-    index = np.array(keep, dtype=np.int64)
+               keep: list[int], last: set[int] | None = None, shift: int = 0) -> list[_Group]:
+    """The groups of the factors ``keep`` (indices into ``factors``), their ``outputs`` mapped back to those indices
+    plus ``shift``; with ``last``, each factor's parent in ``last`` (one per factor) becomes its last parent (the
+    table's axes follow), so that it is the last of the right parents of its group's split. Parents may be
+    intermediates (``FactoredMDP.extended_cardinality``)."""
+    index = np.array(keep, dtype=np.int64) + shift
     chosen = [factors[f] for f in keep]
     if last is not None:
         chosen = [_parent_last(parents, action_class, table, last) for parents, action_class, table in chosen]
-    groups = _build_groups(mdp, chosen, [cards[f] for f in keep]) if keep else []
+    groups = _build_groups(mdp, chosen, [cards[f] for f in keep], mdp.extended_cardinality) if keep else []
     return [dataclasses.replace(g, outputs=index[g.outputs]) for g in groups]
 
 
@@ -150,11 +164,14 @@ def _last_parent_grads(group: _Group, flat: np.ndarray, d_mixed: np.ndarray, n_v
 
 
 def colour_conflicts(mdp: FactoredMDP, final: tuple[RewardTerm, ...] = ()) -> np.ndarray:
-    """(n,) a greedy colouring (highest degree first) of the graph joining every two parents of a common transition,
-    reward term or ``final`` term: state variables of one colour and one slice share no factor."""
-    n = mdp.n_states
+    """(n + m,) a greedy colouring (highest degree first) of the graph joining every two parents of a common
+    transition, reward term or ``final`` term, and every two of an intermediate and its parents (its factor lies in
+    its own slice): variables of one colour and one slice share no factor."""
+    n = mdp.n_states + mdp.n_intermediates
     neighbours: list[set[int]] = [set() for _ in range(n)]
-    for parents in [tr.parents for tr in mdp.transitions] + [term.parents for term in mdp.rewards + final]:
+    same_slice = [tr.parents + (mdp.n_states + j,) for j, tr in enumerate(mdp.intermediates)]
+    factors = [tr.parents for tr in mdp.transitions] + [term.parents for term in mdp.rewards + final] + same_slice
+    for parents in factors:
         for i in parents:
             neighbours[i].update(p for p in parents if p != i)
     colour = np.full(n, -1, dtype=np.int64)
@@ -170,33 +187,49 @@ class MeanFieldModel:
     def __init__(self, evidence: EvidenceModel) -> None:
         mdp = evidence.mdp
         self.evidence = evidence
-        self.n, self.n_values = mdp.n_states, int(mdp.cardinality.max())
-        self.valid = np.arange(self.n_values)[None, :] < mdp.cardinality[:, None]
+        self.n_states, self.m = mdp.n_states, mdp.n_intermediates
+        extended = mdp.extended_cardinality
+        self.n, self.n_values = self.n_states + self.m, int(extended.max())
+        self.valid = np.arange(self.n_values)[None, :] < extended[:, None]
         self.forward = ForwardModel(mdp)
         transitions = [(tr.parents, tr.action_class, np.log(tr.table)) for tr in mdp.transitions]
         cards = [int(c) for c in mdp.cardinality]
+        inters = [(tr.parents, tr.action_class, np.log(soften_table(tr.table, evidence.soften)))
+                  for tr in mdp.intermediates]
+        inter_cards = [int(c) for c in extended[self.n_states:]]
         rewards = [(term.parents, term.action_class, np.log(_binary(rho)))
                    for term, rho in zip(mdp.rewards, evidence.rho, strict=True)]
         finals = [(term.parents, term.action_class, np.log(_binary(rho)))
                   for term, rho in zip(evidence.final, evidence.final_rho, strict=True)]
         self.n_step_terms = len(rewards)
-        self.transition_groups = _build_groups(mdp, transitions, cards)
-        self.reward_groups = _build_groups(mdp, rewards, [2] * len(rewards))
+        self.transition_groups = _build_groups(mdp, transitions, cards, extended)
+        self.reward_groups = _build_groups(mdp, rewards, [2] * len(rewards), extended)
+        self.inter_groups = _subgroups(mdp, inters, inter_cards, list(range(self.m)), shift=self.n_states)
         self.final_groups = self._shifted(_build_groups(mdp, finals, [2] * len(finals)) if finals else [])
         self.colour = colour_conflicts(mdp, evidence.final)
+        # slice 0 with intermediates: the factors' tables per flat action (their classes the actions)
+        n_a = mdp.n_actions
+        self.origin_groups = [[dataclasses.replace(g, classes=np.tile(np.eye(n_a), (1, g.size)), n_classes=n_a)
+                               for g in groups] for groups in (self.transition_groups, self.reward_groups)]
         # per colour: the transitions of its variables, the transitions, reward terms and final terms that read one
-        # of them
+        # of them; the intermediates of its variables and the intermediates that read one of them
         self.colour_groups: list[tuple[list[_Group], list[_Group], list[_Group], list[_Group]]] = []
+        self.colour_inters: list[tuple[list[_Group], list[_Group]]] = []
         for c in range(int(self.colour.max(initial=-1)) + 1):
             mine = set(np.flatnonzero(self.colour == c).tolist())
             self.colour_groups.append((
-                _subgroups(mdp, transitions, cards, [i for i in range(self.n) if i in mine]),
+                _subgroups(mdp, transitions, cards, [i for i in range(self.n_states) if i in mine]),
                 _subgroups(mdp, transitions, cards, [i for i, f in enumerate(transitions) if mine & set(f[0])],
                            mine),
                 _subgroups(mdp, rewards, [2] * len(rewards),
                            [r for r, f in enumerate(rewards) if mine & set(f[0])], mine),
                 self._shifted(_subgroups(mdp, finals, [2] * len(finals),
                                          [r for r, f in enumerate(finals) if mine & set(f[0])], mine))))
+            self.colour_inters.append((
+                _subgroups(mdp, inters, inter_cards, [j for j in range(self.m) if self.n_states + j in mine],
+                           shift=self.n_states),
+                _subgroups(mdp, inters, inter_cards, [j for j, f in enumerate(inters) if mine & set(f[0])], mine,
+                           shift=self.n_states)))
         self.same_gates = gate_log_tables(evidence.n_terms, evidence.soften)       # (N_r, 2, 2, 2)
         self._time_gates: dict[int, np.ndarray] = {}
         self._blocks: dict[int, list[Block]] = {}
@@ -235,14 +268,30 @@ class MeanFieldModel:
         m = self.forward.point_marginals(state)
         mu[0] = m[0]
         for t in range(1, steps):
-            m = self.forward.step(m, prior[t - 1:t])
+            m = self.forward.complete(self.forward.step(m, prior[t - 1:t]), prior[t:t + 1])
             mu[t] = m[0]
         c = np.full(steps + 1, 0.5)
         c[0] = c[-1] = 1.0
         n_terms = self.evidence.n_terms
         y = np.full((steps, n_terms), 0.5)
         y[:-1, self.n_step_terms:] = 0.0
-        return Belief(mu, prior.copy(), log_prior, y, np.full((steps, n_terms), 0.5), c)
+        belief = Belief(mu, prior.copy(), log_prior, y, np.full((steps, n_terms), 0.5), c)
+        if self.m:
+            belief.origin = self._origin(state)
+        return belief
+
+    def _origin(self, state: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Slice 0 of an MDP with intermediates: every transition and reward group's expected log table per flat
+        action, (G, N_a, card, 1), its parents the observed ``state`` (n,) extended by the intermediates under that
+        action (``ForwardModel.complete`` under the one-hot action: exact for deterministic intermediates)."""
+        n_a = self.evidence.mdp.n_actions
+        flat = _flat_marginals(self.forward.complete(self.forward.point_marginals(state), np.eye(n_a)))
+        out: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])
+        for groups, tables in zip((self.transition_groups, self.reward_groups), out, strict=True):
+            for g in groups:
+                mixed = _contract(g, flat, g.table).mixed.reshape(g.size, g.n_classes, g.card, n_a)
+                tables.append(np.einsum("gkca,gka->gac", mixed, g.class_weights(np.eye(n_a)))[..., None])
+        return out
 
     # ------------------------------------------------------------------ factor expectations
     def _contractions(self, b: Belief) -> tuple[list[_Contraction], list[_Contraction]]:
@@ -257,22 +306,57 @@ class MeanFieldModel:
                               + [_contract(g, last, g.table) for g in self.final_groups])
         return b.contractions
 
-    def _factors(self, b: Belief) -> list[tuple[_Group, _Contraction, np.ndarray, np.ndarray, np.ndarray, int]]:
-        """Per group: the group, its contraction, the class weights w (G, Kc, B), the expected log table per (class,
-        child value) ``mixed`` (G, Kc, card, B), the child marginals (G, card, B) and the first of the group's B
-        consecutive slices."""
+    def _factors(self, b: Belief) -> tuple[list[_Term], list[_Term]]:
+        """The factors with a state or intermediate child, and those with a reward variable as child, per group:
+        the group, the class weights w (G, Kc, B), the expected log table per (class, child value) ``mixed`` (G, Kc,
+        card, B), the child marginals (G, card, B) and the first of the group's B consecutive slices."""
+        if self.m:
+            return self._factors_with_intermediates(b)
         trans, rew = self._contractions(b)
         out = []
         for g, con in zip(self.transition_groups if trans else [], trans, strict=True):   # none on one slice
             child = b.mu[1:, g.outputs, :g.card].transpose(1, 2, 0)
-            out.append((g, con, g.class_weights(b.q[:-1]), con.mixed.reshape(g.size, g.n_classes, g.card, -1), child,
-                        0))
+            out.append((g, g.class_weights(b.q[:-1]), con.mixed.reshape(g.size, g.n_classes, g.card, -1), child, 0))
+        rewards = []
         firsts = [0] * len(self.reward_groups) + [b.steps - 1] * len(self.final_groups)
         for g, con, first in zip(self.reward_groups + self.final_groups, rew, firsts, strict=True):
             child = _binary(b.y[first:, g.outputs]).transpose(1, 2, 0)
-            out.append((g, con, g.class_weights(b.q[first:]), con.mixed.reshape(g.size, g.n_classes, 2, -1), child,
-                        first))
-        return out
+            rewards.append((g, g.class_weights(b.q[first:]), con.mixed.reshape(g.size, g.n_classes, 2, -1), child,
+                            first))
+        return out, rewards
+
+    def _factors_with_intermediates(self, b: Belief) -> tuple[list[_Term], list[_Term]]:
+        """``_factors`` of an MDP with intermediates: slice 0's per flat action (``Belief.origin``), then the
+        transitions on slices 1..K-2, the intermediates and the reward terms on slices 1..K-1."""
+        if b.contractions is None:
+            cons: list[_Contraction] = []
+            rew: list[_Contraction] = []
+            if b.steps > 2:
+                inner = _flat_marginals(b.mu[1:-1])
+                cons = [_contract(g, inner, g.table) for g in self.transition_groups]
+            if b.steps > 1:
+                later = _flat_marginals(b.mu[1:])
+                cons += [_contract(g, later, g.table) for g in self.inter_groups]
+                rew = [_contract(g, later, g.table) for g in self.reward_groups]
+            b.contractions = (cons, rew)
+        cons, rew = b.contractions
+        q0 = b.q[:1]
+        out: list[_Term] = []
+        if b.steps > 1:
+            out += [(g, g.class_weights(q0), mixed, b.mu[1:2, g.outputs, :g.card].transpose(1, 2, 0), 0)
+                    for g, mixed in zip(self.origin_groups[0], b.origin[0], strict=True)]
+        groups = (self.transition_groups if b.steps > 2 else []) + (self.inter_groups if b.steps > 1 else [])
+        for g, con in zip(groups, cons, strict=True):
+            lag = 1 if g.outputs[0] < self.n_states else 0
+            child = b.mu[1 + lag:, g.outputs, :g.card].transpose(1, 2, 0)
+            out.append((g, g.class_weights(b.q[1:b.steps - lag]), con.mixed.reshape(g.size, g.n_classes, g.card, -1),
+                        child, 1))
+        rewards = [(g, g.class_weights(q0), mixed, _binary(b.y[:1, g.outputs]).transpose(1, 2, 0), 0)
+                   for g, mixed in zip(self.origin_groups[1], b.origin[1], strict=True)]
+        for g, con in zip(self.reward_groups if rew else [], rew, strict=True):
+            rewards.append((g, g.class_weights(b.q[1:]), con.mixed.reshape(g.size, g.n_classes, 2, -1),
+                            _binary(b.y[1:, g.outputs]).transpose(1, 2, 0), 1))
+        return out, rewards
 
     def _chains(self, b: Belief) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
                                           tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -286,14 +370,19 @@ class MeanFieldModel:
     def state_messages(self, b: Belief, slices: np.ndarray, colour: int) -> np.ndarray:
         """(T, n, C): for the state variables of ``colour`` on ``slices`` (T,), all >= 1, the sum over their factors
         of E[log f | value]: their own transitions (from slice t-1), their children's transitions and their reward
-        variables (on slice t). Entries of other variables are partial sums."""
+        variables (on slice t); with intermediates also their own factors and the intermediates reading them (on
+        slice t), slice 0's transitions per flat action. Entries of other variables are partial sums."""
         own, readers, reward_readers, final_readers = self.colour_groups[colour]
         msg = np.zeros((len(slices), self.n, self.n_values))
-        before = slices - 1
-        flat, q = _flat_marginals(b.mu[before]), b.q[before]
-        for g in own:
-            mixed = _contract(g, flat, g.table).mixed.reshape(g.size, g.n_classes, g.card, -1)
-            msg[:, g.outputs, :g.card] += np.einsum("gkcb,gkb->bgc", mixed, g.class_weights(q))
+        rows = np.flatnonzero(slices > 1) if self.m else np.arange(len(slices))
+        before = slices[rows] - 1
+        if rows.size:
+            flat, q = _flat_marginals(b.mu[before]), b.q[before]
+            for g in own:
+                mixed = _contract(g, flat, g.table).mixed.reshape(g.size, g.n_classes, g.card, -1)
+                msg[rows[:, None], g.outputs, :g.card] += np.einsum("gkcb,gkb->bgc", mixed, g.class_weights(q))
+        if self.m:
+            self._intermediate_messages(b, slices, colour, msg)
         inner = np.flatnonzero(slices < b.steps - 1)
         nxt = b.mu[slices[inner] + 1]
         msg[inner] += self._parent_messages(readers, b.mu[slices[inner]], b.q[slices[inner]],
@@ -307,6 +396,21 @@ class MeanFieldModel:
                                                [_binary(b.y[-1:, g.outputs]).transpose(1, 2, 0)
                                                 for g in final_readers])
         return msg
+
+    def _intermediate_messages(self, b: Belief, slices: np.ndarray, colour: int, msg: np.ndarray) -> None:
+        """Add to ``msg`` (T, n + m, C) the messages of an MDP with intermediates that ``state_messages`` does not
+        compute otherwise: slice 0's transitions per flat action to slice 1, the colour's intermediates' own factors
+        and the intermediates that read the colour (all on ``slices``)."""
+        own, readers = self.colour_inters[colour]
+        (first,) = np.nonzero(slices == 1)
+        for g, mixed in zip(self.origin_groups[0], b.origin[0], strict=True):
+            msg[first[:, None], g.outputs, :g.card] += np.einsum("gkcb,gkb->bgc", mixed, g.class_weights(b.q[:1]))
+        mu, q = b.mu[slices], b.q[slices]
+        flat = _flat_marginals(mu)
+        for g in own:
+            mixed = _contract(g, flat, g.table).mixed.reshape(g.size, g.n_classes, g.card, -1)
+            msg[:, g.outputs, :g.card] += np.einsum("gkcb,gkb->bgc", mixed, g.class_weights(q))
+        msg += self._parent_messages(readers, mu, q, [mu[:, g.outputs, :g.card].transpose(1, 2, 0) for g in readers])
 
     def _parent_messages(self, groups: list[_Group], mu: np.ndarray, q: np.ndarray,
                          children: list[np.ndarray]) -> np.ndarray:
@@ -330,7 +434,8 @@ class MeanFieldModel:
     def action_messages(self, b: Belief) -> np.ndarray:
         """(K, N_a): log prior plus every coupled factor's E[log f | action]."""
         msg = b.log_prior.copy()
-        for g, _, _, mixed, child, first in self._factors(b):
+        children, rewards = self._factors(b)
+        for g, _, mixed, child, first in children + rewards:
             d_w = np.einsum("gkcb,gcb->gkb", mixed, child)
             msg[first:first + d_w.shape[2]] += d_w.reshape(-1, d_w.shape[2]).T @ g.classes.T
         return msg
@@ -339,9 +444,8 @@ class MeanFieldModel:
         """(K, N, 2): each reward variable's factor and its gate (the final terms' variables before the last slice
         are constants: their entries are not used)."""
         msg = np.zeros(b.y.shape + (2,))
-        n_trans = len(self._contractions(b)[0])
-        for g, _, w, mixed, _, first in self._factors(b)[n_trans:]:
-            msg[first:, g.outputs, :] += np.einsum("gkcb,gkb->bgc", mixed, w)
+        for g, w, mixed, _, first in self._factors(b)[1]:
+            msg[first:first + w.shape[2], g.outputs, :] += np.einsum("gkcb,gkb->bgc", mixed, w)
         (prev, _, out), _ = self._chains(b)
         return msg + np.einsum("tra,tro,rabo->trb", prev, out, self.same_gates)
 
@@ -403,7 +507,8 @@ class MeanFieldModel:
     def elbo(self, b: Belief) -> float:
         """The evidence lower bound of the current marginals (nats): expected log factors plus entropies."""
         total = float((b.q * b.log_prior).sum())
-        for _, _, w, mixed, child, _ in self._factors(b):
+        children, rewards = self._factors(b)
+        for _, w, mixed, child, _ in children + rewards:
             total += float(np.einsum("gkcb,gkb,gcb->", mixed, w, child))
         (prev, inp, out), (c_prev, c_in, c_out) = self._chains(b)
         total += float(np.einsum("tra,trb,tro,rabo->", prev, inp, out, self.same_gates))
@@ -417,6 +522,7 @@ class MFVIAgent(EvidenceAgent[MeanFieldModel]):
     """MFVI-Bwd: the most probable first action of the mean-field posterior given the reward evidence."""
 
     name = "mfvi"
+    supports_intermediates = True   # leaf=none (see ``__init__``)
     options = EvidenceAgent.options + (
         Option("iterations", int, 100, "maximum coordinate-ascent sweeps per inference (AISPFS mfvi_max_iter)",
                minimum=1),
@@ -427,6 +533,9 @@ class MFVIAgent(EvidenceAgent[MeanFieldModel]):
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
+        if mdp.intermediates and self.config["leaf"] != "none":
+            raise AgentError(f"agent mfvi: {mdp.name} has {mdp.n_intermediates} intermediate variables, which only "
+                             f"leaf=none supports (got leaf={self.config['leaf']})")
         self.model = self.model_for(0)
 
     def build_model(self, evidence: EvidenceModel) -> MeanFieldModel:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from planner.agents import AgentError, build_agent
+from planner.agents.baselines import NoopAgent
 from planner.agents.exact import ExactSolver
 from planner.agents.marginals import ForwardModel
 from planner.mdp import FactoredMDP
@@ -47,14 +48,18 @@ def test_exact_refuses_a_stochastic_intermediate() -> None:
         build_agent("exact", mdp)
 
 
-@pytest.mark.parametrize("name", ["mfvi"])
-def test_agents_without_support_refuse_by_name(name: str) -> None:
-    mdp = or_tree_mdp(np.random.default_rng(0))
-    with pytest.raises(AgentError, match=f"agent {name} does not support intermediate variables"):
-        build_agent(name, mdp)
+def test_an_agent_without_support_refuses_by_name() -> None:
+    """Every shipped planner declares the support now; the contract's refusal, on a subclass that does not."""
+
+    class Unsupported(NoopAgent):
+        name = "unsupported"
+        supports_intermediates = False
+
+    with pytest.raises(AgentError, match="agent unsupported does not support intermediate variables"):
+        Unsupported(or_tree_mdp(np.random.default_rng(0)))
 
 
-@pytest.mark.parametrize("name", ["noop", "random", "exact", "arollout", "sogbofa", "vbp", "vilp", "csvi"])
+@pytest.mark.parametrize("name", ["noop", "random", "exact", "arollout", "sogbofa", "vbp", "vilp", "csvi", "mfvi"])
 def test_supporting_agents_play_an_episode(name: str) -> None:
     mdp = or_tree_mdp(np.random.default_rng(0), horizon=3)
     episode = run_episode(mdp, build_agent(name, mdp), seed=1)
