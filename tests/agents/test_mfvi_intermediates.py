@@ -40,6 +40,19 @@ def test_one_decision_equals_mfvi_on_the_folded_mdp_and_the_exact_posterior(coup
         assert rho[action] == rho.max()                 # ties broken by the seeded generator
 
 
+def test_one_decision_on_the_or_tree_equals_mfvi_on_the_folded_mdp() -> None:
+    """Three reward terms (mean field is not the exact posterior): slice 0's factors are the folded MDP's per flat
+    action, so the whole inference is the same."""
+    mdp = or_tree_mdp(np.random.default_rng(5), k=5)
+    agent, reference = MFVIAgent(mdp, lookahead=1), MFVIAgent(compose(mdp), lookahead=1)
+    for state in np.random.default_rng(6).integers(2, size=(6, mdp.n_states)):
+        agent.reset(0)
+        reference.reset(0)
+        assert agent.act(state, 3) == reference.act(state, 3)
+        assert agent.last.value == pytest.approx(reference.last.value, abs=1e-9)
+        assert agent.last.extra["q_first"] == pytest.approx(reference.last.extra["q_first"], abs=1e-9)
+
+
 @pytest.mark.parametrize("stochastic_root", [False, True])
 def test_elbo_never_decreases_over_block_updates(stochastic_root: bool) -> None:
     mdp = or_tree_mdp(np.random.default_rng(1), k=5, stochastic_root=stochastic_root)
