@@ -64,19 +64,22 @@ sysadmin_10 685.5 (1; 676.5,
 696.8, 742.8): too few episodes to choose defaults by. The preset reaches its final eps on every decision but meets
 ``tol`` within 500 outer iterations on 164 of the 240 (game_of_life_10 21 of 40, sysadmin_5 episode 0 23 of 40).
 
-Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at
-lookahead 9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against
-ARollout and SOGBOFA), and from agreement with the reference code's decisions (tests/data/reference_vbp): 100 updates
-with damping 0.8 and eps annealed over 75 steps. The earlier defaults (40 updates, eps over 30 steps, chosen by regret
-on instance 1 and kept as the preset ``fast``) collapse on game_of_life_10 (359 against 562) and agree with the
-reference on 2 of 7 game_of_life_5 decisions (7 of 7 now, and 4 of 4 on sysadmin_1); 200 updates over 150 steps cost
-twice as much and were not better on any of the six instances. ``min_eps`` 0.1 is clearly worse than 0.01; the warm
-start did not save iterations (the flooding schedule rarely meets ``tol`` either way) and chose worse in 3 of 4
-instances, so it is off. ``invariants`` restricts every factor's parent configurations to the MDP's exactly-one / at-
-most-one groups: 8-30x faster on crossing_traffic, elevators and skill_teaching 10 (measured with the earlier
-per-configuration kernel), but the hard constraint between variables that the (relaxed, per-factor) policy drives
-sends consistency penalties backwards as if they were values, and returns collapse (10 episodes, skill_teaching_1:
--94 instead of 70; elevators_1: -67 instead of -48), so it is off.
+Defaults come from bench/vbp_schedule.py on the stochastic instances game_of_life and sysadmin 1, 5 and 10 at lookahead
+9 (the paper's claim lives there; 5 episodes on the evaluation seeds, common random numbers, paired against ARollout and
+SOGBOFA), and from agreement with the reference code's decisions (tests/data/reference_vbp): 100 updates with damping
+0.8 and eps annealed over 75 steps. The run is recorded in tests/data/vbp_frontier/frontier.json (IPPC-style score over
+the six instances / median CPU s per decision: fast 0.802 / 0.093, defaults 0.932 / 0.208, 200 updates over 150 steps
+0.896 / 0.513); the rule, checked by tests/agents/test_vbp_frontier.py, is the best-scoring VBP configuration within 1
+CPU s per decision. The earlier defaults (40 updates, eps over 30 steps, chosen by regret on instance 1 and kept as the
+preset ``fast``) collapse on game_of_life_10 (359 against 562) and agree with the reference on 2 of 7 game_of_life_5
+decisions (7 of 7 now, and 4 of 4 on sysadmin_1); 200 updates over 150 steps cost twice as much and were not better on
+any of the six instances. ``min_eps`` 0.1 is clearly worse than 0.01; the warm start did not save iterations (the
+flooding schedule rarely meets ``tol`` either way) and chose worse in 3 of 4 instances, so it is off. ``invariants``
+restricts every factor's parent configurations to the MDP's exactly-one / at- most-one groups: 8-30x faster on
+crossing_traffic, elevators and skill_teaching 10 (measured with the earlier per-configuration kernel), but the hard
+constraint between variables that the (relaxed, per-factor) policy drives sends consistency penalties backwards as if
+they were values, and returns collapse (10 episodes, skill_teaching_1: -94 instead of 70; elevators_1: -67 instead of
+-48), so it is off.
 
 On elevators_1 at lookahead 9 these defaults lose to ``fast`` (10 episodes, paired: -61.9 against -45.0, +17.0 +- 4.0
 for fast; exact -43.85 over 30), for two reasons measured with bench/vbp_iterations.py (regret against the exact Q of
