@@ -122,18 +122,9 @@ def _candidates(expr: E.Expr, ops: tuple[str, ...] = _SPLITTABLE) -> list[E.Appl
     found, stack = [], [expr]
     while stack:
         node = stack.pop()
-        if isinstance(node, E.Apply):
-            if node.op in ops and len(node.args) > 1 and not E.is_random(node):
-                found.append(node)
-            stack.extend(node.args)
-        elif isinstance(node, E.IfThenElse):
-            stack.extend((node.cond, node.then, node.other))
-        elif isinstance(node, E.Bernoulli):
-            stack.append(node.prob)
-        elif isinstance(node, E.KronDelta):
-            stack.append(node.value)
-        elif isinstance(node, E.Discrete):
-            stack.extend(node.probs)
+        if isinstance(node, E.Apply) and node.op in ops and len(node.args) > 1 and not E.is_random(node):
+            found.append(node)
+        stack.extend(E.children(node))
     return found
 
 
@@ -261,16 +252,8 @@ def _extract_a_condition(expr: E.Expr, owner: str, store: Intermediates, tabulat
                 and len(E.fluents(node, "state")) > 1
                 and grid_entries(node, actions, cards, 0, rows) <= limit):
             found.append(node)
-        elif isinstance(node, E.Apply):
-            stack.extend(node.args)
-        elif isinstance(node, E.IfThenElse):
-            stack.extend((node.cond, node.then, node.other))
-        elif isinstance(node, E.Bernoulli):
-            stack.append(node.prob)
-        elif isinstance(node, E.KronDelta):
-            stack.append(node.value)
-        elif isinstance(node, E.Discrete):
-            stack.extend(node.probs)
+        else:
+            stack.extend(E.children(node))
     if not found:
         return None
     node = max(found, key=lambda a: (len(E.fluents(a, "state")), _value_count(a, cards)))

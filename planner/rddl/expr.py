@@ -264,6 +264,21 @@ def kron_delta(value: Expr) -> Expr:
 
 
 # ---------------------------------------------------------------------------------------------- queries
+def children(node: Expr) -> tuple[Expr, ...]:
+    """The direct sub-expressions of ``node`` (none for a constant or a fluent)."""
+    if isinstance(node, Apply):
+        return node.args
+    if isinstance(node, IfThenElse):
+        return node.cond, node.then, node.other
+    if isinstance(node, Bernoulli):
+        return (node.prob,)
+    if isinstance(node, KronDelta):
+        return (node.value,)
+    if isinstance(node, Discrete):
+        return node.probs
+    return ()
+
+
 def fluents(expr: Expr, kind: FluentKind) -> tuple[int, ...]:
     """Sorted indices of the fluents of ``kind`` that ``expr`` mentions."""
     found: set[int] = set()
@@ -273,16 +288,8 @@ def fluents(expr: Expr, kind: FluentKind) -> tuple[int, ...]:
         if isinstance(node, Fluent):
             if node.kind == kind:
                 found.add(node.index)
-        elif isinstance(node, Apply):
-            stack.extend(node.args)
-        elif isinstance(node, IfThenElse):
-            stack.extend((node.cond, node.then, node.other))
-        elif isinstance(node, Bernoulli):
-            stack.append(node.prob)
-        elif isinstance(node, KronDelta):
-            stack.append(node.value)
-        elif isinstance(node, Discrete):
-            stack.extend(node.probs)
+        else:
+            stack.extend(children(node))
     return tuple(sorted(found))
 
 
