@@ -5,6 +5,9 @@ intermediates folded into the tables that read them (the undecomposed MDP).
 x_i' persists noisily or is set; intermediates y_b = OR of a block of two inputs, then an OR tree up to the root;
 z' reads (z, root) and a reward term reads the root, another the action.
 
+``side_by_side``: one seeded episode played by an agent on the whole compilation, the same agent on the decomposed
+one asked at every state.
+
 ``tree_mdp``: one state variable and one intermediate of it, read by the dynamics and the reward: the factor graph of
 every slice is a chain, so message passing and the local-polytope LP are exact on it.
 """
@@ -13,11 +16,14 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from collections.abc import Iterator
 
 import numpy as np
 
+from planner.agents.base import Agent, Diagnostics
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 from planner.paper.tables import compress_actions, single_fluent_actions
+from planner.simulator import Simulator
 
 
 def _or_table(arity: int, n_actions: int) -> Transition:
@@ -125,3 +131,19 @@ def compose(mdp: FactoredMDP) -> FactoredMDP:
                     for t in mdp.rewards)
     return dataclasses.replace(mdp, transitions=transitions, rewards=rewards, intermediates=(),
                                intermediate_names=(), intermediate_kinds=()).validate()
+
+
+def side_by_side(mdp: FactoredMDP, whole: Agent, parts: Agent, decisions: int | None = None,
+                 seed: int = 0) -> Iterator[tuple[Diagnostics, Diagnostics]]:
+    """Play the first ``decisions`` (default: all) of the seeded episode of ``mdp`` with ``whole``, asking ``parts``
+    (the same agent on a decomposed compilation of ``mdp``) at every state: asserts that both choose the same action
+    and yields both agents' diagnostics of each decision."""
+    whole.reset(seed)
+    parts.reset(seed)
+    sim = Simulator(mdp, seed)
+    state = sim.reset()
+    for t in range(mdp.horizon if decisions is None else decisions):
+        action = whole.act(state, mdp.horizon - t)
+        assert parts.act(state, mdp.horizon - t) == action
+        yield whole.last, parts.last
+        state, _ = sim.step(state, action, t)

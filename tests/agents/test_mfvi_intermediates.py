@@ -15,8 +15,7 @@ import pytest
 from planner.agents.base import AgentError
 from planner.agents.mfvi import MFVIAgent, colour_conflicts
 from planner.rddl import repository
-from planner.simulator import Simulator
-from tests.agents.intermediates import compose, or_tree_mdp, tree_mdp
+from tests.agents.intermediates import compose, or_tree_mdp, side_by_side, tree_mdp
 from tests.agents.test_mfvi import random_belief, uniform_prior
 from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
@@ -122,12 +121,5 @@ def test_decomposed_tireworld_plays_as_the_whole_one() -> None:
     variables, so the bounds differ a little)."""
     whole, parts = compiled_with_limit(SMALL_TIREWORLD, 1 << 24), compiled_with_limit(SMALL_TIREWORLD, LOW_LIMIT)
     a, b = MFVIAgent(whole, lookahead=4), MFVIAgent(parts, lookahead=4)
-    a.reset(0)
-    b.reset(0)
-    sim = Simulator(whole, 0)
-    state = sim.reset()
-    for t in range(whole.horizon):
-        action = a.act(state, whole.horizon - t)
-        assert b.act(state, whole.horizon - t) == action
-        assert b.last.value == pytest.approx(a.last.value, abs=1e-2)
-        state, _ = sim.step(state, action, t)
+    for ours, theirs in side_by_side(whole, a, b):
+        assert theirs.value == pytest.approx(ours.value, abs=1e-2)

@@ -16,8 +16,8 @@ from planner.agents.reward_lock import RewardLockDetector
 from planner.agents.thts import THTSAgent
 from planner.mdp import FactoredMDP, RewardTerm, Transition
 from planner.rddl import repository
-from planner.simulator import Simulator, run_episode
-from tests.agents.intermediates import compose, or_tree_mdp
+from planner.simulator import run_episode
+from tests.agents.intermediates import compose, or_tree_mdp, side_by_side
 from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
 
@@ -165,15 +165,8 @@ def test_thts_on_decomposed_tireworld_plays_as_on_the_whole_one(preset: str | No
     options = {"trials": 100, "seconds": 0.0, **({"preset": preset} if preset else {})}
     a, b = THTSAgent(whole, **options), THTSAgent(parts, **options)
     assert a.depth == b.depth
-    a.reset(0)
-    b.reset(0)
-    sim = Simulator(whole, 0)
-    state = sim.reset()
-    for t in range(whole.horizon):
-        action = a.act(state, whole.horizon - t)
-        assert b.act(state, whole.horizon - t) == action
-        assert b.last.value == pytest.approx(a.last.value, abs=1e-9)
-        state, _ = sim.step(state, action, t)
+    for ours, theirs in side_by_side(whole, a, b):
+        assert theirs.value == pytest.approx(ours.value, abs=1e-9)
 
 
 @pytest.mark.skipif(not repository.available(), reason="needs the optional rddlrepository package")

@@ -14,8 +14,7 @@ import pytest
 from planner.agents.base import AgentError
 from planner.agents.vbp import VBPAgent
 from planner.rddl import repository
-from planner.simulator import Simulator
-from tests.agents.intermediates import compose, or_tree_mdp, tree_mdp
+from tests.agents.intermediates import compose, or_tree_mdp, side_by_side, tree_mdp
 from tests.agents.mdps import exponential_q, flat_model, maxent_q
 from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
@@ -68,12 +67,5 @@ def test_decomposed_tireworld_plays_as_the_whole_one() -> None:
     not equal in general; all 200 decisions of 5 episodes agreed when measured, values within 4.5e-4)."""
     whole, parts = compiled_with_limit(SMALL_TIREWORLD, 1 << 24), compiled_with_limit(SMALL_TIREWORLD, LOW_LIMIT)
     a, b = VBPAgent(whole, lookahead=4), VBPAgent(parts, lookahead=4)
-    a.reset(0)
-    b.reset(0)
-    sim = Simulator(whole, 0)
-    state = sim.reset()
-    for t in range(3):
-        action = a.act(state, whole.horizon - t)
-        assert b.act(state, whole.horizon - t) == action
-        assert b.last.value == pytest.approx(a.last.value, abs=1e-3)
-        state, _ = sim.step(state, action, t)
+    for ours, theirs in side_by_side(whole, a, b, decisions=3):
+        assert theirs.value == pytest.approx(ours.value, abs=1e-3)

@@ -14,8 +14,7 @@ from planner.agents.base import AgentError
 from planner.agents.exact import ExactSolver
 from planner.agents.vilp import VILPAgent
 from planner.rddl import repository
-from planner.simulator import Simulator
-from tests.agents.intermediates import compose, or_tree_mdp, tree_mdp
+from tests.agents.intermediates import compose, or_tree_mdp, side_by_side, tree_mdp
 from tests.agents.mdps import expected_q, flat_model
 from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
@@ -75,14 +74,7 @@ def test_decomposed_tireworld_plays_as_the_whole_one() -> None:
     with the same decisions and LP values."""
     whole, parts = compiled_with_limit(SMALL_TIREWORLD, 1 << 24), compiled_with_limit(SMALL_TIREWORLD, LOW_LIMIT)
     a, b = VILPAgent(whole, lookahead=4), VILPAgent(parts, lookahead=4)
-    a.reset(0)
-    b.reset(0)
-    sim = Simulator(whole, 0)
-    state = sim.reset()
-    for t in range(whole.horizon):
-        action = a.act(state, whole.horizon - t)
-        assert b.act(state, whole.horizon - t) == action
-        assert (a.last.value is None) == (b.last.value is None)
-        if a.last.value is not None:
-            assert b.last.value == pytest.approx(a.last.value, abs=1e-8)
-        state, _ = sim.step(state, action, t)
+    for ours, theirs in side_by_side(whole, a, b):
+        assert (ours.value is None) == (theirs.value is None)
+        if ours.value is not None:
+            assert theirs.value == pytest.approx(ours.value, abs=1e-8)
