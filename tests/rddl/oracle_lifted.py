@@ -69,6 +69,28 @@ class LiftedOracle:
         return bool(self.sim.check_action_preconditions(self.sim.prepare_actions_for_sim(true), silent=True))
 
 
+def check_legality(mdp: FactoredMDP, oracle: LiftedOracle, state: np.ndarray, rng: np.random.Generator,
+                   n_candidates: int, n_others: int) -> tuple[np.ndarray, int, int]:
+    """Our legality in ``state`` (n,) against pyRDDLGym's preconditions: ``n_candidates`` random candidate rows must
+    agree, and of ``n_others`` random joint actions of 1-3 true fluents every one that is not a candidate must be
+    illegal there. Returns our legal mask (N_a,), the number of candidates found legal and of non-candidates
+    checked."""
+    rows = {row.tobytes() for row in mdp.actions}
+    n_fluents = len(mdp.action_fluents)
+    mask = mdp.legal_mask(state)
+    legal = illegal = 0
+    for k in rng.choice(mdp.n_actions, size=min(n_candidates, mdp.n_actions), replace=False).tolist():
+        assert bool(mask[k]) == oracle.legal(state, mdp.actions[k]), (state.tolist(), mdp.action_name(k))
+        legal += int(mask[k])
+    for _ in range(n_others):  # most of them are not candidates
+        action = np.zeros(n_fluents, dtype=bool)
+        action[rng.choice(n_fluents, size=int(rng.integers(1, min(4, n_fluents + 1))), replace=False)] = True
+        if action.tobytes() not in rows:
+            assert not oracle.legal(state, action), (state.tolist(), np.flatnonzero(action).tolist())
+            illegal += 1
+    return mask, legal, illegal
+
+
 def random_states(mdp: FactoredMDP, count: int, rng: np.random.Generator) -> list[np.ndarray]:
     """``count`` states ``(n,)`` drawn uniformly over every variable's values (the initial state first)."""
     return [mdp.init_state.copy()] + [rng.integers(0, mdp.cardinality) for _ in range(count - 1)]

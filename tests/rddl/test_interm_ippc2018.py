@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from planner.rddl import catalog, repository
-from tests.rddl.oracle_lifted import LiftedOracle, check_against_pyrddlgym, random_states
+from tests.rddl.oracle_lifted import LiftedOracle, check_against_pyrddlgym, check_legality, random_states
 
 pytestmark = pytest.mark.skipif(not repository.available(), reason="the optional rddlrepository package is not "
                                 "installed (pip install -e '.[domains]'; make test installs it)")
@@ -28,22 +28,11 @@ def test_interm_domains_agree_with_pyrddlgym(name: str) -> None:
     oracle = LiftedOracle(files.domain_path, files.instance_path, mdp)
     rng = np.random.default_rng(17)
     states = random_states(mdp, N_STATES, rng)
-    rows = {row.tobytes() for row in mdp.actions}
-    n_fluents = len(mdp.action_fluents)
-    checked_legal = checked_illegal = 0
+    checked_legal = 0
     pairs: list[tuple[np.ndarray, int]] = []
     for state in states:
-        mask = mdp.legal_mask(state)
-        picks = rng.choice(mdp.n_actions, size=min(N_CANDIDATES, mdp.n_actions), replace=False)
-        for k in picks.tolist():
-            assert bool(mask[k]) == oracle.legal(state, mdp.actions[k]), (state.tolist(), mdp.action_name(k))
-            checked_legal += int(mask[k])
-        for _ in range(N_OTHERS):  # joint actions of 1-3 true fluents, most of them not candidates
-            action = np.zeros(n_fluents, dtype=bool)
-            action[rng.choice(n_fluents, size=int(rng.integers(1, min(4, n_fluents + 1))), replace=False)] = True
-            if action.tobytes() not in rows:
-                assert not oracle.legal(state, action), (state.tolist(), np.flatnonzero(action).tolist())
-                checked_illegal += 1
+        mask, found_legal, _ = check_legality(mdp, oracle, state, rng, N_CANDIDATES, N_OTHERS)
+        checked_legal += found_legal
         legal = np.flatnonzero(mask)
         if legal.size:
             pairs.append((state, int(rng.choice(legal))))
