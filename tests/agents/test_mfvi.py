@@ -64,21 +64,27 @@ def test_elbo_matches_the_dense_reference(case: int, steps: int) -> None:
         assert agent.model.elbo(b) == pytest.approx(expected, rel=1e-10, abs=1e-9)
 
 
-@pytest.mark.parametrize("case", range(3))
-def test_elbo_never_decreases_over_block_updates(case: int) -> None:
-    _, mdp = cases()[case]
-    agent = MFVIAgent(mdp, lookahead=4)
-    rng = np.random.default_rng(case)
+def assert_elbo_never_decreases(agent: MFVIAgent, state: np.ndarray, steps: int, rng: np.random.Generator,
+                                sweeps: int) -> None:
+    """From the agent's own start and from a random belief, ``sweeps`` sweeps of block updates in ``state`` (n,)
+    over ``steps`` decisions: the ELBO after every block is at least the one before it (up to rounding)."""
     for start in ("initial", "random"):
-        b = agent.model.initial(mdp.init_state, uniform_prior(4, mdp.n_actions)) if start == "initial" else \
-            random_belief(agent, mdp.init_state, 4, rng)
+        b = agent.model.initial(state, uniform_prior(steps, agent.mdp.n_actions)) if start == "initial" else \
+            random_belief(agent, state, steps, rng)
         previous = agent.model.elbo(b)
-        for _ in range(15):
-            for block in agent.model.blocks(4):
+        for _ in range(sweeps):
+            for block in agent.model.blocks(steps):
                 agent.model.update(b, block)
                 now = agent.model.elbo(b)
                 assert now >= previous - 1e-9 * max(1.0, abs(previous)), block.kind
                 previous = now
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_elbo_never_decreases_over_block_updates(case: int) -> None:
+    _, mdp = cases()[case]
+    agent = MFVIAgent(mdp, lookahead=4)
+    assert_elbo_never_decreases(agent, mdp.init_state, 4, np.random.default_rng(case), sweeps=15)
 
 
 def test_blocks_hold_variables_that_share_no_factor() -> None:

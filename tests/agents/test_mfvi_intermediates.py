@@ -16,7 +16,7 @@ from planner.agents.base import AgentError
 from planner.agents.mfvi import MFVIAgent, colour_conflicts
 from planner.rddl import repository
 from tests.agents.intermediates import compose, or_tree_mdp, side_by_side, tree_mdp
-from tests.agents.test_mfvi import random_belief, uniform_prior
+from tests.agents.test_mfvi import assert_elbo_never_decreases, random_belief
 from tests.rddl.decomposed import LOW_LIMIT, SMALL_TIREWORLD, compiled_with_limit
 
 
@@ -58,16 +58,7 @@ def test_elbo_never_decreases_over_block_updates(stochastic_root: bool) -> None:
     agent = MFVIAgent(mdp, lookahead=4)
     rng = np.random.default_rng(2)
     state = np.array([1, 0, 0, 1, 0, 1])
-    for start in ("initial", "random"):
-        b = agent.model.initial(state, uniform_prior(4, mdp.n_actions)) if start == "initial" else \
-            random_belief(agent, state, 4, rng)
-        previous = agent.model.elbo(b)
-        for _ in range(10):
-            for block in agent.model.blocks(4):
-                agent.model.update(b, block)
-                now = agent.model.elbo(b)
-                assert now >= previous - 1e-9 * max(1.0, abs(previous)), block.kind
-                previous = now
+    assert_elbo_never_decreases(agent, state, 4, rng, sweeps=10)
 
 
 def test_messages_are_the_gradient_of_the_expected_log_factors() -> None:
