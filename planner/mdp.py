@@ -263,6 +263,17 @@ class FactoredMDP:
                 stack.extend(self.intermediates[p - n].parents)
         return tuple(sorted(found))
 
+    def intermediate_ancestors(self, parents: tuple[int, ...]) -> set[int]:
+        """The intermediates (indices ``>= n`` of the extended state) that ``parents`` read, directly or through
+        other intermediates."""
+        n, found, stack = self.n_states, set(), [p for p in parents if p >= self.n_states]
+        while stack:
+            v = stack.pop()
+            if v not in found:
+                found.add(v)
+                stack.extend(p for p in self.intermediates[v - n].parents if p >= n)
+        return found
+
     @property
     def max_parents(self) -> int:
         return max((len(t.parents) for t in self.transitions), default=0)

@@ -225,17 +225,6 @@ def _host(term: RewardTerm, transitions: tuple[Transition, ...], cards: list[int
     return best
 
 
-def _intermediates_read(mdp: FactoredMDP, parents: tuple[int, ...]) -> set[int]:
-    """The intermediates (variable indices ``>= n``) that ``parents`` read, directly or through other intermediates."""
-    n, found, stack = mdp.n_states, set(), [p for p in parents if p >= mdp.n_states]
-    while stack:
-        v = stack.pop()
-        if v not in found:
-            found.add(v)
-            stack.extend(p for p in mdp.intermediates[v - n].parents if p >= n)
-    return found
-
-
 class VBPGraph:
     """Shape groups, edges and incidence of one MDP (built once per MDP, shared by every decision).
 
@@ -277,7 +266,7 @@ class VBPGraph:
             factors.append(_Factor("action_reward", "all" if host is None else "last", r, term.parents,
                                    term.action_class, _shifted(term), empty))
         factors += [_absorb(i, tr, absorbed.get(i, []), cards) for i, tr in enumerate(mdp.transitions)]
-        read_last = _intermediates_read(mdp, tuple(p for term in mdp.rewards for p in term.parents))
+        read_last = mdp.intermediate_ancestors(tuple(p for term in mdp.rewards for p in term.parents))
         for j, tr in enumerate(mdp.intermediates):
             v = self.n_states + j
             P = int(np.prod([cards[p] for p in tr.parents], dtype=np.int64))

@@ -307,17 +307,6 @@ class _Draft:
         self.terms.append(index)
 
 
-def intermediates_read(mdp: FactoredMDP, parents: tuple[int, ...]) -> set[int]:
-    """The intermediates (variable indices ``>= n``) that ``parents`` read, directly or through other intermediates."""
-    n, found, stack = mdp.n_states, set(), [p for p in parents if p >= mdp.n_states]
-    while stack:
-        v = stack.pop()
-        if v not in found:
-            found.add(v)
-            stack.extend(p for p in mdp.intermediates[v - n].parents if p >= n)
-    return found
-
-
 def _drafts(mdp: FactoredMDP, interior: bool, host_rewards: bool, invariants: bool) -> list[_Draft]:
     drafts: list[_Draft] = []
     if interior:
@@ -325,7 +314,7 @@ def _drafts(mdp: FactoredMDP, interior: bool, host_rewards: bool, invariants: bo
             classes, reps = _refine(tr.action_class, tr.action_class)
             drafts.append(_Draft(tr.parents, classes, reps, [], v))
     needed = (set(range(mdp.n_states, mdp.n_states + mdp.n_intermediates)) if interior else
-              intermediates_read(mdp, tuple(p for term in mdp.rewards for p in term.parents)))
+              mdp.intermediate_ancestors(tuple(p for term in mdp.rewards for p in term.parents)))
     for v in sorted(needed):
         tr = mdp.intermediates[v - mdp.n_states]
         classes, reps = _refine(tr.action_class, tr.action_class)

@@ -112,3 +112,14 @@ def test_forward_gradient_through_intermediates_matches_finite_differences() -> 
         minus[t, b, a] -= eps
         numeric = (model.rollout(mu0, list(plus))[b] - model.rollout(mu0, list(minus))[b]) / (2 * eps)
         assert grads[t, b, a] == pytest.approx(numeric, abs=1e-6)
+
+
+def test_intermediate_ancestors_are_the_intermediates_below_a_node() -> None:
+    """On an OR tree the root reads every intermediate (the tree's nodes), a block node only itself, and a state
+    variable none."""
+    mdp = or_tree_mdp(np.random.default_rng(0), k=7, block=2)
+    n, m = mdp.n_states, mdp.n_intermediates
+    root = n + m - 1
+    assert mdp.intermediate_ancestors((root,)) == set(range(n, n + m))
+    assert mdp.intermediate_ancestors((0, n)) == {n}
+    assert mdp.intermediate_ancestors((0, 1)) == set()
