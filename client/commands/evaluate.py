@@ -61,9 +61,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("replay", help="re-simulate stored episodes from their seeds and actions")
     p.add_argument("--db", type=Path, required=True, help="the SQLite results store")
-    p.add_argument("--run", type=int, required=True, help="run id (see 'ippc leaderboard --runs')")
+    p.add_argument("--run", type=int, help="run id (see 'ippc leaderboard --runs'; default with --sample: every run)")
     p.add_argument("--episode", type=int, help="episode index (default: every episode of the run)")
     p.add_argument("--instance", help="only this instance")
+    p.add_argument("--sample", type=int, metavar="N",
+                   help="only N episodes drawn uniformly without replacement from the selection (all runs unless "
+                        "--run); the draw depends only on --seed and the store")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --sample draw (default 0)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--verify", action="store_true", help="check trajectories and returns are identical (default)")
     mode.add_argument("--show", action="store_true", help="print readable trajectories")
@@ -164,7 +168,7 @@ def run_replay(args: argparse.Namespace) -> int:
     from client.results.store import Store
 
     with Store(args.db, create=False, readonly=True) as store:
-        episodes = select_episodes(store, args.run, args.episode, args.instance)
+        episodes = select_episodes(store, args.run, args.episode, args.instance, args.sample, args.seed)
         mdps = {name: mdp_for(store, name, lambda text: print(f"warning: {text}", file=sys.stderr))
                 for name in dict.fromkeys(e.instance for e in episodes)}
         bad = 0

@@ -137,13 +137,24 @@ def mdp_for(store: Store, instance: str, warn: Callable[[str], None] | None = No
     return mdp
 
 
-def select_episodes(store: Store, run_id: int, index: int | None = None,
-                    instance: str | None = None) -> list[StoredEpisode]:
-    """The episodes of run ``run_id`` (optionally one index, one instance); a clear error when there are none."""
-    store.run(run_id)
+def select_episodes(store: Store, run_id: int | None, index: int | None = None, instance: str | None = None,
+                    sample: int | None = None, seed: int = 0) -> list[StoredEpisode]:
+    """The episodes of run ``run_id`` (optionally one index, one instance), or with ``sample`` N of them drawn
+    uniformly without replacement (by ``np.random.default_rng(seed)``, from every run when ``run_id`` is None), in
+    store order; a clear error when there are none or the arguments do not name a selection."""
+    if run_id is None and sample is None:
+        raise UsageError("name a run with --run, or draw episodes from every run with --sample N")
+    if sample is not None and sample < 1:
+        raise UsageError(f"--sample must be at least 1 (got {sample})")
+    if run_id is not None:
+        store.run(run_id)
     episodes = [e for e in store.episodes(run_id=run_id, instance=instance) if index is None or e.index == index]
     if not episodes:
         what = f"episode {index}" if index is not None else "episodes"
         where = f" on {instance}" if instance else ""
-        raise UsageError(f"run {run_id} has no {what}{where} in {store.path}")
+        owner = f"run {run_id}" if run_id is not None else "the store"
+        raise UsageError(f"{owner} has no {what}{where} in {store.path}")
+    if sample is not None and sample < len(episodes):
+        chosen = np.random.default_rng(seed).choice(len(episodes), size=sample, replace=False)
+        episodes = [episodes[i] for i in sorted(chosen)]
     return episodes

@@ -176,3 +176,28 @@ def test_a_shipped_instance_replays_after_recompiling(tmp_path: Path, capsys: py
         steps = store.steps(store.episodes(run_id=run.id)[0].id)
     assert len(shown) == 40
     assert all(line.split()[1] == mdp.action_name(step.action) for line, step in zip(shown, steps, strict=True))
+
+
+def test_a_sample_across_runs_is_seeded_and_verified(stored: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with Store(stored) as store:
+        every = [e.id for e in store.episodes()]
+        drawn = [[e.id for e in select_episodes(store, None, sample=3, seed=s)] for s in (0, 0, 1, 2, 3)]
+        assert drawn[0] == drawn[1]  # the draw is a function of the seed
+        assert all(len(d) == 3 == len(set(d)) and d == sorted(d) and set(d) <= set(every) for d in drawn)
+        assert len({tuple(d) for d in drawn}) > 1  # and not the same three whatever the seed
+        assert {e.run_id for d in drawn for e in store.episodes() if e.id in d} == {r.id for r in store.runs()}
+        assert [e.id for e in select_episodes(store, None, sample=100)] == every  # N above the count: all of them
+    assert main(["replay", "--db", str(stored), "--sample", "5", "--seed", "7"]) == 0
+    out = capsys.readouterr().out
+    assert "5 episodes replay identically" in out and out.count("ok episode") == 5
+    episode_id, _ = random_episode(stored)
+    corrupt(stored, "UPDATE steps SET reward = reward + 1 WHERE episode_id = ? AND t = 0", episode_id)
+    assert main(["replay", "--db", str(stored), "--sample", "8"]) == 1  # all 8 drawn: the corrupted one is among them
+    assert "1 of 8 episodes do not replay identically" in capsys.readouterr().err
+
+
+def test_replay_needs_a_selection_and_a_positive_sample(stored: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["replay", "--db", str(stored)]) == 2
+    assert "name a run with --run, or draw episodes from every run with --sample N" in capsys.readouterr().err
+    assert main(["replay", "--db", str(stored), "--sample", "0"]) == 2
+    assert "--sample must be at least 1 (got 0)" in capsys.readouterr().err
