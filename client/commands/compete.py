@@ -94,7 +94,7 @@ def make_player_factory(args: argparse.Namespace, made: list[Player] | None = No
         elif args.local:
             player = players.local_player(players.compile_task(info), local_agent, options, seed=args.seed,
                                           step_seconds=args.step_seconds, session_seconds=args.session_seconds,
-                                          round_seed=round_seed)
+                                          round_seed=round_seed, session_start=info.connected_at)
         else:
             player = players.daemon_player(info, endpoint=endpoint, agent=agent, options=options, seed=args.seed,
                                            step_seconds=args.step_seconds, client_name=args.client_name,
@@ -154,8 +154,9 @@ def run_compete(args: argparse.Namespace) -> int:
         shown.append(r)
         check = "" if r.consistent else f"  (immediate rewards add up to {r.reward_sum!r}!)"
         cut = f" (cut by the session time limit, time-left {r.time_left_ms:g} ms)" if r.cut else ""
+        timing = made[0].round_summary() if made else ""
         print(f"round {r.round_num}: reward {r.reward_text or repr(r.reward)} in {r.turns} turns{cut}, "
-              f"{r.decision_seconds:.2f} s deciding{check}", flush=True)
+              f"{r.decision_seconds:.2f} s deciding{'; ' + timing if timing else ''}{check}", flush=True)
 
     def show_total(result: SessionResult) -> None:
         n = len(result.rounds)

@@ -67,13 +67,16 @@ _BOOLEANS = {"true": True, "false": False}
 
 @dataclass(frozen=True)
 class SessionInfo:
-    """What ``session-init`` told us. ``task`` is None when the server sent no task (the IPPC 2011 server)."""
+    """What ``session-init`` told us. ``task`` is None when the server sent no task (the IPPC 2011 server).
+    ``connected_at``: ``time.monotonic()`` when the connection was made (rddlsim counts the session's time from its
+    accept), None where unknown."""
 
     instance: str
     session_id: int | None
     num_rounds: int
     time_allowed_ms: float | None
     task: TaskText | None
+    connected_at: float | None = None
 
 
 @dataclass
@@ -86,7 +89,8 @@ class Player:
     other fluent's must be ``true`` or ``false``). ``action_fluents`` and
     ``max_nondef_actions`` validate the decider's answers before they are sent. ``horizon``: decisions per round.
     ``start_round(round_num, rounds_left)`` is called before each round, ``close()`` after the session;
-    ``summary()`` describes its time use (per-step budgets, decision times, time left) in one line.
+    ``summary()`` describes its time use (per-step budgets, decision times, time left) in one line, and
+    ``round_summary()`` that of the round played last.
     """
 
     decide: Decider
@@ -99,6 +103,7 @@ class Player:
     start_round: Callable[[int, int], None] = lambda round_num, rounds_left: None
     close: Callable[[], None] = lambda: None
     summary: Callable[[], str] = lambda: ""
+    round_summary: Callable[[], str] = lambda: ""
 
 
 @dataclass(frozen=True)
@@ -414,6 +419,7 @@ def play_session(address: tuple[str, int], instance: str, make_player: Callable[
     player: Player | None = None
     try:
         with connect(host, port, connect_timeout) as sock:
+            connected_at = time.monotonic()
             channel = Channel(sock, framing, probe_seconds=probe_seconds,
                               transcript=None if transcript is None else Transcript(transcript))
             session = _Session(channel, result, reply_timeout)
@@ -427,7 +433,8 @@ def play_session(address: tuple[str, int], instance: str, make_player: Callable[
             session.expect(init, (SessionInit,), where)
             assert isinstance(init, SessionInit)
             result.framing = channel.framing
-            result.info = SessionInfo(instance, init.session_id, init.num_rounds, init.time_allowed_ms, init.task)
+            result.info = SessionInfo(instance, init.session_id, init.num_rounds, init.time_allowed_ms, init.task,
+                                      connected_at)
             player = _guarded("setting up the player", "after session-init", make_player, result.info)
             for round_num in range(1, init.num_rounds + 1):
                 session.play_round(round_num, player, on_turn)

@@ -2,9 +2,9 @@
 
 Each factory returns a ``client.rddlsim.Player`` whose ``decide(state, steps_left, time_left)`` maps the state
 fluents to the true action fluents. The per-decision budget from the server's ``time-left`` (the whole session's
-time, in rddlsim; or ``session_seconds`` counted here when the server reports none) is the time left, minus a safety
-margin, shared evenly over the decisions still to play in the session, unless an explicit ``step_seconds`` is given
-(see ``_Budget``). Agents are anytime: a decision returns by its deadline.
+time, in rddlsim; or ``session_seconds`` counted here from the connection when the server reports none) is the time
+left, minus a safety margin, shared evenly over the decisions still to play in the session, unless an explicit
+``step_seconds`` is given (see ``_Budget``). Agents are anytime: a decision returns by its deadline.
 """
 
 from __future__ import annotations
@@ -58,21 +58,32 @@ class _Budget:
     """Planning time from the session's time left, shared evenly over the decisions left in the session.
 
     The time left is the server's ``time-left`` (in rddlsim it covers every decision left in the session) or, when
-    the server reports none (pyRDDLGym's server), ``session_seconds`` minus the time since the player was made.
-    ``round_share`` is the part of it, minus the safety margin, for the ``steps_left`` decisions left in this round;
+    the server reports none (pyRDDLGym's server), ``session_seconds`` minus the time since ``started`` (the
+    connection, as rddlsim counts it; else when the budget was made). ``round_share`` is the part of it, minus the
+    safety margin, for the ``steps_left`` decisions left in this round, the later rounds counted at the length of
+    this one (its first decision's ``steps_left``: ``horizon`` on rddlsim, ``horizon - 1`` on pyRDDLGym's server);
     ``seconds`` is one decision's part, or ``step_seconds`` if fixed. Every budget given and every decision's
-    duration are recorded for ``summary``.
+    duration are recorded for ``summary`` (the session) and ``round_summary`` (the round played last).
     """
 
-    def __init__(self, horizon: int, step_seconds: float | None, session_seconds: float | None = None) -> None:
+    def __init__(self, horizon: int, step_seconds: float | None, session_seconds: float | None = None,
+                 started: float | None = None) -> None:
         self.horizon = horizon
         self.step_seconds = step_seconds
         self.session_seconds = session_seconds
-        self.started = time.monotonic()
+        self.started = time.monotonic() if started is None else started
         self.rounds_after = 0
+        self.round_decisions = horizon
+        self.round_budgets: list[float] = []
+        self.first_of_round = False                     # the next decision is the first of a round
         self.budgets: list[float] = []
         self.durations: list[float] = []
         self.last_time_left: float | None = None
+
+    def start_round(self, rounds_left: int) -> None:
+        """A round starts, with ``rounds_left`` rounds after it."""
+        self.rounds_after = rounds_left
+        self.round_budgets, self.first_of_round = [], True
 
     def time_left(self, reported: float | None) -> float | None:
         if reported is None and self.session_seconds is not None:
@@ -82,11 +93,13 @@ class _Budget:
         return reported
 
     def round_share(self, steps_left: int, time_left: float | None) -> float | None:
+        if self.first_of_round:
+            self.round_decisions, self.first_of_round = max(1, steps_left), False
         time_left = self.time_left(time_left)
         if time_left is None:
             return None
         usable = max(0.0, time_left * (1.0 - SAFETY_FRACTION) - SAFETY_SECONDS)
-        return usable * steps_left / (steps_left + self.rounds_after * self.horizon)
+        return usable * steps_left / (steps_left + self.rounds_after * self.round_decisions)
 
     def seconds(self, steps_left: int, time_left: float | None) -> float | None:
         share = self.round_share(steps_left, time_left)
@@ -97,6 +110,7 @@ class _Budget:
     def record(self, budget: float | None, duration: float) -> None:
         if budget is not None:
             self.budgets.append(budget)
+            self.round_budgets.append(budget)
         self.durations.append(duration)
 
     def summary(self) -> str:
@@ -109,6 +123,13 @@ class _Budget:
         if self.last_time_left is not None:
             parts.append(f"time left at the last decision {self.last_time_left:.1f} s")
         return "; ".join(parts)
+
+    def round_summary(self) -> str:
+        """The round played last: its median per-step budget and the time left at its last decision."""
+        parts = [f"per-step budget median {np.median(self.round_budgets):.3f} s"] if self.round_budgets else []
+        if self.last_time_left is not None:
+            parts.append(f"time left {self.last_time_left:.1f} s")
+        return ", ".join(parts)
 
 
 def round_seeds(seed: int, instance: str | None = None) -> Callable[[int], int]:
@@ -153,10 +174,12 @@ def state_vector(state: State, state_names: Sequence[str], value_index: list[dic
 
 def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = None, *, seed: int = 0,
                  step_seconds: float | None = None, session_seconds: float | None = None,
-                 round_seed: Callable[[int], int] | None = None) -> Player:
+                 round_seed: Callable[[int], int] | None = None, session_start: float | None = None) -> Player:
     """An agent from ``planner.agents.build_agent`` run in this process on ``mdp``.
 
-    Before round ``r`` the agent is reset with seed ``round_seed(r)`` (default ``seed + r``). States are converted
+    ``session_seconds`` counts from ``session_start`` (``time.monotonic()``; the connection, so that compiling the
+    task and building the agent are counted as a server counts them; default now). Before round ``r`` the agent is
+    reset with seed ``round_seed(r)`` (default ``seed + r``). States are converted
     with ``mdp.state_names`` (booleans, 0 = false; an enum-valued fluent's value name, ``@high``, to its index in
     ``mdp.value_names``) and flat action ``k`` becomes ``{fluent: mdp.actions[k, j]}``.
     """
@@ -165,12 +188,12 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
     named = mdp.value_names or ((),) * mdp.n_states
     value_index = value_indices(mdp.name, mdp.cardinality, named)
     built = build_agent(agent, mdp, **(options or {}))
-    budget = _Budget(mdp.horizon, step_seconds, session_seconds)
+    budget = _Budget(mdp.horizon, step_seconds, session_seconds, session_start)
     seed_of = round_seed or round_seeds(seed)
 
     def start_round(round_num: int, rounds_left: int) -> None:
         built.reset(seed_of(round_num))
-        budget.rounds_after = rounds_left
+        budget.start_round(rounds_left)
 
     def decide(state: State, steps_left: int, time_left: float | None) -> dict[str, bool]:
         vector = state_vector(state, mdp.state_names, value_index)
@@ -182,7 +205,7 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
 
     return Player(decide=decide, horizon=mdp.horizon, state_fluents=frozenset(mdp.state_names),
                   action_fluents=frozenset(mdp.action_fluents), max_nondef_actions=mdp.max_nondef_actions,
-                  start_round=start_round, summary=budget.summary,
+                  start_round=start_round, summary=budget.summary, round_summary=budget.round_summary,
                   state_values={n: v for n, v in zip(mdp.state_names, named, strict=True) if v})
 
 
@@ -215,13 +238,13 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
         session.close()
         raise
     step = [0]
-    budget = _Budget(session.horizon, None, session_seconds)
+    budget = _Budget(session.horizon, None, session_seconds, info.connected_at)
     seed_of = round_seed or round_seeds(seed)
 
     def start_round(round_num: int, rounds_left: int) -> None:
         session.start_episode(seed_of(round_num))
         step[0] = 0
-        budget.rounds_after = rounds_left
+        budget.start_round(rounds_left)
 
     def decide(state: State, steps_left: int, time_left: float | None) -> dict[str, bool]:
         share = budget.round_share(steps_left, time_left)
@@ -235,5 +258,5 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
 
     return Player(decide=decide, horizon=session.horizon, state_fluents=frozenset(session.state_names),
                   action_fluents=frozenset(session.action_fluents), start_round=start_round, close=session.close,
-                  summary=budget.summary,
+                  summary=budget.summary, round_summary=budget.round_summary,
                   state_values={n: v for n, v in zip(session.state_names, named, strict=True) if v})
