@@ -16,7 +16,8 @@ Prints per round the reward (client and server), the server's clock at the round
 the round was given and the time left the client counted at its last decision; then the decision times (median,
 max), the budget's spread and the time left at the session's end on both clocks. DIR gets the client's output
 (``compete.log``), its transcript, the server's console (``server.log``) and its timestamps (``server.json``).
-The exit status is 1 if the session failed or a round ended past the limit.
+The exit status is 1 if the session failed or a round ended past the limit. The README's competition section has
+a session's figures.
 """
 
 from __future__ import annotations
