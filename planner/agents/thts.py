@@ -39,17 +39,6 @@ its distribution. ``heuristic=auto`` takes ARollout's value where the determiniz
 ``heuristic_work``) is below ``auto_depth``, else the determinization (sysadmin_5: depth 2, ARollout's 9 steps
 play at ARollout's level; elevators_5: depth 3, the rollout's random policy loses about 24 per episode).
 
-With ``lazy_init`` (off by default) a new node below a chance node is not evaluated when it is made: it is pending,
-its value the chance node's estimate of the future (the parent's heuristic ``Q - R`` of the action), so the
-``samples`` successors of a draw cost no heuristic call and no table lookup. A pending node is evaluated (all its
-actions in one batched heuristic call, its lock checked) when a trial first reaches it, before an action is selected
-at it; nodes no trial reaches keep the estimate. Each node's heuristic is computed at most once, only where the
-search goes: on sysadmin_10 and game_of_life_10 about 4x the trials per decision. It changes the values backed up
-from unvisited successors (the estimate is biased: an evaluated node is on average 90 below its estimate on
-sysadmin_10 and 16 above on game_of_life_10; shifting the estimate by the episode's mean gap lost on both, 3
-episodes), and it is not in the competition preset: paired against the eager search over 5 episodes it scores
-+12.3 +- 13.6 on sysadmin_10 and +8.0 +- 16.5 on game_of_life_10 (-17.0 +- 7.8 after the first 3).
-
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
@@ -109,22 +98,15 @@ class _Info:
         self.rep_actions: list[int] = self.reps.tolist()
 
 
-_PENDING = _Info(np.zeros(0), np.zeros(0, dtype=np.int64))      # the placeholder info of a pending node
-
 
 class _Decision:
     """A decision node ``(state, steps)``: per representative action (lists of length R, plain Python floats: the
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
-    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits. A ``pending``
-    node (``lazy_init``) has not been evaluated by the heuristic yet: its one placeholder q is the parent chance node's
-    estimate of the future, ``value`` that estimate, and its ``info`` a placeholder without actions, until a trial
-    first selects at it (then it gets the heuristic's values, one per representative action)."""
+    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits."""
 
-    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks",
-                 "pending")
+    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks")
 
-    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool,
-                 pending: bool = False) -> None:
+    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool) -> None:
         self.state = state
         self.steps = steps
         self.info = info
@@ -136,7 +118,6 @@ class _Decision:
         self.value = max(q)
         self.solved = solved
         self.blocks: list[np.ndarray] = []           # with common draws: the uniforms (samples, n) of every draw
-        self.pending = pending                       # lazy_init: not evaluated yet (see the class docstring)
 
 
 class _Chance:
@@ -215,9 +196,6 @@ class THTSAgent(Agent):
         Option("prior_visits", float, 0.0, "the heuristic's value of a new chance node counts as this many draws "
                "in its Monte-Carlo average until its successors cover its distribution (PROST's initial visits)",
                minimum=0.0),
-        Option("lazy_init", bool, False, "a new decision node below a chance node takes the chance node's estimate "
-               "of the future as its value and is evaluated by the heuristic (all actions in one batch) only when a "
-               "trial first reaches it"),
         Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
                "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
                "not by the luck of their draws"),
@@ -265,8 +243,6 @@ class THTSAgent(Agent):
         self._exploration = float(self.config["exploration"])
         self._common = bool(self.config["common_draws"])
         self._prior_visits = float(self.config["prior_visits"])
-        self._lazy = bool(self.config["lazy_init"])
-        self._evaluations = 0                               # per decision: pending nodes evaluated
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
@@ -304,33 +280,17 @@ class THTSAgent(Agent):
                 rep_of[k, members] = members[np.lexsort((members, -rewards[k, members]))[0]]
         return rep_of
 
-    def _make_nodes(self, states: np.ndarray, steps: int, prior: float | None = None) -> list[_Decision]:
-        """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic; with
-        ``lazy_init`` and the parent chance node's future estimate ``prior``, pending nodes of value ``prior`` that
-        cost no table lookup (nodes with one step left are exact and never pending)."""
+    def _make_nodes(self, states: np.ndarray, steps: int) -> list[_Decision]:
+        """Decision nodes for ``states`` (B, n) with ``steps`` >= 1 steps left, initialized by the heuristic."""
         started = time.perf_counter()
         keys = [s.tobytes() for s in states]
         self._trim_caches()
-        if prior is not None and self._lazy and steps > 1:
-            nodes = [_Decision(state, steps, _PENDING, [prior], False, True) for state in states]
-        else:
-            nodes = [_Decision(state, steps, self._infos[key], q, solved) for state, key, (q, solved)
-                     in zip(states, keys, self._initial_values(states, keys, steps), strict=True)]
+        nodes = [_Decision(state, steps, self._infos[key], q, solved) for state, key, (q, solved)
+                 in zip(states, keys, self._initial_values(states, keys, steps), strict=True)]
         self._nodes += len(nodes)
         self._created += len(nodes)
         self._init_seconds += time.perf_counter() - started
         return nodes
-
-    def _evaluate(self, node: _Decision) -> None:
-        """Give a pending node its actions and the heuristic's values (or its lock's, if it is one)."""
-        started = time.perf_counter()
-        self._trim_caches()
-        key = node.state.tobytes()
-        [(q, solved)] = self._initial_values(node.state[None], [key], node.steps)
-        node.info, node.q, node.value, node.solved, node.pending = self._infos[key], q, max(q), solved, False
-        node.visits, node.total, node.chances, node.csolved = [1] * len(q), len(q), [None] * len(q), [solved] * len(q)
-        self._evaluations += 1
-        self._init_seconds += time.perf_counter() - started
 
     def _trim_caches(self) -> None:
         """Empty the per-state caches once they are too large (before a batch reads them)."""
@@ -408,8 +368,6 @@ class THTSAgent(Agent):
         node = level.get(key)
         if node is None:
             node = level[key] = self._make_nodes(state[None], steps)[0]
-        elif node.pending:
-            self._evaluate(node)
         return node
 
     # ------------------------------------------------------------------ chance nodes
@@ -467,7 +425,7 @@ class THTSAgent(Agent):
         todo = [j for key, j in fresh.items() if key not in level]
         created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
         if created:
-            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1, chance.prior), strict=True):
+            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1), strict=True):
                 level[keys[j]] = made
         rows = outcomes[list(fresh.values())]
         probs = chance.dist[np.arange(self.mdp.n_states)[None, :], rows].prod(axis=1)
@@ -535,8 +493,6 @@ class THTSAgent(Agent):
         path: list[tuple[_Decision, int, _Chance]] = []
         node = root
         while True:
-            if node.pending:
-                self._evaluate(node)
             if node.solved:
                 break
             r = self._select(node)
@@ -600,7 +556,7 @@ class THTSAgent(Agent):
         start = time.process_time()
         for steps in [s for s in self._graph if s > steps_left]:
             self._nodes -= len(self._graph.pop(steps))
-        self._created, self._init_seconds, self._evaluations = 0, 0.0, 0
+        self._created, self._init_seconds = 0, 0.0
         root = self._node(state.astype(self.dtype), steps_left)
         trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
         if not trials_limit and not seconds and deadline is None:
@@ -611,5 +567,4 @@ class THTSAgent(Agent):
         action = self.break_tie(q_all)
         return Diagnostics(action=action, value=float(q_all[action]), iterations=trials, converged=root.solved,
                            extra={"nodes": self._nodes, "new_nodes": self._created, "init_seconds": self._init_seconds,
-                                  "evaluations": self._evaluations,
                                   "heuristic_depth": self.depth, "actions": len(info.reps)})

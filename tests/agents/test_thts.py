@@ -34,9 +34,8 @@ def _root_q(agent: THTSAgent, state: np.ndarray, steps: int) -> tuple[np.ndarray
     return np.asarray(root.q)[info.rep_index] - info.rewards[info.rep_of] + info.rewards, root.solved
 
 
-@pytest.mark.parametrize("lazy", [False, True])
 @pytest.mark.parametrize("seed", range(4))
-def test_converges_to_the_exact_optimum_as_the_budget_grows(seed: int, lazy: bool) -> None:
+def test_converges_to_the_exact_optimum_as_the_budget_grows(seed: int) -> None:
     rng = np.random.default_rng(seed)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=5)
     model = flat_model(mdp)
@@ -44,7 +43,7 @@ def test_converges_to_the_exact_optimum_as_the_budget_grows(seed: int, lazy: boo
     exact = expected_q(model, steps)[model.index(mdp.init_state)]
     errors = []
     for budget in (1, 30, 300, 3000):
-        agent = THTSAgent(mdp, trials=budget, seconds=0, seed=seed, lazy_init=lazy)
+        agent = THTSAgent(mdp, trials=budget, seconds=0, seed=seed)
         agent.reset(0)
         action = agent.act(mdp.init_state, steps)
         q, solved = _root_q(agent, mdp.init_state, steps)
@@ -81,16 +80,15 @@ def test_deterministic_mdp_is_solved_exactly() -> None:
     np.testing.assert_allclose(q, expected_q(model, mdp.horizon)[model.index(mdp.init_state)], atol=1e-9)
 
 
-@pytest.mark.parametrize("lazy", [False, True])
-def test_seeded_episodes_replay_and_seeds_matter(lazy: bool) -> None:
+def test_seeded_episodes_replay_and_seeds_matter() -> None:
     rng = np.random.default_rng(2)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2), n_actions=4, max_parents=2, horizon=8)
-    first = run_episode(mdp, THTSAgent(mdp, trials=40, seconds=0, lazy_init=lazy), 7)
-    second = run_episode(mdp, THTSAgent(mdp, trials=40, seconds=0, lazy_init=lazy), 7)
+    first = run_episode(mdp, THTSAgent(mdp, trials=40, seconds=0), 7)
+    second = run_episode(mdp, THTSAgent(mdp, trials=40, seconds=0), 7)
     np.testing.assert_array_equal(first.actions, second.actions)
     np.testing.assert_array_equal(first.states, second.states)
     # the agent object is reused across episodes: its caches must not change a decision
-    agent = THTSAgent(mdp, trials=40, seconds=0, lazy_init=lazy)
+    agent = THTSAgent(mdp, trials=40, seconds=0)
     run_episode(mdp, agent, 3)
     again = run_episode(mdp, agent, 7)
     np.testing.assert_array_equal(first.actions, again.actions)
@@ -350,40 +348,3 @@ def test_rollout_heuristic_reads_the_first_step_from_the_tables(seed: int) -> No
         if mdp is independent:
             exact = random_rollout_q(model, depth)
             np.testing.assert_allclose(q, exact[[model.index(s) for s in states]], atol=1e-12)
-
-
-@pytest.mark.parametrize("heuristic", ["determinized", "rollout"])
-def test_lazy_init_evaluates_a_node_once_when_first_selected(heuristic: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    """With lazy_init, a node below a chance node keeps the chance node's estimate of the future as every action's
-    value until a trial first selects at it; it is then evaluated once, to the values the eager agent gives it."""
-    rng = np.random.default_rng(8)
-    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2), n_actions=4, max_parents=2, horizon=8)
-    options = {"trials": 60, "seconds": 0, "samples": 3, "enumerate_outcomes": 0, "heuristic": heuristic,
-               "rollout_depth": 3, "lock_detection": False}
-    agent = THTSAgent(mdp, lazy_init=True, **options)
-    eager = THTSAgent(mdp, **options)
-    evaluated: list[int] = []
-    evaluate = agent._evaluate
-
-    def once(node: thts_module._Decision) -> None:
-        assert node.pending and node.visits == [1] and node.chances == [None]
-        evaluated.append(id(node))
-        evaluate(node)
-        assert not node.pending
-        [(q, _)] = eager._initial_values(node.state[None], [node.state.tobytes()], node.steps)
-        assert node.q == pytest.approx(q, abs=1e-12)
-
-    monkeypatch.setattr(agent, "_evaluate", once)
-    agent.reset(0)
-    agent.act(mdp.init_state, mdp.horizon)
-    nodes = [node for level in agent._graph.values() for node in level.values()]
-    pending = [node for node in nodes if node.pending]
-    assert evaluated and pending and len(set(evaluated)) == len(evaluated) == agent.last.extra["evaluations"]
-    priors: dict[int, set[float]] = {}
-    for node in nodes:
-        for chance in node.chances:
-            for child in chance.children if chance is not None else ():
-                priors.setdefault(id(child), set()).add(chance.prior)
-    for node in pending:                                           # never selected at: the creating chance's prior
-        assert node.q == [node.value] and node.value in priors[id(node)]
-    assert all(node.steps > 1 for node in pending)                  # one step left: exact, never pending
