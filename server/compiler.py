@@ -52,7 +52,7 @@ from planner.rddl.limits import CompileLimits
 from server.config import DaemonSettings
 from server.errors import RequestError
 from server.fairshare import LOWEST, Priority, set_thread_priority
-from server.process import exit_with_parent
+from server.process import exit_with_parent, own_scheduling_group
 
 _SPAWN = multiprocessing.get_context("spawn")
 STARTUP_SECONDS = 120.0          # a compiler process imports the RDDL front end and builds the parser tables
@@ -153,6 +153,7 @@ def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION, priority: Pr
 
     signal.signal(CANCEL_SIGNAL, cancel)
     exit_with_parent()
+    own_scheduling_group()
     set_thread_priority(threading.get_native_id(), priority)       # the main thread, which compiles
     import importlib
 

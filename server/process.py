@@ -21,3 +21,17 @@ def exit_with_parent() -> None:
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
+def own_scheduling_group() -> None:
+    """In a worker or compiler process: become a session of its own (``setsid``), which under Linux's autogroup
+    scheduling (``/proc/sys/kernel/sched_autogroup_enabled``, used where the process is in the root CPU cgroup) is
+    also a scheduling group of its own. Within one group a ``SCHED_IDLE`` thread yields to every other thread of
+    the group, but the group as a whole competes with the machine's other groups at normal weight: a heavy client's
+    planning left in the daemon's group uses up that group's share of the machine, and the daemon's light threads
+    then wait behind other groups' work on a busy machine. Elsewhere (a container's cgroup) this changes nothing
+    but the session; signals do not matter: the daemon stops its children itself, and they exit with it."""
+    try:
+        os.setsid()
+    except PermissionError:         # already a session leader
+        pass

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from server.fairshare import PriorityThreads, SharePolicy
-from server.process import exit_with_parent
+from server.process import exit_with_parent, own_scheduling_group
 
 
 class _MissingMDP(KeyError):
@@ -54,6 +54,7 @@ def worker_main(conn: Connection, extra_agents: dict[str, str], contended: Any =
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the daemon decides when workers stop
     exit_with_parent()
+    own_scheduling_group()
     from planner.agents import REGISTRY, build_agent
     from planner.mdp import FactoredMDP
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import threading
 import time
 from collections.abc import Iterator
@@ -78,6 +79,14 @@ def test_the_compiler_process_decodes_the_rddl_bytes(service: tuple[CompileServi
                                            r"\(invalid start byte at byte 10\)") as bad:
         svc.instance(SYSADMIN_DOMAIN.encode(), text[:10] + b"\xff" + text[10:], "<test>", "instance_text", None)
     assert bad.value.reason == "request" and bad.value.field == "instance_text"
+
+
+def test_a_compiler_process_is_a_session_and_so_a_scheduling_group_of_its_own(
+        service: tuple[CompileService, Log]) -> None:
+    svc, log = service
+    compile_sysadmin(svc, sysadmin_instance(4))
+    pid = log.of("compile_started")[-1]["pid"]
+    assert os.getsid(pid) == pid != os.getsid(0)
 
 
 def test_bad_rddl_and_exceeded_limits_are_the_clients_errors(service: tuple[CompileService, Log]) -> None:

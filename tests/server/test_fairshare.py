@@ -240,6 +240,22 @@ def test_a_heavy_clients_decisions_run_at_the_lowest_priority_and_a_light_client
     assert light["tid"] not in (first["tid"], later["tid"])    # the lowered command loop went on on a new thread
 
 
+def test_each_worker_is_a_session_and_so_a_scheduling_group_of_its_own(served: tuple[Proc, str, FactoredMDP]) -> None:
+    daemon, endpoint, mdp = served
+    sessions = [PlannerSession(endpoint=endpoint, instance=mdp.name, agent="burn", timeout=60, client_name=f"c{i}")
+                for i in range(2)]                              # two clients: one on each worker
+    try:
+        pids = set()
+        for s in sessions:
+            s.start_episode(0)
+            pids.add(s.act(0, mdp.init_state, mdp.horizon).diagnostics["pid"])
+    finally:
+        for s in sessions:
+            s.close()
+    assert len(pids) == 2 and all(os.getsid(pid) == pid for pid in pids)
+    assert os.getsid(daemon.proc.pid) not in pids
+
+
 def test_the_cpu_of_agent_builds_is_charged_to_their_client(served: tuple[Proc, str, FactoredMDP]) -> None:
     _, endpoint, mdp = served
     assert decide(endpoint, mdp, "light-builder", burn=0.0)["policy_before"] == os.SCHED_OTHER
