@@ -25,6 +25,10 @@ The cache maps the content hash of an RDDL pair to its ``CompiledInstance``; ent
 ``compile_cache_mb`` and evicts the least recently used entries first; sessions keep their own reference, so an
 evicted instance lives as long as its sessions do. The daemon keeps only what it needs to serve requests
 (``InstanceInfo``) and the ``FactoredMDP.save`` bytes it sends to workers, never the unpacked tables.
+
+The CPU seconds a compiler process spends on a compilation (answered, cancelled or killed) are charged to the client
+whose request started it (``charge``, the daemon's fair-share usage): a client that sends RDDL to compile is as heavy
+as one that plans, and its planning goes down in priority with it (``server.fairshare``).
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -58,6 +63,7 @@ _SPAWN = multiprocessing.get_context("spawn")
 STARTUP_SECONDS = 120.0          # a compiler process imports the RDDL front end and builds the parser tables
 COMPILE_FUNCTION = "planner.rddl:compile_text"
 CANCEL_SIGNAL = signal.SIGUSR1   # interrupts a compilation; the compiler process stays for the next one
+_TICK = os.sysconf("SC_CLK_TCK")
 CANCEL_GRACE = 2.0               # seconds a cancelled compilation may take to stop before its process is killed
 
 
@@ -250,6 +256,15 @@ class _Compiler:
         """True once the pipe has a message or the process ended (EOF to read), False after ``seconds``."""
         return bool(wait([self.conn, self.process.sentinel], max(0.0, seconds)))
 
+    def cpu_seconds(self) -> float:
+        """The process's CPU seconds so far (user + system, ``/proc``; 0 where it cannot be read)."""
+        try:
+            stat = Path(f"/proc/{self.process.pid}/stat").read_text()
+        except OSError:
+            return 0.0
+        fields = stat[stat.rindex(")") + 2:].split()
+        return (int(fields[11]) + int(fields[12])) / _TICK
+
     def kill(self) -> None:
         if self.process.is_alive():
             self.process.kill()
@@ -269,18 +284,24 @@ class _Job:
         self.error: RequestError | None = None
         self.compiler: _Compiler | None = None
         self.sent = False                           # the job went to the compiler process
+        self.client: str | None = None              # whose request started it (charged its CPU)
+        self.cpu_at_start = 0.0                     # the compiler process's CPU seconds when the job was sent
+        self.charged = False
         self.answered = False                       # ... and the process answered it
 
 
 class CompileService:
     """The daemon's compilations and compile cache (module docstring). ``log(event, **fields)`` records events;
-    ``compile_function`` is what the compiler processes run (tests substitute misbehaving compilers). The limits and
+    ``compile_function`` is what the compiler processes run (tests substitute misbehaving compilers);
+    ``charge(client, cpu_seconds)`` is told the CPU seconds of each compilation (module docstring). The limits and
     bounds are read from ``settings`` at each compilation."""
 
     def __init__(self, settings: DaemonSettings, log: Callable[..., None],
-                 compile_function: str = COMPILE_FUNCTION) -> None:
+                 compile_function: str = COMPILE_FUNCTION,
+                 charge: Callable[[str, float], Any] | None = None) -> None:
         self.settings = settings
         self.log = log
+        self.charge = charge
         self.compile_function = compile_function
         self.compiles = 0
         self._lock = threading.Lock()
@@ -317,10 +338,11 @@ class CompileService:
 
     # ------------------------------------------------------------------------------------------- requests
     def instance(self, domain_rddl: bytes, instance_rddl: bytes, source: str, field: str,
-                 until: float | None) -> CompiledInstance:
+                 until: float | None, client: str | None = None) -> CompiledInstance:
         """The compiled instance of an RDDL pair (UTF-8 bytes, as the client sent them: only the compiler process
         decodes them), from the cache or compiled now; waits at most until ``until`` (``time.monotonic()``;
-        ``None``: as long as the compilation takes). ``RequestError`` names ``field``."""
+        ``None``: as long as the compilation takes). A compilation this call starts is charged to ``client``.
+        ``RequestError`` names ``field``."""
         key = text_key(domain_rddl, instance_rddl)
         with self._lock:
             if self._closed:
@@ -331,6 +353,7 @@ class CompileService:
             job = self._jobs.get(key)
             if job is None:
                 job = self._jobs[key] = _Job(key, (domain_rddl, instance_rddl), source, field)
+                job.client = client
                 threading.Thread(target=self._run, args=(job,), daemon=True, name="ippc-compile").start()
             job.waiters += 1
         finished = job.done.wait(None if until is None else max(0.0, until - time.monotonic()))
@@ -362,6 +385,8 @@ class CompileService:
             self._slots.notify_all()
 
     def _kill_unanswered(self, job: _Job, compiler: _Compiler) -> None:
+        if not job.answered:
+            self._charge(job, compiler)             # before the kill, while the process's CPU can be read
         with self._lock:
             if not job.answered and compiler.process.is_alive():
                 compiler.process.kill()
@@ -441,10 +466,12 @@ class CompileService:
             if job.cancelled is not None:
                 return None                 # cancelled while its process started: the process waits for the next
             job.sent, compiler.stays = True, False
+            job.cpu_at_start = compiler.cpu_seconds()
         start = time.monotonic()
         compiler.conn.send((*job.texts, job.source, compile_limits(settings), settings.compile_memory_mb))
         self.log("compile_started", source=job.source, key=job.key[:16], pid=compiler.process.pid)
         if not compiler.wait(settings.compile_seconds):
+            self._charge(job, compiler)
             compiler.process.kill()
             self.log("compile_killed", source=job.source, key=job.key[:16], seconds=settings.compile_seconds)
             raise RequestError(f"compiling {job.source} took longer than {settings.compile_seconds:g} s "
@@ -452,6 +479,7 @@ class CompileService:
         reply, stays = self._receive(job, compiler)
         with self._lock:
             job.answered, compiler.stays = True, stays
+        cpu = self._charge(job, compiler)
         kind, *rest = reply
         if kind == "cancelled":
             raise RequestError(f"compilation of {job.source} was cancelled", job.field, "busy")
@@ -462,7 +490,7 @@ class CompileService:
             with self._lock:
                 self.compiles += 1
             self.log("compiled", instance=info.name, key=job.key[:16], states=info.n_states, actions=info.n_actions,
-                     bytes=len(npz), seconds=seconds)
+                     bytes=len(npz), seconds=seconds, cpu_seconds=cpu)
             return compiled
         if kind == "bug":
             message, trace = rest
@@ -470,9 +498,22 @@ class CompileService:
             raise RequestError(f"internal error in planner {settings.planner_id} while compiling {job.source}: "
                                f"{message} (a bug of the compiler, not necessarily of the RDDL; the daemon's log has "
                                "the traceback)", job.field, "internal")
-        self.log("compile_refused", source=job.source, key=job.key[:16], kind=kind, message=rest[0], seconds=seconds)
+        self.log("compile_refused", source=job.source, key=job.key[:16], kind=kind, message=rest[0], seconds=seconds,
+                 cpu_seconds=cpu)
         raise RequestError(f"cannot compile the instance: {rest[0]}", job.field, "limit" if kind == "limit" else
                            "request")
+
+    def _charge(self, job: _Job, compiler: _Compiler) -> float:
+        """Charge the CPU seconds ``compiler`` spent on ``job`` so far to the job's client, once (the answer and the
+        kill of a stubborn process may race); returns them."""
+        cpu = round(max(0.0, compiler.cpu_seconds() - job.cpu_at_start), 3)
+        with self._lock:
+            if job.charged:
+                return cpu
+            job.charged = True
+        if self.charge is not None and job.client is not None:
+            self.charge(job.client, cpu)
+        return cpu
 
     def _receive(self, job: _Job, compiler: _Compiler) -> tuple[Any, ...]:
         """The next message of ``compiler``; ``RequestError`` if it died (killed on cancellation, or crashed)."""

@@ -10,9 +10,9 @@ is not the planner's own is a deadline overrun: noop is played (a late decision 
 Sessions: a session is usable only with the secret ``token`` of its ``opened`` reply. It counts against its client's
 quotas (``DaemonSettings``: ``client_sessions``, ``client_inflight``), is placed by ``server.quotas.place``, and its
 idle time (``session_ttl``) runs from the moment it became usable. A worker holds an MDP as long as one of its sessions
-uses it. The CPU seconds of each decision and agent build are charged to its client (``server.fairshare``), whose
-decisions and builds run at the priority of its decayed usage (``DaemonSettings.share_policy``) while several
-clients are active (``WorkerPool.contended``).
+uses it. The CPU seconds of each decision, agent build and compilation are charged to its client
+(``server.fairshare``), whose decisions and builds run at the priority of its decayed usage
+(``DaemonSettings.share_policy``) while several clients are active (``WorkerPool.contended``).
 """
 
 from __future__ import annotations
@@ -92,8 +92,11 @@ class PlannerCore:
         self.settings = settings
         self.pool = pool
         self.log = log or JsonLog(sys.stderr)
+        policy = settings.share_policy
+        self._fair = None if policy is None else policy.wire         # sent with each decision and agent build
+        self.usage = Usage(settings.fair_half_life)   # decayed CPU seconds of decisions and compilations, by client
         self._own_compiler = compiler is None
-        self.compiler = compiler or CompileService(settings, self.log)
+        self.compiler = compiler or CompileService(settings, self.log, charge=self.usage.charge)
         self.accepting = True
         self._sessions: dict[str, PlanningSession] = {}
         self._opening: Counter[str] = Counter()      # opens in progress, by client
@@ -102,9 +105,6 @@ class PlannerCore:
         self._inflight = 0
         self._idle = threading.Condition(self._lock)
         self._named: dict[str, CompiledInstance] = {}
-        policy = settings.share_policy
-        self._fair = None if policy is None else policy.wire         # sent with each decision and agent build
-        self.usage = Usage(settings.fair_half_life)       # decayed CPU seconds of decisions, by client
         self._seen: dict[str, float] = {}                  # when each recently active client was last seen
         for path in settings.mdp_files:
             instance = CompiledInstance.of_file(path)
@@ -236,7 +236,7 @@ class PlannerCore:
         return session
 
     # ----------------------------------------------------------------------------------------------- open
-    def _instance(self, request: P.OpenRequest, until: float | None) -> CompiledInstance:
+    def _instance(self, request: P.OpenRequest, client: str, until: float | None) -> CompiledInstance:
         if request.instance is not None:
             if request.instance in self._named:
                 return self._named[request.instance]
@@ -247,9 +247,9 @@ class PlannerCore:
             except catalog.UnknownInstanceError as exc:
                 raise RequestError(str(exc), "instance") from None
             return self.compiler.instance(files.domain_path.read_bytes(), files.instance_path.read_bytes(),
-                                          request.instance, "instance", until)
+                                          request.instance, "instance", until, client)
         return self.compiler.instance(request.domain_rddl or b"", request.instance_rddl or b"", "<open request>",
-                                      "instance_text", until)
+                                      "instance_text", until, client)
 
     def _reserve(self, client: str) -> None:
         """Count an open of ``client`` against ``max_sessions`` and ``client_sessions``, or refuse it."""
@@ -274,7 +274,7 @@ class PlannerCore:
         self._reserve(client)
         session: PlanningSession | None = None
         try:
-            instance = self._instance(request, until)
+            instance = self._instance(request, client, until)
             info = instance.info
             resolved_options(agent, options, settings, info.horizon)
             with self._lock:

@@ -47,3 +47,17 @@ def stubborn(domain_text: str, instance_text: str, source: str, limits: Any = No
             time.sleep(60)
         except BaseException:  # noqa: BLE001, S110 -- on purpose: the daemon must kill this process
             pass
+
+
+def busy(domain_text: str, instance_text: str, source: str, limits: Any = None) -> Any:
+    """Spins until this process has used the CPU seconds on the first line of ``domain_text`` (``busy 0.3``) since the
+    call, then compiles the rest for real."""
+    import time
+
+    from planner.rddl import compile_text
+
+    first, rest = domain_text.split("\n", 1)
+    end = time.process_time() + float(first.split()[1])
+    while time.process_time() < end:
+        pass
+    return compile_text(rest, instance_text, source, limits)

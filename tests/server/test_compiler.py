@@ -173,6 +173,27 @@ def test_a_cancelled_compile_that_does_not_stop_is_killed() -> None:
         svc.close()
 
 
+def test_a_compilation_is_charged_to_the_client_that_started_it() -> None:
+    charged: list[tuple[str, float]] = []
+    log = Log()
+    svc = CompileService(DaemonSettings(planner_id="test"), log, "tests.server.fake_compilers:busy",
+                         charge=lambda client, seconds: charged.append((client, seconds)))
+    busy = f"busy 0.3\n{SYSADMIN_DOMAIN}".encode()
+    try:
+        svc.instance(busy, sysadmin_instance(3).encode(), "<a>", "instance_text", None, "alice")
+        assert [client for client, _ in charged] == ["alice"] and charged[0][1] >= 0.25   # 0.3 CPU s spun
+        assert log.of("compiled")[-1]["cpu_seconds"] == charged[0][1]
+        svc.instance(busy, sysadmin_instance(3).encode(), "<b>", "instance_text", None, "bob")  # the cache's
+        assert [client for client, _ in charged] == ["alice"]
+        with pytest.raises(RequestError, match="gave up compiling"):
+            svc.instance(b"busy 600\n" + SYSADMIN_DOMAIN.encode(), sysadmin_instance(3).encode(), "<c>",
+                         "instance_text", time.monotonic() + 0.5, "carol")
+        log.wait("compile_cancelled", 30.0)
+        assert [client for client, _ in charged] == ["alice", "carol"]          # a cancelled one too
+    finally:
+        svc.close()
+
+
 def test_a_compile_shared_by_two_requests_goes_on_while_one_of_them_waits() -> None:
     svc, log = make_service("tests.server.fake_compilers:slow")
     domain = "sleep 3\n" + SYSADMIN_DOMAIN
