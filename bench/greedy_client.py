@@ -50,6 +50,7 @@ decision), their round trips and the worker's CPU seconds.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import resource
@@ -194,9 +195,10 @@ def greedy(endpoint: str, attacks: set[str], step_seconds: float) -> None:
         t = 0
         try:
             while True:
-                if t % mdp.horizon == 0:
-                    gate.run(lambda: s.start_episode(t))
-                gate.run(lambda: s.act(t % mdp.horizon, mdp.init_state, mdp.horizon - t % mdp.horizon))
+                step = t % mdp.horizon
+                if step == 0:
+                    gate.run(functools.partial(s.start_episode, t))
+                gate.run(functools.partial(s.act, step, mdp.init_state, mdp.horizon - step))
                 t += 1
         except PlannerError as exc:
             print(f"GREEDY-PLANNER-FAILED {exc}", file=sys.stderr, flush=True)
@@ -207,8 +209,8 @@ def greedy(endpoint: str, attacks: set[str], step_seconds: float) -> None:
         while True:
             gate.run(lambda: send(P.OpenRequest(domain_rddl=SYSADMIN_DOMAIN.encode(),
                                                 instance_rddl=sysadmin_instance(400).encode(), client=me)))
-            gate.run(lambda: send(P.OpenRequest(domain_rddl=SYSADMIN_DOMAIN.encode(),
-                                                instance_rddl=(slow + f"// {k}\n").encode(), client=me, timeout=1.0)))
+            gate.run(functools.partial(send, P.OpenRequest(domain_rddl=SYSADMIN_DOMAIN.encode(), timeout=1.0,
+                                                           instance_rddl=(slow + f"// {k}\n").encode(), client=me)))
             k += 1
 
     threads = [threading.Thread(target=plan_forever, args=(s,), daemon=True) for s in planners]
