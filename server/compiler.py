@@ -13,7 +13,10 @@ memory and threads stay out of its reach. Each compiler process serves one compi
   process at once.
 
 A compiler process runs at the lowest priority (``DaemonSettings.compile_priority``: niceness 19, ``SCHED_IDLE``
-with ``fair_idle``), so that planning, which answers clients, goes first. It is reused for the next
+with ``fair_idle``), so that planning, which answers clients, goes first; its process is a scheduling group of its
+own whose niceness is that of the fair-share priority of the client whose request started the compilation
+(``server.fairshare``: under autogroup scheduling the group's niceness, not the thread's, sets its share of a busy
+machine). It is reused for the next
 compilation unless it was killed, hit a compiler bug, ran out of memory or grew past half the memory limit: starting
 one costs about a CPU second (imports, parser tables), which a client that sends RDDL and gives up, or RDDL that is
 refused, would otherwise make the daemon's machine spend again and again. Errors are classified: bad
@@ -56,7 +59,7 @@ from planner.mdp import FactoredMDP, Legality, action_label, default_action_of
 from planner.rddl.limits import CompileLimits
 from server.config import DaemonSettings
 from server.errors import RequestError
-from server.fairshare import LOWEST, Priority, set_thread_priority
+from server.fairshare import LOWEST, GroupNiceness, Priority, set_thread_priority
 from server.process import exit_with_parent, own_scheduling_group
 
 _SPAWN = multiprocessing.get_context("spawn")
@@ -142,14 +145,15 @@ def _address_space_mb() -> float:
 
 
 def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION, priority: Priority = LOWEST) -> None:
-    """Compile the jobs ``(domain_rddl, instance_rddl, source, limits, memory_mb)`` read from ``conn`` (the RDDL as
-    the client sent it: UTF-8 bytes, decoded here) with ``target`` (``"module:function"`` with the signature of
-    ``planner.rddl.compile_text``); answer ``(reply, stays)`` where ``reply`` is ``("ok", npz_bytes, InstanceInfo)``,
-    ``("rddl", message)``, ``("limit", message)``, ``("bug", message, traceback)`` or ``("cancelled",)`` (SIGUSR1
-    during a compilation: the daemon cancels it, and the process stays for the next one) and ``stays`` says whether
-    the process serves another job: it exits after a compiler bug, after running out of memory, or when its address
-    space passed half the memory limit. Sends ``("ready",)`` once the parser is built; exits on EOF. The process
-    compiles at ``priority``."""
+    """Compile the jobs ``(domain_rddl, instance_rddl, source, limits, memory_mb, niceness)`` read from ``conn``
+    (the RDDL as the client sent it: UTF-8 bytes, decoded here) with ``target`` (``"module:function"`` with the
+    signature of ``planner.rddl.compile_text``); answer ``(reply, stays)`` where ``reply`` is ``("ok", npz_bytes,
+    InstanceInfo)``, ``("rddl", message)``, ``("limit", message)``, ``("bug", message, traceback)`` or
+    ``("cancelled",)`` (SIGUSR1 during a compilation: the daemon cancels it, and the process stays for the next one)
+    and ``stays`` says whether the process serves another job: it exits after a compiler bug, after running out of
+    memory, or when its address space passed half the memory limit. Sends ``("ready",)`` once the parser is built;
+    exits on EOF. The process compiles at ``priority``, its scheduling group (a session of its own) at each job's
+    ``niceness`` (``server.fairshare.GroupNiceness``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the daemon decides when compilers stop
     compiling = False
 
@@ -161,6 +165,7 @@ def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION, priority: Pr
     exit_with_parent()
     own_scheduling_group()
     set_thread_priority(threading.get_native_id(), priority)       # the main thread, which compiles
+    group = GroupNiceness()                                         # this process is a group of its own
     import importlib
 
     from planner.errors import IPPCError
@@ -174,9 +179,10 @@ def compiler_main(conn: Connection, target: str = COMPILE_FUNCTION, priority: Pr
     soft, hard = resource.getrlimit(resource.RLIMIT_AS)
     while True:
         try:
-            domain_rddl, instance_rddl, source, limits, memory_mb = conn.recv()
+            domain_rddl, instance_rddl, source, limits, memory_mb, niceness = conn.recv()
         except (EOFError, OSError):
             return
+        group.want(niceness)
         wanted = memory_mb * 2**20
         resource.setrlimit(resource.RLIMIT_AS, (wanted if hard == resource.RLIM_INFINITY else min(wanted, hard), hard))
         recycle = False
@@ -285,6 +291,7 @@ class _Job:
         self.compiler: _Compiler | None = None
         self.sent = False                           # the job went to the compiler process
         self.client: str | None = None              # whose request started it (charged its CPU)
+        self.niceness = 0                           # of the compiler process's group during the job
         self.cpu_at_start = 0.0                     # the compiler process's CPU seconds when the job was sent
         self.charged = False
         self.answered = False                       # ... and the process answered it
@@ -338,10 +345,11 @@ class CompileService:
 
     # ------------------------------------------------------------------------------------------- requests
     def instance(self, domain_rddl: bytes, instance_rddl: bytes, source: str, field: str,
-                 until: float | None, client: str | None = None) -> CompiledInstance:
+                 until: float | None, client: str | None = None, niceness: int = 0) -> CompiledInstance:
         """The compiled instance of an RDDL pair (UTF-8 bytes, as the client sent them: only the compiler process
         decodes them), from the cache or compiled now; waits at most until ``until`` (``time.monotonic()``;
-        ``None``: as long as the compilation takes). A compilation this call starts is charged to ``client``.
+        ``None``: as long as the compilation takes). A compilation this call starts is charged to ``client`` and runs
+        in a scheduling group at ``niceness``.
         ``RequestError`` names ``field``."""
         key = text_key(domain_rddl, instance_rddl)
         with self._lock:
@@ -353,7 +361,7 @@ class CompileService:
             job = self._jobs.get(key)
             if job is None:
                 job = self._jobs[key] = _Job(key, (domain_rddl, instance_rddl), source, field)
-                job.client = client
+                job.client, job.niceness = client, niceness
                 threading.Thread(target=self._run, args=(job,), daemon=True, name="ippc-compile").start()
             job.waiters += 1
         finished = job.done.wait(None if until is None else max(0.0, until - time.monotonic()))
@@ -468,7 +476,8 @@ class CompileService:
             job.sent, compiler.stays = True, False
             job.cpu_at_start = compiler.cpu_seconds()
         start = time.monotonic()
-        compiler.conn.send((*job.texts, job.source, compile_limits(settings), settings.compile_memory_mb))
+        compiler.conn.send((*job.texts, job.source, compile_limits(settings), settings.compile_memory_mb,
+                            job.niceness))
         self.log("compile_started", source=job.source, key=job.key[:16], pid=compiler.process.pid)
         if not compiler.wait(settings.compile_seconds):
             self._charge(job, compiler)

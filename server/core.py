@@ -35,7 +35,7 @@ from server import protocol as P
 from server.compiler import CompiledInstance, CompileService
 from server.config import DaemonSettings
 from server.errors import RequestError
-from server.fairshare import Usage
+from server.fairshare import Usage, group_niceness
 from server.pool import CommandFailed, Worker, WorkerDied, WorkerPool
 from server.quotas import place, resolved_options
 
@@ -247,9 +247,17 @@ class PlannerCore:
             except catalog.UnknownInstanceError as exc:
                 raise RequestError(str(exc), "instance") from None
             return self.compiler.instance(files.domain_path.read_bytes(), files.instance_path.read_bytes(),
-                                          request.instance, "instance", until, client)
+                                          request.instance, "instance", until, client, self._niceness(client))
         return self.compiler.instance(request.domain_rddl or b"", request.instance_rddl or b"", "<open request>",
-                                      "instance_text", until, client)
+                                      "instance_text", until, client, self._niceness(client))
+
+    def _niceness(self, client: str) -> int:
+        """The scheduling-group niceness of a compilation for ``client``: its fair-share priority's
+        (``server.fairshare.group_niceness``) while several clients are active, else 0."""
+        policy = self.settings.share_policy
+        if policy is None or not self.pool.contended.value:
+            return 0
+        return group_niceness(policy.priority(self.usage.of(client)))
 
     def _reserve(self, client: str) -> None:
         """Count an open of ``client`` against ``max_sessions`` and ``client_sessions``, or refuse it."""

@@ -16,6 +16,15 @@ priority (``PriorityThreads``) and lowers it during a long decision as its CPU u
 can lower a thread's priority but never raise it again, so threads are kept per priority and a thread is never moved
 back up (a worker's command loop that was lowered during a decision hands its work to a new thread at normal
 priority).
+
+Thread priorities order the threads of one scheduling group. Under Linux's autogroup scheduling (each session a group,
+where processes are in the root CPU cgroup) the groups share the machine at their group's weight, whatever the
+priorities of the threads inside: a worker at ``SCHED_IDLE`` alone in its group would still take a full group's
+share from every other group, the daemon's own among them. So each worker is a session of its own
+(``server.process.own_scheduling_group``) and sets its group's niceness (``GroupNiceness``, ``/proc/self/autogroup``)
+to the niceness of the call it runs (19 for ``SCHED_IDLE``); a process may set any niceness from 0 to 19 on its own
+group, up and down, at most once per 0.1 s across the machine (the kernel answers ``EAGAIN`` otherwise: the watchdog
+tries again at its next tick).
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -127,6 +137,39 @@ def set_thread_priority(tid: int, priority: Priority, base: int = 0) -> None:
             pass
 
 
+class GroupNiceness:
+    """The niceness of this process's autogroup (``path``, ``/proc/self/autogroup``: ``/autogroup-N nice K``);
+    ``want`` sets it, at once or, where the kernel refuses for now, at a later ``apply``. Does nothing where the file
+    cannot be read (no autogroup support)."""
+
+    def __init__(self, path: str = "/proc/self/autogroup") -> None:
+        self.path = Path(path)
+        try:
+            self.current: int | None = int(self.path.read_text().split()[-1])
+        except (OSError, ValueError, IndexError):
+            self.current = None
+        self.wanted = self.current
+
+    def want(self, niceness: int) -> None:
+        self.wanted = niceness
+        self.apply()
+
+    def apply(self) -> None:
+        """Set the wanted niceness if it is not set yet (no error: refused now, tried again at the next call)."""
+        if self.current is None or self.wanted is None or self.wanted == self.current:
+            return
+        try:
+            self.path.write_text(str(self.wanted))
+            self.current = self.wanted
+        except OSError:                     # EAGAIN: another group's niceness changed within the last 0.1 s
+            pass
+
+
+def group_niceness(priority: Priority) -> int:
+    """The niceness of a group whose one busy thread runs at ``priority`` (19 for ``SCHED_IDLE``)."""
+    return 19 if priority.idle else min(19, priority.niceness)
+
+
 class _Lane:
     """One thread running calls at one priority (which only goes down)."""
 
@@ -182,11 +225,13 @@ class PriorityThreads:
     otherwise (one client alone on the daemon) every call runs at normal priority, so that it does not yield to
     other work on the machine either. A caller lowered that way must not serve light clients afterwards: ``lowered``
     tells it so, and ``carry_on`` continues its work on a fresh thread at normal priority (made by the watchdog,
-    which stays at normal priority)."""
+    which stays at normal priority). With ``group`` (a worker that is a scheduling group of its own), the group's
+    niceness follows the priority of the running call (module docstring)."""
 
-    def __init__(self, contended: Callable[[], bool] = lambda: True) -> None:
+    def __init__(self, contended: Callable[[], bool] = lambda: True, group: GroupNiceness | None = None) -> None:
         self.base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
         self._contended = contended
+        self._group = group
         self._lanes: dict[Priority, _Lane] = {}
         self._watch = threading.Condition()
         self._running: tuple[int, SharePolicy, float, float] | None = None   # tid, policy, usage, CPU at start
@@ -204,6 +249,8 @@ class PriorityThreads:
         with self._watch:                   # the watchdog sees it at its next tick (no wake-up: light calls are short)
             self._running = (tid, policy, usage, start)
             self._priority.setdefault(tid, priority)
+            if self._group is not None:
+                self._group.want(group_niceness(self._priority[tid]))
         try:
             result: T = call() if lane is None else lane.submit(call).result()
         finally:
@@ -246,3 +293,7 @@ class PriorityThreads:
                         with contextlib.suppress(OSError):      # tried again at the next tick
                             set_thread_priority(tid, lower, self.base)
                             self._priority[tid] = lower
+                        if self._group is not None:
+                            self._group.wanted = group_niceness(lower)
+                if self._group is not None:
+                    self._group.apply()

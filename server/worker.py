@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from server.fairshare import PriorityThreads, SharePolicy
+from server.fairshare import GroupNiceness, PriorityThreads, SharePolicy
 from server.process import exit_with_parent, own_scheduling_group
 
 
@@ -61,7 +61,8 @@ def worker_main(conn: Connection, extra_agents: dict[str, str], contended: Any =
     REGISTRY.update(extra_agents)
     mdps: dict[str, FactoredMDP] = {}
     agents: dict[str, tuple[Any, str]] = {}        # session -> (agent, hash of its MDP)
-    threads = PriorityThreads((lambda: True) if contended is None else (lambda: bool(contended.value)))
+    threads = PriorityThreads((lambda: True) if contended is None else (lambda: bool(contended.value)),
+                              GroupNiceness())                      # this process is a group of its own
     policies = functools.lru_cache(maxsize=4)(SharePolicy)
 
     def release_unused(mdp_hash: str) -> None:

@@ -7,6 +7,7 @@ import os
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -84,9 +85,12 @@ def test_the_compiler_process_decodes_the_rddl_bytes(service: tuple[CompileServi
 def test_a_compiler_process_is_a_session_and_so_a_scheduling_group_of_its_own(
         service: tuple[CompileService, Log]) -> None:
     svc, log = service
-    compile_sysadmin(svc, sysadmin_instance(4))
+    svc.instance(SYSADMIN_DOMAIN.encode(), sysadmin_instance(4, comment="nice").encode(), "<t>", "instance_text", None,
+                 "c", 7)
     pid = log.of("compile_started")[-1]["pid"]
     assert os.getsid(pid) == pid != os.getsid(0)
+    autogroup = Path(f"/proc/{pid}/autogroup")
+    assert not autogroup.exists() or autogroup.read_text().split()[-1] == "7"       # the job's group niceness
 
 
 def test_bad_rddl_and_exceeded_limits_are_the_clients_errors(service: tuple[CompileService, Log]) -> None:

@@ -17,7 +17,16 @@ import pytest
 from client.daemon.session import PlannerSession
 from planner.mdp import FactoredMDP
 from server.config import ConfigError, DaemonSettings
-from server.fairshare import LOWEST, NORMAL, Priority, PriorityThreads, SharePolicy, Usage
+from server.fairshare import (
+    LOWEST,
+    NORMAL,
+    GroupNiceness,
+    Priority,
+    PriorityThreads,
+    SharePolicy,
+    Usage,
+    group_niceness,
+)
 from tests.server.fake_agents import AGENTS, thread_sched
 from tests.server.helpers import Proc, boolean_mdp, free_port, start_daemon, write_config
 
@@ -173,6 +182,31 @@ def test_a_failing_decision_raises_in_the_caller_and_its_thread_serves_on() -> N
     in_thread(check)
 
 
+def test_a_groups_niceness_is_set_as_wanted_and_set_later_where_refused(tmp_path: Path) -> None:
+    autogroup = tmp_path / "autogroup"
+    autogroup.write_text("/autogroup-7 nice 0\n")
+    group = GroupNiceness(str(autogroup))
+    group.want(19)
+    assert (group.current, autogroup.read_text()) == (19, "19")
+    autogroup.unlink()
+    autogroup.mkdir()                            # writing fails now, as the kernel's EAGAIN
+    group.want(0)
+    assert (group.current, group.wanted) == (19, 0)
+    autogroup.rmdir()
+    group.apply()
+    assert (group.current, autogroup.read_text()) == (0, "0")
+    assert GroupNiceness(str(tmp_path / "missing")).current is None       # no autogroup: nothing to do
+    assert [group_niceness(p) for p in (NORMAL, Priority(False, 10), LOWEST)] == [0, 10, 19]
+
+
+def autogroup_niceness(pid: int) -> int | None:
+    """The niceness of process ``pid``'s autogroup (None without autogroup support)."""
+    try:
+        return int(Path(f"/proc/{pid}/autogroup").read_text().split()[-1])
+    except OSError:
+        return None
+
+
 @pytest.mark.parametrize(("settings", "message"), [
     ({"fair_share": 1}, "fair_share must be true or false"),
     ({"fair_idle": "yes"}, "fair_idle must be true or false"),
@@ -235,6 +269,7 @@ def test_a_heavy_clients_decisions_run_at_the_lowest_priority_and_a_light_client
     assert first["policy_before"] == os.SCHED_OTHER and first["niceness_before"] < 19
     later = decide(endpoint, mdp, "heavy", burn=0.0)
     assert thread_sched(later["pid"], later["tid"]) == (19, os.SCHED_IDLE)
+    assert autogroup_niceness(later["pid"]) in (19, None)      # the heavy client's worker's group, where there is one
     light = decide(endpoint, mdp, "light", burn=0.0)
     assert thread_sched(light["pid"], light["tid"]) == (first["niceness_before"], os.SCHED_OTHER)
     assert light["tid"] not in (first["tid"], later["tid"])    # the lowered command loop went on on a new thread
