@@ -130,3 +130,20 @@ def test_an_entry_line_breaks_at_an_instance_it_has_no_episodes_of(tmp_path: Pat
     lines = [line for line in panel.lines if line.get_linestyle() != "None"]  # the entries' lines, not the caps
     gaps = [[k for k, y in enumerate(line.get_ydata()) if y != y] for line in lines]
     assert sorted(gaps) == [[], [2]]
+
+
+def test_the_lookahead_taken_is_shown_under_the_best_lookahead_protocol(tmp_path: Path) -> None:
+    fig = returns_figure(make_board(tmp_path, 5, "best-lookahead"))
+    panel = next(ax for ax in fig.axes if ax.get_title() == "sysadmin")
+    assert {text.get_text() for text in panel.texts} >= {"9"}       # vbp and vilp took 9 (their later, higher runs)
+    assert "small numbers: the lookahead taken" in fig.get_suptitle()
+
+
+def test_one_instance_is_named_on_the_x_axis(tmp_path: Path) -> None:
+    with Store(tmp_path / "one.sqlite") as store:
+        for k, agent in enumerate(("vbp", "vilp")):
+            add(store, agent, 4, "sysadmin_inst_mdp__1", [300.0 + k, 310.0 + k])
+        board = build(store, "per-lookahead", floors=FLOORS, resamples=20)
+    panel = next(ax for ax in returns_figure(board).axes if ax.get_title() == "sysadmin")
+    assert [t.get_text() for t in panel.get_xticklabels()] == ["instance 1"]
+    assert panel.get_xlabel() == "entries side by side, in leaderboard order"
