@@ -17,8 +17,9 @@ once
   shipped instance, from four sessions and threads, with a step budget of ``--greedy-step-seconds`` (without one a
   decision runs for ``max_step_seconds``, 10 minutes, and the attack could not pause for the idle blocks; each
   decision keeps a core busy for the whole budget either way),
-* sends 400-object RDDL (refused) and RDDL texts just below the payload limit (0.9 MB) with a 1 s timeout in a loop
-  (compilations started, then cancelled).
+* sends 400-object RDDL (refused) and RDDL texts just below the payload limit (0.9 MB) in a loop, each with a 1 s
+  timeout (compilations started, then cancelled: under fair share, once the greedy client is heavy, its compilations
+  run at the lowest priority and may not get to the refusal within the second).
 
 Once started (option ceilings probed and refused, the four planning sessions opened), the greedy client pauses
 between loaded blocks: it finishes the requests it has in progress, closes its flood and answers; the bench then waits
@@ -207,7 +208,7 @@ def greedy(endpoint: str, attacks: set[str], step_seconds: float) -> None:
         slow = sysadmin_instance(50, 45_000)          # 0.9 MB, below the default max_payload_bytes (1 MiB)
         k = 0
         while True:
-            gate.run(lambda: send(P.OpenRequest(domain_rddl=SYSADMIN_DOMAIN.encode(),
+            gate.run(lambda: send(P.OpenRequest(domain_rddl=SYSADMIN_DOMAIN.encode(), timeout=1.0,
                                                 instance_rddl=sysadmin_instance(400).encode(), client=me)))
             gate.run(functools.partial(send, P.OpenRequest(domain_rddl=SYSADMIN_DOMAIN.encode(), timeout=1.0,
                                                            instance_rddl=(slow + f"// {k}\n").encode(), client=me)))
