@@ -129,7 +129,8 @@ class DaemonSettings:
     recent CPU share (its decayed CPU seconds, half-life ``fair_half_life``, over the mean lifetime of a charge):
     normal below ``fair_light_share`` cores, lower in steps up to ``fair_heavy_share`` and above, lowest (niceness 19,
     and ``SCHED_IDLE`` with ``fair_idle``), while several clients are active (a request in progress or made within
-    ``fair_half_life``); compilations always run at that lowest priority.
+    ``fair_half_life``); compilations run at that lowest thread priority, their process's scheduling group at their
+    client's niceness (``server.fairshare``), and their CPU seconds are charged to that client.
 
     ``identity_from_key``: the client of a request is the last chunk of its key, ``ippc/planner/<id>/rpc/<peer>``,
     not the ``client`` field its sender chose; requests without one are refused. Only meaningful where zenoh's
