@@ -140,12 +140,14 @@ def set_thread_priority(tid: int, priority: Priority, base: int = 0) -> None:
 class GroupNiceness:
     """The niceness of this process's autogroup (``path``, ``/proc/self/autogroup``: ``/autogroup-N nice K``);
     ``want`` sets it, at once or, where the kernel refuses for now, at a later ``apply``. Does nothing where the file
-    cannot be read (no autogroup support)."""
+    cannot be read (no autogroup support), nor in a process that does not lead its session (``own``, by default
+    whether it does: the group is shared with other processes)."""
 
-    def __init__(self, path: str = "/proc/self/autogroup") -> None:
+    def __init__(self, path: str = "/proc/self/autogroup", own: bool | None = None) -> None:
         self.path = Path(path)
         try:
-            self.current: int | None = int(self.path.read_text().split()[-1])
+            own = os.getsid(0) == os.getpid() if own is None else own
+            self.current: int | None = int(self.path.read_text().split()[-1]) if own else None
         except (OSError, ValueError, IndexError):
             self.current = None
         self.wanted = self.current

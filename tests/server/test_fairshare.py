@@ -185,7 +185,8 @@ def test_a_failing_decision_raises_in_the_caller_and_its_thread_serves_on() -> N
 def test_a_groups_niceness_is_set_as_wanted_and_set_later_where_refused(tmp_path: Path) -> None:
     autogroup = tmp_path / "autogroup"
     autogroup.write_text("/autogroup-7 nice 0\n")
-    group = GroupNiceness(str(autogroup))
+    assert GroupNiceness(str(autogroup), own=False).current is None     # a group shared with other processes
+    group = GroupNiceness(str(autogroup), own=True)
     group.want(19)
     assert (group.current, autogroup.read_text()) == (19, "19")
     autogroup.unlink()
@@ -195,7 +196,7 @@ def test_a_groups_niceness_is_set_as_wanted_and_set_later_where_refused(tmp_path
     autogroup.rmdir()
     group.apply()
     assert (group.current, autogroup.read_text()) == (0, "0")
-    assert GroupNiceness(str(tmp_path / "missing")).current is None       # no autogroup: nothing to do
+    assert GroupNiceness(str(tmp_path / "missing"), own=True).current is None       # no autogroup: nothing to do
     assert [group_niceness(p) for p in (NORMAL, Priority(False, 10), LOWEST)] == [0, 10, 19]
 
 
