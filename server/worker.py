@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from server.fairshare import PriorityThreads, SharePolicy
-from server.process import exit_with_parent
+from server.fairshare import GroupNiceness, PriorityThreads, SharePolicy
+from server.process import exit_with_parent, own_scheduling_group
 
 
 class _MissingMDP(KeyError):
@@ -54,13 +54,15 @@ def worker_main(conn: Connection, extra_agents: dict[str, str], contended: Any =
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the daemon decides when workers stop
     exit_with_parent()
+    own_scheduling_group()
     from planner.agents import REGISTRY, build_agent
     from planner.mdp import FactoredMDP
 
     REGISTRY.update(extra_agents)
     mdps: dict[str, FactoredMDP] = {}
     agents: dict[str, tuple[Any, str]] = {}        # session -> (agent, hash of its MDP)
-    threads = PriorityThreads((lambda: True) if contended is None else (lambda: bool(contended.value)))
+    threads = PriorityThreads((lambda: True) if contended is None else (lambda: bool(contended.value)),
+                              GroupNiceness())                      # this process is a group of its own
     policies = functools.lru_cache(maxsize=4)(SharePolicy)
 
     def release_unused(mdp_hash: str) -> None:

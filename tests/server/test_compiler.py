@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -78,6 +80,17 @@ def test_the_compiler_process_decodes_the_rddl_bytes(service: tuple[CompileServi
                                            r"\(invalid start byte at byte 10\)") as bad:
         svc.instance(SYSADMIN_DOMAIN.encode(), text[:10] + b"\xff" + text[10:], "<test>", "instance_text", None)
     assert bad.value.reason == "request" and bad.value.field == "instance_text"
+
+
+def test_a_compiler_process_is_a_session_and_so_a_scheduling_group_of_its_own(
+        service: tuple[CompileService, Log]) -> None:
+    svc, log = service
+    svc.instance(SYSADMIN_DOMAIN.encode(), sysadmin_instance(4, comment="nice").encode(), "<t>", "instance_text", None,
+                 "c", 7)
+    pid = log.of("compile_started")[-1]["pid"]
+    assert os.getsid(pid) == pid != os.getsid(0)
+    autogroup = Path(f"/proc/{pid}/autogroup")
+    assert not autogroup.exists() or autogroup.read_text().split()[-1] == "7"       # the job's group niceness
 
 
 def test_bad_rddl_and_exceeded_limits_are_the_clients_errors(service: tuple[CompileService, Log]) -> None:
@@ -160,6 +173,27 @@ def test_a_cancelled_compile_that_does_not_stop_is_killed() -> None:
         assert killed["why"] == "a cancelled compilation did not stop"
         assert wait_all_gone([log.of("compile_started")[-1]["pid"]], 10.0) == []
         log.wait("compile_cancelled", 10.0)
+    finally:
+        svc.close()
+
+
+def test_a_compilation_is_charged_to_the_client_that_started_it() -> None:
+    charged: list[tuple[str, float]] = []
+    log = Log()
+    svc = CompileService(DaemonSettings(planner_id="test"), log, "tests.server.fake_compilers:busy",
+                         charge=lambda client, seconds: charged.append((client, seconds)))
+    busy = f"busy 0.3\n{SYSADMIN_DOMAIN}".encode()
+    try:
+        svc.instance(busy, sysadmin_instance(3).encode(), "<a>", "instance_text", None, "alice")
+        assert [client for client, _ in charged] == ["alice"] and charged[0][1] >= 0.25   # 0.3 CPU s spun
+        assert log.of("compiled")[-1]["cpu_seconds"] == charged[0][1]
+        svc.instance(busy, sysadmin_instance(3).encode(), "<b>", "instance_text", None, "bob")  # the cache's
+        assert [client for client, _ in charged] == ["alice"]
+        with pytest.raises(RequestError, match="gave up compiling"):
+            svc.instance(b"busy 600\n" + SYSADMIN_DOMAIN.encode(), sysadmin_instance(3).encode(), "<c>",
+                         "instance_text", time.monotonic() + 0.5, "carol")
+        log.wait("compile_cancelled", 30.0)
+        assert [client for client, _ in charged] == ["alice", "carol"]          # a cancelled one too
     finally:
         svc.close()
 
