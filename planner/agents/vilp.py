@@ -57,9 +57,10 @@ from ortools.linear_solver.python import model_builder_helper as mbh
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError, Diagnostics, Option
 from planner.agents.leaf import LEAF_OPTION, leaf_for
-from planner.agents.vilp_cache import SHARED
+from planner.agents.vilp_cache import SHARED, SharedModels
 from planner.agents.vilp_factors import SPLIT_TREES, Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
+from planner.agents.vilp_support import SupportMaps, alive_columns, reduced_model, support_maps
 from planner.mdp import FactoredMDP, RewardTerm
 
 # Without presolve GLOP keeps its basis when only bounds change, and a re-solve starts from it (measured on
@@ -92,6 +93,12 @@ FLOOR_SLACK = 1e-5
 # ``GlopModel.solve`` status of a dual simplex re-solve stopped because its dual objective (an upper bound on the LP
 # value) fell below the floor it was given.
 BELOW_FLOOR = -1
+# With ``reduce``, a decision solves on the whole LP (warm from the previous decision) when the support of its first
+# actions' next-state distributions pins fewer than 1 - FULL_FRACTION of the columns, and otherwise on the LP without
+# them (``planner.agents.vilp_support``); the last reduced LP is solved again while it covers the decision's columns
+# and has at most 1 / REUSE_FRACTION times as many.
+FULL_FRACTION = 0.95
+REUSE_FRACTION = 0.8
 
 INVARIANTS_OPTION = Option("invariants", bool, True,
                            "add the MDP's exactly-one / at-most-one invariants as LP constraints")
@@ -113,6 +120,9 @@ SHARE_MODELS_OPTION = Option("share_models", bool, True,
                              "reuse the layouts and LP arrays built by earlier agents of the same MDP object and "
                              "options in this process (planner.agents.vilp_cache; identical decisions, each agent "
                              "keeps its own GLOP solver)")
+REDUCE_OPTION = Option("reduce", bool, True,
+                       "solve each decision on the LP without the columns that its next-state distributions pin to "
+                       "zero (exact: planner.agents.vilp_support); false solves the whole LP")
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
@@ -135,6 +145,7 @@ class GlopModel:
             raise RuntimeError(f"GLOP rejected the VI LP model: {error}")
         self.model = model
         self.mu_vars = [self.solver.variable(int(c)) for c in model.mu1]
+        self._width = 0             # length of the mu_1 vectors given to ``solve``
         self.choosing = simplex == "auto"     # the auto rule has not settled yet: re-solves are being recorded
         self.algorithm = "dual" if self.choosing else simplex
         self.resolve_iterations: dict[str, list[int]] = {"dual": [], "primal": []}
@@ -173,7 +184,8 @@ class GlopModel:
 
         ``floor``: with the dual simplex, stop as soon as the dual objective (an upper bound on the LP value) is
         below ``floor``; the status is then ``BELOW_FLOOR`` and the objective NaN. The primal simplex ignores it."""
-        for var, p in zip(self.mu_vars, mu1.tolist(), strict=True):
+        self._width = mu1.size
+        for var, p in zip(self.mu_vars, mu1[self.model.mu1_index].tolist(), strict=True):
             var.SetBounds(p, p)
         limit = NO_TIME_LIMIT_MS if deadline is None else max(1, int(1000 * (deadline - time.monotonic())))
         self.solver.SetTimeLimit(limit)
@@ -197,8 +209,11 @@ class GlopModel:
 
     def reduced_costs(self) -> np.ndarray:
         """Reduced costs (sum of cardinalities,) of the ``mu_1`` columns at the last optimal solve: the sensitivity of
-        the LP value to their fixed values, valid as a dual bound for any other ``mu_1``."""
-        return np.array([var.reduced_cost() for var in self.mu_vars])
+        the LP value to their fixed values, valid as a dual bound for any other ``mu_1`` of the model's support (0 on
+        the values a reduced model dropped)."""
+        out = np.zeros(self._width)
+        out[self.model.mu1_index] = [var.reduced_cost() for var in self.mu_vars]
+        return out
 
 
 class VILPAgent(Agent):
@@ -207,7 +222,7 @@ class VILPAgent(Agent):
     name = "vilp"
     supports_intermediates = True   # deterministic ones, leaf=none (see ``__init__``)
     options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
-               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION, SHARE_MODELS_OPTION)
+               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION, SHARE_MODELS_OPTION, REDUCE_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
@@ -219,6 +234,10 @@ class VILPAgent(Agent):
                                 f"{mdp.n_intermediates} intermediates and leaf={self.config['leaf']}"))
         self._models: dict[tuple[int, bool, int], GlopModel] = {}
         self._layouts: dict[tuple[bool, int], Layout] = {}
+        self._arrays: dict[tuple[int, bool, int], LPModel] = {}
+        self._maps: dict[tuple[bool, int], SupportMaps] = {}
+        # per (lookahead, invariants, steps_after): the kept columns and the GLOP model of the last reduced LP
+        self._reduced: dict[tuple[int, bool, int], tuple[np.ndarray, GlopModel]] = {}
         self.leaf = leaf_for(self.config["leaf"], mdp)
         self.last_values = np.full(mdp.n_actions, np.nan)
         self.last_bounds = np.full(mdp.n_actions, np.inf)
@@ -267,35 +286,90 @@ class VILPAgent(Agent):
                 return False
         return True
 
-    def glop_model(self, lookahead: int, invariants: bool, steps_after: int = 0) -> GlopModel:
-        """The cached GLOP model for ``lookahead`` >= 2 decisions, with the leaf value of ``steps_after`` steps at its
-        last slice (if the agent has a leaf; the leaf changes with the steps left, so only the latest leaf's models
-        are kept)."""
+    def lp_model(self, lookahead: int, invariants: bool, steps_after: int = 0) -> LPModel:
+        """The LP arrays for ``lookahead`` >= 2 decisions, with the leaf value of ``steps_after`` steps at its last
+        slice (if the agent has a leaf; the leaf changes with the steps left, so only the latest leaf's models are
+        kept)."""
         steps_after = steps_after if self.leaf is not None else 0
         key = (lookahead, invariants, steps_after)
-        if key not in self._models:
+        if key not in self._arrays:
             if steps_after:
-                for model_key in [k for k in self._models if k[2] and k[2] != steps_after]:
-                    del self._models[model_key]
-                for layout_key in [k for k in self._layouts if k[1] and k[1] != steps_after]:
-                    del self._layouts[layout_key]
-            # without leaf terms, layout and LP arrays are shared across the process's agents (vilp_cache)
-            shared = SHARED if self.config["share_models"] and not steps_after else None
-            shape = (invariants, self.config["host_rewards"], self.config["split_tree"])
-            if (invariants, steps_after) not in self._layouts:
-                final = self.leaf.final_rewards(steps_after) if self.leaf is not None and steps_after else ()
-
-                def layout() -> Layout:
-                    return build_layout(self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"],
-                                        final_terms=final, tree=self.config["split_tree"])
-                self._layouts[(invariants, steps_after)] = \
-                    layout() if shared is None else shared.get(self.mdp, ("layout", *shape), layout)
+                by_model: tuple[dict[tuple[int, bool, int], Any], ...] = (self._models, self._arrays, self._reduced)
+                for cache in by_model:
+                    for model_key in [k for k in cache if k[2] and k[2] != steps_after]:
+                        del cache[model_key]
+                by_layout: tuple[dict[tuple[bool, int], Any], ...] = (self._layouts, self._maps)
+                for layout_cache in by_layout:
+                    for layout_key in [k for k in layout_cache if k[1] and k[1] != steps_after]:
+                        del layout_cache[layout_key]
+            shared = self._shared(steps_after)
+            layout = self.layout(invariants, steps_after)
 
             def arrays() -> LPModel:
-                return build_model(self.mdp, self._layouts[(invariants, steps_after)], lookahead)
-            model = arrays() if shared is None else shared.get(self.mdp, ("model", *shape, lookahead), arrays)
+                return build_model(self.mdp, layout, lookahead)
+            self._arrays[key] = arrays() if shared is None else \
+                shared.get(self.mdp, ("model", *self._shape(invariants), lookahead), arrays)
+        return self._arrays[key]
+
+    def _shared(self, steps_after: int) -> SharedModels | None:
+        """The process's cache of layouts and LP arrays (``vilp_cache``), or None for leaf models."""
+        return SHARED if self.config["share_models"] and not steps_after else None
+
+    def _shape(self, invariants: bool) -> tuple[bool, bool, str]:
+        return invariants, self.config["host_rewards"], self.config["split_tree"]
+
+    def layout(self, invariants: bool, steps_after: int) -> Layout:
+        """The factors of the LP slices (shared like the LP arrays)."""
+        if (invariants, steps_after) not in self._layouts:
+            final = self.leaf.final_rewards(steps_after) if self.leaf is not None and steps_after else ()
+            shared = self._shared(steps_after)
+
+            def layout() -> Layout:
+                return build_layout(self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"],
+                                    final_terms=final, tree=self.config["split_tree"])
+            self._layouts[(invariants, steps_after)] = \
+                layout() if shared is None else shared.get(self.mdp, ("layout", *self._shape(invariants)), layout)
+        return self._layouts[(invariants, steps_after)]
+
+    def glop_model(self, lookahead: int, invariants: bool, steps_after: int = 0) -> GlopModel:
+        """The GLOP model of the whole LP (``lp_model``), loaded once and re-solved warm from decision to decision."""
+        steps_after = steps_after if self.leaf is not None else 0
+        key = (lookahead, invariants, steps_after)
+        model = self.lp_model(lookahead, invariants, steps_after)
+        if key not in self._models:
             self._models[key] = GlopModel(model, self.config["simplex"])
         return self._models[key]
+
+    def decision_model(self, lookahead: int, invariants: bool, steps_after: int, next_marginals: np.ndarray,
+                       log: dict[str, Any]) -> GlopModel:
+        """The GLOP model a decision solves on, for first actions whose ``mu_1`` are the rows of ``next_marginals``
+        (k, sum of cardinalities): the whole LP (``glop_model``), or with ``reduce`` the LP without the columns
+        their support pins to zero when that drops more than ``1 - FULL_FRACTION`` of them; the last reduced model
+        is solved again (warm) while its columns cover the new ones and are at most ``1 / REUSE_FRACTION`` times as
+        many."""
+        steps_after = steps_after if self.leaf is not None else 0
+        if not self.config["reduce"]:
+            return self.glop_model(lookahead, invariants, steps_after)
+        key = (lookahead, invariants, steps_after)
+        model = self.lp_model(lookahead, invariants, steps_after)
+        if (invariants, steps_after) not in self._maps:
+            shared, layout = self._shared(steps_after), self.layout(invariants, steps_after)
+
+            def maps() -> SupportMaps:
+                return support_maps(self.mdp, layout)
+            self._maps[(invariants, steps_after)] = \
+                maps() if shared is None else shared.get(self.mdp, ("support", *self._shape(invariants)), maps)
+        alive = alive_columns(self._maps[(invariants, steps_after)], model, np.any(next_marginals > 0, axis=0))
+        kept = int(alive.sum())
+        if kept > FULL_FRACTION * alive.size:
+            return self.glop_model(lookahead, invariants, steps_after)
+        log["reduced"] = True
+        last = self._reduced.get(key)
+        if last is not None and not np.any(alive & ~last[0]) and kept >= REUSE_FRACTION * int(last[0].sum()):
+            return last[1]
+        glop = GlopModel(reduced_model(model, alive), self.config["simplex"])
+        self._reduced[key] = (alive, glop)
+        return glop
 
     # ------------------------------------------------------------------ decision
     def lp_values(self, state: np.ndarray, steps: int, deadline: float | None = None, skip_ties: bool = False,
@@ -312,7 +386,8 @@ class VILPAgent(Agent):
         self.last_bounds = np.full(n_actions, np.inf)
         # counters (int) and flags (bool) of this decision: Any, so that the counters can be incremented in place
         log: dict[str, Any] = {"lookahead": steps, "solves": 0, "simplex_iterations": 0, "failed_solves": 0,
-                               "invariants_dropped": False, "deadline_hit": False, "pruned": 0, "stopped_at_floor": 0}
+                               "invariants_dropped": False, "deadline_hit": False, "pruned": 0, "stopped_at_floor": 0,
+                               "reduced": False}
         steps_after = steps_after if self.leaf is not None else 0
         if steps == 1:
             if self.leaf is not None and steps_after:
@@ -327,12 +402,14 @@ class VILPAgent(Agent):
         _, first, inverse = np.unique(np.column_stack([marginals, rewards]), axis=0, return_index=True,
                                       return_inverse=True)
         inverse = inverse.ravel()
-        primary = self.glop_model(steps, use_inv, steps_after)
-        used = {id(primary): primary}                 # the models this decision solved on
-        log["lp_columns"], log["lp_rows"] = primary.model.n_cols, primary.model.n_rows
         if len(first) == 1 and skip_ties:
+            whole = self.lp_model(steps, use_inv, steps_after)
+            log["lp_columns"], log["lp_rows"] = whole.n_cols, whole.n_rows
             log["skipped"] = "every first action has the same LP"
             return np.full(n_actions, np.nan), log
+        primary = self.decision_model(steps, use_inv, steps_after, marginals[first], log)
+        used = {id(primary): primary}                 # the models this decision solved on
+        log["lp_columns"], log["lp_rows"] = primary.model.n_cols, primary.model.n_rows
         unique_values = np.full(len(first), np.nan)
         bounds = np.full(len(first), np.inf)
         pending = list(np.argsort(first))      # unique actions in index order: noop first
@@ -369,7 +446,7 @@ class VILPAgent(Agent):
             log["simplex_iterations"] += iters
             if status == pywraplp.Solver.INFEASIBLE and use_inv:
                 log["invariants_dropped"] = True
-                model = self.glop_model(steps, False, steps_after)
+                model = self.decision_model(steps, False, steps_after, marginals[first], log)
                 used[id(model)] = model
                 status, value, iters = model.solve(marginals[a], deadline, floor)
                 log["solves"] += 1

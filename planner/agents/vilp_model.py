@@ -60,7 +60,9 @@ class LPModel:
     ``matrix`` (n_rows, n_cols) CSR; ``col_lb, col_ub, objective`` (n_cols,); ``row_lb, row_ub`` (n_rows,);
     ``mu1`` (sum of the state variables' cardinalities,) the columns of ``mu_1``, whose bounds encode state and first
     action (variable v value x at position ``value_offsets[v] + x``; ``value_offsets`` (n + m + 1,) counts the
-    intermediates' values after the state variables').
+    intermediates' values after the state variables'); ``mu1_index`` (len(mu1),) the position of each among those
+    values (all of them, in order, unless ``planner.agents.vilp_support`` dropped some); ``slice_starts`` (K,) the
+    first column of each slice 1 .. K-1 and the number of columns (empty in a reduced model).
     """
 
     lookahead: int
@@ -72,6 +74,8 @@ class LPModel:
     row_ub: np.ndarray
     mu1: np.ndarray
     value_offsets: np.ndarray
+    mu1_index: np.ndarray
+    slice_starts: np.ndarray
 
     @property
     def n_cols(self) -> int:
@@ -200,7 +204,9 @@ def build_model(mdp: FactoredMDP, layout: Layout, lookahead: int) -> LPModel:
     objective: list[tuple[np.ndarray, np.ndarray]] = []
     base = 0
     previous: dict[int, tuple[int, Factor]] = {}
+    starts = []
     for t in range(1, lookahead):
+        starts.append(base)
         factors = layout.interior if t < lookahead - 1 else layout.final
         if t >= 2:
             _prediction_rows(previous, base, offsets, n, tri)
@@ -219,4 +225,4 @@ def build_model(mdp: FactoredMDP, layout: Layout, lookahead: int) -> LPModel:
     mu1 = np.arange(int(offsets[n]))
     col_ub[mu1] = 0.0
     return LPModel(lookahead, matrix, np.zeros(base), col_ub, obj, np.concatenate(tri.lb), np.concatenate(tri.ub),
-                   mu1, offsets)
+                   mu1, offsets, mu1.copy(), np.array(starts + [base], dtype=np.int64))
