@@ -5,7 +5,7 @@ decisions at steps ``--start`` .. ``--start + --decisions - 1``, the states it r
 agent on the same uniformly random trajectory (seed 0), which in crossing_traffic and navigation has usually lost the
 robot by step 10 and so measures the trivial case. Consecutive decisions keep warm starts, as in an episode, with
 ``steps_left = horizon - t``. Prints median and p90 wall seconds and the median process CPU seconds (less sensitive to
-other load) per (agent, lookahead, instance).
+other load) per (agent, lookahead, instance), and the largest CPU seconds of one decision.
 
 Resumable: every measurement is appended to ``--out`` (JSON lines) and skipped when rerun.
 
@@ -64,7 +64,7 @@ def main() -> int:
     agents = [a for a in agents if a in REGISTRY]
     lookaheads = [int(k) for k in args.lookaheads.split(",")]
     names = instance_names(args.instances)
-    print(f"{'agent':9} {'K':>2} {'instance':32} {'median s':>9} {'p90 s':>9} {'cpu s':>9}")
+    print(f"{'agent':9} {'K':>2} {'instance':32} {'median s':>9} {'p90 s':>9} {'cpu s':>9} {'cpu max':>9}")
     for name in names:
         mdp = catalog.load(name)
         states = random_trajectory(mdp, args.start + args.decisions) if args.states == "random" else None
@@ -84,11 +84,11 @@ def main() -> int:
                 seconds, cpu = timed.wall, timed.cpu
                 rec = {"agent": agent_name, "lookahead": k, "instance": name, "states": args.states,
                        "seconds": seconds, "median": statistics.median(seconds), "p90": percentile(seconds, 90),
-                       "cpu_median": statistics.median(cpu)}
+                       "cpu_median": statistics.median(cpu), "cpu": cpu, "cpu_max": max(cpu)}
                 with args.out.open("a") as fh:
                     fh.write(json.dumps(rec) + "\n")
                 print(f"{agent_name:9} {k or '-':>2} {name:32} {rec['median']:9.4f} {rec['p90']:9.4f} "
-                      f"{rec['cpu_median']:9.4f}", flush=True)
+                      f"{rec['cpu_median']:9.4f} {rec['cpu_max']:9.4f}", flush=True)
     return 0
 
 
