@@ -14,6 +14,16 @@ reward share one solve; when all of them are the same (e.g. crossing_traffic onc
 pure tie and no LP is solved (``Diagnostics.value`` is None, ``extra["skipped"]`` says why) unless ``solve_ties`` is
 set.
 
+Reduced LP (``reduce``, exact; ``planner.agents.vilp_support``): the values that no first action of the decision
+reaches at slice 1 (the robot's other cells in navigation and crossing_traffic) pin many columns of the LP to zero in
+every feasible solution, slice after slice; the decision solves the LP without them, which has the same value and
+dual bounds for each of its first actions. The reduced model is built and loaded per decision (solved cold, then
+warm across the decision's first actions) and solved again at the next decision while it covers that decision's
+columns; when fewer than 1 - ``FULL_FRACTION`` of the columns are pinned (game_of_life, sysadmin: none) the decision
+solves the whole model, warm from the previous decision. Measured at lookahead 9 (CPU s, whole / reduced, first
+decision of the own episode on a loaded machine): navigation_10 25.8 / 1.5, crossing_traffic_10 19.1 / 0.9,
+recon_10 4.3 / 2.1, skill_teaching_10 5.0 / 3.6 (then 2.2-2.4 / 1.2-1.8), same actions, values within 1e-11.
+
 Pruning by LP duality (``prune``, exact): only the bounds of the fixed ``mu_1`` columns differ between first actions,
 so an optimal dual solution of one first action's LP stays dual feasible for every other, and weak duality gives
 ``LP(a) <= LP(b) + R(s, a) - R(s, b) + d_b . (mu_1(a) - mu_1(b))`` with ``d_b`` the reduced costs of the ``mu_1``
