@@ -37,6 +37,7 @@ C order of the parent axes.
 from __future__ import annotations
 
 import copy
+import functools
 from dataclasses import dataclass
 from typing import Literal
 
@@ -58,7 +59,9 @@ class FactorGroup:
     ``reward`` (G, P, C): shifted rewards absorbed into transitions (zeros for reward groups, unused).
     ``action_onehot`` (G, N_a, C): flat action -> class of each factor. ``configs`` (G, P): the parent configurations
     each factor keeps (indices into the C-order grid; every configuration, or those the MDP's invariants allow).
-    ``slot_onehot`` (G, P, d * cmax): 1 where parent slot k takes value v in kept configuration p (column k*cmax + v).
+    ``cmax``: the graph's largest cardinality, the padded width of every message. ``slot_onehot`` (G, P, d * cmax),
+    built on first use (VBP's decision diagrams never build it for their groups of millions of configurations): 1
+    where parent slot k takes value v in kept configuration p (column k*cmax + v).
     ``lag``: transitions: the child is variable ``members[g]`` of slice t + lag (1: a next-state variable; 0: an
     intermediate of the same slice).
     """
@@ -75,12 +78,23 @@ class FactorGroup:
     reward: np.ndarray
     action_onehot: np.ndarray
     configs: np.ndarray
-    slot_onehot: np.ndarray
+    cmax: int
     lag: int = 1
 
     @property
     def size(self) -> int:
         return int(self.members.shape[0])
+
+    @functools.cached_property
+    def slot_onehot(self) -> np.ndarray:
+        """(G, P, d * cmax): 1 where parent slot k takes value v in kept configuration p (column k * cmax + v)."""
+        G, P, d = self.size, self.n_configs, self.degree
+        digits = _config_digits(self.parent_cards)
+        out = np.zeros((G, P, d * self.cmax))
+        for g in range(G):
+            for k in range(d):
+                out[g, np.arange(P), k * self.cmax + digits[k, self.configs[g]]] = 1.0
+        return out
 
     @property
     def degree(self) -> int:
@@ -312,16 +326,11 @@ class VBPGraph:
             onehot = np.zeros((size, self.n_actions, n_classes))
             for g, f in enumerate(members):
                 onehot[g, np.arange(self.n_actions), f.action_class] = 1.0
-            digits = _config_digits(parent_cards)
-            slot_onehot = np.zeros((size, n_kept, d * self.cmax))
-            for g in range(size):
-                for k in range(d):
-                    slot_onehot[g, np.arange(n_kept), k * self.cmax + digits[k, configs[g]]] = 1.0
             table = np.stack([f.table[kept] for f, kept in buckets[key]])
             reward = np.stack([f.reward[kept] if kind == "transition" else f.reward for f, kept in buckets[key]])
             groups.append(FactorGroup(
                 kind, span, np.array([f.member for f in members], dtype=np.int64), parents, parent_cards, card,
-                n_classes, start, table, reward, onehot, configs, slot_onehot, lag))
+                n_classes, start, table, reward, onehot, configs, self.cmax, lag))
             start += parents.size
         return groups
 

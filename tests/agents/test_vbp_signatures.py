@@ -24,7 +24,7 @@ def group(kind: str, table: np.ndarray, reward: np.ndarray) -> FactorGroup:
     G, P, C = reward.shape
     return FactorGroup(kind, "transition" if kind == "transition" else "all",  # type: ignore[arg-type]
                        np.arange(G), np.zeros((G, 2), dtype=np.int64), (2, 2), 2 if kind == "transition" else 0, C,
-                       0, table, reward, np.ones((G, 1, C)), np.tile(np.arange(P), (G, 1)), np.zeros((G, P, 4)))
+                       0, table, reward, np.ones((G, 1, C)), np.tile(np.arange(P), (G, 1)), 2)
 
 
 def test_signatures_number_configurations_by_first_appearance_and_pad_with_the_first() -> None:
