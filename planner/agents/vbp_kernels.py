@@ -54,6 +54,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planner.agents import vbp_diagram
+from planner.agents.vbp_diagram import Diagram
 from planner.agents.vbp_graph import FactorGroup, VBPGraph, signatures
 
 FLOOR = -1e3   # log of "impossible": exp(FLOOR) is 0 in float64
@@ -62,6 +64,10 @@ PARENT_FLOOR = -50.0  # messages from parents below this (relative weight e^-50)
 SAFE_RANGE = 700.0  # exp(-SAFE_RANGE) is a normal float64 (> 2.2e-308): sums of such weights keep full precision
 CHECK_RANGE = 350.0  # parent weights that may leave the normal range: exact again unless a signature's sum is below
 MAX_SIGNATURES = 64  # a group whose factors have more signatures keeps one per configuration
+DIAGRAM_MIN_WORK = 1 << 21  # VBP on a group whose configuration sums G * P * d * cmax exceed this (every
+# configuration kept) sums on a decision diagram (``planner.agents.vbp_diagram``) instead: the largest group of the
+# IPPC 2011 instances (elevators 10's two factors of 15 parents) has 1,966,080, so they keep the sums below
+DIAGRAM_EDGES_PER_CONFIG = 1.0  # ... when the diagram has fewer edges than this many per factor and configuration
 # ... and so does a group with more than half as many signatures as configurations (little to save, and the
 # signature sums and look-ups cost more numpy calls)
 
@@ -103,6 +109,7 @@ class _Local:
     B: np.ndarray | None            # (G, T, card) backward messages into the children (transitions)
     M: np.ndarray | None            # (G, T, P) M, when computed (one signature per configuration, or exactly)
     EM: np.ndarray | None           # (G, T, P) exp(M), in the normal range (signatures' sums, no M)
+    alpha: list[tuple[np.ndarray, np.ndarray]] | None = None  # a diagram's forward pass (no (G, T, P) array)
 
 
 @dataclass(frozen=True)
@@ -173,7 +180,10 @@ class _Layout:
     factor's configurations sorted by signature, cut at ``starts``, G arrays of S_g), when one is below
     exp(-CHECK_RANGE); ``class_map`` (N_a, G*C) flat action -> (factor, class); ``config_map`` (G, P, d*cmax), or
     (P, d*cmax) when every factor keeps the same configurations, configuration -> (slot, value), and its transpose
-    ``config_map_t``."""
+    ``config_map_t``. ``diagram``: the group's signatures as a decision diagram (VBP mode, configuration sums above
+    DIAGRAM_MIN_WORK, every configuration kept, fewer edges than configurations); the kernel then sums on it, the
+    signatures are never merged into configurations (no MAX_SIGNATURES), and ``scatter``, ``config_map`` and
+    ``config_map_t`` are None."""
 
     rows_in: np.ndarray | None
     rows_out: np.ndarray | None
@@ -187,8 +197,9 @@ class _Layout:
     order: np.ndarray
     starts: tuple[np.ndarray, ...]
     class_map: np.ndarray
-    config_map: np.ndarray
-    config_map_t: np.ndarray
+    config_map: np.ndarray | None
+    config_map_t: np.ndarray | None
+    diagram: Diagram | None = None
 
     @property
     def n_signatures(self) -> int:
@@ -200,11 +211,17 @@ def _shared(per_factor: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(per_factor[0] if np.all(per_factor == per_factor[:1]) else per_factor)
 
 
-def _layout(grp: FactorGroup, weight: float) -> _Layout:
-    G, P, C = grp.size, grp.n_configs, grp.n_classes
+def _layout(grp: FactorGroup, weight: float, maxent: bool) -> _Layout:
+    G, P, C, cmax = grp.size, grp.n_configs, grp.n_classes, grp.cmax
     sig = signatures(grp)
     label, first, count = sig.label, sig.first, sig.count
-    if sig.size > MAX_SIGNATURES or 2 * sig.size > P:                  # one signature per configuration
+    grid = P == math.prod(grp.parent_cards) and bool(np.all(grp.configs == np.arange(P)))
+    diagram = None
+    if not maxent and grid and grp.degree and G * P * grp.degree * cmax > DIAGRAM_MIN_WORK:
+        diagram = Diagram.smallest(label, grp.parent_cards, sig.size)
+        if diagram.n_edges >= DIAGRAM_EDGES_PER_CONFIG * G * P:
+            diagram = None
+    if diagram is None and (sig.size > MAX_SIGNATURES or 2 * sig.size > P):   # one signature per configuration
         label = first = np.broadcast_to(np.arange(P), (G, P))
         count = np.full(G, P)
     S = int(first.shape[1])
@@ -217,6 +234,12 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
         potential = weight * grp.reward[by_factor, first].transpose(0, 2, 1)
     else:
         potential = weight * grp.table[by_factor, first].transpose(0, 2, 1)
+    class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
+    present = (np.arange(S)[None, :] < count[:, None])[:, None, :]
+    if diagram is not None:
+        return _Layout(rows_in, rows_out, np.ascontiguousarray(potential), bool(np.any(potential != 0)), present,
+                       None, _flat_labels(label, S), grid, False, np.zeros((G, 0), dtype=np.int64), (), class_map,
+                       None, None, diagram)
     scatter = None
     if S < P or np.any(label != np.arange(P)):
         onehot = np.zeros((G, P, S))
@@ -224,13 +247,10 @@ def _layout(grp: FactorGroup, weight: float) -> _Layout:
         scatter = _shared(onehot)
     order = np.argsort(label, axis=1, kind="stable")
     starts = tuple(np.flatnonzero(np.r_[True, np.diff(np.sort(row)) != 0]) for row in label)
-    class_map = np.ascontiguousarray(grp.action_onehot.transpose(1, 0, 2).reshape(-1, G * C))
     config_map = _shared(grp.slot_onehot)
-    grid = P == math.prod(grp.parent_cards) and bool(np.all(grp.configs == np.arange(P)))
-    return _Layout(rows_in, rows_out, np.ascontiguousarray(potential), bool(np.any(potential != 0)),
-                   (np.arange(S)[None, :] < count[:, None])[:, None, :], scatter, _flat_labels(label, S), grid,
-                   grp.degree * -PARENT_FLOOR > SAFE_RANGE, order, starts, class_map, config_map,
-                   np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
+    return _Layout(rows_in, rows_out, np.ascontiguousarray(potential), bool(np.any(potential != 0)), present,
+                   scatter, _flat_labels(label, S), grid, grp.degree * -PARENT_FLOOR > SAFE_RANGE, order, starts,
+                   class_map, config_map, np.ascontiguousarray(np.swapaxes(config_map, -1, -2)))
 
 
 def _flat_labels(label: np.ndarray, S: int) -> np.ndarray:
@@ -285,7 +305,8 @@ class VBPKernel:
             if (base.weight, base.maxent) != (self.weight, self.maxent) or not extends:
                 raise ValueError("base must be a kernel of the same weight and mode whose graph this one extends")
             shared, self._scratch, self._views = base._layouts, base._scratch, base._views
-        self._layouts: list[_Layout] = shared + [_layout(g, self.weight) for g in graph.groups[len(shared):]]
+        self._layouts: list[_Layout] = shared + [_layout(g, self.weight, self.maxent)
+                                                 for g in graph.groups[len(shared):]]
 
     def _work(self, gi: int, name: str, shape: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
         """A reusable work array ``name`` of group ``gi``: the large temporaries of an update would otherwise be
@@ -418,8 +439,12 @@ class VBPKernel:
             cavity = np.zeros((G, T, C))
             logqc = np.zeros((G, T, C, S))
             logmb_s = logQ[:, :, 0, :]
-        M = EM = None
-        if lay.scatter is None:                                             # one configuration per signature
+        M = EM = alpha = None
+        if lay.diagram is not None:
+            alpha = lay.diagram.forward(self._slot_messages(gi, lam_g), np.repeat(lay.diagram.roots, T))
+            ends = Diagram.log(alpha[-1]).reshape(G, T, G, S)[np.arange(G), :, np.arange(G), :]      # (G, T, S)
+            logSM = np.where(lay.present, ends, -np.inf)
+        elif lay.scatter is None:                                           # one configuration per signature
             logSM = M = self._parent_sum(gi, lam_g)
         else:
             EM = self._parent_weights(gi, lam_g)
@@ -432,7 +457,28 @@ class VBPKernel:
                 logSM = np.full_like(sums, -np.inf)
                 np.log(sums, out=logSM, where=present)
         logSA = logSM if self.maxent else logSM + logmb_s
-        return _Local(lam_g, logQ, logQ_trans, logmb_s, logqc, logSA, cavity, B, M, EM)
+        return _Local(lam_g, logQ, logQ_trans, logmb_s, logqc, logSA, cavity, B, M, EM, alpha)
+
+    def _slot_messages(self, gi: int, lam_g: np.ndarray) -> list[np.ndarray]:
+        """The messages from each parent slot j, (G*T, c_j), of ``lam_g`` (G, T, d*cmax)."""
+        grp = self.graph.groups[gi]
+        per_slot = lam_g.reshape(-1, grp.degree, self.graph.cmax)
+        return [per_slot[:, k, :c] for k, c in enumerate(grp.parent_cards)]
+
+    def _diagram_to_parents(self, gi: int, loc: _Local) -> np.ndarray:
+        """(G, T, d, cmax) on a diagram group (VBP): ``log sum_{p: p_k = v} exp(A(p) - lambda_k(v))`` for parent slot
+        k and value v, -inf on the padding values."""
+        grp, lay = self.graph.groups[gi], self._layouts[gi]
+        assert lay.diagram is not None and loc.alpha is not None  # a diagram group's forward pass
+        G, T, S = loc.logmb.shape
+        beta = np.full((G, T, G, S), -np.inf)
+        beta[np.arange(G), :, np.arange(G), :] = np.where(lay.present, loc.logmb, -np.inf)
+        beta = np.maximum(beta.reshape(G * T, G * S), vbp_diagram.NEG)
+        sums = lay.diagram.to_parents(loc.alpha, self._slot_messages(gi, loc.lam), beta)
+        out = np.full((G * T, grp.degree, self.graph.cmax), -np.inf)
+        for k, c in enumerate(grp.parent_cards):
+            out[:, k, :c] = sums[k]
+        return out.reshape(G, T, grp.degree, -1)
 
     def _parent_sum(self, gi: int, lam_g: np.ndarray) -> np.ndarray:
         """(G, T, P) M, the sum of the messages from the parents (``lam_g`` (G, T, d*cmax)) of each configuration."""
@@ -445,6 +491,7 @@ class VBPKernel:
             per_slot = lam_g.reshape(G * T, grp.degree, -1)
             _outer([per_slot[:, k, :c] for k, c in enumerate(grp.parent_cards)], np.add, out.reshape(G * T, -1))
         else:
+            assert lay.config_map_t is not None  # diagram groups keep every configuration (grids)
             _apply(lam_g, lay.config_map_t, out)
         return out
 
@@ -461,6 +508,7 @@ class VBPKernel:
             _outer([per_slot[:, k, :c] for k, c in enumerate(grp.parent_cards)], np.multiply,
                    out.reshape(G * T, -1))
         else:
+            assert lay.config_map_t is not None  # diagram groups keep every configuration (grids)
             np.exp(_apply(lam_g, lay.config_map_t, out), out=out)
         return out
 
@@ -502,6 +550,13 @@ class VBPKernel:
         grp, lay = self.graph.groups[gi], self._layouts[gi]
         G, T = loc.lam.shape[:2]
         P, d = grp.n_configs, grp.degree
+        if lay.diagram is not None:
+            # as below, with sums = exp(lambda + the diagram's sum - top) (G, T, d, cmax) and top = max_s logSA
+            top = loc.logSA.max(axis=-1, keepdims=True)[..., None]
+            lam = loc.lam.reshape(G, T, d, -1)
+            out = np.logaddexp(lam + self._diagram_to_parents(gi, loc) - top, math.log(TINY)) + top - lam
+            out = out.transpose(0, 2, 1, 3)
+            return out - out.max(axis=-1, keepdims=True)
         weights = self._work(gi, "E", (G, T, P))
         if self.maxent:
             # weights exp(M) log m_b
@@ -510,6 +565,7 @@ class VBPKernel:
                 np.exp(loc.M, out=weights)
             else:
                 np.copyto(weights, loc.EM)
+            assert lay.config_map is not None  # no diagram in MaxEnt mode
             sums = _apply(np.multiply(weights, self._config_logmb(gi, loc), out=weights), lay.config_map)
             out = sums * np.exp(-loc.lam)
         else:
@@ -522,6 +578,7 @@ class VBPKernel:
             else:
                 top = loc.logSA.max(axis=-1, keepdims=True)
                 np.multiply(loc.EM, _take(np.exp(loc.logmb - top), lay.label, weights), out=weights)
+            assert lay.config_map is not None  # diagram groups returned above
             sums = _apply(weights, lay.config_map)                                              # (G, T, d*cmax)
             out = np.log(sums + TINY) + top - loc.lam
         out = out.reshape(G, T, d, self.graph.cmax).transpose(0, 2, 1, 3)
@@ -678,10 +735,9 @@ class VBPKernel:
             t0, T = span.t0, span.T
             loc = self._local(gi, msg, lam, tot, action_tot, tau, span)
             lse_A = _lse(loc.logSA, -1)[..., None]
-            logq_p = self._config_log_marginal(gi, loc) - lse_A                 # (G, T, P)
             q_sc = np.exp(loc.logSA - lse_A)[:, :, None, :] * np.exp(loc.logqc)   # (G, T, C, S) q(s, c)
             if not self.maxent:
-                total -= float((np.exp(logq_p) * logq_p).sum())                 # H(p)
+                total += self._config_entropy(gi, loc, lse_A)                   # H(p)
             if grp.kind == "transition":
                 if not self.maxent:
                     q_child = np.exp(self._to_child(gi, loc, normalized=True) + loc.B)
@@ -699,6 +755,19 @@ class VBPKernel:
             total -= float((self.graph.children(K) * entropy).sum())
         total += tau * float(((1 - self.graph.coupled_count(K)) * self._action_entropy(action_tot, tau)).sum())
         return total
+
+    def _config_entropy(self, gi: int, loc: _Local, lse_A: np.ndarray) -> float:
+        """H(p) summed over the factors and slices of the group, q(p) = exp(A(p) - lse_A) (``lse_A`` (G, T, 1)). On a
+        diagram: ``-E[log q] = -(sum_k E[lambda_k(p_k)] + E[log m_b(s)] - lse_A)`` from the parents' marginals."""
+        if self._layouts[gi].diagram is None:
+            logq_p = self._config_log_marginal(gi, loc) - lse_A                 # (G, T, P)
+            return -float((np.exp(logq_p) * logq_p).sum())
+        G, T, S = loc.logSA.shape
+        lam = loc.lam.reshape(G, T, self.graph.groups[gi].degree, -1)
+        q_slot = np.exp(lam + self._diagram_to_parents(gi, loc) - lse_A[..., None])        # (G, T, d, cmax)
+        q_sig = np.exp(loc.logSA - lse_A)                                                   # (G, T, S)
+        logmb = np.where(self._layouts[gi].present, loc.logmb, 0.0)
+        return -float((q_slot * lam).sum() + (q_sig * logmb).sum() - lse_A.sum())
 
     def _policy_entropy(self, grp: FactorGroup, q_sc: np.ndarray, logqc: np.ndarray, action_tot: np.ndarray,
                         tau: float) -> float:

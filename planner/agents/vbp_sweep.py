@@ -76,16 +76,16 @@ class SliceSolver:
 
     def __init__(self, kernel: VBPKernel) -> None:
         if not self.supports(kernel):
-            raise ValueError("SliceSolver needs VBP mode, every value valid and no checked parent weights")
+            raise ValueError("SliceSolver needs VBP mode, every value valid, no checked parent weights and no diagram")
         self.kernel = kernel
         self._layouts: dict[tuple[int, ...], _SliceLayout] = {}
 
     @staticmethod
     def supports(kernel: VBPKernel) -> bool:
         """Whether the fused solve applies: VBP mode, every variable with ``cmax`` values, no checked group, no
-        intermediate variables."""
+        group on a decision diagram, no intermediate variables."""
         return (not kernel.maxent and bool(kernel.graph.valid.all()) and kernel.graph.n == kernel.graph.n_states
-                and not any(lay.checked for lay in kernel._layouts))
+                and not any(lay.checked or lay.diagram is not None for lay in kernel._layouts))
 
     def _layout(self, active: tuple[int, ...]) -> _SliceLayout:
         if active not in self._layouts:
@@ -118,6 +118,7 @@ class SliceSolver:
             meta.append((gi, f0, G, Cg))
             label = lay.label if lay.label.ndim == 1 else None
             if d:
+                assert lay.config_map is not None and lay.config_map_t is not None  # supports(): no diagram
                 blocks.append((e0, G, d, j0, P, lay.config_map, lay.config_map_t))
             for g in range(G):
                 f = f0 + g
