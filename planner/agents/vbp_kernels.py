@@ -31,6 +31,11 @@ the (C, P) grid: the configurations enter through ``M`` and ``A`` (G, T, P) and 
 On the IPPC domains S is small (crossing_traffic_10: 2,048 configurations, 32 signatures); a group with more than
 ``MAX_SIGNATURES`` keeps one signature per configuration. Everything is float64.
 
+Decision diagrams. A group whose configuration sums cost more than DIAGRAM_MIN_WORK (push_your_luck's reward over
+20 booleans: 2^20 configurations) computes ``logSA`` and the messages to its parents on a diagram of its signatures
+(``planner.agents.vbp_diagram``, ``_Layout.diagram``) and never forms a (G, T, P) array; its H(p) in the value comes
+from the parents' and signatures' marginals. VBP mode only (MaxEnt keeps the sums below).
+
 No exponential over the configurations: the parent messages are max-normalized and floored (``lambda`` in
 [PARENT_FLOOR, 0]), so the parent weights ``exp(M(p)) = prod_k exp(lambda_k(p_k))`` lie in [e^(d PARENT_FLOOR), 1]
 and, when every configuration is kept, are an outer product of d small vectors (as ``M`` is an outer sum).

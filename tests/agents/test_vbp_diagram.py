@@ -14,7 +14,8 @@ import pytest
 from planner.agents import vbp_kernels
 from planner.agents.vbp import VBPAgent
 from planner.agents.vbp_diagram import NEG, Diagram
-from planner.rddl import repository
+from planner.agents.vbp_graph import VBPGraph
+from planner.rddl import catalog, repository
 from tests.agents.intermediates import compose, tree_mdp
 from tests.agents.mdps import exponential_q, flat_model
 from tests.agents.test_vbp_signatures import _normalized, _run
@@ -108,3 +109,12 @@ def test_diagram_kernel_is_exact_on_a_tree_with_an_intermediate(coupled: bool, d
         q = exponential_q(flat, 5, lam, 0.2)[flat.index([state])]
         assert q[action] == pytest.approx(q.max(), abs=1e-9)
         assert agent.last.value == pytest.approx(q[action] / lam, abs=1e-7)
+
+
+def test_no_ippc_2011_group_reaches_the_diagram_threshold() -> None:
+    """The IPPC 2011 instances keep the configuration sums, so their published VBP decisions stay as they were."""
+    largest = 0
+    for name in catalog.names():
+        graph = VBPGraph(catalog.load(name), use_invariants=False)          # every configuration: the largest P
+        largest = max([largest] + [grp.size * grp.n_configs * grp.degree * graph.cmax for grp in graph.groups])
+    assert 0 < largest <= vbp_kernels.DIAGRAM_MIN_WORK
