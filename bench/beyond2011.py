@@ -13,6 +13,9 @@ The returns come from an evaluation store, played with the evaluation's seed rul
     ippc evaluate --local --agents vbp --lookahead 4 --episodes 10 --instances ... --db beyond.sqlite
     ippc evaluate --local --agents arollout --lookahead 9 --episodes 10 --instances ... --db beyond.sqlite
     python bench/beyond2011.py --db beyond.sqlite --instances ippc2014:1,5 ippc2018:1,5
+
+``--db`` takes several stores (a run label played on other instances by newer code, in its own store); a label
+with episodes on the same instance in two of them is an error, never a silent merge.
 """
 
 from __future__ import annotations
@@ -69,11 +72,18 @@ def cell(returns: list[float] | None) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--instances", nargs="+", default=["ippc2014:1,5", "ippc2018:1,5"])
-    parser.add_argument("--db", type=Path, default=None, help="the evaluation store of the runs (none: sizes only)")
+    parser.add_argument("--db", type=Path, nargs="+", default=[],
+                        help="the evaluation stores of the runs (none: sizes only)")
     parser.add_argument("--runs", default=",".join(DEFAULT_RUNS), help="run labels, comma-separated")
     args = parser.parse_args()
     labels = tuple(r for r in args.runs.split(",") if r)
-    returns = run_means(args.db, labels) if args.db is not None else {}
+    returns: dict[tuple[str, str], list[float]] = {}
+    for db in args.db:
+        found = run_means(db, labels)
+        if clash := sorted(set(found) & set(returns)):
+            label, instance = clash[0]
+            parser.error(f"{label} has episodes on {instance} in {db} and in an earlier --db")
+        returns.update(found)
     names = [ref.source for spec in args.instances for ref in parse_instance_spec(spec)]
     print("| instance | state vars | intermediates | candidates | compile CPU s | " + " | ".join(labels) + " |")
     print("|---|---|---|---|---|" + "---|" * len(labels))
