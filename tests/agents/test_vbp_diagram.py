@@ -18,7 +18,7 @@ from planner.agents.vbp_graph import VBPGraph
 from planner.rddl import catalog, repository
 from tests.agents.intermediates import compose, tree_mdp
 from tests.agents.mdps import exponential_q, flat_model
-from tests.agents.test_vbp_signatures import _normalized, _run
+from tests.agents.test_vbp_signatures import _run, assert_same_decisions
 
 
 def _brute_lse(values: np.ndarray, mask: np.ndarray) -> float:
@@ -84,17 +84,7 @@ def test_diagram_kernel_decides_as_the_configuration_kernel(instance: str, optio
     decided, messages, agent = _run(instance, options, 3)
     assert any(lay.diagram is not None and grp.degree > 1
                for grp, lay in zip(agent.graph.groups, agent.kernel._layouts, strict=True))
-    for (action, value), (ref_action, ref_value) in zip(decided, reference, strict=True):
-        assert action == ref_action
-        assert value == pytest.approx(ref_value, rel=1e-9, abs=1e-9)
-    for msg, ref in zip(messages, ref_messages, strict=True):
-        assert msg.iterations == ref.iterations
-        pairs = [(msg.nu, ref.nu), (msg.F, ref.F), *zip(msg.mu, ref.mu, strict=True)]
-        if ref.B is not None:
-            pairs.append((msg.B, ref.B))
-        for new, old in pairs:
-            if old is not None and old.size:
-                np.testing.assert_allclose(_normalized(new), _normalized(old), rtol=0, atol=1e-8)
+    assert_same_decisions(decided, messages, reference, ref_messages)
 
 
 @pytest.mark.parametrize("coupled", [False, True])

@@ -72,6 +72,23 @@ def _run(instance: str, options: dict[str, Any], decisions: int) -> tuple[list[t
     return out, messages, agent
 
 
+def assert_same_decisions(decided: list[tuple[int, float]], messages: list[Any], reference: list[tuple[int, float]],
+                          ref_messages: list[Any]) -> None:
+    """Two ``_run``s decided alike: the same actions, values within 1e-9, the same iteration counts, and every message
+    (``_normalized``) within 1e-8."""
+    for (action, value), (ref_action, ref_value) in zip(decided, reference, strict=True):
+        assert action == ref_action
+        assert value == pytest.approx(ref_value, rel=1e-9, abs=1e-9)
+    for msg, ref in zip(messages, ref_messages, strict=True):
+        assert msg.iterations == ref.iterations
+        pairs = [(msg.nu, ref.nu), (msg.F, ref.F), *zip(msg.mu, ref.mu, strict=True)]
+        if ref.B is not None:
+            pairs.append((msg.B, ref.B))
+        for new, old in pairs:
+            if old is not None and old.size:
+                np.testing.assert_allclose(_normalized(new), _normalized(old), rtol=0, atol=1e-8)
+
+
 # the kernel's paths for signatures that group configurations: exp(M) in the normal range (the default on these
 # instances); checked sums that pass (SAFE_RANGE 0: every group with parents checks); checked sums that fail, so
 # that every update is recomputed with M and a maximum per signature (CHECK_RANGE -700: no sum is above e^700)
@@ -111,14 +128,4 @@ def test_signature_kernel_decides_as_the_per_configuration_kernel(instance: str,
     reference, ref_messages, ref_agent = _run(instance, options, 3)
     assert all(lay.n_signatures == grp.n_configs
                for grp, lay in zip(ref_agent.graph.groups, ref_agent.kernel._layouts, strict=True))
-    for (action, value), (ref_action, ref_value) in zip(decided, reference, strict=True):
-        assert action == ref_action
-        assert value == pytest.approx(ref_value, rel=1e-9, abs=1e-9)
-    for msg, ref in zip(messages, ref_messages, strict=True):
-        assert msg.iterations == ref.iterations
-        pairs = [(msg.nu, ref.nu), (msg.F, ref.F), *zip(msg.mu, ref.mu, strict=True)]
-        if ref.B is not None:
-            pairs.append((msg.B, ref.B))
-        for new, old in pairs:
-            if old is not None and old.size:
-                np.testing.assert_allclose(_normalized(new), _normalized(old), rtol=0, atol=1e-8)
+    assert_same_decisions(decided, messages, reference, ref_messages)
