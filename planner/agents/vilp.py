@@ -59,7 +59,8 @@ reward R(s, a) (``extra["lp_fallback"]`` says so, ``extra["deadline_hit"]`` is s
 from __future__ import annotations
 
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
 from ortools.linear_solver import pywraplp
@@ -67,11 +68,13 @@ from ortools.linear_solver.python import model_builder_helper as mbh
 
 from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError, Diagnostics, Option
 from planner.agents.leaf import LEAF_OPTION, leaf_for
-from planner.agents.vilp_cache import SHARED, SharedModels
+from planner.agents.vilp_cache import SHARED
 from planner.agents.vilp_factors import SPLIT_TREES, Layout, build_layout
 from planner.agents.vilp_model import LPModel, build_model
 from planner.agents.vilp_support import SupportMaps, alive_columns, reduced_model, support_maps
 from planner.mdp import FactoredMDP, RewardTerm
+
+T = TypeVar("T")
 
 # Without presolve GLOP keeps its basis when only bounds change, and a re-solve starts from it (measured on
 # sysadmin_inst_mdp__1, lookahead 9: ~20 dual simplex iterations per re-solve instead of ~450 cold). Maros' initial
@@ -312,18 +315,17 @@ class VILPAgent(Agent):
                 for layout_cache in by_layout:
                     for layout_key in [k for k in layout_cache if k[1] and k[1] != steps_after]:
                         del layout_cache[layout_key]
-            shared = self._shared(steps_after)
             layout = self.layout(invariants, steps_after)
-
-            def arrays() -> LPModel:
-                return build_model(self.mdp, layout, lookahead)
-            self._arrays[key] = arrays() if shared is None else \
-                shared.get(self.mdp, ("model", *self._shape(invariants), lookahead), arrays)
+            self._arrays[key] = self._shared(steps_after, ("model", *self._shape(invariants), lookahead),
+                                             lambda: build_model(self.mdp, layout, lookahead))
         return self._arrays[key]
 
-    def _shared(self, steps_after: int) -> SharedModels | None:
-        """The process's cache of layouts and LP arrays (``vilp_cache``), or None for leaf models."""
-        return SHARED if self.config["share_models"] and not steps_after else None
+    def _shared(self, steps_after: int, key: tuple[Any, ...], build: Callable[[], T]) -> T:
+        """``build()``, through the process's cache of layouts and LP arrays (``vilp_cache``) under ``key`` when models
+        are shared and carry no leaf terms."""
+        if self.config["share_models"] and not steps_after:
+            return SHARED.get(self.mdp, key, build)
+        return build()
 
     def _shape(self, invariants: bool) -> tuple[bool, bool, str]:
         return invariants, self.config["host_rewards"], self.config["split_tree"]
@@ -332,13 +334,10 @@ class VILPAgent(Agent):
         """The factors of the LP slices (shared like the LP arrays)."""
         if (invariants, steps_after) not in self._layouts:
             final = self.leaf.final_rewards(steps_after) if self.leaf is not None and steps_after else ()
-            shared = self._shared(steps_after)
-
-            def layout() -> Layout:
-                return build_layout(self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"],
-                                    final_terms=final, tree=self.config["split_tree"])
-            self._layouts[(invariants, steps_after)] = \
-                layout() if shared is None else shared.get(self.mdp, ("layout", *self._shape(invariants)), layout)
+            self._layouts[(invariants, steps_after)] = self._shared(
+                steps_after, ("layout", *self._shape(invariants)),
+                lambda: build_layout(self.mdp, invariants=invariants, host_rewards=self.config["host_rewards"],
+                                     final_terms=final, tree=self.config["split_tree"]))
         return self._layouts[(invariants, steps_after)]
 
     def glop_model(self, lookahead: int, invariants: bool, steps_after: int = 0) -> GlopModel:
@@ -363,12 +362,9 @@ class VILPAgent(Agent):
         key = (lookahead, invariants, steps_after)
         model = self.lp_model(lookahead, invariants, steps_after)
         if (invariants, steps_after) not in self._maps:
-            shared, layout = self._shared(steps_after), self.layout(invariants, steps_after)
-
-            def maps() -> SupportMaps:
-                return support_maps(self.mdp, layout)
-            self._maps[(invariants, steps_after)] = \
-                maps() if shared is None else shared.get(self.mdp, ("support", *self._shape(invariants)), maps)
+            layout = self.layout(invariants, steps_after)
+            self._maps[(invariants, steps_after)] = self._shared(
+                steps_after, ("support", *self._shape(invariants)), lambda: support_maps(self.mdp, layout))
         alive = alive_columns(self._maps[(invariants, steps_after)], model, np.any(next_marginals > 0, axis=0))
         kept = int(alive.sum())
         if kept > FULL_FRACTION * alive.size:
