@@ -31,8 +31,9 @@ import sys
 import time
 from pathlib import Path
 
+from planner.rddl import catalog
+
 REPO = Path(__file__).resolve().parents[1]
-DOMAINS = REPO / "rddl_domains" / "ippc2011"
 ROUND_LINE = re.compile(r"^round (\d+): reward (\S+) in (\d+) turns.*?, ([\d.]+) s deciding"
                         r"(?:; per-step budget median ([\d.]+) s)?(?:, time left (-?[\d.]+) s)?")
 
@@ -71,12 +72,6 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def files_of(name: str) -> tuple[Path, Path]:
-    """The shipped domain and instance files of a competition name (``sysadmin_inst_mdp__1``)."""
-    domain, index = re.fullmatch(r"(\w+?)_inst_mdp__(\d+)", name).groups()  # type: ignore[union-attr]
-    return DOMAINS / domain / "domain.rddl", DOMAINS / domain / f"instance{index}.rddl"
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="folder for the logs, transcript and timings")
@@ -87,7 +82,8 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0, help="server seed and the agent's base seed")
     parser.add_argument("--serve", type=int, metavar="PORT", help=argparse.SUPPRESS)  # the server's child process
     args = parser.parse_args()
-    domain, instance = files_of(args.instance)
+    files = catalog.find(args.instance)
+    domain, instance = files.domain_path, files.instance_path
     args.out.mkdir(parents=True, exist_ok=True)
     timings = args.out / "server.json"
     if args.serve is not None:
