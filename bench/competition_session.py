@@ -1,8 +1,10 @@
 """One competition session against pyRDDLGym's ``RDDLSimServer`` on loopback under the IPPC 2011 rule (18 minutes
-for 30 rounds), played by ``ippc compete --local --preset competition``.
+for 30 rounds), played by ``ippc compete --local --preset competition`` or, with ``--daemon``, by ``ippc compete``
+through a planner daemon (``ippc serve --preset competition``, started on a free loopback port; its decision log is
+``DIR/daemon.log``).
 
     .venv/bin/python bench/competition_session.py --out DIR [--instance sysadmin_inst_mdp__1] [--rounds 30] \\
-        [--session-seconds 1080] [--preset competition] [--seed 0]
+        [--session-seconds 1080] [--preset competition] [--seed 0] [--daemon]
 
 pyRDDLGym's server writes the session length into ``session-init`` (``time-allowed``) but enforces no limit and
 reports a constant ``time-left`` of 1000 ms, so the session is run this way: the server is pyRDDLGym's, unchanged
@@ -31,6 +33,7 @@ import sys
 import time
 from pathlib import Path
 
+from client.daemon.local import LocalDaemon
 from planner.rddl import catalog
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,6 +83,8 @@ def main() -> int:
     parser.add_argument("--session-seconds", type=float, default=1080.0)
     parser.add_argument("--preset", default="competition")
     parser.add_argument("--seed", type=int, default=0, help="server seed and the agent's base seed")
+    parser.add_argument("--daemon", action="store_true",
+                        help="plan on a planner daemon started with --preset instead of in the client's process")
     parser.add_argument("--serve", type=int, metavar="PORT", help=argparse.SUPPRESS)  # the server's child process
     args = parser.parse_args()
     files = catalog.find(args.instance)
@@ -90,13 +95,22 @@ def main() -> int:
         serve(domain, instance, args.rounds, args.session_seconds, args.serve, args.seed, timings)
         return 0
 
-    port = free_port()
     timings.unlink(missing_ok=True)
+    if not args.daemon:
+        return session(args, ["--local"], timings)
+    with LocalDaemon(["--preset", args.preset], log_path=args.out / "daemon.log") as daemon:
+        return session(args, ["--endpoint", daemon.endpoint], timings)
+
+
+def session(args: argparse.Namespace, planner: list[str], timings: Path) -> int:
+    """Run the server's child process and ``ippc compete`` with ``planner`` (``--local`` or ``--endpoint E``)
+    against it; print the report (``report``); the exit status."""
+    port = free_port()
     with open(args.out / "server.log", "w") as server_log:
         server = subprocess.Popen([sys.executable, __file__, *sys.argv[1:], "--serve", str(port)], cwd=REPO,
                                   stdout=server_log, stderr=subprocess.STDOUT)
         command = [sys.executable, "-m", "client", "compete", "--server", f"127.0.0.1:{port}", "--instance",
-                   args.instance, "--framing", "newlines", "--local", "--preset", args.preset, "--session-seconds",
+                   args.instance, "--framing", "newlines", *planner, "--preset", args.preset, "--session-seconds",
                    str(args.session_seconds), "--evaluate-seeds", "--seed", str(args.seed), "--client-name",
                    f"ippc-{args.preset}", "--connect-timeout", "300", "--transcript",
                    str(args.out / "transcript.txt"), "--force"]
