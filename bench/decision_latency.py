@@ -5,11 +5,13 @@ decisions at steps ``--start`` .. ``--start + --decisions - 1``, the states it r
 agent on the same uniformly random trajectory (seed 0), which in crossing_traffic and navigation has usually lost the
 robot by step 10 and so measures the trivial case. Consecutive decisions keep warm starts, as in an episode, with
 ``steps_left = horizon - t``. Prints median and p90 wall seconds and the median process CPU seconds (less sensitive to
-other load) per (agent, lookahead, instance), and the largest CPU seconds of one decision.
+other load) per (agent, lookahead, instance), and the largest CPU seconds of one decision. An agent may be a preset
+(``planner.agents.PRESETS``, e.g. ``competition``): it is timed as configured, with no lookahead of its own.
 
 Resumable: every measurement is appended to ``--out`` (JSON lines) and skipped when rerun.
 
     python bench/decision_latency.py                       # all agents, lookahead 4 and 9, instances 1, 5, 10
+    python bench/decision_latency.py --agents competition --instances sysadmin:10
     python bench/decision_latency.py --agents vbp --instances sysadmin:1,game_of_life:1 --lookaheads 9
 """
 
@@ -26,7 +28,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the ippc command line d
 
 import numpy as np  # noqa: E402
 
-from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
+from planner.agents import PRESETS, REGISTRY, AgentError, build_agent  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
 
 from common import instance_names, random_trajectory, time_decisions  # noqa: E402
@@ -58,10 +60,10 @@ def main() -> int:
             rec = json.loads(line)
             done.add((rec["agent"], rec["lookahead"], rec["instance"], rec.get("states", "random")))
     agents = [a for a in args.agents.split(",") if a]
-    missing = [a for a in agents if a not in REGISTRY]
+    missing = [a for a in agents if a not in REGISTRY and a not in PRESETS]
     if missing:
         print(f"skipping unregistered agents: {', '.join(missing)}", file=sys.stderr)
-    agents = [a for a in agents if a in REGISTRY]
+    agents = [a for a in agents if a in REGISTRY or a in PRESETS]
     lookaheads = [int(k) for k in args.lookaheads.split(",")]
     names = instance_names(args.instances)
     print(f"{'agent':9} {'K':>2} {'instance':32} {'median s':>9} {'p90 s':>9} {'cpu s':>9} {'cpu max':>9}")
@@ -69,7 +71,7 @@ def main() -> int:
         mdp = catalog.load(name)
         states = random_trajectory(mdp, args.start + args.decisions) if args.states == "random" else None
         for agent_name in agents:
-            for k in ([None] if agent_name in NO_LOOKAHEAD else lookaheads):
+            for k in ([None] if agent_name in NO_LOOKAHEAD or agent_name in PRESETS else lookaheads):
                 key = (agent_name, k, name, args.states)
                 if key in done:
                     continue
