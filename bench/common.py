@@ -1,11 +1,14 @@
-"""What the benchmarks share: instance selection, realistic mid-episode states and timed decisions.
+"""What the benchmarks share: instance selection, realistic mid-episode states, timed decisions and the projection
+of a run's cost from timed instances to untimed ones.
 
 The scripts run as ``python bench/NAME.py``, so they import this module as ``common`` (its folder is on sys.path).
 """
 
 from __future__ import annotations
 
+import re
 import time
+from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +23,34 @@ def instance_names(spec: str) -> list[str]:
     """``sysadmin:1,5;elevators:1`` or ``all:1,5,10`` -> competition names: ``ippc evaluate``'s instance specs, with
     ``all`` for every shipped domain and ``;`` between domains."""
     return [ref.source for ref in parse_instance_spec(spec.replace(";", ",").replace("all:", f"{COLLECTION}:"))]
+
+
+def instance_index(name: str) -> int | None:
+    """The instance number of a competition name (``sysadmin_inst_mdp__10`` -> 10), None for any other name."""
+    match = re.search(r"_inst_mdp__(\d+)$", name)
+    return int(match.group(1)) if match else None
+
+
+def instance_size(mdp: FactoredMDP) -> int:
+    """State variables x legal joint actions: the (variable, action) pairs one lookahead step of a planner touches,
+    the size in which ``interpolate_by_size`` projects a domain's untimed instances."""
+    return mdp.n_states * mdp.n_actions
+
+
+def interpolate_by_size(timed: list[tuple[float, float]], size: float) -> float:
+    """Seconds at ``size`` from ``timed`` (size, seconds) pairs of one run on instances of one domain: piecewise
+    linear in the size between the timed sizes (their mean where several share one size), the smallest size's value
+    below them, and proportional to the size beyond the largest (a lookahead step is at least linear in its size)."""
+    if not timed:
+        raise ValueError("no timed instance to interpolate from")
+    by_size: dict[float, list[float]] = defaultdict(list)
+    for s, seconds in timed:
+        by_size[float(s)].append(seconds)
+    sizes = sorted(by_size)
+    values = [float(np.mean(by_size[s])) for s in sizes]
+    if size > sizes[-1]:
+        return values[-1] * size / sizes[-1]
+    return float(np.interp(size, sizes, values))
 
 
 def random_trajectory(mdp: FactoredMDP, length: int) -> list[np.ndarray]:

@@ -15,10 +15,17 @@ Projected CPU seconds of a run on an instance = episodes x (build + first + (H -
 shared, so every figure is process CPU time (``time.process_time``), not wall time. The sample is the episode of the
 evaluation's own seed for episode 0 (base seed ``--seed``), so the timed states are those the evaluation will reach.
 
+``--sample 1,5,10`` times only those instance numbers of each domain and projects the others: each run's CPU
+seconds per episode, interpolated in the instance's size (state variables x legal joint actions) between the timed
+instances of its domain, proportionally beyond the largest (``common.interpolate_by_size``); those rows are marked
+``~``. An estimate, as good as the size model: time a few of the projected instances directly (``--instances``) to
+see its error.
+
 Resumable: every measurement is appended to ``--out`` (JSON lines, with the code version) and reused when rerun with
 the same ``--decisions``; ``--fresh`` ignores the cache file (e.g. after a speed change, with another ``--out``).
 
     python bench/evaluation_cost.py                                       # the full protocol: 80 instances
+    python bench/evaluation_cost.py --sample 1,5,10                       # time 24 instances, project the other 56
     python bench/evaluation_cost.py --agents vilp --instances sysadmin:10 --lookaheads 9 --decisions 5
 """
 
@@ -43,7 +50,7 @@ from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
 from planner.mdp import FactoredMDP  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
 
-from common import instance_names, time_decisions  # noqa: E402
+from common import instance_index, instance_names, instance_size, interpolate_by_size, time_decisions  # noqa: E402
 
 PROTOCOL_AGENTS = "vbp,vilp,arollout,sogbofa,mfvi,csvi,noop,random"
 
@@ -108,6 +115,8 @@ def main() -> int:
     parser.add_argument("--decisions", type=int, default=3, help="decisions timed from step 0 (>= 2: first + steady)")
     parser.add_argument("--out", type=Path, default=Path("bench/results/evaluation_cost.jsonl"))
     parser.add_argument("--fresh", action="store_true", help="ignore measurements already in --out")
+    parser.add_argument("--sample", default="", metavar="I,J,...",
+                        help="time only these instance numbers of each domain, project the others by size")
     parser.add_argument("--top", type=int, default=12, help="list the most expensive (agent, K, instance) runs")
     args = parser.parse_args()
 
@@ -116,6 +125,7 @@ def main() -> int:
     agents = [a for a in requested if a in REGISTRY]
     specs = run_specs(agents, [int(k) for k in args.lookaheads.split(",")], parse_agent_options(args.option, agents))
     names = instance_names(args.instances)
+    sample = {int(i) for i in args.sample.split(",") if i.strip()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     cache = {} if args.fresh else load_cache(args.out)
     version = code_version()
@@ -123,8 +133,14 @@ def main() -> int:
     rows: list[tuple[float, str, int, str, float]] = []
     sampled = 0.0
     skipped: list[str] = []
+    untimed: list[tuple[str, str, int]] = []                      # (instance, domain, size) projected by size
+    timed: dict[tuple[str, Any], list[tuple[float, float, float]]] = defaultdict(list)  # (size, episode s, steady)
     for name in names:
         mdp = catalog.load(name)
+        index = instance_index(name)
+        if sample and index is not None and index not in sample:
+            untimed.append((name, mdp.domain, instance_size(mdp)))
+            continue
         seed = episode_seed(args.seed, name, 0)
         for spec in specs:
             key = (spec.key.agent, spec.key.options, spec.key.lookahead, name, args.decisions)
@@ -146,12 +162,27 @@ def main() -> int:
             sampled += rec["build"] + sum(rec["decisions"]) + sum(rec["tail"].values())
             total = args.episodes * episode_cpu(rec, mdp.horizon, spec.key.lookahead)
             steady = statistics.median(rec["decisions"][1:] or rec["decisions"])
+            timed[(mdp.domain, spec.key)].append((instance_size(mdp), total, steady))
             per_run[(spec.key.label, spec.key.lookahead)] += total
             rows.append((total, label, spec.key.lookahead, name, steady))
             print(f"{label:14} {name:32} steady {steady:8.3f} s/decision  projected {hours(total)} CPU-h", flush=True)
+    for name, domain, size in untimed:
+        for spec in specs:
+            label = f"{spec.key.label}@{spec.key.lookahead}" if spec.key.lookahead else spec.key.label
+            points = timed.get((domain, spec.key))
+            if not points:
+                skipped.append(f"{label} on {name}: no timed instance of its domain to project from")
+                continue
+            total = interpolate_by_size([(s, t) for s, t, _ in points], size)
+            steady = interpolate_by_size([(s, d) for s, _, d in points], size)
+            per_run[(spec.key.label, spec.key.lookahead)] += total
+            rows.append((total, label, spec.key.lookahead, f"~{name}", steady))
+            print(f"{label:14} ~{name:31} steady {steady:8.3f} s/decision  projected {hours(total)} CPU-h")
 
     print(f"\nprojected CPU-hours: {len(names)} instances x {args.episodes} episodes (code {version}; "
-          f"timed: {args.decisions} decisions from step 0 + the tail, episode 0 of base seed {args.seed})")
+          f"timed: {args.decisions} decisions from step 0 + the tail, episode 0 of base seed {args.seed}"
+          + (f"; {len(untimed)} instances not timed but projected by size from instances {args.sample}"
+             if untimed else "") + ")")
     print(f"{'agent':24} {'lookahead':>9} {'CPU-h':>8}")
     per_agent: dict[str, float] = defaultdict(float)
     for (label, k), total in sorted(per_run.items()):
