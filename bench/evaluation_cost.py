@@ -18,8 +18,10 @@ evaluation's own seed for episode 0 (base seed ``--seed``), so the timed states 
 ``--sample 1,5,10`` times only those instance numbers of each domain and projects the others: each run's CPU
 seconds per episode, interpolated in the instance's size (state variables x legal joint actions) between the timed
 instances of its domain, proportionally beyond the largest (``common.interpolate_by_size``); those rows are marked
-``~``. An estimate, as good as the size model: time a few of the projected instances directly (``--instances``) to
-see its error.
+``~``. An estimate, as good as the size model and the timed episodes: at 9ffef7c, on one projected instance per
+domain timed directly (game_of_life_7, elevators_8, recon_8, skill_teaching_7, crossing_traffic_7, navigation_7,
+sysadmin_3, traffic_3), the projection of all runs together was 1.05x the timed cost (0.83x-1.45x per instance; one run
+on one instance 0.46x-4x, the widest where one timed episode's states set the cost, crossing_traffic and navigation).
 
 Resumable: every measurement is appended to ``--out`` (JSON lines, with the code version) and reused when rerun with
 the same ``--decisions``; ``--fresh`` ignores the cache file (e.g. after a speed change, with another ``--out``).
