@@ -106,7 +106,8 @@ def own_trajectories(agent_name: str, spec: str, lookaheads: list[int], steps: i
     return out
 
 
-def decide(trajectories: Path, out: Path) -> None:
+def decide(trajectories: Path, out: Path, extra: dict[str, Any] | None = None) -> None:
+    """Decide on every trajectory, with the agent options ``extra`` over the trajectory's own."""
     from client.results.store import decode_state
 
     done = {json.loads(line)["id"] for line in out.read_text().splitlines()} if out.exists() else set()
@@ -116,7 +117,7 @@ def decide(trajectories: Path, out: Path) -> None:
         if traj["id"] in done:
             continue
         mdp = mdps.setdefault(traj["instance"], catalog.load(traj["instance"]))
-        agent = build_agent(traj["agent"], mdp, **traj["options"])
+        agent = build_agent(traj["agent"], mdp, **{**traj["options"], **(extra or {})})
         agent.reset(traj["seed"])
         rows = []
         for t, text in enumerate(traj["states"]):
@@ -232,6 +233,8 @@ def main() -> int:
     p = sub.add_parser("decide")
     p.add_argument("trajectories", type=Path)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--options", type=json.loads, default=None,
+                   help='agent options over the stored ones, as JSON (e.g. \'{"stop_bounds": true}\')')
     p = sub.add_parser("compare")
     p.add_argument("trajectories", type=Path)
     p.add_argument("old", type=Path)
@@ -245,7 +248,7 @@ def main() -> int:
         print(f"wrote {len(trajs)} trajectories to {args.out}")
         return 0
     if args.command == "decide":
-        decide(args.trajectories, args.out)
+        decide(args.trajectories, args.out, args.options)
         return 0
     return compare(args.trajectories, args.old, args.new)
 

@@ -49,6 +49,9 @@ def main() -> int:
     parser.add_argument("--states", choices=("own", "random"), default="own",
                         help="own: each agent's own episode; random: one random trajectory for every agent")
     parser.add_argument("--out", type=Path, default=Path("bench/results/decision_latency.jsonl"))
+    parser.add_argument("--options", type=json.loads, default={},
+                        help='agent options for every agent, as JSON (e.g. \'{"stop_bounds": true}\'); a run with '
+                             'options is recorded and resumed under them')
     args = parser.parse_args()
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -56,7 +59,8 @@ def main() -> int:
     if args.out.exists():
         for line in args.out.read_text().splitlines():
             rec = json.loads(line)
-            done.add((rec["agent"], rec["lookahead"], rec["instance"], rec.get("states", "random")))
+            done.add((rec["agent"], rec["lookahead"], rec["instance"], rec.get("states", "random"),
+                      json.dumps(rec.get("options", {}), sort_keys=True)))
     agents = [a for a in args.agents.split(",") if a]
     missing = [a for a in agents if a not in REGISTRY]
     if missing:
@@ -70,10 +74,10 @@ def main() -> int:
         states = random_trajectory(mdp, args.start + args.decisions) if args.states == "random" else None
         for agent_name in agents:
             for k in ([None] if agent_name in NO_LOOKAHEAD else lookaheads):
-                key = (agent_name, k, name, args.states)
+                key = (agent_name, k, name, args.states, json.dumps(args.options, sort_keys=True))
                 if key in done:
                     continue
-                options = {} if k is None else {"lookahead": k}
+                options = dict(args.options) if k is None else {**args.options, "lookahead": k}
                 try:
                     agent = build_agent(agent_name, mdp, **options)
                 except AgentError as exc:
@@ -83,6 +87,7 @@ def main() -> int:
                 timed = time_decisions(mdp, agent, args.start, args.decisions, states)
                 seconds, cpu = timed.wall, timed.cpu
                 rec = {"agent": agent_name, "lookahead": k, "instance": name, "states": args.states,
+                       **({"options": args.options} if args.options else {}),
                        "seconds": seconds, "median": statistics.median(seconds), "p90": percentile(seconds, 90),
                        "cpu_median": statistics.median(cpu), "cpu": cpu, "cpu_max": max(cpu)}
                 with args.out.open("a") as fh:

@@ -70,6 +70,11 @@ from planner.agents.base import LOOKAHEAD_OPTION, SEED_OPTION, Agent, AgentError
 from planner.agents.leaf import LEAF_OPTION, leaf_for
 from planner.agents.vilp_cache import SHARED
 from planner.agents.vilp_factors import SPLIT_TREES, Layout, build_layout
+from planner.agents.vilp_mathopt import INFEASIBLE as MATHOPT_INFEASIBLE
+from planner.agents.vilp_mathopt import OPTIMAL as MATHOPT_OPTIMAL
+from planner.agents.vilp_mathopt import STOPPED as MATHOPT_STOPPED
+from planner.agents.vilp_mathopt import TIME_LIMIT as MATHOPT_TIME_LIMIT
+from planner.agents.vilp_mathopt import MathOptGlop
 from planner.agents.vilp_model import LPModel, build_model
 from planner.agents.vilp_support import SupportMaps, alive_columns, reduced_model, support_maps
 from planner.mdp import FactoredMDP, RewardTerm
@@ -136,6 +141,10 @@ SHARE_MODELS_OPTION = Option("share_models", bool, True,
 REDUCE_OPTION = Option("reduce", bool, True,
                        "solve each decision on the LP without the columns that its next-state distributions pin to "
                        "zero (exact: planner.agents.vilp_support); false solves the whole LP")
+STOP_BOUNDS_OPTION = Option("stop_bounds", bool, False,
+                            "solve through MathOpt's GLOP, which keeps the dual solution of a re-solve stopped at its "
+                            "pruning floor, and prune every first action with it too (exact: same argmax; "
+                            "planner.agents.vilp_mathopt)")
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
@@ -147,17 +156,23 @@ class GlopModel:
     ``simplex``: "dual", "primal" or "auto" (the choice rule above); ``algorithm`` is the one the next re-solve uses.
     """
 
-    def __init__(self, model: LPModel, simplex: str = "auto") -> None:
-        helper = mbh.ModelBuilderHelper()
-        helper.fill_model_from_sparse_data(model.col_lb, model.col_ub, model.objective, model.row_lb, model.row_ub,
-                                           model.matrix)
-        helper.set_maximize(True)
-        self.solver = pywraplp.Solver.CreateSolver("GLOP")
-        error = self.solver.LoadModelFromProto(mbh.to_mpmodel_proto(helper))
-        if error:
-            raise RuntimeError(f"GLOP rejected the VI LP model: {error}")
+    def __init__(self, model: LPModel, simplex: str = "auto", stop_bounds: bool = False) -> None:
         self.model = model
-        self.mu_vars = [self.solver.variable(int(c)) for c in model.mu1]
+        # with stop_bounds the model lives in MathOpt's GLOP (planner.agents.vilp_mathopt), else in pywraplp's
+        self.mathopt = MathOptGlop(model) if stop_bounds else None
+        self._reduced: np.ndarray | None = None   # MathOpt: reduced costs of the mu_1 columns at the last solve
+        # MathOpt: the dual objective of the last re-solve stopped at its floor (BELOW_FLOOR), else None
+        self.stop_objective: float | None = None
+        if self.mathopt is None:
+            helper = mbh.ModelBuilderHelper()
+            helper.fill_model_from_sparse_data(model.col_lb, model.col_ub, model.objective, model.row_lb,
+                                               model.row_ub, model.matrix)
+            helper.set_maximize(True)
+            self.solver = pywraplp.Solver.CreateSolver("GLOP")
+            error = self.solver.LoadModelFromProto(mbh.to_mpmodel_proto(helper))
+            if error:
+                raise RuntimeError(f"GLOP rejected the VI LP model: {error}")
+            self.mu_vars = [self.solver.variable(int(c)) for c in model.mu1]
         self._width = 0             # length of the mu_1 vectors given to ``solve``
         self.choosing = simplex == "auto"     # the auto rule has not settled yet: re-solves are being recorded
         self.algorithm = "dual" if self.choosing else simplex
@@ -168,7 +183,7 @@ class GlopModel:
         self._set_algorithm(self.algorithm)
 
     def _set_parameters(self, text: str) -> None:
-        if text != self._parameters:
+        if text != self._parameters and self.mathopt is None:
             if not self.solver.SetSolverSpecificParametersAsString(text):
                 raise RuntimeError(f"GLOP rejected the parameters {text!r}")
             self._parameters = text
@@ -198,22 +213,27 @@ class GlopModel:
         ``floor``: with the dual simplex, stop as soon as the dual objective (an upper bound on the LP value) is
         below ``floor``; the status is then ``BELOW_FLOOR`` and the objective NaN. The primal simplex ignores it."""
         self._width = mu1.size
-        for var, p in zip(self.mu_vars, mu1[self.model.mu1_index].tolist(), strict=True):
-            var.SetBounds(p, p)
         limit = NO_TIME_LIMIT_MS if deadline is None else max(1, int(1000 * (deadline - time.monotonic())))
-        self.solver.SetTimeLimit(limit)
         # while the auto rule probes the primal simplex, a solve with a floor keeps the dual simplex and its early stop
         algorithm = "dual" if self.choosing and self.algorithm == "primal" and floor is not None else self.algorithm
         floored = floor is not None and algorithm == "dual"
-        limit_text = f", objective_lower_limit: {float(floor)!r}" if floor is not None and floored else ""
-        self._set_parameters(SIMPLEX_PARAMETERS[algorithm] + limit_text)
         start = time.process_time()
-        status = self.solver.Solve()
-        seconds = time.process_time() - start
-        if floored and status == pywraplp.Solver.NOT_SOLVED and (deadline is None or time.monotonic() < deadline):
-            status = BELOW_FLOOR
-        value = self.solver.Objective().Value() if status == pywraplp.Solver.OPTIMAL else float("nan")
-        iterations = int(self.solver.iterations())
+        if self.mathopt is not None:
+            status, value, iterations = self._solve_mathopt(mu1, None if deadline is None else limit, algorithm,
+                                                            floor if floored else None)
+            seconds = time.process_time() - start
+        else:
+            for var, p in zip(self.mu_vars, mu1[self.model.mu1_index].tolist(), strict=True):
+                var.SetBounds(p, p)
+            self.solver.SetTimeLimit(limit)
+            limit_text = f", objective_lower_limit: {float(floor)!r}" if floor is not None and floored else ""
+            self._set_parameters(SIMPLEX_PARAMETERS[algorithm] + limit_text)
+            status = self.solver.Solve()
+            seconds = time.process_time() - start
+            if floored and status == pywraplp.Solver.NOT_SOLVED and (deadline is None or time.monotonic() < deadline):
+                status = BELOW_FLOOR
+            value = self.solver.Objective().Value() if status == pywraplp.Solver.OPTIMAL else float("nan")
+            iterations = int(self.solver.iterations())
         if self.choosing and self.decisions > 0 and status == pywraplp.Solver.OPTIMAL and algorithm == self.algorithm:
             self.resolve_iterations[self.algorithm].append(iterations)
             self.resolve_seconds[self.algorithm].append(seconds)
@@ -225,8 +245,31 @@ class GlopModel:
         the LP value to their fixed values, valid as a dual bound for any other ``mu_1`` of the model's support (0 on
         the values a reduced model dropped)."""
         out = np.zeros(self._width)
-        out[self.model.mu1_index] = [var.reduced_cost() for var in self.mu_vars]
+        if self.mathopt is not None:
+            if self._reduced is None:
+                raise RuntimeError("no dual solution: the last solve neither reached OPTIMAL nor stopped at its floor")
+            out[self.model.mu1_index] = self._reduced
+        else:
+            out[self.model.mu1_index] = [var.reduced_cost() for var in self.mu_vars]
         return out
+
+    def _solve_mathopt(self, mu1: np.ndarray, limit_ms: int | None, algorithm: str,
+                       floor: float | None) -> tuple[int, float, int]:
+        """``solve`` through MathOpt: the status in pywraplp's codes (or ``BELOW_FLOOR``), the value (NaN unless
+        OPTIMAL), the iterations; a stop at the floor keeps its dual objective (``stop_objective``) and reduced
+        costs."""
+        assert self.mathopt is not None
+        outcome = self.mathopt.solve(mu1[self.model.mu1_index], limit_ms, algorithm == "dual", floor)
+        self._reduced, self.stop_objective = outcome.reduced_costs, None
+        if outcome.reason == MATHOPT_OPTIMAL:
+            return pywraplp.Solver.OPTIMAL, outcome.objective, outcome.iterations
+        if outcome.reason == MATHOPT_INFEASIBLE:
+            return pywraplp.Solver.INFEASIBLE, float("nan"), outcome.iterations
+        if floor is not None and outcome.reason in MATHOPT_STOPPED and outcome.limit != MATHOPT_TIME_LIMIT:
+            if outcome.reduced_costs is not None:
+                self.stop_objective = outcome.objective
+            return BELOW_FLOOR, float("nan"), outcome.iterations
+        return pywraplp.Solver.NOT_SOLVED, float("nan"), outcome.iterations
 
 
 class VILPAgent(Agent):
@@ -235,7 +278,7 @@ class VILPAgent(Agent):
     name = "vilp"
     supports_intermediates = True   # deterministic ones, leaf=none (see ``__init__``)
     options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
-               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION, SHARE_MODELS_OPTION, REDUCE_OPTION)
+               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION, SHARE_MODELS_OPTION, REDUCE_OPTION, STOP_BOUNDS_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
@@ -346,7 +389,7 @@ class VILPAgent(Agent):
         key = (lookahead, invariants, steps_after)
         model = self.lp_model(lookahead, invariants, steps_after)
         if key not in self._models:
-            self._models[key] = GlopModel(model, self.config["simplex"])
+            self._models[key] = GlopModel(model, self.config["simplex"], self.config["stop_bounds"])
         return self._models[key]
 
     def decision_model(self, lookahead: int, invariants: bool, steps_after: int, next_marginals: np.ndarray,
@@ -373,7 +416,8 @@ class VILPAgent(Agent):
         last = self._reduced.get(key)
         if last is not None and not np.any(alive & ~last[0]) and kept >= REUSE_FRACTION * int(last[0].sum()):
             return last[1]
-        glop = GlopModel(reduced_model(model, alive), self.config["simplex"])
+        glop = GlopModel(reduced_model(model, alive), self.config["simplex"],
+                         self.config["stop_bounds"])
         self._reduced[key] = (alive, glop)
         return glop
 
@@ -459,6 +503,9 @@ class VILPAgent(Agent):
                 log["simplex_iterations"] += iters
             if status == BELOW_FLOOR and prune_at is not None:
                 bounds[k] = min(bounds[k], prune_at)
+                if model.stop_objective is not None:     # stop_bounds: the stopped dual bounds every action
+                    bounds = np.minimum(bounds, model.stop_objective + rewards[first]
+                                        + (marginals[first] - marginals[a]) @ model.reduced_costs())
                 log["pruned"] += int(np.sum(inverse == k))
                 log["stopped_at_floor"] += 1
                 continue

@@ -1,0 +1,104 @@
+"""VI LP through MathOpt's GLOP (option ``stop_bounds``): the same optimum as pywraplp, and a re-solve stopped at its
+floor still bounds every first action's LP value."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner.agents.vilp import BELOW_FLOOR, GlopModel, VILPAgent
+from planner.agents.vilp_factors import build_layout
+from planner.agents.vilp_model import build_model
+from planner.mdp import FactoredMDP
+from planner.rddl import catalog
+from tests.agents import mdps
+
+NAMES = ("sysadmin_inst_mdp__1", "game_of_life_inst_mdp__1")
+
+
+@pytest.fixture(scope="module")
+def instances() -> dict[str, FactoredMDP]:
+    return {name: catalog.load(name) for name in NAMES}
+
+
+def small_mdps() -> list[FactoredMDP]:
+    return [mdps.random_factored_mdp(np.random.default_rng(seed)) for seed in range(3)]
+
+
+def all_values(glop: GlopModel, marginals: np.ndarray) -> np.ndarray:
+    """The LP value (without R(s, a)) of every row of ``marginals`` (N_a, sum of cardinalities), solved in order."""
+    out = []
+    for mu in marginals:
+        status, value, _ = glop.solve(mu, None)
+        assert status == 0
+        out.append(value)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_mathopt_reaches_the_pywraplp_optimum_on_instances(instances: dict[str, FactoredMDP], name: str) -> None:
+    """Warm re-solves of every first action (twice over: a cold chain, then warm from the last action) reach the same
+    optimum in both back ends, with reduced costs that bound the other actions alike."""
+    mdp = instances[name]
+    marginals = VILPAgent(mdp, lookahead=5).next_marginals(mdp.init_state)
+    model = build_model(mdp, build_layout(mdp), 5)
+    plain, mathopt = GlopModel(model, "dual"), GlopModel(model, "dual", stop_bounds=True)
+    assert mathopt.mathopt is not None and plain.mathopt is None
+    for _ in range(2):
+        expected, got = all_values(plain, marginals), all_values(mathopt, marginals)
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-8)
+    bound = got[-1] + (marginals - marginals[-1]) @ mathopt.reduced_costs()
+    assert np.all(bound >= expected - 1e-6)
+
+
+def test_mathopt_reaches_the_pywraplp_optimum_on_small_mdps() -> None:
+    for mdp in small_mdps():
+        marginals = VILPAgent(mdp, lookahead=4).next_marginals(mdp.init_state)
+        model = build_model(mdp, build_layout(mdp), 4)
+        cold = [GlopModel(model, "primal", stop_bounds=True).solve(mu, None)[1] for mu in marginals]
+        np.testing.assert_allclose(all_values(GlopModel(model, "dual", stop_bounds=True), marginals), cold,
+                                   rtol=0, atol=1e-8)
+        np.testing.assert_allclose(all_values(GlopModel(model, "dual"), marginals), cold, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_stopped_solve_bounds_every_first_action(instances: dict[str, FactoredMDP], name: str) -> None:
+    """A dual simplex re-solve stopped at a floor above its value keeps a dual objective between its LP value and the
+    floor, and its reduced costs bound every other first action's LP value (weak duality)."""
+    mdp = instances[name]
+    marginals = VILPAgent(mdp, lookahead=5).next_marginals(mdp.init_state)
+    model = build_model(mdp, build_layout(mdp), 5)
+    values = all_values(GlopModel(model, "dual"), marginals)
+    stopped = 0
+    for b in np.argsort(values)[:5]:
+        glop = GlopModel(model, "dual", stop_bounds=True)
+        glop.solve(marginals[int(np.argmax(values))], None)
+        floor = values[b] + 0.5 * (values.max() - values[b])
+        status, nothing, _ = glop.solve(marginals[b], None, floor=floor)
+        if status != BELOW_FLOOR:                # reached its optimum before the floor: nothing to check
+            assert status == 0 and nothing == pytest.approx(values[b], abs=1e-8)
+            continue
+        stopped += 1
+        assert np.isnan(nothing) and glop.stop_objective is not None
+        assert values[b] - 1e-6 <= glop.stop_objective < floor
+        bound = glop.stop_objective + (marginals - marginals[b]) @ glop.reduced_costs()
+        assert np.all(bound >= values - 1e-6)
+    assert stopped > 0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_stop_bounds_keep_every_choice(instances: dict[str, FactoredMDP], name: str) -> None:
+    """Same actions and values as the default agent along a random trajectory, never more solves in total."""
+    mdp = instances[name]
+    rng = np.random.default_rng(0)
+    plain, stopping = VILPAgent(mdp, lookahead=6), VILPAgent(mdp, lookahead=6, stop_bounds=True)
+    plain.reset(1), stopping.reset(1)
+    state, solves = mdp.init_state, [0, 0]
+    for t in range(6):
+        assert stopping.act(state, 40 - t) == plain.act(state, 40 - t), f"{name} step {t}"
+        assert stopping.last.converged is True
+        assert stopping.last.value == pytest.approx(plain.last.value, abs=1e-8)
+        solves[0] += plain.last.extra["solves"]
+        solves[1] += stopping.last.extra["solves"]
+        state = rng.integers(0, mdp.cardinality)
+    assert solves[1] <= solves[0]
