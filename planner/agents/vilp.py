@@ -36,13 +36,15 @@ A re-solve with the dual simplex is also handed that pruning threshold as GLOP's
 objective bounds the LP value from above, so once it falls below the threshold the action cannot be the argmax and
 the solve stops early (``extra["stopped_at_floor"]``; the action counts as pruned).
 
-MathOpt (option ``stop_bounds``, exact, off by default; ``planner.agents.vilp_mathopt``): the same GLOP through
-MathOpt's core solver, which keeps the dual solution of a re-solve stopped at its floor; that dual feasible solution
-then bounds every first action like an optimal one. Measured at lookahead 9 (issue 11), the starting bases for the
-first solve of a decision that were tried and not adopted (game_of_life_10, dual simplex iterations): the previous
-decision's optimal basis shifted one slice (slice t from slice t+1), 5.9-7.2K instead of 3.0-4.1K warm; the basis of
-the previous decision's solve whose dual bounds the first action lowest, -34% to +24% (and 50-75 ms more per solve
-given a basis, a refactorization and fresh pricing norms).
+MathOpt (options ``stop_bounds``, ``best_start``; exact, off by default; ``planner.agents.vilp_mathopt``): the same
+GLOP through MathOpt's core solver, which keeps the dual solution of a re-solve stopped at its floor: with
+``stop_bounds`` that dual feasible solution bounds every first action like an optimal one; with ``best_start`` a dual
+simplex solve starts from the basis, among those of the previous decision's solves (and, for a decision's first
+solve, its own), whose dual solution bounds its first action lowest: when states recur, as in recon_10, that basis
+is often optimal already (0-400 iterations instead of 2-4K). Measured and not adopted (game_of_life_10, lookahead 9,
+dual simplex iterations of a decision's first solve): the previous decision's optimal basis shifted one slice (slice t
+from slice t+1), 5.9-7.2K instead of 3.0-4.1K warm; a given basis for a re-solve from this decision's own solves
+costs a refactorization and fresh pricing norms (50-75 ms on sysadmin_10) for no fewer iterations.
 
 Failures never crash a decision: when the invariant model is infeasible for an action (a state outside the reachable
 set can break an invariant) that action is re-solved without invariants; an action whose LP still does not reach
@@ -153,6 +155,10 @@ STOP_BOUNDS_OPTION = Option("stop_bounds", bool, False,
                             "solve through MathOpt's GLOP, which keeps the dual solution of a re-solve stopped at its "
                             "pruning floor, and prune every first action with it too (exact: same argmax; "
                             "planner.agents.vilp_mathopt)")
+BEST_START_OPTION = Option("best_start", bool, False,
+                           "solve through MathOpt's GLOP and start a dual simplex solve from the basis of the previous "
+                           "decision's solves whose dual solution bounds its first action lowest, when that bound is "
+                           "below the current basis' (planner.agents.vilp_mathopt)")
 HOST_REWARDS_OPTION = Option("host_rewards", bool, True,
                              "read each reward term from a transition factor whose parents contain its own "
                              "(tighter; exact on one-variable MDPs); false gives the Lemma's separate reward factors")
@@ -164,10 +170,12 @@ class GlopModel:
     ``simplex``: "dual", "primal" or "auto" (the choice rule above); ``algorithm`` is the one the next re-solve uses.
     """
 
-    def __init__(self, model: LPModel, simplex: str = "auto", stop_bounds: bool = False) -> None:
+    def __init__(self, model: LPModel, simplex: str = "auto", stop_bounds: bool = False,
+                 best_start: bool = False) -> None:
         self.model = model
-        # with stop_bounds the model lives in MathOpt's GLOP (planner.agents.vilp_mathopt), else in pywraplp's
-        self.mathopt = MathOptGlop(model) if stop_bounds else None
+        # with stop_bounds or best_start the model lives in MathOpt's GLOP (planner.agents.vilp_mathopt), else in
+        # pywraplp's
+        self.mathopt = MathOptGlop(model, best_start) if stop_bounds or best_start else None
         self._reduced: np.ndarray | None = None   # MathOpt: reduced costs of the mu_1 columns at the last solve
         # MathOpt: the dual objective of the last re-solve stopped at its floor (BELOW_FLOOR), else None
         self.stop_objective: float | None = None
@@ -267,7 +275,7 @@ class GlopModel:
         OPTIMAL), the iterations; a stop at the floor keeps its dual objective (``stop_objective``) and reduced
         costs."""
         assert self.mathopt is not None
-        outcome = self.mathopt.solve(mu1[self.model.mu1_index], limit_ms, algorithm == "dual", floor)
+        outcome = self.mathopt.solve(mu1[self.model.mu1_index], limit_ms, algorithm == "dual", floor, self.decisions)
         self._reduced, self.stop_objective = outcome.reduced_costs, None
         if outcome.reason == MATHOPT_OPTIMAL:
             return pywraplp.Solver.OPTIMAL, outcome.objective, outcome.iterations
@@ -286,7 +294,8 @@ class VILPAgent(Agent):
     name = "vilp"
     supports_intermediates = True   # deterministic ones, leaf=none (see ``__init__``)
     options = (SEED_OPTION, LOOKAHEAD_OPTION, INVARIANTS_OPTION, HOST_REWARDS_OPTION, SOLVE_TIES_OPTION, PRUNE_OPTION,
-               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION, SHARE_MODELS_OPTION, REDUCE_OPTION, STOP_BOUNDS_OPTION)
+               SIMPLEX_OPTION, LEAF_OPTION, SPLIT_TREE_OPTION, SHARE_MODELS_OPTION, REDUCE_OPTION, STOP_BOUNDS_OPTION,
+               BEST_START_OPTION)
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
         super().__init__(mdp, **options)
@@ -397,7 +406,8 @@ class VILPAgent(Agent):
         key = (lookahead, invariants, steps_after)
         model = self.lp_model(lookahead, invariants, steps_after)
         if key not in self._models:
-            self._models[key] = GlopModel(model, self.config["simplex"], self.config["stop_bounds"])
+            self._models[key] = GlopModel(model, self.config["simplex"], self.config["stop_bounds"],
+                                           self.config["best_start"])
         return self._models[key]
 
     def decision_model(self, lookahead: int, invariants: bool, steps_after: int, next_marginals: np.ndarray,
@@ -425,7 +435,7 @@ class VILPAgent(Agent):
         if last is not None and not np.any(alive & ~last[0]) and kept >= REUSE_FRACTION * int(last[0].sum()):
             return last[1]
         glop = GlopModel(reduced_model(model, alive), self.config["simplex"],
-                         self.config["stop_bounds"])
+                         self.config["stop_bounds"], self.config["best_start"])
         self._reduced[key] = (alive, glop)
         return glop
 

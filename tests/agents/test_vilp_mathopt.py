@@ -102,3 +102,45 @@ def test_stop_bounds_keep_every_choice(instances: dict[str, FactoredMDP], name: 
         solves[1] += stopping.last.extra["solves"]
         state = rng.integers(0, mdp.cardinality)
     assert solves[1] <= solves[0]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_best_start_reaches_the_same_optima_from_the_lowest_bound(instances: dict[str, FactoredMDP],
+                                                                  name: str) -> None:
+    """With ``best_start`` every solve reaches the optimum of the default chain; the start it picks is the kept dual
+    solution with the smallest bound, which is never below the LP value, and an old decision's are dropped."""
+    from planner.agents import vilp_mathopt
+
+    mdp = instances[name]
+    marginals = VILPAgent(mdp, lookahead=5).next_marginals(mdp.init_state)
+    model = build_model(mdp, build_layout(mdp), 5)
+    expected = all_values(GlopModel(model, "dual"), marginals)
+    glop = GlopModel(model, "dual", best_start=True)
+    assert glop.mathopt is not None and glop.mathopt.best_start
+    for decision in range(3):
+        glop.decisions = decision
+        for a in range(len(marginals)):
+            mu = marginals[a][model.mu1_index]
+            kept = glop.mathopt.kept
+            bounds = [objective + reduced @ (mu - used) for _, objective, reduced, used, _ in kept]
+            assert all(bound >= expected[a] - 1e-6 for bound in bounds)
+            start = glop.mathopt.start_for(mu)
+            if start is not None:
+                assert bounds[start] == min(bounds)
+            status, value, _ = glop.solve(marginals[a], None)
+            assert status == 0 and value == pytest.approx(expected[a], abs=1e-8)
+        assert {k[0] for k in glop.mathopt.kept} <= {decision - 1, decision}
+        assert len(glop.mathopt.kept) <= vilp_mathopt.KEPT_SOLUTIONS
+
+
+def test_best_start_keeps_every_choice(instances: dict[str, FactoredMDP]) -> None:
+    mdp = instances["game_of_life_inst_mdp__1"]
+    rng = np.random.default_rng(2)
+    plain = VILPAgent(mdp, lookahead=6)
+    both = VILPAgent(mdp, lookahead=6, stop_bounds=True, best_start=True)
+    plain.reset(1), both.reset(1)
+    state = mdp.init_state
+    for t in range(6):
+        assert both.act(state, 40 - t) == plain.act(state, 40 - t), f"step {t}"
+        assert both.last.value == pytest.approx(plain.last.value, abs=1e-8)
+        state = rng.integers(0, mdp.cardinality)
