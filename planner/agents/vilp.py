@@ -36,7 +36,9 @@ A re-solve with the dual simplex is also handed that pruning threshold as GLOP's
 objective bounds the LP value from above, so once it falls below the threshold the action cannot be the argmax and
 the solve stops early (``extra["stopped_at_floor"]``; the action counts as pruned).
 
-MathOpt (options ``stop_bounds``, ``best_start``; exact, off by default; ``planner.agents.vilp_mathopt``): the same
+MathOpt (options ``stop_bounds``, ``best_start``; exact, on by default since issue 11: the same actions as pywraplp's
+GLOP on 288 decisions of instances 1, 5 and 10, values within 2e-14; false for both solves through pywraplp;
+``planner.agents.vilp_mathopt``): the same
 GLOP through MathOpt's core solver, which keeps the dual solution of a re-solve stopped at its floor: with
 ``stop_bounds`` that dual feasible solution bounds every first action like an optimal one; with ``best_start`` a dual
 simplex solve starts from the basis, among those of the previous decision's solves (and, for a decision's first
@@ -151,11 +153,11 @@ SHARE_MODELS_OPTION = Option("share_models", bool, True,
 REDUCE_OPTION = Option("reduce", bool, True,
                        "solve each decision on the LP without the columns that its next-state distributions pin to "
                        "zero (exact: planner.agents.vilp_support); false solves the whole LP")
-STOP_BOUNDS_OPTION = Option("stop_bounds", bool, False,
+STOP_BOUNDS_OPTION = Option("stop_bounds", bool, True,
                             "solve through MathOpt's GLOP, which keeps the dual solution of a re-solve stopped at its "
                             "pruning floor, and prune every first action with it too (exact: same argmax; "
                             "planner.agents.vilp_mathopt)")
-BEST_START_OPTION = Option("best_start", bool, False,
+BEST_START_OPTION = Option("best_start", bool, True,
                            "solve through MathOpt's GLOP and start a dual simplex solve from the basis of the previous "
                            "decision's solves whose dual solution bounds its first action lowest, when that bound is "
                            "below the current basis' (planner.agents.vilp_mathopt)")

@@ -16,6 +16,9 @@ from planner.rddl import catalog
 from planner.simulator import Simulator
 
 STEPS = 6
+# the solver paths: MathOpt's GLOP (the default) and pywraplp's (whose dual re-solves on game_of_life_1 start cold
+# enough for the auto rule to probe the primal simplex)
+SOLVERS = {"mathopt": {}, "pywraplp": {"stop_bounds": False, "best_start": False}}
 
 
 @pytest.fixture(autouse=True)
@@ -37,17 +40,18 @@ def play(mdp: FactoredMDP, seeds: range, **options: object) -> list[tuple[int, n
     return out
 
 
+@pytest.mark.parametrize("solver", sorted(SOLVERS))
 @pytest.mark.parametrize("name", ["sysadmin_inst_mdp__1", "crossing_traffic_inst_mdp__1", "game_of_life_inst_mdp__1"])
-def test_shared_models_play_the_same_episodes(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_shared_models_play_the_same_episodes(name: str, solver: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """Fresh agents with different seeds in one process: the same actions, LP values and bounds (bit for bit, NaN
-    where pruned) with and without sharing; game_of_life_1 at lookahead 4 runs the auto rule's primal probe, whose
-    timing is made deterministic (every solve takes one clock tick) so that both runs settle alike."""
+    where pruned) with and without sharing; with pywraplp, game_of_life_1 at lookahead 4 runs the auto rule's primal
+    probe, whose timing is made deterministic (every solve takes one clock tick) so that both runs settle alike."""
     ticks = itertools.count()
     monkeypatch.setattr(vilp.time, "process_time", lambda: float(next(ticks)))
     mdp = catalog.load(name)
-    alone = play(mdp, range(3), lookahead=4, share_models=False)
+    alone = play(mdp, range(3), lookahead=4, share_models=False, **SOLVERS[solver])
     assert len(SHARED) == 0
-    shared = play(mdp, range(3), lookahead=4)
+    shared = play(mdp, range(3), lookahead=4, **SOLVERS[solver])
     assert SHARED.hits > 0 and SHARED.misses > 0
     for (a, values, bounds, value), (b, values2, bounds2, value2) in zip(alone, shared, strict=True):
         assert a == b and value == value2
@@ -56,9 +60,9 @@ def test_shared_models_play_the_same_episodes(name: str, monkeypatch: pytest.Mon
 
 
 def test_game_of_life_probe_runs_in_the_shared_episodes() -> None:
-    """The instance above really runs the probe: its agents record primal re-solves."""
+    """The instance above really runs the probe with pywraplp: its agents record primal re-solves."""
     mdp = catalog.load("game_of_life_inst_mdp__1")
-    agent = VILPAgent(mdp, lookahead=4, seed=0)
+    agent = VILPAgent(mdp, lookahead=4, seed=0, **SOLVERS["pywraplp"])
     sim = Simulator(mdp, 0)
     state = sim.reset()
     for t in range(STEPS):
@@ -66,11 +70,15 @@ def test_game_of_life_probe_runs_in_the_shared_episodes() -> None:
     assert any(glop.resolve_iterations["primal"] for glop in agent._models.values())
 
 
-def test_agents_share_arrays_but_not_solvers() -> None:
+@pytest.mark.parametrize("solver", sorted(SOLVERS))
+def test_agents_share_arrays_but_not_solvers(solver: str) -> None:
     mdp = catalog.load("sysadmin_inst_mdp__1")
-    first, second = VILPAgent(mdp, lookahead=4), VILPAgent(mdp, lookahead=4, prune=False, seed=3)
+    first = VILPAgent(mdp, lookahead=4, **SOLVERS[solver])
+    second = VILPAgent(mdp, lookahead=4, prune=False, seed=3, **SOLVERS[solver])
     one, two = first.glop_model(4, False), second.glop_model(4, False)
-    assert one.model is two.model and one.solver is not two.solver
+    assert one.model is two.model
+    assert (one.mathopt is not two.mathopt) if solver == "mathopt" else (one.solver is not two.solver)
+    assert (one.mathopt is None) == (solver == "pywraplp")
     assert first._layouts[(False, 0)] is second._layouts[(False, 0)]
 
 

@@ -88,10 +88,11 @@ def test_a_stopped_solve_bounds_every_first_action(instances: dict[str, Factored
 
 @pytest.mark.parametrize("name", NAMES)
 def test_stop_bounds_keep_every_choice(instances: dict[str, FactoredMDP], name: str) -> None:
-    """Same actions and values as the default agent along a random trajectory, never more solves in total."""
+    """Same actions and values as the pywraplp agent along a random trajectory, never more solves in total."""
     mdp = instances[name]
     rng = np.random.default_rng(0)
-    plain, stopping = VILPAgent(mdp, lookahead=6), VILPAgent(mdp, lookahead=6, stop_bounds=True)
+    plain = VILPAgent(mdp, lookahead=6, stop_bounds=False, best_start=False)
+    stopping = VILPAgent(mdp, lookahead=6, stop_bounds=True, best_start=False)
     plain.reset(1), stopping.reset(1)
     state, solves = mdp.init_state, [0, 0]
     for t in range(6):
@@ -136,7 +137,7 @@ def test_best_start_reaches_the_same_optima_from_the_lowest_bound(instances: dic
 def test_best_start_keeps_every_choice(instances: dict[str, FactoredMDP]) -> None:
     mdp = instances["game_of_life_inst_mdp__1"]
     rng = np.random.default_rng(2)
-    plain = VILPAgent(mdp, lookahead=6)
+    plain = VILPAgent(mdp, lookahead=6, stop_bounds=False, best_start=False)
     both = VILPAgent(mdp, lookahead=6, stop_bounds=True, best_start=True)
     plain.reset(1), both.reset(1)
     state = mdp.init_state
