@@ -69,6 +69,7 @@ from planner.agents.determinization import Determinization, Expansion, state_dty
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.mdp import FactoredMDP
+from planner.simulator import Simulator
 
 _COVER_TOL = 1e-9
 _BALANCE = 50.0
@@ -184,9 +185,12 @@ class THTSAgent(Agent):
                "training states", minimum=1),
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
         Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search), "
-               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first) "
-               "or auto (rollout where the determinization's depth is below auto_depth, else determinized)",
-               choices=("determinized", "rollout", "auto")),
+               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first), "
+               "auto (rollout where the determinization's depth is below auto_depth, else determinized) or select "
+               "(the one of the two whose greedy policy scores more in select_episodes seeded episodes)",
+               choices=("determinized", "rollout", "auto", "select")),
+        Option("select_episodes", int, 4, "heuristic=select: seeded episodes (simulator seeds 0, 1, ...) each "
+               "heuristic's greedy policy plays to choose between them", minimum=1),
         Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
         Option("auto_depth", int, 3, "heuristic=auto takes the rollout where the determinization's depth (set by "
                "heuristic_work) is below this", minimum=1),
@@ -229,8 +233,14 @@ class THTSAgent(Agent):
             self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon),
                                             roots=roots, per_root=True)
             self.rollout = self.config["heuristic"] == "auto" and self.depth < int(self.config["auto_depth"])
-        if self.rollout or self.config["root_ties"] == "rollout":
+        if self.rollout or self.config["root_ties"] == "rollout" or self.config["heuristic"] == "select":
             self.forward = ForwardModel(mdp)
+        if self.config["heuristic"] == "select":
+            episodes = range(int(self.config["select_episodes"]))
+            self.greedy_returns = {name: float(np.mean([self._greedy_return(e, name == "rollout", rollout_depth)
+                                                        for e in episodes]))
+                                   for name in ("determinized", "rollout")}
+            self.rollout = self.greedy_returns["rollout"] > self.greedy_returns["determinized"]
         if self.rollout:
             self.depth = rollout_depth
         self._rollout_depth = rollout_depth
@@ -251,6 +261,29 @@ class THTSAgent(Agent):
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
+
+    def _greedy_return(self, seed: int, rollout: bool, rollout_depth: int) -> float:
+        """The return of one episode (simulator seed ``seed``) played greedily in a heuristic's Q: ARollout's value
+        of ``rollout_depth`` steps (``rollout``) or the determinization's at ``self.depth`` (both at most the steps
+        left; with one step left the rewards), ties to the lowest action."""
+        mdp = self.mdp
+        sim = Simulator(mdp, seed)
+        state, total = sim.reset(), 0.0
+        for t in range(mdp.horizon):
+            steps = mdp.horizon - t
+            roots = state[None].astype(self.det.dtype)
+            if steps == 1:
+                q = self.det.expand(roots, transitions=False).rewards[0]
+            elif rollout:
+                q = self._rollout_q(self.det.expand(roots), min(rollout_depth, steps))[0]
+            else:
+                q = self.det.search(roots, min(self.depth, steps)).q[0]
+            if mdp.legality:
+                legal = mdp.legal_mask(state[None])[0]
+                q = np.where(legal, q, -np.inf) if legal.any() else q
+            state, reward = sim.step(state, int(np.argmax(q)), t)
+            total += reward
+        return total
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
