@@ -382,3 +382,44 @@ def test_root_ties_go_to_the_largest_rollout_value(seed: int) -> None:
         random.reset(s)
         chosen.add(random._recommend(root, q_all))
     assert chosen == {0, 1, 2}
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_select_compares_the_greedy_returns_of_the_two_heuristics(seed: int) -> None:
+    """heuristic=select scores each heuristic by the episodes its greedy policy plays: the rollout's are ARollout's
+    own episodes (same lookahead, same simulator seeds; independent variables, so no ties), the determinization's
+    at full depth on a deterministic MDP are the exact optimum's; it takes the rollout only when that scores more,
+    and then its nodes are the rollout heuristic's, else the determinization's."""
+    rng = np.random.default_rng(seed)
+    mdp = independent_mdp(rng, cardinality=(3, 2), n_actions=4, horizon=6)
+    agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="select", rollout_depth=3, select_episodes=3)
+    arollout = [run_episode(mdp, build_agent("arollout", mdp, lookahead=3), e).total for e in range(3)]
+    assert agent.greedy_returns["rollout"] == pytest.approx(float(np.mean(arollout)), abs=1e-9)
+    assert agent.rollout == (agent.greedy_returns["rollout"] > agent.greedy_returns["determinized"])
+    same = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout" if agent.rollout else "determinized",
+                     rollout_depth=3)
+    state = np.asarray(mdp.init_state)
+    for a in (agent, same):
+        a.reset(0)
+    assert agent.depth == same.depth
+    assert agent._node(state.astype(agent.dtype), 6).q == pytest.approx(same._node(state.astype(same.dtype), 6).q,
+                                                                         abs=1e-12)
+    deterministic = random_factored_mdp(rng, cardinality=(2, 2, 3), n_actions=3, max_parents=2, horizon=5,
+                                        deterministic=True)
+    model = flat_model(deterministic)
+    chosen = THTSAgent(deterministic, trials=1, seconds=0, heuristic="select", rollout_depth=2, select_episodes=2)
+    optimum = expected_q(model, 5)[model.index(deterministic.init_state)].max()
+    assert chosen.depth == 5 and not chosen.rollout             # ties go to the determinization
+    assert chosen.greedy_returns["determinized"] == pytest.approx(optimum, abs=1e-9)
+    assert chosen.greedy_returns["rollout"] <= optimum + 1e-9
+
+
+def test_select_takes_the_rollout_where_the_likeliest_outcome_never_pays() -> None:
+    """One variable that action 1 turns on with probability 0.4 (action 0 keeps it off), reward = the variable:
+    the most-likely-outcome determinization sees no reward for either action (its greedy policy, ties to the lowest
+    action, scores 0), ARollout's value prefers action 1, so heuristic=select takes the rollout."""
+    on = np.array([[[1.0, 0.0], [0.6, 0.4]], [[1.0, 0.0], [0.6, 0.4]]])           # (x, a, x')
+    mdp = build_mdp("rare", [2], [(0,)], [on], [((0,), np.array([[0.0, 0.0], [1.0, 1.0]]))], 2, [0], 6)
+    agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="select", rollout_depth=3)
+    assert agent.greedy_returns["determinized"] == 0.0
+    assert agent.greedy_returns["rollout"] > 0.0 and agent.rollout
