@@ -38,6 +38,12 @@ chance node counts as that many draws in its Monte-Carlo average (PROST's initia
 its distribution. ``heuristic=auto`` takes ARollout's value where the determinization's depth (set by
 ``heuristic_work``) is below ``auto_depth``, else the determinization (sysadmin_5: depth 2, ARollout's 9 steps
 play at ARollout's level; elevators_5: depth 3, the rollout's random policy loses about 24 per episode).
+``heuristic=select`` measures instead of thresholding: each heuristic's greedy policy (the action of largest
+heuristic Q, ties to the lowest) plays ``select_episodes`` seeded episodes, and the rollout is taken only where it
+scores more. On traffic_1 the determinization (depth 3) values almost every action of almost every state alike (no
+car arrives in the likeliest outcome, and a lone car costs nothing), so its greedy policy scores -53.8 against the
+rollout's -4.8; on elevators_5 both score alike and the determinization stays.
+With ``root_ties=rollout`` the root actions of equal Q are told apart by ARollout's value (off by default).
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
@@ -211,9 +217,9 @@ class THTSAgent(Agent):
     presets = {
         # the competition configuration (planner.agents.PRESETS["competition"]): see the README's section "The
         # competition preset" for what it scores. Runs stored before common draws and the auto heuristic joined it
-        # (bench/evaluations/competition_wip/README.md) were played with {"seconds": 0.9} alone.
-        "competition": {"seconds": 0.9, "common_draws": True, "heuristic": "auto", "auto_depth": 3,
-                        "rollout_depth": 9},
+        # (bench/evaluations/competition_wip/README.md) were played with {"seconds": 0.9} alone, those before
+        # heuristic=select with heuristic=auto (auto_depth 3, the default).
+        "competition": {"seconds": 0.9, "common_draws": True, "heuristic": "select", "rollout_depth": 9},
     }
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
