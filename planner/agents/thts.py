@@ -43,7 +43,6 @@ heuristic Q, ties to the lowest) plays ``select_episodes`` seeded episodes, and 
 scores more. On traffic_1 the determinization (depth 3) values almost every action of almost every state alike (no
 car arrives in the likeliest outcome, and a lone car costs nothing), so its greedy policy scores -53.8 against the
 rollout's -4.8; on elevators_5 both score alike and the determinization stays.
-With ``root_ties=rollout`` the root actions of equal Q are told apart by ARollout's value (off by default).
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
@@ -209,9 +208,6 @@ class THTSAgent(Agent):
         Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
                "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
                "not by the luck of their draws"),
-        Option("root_ties", str, "random", "how the recommended action is chosen among the root actions whose Q ties: "
-               "random (the agent's generator) or rollout (the largest ARollout value of rollout_depth steps, then the "
-               "generator)", choices=("random", "rollout")),
     )
 
     presets = {
@@ -239,7 +235,7 @@ class THTSAgent(Agent):
             self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon),
                                             roots=roots, per_root=True)
             self.rollout = self.config["heuristic"] == "auto" and self.depth < int(self.config["auto_depth"])
-        if self.rollout or self.config["root_ties"] == "rollout" or self.config["heuristic"] == "select":
+        if self.rollout or self.config["heuristic"] == "select":
             self.forward = ForwardModel(mdp)
         if self.config["heuristic"] == "select":
             episodes = range(int(self.config["select_episodes"]))
@@ -249,7 +245,6 @@ class THTSAgent(Agent):
             self.rollout = self.greedy_returns["rollout"] > self.greedy_returns["determinized"]
         if self.rollout:
             self.depth = rollout_depth
-        self._rollout_depth = rollout_depth
         self.dtype = state_dtype(mdp)
         self.n_values = int(mdp.cardinality.max())
         self.cards = mdp.cardinality
@@ -596,20 +591,6 @@ class THTSAgent(Agent):
             if collecting:
                 gc.enable()
 
-    def _recommend(self, root: _Decision, q_all: np.ndarray) -> int:
-        """The action of largest ``q_all`` (N_a,) at ``root``; with ``root_ties=rollout`` the ties (as
-        ``break_tie`` sees them) go to the largest ARollout value of ``rollout_depth`` steps (at most the steps
-        left; none with one step left, where the root's values are exact), and its ties to the generator."""
-        if self.config["root_ties"] == "random" or root.steps < 2:
-            return self.break_tie(q_all)
-        scores = q_all if self.legal_now is None else np.where(self.legal_now, q_all, -np.inf)
-        top = float(scores.max())
-        tied = scores >= top - 1e-9 * max(1.0, abs(top))
-        if tied.sum() <= 1:
-            return self.break_tie(q_all)
-        rollout = self._rollout_q(self.det.expand(root.state[None]), min(self._rollout_depth, root.steps))[0]
-        return self.break_tie(np.where(tied, rollout, -np.inf))
-
     def _decide_now(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         start = time.process_time()
         for steps in [s for s in self._graph if s > steps_left]:
@@ -622,7 +603,7 @@ class THTSAgent(Agent):
         trials = self._search(root, start, deadline, trials_limit, seconds)
         info = root.info
         q_all = np.asarray(root.q)[info.rep_index] - info.rewards[info.rep_of] + info.rewards
-        action = self._recommend(root, q_all)
+        action = self.break_tie(q_all)
         return Diagnostics(action=action, value=float(q_all[action]), iterations=trials, converged=root.solved,
                            extra={"nodes": self._nodes, "new_nodes": self._created, "init_seconds": self._init_seconds,
                                   "heuristic_depth": self.depth, "actions": len(info.reps)})

@@ -351,40 +351,6 @@ def test_rollout_heuristic_reads_the_first_step_from_the_tables(seed: int) -> No
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_root_ties_go_to_the_largest_rollout_value(seed: int) -> None:
-    """With ``root_ties=rollout`` the recommendation among root actions of equal Q is the one of largest value of
-    "it, then uniformly random actions" over ``rollout_depth`` steps (brute force on an MDP of independent variables,
-    where ARollout's product of marginals is exact); an action of strictly larger Q is taken whatever its rollout
-    value; with ``root_ties=random`` every tied action is chosen for some seed."""
-    rng = np.random.default_rng(seed)
-    mdp = independent_mdp(rng, cardinality=(3, 2), n_actions=5, horizon=6)
-    model = flat_model(mdp)
-    depth = 3
-    exact = random_rollout_q(model, depth)                                              # (S, N_a)
-    agent = THTSAgent(mdp, trials=1, seconds=0, root_ties="rollout", rollout_depth=depth)
-    assert not agent.rollout                                   # the heuristic is still the determinization
-    for state in itertools.product(*[range(c) for c in mdp.cardinality]):
-        agent.reset(0)
-        root = agent._node(np.asarray(state, dtype=agent.dtype), 6)
-        values = exact[model.index(np.asarray(state))]
-        for tied in itertools.combinations(range(mdp.n_actions), 3):
-            q_all = np.full(mdp.n_actions, -1.0)
-            q_all[list(tied)] = 2.0
-            assert agent._recommend(root, q_all) == tied[int(np.argmax(values[list(tied)]))]
-            worst = tied[int(np.argmin(values[list(tied)]))]
-            q_all[worst] = 2.5                                 # no tie: the largest Q
-            assert agent._recommend(root, q_all) == worst
-    random = THTSAgent(mdp, trials=1, seconds=0, rollout_depth=depth)
-    root = random._node(np.asarray(mdp.init_state, dtype=random.dtype), 6)
-    q_all = np.where(np.arange(mdp.n_actions) < 3, 2.0, -1.0)
-    chosen = set()
-    for s in range(40):
-        random.reset(s)
-        chosen.add(random._recommend(root, q_all))
-    assert chosen == {0, 1, 2}
-
-
-@pytest.mark.parametrize("seed", range(3))
 def test_select_compares_the_greedy_returns_of_the_two_heuristics(seed: int) -> None:
     """heuristic=select scores each heuristic by the episodes its greedy policy plays: the rollout's are ARollout's
     own episodes (same lookahead, same simulator seeds; independent variables, so no ties), the determinization's
