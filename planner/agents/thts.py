@@ -38,6 +38,11 @@ chance node counts as that many draws in its Monte-Carlo average (PROST's initia
 its distribution. ``heuristic=auto`` takes ARollout's value where the determinization's depth (set by
 ``heuristic_work``) is below ``auto_depth``, else the determinization (sysadmin_5: depth 2, ARollout's 9 steps
 play at ARollout's level; elevators_5: depth 3, the rollout's random policy loses about 24 per episode).
+``heuristic=select`` measures instead of thresholding: each heuristic's greedy policy (the action of largest
+heuristic Q, ties to the lowest) plays ``select_episodes`` seeded episodes, and the rollout is taken only where it
+scores more. On traffic_1 the determinization (depth 3) values almost every action of almost every state alike (no
+car arrives in the likeliest outcome, and a lone car costs nothing), so its greedy policy scores -53.8 against the
+rollout's -4.8; on elevators_5 both score alike and the determinization stays.
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
@@ -69,6 +74,7 @@ from planner.agents.determinization import Determinization, Expansion, state_dty
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.mdp import FactoredMDP
+from planner.simulator import Simulator
 
 _COVER_TOL = 1e-9
 _BALANCE = 50.0
@@ -184,9 +190,12 @@ class THTSAgent(Agent):
                "training states", minimum=1),
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
         Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search), "
-               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first) "
-               "or auto (rollout where the determinization's depth is below auto_depth, else determinized)",
-               choices=("determinized", "rollout", "auto")),
+               "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first), "
+               "auto (rollout where the determinization's depth is below auto_depth, else determinized) or select "
+               "(the one of the two whose greedy policy scores more in select_episodes seeded episodes)",
+               choices=("determinized", "rollout", "auto", "select")),
+        Option("select_episodes", int, 4, "heuristic=select: seeded episodes (simulator seeds 0, 1, ...) each "
+               "heuristic's greedy policy plays to choose between them", minimum=1),
         Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
         Option("auto_depth", int, 3, "heuristic=auto takes the rollout where the determinization's depth (set by "
                "heuristic_work) is below this", minimum=1),
@@ -204,9 +213,9 @@ class THTSAgent(Agent):
     presets = {
         # the competition configuration (planner.agents.PRESETS["competition"]): see the README's section "The
         # competition preset" for what it scores. Runs stored before common draws and the auto heuristic joined it
-        # (bench/evaluations/competition_wip/README.md) were played with {"seconds": 0.9} alone.
-        "competition": {"seconds": 0.9, "common_draws": True, "heuristic": "auto", "auto_depth": 3,
-                        "rollout_depth": 9},
+        # (bench/evaluations/competition_wip/README.md) were played with {"seconds": 0.9} alone, those before
+        # heuristic=select with heuristic=auto (auto_depth 3, the default).
+        "competition": {"seconds": 0.9, "common_draws": True, "heuristic": "select", "rollout_depth": 9},
     }
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
@@ -226,8 +235,15 @@ class THTSAgent(Agent):
             self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon),
                                             roots=roots, per_root=True)
             self.rollout = self.config["heuristic"] == "auto" and self.depth < int(self.config["auto_depth"])
-        if self.rollout:
+        if self.rollout or self.config["heuristic"] == "select":
             self.forward = ForwardModel(mdp)
+        if self.config["heuristic"] == "select":
+            episodes = range(int(self.config["select_episodes"]))
+            self.greedy_returns = {name: float(np.mean([self._greedy_return(e, name == "rollout", rollout_depth)
+                                                        for e in episodes]))
+                                   for name in ("determinized", "rollout")}
+            self.rollout = self.greedy_returns["rollout"] > self.greedy_returns["determinized"]
+        if self.rollout:
             self.depth = rollout_depth
         self.dtype = state_dtype(mdp)
         self.n_values = int(mdp.cardinality.max())
@@ -246,6 +262,29 @@ class THTSAgent(Agent):
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
+
+    def _greedy_return(self, seed: int, rollout: bool, rollout_depth: int) -> float:
+        """The return of one episode (simulator seed ``seed``) played greedily in a heuristic's Q: ARollout's value
+        of ``rollout_depth`` steps (``rollout``) or the determinization's at ``self.depth`` (both at most the steps
+        left; with one step left the rewards), ties to the lowest action."""
+        mdp = self.mdp
+        sim = Simulator(mdp, seed)
+        state, total = sim.reset(), 0.0
+        for t in range(mdp.horizon):
+            steps = mdp.horizon - t
+            roots = state[None].astype(self.det.dtype)
+            if steps == 1:
+                q = self.det.expand(roots, transitions=False).rewards[0]
+            elif rollout:
+                q = self._rollout_q(self.det.expand(roots), min(rollout_depth, steps))[0]
+            else:
+                q = self.det.search(roots, min(self.depth, steps)).q[0]
+            if mdp.legality:
+                legal = mdp.legal_mask(state[None])[0]
+                q = np.where(legal, q, -np.inf) if legal.any() else q
+            state, reward = sim.step(state, int(np.argmax(q)), t)
+            total += reward
+        return total
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
