@@ -57,7 +57,10 @@ several next-state variables, whose outcomes are then no product of independent 
 
 The agent's own generator draws every sample and breaks every tie, so with a trial budget (``trials``) and no time
 limit a seeded episode replays exactly. With ``seconds`` (CPU time of the process per decision) or a deadline the
-search is anytime: it stops after the trial in flight and recommends the action of largest Q at the root.
+search is anytime: it stops after the trial in flight and recommends the action of largest Q at the root. With
+``schedule=linear`` (off by default) a decision with k of the H steps left gets ``seconds * 2k / (H + 1)``: the
+episode's total is the flat schedule's, spent where a decision has the most steps to influence (on recon_1 every
+decision that the exact optimum tells apart from the search's choice is among the first 15 of 40).
 """
 
 from __future__ import annotations
@@ -179,7 +182,12 @@ class THTSAgent(Agent):
         SEED_OPTION,
         Option("trials", int, 0, "maximum trials per decision (0 = no limit; then seconds or the deadline stop it)",
                minimum=0),
-        Option("seconds", float, 1.0, "CPU seconds of the process per decision (0 = no limit)", minimum=0.0),
+        Option("seconds", float, 1.0, "CPU seconds of the process per decision (0 = no limit); with "
+               "schedule=linear the mean over an episode's decisions", minimum=0.0),
+        Option("schedule", str, "flat", "how the seconds are spread over an episode's H decisions: flat (every "
+               "decision gets seconds) or linear (a decision with k steps left gets seconds * 2k / (H + 1): the same "
+               "total, front-loaded where a decision has the most steps to influence, at most twice seconds)",
+               choices=("flat", "linear")),
         Option("exploration", float, 1.0, "UCB1 constant as a multiple of |V(s)| (PROST's magic constant)",
                minimum=0.0),
         Option("samples", int, 8, "successors drawn at once when a chance node needs outcomes", minimum=1),
@@ -579,6 +587,13 @@ class THTSAgent(Agent):
             trials += 1
         return trials
 
+    def _budget(self, steps_left: int) -> float:
+        """The CPU seconds of a decision with ``steps_left`` steps left (``schedule``; 0 = no limit)."""
+        seconds = float(self.config["seconds"])
+        if self.config["schedule"] == "linear":
+            seconds *= 2.0 * steps_left / (self.mdp.horizon + 1)
+        return seconds
+
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         # The graph has no reference cycles (nodes point to children only), so reference counting frees it; the
         # cyclic collector's full passes over it cost up to a third of a second each (traffic_inst_mdp__1), so it is
@@ -597,7 +612,7 @@ class THTSAgent(Agent):
             self._nodes -= len(self._graph.pop(steps))
         self._created, self._init_seconds = 0, 0.0
         root = self._node(state.astype(self.dtype), steps_left)
-        trials_limit, seconds = int(self.config["trials"]), float(self.config["seconds"])
+        trials_limit, seconds = int(self.config["trials"]), self._budget(steps_left)
         if not trials_limit and not seconds and deadline is None:
             raise AgentError("agent thts: trials and seconds are both 0 and the decision has no deadline")
         trials = self._search(root, start, deadline, trials_limit, seconds)

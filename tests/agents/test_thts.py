@@ -117,6 +117,28 @@ def test_deadline_and_time_budget(monkeypatch: pytest.MonkeyPatch) -> None:
     assert timed.last.iterations == 3
 
 
+@pytest.mark.parametrize("schedule", ["flat", "linear"])
+def test_linear_schedule_front_loads_the_same_total(monkeypatch: pytest.MonkeyPatch, schedule: str) -> None:
+    rng = np.random.default_rng(3)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2), n_actions=4, max_parents=2, horizon=20)
+    agent = THTSAgent(mdp, trials=0, seconds=3.5, schedule=schedule)
+    budgets = [agent._budget(k) for k in range(1, 21)]
+    assert sum(budgets) == pytest.approx(20 * 3.5)
+    if schedule == "flat":
+        assert budgets == [3.5] * 20
+    else:
+        assert budgets == sorted(budgets) and budgets[0] == pytest.approx(3.5 / 10.5) and max(budgets) < 7.0
+    # a process clock that advances one second per reading: one trial per reading below the decision's budget
+    cpu = itertools.count()
+    monkeypatch.setattr(thts_module.time, "process_time", lambda: float(next(cpu)))
+    iterations = []
+    for steps in (20, 10):
+        agent.reset(0)
+        agent.act(mdp.init_state, steps)
+        iterations.append(agent.last.iterations)
+    assert iterations == ([3, 3] if schedule == "flat" else [6, 3])     # budgets 3.5, 3.5 or 6.67, 3.33
+
+
 def test_determinization_search_is_the_determinized_backward_induction() -> None:
     rng = np.random.default_rng(8)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
