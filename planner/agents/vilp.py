@@ -277,7 +277,8 @@ class GlopModel:
         OPTIMAL), the iterations; a stop at the floor keeps its dual objective (``stop_objective``) and reduced
         costs."""
         assert self.mathopt is not None
-        outcome = self.mathopt.solve(mu1[self.model.mu1_index], limit_ms, algorithm == "dual", floor, self.decisions)
+        outcome = self.mathopt.solve(mu1[self.model.mu1_index], limit_ms, SIMPLEX_PARAMETERS[algorithm], floor,
+                                     self.decisions)
         self._reduced, self.stop_objective = outcome.reduced_costs, None
         if outcome.reason == MATHOPT_OPTIMAL:
             return pywraplp.Solver.OPTIMAL, outcome.objective, outcome.iterations

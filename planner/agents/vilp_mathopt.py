@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# OR-Tools ships no type hints for these protobuf and pybind modules
-from ortools.glop import parameters_pb2 as glop_parameters  # type: ignore[import-untyped]
+# OR-Tools and its protobuf runtime ship no type hints for these protobuf and pybind modules
+from google.protobuf import text_format  # type: ignore[import-untyped]
 from ortools.math_opt import (  # type: ignore[import-untyped]
     callback_pb2,
     model_parameters_pb2,
@@ -105,15 +105,19 @@ class MathOptGlop:
         best = int(np.argmin(bounds))
         return None if self.kept[best] is self._current else best
 
-    def solve(self, mu: np.ndarray, limit_ms: int | None, dual: bool, floor: float | None,
+    def solve(self, mu: np.ndarray, limit_ms: int | None, glop_text: str, floor: float | None,
               decision: int = 0) -> Outcome:
-        """Fix the ``mu_1`` columns to ``mu`` (len(mu1),) and solve with the dual (else primal) simplex, within
-        ``limit_ms`` (None: no limit), stopping a dual simplex once its objective is below ``floor``.
+        """Fix the ``mu_1`` columns to ``mu`` (len(mu1),) and solve with GLOP's parameters ``glop_text`` (text format,
+        as ``pywraplp`` is given them: ``vilp.SIMPLEX_PARAMETERS``), within ``limit_ms`` (None: no limit), stopping a
+        dual simplex once its objective is below ``floor``.
 
         With ``best_start`` a dual simplex starts from the basis of ``start_for(mu)`` when that was kept from an
         earlier decision, or from any solve for the first solve of ``decision`` (else warm from the last solve), and
         the dual solution it ends with is kept for ``decision`` (those of decisions before ``decision -
         KEPT_DECISIONS + 1`` are dropped)."""
+        parameters = parameters_pb2.SolveParametersProto()
+        text_format.Merge(glop_text, parameters.glop)
+        dual = parameters.glop.use_dual_simplex
         self.kept = [k for k in self.kept if k[0] > decision - KEPT_DECISIONS]
         self.kept = self.kept[-KEPT_SOLUTIONS:]
         start = self.start_for(mu) if self.best_start and dual else None
@@ -136,10 +140,6 @@ class MathOptGlop:
         update.variable_updates.upper_bounds.values.extend(values)
         if not self.solver.update(update):
             raise RuntimeError("MathOpt's GLOP refused a bound update of the VI LP")
-        parameters = parameters_pb2.SolveParametersProto()
-        parameters.glop.use_preprocessing = False
-        parameters.glop.use_dual_simplex = dual
-        parameters.glop.initial_basis = glop_parameters.GlopParameters.MAROS
         if floor is not None:
             parameters.glop.objective_lower_limit = float(floor)
         if limit_ms is not None:
