@@ -178,8 +178,10 @@ class GlopModel:
         # with stop_bounds or best_start the model lives in MathOpt's GLOP (planner.agents.vilp_mathopt), else in
         # pywraplp's
         self.mathopt = MathOptGlop(model, best_start) if stop_bounds or best_start else None
+        self.stop_bounds = stop_bounds
         self._reduced: np.ndarray | None = None   # MathOpt: reduced costs of the mu_1 columns at the last solve
-        # MathOpt: the dual objective of the last re-solve stopped at its floor (BELOW_FLOOR), else None
+        # MathOpt with stop_bounds: the dual objective of the last re-solve stopped at its floor (BELOW_FLOOR), else
+        # None
         self.stop_objective: float | None = None
         if self.mathopt is None:
             helper = mbh.ModelBuilderHelper()
@@ -285,7 +287,7 @@ class GlopModel:
         if outcome.reason == MATHOPT_INFEASIBLE:
             return pywraplp.Solver.INFEASIBLE, float("nan"), outcome.iterations
         if floor is not None and outcome.reason in MATHOPT_STOPPED and outcome.limit != MATHOPT_TIME_LIMIT:
-            if outcome.reduced_costs is not None:
+            if outcome.reduced_costs is not None and self.stop_bounds:
                 self.stop_objective = outcome.objective
             return BELOW_FLOOR, float("nan"), outcome.iterations
         return pywraplp.Solver.NOT_SOLVED, float("nan"), outcome.iterations

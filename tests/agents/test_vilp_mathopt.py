@@ -80,6 +80,9 @@ def test_a_stopped_solve_bounds_every_first_action(instances: dict[str, Factored
             continue
         stopped += 1
         assert np.isnan(nothing) and glop.stop_objective is not None
+        without = GlopModel(model, "dual", best_start=True)      # MathOpt, but stop_bounds off: no bound kept
+        without.solve(marginals[int(np.argmax(values))], None)
+        assert without.solve(marginals[b], None, floor=floor)[0] == BELOW_FLOOR and without.stop_objective is None
         assert values[b] - 1e-6 <= glop.stop_objective < floor
         bound = glop.stop_objective + (marginals - marginals[b]) @ glop.reduced_costs()
         assert np.all(bound >= values - 1e-6)
