@@ -6,7 +6,6 @@ The scripts run as ``python bench/NAME.py``, so they import this module as ``com
 
 from __future__ import annotations
 
-import re
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -23,12 +22,6 @@ def instance_names(spec: str) -> list[str]:
     """``sysadmin:1,5;elevators:1`` or ``all:1,5,10`` -> competition names: ``ippc evaluate``'s instance specs, with
     ``all`` for every shipped domain and ``;`` between domains."""
     return [ref.source for ref in parse_instance_spec(spec.replace(";", ",").replace("all:", f"{COLLECTION}:"))]
-
-
-def instance_index(name: str) -> int | None:
-    """The instance number of a competition name (``sysadmin_inst_mdp__10`` -> 10), None for any other name."""
-    match = re.search(r"_inst_mdp__(\d+)$", name)
-    return int(match.group(1)) if match else None
 
 
 def instance_size(mdp: FactoredMDP) -> int:

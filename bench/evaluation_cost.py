@@ -52,7 +52,7 @@ from planner.agents import REGISTRY, AgentError, build_agent  # noqa: E402
 from planner.mdp import FactoredMDP  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
 
-from common import instance_index, instance_names, instance_size, interpolate_by_size, time_decisions  # noqa: E402
+from common import instance_names, instance_size, interpolate_by_size, time_decisions  # noqa: E402
 
 PROTOCOL_AGENTS = "vbp,vilp,arollout,sogbofa,mfvi,csvi,noop,random"
 
@@ -139,7 +139,7 @@ def main() -> int:
     timed: dict[tuple[str, Any], list[tuple[float, float, float]]] = defaultdict(list)  # (size, episode s, steady)
     for name in names:
         mdp = catalog.load(name)
-        index = instance_index(name)
+        index = catalog.competition_index(name)
         if sample and index is not None and index not in sample:
             untimed.append((name, mdp.domain, instance_size(mdp)))
             continue

@@ -91,6 +91,12 @@ def _repository_files(name: str) -> InstanceFiles:
                          domain.folder / f"instance{index}.rddl")
 
 
+def competition_index(name: str) -> int | None:
+    """The instance number of a competition name (``sysadmin_inst_mdp__10`` -> 10), None for any other name."""
+    match = _NAME.match(name)
+    return int(match.group("index")) if match else None
+
+
 def find(name: str) -> InstanceFiles:
     """The files of instance ``name``; ``UnknownInstanceError`` lists close matches otherwise."""
     index = _index()
@@ -100,7 +106,7 @@ def find(name: str) -> InstanceFiles:
         return _repository_files(name)
     close = difflib.get_close_matches(name, list(index), n=5, cutoff=0.6)
     hint = f"; did you mean {', '.join(close)}?" if close else f"; run 'ippc list' to see the {len(index)} instances"
-    if not _NAME.match(name):
+    if competition_index(name) is None:
         hint += " (names look like sysadmin_inst_mdp__3, or ippc2018/academic_advising:1 with rddlrepository)"
     raise UnknownInstanceError(f"unknown instance {name!r}{hint}")
 

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import pytest
 
-from bench.common import instance_index, instance_size, interpolate_by_size
+from bench.common import instance_size, interpolate_by_size
 from planner.rddl import catalog
 
 
 def test_instance_index_of_competition_names_only() -> None:
-    assert instance_index("sysadmin_inst_mdp__10") == 10
-    assert instance_index("game_of_life_inst_mdp__3") == 3
-    assert instance_index("results/custom.npz") is None
+    """``--sample`` reads instance numbers with the catalog's own name rule."""
+    assert catalog.competition_index("sysadmin_inst_mdp__10") == 10
+    assert catalog.competition_index("game_of_life_inst_mdp__3") == 3
+    assert catalog.competition_index("results/custom.npz") is None
 
 
 def test_instance_size_is_state_variables_times_actions() -> None:
