@@ -15,12 +15,12 @@ also plays the first run's seeds.
 from __future__ import annotations
 
 import argparse
-import sqlite3
 import time
 
 import numpy as np
 import scipy.sparse as sp
 
+from client.results.store import StepRecord, Store
 from planner.agents.determinization import Determinization
 from planner.mdp import FactoredMDP
 from planner.rddl import catalog
@@ -105,16 +105,12 @@ class ReachableOptimum:
         return r[0] + future
 
 
-def _episodes(spec: str, instance: str) -> dict[int, tuple[int, float, list[tuple[str, int]]]]:
-    """``DB:RUN_ID`` -> {episode index: (seed, return, [(state bits, action)] by step)} of its finished episodes."""
+def _episodes(spec: str, instance: str) -> dict[int, tuple[int, float, list[StepRecord]]]:
+    """``DB:RUN_ID`` -> {episode index: (seed, return, its steps)} of the run's finished episodes of ``instance``."""
     db, run = spec.rsplit(":", 1)
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-    out = {}
-    for eid, idx, seed, total in con.execute("select id, idx, seed, total from episodes where run_id = ? and "
-                                             "instance = ? and status = 'ok'", (int(run), instance)):
-        steps = con.execute("select state, action from steps where episode_id = ? order by t", (eid,)).fetchall()
-        out[int(idx)] = (int(seed), float(total), steps)
-    return out
+    with Store(db, create=False, readonly=True) as store:
+        return {e.index: (e.seed, float(e.total), store.steps(e.id))
+                for e in store.episodes(int(run), instance, status="ok") if e.total is not None}
 
 
 def _mean_se(x: np.ndarray) -> str:
@@ -139,9 +135,9 @@ def main() -> None:
         regret, by_step = {}, np.zeros(mdp.horizon)
         for idx, (_, _, steps) in episodes.items():
             lost = np.zeros(mdp.horizon)
-            for t, (bits, action) in enumerate(steps):
-                q = opt.q(np.array([int(c) for c in bits]), mdp.horizon - t)
-                lost[t] = q.max() - q[action]
+            for step in steps:
+                q = opt.q(step.state, mdp.horizon - step.t)
+                lost[step.t] = q.max() - q[step.action]
             by_step += lost
             regret[idx] = float(lost.sum())
         returns = np.array([episodes[i][1] for i in sorted(episodes)])
