@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import scipy.sparse as sp
@@ -27,40 +28,74 @@ from planner.rddl import catalog
 from planner.simulator import Simulator
 
 _EPS = 1e-12
+_WORD = 62                  # state bits per int64 word of a key (bit j of the state is bit j % 62 of word j // 62)
+
+
+class TooLarge(ValueError):
+    """The reachable states, their transitions or the CPU time they need exceed the limits given."""
 
 
 class ReachableOptimum:
-    """``V[k]`` (H + 1, S): the optimal k-step values of the S reachable states of a boolean MDP without
-    intermediates, states keyed by their bits packed into an int64 (state variable j is bit j)."""
+    """``V[k]`` (H + 1, S): the optimal k-step values of the S states of a boolean MDP without intermediates that
+    are reachable from its initial state (row 0), found breadth first; a state's key is its bits packed into
+    ``ceil(n / 62)`` int64 words, as bytes.
 
-    def __init__(self, mdp: FactoredMDP, chunk: int = 20_000) -> None:
+    ``chunk`` states are expanded at a time, fewer where their outcomes would exceed ``max_outcomes``. Raises
+    ``TooLarge`` as soon as more than ``max_states`` states are found (also when one state-action pair alone has
+    that many outcomes), the transitions exceed ``max_transitions`` or the search has taken ``max_cpu`` process CPU
+    seconds."""
+
+    def __init__(self, mdp: FactoredMDP, chunk: int = 20_000, max_states: int | None = None,
+                 max_transitions: int = 150_000_000, max_outcomes: int = 4_000_000,
+                 max_cpu: float | None = None) -> None:
         self.mdp = mdp
         if int(mdp.cardinality.max()) != 2 or mdp.intermediates or mdp.legality:
             raise ValueError(f"{mdp.name}: only boolean MDPs without intermediates or preconditions")
+        self.max_states, self.max_outcomes = max_states, max_outcomes
         self.det = Determinization(mdp)
         self.p_one = mdp.stacked_transitions.values[:, 1]                      # P(x' = 1) per table row
-        self.weights = (1 << np.arange(mdp.n_states)).astype(np.int64)
+        bit = np.arange(mdp.n_states)
+        self.word, self.weights = bit // _WORD, (1 << (bit % _WORD)).astype(np.int64)
+        self.n_words = int(self.word[-1]) + 1 if mdp.n_states else 1
         n_a = mdp.n_actions
-        init = int((np.asarray(mdp.init_state, dtype=np.int64) * self.weights).sum())
+        begin = time.process_time()
+        init = self._keys(self._pack(np.asarray(mdp.init_state, dtype=np.int64)[None]))[0]
         self.index = {init: 0}
-        frontier, rows, cols, probs, rewards = [init], [], [], [], []
+        frontier: list[bytes] = [init]
+        rows, cols, probs, rewards = [], [], [], []
+        transitions = 0
+        index_type = np.int32 if (max_states or 2**62) * max(1, n_a) < 2**31 else np.int64
         while frontier:
-            found: list[int] = []
-            for keys in np.array_split(np.array(frontier), max(1, len(frontier) // chunk)):
-                p, r = self._p_one(self._unpack(keys))
+            found: list[bytes] = []
+            for keys, p, r in self._chunks(frontier, chunk):
+                base = np.array([self.index[k] for k in keys])
                 pair, succ, prob = self._outcomes(p)
-                base = np.array([self.index[k] for k in keys.tolist()])
                 rewards.append((base, r))
-                for k in np.unique(succ).tolist():
-                    if k not in self.index:
-                        self.index[k] = len(self.index)
+                unique, inverse = np.unique(self._rows(succ), return_inverse=True)
+                ids = np.empty(len(unique), dtype=index_type)
+                for i, k in enumerate(unique.tolist()):
+                    j = self.index.get(k)
+                    if j is None:
+                        j = self.index[k] = len(self.index)
                         found.append(k)
-                rows.append(base[pair // n_a] * n_a + pair % n_a)
-                cols.append(np.array([self.index[k] for k in succ.tolist()]))
+                    ids[i] = j
+                if max_states is not None and len(self.index) > max_states:
+                    raise TooLarge(f"{mdp.name}: more than {max_states} reachable states")
+                transitions += len(pair)
+                if transitions > max_transitions:
+                    raise TooLarge(f"{mdp.name}: more than {max_transitions} transitions")
+                if max_cpu is not None and time.process_time() - begin > max_cpu:
+                    raise TooLarge(f"{mdp.name}: {len(self.index)} reachable states found in {max_cpu:g} CPU s "
+                                   "and the search is not done")
+                rows.append((base[pair // n_a] * n_a + pair % n_a).astype(index_type))
+                cols.append(ids[inverse.ravel()])
                 probs.append(prob)
             frontier = found
         s = len(self.index)
-        t = sp.csr_matrix((np.concatenate(probs), (np.concatenate(rows), np.concatenate(cols))), shape=(s * n_a, s))
+        coo = sp.coo_matrix((np.concatenate(probs), (np.concatenate(rows), np.concatenate(cols))), shape=(s * n_a, s))
+        del probs, rows, cols
+        t = coo.tocsr()
+        del coo
         reward = np.zeros((s, n_a))
         for base, r in rewards:
             reward[base] = r
@@ -68,8 +103,42 @@ class ReachableOptimum:
         for k in range(1, mdp.horizon + 1):
             self.V[k] = (reward + (t @ self.V[k - 1]).reshape(s, n_a)).max(axis=1)
 
-    def _unpack(self, keys: np.ndarray) -> np.ndarray:
-        return ((keys[:, None] >> np.arange(self.mdp.n_states)) & 1).astype(self.det.dtype)
+    def _pack(self, states: np.ndarray) -> np.ndarray:
+        """The keys (B, W) int64 of ``states`` (B, n)."""
+        words = np.zeros((len(states), self.n_words), dtype=np.int64)
+        for w in range(self.n_words):
+            on = self.word == w
+            words[:, w] = (states[:, on].astype(np.int64) * self.weights[on]).sum(axis=1)
+        return words
+
+    def _rows(self, words: np.ndarray) -> np.ndarray:
+        """The keys (B,) of the rows of ``words`` (B, W) as one void scalar each (``tolist`` gives their bytes)."""
+        return np.ascontiguousarray(words).view(np.dtype((np.void, 8 * self.n_words))).ravel()
+
+    def _keys(self, words: np.ndarray) -> list[bytes]:
+        return self._rows(words).tolist()
+
+    def _unpack(self, keys: list[bytes]) -> np.ndarray:
+        """The states (B, n) of ``keys``."""
+        words = np.frombuffer(b"".join(keys), dtype=np.int64).reshape(len(keys), self.n_words)
+        return ((words[:, self.word] >> (np.arange(self.mdp.n_states) % _WORD)) & 1).astype(self.det.dtype)
+
+    def _chunks(self, frontier: list[bytes], chunk: int) -> Iterator[tuple[list[bytes], np.ndarray, np.ndarray]]:
+        """``frontier`` in pieces of at most ``chunk`` states whose outcomes stay within ``max_outcomes``, each with
+        its ``_p_one``."""
+        limit = self.max_states if self.max_states is not None else 2 ** 61
+        pending = [frontier[i:i + chunk] for i in range(0, len(frontier), chunk)]
+        while pending:
+            keys = pending.pop()
+            p, r = self._p_one(self._unpack(keys))
+            splits = ((p > _EPS) & (p < 1 - _EPS)).sum(axis=2)                 # (B, N_a)
+            most = int(splits.max())
+            if most > 61 or 2 ** most > limit:
+                raise TooLarge(f"{self.mdp.name}: one state-action pair has 2^{most} outcomes")
+            if len(keys) > 1 and float(np.exp2(splits).sum()) > self.max_outcomes:
+                pending += [keys[:len(keys) // 2], keys[len(keys) // 2:]]
+            else:
+                yield keys, p, r
 
     def _p_one(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """P(x'_j = 1) (B, N_a, n) and the rewards (B, N_a) of ``states`` (B, n) under every action."""
@@ -80,20 +149,22 @@ class ReachableOptimum:
         return p, e.rewards
 
     def _outcomes(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every outcome of every (state, action) pair of ``p`` (B, N_a, n): its pair (flat index), successor key
-        and probability, (X,) each."""
+        """Every outcome of every (state, action) pair of ``p`` (B, N_a, n): its pair (flat index) (X,), successor
+        key words (X, W) and probability (X,)."""
         flat = p.reshape(-1, p.shape[-1])
         pair = np.arange(len(flat))
-        key = np.zeros(len(flat), dtype=np.int64)
+        key = np.zeros((len(flat), self.n_words), dtype=np.int64)
         prob = np.ones(len(flat))
         for j in range(flat.shape[1]):
             q = flat[pair, j]
             split = (q > _EPS) & (q < 1 - _EPS)
-            key += np.where(q >= 1 - _EPS, self.weights[j], 0)
+            key[:, self.word[j]] += np.where(q >= 1 - _EPS, self.weights[j], 0)
             f = np.flatnonzero(split)
             pair = np.concatenate([pair, pair[f]])
             prob = np.concatenate([np.where(split, prob * (1 - q), prob), prob[f] * q[f]])
-            key = np.concatenate([key, key[f] + self.weights[j]])
+            grown = key[f].copy()
+            grown[:, self.word[j]] += self.weights[j]
+            key = np.concatenate([key, grown])
         return pair, key, prob
 
     def q(self, state: np.ndarray, steps: int) -> np.ndarray:
@@ -101,7 +172,7 @@ class ReachableOptimum:
         p, r = self._p_one(np.asarray(state, dtype=self.det.dtype)[None])
         pair, succ, prob = self._outcomes(p)
         future = np.zeros(self.mdp.n_actions)
-        np.add.at(future, pair, prob * self.V[steps - 1][[self.index[k] for k in succ.tolist()]])
+        np.add.at(future, pair, prob * self.V[steps - 1][[self.index[k] for k in self._keys(succ)]])
         return r[0] + future
 
 

@@ -1,4 +1,7 @@
-"""The shipped exact optima (client/results/data/ippc2011_exact_optima.csv) are what the exact solver computes."""
+"""The shipped exact optima (client/results/data/ippc2011_exact_optima.csv) are what the exact solver computes.
+
+Rows over the reachable states (``space`` = ``reachable``, bench/exact_optima.py --reachable) are recomputed by
+tests/bench/test_reachable_regret.py."""
 
 from __future__ import annotations
 
@@ -27,11 +30,13 @@ def test_every_row_names_a_shipped_instance_within_the_solver_limit() -> None:
         name = f"{row['domain']}_inst_mdp__{row['instance']}"
         assert name in catalog.names()
         assert 0 < int(row["states"]) <= DEFAULT_MAX_STATES
+        assert row["space"] in ("invariant", "reachable")
         assert row["command"].startswith("python bench/exact_optima.py")
         assert row["code_version"]
 
 
-@pytest.mark.parametrize("row", [r for r in shipped_rows() if int(r["states"]) <= RECOMPUTED_STATES],
+@pytest.mark.parametrize("row", [r for r in shipped_rows()
+                                 if r["space"] == "invariant" and int(r["states"]) <= RECOMPUTED_STATES],
                          ids=lambda r: f"{r['domain']}_{r['instance']}")
 def test_small_instances_recomputed(row: dict[str, str]) -> None:
     mdp = catalog.load(f"{row['domain']}_inst_mdp__{row['instance']}")
