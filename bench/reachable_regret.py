@@ -184,6 +184,17 @@ def _episodes(spec: str, instance: str) -> dict[int, tuple[int, float, list[Step
                 for e in store.episodes(int(run), instance, status="ok") if e.total is not None}
 
 
+def play_exact(opt: ReachableOptimum, seed: int) -> float:
+    """The return of one episode (simulator seed ``seed``) of the exact policy: each step's action of largest Q*."""
+    mdp = opt.mdp
+    sim = Simulator(mdp, seed)
+    state, total = sim.reset(), 0.0
+    for t in range(mdp.horizon):
+        state, reward = sim.step(state, int(np.argmax(opt.q(state, mdp.horizon - t))), t)
+        total += reward
+    return total
+
+
 def _mean_se(x: np.ndarray) -> str:
     return f"{x.mean():+.3f} ± {x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else float('nan'):.3f}"
 
@@ -194,12 +205,19 @@ def main() -> None:
     parser.add_argument("--run", action="append", default=[], metavar="DB:RUN_ID", help="a stored run (repeatable)")
     parser.add_argument("--steps", type=int, default=15, help="steps of the per-step regret shown")
     parser.add_argument("--exact-play", action="store_true", help="the exact policy plays the first run's seeds")
+    parser.add_argument("--simulate", type=int, default=0, metavar="N",
+                        help="the exact policy plays N episodes (simulator seeds 0..N-1): mean ± SE against V*")
     args = parser.parse_args()
     started = time.process_time()
     opt = ReachableOptimum(catalog.load(args.instance))
     mdp = opt.mdp
     print(f"{args.instance}: {len(opt.index)} reachable states, V*_{mdp.horizon}(s0) = {opt.V[-1][0]:.4f} "
           f"({time.process_time() - started:.0f} CPU s)")
+    if args.simulate:
+        returns = np.array([play_exact(opt, seed) for seed in range(args.simulate)])
+        se = returns.std(ddof=1) / np.sqrt(len(returns))
+        print(f"exact policy, {args.simulate} episodes: {returns.mean():.4f} ± {se:.4f}, "
+              f"{(returns.mean() - opt.V[-1][0]) / se:+.2f} SE from V*")
     first: dict[int, float] | None = None
     for spec in args.run:
         episodes = _episodes(spec, args.instance)
@@ -218,14 +236,7 @@ def main() -> None:
         if first is None:
             first = regret
             if args.exact_play:
-                played = []
-                for idx in sorted(episodes):
-                    sim = Simulator(mdp, episodes[idx][0])
-                    state, total = sim.reset(), 0.0
-                    for t in range(mdp.horizon):
-                        state, reward = sim.step(state, int(np.argmax(opt.q(state, mdp.horizon - t))), t)
-                        total += reward
-                    played.append(total - episodes[idx][1])
+                played = [play_exact(opt, episodes[idx][0]) - episodes[idx][1] for idx in sorted(episodes)]
                 print(f"  exact policy on its seeds, paired return difference {_mean_se(np.array(played))}")
         else:
             common = sorted(set(first) & set(regret))
