@@ -74,6 +74,7 @@ import numpy as np
 
 from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
 from planner.agents.determinization import Determinization, Expansion, state_dtype, training_states
+from planner.agents.determinization_table import DeterminizedTable
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.mdp import FactoredMDP
@@ -197,6 +198,11 @@ class THTSAgent(Agent):
                "the determinization heuristic: the deepest search within it from each of the initial state and the "
                "training states", minimum=1),
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
+        Option("det_table", int, 0, "states of a transposition table of the determinization "
+               "(planner.agents.determinization_table; 0 = none): where the closures of the initial and training "
+               "states fit, the determinization heuristic is read from it at min(max_depth, steps left) steps instead "
+               "of searched at the heuristic_work depth (a state whose closure alone does not fit is still searched)",
+               minimum=0),
         Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search), "
                "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first), "
                "auto (rollout where the determinization's depth is below auto_depth, else determinized) or select "
@@ -237,12 +243,19 @@ class THTSAgent(Agent):
         self.locks = RewardLockDetector(mdp) if self.config["lock_detection"] else None
         rollout_depth = min(int(self.config["rollout_depth"]), mdp.horizon)
         self.rollout = self.config["heuristic"] == "rollout"
+        self.table: DeterminizedTable | None = None
         if not self.rollout:
             training = training_states(self.det, _TRAINING_EPISODES, _TRAINING_STATES, np.random.default_rng(0))
             roots = np.vstack([np.asarray(mdp.init_state, dtype=self.det.dtype)[None], training])
             self.depth = self.det.max_depth(self.config["heuristic_work"], min(self.config["max_depth"], mdp.horizon),
                                             roots=roots, per_root=True)
             self.rollout = self.config["heuristic"] == "auto" and self.depth < int(self.config["auto_depth"])
+            self.searched_depth = self.depth                   # of the breadth-first search (the table's fallback)
+            if self.config["det_table"] and not self.rollout:
+                table = DeterminizedTable(self.det, min(int(self.config["max_depth"]), mdp.horizon),
+                                          int(self.config["det_table"]))
+                if table.indices(roots) is not None:
+                    self.table, self.depth = table, table.depth
         if self.rollout or self.config["heuristic"] == "select":
             self.forward = ForwardModel(mdp)
         if self.config["heuristic"] == "select":
@@ -286,7 +299,7 @@ class THTSAgent(Agent):
             elif rollout:
                 q = self._rollout_q(self.det.expand(roots), min(rollout_depth, steps))[0]
             else:
-                q = self.det.search(roots, min(self.depth, steps)).q[0]
+                q = self._determinized(roots, min(self.depth, steps))[1][0]
             if mdp.legality:
                 legal = mdp.legal_mask(state[None])[0]
                 q = np.where(legal, q, -np.inf) if legal.any() else q
@@ -363,16 +376,13 @@ class THTSAgent(Agent):
         if missing:
             if self.rollout and depth > 1:
                 expansion = self.det.expand(states[missing])
-                q, low, high = self._rollout_q(expansion, depth), expansion.rewards.min(axis=1), \
-                    expansion.rewards.max(axis=1)
-                searched = depth
+                q, rewards = self._rollout_q(expansion, depth), expansion.rewards
+                one, searched = rewards.min(axis=1) == rewards.max(axis=1), np.full(len(missing), depth)
             else:
-                result = self.det.search(states[missing], depth)
-                expansion, q, low, high = result.expansion, result.q, result.reward_min, result.reward_max
-                searched = result.depth
+                expansion, q, one, searched = self._determinized(states[missing], depth)
             self._add_infos(states[missing], [keys[j] for j in missing], expansion)
             for j, k in enumerate(missing):
-                self._heuristic[(keys[k], depth)] = (q[j], bool(low[j] == high[j]), searched)
+                self._heuristic[(keys[k], depth)] = (q[j], bool(one[j]), int(searched[j]))
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
@@ -389,9 +399,28 @@ class THTSAgent(Agent):
             elif steps == 1:
                 values.append((list(info.rep_rewards), True))
             else:
-                q_d, _, searched = self._heuristic[(key, depth)]
-                values.append(((q_d[info.reps] * (steps / searched)).tolist(), False))
+                q_d, _, reached = self._heuristic[(key, depth)]
+                values.append(((q_d[info.reps] * (steps / reached)).tolist(), False))
         return values
+
+    def _determinized(self, states: np.ndarray, depth: int) -> tuple[Expansion, np.ndarray, np.ndarray, np.ndarray]:
+        """The determinization's ``depth``-step values from the B roots of ``states`` (B, n): their expansion, ``q``
+        (B, N_a), whether each root's determinized tree earns one reward (B,) and the depth searched (B,): from the
+        table where it holds the root's closure, else searched breadth first at most at the ``heuristic_work`` depth
+        (where ``SEARCH_WORK_CAP`` stops it, less)."""
+        if self.table is not None:
+            found = self.table.search(states, depth)
+            if found is not None:
+                return found.expansion, found.q, found.one_reward, np.full(len(states), depth)
+            if len(states) > 1:                        # some closure does not fit: each root alone, as it can
+                parts = [self._determinized(states[j:j + 1], depth) for j in range(len(states))]
+                expansions = [part[0] for part in parts]
+                expansion = Expansion(rewards=np.vstack([e.rewards for e in expansions]),
+                                      rows=np.vstack([e.rows for e in expansions]),
+                                      fixed=np.vstack([e.fixed for e in expansions]))
+                return (expansion, *(np.concatenate([part[i] for part in parts]) for i in (1, 2, 3)))  # type: ignore
+        result = self.det.search(states, min(depth, self.searched_depth))
+        return result.expansion, result.q, result.reward_min == result.reward_max, np.full(len(states), result.depth)
 
     def _rollout_q(self, expansion: Expansion, depth: int) -> np.ndarray:
         """ARollout's value (B, N_a) of every first action for ``depth`` >= 2 steps from the B states of
