@@ -16,10 +16,16 @@ batched call of the heuristic: the ``d``-step value of the most-likely-outcome d
 exact when ``d = k``). The depth ``d`` is chosen once per instance: the deepest whose search from each of the initial
 state and 64 training states (``determinization.training_states``: 8 seeded episodes, random and near-greedy) stays
 within ``heuristic_work`` work units; measured from the initial state alone, sysadmin_5's depth was 20 and one search
-from a state with a few computers down took 23 GB. Nodes with one step left are exact (``max_a R``), reward locks
-(``planner.agents.reward_lock``) are exact (``k R``), and both are labeled solved. The lock fixpoint only runs on
-states whose determinized tree earns one reward and whose actions all have the same effect (in the IPPC domains every
-lock is such a state: a robot gone or at its goal).
+from a state with a few computers down took 23 GB. With ``det_table`` (off by default) the determinization is read
+from a transposition table of its values at every depth (``planner.agents.determinization_table``: each state's
+determinized closure expanded once, for the whole run) at ``d = min(max_depth, k)``, so the heuristic is the exact
+``k``-step determinized value (recon_1: the breadth-first search's depth 4 costs 1.2 ms per root, depth 9 59 ms,
+the table 32,768 states from the initial state in 0.7 s and 255,512 with the training states' closures in 6 s, then
+about 5 us per root); where a closure does not fit in the table, that state is searched breadth first as without it,
+and where the initial and training states' closures do not fit, the table is not used. Nodes with one step left are
+exact (``max_a R``), reward locks (``planner.agents.reward_lock``) are exact (``k R``), and both are labeled solved.
+The lock fixpoint only runs on states whose determinized tree earns one reward and whose actions all have the same
+effect (in the IPPC domains every lock is such a state: a robot gone or at its goal).
 
 Backups: a decision node's value is the max of its actions' Q; a chance node's future is the partial Bellman backup
 ``sum_j p_j V_j / sum_j p_j`` over its distinct successors once they cover its whole distribution (then it is exact and
