@@ -18,12 +18,13 @@ state and 64 training states (``determinization.training_states``: 8 seeded epis
 within ``heuristic_work`` work units; measured from the initial state alone, sysadmin_5's depth was 20 and one search
 from a state with a few computers down took 23 GB. With ``det_table`` (off by default) the determinization is read
 from a transposition table of its values at every depth (``planner.agents.determinization_table``: each state's
-determinized closure expanded once, for the whole run) at ``d = min(max_depth, k)``, so the heuristic is the exact
-``k``-step determinized value (recon_1: the breadth-first search's depth 4 costs 1.2 ms per root, depth 9 59 ms,
-the table 32,768 states from the initial state in 0.7 s and 255,512 with the training states' closures in 6 s, then
-about 5 us per root); where a closure does not fit in the table, that state is searched breadth first as without it,
-and where the initial and training states' closures do not fit, the table is not used. Nodes with one step left are
-exact (``max_a R``), reward locks (``planner.agents.reward_lock``) are exact (``k R``), and both are labeled solved.
+determinized closure expanded once, for the whole run), at the same depth ``d`` (``det_depth=work``: the same values,
+faster) or at ``d = min(max_depth, k)`` (``det_depth=full``: the exact ``k``-step determinized value). On recon_1 the
+breadth-first search costs 1.2 ms per root at depth 4 and 59 ms at depth 9; the table takes 0.7 s for the 32,768
+states of the initial state's closure, 6 s for the 255,512 of the training states', then about 5 us per root. Where
+a closure does not fit in the table, that state is searched breadth first as without it, and where the initial and
+training states' closures do not fit, the table is not used. Nodes with one step left are exact (``max_a R``), reward
+locks (``planner.agents.reward_lock``) are exact (``k R``), and both are labeled solved.
 The lock fixpoint only runs on states whose determinized tree earns one reward and whose actions all have the same
 effect (in the IPPC domains every lock is such a state: a robot gone or at its goal).
 
@@ -206,9 +207,11 @@ class THTSAgent(Agent):
         Option("max_depth", int, 40, "deepest determinization heuristic", minimum=1),
         Option("det_table", int, 0, "states of a transposition table of the determinization "
                "(planner.agents.determinization_table; 0 = none): where the closures of the initial and training "
-               "states fit, the determinization heuristic is read from it at min(max_depth, steps left) steps instead "
-               "of searched at the heuristic_work depth (a state whose closure alone does not fit is still searched)",
-               minimum=0),
+               "states fit, the determinization heuristic is read from it instead of searched breadth first (a state "
+               "whose closure alone does not fit is still searched)", minimum=0),
+        Option("det_depth", str, "full", "depth of the determinization read from det_table: full (min(max_depth, "
+               "steps left): the exact determinized value of the steps left, unscaled) or work (the heuristic_work "
+               "depth: the breadth-first search's values, faster)", choices=("full", "work")),
         Option("heuristic", str, "determinized", "value of new nodes: determinized (most-likely-outcome search), "
                "rollout (ARollout's product-marginal value of rollout_depth steps, uniformly random after the first), "
                "auto (rollout where the determinization's depth is below auto_depth, else determinized) or select "
@@ -258,8 +261,9 @@ class THTSAgent(Agent):
             self.rollout = self.config["heuristic"] == "auto" and self.depth < int(self.config["auto_depth"])
             self.searched_depth = self.depth                   # of the breadth-first search (the table's fallback)
             if self.config["det_table"] and not self.rollout:
-                table = DeterminizedTable(self.det, min(int(self.config["max_depth"]), mdp.horizon),
-                                          int(self.config["det_table"]))
+                full = self.config["det_depth"] == "full"
+                table = DeterminizedTable(self.det, min(int(self.config["max_depth"]), mdp.horizon) if full
+                                          else self.depth, int(self.config["det_table"]))
                 if table.indices(roots) is not None:
                     self.table, self.depth = table, table.depth
         if self.rollout or self.config["heuristic"] == "select":
@@ -413,7 +417,8 @@ class THTSAgent(Agent):
         """The determinization's ``depth``-step values from the B roots of ``states`` (B, n): their expansion, ``q``
         (B, N_a), whether each root's determinized tree earns one reward (B,) and the depth searched (B,): from the
         table where it holds the root's closure, else searched breadth first at most at the ``heuristic_work`` depth
-        (where ``SEARCH_WORK_CAP`` stops it, less)."""
+        (where ``SEARCH_WORK_CAP`` stops it, less; the table has no such cap, so there alone ``det_depth=work``
+        differs from the search without a table)."""
         if self.table is not None:
             found = self.table.search(states, depth)
             if found is not None:

@@ -157,3 +157,26 @@ def test_values_equal_the_breadth_first_search_on_ippc_states(name: str) -> None
             assert result is not None and breadth.depth == depth
             np.testing.assert_array_equal(result.q, breadth.q)
             np.testing.assert_array_equal(result.one_reward, breadth.reward_min == breadth.reward_max)
+
+
+def test_work_depth_reads_the_breadth_first_search_values_from_the_table() -> None:
+    """``det_depth=work``: every new node starts at the value the agent without a table gives it (the scaled
+    ``heuristic_work``-depth search), and a seeded episode with a trial budget plays the same actions."""
+    rng = np.random.default_rng(12)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2), n_actions=3, max_parents=2, horizon=9)
+    plain = THTSAgent(mdp, trials=150, seconds=0, heuristic_work=8000, seed=5)
+    tabled = THTSAgent(mdp, trials=150, seconds=0, heuristic_work=8000, seed=5, det_table=10_000, det_depth="work")
+    assert tabled.table is not None and 1 < plain.depth == tabled.depth < mdp.horizon
+    states = flat_model(mdp).states.astype(plain.dtype)
+    for steps in (2, plain.depth, mdp.horizon):
+        for a, b in zip(plain._make_nodes(states, steps), tabled._make_nodes(states, steps), strict=True):
+            assert a.q == b.q and a.solved == b.solved
+    for agent in (plain, tabled):
+        agent.reset(0)
+    sim_a, sim_b = Simulator(mdp, 0), Simulator(mdp, 0)
+    s_a, s_b = sim_a.reset(), sim_b.reset()
+    for t in range(mdp.horizon):
+        a, b = plain.act(s_a, mdp.horizon - t), tabled.act(s_b, mdp.horizon - t)
+        assert a == b
+        s_a, _ = sim_a.step(s_a, a, t)
+        s_b, _ = sim_b.step(s_b, b, t)
