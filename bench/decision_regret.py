@@ -6,7 +6,7 @@ graph with ``--trials`` trials (no time limit, so the result does not depend on 
 regret ``V*_k(s) - Q*_k(s, a)`` is taken from ``reachable_regret.ReachableOptimum``. Printed per configuration: the
 mean regret per decision ± SE, the share of decisions with a regret, and the paired difference against the first
 configuration. A cheap screen of heuristics (a few CPU minutes), not a substitute for played episodes: on recon_1 it
-ranked the full-horizon determinization (``det_table``) last, as 30 played episodes then confirmed.
+ranked the full-horizon determinization (``det_table``) last, as 30 played episodes did.
 
     python bench/decision_regret.py --run STORE.sqlite:1 --config '[{}, {"det_table": 500000, "max_depth": 12}]'
 """

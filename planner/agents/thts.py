@@ -253,6 +253,7 @@ class THTSAgent(Agent):
         rollout_depth = min(int(self.config["rollout_depth"]), mdp.horizon)
         self.rollout = self.config["heuristic"] == "rollout"
         self.table: DeterminizedTable | None = None
+        self.searched_depth = 1          # the breadth-first search's depth (with the rollout, only one-step nodes)
         if not self.rollout:
             training = training_states(self.det, _TRAINING_EPISODES, _TRAINING_STATES, np.random.default_rng(0))
             roots = np.vstack([np.asarray(mdp.init_state, dtype=self.det.dtype)[None], training])
