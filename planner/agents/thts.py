@@ -60,7 +60,10 @@ limit a seeded episode replays exactly. With ``seconds`` (CPU time of the proces
 search is anytime: it stops after the trial in flight and recommends the action of largest Q at the root. With
 ``schedule=linear`` (off by default) a decision with k of the H steps left gets ``seconds * 2k / (H + 1)``: the
 episode's total is the flat schedule's, spent where a decision has the most steps to influence (on recon_1 every
-decision that the exact optimum tells apart from the search's choice is among the first 15 of 40).
+decision that the exact optimum tells apart from the search's choice is among the first 15 of 40). ``max_seconds``
+caps every decision (the linear schedule's front decisions are clipped to it and the others scaled up,
+``planner.agents.schedule.capped_weights``, keeping the total). ``schedule_weights`` tells the competition players and
+the daemon the schedule, so that under ``ippc compete`` each decision's share of the time left follows it too.
 """
 
 from __future__ import annotations
@@ -76,6 +79,7 @@ from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Opt
 from planner.agents.determinization import Determinization, Expansion, state_dtype, training_states
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
+from planner.agents.schedule import capped_weights, linear_weights
 from planner.mdp import FactoredMDP
 from planner.simulator import Simulator
 
@@ -188,6 +192,9 @@ class THTSAgent(Agent):
                "decision gets seconds) or linear (a decision with k steps left gets seconds * 2k / (H + 1): the same "
                "total, front-loaded where a decision has the most steps to influence, at most twice seconds)",
                choices=("flat", "linear")),
+        Option("max_seconds", float, 0.0, "CPU seconds no decision exceeds (0 = no cap); with schedule=linear the "
+               "decisions above it are clipped to it and the others get proportionally more, so the episode's total "
+               "stays H * seconds when max_seconds >= seconds", minimum=0.0),
         Option("exploration", float, 1.0, "UCB1 constant as a multiple of |V(s)| (PROST's magic constant)",
                minimum=0.0),
         Option("samples", int, 8, "successors drawn at once when a chance node needs outcomes", minimum=1),
@@ -587,12 +594,23 @@ class THTSAgent(Agent):
             trials += 1
         return trials
 
+    def schedule_weights(self) -> np.ndarray | None:
+        """The weights (H,) of ``schedule`` (``planner.agents.schedule``), capped at ``max_seconds / seconds``;
+        None for the flat schedule."""
+        if self.config["schedule"] == "flat":
+            return None
+        weights = linear_weights(self.mdp.horizon)
+        seconds, cap = float(self.config["seconds"]), float(self.config["max_seconds"])
+        return capped_weights(weights, cap / seconds) if seconds and cap else weights
+
     def _budget(self, steps_left: int) -> float:
-        """The CPU seconds of a decision with ``steps_left`` steps left (``schedule``; 0 = no limit)."""
-        seconds = float(self.config["seconds"])
-        if self.config["schedule"] == "linear":
-            seconds *= 2.0 * steps_left / (self.mdp.horizon + 1)
-        return seconds
+        """The CPU seconds of a decision with ``steps_left`` steps left (``schedule``, at most ``max_seconds``; 0 =
+        no limit)."""
+        seconds, cap = float(self.config["seconds"]), float(self.config["max_seconds"])
+        weights = self.schedule_weights()
+        if weights is not None:
+            seconds *= float(weights[min(steps_left, len(weights)) - 1])
+        return min(seconds, cap) if seconds and cap else seconds or cap
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         # The graph has no reference cycles (nodes point to children only), so reference counting frees it; the

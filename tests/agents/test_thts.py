@@ -139,6 +139,36 @@ def test_linear_schedule_front_loads_the_same_total(monkeypatch: pytest.MonkeyPa
     assert iterations == ([3, 3] if schedule == "flat" else [6, 3])     # budgets 3.5, 3.5 or 6.67, 3.33
 
 
+@pytest.mark.parametrize("schedule", ["flat", "linear"])
+def test_max_seconds_caps_every_decision_and_linear_keeps_the_total(monkeypatch: pytest.MonkeyPatch,
+                                                                    schedule: str) -> None:
+    rng = np.random.default_rng(3)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2), n_actions=4, max_parents=2, horizon=20)
+    agent = THTSAgent(mdp, trials=0, seconds=3.5, schedule=schedule, max_seconds=5.0)
+    budgets = [agent._budget(k) for k in range(1, 21)]
+    uncapped = [THTSAgent(mdp, trials=0, seconds=3.5, schedule=schedule)._budget(k) for k in range(1, 21)]
+    assert max(budgets) == 5.0 if schedule == "linear" else budgets == uncapped == [3.5] * 20
+    assert sum(budgets) == pytest.approx(20 * 3.5)
+    weights = agent.schedule_weights()
+    assert (weights is None) == (schedule == "flat")
+    if weights is not None:
+        np.testing.assert_allclose(budgets, 3.5 * weights)
+        clipped = [k for k in range(20) if budgets[k] == 5.0]      # the largest: every one above the cap, and more
+        assert clipped == list(range(clipped[0], 20)) and all(uncapped[k] <= 5.0 for k in range(clipped[0]))
+        assert len(clipped) > sum(u > 5.0 for u in uncapped)
+        free = list(range(clipped[0]))                              # the others scaled up by one factor
+        assert np.allclose(np.array(budgets)[free] / np.array(uncapped)[free], budgets[0] / uncapped[0])
+        assert budgets[0] > uncapped[0]
+    # a cap below seconds: no schedule under it keeps the total, every decision gets the cap
+    assert [THTSAgent(mdp, seconds=3.5, schedule=schedule, max_seconds=2.0)._budget(k) for k in (1, 20)] == [2.0, 2.0]
+    # the process clock advances one second per reading: one trial per reading below the decision's budget
+    cpu = itertools.count()
+    monkeypatch.setattr(thts_module.time, "process_time", lambda: float(next(cpu)))
+    agent.reset(0)
+    agent.act(mdp.init_state, 20)
+    assert agent.last.iterations == (4 if schedule == "linear" else 3)        # budgets 5 (capped from 6.67), 3.5
+
+
 def test_determinization_search_is_the_determinized_backward_induction() -> None:
     rng = np.random.default_rng(8)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
