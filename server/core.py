@@ -31,6 +31,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import IO, Any
 
+from planner.agents.schedule import decision_fraction
 from server import protocol as P
 from server.compiler import CompiledInstance, CompileService
 from server.config import DaemonSettings
@@ -56,6 +57,7 @@ class PlanningSession:
     worker: Worker
     worker_generation: int
     seed: int | None = None
+    schedule: list[float] | None = None          # the agent's schedule_weights (None: even), from its worker
     next_step: int = 0
     ready: bool = False
     last_used: float = field(default_factory=time.monotonic)
@@ -315,7 +317,7 @@ class PlannerCore:
         value_names = [list(names) for names in info.value_names] or [[] for _ in info.state_names]
         return P.OpenedReply(session.sid, session.token, settings.planner_id, info.name, list(info.state_names),
                              list(info.cardinality), list(info.action_fluents), info.horizon, agent, resolved,
-                             value_names)
+                             value_names, session.schedule)
 
     def _open_agent(self, session: PlanningSession) -> dict[str, Any]:
         worker, instance = session.worker, session.instance
@@ -325,13 +327,13 @@ class PlannerCore:
         try:
             try:
                 npz = None if instance.key in worker.loaded else instance.npz
-                resolved, cpu = self._call(worker, "open", session.sid, instance.key, npz, session.agent,
-                                           session.options, *fair)
+                resolved, cpu, session.schedule = self._call(worker, "open", session.sid, instance.key, npz,
+                                                             session.agent, session.options, *fair)
             except RequestError as exc:
                 if not str(exc).startswith("_MissingMDP"):
                     raise
-                resolved, cpu = self._call(worker, "open", session.sid, instance.key, instance.npz, session.agent,
-                                           session.options, *fair)
+                resolved, cpu, session.schedule = self._call(worker, "open", session.sid, instance.key,
+                                                             instance.npz, session.agent, session.options, *fair)
         except RequestError as exc:
             unknown_agent = str(exc).startswith("AgentError: unknown agent")
             raise RequestError(str(exc), "agent" if unknown_agent else "options", exc.reason) from None
@@ -370,12 +372,15 @@ class PlannerCore:
 
     # ------------------------------------------------------------------------------------------------ act
     def _budget(self, session: PlanningSession, request: P.ActRequest) -> float:
-        """Seconds the planner may think: min(step budget, time_left / steps_left * (1 - margin), max_step_seconds)."""
+        """Seconds the planner may think: min(step budget, time_left * f * (1 - margin), max_step_seconds), where f
+        is the decision's fraction of the time for the steps left: ``1 / steps_left``, or with the agent's schedule
+        its weight over the weights of the steps left (``planner.agents.schedule.decision_fraction``)."""
         budgets = [self.settings.max_step_seconds]
         if session.step_seconds is not None:
             budgets.append(session.step_seconds)
         if request.time_left is not None:
-            budgets.append(request.time_left / request.steps_left * (1.0 - self.settings.margin))
+            fraction = decision_fraction(session.schedule, request.steps_left)
+            budgets.append(request.time_left * fraction * (1.0 - self.settings.margin))
         return min(budgets)
 
     def _act(self, session: PlanningSession, request: P.ActRequest) -> P.ActionReply:

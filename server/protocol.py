@@ -10,7 +10,8 @@ Every message is one UTF-8 JSON object with ``"schema": 2`` and a ``"type"``. Re
   of its values as RDDL writes them (``["@north", "@east", ...]``; ``[]`` for a boolean or a variable without
   names). Daemons older than ``value_names`` omit it: a client reads that as ``None`` (unknown), never as booleans.
 * ``act``    -- ``session``, ``token``, ``step`` (0-based, strictly consecutive), ``state``, ``steps_left`` (>= 1) and
-  optional ``time_left`` (seconds available for the ``steps_left`` remaining decisions). ``state`` is either an
+  optional ``time_left`` (seconds available for the ``steps_left`` remaining decisions; the daemon plans for this
+  one's share: ``1 / steps_left`` of it, or its weight's by the open reply's ``schedule``). ``state`` is either an
   object ``{fluent: bool}`` naming every state fluent exactly once (an integer value is accepted only for a
   multi-valued variable), or a list of one integer value per state variable in ``state_names`` order (an enum
   value as its index in the open reply's ``value_names``: the form for enum tasks, since a two-valued enum takes a
@@ -286,7 +287,10 @@ _REQUESTS: dict[str, Any] = {c.TYPE: c for c in (OpenRequest, ActRequest, ResetR
 class OpenedReply:
     """A session was opened: its id and secret ``token``, the daemon's id, the fluent names, horizon, agent and
     resolved options. ``value_names[i]``: the value names of state variable ``i`` (``[]`` for a boolean); ``None``
-    from a daemon older than the field (clients ignore fields they do not know, so older clients ignore it)."""
+    from a daemon older than the field (clients ignore fields they do not know, so older clients ignore it).
+    ``schedule``: the agent's time schedule (``planner.agents.schedule``: H weights, ``schedule[k - 1]`` for the
+    decision with ``k`` steps left), by which the daemon shares an act's ``time_left`` over the steps left; ``None``
+    when it shares it evenly (and from daemons older than the field)."""
 
     TYPE: ClassVar[str] = "opened"
     session: str
@@ -300,6 +304,7 @@ class OpenedReply:
     agent: str
     options: dict[str, Any]
     value_names: list[list[str]] | None = None
+    schedule: list[float] | None = None
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ Started with the multiprocessing *spawn* context (never fork: the parent has Zen
 ``(request_id, command, args)`` tuples from its pipe and answers ``(request_id, ok, result)``. Commands:
 
 * ``open (session, mdp_hash, npz_bytes | None, agent, options, fair, usage)`` -> ``(resolved agent options,
-  cpu_seconds)``, the agent built as a decision is run (below); ``npz_bytes`` is sent
+  cpu_seconds, schedule)``, the agent built as a decision is run (below), ``schedule`` its
+  ``Agent.schedule_weights`` as a list (None: even); ``npz_bytes`` is sent
   the first time a worker sees an MDP (``FactoredMDP.save`` format), later sessions reuse the worker's copy; without
   the bytes, an MDP the worker does not hold (it released it) fails with ``_MissingMDP`` (internal, never shown to a
   client) and the daemon sends them.
@@ -89,7 +90,8 @@ def worker_main(conn: Connection, extra_agents: dict[str, str], contended: Any =
             release_unused(mdp_hash)
             raise
         agents[session] = (built, mdp_hash)
-        return dict(built.config), cpu
+        weights = built.schedule_weights()
+        return dict(built.config), cpu, None if weights is None else [float(w) for w in weights]
 
     def act(session: str, state: list[int], steps_left: int, deadline: float | None, abandon_at: float | None,
             fair: tuple[float, float, float, bool] | None = None, usage: float = 0.0) -> Any:

@@ -25,6 +25,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from planner.agents.schedule import decision_fraction
 from planner.errors import IPPCError, UsageError
 from server import protocol as P
 from server.config import DEFAULT_ENDPOINT, KEY_PREFIX, ConfigError, check_identity, rpc_key, zenoh_message
@@ -276,6 +277,7 @@ class PlannerSession:
         self.options: dict[str, Any] = dict(opened.options)
         try:
             self.value_names: tuple[tuple[str, ...], ...] | None = _value_names(opened, planner_id)
+            self.schedule: tuple[float, ...] | None = _schedule(opened, planner_id)
         except PlannerError:
             self.close()
             raise
@@ -316,13 +318,15 @@ class PlannerSession:
         """The daemon's action at ``step`` for ``state`` (fluent -> bool, or one int per state variable).
 
         ``time_left``: seconds for the ``steps_left`` remaining decisions; the daemon plans for at most
-        ``time_left / steps_left`` (less its margin), and this call waits that long plus ``timeout``.
+        ``time_left / steps_left`` (less its margin), or with a ``schedule`` the decision's weight's share of it
+        (``planner.agents.schedule.decision_fraction``), and this call waits that long plus ``timeout``.
         """
         if isinstance(state, Mapping):
             wire: dict[str, Any] | list[Any] = {k: _plain(v) for k, v in state.items()}
         else:
             wire = [_plain(v) for v in (state.tolist() if isinstance(state, np.ndarray) else state)]
-        budget = 0.0 if time_left is None else float(time_left) / max(1, int(steps_left))
+        budget = 0.0 if time_left is None else \
+            float(time_left) * decision_fraction(self.schedule, max(1, int(steps_left)))
         request = P.ActRequest(self.session_id, self._token, int(step), wire, int(steps_left),
                                None if time_left is None else float(time_left))
         if self._closed:
@@ -370,6 +374,20 @@ def _value_names(opened: P.OpenedReply, planner_id: str) -> tuple[tuple[str, ...
         raise PlannerError(f"planner {planner_id} sent malformed value_names in its open reply: one list of value "
                            "names (or an empty one) per state variable expected", "value_names")
     return tuple(tuple(values) for values in names)
+
+
+def _schedule(opened: P.OpenedReply, planner_id: str) -> tuple[float, ...] | None:
+    """The checked ``schedule`` of an open reply: one positive weight per step of the horizon; ``None`` (even) if the
+    daemon sent none."""
+    weights = opened.schedule
+    if weights is None:
+        return None
+    ok = isinstance(weights, list) and len(weights) == opened.horizon and all(
+        isinstance(w, (int, float)) and not isinstance(w, bool) and 0 < w < float("inf") for w in weights)
+    if not ok:
+        raise PlannerError(f"planner {planner_id} sent a malformed schedule in its open reply: one positive weight "
+                           "per step of the horizon expected", "schedule")
+    return tuple(float(w) for w in weights)
 
 
 def _utf8(text: str | None) -> bytes | None:

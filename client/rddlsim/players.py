@@ -17,6 +17,7 @@ import numpy as np
 
 from client.rddlsim.bridge import Player, SessionInfo, State
 from client.rddlsim.protocol import ProtocolError, TaskText
+from planner.agents.schedule import decision_fraction, weights_left
 from planner.errors import UsageError
 
 if TYPE_CHECKING:
@@ -55,20 +56,23 @@ SAFETY_SECONDS = 2.0
 
 
 class _Budget:
-    """Planning time from the session's time left, shared evenly over the decisions left in the session.
+    """Planning time from the session's time left, shared over the decisions left in the session: evenly, or in
+    proportion to the agent's schedule ``weights`` (``Agent.schedule_weights``; ``planner.agents.schedule``).
 
     The time left is the server's ``time-left`` (in rddlsim it covers every decision left in the session) or, when
     the server reports none (pyRDDLGym's server), ``session_seconds`` minus the time since ``started`` (the
     connection, as rddlsim counts it; else when the budget was made). ``round_share`` is the part of it, minus the
     safety margin, for the ``steps_left`` decisions left in this round, the later rounds counted at the length of
-    this one (its first decision's ``steps_left``: ``horizon`` on rddlsim, ``horizon - 1`` on pyRDDLGym's server);
-    ``seconds`` is one decision's part, or ``step_seconds`` if fixed. Every budget given and every decision's
+    this one (its first decision's ``steps_left``: ``horizon`` on rddlsim, ``horizon - 1`` on pyRDDLGym's server),
+    each decision counted at its weight; ``seconds`` is one decision's part (its weight's share of the round's), or
+    ``step_seconds`` if fixed. Every budget given and every decision's
     duration are recorded for ``summary`` (the session) and ``round_summary`` (the round played last).
     """
 
     def __init__(self, horizon: int, step_seconds: float | None, session_seconds: float | None = None,
-                 started: float | None = None) -> None:
+                 started: float | None = None, weights: Sequence[float] | np.ndarray | None = None) -> None:
         self.horizon = horizon
+        self.weights = weights
         self.step_seconds = step_seconds
         self.session_seconds = session_seconds
         self.started = time.monotonic() if started is None else started
@@ -99,13 +103,14 @@ class _Budget:
         if time_left is None:
             return None
         usable = max(0.0, time_left * (1.0 - SAFETY_FRACTION) - SAFETY_SECONDS)
-        return usable * steps_left / (steps_left + self.rounds_after * self.round_decisions)
+        left = weights_left(self.weights, steps_left)
+        return usable * left / (left + self.rounds_after * weights_left(self.weights, self.round_decisions))
 
     def seconds(self, steps_left: int, time_left: float | None) -> float | None:
         share = self.round_share(steps_left, time_left)
         if self.step_seconds is not None:
             return self.step_seconds
-        return None if share is None else share / steps_left
+        return None if share is None else share * decision_fraction(self.weights, steps_left)
 
     def record(self, budget: float | None, duration: float) -> None:
         if budget is not None:
@@ -188,7 +193,7 @@ def local_player(mdp: FactoredMDP, agent: str, options: dict[str, Any] | None = 
     named = mdp.value_names or ((),) * mdp.n_states
     value_index = value_indices(mdp.name, mdp.cardinality, named)
     built = build_agent(agent, mdp, **(options or {}))
-    budget = _Budget(mdp.horizon, step_seconds, session_seconds, session_start)
+    budget = _Budget(mdp.horizon, step_seconds, session_seconds, session_start, built.schedule_weights())
     seed_of = round_seed or round_seeds(seed)
 
     def start_round(round_num: int, rounds_left: int) -> None:
@@ -220,7 +225,8 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
     enum-valued fluent's value name, ``@east``, as its index in the open reply's ``value_names``); a daemon older
     than value names can play boolean tasks only (``PlannerError`` otherwise).
     The daemon reads ``time_left`` as the seconds for the decisions left in the episode, so it is sent this round's
-    share of the session time.
+    share of the session time, counted with the agent's schedule as the daemon reports it (``schedule`` of the open
+    reply; the daemon gives each decision its weight's share of it).
     """
     from client.daemon.session import PlannerSession
 
@@ -238,7 +244,7 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
         session.close()
         raise
     step = [0]
-    budget = _Budget(session.horizon, None, session_seconds, info.connected_at)
+    budget = _Budget(session.horizon, None, session_seconds, info.connected_at, session.schedule)
     seed_of = round_seed or round_seeds(seed)
 
     def start_round(round_num: int, rounds_left: int) -> None:
@@ -251,8 +257,8 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
         start = time.monotonic()
         vector = state_vector(state, session.state_names, value_index)
         reply = session.act(step[0], vector, min(steps_left, session.horizon), share)
-        budget.record(step_seconds if step_seconds is not None else None if share is None else share / steps_left,
-                      time.monotonic() - start)
+        budget.record(step_seconds if step_seconds is not None else None if share is None
+                      else share * decision_fraction(session.schedule, steps_left), time.monotonic() - start)
         step[0] += 1
         return {name: bool(value) for name, value in reply.action.items()}
 

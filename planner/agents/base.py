@@ -147,6 +147,11 @@ class Agent(ABC):
         self.last = diag
         return diag.action
 
+    def schedule_weights(self) -> np.ndarray | None:
+        """How the agent spreads an episode's time over its decisions (``planner.agents.schedule``): weights (H,)
+        of mean 1, ``w[k - 1]`` for the decision with ``k`` steps left; None (the default) for evenly."""
+        return None
+
     @abstractmethod
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         """Plan for ``state`` (int array ``(n,)``, validated) and return the decision's diagnostics."""

@@ -42,6 +42,17 @@ class DeadlineAgent(Agent):
         return Diagnostics(action=0, value=-1.0 if deadline is None else deadline - time.monotonic())
 
 
+class ScheduledDeadlineAgent(DeadlineAgent):
+    """A deadline agent with the linear schedule of its MDP's horizon (``Agent.schedule_weights``)."""
+
+    name = "scheduled"
+
+    def schedule_weights(self) -> np.ndarray:
+        from planner.agents.schedule import linear_weights
+
+        return linear_weights(self.mdp.horizon)
+
+
 class CrashAgent(Agent):
     """Kills its own worker process on the first decision (a segfaulting planner)."""
 
@@ -137,6 +148,7 @@ AGENTS = {
     "sleepy": "tests.server.fake_agents:SleepyAgent",
     "failing": "tests.server.fake_agents:FailingAgent",
     "deadline": "tests.server.fake_agents:DeadlineAgent",
+    "scheduled": "tests.server.fake_agents:ScheduledDeadlineAgent",
     "crash": "tests.server.fake_agents:CrashAgent",
     "slowbuild": "tests.server.fake_agents:SlowBuildAgent",
     "blocking": "tests.server.fake_agents:BlockingAgent",

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from planner.agents import build_agent
+from planner.agents.schedule import linear_weights
 from planner.mdp import FactoredMDP
 from planner.simulator import Simulator, run_episode
 from server import protocol as P
@@ -196,6 +197,25 @@ def test_deadline_comes_from_time_left_or_step_budget(harness: Harness) -> None:
     budget = harness.open(agent="deadline", step_seconds=0.5).session
     both = harness.call(type="act", session=budget, step=0, state=state, steps_left=4, time_left=8.0)
     assert 0 < both.diagnostics["value"] <= 0.5
+
+
+def test_a_scheduled_agents_share_of_time_left_follows_its_weights(harness: Harness) -> None:
+    """The worker reports the agent's schedule at open; the daemon sends it in the open reply and gives each decision
+    its weight's share of time_left (the flat agent's 1 / steps_left is unchanged)."""
+    state = [0] * harness.mdp.n_states
+    horizon, margin = harness.mdp.horizon, harness.core.settings.margin
+    weights = linear_weights(horizon)
+    opened = harness.open(agent="scheduled")
+    assert opened.schedule == pytest.approx(weights.tolist())
+    assert harness.open(agent="deadline").schedule is None
+    for step, steps_left in enumerate((horizon, 2)):
+        reply = harness.call(type="act", session=opened.session, step=step, state=state, steps_left=steps_left,
+                             time_left=8.0)
+        assert isinstance(reply, P.ActionReply)
+    logged = [e["budget"] for e in harness.events("decision") if e["session"] == opened.session]
+    assert logged == pytest.approx([8.0 * weights[horizon - 1] / weights.sum() * (1 - margin),
+                                    8.0 * weights[1] / weights[:2].sum() * (1 - margin)])
+    assert logged[0] > 8.0 / horizon * (1 - margin) and logged[1] > 8.0 / 2 * (1 - margin)   # front-loaded
 
 
 def test_worker_death_is_a_failed_decision_and_the_session_survives(harness: Harness) -> None:

@@ -33,6 +33,7 @@ def test_replies_round_trip() -> None:
     replies = [
         P.OpenedReply("s", "secret", "p", "i", ["a", "b"], [2, 3], ["f"], 40, "noop", {"seed": 0}),
         P.OpenedReply("s", "secret", "p", "i", ["a", "b"], [2, 3], ["f"], 40, "noop", {}, [[], ["@x", "@y", "@z"]]),
+        P.OpenedReply("s", "secret", "p", "i", ["a"], [2], ["f"], 3, "thts", {}, [[]], [0.5, 1.0, 1.5]),
         P.ActionReply("s", 2, {"f": True}, 1, 0.01, {"value": 1.5, "fallback": "x"}),
         P.OkReply("s"), P.StatusReply("p", "vbp", 2, 5, 1), P.ErrorReply("bad", "step"),
         P.ErrorReply("failed", None, "planner"),

@@ -14,10 +14,12 @@ from client.daemon.session import (
     PlannerError,
     PlannerSession,
     PlannerUnavailable,
+    _schedule,
     _value_names,
     discover_planners,
 )
 from planner.agents import build_agent
+from planner.agents.schedule import linear_weights
 from planner.mdp import FactoredMDP
 from planner.rddl import catalog
 from planner.simulator import Simulator
@@ -43,6 +45,22 @@ def test_malformed_value_names_in_an_open_reply_are_a_planner_error(names: objec
     opened = P.OpenedReply("s", "t", "p", "i", ["a", "b"], [3, 2], ["f"], 5, "noop", {}, names)  # type: ignore[arg-type]
     with pytest.raises(PlannerError, match="planner p sent malformed value_names in its open reply"):
         _value_names(opened, "p")
+
+
+@pytest.mark.parametrize("weights", [[1.0] * 4, [1.0, 0.0, 1.0, 1.0, 1.0], [1.0, 2.0, True, 1.0, 1.0], "abcde"])
+def test_malformed_schedules_in_an_open_reply_are_a_planner_error(weights: object) -> None:
+    opened = P.OpenedReply("s", "t", "p", "i", ["a"], [2], ["f"], 5, "noop", {}, [[]], weights)  # type: ignore[arg-type]
+    with pytest.raises(PlannerError, match="planner p sent a malformed schedule in its open reply"):
+        _schedule(opened, "p")
+
+
+def test_the_session_learns_the_agents_schedule_from_the_daemon(daemon: tuple[str, FactoredMDP]) -> None:
+    endpoint, mdp = daemon
+    assert wait_for_planners(endpoint, ["sess"]) == ["sess"]
+    with PlannerSession(endpoint=endpoint, instance=mdp.name, agent="scheduled") as s:
+        assert s.schedule == pytest.approx(tuple(linear_weights(mdp.horizon)))
+    with PlannerSession(endpoint=endpoint, instance=mdp.name, agent="random") as s:
+        assert s.schedule is None
 
 
 def test_session_api(daemon: tuple[str, FactoredMDP]) -> None:

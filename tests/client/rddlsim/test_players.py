@@ -23,6 +23,7 @@ from client.rddlsim.players import (
 )
 from client.rddlsim.protocol import ProtocolError, TaskText, Turn
 from planner.agents import REGISTRY, Agent, Diagnostics, build_agent
+from planner.agents.schedule import capped_weights, linear_weights
 from planner.mdp import FactoredMDP
 from planner.rddl import catalog, compile_files
 from tests.agents.mdps import random_factored_mdp
@@ -95,6 +96,7 @@ class FakePlannerSession:
         self.cardinality: tuple[int, ...] = (2, 2)
         self.value_names: tuple[tuple[str, ...], ...] | None = ((), ())
         self.action_fluents = ("reboot(c1)", "reboot(c2)")
+        self.schedule: tuple[float, ...] | None = None
 
     require_value_names = PlannerSession.require_value_names
 
@@ -193,6 +195,36 @@ def test_daemon_player_sends_the_rounds_share_of_the_session_time(monkeypatch: p
     assert first == ("act", 0, 40, pytest.approx(usable * 40 / (40 + 40)), [0, 1])
     assert second == ("act", 1, 39, None, [0, 1])
     assert player.state_fluents == frozenset(("running(c1)", "running(c2)")) and player.horizon == 40
+
+
+def test_daemon_player_counts_the_rounds_share_by_the_daemons_schedule(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the agent's schedule from the open reply, the round's share of the session time is its decisions' weight
+    over the weight of every decision left, and the recorded per-step budget is the decision's weight's part."""
+    import client.daemon.session
+
+    weights = capped_weights(linear_weights(40), 1.5)
+
+    class Scheduled(FakePlannerSession):
+        def __init__(self, **kwargs: object) -> None:
+            super().__init__(**kwargs)
+            self.schedule = tuple(weights.tolist())
+
+    monkeypatch.setattr(client.daemon.session, "PlannerSession", Scheduled)
+    monkeypatch.setattr(FakePlannerSession, "calls", [])
+    task = TaskText("domain d {}", "instance i {}")
+    player = daemon_player(SessionInfo("sysadmin_inst_mdp__1", 1, 3, 9e5, task), endpoint="tcp/x:1", agent="thts")
+    player.start_round(2, 1)
+    state = {"running(c1)": False, "running(c2)": True}
+    player.decide(state, 40, 80.0)
+    player.decide(state, 10, 30.0)
+    first, second = [call[3] for call in FakePlannerSession.calls if call[0] == "act"]
+    usable = [t * (1 - SAFETY_FRACTION) - SAFETY_SECONDS for t in (80.0, 30.0)]
+    assert first == pytest.approx(usable[0] * 40 / (40 + 40))       # a whole round against another: half
+    assert second == pytest.approx(usable[1] * weights[:10].sum() / (weights[:10].sum() + 40))
+    assert second < usable[1] * 10 / (10 + 40)                      # the round's last decisions weigh less
+    budgets = sorted([usable[0] * weights[39] / 80, usable[1] * weights[9] / (weights[:10].sum() + 40)])
+    assert f"per-step budget median {np.mean(budgets):.3f} s (min {budgets[0]:.3f}, max {budgets[1]:.3f})" \
+        in player.summary()
 
 
 class ProbeAgent(Agent):

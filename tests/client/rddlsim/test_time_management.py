@@ -1,6 +1,6 @@
 """Time management in competition play: on a short session of ``ippc host`` whose clock only the agent moves (by
 the whole budget it was given, and then some), the per-step budgets never add up past the server's time-left, so
-every round is played in full."""
+every round is played in full; with an agent's schedule, each decision gets its weight's share of the time left."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import pytest
 from client.rddlsim.bridge import Player, SessionInfo, play_session
 from client.rddlsim.players import SAFETY_FRACTION, SAFETY_SECONDS, _Budget, local_player
 from planner.agents import REGISTRY, Agent, Diagnostics
+from planner.agents.schedule import capped_weights, linear_weights
 from planner.rddl import catalog
 from tests.client.rddlsim.hosting import ManualClock, running_host
 
@@ -28,6 +29,10 @@ class SpendingAgent(Agent):
     name = "spender"
     clock: ManualClock | None = None
     budgets: list[float] = []
+    weights: np.ndarray | None = None           # what schedule_weights reports (None: even)
+
+    def schedule_weights(self) -> np.ndarray | None:
+        return self.weights
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
         assert deadline is not None and self.clock is not None
@@ -37,13 +42,16 @@ class SpendingAgent(Agent):
         return Diagnostics(action=0)
 
 
-@pytest.mark.parametrize("time_limit", [30.0, 12.0])
+@pytest.mark.parametrize(("time_limit", "scheduled"), [(30.0, False), (12.0, False), (30.0, True), (12.0, True)])
 def test_the_budgets_never_plan_past_the_servers_time_left(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                           time_limit: float) -> None:
+                                                           time_limit: float, scheduled: bool) -> None:
     monkeypatch.setitem(REGISTRY, "spender", f"{__name__}:SpendingAgent")
     clock = ManualClock()
     monkeypatch.setattr(SpendingAgent, "clock", clock)
     monkeypatch.setattr(SpendingAgent, "budgets", [])
+    weights = capped_weights(linear_weights(HORIZON), 1.6) if scheduled else np.ones(HORIZON)
+    monkeypatch.setattr(SpendingAgent, "weights", weights if scheduled else None)
+    monkeypatch.setattr(time, "monotonic", clock)     # the agent's deadlines on the server's clock: exact budgets
     mdp = catalog.load(SYSADMIN)
     seen: list[tuple[int, float | None]] = []
 
@@ -67,8 +75,13 @@ def test_the_budgets_never_plan_past_the_servers_time_left(tmp_path: Path, monke
     assert len(budgets) == len(seen) == ROUNDS * HORIZON
     for t, (budget, (steps_left, time_left)) in enumerate(zip(budgets, seen, strict=True)):
         assert time_left is not None and steps_left == HORIZON - t % HORIZON
-        in_session = steps_left + (ROUNDS - 1 - t // HORIZON) * HORIZON          # decisions left, this one included
-        assert 0.0 < budget * in_session <= time_left * (1 - SAFETY_FRACTION) - SAFETY_SECONDS + 1e-6
+        # the weight of the decisions left in the session, this one included
+        in_session = weights[:steps_left].sum() + (ROUNDS - 1 - t // HORIZON) * weights.sum()
+        usable = time_left * (1 - SAFETY_FRACTION) - SAFETY_SECONDS
+        assert budget == pytest.approx(usable * weights[steps_left - 1] / in_session, rel=1e-9)
+        assert 0.0 < budget * in_session / weights[steps_left - 1] <= usable + 1e-6
+    first, last = budgets[0], budgets[HORIZON - 1]                             # of the first round
+    assert first > 10 * last if scheduled else first < 1.2 * last
     spent = OVERRUN * sum(budgets)
     assert spent < time_limit
     assert spent > 0.9 * (time_limit * (1 - SAFETY_FRACTION) - SAFETY_SECONDS)  # the time is used, not hoarded
