@@ -4,7 +4,7 @@ A schedule is an array of weights ``w`` (H,) indexed by steps left minus one (``
 decision with ``k`` of the H steps left) with mean 1, so that a decision's budget is ``seconds * w[k - 1]`` and the
 episode's total is the flat schedule's ``H * seconds``. Agents expose theirs with ``Agent.schedule_weights`` (None:
 flat); the competition players and the daemon then share the time left over the decisions left in proportion to
-the weights (``decision_share``) instead of evenly.
+the weights (``decision_fraction``) instead of evenly.
 """
 
 from __future__ import annotations
