@@ -36,7 +36,7 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from reachable_regret import ReachableOptimum, TooLarge  # noqa: E402
+from reachable_regret import ReachableOptimum  # noqa: E402
 
 from client.results.runs import code_version  # noqa: E402
 from planner.agents import AgentError  # noqa: E402
@@ -92,7 +92,7 @@ def solve_reachable(name: str, max_states: int, max_cpu: float) -> tuple[float, 
     begin = time.process_time()
     try:
         opt = ReachableOptimum(catalog.load(name), max_states=max_states, max_cpu=max_cpu)
-    except (TooLarge, ValueError) as exc:
+    except ValueError as exc:                  # TooLarge, or not a boolean MDP without intermediates
         return f"not over its reachable states: {exc}"
     return float(opt.V[-1][0]), len(opt.index), time.process_time() - begin
 
@@ -130,11 +130,12 @@ def main() -> int:
         todo += sorted((size, name, "reachable") for size, name in large if missing(name))
         skipped = []
     print(f"{len(sizes)} instances within {args.max_states} states, {done} already in {args.out}, "
-          f"{len(todo)} to solve; {len(large)} too large" + (" (tried over their reachable states)" * args.reachable),
+          f"{len(todo)} to solve; {len(large)} too large" + (" (to try over their reachable states)" * args.reachable),
           flush=True)
     if args.list:
         for size, name, space in todo:
-            print(f"  {name:32} {size:>9} states ({space})")
+            print(f"  {name:32} {size:>9} invariant-respecting states"
+                  + (" (to try over its reachable states)" if space == "reachable" else ""))
         for line in skipped:
             print(f"  skipped {line}")
         return 0

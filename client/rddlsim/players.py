@@ -110,6 +110,10 @@ class _Budget:
         share = self.round_share(steps_left, time_left)
         if self.step_seconds is not None:
             return self.step_seconds
+        return self.decision_seconds(share, steps_left)
+
+    def decision_seconds(self, share: float | None, steps_left: int) -> float | None:
+        """The next decision's part of the round's ``share`` for its ``steps_left`` decisions (its weight's)."""
         return None if share is None else share * decision_fraction(self.weights, steps_left)
 
     def record(self, budget: float | None, duration: float) -> None:
@@ -257,8 +261,8 @@ def daemon_player(info: SessionInfo, *, endpoint: str, agent: str | None, option
         start = time.monotonic()
         vector = state_vector(state, session.state_names, value_index)
         reply = session.act(step[0], vector, min(steps_left, session.horizon), share)
-        budget.record(step_seconds if step_seconds is not None else None if share is None
-                      else share * decision_fraction(session.schedule, steps_left), time.monotonic() - start)
+        budget.record(step_seconds if step_seconds is not None else budget.decision_seconds(share, steps_left),
+                      time.monotonic() - start)
         step[0] += 1
         return {name: bool(value) for name, value in reply.action.items()}
 
