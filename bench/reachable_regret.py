@@ -1,4 +1,5 @@
-"""The exact optimum of a boolean instance over its reachable states, and the regret of stored episodes against it.
+"""The exact optimum of an instance over its reachable (or invariant-respecting) states, and the regret of stored
+episodes against it.
 
 The exact agent enumerates the invariant-respecting states (recon_1: 2^31 of them, refused); the states reachable
 from the initial one are far fewer (recon_1: 468,512), so finite-horizon backward induction over them is exact and
@@ -7,9 +8,13 @@ over its steps, has expectation ``V*_H(s_0) - E[return]`` (the differences teles
 shortfall without the noise of the rewards drawn: on recon_1 its standard error over 30 episodes is about a third of
 the return's. Printed per run: mean return and regret ± standard error, the regret per step (mean over episodes, the
 first ``--steps``), and the paired regret difference against the first run. With ``--exact-play`` the exact policy
-also plays the first run's seeds.
+also plays the first run's seeds. With ``--space invariant`` Q* comes from the exact agent's factored backward
+induction over the invariant-respecting states instead (``planner.agents.exact``, at most 2^22 of them: the instances
+of the optima table's ``invariant`` rows, any domain), so every instance with a shipped V*_40 has a regret (on
+game_of_life_5, 5 episodes: the preset's regret 3.59 ± 0.48 against returns' SE of 12).
 
     python bench/reachable_regret.py --instance recon_inst_mdp__1 --run results.sqlite:9 --run mine.sqlite:1
+    python bench/reachable_regret.py --instance game_of_life_inst_mdp__5 --space invariant --run results.sqlite:3
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import scipy.sparse as sp
 
 from client.results.store import StepRecord, Store
 from planner.agents.determinization import Determinization
+from planner.agents.exact import ExactSolver, solver_for
 from planner.mdp import FactoredMDP
 from planner.rddl import catalog
 from planner.simulator import Simulator
@@ -103,6 +109,16 @@ class ReachableOptimum:
         for k in range(1, mdp.horizon + 1):
             self.V[k] = (reward + (t @ self.V[k - 1]).reshape(s, n_a)).max(axis=1)
 
+    @property
+    def states(self) -> int:
+        """How many states the optimum is over (the reachable ones)."""
+        return len(self.index)
+
+    @property
+    def value0(self) -> float:
+        """V*_H of the initial state."""
+        return float(self.V[-1][0])
+
     def _pack(self, states: np.ndarray) -> np.ndarray:
         """The keys (B, W) int64 of ``states`` (B, n)."""
         words = np.zeros((len(states), self.n_words), dtype=np.int64)
@@ -176,6 +192,22 @@ class ReachableOptimum:
         return r[0] + future
 
 
+class InvariantOptimum:
+    """The exact agent's optimum over the invariant-respecting states, with ``ReachableOptimum``'s ``q`` and
+    ``value0`` (V*_H of the initial state); ``states`` counts the states it is over."""
+
+    def __init__(self, mdp: FactoredMDP) -> None:
+        self.mdp = mdp
+        self.solver: ExactSolver = solver_for(mdp)
+        self.states = self.solver.space.size
+        self.value0 = float(self.solver.value_table(mdp.horizon)[self.solver.space.index(mdp.check_state(
+            mdp.init_state))])
+
+    def q(self, state: np.ndarray, steps: int) -> np.ndarray:
+        """Q*_steps(s, .) (N_a,) of one state (n,)."""
+        return self.solver.q_values(np.asarray(state), steps)
+
+
 def _episodes(spec: str, instance: str) -> dict[int, tuple[int, float, list[StepRecord]]]:
     """``DB:RUN_ID`` -> {episode index: (seed, return, its steps)} of the run's finished episodes of ``instance``."""
     db, run = spec.rsplit(":", 1)
@@ -184,7 +216,7 @@ def _episodes(spec: str, instance: str) -> dict[int, tuple[int, float, list[Step
                 for e in store.episodes(int(run), instance, status="ok") if e.total is not None}
 
 
-def play_exact(opt: ReachableOptimum, seed: int) -> float:
+def play_exact(opt: ReachableOptimum | InvariantOptimum, seed: int) -> float:
     """The return of one episode (simulator seed ``seed``) of the exact policy: each step's action of largest Q*."""
     mdp = opt.mdp
     sim = Simulator(mdp, seed)
@@ -203,21 +235,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--instance", default="recon_inst_mdp__1")
     parser.add_argument("--run", action="append", default=[], metavar="DB:RUN_ID", help="a stored run (repeatable)")
+    parser.add_argument("--space", choices=("reachable", "invariant"), default="reachable",
+                        help="the states the optimum is computed over (invariant: the exact agent's, any domain)")
     parser.add_argument("--steps", type=int, default=15, help="steps of the per-step regret shown")
     parser.add_argument("--exact-play", action="store_true", help="the exact policy plays the first run's seeds")
     parser.add_argument("--simulate", type=int, default=0, metavar="N",
                         help="the exact policy plays N episodes (simulator seeds 0..N-1): mean ± SE against V*")
     args = parser.parse_args()
     started = time.process_time()
-    opt = ReachableOptimum(catalog.load(args.instance))
-    mdp = opt.mdp
-    print(f"{args.instance}: {len(opt.index)} reachable states, V*_{mdp.horizon}(s0) = {opt.V[-1][0]:.4f} "
+    mdp = catalog.load(args.instance)
+    opt = InvariantOptimum(mdp) if args.space == "invariant" else ReachableOptimum(mdp)
+    print(f"{args.instance}: {opt.states} {args.space} states, V*_{mdp.horizon}(s0) = {opt.value0:.4f} "
           f"({time.process_time() - started:.0f} CPU s)")
     if args.simulate:
         returns = np.array([play_exact(opt, seed) for seed in range(args.simulate)])
         se = returns.std(ddof=1) / np.sqrt(len(returns))
         print(f"exact policy, {args.simulate} episodes: {returns.mean():.4f} ± {se:.4f}, "
-              f"{(returns.mean() - opt.V[-1][0]) / se:+.2f} SE from V*")
+              f"{(returns.mean() - opt.value0) / se:+.2f} SE from V*")
     first: dict[int, float] | None = None
     for spec in args.run:
         episodes = _episodes(spec, args.instance)

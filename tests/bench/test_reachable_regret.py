@@ -8,7 +8,7 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from bench.reachable_regret import ReachableOptimum, TooLarge
+from bench.reachable_regret import InvariantOptimum, ReachableOptimum, TooLarge
 from client.results.tables import OPTIMA_FILE, ippc2011_exact_optima
 from planner.rddl import catalog
 from tests.agents.mdps import expected_q, flat_model, random_factored_mdp
@@ -28,6 +28,22 @@ def test_reachable_optimum_is_the_flat_optimum(seed: int) -> None:
         exact = expected_q(model, steps)
         assert opt.V[steps][0] == pytest.approx(exact[init].max(), abs=1e-9)
         np.testing.assert_allclose(opt.q(np.asarray(mdp.init_state), steps), exact[init], atol=1e-9)
+
+
+def test_invariant_optimum_has_the_reachable_optimums_q_on_visited_states() -> None:
+    """The two sources of Q* for a regret agree on the states an episode visits (sysadmin_1: every state reachable,
+    so both solve the same MDP; the exact agent by factored backward induction, the other over explicit
+    transitions)."""
+    mdp = catalog.load("sysadmin_inst_mdp__1")
+    reachable, invariant = ReachableOptimum(mdp), InvariantOptimum(mdp)
+    assert invariant.value0 == pytest.approx(reachable.value0, rel=1e-12)
+    assert invariant.states == 2 ** mdp.n_states
+    state = np.asarray(mdp.init_state)
+    rng = np.random.default_rng(0)
+    for t in range(0, mdp.horizon, 7):
+        np.testing.assert_allclose(invariant.q(state, mdp.horizon - t), reachable.q(state, mdp.horizon - t),
+                                   rtol=1e-12, atol=1e-9)
+        state = rng.integers(0, 2, mdp.n_states)
 
 
 def test_only_boolean_mdps() -> None:
