@@ -49,7 +49,12 @@ play at ARollout's level; elevators_5: depth 3, the rollout's random policy lose
 heuristic Q, ties to the lowest) plays ``select_episodes`` seeded episodes, and the rollout is taken only where it
 scores more. On traffic_1 the determinization (depth 3) values almost every action of almost every state alike (no
 car arrives in the likeliest outcome, and a lone car costs nothing), so its greedy policy scores -53.8 against the
-rollout's -4.8; on elevators_5 both score alike and the determinization stays.
+rollout's -4.8; on elevators_5 both score alike and the determinization stays. With ``select_guard`` the rollout
+is taken only where the determinization is also uninformative, its depth below ``auto_depth`` or its greedy policy
+no better than noop or random in the same episodes (traffic's determinization plays noop exactly): on
+skill_teaching 5 and 10 the rollout's greedy policy scores more (-109 against -133 on skill_teaching_5), but THTS
+with it loses far more to the optimum than with the determinization (regret 105 against 64, and 90 against 22 on
+skill_teaching_10, 5 episodes each), so there the guard keeps the determinization.
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
@@ -226,6 +231,9 @@ class THTSAgent(Agent):
                choices=("determinized", "rollout", "auto", "select")),
         Option("select_episodes", int, 4, "heuristic=select: seeded episodes (simulator seeds 0, 1, ...) each "
                "heuristic's greedy policy plays to choose between them", minimum=1),
+        Option("select_guard", bool, False, "heuristic=select takes the rollout only where, besides scoring more, "
+               "the determinization is uninformative: its depth is below auto_depth or its greedy policy scores no "
+               "more than the better of noop and random in the same episodes"),
         Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
         Option("auto_depth", int, 3, "heuristic=auto takes the rollout where the determinization's depth (set by "
                "heuristic_work) is below this", minimum=1),
@@ -282,6 +290,13 @@ class THTSAgent(Agent):
                                                         for e in episodes]))
                                    for name in ("determinized", "rollout")}
             self.rollout = self.greedy_returns["rollout"] > self.greedy_returns["determinized"]
+            if self.config["select_guard"]:
+                for name in ("noop", "random"):
+                    self.greedy_returns[name] = float(np.mean([self._baseline_return(e, name == "random")
+                                                               for e in episodes]))
+                floor = max(self.greedy_returns["noop"], self.greedy_returns["random"])
+                self.rollout &= self.depth < int(self.config["auto_depth"]) \
+                    or self.greedy_returns["determinized"] <= floor
         if self.rollout:
             self.depth = rollout_depth
         self.dtype = state_dtype(mdp)
@@ -322,6 +337,23 @@ class THTSAgent(Agent):
                 legal = mdp.legal_mask(state[None])[0]
                 q = np.where(legal, q, -np.inf) if legal.any() else q
             state, reward = sim.step(state, int(np.argmax(q)), t)
+            total += reward
+        return total
+
+    def _baseline_return(self, seed: int, random: bool) -> float:
+        """The return of one episode (simulator seed ``seed``) of noop (``FactoredMDP.default_action``) or of
+        uniformly random legal actions (drawn by a generator seeded with ``seed``)."""
+        mdp = self.mdp
+        sim, rng = Simulator(mdp, seed), np.random.default_rng(seed)
+        state, total = sim.reset(), 0.0
+        for t in range(mdp.horizon):
+            if not random:
+                action = mdp.default_action(state)
+            else:
+                legal = mdp.legal_mask(state[None])[0] if mdp.legality else None
+                action = int(rng.choice(np.flatnonzero(legal))) if legal is not None and legal.any() \
+                    else int(rng.integers(mdp.n_actions))
+            state, reward = sim.step(state, action, t)
             total += reward
         return total
 

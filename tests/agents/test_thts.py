@@ -432,6 +432,24 @@ def test_select_compares_the_greedy_returns_of_the_two_heuristics(seed: int) -> 
     assert chosen.greedy_returns["rollout"] <= optimum + 1e-9
 
 
+def test_select_guard_keeps_the_determinization_where_it_beats_the_baselines() -> None:
+    """skill_teaching_5: the rollout's greedy policy scores more than the determinization's (depth 5), so select
+    takes it; the determinization's also scores more than noop and random, so with the guard it stays. traffic_1:
+    the determinization plays noop exactly, so the guard lets the rollout in. The baselines' returns are those of
+    the noop agent's episodes on the same seeds."""
+    skill = catalog.load("skill_teaching_inst_mdp__5")
+    plain = THTSAgent(skill, trials=1, seconds=0, heuristic="select", rollout_depth=9)
+    guarded = THTSAgent(skill, trials=1, seconds=0, heuristic="select", rollout_depth=9, select_guard=True)
+    assert plain.rollout and not guarded.rollout and guarded.depth >= guarded.config["auto_depth"]
+    returns = guarded.greedy_returns
+    assert returns["rollout"] > returns["determinized"] > max(returns["noop"], returns["random"])
+    noop = [run_episode(skill, build_agent("noop", skill), e).total for e in range(4)]
+    assert returns["noop"] == pytest.approx(float(np.mean(noop)), abs=1e-9)
+    traffic = THTSAgent(catalog.load("traffic_inst_mdp__1"), trials=1, seconds=0, heuristic="select",
+                        rollout_depth=9, select_guard=True)
+    assert traffic.rollout and traffic.greedy_returns["determinized"] == traffic.greedy_returns["noop"]
+
+
 def test_select_takes_the_rollout_where_the_likeliest_outcome_never_pays() -> None:
     """One variable that action 1 turns on with probability 0.4 (action 0 keeps it off), reward = the variable:
     the most-likely-outcome determinization sees no reward for either action (its greedy policy, ties to the lowest
