@@ -94,6 +94,7 @@ from planner.simulator import Simulator
 _COVER_TOL = 1e-9
 _BALANCE = 50.0
 _CACHE_LIMIT = 500_000
+_TRANSITION_CACHE_LIMIT = 100_000   # (state, action) transitions kept (about 1 kB each)
 _TRAINING_EPISODES = 8      # seeded episodes whose states set the heuristic's depth (half random, half greedy)
 _TRAINING_STATES = 64
 
@@ -123,12 +124,15 @@ class _Info:
 class _Decision:
     """A decision node ``(state, steps)``: per representative action (lists of length R, plain Python floats: the
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
-    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits."""
+    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits, ``open`` the
+    unsolved representatives in order (``solved`` when it is empty), ``key`` the state's bytes."""
 
-    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks")
+    __slots__ = ("state", "key", "steps", "info", "q", "visits", "chances", "csolved", "open", "value", "solved",
+                 "total", "blocks")
 
-    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool) -> None:
+    def __init__(self, state: np.ndarray, key: bytes, steps: int, info: _Info, q: list[float], solved: bool) -> None:
         self.state = state
+        self.key = key
         self.steps = steps
         self.info = info
         self.q = q
@@ -136,27 +140,45 @@ class _Decision:
         self.total = len(q)
         self.chances: list[_Chance | None] = [None] * len(q)
         self.csolved = [solved] * len(q)
+        self.open: list[int] = [] if solved else list(range(len(q)))
         self.value = max(q)
         self.solved = solved
         self.blocks: list[np.ndarray] = []           # with common draws: the uniforms (samples, n) of every draw
 
 
+class _Transition:
+    """What a chance node needs of its (state, action), a pure function of them (cached across chance nodes,
+    decisions and episodes): the next-state distribution ``dist`` (n, C), its cumulative ``cdf`` (n, C; computed at
+    the first draw) and, where the successor support has at most ``enumerate_outcomes`` states, the enumeration:
+    ``outcomes`` (X, n) the distinct successors, their ``keys`` and probabilities ``probs`` (lists of length X)."""
+
+    __slots__ = ("dist", "cdf", "outcomes", "keys", "probs")
+
+    def __init__(self, dist: np.ndarray) -> None:
+        self.dist = dist
+        self.cdf: np.ndarray | None = None
+        self.outcomes: np.ndarray | None = None
+        self.keys: list[bytes] = []
+        self.probs: list[float] = []
+
+
 class _Chance:
-    """A chance node: the next-state distribution ``dist`` (n, C), the distinct successors drawn so far
-    (``children``, their probabilities and how often each was drawn), the probability mass they cover and the number
+    """A chance node: its (state, action)'s ``_Transition`` ``trans`` (the next-state distribution), the distinct
+    successors drawn so far (``children``, their probabilities and how often each was drawn; ``unsolved`` a superset
+    of the unsolved ones, in order, pruned as they are met solved), the probability mass they cover and the number
     of draws, the pool of drawn samples (child positions) with the number already visited, and the future value
     estimate."""
 
-    __slots__ = ("dist", "cdf", "children", "index", "probs", "counts", "mass", "draws", "pool", "drawn", "future",
-                 "solved", "blocks", "prior", "prior_visits")
+    __slots__ = ("trans", "children", "index", "probs", "counts", "unsolved", "mass", "draws", "pool", "drawn",
+                 "future", "solved", "blocks", "prior", "prior_visits")
 
-    def __init__(self, dist: np.ndarray, prior: float = 0.0, prior_visits: float = 0.0) -> None:
-        self.dist = dist
-        self.cdf = np.cumsum(dist, axis=1)
+    def __init__(self, trans: _Transition, prior: float = 0.0, prior_visits: float = 0.0) -> None:
+        self.trans = trans
         self.children: list[_Decision] = []
         self.index: dict[bytes, int] = {}
         self.probs: list[float] = []
         self.counts: list[int] = []
+        self.unsolved: list[int] = []
         self.mass = 0.0
         self.draws = 0
         self.pool: list[int] = []
@@ -171,18 +193,24 @@ class _Chance:
     def covered(self) -> bool:
         return self.mass >= 1.0 - _COVER_TOL
 
+    def open_children(self) -> list[int]:
+        """The positions of the unsolved children, in order (``unsolved`` pruned of those solved since)."""
+        children = self.children
+        self.unsolved = [j for j in self.unsolved if not children[j].solved]
+        return self.unsolved
+
     def backup(self) -> None:
         """Partial Bellman backup once the successors cover the distribution; before, the seen successors' exact
         share plus the Monte-Carlo average of the draws for the mass not seen yet, where the heuristic's future
         ``prior`` counts as ``prior_visits`` draws."""
         if self.covered:
-            self.future = sum(p * c.value for p, c in zip(self.probs, self.children, strict=True)) / self.mass
-            self.solved = all(c.solved for c in self.children)
+            self.future = sum([p * c.value for p, c in zip(self.probs, self.children, strict=True)]) / self.mass
+            self.solved = not self.open_children()
         else:
             values = [c.value for c in self.children]
-            mc = (self.prior_visits * self.prior + sum(k * v for k, v in zip(self.counts, values, strict=True))) \
+            mc = (self.prior_visits * self.prior + sum([k * v for k, v in zip(self.counts, values, strict=True)])) \
                 / (self.prior_visits + self.draws)
-            self.future = sum(p * v for p, v in zip(self.probs, values, strict=True)) + (1.0 - self.mass) * mc
+            self.future = sum([p * v for p, v in zip(self.probs, values, strict=True)]) + (1.0 - self.mass) * mc
 
 
 class THTSAgent(Agent):
@@ -293,6 +321,7 @@ class THTSAgent(Agent):
         # (state, depth) -> q (N_a,), one reward in the tree, the depth searched (smaller where the work cap binds)
         self._heuristic: dict[tuple[bytes, int], tuple[np.ndarray, bool, int]] = {}
         self._locks: dict[bytes, float | None] = {}
+        self._transitions: dict[tuple[bytes, int], _Transition] = {}
         self._graph: dict[int, dict[bytes, _Decision]] = {}
         self._nodes = 0
         self._exploration = float(self.config["exploration"])
@@ -363,7 +392,7 @@ class THTSAgent(Agent):
         started = time.perf_counter()
         keys = [s.tobytes() for s in states]
         self._trim_caches()
-        nodes = [_Decision(state, steps, self._infos[key], q, solved) for state, key, (q, solved)
+        nodes = [_Decision(state, key, steps, self._infos[key], q, solved) for state, key, (q, solved)
                  in zip(states, keys, self._initial_values(states, keys, steps), strict=True)]
         self._nodes += len(nodes)
         self._created += len(nodes)
@@ -467,24 +496,43 @@ class THTSAgent(Agent):
 
     # ------------------------------------------------------------------ chance nodes
     def _chance(self, node: _Decision, r: int) -> _Chance:
-        action = node.info.rep_actions[r]
-        dist = self.mdp.next_distributions(node.state, action)                         # (n, C)
         # q[r] is still the heuristic's value here: it changes only in backups through this chance node
-        return _Chance(dist, node.q[r] - node.info.rep_rewards[r], self._prior_visits)
+        return _Chance(self._transition(node, node.info.rep_actions[r]), node.q[r] - node.info.rep_rewards[r],
+                       self._prior_visits)
 
-    def _expand(self, node: _Decision, chance: _Chance) -> bool:
-        """First outcomes of a new chance node: all of them when the successor support has at most
-        ``enumerate_outcomes`` states (the chance node is then covered and its backup exact), else ``samples`` draws.
-        True if new decision nodes were created."""
-        positive = chance.dist > 0                                                     # (n, C)
+    def _transition(self, node: _Decision, action: int) -> _Transition:
+        """The (cached) ``_Transition`` of the node's state and ``action``: its distribution, and its enumeration
+        when the successor support has at most ``enumerate_outcomes`` states."""
+        key = (node.key, action)
+        trans = self._transitions.get(key)
+        if trans is not None:
+            return trans
+        if len(self._transitions) >= _TRANSITION_CACHE_LIMIT:
+            self._transitions.clear()
+        trans = self._transitions[key] = _Transition(self.mdp.next_distributions(node.state, action))   # (n, C)
+        positive = trans.dist > 0                                                      # (n, C)
         count = positive.sum(axis=1)
         random = np.flatnonzero(count > 1)
-        if float(np.prod(count[random], dtype=np.float64)) > self.config["enumerate_outcomes"]:
+        if float(np.prod(count[random], dtype=np.float64)) <= self.config["enumerate_outcomes"]:
+            grid = np.array(list(itertools.product(*[np.flatnonzero(positive[i]) for i in random])),
+                            dtype=self.dtype)
+            outcomes = np.repeat(trans.dist.argmax(axis=1).astype(self.dtype)[None], max(len(grid), 1), axis=0)
+            outcomes[:, random] = grid.reshape(len(outcomes), len(random))
+            trans.outcomes, trans.keys = outcomes, [row.tobytes() for row in outcomes]
+            trans.probs = self._probabilities(trans.dist, outcomes)
+        return trans
+
+    def _probabilities(self, dist: np.ndarray, outcomes: np.ndarray) -> list[float]:
+        """The probabilities under ``dist`` (n, C) of the states ``outcomes`` (X, n)."""
+        return dist[np.arange(self.mdp.n_states)[None, :], outcomes].prod(axis=1).tolist()
+
+    def _expand(self, node: _Decision, chance: _Chance) -> bool:
+        """First outcomes of a new chance node: all of them when its transition is enumerated (the chance node is
+        then covered and its backup exact), else ``samples`` draws. True if new decision nodes were created."""
+        trans = chance.trans
+        if trans.outcomes is None:
             return self._draw(node, chance)
-        grid = np.array(list(itertools.product(*[np.flatnonzero(positive[i]) for i in random])), dtype=self.dtype)
-        outcomes = np.repeat(chance.dist.argmax(axis=1).astype(self.dtype)[None], max(len(grid), 1), axis=0)
-        outcomes[:, random] = grid.reshape(len(outcomes), len(random))
-        return self._add_outcomes(node, chance, outcomes, [row.tobytes() for row in outcomes])
+        return self._add_outcomes(node, chance, trans.outcomes, trans.keys, trans.probs)
 
     def _draw(self, node: _Decision, chance: _Chance) -> bool:
         """Draw ``samples`` successors into the chance node's pool (each draw counted in the Monte-Carlo average);
@@ -496,7 +544,10 @@ class THTSAgent(Agent):
         else:
             u = self.rng.random((int(self.config["samples"]), self.mdp.n_states))
         chance.blocks += 1
-        nxt = np.minimum((u[:, :, None] >= chance.cdf[None]).sum(axis=2), self.cards - 1).astype(self.dtype)
+        trans = chance.trans
+        if trans.cdf is None:
+            trans.cdf = np.cumsum(trans.dist, axis=1)
+        nxt = np.minimum((u[:, :, None] >= trans.cdf[None]).sum(axis=2), self.cards - 1).astype(self.dtype)
         keys = [row.tobytes() for row in nxt]
         created = self._add_outcomes(node, chance, nxt, keys)
         drawn = [chance.index[key] for key in keys if key in chance.index]
@@ -506,44 +557,57 @@ class THTSAgent(Agent):
         chance.pool.extend(drawn)
         return created
 
-    def _add_outcomes(self, node: _Decision, chance: _Chance, outcomes: np.ndarray, keys: list[bytes]) -> bool:
-        """Make the distinct states of ``outcomes`` (X, n) (their ``keys``) that the chance node does not have yet
-        its children, creating the decision nodes that do not exist (up to ``max_nodes``) in one batch. True if
-        new decision nodes were created."""
-        fresh: dict[bytes, int] = {}
-        for j, key in enumerate(keys):
-            if key not in chance.index and key not in fresh:
-                fresh[key] = j
-        if not fresh:
-            return False
-        level = self._graph.setdefault(node.steps - 1, {})
-        todo = [j for key, j in fresh.items() if key not in level]
+    def _add_outcomes(self, node: _Decision, chance: _Chance, outcomes: np.ndarray, keys: list[bytes],
+                      probs: list[float] | None = None) -> bool:
+        """Make the distinct states of ``outcomes`` (X, n) (their ``keys``; ``probs`` their probabilities when
+        known, then the keys are distinct and new to the chance node) that the chance node does not have yet its
+        children, creating the decision nodes that do not exist (up to ``max_nodes``) in one batch. True if new
+        decision nodes were created."""
+        index = chance.index
+        if probs is None:
+            fresh: dict[bytes, int] = {}
+            for j, key in enumerate(keys):
+                if key not in index and key not in fresh:
+                    fresh[key] = j
+            if not fresh:
+                return False
+            keys = list(fresh)
+            positions = list(fresh.values())
+            outcomes = outcomes[positions]
+            probs = self._probabilities(chance.trans.dist, outcomes)
+        level = self._graph.get(node.steps - 1)
+        if level is None:
+            level = self._graph[node.steps - 1] = {}
+        todo = [j for j, key in enumerate(keys) if key not in level]
         created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
         if created:
             for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1), strict=True):
                 level[keys[j]] = made
-        rows = outcomes[list(fresh.values())]
-        probs = chance.dist[np.arange(self.mdp.n_states)[None, :], rows].prod(axis=1)
-        for (key, _), p in zip(fresh.items(), probs.tolist(), strict=True):
+        children, unsolved = chance.children, chance.unsolved
+        mass = chance.mass
+        for key, p in zip(keys, probs, strict=True):
             child = level.get(key)
             if child is None:                                                          # node limit reached
                 continue
-            chance.index[key] = len(chance.children)
-            chance.children.append(child)
+            index[key] = len(children)
+            unsolved.append(len(children))
+            children.append(child)
             chance.probs.append(p)
             chance.counts.append(0)
-            chance.mass += p
+            mass += p
+        chance.mass = mass
         return created
 
     def _outcome(self, node: _Decision, chance: _Chance) -> tuple[_Decision | None, bool]:
         """The next successor to visit (None if there is none) and whether new decision nodes were created."""
         if chance.covered:
-            open_ = [j for j, c in enumerate(chance.children) if not c.solved]
+            open_ = chance.open_children()
             if len(open_) <= 1:
                 return (chance.children[open_[0]] if open_ else None), False
-            u = self._uniform() * sum(chance.probs[j] for j in open_)
+            probs = chance.probs
+            u = self._uniform() * sum([probs[j] for j in open_])
             for j in open_:
-                u -= chance.probs[j]
+                u -= probs[j]
                 if u < 0:
                     break
             return chance.children[j], False
@@ -567,12 +631,15 @@ class THTSAgent(Agent):
 
     def _select(self, node: _Decision) -> int:
         """UCB1 over the unsolved actions of ``node`` (PROST's rule), ties broken by the agent's generator."""
-        csolved, visits, q = node.csolved, node.visits, node.q
-        open_ = [r for r in range(len(q)) if not csolved[r]]
+        open_, visits, q = node.open, node.visits, node.q
         if len(open_) == 1:
             return open_[0]
-        low = min(visits[r] for r in open_)
-        if low * _BALANCE < max(visits[r] for r in open_):
+        if len(open_) == len(q):
+            low, high = min(visits), max(visits)
+        else:
+            low = min([visits[r] for r in open_])
+            high = max([visits[r] for r in open_])
+        if low * _BALANCE < high:
             best = [r for r in open_ if visits[r] == low]
         else:
             scale = self._exploration * (abs(node.value) if node.value != 0 else 1.0)
@@ -580,8 +647,8 @@ class THTSAgent(Agent):
             sqrt = math.sqrt
             scores = [q[r] + scale * sqrt(log_total / visits[r]) for r in open_]
             top = max(scores)
-            tol = 1e-12 * max(1.0, abs(top))
-            best = [r for r, v in zip(open_, scores, strict=True) if v >= top - tol]
+            cut = top - 1e-12 * max(1.0, abs(top))
+            best = [r for r, v in zip(open_, scores, strict=True) if v >= cut]
         return best[0] if len(best) == 1 else best[int(self._uniform() * len(best))]
 
     def _trial(self, root: _Decision) -> None:
@@ -605,11 +672,13 @@ class THTSAgent(Agent):
             if chance.children:
                 chance.backup()
                 node.q[r] = node.info.rep_rewards[r] + chance.future
-            node.csolved[r] = chance.solved
+            if chance.solved and not node.csolved[r]:
+                node.csolved[r] = True
+                node.open.remove(r)
+                node.solved = not node.open
             node.visits[r] += 1
             node.total += 1
             node.value = max(node.q)
-            node.solved = all(node.csolved)
 
     def _search(self, root: _Decision, start: float, deadline: float | None, trials_limit: int,
                 seconds: float) -> int:
