@@ -169,6 +169,20 @@ def _contract(group: _Group, flat: np.ndarray, table: np.ndarray) -> _Contractio
     return _Contraction(values, joints, partial, mixed)
 
 
+def _mixed(group: _Group, flat: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """``_contract(group, flat, table).mixed`` (G, W', B) alone, for the forward passes that keep no tape: the same
+    numbers with fewer numpy calls (a side of one parent has its gathered marginals as joint, a side of none a joint
+    of ones, which the product with the right side then skips)."""
+    g, b = group.size, flat.shape[1]
+    left, right = group.gather
+    joint = flat[left[0]] if left.shape[0] == 1 else flat[left].prod(axis=0)              # (G, L, B)
+    partial = np.swapaxes(table, 1, 2) @ joint                                             # (G, R*W', B)
+    if not right.shape[0]:
+        return partial
+    joint = flat[right[0]] if right.shape[0] == 1 else flat[right].prod(axis=0)           # (G, R, B)
+    return (partial.reshape(g, group.right_size, -1, b) * joint[:, :, None, :]).sum(axis=1)
+
+
 def _leave_one_out(values: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """(m, G, Q, B): for every j, ``scale`` (G, Q, B) times the product of ``values`` (m, G, Q, B) over the parents
     other than j (products before j left to right, then the ones after j right to left; no division)."""
@@ -265,9 +279,9 @@ class ForwardModel:
             return self._complete_taped(mu, pi)[0]
         out = np.array(np.broadcast_to(mu, (mu.shape[0],) + mu.shape[1:]))
         for level, tables in zip(self.intermediate_levels, self.premixed_tables(pi)[2], strict=True):
-            flat = _flat_marginals(out)
+            flat = np.ascontiguousarray(_flat_marginals(out))                 # row gathers from a contiguous copy
             for group, table in zip(level, tables, strict=True):
-                out[:, group.outputs, :group.card] = _contract(group, flat, table).mixed.transpose(2, 0, 1)
+                out[:, group.outputs, :group.card] = _mixed(group, flat, table).transpose(2, 0, 1)
         return out
 
     def _complete_taped(self, mu: np.ndarray, pi: np.ndarray) -> tuple[np.ndarray, list[list[_Contraction]]]:
@@ -290,11 +304,11 @@ class ForwardModel:
 
     def _expected_reward(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
         """``expected_reward`` of completed marginals ``mu``."""
-        flat = _flat_marginals(mu)
+        flat = np.ascontiguousarray(_flat_marginals(mu))                      # row gathers from a contiguous copy
         total = np.zeros(max(mu.shape[0], pi.shape[0]))
         if pi.shape[0] == 1:
             for group, table in zip(self.reward_groups, self.premixed_tables(pi)[1], strict=True):
-                total = total + _contract(group, flat, table).mixed.sum(axis=(0, 1))
+                total = total + _mixed(group, flat, table).sum(axis=(0, 1))
             return total
         for group in self.reward_groups:
             total = total + _reward_of(group, _contract(group, flat, group.table), pi)
@@ -306,12 +320,14 @@ class ForwardModel:
         return self._step(self.complete(mu, pi), pi)
 
     def _step(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
-        """``step`` from completed marginals ``mu``."""
-        flat = _flat_marginals(mu)
-        nxt = np.zeros((max(mu.shape[0], pi.shape[0]), self.n_rows, self.n_values))
+        """``step`` from completed marginals ``mu``: a (B, n + m, C) view of an array laid out (n + m, C, B), whose
+        ``_flat_marginals`` is contiguous."""
+        flat = np.ascontiguousarray(_flat_marginals(mu))                      # row gathers from a contiguous copy
+        layout = np.zeros((self.n_rows, self.n_values, max(mu.shape[0], pi.shape[0])))
+        nxt = layout.transpose(2, 0, 1)
         if pi.shape[0] == 1:
             for group, table in zip(self.transition_groups, self.premixed_tables(pi)[0], strict=True):
-                nxt[:, group.outputs, :group.card] = _contract(group, flat, table).mixed.transpose(2, 0, 1)
+                layout[group.outputs, :group.card] = _mixed(group, flat, table)
             return nxt
         for group in self.transition_groups:
             nxt[:, group.outputs, :group.card] = _next_of(group, _contract(group, flat, group.table), pi)

@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from planner.agents.marginals import ForwardModel, project_simplex
+from planner.agents.marginals import ForwardModel, _contract, _flat_marginals, _mixed, project_simplex
 from planner.mdp import FactoredMDP
 from tests.agents.mdps import flat_model, one_variable_mdp, random_factored_mdp, random_rollout_q
 
@@ -147,6 +147,29 @@ def test_shared_action_distribution_is_premixed_per_distribution() -> None:
         batched = np.repeat(pi, 3, axis=0)
         np.testing.assert_allclose(model.step(mu, pi), model.step(mu, batched), atol=1e-14)
         np.testing.assert_allclose(model.expected_reward(mu, pi), model.expected_reward(mu, batched), atol=1e-14)
+
+
+def test_tapeless_contraction_is_the_taped_one_exactly() -> None:
+    """``_mixed`` (the forward passes without a tape) gives bit for bit the ``mixed`` of ``_contract``, for groups
+    with no, one and several parents on either side of the split, from marginals laid out either way; and a step
+    from its own (transposed-layout) result equals a step from a C-ordered copy of it."""
+    rng = np.random.default_rng(70)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 2, 3, 2), n_actions=3, max_parents=6, horizon=3)
+    model = ForwardModel(mdp)
+    sides = {(g.gather[0].shape[0], g.gather[1].shape[0]) for g in model.transition_groups + model.reward_groups}
+    assert {m for m, _ in sides} >= {0, 1} and any(m > 1 for m, _ in sides)
+    assert any(r == 0 for _, r in sides) and any(r > 1 for _, r in sides)
+    mu = np.zeros((5, mdp.n_states, model.n_values))
+    for i, c in enumerate(mdp.cardinality):
+        mu[:, i, :c] = rng.dirichlet(np.ones(int(c)), size=5)
+    pi = rng.dirichlet(np.ones(mdp.n_actions), size=(1,))
+    transitions, rewards, _ = model.premixed_tables(pi)
+    for flat in (_flat_marginals(mu), np.ascontiguousarray(_flat_marginals(mu))):
+        for group, table in zip(model.transition_groups + model.reward_groups, transitions + rewards, strict=True):
+            for tab in (table, group.table):
+                assert np.array_equal(_mixed(group, flat, tab), _contract(group, flat, tab).mixed)
+    nxt = model.step(mu, pi)
+    assert np.array_equal(model.step(nxt, pi), model.step(np.ascontiguousarray(nxt), pi))
 
 
 def test_project_simplex() -> None:
