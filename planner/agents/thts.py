@@ -103,22 +103,29 @@ class _Info:
     """What a search needs of a state, a pure function of it: ``rewards`` (N_a,), ``rep_of`` (N_a,) the
     representative of each flat action, ``reps`` (R,) the representatives (sorted), ``rep_index`` (N_a,) the position
     of each action's representative in ``reps``; ``rep_rewards`` and ``rep_actions`` the representatives' rewards
-    and indices as lists. With ``legal`` (N_a,) bool (the state's legal actions), only legal representatives are
+    and indices as lists. ``batch_infos`` makes them; with the states' legal actions, only legal representatives are
     listed (all of them in a state where none is legal)."""
 
     __slots__ = ("rewards", "rep_of", "reps", "rep_index", "rep_rewards", "rep_actions")
 
-    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray, legal: np.ndarray | None = None) -> None:
+    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray, reps: np.ndarray, rep_index: np.ndarray) -> None:
         self.rewards = rewards
         self.rep_of = rep_of
-        is_rep = rep_of == np.arange(len(rep_of))
-        if legal is not None and legal.any():
-            is_rep &= legal
-        self.reps = np.flatnonzero(is_rep)
-        self.rep_index = (np.cumsum(is_rep) - 1)[rep_of]
-        self.rep_rewards: list[float] = rewards[self.reps].tolist()      # plain floats for the hot loops
-        self.rep_actions: list[int] = self.reps.tolist()
+        self.reps = reps
+        self.rep_index = rep_index
+        self.rep_rewards: list[float] = rewards[reps].tolist()      # plain floats for the hot loops
+        self.rep_actions: list[int] = reps.tolist()
 
+
+def batch_infos(rewards: np.ndarray, rep_of: np.ndarray, legal: np.ndarray | None = None) -> list[_Info]:
+    """The ``_Info`` of B states from their ``rewards`` (B, N_a), representatives ``rep_of`` (B, N_a) and legal
+    actions ``legal`` (B, N_a) bool (None: all legal), in a few numpy calls for the whole batch."""
+    is_rep = rep_of == np.arange(rep_of.shape[1])[None, :]                             # (B, N_a)
+    if legal is not None:
+        is_rep &= legal | ~legal.any(axis=1, keepdims=True)
+    rep_index = np.take_along_axis(np.cumsum(is_rep, axis=1) - 1, rep_of, axis=1)      # (B, N_a)
+    reps = np.split(np.nonzero(is_rep)[1], np.cumsum(is_rep.sum(axis=1))[:-1])
+    return [_Info(rewards[j], rep_of[j], reps[j], rep_index[j]) for j in range(rep_of.shape[0])]
 
 
 class _Decision:
@@ -318,8 +325,9 @@ class THTSAgent(Agent):
         rng = np.random.default_rng(12345)
         self._mult = rng.integers(1, 2**62, size=mdp.n_states, dtype=np.int64) | 1
         self._infos: dict[bytes, _Info] = {}
-        # (state, depth) -> q (N_a,), one reward in the tree, the depth searched (smaller where the work cap binds)
-        self._heuristic: dict[tuple[bytes, int], tuple[np.ndarray, bool, int]] = {}
+        # (state, depth) -> q over the representatives (a list), one reward in the tree, the depth searched (smaller
+        # where the work cap binds)
+        self._heuristic: dict[tuple[bytes, int], tuple[list[float], bool, int]] = {}
         self._locks: dict[bytes, float | None] = {}
         self._transitions: dict[tuple[bytes, int], _Transition] = {}
         self._graph: dict[int, dict[bytes, _Decision]] = {}
@@ -411,8 +419,7 @@ class THTSAgent(Agent):
         legal = self.mdp.legal_mask(states) if self.mdp.legality else None                      # (B, N_a)
         rep_of = self._representatives(rewards if legal is None else np.where(legal, rewards, -np.inf),
                                        expansion.rows)  # a legal representative wherever its group has one
-        for j, key in enumerate(keys):
-            self._infos[key] = _Info(rewards[j], rep_of[j], None if legal is None else legal[j])
+        self._infos.update(zip(keys, batch_infos(rewards, rep_of, legal), strict=True))
 
     def _initial_values(self, states: np.ndarray, keys: list[bytes], steps: int) -> list[tuple[list[float], bool]]:
         """The initial q (over the representatives) and solved flag of every state of ``states`` (B, n) (their
@@ -429,7 +436,8 @@ class THTSAgent(Agent):
                 expansion, q, one, searched = self._determinized(states[missing], depth)
             self._add_infos(states[missing], [keys[j] for j in missing], expansion)
             for j, k in enumerate(missing):
-                self._heuristic[(keys[k], depth)] = (q[j], bool(one[j]), int(searched[j]))
+                self._heuristic[(keys[k], depth)] = (q[j][self._infos[keys[k]].reps].tolist(), bool(one[j]),
+                                                     int(searched[j]))
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
@@ -447,7 +455,8 @@ class THTSAgent(Agent):
                 values.append((list(info.rep_rewards), True))
             else:
                 q_d, _, reached = self._heuristic[(key, depth)]
-                values.append(((q_d[info.reps] * (steps / reached)).tolist(), False))
+                scale = steps / reached
+                values.append(([x * scale for x in q_d], False))
         return values
 
     def _determinized(self, states: np.ndarray, depth: int) -> tuple[Expansion, np.ndarray, np.ndarray, np.ndarray]:
