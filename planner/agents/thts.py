@@ -84,6 +84,7 @@ import numpy as np
 
 from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
 from planner.agents.determinization import Determinization, Expansion, state_dtype, training_states
+from planner.agents.determinization_graph import DeterminizedGraph
 from planner.agents.determinization_table import DeterminizedTable
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
@@ -95,6 +96,7 @@ _COVER_TOL = 1e-9
 _BALANCE = 50.0
 _CACHE_LIMIT = 500_000
 _TRANSITION_CACHE_LIMIT = 100_000   # (state, action) transitions kept (about 1 kB each)
+_GRAPH_ENTRIES = 1 << 23             # (state, action) entries of the determinization's graph (16 bytes each)
 _TRAINING_EPISODES = 8      # seeded episodes whose states set the heuristic's depth (half random, half greedy)
 _TRAINING_STATES = 64
 
@@ -291,6 +293,7 @@ class THTSAgent(Agent):
             raise AgentError(f"agent thts: intermediate {stochastic[0]} of {mdp.name} is stochastic; only "
                              "deterministic intermediates are supported (a chance node's outcomes are a product)")
         self.det = Determinization(mdp)
+        self.graph = DeterminizedGraph(self.det, min(_CACHE_LIMIT, _GRAPH_ENTRIES // mdp.n_actions))
         self.locks = RewardLockDetector(mdp) if self.config["lock_detection"] else None
         rollout_depth = min(int(self.config["rollout_depth"]), mdp.horizon)
         self.rollout = self.config["heuristic"] == "rollout"
@@ -476,7 +479,7 @@ class THTSAgent(Agent):
                                       rows=np.vstack([e.rows for e in expansions]),
                                       fixed=np.vstack([e.fixed for e in expansions]))
                 return (expansion, *(np.concatenate([part[i] for part in parts]) for i in (1, 2, 3)))  # type: ignore
-        result = self.det.search(states, min(depth, self.searched_depth))
+        result = self.graph.search(states, min(depth, self.searched_depth))
         return result.expansion, result.q, result.reward_min == result.reward_max, np.full(len(states), result.depth)
 
     def _rollout_q(self, expansion: Expansion, depth: int) -> np.ndarray:
