@@ -173,13 +173,13 @@ class _Transition:
 
 class _Chance:
     """A chance node: its (state, action)'s ``_Transition`` ``trans`` (the next-state distribution), the distinct
-    successors drawn so far (``children``, their probabilities and how often each was drawn; ``unsolved`` a superset
-    of the unsolved ones, in order, pruned as they are met solved), the probability mass they cover and the number
+    successors drawn so far (``children``, their probabilities and how often each was drawn; ``unsolved`` the
+    unsolved ones in order as of the agent's solve count ``pruned``), the probability mass they cover and the number
     of draws, the pool of drawn samples (child positions) with the number already visited, and the future value
     estimate."""
 
-    __slots__ = ("trans", "children", "index", "probs", "counts", "unsolved", "mass", "draws", "pool", "drawn",
-                 "future", "solved", "blocks", "prior", "prior_visits")
+    __slots__ = ("trans", "children", "index", "probs", "counts", "unsolved", "pruned", "mass", "draws", "pool",
+                 "drawn", "future", "solved", "blocks", "prior", "prior_visits")
 
     def __init__(self, trans: _Transition, prior: float = 0.0, prior_visits: float = 0.0) -> None:
         self.trans = trans
@@ -188,6 +188,7 @@ class _Chance:
         self.probs: list[float] = []
         self.counts: list[int] = []
         self.unsolved: list[int] = []
+        self.pruned = 0
         self.mass = 0.0
         self.draws = 0
         self.pool: list[int] = []
@@ -202,19 +203,22 @@ class _Chance:
     def covered(self) -> bool:
         return self.mass >= 1.0 - _COVER_TOL
 
-    def open_children(self) -> list[int]:
-        """The positions of the unsolved children, in order (``unsolved`` pruned of those solved since)."""
-        children = self.children
-        self.unsolved = [j for j in self.unsolved if not children[j].solved]
+    def open_children(self, solves: int) -> list[int]:
+        """The positions of the unsolved children, in order: ``unsolved``, pruned of those solved since unless no
+        decision node was solved since (``solves``, the agent's count of nodes solved in backups, is ``pruned``)."""
+        if solves != self.pruned:
+            children = self.children
+            self.unsolved = [j for j in self.unsolved if not children[j].solved]
+            self.pruned = solves
         return self.unsolved
 
-    def backup(self) -> None:
+    def backup(self, solves: int) -> None:
         """Partial Bellman backup once the successors cover the distribution; before, the seen successors' exact
         share plus the Monte-Carlo average of the draws for the mass not seen yet, where the heuristic's future
-        ``prior`` counts as ``prior_visits`` draws."""
+        ``prior`` counts as ``prior_visits`` draws (``solves``: see ``open_children``)."""
         if self.covered:
             self.future = sum([p * c.value for p, c in zip(self.probs, self.children, strict=True)]) / self.mass
-            self.solved = not self.open_children()
+            self.solved = not self.open_children(solves)
         else:
             values = [c.value for c in self.children]
             mc = (self.prior_visits * self.prior + sum([k * v for k, v in zip(self.counts, values, strict=True)])) \
@@ -341,6 +345,7 @@ class THTSAgent(Agent):
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
+        self._solves = 0                                    # decision nodes solved in backups (see _Chance.pruned)
 
     def _greedy_return(self, seed: int, rollout: bool, rollout_depth: int) -> float:
         """The return of one episode (simulator seed ``seed``) played greedily in a heuristic's Q: ARollout's value
@@ -602,7 +607,8 @@ class THTSAgent(Agent):
             if child is None:                                                          # node limit reached
                 continue
             index[key] = len(children)
-            unsolved.append(len(children))
+            if not child.solved:
+                unsolved.append(len(children))
             children.append(child)
             chance.probs.append(p)
             chance.counts.append(0)
@@ -613,7 +619,7 @@ class THTSAgent(Agent):
     def _outcome(self, node: _Decision, chance: _Chance) -> tuple[_Decision | None, bool]:
         """The next successor to visit (None if there is none) and whether new decision nodes were created."""
         if chance.covered:
-            open_ = chance.open_children()
+            open_ = chance.open_children(self._solves)
             if len(open_) <= 1:
                 return (chance.children[open_[0]] if open_ else None), False
             probs = chance.probs
@@ -682,12 +688,14 @@ class THTSAgent(Agent):
             node = child
         for node, r, chance in reversed(path):
             if chance.children:
-                chance.backup()
+                chance.backup(self._solves)
                 node.q[r] = node.info.rep_rewards[r] + chance.future
             if chance.solved and not node.csolved[r]:
                 node.csolved[r] = True
                 node.open.remove(r)
-                node.solved = not node.open
+                if not node.open:
+                    node.solved = True
+                    self._solves += 1
             node.visits[r] += 1
             node.total += 1
             node.value = max(node.q)
