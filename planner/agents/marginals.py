@@ -34,6 +34,7 @@ hand-written reverse pass (used by the SOGBOFA-style planner).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -72,6 +73,18 @@ class _Group:
     @property
     def right_size(self) -> int:
         return int(self.gather[1].shape[2])
+
+    @cached_property
+    def parent_values(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """For the left and the right parents, per parent j of the side the flat indices (G, card_j) of its
+        values: the entries of ``gather[side][j]`` at the configurations where only parent j is not 0."""
+        out: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])
+        for side, gather, cards in zip(out, self.gather, (self.parent_cards[:self.split],
+                                                          self.parent_cards[self.split:]), strict=True):
+            for j, card in enumerate(cards):
+                stride = int(np.prod(cards[j + 1:], dtype=np.int64))
+                side.append(np.ascontiguousarray(gather[j][:, ::stride][:, :card]))
+        return out
 
     def class_weights(self, pi: np.ndarray) -> np.ndarray:
         """``w`` (G, K, B) from ``pi`` (B, N_a)."""
@@ -171,16 +184,26 @@ def _contract(group: _Group, flat: np.ndarray, table: np.ndarray) -> _Contractio
 
 def _mixed(group: _Group, flat: np.ndarray, table: np.ndarray) -> np.ndarray:
     """``_contract(group, flat, table).mixed`` (G, W', B) alone, for the forward passes that keep no tape: the same
-    numbers with fewer numpy calls (a side of one parent has its gathered marginals as joint, a side of none a joint
-    of ones, which the product with the right side then skips)."""
+    numbers with less work (the joints built by outer products from each parent's values instead of gathered per
+    configuration, and a right side without parents, a joint of ones, skipped)."""
     g, b = group.size, flat.shape[1]
-    left, right = group.gather
-    joint = flat[left[0]] if left.shape[0] == 1 else flat[left].prod(axis=0)              # (G, L, B)
-    partial = np.swapaxes(table, 1, 2) @ joint                                             # (G, R*W', B)
-    if not right.shape[0]:
+    left, right = group.parent_values
+    partial = np.swapaxes(table, 1, 2) @ _joint(flat, left, g)                            # (G, R*W', B)
+    if not right:
         return partial
-    joint = flat[right[0]] if right.shape[0] == 1 else flat[right].prod(axis=0)           # (G, R, B)
-    return (partial.reshape(g, group.right_size, -1, b) * joint[:, :, None, :]).sum(axis=1)
+    return (partial.reshape(g, group.right_size, -1, b) * _joint(flat, right, g)[:, :, None, :]).sum(axis=1)
+
+
+def _joint(flat: np.ndarray, parents: list[np.ndarray], g: int) -> np.ndarray:
+    """The joint (G, Q, B) of one side's parents (``_Group.parent_values``) under the marginals ``flat`` (n*C, B),
+    configurations in C order: outer products, the first parent's factor first, so every entry is the product of
+    ``_contract``'s in the same order (ones (G, 1, B) for a side without parents)."""
+    if not parents:
+        return np.ones((g, 1, flat.shape[1]))
+    joint = flat[parents[0]]                                                               # (G, c_0, B)
+    for values in parents[1:]:
+        joint = (joint[:, :, None, :] * flat[values][:, None, :, :]).reshape(g, -1, flat.shape[1])
+    return joint
 
 
 def _leave_one_out(values: np.ndarray, scale: np.ndarray) -> np.ndarray:
