@@ -54,8 +54,13 @@ rollout's -4.8; on elevators_5 both score alike and the determinization stays.
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
-representatives, the heuristic at each depth) is cached across decisions and episodes, so caching never changes a
-decision.
+representatives, the heuristic at each depth) or of a (state, action) (its next-state distribution and, where it is
+enumerated, its successors with their probabilities) is cached across decisions and episodes, and the breadth-first
+determinization walks a successor graph kept across searches (``planner.agents.determinization_graph``: each state
+it meets is expanded once), so caching never changes a decision. These caches, the batched creation of the nodes'
+infos and the tapeless forward pass of the rollout (``marginals._mixed``) are what the throughput rests on
+(``bench/thts.py``; issue 12: about 1.5 to 3x the trials per CPU second of the code before them, the same search
+bit for bit with a trial budget).
 Intermediate variables (``FactoredMDP.intermediates``): the determinization computes them at every (state, action)
 (``Determinization`` takes the likeliest value of each), a chance node's distribution is ``next_distributions`` of
 its (state, action), the rollout heuristic's forward marginals complete them at every step, and the reward-lock
@@ -159,9 +164,11 @@ class _Transition:
     """What a chance node needs of its (state, action), a pure function of them (cached across chance nodes,
     decisions and episodes): the next-state distribution ``dist`` (n, C), its cumulative ``cdf`` (n, C; computed at
     the first draw) and, where the successor support has at most ``enumerate_outcomes`` states, the enumeration:
-    ``outcomes`` (X, n) the distinct successors, their ``keys`` and probabilities ``probs`` (lists of length X)."""
+    ``outcomes`` (X, n) the distinct successors, their ``keys`` and probabilities ``probs`` (lists of length X),
+    ``index`` the position of each key and ``mass`` the probabilities' sum (added in order, as a chance node adds
+    them)."""
 
-    __slots__ = ("dist", "cdf", "outcomes", "keys", "probs")
+    __slots__ = ("dist", "cdf", "outcomes", "keys", "probs", "index", "mass")
 
     def __init__(self, dist: np.ndarray) -> None:
         self.dist = dist
@@ -169,6 +176,8 @@ class _Transition:
         self.outcomes: np.ndarray | None = None
         self.keys: list[bytes] = []
         self.probs: list[float] = []
+        self.index: dict[bytes, int] = {}
+        self.mass = 0.0
 
 
 class _Chance:
@@ -215,14 +224,17 @@ class _Chance:
     def backup(self, solves: int) -> None:
         """Partial Bellman backup once the successors cover the distribution; before, the seen successors' exact
         share plus the Monte-Carlo average of the draws for the mass not seen yet, where the heuristic's future
-        ``prior`` counts as ``prior_visits`` draws (``solves``: see ``open_children``)."""
+        ``prior`` counts as ``prior_visits`` draws (and is the whole average before any; ``solves``: see
+        ``open_children``)."""
         if self.covered:
             self.future = sum([p * c.value for p, c in zip(self.probs, self.children, strict=True)]) / self.mass
             self.solved = not self.open_children(solves)
         else:
             values = [c.value for c in self.children]
+            weight = self.prior_visits + self.draws
+            # without draws (an enumeration cut short by the node limit) the unseen mass gets the heuristic's value
             mc = (self.prior_visits * self.prior + sum([k * v for k, v in zip(self.counts, values, strict=True)])) \
-                / (self.prior_visits + self.draws)
+                / weight if weight else self.prior
             self.future = sum([p * v for p, v in zip(self.probs, values, strict=True)]) + (1.0 - self.mass) * mc
 
 
@@ -537,6 +549,9 @@ class THTSAgent(Agent):
             outcomes[:, random] = grid.reshape(len(outcomes), len(random))
             trans.outcomes, trans.keys = outcomes, [row.tobytes() for row in outcomes]
             trans.probs = self._probabilities(trans.dist, outcomes)
+            trans.index = {key: j for j, key in enumerate(trans.keys)}
+            for p in trans.probs:
+                trans.mass += p
         return trans
 
     def _probabilities(self, dist: np.ndarray, outcomes: np.ndarray) -> list[float]:
@@ -549,7 +564,25 @@ class THTSAgent(Agent):
         trans = chance.trans
         if trans.outcomes is None:
             return self._draw(node, chance)
-        return self._add_outcomes(node, chance, trans.outcomes, trans.keys, trans.probs)
+        keys = trans.keys
+        level = self._graph.get(node.steps - 1)
+        if level is None:
+            level = self._graph[node.steps - 1] = {}
+        todo = [j for j, key in enumerate(keys) if key not in level]
+        created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
+        if todo and not created:                                                       # node limit reached
+            return self._add_outcomes(node, chance, trans.outcomes, keys, trans.probs)
+        if created:
+            for j, made in zip(todo, self._make_nodes(trans.outcomes[todo], node.steps - 1), strict=True):
+                level[keys[j]] = made
+        # every successor exists: the chance node's lists at once (what _add_outcomes would make, one by one)
+        chance.children = children = [level[key] for key in keys]
+        chance.index = dict(trans.index)
+        chance.probs = list(trans.probs)
+        chance.counts = [0] * len(keys)
+        chance.unsolved = [j for j, child in enumerate(children) if not child.solved]
+        chance.mass = trans.mass
+        return created
 
     def _draw(self, node: _Decision, chance: _Chance) -> bool:
         """Draw ``samples`` successors into the chance node's pool (each draw counted in the Monte-Carlo average);

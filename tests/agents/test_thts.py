@@ -441,3 +441,19 @@ def test_select_takes_the_rollout_where_the_likeliest_outcome_never_pays() -> No
     agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="select", rollout_depth=3)
     assert agent.greedy_returns["determinized"] == 0.0
     assert agent.greedy_returns["rollout"] > 0.0 and agent.rollout
+
+
+@pytest.mark.parametrize("enumerate_outcomes", [0, 64])
+def test_the_node_limit_caps_the_graph_and_chance_nodes_keep_only_existing_children(enumerate_outcomes: int) -> None:
+    rng = np.random.default_rng(11)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    agent = THTSAgent(mdp, trials=300, seconds=0, seed=2, max_nodes=15, enumerate_outcomes=enumerate_outcomes)
+    agent.reset(0)
+    agent.act(mdp.init_state, 6)
+    nodes = {id(node) for level in agent._graph.values() for node in level.values()}
+    assert agent._nodes == len(nodes) <= 15
+    chances = [c for level in agent._graph.values() for node in level.values() for c in node.chances if c]
+    assert chances and all(id(child) in nodes for c in chances for child in c.children)
+    assert any(not c.covered for c in chances)            # some successors were never made
+    for c in chances:
+        assert c.mass == pytest.approx(sum(c.probs)) and len(c.index) == len(c.children) == len(c.counts)
