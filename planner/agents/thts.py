@@ -685,7 +685,8 @@ class THTSAgent(Agent):
         open_, visits, q = node.open, node.visits, node.q
         if len(open_) == 1:
             return open_[0]
-        if len(open_) == len(q):
+        every = len(open_) == len(q)                   # no action solved: open_ is range(R), index by position
+        if every:
             low, high = min(visits), max(visits)
         else:
             low = min([visits[r] for r in open_])
@@ -696,7 +697,10 @@ class THTSAgent(Agent):
             scale = self._exploration * (abs(node.value) if node.value != 0 else 1.0)
             log_total = math.log(node.total)
             sqrt = math.sqrt
-            scores = [q[r] + scale * sqrt(log_total / visits[r]) for r in open_]
+            if every:
+                scores = [v + scale * sqrt(log_total / n) for v, n in zip(q, visits, strict=True)]
+            else:
+                scores = [q[r] + scale * sqrt(log_total / visits[r]) for r in open_]
             top = max(scores)
             cut = top - 1e-12 * max(1.0, abs(top))
             best = [r for r, v in zip(open_, scores, strict=True) if v >= cut]
