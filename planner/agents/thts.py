@@ -59,8 +59,8 @@ enumerated, its successors with their probabilities) is cached across decisions 
 determinization walks a successor graph kept across searches (``planner.agents.determinization_graph``: each state
 it meets is expanded once), so caching never changes a decision. These caches, the batched creation of the nodes'
 infos and the tapeless forward pass of the rollout (``marginals._mixed``) are what the throughput rests on
-(``bench/thts.py``; issue 12: about 1.5 to 3x the trials per CPU second of the code before them, the same search
-bit for bit with a trial budget).
+(``bench/thts.py``, issue 12: 1.4x (sysadmin_10) to 4.6x (navigation_1) the trials per CPU second of the code
+before them, recon_1 2.3x and traffic_1 1.9x; the same search bit for bit with a trial budget).
 Intermediate variables (``FactoredMDP.intermediates``): the determinization computes them at every (state, action)
 (``Determinization`` takes the likeliest value of each), a chance node's distribution is ``next_distributions`` of
 its (state, action), the rollout heuristic's forward marginals complete them at every step, and the reward-lock
