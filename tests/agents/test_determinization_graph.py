@@ -1,8 +1,10 @@
 """The determinization's successor graph as a pure cache of ``Determinization.search``: bit for bit the same answers
 whatever it holds (fresh, warm from other searches, emptied at its capacity), also where the work cap stops a
-search."""
+search and on an MDP with intermediates."""
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ import pytest
 from planner.agents import determinization
 from planner.agents.determinization import Determinization, SearchResult
 from planner.agents.determinization_graph import DeterminizedGraph
+from tests.agents.intermediates import or_tree_mdp
 from tests.agents.mdps import flat_model, random_factored_mdp
 
 
@@ -51,3 +54,16 @@ def test_the_work_cap_stops_the_graph_search_at_the_same_depth(monkeypatch: pyte
     graph = DeterminizedGraph(det, 10_000)
     graph.search(states[:2], 10)                      # warm
     _assert_same(expected, graph.search(states, 10))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_searches_equal_the_breadth_first_search_with_intermediates(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    mdp = or_tree_mdp(rng, k=5, horizon=5)
+    det = Determinization(mdp)
+    states = np.array(list(itertools.product(*[range(int(c)) for c in mdp.cardinality])), dtype=det.dtype)
+    graph = DeterminizedGraph(det, 10_000)
+    for _ in range(20):
+        batch = states[rng.integers(len(states), size=int(rng.integers(1, 4)))]
+        depth = int(rng.integers(1, mdp.horizon + 1))
+        _assert_same(det.search(batch, depth), graph.search(batch, depth))
