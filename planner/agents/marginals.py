@@ -34,6 +34,7 @@ hand-written reverse pass (used by the SOGBOFA-style planner).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -72,6 +73,18 @@ class _Group:
     @property
     def right_size(self) -> int:
         return int(self.gather[1].shape[2])
+
+    @cached_property
+    def parent_values(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """For the left and the right parents, per parent j of the side the flat indices (G, card_j) of its
+        values: the entries of ``gather[side][j]`` at the configurations where only parent j is not 0."""
+        out: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])
+        for side, gather, cards in zip(out, self.gather, (self.parent_cards[:self.split],
+                                                          self.parent_cards[self.split:]), strict=True):
+            for j, card in enumerate(cards):
+                stride = int(np.prod(cards[j + 1:], dtype=np.int64))
+                side.append(np.ascontiguousarray(gather[j][:, ::stride][:, :card]))
+        return out
 
     def class_weights(self, pi: np.ndarray) -> np.ndarray:
         """``w`` (G, K, B) from ``pi`` (B, N_a)."""
@@ -167,6 +180,30 @@ def _contract(group: _Group, flat: np.ndarray, table: np.ndarray) -> _Contractio
     partial = (np.swapaxes(table, 1, 2) @ joints[0]).reshape(g, group.right_size, -1, b)  # (G, R, W', B)
     mixed = (partial * joints[1][:, :, None, :]).sum(axis=1)                             # (G, W', B)
     return _Contraction(values, joints, partial, mixed)
+
+
+def _mixed(group: _Group, flat: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """``_contract(group, flat, table).mixed`` (G, W', B) alone, for the forward passes that keep no tape: the same
+    numbers with less work (the joints built by outer products from each parent's values instead of gathered per
+    configuration, and a right side without parents, a joint of ones, skipped)."""
+    g, b = group.size, flat.shape[1]
+    left, right = group.parent_values
+    partial = np.swapaxes(table, 1, 2) @ _joint(flat, left, g)                            # (G, R*W', B)
+    if not right:
+        return partial
+    return (partial.reshape(g, group.right_size, -1, b) * _joint(flat, right, g)[:, :, None, :]).sum(axis=1)
+
+
+def _joint(flat: np.ndarray, parents: list[np.ndarray], g: int) -> np.ndarray:
+    """The joint (G, Q, B) of one side's parents (``_Group.parent_values``) under the marginals ``flat`` (n*C, B),
+    configurations in C order: outer products, the first parent's factor first, so every entry is the product of
+    ``_contract``'s in the same order (ones (G, 1, B) for a side without parents)."""
+    if not parents:
+        return np.ones((g, 1, flat.shape[1]))
+    joint = flat[parents[0]]                                                               # (G, c_0, B)
+    for values in parents[1:]:
+        joint = (joint[:, :, None, :] * flat[values][:, None, :, :]).reshape(g, -1, flat.shape[1])
+    return joint
 
 
 def _leave_one_out(values: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -265,9 +302,9 @@ class ForwardModel:
             return self._complete_taped(mu, pi)[0]
         out = np.array(np.broadcast_to(mu, (mu.shape[0],) + mu.shape[1:]))
         for level, tables in zip(self.intermediate_levels, self.premixed_tables(pi)[2], strict=True):
-            flat = _flat_marginals(out)
+            flat = np.ascontiguousarray(_flat_marginals(out))                 # row gathers from a contiguous copy
             for group, table in zip(level, tables, strict=True):
-                out[:, group.outputs, :group.card] = _contract(group, flat, table).mixed.transpose(2, 0, 1)
+                out[:, group.outputs, :group.card] = _mixed(group, flat, table).transpose(2, 0, 1)
         return out
 
     def _complete_taped(self, mu: np.ndarray, pi: np.ndarray) -> tuple[np.ndarray, list[list[_Contraction]]]:
@@ -290,11 +327,11 @@ class ForwardModel:
 
     def _expected_reward(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
         """``expected_reward`` of completed marginals ``mu``."""
-        flat = _flat_marginals(mu)
+        flat = np.ascontiguousarray(_flat_marginals(mu))                      # row gathers from a contiguous copy
         total = np.zeros(max(mu.shape[0], pi.shape[0]))
         if pi.shape[0] == 1:
             for group, table in zip(self.reward_groups, self.premixed_tables(pi)[1], strict=True):
-                total = total + _contract(group, flat, table).mixed.sum(axis=(0, 1))
+                total = total + _mixed(group, flat, table).sum(axis=(0, 1))
             return total
         for group in self.reward_groups:
             total = total + _reward_of(group, _contract(group, flat, group.table), pi)
@@ -306,12 +343,14 @@ class ForwardModel:
         return self._step(self.complete(mu, pi), pi)
 
     def _step(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
-        """``step`` from completed marginals ``mu``."""
-        flat = _flat_marginals(mu)
-        nxt = np.zeros((max(mu.shape[0], pi.shape[0]), self.n_rows, self.n_values))
+        """``step`` from completed marginals ``mu``: a (B, n + m, C) view of an array laid out (n + m, C, B), whose
+        ``_flat_marginals`` is contiguous."""
+        flat = np.ascontiguousarray(_flat_marginals(mu))                      # row gathers from a contiguous copy
+        layout = np.zeros((self.n_rows, self.n_values, max(mu.shape[0], pi.shape[0])))
+        nxt = layout.transpose(2, 0, 1)
         if pi.shape[0] == 1:
             for group, table in zip(self.transition_groups, self.premixed_tables(pi)[0], strict=True):
-                nxt[:, group.outputs, :group.card] = _contract(group, flat, table).mixed.transpose(2, 0, 1)
+                layout[group.outputs, :group.card] = _mixed(group, flat, table)
             return nxt
         for group in self.transition_groups:
             nxt[:, group.outputs, :group.card] = _next_of(group, _contract(group, flat, group.table), pi)

@@ -59,8 +59,13 @@ skill_teaching_10, 5 episodes each), so there the guard keeps the determinizatio
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
-representatives, the heuristic at each depth) is cached across decisions and episodes, so caching never changes a
-decision.
+representatives, the heuristic at each depth) or of a (state, action) (its next-state distribution and, where it is
+enumerated, its successors with their probabilities) is cached across decisions and episodes, and the breadth-first
+determinization walks a successor graph kept across searches (``planner.agents.determinization_graph``: each state
+it meets is expanded once), so caching never changes a decision. These caches, the batched creation of the nodes'
+infos and the tapeless forward pass of the rollout (``marginals._mixed``) are what the throughput rests on
+(``bench/thts.py``, issue 12: 1.4x (sysadmin_10) to 4.6x (navigation_1) the trials per CPU second of the code
+before them, recon_1 2.3x and traffic_1 1.9x; the same search bit for bit with a trial budget).
 Intermediate variables (``FactoredMDP.intermediates``): the determinization computes them at every (state, action)
 (``Determinization`` takes the likeliest value of each), a chance node's distribution is ``next_distributions`` of
 its (state, action), the rollout heuristic's forward marginals complete them at every step, and the reward-lock
@@ -89,6 +94,7 @@ import numpy as np
 
 from planner.agents.base import SEED_OPTION, Agent, AgentError, Diagnostics, Option
 from planner.agents.determinization import Determinization, Expansion, state_dtype, training_states
+from planner.agents.determinization_graph import DeterminizedGraph
 from planner.agents.determinization_table import DeterminizedTable
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
@@ -99,6 +105,8 @@ from planner.simulator import Simulator
 _COVER_TOL = 1e-9
 _BALANCE = 50.0
 _CACHE_LIMIT = 500_000
+_TRANSITION_CACHE_LIMIT = 100_000   # (state, action) transitions kept (about 1 kB each)
+_GRAPH_ENTRIES = 1 << 23             # (state, action) entries of the determinization's graph (16 bytes each)
 _TRAINING_EPISODES = 8      # seeded episodes whose states set the heuristic's depth (half random, half greedy)
 _TRAINING_STATES = 64
 
@@ -107,33 +115,43 @@ class _Info:
     """What a search needs of a state, a pure function of it: ``rewards`` (N_a,), ``rep_of`` (N_a,) the
     representative of each flat action, ``reps`` (R,) the representatives (sorted), ``rep_index`` (N_a,) the position
     of each action's representative in ``reps``; ``rep_rewards`` and ``rep_actions`` the representatives' rewards
-    and indices as lists. With ``legal`` (N_a,) bool (the state's legal actions), only legal representatives are
+    and indices as lists. ``batch_infos`` makes them; with the states' legal actions, only legal representatives are
     listed (all of them in a state where none is legal)."""
 
     __slots__ = ("rewards", "rep_of", "reps", "rep_index", "rep_rewards", "rep_actions")
 
-    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray, legal: np.ndarray | None = None) -> None:
+    def __init__(self, rewards: np.ndarray, rep_of: np.ndarray, reps: np.ndarray, rep_index: np.ndarray) -> None:
         self.rewards = rewards
         self.rep_of = rep_of
-        is_rep = rep_of == np.arange(len(rep_of))
-        if legal is not None and legal.any():
-            is_rep &= legal
-        self.reps = np.flatnonzero(is_rep)
-        self.rep_index = (np.cumsum(is_rep) - 1)[rep_of]
-        self.rep_rewards: list[float] = rewards[self.reps].tolist()      # plain floats for the hot loops
-        self.rep_actions: list[int] = self.reps.tolist()
+        self.reps = reps
+        self.rep_index = rep_index
+        self.rep_rewards: list[float] = rewards[reps].tolist()      # plain floats for the hot loops
+        self.rep_actions: list[int] = reps.tolist()
 
+
+def batch_infos(rewards: np.ndarray, rep_of: np.ndarray, legal: np.ndarray | None = None) -> list[_Info]:
+    """The ``_Info`` of B states from their ``rewards`` (B, N_a), representatives ``rep_of`` (B, N_a) and legal
+    actions ``legal`` (B, N_a) bool (None: all legal), in a few numpy calls for the whole batch."""
+    is_rep = rep_of == np.arange(rep_of.shape[1])[None, :]                             # (B, N_a)
+    if legal is not None:
+        is_rep &= legal | ~legal.any(axis=1, keepdims=True)
+    rep_index = np.take_along_axis(np.cumsum(is_rep, axis=1) - 1, rep_of, axis=1)      # (B, N_a)
+    reps = np.split(np.nonzero(is_rep)[1], np.cumsum(is_rep.sum(axis=1))[:-1])
+    return [_Info(rewards[j], rep_of[j], reps[j], rep_index[j]) for j in range(rep_of.shape[0])]
 
 
 class _Decision:
     """A decision node ``(state, steps)``: per representative action (lists of length R, plain Python floats: the
     hot loops run on a handful of actions, where lists beat numpy calls) its Q estimate ``q``, visits, chance node
-    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits."""
+    (None before its first expansion) and solved flag; ``value`` = max q, ``total`` = sum of visits, ``open`` the
+    unsolved representatives in order (``solved`` when it is empty), ``key`` the state's bytes."""
 
-    __slots__ = ("state", "steps", "info", "q", "visits", "chances", "csolved", "value", "solved", "total", "blocks")
+    __slots__ = ("state", "key", "steps", "info", "q", "visits", "chances", "csolved", "open", "value", "solved",
+                 "total", "blocks")
 
-    def __init__(self, state: np.ndarray, steps: int, info: _Info, q: list[float], solved: bool) -> None:
+    def __init__(self, state: np.ndarray, key: bytes, steps: int, info: _Info, q: list[float], solved: bool) -> None:
         self.state = state
+        self.key = key
         self.steps = steps
         self.info = info
         self.q = q
@@ -141,27 +159,50 @@ class _Decision:
         self.total = len(q)
         self.chances: list[_Chance | None] = [None] * len(q)
         self.csolved = [solved] * len(q)
+        self.open: list[int] = [] if solved else list(range(len(q)))
         self.value = max(q)
         self.solved = solved
         self.blocks: list[np.ndarray] = []           # with common draws: the uniforms (samples, n) of every draw
 
 
+class _Transition:
+    """What a chance node needs of its (state, action), a pure function of them (cached across chance nodes,
+    decisions and episodes): the next-state distribution ``dist`` (n, C), its cumulative ``cdf`` (n, C; computed at
+    the first draw) and, where the successor support has at most ``enumerate_outcomes`` states, the enumeration:
+    ``outcomes`` (X, n) the distinct successors, their ``keys`` and probabilities ``probs`` (lists of length X),
+    ``index`` the position of each key and ``mass`` the probabilities' sum (added in order, as a chance node adds
+    them)."""
+
+    __slots__ = ("dist", "cdf", "outcomes", "keys", "probs", "index", "mass")
+
+    def __init__(self, dist: np.ndarray) -> None:
+        self.dist = dist
+        self.cdf: np.ndarray | None = None
+        self.outcomes: np.ndarray | None = None
+        self.keys: list[bytes] = []
+        self.probs: list[float] = []
+        self.index: dict[bytes, int] = {}
+        self.mass = 0.0
+
+
 class _Chance:
-    """A chance node: the next-state distribution ``dist`` (n, C), the distinct successors drawn so far
-    (``children``, their probabilities and how often each was drawn), the probability mass they cover and the number
+    """A chance node: its (state, action)'s ``_Transition`` ``trans`` (the next-state distribution), the distinct
+    successors drawn so far (``children``, their probabilities and how often each was drawn; ``unsolved`` the
+    unsolved ones in order as of the agent's solve count ``pruned``), the probability mass they cover and the number
     of draws, the pool of drawn samples (child positions) with the number already visited, and the future value
     estimate."""
 
-    __slots__ = ("dist", "cdf", "children", "index", "probs", "counts", "mass", "draws", "pool", "drawn", "future",
-                 "solved", "blocks", "prior", "prior_visits")
+    __slots__ = ("trans", "children", "index", "probs", "counts", "unsolved", "pruned", "mass", "draws", "pool",
+                 "drawn", "future", "solved", "blocks", "prior", "prior_visits")
 
-    def __init__(self, dist: np.ndarray, prior: float = 0.0, prior_visits: float = 0.0) -> None:
-        self.dist = dist
-        self.cdf = np.cumsum(dist, axis=1)
+    def __init__(self, trans: _Transition, prior: float = 0.0, prior_visits: float = 0.0) -> None:
+        self.trans = trans
         self.children: list[_Decision] = []
         self.index: dict[bytes, int] = {}
         self.probs: list[float] = []
         self.counts: list[int] = []
+        self.unsolved: list[int] = []
+        self.pruned = 0
         self.mass = 0.0
         self.draws = 0
         self.pool: list[int] = []
@@ -176,18 +217,30 @@ class _Chance:
     def covered(self) -> bool:
         return self.mass >= 1.0 - _COVER_TOL
 
-    def backup(self) -> None:
+    def open_children(self, solves: int) -> list[int]:
+        """The positions of the unsolved children, in order: ``unsolved``, pruned of those solved since unless no
+        decision node was solved since (``solves``, the agent's count of nodes solved in backups, is ``pruned``)."""
+        if solves != self.pruned:
+            children = self.children
+            self.unsolved = [j for j in self.unsolved if not children[j].solved]
+            self.pruned = solves
+        return self.unsolved
+
+    def backup(self, solves: int) -> None:
         """Partial Bellman backup once the successors cover the distribution; before, the seen successors' exact
         share plus the Monte-Carlo average of the draws for the mass not seen yet, where the heuristic's future
-        ``prior`` counts as ``prior_visits`` draws."""
+        ``prior`` counts as ``prior_visits`` draws (and is the whole average before any; ``solves``: see
+        ``open_children``)."""
         if self.covered:
-            self.future = sum(p * c.value for p, c in zip(self.probs, self.children, strict=True)) / self.mass
-            self.solved = all(c.solved for c in self.children)
+            self.future = sum([p * c.value for p, c in zip(self.probs, self.children, strict=True)]) / self.mass
+            self.solved = not self.open_children(solves)
         else:
             values = [c.value for c in self.children]
-            mc = (self.prior_visits * self.prior + sum(k * v for k, v in zip(self.counts, values, strict=True))) \
-                / (self.prior_visits + self.draws)
-            self.future = sum(p * v for p, v in zip(self.probs, values, strict=True)) + (1.0 - self.mass) * mc
+            weight = self.prior_visits + self.draws
+            # without draws (an enumeration cut short by the node limit) the unseen mass gets the heuristic's value
+            mc = (self.prior_visits * self.prior + sum([k * v for k, v in zip(self.counts, values, strict=True)])) \
+                / weight if weight else self.prior
+            self.future = sum([p * v for p, v in zip(self.probs, values, strict=True)]) + (1.0 - self.mass) * mc
 
 
 class THTSAgent(Agent):
@@ -264,6 +317,7 @@ class THTSAgent(Agent):
             raise AgentError(f"agent thts: intermediate {stochastic[0]} of {mdp.name} is stochastic; only "
                              "deterministic intermediates are supported (a chance node's outcomes are a product)")
         self.det = Determinization(mdp)
+        self.graph = DeterminizedGraph(self.det, min(_CACHE_LIMIT, _GRAPH_ENTRIES // mdp.n_actions))
         self.locks = RewardLockDetector(mdp) if self.config["lock_detection"] else None
         rollout_depth = min(int(self.config["rollout_depth"]), mdp.horizon)
         self.rollout = self.config["heuristic"] == "rollout"
@@ -305,9 +359,11 @@ class THTSAgent(Agent):
         rng = np.random.default_rng(12345)
         self._mult = rng.integers(1, 2**62, size=mdp.n_states, dtype=np.int64) | 1
         self._infos: dict[bytes, _Info] = {}
-        # (state, depth) -> q (N_a,), one reward in the tree, the depth searched (smaller where the work cap binds)
-        self._heuristic: dict[tuple[bytes, int], tuple[np.ndarray, bool, int]] = {}
+        # (state, depth) -> q over the representatives (a list), one reward in the tree, the depth searched (smaller
+        # where the work cap binds)
+        self._heuristic: dict[tuple[bytes, int], tuple[list[float], bool, int]] = {}
         self._locks: dict[bytes, float | None] = {}
+        self._transitions: dict[tuple[bytes, int], _Transition] = {}
         self._graph: dict[int, dict[bytes, _Decision]] = {}
         self._nodes = 0
         self._exploration = float(self.config["exploration"])
@@ -316,6 +372,7 @@ class THTSAgent(Agent):
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0
+        self._solves = 0                                    # decision nodes solved in backups (see _Chance.pruned)
 
     def _greedy_return(self, seed: int, rollout: bool, rollout_depth: int) -> float:
         """The return of one episode (simulator seed ``seed``) played greedily in a heuristic's Q: ARollout's value
@@ -395,7 +452,7 @@ class THTSAgent(Agent):
         started = time.perf_counter()
         keys = [s.tobytes() for s in states]
         self._trim_caches()
-        nodes = [_Decision(state, steps, self._infos[key], q, solved) for state, key, (q, solved)
+        nodes = [_Decision(state, key, steps, self._infos[key], q, solved) for state, key, (q, solved)
                  in zip(states, keys, self._initial_values(states, keys, steps), strict=True)]
         self._nodes += len(nodes)
         self._created += len(nodes)
@@ -414,8 +471,7 @@ class THTSAgent(Agent):
         legal = self.mdp.legal_mask(states) if self.mdp.legality else None                      # (B, N_a)
         rep_of = self._representatives(rewards if legal is None else np.where(legal, rewards, -np.inf),
                                        expansion.rows)  # a legal representative wherever its group has one
-        for j, key in enumerate(keys):
-            self._infos[key] = _Info(rewards[j], rep_of[j], None if legal is None else legal[j])
+        self._infos.update(zip(keys, batch_infos(rewards, rep_of, legal), strict=True))
 
     def _initial_values(self, states: np.ndarray, keys: list[bytes], steps: int) -> list[tuple[list[float], bool]]:
         """The initial q (over the representatives) and solved flag of every state of ``states`` (B, n) (their
@@ -432,7 +488,8 @@ class THTSAgent(Agent):
                 expansion, q, one, searched = self._determinized(states[missing], depth)
             self._add_infos(states[missing], [keys[j] for j in missing], expansion)
             for j, k in enumerate(missing):
-                self._heuristic[(keys[k], depth)] = (q[j], bool(one[j]), int(searched[j]))
+                self._heuristic[(keys[k], depth)] = (q[j][self._infos[keys[k]].reps].tolist(), bool(one[j]),
+                                                     int(searched[j]))
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
@@ -450,7 +507,8 @@ class THTSAgent(Agent):
                 values.append((list(info.rep_rewards), True))
             else:
                 q_d, _, reached = self._heuristic[(key, depth)]
-                values.append(((q_d[info.reps] * (steps / reached)).tolist(), False))
+                scale = steps / reached
+                values.append(([x * scale for x in q_d], False))
         return values
 
     def _determinized(self, states: np.ndarray, depth: int) -> tuple[Expansion, np.ndarray, np.ndarray, np.ndarray]:
@@ -470,7 +528,7 @@ class THTSAgent(Agent):
                                       rows=np.vstack([e.rows for e in expansions]),
                                       fixed=np.vstack([e.fixed for e in expansions]))
                 return (expansion, *(np.concatenate([part[i] for part in parts]) for i in (1, 2, 3)))  # type: ignore
-        result = self.det.search(states, min(depth, self.searched_depth))
+        result = self.graph.search(states, min(depth, self.searched_depth))
         return result.expansion, result.q, result.reward_min == result.reward_max, np.full(len(states), result.depth)
 
     def _rollout_q(self, expansion: Expansion, depth: int) -> np.ndarray:
@@ -499,24 +557,64 @@ class THTSAgent(Agent):
 
     # ------------------------------------------------------------------ chance nodes
     def _chance(self, node: _Decision, r: int) -> _Chance:
-        action = node.info.rep_actions[r]
-        dist = self.mdp.next_distributions(node.state, action)                         # (n, C)
         # q[r] is still the heuristic's value here: it changes only in backups through this chance node
-        return _Chance(dist, node.q[r] - node.info.rep_rewards[r], self._prior_visits)
+        return _Chance(self._transition(node, node.info.rep_actions[r]), node.q[r] - node.info.rep_rewards[r],
+                       self._prior_visits)
 
-    def _expand(self, node: _Decision, chance: _Chance) -> bool:
-        """First outcomes of a new chance node: all of them when the successor support has at most
-        ``enumerate_outcomes`` states (the chance node is then covered and its backup exact), else ``samples`` draws.
-        True if new decision nodes were created."""
-        positive = chance.dist > 0                                                     # (n, C)
+    def _transition(self, node: _Decision, action: int) -> _Transition:
+        """The (cached) ``_Transition`` of the node's state and ``action``: its distribution, and its enumeration
+        when the successor support has at most ``enumerate_outcomes`` states."""
+        key = (node.key, action)
+        trans = self._transitions.get(key)
+        if trans is not None:
+            return trans
+        if len(self._transitions) >= _TRANSITION_CACHE_LIMIT:
+            self._transitions.clear()
+        trans = self._transitions[key] = _Transition(self.mdp.next_distributions(node.state, action))   # (n, C)
+        positive = trans.dist > 0                                                      # (n, C)
         count = positive.sum(axis=1)
         random = np.flatnonzero(count > 1)
-        if float(np.prod(count[random], dtype=np.float64)) > self.config["enumerate_outcomes"]:
+        if float(np.prod(count[random], dtype=np.float64)) <= self.config["enumerate_outcomes"]:
+            grid = np.array(list(itertools.product(*[np.flatnonzero(positive[i]) for i in random])),
+                            dtype=self.dtype)
+            outcomes = np.repeat(trans.dist.argmax(axis=1).astype(self.dtype)[None], max(len(grid), 1), axis=0)
+            outcomes[:, random] = grid.reshape(len(outcomes), len(random))
+            trans.outcomes, trans.keys = outcomes, [row.tobytes() for row in outcomes]
+            trans.probs = self._probabilities(trans.dist, outcomes)
+            trans.index = {key: j for j, key in enumerate(trans.keys)}
+            for p in trans.probs:
+                trans.mass += p
+        return trans
+
+    def _probabilities(self, dist: np.ndarray, outcomes: np.ndarray) -> list[float]:
+        """The probabilities under ``dist`` (n, C) of the states ``outcomes`` (X, n)."""
+        return dist[np.arange(self.mdp.n_states)[None, :], outcomes].prod(axis=1).tolist()
+
+    def _expand(self, node: _Decision, chance: _Chance) -> bool:
+        """First outcomes of a new chance node: all of them when its transition is enumerated (the chance node is
+        then covered and its backup exact), else ``samples`` draws. True if new decision nodes were created."""
+        trans = chance.trans
+        if trans.outcomes is None:
             return self._draw(node, chance)
-        grid = np.array(list(itertools.product(*[np.flatnonzero(positive[i]) for i in random])), dtype=self.dtype)
-        outcomes = np.repeat(chance.dist.argmax(axis=1).astype(self.dtype)[None], max(len(grid), 1), axis=0)
-        outcomes[:, random] = grid.reshape(len(outcomes), len(random))
-        return self._add_outcomes(node, chance, outcomes, [row.tobytes() for row in outcomes])
+        keys = trans.keys
+        level = self._graph.get(node.steps - 1)
+        if level is None:
+            level = self._graph[node.steps - 1] = {}
+        todo = [j for j, key in enumerate(keys) if key not in level]
+        created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
+        if todo and not created:                                                       # node limit reached
+            return self._add_outcomes(node, chance, trans.outcomes, keys, trans.probs)
+        if created:
+            for j, made in zip(todo, self._make_nodes(trans.outcomes[todo], node.steps - 1), strict=True):
+                level[keys[j]] = made
+        # every successor exists: the chance node's lists at once (what _add_outcomes would make, one by one)
+        chance.children = children = [level[key] for key in keys]
+        chance.index = dict(trans.index)
+        chance.probs = list(trans.probs)
+        chance.counts = [0] * len(keys)
+        chance.unsolved = [j for j, child in enumerate(children) if not child.solved]
+        chance.mass = trans.mass
+        return created
 
     def _draw(self, node: _Decision, chance: _Chance) -> bool:
         """Draw ``samples`` successors into the chance node's pool (each draw counted in the Monte-Carlo average);
@@ -528,7 +626,10 @@ class THTSAgent(Agent):
         else:
             u = self.rng.random((int(self.config["samples"]), self.mdp.n_states))
         chance.blocks += 1
-        nxt = np.minimum((u[:, :, None] >= chance.cdf[None]).sum(axis=2), self.cards - 1).astype(self.dtype)
+        trans = chance.trans
+        if trans.cdf is None:
+            trans.cdf = np.cumsum(trans.dist, axis=1)
+        nxt = np.minimum((u[:, :, None] >= trans.cdf[None]).sum(axis=2), self.cards - 1).astype(self.dtype)
         keys = [row.tobytes() for row in nxt]
         created = self._add_outcomes(node, chance, nxt, keys)
         drawn = [chance.index[key] for key in keys if key in chance.index]
@@ -538,44 +639,58 @@ class THTSAgent(Agent):
         chance.pool.extend(drawn)
         return created
 
-    def _add_outcomes(self, node: _Decision, chance: _Chance, outcomes: np.ndarray, keys: list[bytes]) -> bool:
-        """Make the distinct states of ``outcomes`` (X, n) (their ``keys``) that the chance node does not have yet
-        its children, creating the decision nodes that do not exist (up to ``max_nodes``) in one batch. True if
-        new decision nodes were created."""
-        fresh: dict[bytes, int] = {}
-        for j, key in enumerate(keys):
-            if key not in chance.index and key not in fresh:
-                fresh[key] = j
-        if not fresh:
-            return False
-        level = self._graph.setdefault(node.steps - 1, {})
-        todo = [j for key, j in fresh.items() if key not in level]
+    def _add_outcomes(self, node: _Decision, chance: _Chance, outcomes: np.ndarray, keys: list[bytes],
+                      probs: list[float] | None = None) -> bool:
+        """Make the distinct states of ``outcomes`` (X, n) (their ``keys``; ``probs`` their probabilities when
+        known, then the keys are distinct and new to the chance node) that the chance node does not have yet its
+        children, creating the decision nodes that do not exist (up to ``max_nodes``) in one batch. True if new
+        decision nodes were created."""
+        index = chance.index
+        if probs is None:
+            fresh: dict[bytes, int] = {}
+            for j, key in enumerate(keys):
+                if key not in index and key not in fresh:
+                    fresh[key] = j
+            if not fresh:
+                return False
+            keys = list(fresh)
+            positions = list(fresh.values())
+            outcomes = outcomes[positions]
+            probs = self._probabilities(chance.trans.dist, outcomes)
+        level = self._graph.get(node.steps - 1)
+        if level is None:
+            level = self._graph[node.steps - 1] = {}
+        todo = [j for j, key in enumerate(keys) if key not in level]
         created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
         if created:
             for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1), strict=True):
                 level[keys[j]] = made
-        rows = outcomes[list(fresh.values())]
-        probs = chance.dist[np.arange(self.mdp.n_states)[None, :], rows].prod(axis=1)
-        for (key, _), p in zip(fresh.items(), probs.tolist(), strict=True):
+        children, unsolved = chance.children, chance.unsolved
+        mass = chance.mass
+        for key, p in zip(keys, probs, strict=True):
             child = level.get(key)
             if child is None:                                                          # node limit reached
                 continue
-            chance.index[key] = len(chance.children)
-            chance.children.append(child)
+            index[key] = len(children)
+            if not child.solved:
+                unsolved.append(len(children))
+            children.append(child)
             chance.probs.append(p)
             chance.counts.append(0)
-            chance.mass += p
+            mass += p
+        chance.mass = mass
         return created
 
     def _outcome(self, node: _Decision, chance: _Chance) -> tuple[_Decision | None, bool]:
         """The next successor to visit (None if there is none) and whether new decision nodes were created."""
         if chance.covered:
-            open_ = [j for j, c in enumerate(chance.children) if not c.solved]
+            open_ = chance.open_children(self._solves)
             if len(open_) <= 1:
                 return (chance.children[open_[0]] if open_ else None), False
-            u = self._uniform() * sum(chance.probs[j] for j in open_)
+            probs = chance.probs
+            u = self._uniform() * sum([probs[j] for j in open_])
             for j in open_:
-                u -= chance.probs[j]
+                u -= probs[j]
                 if u < 0:
                     break
             return chance.children[j], False
@@ -599,21 +714,28 @@ class THTSAgent(Agent):
 
     def _select(self, node: _Decision) -> int:
         """UCB1 over the unsolved actions of ``node`` (PROST's rule), ties broken by the agent's generator."""
-        csolved, visits, q = node.csolved, node.visits, node.q
-        open_ = [r for r in range(len(q)) if not csolved[r]]
+        open_, visits, q = node.open, node.visits, node.q
         if len(open_) == 1:
             return open_[0]
-        low = min(visits[r] for r in open_)
-        if low * _BALANCE < max(visits[r] for r in open_):
+        every = len(open_) == len(q)                   # no action solved: open_ is range(R), index by position
+        if every:
+            low, high = min(visits), max(visits)
+        else:
+            low = min([visits[r] for r in open_])
+            high = max([visits[r] for r in open_])
+        if low * _BALANCE < high:
             best = [r for r in open_ if visits[r] == low]
         else:
             scale = self._exploration * (abs(node.value) if node.value != 0 else 1.0)
             log_total = math.log(node.total)
             sqrt = math.sqrt
-            scores = [q[r] + scale * sqrt(log_total / visits[r]) for r in open_]
+            if every:
+                scores = [v + scale * sqrt(log_total / n) for v, n in zip(q, visits, strict=True)]
+            else:
+                scores = [q[r] + scale * sqrt(log_total / visits[r]) for r in open_]
             top = max(scores)
-            tol = 1e-12 * max(1.0, abs(top))
-            best = [r for r, v in zip(open_, scores, strict=True) if v >= top - tol]
+            cut = top - 1e-12 * max(1.0, abs(top))
+            best = [r for r, v in zip(open_, scores, strict=True) if v >= cut]
         return best[0] if len(best) == 1 else best[int(self._uniform() * len(best))]
 
     def _trial(self, root: _Decision) -> None:
@@ -635,13 +757,17 @@ class THTSAgent(Agent):
             node = child
         for node, r, chance in reversed(path):
             if chance.children:
-                chance.backup()
+                chance.backup(self._solves)
                 node.q[r] = node.info.rep_rewards[r] + chance.future
-            node.csolved[r] = chance.solved
+            if chance.solved and not node.csolved[r]:
+                node.csolved[r] = True
+                node.open.remove(r)
+                if not node.open:
+                    node.solved = True
+                    self._solves += 1
             node.visits[r] += 1
             node.total += 1
             node.value = max(node.q)
-            node.solved = all(node.csolved)
 
     def _search(self, root: _Decision, start: float, deadline: float | None, trials_limit: int,
                 seconds: float) -> int:
