@@ -296,6 +296,9 @@ class THTSAgent(Agent):
         Option("prior_visits", float, 0.0, "the heuristic's value of a new chance node counts as this many draws "
                "in its Monte-Carlo average until its successors cover its distribution (PROST's initial visits)",
                minimum=0.0),
+        Option("prior_heuristic", str, "any", "which heuristic's values prior_visits counts: any, or only the "
+               "rollout's (an expectation over the outcomes; the determinization's likeliest outcome is not one: on "
+               "crossing_traffic_10 it hides the cars)", choices=("any", "rollout")),
         Option("common_draws", bool, False, "common random numbers: the j-th sample drawn by every chance node of a "
                "decision node uses the same uniforms, so the actions' Monte-Carlo averages differ by their effects, "
                "not by the luck of their draws"),
@@ -368,7 +371,9 @@ class THTSAgent(Agent):
         self._nodes = 0
         self._exploration = float(self.config["exploration"])
         self._common = bool(self.config["common_draws"])
-        self._prior_visits = float(self.config["prior_visits"])
+        # the determinization's likeliest outcome is no estimate of a chance node's mean, the rollout's value is one
+        prior = self.rollout or self.config["prior_heuristic"] == "any"
+        self._prior_visits = float(self.config["prior_visits"]) if prior else 0.0
         self._created, self._init_seconds = 0, 0.0          # per decision: nodes made, wall seconds making them
         self._uniforms: list[float] = []
         self._next_uniform = 0

@@ -340,6 +340,25 @@ def test_prior_visits_weigh_the_heuristic_in_the_monte_carlo_average(prior_visit
     assert root.q[r] == pytest.approx(initial.info.rep_rewards[r] + p * v + (1 - p) * mc, abs=1e-12)
 
 
+@pytest.mark.parametrize("heuristic", ["determinized", "rollout"])
+def test_prior_heuristic_rollout_counts_the_prior_only_for_the_rollout(heuristic: str) -> None:
+    """prior_heuristic=rollout: with the rollout heuristic the search is prior_visits' search, with the
+    determinization the search without prior visits (same seed, same trials: the same root values)."""
+    rng = np.random.default_rng(3)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=5)
+    options = {"seconds": 0, "samples": 2, "enumerate_outcomes": 0, "heuristic": heuristic, "rollout_depth": 3}
+
+    def root_q(**extra: object) -> list[float]:
+        agent = THTSAgent(mdp, trials=40, **options, **extra)
+        agent.reset(0)
+        agent.act(mdp.init_state, 5)
+        return list(agent._graph[5][np.asarray(mdp.init_state, dtype=agent.dtype).tobytes()].q)
+
+    guarded = root_q(prior_visits=4.0, prior_heuristic="rollout")
+    assert guarded == root_q(prior_visits=4.0 if heuristic == "rollout" else 0.0)
+    assert root_q(prior_visits=4.0) != root_q(prior_visits=0.0)          # the prior does change this search
+
+
 @pytest.mark.parametrize("common", [False, True])
 def test_common_draws_share_the_uniforms_of_a_decision_node(common: bool) -> None:
     rng = np.random.default_rng(4)
