@@ -87,6 +87,23 @@ class SearchResult:
     reward_max: np.ndarray
 
 
+def back_up(expansion: Expansion, layer_rewards: list[np.ndarray], layer_links: list[np.ndarray]) -> SearchResult:
+    """The search result of a breadth-first layering: ``layer_rewards[d]`` (L_d, N_a) the rewards of layer d's
+    states, ``layer_links[d]`` (L_d, N_a) the position in layer d + 1 of each (state, action)'s successor; the roots'
+    ``expansion`` is layer 0's. Backward induction over the layers gives the roots' q (B, N_a) and the least and
+    largest reward in each root's tree."""
+    value = layer_rewards[-1].max(axis=1)
+    low, high = layer_rewards[-1].min(axis=1), layer_rewards[-1].max(axis=1)
+    q = layer_rewards[-1]
+    for j in range(len(layer_rewards) - 2, -1, -1):
+        links = layer_links[j]
+        q = layer_rewards[j] + value[links]
+        value = q.max(axis=1)
+        low = np.minimum(layer_rewards[j].min(axis=1), low[links].min(axis=1))
+        high = np.maximum(layer_rewards[j].max(axis=1), high[links].max(axis=1))
+    return SearchResult(depth=len(layer_rewards), expansion=expansion, q=q, reward_min=low, reward_max=high)
+
+
 class Determinization:
     """The most-likely-outcome model of one MDP: per transition row its likeliest value and a canonical id (rows with
     identical distributions share the id). Tables that do not read the action (one action class) are looked up once
@@ -190,17 +207,7 @@ class Determinization:
         """Breadth-first search of the determinization, ``depth`` >= 1 steps from every root of ``states`` (B, n);
         the result's ``depth`` is smaller where ``SEARCH_WORK_CAP`` stopped it."""
         root_expansion, layer_rewards, layer_links = self._layers(states, depth)
-        depth = len(layer_rewards)
-        value = layer_rewards[-1].max(axis=1)
-        low, high = layer_rewards[-1].min(axis=1), layer_rewards[-1].max(axis=1)
-        q = layer_rewards[-1]
-        for j in range(depth - 2, -1, -1):
-            links = layer_links[j]
-            q = layer_rewards[j] + value[links]
-            value = q.max(axis=1)
-            low = np.minimum(layer_rewards[j].min(axis=1), low[links].min(axis=1))
-            high = np.maximum(layer_rewards[j].max(axis=1), high[links].max(axis=1))
-        return SearchResult(depth=depth, expansion=root_expansion, q=q, reward_min=low, reward_max=high)
+        return back_up(root_expansion, layer_rewards, layer_links)
 
     def values(self, states: np.ndarray, depth: int) -> np.ndarray:
         """The determinized optimal values of every root of ``states`` (B, n) for 1 .. ``depth`` steps: (depth, B),

@@ -21,7 +21,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.agents.determinization import LAYER_WORK, SEARCH_WORK_CAP, Determinization, SearchResult, unique_rows
+from planner.agents.determinization import (
+    LAYER_WORK,
+    SEARCH_WORK_CAP,
+    Determinization,
+    SearchResult,
+    back_up,
+    unique_rows,
+)
 
 
 class DeterminizedGraph:
@@ -72,17 +79,7 @@ class DeterminizedGraph:
             layer = nxt
             self._reward(layer)
             layer_rewards.append(self._rewards[layer])
-        depth = len(layer_rewards)
-        value = layer_rewards[-1].max(axis=1)
-        low, high = layer_rewards[-1].min(axis=1), layer_rewards[-1].max(axis=1)
-        q = layer_rewards[-1]
-        for j in range(depth - 2, -1, -1):
-            links = layer_links[j]
-            q = layer_rewards[j] + value[links]
-            value = q.max(axis=1)
-            low = np.minimum(layer_rewards[j].min(axis=1), low[links].min(axis=1))
-            high = np.maximum(layer_rewards[j].max(axis=1), high[links].max(axis=1))
-        return SearchResult(depth=depth, expansion=expansion, q=q, reward_min=low, reward_max=high)
+        return back_up(expansion, layer_rewards, layer_links)
 
     def _number(self, states: np.ndarray) -> np.ndarray:
         """The numbers (B,) of the states (B, n), numbering those met for the first time."""
