@@ -94,7 +94,7 @@ def solve_reachable(name: str, max_states: int, max_cpu: float) -> tuple[float, 
         opt = ReachableOptimum(catalog.load(name), max_states=max_states, max_cpu=max_cpu)
     except ValueError as exc:                  # TooLarge, or not a boolean MDP without intermediates
         return f"not over its reachable states: {exc}"
-    return float(opt.V[-1][0]), len(opt.index), time.process_time() - begin
+    return opt.value0, opt.states, time.process_time() - begin
 
 
 def main() -> int:

@@ -28,7 +28,7 @@ import scipy.sparse as sp
 
 from client.results.store import StepRecord, Store
 from planner.agents.determinization import Determinization
-from planner.agents.exact import ExactSolver, solver_for
+from planner.agents.exact import ExactSolver, optimal_value, solver_for
 from planner.mdp import FactoredMDP
 from planner.rddl import catalog
 from planner.simulator import Simulator
@@ -200,8 +200,7 @@ class InvariantOptimum:
         self.mdp = mdp
         self.solver: ExactSolver = solver_for(mdp)
         self.states = self.solver.space.size
-        self.value0 = float(self.solver.value_table(mdp.horizon)[self.solver.space.index(mdp.check_state(
-            mdp.init_state))])
+        self.value0 = optimal_value(mdp, mdp.init_state, mdp.horizon)
 
     def q(self, state: np.ndarray, steps: int) -> np.ndarray:
         """Q*_steps(s, .) (N_a,) of one state (n,)."""
