@@ -602,16 +602,9 @@ class THTSAgent(Agent):
         if trans.outcomes is None:
             return self._draw(node, chance)
         keys = trans.keys
-        level = self._graph.get(node.steps - 1)
-        if level is None:
-            level = self._graph[node.steps - 1] = {}
-        todo = [j for j, key in enumerate(keys) if key not in level]
-        created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
-        if todo and not created:                                                       # node limit reached
+        level, created, complete = self._make_missing(node.steps - 1, trans.outcomes, keys)
+        if not complete:                                                               # node limit reached
             return self._add_outcomes(node, chance, trans.outcomes, keys, trans.probs)
-        if created:
-            for j, made in zip(todo, self._make_nodes(trans.outcomes[todo], node.steps - 1), strict=True):
-                level[keys[j]] = made
         # every successor exists: the chance node's lists at once (what _add_outcomes would make, one by one)
         chance.children = children = [level[key] for key in keys]
         chance.index = dict(trans.index)
@@ -644,6 +637,21 @@ class THTSAgent(Agent):
         chance.pool.extend(drawn)
         return created
 
+    def _make_missing(self, steps: int, outcomes: np.ndarray, keys: list[bytes]) -> tuple[dict[bytes, _Decision],
+                                                                                          bool, bool]:
+        """The graph's level of ``steps`` steps left, with decision nodes made in one batch for those of the states
+        ``outcomes`` (X, n) (their ``keys``, distinct) it lacks, if ``max_nodes`` allows them all: (the level,
+        whether nodes were made, whether every key now has a node)."""
+        level = self._graph.get(steps)
+        if level is None:
+            level = self._graph[steps] = {}
+        todo = [j for j, key in enumerate(keys) if key not in level]
+        created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
+        if created:
+            for j, made in zip(todo, self._make_nodes(outcomes[todo], steps), strict=True):
+                level[keys[j]] = made
+        return level, created, created or not todo
+
     def _add_outcomes(self, node: _Decision, chance: _Chance, outcomes: np.ndarray, keys: list[bytes],
                       probs: list[float] | None = None) -> bool:
         """Make the distinct states of ``outcomes`` (X, n) (their ``keys``; ``probs`` their probabilities when
@@ -662,14 +670,7 @@ class THTSAgent(Agent):
             positions = list(fresh.values())
             outcomes = outcomes[positions]
             probs = self._probabilities(chance.trans.dist, outcomes)
-        level = self._graph.get(node.steps - 1)
-        if level is None:
-            level = self._graph[node.steps - 1] = {}
-        todo = [j for j, key in enumerate(keys) if key not in level]
-        created = bool(todo) and self._nodes + len(todo) <= self.config["max_nodes"]
-        if created:
-            for j, made in zip(todo, self._make_nodes(outcomes[todo], node.steps - 1), strict=True):
-                level[keys[j]] = made
+        level, created, _ = self._make_missing(node.steps - 1, outcomes, keys)
         children, unsolved = chance.children, chance.unsolved
         mass = chance.mass
         for key, p in zip(keys, probs, strict=True):
