@@ -308,8 +308,10 @@ class THTSAgent(Agent):
         # the competition configuration (planner.agents.PRESETS["competition"]): see the README's section "The
         # competition preset" for what it scores. Runs stored before common draws and the auto heuristic joined it
         # (bench/evaluations/competition_wip/README.md) were played with {"seconds": 0.9} alone, those before
-        # heuristic=select with heuristic=auto (auto_depth 3, the default).
-        "competition": {"seconds": 0.9, "common_draws": True, "heuristic": "select", "rollout_depth": 9},
+        # heuristic=select with heuristic=auto (auto_depth 3, the default), those before session 14 without
+        # select_guard and prior_visits (relabelled select_guard=False, prior_visits=0.0 in the published stores).
+        "competition": {"seconds": 0.9, "common_draws": True, "heuristic": "select", "rollout_depth": 9,
+                        "select_guard": True, "prior_visits": 32.0, "prior_heuristic": "rollout"},
     }
 
     def __init__(self, mdp: FactoredMDP, **options: object) -> None:
