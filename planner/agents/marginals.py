@@ -40,6 +40,8 @@ import numpy as np
 
 from planner.mdp import FactoredMDP, RewardTerm
 
+_PREMIXED_KEPT = 64   # action distributions whose premixed tables ForwardModel keeps
+
 
 @dataclass(frozen=True)
 class _Group:
@@ -267,8 +269,7 @@ class ForwardModel:
             mdp, [(term.parents, term.action_class, term.table) for term in mdp.rewards], [0] * len(mdp.rewards),
             cards)
         self.intermediate_levels = _intermediate_levels(mdp)
-        self._premixed_for: bytes | None = None
-        self._premixed: tuple[list[np.ndarray], list[np.ndarray], list[list[np.ndarray]]] = ([], [], [])
+        self._premixed: dict[bytes, tuple[list[np.ndarray], list[np.ndarray], list[list[np.ndarray]]]] = {}
 
     # ------------------------------------------------------------------ helpers
     def point_marginals(self, state: np.ndarray) -> np.ndarray:
@@ -283,15 +284,18 @@ class ForwardModel:
 
     def premixed_tables(self, pi: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], list[list[np.ndarray]]]:
         """Every transition group's (G, L, R*C), reward group's (G, L, R) and intermediate group's (per level)
-        table averaged over the action classes under one distribution ``pi`` (1, N_a); the last such ``pi``'s tables
-        are kept (ARollout's uniform policy is mixed once per model)."""
+        table averaged over the action classes under one distribution ``pi`` (1, N_a); the tables of the last
+        ``_PREMIXED_KEPT`` such ``pi`` are kept (ARollout's uniform policy is mixed once per model, the steps of a
+        rollout policy planned per decision once per decision)."""
         key = pi.tobytes()
-        if key != self._premixed_for:
-            self._premixed = ([g.premixed(pi) for g in self.transition_groups],
-                              [g.premixed(pi) for g in self.reward_groups],
-                              [[g.premixed(pi) for g in level] for level in self.intermediate_levels])
-            self._premixed_for = key
-        return self._premixed
+        mixed = self._premixed.get(key)
+        if mixed is None:
+            if len(self._premixed) >= _PREMIXED_KEPT:
+                self._premixed.clear()
+            mixed = self._premixed[key] = ([g.premixed(pi) for g in self.transition_groups],
+                                           [g.premixed(pi) for g in self.reward_groups],
+                                           [[g.premixed(pi) for g in level] for level in self.intermediate_levels])
+        return mixed
 
     def complete(self, mu: np.ndarray, pi: np.ndarray) -> np.ndarray:
         """``mu`` (B|1, n + m, C) with the intermediates' rows computed from its state rows under ``pi`` (B|1, N_a):

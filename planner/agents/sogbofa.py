@@ -140,6 +140,15 @@ class SogbofaAgent(Agent):
                 active &= gained > _STALL_TOL * np.maximum(1.0, np.abs(values))
         return plans, values, updates, not active.any()
 
+    def marginals(self, state: np.ndarray, steps: int) -> np.ndarray:
+        """The optimized open-loop action marginals (K, N_a) of ``steps`` steps from ``state``: the restart of
+        largest relaxed value after at most ``updates`` updates (no deadline, so a seeded run replays), unrounded and
+        unpolished; the next call warm-starts from them shifted by one step (the THTS rollout policy,
+        ``planner.agents.thts``)."""
+        plans, values, _, _ = self.optimize(state, steps, None)
+        self._previous = plans[:, int(np.argmax(values))]
+        return self._previous
+
     def polish(self, state: np.ndarray, plan_actions: np.ndarray, scores: np.ndarray, deadline: float | None,
                max_sweeps: int = _MAX_SWEEPS, positions: int | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         """Coordinate ascent on deterministic plans ``plan_actions`` (K, B) with values ``scores`` (B,): sweep the

@@ -99,6 +99,7 @@ from planner.agents.determinization_table import DeterminizedTable
 from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.agents.schedule import capped_weights, linear_weights
+from planner.agents.sogbofa import SogbofaAgent
 from planner.mdp import FactoredMDP
 from planner.simulator import Simulator
 
@@ -288,6 +289,12 @@ class THTSAgent(Agent):
                "the determinization is uninformative: its depth is below auto_depth or its greedy policy scores no "
                "more than the better of noop and random in the same episodes"),
         Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
+        Option("rollout_policy", str, "uniform", "the rollout heuristic's policy after its first step: uniform, or "
+               "plan: SOGBOFA's open-loop action marginals of rollout_depth steps from the decision's root "
+               "(plan_updates gradient updates, warm-started from the previous decision's), shifted by the node's "
+               "depth below the root, uniform past their end; planned once per decision, in its CPU budget",
+               choices=("uniform", "plan")),
+        Option("plan_updates", int, 20, "rollout_policy=plan: gradient updates of the plan per decision", minimum=1),
         Option("auto_depth", int, 3, "heuristic=auto takes the rollout where the determinization's depth (set by "
                "heuristic_work) is below this", minimum=1),
         Option("max_nodes", int, 1_000_000, "decision nodes kept in the episode's search graph; no new node is "
@@ -358,6 +365,12 @@ class THTSAgent(Agent):
                     or self.greedy_returns["determinized"] <= floor
         if self.rollout:
             self.depth = rollout_depth
+        # rollout_policy=plan: the planner of the rollout's policy, the current decision's plan (P, N_a) and steps left
+        planned = self.rollout and self.config["rollout_policy"] == "plan"
+        self.planner = SogbofaAgent(mdp, lookahead=rollout_depth, updates=int(self.config["plan_updates"]),
+                                    restarts=2, seed=int(self.config["seed"])) if planned else None
+        self._plan: np.ndarray | None = None
+        self._root_steps = 0
         self.dtype = state_dtype(mdp)
         self.n_values = int(mdp.cardinality.max())
         self.cards = mdp.cardinality
@@ -429,6 +442,8 @@ class THTSAgent(Agent):
         self._locks = {}
         if self.locks is not None:
             self.locks.forget()
+        if self.planner is not None:
+            self.planner.reset(seed)
 
     # ------------------------------------------------------------------ node creation
     def _representatives(self, rewards: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -483,25 +498,27 @@ class THTSAgent(Agent):
     def _initial_values(self, states: np.ndarray, keys: list[bytes], steps: int) -> list[tuple[list[float], bool]]:
         """The initial q (over the representatives) and solved flag of every state of ``states`` (B, n) (their
         ``keys``) with ``steps`` >= 1 steps left: a lock's exact ``steps * R``, with one step left the rewards, else
-        the heuristic's scaled value."""
+        the heuristic's scaled value. The heuristic's cache is keyed by the depth, with a rollout plan (cleared
+        every decision) by the steps left, which set the node's offset into the plan."""
         depth = min(self.depth, steps) if steps > 1 else 1
-        missing = [j for j, key in enumerate(keys) if key not in self._infos or (key, depth) not in self._heuristic]
+        slot = steps if self._plan is not None else depth
+        missing = [j for j, key in enumerate(keys) if key not in self._infos or (key, slot) not in self._heuristic]
         if missing:
             if self.rollout and depth > 1:
                 expansion = self.det.expand(states[missing])
-                q, rewards = self._rollout_q(expansion, depth), expansion.rewards
+                q, rewards = self._rollout_q(expansion, depth, self._policy(steps, depth)), expansion.rewards
                 one, searched = rewards.min(axis=1) == rewards.max(axis=1), np.full(len(missing), depth)
             else:
                 expansion, q, one, searched = self._determinized(states[missing], depth)
             self._add_infos(states[missing], [keys[j] for j in missing], expansion)
             for j, k in enumerate(missing):
-                self._heuristic[(keys[k], depth)] = (q[j][self._infos[keys[k]].reps].tolist(), bool(one[j]),
+                self._heuristic[(keys[k], slot)] = (q[j][self._infos[keys[k]].reps].tolist(), bool(one[j]),
                                                      int(searched[j]))
         if self.locks is not None and steps > 1:
             # Filters before the fixpoint (they skip checks, never invent a lock): a lock earns one reward in its
             # determinized tree too, and in the IPPC domains every action of a lock state has the same effect.
             todo = [j for j, key in enumerate(keys) if key not in self._locks and len(self._infos[key].reps) == 1
-                    and self._heuristic[(key, depth)][1]]
+                    and self._heuristic[(key, slot)][1]]
             for j, value in zip(todo, self.locks.lock_rewards(states[todo]) if todo else (), strict=True):
                 self._locks[keys[j]] = None if np.isnan(value) else float(value)
         values = []
@@ -513,7 +530,7 @@ class THTSAgent(Agent):
             elif steps == 1:
                 values.append((list(info.rep_rewards), True))
             else:
-                q_d, _, reached = self._heuristic[(key, depth)]
+                q_d, _, reached = self._heuristic[(key, slot)]
                 scale = steps / reached
                 values.append(([x * scale for x in q_d], False))
         return values
@@ -538,11 +555,23 @@ class THTSAgent(Agent):
         result = self.graph.search(states, min(depth, self.searched_depth))
         return result.expansion, result.q, result.reward_min == result.reward_max, np.full(len(states), result.depth)
 
-    def _rollout_q(self, expansion: Expansion, depth: int) -> np.ndarray:
+    def _policy(self, steps: int, depth: int) -> list[np.ndarray]:
+        """The rollout's policy after the first step of a ``depth``-step rollout from a node with ``steps`` left:
+        ``depth - 1`` distributions (1, N_a), uniform, or with a plan its steps after the node's own (the node is
+        ``offset`` steps below the root, the plan's step 0 is the root's), uniform past its end."""
+        uniform = self.forward.uniform_policy()
+        if self._plan is None:
+            return [uniform] * (depth - 1)
+        offset = self._root_steps - steps
+        return [self._plan[t][None] if t < len(self._plan) else uniform
+                for t in range(offset + 1, offset + depth)]
+
+    def _rollout_q(self, expansion: Expansion, depth: int, policy: list[np.ndarray] | None = None) -> np.ndarray:
         """ARollout's value (B, N_a) of every first action for ``depth`` >= 2 steps from the B states of
-        ``expansion``. The first step is exact from a known state (reward R(s, a), next marginals the transition
-        rows of (s, a)), so it is read from the tables instead of propagated: one uniform-policy pass of
-        ``depth - 1`` steps over the B * N_a next-state marginals."""
+        ``expansion``, the later steps under ``policy`` (``depth - 1`` distributions (1, N_a); default uniform).
+        The first step is exact from a known state (reward R(s, a), next marginals the transition rows of (s, a)),
+        so it is read from the tables instead of propagated: one pass of ``depth - 1`` steps over the B * N_a
+        next-state marginals."""
         rows, fixed = expansion.rows, expansion.fixed                                  # (B, D, N_a), (B, n - D)
         b, _, n_a = rows.shape
         values = self.mdp.stacked_transitions.values                                   # (rows, C)
@@ -550,8 +579,9 @@ class THTSAgent(Agent):
         mu = np.zeros((b, n_a, self.forward.n_rows, self.forward.n_values))
         mu[:, :, self.det.dependent, :values.shape[1]] = values[rows].transpose(0, 2, 1, 3)
         mu[:, :, self.det.independent, :values.shape[1]] = values[fixed][:, None]
-        uniform = self.forward.uniform_policy()
-        future = self.forward.rollout(mu.reshape(b * n_a, *mu.shape[2:]), [uniform] * (depth - 1))
+        if policy is None:
+            policy = [self.forward.uniform_policy()] * (depth - 1)
+        future = self.forward.rollout(mu.reshape(b * n_a, *mu.shape[2:]), policy)
         return expansion.rewards + future.reshape(b, n_a)
 
     def _node(self, state: np.ndarray, steps: int) -> _Decision:
@@ -836,6 +866,10 @@ class THTSAgent(Agent):
         for steps in [s for s in self._graph if s > steps_left]:
             self._nodes -= len(self._graph.pop(steps))
         self._created, self._init_seconds = 0, 0.0
+        if self.planner is not None:
+            self._heuristic.clear()                    # its rollout values were under the previous decision's plan
+            self._plan = self.planner.marginals(state, min(self.depth, steps_left)) if steps_left > 1 else None
+            self._root_steps = steps_left
         root = self._node(state.astype(self.dtype), steps_left)
         trials_limit, seconds = int(self.config["trials"]), self._budget(steps_left)
         if not trials_limit and not seconds and deadline is None:
