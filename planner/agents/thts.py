@@ -55,6 +55,13 @@ no better than noop or random in the same episodes (traffic's determinization pl
 skill_teaching 5 and 10 the rollout's greedy policy scores more (-109 against -133 on skill_teaching_5), but THTS
 with it loses far more to the optimum than with the determinization (regret 105 against 64, and 90 against 22 on
 skill_teaching_10, 5 episodes each), so there the guard keeps the determinization.
+With ``rollout_policy=plan`` (off by default) the rollout's steps after its first follow a plan instead of uniformly
+random actions: at each decision SOGBOFA's gradient ascent (``planner.agents.sogbofa``, ``plan_updates`` updates,
+warm-started from the previous decision's plan) optimizes the open-loop action marginals of ``rollout_depth`` steps
+from the root, and a node d steps below the root continues its rollout with the plan's steps d + 1, d + 2, ...
+(uniform past the plan's end). The plan's CPU counts in the decision's budget, and since the rollout values then
+depend on the decision, their cache is keyed by the steps left and emptied at every decision (the select heuristic
+still compares the uniform rollout's greedy policy).
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it

@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
+import planner.agents.marginals as marginals
 from planner.agents.marginals import ForwardModel, _contract, _flat_marginals, _mixed, project_simplex
 from planner.mdp import FactoredMDP
 from tests.agents.mdps import flat_model, one_variable_mdp, random_factored_mdp, random_rollout_q
@@ -134,8 +135,9 @@ def test_split_contractions_match_brute_force_and_finite_differences() -> None:
 
 
 def test_shared_action_distribution_is_premixed_per_distribution() -> None:
-    """A batch-1 action distribution is mixed into the tables (kept for the last one): the same next marginals and
-    rewards as the per-batch path, also when the distribution changes between calls."""
+    """A batch-1 action distribution is mixed into the tables (kept per distribution, at most ``_PREMIXED_KEPT``):
+    the same next marginals and rewards as the per-batch path, also when the distribution changes between calls and
+    after the kept tables were dropped."""
     rng = np.random.default_rng(60)
     mdp = random_factored_mdp(rng, cardinality=(2, 3, 2, 4), n_actions=4, max_parents=3)
     model = ForwardModel(mdp)
@@ -143,7 +145,9 @@ def test_shared_action_distribution_is_premixed_per_distribution() -> None:
     for i, c in enumerate(mdp.cardinality):
         mu[:, i, :c] = rng.dirichlet(np.ones(int(c)), size=3)
     first, second = rng.dirichlet(np.ones(mdp.n_actions), size=(2, 1))
-    for pi in (first, second, first):
+    many = list(rng.dirichlet(np.ones(mdp.n_actions), size=(marginals._PREMIXED_KEPT + 1, 1)))
+    for pi in (first, second, first, *many, first):
+        assert len(model._premixed) <= marginals._PREMIXED_KEPT
         batched = np.repeat(pi, 3, axis=0)
         np.testing.assert_allclose(model.step(mu, pi), model.step(mu, batched), atol=1e-14)
         np.testing.assert_allclose(model.expected_reward(mu, pi), model.expected_reward(mu, batched), atol=1e-14)

@@ -13,7 +13,9 @@ import planner.agents.thts as thts_module
 from planner.agents import AgentError, build_agent
 from planner.agents.determinization import Determinization
 from planner.agents.reward_lock import RewardLockDetector
+from planner.agents.sogbofa import SogbofaAgent
 from planner.agents.thts import THTSAgent
+from planner.mdp import FactoredMDP
 from planner.rddl import catalog
 from planner.simulator import run_episode
 from tests.agents.mdps import (
@@ -494,3 +496,75 @@ def test_the_node_limit_caps_the_graph_and_chance_nodes_keep_only_existing_child
     assert any(not c.covered for c in chances)            # some successors were never made
     for c in chances:
         assert c.mass == pytest.approx(sum(c.probs)) and len(c.index) == len(c.children) == len(c.counts)
+
+
+def _bridge_mdp(horizon: int = 6) -> FactoredMDP:
+    """One binary variable x (0 at the start), 4 actions: action 0 sets x to 1, every other action to 0; at x = 1
+    action 0 earns 1 and the others -1, at x = 0 every action earns 0. Under uniformly random actions x = 1 loses
+    (-0.5 per step), so a rollout continued at random values staying at 0 above crossing; always action 0 earns 1
+    per step after the first."""
+    table = np.zeros((2, 4, 2))
+    table[:, 0, 1] = 1.0
+    table[:, 1:, 0] = 1.0
+    reward = np.array([[0.0, 0.0, 0.0, 0.0], [1.0, -1.0, -1.0, -1.0]])
+    return build_mdp("bridge", [2], [(0,)], [table], [((0,), reward)], 4, [0], horizon)
+
+
+def test_rollout_plan_is_sogbofas_marginals_shifted_by_the_nodes_depth() -> None:
+    """With rollout_policy=plan the rollout's steps after the first follow the decision's plan, which is SOGBOFA's
+    optimized marginals from the root (the same seed and updates): a node d steps below the root reads the plan
+    from step d + 1 on, uniform past its end; every rollout value is the forward pass under that policy."""
+    rng = np.random.default_rng(5)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    depth = 3
+    agent = THTSAgent(mdp, trials=20, seconds=0, heuristic="rollout", rollout_depth=depth,
+                      rollout_policy="plan", plan_updates=7, seed=2)
+    reference = SogbofaAgent(mdp, lookahead=depth, updates=7, restarts=2, seed=2)
+    agent.reset(1)
+    reference.reset(1)
+    agent.act(mdp.init_state, mdp.horizon)
+    plan = reference.marginals(np.asarray(mdp.init_state), depth)                 # (depth, N_a)
+    assert agent._plan is not None
+    np.testing.assert_array_equal(agent._plan, plan)
+    assert not np.allclose(plan, 1.0 / mdp.n_actions)
+    forward, n_a = agent.forward, mdp.n_actions
+    uniform = forward.uniform_policy()
+    states = np.array(list(itertools.product(*[range(c) for c in mdp.cardinality])), dtype=agent.dtype)
+    for offset, later in ((0, [plan[1:2], plan[2:3]]), (1, [plan[2:3], uniform]), (2, [uniform, uniform])):
+        steps = mdp.horizon - offset
+        q = agent._rollout_q(agent.det.expand(states), depth, agent._policy(steps, depth))
+        for state, row in zip(states, q, strict=True):
+            mu = np.repeat(forward.point_marginals(state), n_a, axis=0)
+            np.testing.assert_allclose(row, forward.rollout(mu, [np.eye(n_a), *later]), atol=1e-12)
+    # the nodes made by this decision hold those values (scaled to their steps left)
+    for steps, level in agent._graph.items():
+        if steps < 2:
+            continue
+        key, node = next(iter(level.items()))
+        state = np.frombuffer(key, dtype=agent.dtype)[None]
+        q = agent._rollout_q(agent.det.expand(state), min(depth, steps), agent._policy(steps, min(depth, steps)))
+        cached = agent._heuristic[(key, steps)][0]
+        np.testing.assert_allclose(cached, q[0][node.info.reps], atol=1e-12)
+
+
+def test_rollout_plan_sees_what_a_random_continuation_hides() -> None:
+    """On the bridge MDP the uniform rollout values staying at x = 0 above stepping onto the bridge, and a search
+    of one trial keeps that choice; the plan's continuation (SOGBOFA's marginals, mostly action 0) reverses it, and
+    the planned agent's seeded episodes replay exactly and earn the optimum (horizon - 1)."""
+    mdp = _bridge_mdp()
+    choices = {}
+    for policy in ("uniform", "plan"):
+        agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_depth=mdp.horizon,
+                          rollout_policy=policy)
+        agent.reset(0)
+        choices[policy] = agent.act(mdp.init_state, mdp.horizon)
+        if policy == "plan":
+            assert agent._plan is not None and agent._plan[1:, 0].min() > 0.5
+    assert choices["uniform"] != 0 and choices["plan"] == 0
+    returns = []
+    for _ in range(2):
+        agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_depth=mdp.horizon,
+                          rollout_policy="plan")
+        agent.reset(3)
+        returns.append(float(run_episode(mdp, agent, seed=3).rewards.sum()))
+    assert returns[0] == returns[1] == pytest.approx(mdp.horizon - 1)
