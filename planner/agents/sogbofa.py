@@ -140,13 +140,21 @@ class SogbofaAgent(Agent):
                 active &= gained > _STALL_TOL * np.maximum(1.0, np.abs(values))
         return plans, values, updates, not active.any()
 
-    def marginals(self, state: np.ndarray, steps: int) -> np.ndarray:
-        """The optimized open-loop action marginals (K, N_a) of ``steps`` steps from ``state``: the restart of
-        largest relaxed value after at most ``updates`` updates (no deadline, so a seeded run replays), unrounded and
-        unpolished; the next call warm-starts from them shifted by one step (the THTS rollout policy,
-        ``planner.agents.thts``)."""
+    def marginals(self, state: np.ndarray, steps: int, rounded: bool = False) -> np.ndarray:
+        """The optimized open-loop action marginals (K, N_a) of ``steps`` steps from ``state`` after at most
+        ``updates`` updates (no deadline, so a seeded run replays), unpolished: the restart of largest relaxed value,
+        or with ``rounded`` the best of the polish's seeds (the rounded restarts and the constant plans, scored by the
+        forward pass) as one-hot rows; the next call warm-starts from them shifted by one step (the THTS rollout
+        policy, ``planner.agents.thts``)."""
         plans, values, _, _ = self.optimize(state, steps, None)
-        self._previous = plans[:, int(np.argmax(values))]
+        if not rounded:
+            self._previous = plans[:, int(np.argmax(values))]
+            return self._previous
+        n_a = self.mdp.n_actions
+        seeds = np.concatenate([_first_best(plans, axis=2), np.tile(np.arange(n_a), (steps, 1))], axis=1)  # (K, S)
+        eye = np.eye(n_a)
+        scores = self.model.rollout(self.model.point_marginals(state), list(eye[seeds]))
+        self._previous = eye[seeds[:, int(_first_best(scores, axis=0))]]
         return self._previous
 
     def polish(self, state: np.ndarray, plan_actions: np.ndarray, scores: np.ndarray, deadline: float | None,

@@ -299,8 +299,9 @@ class THTSAgent(Agent):
         Option("rollout_policy", str, "uniform", "the rollout heuristic's policy after its first step: uniform, or "
                "plan: SOGBOFA's open-loop action marginals of rollout_depth steps from the decision's root "
                "(plan_updates gradient updates, warm-started from the previous decision's), shifted by the node's "
-               "depth below the root, uniform past their end; planned once per decision, in its CPU budget",
-               choices=("uniform", "plan")),
+               "depth below the root, uniform past their end; planned once per decision, in its CPU budget; "
+               "rounded: the same plan made deterministic (the best of its rounding and the constant plans)",
+               choices=("uniform", "plan", "rounded")),
         Option("plan_updates", int, 20, "rollout_policy=plan: gradient updates of the plan per decision", minimum=1),
         Option("auto_depth", int, 3, "heuristic=auto takes the rollout where the determinization's depth (set by "
                "heuristic_work) is below this", minimum=1),
@@ -373,7 +374,7 @@ class THTSAgent(Agent):
         if self.rollout:
             self.depth = rollout_depth
         # rollout_policy=plan: the planner of the rollout's policy, the current decision's plan (P, N_a) and steps left
-        planned = self.rollout and self.config["rollout_policy"] == "plan"
+        planned = self.rollout and self.config["rollout_policy"] != "uniform"
         self.planner = SogbofaAgent(mdp, lookahead=rollout_depth, updates=int(self.config["plan_updates"]),
                                     restarts=2, seed=int(self.config["seed"])) if planned else None
         self._plan: np.ndarray | None = None
@@ -875,7 +876,9 @@ class THTSAgent(Agent):
         self._created, self._init_seconds = 0, 0.0
         if self.planner is not None:
             self._heuristic.clear()                    # its rollout values were under the previous decision's plan
-            self._plan = self.planner.marginals(state, min(self.depth, steps_left)) if steps_left > 1 else None
+            rounded = self.config["rollout_policy"] == "rounded"
+            self._plan = self.planner.marginals(state, min(self.depth, steps_left), rounded) if steps_left > 1 \
+                else None
             self._root_steps = steps_left
         root = self._node(state.astype(self.dtype), steps_left)
         trials_limit, seconds = int(self.config["trials"]), self._budget(steps_left)
