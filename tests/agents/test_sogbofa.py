@@ -198,3 +198,39 @@ def test_rounding_level_ties_go_to_the_lowest_index() -> None:
     np.testing.assert_array_equal(_first_best(x, axis=1), [1, 2])
     np.testing.assert_array_equal(_first_best(np.array([[-100.0 * (1 + 1e-12), -100.0], [1.0, 2.0]]), axis=1),
                                   [0, 1])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_marginals_are_the_best_restart_and_rounded_the_best_seed(seed: int) -> None:
+    """``marginals`` (THTS's rollout plan): unrounded, a distribution per step with the relaxed value of the best
+    restart optimized from the same start; rounded, one-hot rows scoring at least every constant plan and the
+    rounding of the best restart; on the corridor the rounded plan's value is the conformant optimum."""
+    rng = np.random.default_rng(seed)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    state, steps, n_a = np.asarray(mdp.init_state), 4, mdp.n_actions
+    options = {"lookahead": steps, "updates": 5, "restarts": 2, "seed": seed}
+    agent, twin = SogbofaAgent(mdp, **options), SogbofaAgent(mdp, **options)
+    agent.reset(0)
+    twin.reset(0)
+    plans, values, _, _ = twin.optimize(state, steps, None)
+    plan = agent.marginals(state, steps)
+    assert plan.shape == (steps, n_a)
+    np.testing.assert_allclose(plan.sum(axis=1), 1.0, atol=1e-12)
+    assert plan.min() >= 0.0
+    np.testing.assert_array_equal(plan, plans[:, int(np.argmax(values))])
+    rounded = SogbofaAgent(mdp, **options)
+    rounded.reset(0)
+    one_hot = rounded.marginals(state, steps, rounded=True)
+    assert set(np.unique(one_hot)) <= {0.0, 1.0} and np.all(one_hot.sum(axis=1) == 1.0)
+    mu0, eye = rounded.model.point_marginals(state), np.eye(n_a)
+    score = float(rounded.model.rollout(mu0, list(one_hot[:, None]))[0])
+    others = [eye[[a] * steps] for a in range(n_a)] + [eye[_first_best(plan, axis=1)]]
+    for other in others:
+        assert score >= float(rounded.model.rollout(mu0, list(other[:, None]))[0]) - 1e-12
+    corridor = corridor_mdp()
+    walker = SogbofaAgent(corridor, lookahead=corridor.horizon, updates=5, restarts=2)
+    walker.reset(0)
+    start = np.asarray(corridor.init_state)
+    best = walker.marginals(start, corridor.horizon, rounded=True)
+    value = float(walker.model.rollout(walker.model.point_marginals(start), list(best[:, None]))[0])
+    assert value == pytest.approx(conformant_optimum(corridor, start, corridor.horizon), abs=1e-9)

@@ -547,24 +547,28 @@ def test_rollout_plan_is_sogbofas_marginals_shifted_by_the_nodes_depth() -> None
         np.testing.assert_allclose(cached, q[0][node.info.reps], atol=1e-12)
 
 
-def test_rollout_plan_sees_what_a_random_continuation_hides() -> None:
+@pytest.mark.parametrize("planned", ["plan", "rounded"])
+def test_rollout_plan_sees_what_a_random_continuation_hides(planned: str) -> None:
     """On the bridge MDP the uniform rollout values staying at x = 0 above stepping onto the bridge, and a search
-    of one trial keeps that choice; the plan's continuation (SOGBOFA's marginals, mostly action 0) reverses it, and
-    the planned agent's seeded episodes replay exactly and earn the optimum (horizon - 1)."""
+    of one trial keeps that choice; the plan's continuation (SOGBOFA's marginals, mostly action 0; rounded: always
+    action 0) reverses it, and the planned agent's seeded episodes replay exactly and earn the optimum
+    (horizon - 1)."""
     mdp = _bridge_mdp()
     choices = {}
-    for policy in ("uniform", "plan"):
+    for policy in ("uniform", planned):
         agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_depth=mdp.horizon,
                           rollout_policy=policy)
         agent.reset(0)
         choices[policy] = agent.act(mdp.init_state, mdp.horizon)
-        if policy == "plan":
+        if policy == planned:
             assert agent._plan is not None and agent._plan[1:, 0].min() > 0.5
-    assert choices["uniform"] != 0 and choices["plan"] == 0
+            if planned == "rounded":
+                np.testing.assert_array_equal(agent._plan, np.eye(mdp.n_actions)[[0] * mdp.horizon])
+    assert choices["uniform"] != 0 and choices[planned] == 0
     returns = []
     for _ in range(2):
         agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_depth=mdp.horizon,
-                          rollout_policy="plan")
+                          rollout_policy=planned)
         agent.reset(3)
         returns.append(float(run_episode(mdp, agent, seed=3).rewards.sum()))
     assert returns[0] == returns[1] == pytest.approx(mdp.horizon - 1)
