@@ -59,9 +59,12 @@ With ``rollout_policy=plan`` (off by default) the rollout's steps after its firs
 random actions: at each decision SOGBOFA's gradient ascent (``planner.agents.sogbofa``, ``plan_updates`` updates,
 warm-started from the previous decision's plan) optimizes the open-loop action marginals of ``rollout_depth`` steps
 from the root, and a node d steps below the root continues its rollout with the plan's steps d + 1, d + 2, ...
-(uniform past the plan's end). The plan's CPU counts in the decision's budget, and since the rollout values then
-depend on the decision, their cache is keyed by the steps left and emptied at every decision (the select heuristic
-still compares the uniform rollout's greedy policy).
+(uniform past the plan's end); ``rollout_policy=rounded`` makes the plan deterministic first (the best by the forward
+pass of its rounded restarts and the constant plans, SOGBOFA's polish seeds). The plan's CPU counts in the decision's
+budget, and since the rollout values then depend on the decision, their cache is keyed by the steps left and emptied
+at every decision (the select heuristic still compares the uniform rollout's greedy policy). Measured on traffic_1
+with the competition preset (session 14, evaluation seeds): rounded -2.97 in 30 episodes, paired +0.23 +- 0.37 over
+the uniform rollout and +0.03 +- 0.47 over sogbofa@9; the unrounded marginals -3.70 in 10 (uniform -3.60 there).
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
