@@ -254,6 +254,9 @@ def main() -> None:
     first: dict[int, float] | None = None
     for spec in args.run:
         episodes = _episodes(spec, args.instance)
+        if not episodes:
+            print(f"{spec}: no finished episode on {args.instance}")
+            continue
         regret, by_step = {}, np.zeros(mdp.horizon)
         for idx, (_, _, steps) in episodes.items():
             lost = np.zeros(mdp.horizon)
