@@ -252,6 +252,7 @@ def main() -> None:
         print(f"exact policy, {args.simulate} episodes: {returns.mean():.4f} ± {se:.4f}, "
               f"{(returns.mean() - opt.value0) / se:+.2f} SE from V*")
     first: dict[int, float] | None = None
+    first_spec = ""
     for spec in args.run:
         episodes = _episodes(spec, args.instance)
         if not episodes:
@@ -268,16 +269,16 @@ def main() -> None:
         returns = np.array([episodes[i][1] for i in sorted(episodes)])
         print(f"{spec}: {len(episodes)} episodes, return {_mean_se(returns)}, regret "
               f"{_mean_se(np.array([regret[i] for i in sorted(regret)]))}; per step "
-              f"{np.round(by_step[:args.steps] / max(1, len(episodes)), 3).tolist()}")
+              f"{np.round(by_step[:args.steps] / len(episodes), 3).tolist()}")
         if first is None:
-            first = regret
+            first, first_spec = regret, spec
             if args.exact_play:
                 played = [play_exact(opt, episodes[idx][0]) - episodes[idx][1] for idx in sorted(episodes)]
                 print(f"  exact policy on its seeds, paired return difference {_mean_se(np.array(played))}")
         else:
             common = sorted(set(first) & set(regret))
-            print(f"  paired regret against {args.run[0]}: {_mean_se(np.array([regret[i] - first[i] for i in common]))}"
-                  f" ({len(common)} episodes)")
+            paired = _mean_se(np.array([regret[i] - first[i] for i in common])) if common else "no common episode"
+            print(f"  paired regret against {first_spec}: {paired} ({len(common)} episodes)")
 
 
 if __name__ == "__main__":
