@@ -449,6 +449,7 @@ class THTSAgent(Agent):
         super().reset(seed)
         self._uniforms, self._next_uniform = [], 0
         self._graph = {}
+        gc.unfreeze()                                  # what the last episode's decisions froze (see _decide)
         self._nodes = 0
         self._locks = {}
         if self.locks is not None:
@@ -861,14 +862,19 @@ class THTSAgent(Agent):
         return min(seconds, cap) if seconds and cap else seconds or cap
 
     def _decide(self, state: np.ndarray, steps_left: int, deadline: float | None) -> Diagnostics:
-        # The graph has no reference cycles (nodes point to children only), so reference counting frees it; the
-        # cyclic collector's full passes over it cost up to a third of a second each (traffic_inst_mdp__1), so it is
-        # paused while the agent decides.
+        # The graph has no reference cycles (nodes point to children only; a test checks that a decision leaves no
+        # cyclic garbage), so reference counting frees it. The cyclic collector's passes over it would cost up to a
+        # third of a second each during the search (traffic_inst_mdp__1), so it is paused while the agent decides;
+        # and its objects are then frozen (moved to the collector's permanent generation, which no pass scans), or
+        # the first full pass after the decision scans the whole graph: on elevators_inst_mdp__5 about one decision
+        # in twelve cost 2 CPU s instead of 1, 0.7 s of it such a pass. Freezing is O(1) and process-wide; reset()
+        # thaws, so cyclic garbage of other code frozen with the graph waits at most an episode for a pass.
         collecting = gc.isenabled()
         gc.disable()
         try:
             return self._decide_now(state, steps_left, deadline)
         finally:
+            gc.freeze()
             if collecting:
                 gc.enable()
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import itertools
 import time
 
@@ -311,6 +312,39 @@ def test_lock_states_are_solved_at_once() -> None:
     agent.reset(0)
     agent.act(np.array([1]), 10)
     assert agent.last.iterations == 0 and agent.last.value == pytest.approx(-10.0)
+
+
+@pytest.mark.parametrize("instance", ["elevators_inst_mdp__1", "traffic_inst_mdp__1"])
+def test_a_decision_leaves_no_cyclic_garbage(monkeypatch: pytest.MonkeyPatch, instance: str) -> None:
+    """Reference counting alone frees what a decision made: THTS can freeze its graph out of the cyclic collector's
+    passes (the competition preset: the determinization on elevators, the rollout on traffic)."""
+    mdp = catalog.load(instance)
+    agent = build_agent("competition", mdp, seconds=0, trials=300)
+    agent.reset(0)
+    monkeypatch.setattr(gc, "freeze", lambda: None)
+    gc.collect()
+    gc.disable()
+    try:
+        state = mdp.init_state
+        for steps in (mdp.horizon, mdp.horizon - 1):
+            state = mdp.next_distributions(state, agent.act(state, steps)).argmax(axis=1)
+        assert agent.last.extra["nodes"] > 300
+        assert gc.collect() == 0
+    finally:
+        gc.enable()
+
+
+def test_a_decision_freezes_its_graph_until_the_next_episode() -> None:
+    mdp = random_factored_mdp(np.random.default_rng(4), cardinality=(2, 3, 2), n_actions=3, max_parents=2,
+                              horizon=6)
+    agent = THTSAgent(mdp, trials=200, seconds=0)
+    agent.reset(0)
+    agent.act(mdp.init_state, mdp.horizon)
+    root = agent._graph[mdp.horizon][np.asarray(mdp.init_state, dtype=agent.dtype).tobytes()]
+    assert gc.isenabled() and gc.get_freeze_count() > agent.last.extra["nodes"]
+    assert not any(o is root for o in gc.get_objects())       # in no generation: no pass scans it
+    agent.reset(1)
+    assert gc.get_freeze_count() == 0
 
 
 def test_options_and_registry() -> None:
