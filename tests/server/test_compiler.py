@@ -121,33 +121,51 @@ def test_the_cache_evicts_least_recently_used_entries_by_count_and_bytes() -> No
     assert svc.cached == (1, instance("e", 900_000).nbytes)
 
 
-def test_a_compile_past_compile_seconds_is_killed(service: tuple[CompileService, Log]) -> None:
-    svc, log = service
-    compile_sysadmin(svc, sysadmin_instance(2))          # a started compiler: the limit times the compilation alone
+@pytest.fixture(scope="module")
+def slow_service() -> Iterator[tuple[CompileService, Log]]:
+    """A service whose compiler sleeps the seconds on the domain text's first line first (``SLEEP``): a compilation
+    as long as a test needs, however fast the machine."""
+    made = make_service("tests.server.fake_compilers:slow")
+    yield made
+    made[0].close()
+
+
+def sleep_first(seconds: float) -> bytes:
+    return f"sleep {seconds:g}\n{SYSADMIN_DOMAIN}".encode()
+
+
+def compile_slowly(svc: CompileService, seconds: float, instance_text: str, until: float | None = None
+                   ) -> CompiledInstance:
+    return svc.instance(sleep_first(seconds), instance_text.encode(), "<test>", "instance_text", until)
+
+
+def test_a_compile_past_compile_seconds_is_killed(slow_service: tuple[CompileService, Log]) -> None:
+    svc, log = slow_service
+    compile_slowly(svc, 0, sysadmin_instance(2))          # a started compiler: the limit times the compilation alone
     svc.settings = dataclasses.replace(svc.settings, compile_seconds=1.0)
     try:
         with pytest.raises(RequestError, match=r"took longer than 1 s \(compile_seconds\)") as info:
-            compile_sysadmin(svc, sysadmin_instance(50, 100_000))        # 2 MB of RDDL: many seconds to parse
+            compile_slowly(svc, 600, sysadmin_instance(4))
     finally:
         svc.settings = dataclasses.replace(svc.settings, compile_seconds=120.0)
     assert info.value.reason == "limit"
     assert log.of("compile_killed")
     assert wait_all_gone([log.of("compile_started")[-1]["pid"]], 10.0) == []
-    assert compile_sysadmin(svc, sysadmin_instance(5)).info.n_states == 5     # a fresh compiler takes over
+    assert compile_slowly(svc, 0, sysadmin_instance(5)).info.n_states == 5     # a fresh compiler takes over
 
 
-def test_a_client_that_gives_up_cancels_its_compile(service: tuple[CompileService, Log]) -> None:
-    svc, log = service
-    compile_sysadmin(svc, sysadmin_instance(2))
+def test_a_client_that_gives_up_cancels_its_compile(slow_service: tuple[CompileService, Log]) -> None:
+    svc, log = slow_service
+    compile_slowly(svc, 0, sysadmin_instance(2))
     killed = len(log.of("compile_killed"))
     with pytest.raises(RequestError, match="gave up compiling") as info:
-        compile_sysadmin(svc, sysadmin_instance(50, 100_001), until=time.monotonic() + 2.0)
+        compile_slowly(svc, 600, sysadmin_instance(4), until=time.monotonic() + 2.0)
     assert info.value.reason == "busy"
     cancelled = log.wait("compile_cancelled", 10.0)
     assert cancelled["why"] == "every request waiting for it gave up"
     pid = log.of("compile_started")[-1]["pid"]
     # the compilation was interrupted, not its process: the process compiles the next text
-    assert compile_sysadmin(svc, sysadmin_instance(6)).info.n_states == 6
+    assert compile_slowly(svc, 0, sysadmin_instance(6)).info.n_states == 6
     assert log.of("compile_started")[-1]["pid"] == pid and len(log.of("compile_killed")) == killed
 
 
