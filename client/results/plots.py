@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
     from matplotlib.legend import Legend
+    from matplotlib.text import Text
 
     from client.results.leaderboard import Cell, Leaderboard, Yardstick
 
@@ -130,6 +131,23 @@ def fit_legend(fig: Figure, handles: list[Any], labels: list[str], fontsize: flo
     return legend
 
 
+def fit_title(fig: Figure, parts: list[str], fontsize: float) -> Text:
+    """The figure's title: ``parts`` joined by "; " on one line if it fits the figure's width, else broken into as
+    few lines as fit (a part never split); the figure grows by the lines added."""
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    limit = 0.96 * fig.bbox.width
+    lines = [parts[0]]
+    for part in parts[1:]:
+        probe = fig.text(0, 0, f"{lines[-1]}; {part}", fontsize=fontsize)
+        fits = probe.get_window_extent(renderer).width <= limit
+        probe.remove()
+        lines[-1:] = [f"{lines[-1]}; {part}"] if fits else [lines[-1] + ";", part]
+    title = fig.suptitle("\n".join(lines), fontsize=fontsize)
+    width, height = fig.get_size_inches()
+    fig.set_size_inches(width, height + (len(lines) - 1) * 1.2 * fontsize / 72)
+    return title
+
+
 def _positions(instances: list[tuple[str, int | None]]) -> tuple[dict[str, float], list[float], list[str], str]:
     """x of each instance, the ticks, their labels and the axis label."""
     numbered = all(n is not None for _, n in instances)
@@ -207,12 +225,13 @@ def returns_figure(board: Leaderboard, columns: int = 4, domain_order: Sequence[
             ax.set_ylabel("mean return", fontsize=9)
     for k in range(len(domains), rows * cols):
         axes[k // cols][k % cols].set_visible(False)
-    title = f"Mean return ± standard error per instance ({board.protocol}"
+    title = [f"Mean return ± standard error per instance ({board.protocol}"]
     if board.protocol == "best-lookahead":
-        title += "; small numbers: the lookahead taken"
+        title.append("small numbers: the lookahead taken")
+    title[-1] += ")"
     order = [e for e in entries if e in handles] + [k for k in handles if k not in board.info]
     fit_legend(fig, [handles[k] for k in order], order)
-    fig.suptitle(title + ")", fontsize=11)
+    fit_title(fig, title, 11)
     return fig
 
 
@@ -294,6 +313,6 @@ def scores_figure(board: Leaderboard) -> Figure:
     ax.set_ylim(min(ys) - 0.7, 0.7)
     ax.set_xlabel("overall IPPC 2011 score ± bootstrap SE", fontsize=9)
     ceiling = {"best": "best competitor mean", "exact": "exact optimum where known"}.get(board.ceiling, board.ceiling)
-    fig.suptitle(f"Overall score ({board.protocol}; ceiling: {ceiling}; {board.resamples} bootstrap resamples)",
-                 fontsize=10)
+    fit_title(fig, [f"Overall score ({board.protocol}", f"ceiling: {ceiling}",
+                    f"{board.resamples} bootstrap resamples)"], 10)
     return fig

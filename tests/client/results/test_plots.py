@@ -27,7 +27,8 @@ RUNS = [("vbp", "{}", 4), ("vbp", "{}", 9), ("vbp", '{"preset":"paper"}', 4), ("
         ("an_experimental_planner", '{"damping":0.5,"iterations":200}', 9), ("zeta", "{}", 9)]
 
 
-def make_board(tmp_path: Path, n_entries: int, protocol: str = "per-lookahead") -> Leaderboard:
+def make_board(tmp_path: Path, n_entries: int, protocol: str = "per-lookahead", ceiling: str = "best",
+               resamples: int = 50) -> Leaderboard:
     """The first ``n_entries`` of RUNS on sysadmin 1-10, recon 1 and elevators 1-2 (the exact agents refuse
     elevators 2, the last run never played sysadmin 3)."""
     with Store(tmp_path / f"plots{n_entries}.sqlite") as store:
@@ -40,7 +41,7 @@ def make_board(tmp_path: Path, n_entries: int, protocol: str = "per-lookahead") 
             for number in (1, 2):
                 if not (agent == "exact" and number == 2):
                     add(store, agent, lookahead, f"elevators_inst_mdp__{number}", [-50.0 + k, -40.0], options)
-        return build(store, protocol, floors=FLOORS, resamples=50, optima={("sysadmin", 1): 400.0})
+        return build(store, protocol, ceiling, floors=FLOORS, resamples=resamples, optima={("sysadmin", 1): 400.0})
 
 
 def _inside(inner: object, outer: object, tolerance: float = 1.0) -> bool:
@@ -68,6 +69,20 @@ def test_legend_labels_and_panels_stay_inside_the_figure(tmp_path: Path, n_entri
     assert labels[:n_entries] == board.entries
     assert "IPPC 2011 floor" in labels and "exact optimum V*" in labels
     assert ("x: no episodes (refused, failed or not run)" in labels) == (n_entries > 1)
+
+
+def test_a_title_too_long_for_the_figure_is_broken_between_its_parts(tmp_path: Path) -> None:
+    """One short-named entry makes the narrowest figures; the best-lookahead protocol with exact ceilings and 1000
+    resamples makes the longest titles (they once ran off both sides of scores.png)."""
+    board = make_board(tmp_path, 1, "best-lookahead", "exact", 1000)
+    for fig in (returns_figure(board), scores_figure(board)):
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+        title = fig._suptitle
+        assert title is not None and _inside(title.get_window_extent(renderer), fig.bbox)
+        for ax in fig.axes:
+            assert not ax.get_tightbbox(renderer).overlaps(title.get_window_extent(renderer))
+    assert "\n" in scores_figure(board)._suptitle.get_text()      # type: ignore[union-attr]
 
 
 def test_every_entry_has_its_own_style_and_no_entry_is_black(tmp_path: Path) -> None:
