@@ -18,8 +18,9 @@ if TYPE_CHECKING:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("runs", help="list the stored runs and their configs against today's defaults",
-                       description="List the runs of a results store: label, lookahead, episodes, code version, and "
-                                   "the options whose stored values differ from today's defaults. A run is named by "
+                       description="List the runs of a results store: label, lookahead, episodes, the hours their "
+                                   "episodes took (wall seconds summed), code version, and the options whose stored "
+                                   "values differ from today's defaults. A run is named by "
                                    "the options that differ from the defaults of the day it was created; after a "
                                    "change of defaults, --relabel renames every run by the options its stored config "
                                    "differs in today, so that naming those options with --option continues it.")
@@ -88,20 +89,22 @@ def run_runs(args: argparse.Namespace) -> int:
 
 
 def runs_table(store: Store, reviews: list[RunReview] | None = None) -> str:
-    """The stored runs: id, label, lookahead, episodes ok/cut/failed, code version, transport, times; below a run, the
+    """The stored runs: id, label, lookahead, episodes ok/cut/failed, the hours their episodes took (wall seconds
+    summed), code version, transport, times; below a run, the
     options whose stored values differ from today's defaults and the name it gets by them, when that differs."""
     from client.results.runs import review_run
     from client.results.store import RunKey
 
     reviews = reviews if reviews is not None else [review_run(run) for run in store.runs()]
-    counts = store.episode_counts()
-    lines = [f"{'run':>4}  {'agent':24} {'lookahead':>9} {'ok':>6} {'cut':>5} {'failed':>6}  {'code':18} "
-             f"{'transport':10} created -> finished"]
+    counts, hours = store.episode_counts(), store.episode_hours()
+    lines = [f"{'run':>4}  {'agent':24} {'lookahead':>9} {'ok':>6} {'cut':>5} {'failed':>6} {'hours':>7}  "
+             f"{'code':18} {'transport':10} created -> finished"]
     for review in reviews:
         run = review.run
         ok, cut, failed = counts.get(run.id, (0, 0, 0))
-        lines.append(f"{run.id:>4}  {run.key.label:24} {run.key.lookahead or '-':>9} {ok:>6} {cut:>5} {failed:>6}  "
-                     f"{run.code_version:18} {run.transport:10} {run.created} -> {run.finished or 'unfinished'}")
+        lines.append(f"{run.id:>4}  {run.key.label:24} {run.key.lookahead or '-':>9} {ok:>6} {cut:>5} {failed:>6} "
+                     f"{hours.get(run.id, 0.0):7.2f}  {run.code_version:18} {run.transport:10} {run.created} -> "
+                     f"{run.finished or 'unfinished'}")
         notes = []
         if review.differences:
             notes.append("differs from today's defaults in " + ", ".join(

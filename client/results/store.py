@@ -699,6 +699,12 @@ class Store:
             "SELECT run_id, SUM(status = 'ok'), SUM(status = 'cut'), SUM(status = 'failed') FROM episodes "
             "GROUP BY run_id")}
 
+    def episode_hours(self) -> dict[int, float]:
+        """``{run id: hours}``: the wall seconds of all its episodes (ok, cut and failed), summed, of the runs that
+        have any (what the run cost, one worker's time; on a machine shared with other jobs more than its CPU)."""
+        return {int(r): float(seconds) / 3600 for r, seconds in self.conn.execute(
+            "SELECT run_id, SUM(wall_seconds) FROM episodes GROUP BY run_id")}
+
     def failed_counts(self) -> list[tuple[int, str, int]]:
         """``(run_id, instance, number of failed episodes)`` wherever there are some."""
         return [(int(r), i, int(n)) for r, i, n in self.conn.execute(

@@ -403,3 +403,13 @@ def test_an_option_an_old_config_lacks_is_compared_at_its_declared_default(tmp_p
         assert store.ensure_run(RunKey("thts", '{"preset":"competition"}', 0),
                                 RunInfo(today, "new", "h", "c", 1, "l", absent={"common_draws": True})) == run
         assert store.run(run).config == stored
+
+
+def test_episode_hours_sum_every_episodes_wall_seconds(tmp_path: Path) -> None:
+    with Store(tmp_path / "h.sqlite") as store:
+        run = store.ensure_run(RunKey("a", "{}", 0), RunInfo({}, "v", "h", "c", 1, "local"))
+        other = store.ensure_run(RunKey("b", "{}", 0), RunInfo({}, "v", "h", "c", 1, "local"))
+        store.write_episode(EpisodeRecord(run, "i", 0, 1, "ok", 1.0, 1800.0, (), None))
+        store.write_episode(EpisodeRecord(run, "j", 0, 2, "failed", None, 5400.0, (), None, "boom"))
+        store.write_episode(EpisodeRecord(other, "i", 0, 1, "ok", 1.0, 36.0, (), None))
+        assert store.episode_hours() == {run: pytest.approx(2.0), other: pytest.approx(0.01)}
