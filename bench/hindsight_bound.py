@@ -9,7 +9,7 @@ sequences is then a forward dynamic program over the states reachable under thos
 distinct states, each with the best reward sum that reaches it. A stored return on the seed is one action sequence's,
 so it is a floor: a state whose sum plus the most the remaining steps can add (``R_max`` per step, the sum of every
 reward term's largest entry) is below the floor cannot end above it and is dropped. That keeps traffic_1's sets at a
-few 10^5 states, about 1–4 CPU min per seed. A seed where a floor already equals ``H * R_max`` needs no search.
+few 10^5 states, about 2–9 CPU min per seed. A seed where a floor already equals ``H * R_max`` needs no search.
 
 The mean over a run's seeds of ``hindsight - return`` is what a policy that knew the future would gain over that run
 on those very episodes; a real policy gains less (the mean of the hindsight optima is above V*, often well above on
@@ -55,7 +55,8 @@ class HindsightOptimum:
         self.largest = 0                 # the most states held at one step by the last search
 
     def value(self, seed: int, floor: float = -np.inf) -> float | None:
-        """The hindsight optimum of ``seed``; None when it is below ``floor`` (then it was not searched for)."""
+        """The hindsight optimum of ``seed``; None when it is below ``floor`` (the search stops once no state left can
+        reach the floor)."""
         mdp, sim = self.mdp, Simulator(self.mdp, seed)
         if floor >= mdp.horizon * self.r_max - 1e-9:
             return floor
@@ -63,13 +64,8 @@ class HindsightOptimum:
         gains = np.zeros(1)                                                       # (B,) the best reward sums
         self.largest = 1
         for t in range(mdp.horizon):
-            u = sim.uniforms(t)                                                   # (n,)
-            nexts, sums = [], []
-            for a in range(mdp.n_actions):
-                nxt, reward = self._step(states, a, u)
-                nexts.append(nxt)
-                sums.append(gains + reward)
-            states, gains = self._best_per_state(np.concatenate(nexts), np.concatenate(sums))
+            nexts, rewards = self._successors(states, sim.uniforms(t))
+            states, gains = self._best_per_state(nexts, np.tile(gains, mdp.n_actions) + rewards)
             alive = gains + (mdp.horizon - t - 1) * self.r_max >= floor - 1e-9
             states, gains = states[alive], gains[alive]
             if not len(states):
@@ -79,17 +75,22 @@ class HindsightOptimum:
                 raise TooLarge(f"{mdp.name}, seed {seed}: {len(states)} states at step {t}, above {self.max_states}")
         return float(gains.max())
 
-    def _step(self, states: np.ndarray, action: int, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The next states (B, n) and rewards (B,) of ``states`` (B, n) under ``action`` with the step's uniforms
-        ``u`` (n,), as ``Simulator.step`` draws them."""
+    def _successors(self, states: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The next states (N_a * B, n) and rewards (N_a * B,) of ``states`` (B, n) under every action (action-major:
+        row a * B + b is state b under action a) with the step's uniforms ``u`` (n,), as ``Simulator.step`` draws
+        them. The tables' rows at action class 0 are looked up once; each action only shifts them."""
         mdp = self.mdp
         full = states.astype(np.int64)
         rewards, transitions = mdp.stacked_rewards, mdp.stacked_transitions
-        reward = rewards.values[rewards.batch_rows(full) + rewards.class_of[:, action], 0].sum(axis=1) \
-            if rewards.offsets.size else np.zeros(len(full))
-        dist = transitions.values[transitions.batch_rows(full) + transitions.class_of[:, action]]      # (B, n, w)
-        nxt = np.minimum((u[None, :, None] >= np.cumsum(dist, axis=2)).sum(axis=2), 1)
-        return nxt.astype(np.int8), reward
+        reward_rows = rewards.batch_rows(full) if rewards.offsets.size else None             # (B, m_r)
+        transition_rows = transitions.batch_rows(full)                                       # (B, n)
+        nexts, gains = [], []
+        for a in range(mdp.n_actions):
+            gains.append(rewards.values[reward_rows + rewards.class_of[:, a], 0].sum(axis=1)
+                         if reward_rows is not None else np.zeros(len(full)))
+            dist = transitions.values[transition_rows + transitions.class_of[:, a]]         # (B, n, w)
+            nexts.append(np.minimum((u[None, :, None] >= np.cumsum(dist, axis=2)).sum(axis=2), 1).astype(np.int8))
+        return np.concatenate(nexts), np.concatenate(gains)
 
     def _best_per_state(self, states: np.ndarray, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The distinct rows of ``states`` (B, n), each with its largest entry of ``gains`` (B,)."""
