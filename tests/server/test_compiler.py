@@ -123,7 +123,7 @@ def test_the_cache_evicts_least_recently_used_entries_by_count_and_bytes() -> No
 
 @pytest.fixture(scope="module")
 def slow_service() -> Iterator[tuple[CompileService, Log]]:
-    """A service whose compiler sleeps the seconds on the domain text's first line first (``SLEEP``): a compilation
+    """A service whose compiler first sleeps the seconds on the domain text's first line (``sleep N``): a compilation
     as long as a test needs, however fast the machine."""
     made = make_service("tests.server.fake_compilers:slow")
     yield made
