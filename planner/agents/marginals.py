@@ -278,6 +278,14 @@ class ForwardModel:
         mu[0, np.arange(self.mdp.n_states), state] = 1.0
         return mu
 
+    def step_work(self) -> int:
+        """Entries of one step's action-averaged tables (``premixed_tables``: every transition, reward and
+        intermediate group's (G, L, R*max(C, 1))): the multiply-adds of a step of the forward pass per batch element
+        under one shared policy, the unit of THTS's ``rollout_work``."""
+        groups = [*self.transition_groups, *self.reward_groups,
+                  *(group for level in self.intermediate_levels for group in level)]
+        return sum(g.size * g.left_size * g.right_size * max(g.card, 1) for g in groups)
+
     def uniform_policy(self) -> np.ndarray:
         """The uniform distribution over the legal flat actions: (1, N_a)."""
         return np.full((1, self.mdp.n_actions), 1.0 / self.mdp.n_actions)

@@ -66,6 +66,15 @@ at every decision (the select heuristic still compares the uniform rollout's gre
 with the competition preset (session 14, evaluation seeds): rounded -2.97 in 30 episodes, paired +0.23 +- 0.37 over
 the uniform rollout and +0.03 +- 0.47 over sogbofa@9; the unrounded marginals -3.70 in 10 (uniform -3.60 there).
 
+The rollout's cost per new node is every flat action's ``depth - 1`` steps of the forward pass, so with many actions
+and large tables one batch of new nodes can outlast a decision's budget: ippc2018 chromatic_dice_1 (800 flat actions,
+1.8M table entries per step) spent 1.3 CPU s per node at depth 9, and its decisions took 6 CPU s (median, max 14)
+of their 0.9. ``rollout_work`` caps that work (flat actions x steps after the first x ``ForwardModel.step_work``;
+default 10^8, about 11 ms at chromatic_dice_1's 1.1e-10 CPU s per unit): the rollout takes the deepest depth up to
+``rollout_depth`` within it, and where not even two steps fit, the rewards alone (depth 1, scaled to the steps left
+like every heuristic value). On every IPPC 2011 instance the preset's depth 9 is within it (at most 2.2e7,
+skill_teaching_10), so no decision there changes; chromatic_dice_1 then decides in 0.90 CPU s (median, max 0.98).
+
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
 found before, so its answers depend on the episode's history); what is a pure function of a state (rewards, action
@@ -298,7 +307,10 @@ class THTSAgent(Agent):
         Option("select_guard", bool, False, "heuristic=select takes the rollout only where, besides scoring more, "
                "the determinization is uninformative: its depth is below auto_depth or its greedy policy scores no "
                "more than the better of noop and random in the same episodes"),
-        Option("rollout_depth", int, 4, "steps of the rollout heuristic", minimum=1),
+        Option("rollout_depth", int, 4, "steps of the rollout heuristic (at most; see rollout_work)", minimum=1),
+        Option("rollout_work", int, 100_000_000, "work units of the rollout heuristic per new node: flat actions x "
+               "steps after the first x the forward model's step_work; the rollout takes the deepest depth up to "
+               "rollout_depth within it, at least 1 (the rewards alone)", minimum=0),
         Option("rollout_policy", str, "uniform", "the rollout heuristic's policy after its first step: uniform, or "
                "plan: SOGBOFA's open-loop action marginals of rollout_depth steps from the decision's root "
                "(plan_updates gradient updates, warm-started from the previous decision's), shifted by the node's "
@@ -361,6 +373,7 @@ class THTSAgent(Agent):
                     self.table, self.depth = table, table.depth
         if self.rollout or self.config["heuristic"] == "select":
             self.forward = ForwardModel(mdp)
+            rollout_depth = self._affordable_depth(rollout_depth)
         if self.config["heuristic"] == "select":
             episodes = range(int(self.config["select_episodes"]))
             self.greedy_returns = {name: float(np.mean([self._greedy_return(e, name == "rollout", rollout_depth)
@@ -405,6 +418,13 @@ class THTSAgent(Agent):
         self._next_uniform = 0
         self._solves = 0                                    # decision nodes solved in backups (see _Chance.pruned)
 
+    def _affordable_depth(self, depth: int) -> int:
+        """The deepest rollout of at most ``depth`` steps whose work per new node (``rollout_work``: every flat
+        action's ``depth - 1`` steps of the forward pass) is within the budget; 1 (the rewards alone) when even two
+        steps exceed it."""
+        per_step = self.mdp.n_actions * self.forward.step_work()
+        return max(1, min(depth, 1 + int(self.config["rollout_work"]) // max(per_step, 1)))
+
     def _greedy_return(self, seed: int, rollout: bool, rollout_depth: int) -> float:
         """The return of one episode (simulator seed ``seed``) played greedily in a heuristic's Q: ARollout's value
         of ``rollout_depth`` steps (``rollout``) or the determinization's at ``self.depth`` (both at most the steps
@@ -415,7 +435,7 @@ class THTSAgent(Agent):
         for t in range(mdp.horizon):
             steps = mdp.horizon - t
             roots = state[None].astype(self.det.dtype)
-            if steps == 1:
+            if steps == 1 or (rollout and rollout_depth == 1):
                 q = self.det.expand(roots, transitions=False).rewards[0]
             elif rollout:
                 q = self._rollout_q(self.det.expand(roots), min(rollout_depth, steps))[0]

@@ -457,6 +457,65 @@ def test_rollout_heuristic_reads_the_first_step_from_the_tables(seed: int) -> No
             np.testing.assert_allclose(q, exact[[model.index(s) for s in states]], atol=1e-12)
 
 
+def test_step_work_counts_the_entries_of_a_steps_averaged_tables() -> None:
+    rng = np.random.default_rng(4)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    forward = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout").forward
+    transitions, rewards, levels = forward.premixed_tables(forward.uniform_policy())
+    tables = [*transitions, *rewards, *(table for level in levels for table in level)]
+    assert forward.step_work() == sum(table.size for table in tables) > 0
+
+
+@pytest.mark.parametrize("heuristic", ["rollout", "select"])
+def test_rollout_work_caps_the_rollouts_depth(heuristic: str) -> None:
+    """The rollout is as deep as rollout_work affords per new node (every flat action's steps after the first), at
+    most rollout_depth; where not even two steps fit, its values are the rewards alone, scaled to the steps left,
+    and so are select's greedy episodes of it."""
+    rng = np.random.default_rng(5)
+    mdp = random_factored_mdp(rng, cardinality=(2, 3, 2), n_actions=3, max_parents=2, horizon=6)
+    per_step = mdp.n_actions * THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout").forward.step_work()
+    for work, depth in ((0, 1), (per_step - 1, 1), (per_step, 2), (3 * per_step + 1, 4), (10**12, 5)):
+        agent = THTSAgent(mdp, trials=1, seconds=0, heuristic=heuristic, rollout_depth=5, rollout_work=work)
+        assert agent._affordable_depth(5) == depth
+        if heuristic == "rollout":
+            assert agent.depth == depth
+    agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_depth=5, rollout_work=0)
+    agent.reset(0)
+    state = np.asarray(mdp.init_state, dtype=agent.dtype)
+    rewards = agent.det.expand(state[None], transitions=False).rewards[0]
+    node = agent._node(state, 6)
+    assert node.q == pytest.approx((6 * rewards[node.info.reps]).tolist(), abs=1e-12)
+    greedy = THTSAgent(mdp, trials=1, seconds=0, heuristic="select", rollout_depth=5, rollout_work=0,
+                       select_episodes=2)
+    myopic = [_greedy_episode(mdp, e) for e in range(2)]
+    assert greedy.greedy_returns["rollout"] == pytest.approx(float(np.mean(myopic)), abs=1e-9)
+
+
+def _greedy_episode(mdp: FactoredMDP, seed: int) -> float:
+    """The return of the policy that takes the action of largest immediate reward (ties to the lowest)."""
+    from planner.simulator import Simulator
+
+    det = Determinization(mdp)
+    sim = Simulator(mdp, seed)
+    state, total = sim.reset(), 0.0
+    for t in range(mdp.horizon):
+        rewards = det.expand(state[None].astype(det.dtype), transitions=False).rewards[0]
+        state, reward = sim.step(state, int(np.argmax(rewards)), t)
+        total += reward
+    return total
+
+
+def test_the_default_rollout_work_never_binds_on_ippc_2011() -> None:
+    """The published competition runs stay the preset's: on every IPPC 2011 instance the rollout of the preset's
+    depth is within the default rollout_work."""
+    default = next(option.default for option in THTSAgent.options if option.name == "rollout_work")
+    depth = int(THTSAgent.presets["competition"]["rollout_depth"])
+    for name in catalog.names():
+        mdp = catalog.load(name)
+        forward = thts_module.ForwardModel(mdp)
+        assert mdp.n_actions * (depth - 1) * forward.step_work() <= default, name
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_select_compares_the_greedy_returns_of_the_two_heuristics(seed: int) -> None:
     """heuristic=select scores each heuristic by the episodes its greedy policy plays: the rollout's are ARollout's
