@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 
 from planner.agents import PRESETS, REGISTRY, AgentError, build_agent  # noqa: E402
 from planner.rddl import catalog  # noqa: E402
+from planner.rddl.errors import RDDLError  # noqa: E402
 
 from common import instance_names, random_trajectory, time_decisions  # noqa: E402
 
@@ -72,7 +73,11 @@ def main() -> int:
     names = instance_names(args.instances)
     print(f"{'agent':9} {'K':>2} {'instance':32} {'median s':>9} {'p90 s':>9} {'cpu s':>9} {'cpu max':>9}")
     for name in names:
-        mdp = catalog.load(name)
+        try:
+            mdp = catalog.load(name)
+        except RDDLError as exc:                        # an instance beyond the compiler's limits, named
+            print(f"{'-':9} {'-':>2} {name:32} skipped: {exc}")
+            continue
         states = random_trajectory(mdp, args.start + args.decisions) if args.states == "random" else None
         for agent_name in agents:
             for k in ([None] if agent_name in NO_LOOKAHEAD or agent_name in PRESETS else lookaheads):
