@@ -73,7 +73,8 @@ of their 0.9. ``rollout_work`` caps that work (flat actions x steps after the fi
 default 10^8, about 11 ms at chromatic_dice_1's 1.1e-10 CPU s per unit): the rollout takes the deepest depth up to
 ``rollout_depth`` within it, and where not even two steps fit, the rewards alone (depth 1, scaled to the steps left
 like every heuristic value). On every IPPC 2011 instance the preset's depth 9 is within it (at most 2.2e7,
-skill_teaching_10), so no decision there changes; chromatic_dice_1 then decides in 0.90 CPU s (median, max 0.98).
+skill_teaching_10), so no decision there changes; chromatic_dice_1 then decides in 0.90–1.01 CPU s (median; max
+0.98–1.43, two runs).
 
 Caching: the graph is kept for the whole episode (the next root is usually already in it; levels with more steps left
 than the current decision are dropped), and so are the reward locks found (the detector answers from the locks it
