@@ -390,8 +390,9 @@ class THTSAgent(Agent):
                     or self.greedy_returns["determinized"] <= floor
         if self.rollout:
             self.depth = rollout_depth
-        # rollout_policy=plan: the planner of the rollout's policy, the current decision's plan (P, N_a) and steps left
-        planned = self.rollout and self.config["rollout_policy"] != "uniform"
+        # rollout_policy=plan: the planner of the rollout's policy (none for a rollout of the rewards alone), the
+        # current decision's plan (P, N_a) and steps left
+        planned = self.rollout and self.config["rollout_policy"] != "uniform" and rollout_depth > 1
         self.planner = SogbofaAgent(mdp, lookahead=rollout_depth, updates=int(self.config["plan_updates"]),
                                     restarts=2, seed=int(self.config["seed"])) if planned else None
         self._plan: np.ndarray | None = None

@@ -489,6 +489,9 @@ def test_rollout_work_caps_the_rollouts_depth(heuristic: str) -> None:
                        select_episodes=2)
     myopic = [_greedy_episode(mdp, e) for e in range(2)]
     assert greedy.greedy_returns["rollout"] == pytest.approx(float(np.mean(myopic)), abs=1e-9)
+    for work, planned in ((0, False), (10**12, True)):
+        agent = THTSAgent(mdp, trials=1, seconds=0, heuristic="rollout", rollout_policy="plan", rollout_work=work)
+        assert (agent.planner is not None) == planned
 
 
 def _greedy_episode(mdp: FactoredMDP, seed: int) -> float:
