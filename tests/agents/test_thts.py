@@ -13,12 +13,13 @@ import planner.agents.determinization as determinization
 import planner.agents.thts as thts_module
 from planner.agents import AgentError, build_agent
 from planner.agents.determinization import Determinization
+from planner.agents.marginals import ForwardModel
 from planner.agents.reward_lock import RewardLockDetector
 from planner.agents.sogbofa import SogbofaAgent
 from planner.agents.thts import THTSAgent
 from planner.mdp import FactoredMDP
 from planner.rddl import catalog
-from planner.simulator import run_episode
+from planner.simulator import Simulator, run_episode
 from tests.agents.mdps import (
     build_mdp,
     expected_q,
@@ -496,8 +497,6 @@ def test_rollout_work_caps_the_rollouts_depth(heuristic: str) -> None:
 
 def _greedy_episode(mdp: FactoredMDP, seed: int) -> float:
     """The return of the policy that takes the action of largest immediate reward (ties to the lowest)."""
-    from planner.simulator import Simulator
-
     det = Determinization(mdp)
     sim = Simulator(mdp, seed)
     state, total = sim.reset(), 0.0
@@ -515,7 +514,7 @@ def test_the_default_rollout_work_never_binds_on_ippc_2011() -> None:
     depth = int(THTSAgent.presets["competition"]["rollout_depth"])
     for name in catalog.names():
         mdp = catalog.load(name)
-        forward = thts_module.ForwardModel(mdp)
+        forward = ForwardModel(mdp)
         assert mdp.n_actions * (depth - 1) * forward.step_work() <= default, name
 
 
